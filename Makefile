@@ -1,0 +1,43 @@
+# Two entry points for a fresh machine: `make demo` and `make test`.
+# Each creates .venv (once, and again when pyproject.toml changes) and installs the
+# package with PoCL from PyPI, so nothing else needs typing.
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+EXTRAS ?= pocl,test,service,dask,analysis,dev
+STAMP  := $(VENV)/.installed
+DEMO   ?= demo
+PYTEST_ARGS ?=
+
+.PHONY: demo test test-fast lint clean
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "avrcl needs Python 3.11 or newer"'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	@touch $@
+
+# Generate the built-in demo scene, preprocess it on the OpenCL device, render a preview.
+demo: $(STAMP)
+	$(BIN)/avrcl devices
+	$(BIN)/avrcl generate spirals -n 100000 --seed 1 -o $(DEMO)/spirals.npy
+	$(BIN)/avrcl preprocess $(DEMO)/spirals.npy --scene spirals -o $(DEMO)/spirals.avr
+	$(BIN)/avrcl info $(DEMO)/spirals.avr
+	$(BIN)/avrcl render $(DEMO)/spirals.avr -o $(DEMO)/spirals.png
+	@echo "demo image: $(DEMO)/spirals.png"
+
+# The whole test suite, slow tests included.
+test: $(STAMP)
+	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# The quick loop while developing.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check avrcl service tests benchmarks
+
+clean:
+	rm -rf $(VENV) $(DEMO) build dist *.egg-info

@@ -1,0 +1,3 @@
+from avrcl.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,191 @@
+"""OpenCL device choice: the bottom layer; nothing above it touches platforms directly.
+
+Selection, first match wins:
+
+1. an explicit ``spec`` (the CLI's ``--device``), else ``$AVRCL_DEVICE``, else
+   ``$PYOPENCL_CTX`` (pyopencl's own ``"P:D"`` index syntax, for test harnesses);
+2. otherwise the PoCL CPU device of the *newest* PoCL platform (Debian's PoCL 3.1
+   targets this machine's CPU better than the PyPI wheel's 3.0), else the first
+   CPU device, else any device.
+
+A ``spec`` is ``PLATFORM[:DEVICE]`` where each part is a case-insensitive
+substring of the platform name/version or device name/type (``pocl``, ``pocl 3.1``,
+``nvidia:gpu``), or an integer index. Platforms are chosen by name and version,
+never blindly by index 0: their order changes with the ICDs installed.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+from ..errors import OpenCLUnavailable
+
+NO_PLATFORM_FIX = (
+    "No OpenCL platform found. Install the portable CPU runtime with "
+    "`pip install 'pyopencl[pocl]'` (or `pip install -e '.[pocl]'` in this project), "
+    "or Debian's `apt-get install pocl-opencl-icd`; for a GPU install its vendor ICD. "
+    "`avrcl devices` lists what is visible."
+)
+
+
+def ensure_pocl_cache_dir() -> Path:
+    """Point PoCL's kernel cache at a per-user, per-node directory unless set.
+
+    Must run before the first context is made: PoCL reads the variable at start-up.
+    Many nodes sharing one cache on a network file system have crashed PoCL, so the
+    default includes the host name.
+    """
+    existing = os.environ.get("POCL_CACHE_DIR")
+    if existing:
+        return Path(existing)
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    path = base / "avrcl" / f"pocl-{socket.gethostname()}"
+    path.mkdir(parents=True, exist_ok=True)
+    os.environ["POCL_CACHE_DIR"] = str(path)
+    return path
+
+
+def _cl():  # imported lazily so that `avrcl --version` needs no OpenCL
+    ensure_pocl_cache_dir()
+    import pyopencl as cl
+
+    return cl
+
+
+@dataclass(frozen=True)
+class DeviceInfo:
+    """What `avrcl devices` prints and benchmarks record about a device."""
+
+    platform_index: int
+    device_index: int
+    platform: str
+    platform_version: str
+    name: str
+    type: str
+    version: str
+    fp64: bool
+    compute_units: int
+    max_work_group_size: int
+    global_mem_bytes: int
+    preferred_vector_width_float: int
+
+    @property
+    def is_pocl(self) -> bool:
+        return "pocl" in (self.platform + self.platform_version).lower()
+
+    @property
+    def is_cpu(self) -> bool:
+        return "CPU" in self.type
+
+    def describe(self) -> str:
+        return f"{self.name} [{self.type}] on {self.platform} ({self.platform_version})"
+
+    def as_dict(self) -> dict[str, object]:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def _info(pi: int, di: int, platform, device) -> DeviceInfo:
+    cl = _cl()
+    return DeviceInfo(
+        platform_index=pi,
+        device_index=di,
+        platform=platform.name.strip(),
+        platform_version=platform.version.strip(),
+        name=device.name.strip(),
+        type=cl.device_type.to_string(device.type),
+        version=device.version.strip(),
+        fp64=bool(device.double_fp_config),
+        compute_units=int(device.max_compute_units),
+        max_work_group_size=int(device.max_work_group_size),
+        global_mem_bytes=int(device.global_mem_size),
+        preferred_vector_width_float=int(device.preferred_vector_width_float),
+    )
+
+
+def list_devices() -> list[tuple[DeviceInfo, object]]:
+    """Every (info, pyopencl.Device) visible; empty when there is no platform."""
+    cl = _cl()
+    try:
+        platforms = cl.get_platforms()
+    except cl.Error:  # "PLATFORM_NOT_FOUND_KHR" when no ICD is installed
+        return []
+    out = []
+    for pi, p in enumerate(platforms):
+        try:
+            devices = p.get_devices()
+        except cl.Error:
+            continue
+        for di, d in enumerate(devices):
+            out.append((_info(pi, di, p, d), d))
+    return out
+
+
+def _pocl_version(info: DeviceInfo) -> tuple[int, ...]:
+    m = re.search(r"pocl\s*(\d+)\.(\d+)", info.platform_version, re.IGNORECASE)
+    return (int(m.group(1)), int(m.group(2))) if m else (0,)
+
+
+def _matches(part: str, index: int, *texts: str) -> bool:
+    part = part.strip().lower()
+    if part.isdigit():
+        return int(part) == index
+    return any(part in t.lower() for t in texts)
+
+
+def select_device(spec: str | None = None) -> tuple[DeviceInfo, object]:
+    """Choose a device following the module's rules; raises OpenCLUnavailable."""
+    found = list_devices()
+    if not found:
+        raise OpenCLUnavailable(NO_PLATFORM_FIX)
+    spec = spec or os.environ.get("AVRCL_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
+    if spec:
+        pspec, _, dspec = spec.partition(":")
+        plat_ok = [
+            (i, d)
+            for i, d in found
+            if _matches(pspec, i.platform_index, i.platform, i.platform_version)
+        ]
+        if dspec:
+            # device indices count within the platform, as in PYOPENCL_CTX
+            plat_ok = [(i, d) for i, d in plat_ok if _matches(dspec, i.device_index, i.name, i.type)]
+        if not plat_ok:
+            names = "; ".join(i.describe() for i, _ in found)
+            raise OpenCLUnavailable(f"no OpenCL device matches {spec!r}; available: {names}")
+        return plat_ok[0]
+    pocl_cpu = [(i, d) for i, d in found if i.is_pocl and i.is_cpu]
+    if pocl_cpu:
+        return max(pocl_cpu, key=lambda x: _pocl_version(x[0]))
+    cpus = [(i, d) for i, d in found if i.is_cpu]
+    return (cpus or found)[0]
+
+
+@dataclass
+class Runtime:
+    """A context and an in-order profiling queue on one device: what host wrappers take."""
+
+    info: DeviceInfo
+    context: object
+    queue: object
+
+    @property
+    def device(self):
+        return self.context.devices[0]  # type: ignore[attr-defined]
+
+
+@lru_cache(maxsize=None)
+def _runtime_for(spec: str | None) -> Runtime:
+    cl = _cl()
+    info, device = select_device(spec)
+    ctx = cl.Context([device])
+    queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
+    return Runtime(info, ctx, queue)
+
+
+def get_runtime(spec: str | None = None) -> Runtime:
+    """The process-wide runtime for ``spec`` (one context per worker process)."""
+    return _runtime_for(spec or os.environ.get("AVRCL_DEVICE") or os.environ.get("PYOPENCL_CTX"))

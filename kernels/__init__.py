@@ -1,0 +1,1 @@
+"""OpenCL C sources (``*.cl``), installed as the package data folder ``avrcl/kernels``."""

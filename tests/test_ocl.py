@@ -1,0 +1,115 @@
+"""The OpenCL layer: device choice, source loading, builds, caching, a kernel's result."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from avrcl.errors import KernelBuildError, OpenCLUnavailable
+from avrcl.ocl import build, build_kernels, build_options, kernel_dir, load_source, select_device
+
+pytestmark = pytest.mark.opencl
+
+
+def _axpy(rt, x: np.ndarray, y: np.ndarray, a: float, fp64: bool) -> np.ndarray:
+    import pyopencl as cl
+
+    prg = build_kernels(rt, ("axpy.cl",), fp64=fp64).program
+    mf = cl.mem_flags
+    n = len(x)
+    if n == 0:
+        return y.copy()
+    xb = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)
+    yb = cl.Buffer(rt.context, mf.READ_WRITE | mf.COPY_HOST_PTR, hostbuf=y)
+    real = np.float64 if fp64 else np.float32
+    cl.Kernel(prg, "axpy")(rt.queue, (n,), None, real(a), xb, yb, np.uint32(n))
+    out = np.empty_like(y)
+    cl.enqueue_copy(rt.queue, out, yb)
+    return out
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 2**10 - 5, 2**10 + 5, 100_003])
+@pytest.mark.parametrize("fp64", [False, True])
+def test_axpy_matches_numpy(rt, rng, n, fp64):
+    if fp64 and not rt.info.fp64:
+        pytest.xfail(f"{rt.info.describe()} has no fp64")
+    dt = np.float64 if fp64 else np.float32
+    x = rng.standard_normal(n).astype(dt)
+    y = rng.standard_normal(n).astype(dt)
+    got = _axpy(rt, x, y, 2.5, fp64)
+    # Fused or unfused multiply-add: the error is at most one rounding of each of the
+    # two terms, so bound it by 2 ulp of their magnitudes (not of the possibly cancelled sum).
+    want = 2.5 * x.astype(np.longdouble) + y.astype(np.longdouble)
+    bound = 2 * np.finfo(dt).eps * (np.abs(2.5 * x.astype(np.longdouble)) + np.abs(y))
+    assert np.all(np.abs(got - want) <= bound)
+
+
+def test_second_build_hits_cache(rt):
+    # A source unique to this run, so that the first build really compiles.
+    tag = f"{os.getpid()}_{np.random.default_rng().integers(1 << 62)}"
+    src = load_source("axpy.cl") + f"\n__kernel void tag_{tag}(__global float *a) {{ a[0] = 1.0f; }}\n"
+    opts = build_options({"AVR_TEST": 1})
+    first = build(rt, src, opts)
+    assert not first.info.cache_hit
+    again = build(rt, src, opts)
+    assert again.info.cache_hit and again.info.how == "in-process"
+    assert again.program is first.program
+
+
+def test_cache_is_shared_across_processes(rt, tmp_path):
+    """A second process building the same program is served by the ICD's cache."""
+    tag = f"x{os.getpid()}_{np.random.default_rng().integers(1 << 62)}"
+    code = (
+        "from avrcl.ocl import get_runtime, build, load_source, build_options\n"
+        f"src = load_source('axpy.cl') + '\\n__kernel void {tag}(__global float *a) {{ a[0] = 2.0f; }}\\n'\n"
+        "b = build(get_runtime(), src, build_options({}))\n"
+        "print(b.info.cache_hit, b.info.how, b.info.seconds, sep='|')\n"
+    )
+    env = dict(os.environ)
+    env["POCL_CACHE_DIR"] = str(tmp_path / "pocl")
+    outs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+            for _ in range(2)]
+    first, second = (o.strip().split('|') for o in outs)
+    if not rt.info.is_pocl:
+        pytest.xfail("cross-process cache detection is checked on PoCL only")
+    assert first[0] == "False" and first[1] == "pocl compile"
+    assert second[0] == "True" and second[1] == "pocl cache"
+
+
+def test_build_error_carries_log(rt):
+    with pytest.raises(KernelBuildError, match="this_is_not_c"):
+        build(rt, "__kernel void f() { this_is_not_c; }", build_options({}))
+
+
+def test_build_options_are_sorted_defines():
+    assert build_options({"B": 2, "A": 1}, fp64=True) == ["-DA=1", "-DB=2", "-DAVR_FP64=1"]
+
+
+def test_kernel_sources_are_found():
+    assert (kernel_dir() / "axpy.cl").is_file()
+    with pytest.raises(KernelBuildError, match="not found"):
+        load_source("no_such_kernel.cl")
+
+
+def test_unknown_device_spec_names_what_exists():
+    with pytest.raises(OpenCLUnavailable, match="available:"):
+        select_device("no-such-platform-anywhere")
+
+
+def test_select_by_name_and_index(rt):
+    info, _ = select_device(f"{rt.info.platform_index}:{rt.info.device_index}")
+    assert info == rt.info
+    info2, _ = select_device(rt.info.platform.split()[0])
+    assert info2.platform == rt.info.platform
+
+
+def test_no_platform_message_names_the_fix(monkeypatch):
+    from avrcl.ocl import device
+
+    monkeypatch.setattr(device, "list_devices", lambda: [])
+    with pytest.raises(OpenCLUnavailable, match=r"pyopencl\[pocl\]"):
+        device.select_device(None)
