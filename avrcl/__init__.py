@@ -13,4 +13,12 @@ try:
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
-__all__ = ["__version__"]
+__all__ = ["__version__", "open_store"]
+
+
+def __getattr__(name: str):  # lazy: keeps `avrcl --version` free of numpy
+    if name == "open_store":
+        from .store import open_store
+
+        return open_store
+    raise AttributeError(f"module 'avrcl' has no attribute {name!r}")

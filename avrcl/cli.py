@@ -88,6 +88,16 @@ def _compile_report(spec: str | None) -> list[dict[str, object]]:
     return out
 
 
+from .info import configure_info  # noqa: E402 - cheap: argparse and json only
+
+
+@command("info", "summarise a coefficient store: grid, types, blocks, voxels, coefficients, bytes")(configure_info)
+def _info(args: argparse.Namespace) -> int:
+    from .info import info_command
+
+    return info_command(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avrcl",
@@ -126,3 +136,217 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
     finally:
         logging.getLogger(__name__).info("%s took %.2f s", args.command, time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------------------------
+# generate, preprocess
+
+
+def _generate_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scene", help="built-in scene: spirals, dark-current or streamlines")
+    p.add_argument("-n", "--segments", type=int, default=100_000, help="number of segments")
+    p.add_argument("--seed", type=int, default=1, help="random seed (output is deterministic)")
+    p.add_argument("-o", "--output", required=True, help="output .npy segment file")
+
+
+@command("generate", "write a built-in demo scene as a native .npy segment file")(_generate_args)
+def _generate(args: argparse.Namespace) -> int:
+    from .generate import generate
+
+    t0 = time.perf_counter()
+    path = generate(args.scene, args.segments, args.seed, args.output)
+    print(f"wrote {args.segments} segments of {args.scene!r} to {path} in {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _light_from_text(text: str) -> dict[str, object]:
+    """``headlight``, ``sun:X,Y,Z[:R,G,B]``, ``eye:X,Y,Z[:R,G,B]``, ``ambient:R,G,B``."""
+    from .errors import SceneError
+
+    kind, _, rest = text.partition(":")
+    parts = [p for p in rest.split(":") if p]
+
+    def vec(s: str) -> list[float]:
+        try:
+            v = [float(x) for x in s.split(",")]
+        except ValueError as exc:
+            raise SceneError(f"--light {text!r}: {s!r} is not three numbers") from exc
+        if len(v) == 1:
+            v = v * 3
+        if len(v) != 3:
+            raise SceneError(f"--light {text!r}: {s!r} is not three numbers")
+        return v
+
+    if kind == "headlight":
+        return {"kind": "directional", "frame": "eye", "direction": [0, 0, 1],
+                "color": vec(parts[0]) if parts else [1, 1, 1]}
+    if kind in ("sun", "eye") and parts:
+        return {"kind": "directional", "frame": "world" if kind == "sun" else "eye",
+                "direction": vec(parts[0]), "color": vec(parts[1]) if len(parts) > 1 else [1, 1, 1]}
+    if kind == "ambient":
+        return {"kind": "ambient", "color": vec(parts[0]) if parts else [0.2, 0.2, 0.2]}
+    raise SceneError(f"--light {text!r}: expected headlight, sun:X,Y,Z, eye:X,Y,Z or ambient:R,G,B")
+
+
+def _preprocess_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("inputs", nargs="*", help="line files (.npy, .npz polylines, .tck, .trk, .vtp/.vtk); "
+                                             "one line type each, or TYPE=PATH")
+    p.add_argument("--job", help="TOML job file; flags override its values")
+    p.add_argument("-o", "--output", help="output store folder (STORE.avr)")
+    p.add_argument("--scene", dest="preset", help="scene preset for materials and lights "
+                                                  "(spirals, dark-current, streamlines)")
+    p.add_argument("--resolution", type=int, help="voxels along the longest axis (default 256)")
+    p.add_argument("--block-size", type=int, help="voxels per block edge (default 32)")
+    p.add_argument("--bounds", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                   help="grid bounds (default: from the data)")
+    p.add_argument("--light", action="append", help="headlight | sun:X,Y,Z[:R,G,B] | eye:X,Y,Z[:R,G,B] | "
+                                                    "ambient:R,G,B (repeat for several)")
+    p.add_argument("--order", type=int, help="highest SH order")
+    p.add_argument("--subdivisions", type=int, help="octahedron subdivisions (8*4^k view samples)")
+    p.add_argument("--tolerance", type=float, help="share of energy truncation may discard")
+    p.add_argument("--max-coeffs", type=int, help="cap on coefficients per voxel and channel")
+    p.add_argument("--fit", choices=["project", "lstsq"])
+    p.add_argument("--method", choices=["auto", "sampled", "funk-hecke"])
+    p.add_argument("--precision", choices=["float32", "float16"], help="stored value type")
+    p.add_argument("--kernel-dtype", choices=["float32", "float64"])
+    p.add_argument("--radius", type=float, help="line radius for formats without one (tck, trk)")
+    p.add_argument("--memory-cap", help="partitioner memory cap, e.g. 1GiB")
+    p.add_argument("--max-open-files", type=int)
+    p.add_argument("--workers", type=int, help="worker processes (default 2)")
+    p.add_argument("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
+    p.add_argument("--json", action="store_true", help="print the job report as JSON")
+
+
+def job_from_args(args: argparse.Namespace):
+    """A JobSpec from a job file and/or flags (flags win)."""
+    import tomllib
+    from pathlib import Path
+
+    from .errors import SceneError
+    from .jobfile import job_from_dict
+
+    base = Path(".")
+    d: dict = {}
+    if args.job:
+        try:
+            d = tomllib.loads(Path(args.job).read_text())
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise SceneError(f"{args.job}: {exc}") from exc
+        base = Path(args.job).parent
+    if args.inputs:
+        items = []
+        for text in args.inputs:
+            name, eq, path = text.partition("=")
+            item: dict = {"path": path} if eq else {"path": text}
+            if eq:
+                item["type"] = name
+            if args.radius:
+                item["radius"] = args.radius
+            items.append(item)
+        d["inputs"] = items
+        base = Path(".")
+    job = d.setdefault("job", {})
+    if args.output:
+        job["output"] = args.output
+    grid = d.setdefault("grid", {})
+    for flag, key in (("resolution", "resolution"), ("block_size", "block_size")):
+        if getattr(args, flag) is not None:
+            grid[key] = getattr(args, flag)
+    if args.bounds:
+        grid["bounds"] = [args.bounds[:3], args.bounds[3:]]
+    scene = d.setdefault("scene", {})
+    if args.preset:
+        scene["preset"] = args.preset
+    if args.light:
+        scene["lights"] = [_light_from_text(t) for t in args.light]
+    for flag, key in (("precision", "precision"), ("kernel_dtype", "kernel_dtype")):
+        if getattr(args, flag):
+            scene[key] = getattr(args, flag)
+    sh = d.setdefault("sh", {})
+    for flag in ("order", "subdivisions", "tolerance", "max_coeffs", "fit", "method"):
+        if getattr(args, flag) is not None:
+            sh[flag] = getattr(args, flag)
+    res = d.setdefault("resources", {})
+    for flag in ("memory_cap", "max_open_files", "workers"):
+        if getattr(args, flag) is not None:
+            res[flag] = getattr(args, flag)
+    if args.skip_invalid:
+        res["skip_invalid"] = True
+    if not d.get("inputs"):
+        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
+    return job_from_dict(d, base)
+
+
+class ProgressPrinter:
+    """A progress bar on a terminal, plain log lines elsewhere (batch jobs, CI)."""
+
+    def __init__(self, label: str) -> None:
+        self.label = label
+        self.tty = sys.stderr.isatty()
+        self.bar = None
+        self.t0 = time.perf_counter()
+        self.last = 0.0
+        self.stage = None
+
+    def __call__(self, event: dict) -> None:
+        stage = event.get("stage", "")
+        done = event.get("blocks_done", event.get("segments_done", 0))
+        total = event.get("blocks_total", event.get("segments_total"))
+        if self.tty:
+            from tqdm import tqdm
+
+            if stage != self.stage:
+                if self.bar:
+                    self.bar.close()
+                unit = "block" if "blocks_done" in event else "seg"
+                self.bar = tqdm(total=total, desc=f"{self.label}: {stage}", unit=unit, unit_scale=True,
+                                file=sys.stderr)
+                self.stage = stage
+            self.bar.n = done
+            self.bar.refresh()
+            return
+        now = time.perf_counter()
+        if stage != self.stage or now - self.last > 5 or (total and done >= total):
+            el = now - self.t0
+            eta = ""
+            if total and done:
+                eta = f", ETA {el / done * (total - done):.0f} s"
+            print(f"[{self.label}] {stage}: {done}/{total or '?'} after {el:.1f} s{eta}", file=sys.stderr)
+            self.last = now
+            self.stage = stage
+
+    def close(self) -> None:
+        if self.bar:
+            self.bar.close()
+
+
+@command("preprocess", "partition line files and voxelize them into a coefficient store")(_preprocess_args)
+def _preprocess(args: argparse.Namespace) -> int:
+    from .pipeline import run_job
+
+    job = job_from_args(args)
+    progress = ProgressPrinter(job.name)
+    try:
+        report = run_job(job, progress=progress, device=args.device)
+    finally:
+        progress.close()
+    summary = {
+        "store": job.output,
+        "blocks": report.blocks,
+        "segments": report.segments,
+        "seconds_partition": round(report.seconds_partition, 3),
+        "seconds_voxelize": round(report.seconds_voxelize, 3),
+        "segments_per_second": round(report.segments_per_second, 1),
+        "partition": report.partition_report,
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    else:
+        print(f"preprocessed {report.segments} segments into {report.blocks} blocks of {job.output} in "
+              f"{report.seconds_partition + report.seconds_voxelize:.1f} s "
+              f"(partition {report.seconds_partition:.1f} s, voxelize {report.seconds_voxelize:.1f} s, "
+              f"{report.segments_per_second:,.0f} segments/s)")
+        skipped = report.partition_report.get("skipped") or {}
+        if skipped:
+            print(f"skipped invalid segments: {skipped}")
+    return 0
