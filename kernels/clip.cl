@@ -1,0 +1,223 @@
+/* clip.cl: clip line segments to one block's voxels (exact ray-grid traversal).
+ *
+ * For each segment (8 words: p0.xyz, p1.xyz world float32, radius float32,
+ * type | material << 16 as one uint) the walk clips the segment to the block's box
+ * [0, n) (voxel frame relative to the block's low corner, n = the block's voxel
+ * counts inside the grid) and visits the voxels it passes through in order
+ * (Amanatides & Woo 1987), yielding (voxel linear index i + B*(j + B*k), length in
+ * world units) for every piece of nonzero length.
+ *
+ * Numerics, which the tests rely on:
+ *  - local coordinates are ((p - origin_hi) - origin_lo) / h, the block origin
+ *    split in two floats, so float32 precision is relative to the block, not the world;
+ *  - every plane crossing is t = (k - u0) / du, computed afresh (no accumulated
+ *    tMax += tDelta), so crossings of two axes that coincide exactly in real
+ *    arithmetic coincide in float (given correctly rounded division, which the host
+ *    asks for) and pieces through voxel edges and corners have zero length and are
+ *    dropped, and the clip bounds are the same expressions as the crossings;
+ *  - an axis with du == 0 is inside the block iff origin <= p < origin + n h, tested
+ *    exactly in world coordinates (half-open: a segment lying on a voxel face belongs
+ *    to the voxel above it, and one on a block face to the block above it).
+ *
+ * Defines: AVR_FP64 (0|1, unused: float32 throughout). Joined with: pyopencl's
+ * ListOfListsBuilder template, which defines PLB_COUNT_STAGE or PLB_WRITE_STAGE and
+ * the APPEND_* macros; this file is passed as its generate template. Without those
+ * macros (the host's own program) it defines the gather kernel instead.
+ */
+
+#ifndef AVR_CLIP_CL
+#define AVR_CLIP_CL
+
+// The list builder compiles this file twice (count, then write) in two programs:
+// both must round identically, so no fused multiply-adds chosen per program.
+#pragma OPENCL FP_CONTRACT OFF
+
+typedef struct {
+    float3 u0;       // start, voxel frame of the block
+    float3 du;       // u1 - u0, voxel units
+    int3 idx;        // current voxel
+    int3 step;       // +1, -1, or 0 where du == 0
+    float3 tnext;    // parameter where the current voxel is left along each axis
+    int3 n;          // block voxel counts inside the grid
+    float t;         // parameter reached so far
+    float t_hi;      // parameter where the segment leaves the block
+    float len;       // world length of the whole segment
+    int guard;       // iterations left: a bound that rounding cannot break
+} clip_walk;
+
+/* Parameter where the segment crosses plane u = k of one axis. */
+inline float clip_cross(float k, float u0, float du)
+{
+    return (k - u0) / du;
+}
+
+/* Plane through which voxel g is left along the direction of travel. */
+inline float clip_exit_plane(int g, int s)
+{
+    return (float)(s > 0 ? g + 1 : g);
+}
+
+/* Voxel of one axis just after parameter t: start from the rounded position and fix
+ * it against the crossings themselves, so that it agrees with the stepping below. */
+inline int clip_start_index(float u0, float du, int s, int n, float t)
+{
+    if (s == 0)  // inside by the exact test: rounding of u0 must not push it out
+        return clamp((int)floor(u0), 0, n - 1);
+    int g = (int)floor(u0 + t * du);
+    g = clamp(g, 0, n - 1);
+    for (int it = 0; it < 4 && g >= 0 && g < n && clip_cross(clip_exit_plane(g, s), u0, du) <= t; ++it)
+        g += s;
+    for (int it = 0; it < 4 && g - s >= 0 && g - s < n
+                     && clip_cross(clip_exit_plane(g - s, s), u0, du) > t; ++it)
+        g -= s;
+    return clamp(g, 0, n - 1);
+}
+
+/* Set up the walk of segment `s`; false when nothing of it lies in the block. */
+inline bool clip_begin(
+    clip_walk *w,
+    __global const float *s,   // 8 words of the segment
+    const float3 origin_hi,    // block low corner (world), high float part
+    const float3 origin_lo,    // block low corner (world), low part: origin - origin_hi
+    const float3 top_hi,       // clip box high corner origin + n h (world), high part
+    const float3 top_lo,       // clip box high corner, low part
+    const float h,             // voxel edge (world units)
+    const int3 n)              // block voxel counts inside the grid
+{
+    const float3 p0 = (float3)(s[0], s[1], s[2]);
+    const float3 p1 = (float3)(s[3], s[4], s[5]);
+    w->len = length(p1 - p0);
+    if (!(w->len > 0.0f))
+        return false;  // degenerate (or NaN): nothing to emit
+    const float3 u0 = ((p0 - origin_hi) - origin_lo) / h;
+    const float3 u1 = ((p1 - origin_hi) - origin_lo) / h;
+    const float3 du = u1 - u0;
+    w->u0 = u0;
+    w->du = du;
+    w->n = n;
+
+    // An axis along which the segment does not move is tested in world coordinates
+    // against the split corners: the sign of (p - hi) - lo is exact, and the
+    // neighbouring block's low corner is the same float64 number as this block's
+    // high corner, so a segment lying on a block face is kept by exactly one block.
+    const int3 in_lo = ((p0 - origin_hi) - origin_lo) >= (float3)(0.0f);
+    const int3 in_hi = ((p0 - top_hi) - top_lo) < (float3)(0.0f);
+    int ok[3] = {in_lo.x && in_hi.x, in_lo.y && in_hi.y, in_lo.z && in_hi.z};
+    float t_lo = 0.0f, t_hi = 1.0f;
+    float uu[3] = {u0.x, u0.y, u0.z};
+    float dd[3] = {du.x, du.y, du.z};
+    int nn[3] = {n.x, n.y, n.z};
+    for (int a = 0; a < 3; ++a) {
+        if (nn[a] <= 0)
+            return false;
+        if (dd[a] == 0.0f) {
+            if (!ok[a])
+                return false;
+        } else {
+            const float ta = clip_cross(0.0f, uu[a], dd[a]);
+            const float tb = clip_cross((float)nn[a], uu[a], dd[a]);
+            t_lo = fmax(t_lo, fmin(ta, tb));
+            t_hi = fmin(t_hi, fmax(ta, tb));
+        }
+    }
+    if (!(t_lo < t_hi))
+        return false;
+
+    int ii[3], ss[3];
+    float tn[3];
+    for (int a = 0; a < 3; ++a) {
+        ss[a] = dd[a] > 0.0f ? 1 : (dd[a] < 0.0f ? -1 : 0);
+        ii[a] = clip_start_index(uu[a], dd[a], ss[a], nn[a], t_lo);
+        tn[a] = ss[a] == 0 ? INFINITY : clip_cross(clip_exit_plane(ii[a], ss[a]), uu[a], dd[a]);
+    }
+    w->idx = (int3)(ii[0], ii[1], ii[2]);
+    w->step = (int3)(ss[0], ss[1], ss[2]);
+    w->tnext = (float3)(tn[0], tn[1], tn[2]);
+    w->t = t_lo;
+    w->t_hi = t_hi;
+    w->guard = n.x + n.y + n.z + 8;
+    return true;
+}
+
+/* Next piece of nonzero length: its voxel (linear index in a block of edge `bsize`)
+ * and world length; false when the walk has left the block. */
+inline bool clip_next(clip_walk *w, const int bsize, uint *voxel, float *piece)
+{
+    while (w->t < w->t_hi && w->guard-- > 0) {
+        const float t0 = w->t;
+        const float t1 = fmin(fmin(fmin(w->tnext.x, w->tnext.y), w->tnext.z), w->t_hi);
+        const int3 cur = w->idx;
+        // Step every axis whose crossing is reached: ties (edges, corners) step together.
+        if (w->tnext.x <= t1) {
+            w->idx.x += w->step.x;
+            w->tnext.x = clip_cross(clip_exit_plane(w->idx.x, w->step.x), w->u0.x, w->du.x);
+        }
+        if (w->tnext.y <= t1) {
+            w->idx.y += w->step.y;
+            w->tnext.y = clip_cross(clip_exit_plane(w->idx.y, w->step.y), w->u0.y, w->du.y);
+        }
+        if (w->tnext.z <= t1) {
+            w->idx.z += w->step.z;
+            w->tnext.z = clip_cross(clip_exit_plane(w->idx.z, w->step.z), w->u0.z, w->du.z);
+        }
+        w->t = fmax(t0, t1);
+        const float len = (t1 - t0) * w->len;
+        const bool inside = all(cur >= (int3)(0)) && all(cur < w->n);
+        if (len > 0.0f && inside) {
+            *voxel = (uint)cur.x + (uint)bsize * ((uint)cur.y + (uint)bsize * (uint)cur.z);
+            *piece = len;
+            return true;
+        }
+    }
+    return false;
+}
+
+#endif /* AVR_CLIP_CL */
+
+#if defined(PLB_COUNT_STAGE) || defined(PLB_WRITE_STAGE)
+
+/* ListOfListsBuilder's per-object function: append every piece of segment i. */
+void generate(LIST_ARG_DECL USER_ARG_DECL index_type i)
+{
+    clip_walk w;
+    const int3 n = (int3)(nx, ny, nz);
+    if (!clip_begin(&w, seg + 8 * (size_t)i, (float3)(ohx, ohy, ohz), (float3)(olx, oly, olz),
+                    (float3)(thx, thy, thz), (float3)(tlx, tly, tlz), h, n))
+        return;
+    uint voxel;
+    float piece;
+    while (clip_next(&w, bsize, &voxel, &piece)) {
+        APPEND_voxel(voxel);
+        APPEND_seg((uint)i);
+        APPEND_length(piece);
+    }
+}
+
+#else
+
+/* Per-piece attributes from its segment, for pieces already sorted by voxel. */
+__kernel void clip_gather(
+    __global const float *seg,        // 8 words per segment (see top)
+    __global const uint *piece_seg,   // segment index of each piece, n
+    __global float *tangent,          // out: unit tangent (world), 3 per piece
+    __global float *radius,           // out: radius (world units), n
+    __global ushort *type,            // out: line type, n
+    __global ushort *material,        // out: material, n
+    const uint n)                     // number of pieces
+{
+    const size_t q = get_global_id(0);
+    if (q >= n)
+        return;
+    __global const float *s = seg + 8 * (size_t)piece_seg[q];
+    const float3 d = (float3)(s[3] - s[0], s[4] - s[1], s[5] - s[2]);
+    const float3 t = d / length(d);  // nonzero: degenerate segments emit no pieces
+    tangent[3 * q + 0] = t.x;
+    tangent[3 * q + 1] = t.y;
+    tangent[3 * q + 2] = t.z;
+    radius[q] = s[6];
+    const uint tm = as_uint(s[7]);
+    type[q] = (ushort)(tm & 0xffffu);
+    material[q] = (ushort)(tm >> 16);
+}
+
+#endif
