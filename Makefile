@@ -5,7 +5,7 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-EXTRAS ?= pocl,test,service,dask,analysis,dev
+EXTRAS ?= pocl,test,service,dask,analysis,vtk,dev
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo
 PYTEST_ARGS ?=

@@ -60,36 +60,61 @@ def _partition_dir(job: JobSpec) -> Path:
     return Path(job.workdir)
 
 
+def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
+    """A finished partition is reused only for the very same input bytes."""
+    from .partition import _blake2b_file
+
+    if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
+        return False
+    for spec, recorded in zip(job.inputs, man.inputs, strict=True):
+        try:
+            if os.path.getsize(spec.path) != recorded["bytes"]:
+                return False
+        except OSError:
+            return False
+        if _blake2b_file(spec.path)[0] != recorded["blake2b"]:
+            return False
+    return True
+
+
 def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionInfo:
-    """Partition the job's inputs into block files (reused when already complete)."""
-    from .partition import InputSpec, open_partition, partition
+    """Partition the job's inputs into block files; a finished partition of the same
+    inputs is reused, so resuming a job does not read its inputs again."""
+    from .errors import StoreError
+    from .partition import open_partition, partition
+    from .readers import InputSpec
 
     out = _partition_dir(job)
-    try:
-        man = open_partition(out)
-        if man.matches_inputs([i.path for i in job.inputs]):
-            log.info("reusing partition in %s", out)
-            return _info(man)
-    except FileNotFoundError:
-        pass
+    if (out / "manifest.json").exists():
+        try:
+            man = open_partition(out)
+            if _inputs_unchanged(man, job):
+                log.info("reusing partition in %s", out)
+                return _info(man)
+        except StoreError as exc:
+            log.warning("not reusing partition in %s: %s", out, exc)
     types = job.scene.line_types
-    specs = [InputSpec(i.path, type_index=types.index(i.type) if i.type in types else None,
-                       radius=i.radius) for i in job.inputs]
-    grid_arg: Any
+    specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
+             for i in job.inputs]
+    grid_arg: Any = job.grid.resolution
     if job.grid.bounds is not None:
         grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
                                     job.grid.block_size)
-    else:
-        grid_arg = job.grid.resolution
+
+    def relay(stage: str, done: int, total: int | None) -> None:
+        if progress is not None:
+            progress({"stage": "bounds" if stage == "bounds" else "partitioning",
+                      "segments_done": done, "segments_total": total})
+
     man = partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
                     job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                    progress=progress)
+                    progress=relay, overwrite=True)
     return _info(man)
 
 
 def _info(man: Any) -> PartitionInfo:
-    blocks = tuple(tuple(int(x) for x in b) for b in man.block_keys())
-    return PartitionInfo(man.grid, blocks, int(man.report.get("segments_written", 0)), dict(man.report))
+    report = man.report.to_dict()
+    return PartitionInfo(man.grid, tuple(man.keys), int(report["segments_written"]), report)
 
 
 def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
@@ -128,11 +153,9 @@ def pending_blocks(job: JobSpec) -> list[BlockKey]:
     man = open_partition(_partition_dir(job))
     done = StoreWriter.open(Path(job.output)).done_blocks()
     out = []
-    for key in man.block_keys():
-        key = tuple(int(x) for x in key)
-        types_here = [t for t, n in enumerate(man.block_counts(key)) if n > 0]
-        if not all((0, t, key) in done for t in types_here):
-            out.append(key)
+    for b in man.blocks:
+        if not all((0, t, b.key) in done for t, n in b.counts_by_type.items() if n > 0):
+            out.append(b.key)
     return out
 
 

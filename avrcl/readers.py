@@ -1,0 +1,796 @@
+"""Line-data readers: chunked, lazy, validating (formats documented in docs/input-formats.md).
+
+Every reader turns one input file into a stream of :class:`Chunk` s of at most
+``chunk_segments`` segments in ``SEGMENT_DTYPE`` (world frame, world units), in file
+order, without holding the whole file in memory (except VTK, whose readers load the
+whole file). Problems of the file as a whole (a wrong dtype, a truncated file) are
+found here; problems of single records (NaN, bad radius, zero length, outside the
+bounds) by :func:`validate`. Either raises :class:`~avrcl.errors.InputError` naming
+file, record and reason, or, with ``skip_invalid``, counts the skipped segments per
+reason in a :class:`collections.Counter` (never drops one silently).
+
+Formats, chosen by extension: ``.npy`` native segments, ``.npz`` native polylines,
+``.tck`` (MRtrix) and ``.trk`` (TrackVis) through nibabel, ``.vtp``/``.vtk`` polylines
+through the optional ``vtk`` package.
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+
+from .errors import InputError
+from .segments import SEGMENT_DTYPE
+
+# Skip reasons, in the order a record is tested: a record bad in several ways is
+# counted once, under the first.
+NON_FINITE = "non_finite"  # NaN or Inf in a coordinate
+BAD_RADIUS = "bad_radius"  # radius <= 0, NaN or Inf
+ZERO_LENGTH = "zero_length"  # p0 == p1
+OUT_OF_BOUNDS = "out_of_bounds"  # a point outside the stated bounds
+BAD_TYPE = "bad_type"  # type or material outside 0..65535
+TRUNCATED = "truncated"  # segments a truncated file declares but lacks
+TRUNCATED_LINES = "truncated_lines"  # lines a truncated tractogram lacks (segments unknown)
+WRONG_DTYPE = "wrong_dtype"  # segments of a file skipped whole for its dtype
+REASONS = (
+    NON_FINITE,
+    BAD_RADIUS,
+    ZERO_LENGTH,
+    OUT_OF_BOUNDS,
+    BAD_TYPE,
+    TRUNCATED,
+    TRUNCATED_LINES,
+    WRONG_DTYPE,
+)
+
+FORMATS = {
+    ".npy": "segments",
+    ".npz": "polylines",
+    ".tck": "tck",
+    ".trk": "trk",
+    ".vtp": "vtk",
+    ".vtk": "vtk",
+}
+
+DEFAULT_CHUNK_SEGMENTS = 1 << 16
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """One input file of a partition job.
+
+    ``line_type``: line type index given to its segments (``None``: the file's own
+    ``type`` field where it has one, else 0). ``radius`` (world units): radius of every
+    segment, overriding the file's (required for formats without radii: .tck, .trk,
+    .vtp without a ``radius`` array). ``material``: material index (``None``: the
+    file's ``material`` field, else the line type). ``format``: override of the
+    format that the extension implies (one of ``FORMATS``' values).
+    """
+
+    path: str | os.PathLike[str]
+    line_type: int | None = None
+    radius: float | None = None
+    material: int | None = None
+    format: str | None = None
+
+    @property
+    def kind(self) -> str:
+        if self.format is not None:
+            if self.format not in FORMATS.values():
+                raise InputError(str(self.path), None, f"unknown format {self.format!r}")
+            return self.format
+        ext = Path(self.path).suffix.lower()
+        if ext not in FORMATS:
+            known = ", ".join(sorted(FORMATS))
+            raise InputError(str(self.path), None, f"unknown extension {ext!r} (known: {known})")
+        return FORMATS[ext]
+
+
+@dataclass
+class Chunk:
+    """Consecutive segments of one file.
+
+    ``records``: per segment, the file's record it came from (segment index for .npy,
+    line index for polylines and tractograms), for error messages; ``None`` means
+    ``first + arange(len(segments))``. ``unit``: "segment" or "line".
+    """
+
+    segments: np.ndarray
+    first: int
+    records: np.ndarray | None = None
+    unit: str = "segment"
+
+    def record(self, i: int) -> int:
+        return int(self.first + i if self.records is None else self.records[i])
+
+
+def _u16(path: str, values: np.ndarray, what: str) -> None:
+    v = np.asarray(values)
+    if v.size and (v.min() < 0 or v.max() > 0xFFFF):
+        raise InputError(path, None, f"{what} index outside 0..65535")
+
+
+def _apply_spec(segs: np.ndarray, spec: InputSpec, has_type: bool, has_material: bool) -> None:
+    """Overrides of the spec, in place (type before material: material defaults to type)."""
+    if spec.radius is not None:
+        segs["radius"] = spec.radius
+    if spec.line_type is not None:
+        segs["type"] = spec.line_type
+    elif not has_type:
+        segs["type"] = 0
+    if spec.material is not None:
+        segs["material"] = spec.material
+    elif not has_material:
+        segs["material"] = segs["type"]
+
+
+def _check_spec(spec: InputSpec) -> None:
+    p = str(spec.path)
+    for what, v in (("line_type", spec.line_type), ("material", spec.material)):
+        if v is not None and not (0 <= int(v) <= 0xFFFF):
+            raise InputError(p, None, f"{what} {v} outside 0..65535")
+    if spec.radius is not None and not (np.isfinite(spec.radius) and spec.radius > 0):
+        raise InputError(p, None, f"radius option must be finite and > 0, got {spec.radius!r}")
+
+
+# --------------------------------------------------------------------------- .npy
+
+
+def _read_npy_header(fp: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    try:
+        version = np.lib.format.read_magic(fp)
+        if version == (1, 0):
+            return np.lib.format.read_array_header_1_0(fp)
+        # 3.0 differs from 2.0 only in allowing utf-8 field names.
+        return np.lib.format.read_array_header_2_0(fp)
+    except (ValueError, OSError, SyntaxError) as exc:
+        raise InputError(path, None, f"not a readable .npy header: {exc}") from exc
+
+
+def _segment_dtype_problem(dt: np.dtype) -> str | None:
+    """Why a structured dtype is not a native segment record, or None when it is."""
+    if dt.names is None:
+        return f"expected a structured dtype with fields p0, p1, radius, got {dt}"
+    for name in ("p0", "p1"):
+        if name not in dt.names:
+            return f"missing field {name!r} (fields: {dt.names})"
+        f = dt.fields[name][0]
+        if f.shape != (3,) or f.base.kind != "f":
+            return f"field {name!r} must be 3 floats, got {f}"
+    if "radius" not in dt.names:
+        return f"missing field 'radius' (fields: {dt.names})"
+    f = dt.fields["radius"][0]
+    if f.shape != () or f.kind != "f":
+        return f"field 'radius' must be a float, got {f}"
+    for name in ("type", "material"):
+        if name in dt.names:
+            f = dt.fields[name][0]
+            if f.shape != () or f.kind not in "ui":
+                return f"field {name!r} must be an integer, got {f}"
+    return None
+
+
+def _read_exact(fp: BinaryIO, buf: memoryview) -> int:
+    """Fill ``buf`` from ``fp``; returns bytes read (less only at end of file)."""
+    got = 0
+    while got < len(buf):
+        n = fp.readinto(buf[got:])  # type: ignore[attr-defined]
+        if not n:
+            break
+        got += n
+    return got
+
+
+def read_npy_segments(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of a native ``.npy`` segment file (structured records, see docs).
+
+    The chunk's array is reused by the next chunk: copy what you keep.
+    """
+    path = str(spec.path)
+    skipped = Counter() if skipped is None else skipped
+    with open(path, "rb") as fp:
+        shape, _fortran, dt = _read_npy_header(fp, path)
+        start = fp.tell()
+        if len(shape) != 1:
+            raise InputError(path, None, f"expected a 1-D array of records, got shape {shape}")
+        n = int(shape[0])
+        problem = _segment_dtype_problem(dt)
+        if problem is not None:
+            if not skip_invalid:
+                raise InputError(path, None, f"wrong dtype: {problem}")
+            skipped[WRONG_DTYPE] += n
+            return
+        size = os.fstat(fp.fileno()).st_size
+        complete = (size - start) // dt.itemsize
+        if complete < n:
+            if not skip_invalid:
+                raise InputError(
+                    path,
+                    int(complete),
+                    f"truncated: header declares {n} records, file holds {complete} complete",
+                )
+            skipped[TRUNCATED] += n - int(complete)
+            n = int(complete)
+        names = dt.names or ()
+        native = dt == SEGMENT_DTYPE
+        cs = max(1, int(chunk_segments))
+        raw = np.empty(min(cs, max(n, 1)), dtype=dt)
+        out = raw if native else np.empty(len(raw), dtype=SEGMENT_DTYPE)
+        done = 0
+        while done < n:
+            k = min(cs, n - done)
+            got = _read_exact(fp, memoryview(raw[:k].view(np.uint8)))
+            if got < k * dt.itemsize:  # the file shrank under us
+                kk = got // dt.itemsize
+                if not skip_invalid:
+                    raise InputError(path, done + kk, "truncated while reading")
+                skipped[TRUNCATED] += n - done - kk
+                k, n = kk, done + kk
+            drop = None
+            if not native:
+                seg = out[:k]
+                seg["p0"] = raw["p0"][:k]
+                seg["p1"] = raw["p1"][:k]
+                seg["radius"] = raw["radius"][:k]
+                for name in ("type", "material"):
+                    if name in names:
+                        v = raw[name][:k].astype(np.int64)
+                        bad = (v < 0) | (v > 0xFFFF)
+                        if bad.any():
+                            if not skip_invalid:
+                                i = done + int(np.flatnonzero(bad)[0])
+                                raise InputError(path, i, f"{BAD_TYPE}: {name} outside 0..65535")
+                            drop = bad if drop is None else drop | bad
+                            v = np.where(bad, 0, v)
+                        seg[name] = v
+            seg = out[:k]
+            _apply_spec(seg, spec, "type" in names, "material" in names)
+            if drop is None:
+                yield Chunk(seg, done)
+            else:
+                skipped[BAD_TYPE] += int(drop.sum())
+                keep = np.flatnonzero(~drop)
+                yield Chunk(seg[keep], done, done + keep)
+            done += k
+
+
+# --------------------------------------------------------------------------- polylines
+
+
+class _NpyStream:
+    """Sequential row reader of one ``.npy`` member of a zip archive."""
+
+    def __init__(self, zf: zipfile.ZipFile, member: str, path: str) -> None:
+        self.path = f"{path}[{member}]"
+        self.fp = zf.open(member)
+        self.shape, fortran, self.dtype = _read_npy_header(self.fp, self.path)  # type: ignore[arg-type]
+        if fortran and len(self.shape) > 1:
+            raise InputError(self.path, None, "Fortran-ordered arrays are not supported")
+        self.rows = int(self.shape[0]) if self.shape else 1
+        self.row_shape = tuple(self.shape[1:])
+        self.done = 0
+
+    def read(self, n: int) -> np.ndarray:
+        n = min(n, self.rows - self.done)
+        item = int(np.prod(self.row_shape, dtype=np.int64)) * self.dtype.itemsize
+        want = n * item
+        data = self.fp.read(want)
+        if len(data) < want:
+            raise InputError(self.path, self.done + len(data) // max(item, 1), "truncated member")
+        self.done += n
+        return np.frombuffer(data, dtype=self.dtype).reshape((n, *self.row_shape))
+
+    def close(self) -> None:
+        self.fp.close()
+
+
+def _segments_between(
+    pts: np.ndarray,
+    line: np.ndarray,
+    rad_pt: np.ndarray | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Segments joining consecutive points of the same line; returns (segments, line ids).
+
+    ``pts`` (n, 3) points in order, ``line`` (n,) their line index, ``rad_pt`` optional
+    per-point radius (a segment gets the mean of its two ends).
+    """
+    keep = np.flatnonzero(line[1:] == line[:-1]) if len(line) > 1 else np.zeros(0, np.int64)
+    segs = np.empty(len(keep), dtype=SEGMENT_DTYPE)
+    segs["p0"] = pts[keep]
+    segs["p1"] = pts[keep + 1]
+    if rad_pt is not None:
+        segs["radius"] = 0.5 * (rad_pt[keep].astype(np.float64) + rad_pt[keep + 1])
+    return segs, line[keep]
+
+
+def read_npz_polylines(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of a native ``.npz`` polyline file, streamed member by member.
+
+    Layout: ``points`` (N, 3) float; ``offsets`` (L+1,) integer, ``offsets[0] == 0``,
+    non-decreasing, ``offsets[-1] == N``, line ``i`` is ``points[offsets[i]:offsets[i+1]]``;
+    ``radius`` optional: scalar, (N,) per point or (L,) per line (per point wins when
+    N == L); ``type``, ``material`` optional (L,) integers per line.
+    """
+    path = str(spec.path)
+    skipped = Counter() if skipped is None else skipped
+    try:
+        zf = zipfile.ZipFile(path)
+    except zipfile.BadZipFile as exc:
+        if not skip_invalid:
+            raise InputError(path, None, f"truncated or not a .npz archive: {exc}") from exc
+        skipped[TRUNCATED_LINES] += 1  # the number of lines lost is unknown; one file
+        return
+    with zf:
+        names = {n.removesuffix(".npy"): n for n in zf.namelist()}
+        for need in ("points", "offsets"):
+            if need not in names:
+                raise InputError(path, None, f"polyline .npz needs member {need!r}, has {sorted(names)}")
+        streams: list[_NpyStream] = []
+        try:
+            yield from _polyline_stream(zf, names, path, spec, chunk_segments, skip_invalid, skipped, streams)
+        except zipfile.BadZipFile as exc:
+            if not skip_invalid:
+                raise InputError(path, None, f"truncated or corrupt .npz: {exc}") from exc
+            skipped[TRUNCATED_LINES] += 1
+        finally:
+            for s in streams:
+                s.close()
+
+
+def _polyline_stream(
+    zf: zipfile.ZipFile,
+    names: dict[str, str],
+    path: str,
+    spec: InputSpec,
+    chunk_segments: int,
+    skip_invalid: bool,
+    skipped: Counter[str],
+    streams: list[_NpyStream],
+) -> Iterator[Chunk]:
+    pts_s = _NpyStream(zf, names["points"], path)
+    off_s = _NpyStream(zf, names["offsets"], path)
+    streams += [pts_s, off_s]
+    n_pts, n_lines = pts_s.rows, off_s.rows - 1
+    if pts_s.row_shape != (3,) or pts_s.dtype.kind != "f":
+        raise InputError(path, None, f"wrong dtype: points must be (N, 3) floats, got {pts_s.dtype} {pts_s.shape}")
+    if len(off_s.shape) != 1 or off_s.dtype.kind not in "ui" or n_lines < 0:
+        raise InputError(path, None, f"wrong dtype: offsets must be (L+1,) integers, got {off_s.dtype} {off_s.shape}")
+    per_line: dict[str, _NpyStream] = {}
+    rad_pt: _NpyStream | None = None
+    rad_scalar: float | None = None
+    if "radius" in names and spec.radius is None:
+        r = _NpyStream(zf, names["radius"], path)
+        streams.append(r)
+        if r.dtype.kind != "f" or len(r.shape) > 1:
+            raise InputError(path, None, f"wrong dtype: radius must be float, scalar or 1-D, got {r.dtype} {r.shape}")
+        if r.shape == ():
+            rad_scalar = float(r.read(1).reshape(()))
+        elif r.rows == n_pts:
+            rad_pt = r
+        elif r.rows == n_lines:
+            per_line["radius"] = r
+        else:
+            raise InputError(path, None, f"radius has {r.rows} values; expected 1, {n_pts} (points) or {n_lines} (lines)")
+    elif spec.radius is None:
+        raise InputError(path, None, "no radius in the file: give the input a radius option")
+    for name in ("type", "material"):
+        if name in names:
+            s = _NpyStream(zf, names[name], path)
+            streams.append(s)
+            if s.dtype.kind not in "ui" or s.shape != (n_lines,):
+                raise InputError(path, None, f"wrong dtype: {name} must be ({n_lines},) integers, got {s.dtype} {s.shape}")
+            per_line[name] = s
+
+    first_off = off_s.read(1).astype(np.int64)
+    if n_lines >= 0 and (len(first_off) == 0 or first_off[0] != 0):
+        raise InputError(path, 0, "offsets[0] must be 0")
+    # Window of offsets: offs[i] is the start of line line0 + i; per-line values alike.
+    offs = first_off
+    line0 = 0
+    pl_buf: dict[str, np.ndarray] = {k: s.read(0) for k, s in per_line.items()}
+    lines_read = 0  # per-line values read so far
+    cs = max(2, int(chunk_segments))
+    p_done = 0
+    carry_pt: np.ndarray | None = None  # last point of the previous chunk
+    carry_r: np.ndarray | None = None
+    seg_count = 0
+    while p_done < n_pts:
+        k = min(cs, n_pts - p_done)
+        pts = pts_s.read(k)
+        rp = rad_pt.read(k) if rad_pt is not None else None
+        hi_idx = p_done + k - 1  # last global point index in this chunk
+        # Read offsets until the window covers the line of hi_idx completely.
+        while offs[-1] <= hi_idx and off_s.done < off_s.rows:
+            more = off_s.read(cs).astype(np.int64)
+            joined = np.concatenate([offs[-1:], more])
+            bad = np.flatnonzero(np.diff(joined) < 0)
+            if len(bad):
+                raise InputError(path, line0 + len(offs) - 1 + int(bad[0]), "offsets decrease")
+            offs = np.concatenate([offs, more])
+            take = min(len(more), n_lines - lines_read)
+            for name, s in per_line.items():
+                pl_buf[name] = np.concatenate([pl_buf[name], s.read(take)])
+            lines_read += take
+        if offs[-1] <= hi_idx and off_s.done >= off_s.rows:
+            raise InputError(path, n_lines, f"offsets[-1] = {int(offs[-1])}, expected {n_pts} points")
+        g0 = p_done if carry_pt is None else p_done - 1
+        gidx = np.arange(g0, p_done + k, dtype=np.int64)
+        lid = line0 + np.searchsorted(offs, gidx, side="right") - 1
+        allp = pts if carry_pt is None else np.concatenate([carry_pt, pts])
+        allr = None
+        if rp is not None:
+            allr = rp if carry_r is None else np.concatenate([carry_r, rp])
+        segs, seg_line = _segments_between(allp, lid, allr)
+        if rad_scalar is not None:
+            segs["radius"] = rad_scalar
+        if "radius" in pl_buf:
+            segs["radius"] = pl_buf["radius"][seg_line - line0]
+        has = {name: name in pl_buf for name in ("type", "material")}
+        drop = None
+        for name in ("type", "material"):
+            if has[name]:
+                v = pl_buf[name][seg_line - line0].astype(np.int64)
+                bad = (v < 0) | (v > 0xFFFF)
+                if bad.any():
+                    if not skip_invalid:
+                        line_no = int(seg_line[np.flatnonzero(bad)[0]])
+                        raise InputError(path, line_no, f"{BAD_TYPE}: {name} outside 0..65535")
+                    drop = bad if drop is None else drop | bad
+                    v = np.where(bad, 0, v)
+                segs[name] = v
+        _apply_spec(segs, spec, has["type"], has["material"])
+        n_made = len(segs)
+        if drop is not None:
+            skipped[BAD_TYPE] += int(drop.sum())
+            segs, seg_line = segs[~drop], seg_line[~drop]
+        if len(segs):
+            yield Chunk(segs, seg_count, seg_line, "line")
+        seg_count += n_made
+        carry_pt = pts[-1:].copy()
+        carry_r = None if rp is None else rp[-1:].copy()
+        p_done += k
+        # Drop lines that end before the last point; keep the window small.
+        cut = int(np.searchsorted(offs, hi_idx, side="right")) - 1
+        if cut > 0:
+            offs = offs[cut:]
+            line0 += cut
+            for name in pl_buf:
+                pl_buf[name] = pl_buf[name][cut:]
+    # Remaining offsets must all equal n_pts (trailing empty lines are fine).
+    while off_s.done < off_s.rows:
+        more = off_s.read(cs)
+        if np.any(more != n_pts):
+            raise InputError(path, None, f"offsets exceed the {n_pts} points")
+    if int(offs[-1]) != n_pts and n_pts > 0:
+        raise InputError(path, n_lines, f"offsets[-1] = {int(offs[-1])}, expected {n_pts}")
+
+
+def write_npz_polylines(
+    path: str | os.PathLike[str],
+    points: np.ndarray,
+    offsets: np.ndarray,
+    radius: np.ndarray | float | None = None,
+    type_: np.ndarray | None = None,
+    material: np.ndarray | None = None,
+) -> None:
+    """Write the native polyline layout (uncompressed .npz); see :func:`read_npz_polylines`."""
+    arrays: dict[str, Any] = {
+        "points": np.asarray(points, dtype=np.float32).reshape(-1, 3),
+        "offsets": np.asarray(offsets, dtype=np.int64),
+    }
+    if radius is not None:
+        arrays["radius"] = np.asarray(radius, dtype=np.float32)
+    if type_ is not None:
+        arrays["type"] = np.asarray(type_, dtype=np.uint16)
+    if material is not None:
+        arrays["material"] = np.asarray(material, dtype=np.uint16)
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+# --------------------------------------------------------------------------- tractograms
+
+
+def read_tractogram(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of an MRtrix ``.tck`` or TrackVis ``.trk`` file, loaded lazily by nibabel.
+
+    Points are nibabel's RAS+ millimetres (world frame); the radius comes from the
+    spec (tractograms carry none). A file with fewer streamlines than its header
+    declares is truncated; the lost lines are counted under ``truncated_lines``.
+    """
+    import nibabel as nib  # a required dependency, imported late to keep imports light
+
+    path = str(spec.path)
+    skipped = Counter() if skipped is None else skipped
+    if spec.radius is None:
+        raise InputError(path, None, "tractograms have no radii: give the input a radius option")
+    try:
+        tf = nib.streamlines.load(path, lazy_load=True)
+    except Exception as exc:  # nibabel raises many types for bad headers
+        raise InputError(path, None, f"not a readable tractogram: {exc}") from exc
+    hdr = tf.header
+    declared = hdr.get("count", hdr.get("nb_streamlines"))
+    try:
+        declared = int(declared) if declared is not None else None
+    except (TypeError, ValueError):  # .tck may say "count: ?" or similar
+        declared = None
+    if declared == 0:
+        declared = None  # TrackVis writes 0 when the count is unknown
+    cs = max(2, int(chunk_segments))
+    pts_list: list[np.ndarray] = []
+    n_pts = 0
+    line = 0
+    first_line = 0
+    seg_count = 0
+
+    def flush() -> Chunk:
+        nonlocal pts_list, n_pts, first_line, seg_count
+        counts = np.fromiter((len(p) for p in pts_list), dtype=np.int64, count=len(pts_list))
+        pts = np.concatenate(pts_list) if pts_list else np.zeros((0, 3), np.float32)
+        lid = np.repeat(np.arange(first_line, first_line + len(counts)), counts)
+        segs, seg_line = _segments_between(pts, lid, None)
+        _apply_spec(segs, spec, False, False)
+        chunk = Chunk(segs, seg_count, seg_line, "line")
+        seg_count += len(segs)
+        first_line += len(counts)
+        pts_list, n_pts = [], 0
+        return chunk
+
+    it = iter(tf.streamlines)
+    while True:
+        try:
+            s = next(it)
+        except StopIteration:
+            break
+        except Exception as exc:  # a truncated file fails inside nibabel's parser
+            if not skip_invalid:
+                raise InputError(path, line, f"truncated or corrupt tractogram: {exc}") from exc
+            skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
+            declared = None
+            break
+        pts_list.append(np.asarray(s, dtype=np.float32).reshape(-1, 3))
+        n_pts += len(pts_list[-1])
+        line += 1
+        if n_pts >= cs:
+            c = flush()
+            if len(c.segments):
+                yield c
+    c = flush()
+    if len(c.segments):
+        yield c
+    if declared is not None and line < declared:
+        if not skip_invalid:
+            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
+        skipped[TRUNCATED_LINES] += declared - line
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+def read_vtk_polylines(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of the polylines (line cells) of a VTK ``.vtp`` (XML) or legacy ``.vtk`` file.
+
+    Needs the optional ``vtk`` package; the whole file is loaded (VTK's readers do not
+    stream). Radius: the spec's, else a point-data (mean of the ends) or cell-data
+    array named ``radius``. Type and material: cell-data integer arrays ``type``,
+    ``material`` where present.
+    """
+    path = str(spec.path)
+    skipped = Counter() if skipped is None else skipped
+    try:
+        import vtk  # type: ignore[import-untyped]
+        from vtk.util import numpy_support  # type: ignore[import-untyped]
+    except ImportError as exc:
+        raise InputError(path, None, "reading VTK files needs the optional 'vtk' package (pip install vtk)") from exc
+    if not os.path.exists(path):
+        raise InputError(path, None, "no such file")
+    reader = vtk.vtkXMLPolyDataReader() if path.lower().endswith(".vtp") else vtk.vtkPolyDataReader()
+    errors: list[str] = []
+
+    def on_error(obj: Any, event: str) -> None:
+        errors.append(event)
+
+    # VTK reports errors through events, not exceptions; turn them into ours.
+    messages = vtk.vtkStringOutputWindow()
+    old_window = vtk.vtkOutputWindow.GetInstance()
+    vtk.vtkOutputWindow.SetInstance(messages)
+    try:
+        reader.AddObserver("ErrorEvent", on_error)
+        reader.SetFileName(path)
+        reader.Update()
+    finally:
+        vtk.vtkOutputWindow.SetInstance(old_window)
+    pd = reader.GetOutput()
+    if errors or pd is None or (hasattr(reader, "GetErrorCode") and reader.GetErrorCode()):
+        text = messages.GetOutput().strip().splitlines()
+        reason = f"truncated or corrupt VTK file: {text[-1] if text else 'reader error'}"
+        if not skip_invalid:
+            raise InputError(path, None, reason)
+        skipped[TRUNCATED_LINES] += 1
+        return
+    if pd.GetPoints() is None or pd.GetNumberOfLines() == 0:
+        return
+    pts = numpy_support.vtk_to_numpy(pd.GetPoints().GetData()).astype(np.float32).reshape(-1, 3)
+    cells = pd.GetLines()
+    offsets = numpy_support.vtk_to_numpy(cells.GetOffsetsArray()).astype(np.int64)
+    conn = numpy_support.vtk_to_numpy(cells.GetConnectivityArray()).astype(np.int64)
+    n_lines = len(offsets) - 1
+    # Line cells come after vertex cells in VTK's cell numbering; cell data of lines
+    # therefore starts at GetNumberOfVerts().
+    cell0 = pd.GetNumberOfVerts()
+
+    def cell_array(name: str) -> np.ndarray | None:
+        a = pd.GetCellData().GetArray(name)
+        return None if a is None else numpy_support.vtk_to_numpy(a)[cell0 : cell0 + n_lines]
+
+    rad_pt = None
+    rad_line = None
+    if spec.radius is None:
+        a = pd.GetPointData().GetArray("radius")
+        if a is not None:
+            rad_pt = numpy_support.vtk_to_numpy(a).astype(np.float32).reshape(-1)
+        else:
+            rad_line = cell_array("radius")
+            if rad_line is None:
+                raise InputError(path, None, "no 'radius' array in the file: give the input a radius option")
+    type_line = cell_array("type")
+    mat_line = cell_array("material")
+    for name, v in (("type", type_line), ("material", mat_line)):
+        if v is not None:
+            _u16(path, v, name)
+    # Connectivity position k starts a segment unless k + 1 starts a new cell.
+    cell_of = np.repeat(np.arange(n_lines, dtype=np.int64), np.diff(offsets))
+    cs = max(1, int(chunk_segments))
+    seg_count = 0
+    for a in range(0, max(len(conn) - 1, 0), cs):
+        b = min(a + cs + 1, len(conn))
+        k = np.arange(a, b - 1)
+        k = k[cell_of[k] == cell_of[k + 1]]
+        segs = np.empty(len(k), dtype=SEGMENT_DTYPE)
+        segs["p0"] = pts[conn[k]]
+        segs["p1"] = pts[conn[k + 1]]
+        lines = cell_of[k]
+        if rad_pt is not None:
+            segs["radius"] = 0.5 * (rad_pt[conn[k]].astype(np.float64) + rad_pt[conn[k + 1]])
+        elif rad_line is not None:
+            segs["radius"] = rad_line[lines]
+        if type_line is not None:
+            segs["type"] = type_line[lines]
+        if mat_line is not None:
+            segs["material"] = mat_line[lines]
+        _apply_spec(segs, spec, type_line is not None, mat_line is not None)
+        if len(segs):
+            yield Chunk(segs, seg_count, lines, "line")
+        seg_count += len(segs)
+
+
+# --------------------------------------------------------------------------- dispatch
+
+
+_READERS = {
+    "segments": read_npy_segments,
+    "polylines": read_npz_polylines,
+    "tck": read_tractogram,
+    "trk": read_tractogram,
+    "vtk": read_vtk_polylines,
+}
+
+
+def read_chunks(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of any supported file, the format chosen by :attr:`InputSpec.kind`.
+
+    Chunks are not validated record by record: pass them through :func:`validate`.
+    """
+    _check_spec(spec)
+    path = str(spec.path)
+    reader = _READERS[spec.kind]
+    if not os.path.isfile(path):
+        raise InputError(path, None, "no such file")
+    try:
+        yield from reader(spec, chunk_segments, skip_invalid, skipped)
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read: {exc}") from exc
+
+
+def validate(
+    chunk: Chunk,
+    path: str,
+    lo: np.ndarray | None = None,
+    hi: np.ndarray | None = None,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> np.ndarray:
+    """The chunk's valid segments; raises on the first bad one unless ``skip_invalid``.
+
+    Tests, in order: finite coordinates, radius finite and > 0, non-zero length, both
+    ends inside the closed box ``[lo, hi]`` (world frame; skipped when ``lo`` is None).
+    """
+    return validate_cols(chunk, path, lo, hi, skip_invalid, skipped)[0]
+
+
+def validate_cols(
+    chunk: Chunk,
+    path: str,
+    lo: np.ndarray | None = None,
+    hi: np.ndarray | None = None,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`validate`, also returning the valid segments' ends as contiguous (3, n)
+    float32 columns (numpy is some 10 times faster on these than on record fields)."""
+    segs = chunk.segments
+    c0 = np.ascontiguousarray(segs["p0"].T)
+    c1 = np.ascontiguousarray(segs["p1"].T)
+    r = np.ascontiguousarray(segs["radius"])
+    with np.errstate(invalid="ignore"):
+        f = np.isfinite(c0) & np.isfinite(c1)
+        fin = f[0] & f[1] & f[2]
+        rad_ok = np.isfinite(r) & (r > 0)
+        eq = c0 == c1
+        nonzero = ~(eq[0] & eq[1] & eq[2])
+        ok = fin & rad_ok & nonzero
+        inside = None
+        if lo is not None and hi is not None:
+            lo_a = np.asarray(lo, dtype=np.float64)
+            hi_a = np.asarray(hi, dtype=np.float64)
+            # Compare in float32 when the bounds are float32 numbers (the usual case:
+            # bounds scanned from the data); else in float64, exactly.
+            if np.array_equal(lo_a.astype(np.float32), lo_a) and np.array_equal(hi_a.astype(np.float32), hi_a):
+                lo_a, hi_a = lo_a.astype(np.float32), hi_a.astype(np.float32)
+            lo_c, hi_c = lo_a[:, None], hi_a[:, None]
+            m = (c0 >= lo_c) & (c0 <= hi_c) & (c1 >= lo_c) & (c1 <= hi_c)
+            inside = m[0] & m[1] & m[2]
+            ok &= inside
+    if ok.all():
+        return segs, c0, c1
+    reasons = [(NON_FINITE, ~fin), (BAD_RADIUS, fin & ~rad_ok), (ZERO_LENGTH, fin & rad_ok & ~nonzero)]
+    if inside is not None:
+        reasons.append((OUT_OF_BOUNDS, fin & rad_ok & nonzero & ~inside))
+    if not skip_invalid:
+        i = int(np.flatnonzero(~ok)[0])
+        reason = next(name for name, m in reasons if m[i])
+        p0, p1 = segs["p0"], segs["p1"]
+        detail = f"p0={p0[i].tolist()} p1={p1[i].tolist()} radius={float(r[i])!r}"
+        if reason == OUT_OF_BOUNDS:
+            detail += f" bounds=[{np.asarray(lo).tolist()}, {np.asarray(hi).tolist()}]"
+        where = f" (segment {chunk.first + i} of the file)" if chunk.unit == "line" else ""
+        raise InputError(path, chunk.record(i), f"{reason}: {detail}{where}")
+    assert skipped is not None, "skip_invalid needs a Counter to count in"
+    for name, m in reasons:
+        k = int(m.sum())
+        if k:
+            skipped[name] += k
+    keep = np.flatnonzero(ok)
+    return segs[keep], c0[:, keep], c1[:, keep]

@@ -1,0 +1,291 @@
+"""Partitioner: exact block assignment against brute force, the files and manifest it
+writes, atomicity, refusal of damaged blocks, LRU/buffer independence, bad input,
+and bounded memory on an input ten times the cap."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avrcl.errors import InputError, StoreError
+from avrcl.grid import Grid
+from avrcl.partition import assign_blocks, open_partition, partition
+from avrcl.readers import NON_FINITE, OUT_OF_BOUNDS, ZERO_LENGTH, InputSpec
+from avrcl.segments import SEGMENT_DTYPE, make_segments
+
+
+def _clip_lengths(q0: np.ndarray, q1: np.ndarray, nb: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Brute-force reference, by the slab method in float64 over every (segment, block).
+
+    Returns the length (block units) of each segment inside each half-open block
+    ``[b, b+1)`` (the grid's rule: a segment lying in a face between two blocks
+    belongs to the upper one; the last block of an axis is closed on top), and
+    whether the segment touches the closed box ``[b, b+1]`` at all.
+    """
+    boxes = np.stack(np.meshgrid(*[np.arange(k) for k in nb], indexing="ij"), -1).reshape(-1, 3)
+    top = boxes[None] == np.asarray(nb)[None, None] - 1
+    d = (q1 - q0)[:, None, :]
+    lo = boxes[None].astype(float) - q0[:, None, :]
+    hi = lo + 1.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = lo / d, hi / d
+    t0 = np.minimum(ta, tb)
+    t1 = np.maximum(ta, tb)
+    enter = np.maximum(np.where(d != 0, t0, -np.inf).max(-1), 0.0)
+    leave = np.minimum(np.where(d != 0, t1, np.inf).min(-1), 1.0)
+    closed_in = (lo <= 0) & (hi >= 0)  # constant coordinate inside the closed slab
+    open_in = (lo <= 0) & ((hi > 0) | top)
+    flat = d == 0
+    touch = (leave >= enter) & np.all(~flat | closed_in, axis=-1)
+    inside = np.all(~flat | open_in, axis=-1)
+    length = np.where(inside, np.maximum(leave - enter, 0.0), 0.0) * np.linalg.norm(q1 - q0, axis=1)[:, None]
+    return length, touch
+
+
+def _segments_on_lattice(rng: np.random.Generator, n: int, extent: float) -> tuple[np.ndarray, np.ndarray]:
+    """Random segments, a third with ends snapped to block planes and a tenth lying in
+    a block face: the cases where exactness matters."""
+    p0 = rng.uniform(0, extent, (n, 3))
+    p1 = np.clip(p0 + rng.normal(0, 1.0, (n, 3)), 0, extent)
+    snap = rng.random((n, 3)) < 0.3
+    p0[snap] = np.round(p0[snap])
+    p1[snap[::-1]] = np.round(p1[snap[::-1]])
+    face = rng.random(n) < 0.1
+    p1[face, 0] = p0[face, 0] = np.round(p0[face, 0])
+    keep = np.any(p0 != p1, axis=1)
+    return p0[keep], p1[keep]
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_assign_blocks_matches_brute_force(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    g = Grid((0.0, 0.0, 0.0), 0.5, (10, 8, 6), 2)  # block edge 1.0, 5 x 4 x 3 blocks
+    p0, p1 = _segments_on_lattice(rng, 3000 + seed, 5.0)
+    p1[:, 1] = np.minimum(p1[:, 1], 3.999)
+    p0[:, 1] = np.minimum(p0[:, 1], 3.999)
+    p0[:, 2], p1[:, 2] = p0[:, 2] * 0.6, p1[:, 2] * 0.6
+    p0, p1 = p0.astype(np.float32), p1.astype(np.float32)
+    seg, bid = assign_blocks(p0, p1, g)
+    length, touches = _clip_lengths(p0.astype(float), p1.astype(float), g.n_blocks)
+    got = np.zeros_like(touches)
+    got[seg, bid] = True
+    # Every block a segment runs through for more than rounding (1e-9 block units,
+    # far above float64 error, far below any real piece) is assigned ...
+    assert not np.any((length > 1e-9) & ~got)
+    # ... and every assigned block at least touches the segment (closed box).
+    assert not np.any(got & ~touches)
+    # No pair twice; order by segment.
+    assert len(set(zip(seg.tolist(), bid.tolist(), strict=True))) == len(seg)
+    assert np.all(np.diff(seg) >= 0)
+    # Clipping every copy to its half-open block recovers each length exactly once,
+    # to float64 rounding (relative 1e-9 is ample for sums of a few terms).
+    total = np.linalg.norm(p1.astype(float) - p0, axis=1)
+    np.testing.assert_allclose(np.bincount(seg, length[seg, bid], len(p0)), total, rtol=1e-9, atol=1e-12)
+
+
+def test_assign_blocks_far_from_origin_uses_exact_path() -> None:
+    # World coordinates 1e4 with a block edge of 1e-2: float32 cannot resolve blocks,
+    # so every segment must take the float64 path and still be exact.
+    g = Grid((1e4, 1e4, 1e4), 1e-3, (40, 40, 40), 10)
+    rng = np.random.default_rng(3)
+    # float32 resolves only ~0.1 block here: keep the rounded ends inside the grid.
+    q0 = rng.uniform(0, 3.8, (500, 3))
+    q1 = np.clip(q0 + rng.normal(0, 0.7, (500, 3)), 0, 3.8)
+    p0 = (1e4 + q0 * g.block_edge).astype(np.float32)
+    p1 = (1e4 + q1 * g.block_edge).astype(np.float32)
+    seg, bid = assign_blocks(p0, p1, g)
+    qq0 = (p0.astype(float) - 1e4) / g.block_edge
+    qq1 = (p1.astype(float) - 1e4) / g.block_edge
+    length, touches = _clip_lengths(qq0, qq1, g.n_blocks)
+    got = np.zeros_like(touches)
+    got[seg, bid] = True
+    assert not np.any((length > 1e-9) & ~got) and not np.any(got & ~touches)
+
+
+def _write_inputs(tmp_path: Path, rng: np.random.Generator, n: int, name: str = "a.npy") -> tuple[Path, np.ndarray]:
+    p0 = rng.random((n, 3))
+    segs = make_segments(p0, np.clip(p0 + rng.normal(0, 0.08, (n, 3)), 0, 1), rng.uniform(1e-3, 1e-2, n), rng.integers(0, 3, n))
+    path = tmp_path / name
+    np.save(path, segs)
+    return path, segs
+
+
+def _copies(m) -> Counter:  # type: ignore[no-untyped-def]
+    c: Counter = Counter()
+    for b in m.blocks:
+        recs = m.read_block(b.key)
+        for r in recs.tobytes().hex(" ", 32).split() if len(recs) else []:
+            c[(b.key, r)] += 1
+    return c
+
+
+def test_partition_end_to_end(tmp_path: Path) -> None:
+    rng = np.random.default_rng(4)
+    path, segs = _write_inputs(tmp_path, rng, 5003)
+    calls = []
+    m = partition(
+        [InputSpec(path)], tmp_path / "out", 40, 8, 8 << 20, 3,
+        progress=lambda stage, done, total: calls.append(done), bounds=((0, 0, 0), (1, 1, 1)),
+    )
+    assert m.grid.shape == (40, 40, 40) and m.grid.n_blocks == (5, 5, 5)
+    seg, bid = assign_blocks(segs["p0"], segs["p1"], m.grid)
+    expect = Counter((m.grid.block_key(b), segs[s].tobytes().hex()) for s, b in zip(seg, bid, strict=True))
+    got = _copies(m)
+    assert got == expect  # the same multiset of (block, record), bit for bit
+    assert m.report.segments_read == m.report.segments_written == 5003
+    assert m.report.copies_written == len(seg) == sum(b.segments for b in m.blocks)
+    for b in m.blocks:
+        recs = m.read_block(b.key)
+        assert isinstance(recs, np.memmap) and recs.dtype == SEGMENT_DTYPE
+        assert b.counts_by_type == {int(k): int(v) for k, v in Counter(recs["type"].tolist()).items()}
+    assert calls and calls[-1] == 5003
+    # Re-opening gives the same manifest; the manifest lists the input's checksum.
+    m2 = open_partition(tmp_path / "out")
+    assert m2.blocks == m.blocks and m2.grid == m.grid
+    import hashlib
+
+    d = json.loads((tmp_path / "out" / "manifest.json").read_text())
+    assert d["inputs"][0]["blake2b"] == hashlib.blake2b(path.read_bytes()).hexdigest()
+    assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]
+
+
+def test_buffers_and_open_file_limit_do_not_change_the_output(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    a, _ = _write_inputs(tmp_path, rng, 4000, "a.npy")
+    b, _ = _write_inputs(tmp_path, rng, 3001, "b.npy")
+    specs = [InputSpec(a, line_type=0), InputSpec(b, line_type=1)]
+    big = partition(specs, tmp_path / "big", 32, 8, 64 << 20, 1000, bounds=((0, 0, 0), (1, 1, 1)))
+    small = partition(
+        specs, tmp_path / "small", 32, 8, 4 << 20, 1, bounds=((0, 0, 0), (1, 1, 1)), flush_segments=3, pool_segments=500
+    )
+    assert small.report.file_opens > big.report.file_opens  # the LRU really churned
+    assert small.report.flushes > big.report.flushes
+    assert [(x.key, x.blake2b, x.counts_by_type) for x in big.blocks] == [
+        (x.key, x.blake2b, x.counts_by_type) for x in small.blocks
+    ]
+    assert small.counts_by_type()[1] > 0 and small.counts_by_type()[0] > 0
+
+
+def test_bounds_pass_and_given_grid(tmp_path: Path) -> None:
+    rng = np.random.default_rng(6)
+    path, segs = _write_inputs(tmp_path, rng, 999)
+    m = partition([path], tmp_path / "o1", 16, 4, 8 << 20, 8)
+    assert m.report.bounds_pass
+    lo = np.minimum(segs["p0"].min(0), segs["p1"].min(0))
+    assert np.array_equal(np.asarray(m.bounds[0]), lo) and m.grid.origin == tuple(lo.astype(float))
+    g = Grid((0.0, 0.0, 0.0), 1 / 16, (16, 16, 16), 4)
+    m2 = partition([path], tmp_path / "o2", g, memory_cap_bytes=8 << 20)
+    assert m2.grid == g and m2.report.copies_written >= 999
+
+
+def test_bad_input_strict_and_skipped(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    path, segs = _write_inputs(tmp_path, rng, 300)
+    segs["p0"][10, 1] = np.nan
+    segs["p1"][20] = segs["p0"][20]
+    segs["p1"][30, 2] = 1.5
+    np.save(path, segs)
+    with pytest.raises(InputError) as ei:
+        partition([path], tmp_path / "out", 16, 4, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    assert ei.value.record == 10 and str(path) in ei.value.path
+    assert not (tmp_path / "out").exists()  # nothing half-written is left
+    assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]
+    m = partition([path], tmp_path / "out", 16, 4, 8 << 20, 8, skip_invalid=True, bounds=((0, 0, 0), (1, 1, 1)))
+    assert m.report.skipped == {NON_FINITE: 1, ZERO_LENGTH: 1, OUT_OF_BOUNDS: 1}
+    assert m.report.segments_read == 300 and m.report.segments_written == 297
+    assert m.report.per_input[0]["skipped"] == m.report.skipped
+
+
+def test_reader_refuses_damaged_or_unlisted_blocks(tmp_path: Path) -> None:
+    path, _ = _write_inputs(tmp_path, np.random.default_rng(8), 2000)
+    out = tmp_path / "out"
+    m = partition([path], out, 16, 8, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    info = m.blocks[0]
+    with pytest.raises(StoreError, match="not in the manifest"):
+        m.read_block((99, 0, 0))
+    f = out / info.file
+    data = bytearray(f.read_bytes())
+    data[5] ^= 0xFF
+    f.write_bytes(bytes(data))
+    m.read_block(info.key)  # same size: the cheap check passes ...
+    with pytest.raises(StoreError, match="checksum"):
+        m.read_block(info.key, verify=True)  # ... the checksum does not
+    f.write_bytes(bytes(data[:-32]))
+    with pytest.raises(StoreError, match="bytes"):
+        m.read_block(info.key)
+    with pytest.raises(StoreError, match="not empty"):
+        partition([path], out, 16, 8, 8 << 20, 8)
+    (out / "manifest.json").unlink()
+    with pytest.raises(StoreError, match="no manifest"):
+        open_partition(out)
+
+
+def test_failure_in_second_input_leaves_nothing(tmp_path: Path) -> None:
+    a, _ = _write_inputs(tmp_path, np.random.default_rng(9), 500)
+    (tmp_path / "b.npy").write_bytes(b"not a numpy file at all")
+    with pytest.raises(InputError, match="b.npy"):
+        partition([a, tmp_path / "b.npy"], tmp_path / "out", 16, 4, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npy", "b.npy"]
+
+
+_MEMORY_SCRIPT = textwrap.dedent(
+    """
+    import json, os, sys
+    import numpy as np
+    from avrcl.partition import partition
+    from avrcl.readers import InputSpec
+
+    src, out, cap = sys.argv[1], sys.argv[2], int(sys.argv[3])
+
+    def status(key):
+        for line in open("/proc/self/status"):
+            if line.startswith(key):
+                return int(line.split()[1]) * 1024
+        raise KeyError(key)
+
+    base = status("VmRSS:")
+    # Reset the high-water mark to the current RSS (Linux >= 4.0), so VmHWM below
+    # is the peak during partition() alone, not the import's.
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    m = partition([InputSpec(src)], out, 256, 32, cap, 16, bounds=((0, 0, 0), (1, 1, 1)), fsync=False)
+    print(json.dumps({"base": base, "peak": status("VmHWM:"), "copies": m.report.copies_written,
+                      "read": m.report.segments_read, "flushes": m.report.flushes}))
+    """
+)
+
+
+@pytest.mark.slow
+def test_memory_stays_under_cap_on_input_ten_times_larger(tmp_path: Path) -> None:
+    cap = 32 << 20
+    n = 10 * cap // SEGMENT_DTYPE.itemsize + 12345  # input > 10 x cap
+    src = tmp_path / "big.npy"
+    rng = np.random.default_rng(10)
+    header = {"descr": np.lib.format.dtype_to_descr(SEGMENT_DTYPE), "fortran_order": False, "shape": (n,)}
+    with open(src, "wb") as f:  # written in chunks: the test itself stays bounded
+        np.lib.format.write_array_header_2_0(f, header)
+        for a in range(0, n, 1 << 18):
+            k = min(n - a, 1 << 18)
+            p0 = rng.random((k, 3))
+            f.write(make_segments(p0, np.clip(p0 + rng.normal(0, 0.01, (k, 3)), 0, 1), 1e-3, rng.integers(0, 2, k)).tobytes())
+    assert src.stat().st_size > 10 * cap
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    r = subprocess.run(
+        [sys.executable, "-c", _MEMORY_SCRIPT, str(src), str(tmp_path / "out"), str(cap)],
+        capture_output=True, text=True, env=env, timeout=600,
+    )
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["read"] == n and res["copies"] >= n
+    # The partitioner's working memory (peak RSS minus the RSS before the call: the
+    # interpreter, numpy, avrcl) stays under the cap; page cache of the input and
+    # output files is not RSS because the partitioner reads and writes, never maps.
+    assert res["peak"] - res["base"] <= cap, res

@@ -1,0 +1,327 @@
+"""Readers: every format against a brute-force construction, streaming at awkward
+chunk sizes, and every kind of bad input raising (strict) or counted (skip_invalid)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avrcl.errors import InputError
+from avrcl.readers import (
+    BAD_RADIUS,
+    BAD_TYPE,
+    NON_FINITE,
+    OUT_OF_BOUNDS,
+    TRUNCATED,
+    TRUNCATED_LINES,
+    WRONG_DTYPE,
+    ZERO_LENGTH,
+    Chunk,
+    InputSpec,
+    read_chunks,
+    validate,
+    write_npz_polylines,
+)
+from avrcl.segments import SEGMENT_DTYPE, make_segments
+
+
+def _read_all(spec: InputSpec, chunk: int = 7, skip: bool = False, skipped: Counter[str] | None = None) -> np.ndarray:
+    parts = [c.segments.copy() for c in read_chunks(spec, chunk, skip, skipped)]
+    return np.concatenate(parts) if parts else np.zeros(0, SEGMENT_DTYPE)
+
+
+def _random_segments(rng: np.random.Generator, n: int) -> np.ndarray:
+    p0 = rng.random((n, 3))
+    return make_segments(p0, p0 + rng.normal(0, 0.05, (n, 3)), rng.uniform(0.01, 0.1, n), rng.integers(0, 3, n))
+
+
+def _lines(rng: np.random.Generator, lengths: list[int]) -> list[np.ndarray]:
+    return [np.cumsum(rng.normal(0, 0.1, (k, 3)), axis=0).astype(np.float32) + 5 for k in lengths]
+
+
+def _brute_segments(lines: list[np.ndarray], radius: list[np.ndarray] | None = None) -> np.ndarray:
+    """Per-line Python construction of the segments, the reference for polyline readers."""
+    rows = []
+    for i, pts in enumerate(lines):
+        for j in range(len(pts) - 1):
+            r = 0.0 if radius is None else float(radius[i][j] + radius[i][j + 1]) / 2
+            rows.append((pts[j], pts[j + 1], r, 0, 0))
+    return np.array(rows, dtype=SEGMENT_DTYPE) if rows else np.zeros(0, SEGMENT_DTYPE)
+
+
+# --------------------------------------------------------------------------- .npy
+
+
+@pytest.mark.parametrize("n", [0, 1, 2, 27, 37])
+@pytest.mark.parametrize("chunk", [1, 5, 64])
+def test_npy_native_round_trip(tmp_path: Path, n: int, chunk: int) -> None:
+    segs = _random_segments(np.random.default_rng(n), n)
+    np.save(tmp_path / "s.npy", segs)
+    got = _read_all(InputSpec(tmp_path / "s.npy"), chunk)
+    assert got.dtype == SEGMENT_DTYPE
+    assert got.tobytes() == segs.tobytes()  # exact: no conversion on the native path
+
+
+def test_npy_other_dtypes_and_overrides(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    dt = np.dtype([("radius", ">f8"), ("p1", "<f8", 3), ("p0", "<f8", 3), ("type", "<i4")])
+    a = np.zeros(11, dt)
+    a["p0"], a["p1"] = rng.random((11, 3)), rng.random((11, 3))
+    a["radius"], a["type"] = 0.5, np.arange(11) % 2
+    np.save(tmp_path / "a.npy", a)
+    got = _read_all(InputSpec(tmp_path / "a.npy"), 4)
+    # float64 -> float32: compare at float32 resolution (relative 2**-24).
+    np.testing.assert_allclose(got["p0"], a["p0"], rtol=2**-23)
+    np.testing.assert_array_equal(got["type"], a["type"])
+    np.testing.assert_array_equal(got["material"], a["type"])  # material defaults to type
+    got = _read_all(InputSpec(tmp_path / "a.npy", line_type=3, radius=0.25, material=9))
+    assert set(got["type"]) == {3} and set(got["material"]) == {9} and set(got["radius"]) == {0.25}
+
+
+def test_npy_wrong_dtype(tmp_path: Path) -> None:
+    np.save(tmp_path / "w.npy", np.zeros((5, 7), np.float32))
+    with pytest.raises(InputError, match="w.npy.*shape"):
+        _read_all(InputSpec(tmp_path / "w.npy"))
+    bad = np.zeros(6, [("p0", "<i4", 3), ("p1", "<f4", 3), ("radius", "<f4")])
+    np.save(tmp_path / "i.npy", bad)
+    with pytest.raises(InputError, match="wrong dtype.*p0"):
+        _read_all(InputSpec(tmp_path / "i.npy"))
+    skipped: Counter[str] = Counter()
+    assert len(_read_all(InputSpec(tmp_path / "i.npy"), skip=True, skipped=skipped)) == 0
+    assert skipped == {WRONG_DTYPE: 6}
+
+
+def test_npy_truncated(tmp_path: Path) -> None:
+    segs = _random_segments(np.random.default_rng(2), 20)
+    np.save(tmp_path / "t.npy", segs)
+    data = (tmp_path / "t.npy").read_bytes()
+    (tmp_path / "t.npy").write_bytes(data[: len(data) - 3 * 32 - 5])  # 3 full records + 5 bytes
+    with pytest.raises(InputError) as ei:
+        _read_all(InputSpec(tmp_path / "t.npy"))
+    assert ei.value.record == 16 and "truncated" in ei.value.reason and "t.npy" in ei.value.path
+    skipped: Counter[str] = Counter()
+    got = _read_all(InputSpec(tmp_path / "t.npy"), 3, skip=True, skipped=skipped)
+    assert got.tobytes() == segs[:16].tobytes()
+    assert skipped == {TRUNCATED: 4}
+
+
+def test_npy_type_out_of_range(tmp_path: Path) -> None:
+    a = np.zeros(4, [("p0", "<f4", 3), ("p1", "<f4", 3), ("radius", "<f4"), ("type", "<i4")])
+    a["p1"] = 1
+    a["radius"] = 1
+    a["type"] = [0, 70000, -1, 2]
+    np.save(tmp_path / "b.npy", a)
+    with pytest.raises(InputError) as ei:
+        _read_all(InputSpec(tmp_path / "b.npy"))
+    assert ei.value.record == 1
+    skipped: Counter[str] = Counter()
+    got = _read_all(InputSpec(tmp_path / "b.npy"), skip=True, skipped=skipped)
+    assert got["type"].tolist() == [0, 2] and skipped == {BAD_TYPE: 2}
+
+
+# --------------------------------------------------------------------------- validate
+
+
+def _bad_batch() -> tuple[np.ndarray, dict[str, list[int]]]:
+    segs = make_segments(np.zeros((12, 3)), np.full((12, 3), 0.5), 0.1)
+    segs["p0"][1, 2] = np.nan
+    segs["p1"][2, 0] = np.inf
+    segs["radius"][3] = 0.0
+    segs["radius"][4] = -1.0
+    segs["radius"][5] = np.nan
+    segs["p1"][6] = segs["p0"][6]
+    segs["p1"][7, 1] = 2.0  # outside [0, 1]
+    segs["p0"][8, 0] = -0.5
+    segs["radius"][9] = 0.0  # both bad radius and NaN: counted once, as non-finite
+    segs["p0"][9, 0] = np.nan
+    return segs, {NON_FINITE: [1, 2, 9], BAD_RADIUS: [3, 4, 5], ZERO_LENGTH: [6], OUT_OF_BOUNDS: [7, 8]}
+
+
+def test_validate_strict_names_first_bad_record() -> None:
+    segs, _ = _bad_batch()
+    with pytest.raises(InputError) as ei:
+        validate(Chunk(segs, 100), "f.npy", np.zeros(3), np.ones(3))
+    assert ei.value.record == 101 and ei.value.reason.startswith(NON_FINITE)
+    assert "f.npy: record 101" in str(ei.value)
+
+
+def test_validate_skip_counts_each_reason() -> None:
+    segs, expect = _bad_batch()
+    skipped: Counter[str] = Counter()
+    good = validate(Chunk(segs, 0), "f.npy", np.zeros(3), np.ones(3), True, skipped)
+    assert skipped == {k: len(v) for k, v in expect.items()}
+    bad = sorted(i for v in expect.values() for i in v)
+    assert good.tobytes() == np.delete(segs, bad).tobytes()
+    # Without bounds, out-of-bounds segments are fine.
+    skipped.clear()
+    assert len(validate(Chunk(segs, 0), "f", None, None, True, skipped)) == 12 - 7
+
+
+# --------------------------------------------------------------------------- .npz
+
+
+@pytest.mark.parametrize("chunk", [2, 3, 7, 1000])
+def test_npz_per_point_radius(tmp_path: Path, chunk: int) -> None:
+    rng = np.random.default_rng(chunk)
+    lengths = [5, 0, 1, 2, 13, 1, 0, 9, 4]
+    lines = _lines(rng, lengths)
+    radius = [rng.uniform(0.01, 0.1, k).astype(np.float32) for k in lengths]
+    offsets = np.concatenate([[0], np.cumsum(lengths)])
+    write_npz_polylines(tmp_path / "p.npz", np.concatenate(lines), offsets, np.concatenate(radius))
+    got = _read_all(InputSpec(tmp_path / "p.npz"), chunk)
+    ref = _brute_segments(lines, radius)
+    np.testing.assert_array_equal(got["p0"], ref["p0"])
+    np.testing.assert_array_equal(got["p1"], ref["p1"])
+    # Mean of two float32 radii in float64, rounded once to float32.
+    np.testing.assert_allclose(got["radius"], ref["radius"], rtol=2**-23)
+
+
+def test_npz_per_line_radius_type_and_records(tmp_path: Path) -> None:
+    rng = np.random.default_rng(5)
+    lengths = [3, 4, 2]
+    lines = _lines(rng, lengths)
+    write_npz_polylines(
+        tmp_path / "p.npz",
+        np.concatenate(lines),
+        [0, 3, 7, 9],
+        np.array([0.1, 0.2, 0.3]),
+        type_=np.array([4, 5, 6]),
+    )
+    chunks = list(read_chunks(InputSpec(tmp_path / "p.npz"), 3))
+    segs = np.concatenate([c.segments for c in chunks])
+    assert segs["type"].tolist() == [4, 4, 5, 5, 5, 6]
+    np.testing.assert_allclose(segs["radius"], [0.1, 0.1, 0.2, 0.2, 0.2, 0.3], rtol=1e-7)  # float32
+    assert np.concatenate([c.records for c in chunks]).tolist() == [0, 0, 1, 1, 1, 2]
+    # A NaN point is reported with its line.
+    pts = np.concatenate(lines)
+    pts[5, 1] = np.nan
+    write_npz_polylines(tmp_path / "n.npz", pts, [0, 3, 7, 9], 0.1)
+    with pytest.raises(InputError) as ei:
+        for c in read_chunks(InputSpec(tmp_path / "n.npz"), 4):
+            validate(c, "n.npz")
+    assert ei.value.record == 1 and NON_FINITE in ei.value.reason
+
+
+def test_npz_errors(tmp_path: Path) -> None:
+    pts = np.zeros((4, 3), np.float32)
+    write_npz_polylines(tmp_path / "a.npz", pts, [0, 3, 2, 4], 0.1)
+    with pytest.raises(InputError, match="offsets decrease"):
+        _read_all(InputSpec(tmp_path / "a.npz"))
+    write_npz_polylines(tmp_path / "b.npz", pts, [0, 2, 3], 0.1)
+    with pytest.raises(InputError, match="offsets"):
+        _read_all(InputSpec(tmp_path / "b.npz"))
+    write_npz_polylines(tmp_path / "c.npz", pts, [0, 4])
+    with pytest.raises(InputError, match="radius"):
+        _read_all(InputSpec(tmp_path / "c.npz"))
+    assert len(_read_all(InputSpec(tmp_path / "c.npz", radius=0.2))) == 3
+    data = (tmp_path / "c.npz").read_bytes()
+    (tmp_path / "d.npz").write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated"):
+        _read_all(InputSpec(tmp_path / "d.npz", radius=0.2))
+    skipped: Counter[str] = Counter()
+    _read_all(InputSpec(tmp_path / "d.npz", radius=0.2), skip=True, skipped=skipped)
+    assert skipped == {TRUNCATED_LINES: 1}
+
+
+# --------------------------------------------------------------------------- tractograms
+
+
+@pytest.mark.parametrize("ext", [".tck", ".trk"])
+def test_tractograms(tmp_path: Path, ext: str) -> None:
+    import nibabel as nib
+
+    rng = np.random.default_rng(7)
+    lines = _lines(rng, [1, 2, 17, 5, 30])
+    path = tmp_path / f"t{ext}"
+    nib.streamlines.save(nib.streamlines.Tractogram(lines, affine_to_rasmm=np.eye(4)), str(path))
+    with pytest.raises(InputError, match="radius"):
+        _read_all(InputSpec(path))
+    got = _read_all(InputSpec(path, radius=0.05, line_type=2), chunk=6)
+    ref = _brute_segments(lines)
+    # .trk stores voxel-mm float32 and shifts by half a voxel: a few float32 ulps at 5.
+    np.testing.assert_allclose(got["p0"], ref["p0"], atol=1e-5)
+    np.testing.assert_allclose(got["p1"], ref["p1"], atol=1e-5)
+    assert set(got["type"]) == {2} and set(got["material"]) == {2}
+
+
+def test_tck_truncated(tmp_path: Path) -> None:
+    import nibabel as nib
+
+    lines = _lines(np.random.default_rng(8), [10] * 20)
+    path = tmp_path / "t.tck"
+    nib.streamlines.save(nib.streamlines.Tractogram(lines, affine_to_rasmm=np.eye(4)), str(path))
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) - 12 * 11 * 5])  # the last five streamlines and more
+    with pytest.raises(InputError, match="truncated"):
+        _read_all(InputSpec(path, radius=0.1))
+    skipped: Counter[str] = Counter()
+    got = _read_all(InputSpec(path, radius=0.1), skip=True, skipped=skipped)
+    assert skipped[TRUNCATED_LINES] >= 5 and len(got) <= 15 * 9
+
+
+# --------------------------------------------------------------------------- VTK
+
+
+def _write_vtk(path: Path, lines: list[np.ndarray], radius: list[np.ndarray] | None, types: list[int]) -> None:
+    import vtk
+    from vtk.util import numpy_support
+
+    pd = vtk.vtkPolyData()
+    pts = vtk.vtkPoints()
+    allp = np.concatenate(lines).astype(np.float64)
+    pts.SetData(numpy_support.numpy_to_vtk(allp, deep=True))
+    pd.SetPoints(pts)
+    cells = vtk.vtkCellArray()
+    base = 0
+    for ln in lines:
+        cells.InsertNextCell(len(ln))
+        for j in range(len(ln)):
+            cells.InsertCellPoint(base + j)
+        base += len(ln)
+    pd.SetLines(cells)
+    if radius is not None:
+        a = numpy_support.numpy_to_vtk(np.concatenate(radius).astype(np.float32), deep=True)
+        a.SetName("radius")
+        pd.GetPointData().AddArray(a)
+    t = numpy_support.numpy_to_vtk(np.array(types, dtype=np.int32), deep=True)
+    t.SetName("type")
+    pd.GetCellData().AddArray(t)
+    w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkPolyDataWriter()
+    w.SetFileName(str(path))
+    w.SetInputData(pd)
+    w.Write()
+
+
+@pytest.mark.parametrize("ext", [".vtp", ".vtk"])
+def test_vtk_polylines(tmp_path: Path, ext: str) -> None:
+    pytest.importorskip("vtk", reason="vtk is an optional extra")
+    rng = np.random.default_rng(9)
+    lengths = [4, 2, 11, 3]
+    lines = _lines(rng, lengths)
+    radius = [rng.uniform(0.01, 0.1, k).astype(np.float32) for k in lengths]
+    path = tmp_path / f"l{ext}"
+    _write_vtk(path, lines, radius, [1, 0, 3, 2])
+    got = _read_all(InputSpec(path), chunk=4)
+    ref = _brute_segments(lines, radius)
+    # legacy .vtk is ASCII with 6-ish significant digits; .vtp is binary and exact.
+    tol = 1e-5 if ext == ".vtk" else 0
+    np.testing.assert_allclose(got["p0"], ref["p0"], atol=tol * 10, rtol=tol)
+    np.testing.assert_allclose(got["radius"], ref["radius"], rtol=max(tol, 2**-23) * 10)
+    assert got["type"].tolist() == [1] * 3 + [0] + [3] * 10 + [2] * 2
+    data = path.read_bytes()
+    bad = tmp_path / f"bad{ext}"
+    bad.write_bytes(data[: len(data) // 3])
+    with pytest.raises(InputError):
+        _read_all(InputSpec(bad))
+
+
+def test_unknown_extension_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="unknown extension"):
+        _read_all(InputSpec(tmp_path / "x.csv"))
+    with pytest.raises(InputError, match="no such file"):
+        _read_all(InputSpec(tmp_path / "x.npy"))
+    with pytest.raises(InputError, match="radius option"):
+        _read_all(InputSpec(tmp_path / "x.npy", radius=-1))
