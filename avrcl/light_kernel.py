@@ -1,0 +1,336 @@
+"""Host wrapper of ``kernels/light.cl``: per-voxel lighting over many view samples.
+
+For each voxel of a batch (segments given as CSR: ``voxel_offsets``) and each view
+direction ``V`` of a fixed sample set (world frame, unit, from the voxel towards the
+eye), the kernel returns the additive channels of the shared contract in the layout
+``[nvox, nch, nsamples]`` (``nch = channels + 2``: area, colour_area x channels,
+optical_depth), so that projection onto spherical harmonics is one matrix product
+``out.reshape(-1, nsamples) @ fit_matrix`` done by the caller.
+
+Semantics are those of the float64 reference :func:`avrcl.lighting.voxel_shade` with
+``table_size=scene.specular_table_size, interpolation="linear"``:
+``area = A``, ``colour_area = intensity * A`` (first channel only for grey scenes),
+``optical_depth = tau``. The specular table *is* the reference's
+:class:`avrcl.lighting.SpecularTable` (same nodes, same values), so its own error
+against the exact integral is the reference's business (``SpecularTable.error_bound``).
+
+Forms used by the kernel (equal to the reference's in exact arithmetic)
+----------------------------------------------------------------------
+Reflecting ``theta -> -theta`` (``B -> -B``) leaves every average unchanged, so the
+kernel works with ``lb = |L.B| >= 0``: ``alpha = atan2(lb, L.N)`` in ``[0, pi]``,
+``theta0 = alpha - pi/2``, ``theta1 = pi/2``. Then
+
+* Eq. 11 collapses to ``d = (lb + (pi - alpha) L.N) / 4``.
+* With ``H' = (L.N + |V_p|, lb)`` (``= |L+V| H_p``), ``beta = atan2(lb, L.N + |V_p|)``
+  lies in ``[0, alpha]``, so both limits ``u1 = pi/2 - beta`` and
+  ``u0 = gamma - pi/2`` (``gamma = alpha - beta``) lie in ``[-pi/2, pi/2]``, where
+  ``max(cos u, 0) = cos u``; ``cos u1 = sin beta``, ``cos u0 = sin gamma``, and
+  ``|H_p| sin gamma = lb |V_p| / (|L_p| |L+V|)``. The reference's Eq. 17 form
+  ``s = |H_p|^k [cos(beta) F + sin(beta) (cos^(k+1) u1 - cos^(k+1) u0)/(k+1)] / 2`` becomes
+  ``s = [E0 H'_N F + lb (E1 - E2)/(k+1)] / (2 |H'|)`` with
+  ``E0 = |H_p|^k``, ``E1 = |H_p|^k sin^(k+1) beta``, ``E2 = |H_p|^k sin^(k+1) gamma``,
+  each one ``exp`` of a sum of logs: no trigonometry besides two ``atan2``.
+* A headlight (``L = V``): ``alpha = beta = 0``, ``d = pi |V_p| / 4``,
+  ``s = |V_p|^k F(-pi/2, pi/2) / 2``; the colours of all headlights are summed.
+
+Degenerate cases follow the reference: ``|V_p| <= 64 ulp(1)`` of the kernel's float
+type is end-on (area 0), ``|L_p| <= 64 ulp(1)`` is a light along the axis (no light).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import KernelBuildError
+from .lighting import MAX_SEGMENT_COVERAGE, specular_table
+from .ocl import Runtime, build_kernels, work_group_size
+from .scene import Scene, features, light_directions
+
+__all__ = ["LightKernel", "LightLayout", "MAT_STRIDE", "default_vector_width", "light_layout"]
+
+MAT_STRIDE = 16  # reals per material row; the M_* offsets of light.cl
+_SOURCES = ("avrmath.cl", "light.cl")
+
+
+@dataclass(frozen=True)
+class LightLayout:
+    """How a scene's directional lights are split for the kernel.
+
+    ``world``: indices (into ``scene.lights``) of world-fixed lights, uploaded once as
+    directions. ``eye``: eye-fixed lights other than headlights, uploaded once as a
+    world direction per sample (:func:`avrcl.scene.light_directions`). ``head``:
+    headlights, in closed form. ``ambient``: summed ambient light colour (3,).
+    """
+
+    world: tuple[int, ...]
+    eye: tuple[int, ...]
+    head: tuple[int, ...]
+    ambient: tuple[float, float, float]
+
+
+def light_layout(scene: Scene, *, headlight_closed_form: bool = True) -> LightLayout:
+    """Split ``scene.lights``; ``headlight_closed_form=False`` treats headlights as
+    general eye lights (a slower build, used to check the closed form)."""
+    world, eye, head = [], [], []
+    amb = np.zeros(3)
+    for i, lt in enumerate(scene.lights):
+        if lt.kind == "ambient":
+            amb += lt.color
+        elif lt.frame == "world":
+            world.append(i)
+        elif lt.is_headlight and headlight_closed_form:
+            head.append(i)
+        else:
+            eye.append(i)
+    return LightLayout(tuple(world), tuple(eye), tuple(head), tuple(float(x) for x in amb))  # type: ignore[arg-type]
+
+
+def default_vector_width(rt: Runtime, fp64: bool) -> int:
+    """Lanes per work-item: 1 on GPUs (their SIMT lanes are the work-items); on CPUs 8,
+    or 16 floats where the device prefers 16-float vectors (AVX-512: one register).
+
+    Measured on PoCL 3.0-rc2 / AVX-512 (benchmarks/bench_light.py): float16 ran 1.3-1.5x
+    faster than float8, double16 2x slower than double8.
+    """
+    if not rt.info.is_cpu:
+        return 1
+    if not fp64 and rt.info.preferred_vector_width_float >= 16:
+        return 16
+    return 8
+
+
+class LightKernel:
+    """Lights and accumulates voxels for one scene, sample set and voxel edge.
+
+    ``rt``: the OpenCL runtime. ``samples``: (m, 3) view directions (world, towards the
+    eye), or an :class:`avrcl.sphere.SphereSamples` / ``HemisphereSamples`` (under
+    headlights only, colour is even in V and the hemisphere suffices). ``h``: voxel
+    edge (world units). ``vector_width``: lanes per work-item (1, 2, 4, 8, 16; default
+    :func:`default_vector_width`). ``dtype``: the kernel's float type (default
+    ``scene.kernel_dtype``). ``work_group``: override of the queried work-group size.
+    Compiles once; constant inputs are uploaded once; output buffers only grow.
+    """
+
+    def __init__(
+        self,
+        rt: Runtime,
+        scene: Scene,
+        samples: object,
+        h: float,
+        vector_width: int | None = None,
+        dtype: str | None = None,
+        *,
+        work_group: int | None = None,
+        headlight_closed_form: bool = True,
+    ) -> None:
+        import pyopencl as cl
+
+        self.rt = rt
+        self.scene = scene
+        self.h = float(h)
+        if not (math.isfinite(self.h) and self.h > 0):
+            raise ValueError(f"voxel edge must be finite and > 0, got {h!r}")
+        dtype = dtype or scene.kernel_dtype
+        if dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
+        self.fp64 = dtype == "float64"
+        if self.fp64 and not rt.info.fp64:
+            raise KernelBuildError(f"{rt.info.describe()} has no fp64; use dtype='float32'")
+        self.real = np.dtype(np.float64 if self.fp64 else np.float32)
+        self.vector_width = int(vector_width or default_vector_width(rt, self.fp64))
+        if self.vector_width not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, got {vector_width!r}")
+
+        self.features = features(scene)
+        self.layout = light_layout(scene, headlight_closed_form=headlight_closed_form)
+        self.channels = self.features.channels
+        self.nch = self.channels + 2
+        defines = dict(self.features.defines())
+        defines.update(
+            AVR_VW=self.vector_width,
+            AVR_N_WORLD=len(self.layout.world),
+            AVR_N_EYE=len(self.layout.eye),
+            AVR_N_HEAD=len(self.layout.head),
+            AVR_HEADLIGHT_ONLY=int(not self.layout.world and not self.layout.eye),
+        )
+        self.defines = defines
+        self.built = build_kernels(rt, _SOURCES, defines, fp64=self.fp64)
+        self.kernel = cl.Kernel(self.built.program, "light_voxels")
+        self._wg_override = work_group
+        self.max_work_group = work_group_size(self.kernel, rt, work_group)
+
+        directions = np.asarray(getattr(samples, "directions", samples), dtype=np.float64).reshape(-1, 3)
+        norms = np.linalg.norm(directions, axis=1, keepdims=True)
+        if len(directions) == 0 or not np.all(norms > 0):
+            raise ValueError("need at least one non-zero view direction")
+        self.directions = directions / norms
+        self.nsamples = len(directions)
+        vw = self.vector_width
+        self.nchunks = -(-self.nsamples // vw)
+        self.nsp = self.nchunks * vw  # padded sample count: the output's row stride
+        padded = np.concatenate([self.directions, np.repeat(self.directions[-1:], self.nsp - self.nsamples, 0)])
+        self._upload_constants(padded)
+        self._buffers: dict[str, tuple[object, int]] = {}
+
+    # ------------------------------------------------------------------ constants
+
+    def _const(self, a: np.ndarray) -> object:
+        import pyopencl as cl
+
+        a = np.ascontiguousarray(a)
+        if a.nbytes == 0:  # OpenCL has no empty buffers; the kernel never reads it
+            a = np.zeros(4, dtype=self.real)
+        return cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
+
+    def _upload_constants(self, padded: np.ndarray) -> None:
+        scene, lay, real = self.scene, self.layout, self.real
+        lights = scene.lights
+        views = np.ascontiguousarray(padded.T, dtype=real)  # (3, nsp)
+        world = np.zeros((len(lay.world), 4), dtype=real)
+        for j, i in enumerate(lay.world):
+            world[j, :3] = lights[i].direction
+        eye = np.zeros((len(lay.eye), 3, self.nsp), dtype=real)
+        for j, i in enumerate(lay.eye):
+            eye[j] = light_directions(lights[i], padded).T
+        rgb = np.zeros((len(lay.world) + len(lay.eye) + 1, 4), dtype=real)
+        for j, i in enumerate(lay.world + lay.eye):
+            rgb[j, :3] = lights[i].color
+        rgb[-1, :3] = np.sum([lights[i].color for i in lay.head], axis=0) if lay.head else 0.0
+
+        size = int(scene.specular_table_size)
+        ks = sorted({m.shininess for m in scene.materials if m.has_specular}) if self.features.specular else []
+        row_of = {k: r for r, k in enumerate(ks)}
+        tables = np.zeros((max(len(ks), 1), size, 2), dtype=np.float64)
+        mats = np.zeros((len(scene.materials), MAT_STRIDE), dtype=np.float64)
+        amb = np.asarray(lay.ambient)
+        for r, k in enumerate(ks):
+            g = specular_table(k, size, "linear").values
+            tables[r, :, 0] = g
+            tables[r, :-1, 1] = np.diff(g)
+        for i, m in enumerate(scene.materials):
+            mats[i, 0:3] = np.asarray(m.ambient) * amb
+            mats[i, 3:6] = m.diffuse
+            mats[i, 6:9] = m.specular
+            mats[i, 9] = m.shininess
+            mats[i, 10] = 1.0 / (m.shininess + 1.0)
+            if m.shininess in row_of:
+                mats[i, 11] = row_of[m.shininess] * size
+                # the headlight's F(-pi/2, pi/2), from the same table as the reference
+                mats[i, 12] = 0.5 * float(specular_table(m.shininess, size, "linear").integral(-0.5 * math.pi, 0.5 * math.pi))
+        self._views = self._const(views)
+        self._world = self._const(world)
+        self._eye = self._const(eye)
+        self._rgb = self._const(rgb)
+        self._mats = self._const(mats.astype(real))
+        self._tables = self._const(tables.astype(real))
+        self._table_last = np.int32(size - 2)
+        self._table_scale = real.type((size - 1) / (2.0 * math.pi))
+        self._inv_cov = real.type(1.0 / (1.5 * self.h**2))
+        assert MAX_SEGMENT_COVERAGE == 1.0 - 2.0**-24  # the constant compiled into light.cl
+
+    # -------------------------------------------------------------------- buffers
+
+    def _buffer(self, name: str, nbytes: int) -> object:
+        """A device buffer of at least ``nbytes``, reused across calls, grown only."""
+        import pyopencl as cl
+
+        nbytes = max(int(nbytes), 16)
+        buf, cap = self._buffers.get(name, (None, 0))
+        if cap < nbytes:
+            cap = max(nbytes, int(cap * 1.5))
+            buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=cap)
+            self._buffers[name] = (buf, cap)
+        return buf
+
+    def local_size(self) -> int:
+        """Work-items per group along the view chunks (one voxel per group row).
+
+        All chunks of a voxel in one group when they fit, so that groups are voxels and
+        PoCL spreads voxels over its threads; capped by the kernel's queried (or
+        overridden) work-group size.
+        """
+        return max(1, min(self.max_work_group, self.nchunks))
+
+    # ------------------------------------------------------------------------ run
+
+    def pack(self, tangents: np.ndarray, lengths: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """Segments as the kernel reads them: (n, 4) unit tangent (world) and ``2 r l``."""
+        t = np.asarray(tangents, dtype=np.float64).reshape(-1, 3)
+        n = len(t)
+        norm = np.linalg.norm(t, axis=1, keepdims=True)
+        seg = np.empty((n, 4), dtype=np.float64)
+        np.divide(t, norm, out=seg[:, :3], where=norm > 0)
+        seg[:, :3][(norm == 0)[:, 0]] = 0.0  # a zero tangent stays zero, as in the reference
+        seg[:, 3] = 2.0 * np.broadcast_to(np.asarray(radii, dtype=np.float64), (n,)) * np.broadcast_to(
+            np.asarray(lengths, dtype=np.float64), (n,)
+        )
+        return seg.astype(self.real)
+
+    def run(
+        self,
+        voxel_offsets: np.ndarray,
+        tangents: np.ndarray,
+        lengths: np.ndarray,
+        radii: np.ndarray,
+        materials: np.ndarray,
+        *,
+        wait_for: list | None = None,
+    ) -> np.ndarray:
+        """Channels of each voxel for every sample: ``[nvox, nch, nsamples]`` in the
+        kernel's float type.
+
+        ``voxel_offsets`` (nvox + 1,): voxel ``v`` owns segments
+        ``offsets[v]:offsets[v+1]`` of ``tangents`` (n, 3, world frame, any length),
+        ``lengths`` and ``radii`` (n,) world units, ``materials`` (n,) indices into
+        ``scene.materials``.
+        """
+        import pyopencl as cl
+
+        off = np.asarray(voxel_offsets, dtype=np.int64).reshape(-1)
+        nvox = max(len(off) - 1, 0)
+        if nvox == 0:
+            return np.zeros((0, self.nch, self.nsamples), dtype=self.real)
+        seg = self.pack(tangents, lengths, radii)
+        n = len(seg)
+        mat = np.broadcast_to(np.asarray(materials), (n,))
+        if off[0] < 0 or off[-1] > n or np.any(np.diff(off) < 0) or n >= 2**32:
+            raise ValueError("voxel_offsets must be non-decreasing indices into the segments (< 2**32)")
+        if n and (mat.min() < 0 or mat.max() >= len(self.scene.materials)):
+            raise ValueError(f"material indices must be in [0, {len(self.scene.materials)})")
+        mat = np.ascontiguousarray(mat, dtype=np.uint16)
+        off32 = off.astype(np.uint32)
+        q = self.rt.queue
+        b_off = self._buffer("offsets", off32.nbytes)
+        b_seg = self._buffer("segments", seg.nbytes)
+        b_mat = self._buffer("materials", mat.nbytes)
+        out_shape = (nvox, self.nch, self.nsp)
+        out_bytes = nvox * self.nch * self.nsp * self.real.itemsize
+        b_out = self._buffer("out", out_bytes)
+        evs = [cl.enqueue_copy(q, b_off, off32, is_blocking=False, wait_for=wait_for)]
+        if n:
+            evs.append(cl.enqueue_copy(q, b_seg, seg, is_blocking=False, wait_for=wait_for))
+            evs.append(cl.enqueue_copy(q, b_mat, mat, is_blocking=False, wait_for=wait_for))
+        ev = self.enqueue(nvox, b_off, b_seg, b_mat, b_out, wait_for=evs)
+        out = np.empty(out_shape, dtype=self.real)
+        cl.enqueue_copy(q, out, b_out, wait_for=[ev], is_blocking=True)
+        if self.nsp != self.nsamples:
+            out = np.ascontiguousarray(out[:, :, : self.nsamples])
+        return out
+
+    def enqueue(self, nvox: int, offsets, segments, seg_materials, out, *, wait_for: list | None = None):
+        """Launch on device buffers (uint32 offsets, real4 segments from :meth:`pack`,
+        uint16 materials, output of ``nvox * nch * nsp`` reals); returns the event."""
+        import pyopencl as cl
+
+        l0 = self.local_size()
+        g0 = -(-self.nchunks // l0) * l0
+        k = self.kernel
+        k.set_args(
+            np.uint32(nvox), np.uint32(self.nchunks), offsets, segments, seg_materials,
+            self._views, self._world, self._eye, self._rgb, self._mats, self._tables,
+            self._table_last, self._table_scale, self._inv_cov, out,
+        )  # fmt: skip
+        return cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0, nvox), (l0, 1), wait_for=wait_for)
