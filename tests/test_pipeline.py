@@ -1,0 +1,129 @@
+"""The whole preprocessing pipeline on small jobs: generate -> partition -> voxelize -> store."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from avrcl import open_store
+from avrcl.errors import SceneError
+from avrcl.generate import generate
+from avrcl.jobfile import job_from_dict
+from avrcl.pipeline import pending_blocks, run_job
+
+pytestmark = pytest.mark.opencl
+
+
+def _job(tmp: Path, lights: list[dict] | None = None, **sh) -> object:
+    src = tmp / "spirals.npy"
+    if not src.exists():
+        generate("spirals", 6000, 3, src)
+    d = {
+        "job": {"name": "t", "output": str(tmp / "out.avr")},
+        "inputs": [{"path": str(src)}],
+        "grid": {"resolution": 24, "block_size": 8},
+        "scene": {"preset": "spirals"},
+        "sh": {"order": 4, "subdivisions": 2, "tolerance": 0.0, **sh},
+        "resources": {"workers": 1, "memory_cap": "64MiB"},
+    }
+    if lights is not None:
+        d["scene"]["lights"] = lights
+    return job_from_dict(d, tmp)
+
+
+def _digests(store: Path) -> dict[str, str]:
+    return {str(p.relative_to(store)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(store.rglob("*.npz"))}
+
+
+SUN = [{"kind": "ambient", "color": [0.2, 0.2, 0.2]},
+       {"kind": "directional", "frame": "world", "direction": [0.3, 0.2, 1.0], "color": [1, 1, 1]}]
+
+
+def test_sampled_store_matches_float64_reference(tmp_path):
+    """Each voxel's coefficients equal the float64 reference lighting projected on SH."""
+    from avrcl import sh
+    from avrcl.clip import clip_reference
+    from avrcl.lighting import voxel_shade
+    from avrcl.partition import open_partition
+    from avrcl.sphere import octahedron_samples
+
+    job = _job(tmp_path, SUN, method="sampled")
+    run_job(job)
+    store = open_store(job.output)
+    part = open_partition(job.workdir)
+    grid = store.grid(0)
+    samples = octahedron_samples(2)
+    m = sh.fit_matrix(2, 4, "project")
+    checked = 0
+    for rec in store.blocks(0)[:3]:
+        key = tuple(rec.block)
+        ids, dense = store.dense_block(rec)
+        ref = clip_reference(part.read_block(key), grid, key)
+        for row, vid in list(enumerate(ids))[:: max(1, len(ids) // 7)]:
+            sel = ref.piece_voxel == vid
+            shade = voxel_shade(ref.tangents[sel], ref.lengths[sel], ref.radii[sel], ref.materials[sel],
+                                samples.directions, job.scene, grid.h)
+            vals = np.concatenate([shade.area[None], (shade.intensity * shade.area[:, None]).T,
+                                   shade.optical_depth[None]])
+            want = vals @ m
+            scale = np.abs(want).max(axis=1, keepdims=True) + 1e-30
+            # float32 kernel against float64: the kernel tests bound colour at 2e-5 and
+            # area/depth at 1e-5 relative; projection sums 128 samples (x10 headroom).
+            np.testing.assert_allclose(dense[row] / scale, want / scale, atol=2e-4)
+            checked += 1
+    assert checked >= 5
+
+
+def test_rerun_is_byte_identical_and_resumes(tmp_path):
+    job = _job(tmp_path, SUN, method="sampled", tolerance=1e-3)
+    run_job(job)
+    first = _digests(Path(job.output))
+    assert first and pending_blocks(job) == []
+    # Lose one block file and corrupt another: the rerun remakes exactly those.
+    names = sorted(first)
+    (Path(job.output) / names[0]).unlink()
+    p = Path(job.output) / names[-1]
+    b = bytearray(p.read_bytes())
+    b[-5] ^= 0xFF
+    p.write_bytes(bytes(b))
+    assert len(pending_blocks(job)) == 2
+    run_job(job)
+    assert _digests(Path(job.output)) == first
+    assert pending_blocks(job) == []
+
+
+def test_funk_hecke_needs_headlights(tmp_path):
+    job = _job(tmp_path, SUN, method="funk-hecke")
+    with pytest.raises(SceneError, match="headlights only"):
+        run_job(job)
+
+
+def test_headlight_funk_hecke_agrees_with_sampled(tmp_path):
+    """Under headlights both paths estimate the same series; sampling error only."""
+    fh = _job(tmp_path, None, method="funk-hecke", order=4)
+    run_job(fh)
+    sampled_dir = tmp_path / "s"
+    sampled_dir.mkdir()
+    sj = job_from_dict({
+        "job": {"name": "s", "output": str(sampled_dir / "out.avr")},
+        "inputs": [{"path": str(tmp_path / "spirals.npy")}],
+        "grid": {"resolution": 24, "block_size": 8},
+        "scene": {"preset": "spirals"},
+        "sh": {"order": 4, "subdivisions": 4, "tolerance": 0.0, "method": "sampled"},
+        "resources": {"workers": 1},
+    }, tmp_path)
+    run_job(sj)
+    a, b = open_store(fh.output), open_store(sj.output)
+    assert sorted(r.key for r in a.blocks(0)) == sorted(r.key for r in b.blocks(0))
+    for rec in a.blocks(0):
+        ia, da = a.dense_block(rec.key)
+        ib, db = b.dense_block(rec.key)
+        np.testing.assert_array_equal(ia, ib)
+        scale = np.abs(da).max(axis=2, keepdims=True) + 1e-30
+        # 2048 samples against exact coefficients: the sampled path's quadrature error
+        # for order-4 series of these smooth zonal functions is below 1e-3 of the peak.
+        np.testing.assert_allclose(db / scale, da / scale, atol=3e-3)
