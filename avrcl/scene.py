@@ -141,7 +141,7 @@ class SHSettings:
     subdivisions: int = 3
     tolerance: float = 1e-3
     max_coeffs: int | None = None
-    fit: Literal["project", "lstsq"] = "project"
+    fit: Literal["project", "lstsq"] = "lstsq"
     method: Literal["auto", "sampled", "funk-hecke"] = "auto"
 
     def __post_init__(self) -> None:
