@@ -57,7 +57,7 @@ def test_sampled_store_matches_float64_reference(tmp_path):
     part = open_partition(job.workdir)
     grid = store.grid(0)
     samples = octahedron_samples(2)
-    m = sh.fit_matrix(2, 4, "project")
+    m = sh.fit_matrix(2, 4, job.scene.sh.fit)
     checked = 0
     for rec in store.blocks(0)[:3]:
         key = tuple(rec.block)
