@@ -350,3 +350,16 @@ def _preprocess(args: argparse.Namespace) -> int:
         if skipped:
             print(f"skipped invalid segments: {skipped}")
     return 0
+
+
+def _render_args(p: argparse.ArgumentParser) -> None:
+    from .render import configure_render
+
+    configure_render(p)
+
+
+@command("render", "render a preview image (PNG or OpenEXR) from a coefficient store")(_render_args)
+def _render(args: argparse.Namespace) -> int:
+    from .render import render_command
+
+    return render_command(args)

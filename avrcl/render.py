@@ -1,0 +1,1114 @@
+"""The thin renderer (paper Section 6): AVR voxels -> RGBA voxels for a view -> ray-cast image.
+
+Two stages, timed separately:
+
+1. **Evaluation** (``kernels/evaluate.cl``): every stored voxel's truncated SH series of
+   area ``A``, colour x area ``CA`` and optical depth ``tau`` (the store contract,
+   ``docs/store.md``) is evaluated at the view vector ``V`` (from the voxel towards the
+   eye) and its line types are recombined into one opacity-weighted RGBA voxel. The SH
+   basis is evaluated once per block at ``V`` of the block centre (the paper's shortcut,
+   ``evaluation="block"``) or at every voxel's own ``V`` (``"voxel"``, exact);
+   :func:`evaluation_difference` measures what the shortcut costs.
+2. **Ray casting** (``kernels/raycast.cl``): front-to-back compositing of trilinear,
+   opacity-weighted samples with step-size opacity correction, early termination and
+   empty-space skipping.
+
+Frames and units: world frame and world units; the *region* is the voxel box
+``[lo, lo + dims)`` of one level's grid that is loaded (the whole grid or a region of
+interest); region voxel ``(i, j, k)`` is stored at ``i + nx*(j + ny*k)``. Semantics,
+formulas and every departure from the contract: ``docs/render.md``.
+
+:class:`Renderer` is the host wrapper: it reads the store's blocks for a region once,
+uploads their coefficients once, and per frame uploads only the per-block basis and the
+style table. :func:`evaluate_reference` and :func:`raycast_reference` are the float64
+numpy references the kernels are tested against.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from . import __version__
+from .camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
+from .errors import SceneError, StoreError
+from .grid import Grid
+from .sh import real_sh
+
+Vec3 = tuple[float, float, float]
+Evaluation = Literal["block", "voxel"]
+OpacityPath = Literal["chord", "edge"]
+
+#: Path length, in voxel edges, for which a voxel's opacity is defined. "edge": the
+#: contract's h. "chord": the mean chord of a cube, 4V/S = 2h/3 (Cauchy), the path for
+#: which Eq. 7's S_c/4 normalisation makes a thin line's integrated image opacity equal
+#: its projected area (docs/render.md, "Opacity path").
+OPACITY_PATHS: dict[str, float] = {"edge": 1.0, "chord": 2.0 / 3.0}
+
+#: Highest SH order the per-voxel evaluation kernel accepts (its private basis array).
+MAX_PER_VOXEL_ORDER = 32
+
+#: Colour quotient floor, relative to S_c/4 = 1.5 h^2 (contract: "1e-12 * 1.5 h^2").
+AREA_FLOOR = 1e-12
+
+
+# ------------------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class TypeStyle:
+    """Render-time look of one line type: radius (opacity) scale, linear RGB tint, visibility."""
+
+    scale: float = 1.0
+    tint: Vec3 = (1.0, 1.0, 1.0)
+    visible: bool = True
+
+    def __post_init__(self) -> None:
+        s = float(self.scale)
+        if not (math.isfinite(s) and s >= 0):
+            raise SceneError(f"type scale must be finite and >= 0, got {self.scale!r}")
+        tint = tuple(float(x) for x in self.tint)
+        if len(tint) != 3 or not all(math.isfinite(x) and x >= 0 for x in tint):
+            raise SceneError(f"type tint must be three finite numbers >= 0, got {self.tint!r}")
+        object.__setattr__(self, "scale", s)
+        object.__setattr__(self, "tint", tint)
+        object.__setattr__(self, "visible", bool(self.visible))
+
+    @property
+    def effective_scale(self) -> float:
+        return self.scale if self.visible else 0.0
+
+
+@dataclass(frozen=True)
+class OpacityTransfer:
+    """Opacity transfer: ``alpha = curve(1 - exp(-scale * tau))``.
+
+    ``scale`` multiplies the optical depth (a global thickness); ``curve`` is a small
+    table of ``(alpha_in, alpha_out)`` nodes, piecewise linear, constant beyond its ends
+    (``np.interp``), with ``alpha_in`` ascending in [0, 1].
+    """
+
+    scale: float = 1.0
+    curve: tuple[tuple[float, float], ...] = ((0.0, 0.0), (1.0, 1.0))
+
+    def __post_init__(self) -> None:
+        s = float(self.scale)
+        if not (math.isfinite(s) and s >= 0):
+            raise SceneError(f"opacity scale must be finite and >= 0, got {self.scale!r}")
+        try:
+            nodes = tuple((float(x), float(y)) for x, y in self.curve)
+        except (TypeError, ValueError) as exc:
+            raise SceneError(f"opacity curve must be (alpha_in, alpha_out) pairs, got {self.curve!r}") from exc
+        if not nodes:
+            raise SceneError("opacity curve needs at least one node")
+        xs = [x for x, _ in nodes]
+        if any(b < a for a, b in zip(xs, xs[1:], strict=False)) or min(xs) < 0 or max(xs) > 1:
+            raise SceneError(f"opacity curve inputs must ascend within [0, 1], got {xs}")
+        if not all(0.0 <= y <= 1.0 for _, y in nodes):
+            raise SceneError(f"opacity curve outputs must lie in [0, 1], got {[y for _, y in nodes]}")
+        object.__setattr__(self, "scale", s)
+        object.__setattr__(self, "curve", nodes)
+
+    def apply(self, alpha: np.ndarray) -> np.ndarray:
+        xs, ys = np.array(self.curve).T
+        return np.interp(np.asarray(alpha, dtype=np.float64), xs, ys)
+
+    @property
+    def max_slope(self) -> float:
+        """Largest |d curve / d alpha| (the curve's Lipschitz constant)."""
+        xs, ys = np.array(self.curve).T
+        dx = np.diff(xs)
+        dy = np.abs(np.diff(ys))
+        slopes = np.divide(dy, dx, out=np.where(dy > 0, np.inf, 0.0), where=dx > 0)
+        return float(slopes.max()) if len(slopes) else 0.0
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """Everything besides the camera that decides an image (all of it goes into its metadata).
+
+    ``styles``: per line type name (types not named get :class:`TypeStyle` defaults).
+    ``evaluation``: SH basis per "block" (paper) or per "voxel" (exact).
+    ``background``: straight RGBA (linear), composited behind the volume.
+    ``step``: sample spacing in voxel edges. ``alpha_stop``: early ray termination.
+    ``opacity_path``: "chord" (default) or "edge", see :data:`OPACITY_PATHS`.
+    ``roi``: world box ``(lo, hi)`` to render, None for the whole grid. ``level``: store
+    level, None to choose the finest whose region has at most ``max_voxels`` voxels.
+    ``volume_dtype``: precision of the evaluated RGBA volume on the device (float16 by
+    default: the ray caster is bound by memory traffic; accumulation is float32).
+    ``cell_size``: macro-cell edge (voxels) for empty-space skipping.
+    """
+
+    styles: tuple[tuple[str, TypeStyle], ...] = ()
+    transfer: OpacityTransfer = field(default_factory=OpacityTransfer)
+    evaluation: Evaluation = "block"
+    background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
+    step: float = 0.5
+    alpha_stop: float = 0.995
+    opacity_path: OpacityPath = "chord"
+    roi: tuple[Vec3, Vec3] | None = None
+    level: int | None = None
+    max_voxels: int = 1 << 25
+    volume_dtype: Literal["float32", "float16"] = "float16"
+    cell_size: int = 8
+
+    def __post_init__(self) -> None:
+        styles = self.styles.items() if isinstance(self.styles, Mapping) else self.styles
+        st = tuple((str(k), v if isinstance(v, TypeStyle) else TypeStyle(**dict(v))) for k, v in styles)
+        if len({k for k, _ in st}) != len(st):
+            raise SceneError(f"a line type is styled twice: {[k for k, _ in st]}")
+        object.__setattr__(self, "styles", st)
+        if not isinstance(self.transfer, OpacityTransfer):
+            object.__setattr__(self, "transfer", OpacityTransfer(**dict(self.transfer)))
+        if self.evaluation not in ("block", "voxel"):
+            raise SceneError(f"evaluation must be 'block' or 'voxel', got {self.evaluation!r}")
+        bg = tuple(float(x) for x in self.background)
+        if len(bg) == 3:
+            bg = (*bg, 1.0)
+        if len(bg) != 4 or not all(math.isfinite(x) and x >= 0 for x in bg) or bg[3] > 1:
+            raise SceneError(f"background must be RGB or RGBA, non-negative, alpha <= 1, got {self.background!r}")
+        object.__setattr__(self, "background", bg)
+        if not (math.isfinite(float(self.step)) and 0.01 <= float(self.step) <= 4.0):
+            raise SceneError(f"step must be in [0.01, 4] voxel edges, got {self.step!r}")
+        object.__setattr__(self, "step", float(self.step))
+        if not (0.0 < float(self.alpha_stop) <= 1.0):
+            raise SceneError(f"alpha_stop must be in (0, 1], got {self.alpha_stop!r}")
+        object.__setattr__(self, "alpha_stop", float(self.alpha_stop))
+        if self.opacity_path not in OPACITY_PATHS:
+            raise SceneError(f"opacity_path must be one of {sorted(OPACITY_PATHS)}, got {self.opacity_path!r}")
+        if self.roi is not None:
+            lo, hi = (tuple(float(x) for x in b) for b in self.roi)
+            if len(lo) != 3 or len(hi) != 3 or not all(a < b for a, b in zip(lo, hi, strict=True)):
+                raise SceneError(f"roi must be (lo, hi) with lo < hi on every axis, got {self.roi!r}")
+            object.__setattr__(self, "roi", (lo, hi))
+        if self.volume_dtype not in ("float32", "float16"):
+            raise SceneError(f"volume_dtype must be float32 or float16, got {self.volume_dtype!r}")
+        if int(self.cell_size) < 2:
+            raise SceneError(f"cell_size must be >= 2, got {self.cell_size!r}")
+        object.__setattr__(self, "cell_size", int(self.cell_size))
+        object.__setattr__(self, "max_voxels", int(self.max_voxels))
+
+    def style(self, name: str) -> TypeStyle:
+        return dict(self.styles).get(name, TypeStyle())
+
+    def with_(self, **changes: Any) -> RenderSettings:
+        return replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["styles"] = {k: asdict(v) for k, v in self.styles}
+        return json.loads(json.dumps(d))  # tuples to lists
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> RenderSettings:
+        d = dict(d)
+        if "styles" in d:
+            d["styles"] = tuple((k, TypeStyle(**v)) for k, v in dict(d["styles"]).items())
+        if "transfer" in d:
+            t = dict(d["transfer"])
+            d["transfer"] = OpacityTransfer(t.get("scale", 1.0), tuple(tuple(n) for n in t.get("curve", ((0, 0), (1, 1)))))
+        if d.get("roi") is not None:
+            d["roi"] = tuple(tuple(b) for b in d["roi"])
+        try:
+            return cls(**{k: v for k, v in d.items() if k in cls.__dataclass_fields__})
+        except TypeError as exc:
+            raise SceneError(f"not render settings: {exc}") from exc
+
+
+# ------------------------------------------------------------------------ region and level
+
+
+def _grid_of(store: Any, level: int) -> Grid:
+    g = store.grid(level)
+    return g if isinstance(g, Grid) else Grid.from_dict(g)
+
+
+def region_voxels(grid: Grid, roi: tuple[Vec3, Vec3] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Voxel box ``[lo, hi)`` (voxel frame, int64) of the grid covering the world ``roi``."""
+    shape = np.asarray(grid.shape, dtype=np.int64)
+    if roi is None:
+        return np.zeros(3, np.int64), shape
+    lo = np.floor((np.asarray(roi[0]) - grid.lo) / grid.h).astype(np.int64)
+    hi = np.ceil((np.asarray(roi[1]) - grid.lo) / grid.h).astype(np.int64)
+    lo, hi = np.clip(lo, 0, shape), np.clip(hi, 0, shape)
+    if np.any(hi <= lo):
+        raise SceneError(f"region of interest {roi} does not overlap the grid {grid.lo.tolist()}..{grid.hi.tolist()}")
+    return lo, hi
+
+
+def choose_level(store: Any, roi: tuple[Vec3, Vec3] | None, max_voxels: int) -> int:
+    """The finest level whose region holds at most ``max_voxels`` voxels, else the coarsest."""
+    n = int(store.levels)
+    if n < 1:
+        raise StoreError("the store has no levels")
+    by_h = sorted(range(n), key=lambda lv: _grid_of(store, lv).h)
+    for lv in by_h:
+        lo, hi = region_voxels(_grid_of(store, lv), roi)
+        if int(np.prod(hi - lo)) <= max_voxels:
+            return lv
+    return by_h[-1]
+
+
+# --------------------------------------------------------------------------- loaded region
+
+
+@dataclass(eq=False)
+class RegionData:
+    """A region's stored voxels of every line type, merged into one CSR table (host arrays).
+
+    Entries are the region's voxels that are non-empty in some type, each once
+    (``entry_voxel``: region linear index; in increasing order when there are several
+    types, in block order for one). Rows are ``(entry, type, channel)``:
+    row ``(e*ntypes + t)*nch + c`` holds ``lm[offsets[row]:offsets[row+1]]`` and
+    ``value[...]`` (float32, scale applied), empty where type t has nothing there.
+    ``entry_block`` indexes ``block_centres`` (world, (nb, 3)). ``cells`` (ntypes, cz,
+    cy, cx) uint8: macro cells whose trilinear footprint holds a voxel of that type.
+    """
+
+    level: int
+    grid: Grid
+    lo: np.ndarray
+    dims: np.ndarray
+    types: tuple[str, ...]
+    nch: int
+    order: int
+    entry_voxel: np.ndarray
+    entry_block: np.ndarray
+    block_centres: np.ndarray
+    offsets: np.ndarray
+    lm: np.ndarray
+    value: np.ndarray
+    cells: np.ndarray
+    cell_size: int
+
+    @property
+    def n_entries(self) -> int:
+        return len(self.entry_voxel)
+
+    @property
+    def h(self) -> float:
+        return self.grid.h
+
+    @property
+    def origin(self) -> np.ndarray:
+        """World position of the region's low corner."""
+        return self.grid.lo + self.lo * self.grid.h
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.origin, self.origin + self.dims * self.grid.h
+
+    def voxel_centres(self) -> np.ndarray:
+        """World centres (n_entries, 3) of the entries' voxels."""
+        nx, ny, _ = (int(x) for x in self.dims)
+        v = self.entry_voxel.astype(np.int64)
+        ijk = np.stack([v % nx, (v // nx) % ny, v // (nx * ny)], axis=1)
+        return self.origin + (ijk + 0.5) * self.grid.h
+
+    def key(self) -> tuple[Any, ...]:
+        return (self.level, tuple(self.lo.tolist()), tuple(self.dims.tolist()), self.cell_size)
+
+
+def _check_channels(store: Any) -> int:
+    ch = list(store.channels)
+    if len(ch) not in (3, 5) or ch[0] != "area" or ch[-1] != "optical_depth":
+        raise StoreError(f"unexpected channels {ch}; need [area, colour_area (1 or 3), optical_depth]")
+    return len(ch)
+
+
+def _dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+    """Macro cells (cz, cy, cx) whose voxels plus a one-voxel apron hold an occupied voxel.
+
+    ``occ`` is (nz, ny, nx) bool. The apron covers the trilinear footprint of every
+    sample point inside the cell (voxels floor(p - 1/2) and floor(p - 1/2) + 1).
+    """
+    d = occ.copy()
+    for ax in range(3):  # separable max filter of width 3
+        a = np.moveaxis(d, ax, 0)
+        b = a.copy()
+        b[1:] |= a[:-1]
+        b[:-1] |= a[1:]
+        d = np.moveaxis(b, 0, ax)
+    pad = [(0, int(c) * cell_size - n) for c, n in zip(cdims[::-1], d.shape, strict=True)]
+    d = np.pad(d, pad)
+    cz, cy, cx = (int(c) for c in cdims[::-1])
+    return d.reshape(cz, cell_size, cy, cell_size, cx, cell_size).any(axis=(1, 3, 5)).astype(np.uint8)
+
+
+def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_size: int = 8,
+                verify: bool = True) -> RegionData:
+    """Read every block of every type overlapping the voxel box ``[lo, hi)`` of ``level``."""
+    grid = _grid_of(store, level)
+    nch = _check_channels(store)
+    types = tuple(store.types)
+    nt = len(types)
+    lo = np.asarray(lo, dtype=np.int64)
+    hi = np.asarray(hi, dtype=np.int64)
+    dims = hi - lo
+    nx, ny, nz = (int(x) for x in dims)
+    if nx * ny * nz >= 1 << 32:
+        raise SceneError(f"region of {nx}x{ny}x{nz} voxels exceeds the renderer's 2**32 voxel index")
+    block_index: dict[tuple[int, int, int], int] = {}
+    per_type: list[tuple[np.ndarray, ...]] = []
+    for t in range(nt):
+        parts: list[tuple[np.ndarray, ...]] = []
+        for bd in store.region(level, lo, hi, t, verify=verify):
+            if bd.n == 0:
+                continue
+            xyz = bd.voxel_xyz()
+            inside = np.all((xyz >= lo) & (xyz < hi), axis=1)
+            if not inside.any():
+                continue
+            counts = np.diff(np.asarray(bd.offsets, dtype=np.int64)).reshape(bd.n, nch)
+            lm_b, val_b = np.asarray(bd.lm), bd.values_float32()
+            if not inside.all():  # a block on the region's border: drop the voxels outside
+                keep = np.repeat(np.repeat(inside, nch), counts.ravel())
+                xyz, counts, lm_b, val_b = xyz[inside], counts[inside], lm_b[keep], val_b[keep]
+            rel = xyz - lo
+            dense = (rel[:, 0] + nx * (rel[:, 1] + ny * rel[:, 2])).astype(np.int64)
+            bi = block_index.setdefault(tuple(int(x) for x in bd.record.block), len(block_index))
+            parts.append((dense, np.full(len(dense), bi, np.int64), counts, lm_b, val_b))
+        if parts:
+            per_type.append(tuple(np.concatenate(p) for p in zip(*parts, strict=True)))
+        else:
+            per_type.append((np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, nch), np.int64),
+                             np.zeros(0, np.uint16), np.zeros(0, np.float32)))
+    if nt == 1:  # entries are the one type's voxels, in block order: nothing to merge
+        entry_voxel, entry_block, counts3, lm, value = per_type[0]
+        ne = len(entry_voxel)
+        offsets = np.zeros(ne * nch + 1, dtype=np.int64)
+        np.cumsum(counts3.ravel(), out=offsets[1:])
+    else:
+        entry_voxel, entry_block, offsets, lm, value = _merge_types(per_type, nt, nch)
+    if int(offsets[-1]) >= 1 << 32:
+        raise SceneError(f"{int(offsets[-1])} coefficients in the region exceed the renderer's uint32 offsets; "
+                         f"use a smaller roi")
+    centres = np.zeros((len(block_index), 3))
+    for xyz, bi in block_index.items():
+        b_lo, b_hi = grid.block_bounds(xyz)
+        centres[bi] = 0.5 * (b_lo + b_hi)
+    cdims = -(-dims // cell_size)
+    cells = np.zeros((nt, *(int(c) for c in cdims[::-1])), dtype=np.uint8)
+    for t in range(nt):
+        if len(per_type[t][0]):
+            occ = np.zeros(nx * ny * nz, dtype=bool)
+            occ[per_type[t][0]] = True
+            cells[t] = _dilate_cells(occ.reshape(nz, ny, nx), cell_size, cdims)
+    order = int(store.sh_order)
+    return RegionData(level, grid, lo, dims, types, nch, order, entry_voxel.astype(np.uint32),
+                      entry_block.astype(np.uint32), centres, offsets.astype(np.uint32), lm.astype(np.uint16),
+                      value.astype(np.float32), cells, cell_size)
+
+
+def _merge_types(per_type: list[tuple[np.ndarray, ...]], nt: int, nch: int) -> tuple[np.ndarray, ...]:
+    """One CSR table over the union of the types' voxels, rows (entry, type, channel)."""
+    all_dense = np.concatenate([p[0] for p in per_type])
+    all_block = np.concatenate([p[1] for p in per_type])
+    entry_voxel, first, inverse = np.unique(all_dense, return_index=True, return_inverse=True)
+    ne = len(entry_voxel)
+    entry_block = all_block[first]
+    counts = np.zeros((ne, nt, nch), dtype=np.int64)
+    starts = np.cumsum([0] + [len(p[0]) for p in per_type])
+    inv_t = [inverse[starts[t] : starts[t + 1]] for t in range(nt)]
+    for t in range(nt):
+        counts[inv_t[t], t, :] = per_type[t][2]
+    offsets = np.zeros(ne * nt * nch + 1, dtype=np.int64)
+    np.cumsum(counts.ravel(), out=offsets[1:])
+    ncoef = int(offsets[-1])
+    lm = np.zeros(ncoef, dtype=np.uint16)
+    value = np.zeros(ncoef, dtype=np.float32)
+    for t in range(nt):
+        _, _, c_t, lm_t, val_t = per_type[t]
+        if not len(lm_t):
+            continue
+        rows = ((inv_t[t] * nt + t)[:, None] * nch + np.arange(nch)[None, :]).ravel()
+        cnt = c_t.ravel()
+        src_start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
+        within = np.arange(len(lm_t)) - np.repeat(src_start, cnt)
+        pos = np.repeat(offsets[rows], cnt) + within
+        lm[pos] = lm_t
+        value[pos] = val_t
+    return entry_voxel, entry_block, offsets, lm, value
+
+
+# ---------------------------------------------------------------------- numpy references
+
+
+def _style_arrays(region: RegionData, settings: RenderSettings) -> tuple[np.ndarray, np.ndarray]:
+    unknown = sorted(set(dict(settings.styles)) - set(region.types))
+    if unknown:
+        raise SceneError(f"styles name line types {unknown} that the store lacks; it has {list(region.types)}")
+    styles = [settings.style(t) for t in region.types]
+    return (np.array([s.effective_scale for s in styles], dtype=np.float64),
+            np.array([s.tint for s in styles], dtype=np.float64).reshape(-1, 3))
+
+
+def block_view_vectors(region: RegionData, camera: Camera) -> np.ndarray:
+    """V (nb, 3) at every loaded block's centre (world frame, towards the eye)."""
+    return camera.view_vectors(region.block_centres) if len(region.block_centres) else np.zeros((0, 3))
+
+
+def channel_sums(region: RegionData, camera: Camera, evaluation: Evaluation) -> np.ndarray:
+    """Every row's series at the view, float64 (n_entries, ntypes, nch) (numpy reference)."""
+    ne, nt, nch = region.n_entries, len(region.types), region.nch
+    nrows = ne * nt * nch
+    if ne == 0:
+        return np.zeros((0, nt, nch))
+    counts = np.diff(region.offsets.astype(np.int64))
+    row = np.repeat(np.arange(nrows), counts)
+    entry = row // (nt * nch)
+    lm = region.lm.astype(np.int64)
+    if evaluation == "voxel" and not camera.orthographic:
+        Y = real_sh(camera.view_vectors(region.voxel_centres()), region.order)  # (ne, nc)
+        y = Y[entry, lm]
+    else:
+        Y = real_sh(block_view_vectors(region, camera), region.order)  # (nb, nc)
+        y = Y[region.entry_block.astype(np.int64)[entry], lm]
+    sums = np.bincount(row, weights=region.value.astype(np.float64) * y, minlength=nrows)
+    return sums.reshape(ne, nt, nch)
+
+
+def combine(sums: np.ndarray, region: RegionData, settings: RenderSettings) -> np.ndarray:
+    """Recombine line types into premultiplied RGBA (n_entries, 4), float64 (contract formulas)."""
+    scale, tint = _style_arrays(region, settings)
+    area = sums[:, :, 0] @ scale
+    if region.nch == 5:
+        ca = np.einsum("t,tc,etc->ec", scale, tint, sums[:, :, 1:4])
+    else:
+        ca = np.einsum("t,tc,et->ec", scale, tint, sums[:, :, 1])
+    tau = sums[:, :, -1] @ scale
+    floor = AREA_FLOOR * 1.5 * region.h**2
+    ok = area > floor
+    colour = np.zeros_like(ca)
+    colour[ok] = np.maximum(ca[ok] / area[ok, None], 0.0)
+    alpha = -np.expm1(-settings.transfer.scale * np.maximum(tau, 0.0))
+    alpha = np.clip(settings.transfer.apply(alpha), 0.0, 1.0)
+    return np.concatenate([colour * alpha[:, None], alpha[:, None]], axis=1)
+
+
+def step_ratio(settings: RenderSettings) -> float:
+    """Ray step over the path for which voxel opacity is defined (both in voxel edges)."""
+    return settings.step / OPACITY_PATHS[settings.opacity_path]
+
+
+def correct_for_step(rgba: np.ndarray, ratio: float) -> np.ndarray:
+    """Premultiplied RGBA (..., 4) with alpha -> 1 - (1 - alpha)^ratio, colour scaled alike."""
+    a = np.asarray(rgba, dtype=np.float64)
+    alpha = a[..., 3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        corr = np.where(alpha < 1.0, -np.expm1(ratio * np.log1p(-np.minimum(alpha, 1.0))), 1.0)
+        k = np.where(alpha > 0, corr / alpha, 0.0)
+    return a * k[..., None]
+
+
+def evaluate_reference(region: RegionData, camera: Camera, settings: RenderSettings) -> np.ndarray:
+    """Dense region volume (nz, ny, nx, 4) float64 as the evaluation kernel leaves it:
+    premultiplied RGBA with opacity corrected for one ray step (:func:`step_ratio`)."""
+    nx, ny, nz = (int(x) for x in region.dims)
+    out = np.zeros((nx * ny * nz, 4))
+    rgba = combine(channel_sums(region, camera, settings.evaluation), region, settings)
+    out[region.entry_voxel.astype(np.int64)] = correct_for_step(rgba, step_ratio(settings))
+    return out.reshape(nz, ny, nx, 4)
+
+
+def premultiplied_background(settings: RenderSettings) -> np.ndarray:
+    bg = np.asarray(settings.background, dtype=np.float64)
+    return np.concatenate([bg[:3] * bg[3], bg[3:]])
+
+
+def raycast_reference(volume: np.ndarray, origin: np.ndarray, h: float, camera: Camera,
+                      settings: RenderSettings) -> np.ndarray:
+    """Image (H, W, 4) float64 ray-cast from a region volume (nz, ny, nx, 4): the kernel's reference.
+
+    ``volume``: premultiplied RGBA already corrected for the step, as
+    :func:`evaluate_reference` and :meth:`Renderer.volume` give it. No empty-space
+    skipping (the kernel's skipping must not change anything).
+    """
+    vol = np.asarray(volume, dtype=np.float64)
+    nz, ny, nx = vol.shape[:3]
+    n = np.array([nx, ny, nz], dtype=np.float64)
+    padded = np.pad(vol, ((1, 2), (1, 2), (1, 2), (0, 0)))
+    o, d = camera.rays()
+    o = ((o - np.asarray(origin)) / h).reshape(-1, 3)
+    d = d.reshape(-1, 3)
+    dsafe = np.where(np.abs(d) > 1e-30, d, 1e-30)
+    inv = 1.0 / dsafe
+    ta, tb = (-0.5 - o) * inv, (n + 0.5 - o) * inv
+    t_near = np.maximum(np.minimum(ta, tb).max(axis=1), 0.0)
+    t_far = np.maximum(ta, tb).min(axis=1)
+    step = settings.step
+    acc = np.zeros((len(o), 4))
+    live = t_far > t_near
+    k = 0
+    while live.any():
+        t = t_near + (k + 0.5) * step
+        live &= t <= t_far
+        idx = np.flatnonzero(live)
+        if not len(idx):
+            break
+        p = o[idx] + t[idx, None] * d[idx]
+        q = p - 0.5 + 1.0  # +1: the padding
+        i0 = np.floor(q).astype(np.int64)
+        f = q - i0
+        i0 = np.clip(i0, 0, np.array([nx, ny, nz]) + 1)
+        s = np.zeros((len(idx), 4))
+        for dx in (0, 1):
+            for dy in (0, 1):
+                for dz in (0, 1):
+                    w = ((f[:, 0] if dx else 1 - f[:, 0]) * (f[:, 1] if dy else 1 - f[:, 1])
+                         * (f[:, 2] if dz else 1 - f[:, 2]))
+                    s += w[:, None] * padded[i0[:, 2] + dz, i0[:, 1] + dy, i0[:, 0] + dx]
+        acc[idx] += (1.0 - acc[idx, 3:4]) * s
+        live[idx[acc[idx, 3] > settings.alpha_stop]] = False
+        k += 1
+    bg = premultiplied_background(settings)
+    img = acc + (1.0 - acc[:, 3:4]) * bg
+    return img.reshape(camera.height, camera.width, 4)
+
+
+# ------------------------------------------------------------------------------ result
+
+
+@dataclass(eq=False)
+class RenderResult:
+    """An image (H, W, 4) float32, linear premultiplied RGBA, row 0 at the top, and how it was made.
+
+    ``timings`` (milliseconds): ``load_ms`` (reading and uploading the region; 0 when
+    reused), ``evaluate_ms`` (basis, uploads and evaluation kernel, wall), ``raycast_ms``
+    (ray casting and image download, wall), and the kernels' own device times
+    ``evaluate_kernel_ms``, ``raycast_kernel_ms``.
+    """
+
+    image: np.ndarray
+    camera: Camera
+    settings: RenderSettings
+    level: int
+    region_lo: tuple[int, int, int]
+    region_dims: tuple[int, int, int]
+    timings: dict[str, float]
+    store_path: str | None = None
+    device: str = ""
+
+    def metadata(self) -> dict[str, Any]:
+        """JSON-ready description that reproduces this image (``avrcl render --like``)."""
+        return {
+            "avrcl_version": __version__,
+            "store": self.store_path,
+            "camera": self.camera.to_dict(),
+            "settings": self.settings.to_dict(),
+            "level": self.level,
+            "region_voxels": {"lo": list(self.region_lo), "dims": list(self.region_dims)},
+            "timings_ms": {k: round(v, 3) for k, v in self.timings.items()},
+            "device": self.device,
+        }
+
+
+# --------------------------------------------------------------------------- host wrapper
+
+
+#: Edge of the bricks the device volume is stored in (evaluate.cl, raycast.cl).
+BRICK = 4
+
+
+def _bricks(dims: np.ndarray) -> np.ndarray:
+    """Bricks per axis (x, y, z) of a region padded by one voxel on every side."""
+    return -(-(np.asarray(dims, dtype=np.int64) + 2) // BRICK)
+
+
+def _f4(v: Sequence[float] | np.ndarray, w: float = 0.0) -> np.ndarray:
+    import pyopencl.cltypes as cltypes
+
+    a = [float(x) for x in np.asarray(v, dtype=np.float64).ravel()]
+    return cltypes.make_float4(a[0], a[1], a[2], a[3] if len(a) > 3 else w)
+
+
+def _i4(v: Sequence[int]) -> np.ndarray:
+    import pyopencl.cltypes as cltypes
+
+    return cltypes.make_int4(int(v[0]), int(v[1]), int(v[2]), 0)
+
+
+def _event_ms(ev: Any) -> float:
+    try:
+        return (ev.profile.end - ev.profile.start) * 1e-6
+    except Exception:  # profiling info unavailable (no PROFILING queue)
+        return float("nan")
+
+
+class Renderer:
+    """Host wrapper of both stages for one store: load a region once, render many frames.
+
+    ``store``: an opened store (:func:`avrcl.store.open_store`). ``rt``: the OpenCL
+    runtime (default :func:`avrcl.ocl.get_runtime`). The loaded region, its device
+    buffers and the RGBA volume are kept until a frame asks for another level or region.
+    """
+
+    def __init__(self, store: Any, rt: Any = None, *, verify: bool = True,
+                 work_group: int | None = None) -> None:
+        from .ocl import get_runtime
+
+        self.store = store
+        self.rt = rt if rt is not None else get_runtime()
+        self.verify = verify
+        self.work_group = work_group
+        self.region: RegionData | None = None
+        self._dev: dict[str, Any] = {}
+        self._volume_dtype: str | None = None
+        self._kernels: dict[tuple[Any, ...], Any] = {}
+
+    # -- programs -------------------------------------------------------------------
+
+    def _kernel(self, name: str, defines: dict[str, int]) -> Any:
+        import pyopencl as cl
+
+        from .ocl import build_kernels
+
+        key = (name, tuple(sorted(defines.items())))
+        if key not in self._kernels:
+            src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
+            prg = build_kernels(self.rt, (src,), defines).program
+            self._kernels[key] = cl.Kernel(prg, name)
+        return self._kernels[key]
+
+    def _sh_constants(self, order: int) -> Any:
+        """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
+        from .sh import _legendre_constants
+
+        key = ("sh", order)
+        if key not in self._kernels:
+            ra, rb, qmm = _legendre_constants(order)
+            self._kernels[key] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
+        return self._kernels[key]
+
+    def _buffer(self, arr: np.ndarray) -> Any:
+        import pyopencl as cl
+
+        mf = cl.mem_flags
+        a = np.ascontiguousarray(arr)
+        if a.nbytes == 0:  # OpenCL has no empty buffers
+            a = np.zeros(1, dtype=a.dtype)
+        return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
+
+    # -- region ---------------------------------------------------------------------
+
+    def level_and_region(self, settings: RenderSettings) -> tuple[int, np.ndarray, np.ndarray]:
+        level = settings.level if settings.level is not None else choose_level(
+            self.store, settings.roi, settings.max_voxels)
+        if not 0 <= level < int(self.store.levels):
+            raise SceneError(f"level {level} not in the store's 0..{int(self.store.levels) - 1}")
+        lo, hi = region_voxels(_grid_of(self.store, level), settings.roi)
+        return level, lo, hi
+
+    def prepare(self, settings: RenderSettings) -> float:
+        """Load and upload the region ``settings`` asks for, unless loaded; returns ms spent."""
+        import pyopencl as cl
+
+        level, lo, hi = self.level_and_region(settings)
+        key = (level, tuple(lo.tolist()), tuple((hi - lo).tolist()), settings.cell_size)
+        if self.region is not None and self.region.key() == key and self._volume_dtype == settings.volume_dtype:
+            return 0.0
+        t0 = time.perf_counter()
+        if self.region is None or self.region.key() != key:
+            self.region = None
+            self._dev = {}
+            region = load_region(self.store, level, lo, hi, settings.cell_size, self.verify)
+            self._dev = {
+                "entry_voxel": self._buffer(region.entry_voxel),
+                "entry_block": self._buffer(region.entry_block),
+                "offsets": self._buffer(region.offsets),
+                "lm": self._buffer(region.lm),
+                "value": self._buffer(region.value),
+            }
+            self.region = region
+        region = self.region
+        nvox = int(np.prod(_bricks(region.dims))) * BRICK**3  # padded, bricked (evaluate.cl)
+        itemsize = 2 if settings.volume_dtype == "float16" else 4
+        vol = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=max(1, nvox * 4 * itemsize))
+        # Zero once: every frame rewrites exactly the entries, all other voxels stay empty.
+        cl.enqueue_fill_buffer(self.rt.queue, vol, np.uint8(0), 0, max(1, nvox * 4 * itemsize)).wait()
+        self._dev["volume"] = vol
+        self._volume_dtype = settings.volume_dtype
+        return (time.perf_counter() - t0) * 1e3
+
+    def default_camera(self, settings: RenderSettings, width: int = 512, height: int = 512,
+                       projection: str = "perspective", direction: Sequence[float] = DEFAULT_VIEW_DIRECTION,
+                       fov_deg: float = 30.0) -> Camera:
+        """A camera framing the region ``settings`` selects (its grid bounding box)."""
+        level, lo, hi = self.level_and_region(settings)
+        g = _grid_of(self.store, level)
+        return frame_box(g.lo + lo * g.h, g.lo + hi * g.h, width=width, height=height,
+                         projection=projection, direction=direction, fov_deg=fov_deg)  # type: ignore[arg-type]
+
+    # -- stages ---------------------------------------------------------------------
+
+    def evaluate(self, camera: Camera, settings: RenderSettings) -> tuple[float, float]:
+        """Stage 1 into the device volume; returns (wall ms, kernel ms)."""
+
+        region = self.region
+        assert region is not None, "prepare() first"
+        t0 = time.perf_counter()
+        if region.n_entries == 0:
+            return (time.perf_counter() - t0) * 1e3, 0.0
+        scale, tint = _style_arrays(region, settings)
+        per_voxel = settings.evaluation == "voxel" and not camera.orthographic
+        if camera.orthographic:
+            basis = real_sh(camera.view_vectors(np.zeros((1, 3))), region.order)
+        elif per_voxel:
+            basis = np.zeros((1, (region.order + 1) ** 2))
+        else:
+            basis = real_sh(block_view_vectors(region, camera), region.order)
+        tints = np.zeros((len(region.types), 4), np.float32)
+        tints[:, :3] = tint
+        curve = np.array(settings.transfer.curve, dtype=np.float32)
+        if per_voxel and region.order > MAX_PER_VOXEL_ORDER:
+            raise SceneError(f"per-voxel evaluation supports SH order <= {MAX_PER_VOXEL_ORDER} (a private "
+                             f"array of (L+1)^2 floats per work-item); the store has order {region.order}")
+        defines = {"AVR_SH_ORDER": region.order, "AVR_NTYPES": len(region.types), "AVR_NCH": region.nch,
+                   "AVR_PER_VOXEL": int(per_voxel), "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")}
+        k = self._kernel("avr_evaluate", defines)
+        d = self._dev
+        n = region.n_entries
+        wg = min(work_group_size_for(k, self.rt, self.work_group), 256)
+        gsize = -(-n // wg) * wg
+        ev = k(self.rt.queue, (gsize,), (wg,),
+               d["entry_voxel"], d["entry_block"], d["offsets"], d["lm"], d["value"],
+               self._buffer(basis.astype(np.float32)), np.int32(not camera.orthographic),
+               self._sh_constants(region.order),
+               _f4(camera.eye), _f4(region.origin), np.float32(region.h),
+               np.uint32(region.dims[0]), np.uint32(region.dims[1]),
+               self._buffer(scale.astype(np.float32)), self._buffer(tints),
+               np.float32(settings.transfer.scale), self._buffer(curve), np.int32(len(curve)),
+               np.float32(AREA_FLOOR * 1.5 * region.h**2), np.float32(step_ratio(settings)), np.uint32(n),
+               d["volume"])
+        ev.wait()
+        return (time.perf_counter() - t0) * 1e3, _event_ms(ev)
+
+    def raycast(self, camera: Camera, settings: RenderSettings) -> tuple[np.ndarray, float, float]:
+        """Stage 2: the image (H, W, 4) float32 from the device volume; (image, wall ms, kernel ms)."""
+        import pyopencl as cl
+
+        region = self.region
+        assert region is not None, "prepare() first"
+        t0 = time.perf_counter()
+        scale, _ = _style_arrays(region, settings)
+        visible = scale > 0
+        cells = region.cells[visible].any(axis=0) if visible.any() else np.zeros(region.cells.shape[1:], bool)
+        cells = np.ascontiguousarray(cells.astype(np.uint8))
+        right, up, fwd = camera.frame()
+        pitch = camera.pixel_pitch
+        W, H = camera.width, camera.height
+        img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
+        k = self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        local = (8, 8) if work_group_size_for(k, self.rt, None) >= 64 else None
+        gsize = (-(-W // 8) * 8, -(-H // 8) * 8) if local else (W, H)
+        cz, cy, cx = cells.shape
+        ev = k(self.rt.queue, gsize, local,
+               self._dev["volume"], _i4(region.dims), _f4(region.origin), np.float32(region.h),
+               self._buffer(cells), _i4((cx, cy, cz)), np.int32(region.cell_size),
+               _f4(camera.eye), _f4(right * pitch), _f4(up * pitch), _f4(fwd), np.int32(camera.orthographic),
+               np.int32(W), np.int32(H), np.float32(settings.step), np.float32(settings.alpha_stop),
+               _f4(premultiplied_background(settings)), img_buf)
+        img = np.empty((H, W, 4), dtype=np.float32)
+        cl.enqueue_copy(self.rt.queue, img, img_buf, wait_for=[ev])
+        return img, (time.perf_counter() - t0) * 1e3, _event_ms(ev)
+
+    def volume(self) -> np.ndarray:
+        """The device RGBA volume as float32 (nz, ny, nx, 4), without its padding.
+
+        Premultiplied, opacity corrected for the step of the last :meth:`evaluate`.
+        """
+        import pyopencl as cl
+
+        region = self.region
+        assert region is not None, "prepare() first"
+        nx, ny, nz = (int(x) for x in region.dims)
+        dt = np.float16 if self._volume_dtype == "float16" else np.float32
+        bx, by, bz = (int(b) for b in _bricks(region.dims))
+        B = BRICK
+        raw = np.empty((bz, by, bx, B, B, B, 4), dtype=dt)
+        cl.enqueue_copy(self.rt.queue, raw, self._dev["volume"])
+        full = raw.transpose(0, 3, 1, 4, 2, 5, 6).reshape(bz * B, by * B, bx * B, 4)
+        return full[1 : nz + 1, 1 : ny + 1, 1 : nx + 1].astype(np.float32)
+
+    def render(self, camera: Camera | None = None, settings: RenderSettings | None = None) -> RenderResult:
+        """Both stages for one frame; ``camera`` None frames the region from the default direction."""
+        settings = settings or RenderSettings()
+        load_ms = self.prepare(settings)
+        camera = camera or self.default_camera(settings)
+        ev_ms, ev_k = self.evaluate(camera, settings)
+        img, rc_ms, rc_k = self.raycast(camera, settings)
+        region = self.region
+        assert region is not None
+        path = getattr(self.store, "path", None)
+        return RenderResult(
+            image=img, camera=camera, settings=settings, level=region.level,
+            region_lo=tuple(int(x) for x in region.lo), region_dims=tuple(int(x) for x in region.dims),
+            timings={"load_ms": load_ms, "evaluate_ms": ev_ms, "raycast_ms": rc_ms,
+                     "evaluate_kernel_ms": ev_k, "raycast_kernel_ms": rc_k},
+            store_path=str(path) if path is not None else None, device=self.rt.info.describe())
+
+
+def work_group_size_for(kernel: Any, rt: Any, override: int | None) -> int:
+    from .ocl import work_group_size
+
+    return work_group_size(kernel, rt, override)
+
+
+def render(store: Any, camera: Camera | None = None, settings: RenderSettings | None = None,
+           rt: Any = None) -> RenderResult:
+    """One frame of ``store`` (an opened store or a path)."""
+    if isinstance(store, str | Path):
+        from .store import open_store
+
+        store = open_store(store)
+    return Renderer(store, rt).render(camera, settings)
+
+
+# ------------------------------------------------------------- per-block vs per-voxel
+
+
+@dataclass(frozen=True)
+class EvaluationDifference:
+    """How far the per-block basis shortcut is from exact per-voxel evaluation, for one view.
+
+    ``max_abs_rgba`` / ``rms_rgba``: over the region's non-empty voxels and the four
+    premultiplied RGBA components. ``max_abs_alpha``: opacity alone. ``max_angle_deg``:
+    largest angle between a voxel's own V and its block's. ``alpha_bound``: the largest
+    per-voxel a-priori bound on the opacity difference (:func:`alpha_difference_bound`,
+    from the series' gradient); ``within_bound``: every voxel's difference is within its own
+    bound (plus float32 rounding).
+    """
+
+    max_abs_rgba: float
+    rms_rgba: float
+    max_abs_alpha: float
+    max_angle_deg: float
+    alpha_bound: float
+    within_bound: bool
+    n_voxels: int
+
+
+def alpha_difference_bound(region: RegionData, camera: Camera, settings: RenderSettings) -> np.ndarray:
+    """Per-entry bound (n_entries,) on |alpha_block - alpha_voxel|.
+
+    For a series f = sum_l f_l, the degree-l part has tangential gradient at most
+    ``||c_l||_2 sqrt(l (l+1) (2l+1) / (4 pi))`` everywhere (Cauchy-Schwarz and the
+    identity sum_m |grad Y_lm|^2 = l (l+1) (2l+1) / (4 pi), the Laplacian of the addition
+    theorem), so f changes by at most ``theta`` times the sum of these between directions
+    ``theta`` apart. alpha = curve(1 - exp(-s tau)) is Lipschitz in tau with constant
+    ``max_slope * s``; types add with their scales.
+    """
+    ne, nt, nch = region.n_entries, len(region.types), region.nch
+    if ne == 0:
+        return np.zeros(0)
+    scale, _ = _style_arrays(region, settings)
+    L = region.order
+    counts = np.diff(region.offsets.astype(np.int64))
+    row = np.repeat(np.arange(ne * nt * nch), counts)
+    lm = region.lm.astype(np.int64)
+    l_of = np.floor(np.sqrt(lm + 0.5)).astype(np.int64)
+    energy = np.bincount(row * (L + 1) + l_of, weights=region.value.astype(np.float64) ** 2,
+                         minlength=ne * nt * nch * (L + 1)).reshape(ne, nt, nch, L + 1)
+    ll = np.arange(L + 1, dtype=np.float64)
+    grad_l = np.sqrt(ll * (ll + 1) * (2 * ll + 1) / (4 * np.pi))
+    lipschitz_tau = (np.sqrt(energy[:, :, -1, :]) @ grad_l) @ scale  # (ne,) per radian
+    v_vox = camera.view_vectors(region.voxel_centres())
+    v_blk = block_view_vectors(region, camera)[region.entry_block.astype(np.int64)]
+    theta = np.arccos(np.clip(np.sum(v_vox * v_blk, axis=1), -1.0, 1.0))
+    return settings.transfer.max_slope * settings.transfer.scale * theta * lipschitz_tau
+
+
+def evaluation_difference(renderer: Renderer, camera: Camera, settings: RenderSettings | None = None) -> EvaluationDifference:
+    """Evaluate the view per block and per voxel on the device and compare (see the class)."""
+    settings = settings or RenderSettings()
+    # A step equal to the opacity path leaves each voxel's own opacity in the volume; float32
+    # so that half-precision rounding does not hide (or fake) small differences.
+    settings = settings.with_(step=OPACITY_PATHS[settings.opacity_path], volume_dtype="float32")
+    renderer.prepare(settings)
+    region = renderer.region
+    assert region is not None
+    renderer.evaluate(camera, settings.with_(evaluation="block"))
+    blk = renderer.volume().reshape(-1, 4)
+    renderer.evaluate(camera, settings.with_(evaluation="voxel"))
+    vox = renderer.volume().reshape(-1, 4)
+    idx = region.entry_voxel.astype(np.int64)
+    diff = np.abs(blk[idx].astype(np.float64) - vox[idx])
+    bound = alpha_difference_bound(region, camera, settings)
+    v_vox = camera.view_vectors(region.voxel_centres()) if len(idx) else np.zeros((0, 3))
+    v_blk = block_view_vectors(region, camera)[region.entry_block.astype(np.int64)] if len(idx) else v_vox
+    angle = np.degrees(np.arccos(np.clip(np.sum(v_vox * v_blk, axis=1), -1, 1))) if len(idx) else np.zeros(0)
+    # float32 evaluation of both sides: a few ulp of 1 on top of the analytic bound.
+    slop = 1e-5
+    return EvaluationDifference(
+        max_abs_rgba=float(diff.max()) if len(idx) else 0.0,
+        rms_rgba=float(np.sqrt(np.mean(diff**2))) if len(idx) else 0.0,
+        max_abs_alpha=float(diff[:, 3].max()) if len(idx) else 0.0,
+        max_angle_deg=float(angle.max()) if len(idx) else 0.0,
+        alpha_bound=float(bound.max()) if len(idx) else 0.0,
+        within_bound=bool(np.all(diff[:, 3] <= bound + slop)),
+        n_voxels=len(idx),
+    )
+
+
+# ------------------------------------------------------------------------------- CLI
+
+
+def _floats(text: str, n: Sequence[int], what: str) -> tuple[float, ...]:
+    try:
+        vals = tuple(float(x) for x in text.replace(" ", "").split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+    if len(vals) not in n:
+        raise argparse.ArgumentTypeError(f"{what}: expected {' or '.join(map(str, n))} numbers, got {text!r}")
+    return vals
+
+
+def _parse_style(text: str) -> tuple[str, dict[str, Any]]:
+    """``NAME:scale=2,tint=1:0.5:0,visible=0`` -> (name, TypeStyle kwargs)."""
+    name, _, rest = text.partition(":")
+    if not name:
+        raise argparse.ArgumentTypeError(f"--type needs NAME[:key=value,...], got {text!r}")
+    kw: dict[str, Any] = {}
+    for item in filter(None, rest.split(",")):
+        k, _, v = item.partition("=")
+        if k == "scale":
+            kw["scale"] = float(v)
+        elif k == "tint":
+            kw["tint"] = tuple(float(x) for x in v.split(":"))
+        elif k == "visible":
+            kw["visible"] = v.lower() not in ("0", "false", "no", "off")
+        else:
+            raise argparse.ArgumentTypeError(f"--type {name}: unknown key {k!r} (scale, tint, visible)")
+    return name, kw
+
+
+def _parse_curve(text: str) -> tuple[tuple[float, float], ...]:
+    try:
+        return tuple((float(a), float(b)) for a, b in (p.split(":") for p in text.split(",")))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--opacity-curve: expected IN:OUT,IN:OUT,..., got {text!r}") from None
+
+
+def configure_render(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``avrcl render STORE -o OUT.png|OUT.exr``."""
+    p.add_argument("store", help="coefficient store directory (STORE.avr)")
+    p.add_argument("-o", "--output", required=True, help="image file, .png (8-bit sRGB) or .exr (linear float)")
+    p.add_argument("--like", metavar="IMAGE", help="start from the camera and settings recorded in IMAGE")
+    p.add_argument("--size", default=None, help="image size WxH in pixels (default 512x512)")
+    p.add_argument("--projection", choices=("perspective", "orthographic"), default=None)
+    p.add_argument("--eye", type=lambda s: _floats(s, (3,), "--eye"), help="eye position x,y,z (world)")
+    p.add_argument("--target", type=lambda s: _floats(s, (3,), "--target"), help="look-at point (default: region centre)")
+    p.add_argument("--up", type=lambda s: _floats(s, (3,), "--up"), help="up vector (default 0,0,1)")
+    p.add_argument("--view-dir", type=lambda s: _floats(s, (3,), "--view-dir"),
+                   help="from the region centre towards the eye, for the default framing")
+    p.add_argument("--fov", type=float, default=None, help="vertical field of view, degrees (perspective)")
+    p.add_argument("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
+    p.add_argument("--background", type=lambda s: _floats(s, (3, 4), "--background"), help="r,g,b[,a] linear")
+    p.add_argument("--evaluation", choices=("block", "voxel"), default=None,
+                   help="SH basis once per block (paper, default) or per voxel (exact)")
+    p.add_argument("--type", dest="styles", action="append", type=_parse_style, default=None,
+                   metavar="NAME:scale=S,tint=R:G:B,visible=0|1", help="style of one line type (repeatable)")
+    p.add_argument("--opacity-scale", type=float, default=None, help="global scale of the optical depth")
+    p.add_argument("--opacity-curve", type=_parse_curve, default=None, metavar="IN:OUT,...",
+                   help="piecewise-linear opacity curve nodes")
+    p.add_argument("--step", type=float, default=None, help="sample spacing in voxel edges (default 0.5)")
+    p.add_argument("--opacity-path", choices=sorted(OPACITY_PATHS), default=None,
+                   help="path for which voxel opacity is defined: chord (2h/3, default) or edge (h)")
+    p.add_argument("--roi", type=lambda s: _floats(s, (6,), "--roi"), metavar="X0,Y0,Z0,X1,Y1,Z1",
+                   help="render only this world box")
+    p.add_argument("--level", type=int, default=None, help="store level (default: finest that fits --max-voxels)")
+    p.add_argument("--max-voxels", type=int, default=None, help="voxel budget for the automatic level choice")
+    p.add_argument("--volume-dtype", choices=("float16", "float32"), default=None,
+                   help="precision of the evaluated RGBA volume (default float16: half the memory traffic)")
+    p.add_argument("--no-verify", action="store_true", help="skip the block files' sha256 check")
+    p.add_argument("--timings", action="store_true", help="print the stages' times (ms) as JSON")
+
+
+def _settings_and_camera(args: argparse.Namespace) -> tuple[RenderSettings, dict[str, Any] | None]:
+    from .imageio import read_metadata
+
+    base: dict[str, Any] = {}
+    cam: dict[str, Any] | None = None
+    if args.like:
+        meta = read_metadata(args.like)
+        if "settings" not in meta:
+            raise SceneError(f"{args.like}: no avrcl metadata to start from")
+        base = dict(meta["settings"])
+        cam = dict(meta["camera"])
+    s = RenderSettings.from_dict(base) if base else RenderSettings()
+    ch: dict[str, Any] = {}
+    if args.background is not None:
+        ch["background"] = args.background
+    if args.evaluation is not None:
+        ch["evaluation"] = args.evaluation
+    if args.styles:
+        styles = dict(s.styles)
+        for name, kw in args.styles:
+            styles[name] = replace(styles.get(name, TypeStyle()), **kw)
+        ch["styles"] = tuple(styles.items())
+    if args.opacity_scale is not None or args.opacity_curve is not None:
+        ch["transfer"] = OpacityTransfer(
+            args.opacity_scale if args.opacity_scale is not None else s.transfer.scale,
+            args.opacity_curve if args.opacity_curve is not None else s.transfer.curve)
+    if args.step is not None:
+        ch["step"] = args.step
+    if args.opacity_path is not None:
+        ch["opacity_path"] = args.opacity_path
+    if args.roi is not None:
+        ch["roi"] = (args.roi[:3], args.roi[3:])
+    if args.level is not None:
+        ch["level"] = args.level
+    if args.max_voxels is not None:
+        ch["max_voxels"] = args.max_voxels
+    if args.volume_dtype is not None:
+        ch["volume_dtype"] = args.volume_dtype
+    return (s.with_(**ch) if ch else s), cam
+
+
+def render_command(args: argparse.Namespace) -> int:
+    """``avrcl render``: one image with metadata; ``--timings`` prints the stage times."""
+    from .imageio import image_format, write_image
+    from .ocl import get_runtime
+    from .store import open_store
+
+    image_format(args.output)  # fail on a bad extension before any work
+    settings, cam = _settings_and_camera(args)
+    store = open_store(args.store)
+    renderer = Renderer(store, get_runtime(getattr(args, "device", None)), verify=not args.no_verify)
+    if args.size:
+        try:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise SceneError(f"--size must be WxH, got {args.size!r}") from None
+    elif cam:
+        w, h = int(cam["width"]), int(cam["height"])
+    else:
+        w, h = 512, 512
+    explicit = any(x is not None for x in (args.eye, args.target, args.up, args.fov, args.ortho_height,
+                                           args.projection, args.view_dir))
+    if cam is not None and not explicit:
+        camera = Camera.from_dict({**cam, "width": w, "height": h})
+    else:
+        projection = args.projection or (cam or {}).get("projection", "perspective")
+        base = renderer.default_camera(settings, w, h, projection, args.view_dir or DEFAULT_VIEW_DIRECTION,
+                                       args.fov or (cam or {}).get("fov_deg", 30.0))
+        changes: dict[str, Any] = {}
+        for k, v in (("eye", args.eye), ("target", args.target), ("up", args.up), ("fov_deg", args.fov),
+                     ("ortho_height", args.ortho_height)):
+            if v is not None:
+                changes[k] = list(v) if isinstance(v, tuple) else v
+        camera = base.with_(**changes) if changes else base
+    result = renderer.render(camera, settings)
+    result.store_path = str(Path(args.store).resolve())
+    write_image(args.output, result.image, result.metadata())
+    if args.timings:
+        print(json.dumps({k: round(v, 3) for k, v in result.timings.items()}))
+    return 0

@@ -1,0 +1,156 @@
+/* evaluate.cl: AVR voxels -> ordinary premultiplied RGBA voxels for one view (paper Section 6).
+ *
+ * One work-item per non-empty voxel ("entry") of the loaded region. Its coefficients are CSR
+ * rows ordered (entry, line type, channel); a row is the truncated SH series of one channel
+ * (docs/store.md): channel 0 area A, channels 1..NCH-2 colour x area CA (1 grey or 3 RGB),
+ * channel NCH-1 optical depth tau. The series are evaluated at the view vector V (from the voxel
+ * towards the eye), either from a per-block basis table (the paper's shortcut) or from V of the
+ * voxel's own centre (exact, per voxel), and line types are recombined (docs/render.md):
+ *
+ *   tau = tau_scale * sum_t s_t tau_t,   colour = sum_t s_t tint_t CA_t / max(sum_t s_t A_t, floor)
+ *   alpha = curve(1 - exp(-max(tau, 0)))            (for a path of path_ref voxel edges)
+ *   alpha_step = 1 - (1 - alpha)^(step / path_ref)  (opacity correction for one ray step)
+ *   rgba = (max(colour, 0) * alpha_step, alpha_step)
+ *
+ * The step correction is applied here, per voxel before interpolation, rather than per ray
+ * sample after it: the same to first order in alpha and exact where neighbours agree, and it
+ * takes two transcendental functions out of the ray caster's inner loop (docs/render.md).
+ * The volume is padded by one empty voxel on every side and stored in 4^3 bricks (bricks x
+ * fastest, voxels within a brick x fastest): region voxel (i, j, k) is padded voxel
+ * (x, y, z) = (i+1, j+1, k+1) at index bx(x) + by(y) + bz(z) (raycast.cl's BRICK_X/Y/Z), so
+ * that the ray caster's eight neighbours of a sample mostly share cache lines.
+ *
+ * Defines: AVR_SH_ORDER (L, nc = (L+1)^2), AVR_NTYPES, AVR_NCH (3 or 5), AVR_PER_VOXEL (0|1:
+ * basis from block_basis, or evaluated per voxel into a private array of nc floats),
+ * AVR_VOLUME_HALF (0|1: the RGBA volume is half4 through vstore_half4, else float4), AVR_FP64
+ * (unused; the float type is float). Joined with: nothing.
+ */
+#define AVR_NC ((AVR_SH_ORDER + 1) * (AVR_SH_ORDER + 1))
+
+/* Real orthonormal SH up to AVR_SH_ORDER at the unit vector d, flat index l*l + l + m: the
+ * same recurrences as avrcl/sh.py (normalised Legendre functions over sin^m theta, and
+ * (x + i y)^m), so nothing divides by sin theta. rec holds sh._legendre_constants(L):
+ * a[l][m] and b[l][m] ((L+1)^2 each, row l), then Q_m^m ((L+1)). */
+inline void real_sh(const float3 d, __global const float *rec, float *Y)
+{
+    __global const float *ra = rec, *rb = rec + AVR_NC, *qmm = rec + 2 * AVR_NC;
+    float c = 1.0f, s = 0.0f;          /* c + i s = (x + i y)^m */
+    for (int m = 0; m <= AVR_SH_ORDER; ++m) {
+        if (m > 0) {
+            const float c2 = d.x * c - d.y * s;
+            s = d.x * s + d.y * c;
+            c = c2;
+        }
+        float q2 = qmm[m], q1 = 0.0f;
+        for (int l = m; l <= AVR_SH_ORDER; ++l) {
+            float q;
+            if (l == m) {
+                q = q2;
+            } else if (l == m + 1) {
+                q = sqrt(2.0f * m + 3.0f) * d.z * q2;
+                q1 = q;
+            } else {
+                const int at = l * (AVR_SH_ORDER + 1) + m;
+                q = ra[at] * (d.z * q1 - rb[at] * q2);
+                q2 = q1;
+                q1 = q;
+            }
+            const int base = l * l + l;
+            if (m == 0) {
+                Y[base] = q;
+            } else {
+                Y[base + m] = M_SQRT2_F * q * c;
+                Y[base - m] = M_SQRT2_F * q * s;
+            }
+        }
+    }
+}
+
+/* Piecewise-linear curve through n nodes (x ascending), constant beyond the ends (np.interp). */
+inline float curve_eval(__global const float2 *nodes, const int n, const float x)
+{
+    if (x <= nodes[0].x)
+        return nodes[0].y;
+    for (int i = 1; i < n; ++i) {
+        const float2 a = nodes[i - 1], b = nodes[i];
+        if (x <= b.x)
+            return (b.x > a.x) ? a.y + (b.y - a.y) * (x - a.x) / (b.x - a.x) : b.y;
+    }
+    return nodes[n - 1].y;
+}
+
+__kernel void avr_evaluate(
+    __global const uint *entry_voxel,   // n_entries: linear index in the region volume, x fastest
+    __global const uint *entry_basis,   // n_entries: row of block_basis (the entry's block)
+    __global const uint *offsets,       // n_entries*NTYPES*NCH + 1: CSR row starts
+    __global const ushort *lm,          // per coefficient: flat SH index l*l + l + m
+    __global const float *value,        // per coefficient: its value
+    __global const float *block_basis,  // (rows, NC): SH at each block's view vector (per block)
+    const int basis_by_block,           // 0: every entry uses row 0 (orthographic view)
+    __global const float *sh_rec,       // SH recurrence constants (real_sh above; per voxel)
+    const float4 eye,                   // world eye position (per-voxel mode)
+    const float4 vol_origin,            // world position of the region volume's low corner
+    const float h,                      // voxel edge, world units
+    const uint nx,                      // region volume voxels along x
+    const uint ny,                      // region volume voxels along y
+    __global const float *type_scale,   // NTYPES: radius (opacity) scale s_t, 0 = hidden
+    __global const float4 *type_tint,   // NTYPES: linear RGB tint t_t (w unused)
+    const float tau_scale,              // global opacity scale on the optical depth
+    __global const float2 *curve,       // n_curve nodes (alpha_in, alpha_out), ascending
+    const int n_curve,                  // number of curve nodes (>= 1)
+    const float area_floor,             // floor on A in the colour quotient (world units^2)
+    const float step_ratio,             // ray step / path_ref (both in voxel edges)
+    const uint n_entries,               // number of entries
+    __global float *rgba)               // padded region volume, 4 floats (or halves) per voxel
+{
+    const uint e = get_global_id(0);
+    if (e >= n_entries)
+        return;
+    const uint vox = entry_voxel[e];
+    const uint i = vox % nx, j = (vox / nx) % ny, k = vox / (nx * ny);
+#if AVR_PER_VOXEL
+    float Y[AVR_NC];
+    const float3 p = vol_origin.xyz + ((float3)((float)i, (float)j, (float)k) + 0.5f) * h;
+    real_sh(normalize(eye.xyz - p), sh_rec, Y);
+#else
+    __global const float *Y = block_basis + (size_t)(basis_by_block ? entry_basis[e] : 0) * AVR_NC;
+#endif
+    float area = 0.0f, tau = 0.0f;
+    float3 ca = (float3)(0.0f);
+    for (int t = 0; t < AVR_NTYPES; ++t) {
+        const float st = type_scale[t];
+        if (st == 0.0f)
+            continue;
+        float ch[AVR_NCH];
+        const size_t row0 = ((size_t)e * AVR_NTYPES + t) * AVR_NCH;
+        for (int c = 0; c < AVR_NCH; ++c) {
+            float sum = 0.0f;
+            for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
+                sum += value[q] * Y[lm[q]];
+            ch[c] = sum;
+        }
+        const float3 tint = type_tint[t].xyz;
+        area += st * ch[0];
+#if AVR_NCH == 5
+        ca += st * tint * (float3)(ch[1], ch[2], ch[3]);
+#else
+        ca += st * tint * ch[1];
+#endif
+        tau += st * ch[AVR_NCH - 1];
+    }
+    const float3 colour = (area > area_floor) ? fmax(ca / area, (float3)(0.0f)) : (float3)(0.0f);
+    float alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
+    alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);
+    /* 1 - (1 - alpha)^ratio, accurate for small alpha */
+    alpha = (alpha < 1.0f) ? -expm1(step_ratio * log1p(-alpha)) : 1.0f;
+    const float4 out = (float4)(colour * alpha, alpha);
+    const size_t nbx = (nx + 2 + 3) / 4, nby = (ny + 2 + 3) / 4;
+    const uint x = i + 1, y = j + 1, z = k + 1;
+    const size_t padded = (size_t)(x >> 2) * 64 + (x & 3) + (size_t)(y >> 2) * 64 * nbx + (y & 3) * 4
+                          + (size_t)(z >> 2) * 64 * nbx * nby + (z & 3) * 16;
+#if AVR_VOLUME_HALF
+    vstore_half4(out, padded, (__global half *)rgba);
+#else
+    vstore4(out, padded, rgba);
+#endif
+}

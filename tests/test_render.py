@@ -1,0 +1,530 @@
+"""The renderer: evaluation and ray casting against numpy references and analytic expectations.
+
+Stores are built here without the voxelizer: segments are clipped exactly to voxels, the
+contract's channels (A = 2 r l |V_p|, CA = C(V) A, tau = -log(1 - A / 1.5 h^2)) are sampled
+on octahedron directions with :mod:`avrcl.lighting` and projected onto SH with
+:mod:`avrcl.sh`, and written with :mod:`avrcl.store`. Images are small (tens of pixels),
+so that the float64 numpy ray caster can check the kernel pixel by pixel.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from avrcl.camera import Camera
+from avrcl.grid import Grid
+from avrcl.lighting import (
+    MaterialArrays,
+    projected_area,
+    scene_lights,
+    segment_intensity,
+    segment_optical_depth,
+)
+from avrcl.render import (
+    OpacityTransfer,
+    Renderer,
+    RenderSettings,
+    TypeStyle,
+    channel_sums,
+    choose_level,
+    evaluate_reference,
+    evaluation_difference,
+    raycast_reference,
+)
+from avrcl.scene import Light, Material, Scene
+from avrcl.sh import fit_matrix
+from avrcl.sphere import octahedron_samples
+from avrcl.store import StoreWriter, open_store, write_block
+
+pytestmark = pytest.mark.opencl
+
+ORDER = 8
+SUBDIV = 4  # 2048 view samples: quadrature error far below the order-8 truncation error
+
+
+# ------------------------------------------------------------------ store building helpers
+
+
+def clip_to_voxels(p0: np.ndarray, p1: np.ndarray, grid: Grid) -> list[tuple[tuple[int, int, int], float]]:
+    """Exact pieces of the segment p0-p1 per voxel: [(voxel ijk, length)]."""
+    p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
+    d = p1 - p0
+    ts = [0.0, 1.0]
+    for ax in range(3):
+        if abs(d[ax]) > 0:
+            for i in range(grid.shape[ax] + 1):
+                t = (grid.lo[ax] + i * grid.h - p0[ax]) / d[ax]
+                if 0 < t < 1:
+                    ts.append(t)
+    ts = np.unique(ts)
+    out: dict[tuple[int, int, int], float] = {}
+    length = float(np.linalg.norm(d))
+    for a, b in zip(ts[:-1], ts[1:], strict=True):
+        mid = p0 + 0.5 * (a + b) * d
+        v = grid.voxel_coords(mid)
+        if np.any(v < 0) or np.any(v >= grid.shape):
+            continue
+        key = tuple(int(x) for x in np.floor(v))
+        out[key] = out.get(key, 0.0) + (b - a) * length
+    return sorted(out.items())
+
+
+def voxel_channels(pieces: list[tuple[np.ndarray, float, float, int]], scene: Scene, h: float,
+                   views: np.ndarray) -> np.ndarray:
+    """Contract channels (3, m) [A, CA (grey), tau] of one voxel's pieces (T, l, r, material) at views (m, 3)."""
+    mats = MaterialArrays.from_scene(scene)
+    dirs, colors, ambient = scene_lights(scene, views)
+    out = np.zeros((3, len(views)))
+    for T, length, r, mat in pieces:
+        a = projected_area(r, length, np.asarray(T)[None, :], views)
+        c = segment_intensity(np.asarray(T)[None, :], views, dirs, colors, mats.take(np.array([mat])), ambient)
+        out[0] += a
+        out[1] += c[:, 0] * a
+        out[2] += segment_optical_depth(a, h)
+    return out
+
+
+def build_store(path, grids: list[Grid], segments: dict[str, list[tuple]], scene: Scene,
+                order: int = ORDER, subdiv: int = SUBDIV, precision: str = "float32", rgb=None):
+    """A store for ``segments`` {type: [(p0, p1, radius), ...]} on every level: grey channels,
+    or with ``rgb`` = (r, g, b) three colour channels holding the grey CA times ``rgb``."""
+    types = list(segments)
+    names = ["area", "colour_area", "optical_depth"]
+    if rgb is not None:
+        names = ["area", "colour_area", "colour_area_g", "colour_area_b", "optical_depth"]
+    w = StoreWriter.create(path, grids, types, names, order, precision)
+    samples = octahedron_samples(subdiv)
+    fit = fit_matrix(subdiv, order)
+    recs = []
+    for level, grid in enumerate(grids):
+        for ti, name in enumerate(types):
+            per_voxel: dict[tuple[int, int, int], list] = {}
+            for p0, p1, r in segments[name]:
+                T = np.subtract(p1, p0) / np.linalg.norm(np.subtract(p1, p0))
+                for key, length in clip_to_voxels(p0, p1, grid):
+                    per_voxel.setdefault(key, []).append((T, length, r, 0))
+            per_block: dict[tuple[int, int, int], list] = {}
+            B = grid.block_size
+            for ijk, pieces in per_voxel.items():
+                coeffs = voxel_channels(pieces, scene, grid.h, samples.directions) @ fit  # (3, nc)
+                if rgb is not None:
+                    coeffs = np.concatenate([coeffs[:1], coeffs[1:2] * np.asarray(rgb)[:, None], coeffs[2:]])
+                b = tuple(x // B for x in ijk)
+                local = ijk[0] % B + B * (ijk[1] % B + B * (ijk[2] % B))
+                per_block.setdefault(b, []).append((local, coeffs))
+            for b, items in per_block.items():
+                items.sort(key=lambda x: x[0])
+                vox = np.array([x[0] for x in items], np.uint32)
+                dense = np.stack([x[1] for x in items])  # (n, 3, nc)
+                keep = np.abs(dense) > 1e-30
+                counts = keep.reshape(-1, dense.shape[2]).sum(axis=1)
+                offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint32)
+                r_, c_ = np.nonzero(keep.reshape(-1, dense.shape[2]))
+                recs.append(write_block(path, level, ti, b, vox, offsets, c_.astype(np.uint16),
+                                        dense.reshape(-1, dense.shape[2])[r_, c_].astype(np.float32), precision))
+    w.commit(recs)
+    return open_store(path)
+
+
+def sun_scene(direction=(0.0, 0.0, 1.0)) -> Scene:
+    """Diffuse grey material under one world-fixed light, no ambient: colour = diffuse average."""
+    return Scene(materials=(Material(ambient=(0, 0, 0), diffuse=(1, 1, 1)),),
+                 lights=(Light.sun(direction),))
+
+
+def cube_grid(n: int = 16, block: int = 8, h: float = 1.0) -> Grid:
+    return Grid((0.0, 0.0, 0.0), h, (n, n, n), block)
+
+
+def line_x(grid: Grid, y: float, z: float, r: float) -> tuple:
+    """A segment along x across the whole grid at (y, z)."""
+    return ((grid.lo[0] - 1.0, y, z), (grid.hi[0] + 1.0, y, z), r)
+
+
+TRANSPARENT = (0.0, 0.0, 0.0, 0.0)
+
+
+# ------------------------------------------------------------------------------- tests
+
+
+@pytest.fixture(scope="module")
+def line_store(tmp_path_factory):
+    """One thin segment (r = 0.002) along x through voxel centres (y = z = 8.5) of a 16^3 grid, h = 1."""
+    grid = cube_grid()
+    path = tmp_path_factory.mktemp("line") / "line.avr"
+    return build_store(path, [grid], {"lines": [line_x(grid, 8.5, 8.5, 0.002)]}, sun_scene((0.0, -0.6, 0.8)))
+
+
+def test_empty_store_renders_background_exactly(rt, tmp_path):
+    grid = cube_grid(10, 4)
+    store = build_store(tmp_path / "empty.avr", [grid], {"lines": []}, sun_scene())
+    cam = Camera((5, -30, 5), (5, 5, 5), projection="perspective", width=17, height=13)
+    bg = (0.25, 0.5, 0.75, 1.0)
+    res = Renderer(store, rt).render(cam, RenderSettings(background=bg))
+    assert res.image.shape == (13, 17, 4)
+    # Nothing is composited, so the background passes through bit for bit.
+    assert np.array_equal(res.image, np.broadcast_to(np.float32(bg), res.image.shape))
+
+
+def test_evaluation_kernel_matches_numpy(rt, line_store):
+    """Both evaluation modes of the kernel against the float64 reference."""
+    cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=8, height=8)
+    r = Renderer(line_store, rt)
+    for mode in ("block", "voxel"):
+        s = RenderSettings(evaluation=mode, transfer=OpacityTransfer(3.0, ((0, 0), (0.01, 0.02), (1, 1))),
+                           volume_dtype="float32")
+        r.prepare(s)
+        r.evaluate(cam, s)
+        got = r.volume()
+        want = evaluate_reference(r.region, cam, s)
+        # float32 sums of ~40 terms of size ~1e-2 and a float32 SH recurrence (per voxel):
+        # relative 1e-5 of the largest value, far below what either mode differs by.
+        assert np.max(np.abs(got - want)) <= 1e-5 * np.abs(want).max(), mode
+
+
+def test_raycast_kernel_matches_numpy(rt, line_store):
+    """The kernel (with empty-space skipping) against the reference (without), both projections."""
+    r = Renderer(line_store, rt)
+    for cam in (Camera((30.0, -20.0, 25.0), (8, 8, 8), fov_deg=40, width=21, height=19),
+                Camera((8.3, -30.0, 9.0), (8.3, 8, 9.0), projection="orthographic", ortho_height=6.0,
+                       width=23, height=17)):
+        s = RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), step=0.37)
+        res = r.render(cam, s)
+        want = raycast_reference(r.volume(), r.region.origin, r.region.h, cam, s)
+        # float32 positions and compositing over <= 120 samples: 1e-4 absolute on values <= 1.
+        np.testing.assert_allclose(res.image, want, rtol=0, atol=1e-4)
+        assert np.abs(want - np.float32(s.background)).max() > 0.05  # the line is really there
+
+
+def _line_profile(store, rt, cam, settings):
+    res = Renderer(store, rt).render(cam, settings)
+    return res.image
+
+
+@pytest.mark.parametrize("path, factor", [("chord", 1.0), ("edge", 2.0 / 3.0)])
+def test_thin_line_position_and_width(rt, line_store, path, factor):
+    """Orthographic view across the line: the band's centroid is the projected axis and its
+    integrated opacity is 2r (chord path) or 2/3 of it (the contract's edge path)."""
+    r_line, y0, z0 = 0.002, 8.5, 8.5
+    # Looking along -z at the line along x: V = +z, |V_p| = 1. 0.25 voxel pixels.
+    cam = Camera((8.0, y0, 40.0), (8.0, y0, 0.0), up=(0, 1, 0), projection="orthographic",
+                 ortho_height=8.0, width=16, height=32)
+    s = RenderSettings(background=TRANSPARENT, step=0.25, opacity_path=path, volume_dtype="float32")
+    img = _line_profile(line_store, rt, cam, s)
+    alpha = img[..., 3].astype(np.float64)
+    rows = np.arange(cam.height) + 0.5
+    # Projected position of the axis, from the camera's own projection.
+    (col_row, _) = cam.project(np.array([[8.0, y0, z0]]))
+    prof = alpha[:, 8]  # one column in the middle of the line
+    centroid = np.sum(prof * rows) / np.sum(prof)
+    # The band is symmetric about the voxel row through which the axis passes; trilinear
+    # sampling in float32 places it within 1e-3 pixels.
+    assert abs(centroid - col_row[0, 1]) < 1e-3
+    # Integrated opacity across the line (world units): sum of alpha times the pixel edge.
+    integrated = prof.sum() * cam.pixel_size()
+    # What the store encodes at this V: tau of the voxel under the camera (order-8 series).
+    r = Renderer(line_store, rt)
+    r.prepare(s)
+    sums = channel_sums(r.region, cam, "block")
+    tau = sums[np.argmin(np.abs(r.region.voxel_centres()[:, 0] - 8.5)), 0, 2]
+    # In the thin (linear) regime the image integrates tau / path over the voxel's cross
+    # section: tau * h^2 / (path * h). alpha = 1 - exp(-tau) and compositing overlapping
+    # samples both fall short of that by ~tau/2 relative (tau ~ 3e-3 here): 0.4% tolerance.
+    path_len = {"chord": 2.0 / 3.0, "edge": 1.0}[path]
+    np.testing.assert_allclose(integrated, tau * 1.0 / path_len, rtol=4e-3)
+    # And the store's tau is the contract's A / (1.5 h^2) = 2 r h / (1.5 h^2) up to the
+    # order-8 truncation of |V_p| at its maximum (measured 0.6%): 2%.
+    np.testing.assert_allclose(tau * 1.5, 2 * r_line, rtol=0.02)
+    # Hence the headline: integrated opacity = factor * 2r (chord: 2r, the projected width).
+    np.testing.assert_allclose(integrated, factor * 2 * r_line, rtol=0.03)
+
+
+def test_off_centre_line_within_half_voxel(rt, tmp_path):
+    """A line off the voxel centres still lands within half a voxel of its projection."""
+    grid = cube_grid()
+    y0 = 8.8
+    store = build_store(tmp_path / "off.avr", [grid], {"lines": [line_x(grid, y0, 8.5, 0.01)]}, sun_scene())
+    cam = Camera((8.0, 8.0, 40.0), (8.0, 8.0, 0.0), up=(0, 1, 0), projection="orthographic",
+                 ortho_height=8.0, width=16, height=32)
+    img = _line_profile(store, rt, cam, RenderSettings(background=TRANSPARENT, step=0.25))
+    prof = img[:, 8, 3].astype(np.float64)
+    centroid = np.sum(prof * (np.arange(cam.height) + 0.5)) / prof.sum()
+    (cr, _) = cam.project(np.array([[8.0, y0, 8.5]]))
+    assert abs(centroid - cr[0, 1]) * cam.pixel_size() <= 0.5 * grid.h
+
+
+def test_brightness_follows_diffuse_lighting_as_view_turns(rt, line_store):
+    """Rotating the view about the line (|V_p| = 1) changes only the diffuse factor."""
+    from avrcl.lighting import diffuse_average
+
+    L = np.array([0.0, -0.6, 0.8])
+    r = Renderer(line_store, rt)
+    got, want = [], []
+    for ang in np.radians([0, 40, 80, 120, 160, 200, 250, 300]):
+        V = np.array([0.0, -np.sin(ang), np.cos(ang)])
+        cam = Camera(tuple(np.array([8.0, 8.5, 8.5]) + 40 * V), (8.0, 8.5, 8.5), up=(1, 0, 0),
+                     projection="orthographic", ortho_height=4.0, width=9, height=9)
+        img = r.render(cam, RenderSettings(background=TRANSPARENT, step=0.25)).image
+        px = img[4, 4].astype(np.float64)  # the line's axis projects to the centre pixel
+        assert px[3] > 1e-3
+        got.append(px[0] / px[3])  # un-premultiplied colour
+        want.append(float(diffuse_average(np.array([1.0, 0, 0]), V, L)))
+    got, want = np.array(got), np.array(want)
+    # Colour CA/A of an order-8 series against the closed form: the ratio of two truncated
+    # series is accurate to ~1% of the peak here (measured 0.3%); the shape must follow.
+    np.testing.assert_allclose(got, want, rtol=0, atol=0.02 * want.max())
+    assert np.ptp(want) > 0.3  # the views really differ in lighting
+
+
+def test_per_block_vs_per_voxel_within_bound(rt, line_store):
+    r = Renderer(line_store, rt)
+    near = Camera((8.0, -6.0, 14.0), (8, 8.5, 8.5), fov_deg=60, width=8, height=8)
+    far = Camera((8.0, -600.0, 600.0), (8, 8.5, 8.5), fov_deg=1, width=8, height=8)
+    ortho = Camera((8.0, -6.0, 14.0), (8, 8.5, 8.5), projection="orthographic", width=8, height=8)
+    s = RenderSettings(transfer=OpacityTransfer(20.0))
+    d_near = evaluation_difference(r, near, s)
+    d_far = evaluation_difference(r, far, s)
+    d_ortho = evaluation_difference(r, ortho, s)
+    assert d_near.within_bound and d_far.within_bound
+    assert d_near.max_abs_alpha > 0  # the shortcut really differs close up...
+    assert d_near.max_angle_deg > 5
+    assert d_far.max_abs_alpha < 0.05 * d_near.max_abs_alpha  # ...and far less from afar
+    assert d_ortho.max_abs_rgba == 0.0  # one V for all voxels: identical
+
+
+def test_type_recombination_equals_combined_store(rt, tmp_path):
+    """Two types with scale 1 = one store holding both segments (channels are additive);
+    hiding a type = a store without it; a tint multiplies that type's colour."""
+    grid = cube_grid(16, 8)
+    scene = sun_scene((0.3, -0.5, 0.8))
+    a = [line_x(grid, 6.5, 8.5, 0.02)]
+    b = [((4.5, -1.0, 7.5), (4.5, 17.0, 9.5), 0.03)]
+    two = build_store(tmp_path / "two.avr", [grid], {"a": a, "b": b}, scene)
+    one = build_store(tmp_path / "one.avr", [grid], {"all": a + b}, scene)
+    cam = Camera((30.0, -25.0, 20.0), (8, 8, 8), width=24, height=20)
+    s = RenderSettings(background=(0.0, 0.0, 0.0, 1.0), transfer=OpacityTransfer(30.0), volume_dtype="float32")
+    img_two = Renderer(two, rt).render(cam, s).image
+    img_one = Renderer(one, rt).render(cam, s).image
+    # tau of the combined store is the sum of the per-segment depths (additive), exactly what
+    # recombination computes; differences are float32 summation order: 1e-5 absolute.
+    np.testing.assert_allclose(img_two, img_one, rtol=0, atol=1e-5)
+    assert img_one[..., 3].max() > 0.3
+    # Hiding a type equals a store without it.
+    only_a = build_store(tmp_path / "a.avr", [grid], {"a": a}, scene)
+    hidden = Renderer(two, rt).render(cam, s.with_(styles={"b": TypeStyle(visible=False)})).image
+    np.testing.assert_allclose(hidden, Renderer(only_a, rt).render(cam, s).image, rtol=0, atol=1e-6)
+    # A tint multiplies that type's colour: with b hidden, tint (1, 0.5, 0) scales G and zeroes B.
+    tinted = Renderer(two, rt).render(cam, s.with_(styles={"b": TypeStyle(visible=False),
+                                                          "a": TypeStyle(tint=(1.0, 0.5, 0.0))})).image
+    np.testing.assert_allclose(tinted[..., 1], 0.5 * hidden[..., 1], rtol=1e-5, atol=1e-7)
+    assert np.all(tinted[..., 2] == 0.0)
+
+
+def test_rgb_channels_equal_grey_with_tint(rt, tmp_path):
+    """An RGB store (nch = 5) whose colour is grey times c renders as the grey store tinted c."""
+    grid = cube_grid(12, 4)
+    seg = {"lines": [line_x(grid, 6.5, 6.5, 0.03), ((3.5, -1, 2.5), (8.5, 13, 9.5), 0.02)]}
+    c = (0.9, 0.4, 0.1)
+    grey = build_store(tmp_path / "grey.avr", [grid], seg, sun_scene())
+    rgb = build_store(tmp_path / "rgb.avr", [grid], seg, sun_scene(), rgb=c)
+    cam = Camera((20.0, -15.0, 18.0), (6, 6, 6), width=20, height=16)
+    s = RenderSettings(transfer=OpacityTransfer(20.0), volume_dtype="float32")
+    a = Renderer(rgb, rt).render(cam, s).image
+    b = Renderer(grey, rt).render(cam, s.with_(styles={"lines": TypeStyle(tint=c)})).image
+    # (c CA) / A vs c (CA / A) in float32: rounding only.
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-6)
+    assert a[..., 0].max() > 2 * a[..., 1].max() > 0
+
+
+def test_radius_scale_matches_reference(rt, tmp_path):
+    """A type's radius scale s multiplies its optical depth and area (contract formulas)."""
+    grid = cube_grid(12, 4)
+    store = build_store(tmp_path / "s.avr", [grid], {"a": [line_x(grid, 6.5, 6.5, 0.02)],
+                                                     "b": [((6.5, -1, 6.5), (6.5, 13, 6.5), 0.02)]}, sun_scene())
+    cam = Camera((20.0, -15.0, 18.0), (6, 6, 6), width=8, height=8)
+    s = RenderSettings(styles={"a": TypeStyle(scale=3.0), "b": TypeStyle(scale=0.5)}, volume_dtype="float32")
+    r = Renderer(store, rt)
+    r.prepare(s)
+    r.evaluate(cam, s)
+    want = evaluate_reference(r.region, cam, s)
+    np.testing.assert_allclose(r.volume(), want, rtol=0, atol=1e-5 * want.max())
+    base = RenderSettings(volume_dtype="float32")
+    r.evaluate(cam, base)
+    # scale 3 on a and 0.5 on b changes the opacity of the voxels (a is thicker now).
+    assert not np.allclose(r.volume(), want, atol=1e-3)
+
+
+def test_roi_and_level_choice(rt, tmp_path):
+    """A region of interest picks the finer level where it fits, and renders only that box."""
+    coarse = Grid((0.0, 0.0, 0.0), 2.0, (8, 8, 8), 4)
+    fine = Grid((0.0, 0.0, 0.0), 1.0, (16, 16, 16), 8)
+    seg = {"lines": [line_x(fine, 8.5, 8.5, 0.01)]}
+    store = build_store(tmp_path / "lv.avr", [fine, coarse], seg, sun_scene())
+    assert choose_level(store, None, 16**3) == 0
+    assert choose_level(store, None, 8**3) == 1  # the whole grid only fits coarse
+    roi = ((4.0, 4.0, 4.0), (12.0, 12.0, 12.0))
+    assert choose_level(store, roi, 8**3) == 0  # the region fits the fine level
+    s = RenderSettings(roi=roi, max_voxels=8**3)
+    r = Renderer(store, rt)
+    res = r.render(None, s)
+    assert res.level == 0 and res.region_lo == (4, 4, 4) and res.region_dims == (8, 8, 8)
+    lo, hi = r.region.bounds
+    np.testing.assert_array_equal(lo, [4, 4, 4])
+    np.testing.assert_array_equal(hi, [12, 12, 12])
+    # Every entry lies inside the box.
+    assert r.region.n_entries == 8  # the line crosses 8 voxels of the box
+
+
+def test_float16_volume_close_to_float32(rt, line_store):
+    cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=16, height=16)
+    s = RenderSettings(transfer=OpacityTransfer(50.0), volume_dtype="float32")
+    a = Renderer(line_store, rt).render(cam, s).image
+    b = Renderer(line_store, rt).render(cam, s.with_(volume_dtype="float16")).image
+    # half precision: relative 2**-11 per voxel component, compounded over a few samples.
+    np.testing.assert_allclose(b, a, rtol=0, atol=2e-3)
+
+
+def test_result_metadata_reproduces_settings(rt, line_store):
+    cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=8, height=6)
+    s = RenderSettings(styles={"lines": TypeStyle(2.0, (1, 0.5, 0.25))}, transfer=OpacityTransfer(2.0, ((0, 0), (1, 0.5))))
+    res = Renderer(line_store, rt).render(cam, s)
+    meta = json.loads(json.dumps(res.metadata()))
+    assert Camera.from_dict(meta["camera"]) == cam
+    assert RenderSettings.from_dict(meta["settings"]) == s
+    assert set(res.timings) >= {"evaluate_ms", "raycast_ms", "load_ms"}
+
+
+def test_perspective_render_puts_a_voxel_where_the_camera_projects_it(rt, tmp_path):
+    """A short segment inside one voxel shows up at the camera's projection of that voxel's centre."""
+    grid = cube_grid(12, 4)
+    store = build_store(tmp_path / "dot.avr", [grid], {"lines": [((5.2, 7.5, 3.5), (5.8, 7.5, 3.5), 0.05)]},
+                        sun_scene())
+    cam = Camera((20.0, -14.0, 16.0), (6, 6, 6), fov_deg=35, width=64, height=48)
+    img = Renderer(store, rt).render(cam, RenderSettings(background=TRANSPARENT, transfer=OpacityTransfer(100.0))).image
+    a = img[..., 3].astype(np.float64)
+    rows, cols = np.mgrid[0 : cam.height, 0 : cam.width] + 0.5
+    centroid = np.array([np.sum(a * cols), np.sum(a * rows)]) / a.sum()
+    (want, _) = cam.project(np.array([[5.5, 7.5, 3.5]]))
+    # The voxel's footprint is symmetric about its centre only to first order under
+    # perspective (a few pixels wide here): a tenth of a pixel.
+    np.testing.assert_allclose(centroid, want[0], rtol=0, atol=0.1)
+
+
+# ---------------------------------------------------------------------------- image files
+
+
+def _test_image(rng, h=13, w=21):
+    a = rng.uniform(0, 1, (h, w, 1))
+    a[0, :4] = 0.0
+    a[1, :4] = 1.0
+    rgb = rng.uniform(0, 1, (h, w, 3)) * a  # premultiplied
+    return np.concatenate([rgb, a], axis=2).astype(np.float32)
+
+
+META = {"camera": {"eye": [1.0, 2.0, 3.0]}, "settings": {"step": 0.5, "name": "ünïcode"}, "store": "/x/y.avr"}
+
+
+def test_png_round_trip_with_metadata(rng, tmp_path):
+    from PIL import Image
+
+    from avrcl.imageio import from_srgb8, read_image, read_png, to_srgb8, write_png
+
+    img = _test_image(rng)
+    p = tmp_path / "a.png"
+    write_png(p, img, META)
+    px, meta = read_png(p)
+    assert meta == META
+    np.testing.assert_array_equal(px, to_srgb8(img))
+    # An independent decoder agrees on pixels and sees the text chunk.
+    with Image.open(p) as im:
+        assert im.mode == "RGBA"
+        np.testing.assert_array_equal(np.asarray(im), px)
+        assert json.loads(im.text["avrcl"]) == META
+    # Back to linear premultiplied: rounding is half a step (0.5/255) in encoded units; the
+    # sRGB decoder's slope is at most 2.4/1.055 = 2.28, so straight colour is off by at most
+    # 1.14/255, and premultiplying by an alpha itself off by 0.5/255 adds that much: 1.7/255.
+    lin, _ = read_image(p)
+    np.testing.assert_allclose(lin, img, rtol=0, atol=1.7 / 255)
+    np.testing.assert_array_equal(to_srgb8(from_srgb8(px)), px)  # the 8-bit values are fixed points
+
+
+def test_png_reader_handles_every_filter(rng, tmp_path):
+    """Pillow's writer picks filters adaptively; the reader must undo all five."""
+    from PIL import Image
+
+    from avrcl.imageio import read_png
+
+    px = rng.integers(0, 256, (17, 23, 4), dtype=np.uint8)
+    px[:, :10] = np.linspace(0, 255, 10, dtype=np.uint8)[None, :, None]  # smooth part: Sub/Paeth
+    p = tmp_path / "pil.png"
+    Image.fromarray(px, "RGBA").save(p, optimize=True)
+    got, meta = read_png(p)
+    assert meta == {}
+    np.testing.assert_array_equal(got, px)
+    Image.fromarray(px[..., :3], "RGB").save(tmp_path / "rgb.png")
+    got3, _ = read_png(tmp_path / "rgb.png")
+    np.testing.assert_array_equal(got3[..., :3], px[..., :3])
+    assert np.all(got3[..., 3] == 255)
+
+
+def test_exr_round_trip_with_metadata(rng, tmp_path):
+    from avrcl.imageio import read_exr, read_image, write_exr
+
+    img = _test_image(rng) * np.float32(3.5)  # linear float: values above 1 survive
+    p = tmp_path / "a.exr"
+    write_exr(p, img, META)
+    got, meta = read_exr(p)
+    assert meta == META
+    np.testing.assert_array_equal(got, img)  # float32, lossless ZIP
+    assert np.array_equal(read_image(p)[0], img)
+
+
+def test_bad_image_paths(tmp_path):
+    from avrcl.imageio import ImageFormatError, read_png, write_image
+
+    with pytest.raises(ImageFormatError, match="extension"):
+        write_image(tmp_path / "x.jpg", np.zeros((2, 2, 4), np.float32))
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(ImageFormatError, match="not a PNG"):
+        read_png(tmp_path / "bad.png")
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def _cli(argv):
+    import argparse
+
+    from avrcl.render import configure_render, render_command
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--device", default=None)
+    configure_render(p)
+    return render_command(p.parse_args(argv))
+
+
+def test_cli_renders_and_reproduces_from_metadata(rt, line_store, tmp_path, capsys):
+    from avrcl.imageio import read_exr, read_png
+
+    out = tmp_path / "a.png"
+    assert _cli([str(line_store.path), "-o", str(out), "--size", "24x16", "--type", "lines:scale=2,tint=1:0.5:0.2",
+                 "--opacity-scale", "40", "--background", "0.1,0.1,0.1", "--timings"]) == 0
+    timings = json.loads(capsys.readouterr().out)
+    assert timings["evaluate_ms"] >= 0 and timings["raycast_ms"] > 0
+    px, meta = read_png(out)
+    assert px.shape == (16, 24, 4)
+    assert meta["settings"]["styles"]["lines"]["scale"] == 2.0
+    assert meta["settings"]["transfer"]["scale"] == 40.0
+    assert meta["store"] == str(line_store.path.resolve())
+    # --like IMAGE renders the same image again (to EXR this time).
+    out2 = tmp_path / "b.exr"
+    assert _cli([str(line_store.path), "-o", str(out2), "--like", str(out)]) == 0
+    again, meta2 = read_exr(out2)
+    assert meta2["camera"] == meta["camera"] and meta2["settings"] == meta["settings"]
+    cam = Camera.from_dict(meta["camera"])
+    direct = Renderer(line_store, rt).render(cam, RenderSettings.from_dict(meta["settings"])).image
+    np.testing.assert_array_equal(again, direct)  # same computation, same bits
+    assert np.abs(direct - np.float32([0.1, 0.1, 0.1, 1.0])).max() > 0.05
