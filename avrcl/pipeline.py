@@ -50,14 +50,25 @@ def resolve_method(scene: Scene) -> str:
 
 @dataclass(frozen=True)
 class PartitionInfo:
+    """The partitions of a job: level 0 (``grid``, ``blocks``) and every extra level."""
+
     grid: Grid
     blocks: tuple[BlockKey, ...]
     n_segments: int
     report: dict[str, Any]
+    grids: tuple[Grid, ...] = ()  # per level, level 0 first
+    tasks: tuple[tuple[int, BlockKey], ...] = ()  # (level, block) over all levels
 
 
-def _partition_dir(job: JobSpec) -> Path:
-    return Path(job.workdir)
+def partition_dir(job: JobSpec, level: int = 0) -> Path:
+    """Where level ``level``'s block files live (level 0: the job's workdir)."""
+    w = Path(job.workdir)
+    return w if level == 0 else w.with_name(f"{w.name}.L{level}")
+
+
+def level_resolutions(job: JobSpec) -> tuple[int, ...]:
+    """Voxels along the longest axis per level: level 0 first, then ``grid.levels``."""
+    return (job.grid.resolution, *job.grid.levels)
 
 
 def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
@@ -77,44 +88,55 @@ def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
     return True
 
 
-def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionInfo:
-    """Partition the job's inputs into block files; a finished partition of the same
-    inputs is reused, so resuming a job does not read its inputs again."""
+def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None) -> Any:
     from .errors import StoreError
     from .partition import open_partition, partition
     from .readers import InputSpec
 
-    out = _partition_dir(job)
+    out = partition_dir(job, level)
     if (out / "manifest.json").exists():
         try:
             man = open_partition(out)
-            if _inputs_unchanged(man, job):
+            if _inputs_unchanged(man, job) and (not isinstance(grid_arg, Grid) or man.grid == grid_arg):
                 log.info("reusing partition in %s", out)
-                return _info(man)
+                return man
         except StoreError as exc:
             log.warning("not reusing partition in %s: %s", out, exc)
     types = job.scene.line_types
     specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
              for i in job.inputs]
-    grid_arg: Any = job.grid.resolution
-    if job.grid.bounds is not None:
-        grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
-                                    job.grid.block_size)
 
     def relay(stage: str, done: int, total: int | None) -> None:
         if progress is not None:
-            progress({"stage": "bounds" if stage == "bounds" else "partitioning",
+            progress({"stage": "bounds" if stage == "bounds" else "partitioning", "level": level,
                       "segments_done": done, "segments_total": total})
 
-    man = partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
-                    job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                    progress=relay, overwrite=True)
-    return _info(man)
+    return partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
+                     job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
+                     progress=relay, overwrite=True)
 
 
-def _info(man: Any) -> PartitionInfo:
-    report = man.report.to_dict()
-    return PartitionInfo(man.grid, tuple(man.keys), int(report["segments_written"]), report)
+def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionInfo:
+    """Partition the job's inputs into block files, one partition per level.
+
+    A finished partition of the same input bytes is reused, so resuming a job does
+    not read its inputs again. Extra levels share level 0's bounds.
+    """
+    grid_arg: Grid | int = job.grid.resolution
+    if job.grid.bounds is not None:
+        grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
+                                    job.grid.block_size)
+    man0 = _partition_level(job, 0, grid_arg, progress)
+    mans = [man0]
+    lo, hi = man0.bounds
+    for level, res in enumerate(level_resolutions(job)[1:], start=1):
+        mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress))
+    report = man0.report.to_dict()
+    return PartitionInfo(
+        man0.grid, tuple(man0.keys), int(report["segments_written"]), report,
+        grids=tuple(m.grid for m in mans),
+        tasks=tuple((lv, k) for lv, m in enumerate(mans) for k in m.keys),
+    )
 
 
 def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
@@ -127,7 +149,7 @@ def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
         return
     StoreWriter.create(
         path,
-        grids_per_level=[part.grid.to_dict()],
+        grids_per_level=[g.to_dict() for g in (part.grids or (part.grid,))],
         types=list(job.scene.line_types),
         channels=list(channel_names(job.scene)),
         sh_order=job.scene.sh.order,
@@ -145,18 +167,24 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     return d
 
 
-def pending_blocks(job: JobSpec) -> list[BlockKey]:
-    """Blocks of the partition whose store files are not yet all valid."""
+def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
+    """(level, block) pairs whose store files are not yet all valid, level 0 first."""
     from .partition import open_partition
     from .store import StoreWriter
 
-    man = open_partition(_partition_dir(job))
     done = StoreWriter.open(Path(job.output)).done_blocks()
     out = []
-    for b in man.blocks:
-        if not all((0, t, b.key) in done for t, n in b.counts_by_type.items() if n > 0):
-            out.append(b.key)
+    for level in range(len(level_resolutions(job))):
+        man = open_partition(partition_dir(job, level))
+        for b in man.blocks:
+            if not all((level, t, b.key) in done for t, n in b.counts_by_type.items() if n > 0):
+                out.append((level, b.key))
     return out
+
+
+def pending_blocks(job: JobSpec) -> list[BlockKey]:
+    """Level-0 blocks whose store files are not yet all valid."""
+    return [key for level, key in pending_tasks(job) if level == 0]
 
 
 # ------------------------------------------------------------------------------------
@@ -238,15 +266,16 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     return truncate(coeffs, scene.sh.tolerance, scene.sh.max_coeffs)
 
 
-def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None) -> list[Any]:
-    """Voxelize every line type of one block and write its store files; returns records.
+def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0) -> list[Any]:
+    """Voxelize every line type of one block of ``level`` and write its store files.
 
     Runs in any process; deterministic, so running a block twice writes the same bytes.
+    Returns the store records for :func:`commit_blocks`.
     """
     from .partition import open_partition
     from .store import pack_coefficients, write_block
 
-    man = open_partition(_partition_dir(job))
+    man = open_partition(partition_dir(job, level))
     segs = man.read_block(key)
     vox = voxelizer_for(job.scene, man.grid, device)
     records = []
@@ -257,7 +286,7 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None) -> li
         ids, coeffs = vox.coefficients(mine, key)
         mask = truncate_block(coeffs, job.scene)
         offsets, lm, values = pack_coefficients(ids, coeffs, mask)
-        records.append(write_block(job.output, 0, t, key, ids, offsets, lm, values, job.scene.precision))
+        records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision))
     return records
 
 
@@ -278,9 +307,9 @@ def _worker_init(threads: int, device: str | None) -> None:
         os.environ["AVRCL_DEVICE"] = device
 
 
-def _run_block(args: tuple[JobSpec, BlockKey, str | None]) -> list[Any]:
-    job, key, device = args
-    return voxelize_block(job, key, device)
+def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
+    job, level, key, device = args
+    return voxelize_block(job, key, device, level)
 
 
 @dataclass
@@ -304,17 +333,17 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     part = partition_job(job, progress)
     t1 = time.perf_counter()
     prepare_store(job, part)
-    todo = pending_blocks(job)
+    todo = pending_tasks(job)
     workers = workers or job.resources.workers
-    total = len(part.blocks)
+    total = len(part.tasks)
     done = total - len(todo)
     emit = progress or (lambda _: None)
     emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     if executor != "local":
         raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
     if workers <= 1 or len(todo) <= 1:
-        for key in todo:
-            commit_blocks(job, voxelize_block(job, key, device))
+        for level, key in todo:
+            commit_blocks(job, voxelize_block(job, key, device, level))
             done += 1
             emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     else:
@@ -322,10 +351,20 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
 
         threads = max(1, (os.cpu_count() or 1) // workers)
         ctx = mp.get_context("spawn")  # no fork: OpenCL runtimes are not fork-safe
-        with ctx.Pool(workers, initializer=_worker_init, initargs=(threads, device)) as pool:
-            for recs in pool.imap_unordered(_run_block, [(job, k, device) for k in todo]):
-                commit_blocks(job, recs)
-                done += 1
-                emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+        batch: list[Any] = []
+        last = time.perf_counter()
+        try:
+            with ctx.Pool(workers, initializer=_worker_init, initargs=(threads, device)) as pool:
+                for recs in pool.imap_unordered(_run_task, [(job, lv, k, device) for lv, k in todo]):
+                    batch.extend(recs)
+                    done += 1
+                    # The manifest is rewritten whole on each commit: batch them.
+                    if len(batch) >= 64 or time.perf_counter() - last > 2.0:
+                        commit_blocks(job, batch)
+                        batch, last = [], time.perf_counter()
+                    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+        finally:  # what finished before a failure is kept, so a rerun resumes
+            if batch:
+                commit_blocks(job, batch)
     t2 = time.perf_counter()
     return JobReport(total, part.n_segments, t1 - t0, t2 - t1, part.report)

@@ -606,7 +606,7 @@ class RenderResult:
             "settings": self.settings.to_dict(),
             "level": self.level,
             "region_voxels": {"lo": list(self.region_lo), "dims": list(self.region_dims)},
-            "timings_ms": {k: round(v, 3) for k, v in self.timings.items()},
+            "timings_ms": {k: (round(v, 3) if math.isfinite(v) else None) for k, v in self.timings.items()},
             "device": self.device,
         }
 

@@ -17,7 +17,7 @@ from avrcl.pipeline import pending_blocks, run_job
 pytestmark = pytest.mark.opencl
 
 
-def _job(tmp: Path, lights: list[dict] | None = None, **sh) -> object:
+def _job_dict(tmp: Path, lights: list[dict] | None = None, **sh) -> dict:
     src = tmp / "spirals.npy"
     if not src.exists():
         generate("spirals", 6000, 3, src)
@@ -31,7 +31,11 @@ def _job(tmp: Path, lights: list[dict] | None = None, **sh) -> object:
     }
     if lights is not None:
         d["scene"]["lights"] = lights
-    return job_from_dict(d, tmp)
+    return d
+
+
+def _job(tmp: Path, lights: list[dict] | None = None, **sh) -> object:
+    return job_from_dict(_job_dict(tmp, lights, **sh), tmp)
 
 
 def _digests(store: Path) -> dict[str, str]:
@@ -127,3 +131,22 @@ def test_headlight_funk_hecke_agrees_with_sampled(tmp_path):
         # 2048 samples against exact coefficients: the sampled path's quadrature error
         # for order-4 series of these smooth zonal functions is below 1e-3 of the peak.
         np.testing.assert_allclose(db / scale, da / scale, atol=3e-3)
+
+
+def test_extra_levels_share_bounds_and_fill_the_store(tmp_path):
+    from avrcl.pipeline import partition_dir
+
+    job = job_from_dict({**_job_dict(tmp_path, SUN, method="sampled"), "grid": {"resolution": 16, "block_size": 8, "levels": [32]}},
+                        tmp_path)
+    run_job(job)
+    store = open_store(job.output)
+    assert store.levels == 2
+    g0, g1 = store.grid(0), store.grid(1)
+    np.testing.assert_allclose(g0.origin, g1.origin)
+    assert g1.h == pytest.approx(g0.h / 2, rel=1e-9)
+    assert store.blocks(1) and partition_dir(job, 1).is_dir()
+    # The finer level carries the same total projected area (order-0 area coefficient).
+    totals = [sum(float(store.dense_block(r)[1][:, 0, 0].sum()) for r in store.blocks(lv)) for lv in (0, 1)]
+    # Same segments, clipped finer: the area series' l=0 term is additive over pieces;
+    # float32 accumulation over ~1e4 pieces bounds the difference at 1e-4 relative.
+    assert totals[1] == pytest.approx(totals[0], rel=1e-4)
