@@ -220,6 +220,15 @@ class Voxelizer:
             full = octahedron_samples(scene.sh.subdivisions)
             self.even_samples = self.feat.colour_even
             samples = hemisphere(full) if self.even_samples else full
+            fitted = len(self.even_cols) if self.even_samples else self.nc
+            if fitted > len(samples):
+                from .errors import SceneError
+
+                # Fewer samples than coefficients: the fit is underdetermined and the
+                # measured error runs to 60-1800 % (docs/model.md).
+                raise SceneError(
+                    f"SH order {order} needs {fitted} coefficients but {scene.sh.subdivisions} octahedron "
+                    f"subdivisions give only {len(samples)} view samples; raise --subdivisions or lower --order")
             self.light = LightKernel(self.rt, scene, samples, grid.h, dtype=scene.kernel_dtype)
             self.m_even = shm.fit_matrix(scene.sh.subdivisions, order, scene.sh.fit, even=self.even_samples)
             if not self.even_samples:

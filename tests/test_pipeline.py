@@ -150,3 +150,9 @@ def test_extra_levels_share_bounds_and_fill_the_store(tmp_path):
     # Same segments, clipped finer: the area series' l=0 term is additive over pieces;
     # float32 accumulation over ~1e4 pieces bounds the difference at 1e-4 relative.
     assert totals[1] == pytest.approx(totals[0], rel=1e-4)
+
+
+def test_underdetermined_sampling_is_refused(tmp_path):
+    job = _job(tmp_path, SUN, method="sampled", order=16, subdivisions=2)
+    with pytest.raises(SceneError, match="view samples"):
+        run_job(job)

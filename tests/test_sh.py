@@ -134,7 +134,7 @@ def test_orthonormal_under_exact_rule() -> None:
 
 def test_octahedron_orthonormality_improves_with_k() -> None:
     # The centroid rule is only second-order accurate: each subdivision shrinks the
-    # Gram matrix error roughly fourfold (documented in docs/model-sh.md).
+    # Gram matrix error roughly fourfold (documented in docs/model.md).
     errs = [sh.orthonormality_error(k, 4) for k in range(1, 6)]
     assert all(b < a / 3 for a, b in zip(errs, errs[1:], strict=False))
     assert errs[-1] < 1e-3  # measured 7.6e-4
