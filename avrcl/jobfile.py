@@ -254,3 +254,30 @@ def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSp
         return job_from_dict(d, path.parent, limits=limits)
     except SceneError as exc:
         raise SceneError(f"{path}: {exc}") from exc
+
+
+def light_from_text(text: str) -> dict[str, object]:
+    """``headlight``, ``sun:X,Y,Z[:R,G,B]``, ``eye:X,Y,Z[:R,G,B]``, ``ambient:R,G,B``."""
+    kind, _, rest = text.partition(":")
+    parts = [p for p in rest.split(":") if p]
+
+    def vec(s: str) -> list[float]:
+        try:
+            v = [float(x) for x in s.split(",")]
+        except ValueError as exc:
+            raise SceneError(f"--light {text!r}: {s!r} is not three numbers") from exc
+        if len(v) == 1:
+            v = v * 3
+        if len(v) != 3:
+            raise SceneError(f"--light {text!r}: {s!r} is not three numbers")
+        return v
+
+    if kind == "headlight":
+        return {"kind": "directional", "frame": "eye", "direction": [0, 0, 1],
+                "color": vec(parts[0]) if parts else [1, 1, 1]}
+    if kind in ("sun", "eye") and parts:
+        return {"kind": "directional", "frame": "world" if kind == "sun" else "eye",
+                "direction": vec(parts[0]), "color": vec(parts[1]) if len(parts) > 1 else [1, 1, 1]}
+    if kind == "ambient":
+        return {"kind": "ambient", "color": vec(parts[0]) if parts else [0.2, 0.2, 0.2]}
+    raise SceneError(f"--light {text!r}: expected headlight, sun:X,Y,Z, eye:X,Y,Z or ambient:R,G,B")

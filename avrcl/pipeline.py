@@ -230,36 +230,38 @@ class Voxelizer:
                     f"SH order {order} needs {fitted} coefficients but {scene.sh.subdivisions} octahedron "
                     f"subdivisions give only {len(samples)} view samples; raise --subdivisions or lower --order")
             self.light = LightKernel(self.rt, scene, samples, grid.h, dtype=scene.kernel_dtype)
-            self.m_even = shm.fit_matrix(scene.sh.subdivisions, order, scene.sh.fit, even=self.even_samples)
-            if not self.even_samples:
-                # even channels (area, optical depth) projected on even orders only:
-                # odd orders of an even function vanish on an antipodal sample set.
-                self.m_full = self.m_even
-                self.m_even = np.ascontiguousarray(self.m_full[:, self.even_cols])
+            # One GEMM in the kernel's float type per block: float32 sums over <= 8192
+            # samples are ~1e-6 relative, far below the truncation tolerance.
+            real = np.float64 if scene.kernel_dtype == "float64" else np.float32
+            self.fit = np.ascontiguousarray(
+                shm.fit_matrix(scene.sh.subdivisions, order, scene.sh.fit, even=self.even_samples), dtype=real)
+            self.odd_cols = np.setdiff1d(np.arange(self.nc), self.even_cols)
         else:
             from .fh_kernel import FunkHeckeKernel
 
             self.fh = FunkHeckeKernel(self.rt, scene, grid.h)
 
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-        """Dense coefficients (nvox, nch, nc) float64 and voxel ids of one block's segments."""
+        """Voxel ids and dense coefficients (nvox, nch, nc) of one block's segments of one type."""
         sub = self.clipper.clip(segments, key)
         nvox = len(sub.voxel_ids)
-        out = np.zeros((nvox, self.nch, self.nc), dtype=np.float64)
         if nvox == 0:
-            return sub.voxel_ids, out
+            return sub.voxel_ids, np.zeros((0, self.nch, self.nc))
         if self.method == "sampled":
             samples = self.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
-            even = self.even_cols
-            for c in (0, self.nch - 1):  # area and optical depth: even in V
-                out[:, c, even] = samples[:, c, :] @ self.m_even
-            if self.even_samples:  # headlights: colour is even too
-                out[:, 1:-1, even] = samples[:, 1:-1, :] @ self.m_even
+            flat = samples.reshape(nvox * self.nch, -1)
+            if self.even_samples:  # headlights: every channel even, hemisphere samples
+                out = np.zeros((nvox, self.nch, self.nc), dtype=self.fit.dtype)
+                out[:, :, self.even_cols] = (flat @ self.fit).reshape(nvox, self.nch, -1)
             else:
-                out[:, 1:-1, :] = samples[:, 1:-1, :] @ self.m_full
-        else:
-            out[...] = self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
-        return sub.voxel_ids, out
+                out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
+                # Area and optical depth are even in V; on the antipodal sample set their
+                # odd-order coefficients are zero up to rounding: make them exactly zero.
+                out[:, 0, self.odd_cols] = 0
+                out[:, -1, self.odd_cols] = 0
+            return sub.voxel_ids, out
+        return sub.voxel_ids, self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii,
+                                          sub.materials)
 
 
 @lru_cache(maxsize=4)

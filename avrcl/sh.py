@@ -278,20 +278,30 @@ def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None
     shape = c.shape
     nc = shape[-1]
     e = (c * c).reshape(-1, nc)
-    order = np.argsort(e, axis=1, kind="stable")  # ascending energy
-    es = np.take_along_axis(e, order, axis=1)
+    if nc == 0 or len(e) == 0:
+        return np.zeros(shape, dtype=bool)
+    # Sorting values (not indices) and thresholding is ~2x faster than an argsort
+    # and gives the same mask: the stable order only matters among equal energies.
+    es = np.sort(e, axis=1)  # ascending energy
     cum = np.cumsum(es, axis=1)
-    total = cum[:, -1:] if nc else np.zeros((len(e), 1))
+    total = cum[:, -1:]
     # Shrink the budget by the worst-case rounding of a sum of nc non-negative terms,
     # so that the bound holds for the discarded energy summed in any order.
     budget = tolerance * total * (1.0 - 4.0 * nc * np.finfo(np.float64).eps)
     n_drop = np.sum(cum <= budget, axis=1)
     if max_coeffs is not None:
         n_drop = np.maximum(n_drop, nc - int(max_coeffs))
-    rank = np.arange(nc)[None, :]
-    keep_sorted = rank >= n_drop[:, None]
-    mask = np.empty_like(keep_sorted)
-    np.put_along_axis(mask, order, keep_sorted, axis=1)
+    rows = np.arange(len(e))
+    thr = np.where(n_drop > 0, es[rows, np.maximum(n_drop - 1, 0)], -np.inf)[:, None]
+    # Of the entries equal to the threshold, the first (lowest flat index) ones go.
+    mask = e > thr
+    tied = e == thr
+    n_tied = np.sum(tied, axis=1)
+    drop_tied = n_drop - np.sum(e < thr, axis=1)
+    partial = np.flatnonzero(n_tied > drop_tied)  # rows keeping some tied entries: rare
+    if len(partial):
+        t = tied[partial]
+        mask[partial] |= t & (np.cumsum(t, axis=1) > drop_tied[partial, None])
     return mask.reshape(shape)
 
 
