@@ -156,3 +156,50 @@ def test_underdetermined_sampling_is_refused(tmp_path):
     job = _job(tmp_path, SUN, method="sampled", order=16, subdivisions=2)
     with pytest.raises(SceneError, match="view samples"):
         run_job(job)
+
+
+def test_two_types_render_like_one(tmp_path):
+    """Two files preprocessed as two line types render as the same data preprocessed as one."""
+    import numpy as np
+
+    from avrcl.render import RenderSettings, render
+
+    src = tmp_path / "all.npy"
+    generate("spirals", 6000, 5, src)
+    segs = np.load(src)
+    np.save(tmp_path / "a.npy", segs[::2])
+    np.save(tmp_path / "b.npy", segs[1::2])
+    mat = {"ambient": [0.1, 0.05, 0.05], "diffuse": [0.8, 0.2, 0.2], "specular": [0.3, 0.3, 0.3],
+           "shininess": 12.0}
+    common = {
+        "grid": {"resolution": 24, "block_size": 8,
+                 "bounds": [segs["p0"].min(0).tolist(), segs["p0"].max(0).tolist()]},
+        "sh": {"order": 4, "subdivisions": 2, "tolerance": 0.0},
+        "resources": {"workers": 1},
+    }
+    lo = np.minimum(segs["p0"].min(0), segs["p1"].min(0)).tolist()
+    hi = np.maximum(segs["p0"].max(0), segs["p1"].max(0)).tolist()
+    common["grid"]["bounds"] = [lo, hi]
+    two = job_from_dict({**common, "job": {"output": str(tmp_path / "two.avr")},
+                         "inputs": [{"path": str(tmp_path / "a.npy"), "type": "a"},
+                                    {"path": str(tmp_path / "b.npy"), "type": "b"}],
+                         "scene": {"materials": [mat, mat], "lights": SUN}}, tmp_path)
+    one = job_from_dict({**common, "job": {"output": str(tmp_path / "one.avr")},
+                         "inputs": [{"path": str(src), "type": "all"}],
+                         "scene": {"materials": [mat], "lights": SUN}}, tmp_path)
+    run_job(two)
+    run_job(one)
+    s_two, s_one = open_store(two.output), open_store(one.output)
+    assert list(s_two.types) == ["a", "b"]
+    settings = RenderSettings()
+    img_two = render(s_two, None, settings).image
+    img_one = render(s_one, None, settings).image
+    assert img_one.shape == img_two.shape and img_one[..., 3].max() > 0.05
+    # Same segments, additive channels: only float32 rounding of the kernels, the
+    # float16 render volume (2e-3 relative, docs/render.md) and the colour ratio differ.
+    np.testing.assert_allclose(img_two, img_one, atol=4e-3)
+    # and the comparison can tell: hiding one type changes the image far beyond that.
+    from avrcl.render import TypeStyle
+
+    half = render(s_two, None, RenderSettings(styles=(("b", TypeStyle(visible=False)),))).image
+    assert np.abs(half - img_one).max() > 10 * 4e-3
