@@ -277,6 +277,27 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     return truncate(coeffs, scene.sh.tolerance, scene.sh.max_coeffs)
 
 
+#: Segments clipped and lit at once: bounds a worker's memory whatever a block holds.
+VOXELIZE_CHUNK = 1 << 20
+
+
+def _chunked_coefficients(vox: Voxelizer, segs: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients of a block's segments, summed over fixed-size chunks.
+
+    Exact up to rounding, since every channel is a sum over segments; the chunk size
+    is fixed, so the result (and the block file) is still deterministic.
+    """
+    ids, total = vox.coefficients(segs[:VOXELIZE_CHUNK], key)
+    for start in range(VOXELIZE_CHUNK, len(segs), VOXELIZE_CHUNK):
+        more_ids, more = vox.coefficients(segs[start:start + VOXELIZE_CHUNK], key)
+        union = np.union1d(ids, more_ids)
+        merged = np.zeros((len(union), *total.shape[1:]), dtype=np.result_type(total, more))
+        merged[np.searchsorted(union, ids)] = total
+        merged[np.searchsorted(union, more_ids)] += more
+        ids, total = union.astype(ids.dtype), merged
+    return ids, total
+
+
 def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0) -> list[Any]:
     """Voxelize every line type of one block of ``level`` and write its store files.
 
@@ -294,7 +315,7 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
         mine = segs[segs["type"] == t]
         if len(mine) == 0:
             continue
-        ids, coeffs = vox.coefficients(mine, key)
+        ids, coeffs = _chunked_coefficients(vox, mine, key)
         mask = truncate_block(coeffs, job.scene)
         offsets, lm, values = pack_coefficients(ids, coeffs, mask)
         records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision))

@@ -1,24 +1,30 @@
-"""Store throughput on a synthetic 256^3 grid (512 blocks of 32^3); writes JSON to stdout.
+"""Store throughput on a synthetic 256^3 grid (512 blocks of 32^3).
 
-Usage: python benchmarks/store_throughput.py [DIR] [--occupancy 0.125] [--keep 12]
+Usage: python benchmarks/store_throughput.py [DIR] [--occupancy 0.125] [--keep 12] [--repeats 3]
 Each block: occupancy * 32^3 non-empty voxels, 3 channels, SH order 8 (81 coefficients),
 ``keep`` kept coefficients per (voxel, channel) on average. Reads are warm-cache (the
-files were just written), since dropping the page cache needs root.
+files were just written), since dropping the page cache needs root. Each precision is
+written, committed, read and verified ``repeats`` times into a fresh store; every rate
+is reported as median, min and max over the repeats. Writes ``results/store.json`` and
+``.md`` (benchmarks/_common.py's form).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import tempfile
 import time
 from pathlib import Path
 
+import _common as C
 import numpy as np
 
 from avrcl.grid import Grid
 from avrcl.store import StoreWriter, open_store, write_block
+
+RATES = ("write_MB_s", "write_blocks_s", "read_verify_dense_MB_s", "read_verify_dense_blocks_s",
+         "open_mmap_blocks_s", "verify_all_MB_s")
 
 
 def run(root: Path, precision: str, occupancy: float, keep: int) -> dict:
@@ -85,15 +91,30 @@ def main() -> None:
     ap.add_argument("dir", nargs="?", default=None)
     ap.add_argument("--occupancy", type=float, default=0.125)
     ap.add_argument("--keep", type=int, default=12)
+    ap.add_argument("--repeats", type=int, default=3)
     a = ap.parse_args()
+    mach = C.machine(opencl=False)
     base = Path(a.dir or tempfile.mkdtemp(prefix="avrcl-bench-"))
-    out = []
+    out, md = [], []
     for precision in ("float32", "float16"):
-        root = base / f"bench-{precision}.avr"
-        shutil.rmtree(root, ignore_errors=True)
-        out.append(run(root, precision, a.occupancy, a.keep))
-        shutil.rmtree(root, ignore_errors=True)
-    print(json.dumps(out, indent=1))
+        runs = []
+        for _ in range(a.repeats):
+            root = base / f"bench-{precision}.avr"
+            shutil.rmtree(root, ignore_errors=True)
+            runs.append(run(root, precision, a.occupancy, a.keep))
+            shutil.rmtree(root, ignore_errors=True)
+        entry = {k: v for k, v in runs[0].items() if k not in RATES and not k.endswith("_s")}
+        entry.update({k: C.stats([r[k] for r in runs]) for k in RATES})
+        entry["commit_s"] = C.stats([r["commit_s"] for r in runs])
+        entry["loadavg"] = C.loadavg()
+        out.append(entry)
+        md.append([precision, entry["store_MB"], *(entry[k]["median"] for k in RATES)])
+    if a.dir is None:
+        shutil.rmtree(base, ignore_errors=True)
+    text = C.md_table(["precision", "store MB", *RATES], md)
+    C.write_results("store", {"machine": mach, "grid": "256^3, 512 blocks of 32^3", "occupancy": a.occupancy,
+                              "keep": a.keep, "results": out}, text)
+    print(text)
 
 
 if __name__ == "__main__":

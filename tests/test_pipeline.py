@@ -203,3 +203,22 @@ def test_two_types_render_like_one(tmp_path):
 
     half = render(s_two, None, RenderSettings(styles=(("b", TypeStyle(visible=False)),))).image
     assert np.abs(half - img_one).max() > 10 * 4e-3
+
+
+def test_chunked_voxelization_sums_like_one_pass(tmp_path, monkeypatch):
+    """Chunks bound memory and change nothing but rounding (channels are sums)."""
+    from avrcl import pipeline
+    from avrcl.partition import open_partition
+
+    job = _job(tmp_path, SUN, method="sampled")
+    run_job(job)
+    part = open_partition(job.workdir)
+    vox = pipeline.voxelizer_for(job.scene, part.grid)
+    key = max(part.blocks, key=lambda b: b.segments).key
+    segs = part.read_block(key)
+    ids, whole = vox.coefficients(segs, key)
+    monkeypatch.setattr(pipeline, "VOXELIZE_CHUNK", max(1, len(segs) // 7))
+    cids, chunked = pipeline._chunked_coefficients(vox, segs, key)
+    np.testing.assert_array_equal(cids, ids)
+    # float32 kernels: a different summation order moves each sum by a few ulp.
+    np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6 * np.abs(whole).max())

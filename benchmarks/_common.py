@@ -1,0 +1,263 @@
+"""Shared helpers of the benchmarks: machine description, repeat timing, peak memory, output.
+
+Every benchmark writes ``benchmarks/results/<name>.json`` (the numbers, the machine,
+the load average before and after) and ``benchmarks/results/<name>.md`` (a short
+Markdown table of the same numbers). Times are seconds unless a key says otherwise;
+rates are per second. ``stats`` gives median, min and max over repeats: the median
+is the figure to quote, min/max show the spread on a shared machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import re
+import shutil
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+RESULTS = HERE / "results"
+PYTHON = sys.executable
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+# ------------------------------------------------------------------------- machine
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next(ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return platform.processor()
+
+
+def _mem_total_bytes() -> int | None:
+    try:
+        with open("/proc/meminfo") as f:
+            kb = next(int(ln.split()[1]) for ln in f if ln.startswith("MemTotal"))
+        return kb * 1024
+    except (OSError, StopIteration):
+        return None
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def opencl_description() -> dict[str, Any]:
+    """The OpenCL platform and device avrcl picks, with the PoCL version (or the reason there is none)."""
+    try:
+        from avrcl.ocl import get_runtime
+
+        info = get_runtime().info.as_dict()
+    except Exception as exc:  # noqa: BLE001 - a benchmark still describes the machine without OpenCL
+        return {"error": f"{type(exc).__name__}: {exc}"}
+    m = re.search(r"PoCL\s+([0-9][\w.\-]*)", str(info.get("platform_version", "")))
+    info["pocl_version"] = m.group(1) if m else None
+    return info
+
+
+def loadavg() -> list[float]:
+    """1, 5 and 15 minute load averages (2 cores here: above 2 means others were running)."""
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def machine(opencl: bool = True) -> dict[str, Any]:
+    """What the numbers were measured on."""
+    import numpy as np
+
+    blas = None
+    try:
+        cfg = np.show_config(mode="dicts")
+        b = cfg.get("Build Dependencies", {}).get("blas", {})
+        blas = f"{b.get('name')} {b.get('version')}"
+    except Exception:  # noqa: BLE001 - older numpy
+        pass
+    usage = shutil.disk_usage("/tmp")
+    out: dict[str, Any] = {
+        "cpu": _cpu_model(),
+        "cores": os.cpu_count(),
+        "memory_bytes": _mem_total_bytes(),
+        "tmp_disk_free_bytes": usage.free,
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "blas": blas,
+        "git_commit": _git_commit(),
+        "loadavg": loadavg(),
+    }
+    if opencl:
+        out["opencl"] = opencl_description()
+    return out
+
+
+# -------------------------------------------------------------------------- timing
+
+
+def stats(values: Sequence[float]) -> dict[str, Any]:
+    """Median, min, max and count of ``values``."""
+    v = [float(x) for x in values]
+    return {"median": statistics.median(v), "min": min(v), "max": max(v), "repeats": len(v)}
+
+
+def rate_stats(seconds: Sequence[float], count: float) -> dict[str, Any]:
+    """``count`` per second over the repeats (its median is ``count / median(seconds)``)."""
+    return stats([count / s for s in seconds])
+
+
+def repeat(fn: Callable[[], Any], repeats: int = 5, warmup: int = 1) -> tuple[list[float], Any]:
+    """Wall seconds of ``repeats`` calls of ``fn`` after ``warmup`` untimed ones; and the last result."""
+    result = None
+    for _ in range(warmup):
+        result = fn()
+    secs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        result = fn()
+        secs.append(time.perf_counter() - t0)
+    return secs, result
+
+
+class TreeRSS:
+    """Peak summed resident memory (bytes) of a process and all its descendants, sampled.
+
+    Sampling every ``interval`` seconds can miss a short spike; the kernel's own
+    per-process peak (``ru_maxrss`` of the waited child) is reported beside it.
+    """
+
+    def __init__(self, pid: int, interval: float = 0.05) -> None:
+        import psutil
+
+        self.proc = psutil.Process(pid)
+        self.interval = interval
+        self.peak = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        import psutil
+
+        while not self._stop.is_set():
+            total = 0
+            try:
+                procs = [self.proc, *self.proc.children(recursive=True)]
+            except psutil.Error:
+                return
+            for p in procs:
+                try:
+                    total += p.memory_info().rss
+                except psutil.Error:
+                    pass
+            self.peak = max(self.peak, total)
+            self._stop.wait(self.interval)
+
+    def __enter__(self) -> TreeRSS:
+        self._t.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._t.join()
+
+
+def run_measured(cmd: Sequence[str], cwd: str | os.PathLike[str] | None = None,
+                 env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run ``cmd``; wall seconds, its stdout, the largest single process's peak RSS
+    (the kernel's ``ru_maxrss`` of the child, which takes the max over its reaped
+    descendants too) and the sampled peak summed over the process tree (bytes)."""
+    import tempfile
+
+    with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:
+        t0 = time.perf_counter()
+        p = subprocess.Popen(list(cmd), cwd=cwd, env=env, stdout=fo, stderr=fe, text=True)
+        with TreeRSS(p.pid) as tree:
+            _, status, ru = os.wait4(p.pid, 0)
+        wall = time.perf_counter() - t0
+        p.returncode = os.waitstatus_to_exitcode(status)
+        fo.seek(0)
+        fe.seek(0)
+        out, err = fo.read(), fe.read()
+    if p.returncode != 0:
+        raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({p.returncode}):\n{err[-4000:]}")
+    return {"wall_s": wall, "stdout": out, "stderr_tail": err[-2000:], "max_process_rss_bytes": ru.ru_maxrss * 1024,
+            "tree_rss_peak_bytes": tree.peak}
+
+
+def avrcl_cmd(*args: str) -> list[str]:
+    """``avrcl ARGS`` run with this interpreter (the venv's)."""
+    return [PYTHON, "-m", "avrcl", *args]
+
+
+# -------------------------------------------------------------------------- output
+
+
+def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    def cell(x: Any) -> str:
+        if isinstance(x, float):
+            return f"{x:.4g}"
+        return str(x)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(x) for x in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_results(name: str, payload: dict[str, Any], markdown: str, out_dir: Path | None = None) -> Path:
+    """Write ``<name>.json`` (payload plus the load average at the end) and ``<name>.md``."""
+    d = out_dir or RESULTS
+    d.mkdir(parents=True, exist_ok=True)
+    payload = {"benchmark": name, **payload, "loadavg_end": loadavg(), "written_unix": time.time()}
+    path = d / f"{name}.json"
+    path.write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    load = payload.get("machine", {}).get("loadavg")
+    head = f"# {name}\n\nLoad average (1, 5, 15 min) at start {load}, at end {payload['loadavg_end']}; 2 cores.\n\n"
+    (d / f"{name}.md").write_text(head + markdown.rstrip() + "\n")
+    print(f"wrote {path}", file=sys.stderr)
+    return path
+
+
+def human_bytes(n: float) -> str:
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if abs(n) < 1000 or unit == "TB":
+            return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
+        n /= 1000
+    return str(n)
+
+
+# ---------------------------------------------------------------------------- data
+
+#: Scratch folder for generated inputs and stores (big: remove with ``--clean``).
+SCRATCH = Path(os.environ.get("AVRCL_BENCH_DIR", "/tmp/avrcl-bench"))
+
+
+def dataset(scene: str, n: int, seed: int = 1) -> Path:
+    """``SCRATCH/<scene>-<n>.npy``: ``avrcl generate`` output, made once and reused."""
+    SCRATCH.mkdir(parents=True, exist_ok=True)
+    path = SCRATCH / f"{scene}-{n}.npy"
+    if not path.exists():
+        tmp = path.with_suffix(".part.npy")
+        subprocess.run(avrcl_cmd("generate", scene, "-n", str(n), "--seed", str(seed), "-o", str(tmp)),
+                       check=True, capture_output=True)
+        tmp.rename(path)
+    return path
+
+
+def n_label(n: int) -> str:
+    """1000000 -> '1e6'."""
+    e = len(str(n)) - 1
+    return f"1e{e}" if n == 10**e else f"{n:.3g}"

@@ -1,0 +1,124 @@
+"""Partition throughput (segments/s) against a plain sequential copy of the same bytes.
+
+For each size, the dark-current scene's ``.npy`` input is (a) copied to a new file on
+the same disk (``shutil.copyfile`` then ``fsync``: read N*32 bytes, write them once),
+and (b) partitioned at 256^3 into 32^3 blocks with the given memory cap, once with
+the bounds pass ``avrcl preprocess`` does when no bounds are given (the input is
+read twice) and once with the bounds given (one pass). Each partition runs in a child
+process so that its peak RSS is its own. The input was just written, so both read
+from the page cache: the yardstick is the disk's write path and the copy loop, the
+same for both. ``ratio_copy_over_partition`` = copy time / partition time (target
+>= 0.5). Writes ``results/partition.json`` and ``.md``.
+
+    python benchmarks/bench_partition.py [--sizes 1000000 10000000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import _common as C
+
+
+def input_bounds(inp: Path, chunk: int = 1 << 20) -> list[list[float]]:
+    """World-frame box of the segments' ends, read in chunks (outside the timed child)."""
+    import numpy as np
+
+    segs = np.load(inp, mmap_mode="r")
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(0, len(segs), chunk):
+        s = segs[i : i + chunk]
+        for f in ("p0", "p1"):
+            lo = np.minimum(lo, s[f].min(axis=0))
+            hi = np.maximum(hi, s[f].max(axis=0))
+    return [lo.astype(float).tolist(), hi.astype(float).tolist()]
+
+
+def child(inp: str, out: str, cap: int, bounds: str) -> None:
+    """One partition in this process (``bounds``: "0" or a JSON box); prints its report as JSON."""
+    from avrcl.partition import partition
+
+    b = json.loads(bounds) if bounds != "0" else None
+    t0 = time.perf_counter()
+    man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True)
+    wall = time.perf_counter() - t0
+    print(json.dumps({"wall_s": wall, "report": man.report.to_dict(), "blocks": len(man.keys)}))
+
+
+def copy_once(src: Path, dst: Path) -> float:
+    t0 = time.perf_counter()
+    shutil.copyfile(src, dst)
+    fd = os.open(dst, os.O_RDONLY)
+    try:
+        os.fsync(fd)  # the partitioner fsyncs its block files too
+    finally:
+        os.close(fd)
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--memory-cap", type=int, default=1 << 30, help="bytes (default 1 GiB)")
+    ap.add_argument("--child", nargs=3, metavar=("IN", "OUT", "BOUNDS"), help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.child:
+        child(a.child[0], a.child[1], a.memory_cap, a.child[2])
+        return
+    mach = C.machine()
+    rows, md = [], []
+    for n in a.sizes:
+        inp = C.dataset("dark-current", n)
+        nbytes = inp.stat().st_size
+        dst = C.SCRATCH / f"copy-{n}.bin"
+        copy_s = [copy_once(inp, dst) for _ in range(a.repeats)]
+        dst.unlink()
+        entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
+                       "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
+        box = json.dumps(input_bounds(inp))
+        for mode, bounds in (("with_bounds_pass", "0"), ("bounds_given", box)):
+            out = C.SCRATCH / f"part-{n}"
+            runs = []
+            for _ in range(a.repeats):
+                r = C.run_measured([C.PYTHON, __file__, "--memory-cap", str(a.memory_cap), "--child",
+                                    str(inp), str(out), bounds])
+                rep = json.loads(r["stdout"])
+                runs.append({"wall_s": rep["wall_s"], "process_wall_s": r["wall_s"],
+                             "max_rss": r["max_process_rss_bytes"], "copies": rep["report"]["copies_written"],
+                             "blocks": rep["blocks"]})
+            shutil.rmtree(out, ignore_errors=True)
+            secs = [x["wall_s"] for x in runs]
+            entry[mode] = {
+                "seconds": C.stats(secs),
+                "segments_per_s": C.rate_stats(secs, n),
+                "input_bytes_per_s": C.rate_stats(secs, nbytes),
+                "copies_written": runs[0]["copies"],
+                "blocks": runs[0]["blocks"],
+                "peak_rss_bytes": max(x["max_rss"] for x in runs),
+                "ratio_copy_over_partition": C.stats(copy_s)["median"] / C.stats(secs)["median"],
+            }
+        entry["memory_cap_bytes"] = a.memory_cap
+        entry["loadavg"] = C.loadavg()
+        rows.append(entry)
+        print(json.dumps(entry), file=sys.stderr, flush=True)
+        for mode in ("with_bounds_pass", "bounds_given"):
+            e = entry[mode]
+            md.append([C.n_label(n), mode, e["seconds"]["median"], e["segments_per_s"]["median"] / 1e6,
+                       entry["copy"]["seconds"]["median"], e["ratio_copy_over_partition"],
+                       e["peak_rss_bytes"] / 2**20, a.memory_cap / 2**20])
+    text = C.md_table(["segments", "mode", "partition s (median)", "Msegments/s", "plain copy s",
+                       "copy/partition (target >= 0.5)", "peak RSS MiB", "cap MiB"], md)
+    C.write_results("partition", {"machine": mach, "scene": "dark-current", "resolution": 256, "block_size": 32,
+                                  "results": rows}, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,183 @@
+"""Projection (fit) throughput in voxels/s against numpy's BLAS matrix product of the same shape;
+and where one block's voxelization time goes.
+
+The projection is the step of ``avrcl.pipeline.Voxelizer.coefficients`` that turns a
+block's light samples ``[nvox, nch, nsamples]`` into SH coefficients: per channel
+group, ``samples[:, c, :] @ M`` written into columns of a float64 ``[nvox, nch, nc]``
+array. The code below repeats those lines exactly (they are inline in the library,
+there is no function to call), on the real light samples of the busiest blocks of
+the dark-current scene (1M segments, 256^3, default settings but the sampled
+method: under the preset's headlights ``auto`` picks Funk-Hecke, which projects nothing). The yardstick is
+``np.matmul`` of contiguous arrays doing the same products (same row counts, inner
+dimension and columns, same dtypes) into a fresh contiguous output: the BLAS limit.
+``ratio_library_over_matmul`` is the target (>= 0.7).
+
+The same run times each step of one block apart (clip, light with transfers,
+projection, truncation, packing, store write): the voxelize stage's budget.
+Writes ``results/projection.json`` and ``.md``.
+
+    python benchmarks/bench_projection.py [--segments 1000000] [--blocks 3] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import tempfile
+import time
+
+import _common as C
+import numpy as np
+
+
+def library_projection(vox, samples: np.ndarray) -> np.ndarray:
+    """Voxelizer.coefficients' projection lines, verbatim (sampled method)."""
+    out = np.zeros((samples.shape[0], vox.nch, vox.nc), dtype=np.float64)
+    even = vox.even_cols
+    for c in (0, vox.nch - 1):
+        out[:, c, even] = samples[:, c, :] @ vox.m_even
+    if vox.even_samples:
+        out[:, 1:-1, even] = samples[:, 1:-1, :] @ vox.m_even
+    else:
+        out[:, 1:-1, :] = samples[:, 1:-1, :] @ vox.m_full
+    return out
+
+
+def matmul_inputs(vox, samples: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The same products on contiguous operands: (rows, nsamples) @ (nsamples, cols)."""
+    nvox, nch, ns = samples.shape
+    mid = nch - 2
+    a_even = np.ascontiguousarray(samples[:, [0, nch - 1], :]).reshape(2 * nvox, ns)
+    a_mid = np.ascontiguousarray(samples[:, 1:-1, :]).reshape(mid * nvox, ns)
+    m_mid = vox.m_even if vox.even_samples else vox.m_full
+    return [(a_even, np.ascontiguousarray(vox.m_even)), (a_mid, np.ascontiguousarray(m_mid))]
+
+
+def proposed_projection(vox, samples: np.ndarray) -> np.ndarray:
+    """The fix recommended for the library: one GEMM over all channels in the samples'
+    own float type (no float64 cast of the samples), one scatter into the even columns."""
+    nvox, nch, ns = samples.shape
+    out = np.zeros((nvox, nch, vox.nc), dtype=np.float64)
+    flat = samples.reshape(nvox * nch, ns)
+    if vox.even_samples:
+        out[:, :, vox.even_cols] = (flat @ vox.m_even.astype(samples.dtype)).reshape(nvox, nch, -1)
+    else:
+        mid = samples[:, 1:-1, :].reshape(-1, ns)
+        out[:, 1:-1, :] = (mid @ vox.m_full.astype(samples.dtype)).reshape(nvox, nch - 2, -1)
+        ends = samples[:, [0, nch - 1], :].reshape(-1, ns) @ vox.m_even.astype(samples.dtype)
+        out[np.ix_(np.arange(nvox), [0, nch - 1], vox.even_cols)] = ends.reshape(nvox, 2, -1)
+    return out
+
+
+def flops(pairs: list[tuple[np.ndarray, np.ndarray]]) -> int:
+    return sum(2 * a.shape[0] * a.shape[1] * m.shape[1] for a, m in pairs)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--segments", type=int, default=1_000_000)
+    ap.add_argument("--blocks", type=int, default=3, help="busiest blocks to measure")
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+
+    from avrcl.jobfile import job_from_dict
+    from avrcl.pipeline import partition_job, truncate_block, voxelizer_for
+    from avrcl.store import StoreWriter, pack_coefficients, write_block
+
+    mach = C.machine()
+    inp = C.dataset("dark-current", a.segments)
+    work = tempfile.mkdtemp(prefix="proj-", dir=C.SCRATCH)
+    try:
+        job = job_from_dict({"job": {"output": f"{work}/s.avr"}, "inputs": [{"path": str(inp)}],
+                             "scene": {"preset": "dark-current"}, "grid": {"resolution": 256},
+                             # the preset's headlights pick Funk-Hecke by default, which
+                             # has no projection step: force the sampled path here
+                             "sh": {"method": "sampled"}})
+        part = partition_job(job)
+        from avrcl.partition import open_partition
+
+        man = open_partition(job.workdir)
+        vox = voxelizer_for(job.scene, man.grid)
+        assert vox.method == "sampled", vox.method
+        StoreWriter.create(f"{work}/s.avr", [man.grid.to_dict()], list(job.scene.line_types),
+                           ["area", "r", "g", "b", "od"][: vox.nch], job.scene.sh.order, job.scene.precision)
+        sizes = {b.key: len(man.read_block(b.key)) for b in man.blocks}
+        keys = sorted(sizes, key=lambda k: -sizes[k])[: a.blocks]
+        del part
+        rows, md = [], []
+        for key in keys:
+            segs = man.read_block(key)
+            segs = segs[segs["type"] == 0]
+            vox.coefficients(segs[:100], key)  # warm-up: compile
+            step: dict[str, list[float]] = {k: [] for k in ("clip", "light", "project", "truncate", "pack", "write")}
+            for _ in range(a.repeats):
+                t = time.perf_counter()
+                sub = vox.clipper.clip(segs, key)
+                step["clip"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                samples = vox.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
+                step["light"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                coeffs = library_projection(vox, samples)
+                step["project"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                mask = truncate_block(coeffs, job.scene)
+                step["truncate"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                packed = pack_coefficients(sub.voxel_ids, coeffs, mask)
+                step["pack"].append(time.perf_counter() - t)
+                t = time.perf_counter()
+                write_block(f"{work}/s.avr", 0, 0, key, sub.voxel_ids, *packed, job.scene.precision)
+                step["write"].append(time.perf_counter() - t)
+            nvox = samples.shape[0]
+            pairs = matmul_inputs(vox, samples)
+
+            def baseline(pairs=pairs):
+                return [a_ @ m_ for a_, m_ in pairs]
+
+            lib_s, lib_out = C.repeat(lambda samples=samples: library_projection(vox, samples), a.repeats)
+            mm_s, mm_out = C.repeat(baseline, a.repeats)
+            # Same numbers either way (same products, summation order may differ).
+            ref = lib_out[:, 0, vox.even_cols]
+            got = mm_out[0].reshape(nvox, 2, -1)[:, 0]
+            agree = float(np.max(np.abs(ref - got)) / (np.max(np.abs(ref)) + 1e-300))
+            prop_s, prop_out = C.repeat(lambda samples=samples: proposed_projection(vox, samples), a.repeats)
+            prop_diff = float(np.max(np.abs(prop_out - lib_out)) / (np.max(np.abs(lib_out)) + 1e-300))
+            fl = flops(pairs)
+            entry = {
+                "block": list(key), "segments": len(segs), "subsegments": len(sub.tangents), "voxels": nvox,
+                "samples_shape": list(samples.shape), "samples_dtype": str(samples.dtype),
+                "matrices": [list(m.shape) for _, m in pairs], "flops": fl,
+                "library_seconds": C.stats(lib_s), "library_voxels_per_s": C.rate_stats(lib_s, nvox),
+                "library_gflops": C.rate_stats(lib_s, fl / 1e9),
+                "matmul_seconds": C.stats(mm_s), "matmul_voxels_per_s": C.rate_stats(mm_s, nvox),
+                "matmul_gflops": C.rate_stats(mm_s, fl / 1e9),
+                "ratio_library_over_matmul": C.stats(mm_s)["median"] / C.stats(lib_s)["median"],
+                "max_rel_diff": agree,
+                "proposed_seconds": C.stats(prop_s), "proposed_voxels_per_s": C.rate_stats(prop_s, nvox),
+                "ratio_proposed_over_matmul": C.stats(mm_s)["median"] / C.stats(prop_s)["median"],
+                "proposed_max_rel_diff": prop_diff,
+                "block_steps_seconds": {k: C.stats(v) for k, v in step.items()},
+                "loadavg": C.loadavg(),
+            }
+            rows.append(entry)
+            print(json.dumps(entry), file=sys.stderr, flush=True)
+            st = entry["block_steps_seconds"]
+            md.append([str(tuple(key)), nvox, entry["library_voxels_per_s"]["median"] / 1e3,
+                       entry["matmul_voxels_per_s"]["median"] / 1e3, entry["ratio_library_over_matmul"],
+                       entry["ratio_proposed_over_matmul"],
+                       *(st[k]["median"] * 1e3 for k in ("clip", "light", "project", "truncate", "pack", "write"))])
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    text = C.md_table(["block", "voxels", "library kvox/s", "matmul kvox/s", "ratio (target >= 0.7)",
+                       "proposed fix ratio",
+                       "clip ms", "light ms", "project ms", "truncate ms", "pack ms", "write ms"], md)
+    C.write_results("projection", {"machine": mach, "scene": "dark-current", "segments": a.segments,
+                                   "resolution": 256, "results": rows}, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()

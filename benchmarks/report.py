@@ -1,0 +1,190 @@
+"""Targets table and plots from ``benchmarks/results/*.json`` (no measuring here).
+
+Writes ``results/summary.md`` (each target: the measured ratio or time, met or
+missed, the load average it was measured under) and the plots of
+``docs/performance.md``: ``docs/img/perf_scaling.png`` (preprocess time and store size
+against segment count, the paper's Figure 8) and ``docs/img/perf_render.png`` (time
+per 512x512 frame against segment count, AVR against VTK lines and tubes, the
+paper's Figure 9).
+
+    python benchmarks/report.py
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import _common as C
+
+IMG = C.ROOT / "docs" / "img"
+
+
+def load(name: str) -> dict[str, Any] | None:
+    p = C.RESULTS / f"{name}.json"
+    return json.loads(p.read_text()) if p.exists() else None
+
+
+def jobs() -> list[dict[str, Any]]:
+    rows = []
+    for name in ("job", "job_1e8"):
+        d = load(name)
+        if d:
+            rows += d["results"]
+    return sorted({r["segments"]: r for r in rows}.values(), key=lambda r: r["segments"])
+
+
+def renders() -> list[dict[str, Any]]:
+    rows = []
+    for name in ("render", "render_1e8"):
+        d = load(name)
+        if d:
+            rows += d["results"]
+    return sorted({r["segments"]: r for r in rows}.values(), key=lambda r: r["segments"])
+
+
+def med(x: Any) -> float:
+    return float(x["median"]) if isinstance(x, dict) else float(x)
+
+
+def plot_scaling(rows: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = [r["segments"] for r in rows]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 4), constrained_layout=True)
+    a.loglog(n, [med(r["wall_s"]) for r in rows], "o-", label="whole job (wall)")
+    a.loglog(n, [med(r["seconds_partition"]) for r in rows], "s--", label="partition")
+    a.loglog(n, [med(r["seconds_voxelize"]) for r in rows], "^--", label="voxelize (2 workers)")
+    a.axhline(180, color="grey", lw=0.8, ls=":")
+    a.text(n[0], 190, "3 min target (at 10^7)", fontsize=8, color="grey")
+    a.set_xlabel("segments")
+    a.set_ylabel("seconds")
+    a.set_title("Preprocessing time, dark-current, 256^3")
+    a.grid(True, which="both", alpha=0.3)
+    a.legend(fontsize=8)
+    b.loglog(n, [r["input_bytes"] / 1e6 for r in rows], "o--", label="input segments (32 B each)")
+    b.loglog(n, [r["store_bytes"] / 1e6 for r in rows], "s-", label="AVR store (order 8, float32)")
+    b.set_xlabel("segments")
+    b.set_ylabel("MB")
+    b.set_title("Storage")
+    b.grid(True, which="both", alpha=0.3)
+    b.legend(fontsize=8)
+    IMG.mkdir(parents=True, exist_ok=True)
+    fig.savefig(IMG / "perf_scaling.png", dpi=110)
+    plt.close(fig)
+
+
+def plot_render(rows: list[dict[str, Any]]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2), constrained_layout=True)
+
+    def series(get):
+        xs, ys = [], []
+        for r in rows:
+            try:
+                y = get(r)
+            except (KeyError, TypeError):
+                continue
+            if y is not None and math.isfinite(y):
+                xs.append(r["segments"])
+                ys.append(y)
+        return xs, ys
+
+    for label, get, style in (
+        ("AVR frame (evaluate + ray cast)", lambda r: med(r["avr"]["frame_ms"]), "o-"),
+        ("AVR ray casting only", lambda r: med(r["avr"]["raycast_ms"]), "o:"),
+        ("VTK lines (EGL, llvmpipe)", lambda r: med(r["lines"]["frame_ms"]), "s-"),
+        ("VTK tubes, 4 sides", lambda r: med(r["tubes"]["frame_ms"]), "^-"),
+    ):
+        xs, ys = series(get)
+        if xs:
+            ax.loglog(xs, ys, style, label=label)
+    capped = [r["segments"] for r in rows if isinstance(r.get("tubes"), dict) and "skipped" in r["tubes"]]
+    if capped:
+        ax.text(0.98, 0.02, f"tubes not built at >= {min(capped):.0e} segments (--tube-max)",
+                transform=ax.transAxes, ha="right", va="bottom", fontsize=7, color="grey")
+    ax.set_xlabel("segments")
+    ax.set_ylabel("ms per 512x512 frame (median)")
+    ax.set_title("Render time after loading, dark-current")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.savefig(IMG / "perf_render.png", dpi=110)
+    plt.close(fig)
+
+
+def verdict(ok: bool | None) -> str:
+    return "n/a" if ok is None else ("met" if ok else "**missed**")
+
+
+def summary() -> str:
+    rows: list[list[Any]] = []
+    light = load("light")
+    if light:
+        for r in light["results"]:
+            ratio = r.get("ratio_kernel_over_c")
+            rows.append([f"lighting kernel / C loop ({r['scene']}, {r['dtype']})", ">= 0.8", ratio,
+                         verdict(ratio is not None and ratio >= 0.8), light["machine"].get("loadavg_1min")])
+    proj = load("projection")
+    if proj:
+        for r in proj["results"]:
+            rows.append([f"projection / numpy matmul (block {tuple(r['block'])}, {r['voxels']} voxels)", ">= 0.7",
+                         r["ratio_library_over_matmul"], verdict(r["ratio_library_over_matmul"] >= 0.7),
+                         r["loadavg"][0]])
+    part = load("partition")
+    if part:
+        for r in part["results"]:
+            for mode in ("with_bounds_pass", "bounds_given"):
+                e = r[mode]
+                under = e["peak_rss_bytes"] <= r["memory_cap_bytes"]
+                rows.append([f"partition / plain copy ({C.n_label(r['segments'])}, {mode}); peak RSS "
+                             f"{e['peak_rss_bytes'] / 2**20:.0f} MiB vs cap {r['memory_cap_bytes'] / 2**20:.0f}",
+                             ">= 0.5, under cap", e["ratio_copy_over_partition"],
+                             verdict(e["ratio_copy_over_partition"] >= 0.5 and under), r["loadavg"][0]])
+    fh = load("funk_hecke")
+    if fh:
+        for name, s in fh["scenes"].items():
+            err_ok = all(a <= b * 1.0001 for a, b in zip(s["funk_hecke"]["rel_rms_error"]["median"],
+                                                         s["sampled"]["rel_rms_error"]["median"], strict=True))
+            rows.append([f"Funk-Hecke / sampled ({name}), error {'<=' if err_ok else '>'} sampled", ">= 10",
+                         s["speedup_median"], verdict(s["speedup_median"] >= 10 and err_ok), "not recorded"])
+    for r in jobs():
+        if r["segments"] == 10_000_000:
+            w = med(r["wall_s"])
+            rows.append(["whole job, 10M dark-current, 256^3, s", "< 180", w, verdict(w < 180), r["loadavg"][0]])
+    for r in renders():
+        av, li = r.get("avr"), r.get("lines")
+        if av:
+            rows.append([f"open store -> first 512x512 image, {C.n_label(r['segments'])}, ms", "< 1000",
+                         av["first_frame_ms"], verdict(av["first_frame_ms"] < 1000), r["loadavg"][0]])
+            rows.append([f"AVR frame, {C.n_label(r['segments'])}, ms (after load)", "< 1000",
+                         med(av["frame_ms"]), verdict(med(av["frame_ms"]) < 1000), r["loadavg"][0]])
+        if av and li and "frame_ms" in li and r["segments"] >= 1_000_000:
+            ratio = med(li["frame_ms"]) / med(av["frame_ms"])
+            rows.append([f"VTK lines frame / AVR frame, {C.n_label(r['segments'])}", "> 1", ratio,
+                         verdict(ratio > 1), r["loadavg"][0]])
+    return C.md_table(["target", "wanted", "measured", "verdict", "load (1 min)"], rows)
+
+
+def main() -> None:
+    j = jobs()
+    if j:
+        plot_scaling(j)
+    r = renders()
+    if r:
+        plot_render(r)
+    text = summary()
+    (C.RESULTS / "summary.md").write_text("# Targets\n\nGenerated by `benchmarks/report.py` from results/*.json.\n\n"
+                                          + text + "\n")
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
