@@ -5,15 +5,16 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-EXTRAS ?= pocl,test,service,dask,analysis,vtk,dev
+EXTRAS ?= pocl,test,service,cluster,analysis,vtk,dev
 STAMP  := $(VENV)/.installed
 DEMO   ?= demo
 PYTEST_ARGS ?=
 
-.PHONY: demo test test-fast lint clean
+.PHONY: demo test test-fast lint clean sysdeps
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "avrcl needs Python 3.11 or newer"'
+	bash tools/system-deps.sh venv
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip "setuptools>=68" wheel
 	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
@@ -28,8 +29,12 @@ demo: $(STAMP)
 	$(BIN)/avrcl render $(DEMO)/spirals.avr -o $(DEMO)/spirals.png
 	@echo "demo image: $(DEMO)/spirals.png"
 
+# System tools the tests drive (Chromium, systemd-analyze); apt-get when root.
+sysdeps:
+	bash tools/system-deps.sh
+
 # The whole test suite, slow tests included.
-test: $(STAMP)
+test: $(STAMP) sysdeps
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # The quick loop while developing.

@@ -159,35 +159,6 @@ def _generate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _light_from_text(text: str) -> dict[str, object]:
-    """``headlight``, ``sun:X,Y,Z[:R,G,B]``, ``eye:X,Y,Z[:R,G,B]``, ``ambient:R,G,B``."""
-    from .errors import SceneError
-
-    kind, _, rest = text.partition(":")
-    parts = [p for p in rest.split(":") if p]
-
-    def vec(s: str) -> list[float]:
-        try:
-            v = [float(x) for x in s.split(",")]
-        except ValueError as exc:
-            raise SceneError(f"--light {text!r}: {s!r} is not three numbers") from exc
-        if len(v) == 1:
-            v = v * 3
-        if len(v) != 3:
-            raise SceneError(f"--light {text!r}: {s!r} is not three numbers")
-        return v
-
-    if kind == "headlight":
-        return {"kind": "directional", "frame": "eye", "direction": [0, 0, 1],
-                "color": vec(parts[0]) if parts else [1, 1, 1]}
-    if kind in ("sun", "eye") and parts:
-        return {"kind": "directional", "frame": "world" if kind == "sun" else "eye",
-                "direction": vec(parts[0]), "color": vec(parts[1]) if len(parts) > 1 else [1, 1, 1]}
-    if kind == "ambient":
-        return {"kind": "ambient", "color": vec(parts[0]) if parts else [0.2, 0.2, 0.2]}
-    raise SceneError(f"--light {text!r}: expected headlight, sun:X,Y,Z, eye:X,Y,Z or ambient:R,G,B")
-
-
 def _preprocess_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("inputs", nargs="*", help="line files (.npy, .npz polylines, .tck, .trk, .vtp/.vtk); "
                                              "one line type each, or TYPE=PATH")
@@ -223,7 +194,7 @@ def job_from_args(args: argparse.Namespace):
     from pathlib import Path
 
     from .errors import SceneError
-    from .jobfile import job_from_dict
+    from .jobfile import job_from_dict, light_from_text
 
     base = Path(".")
     d: dict = {}
@@ -258,7 +229,7 @@ def job_from_args(args: argparse.Namespace):
     if args.preset:
         scene["preset"] = args.preset
     if args.light:
-        scene["lights"] = [_light_from_text(t) for t in args.light]
+        scene["lights"] = [light_from_text(t) for t in args.light]
     for flag, key in (("precision", "precision"), ("kernel_dtype", "kernel_dtype")):
         if getattr(args, flag):
             scene[key] = getattr(args, flag)
@@ -363,3 +334,35 @@ def _render(args: argparse.Namespace) -> int:
     from .render import render_command
 
     return render_command(args)
+
+
+def _lazy(module: str, name: str) -> tuple[Callable[[argparse.ArgumentParser], None], Handler]:
+    """configure/handler pair of a stage module, imported only when used."""
+    import importlib
+
+    def configure(p: argparse.ArgumentParser) -> None:
+        getattr(importlib.import_module(module), f"configure_{name}")(p)
+
+    def handler(args: argparse.Namespace) -> int:
+        return int(getattr(importlib.import_module(module), f"{name}_command")(args) or 0)
+
+    return configure, handler
+
+
+for _name, _module, _help in (
+    ("serve", "avrcl.service.cli", "run the preprocessing service: REST API, job queue and scheduler"),
+    ("submit", "avrcl.service.cli", "submit a job file to the service"),
+    ("status", "avrcl.service.cli", "show a job's (or every job's) state and progress"),
+    ("cancel", "avrcl.service.cli", "cancel a queued or running job"),
+    ("jobs", "avrcl.service.cli", "list the service's jobs"),
+):
+    _configure, _handler = _lazy(_module, _name)
+    command(_name, _help)(_configure)(_handler)
+
+for _name, _module, _help in (
+    ("reference", "avrcl.reference", "render segments as supersampled opaque tubes: the ground truth"),
+    ("compare", "avrcl.compare", "error metrics between two images (RMSE, PSNR, SSIM, blurred to the voxel size)"),
+    ("tradeoff", "avrcl.tradeoff", "run the pipeline over a grid of settings against the reference"),
+):
+    _configure, _handler = _lazy(_module, _name)
+    command(_name, _help)(_configure)(_handler)

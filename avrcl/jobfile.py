@@ -20,8 +20,8 @@ relative to the job file's folder. Example::
     preset = "spirals"      # materials per type and lights, see avrcl.generate
 
     [sh]
-    order = 8
-    subdivisions = 3
+    order = 6
+    subdivisions = 2
     tolerance = 1e-3
 
     [resources]

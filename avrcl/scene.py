@@ -137,8 +137,8 @@ class SHSettings:
     accumulation, headlights and ambient only) or "auto" (Funk-Hecke where exact).
     """
 
-    order: int = 8
-    subdivisions: int = 3
+    order: int = 6  # the recommended point of docs/accuracy.md
+    subdivisions: int = 2
     tolerance: float = 1e-3
     max_coeffs: int | None = None
     fit: Literal["project", "lstsq"] = "lstsq"
@@ -172,7 +172,7 @@ class Scene:
     lights: tuple[Light, ...] = (Light.ambient_light((0.2, 0.2, 0.2)), Light.headlight())
     line_types: tuple[str, ...] = ("lines",)
     sh: SHSettings = field(default_factory=SHSettings)
-    precision: Literal["float32", "float16"] = "float32"
+    precision: Literal["float32", "float16"] = "float16"  # no measurable error (docs/accuracy.md), 0.6x the bytes
     kernel_dtype: Literal["float32", "float64"] = "float32"
     specular_table_size: int = 1024
 

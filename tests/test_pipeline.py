@@ -55,7 +55,8 @@ def test_sampled_store_matches_float64_reference(tmp_path):
     from avrcl.partition import open_partition
     from avrcl.sphere import octahedron_samples
 
-    job = _job(tmp_path, SUN, method="sampled")
+    job = job_from_dict({**_job_dict(tmp_path, SUN, method="sampled"),
+                         "scene": {"preset": "spirals", "lights": SUN, "precision": "float32"}}, tmp_path)
     run_job(job)
     store = open_store(job.output)
     part = open_partition(job.workdir)

@@ -1,0 +1,439 @@
+"""The REST API (FastAPI): submit, list, inspect and cancel jobs; health, metrics, preview.
+
+Security: the bearer token is required for ``POST /jobs`` and ``POST /jobs/{id}/cancel``
+always, and for every endpoint (the status page included) when the server is bound
+to anything but a loopback address. Every error is a 4xx with a ``{"detail": ...}``
+message (FastAPI's own 422 for a body that is not JSON or not the documented shape);
+an unexpected exception becomes a 500 with a one-line message, never a traceback.
+
+Endpoints (OpenAPI schema at ``/openapi.json``, docs at ``/docs``)::
+
+    POST /jobs                    submit {"spec": {job table}, "base_dir": "/data/x"} -> 201
+    GET  /jobs[?state=...]        summaries, newest first
+    GET  /jobs/{id}               state, blocks done of total, rate, ETA, per-block errors
+    POST /jobs/{id}/cancel        cancel (queued: at once; running: at the next step)
+    GET  /jobs/{id}/preview.png   the store rendered as far as it is done
+    GET  /healthz                 liveness + scheduler/executor state
+    GET  /metrics                 Prometheus text format
+    GET  /                        the status page
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+import threading
+import time
+import uuid
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from fastapi import Depends, FastAPI, HTTPException, Query, Request
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, ConfigDict, Field
+
+from avrcl import __version__
+from avrcl.errors import AvrclError, SceneError
+
+from .config import ServiceConfig
+from .db import JobStore
+from .security import PathNotAllowed, is_loopback, real_path, token_matches
+from .state import TERMINAL_JOB_STATES, JobState, progress
+from .validation import JobInvalid, JobTooLarge, validate_job
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------------------
+# Schemas
+
+
+class JobSubmission(BaseModel):
+    """A job: the same table a TOML job file holds, as JSON."""
+
+    model_config = ConfigDict(extra="forbid")
+    spec: dict[str, Any] = Field(description="the job table ([job], [[inputs]], [grid], [scene], [sh], "
+                                             "[resources]) as in a TOML job file")
+    base_dir: str | None = Field(None, description="folder that relative paths in spec resolve against; "
+                                                   "default: the first data root", max_length=4096)
+
+
+class ErrorOut(BaseModel):
+    detail: str
+
+
+class BlockErrorOut(BaseModel):
+    block: str = Field(description="block key, JSON")
+    attempt: int
+    error: str
+    at: float = Field(description="seconds since the epoch")
+
+
+class FailedBlockOut(BaseModel):
+    block: str
+    attempts: int
+    error: str | None
+
+
+class BlockCountsOut(BaseModel):
+    pending: int
+    running: int
+    done: int
+    failed: int
+    total: int
+
+
+class JobSummary(BaseModel):
+    id: str
+    name: str
+    state: JobState
+    output: str
+    reason: str | None = Field(description="why it failed or was cancelled")
+    cancel_requested: bool
+    submitted_at: float
+    started_at: float | None
+    finished_at: float | None
+    blocks_done: int
+    blocks_total: int
+    percent: float
+    n_segments: int | None
+    segments_per_second: float | None
+    elapsed_s: float | None
+    eta_s: float | None
+
+
+class JobDetail(JobSummary):
+    blocks: BlockCountsOut
+    blocks_skipped: int = Field(description="blocks found already in the store when the job (re)started")
+    claims: int = Field(description="times a coordinator took the job (more than 1: it was resumed)")
+    failed_blocks: list[FailedBlockOut]
+    errors: list[BlockErrorOut] = Field(description="every failed block attempt, oldest first")
+    stage: dict[str, Any] | None = Field(description="latest progress report of the running stage")
+
+
+class JobList(BaseModel):
+    jobs: list[JobSummary]
+
+
+class Health(BaseModel):
+    status: str
+    version: str
+    database: str
+    scheduler: dict[str, Any]
+
+
+# ------------------------------------------------------------------------------------
+
+
+class _BodyLimit:
+    """ASGI middleware: refuse request bodies over ``limit`` bytes with 413, before they are read
+    into memory (Content-Length checked up front, chunked bodies counted as they arrive)."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        for k, v in scope.get("headers", []):
+            if k == b"content-length":
+                try:
+                    n = int(v)
+                except ValueError:
+                    await self._reject(send, 400, "Content-Length is not a number")
+                    return
+                if n > self.limit:
+                    await self._reject(send, 413, f"request body over {self.limit} bytes")
+                    return
+        seen = 0
+
+        async def limited() -> dict[str, Any]:
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, limited, send)
+        except _TooLarge:
+            await self._reject(send, 413, f"request body over {self.limit} bytes")
+
+    @staticmethod
+    async def _reject(send: Any, status: int, detail: str) -> None:
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def _summary(store: JobStore, row: dict[str, Any], now: float) -> dict[str, Any]:
+    counts = store.block_counts(row["id"])
+    total = row["n_blocks"] if row["n_blocks"] is not None else counts.total
+    p = progress(state=row["state"], blocks_done=counts.done, blocks_total=total or 0,
+                 n_segments=row["n_segments"], started_at=row["started_at"], finished_at=row["finished_at"],
+                 run_started_at=row["run_started_at"], run_blocks_done=row["run_blocks_done"], now=now)
+    return {"id": row["id"], "name": row["name"], "state": row["state"], "output": row["output"],
+            "reason": row["reason"], "cancel_requested": bool(row["cancel_requested"]),
+            "submitted_at": row["submitted_at"], "started_at": row["started_at"],
+            "finished_at": row["finished_at"], "blocks_done": p.blocks_done, "blocks_total": p.blocks_total,
+            "percent": round(p.percent, 3), "n_segments": row["n_segments"],
+            "segments_per_second": p.segments_per_second, "elapsed_s": p.elapsed_s, "eta_s": p.eta_s,
+            "_counts": counts}
+
+
+def _detail(store: JobStore, row: dict[str, Any], live: dict[str, Any] | None, now: float) -> dict[str, Any]:
+    s = _summary(store, row, now)
+    c = s.pop("_counts")
+    s["blocks"] = {"pending": c.pending, "running": c.running, "done": c.done, "failed": c.failed,
+                   "total": c.total}
+    s["blocks_skipped"] = row["blocks_skipped"]
+    s["claims"] = row["claims"]
+    s["failed_blocks"] = [{"block": b["key"], "attempts": b["attempts"], "error": b["error"]}
+                          for b in store.failed_blocks(row["id"])]
+    s["errors"] = [{"block": e["key"], "attempt": e["attempt"], "error": e["error"], "at": e["at"]}
+                   for e in store.block_errors(row["id"])]
+    s["stage"] = live
+    return s
+
+
+def _prom_labels(**kw: str) -> str:
+    inner = ",".join(f'{k}="{str(v).replace(chr(92), chr(92) * 2).replace(chr(34), chr(92) + chr(34))}"'
+                     for k, v in kw.items())
+    return "{" + inner + "}" if inner else ""
+
+
+def metrics_text(store: JobStore, scheduler: Any | None) -> str:
+    """Prometheus text exposition format 0.0.4."""
+    m = store.metrics()
+    out: list[str] = []
+
+    def metric(name: str, kind: str, help_: str, samples: list[tuple[dict[str, str], float]]) -> None:
+        out.append(f"# HELP {name} {help_}")
+        out.append(f"# TYPE {name} {kind}")
+        for labels, value in samples:
+            out.append(f"{name}{_prom_labels(**labels)} {float(value):.17g}")
+
+    metric("avrcl_jobs", "gauge", "Jobs in the database by state.",
+           [({"state": s.value}, m["jobs"].get(s.value, 0)) for s in JobState])
+    metric("avrcl_blocks", "gauge", "Blocks of all jobs by state.",
+           [({"state": s}, m["blocks"].get(s, 0)) for s in ("pending", "running", "done", "failed")])
+    metric("avrcl_block_attempt_failures_total", "counter", "Failed block attempts, all jobs.",
+           [({}, m["block_errors"])])
+    metric("avrcl_block_seconds", "summary", "Worker seconds of successful block attempts.", [])
+    out.append(f"avrcl_block_seconds_sum {m['block_seconds_sum']:.17g}")
+    out.append(f"avrcl_block_seconds_count {m['block_seconds_count']}")
+    if scheduler is not None:
+        st = scheduler.stats
+        metric("avrcl_scheduler_blocks_submitted_total", "counter", "Block tasks this process submitted.",
+               [({}, st["blocks_submitted"])])
+        metric("avrcl_scheduler_commits_total", "counter", "Manifest commits this process made.",
+               [({}, st["commits"])])
+        metric("avrcl_scheduler_commit_seconds_total", "counter", "Seconds spent committing to manifests.",
+               [({}, st["commit_seconds"])])
+        metric("avrcl_scheduler_up", "gauge", "1 while this process's scheduler thread runs.",
+               [({}, 1 if scheduler.running else 0)])
+    return "\n".join(out) + "\n"
+
+
+class _Previewer:
+    """Renders a store with :mod:`avrcl.render`, one at a time, cached per manifest version."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._cache: dict[tuple[str, int, int, int], bytes] = {}
+
+    def png(self, store_path: str, width: int, height: int) -> bytes:
+        manifest = Path(store_path) / "manifest.json"
+        try:
+            stamp = manifest.stat().st_mtime_ns
+        except FileNotFoundError:
+            raise _NotYet("the job's store has no manifest yet") from None
+        key = (store_path, stamp, width, height)
+        with self._lock:
+            if key in self._cache:
+                return self._cache[key]
+            try:
+                from avrcl.imageio import write_png
+                from avrcl.render import Renderer, RenderSettings
+                from avrcl.store import open_store
+            except ImportError as exc:
+                raise _NotYet(f"the renderer is not available in this installation ({exc})") from None
+            store = open_store(store_path)
+            if not store.blocks():
+                raise _NotYet("no block is in the store yet; try again when some are done")
+            renderer = Renderer(store)
+            settings = RenderSettings()
+            result = renderer.render(renderer.default_camera(settings, width, height), settings)
+            with tempfile.TemporaryDirectory(prefix="avrcl-preview-") as d:
+                out = Path(d) / "preview.png"
+                write_png(out, result.image, result.metadata())
+                data = out.read_bytes()
+            self._cache = {k: v for k, v in self._cache.items() if k[0] != store_path}
+            self._cache[key] = data
+            return data
+
+
+class _NotYet(Exception):
+    pass
+
+
+def _err(status: int, detail: str, **headers: str) -> HTTPException:
+    return HTTPException(status_code=status, detail=detail, headers=headers or None)
+
+
+def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, scheduler: Any | None = None,
+               bound_host: str | None = None) -> FastAPI:
+    """The FastAPI app over ``store``; ``bound_host`` (default ``config.host``) decides whether
+    every endpoint needs the token (any non-loopback address) or only submit and cancel."""
+    host = bound_host if bound_host is not None else config.host
+    protect_all = not is_loopback(host)
+    if protect_all and not token:
+        raise AvrclError(f"refusing to serve on {host} without a token: set ${config.token_env} or "
+                         f"create {config.token_path}")
+    bearer = HTTPBearer(auto_error=False, description="the service token (file or $" + config.token_env + ")")
+
+    def need_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:  # noqa: B008
+        given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else None
+        if not token_matches(token, given):
+            raise _err(401, "a valid bearer token is required (Authorization: Bearer TOKEN)",
+                       **{"WWW-Authenticate": "Bearer"})
+
+    def no_check() -> None:
+        return None
+
+    read_auth = need_token if protect_all else no_check
+    # Off loopback the schema needs the token too, and the interactive docs (which a
+    # browser cannot send a bearer token from) are not offered.
+    app = FastAPI(title="avrcl preprocessing service", version=__version__,
+                  description="Submit AVR preprocessing jobs, follow their blocks, fetch previews.",
+                  dependencies=[Depends(read_auth)], openapi_url=None if protect_all else "/openapi.json",
+                  docs_url=None if protect_all else "/docs", redoc_url=None)
+    if protect_all:
+        @app.get("/openapi.json", include_in_schema=False)
+        def openapi() -> JSONResponse:
+            return JSONResponse(app.openapi())
+    app.state.config = config
+    app.state.store = store
+    app.state.scheduler = scheduler
+    previewer = _Previewer()
+    write_responses = {401: {"model": ErrorOut}}
+    common = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}} if protect_all else {400: {"model": ErrorOut}}
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> JSONResponse:  # no traceback to clients
+        log.exception("unexpected error on %s %s", request.method, request.url.path)
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__} (logged on the server)"}, 500)
+
+    @app.post("/jobs", status_code=201, response_model=JobDetail, dependencies=[Depends(need_token)],
+              responses={**common, **write_responses, 403: {"model": ErrorOut}, 409: {"model": ErrorOut},
+                         413: {"model": ErrorOut}, 429: {"model": ErrorOut}})
+    def submit(sub: JobSubmission, response: Response) -> dict[str, Any]:
+        """Validate and queue a job (paths under the data roots, sizes under the limits)."""
+        try:
+            job, base = validate_job(sub.spec, sub.base_dir, config)
+        except PathNotAllowed as exc:
+            raise _err(403, str(exc)) from None
+        except JobTooLarge as exc:
+            raise _err(413, str(exc)) from None
+        except (SceneError, JobInvalid) as exc:
+            raise _err(400, str(exc)) from None
+        except AvrclError as exc:
+            raise _err(400, str(exc)) from None
+        output = str(real_path(job.output))
+        other = store.unfinished_with_output(output)
+        if other:
+            raise _err(409, f"job {other} is already writing {output}")
+        if store.count_unfinished() >= config.limits.max_queued_jobs:
+            raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
+        jid = uuid.uuid4().hex[:12]
+        row = store.submit(jid, job.name, sub.spec, base, output, time.time())
+        response.headers["Location"] = f"/jobs/{jid}"
+        log.info("job %s submitted: %s -> %s", jid, job.name, output)
+        return _detail(store, row, None, time.time())
+
+    @app.get("/jobs", response_model=JobList, responses=common)
+    def list_jobs(state: JobState | None = Query(None, description="only jobs in this state"),  # noqa: B008
+                  limit: int = Query(200, ge=1, le=10000)) -> dict[str, Any]:
+        """Job summaries, newest first."""
+        now = time.time()
+        jobs = []
+        for row in store.list_jobs(state.value if state else None, limit):
+            s = _summary(store, row, now)
+            s.pop("_counts")
+            jobs.append(s)
+        return {"jobs": jobs}
+
+    @app.get("/jobs/{job_id}", response_model=JobDetail, responses={**common, 404: {"model": ErrorOut}})
+    def get_job(job_id: str) -> dict[str, Any]:
+        """State, blocks done of total, segments per second, elapsed, ETA and per-block errors."""
+        row = store.get_job(job_id)
+        if row is None:
+            raise _err(404, f"no job {job_id!r}")
+        live = scheduler.live.get(job_id) if scheduler is not None else None
+        return _detail(store, row, live, time.time())
+
+    @app.post("/jobs/{job_id}/cancel", response_model=JobDetail, dependencies=[Depends(need_token)],
+              responses={**common, **write_responses, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}})
+    def cancel(job_id: str) -> dict[str, Any]:
+        """Cancel a job: a queued one at once, a running one at its driver's next step."""
+        row = store.get_job(job_id)
+        if row is None:
+            raise _err(404, f"no job {job_id!r}")
+        if row["state"] in TERMINAL_JOB_STATES:
+            raise _err(409, f"job {job_id} is already {row['state']}")
+        store.request_cancel(job_id, time.time())
+        return _detail(store, store.get_job(job_id), None, time.time())  # type: ignore[arg-type]
+
+    @app.get("/jobs/{job_id}/preview.png", response_class=Response,
+             responses={200: {"content": {"image/png": {}}, "description": "sRGB PNG"},
+                        **common, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}})
+    def preview(job_id: str, width: int = Query(256, ge=16, le=2048),
+                height: int = Query(256, ge=16, le=2048)) -> Response:
+        """The job's store rendered as far as it is done (409 while nothing is)."""
+        row = store.get_job(job_id)
+        if row is None:
+            raise _err(404, f"no job {job_id!r}")
+        try:
+            data = previewer.png(row["output"], width, height)
+        except _NotYet as exc:
+            raise _err(409, str(exc)) from None
+        except AvrclError as exc:
+            raise _err(409, f"cannot render the store yet: {exc}") from None
+        return Response(data, media_type="image/png")
+
+    @app.get("/healthz", response_model=Health, responses=common)
+    def healthz() -> dict[str, Any]:
+        """Liveness: the database answers; the scheduler's state."""
+        store.count_unfinished()
+        sched = scheduler.describe() if scheduler is not None else {"running": False}
+        ok = scheduler is None or (scheduler.running and not scheduler.executor_error)
+        return {"status": "ok" if ok else "degraded", "version": __version__, "database": str(store.path),
+                "scheduler": sched}
+
+    @app.get("/metrics", response_class=PlainTextResponse,
+             responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format 0.0.4"},
+                        **common})
+    def metrics() -> PlainTextResponse:
+        """Prometheus metrics."""
+        return PlainTextResponse(metrics_text(store, scheduler), media_type="text/plain; version=0.0.4")
+
+    @app.get("/", response_class=HTMLResponse, responses={200: {"content": {"text/html": {}}}, **common})
+    def index() -> HTMLResponse:
+        """The status page."""
+        html = resources.files("avrcl.service").joinpath("static/index.html").read_text(encoding="utf-8")
+        return HTMLResponse(html)
+
+    app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
+    return app

@@ -1,0 +1,307 @@
+"""The service's sub-commands, as ``configure_<name>(parser)`` / ``<name>_command(args)`` pairs
+that ``avrcl.cli`` registers: ``serve``, ``submit``, ``status``, ``cancel``, ``jobs``.
+
+The client commands find the service from ``--url``, else ``$AVRCL_URL``, else the
+config (``--config`` / ``$AVRCL_SERVICE_CONFIG``); the token from ``--token-file``,
+else ``$AVRCL_TOKEN``, else the config's token file (the one ``serve`` creates).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from avrcl.errors import AvrclError
+
+from .config import load_config
+
+
+class ServiceUnavailable(AvrclError):
+    """The service cannot be reached or answered with an error."""
+
+
+# ------------------------------------------------------------------------------------
+# Client
+
+
+class ServiceClient:
+    """A small httpx client for the REST API; errors become :class:`ServiceUnavailable`."""
+
+    def __init__(self, url: str, token: str | None = None, timeout: float = 30.0) -> None:
+        import httpx
+
+        self.url = url.rstrip("/")
+        headers = {"Authorization": f"Bearer {token}"} if token else {}
+        self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
+
+    def request(self, method: str, path: str, **kw: Any) -> Any:
+        import httpx
+
+        try:
+            r = self._http.request(method, path, **kw)
+        except httpx.HTTPError as exc:
+            raise ServiceUnavailable(f"cannot reach the avrcl service at {self.url}: {exc} "
+                                     f"(is `avrcl serve` running? set --url or $AVRCL_URL)") from None
+        if r.status_code >= 400:
+            try:
+                detail = r.json().get("detail")
+            except ValueError:
+                detail = r.text[:200]
+            raise ServiceUnavailable(f"{method} {path}: HTTP {r.status_code}: {detail}")
+        return r.json()
+
+    def submit(self, spec: dict[str, Any], base_dir: str) -> dict[str, Any]:
+        return self.request("POST", "/jobs", json={"spec": spec, "base_dir": base_dir})
+
+    def job(self, job_id: str) -> dict[str, Any]:
+        return self.request("GET", f"/jobs/{job_id}")
+
+    def jobs(self, state: str | None = None) -> list[dict[str, Any]]:
+        return self.request("GET", "/jobs", params={"state": state} if state else None)["jobs"]
+
+    def cancel(self, job_id: str) -> dict[str, Any]:
+        return self.request("POST", f"/jobs/{job_id}/cancel")
+
+    def health(self) -> dict[str, Any]:
+        return self.request("GET", "/healthz")
+
+    def close(self) -> None:
+        self._http.close()
+
+
+def _client_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="service config TOML (default $AVRCL_SERVICE_CONFIG)")
+    p.add_argument("--url", default=None, help="service URL (default $AVRCL_URL, else from the config)")
+    p.add_argument("--token-file", default=None, help="file holding the bearer token (default $AVRCL_TOKEN, "
+                                                      "else the config's token file)")
+
+
+def client_from_args(args: argparse.Namespace) -> ServiceClient:
+    cfg = load_config(getattr(args, "config", None))
+    url = args.url or os.environ.get("AVRCL_URL") or cfg.url
+    token = None
+    if args.token_file:
+        try:
+            token = Path(args.token_file).read_text().strip()
+        except OSError as exc:
+            raise AvrclError(f"{args.token_file}: cannot read the token: {exc.strerror}") from None
+    else:
+        from .security import load_token
+
+        token = load_token(cfg.token_path, cfg.token_env)
+    return ServiceClient(url, token)
+
+
+def _fmt_s(s: float | None) -> str:
+    if s is None:
+        return "-"
+    s = int(round(s))
+    return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
+
+
+def _line(j: dict[str, Any]) -> str:
+    rate = "-" if j.get("segments_per_second") is None else f"{j['segments_per_second']:.0f} seg/s"
+    eta = "" if j["state"] in ("done", "failed", "cancelled") else f" eta {_fmt_s(j.get('eta_s'))}"
+    return (f"{j['id']}  {j['state']:<12} {j['blocks_done']:>6}/{j['blocks_total']:<6} "
+            f"{j['percent']:5.1f}%  {rate:>14}  elapsed {_fmt_s(j.get('elapsed_s'))}{eta}  {j['name']}")
+
+
+# ------------------------------------------------------------------------------------
+# serve
+
+
+def configure_serve(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default=None, help="service config TOML (default $AVRCL_SERVICE_CONFIG; "
+                                                  "deploy/service.toml is an annotated sample)")
+    p.add_argument("--host", default=None, help="bind address (default 127.0.0.1; any other needs the token "
+                                                "on every endpoint)")
+    p.add_argument("--port", type=int, default=None, help="port (default 8642; 0 picks a free one and prints it)")
+    p.add_argument("--fd", type=int, default=None, help="serve on this already bound socket (file descriptor)")
+    p.add_argument("--state-dir", default=None, help="database and token folder")
+    p.add_argument("--database", default=None, help="SQLite job database (default STATE_DIR/jobs.sqlite)")
+    p.add_argument("--data-root", action="append", default=None, dest="data_roots",
+                   help="folder jobs may read and write under (repeatable; replaces the config's)")
+    p.add_argument("--executor", choices=("local", "dask", "slurm", "pbs"), default=None)
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (slurm/pbs: jobs)")
+    p.add_argument("--dask-scheduler", default=None, help="Dask scheduler address or scheduler file")
+    p.add_argument("--lease-seconds", type=float, default=None, help="claim lease (default 30 s)")
+    p.add_argument("--max-attempts", type=int, default=None, help="attempts per block before the job fails")
+    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+
+
+def serve_command(args: argparse.Namespace) -> int:
+    from .server import serve
+
+    cfg = load_config(args.config)
+    cfg = cfg.with_(host=args.host, port=args.port, state_dir=args.state_dir, database=args.database,
+                    data_roots=tuple(args.data_roots) if args.data_roots else None, executor=args.executor,
+                    workers=args.workers, dask_scheduler=args.dask_scheduler,
+                    lease_seconds=args.lease_seconds, max_attempts=args.max_attempts)
+    cfg = cfg.validate()
+    import logging
+
+    logging.getLogger("avrcl").setLevel(args.log_level.upper())
+    if not logging.getLogger().handlers:
+        logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    serve(cfg, fd=args.fd, log_level=args.log_level)
+    return 0
+
+
+# ------------------------------------------------------------------------------------
+# submit / status / cancel / jobs
+
+
+def configure_submit(p: argparse.ArgumentParser) -> None:
+    p.add_argument("job", help="job file (TOML); relative paths in it resolve against its folder")
+    p.add_argument("--wait", action="store_true", help="follow the job until it ends; exit 1 unless done")
+    p.add_argument("--json", action="store_true", help="print the job as JSON")
+    _client_args(p)
+
+
+def submit_command(args: argparse.Namespace) -> int:
+    path = Path(args.job)
+    try:
+        with path.open("rb") as f:
+            spec = tomllib.load(f)
+    except FileNotFoundError:
+        raise AvrclError(f"{path}: job file not found") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise AvrclError(f"{path}: not valid TOML: {exc}") from None
+    client = client_from_args(args)
+    try:
+        job = client.submit(spec, str(path.resolve().parent))
+        if args.json and not args.wait:
+            print(json.dumps(job, indent=2))
+        else:
+            print(f"submitted {job['id']} ({job['name']} -> {job['output']})")
+        if not args.wait:
+            return 0
+        return _follow(client, job["id"], args.json)
+    finally:
+        client.close()
+
+
+def _follow(client: ServiceClient, job_id: str, as_json: bool, poll: float = 1.0) -> int:
+    last = ""
+    while True:
+        j = client.job(job_id)
+        line = _line(j)
+        if line != last and not as_json:
+            print(line, flush=True)
+            last = line
+        if j["state"] in ("done", "failed", "cancelled"):
+            if as_json:
+                print(json.dumps(j, indent=2))
+            elif j.get("reason"):
+                print(f"{j['state']}: {j['reason']}", file=sys.stderr)
+            return 0 if j["state"] == "done" else 1
+        time.sleep(poll)
+
+
+def configure_status(p: argparse.ArgumentParser) -> None:
+    p.add_argument("job", nargs="?", default=None, help="job id (default: the service and every job)")
+    p.add_argument("--json", action="store_true")
+    _client_args(p)
+
+
+def status_command(args: argparse.Namespace) -> int:
+    client = client_from_args(args)
+    try:
+        if args.job is None:
+            health = client.health()
+            jobs = client.jobs()
+            if args.json:
+                print(json.dumps({"health": health, "jobs": jobs}, indent=2))
+                return 0
+            sch = health["scheduler"]
+            print(f"service {client.url}: {health['status']} (avrcl {health['version']}, "
+                  f"executor {sch.get('executor', '?')}, job running: {sch.get('current_job') or 'none'})")
+            for j in jobs:
+                print(_line(j))
+            return 0
+        j = client.job(args.job)
+        if args.json:
+            print(json.dumps(j, indent=2))
+            return 0
+        print(_line(j))
+        b = j["blocks"]
+        print(f"  blocks: {b['done']} done, {b['running']} running, {b['pending']} pending, {b['failed']} failed "
+              f"of {b['total']} ({j['blocks_skipped']} found in the store at start)")
+        print(f"  output: {j['output']}")
+        if j.get("reason"):
+            print(f"  reason: {j['reason']}")
+        for e in j["errors"][-20:]:
+            print(f"  block {e['block']} attempt {e['attempt']}: {e['error']}")
+        return 0
+    finally:
+        client.close()
+
+
+def configure_cancel(p: argparse.ArgumentParser) -> None:
+    p.add_argument("job", help="job id")
+    _client_args(p)
+
+
+def cancel_command(args: argparse.Namespace) -> int:
+    client = client_from_args(args)
+    try:
+        j = client.cancel(args.job)
+        print(f"{j['id']}: {j['state']}" + (" (cancel requested)" if j["cancel_requested"]
+                                           and j["state"] != "cancelled" else ""))
+        return 0
+    finally:
+        client.close()
+
+
+def configure_jobs(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--state", default=None, choices=("queued", "partitioning", "voxelizing", "done", "failed",
+                                                     "cancelled"))
+    p.add_argument("--json", action="store_true")
+    _client_args(p)
+
+
+def jobs_command(args: argparse.Namespace) -> int:
+    client = client_from_args(args)
+    try:
+        jobs = client.jobs(args.state)
+        if args.json:
+            print(json.dumps(jobs, indent=2))
+        elif not jobs:
+            print("no jobs")
+        else:
+            for j in jobs:
+                print(_line(j))
+        return 0
+    finally:
+        client.close()
+
+
+COMMANDS = {
+    "serve": ("run the preprocessing service (REST API + scheduler)", configure_serve, serve_command),
+    "submit": ("submit a job file to the service", configure_submit, submit_command),
+    "status": ("the service's state, or one job's", configure_status, status_command),
+    "cancel": ("cancel a job", configure_cancel, cancel_command),
+    "jobs": ("list the service's jobs", configure_jobs, jobs_command),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m avrcl.service COMMAND``: the same commands without the avrcl CLI."""
+    parser = argparse.ArgumentParser(prog="python -m avrcl.service")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name, (help_, configure, handler) in COMMANDS.items():
+        sp = sub.add_parser(name, help=help_, description=help_)
+        configure(sp)
+        sp.set_defaults(handler=handler)
+    args = parser.parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except AvrclError as exc:
+        print(f"avrcl {args.command}: error: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,368 @@
+"""The job store: an embedded SQLite database (WAL) that survives restarts.
+
+Nothing here assumes one process. Every state change is one atomic statement of the
+form ``UPDATE ... WHERE state IN (allowed sources) [AND owner = me]`` (sources from
+:mod:`avrcl.service.state`), or a ``BEGIN IMMEDIATE`` transaction where a change
+spans statements, so several coordinators (threads or processes, on one host: SQLite
+needs a local file system) can share one database. Claims carry a lease: a job or
+block claimed by a coordinator that stops renewing it (crashed) is claimed again
+once the lease has expired.
+
+Times are seconds since the epoch (``time.time()``), passed in by the caller so the
+queue logic can be tested with a fake clock.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from .state import (
+    ACTIVE_JOB_STATES,
+    TERMINAL_JOB_STATES,
+    BlockCounts,
+    BlockState,
+    JobState,
+    block_after_failure,
+    block_sources,
+    job_sources,
+)
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS jobs (
+    seq INTEGER PRIMARY KEY AUTOINCREMENT,      -- submission order
+    id TEXT NOT NULL UNIQUE,
+    name TEXT NOT NULL,
+    spec TEXT NOT NULL,                          -- JSON: the job table as submitted
+    base_dir TEXT NOT NULL,                      -- relative job paths resolve here
+    output TEXT NOT NULL,                        -- the store path (real path)
+    state TEXT NOT NULL,
+    reason TEXT,                                 -- why it failed / was cancelled
+    cancel_requested INTEGER NOT NULL DEFAULT 0,
+    owner TEXT,                                  -- coordinator holding the lease
+    lease_expires REAL,
+    claims INTEGER NOT NULL DEFAULT 0,           -- times a coordinator took it
+    submitted_at REAL NOT NULL,
+    started_at REAL,
+    run_started_at REAL,                         -- this claim's voxelizing start
+    run_blocks_done INTEGER NOT NULL DEFAULT 0,  -- blocks finished since run_started_at
+    finished_at REAL,
+    n_blocks INTEGER,
+    n_segments INTEGER,
+    blocks_skipped INTEGER NOT NULL DEFAULT 0,   -- found done in the store when (re)started
+    updated_at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS jobs_state ON jobs(state, seq);
+CREATE TABLE IF NOT EXISTS blocks (
+    job_id TEXT NOT NULL,
+    key TEXT NOT NULL,                           -- JSON of the pipeline's block key
+    seq INTEGER NOT NULL,                        -- partition order
+    state TEXT NOT NULL,
+    attempts INTEGER NOT NULL DEFAULT 0,
+    owner TEXT,
+    lease_expires REAL,
+    started_at REAL,
+    finished_at REAL,
+    seconds REAL,                                -- worker time of the successful attempt
+    error TEXT,                                  -- last error
+    PRIMARY KEY (job_id, key)
+);
+CREATE INDEX IF NOT EXISTS blocks_state ON blocks(job_id, state, seq);
+CREATE TABLE IF NOT EXISTS block_errors (
+    job_id TEXT NOT NULL,
+    key TEXT NOT NULL,
+    attempt INTEGER NOT NULL,
+    error TEXT NOT NULL,
+    at REAL NOT NULL
+);
+CREATE INDEX IF NOT EXISTS block_errors_job ON block_errors(job_id, key);
+"""
+
+_ACTIVE = tuple(s.value for s in ACTIVE_JOB_STATES)
+_TERMINAL = tuple(s.value for s in TERMINAL_JOB_STATES)
+
+
+def key_text(key: Any) -> str:
+    """The database text of a block key (tuples of ints become ``[bx,by,bz]``)."""
+    return json.dumps(list(key) if isinstance(key, tuple | list) else key, separators=(",", ":"))
+
+
+def _in(values: Sequence[str]) -> str:
+    return "(" + ",".join("?" * len(values)) + ")"
+
+
+class JobStore:
+    """The SQLite job database; one connection per thread, safe across processes."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._local = threading.local()
+        c = self._conn()
+        c.executescript(_SCHEMA)
+        row = c.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+        if row is None:
+            c.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+        elif int(row[0]) != SCHEMA_VERSION:
+            from avrcl.errors import AvrclError
+
+            raise AvrclError(f"{self.path}: job database schema {row[0]}, this avrcl reads {SCHEMA_VERSION}")
+
+    def _conn(self) -> sqlite3.Connection:
+        c = getattr(self._local, "conn", None)
+        if c is None:
+            # isolation_level=None: autocommit; multi-statement changes use BEGIN IMMEDIATE
+            # (take the write lock up front, so two writers never deadlock on upgrade).
+            c = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
+            c.row_factory = sqlite3.Row
+            c.execute("PRAGMA journal_mode=WAL")
+            c.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across process crashes
+            c.execute("PRAGMA busy_timeout=30000")
+            self._local.conn = c
+        return c
+
+    def close(self) -> None:
+        c = getattr(self._local, "conn", None)
+        if c is not None:
+            c.close()
+            self._local.conn = None
+
+    class _Tx:
+        def __init__(self, c: sqlite3.Connection) -> None:
+            self.c = c
+
+        def __enter__(self) -> sqlite3.Connection:
+            self.c.execute("BEGIN IMMEDIATE")
+            return self.c
+
+        def __exit__(self, exc_type, exc, tb) -> None:
+            self.c.execute("ROLLBACK" if exc_type else "COMMIT")
+
+    def _tx(self) -> JobStore._Tx:
+        return JobStore._Tx(self._conn())
+
+    # ---- jobs: submission and queries ---------------------------------------------
+    def submit(self, job_id: str, name: str, spec: dict[str, Any], base_dir: str, output: str,
+               now: float) -> dict[str, Any]:
+        self._conn().execute(
+            "INSERT INTO jobs (id, name, spec, base_dir, output, state, submitted_at, updated_at) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (job_id, name, json.dumps(spec, sort_keys=True), base_dir, output, JobState.QUEUED.value, now, now),
+        )
+        return self.get_job(job_id)  # type: ignore[return-value]
+
+    def get_job(self, job_id: str) -> dict[str, Any] | None:
+        row = self._conn().execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
+        return dict(row) if row else None
+
+    def list_jobs(self, state: str | None = None, limit: int = 1000) -> list[dict[str, Any]]:
+        if state:
+            rows = self._conn().execute("SELECT * FROM jobs WHERE state=? ORDER BY seq DESC LIMIT ?",
+                                        (state, limit))
+        else:
+            rows = self._conn().execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,))
+        return [dict(r) for r in rows]
+
+    def unfinished_with_output(self, output: str) -> str | None:
+        """Id of a queued or active job writing ``output``, if any."""
+        row = self._conn().execute(
+            f"SELECT id FROM jobs WHERE output=? AND state NOT IN {_in(_TERMINAL)} LIMIT 1",
+            (output, *_TERMINAL)).fetchone()
+        return row[0] if row else None
+
+    def count_unfinished(self) -> int:
+        return self._conn().execute(f"SELECT COUNT(*) FROM jobs WHERE state NOT IN {_in(_TERMINAL)}",
+                                    _TERMINAL).fetchone()[0]
+
+    # ---- jobs: the coordinator's side ----------------------------------------------
+    def claim_job(self, owner: str, lease: float, now: float) -> dict[str, Any] | None:
+        """Atomically take the oldest queued job, or an active one whose lease expired."""
+        src = job_sources(JobState.PARTITIONING)
+        active = [s for s in src if s in _ACTIVE]
+        cond = f"(state=? OR (state IN {_in(active)} AND lease_expires < ?))"
+        args = (JobState.QUEUED.value, *active, now)
+        row = self._conn().execute(
+            f"UPDATE jobs SET state=?, owner=?, lease_expires=?, claims=claims+1, "
+            f"started_at=COALESCE(started_at, ?), run_started_at=NULL, run_blocks_done=0, updated_at=? "
+            f"WHERE id=(SELECT id FROM jobs WHERE {cond} ORDER BY seq LIMIT 1) AND {cond} RETURNING *",
+            (JobState.PARTITIONING.value, owner, now + lease, now, now, *args, *args),
+        ).fetchone()
+        return dict(row) if row else None
+
+    def renew(self, owner: str, lease: float, now: float) -> None:
+        """Heartbeat: extend every lease ``owner`` holds."""
+        with self._tx() as c:
+            c.execute(f"UPDATE jobs SET lease_expires=? WHERE owner=? AND state IN {_in(_ACTIVE)}",
+                      (now + lease, owner, *_ACTIVE))
+            c.execute("UPDATE blocks SET lease_expires=? WHERE owner=? AND state=?",
+                      (now + lease, owner, BlockState.RUNNING.value))
+
+    def owns(self, job_id: str, owner: str) -> bool:
+        row = self._conn().execute(
+            f"SELECT 1 FROM jobs WHERE id=? AND owner=? AND state IN {_in(_ACTIVE)}",
+            (job_id, owner, *_ACTIVE)).fetchone()
+        return row is not None
+
+    def start_voxelizing(self, job_id: str, owner: str, n_blocks: int, n_segments: int,
+                         skipped: int, now: float) -> bool:
+        src = job_sources(JobState.VOXELIZING)
+        cur = self._conn().execute(
+            f"UPDATE jobs SET state=?, n_blocks=?, n_segments=?, blocks_skipped=?, run_started_at=?, "
+            f"run_blocks_done=0, updated_at=? WHERE id=? AND owner=? AND state IN {_in(src)}",
+            (JobState.VOXELIZING.value, n_blocks, n_segments, skipped, now, now, job_id, owner, *src))
+        return cur.rowcount == 1
+
+    def finish_job(self, job_id: str, owner: str | None, state: JobState, reason: str | None,
+                   now: float) -> bool:
+        """End a job (DONE/FAILED/CANCELLED); its running blocks go back to pending."""
+        src = job_sources(state)
+        with self._tx() as c:
+            own = "" if owner is None else " AND owner=?"
+            cur = c.execute(
+                f"UPDATE jobs SET state=?, reason=?, finished_at=?, owner=NULL, lease_expires=NULL, "
+                f"updated_at=? WHERE id=? AND state IN {_in(src)}{own}",
+                (state.value, reason, now, now, job_id, *src, *(() if owner is None else (owner,))))
+            if cur.rowcount != 1:
+                return False
+            c.execute("UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
+                      "WHERE job_id=? AND state=?", (BlockState.PENDING.value, job_id, BlockState.RUNNING.value))
+        return True
+
+    def release_job(self, job_id: str, owner: str, now: float) -> None:
+        """A graceful stop: hand the job back to the queue at once (no lease wait); running
+        blocks return to pending without spending an attempt."""
+        with self._tx() as c:
+            c.execute(f"UPDATE jobs SET lease_expires=?, updated_at=? WHERE id=? AND owner=? "
+                      f"AND state IN {_in(_ACTIVE)}", (now, now, job_id, owner, *_ACTIVE))
+            c.execute("UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
+                      "WHERE job_id=? AND owner=? AND state=?",
+                      (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
+
+    def request_cancel(self, job_id: str, now: float) -> str | None:
+        """Cancel: a queued job ends at once, an active one is flagged for its driver.
+
+        Returns the job's state afterwards, or None when there is no such job.
+        """
+        with self._tx() as c:
+            row = c.execute("SELECT state FROM jobs WHERE id=?", (job_id,)).fetchone()
+            if row is None:
+                return None
+            if row[0] == JobState.QUEUED:
+                c.execute("UPDATE jobs SET state=?, reason=?, finished_at=?, updated_at=? WHERE id=? AND state=?",
+                          (JobState.CANCELLED.value, "cancelled on request", now, now, job_id,
+                           JobState.QUEUED.value))
+                return JobState.CANCELLED.value
+            if row[0] in _ACTIVE:
+                c.execute("UPDATE jobs SET cancel_requested=1, updated_at=? WHERE id=?", (now, job_id))
+            return row[0]
+
+    # ---- blocks -----------------------------------------------------------------------
+    def reconcile_blocks(self, job_id: str, keys: Sequence[str], pending: Iterable[str], now: float) -> int:
+        """Make the block rows agree with the store: insert missing rows, mark DONE the blocks the
+        store holds, send DONE rows the store lacks back to PENDING. Returns how many are done."""
+        pending = set(pending)
+        with self._tx() as c:
+            c.executemany(
+                "INSERT OR IGNORE INTO blocks (job_id, key, seq, state) VALUES (?, ?, ?, ?)",
+                [(job_id, k, i, BlockState.PENDING.value) for i, k in enumerate(keys)])
+            have_done = [k for k in keys if k not in pending]
+            c.executemany(
+                f"UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, finished_at=COALESCE(finished_at, ?) "
+                f"WHERE job_id=? AND key=? AND state IN {_in(block_sources(BlockState.DONE))}",
+                [(BlockState.DONE.value, now, *[job_id, k], *block_sources(BlockState.DONE)) for k in have_done])
+            c.executemany(
+                "UPDATE blocks SET state=?, finished_at=NULL WHERE job_id=? AND key=? AND state=?",
+                [(BlockState.PENDING.value, job_id, k, BlockState.DONE.value) for k in pending])
+            n = c.execute("SELECT COUNT(*) FROM blocks WHERE job_id=? AND state=?",
+                          (job_id, BlockState.DONE.value)).fetchone()[0]
+        return int(n)
+
+    def claim_blocks(self, job_id: str, owner: str, n: int, lease: float, max_attempts: int,
+                     now: float) -> list[tuple[str, int]]:
+        """Atomically claim up to ``n`` pending blocks (or running ones whose lease expired:
+        their attempt is lost and recorded). Returns (key, attempt number) pairs."""
+        if n <= 0:
+            return []
+        run, pend, fail = BlockState.RUNNING.value, BlockState.PENDING.value, BlockState.FAILED.value
+        expired = "state=? AND lease_expires < ?"
+        with self._tx() as c:
+            lost = c.execute(f"SELECT key, attempts FROM blocks WHERE job_id=? AND {expired}",
+                             (job_id, run, now)).fetchall()
+            c.executemany("INSERT INTO block_errors VALUES (?, ?, ?, ?, ?)",
+                          [(job_id, k, a, "lease expired: the coordinator or worker was lost", now)
+                           for k, a in lost])
+            c.execute(f"UPDATE blocks SET state=?, owner=NULL, error=? WHERE job_id=? AND {expired} "
+                      f"AND attempts >= ?", (fail, "lease expired on every attempt", job_id, run, now, max_attempts))
+            cond = f"attempts < ? AND (state=? OR ({expired}))"
+            args = (max_attempts, pend, run, now)
+            rows = c.execute(
+                f"UPDATE blocks SET state=?, attempts=attempts+1, owner=?, lease_expires=?, started_at=? "
+                f"WHERE job_id=? AND key IN (SELECT key FROM blocks WHERE job_id=? AND {cond} "
+                f"ORDER BY seq LIMIT ?) AND {cond} RETURNING key, attempts, seq",
+                (run, owner, now + lease, now, job_id, job_id, *args, n, *args)).fetchall()
+        return [(r[0], int(r[1])) for r in sorted(rows, key=lambda r: r[2])]
+
+    def block_failed(self, job_id: str, key: str, owner: str, attempt: int, error: str,
+                     max_attempts: int, now: float) -> BlockState | None:
+        """Record a failed attempt; the block is retried or fails for good. None when the
+        block was not ours to fail (claimed by someone else meanwhile)."""
+        new = block_after_failure(attempt, max_attempts)
+        with self._tx() as c:
+            cur = c.execute(
+                "UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, error=? "
+                "WHERE job_id=? AND key=? AND owner=? AND attempts=? AND state=?",
+                (new.value, error, job_id, key, owner, attempt, BlockState.RUNNING.value))
+            if cur.rowcount != 1:
+                return None
+            c.execute("INSERT INTO block_errors VALUES (?, ?, ?, ?, ?)", (job_id, key, attempt, error, now))
+        return new
+
+    def blocks_done(self, job_id: str, owner: str, done: Sequence[tuple[str, int, float]], now: float) -> int:
+        """Mark blocks DONE after their records reached the manifest: (key, attempt, seconds)."""
+        src = block_sources(BlockState.DONE)
+        with self._tx() as c:
+            n = 0
+            for key, attempt, secs in done:
+                cur = c.execute(
+                    f"UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, finished_at=?, seconds=? "
+                    f"WHERE job_id=? AND key=? AND owner=? AND attempts=? AND state IN {_in(src)}",
+                    (BlockState.DONE.value, now, secs, job_id, key, owner, attempt, *src))
+                n += cur.rowcount
+            c.execute("UPDATE jobs SET run_blocks_done=run_blocks_done+?, updated_at=? WHERE id=?",
+                      (n, now, job_id))
+        return n
+
+    def block_counts(self, job_id: str) -> BlockCounts:
+        rows = self._conn().execute("SELECT state, COUNT(*) FROM blocks WHERE job_id=? GROUP BY state",
+                                    (job_id,)).fetchall()
+        return BlockCounts(**{r[0]: int(r[1]) for r in rows})
+
+    def block_errors(self, job_id: str, limit: int = 200) -> list[dict[str, Any]]:
+        rows = self._conn().execute(
+            "SELECT key, attempt, error, at FROM block_errors WHERE job_id=? ORDER BY at, key, attempt LIMIT ?",
+            (job_id, limit)).fetchall()
+        return [dict(r) for r in rows]
+
+    def failed_blocks(self, job_id: str) -> list[dict[str, Any]]:
+        rows = self._conn().execute(
+            "SELECT key, attempts, error FROM blocks WHERE job_id=? AND state=? ORDER BY seq",
+            (job_id, BlockState.FAILED.value)).fetchall()
+        return [dict(r) for r in rows]
+
+    # ---- metrics ------------------------------------------------------------------
+    def metrics(self) -> dict[str, Any]:
+        c = self._conn()
+        jobs = {r[0]: int(r[1]) for r in c.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
+        blocks = {r[0]: int(r[1]) for r in c.execute("SELECT state, COUNT(*) FROM blocks GROUP BY state")}
+        secs = c.execute("SELECT COUNT(seconds), COALESCE(SUM(seconds), 0) FROM blocks WHERE seconds IS NOT NULL"
+                         ).fetchone()
+        errors = c.execute("SELECT COUNT(*) FROM block_errors").fetchone()[0]
+        return {"jobs": jobs, "blocks": blocks, "block_seconds_count": int(secs[0]),
+                "block_seconds_sum": float(secs[1]), "block_errors": int(errors)}

@@ -1,0 +1,332 @@
+"""The coordinator: claims jobs from the database and farms their blocks to an executor.
+
+One :class:`Scheduler` per service process drives one job at a time (several
+services may share a database; each claims its own jobs). For a job it runs the
+pipeline's stages in order: ``partition_job`` and ``prepare_store`` here, in the
+coordinator; ``pending_blocks`` to learn what the store already holds (so a resumed
+job skips those); then every pending block as a ``voxelize_block`` task on the
+executor, claimed in the database with a lease; finished blocks' records go to
+``commit_blocks`` (this process is the single manifest writer) in batches, and only
+then are the blocks marked done. What to do next is decided by the pure
+:func:`avrcl.service.state.step`.
+
+A heartbeat thread renews the leases. If this process dies, its leases expire and
+another (or a restarted) service claims the job again and resumes it.
+
+Fault injection for tests (``TestHooks``), read from the environment of the
+*service* process and shipped to the workers with each task:
+``AVRCL_SERVICE_FAIL_BLOCKS`` a JSON list of block keys that always fail,
+``AVRCL_SERVICE_BLOCK_DELAY`` seconds each block sleeps before it runs.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import importlib
+import json
+import logging
+import os
+import socket
+import threading
+import time
+import uuid
+from concurrent.futures.process import BrokenProcessPool
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from avrcl.errors import AvrclError
+
+from .config import ServiceConfig
+from .db import JobStore, key_text
+from .executors import Executor, make_executor, run_block
+from .state import (
+    CancelInFlight,
+    Claim,
+    Commit,
+    Finish,
+    JobState,
+    JobView,
+    step,
+)
+from .validation import validate_job
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TestHooks:
+    """Fault injection (tests only): blocks that always fail, a delay per block."""
+
+    __test__ = False  # not a pytest class
+
+    fail: tuple[str, ...] = ()
+    delay: float = 0.0
+
+    @classmethod
+    def from_env(cls, env: dict[str, str] | None = None) -> TestHooks:
+        env = os.environ if env is None else env
+        raw = env.get("AVRCL_SERVICE_FAIL_BLOCKS", "").strip()
+        fail: tuple[str, ...] = ()
+        if raw:
+            fail = tuple(key_text(tuple(k) if isinstance(k, list) else k) for k in json.loads(raw))
+        return cls(fail, float(env.get("AVRCL_SERVICE_BLOCK_DELAY", "0") or 0))
+
+    def as_dict(self) -> dict[str, Any] | None:
+        if not self.fail and not self.delay:
+            return None
+        return {"fail": list(self.fail), "delay": self.delay}
+
+
+def _error_text(exc: BaseException) -> str:
+    msg = str(exc).strip()
+    name = type(exc).__name__
+    if isinstance(exc, BrokenProcessPool):
+        return "worker process died mid-block (killed or crashed); attempt lost"
+    return f"{name}: {msg}" if msg else name
+
+
+@dataclass
+class _Task:
+    key: str
+    attempt: int
+
+
+@dataclass
+class _Finished:
+    key: str
+    attempt: int
+    seconds: float
+    records: list[Any] = field(default_factory=list)
+
+
+class Scheduler:
+    """Claims queued (or orphaned) jobs and runs them; ``start()`` it in a service."""
+
+    def __init__(self, store: JobStore, config: ServiceConfig, *, executor: Executor | None = None,
+                 owner: str | None = None, hooks: TestHooks | None = None) -> None:
+        self.store = store
+        self.config = config
+        self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
+        self.hooks = hooks if hooks is not None else TestHooks.from_env()
+        self._executor = executor
+        self.executor_error: str | None = None
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self.current_job: str | None = None
+        self.live: dict[str, dict[str, Any]] = {}  # job id -> latest stage progress
+        self.stats = {"blocks_submitted": 0, "blocks_finished": 0, "commits": 0, "commit_seconds": 0.0}
+
+    # ---- lifecycle -------------------------------------------------------------------
+    def start(self) -> None:
+        for name, target in (("avrcl-scheduler", self._loop), ("avrcl-heartbeat", self._heartbeat)):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+
+    def stop(self, timeout: float = 30.0) -> None:
+        """Stop claiming, hand the current job back to the queue, close the executor."""
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout)
+        self._threads.clear()
+        if self._executor is not None:
+            self._executor.close()
+            self._executor = None
+
+    @property
+    def running(self) -> bool:
+        return any(t.is_alive() for t in self._threads)
+
+    def executor(self) -> Executor:
+        if self._executor is None:
+            self._executor = make_executor(self.config)
+            self.executor_error = None
+        return self._executor
+
+    def describe(self) -> dict[str, Any]:
+        ex = self._executor.describe() if self._executor is not None else {"executor": self.config.executor}
+        return {"owner": self.owner, "running": self.running, "current_job": self.current_job,
+                "executor_error": self.executor_error, **ex}
+
+    def _loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                if not self.run_once():
+                    self._stop.wait(self.config.poll_seconds)
+            except Exception:  # a bug must not kill the service's only scheduler thread
+                log.exception("scheduler loop error")
+                self._stop.wait(1.0)
+
+    def _heartbeat(self) -> None:
+        period = self.config.lease_seconds / 3
+        while not self._stop.wait(period):
+            try:
+                self.store.renew(self.owner, self.config.lease_seconds, time.time())
+            except Exception:
+                log.exception("lease renewal failed")
+
+    # ---- one job -------------------------------------------------------------------
+    def run_once(self) -> bool:
+        """Claim and run one job to its end (or until stopped); False when none was queued."""
+        try:
+            ex = self.executor()
+        except Exception as exc:
+            self.executor_error = _error_text(exc)
+            log.error("cannot start the %s executor: %s", self.config.executor, self.executor_error)
+            self._stop.wait(5.0)
+            return False
+        row = self.store.claim_job(self.owner, self.config.lease_seconds, time.time())
+        if row is None:
+            return False
+        self.current_job = row["id"]
+        try:
+            self._drive(row, ex)
+        except Exception as exc:
+            log.exception("job %s: internal error", row["id"])
+            self.store.finish_job(row["id"], self.owner, JobState.FAILED, f"internal error: {_error_text(exc)}",
+                                  time.time())
+        finally:
+            self.current_job = None
+            self.live.pop(row["id"], None)
+        return True
+
+    def _finish(self, jid: str, state: JobState, reason: str | None) -> None:
+        if not self.store.finish_job(jid, self.owner, state, reason, time.time()):
+            log.warning("job %s: could not record %s (lease lost?)", jid, state)
+        else:
+            log.info("job %s: %s%s", jid, state.value, f" ({reason})" if reason else "")
+
+    def _drive(self, row: dict[str, Any], ex: Executor) -> None:
+        jid = row["id"]
+        if row["cancel_requested"]:
+            self._finish(jid, JobState.CANCELLED, "cancelled on request")
+            return
+        try:
+            job, _ = validate_job(json.loads(row["spec"]), row["base_dir"], self.config)
+        except AvrclError as exc:
+            self._finish(jid, JobState.FAILED, f"job no longer valid: {exc}")
+            return
+        pipe = importlib.import_module(self.config.pipeline)
+
+        def on_progress(info: dict[str, Any]) -> None:
+            self.live[jid] = dict(info)
+
+        try:
+            part = pipe.partition_job(job, progress=on_progress)
+            pipe.prepare_store(job, part)
+            pending = [key_text(k) for k in pipe.pending_blocks(job)]
+        except Exception as exc:
+            self._finish(jid, JobState.FAILED, f"partitioning failed: {_error_text(exc)}")
+            return
+        keymap = {key_text(k): k for k in part.blocks}
+        now = time.time()
+        done = self.store.reconcile_blocks(jid, list(keymap), pending, now)
+        if not self.store.start_voxelizing(jid, self.owner, len(keymap), int(part.n_segments), done, now):
+            log.warning("job %s: lost before voxelizing (cancelled or lease taken)", jid)
+            return
+        log.info("job %s: %d blocks, %d already in the store", jid, len(keymap), done)
+        self._voxelize(jid, job, keymap, pipe, ex)
+
+    def _voxelize(self, jid: str, job: Any, keymap: dict[str, Any], pipe: Any, ex: Executor) -> None:
+        cfg = self.config
+        in_flight: dict[cf.Future, _Task] = {}
+        finished: list[_Finished] = []
+        last_commit = time.monotonic()
+        first_failure: str | None = None
+        hooks = self.hooks.as_dict()
+
+        def commit() -> bool:
+            nonlocal last_commit
+            if not finished:
+                return True
+            if not self.store.owns(jid, self.owner):  # someone else is the manifest writer now
+                return False
+            t0 = time.perf_counter()
+            pipe.commit_blocks(job, [r for f in finished for r in f.records])
+            self.store.blocks_done(jid, self.owner, [(f.key, f.attempt, f.seconds) for f in finished],
+                                   time.time())
+            self.stats["commits"] += 1
+            self.stats["commit_seconds"] += time.perf_counter() - t0
+            finished.clear()
+            last_commit = time.monotonic()
+            return True
+
+        def drop_in_flight() -> None:
+            for fut in in_flight:
+                ex.cancel(fut)
+            in_flight.clear()
+
+        while True:
+            if self._stop.is_set():
+                drop_in_flight()
+                commit()
+                self.store.release_job(jid, self.owner, time.time())
+                log.info("job %s: handed back to the queue (service stopping)", jid)
+                return
+            if not self.store.owns(jid, self.owner):
+                drop_in_flight()
+                log.warning("job %s: lease lost; another coordinator has it", jid)
+                return
+            row = self.store.get_job(jid)
+            counts = self.store.block_counts(jid)
+            free = ex.free_slots()  # excludes our own in-flight tasks
+            view = JobView(counts=counts, in_flight=len(in_flight), capacity=len(in_flight) + max(0, free),
+                           uncommitted=len(finished),
+                           commit_due=time.monotonic() - last_commit >= cfg.commit_interval,
+                           cancel_requested=bool(row and row["cancel_requested"]), fail_fast=cfg.fail_fast,
+                           first_failure=first_failure)
+            if counts.failed and first_failure is None:  # failed by a lease sweep or an earlier run
+                fb = self.store.failed_blocks(jid)
+                if fb:
+                    first_failure = (f"block {fb[0]['key']} failed after {fb[0]['attempts']} attempt(s): "
+                                     f"{fb[0]['error']}")
+                view = replace(view, first_failure=first_failure)
+            waiting = True
+            for ins in step(view):
+                if isinstance(ins, Claim):
+                    for k, attempt in self.store.claim_blocks(jid, self.owner, ins.n, cfg.lease_seconds,
+                                                              cfg.max_attempts, time.time()):
+                        if k not in keymap:
+                            self.store.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
+                                                    cfg.max_attempts, time.time())
+                            continue
+                        fut = ex.submit(run_block, cfg.pipeline, job, keymap[k], hooks)
+                        in_flight[fut] = _Task(k, attempt)
+                        self.stats["blocks_submitted"] += 1
+                    waiting = False
+                elif isinstance(ins, Commit):
+                    try:
+                        if not commit():
+                            drop_in_flight()
+                            return
+                    except Exception as exc:
+                        drop_in_flight()
+                        self._finish(jid, JobState.FAILED, f"committing to the store failed: {_error_text(exc)}")
+                        return
+                    waiting = False
+                elif isinstance(ins, CancelInFlight):
+                    drop_in_flight()
+                elif isinstance(ins, Finish):
+                    self._finish(jid, ins.state, ins.reason)
+                    return
+            if in_flight:
+                done, _ = cf.wait(list(in_flight), timeout=cfg.poll_seconds, return_when=cf.FIRST_COMPLETED)
+                for fut in done:
+                    task = in_flight.pop(fut)
+                    if fut.cancelled() or self._stop.is_set():
+                        continue  # stopping: a worker ended under us is no failure of the block
+                    exc = fut.exception()
+                    if exc is None:
+                        records, secs, _pid = fut.result()
+                        finished.append(_Finished(task.key, task.attempt, secs, records))
+                        self.stats["blocks_finished"] += 1
+                        continue
+                    msg = _error_text(exc)
+                    new = self.store.block_failed(jid, task.key, self.owner, task.attempt, msg,
+                                                  cfg.max_attempts, time.time())
+                    log.warning("job %s block %s attempt %d failed: %s -> %s", jid, task.key, task.attempt,
+                                msg, new)
+                    if new == "failed" and first_failure is None:
+                        first_failure = f"block {task.key} failed after {task.attempt} attempt(s): {msg}"
+            elif waiting:
+                self._stop.wait(cfg.poll_seconds)

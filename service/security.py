@@ -1,0 +1,85 @@
+"""The bearer token and the data-root check.
+
+A job may read and write only under the configured data roots. Paths are compared
+after ``os.path.realpath`` (symlinks and ``..`` resolved), so neither a ``..`` in a
+job file nor a symlink inside a root pointing out of it gets past. For a path that
+does not exist yet (an output), realpath resolves its existing ancestors, which is
+where a symlink escape would have to live.
+"""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+import secrets
+from collections.abc import Iterable
+from pathlib import Path
+
+from avrcl.errors import AvrclError
+
+
+class PathNotAllowed(AvrclError):
+    """A job path outside every data root."""
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and "localhost"; False for 0.0.0.0 and every other address."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
+
+
+class InvalidPath(AvrclError):
+    """A path that is no path (a NUL byte, too long for the OS)."""
+
+
+def real_path(p: str | Path) -> Path:
+    """``p`` with ``~``, ``..`` and symlinks resolved; :class:`InvalidPath` when it cannot be."""
+    text = str(p)
+    if "\0" in text:
+        raise InvalidPath(f"{text!r}: a path may not contain a NUL byte")
+    try:
+        return Path(os.path.realpath(os.path.expanduser(text)))
+    except (OSError, ValueError) as exc:
+        raise InvalidPath(f"{text[:200]!r}: not a usable path ({exc})") from None
+
+
+def check_under_roots(paths: Iterable[str | Path], roots: Iterable[Path]) -> None:
+    """Raise :class:`PathNotAllowed` unless every path resolves under some root."""
+    roots = [real_path(r) for r in roots]
+    for p in paths:
+        rp = real_path(p)
+        if not any(rp == r or rp.is_relative_to(r) for r in roots):
+            raise PathNotAllowed(f"{p}: outside the data roots ({', '.join(map(str, roots))})")
+
+
+def load_token(token_path: Path, env_var: str, *, create: bool = False) -> str | None:
+    """The token from ``$env_var``, else from the file (created with a random token, mode 0600, when
+    ``create``); None when neither exists."""
+    env = os.environ.get(env_var, "").strip() if env_var else ""
+    if env:
+        return env
+    try:
+        tok = token_path.read_text().strip()
+        if tok:
+            return tok
+    except FileNotFoundError:
+        pass
+    if not create:
+        return None
+    token_path.parent.mkdir(parents=True, exist_ok=True)
+    tok = secrets.token_urlsafe(32)
+    fd = os.open(token_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    with os.fdopen(fd, "w") as f:
+        f.write(tok + "\n")
+    return tok
+
+
+def token_matches(expected: str | None, given: str | None) -> bool:
+    """Constant-time comparison; no token configured never matches."""
+    if not expected or not given:
+        return False
+    return secrets.compare_digest(expected.encode(), given.encode())

@@ -1,0 +1,72 @@
+"""Running the service: the job store, the scheduler thread and uvicorn in one process."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import socket
+import sys
+from typing import Any
+
+from .api import create_app
+from .config import ServiceConfig
+from .db import JobStore
+from .scheduler import Scheduler
+from .security import load_token
+
+log = logging.getLogger(__name__)
+
+
+def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_host: str | None = None,
+                  executor: Any = None) -> tuple[Any, JobStore, Scheduler | None]:
+    """The app, its job store and (unless ``start_scheduler`` is False) a scheduler, not started."""
+    store = JobStore(config.database_path)
+    token = load_token(config.token_path, config.token_env, create=True)
+    scheduler = Scheduler(store, config, executor=executor) if start_scheduler else None
+    app = create_app(config, store, token=token, scheduler=scheduler, bound_host=bound_host)
+    return app, store, scheduler
+
+
+def serve(config: ServiceConfig, *, fd: int | None = None, log_level: str = "info",
+          start_scheduler: bool = True) -> None:
+    """Serve until SIGINT/SIGTERM; on a clean stop the running job goes back to the queue.
+
+    ``fd``: an already bound listening socket (tests bind port 0 themselves). With port 0
+    and no fd, the port the OS picked is printed as ``listening on http://HOST:PORT``.
+    """
+    import uvicorn
+
+    bound = config.host
+    if fd is not None:
+        with socket.socket(fileno=socket.dup(fd)) as s:
+            bound = s.getsockname()[0]
+    app, store, scheduler = build_service(config, start_scheduler=start_scheduler, bound_host=bound)
+
+    class Server(uvicorn.Server):
+        async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().shutdown(sockets)
+            # Here, not after run(): uvicorn re-raises the SIGTERM/SIGINT it caught once
+            # run() unwinds, which ends the process before any `finally` of ours.
+            if scheduler is not None:
+                await asyncio.to_thread(scheduler.stop)
+
+        async def startup(self, sockets: list[socket.socket] | None = None) -> None:
+            await super().startup(sockets)
+            for srv in getattr(self, "servers", []):
+                for s in srv.sockets:
+                    host, port = s.getsockname()[:2]
+                    print(f"avrcl serve: listening on http://{host}:{port}", flush=True)
+
+    uv = uvicorn.Config(app, host=config.host, port=config.port, fd=fd, log_level=log_level,
+                        lifespan="off", access_log=False, server_header=False)
+    server = Server(uv)
+    if scheduler is not None:
+        scheduler.start()
+    print(f"avrcl serve: database {store.path}, executor {config.executor}, data roots "
+          f"{', '.join(map(str, config.roots))}", file=sys.stderr, flush=True)
+    try:
+        server.run()
+    finally:
+        if scheduler is not None:
+            scheduler.stop()
+        store.close()

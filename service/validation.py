@@ -1,0 +1,63 @@
+"""Checking a submitted job before anything is queued or allocated.
+
+The same checks run again when a coordinator picks the job up (a symlink may have
+changed in between): the job table parses (:func:`avrcl.jobfile.job_from_dict` with
+the configured size limits), every path it reads or writes resolves under a data
+root, the inputs exist and together stay under ``limits.max_input_bytes``.
+"""
+
+from __future__ import annotations
+
+import os
+import stat
+from typing import Any
+
+from avrcl.errors import AvrclError
+from avrcl.jobfile import JobSpec, job_from_dict
+
+from .config import ServiceConfig
+from .security import PathNotAllowed, check_under_roots, real_path
+
+
+class JobTooLarge(AvrclError):
+    """A job over the service's configured limits."""
+
+
+class JobInvalid(AvrclError):
+    """A job that cannot run (missing input, ...)."""
+
+
+def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tuple[JobSpec, str]:
+    """The JobSpec and the real base directory of a submission; raises
+    :class:`~avrcl.errors.SceneError` (bad table), :class:`PathNotAllowed`,
+    :class:`JobTooLarge` or :class:`JobInvalid`, each with a message for the user."""
+    roots = config.roots
+    base = real_path(base_dir) if base_dir else roots[0]
+    check_under_roots([base], roots)
+    if not os.path.isdir(base):
+        raise JobInvalid(f"base_dir {base}: not a directory")
+    if isinstance(spec, dict) and isinstance(spec.get("inputs"), list) and \
+            len(spec["inputs"]) > config.limits.max_inputs:
+        raise JobTooLarge(f"{len(spec['inputs'])} inputs; this service takes at most {config.limits.max_inputs}")
+    job = job_from_dict(spec, base, limits=config.limits.for_jobfile())
+    check_under_roots(job.all_paths, roots)
+    total = 0
+    for inp in job.inputs:
+        try:
+            st = os.stat(inp.path)
+        except (OSError, ValueError) as exc:
+            reason = "no such file" if isinstance(exc, FileNotFoundError) else f"cannot read it ({exc})"
+            raise JobInvalid(f"input {inp.path[:300]}: {reason}") from None
+        if not stat.S_ISREG(st.st_mode):
+            raise JobInvalid(f"input {inp.path[:300]}: not a regular file")
+        total += st.st_size
+    if total > config.limits.max_input_bytes:
+        raise JobTooLarge(f"inputs total {total} bytes; this service takes at most "
+                          f"{config.limits.max_input_bytes} bytes")
+    for lvl in job.grid.levels:
+        if lvl > config.limits.max_resolution:  # job_from_dict checks too; belt and braces
+            raise JobTooLarge(f"grid level {lvl} exceeds max_resolution {config.limits.max_resolution}")
+    return job, str(base)
+
+
+__all__ = ["JobInvalid", "JobTooLarge", "PathNotAllowed", "validate_job"]

@@ -1,0 +1,154 @@
+"""The local process-pool executor with real worker processes (fake pipeline): workers are
+reused across blocks with their own PoCL settings, and a worker killed mid-block costs
+only that block's attempt."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from avrcl.service.db import JobStore
+from avrcl.service.executors import LocalExecutor, run_block
+from avrcl.service.scheduler import Scheduler, TestHooks
+from test_service_api import make_config
+from test_service_fakes import FAKE, job_spec, wait_for, write_segments
+
+from avrcl.jobfile import job_from_dict
+
+
+def test_workers_are_reused_with_their_own_pocl_env(tmp_path: Path) -> None:
+    write_segments(tmp_path / "tiny.npy", 50)
+    job = job_from_dict(job_spec(), tmp_path)
+    from test_service_fakes import partition_job, prepare_store
+
+    part = partition_job(job)
+    prepare_store(job, part)
+    ex = LocalExecutor(2, threads_per_worker=1, cache_dir=tmp_path / "pocl")
+    try:
+        results = []
+        keys = list(part.blocks)
+        while keys:
+            assert ex.free_slots() == 2  # every earlier task has finished
+            futs = [ex.submit(run_block, FAKE, job, keys.pop(), None) for _ in range(min(2, len(keys)))]
+            if len(futs) == 2:
+                with pytest.raises(RuntimeError, match="busy"):
+                    ex.submit(run_block, FAKE, job, part.blocks[0], None)
+            results += [f.result(timeout=60) for f in futs]
+            wait_for(lambda: ex.free_slots() == 2, 10, "slots to free")  # done callbacks run in a thread
+    finally:
+        ex.close()
+    records = [r for recs, _, _ in results for r in recs]
+    pids = {r["pid"] for r in records}
+    assert len(records) == 8 and len(pids) <= 2  # no fresh process per block
+    assert max(r["calls_in_process"] for r in records) >= 4  # a worker ran several blocks
+    caches = {r["pid"]: r["pocl_cache"] for r in records}
+    assert len(set(caches.values())) == len(pids)  # one PoCL cache per worker
+    assert all(Path(c).parent == tmp_path / "pocl" and Path(c).name.startswith("worker-") for c in caches.values())
+    assert {r["pocl_threads"] for r in records} == {"1"}
+
+
+@pytest.mark.slow
+def test_killed_local_worker_loses_only_its_attempt(tmp_path: Path) -> None:
+    cfg = make_config(tmp_path, max_attempts=3, commit_interval=0.05)
+    data = Path(cfg.data_roots[0])
+    write_segments(data / "tiny.npy", 200)
+    store = JobStore(cfg.database_path)
+    ex = LocalExecutor(2, threads_per_worker=1, cache_dir=tmp_path / "pocl")
+    sched = Scheduler(store, cfg, executor=ex, hooks=TestHooks(delay=0.6))
+    job = job_from_dict(job_spec(), data)
+    store.submit("j1", "tiny", job_spec(), str(data), job.output, time.time())
+    sched.start()
+    try:
+        wait_for(lambda: store.block_counts("j1").running == 2, 60, "two blocks running")
+        time.sleep(0.2)  # mid-block: the hook sleeps 0.6 s before any work
+        victim = ex.worker_pids()[0]
+        os.kill(victim, signal.SIGKILL)
+        wait_for(lambda: store.get_job("j1")["state"] in ("done", "failed"), 90, "the job to end", poll=0.1)
+    finally:
+        sched.stop()
+    row = store.get_job("j1")
+    assert row["state"] == "done", row["reason"]
+    errors = store.block_errors("j1")
+    assert len(errors) == 1 and "worker process died" in errors[0]["error"]  # one attempt lost, no other
+    assert ex.restarts == 1
+    assert store.block_counts("j1").done == 8
+
+
+def test_worker_exits_when_its_parent_dies(tmp_path: Path) -> None:
+    # a SIGKILLed service must not leave workers behind
+    import subprocess
+    import sys
+
+    code = (
+        "import os, sys, time\n"
+        "from avrcl.service.executors import LocalExecutor\n"
+        "ex = LocalExecutor(1, 1, sys.argv[1])\n"
+        "print(ex.worker_pids()[0], flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", code, str(tmp_path / "pocl")], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(p.stdout.readline())
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(10)
+
+        def gone() -> bool:
+            try:
+                os.kill(child, 0)
+            except ProcessLookupError:
+                return True
+            return False
+
+        wait_for(gone, 15, "the orphaned worker to exit", poll=0.1)
+    finally:
+        if p.poll() is None:
+            p.kill()
+        p.stdout.close()
+
+
+@pytest.mark.slow
+def test_sigterm_to_the_process_group_hands_the_job_back_without_charging_attempts(tmp_path: Path) -> None:
+    # SIGTERM to the whole group, as `timeout`, `kill -- -PGID` or Ctrl-C (SIGINT) do:
+    # the workers ignore it, the service hands its job back, then ends them.
+    from test_service_e2e import ServiceProcess
+    from test_service_fakes import tree_bytes
+
+    (tmp_path / "data").mkdir()
+    write_segments(tmp_path / "data" / "tiny.npy", 300)
+    cfg = {"server": {"state_dir": str(tmp_path / "state"), "data_roots": [str(tmp_path / "data")]},
+           "scheduler": {"workers": 2, "pipeline": FAKE, "poll_seconds": 0.05, "commit_interval": 0.1,
+                         "pocl_cache_dir": str(tmp_path / "pocl")}}
+    svc = ServiceProcess(tmp_path, cfg, env={"AVRCL_SERVICE_BLOCK_DELAY": "0.4"}).start()
+    try:
+        jid = svc.submit(job_spec())
+        wait_for(lambda: svc.job(jid)["blocks_done"] >= 2, 60, "some blocks done", poll=0.05)
+        os.killpg(svc.proc.pid, signal.SIGTERM)
+        svc.proc.wait(30)
+    finally:
+        svc.stop()
+    store = JobStore(tmp_path / "state" / "jobs.sqlite")
+    row = store.get_job(jid)
+    assert row["state"] == "voxelizing" and row["lease_expires"] <= time.time()  # handed back, no lease wait
+    assert store.block_counts(jid).running == 0 and store.block_errors(jid) == []
+    again = ServiceProcess(tmp_path, cfg).start()
+    try:
+        t0 = time.monotonic()
+        j = again.wait(jid, timeout=60)
+    finally:
+        again.stop()
+    assert j["state"] == "done" and j["claims"] == 2 and j["errors"] == [], j
+    assert time.monotonic() - t0 < 25  # taken at once, not after a 30 s lease
+    # identical to an uninterrupted run of the same (deterministic) blocks
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    os.link(tmp_path / "data" / "tiny.npy", ref / "tiny.npy")
+    from test_service_fakes import commit_blocks, partition_job, prepare_store, voxelize_block
+
+    rjob = job_from_dict(job_spec(), ref)
+    part = partition_job(rjob)
+    prepare_store(rjob, part)
+    commit_blocks(rjob, [r for k in part.blocks for r in voxelize_block(rjob, k)])
+    assert tree_bytes(tmp_path / "data" / "tiny.avr") == tree_bytes(ref / "tiny.avr")

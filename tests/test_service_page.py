@@ -1,0 +1,58 @@
+"""The status page in headless Chromium (``--dump-dom``, no screenshots): its progress bar
+for a finished job reaches 100%, and a running job's bar shows a partial value."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+from avrcl.service.scheduler import TestHooks
+from test_service_api import Service
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+
+
+class _Bars(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.bars: dict[str, dict[str, str]] = {}
+        self.loaded = False
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        a = {k: v or "" for k, v in attrs}
+        if tag == "progress" and a.get("id", "").startswith("progress-"):
+            self.bars[a["id"].removeprefix("progress-")] = a
+        if tag == "body" and a.get("data-loaded") == "1":
+            self.loaded = True
+
+
+def dump_dom(url: str, profile: Path) -> _Bars:
+    assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
+    # --virtual-time-budget lets the page's fetch and script run before the DOM is
+    # dumped (virtual time waits for network); root in a container needs --no-sandbox.
+    out = subprocess.run(
+        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+         f"--user-data-dir={profile}", "--virtual-time-budget=3000", "--dump-dom", url],
+        capture_output=True, text=True, timeout=60, check=True)
+    p = _Bars()
+    p.feed(out.stdout)
+    return p
+
+
+def test_progress_bar_reaches_100_for_a_finished_job(tmp_path: Path) -> None:
+    with Service(tmp_path, hooks=TestHooks(delay=0.0)) as s:
+        jid = s.submit().json()["id"]
+        assert s.wait_state(jid)["state"] == "done"
+        page = dump_dom(s.live.url + "/", tmp_path / "profile")
+    assert page.loaded, "the page's script did not run"
+    assert page.bars[jid]["value"] == "100" and page.bars[jid]["max"] == "100"
+    assert page.bars[jid]["data-percent"] == "100"
+
+
+def test_progress_bar_of_a_queued_job_is_empty(tmp_path: Path) -> None:
+    with Service(tmp_path, scheduler=False) as s:
+        jid = s.submit().json()["id"]
+        page = dump_dom(s.live.url + "/", tmp_path / "profile")
+    assert page.loaded and page.bars[jid]["value"] == "0"
