@@ -432,8 +432,8 @@ def _merge_types(per_type: list[tuple[np.ndarray, ...]], nt: int, nch: int) -> t
         rows = ((inv_t[t] * nt + t)[:, None] * nch + np.arange(nch)[None, :]).ravel()
         cnt = c_t.ravel()
         src_start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        within = np.arange(len(lm_t)) - np.repeat(src_start, cnt)
-        pos = np.repeat(offsets[rows], cnt) + within
+        # destination = row start + rank within the row: one repeat over the coefficients
+        pos = np.repeat(offsets[rows] - src_start, cnt) + np.arange(len(lm_t))
         lm[pos] = lm_t
         value[pos] = val_t
     return entry_voxel, entry_block, offsets, lm, value

@@ -57,6 +57,10 @@ def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tupl
     for lvl in job.grid.levels:
         if lvl > config.limits.max_resolution:  # job_from_dict checks too; belt and braces
             raise JobTooLarge(f"grid level {lvl} exceeds max_resolution {config.limits.max_resolution}")
+    if job.grid.levels:
+        # The scheduler farms out level 0's blocks only; refuse rather than drop levels silently.
+        raise JobInvalid("grid.levels (extra resolutions) are made by `avrcl preprocess`; "
+                         "the service schedules level 0 only, submit one job per resolution")
     return job, str(base)
 
 
