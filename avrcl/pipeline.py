@@ -241,6 +241,21 @@ class Voxelizer:
 
             self.fh = FunkHeckeKernel(self.rt, scene, grid.h)
 
+    def project(self, samples: np.ndarray) -> np.ndarray:
+        """SH coefficients (nvox, nch, nc) of light samples (nvox, nch, nsamples): one GEMM."""
+        nvox = samples.shape[0]
+        flat = samples.reshape(nvox * self.nch, -1)
+        if self.even_samples:  # headlights: every channel even, hemisphere samples
+            out = np.zeros((nvox, self.nch, self.nc), dtype=self.fit.dtype)
+            out[:, :, self.even_cols] = (flat @ self.fit).reshape(nvox, self.nch, -1)
+            return out
+        out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
+        # Area and optical depth are even in V; on the antipodal sample set their
+        # odd-order coefficients are zero up to rounding: make them exactly zero.
+        out[:, 0, self.odd_cols] = 0
+        out[:, -1, self.odd_cols] = 0
+        return out
+
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
         """Voxel ids and dense coefficients (nvox, nch, nc) of one block's segments of one type."""
         sub = self.clipper.clip(segments, key)
@@ -249,17 +264,7 @@ class Voxelizer:
             return sub.voxel_ids, np.zeros((0, self.nch, self.nc))
         if self.method == "sampled":
             samples = self.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
-            flat = samples.reshape(nvox * self.nch, -1)
-            if self.even_samples:  # headlights: every channel even, hemisphere samples
-                out = np.zeros((nvox, self.nch, self.nc), dtype=self.fit.dtype)
-                out[:, :, self.even_cols] = (flat @ self.fit).reshape(nvox, self.nch, -1)
-            else:
-                out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
-                # Area and optical depth are even in V; on the antipodal sample set their
-                # odd-order coefficients are zero up to rounding: make them exactly zero.
-                out[:, 0, self.odd_cols] = 0
-                out[:, -1, self.odd_cols] = 0
-            return sub.voxel_ids, out
+            return sub.voxel_ids, self.project(samples)
         return sub.voxel_ids, self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii,
                                           sub.materials)
 

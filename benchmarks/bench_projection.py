@@ -33,42 +33,14 @@ import numpy as np
 
 
 def library_projection(vox, samples: np.ndarray) -> np.ndarray:
-    """Voxelizer.coefficients' projection lines, verbatim (sampled method)."""
-    out = np.zeros((samples.shape[0], vox.nch, vox.nc), dtype=np.float64)
-    even = vox.even_cols
-    for c in (0, vox.nch - 1):
-        out[:, c, even] = samples[:, c, :] @ vox.m_even
-    if vox.even_samples:
-        out[:, 1:-1, even] = samples[:, 1:-1, :] @ vox.m_even
-    else:
-        out[:, 1:-1, :] = samples[:, 1:-1, :] @ vox.m_full
-    return out
+    """The library's own projection step, ``Voxelizer.project``."""
+    return vox.project(samples)
 
 
 def matmul_inputs(vox, samples: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
-    """The same products on contiguous operands: (rows, nsamples) @ (nsamples, cols)."""
+    """The same product on contiguous operands: (nvox*nch, nsamples) @ (nsamples, cols)."""
     nvox, nch, ns = samples.shape
-    mid = nch - 2
-    a_even = np.ascontiguousarray(samples[:, [0, nch - 1], :]).reshape(2 * nvox, ns)
-    a_mid = np.ascontiguousarray(samples[:, 1:-1, :]).reshape(mid * nvox, ns)
-    m_mid = vox.m_even if vox.even_samples else vox.m_full
-    return [(a_even, np.ascontiguousarray(vox.m_even)), (a_mid, np.ascontiguousarray(m_mid))]
-
-
-def proposed_projection(vox, samples: np.ndarray) -> np.ndarray:
-    """The fix recommended for the library: one GEMM over all channels in the samples'
-    own float type (no float64 cast of the samples), one scatter into the even columns."""
-    nvox, nch, ns = samples.shape
-    out = np.zeros((nvox, nch, vox.nc), dtype=np.float64)
-    flat = samples.reshape(nvox * nch, ns)
-    if vox.even_samples:
-        out[:, :, vox.even_cols] = (flat @ vox.m_even.astype(samples.dtype)).reshape(nvox, nch, -1)
-    else:
-        mid = samples[:, 1:-1, :].reshape(-1, ns)
-        out[:, 1:-1, :] = (mid @ vox.m_full.astype(samples.dtype)).reshape(nvox, nch - 2, -1)
-        ends = samples[:, [0, nch - 1], :].reshape(-1, ns) @ vox.m_even.astype(samples.dtype)
-        out[np.ix_(np.arange(nvox), [0, nch - 1], vox.even_cols)] = ends.reshape(nvox, 2, -1)
-    return out
+    return [(np.ascontiguousarray(samples).reshape(nvox * nch, ns), np.ascontiguousarray(vox.fit))]
 
 
 def flops(pairs: list[tuple[np.ndarray, np.ndarray]]) -> int:
@@ -139,12 +111,11 @@ def main() -> None:
 
             lib_s, lib_out = C.repeat(lambda samples=samples: library_projection(vox, samples), a.repeats)
             mm_s, mm_out = C.repeat(baseline, a.repeats)
-            # Same numbers either way (same products, summation order may differ).
-            ref = lib_out[:, 0, vox.even_cols]
-            got = mm_out[0].reshape(nvox, 2, -1)[:, 0]
+            # Same numbers either way (the same product; the library then scatters columns).
+            cols = vox.even_cols if vox.even_samples else np.arange(vox.nc)
+            ref = lib_out[:, 1:-1][:, :, cols]
+            got = mm_out[0].reshape(nvox, vox.nch, -1)[:, 1:-1]
             agree = float(np.max(np.abs(ref - got)) / (np.max(np.abs(ref)) + 1e-300))
-            prop_s, prop_out = C.repeat(lambda samples=samples: proposed_projection(vox, samples), a.repeats)
-            prop_diff = float(np.max(np.abs(prop_out - lib_out)) / (np.max(np.abs(lib_out)) + 1e-300))
             fl = flops(pairs)
             entry = {
                 "block": list(key), "segments": len(segs), "subsegments": len(sub.tangents), "voxels": nvox,
@@ -156,9 +127,6 @@ def main() -> None:
                 "matmul_gflops": C.rate_stats(mm_s, fl / 1e9),
                 "ratio_library_over_matmul": C.stats(mm_s)["median"] / C.stats(lib_s)["median"],
                 "max_rel_diff": agree,
-                "proposed_seconds": C.stats(prop_s), "proposed_voxels_per_s": C.rate_stats(prop_s, nvox),
-                "ratio_proposed_over_matmul": C.stats(mm_s)["median"] / C.stats(prop_s)["median"],
-                "proposed_max_rel_diff": prop_diff,
                 "block_steps_seconds": {k: C.stats(v) for k, v in step.items()},
                 "loadavg": C.loadavg(),
             }
@@ -167,12 +135,10 @@ def main() -> None:
             st = entry["block_steps_seconds"]
             md.append([str(tuple(key)), nvox, entry["library_voxels_per_s"]["median"] / 1e3,
                        entry["matmul_voxels_per_s"]["median"] / 1e3, entry["ratio_library_over_matmul"],
-                       entry["ratio_proposed_over_matmul"],
                        *(st[k]["median"] * 1e3 for k in ("clip", "light", "project", "truncate", "pack", "write"))])
     finally:
         shutil.rmtree(work, ignore_errors=True)
     text = C.md_table(["block", "voxels", "library kvox/s", "matmul kvox/s", "ratio (target >= 0.7)",
-                       "proposed fix ratio",
                        "clip ms", "light ms", "project ms", "truncate ms", "pack ms", "write ms"], md)
     C.write_results("projection", {"machine": mach, "scene": "dark-current", "segments": a.segments,
                                    "resolution": 256, "results": rows}, text)
