@@ -223,3 +223,31 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path, monkeypatch):
     np.testing.assert_array_equal(cids, ids)
     # float32 kernels: a different summation order moves each sum by a few ulp.
     np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6 * np.abs(whole).max())
+
+
+def test_ambient_only_colour_is_order_zero(tmp_path):
+    """With ambient light only, each material's colour CA/A is one constant at every view."""
+    from avrcl import sh
+
+    amb = [{"kind": "ambient", "color": [0.5, 0.4, 0.3]}]
+    d = _job_dict(tmp_path, amb, order=6, tolerance=1e-3)
+    d["scene"]["precision"] = "float32"
+    job = job_from_dict(d, tmp_path)
+    run_job(job)
+    store = open_store(job.output)
+    m = job.scene.materials[0]
+    want = np.array(m.ambient) * np.array([0.5, 0.4, 0.3])
+    V = np.random.default_rng(4).normal(size=(200, 3))
+    Y = sh.real_sh(V / np.linalg.norm(V, axis=1, keepdims=True), store.sh_order)
+    checked = 0
+    for rec in store.blocks(0):
+        _, dense = store.dense_block(rec)
+        area = dense[:, 0] @ Y.T
+        ca = np.einsum("vcn,kn->vck", dense[:, 1:4], Y)
+        ok = area > 1e-3 * area.max()
+        # CA = c * A coefficient by coefficient, so truncation keeps the same terms of both
+        # and the ratio is c up to float32 rounding of the kernel's sums.
+        for ch in range(3):
+            np.testing.assert_allclose(ca[:, ch][ok] / area[ok], want[ch], rtol=1e-4)
+        checked += int(ok.sum())
+    assert checked > 1000
