@@ -44,6 +44,7 @@ from .grid import Grid
 from .sh import real_sh
 
 Vec3 = tuple[float, float, float]
+BlockXYZ = tuple[int, int, int]
 Evaluation = Literal["block", "voxel"]
 OpacityPath = Literal["chord", "edge"]
 
@@ -268,9 +269,12 @@ class RegionData:
     (``entry_voxel``: region linear index; in increasing order when there are several
     types, in block order for one). Rows are ``(entry, type, channel)``:
     row ``(e*ntypes + t)*nch + c`` holds ``lm[offsets[row]:offsets[row+1]]`` and
-    ``value[...]`` (float32, scale applied), empty where type t has nothing there.
-    ``entry_block`` indexes ``block_centres`` (world, (nb, 3)). ``cells`` (ntypes, cz,
-    cy, cx) uint8: macro cells whose trilinear footprint holds a voxel of that type.
+    ``value[...]`` (as stored: float32, or float16 before its scale), empty where type t
+    has nothing there. A coefficient is ``value * coef_scale[entry_block, t, c]``
+    (``coef_scale`` (nb, ntypes, nch) float32, the blocks' power-of-two scales;
+    :meth:`values_float32`). ``entry_block`` indexes ``block_centres`` (world, (nb, 3)).
+    ``cells`` (ntypes, cz, cy, cx) uint8: macro cells whose trilinear footprint holds a
+    voxel of that type.
     """
 
     level: int
@@ -288,6 +292,7 @@ class RegionData:
     value: np.ndarray
     cells: np.ndarray
     cell_size: int
+    coef_scale: np.ndarray
 
     @property
     def n_entries(self) -> int:
@@ -312,6 +317,15 @@ class RegionData:
         v = self.entry_voxel.astype(np.int64)
         ijk = np.stack([v % nx, (v // nx) % ny, v // (nx * ny)], axis=1)
         return self.origin + (ijk + 0.5) * self.grid.h
+
+    def values_float32(self) -> np.ndarray:
+        """Every coefficient (ncoef,) float32 with its block's scale applied."""
+        nt, nch = len(self.types), self.nch
+        counts = np.diff(self.offsets.astype(np.int64))
+        row = np.arange(len(counts), dtype=np.int64)
+        entry = row // (nt * nch)
+        srow = (self.entry_block.astype(np.int64)[entry] * nt + (row // nch) % nt) * nch + row % nch
+        return self.value.astype(np.float32) * np.repeat(self.coef_scale.ravel()[srow], counts)
 
     def key(self) -> tuple[Any, ...]:
         return (self.level, tuple(self.lo.tolist()), tuple(self.dims.tolist()), self.cell_size)
@@ -343,49 +357,118 @@ def _dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndar
     return d.reshape(cz, cell_size, cy, cell_size, cx, cell_size).any(axis=(1, 3, 5)).astype(np.uint8)
 
 
+@dataclass(eq=False)
+class _BlockPart:
+    """One block's voxels inside the region, as :func:`_read_part` leaves them."""
+
+    block: BlockXYZ
+    dense: np.ndarray  # (n,) int64 region linear index
+    row_offsets: np.ndarray  # (n*nch + 1,) int64 CSR row starts within the block
+    lm: np.ndarray  # (ncoef,) uint16
+    value: np.ndarray  # (ncoef,) stored dtype
+    scale: np.ndarray  # (nch,) float32
+
+
+def _read_part(store: Any, rec: Any, verify: bool, lo: np.ndarray, hi: np.ndarray, nch: int) -> _BlockPart | None:
+    """Read (and verify) one block and keep its voxels in ``[lo, hi)``; None if none are.
+
+    Runs in a worker thread: the file read, sha256 and numpy work release the GIL.
+    """
+    bd = store.read_block(rec, verify)
+    if bd.n == 0:
+        return None
+    xyz = bd.voxel_xyz()
+    inside = np.all((xyz >= lo) & (xyz < hi), axis=1)
+    if not inside.any():
+        return None
+    off = np.asarray(bd.offsets, dtype=np.int64)
+    lm_b, val_b = bd.lm, bd.value
+    if not inside.all():  # a block on the region's border: drop the voxels outside
+        counts = np.diff(off).reshape(bd.n, nch)
+        keep = np.repeat(np.repeat(inside, nch), counts.ravel())
+        xyz, lm_b, val_b = xyz[inside], lm_b[keep], val_b[keep]
+        off = np.zeros(len(xyz) * nch + 1, dtype=np.int64)
+        np.cumsum(counts[inside].ravel(), out=off[1:])
+    nx, ny = int(hi[0] - lo[0]), int(hi[1] - lo[1])
+    rel = xyz - lo
+    dense = rel[:, 0] + nx * (rel[:, 1] + ny * rel[:, 2])
+    scale = np.asarray(bd.scale, dtype=np.float32)
+    return _BlockPart(tuple(int(x) for x in rec.block), dense, off, lm_b, val_b,  # type: ignore[arg-type]
+                      scale if len(scale) == nch else np.ones(nch, np.float32))
+
+
+def _overlapping(store: Any, level: int, t: int, lo: np.ndarray, hi: np.ndarray) -> list[Any]:
+    """Records of type ``t`` at ``level`` whose block overlaps the voxel box ``[lo, hi)``."""
+    bsz = _grid_of(store, level).block_size
+    out = []
+    for rec in store.blocks(level, t):
+        b0 = np.asarray(rec.block, dtype=np.int64) * bsz
+        if np.all(b0 < hi) and np.all(b0 + bsz > lo):
+            out.append(rec)
+    return out
+
+
+#: Threads reading, verifying and cutting blocks in :func:`load_region` (None: the CPU count, at most 8).
+LOAD_THREADS: int | None = None
+
+
 def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_size: int = 8,
-                verify: bool = True) -> RegionData:
-    """Read every block of every type overlapping the voxel box ``[lo, hi)`` of ``level``."""
+                verify: bool = True, threads: int | None = None,
+                value_dtype: Literal["stored", "float32"] = "stored") -> RegionData:
+    """Read every block of every type overlapping the voxel box ``[lo, hi)`` of ``level``.
+
+    Blocks are read, checked (sha256 with ``verify``) and cut to the region by a pool of
+    ``threads`` (default :data:`LOAD_THREADS`); a corrupt or missing block raises
+    StoreError and nothing is returned. ``value_dtype``: "stored" keeps float16 values
+    as float16 (half the upload; on a GPU the kernel's half loads are free), "float32"
+    widens them while copying (a CPU device converts half slowly, every frame); either
+    way the blocks' scales stay apart, in :attr:`RegionData.coef_scale`.
+    """
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
     grid = _grid_of(store, level)
     nch = _check_channels(store)
     types = tuple(store.types)
-    nt = len(types)
     lo = np.asarray(lo, dtype=np.int64)
     hi = np.asarray(hi, dtype=np.int64)
-    dims = hi - lo
-    nx, ny, nz = (int(x) for x in dims)
+    nx, ny, nz = (int(x) for x in hi - lo)
     if nx * ny * nz >= 1 << 32:
         raise SceneError(f"region of {nx}x{ny}x{nz} voxels exceeds the renderer's 2**32 voxel index")
-    block_index: dict[tuple[int, int, int], int] = {}
+    recs = [(t, rec) for t in range(len(types)) for rec in _overlapping(store, level, t, lo, hi)]
+    nthreads = threads or LOAD_THREADS or min(8, os.cpu_count() or 1)
+    pool = ThreadPoolExecutor(nthreads, thread_name_prefix="avrcl-load") if nthreads > 1 and len(recs) > 1 else None
+    try:
+        return _assemble(store, grid, level, lo, hi, nch, types, recs, verify, value_dtype, cell_size, pool)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
+
+
+def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray, nch: int,
+              types: tuple[str, ...], recs: list[tuple[int, Any]], verify: bool, value_dtype: str,
+              cell_size: int, pool: Any) -> RegionData:
+    """:func:`load_region`'s work, its per-block steps mapped over ``pool`` (None: in this thread)."""
+    nt = len(types)
+    dims = hi - lo
+    nx, ny, nz = (int(x) for x in dims)
+    pmap = pool.map if pool is not None else map
+    parts_all = list(pmap(lambda tr: _read_part(store, tr[1], verify, lo, hi, nch), recs))
+    vdtype = np.dtype(str(getattr(store, "precision", "float32")) if value_dtype == "stored" else "float32")
+    block_index: dict[BlockXYZ, int] = {}
+    for p in parts_all:
+        if p is not None:
+            block_index.setdefault(p.block, len(block_index))
+    coef_scale = np.ones((max(1, len(block_index)), nt, nch), dtype=np.float32)
     per_type: list[tuple[np.ndarray, ...]] = []
     for t in range(nt):
-        parts: list[tuple[np.ndarray, ...]] = []
-        for bd in store.region(level, lo, hi, t, verify=verify):
-            if bd.n == 0:
-                continue
-            xyz = bd.voxel_xyz()
-            inside = np.all((xyz >= lo) & (xyz < hi), axis=1)
-            if not inside.any():
-                continue
-            counts = np.diff(np.asarray(bd.offsets, dtype=np.int64)).reshape(bd.n, nch)
-            lm_b, val_b = np.asarray(bd.lm), bd.values_float32()
-            if not inside.all():  # a block on the region's border: drop the voxels outside
-                keep = np.repeat(np.repeat(inside, nch), counts.ravel())
-                xyz, counts, lm_b, val_b = xyz[inside], counts[inside], lm_b[keep], val_b[keep]
-            rel = xyz - lo
-            dense = (rel[:, 0] + nx * (rel[:, 1] + ny * rel[:, 2])).astype(np.int64)
-            bi = block_index.setdefault(tuple(int(x) for x in bd.record.block), len(block_index))
-            parts.append((dense, np.full(len(dense), bi, np.int64), counts, lm_b, val_b))
-        if parts:
-            per_type.append(tuple(np.concatenate(p) for p in zip(*parts, strict=True)))
-        else:
-            per_type.append((np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, nch), np.int64),
-                             np.zeros(0, np.uint16), np.zeros(0, np.float32)))
+        parts = [p for (tt, _), p in zip(recs, parts_all, strict=True) if tt == t and p is not None]
+        for p in parts:
+            coef_scale[block_index[p.block], t] = p.scale
+        per_type.append(_concat_parts(parts, block_index, nch, vdtype, pmap))
+    del parts_all
     if nt == 1:  # entries are the one type's voxels, in block order: nothing to merge
-        entry_voxel, entry_block, counts3, lm, value = per_type[0]
-        ne = len(entry_voxel)
-        offsets = np.zeros(ne * nch + 1, dtype=np.int64)
-        np.cumsum(counts3.ravel(), out=offsets[1:])
+        entry_voxel, entry_block, offsets, lm, value = per_type[0]
     else:
         entry_voxel, entry_block, offsets, lm, value = _merge_types(per_type, nt, nch)
     if int(offsets[-1]) >= 1 << 32:
@@ -399,13 +482,78 @@ def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_siz
     cells = np.zeros((nt, *(int(c) for c in cdims[::-1])), dtype=np.uint8)
     for t in range(nt):
         if len(per_type[t][0]):
-            occ = np.zeros(nx * ny * nz, dtype=bool)
-            occ[per_type[t][0]] = True
-            cells[t] = _dilate_cells(occ.reshape(nz, ny, nx), cell_size, cdims)
+            cells[t] = _occupied_cells(per_type[t][0], dims, cell_size, cdims)
     order = int(store.sh_order)
-    return RegionData(level, grid, lo, dims, types, nch, order, entry_voxel.astype(np.uint32),
-                      entry_block.astype(np.uint32), centres, offsets.astype(np.uint32), lm.astype(np.uint16),
-                      value.astype(np.float32), cells, cell_size)
+    return RegionData(level, grid, lo, dims, types, nch, order, entry_voxel.astype(np.uint32, copy=False),
+                      entry_block.astype(np.uint32, copy=False), centres, offsets.astype(np.uint32, copy=False),
+                      lm.astype(np.uint16, copy=False), value, cells, cell_size, coef_scale)
+
+
+def _aligned_empty(n: int, dtype: Any, align: int = 4096) -> np.ndarray:
+    """``np.empty(n, dtype)`` starting on an ``align``-byte boundary.
+
+    A CPU OpenCL device can then use the array in place (CL_MEM_USE_HOST_PTR) instead
+    of copying it: PoCL copies a host pointer that is not aligned to its liking.
+    """
+    dt = np.dtype(dtype)
+    raw = np.empty(n * dt.itemsize + align, dtype=np.uint8)
+    start = -raw.ctypes.data % align
+    return raw[start : start + n * dt.itemsize].view(dt)
+
+
+def _concat_parts(parts: list[_BlockPart], block_index: dict[BlockXYZ, int], nch: int,
+                  vdtype: np.dtype, pmap: Any = map) -> tuple[np.ndarray, ...]:
+    """One type's blocks as one CSR table (voxel, block, offsets, lm, value), in block order.
+
+    Every block is copied into its own slice, by ``pmap`` (a thread pool's map: the copies
+    release the GIL); float16 values are widened on the way when ``vdtype`` is float32.
+    """
+    nvox = np.array([len(p.dense) for p in parts], dtype=np.int64)
+    ncoef = np.array([len(p.lm) for p in parts], dtype=np.int64)
+    v0s = np.concatenate([[0], np.cumsum(nvox)])
+    c0s = np.concatenate([[0], np.cumsum(ncoef)])
+    ne, nc = int(v0s[-1]), int(c0s[-1])
+    entry_voxel = _aligned_empty(ne, np.uint32)
+    entry_block = _aligned_empty(ne, np.uint32)
+    # int64 past 2**32 coefficients, so that load_region can report the overflow
+    offsets = _aligned_empty(ne * nch + 1, np.uint32 if nc < 1 << 32 else np.int64)
+    lm = _aligned_empty(nc, np.uint16)
+    value = _aligned_empty(nc, vdtype)
+
+    def copy(i: int) -> None:
+        p, v0, v1, c0, c1 = parts[i], int(v0s[i]), int(v0s[i + 1]), int(c0s[i]), int(c0s[i + 1])
+        entry_voxel[v0:v1] = p.dense
+        entry_block[v0:v1] = block_index[p.block]
+        offsets[v0 * nch : v1 * nch] = p.row_offsets[:-1] + c0
+        lm[c0:c1] = p.lm
+        value[c0:c1] = p.value
+
+    for _ in pmap(copy, range(len(parts))):
+        pass
+    offsets[-1] = nc
+    return entry_voxel, entry_block, offsets, lm, value
+
+
+def _occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+    """Macro cells (cz, cy, cx) uint8 whose voxels plus a one-voxel apron hold one of ``voxels``.
+
+    ``voxels``: region linear indices. The same cells as :func:`_dilate_cells` of their
+    occupancy, from the voxels alone: a voxel's apron (its 3x3x3 neighbours inside the
+    region) spans on each axis the cells ``max(i-1, 0) // cs`` to ``min(i+1, n-1) // cs``,
+    at most two since ``cell_size >= 2``, so marking the 8 corner combinations marks them all.
+    """
+    nx, ny, nz = (int(x) for x in dims)
+    cx, cy, cz = (int(c) for c in cdims)
+    v = np.asarray(voxels, dtype=np.int64)
+    ijk = (v % nx, (v // nx) % ny, v // (nx * ny))
+    ends = [(np.maximum(a - 1, 0) // cell_size, np.minimum(a + 1, n - 1) // cell_size)
+            for a, n in zip(ijk, (nx, ny, nz), strict=True)]
+    flat = np.zeros(cx * cy * cz, dtype=np.uint8)
+    for ci in ends[0]:
+        for cj in ends[1]:
+            for ck in ends[2]:
+                flat[ci + cx * (cj + cy * ck)] = 1
+    return flat.reshape(cz, cy, cx)
 
 
 def _merge_types(per_type: list[tuple[np.ndarray, ...]], nt: int, nch: int) -> tuple[np.ndarray, ...]:
@@ -418,19 +566,20 @@ def _merge_types(per_type: list[tuple[np.ndarray, ...]], nt: int, nch: int) -> t
     counts = np.zeros((ne, nt, nch), dtype=np.int64)
     starts = np.cumsum([0] + [len(p[0]) for p in per_type])
     inv_t = [inverse[starts[t] : starts[t + 1]] for t in range(nt)]
+    cnt_t = [np.diff(per_type[t][2].astype(np.int64)).reshape(-1, nch) for t in range(nt)]
     for t in range(nt):
-        counts[inv_t[t], t, :] = per_type[t][2]
+        counts[inv_t[t], t, :] = cnt_t[t]
     offsets = np.zeros(ne * nt * nch + 1, dtype=np.int64)
     np.cumsum(counts.ravel(), out=offsets[1:])
     ncoef = int(offsets[-1])
     lm = np.zeros(ncoef, dtype=np.uint16)
-    value = np.zeros(ncoef, dtype=np.float32)
+    value = np.zeros(ncoef, dtype=per_type[0][4].dtype)
     for t in range(nt):
-        _, _, c_t, lm_t, val_t = per_type[t]
+        _, _, _, lm_t, val_t = per_type[t]
         if not len(lm_t):
             continue
         rows = ((inv_t[t] * nt + t)[:, None] * nch + np.arange(nch)[None, :]).ravel()
-        cnt = c_t.ravel()
+        cnt = cnt_t[t].ravel()
         src_start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
         # destination = row start + rank within the row: one repeat over the coefficients
         pos = np.repeat(offsets[rows] - src_start, cnt) + np.arange(len(lm_t))
@@ -472,7 +621,7 @@ def channel_sums(region: RegionData, camera: Camera, evaluation: Evaluation) -> 
     else:
         Y = real_sh(block_view_vectors(region, camera), region.order)  # (nb, nc)
         y = Y[region.entry_block.astype(np.int64)[entry], lm]
-    sums = np.bincount(row, weights=region.value.astype(np.float64) * y, minlength=nrows)
+    sums = np.bincount(row, weights=region.values_float32().astype(np.float64) * y, minlength=nrows)
     return sums.reshape(ne, nt, nch)
 
 
@@ -649,16 +798,20 @@ class Renderer:
     ``store``: an opened store (:func:`avrcl.store.open_store`). ``rt``: the OpenCL
     runtime (default :func:`avrcl.ocl.get_runtime`). The loaded region, its device
     buffers and the RGBA volume are kept until a frame asks for another level or region.
+    ``value_dtype``: coefficient values on the device, see :func:`load_region` ("auto":
+    float32 on a CPU device, as stored otherwise).
     """
 
     def __init__(self, store: Any, rt: Any = None, *, verify: bool = True,
-                 work_group: int | None = None) -> None:
+                 work_group: int | None = None,
+                 value_dtype: Literal["auto", "stored", "float32"] = "auto") -> None:
         from .ocl import get_runtime
 
         self.store = store
         self.rt = rt if rt is not None else get_runtime()
         self.verify = verify
         self.work_group = work_group
+        self.value_dtype = value_dtype
         self.region: RegionData | None = None
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
@@ -688,13 +841,21 @@ class Renderer:
             self._kernels[key] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
         return self._kernels[key]
 
-    def _buffer(self, arr: np.ndarray) -> Any:
+    def _buffer(self, arr: np.ndarray, in_place: bool = False) -> Any:
+        """A read-only device copy of ``arr``.
+
+        ``in_place``: on a CPU device, let the buffer use ``arr``'s memory (no copy; the
+        caller keeps ``arr`` unchanged and alive, as :class:`RegionData` does).
+        """
         import pyopencl as cl
 
         mf = cl.mem_flags
         a = np.ascontiguousarray(arr)
         if a.nbytes == 0:  # OpenCL has no empty buffers
             a = np.zeros(1, dtype=a.dtype)
+        if in_place and bool(getattr(getattr(self.rt, "info", None), "is_cpu", False)):
+            # pyopencl keeps a reference to hostbuf for the buffer's lifetime
+            return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
         return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
 
     # -- region ---------------------------------------------------------------------
@@ -719,13 +880,17 @@ class Renderer:
         if self.region is None or self.region.key() != key:
             self.region = None
             self._dev = {}
-            region = load_region(self.store, level, lo, hi, settings.cell_size, self.verify)
+            vdt = self.value_dtype
+            if vdt == "auto":  # a CPU device converts float16 in software every frame: widen once
+                vdt = "float32" if bool(getattr(getattr(self.rt, "info", None), "is_cpu", False)) else "stored"
+            region = load_region(self.store, level, lo, hi, settings.cell_size, self.verify, value_dtype=vdt)
             self._dev = {
-                "entry_voxel": self._buffer(region.entry_voxel),
-                "entry_block": self._buffer(region.entry_block),
-                "offsets": self._buffer(region.offsets),
-                "lm": self._buffer(region.lm),
-                "value": self._buffer(region.value),
+                "entry_voxel": self._buffer(region.entry_voxel, in_place=True),
+                "entry_block": self._buffer(region.entry_block, in_place=True),
+                "offsets": self._buffer(region.offsets, in_place=True),
+                "lm": self._buffer(region.lm, in_place=True),
+                "value": self._buffer(region.value, in_place=True),
+                "coef_scale": self._buffer(region.coef_scale),
             }
             self.region = region
         region = self.region
@@ -772,14 +937,15 @@ class Renderer:
             raise SceneError(f"per-voxel evaluation supports SH order <= {MAX_PER_VOXEL_ORDER} (a private "
                              f"array of (L+1)^2 floats per work-item); the store has order {region.order}")
         defines = {"AVR_SH_ORDER": region.order, "AVR_NTYPES": len(region.types), "AVR_NCH": region.nch,
-                   "AVR_PER_VOXEL": int(per_voxel), "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")}
+                   "AVR_PER_VOXEL": int(per_voxel), "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
+                   "AVR_VALUE_HALF": int(region.value.dtype == np.float16)}
         k = self._kernel("avr_evaluate", defines)
         d = self._dev
         n = region.n_entries
         wg = min(work_group_size_for(k, self.rt, self.work_group), 256)
         gsize = -(-n // wg) * wg
         ev = k(self.rt.queue, (gsize,), (wg,),
-               d["entry_voxel"], d["entry_block"], d["offsets"], d["lm"], d["value"],
+               d["entry_voxel"], d["entry_block"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
                self._buffer(basis.astype(np.float32)), np.int32(not camera.orthographic),
                self._sh_constants(region.order),
                _f4(camera.eye), _f4(region.origin), np.float32(region.h),
@@ -915,7 +1081,7 @@ def alpha_difference_bound(region: RegionData, camera: Camera, settings: RenderS
     row = np.repeat(np.arange(ne * nt * nch), counts)
     lm = region.lm.astype(np.int64)
     l_of = np.floor(np.sqrt(lm + 0.5)).astype(np.int64)
-    energy = np.bincount(row * (L + 1) + l_of, weights=region.value.astype(np.float64) ** 2,
+    energy = np.bincount(row * (L + 1) + l_of, weights=region.values_float32().astype(np.float64) ** 2,
                          minlength=ne * nt * nch * (L + 1)).reshape(ne, nt, nch, L + 1)
     ll = np.arange(L + 1, dtype=np.float64)
     grad_l = np.sqrt(ll * (ll + 1) * (2 * ll + 1) / (4 * np.pi))

@@ -246,8 +246,12 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
-def _member_arrays(path: Path, mmap: bool) -> dict[str, np.ndarray]:
-    """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False)."""
+def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False).
+
+    With ``mapped`` (the whole file as a uint8 array, e.g. the np.memmap that was just
+    verified) the arrays are views into it: the bytes checked are the bytes used.
+    """
     out: dict[str, np.ndarray] = {}
     with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
         for info in zf.infolist():
@@ -270,7 +274,12 @@ def _member_arrays(path: Path, mmap: bool) -> dict[str, np.ndarray]:
             count = int(np.prod(shape, dtype=np.int64))
             order = "F" if fortran else "C"
             key = info.filename.removesuffix(".npy")
-            if mmap and count > 0:
+            if mapped is not None:
+                nbytes = count * dtype.itemsize
+                if offset + nbytes > len(mapped):
+                    raise StoreError(f"{path}: member {info.filename} is truncated")
+                out[key] = mapped[offset : offset + nbytes].view(dtype).reshape(shape, order=order)
+            elif mmap and count > 0:
                 out[key] = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=shape, order=order)
             else:
                 data = f.read(count * dtype.itemsize)
@@ -532,6 +541,16 @@ def _check_record(root: Path, rec: BlockRecord, verify: str) -> str | None:
         got = _sha256_file(p)
         if got != rec.sha256:
             return f"sha256 {got[:12]}..., manifest says {rec.sha256[:12]}..."
+    return None
+
+
+def _check_bytes(data: np.ndarray, rec: BlockRecord) -> str | None:
+    """None if a block file's bytes (uint8) match its record, else why not (as :func:`_check_record`)."""
+    if len(data) != rec.bytes:
+        return f"{len(data)} bytes, manifest says {rec.bytes}"
+    got = hashlib.sha256(data).hexdigest()
+    if got != rec.sha256:
+        return f"sha256 {got[:12]}..., manifest says {rec.sha256[:12]}..."
     return None
 
 
@@ -938,21 +957,33 @@ class Store:
             raise StoreError(f"{self.path}: block {path} is not in the store") from None
 
     def read_block(self, key: BlockKey | BlockRecord | str, verify: bool = True) -> BlockData:
-        """One block's arrays, memory-mapped.
+        """One block's arrays: memory-mapped, or with ``verify`` views into the verified bytes.
 
-        With ``verify`` the file's sha256 is checked against the manifest first (one
-        read of the file); a missing or corrupt file raises StoreError naming it.
+        With ``verify`` the file is read once into memory, its size and sha256 are
+        checked against the manifest, and the arrays are parsed from those same bytes
+        (so what is used is exactly what was verified); a missing or corrupt file
+        raises StoreError naming it. Safe to call from several threads at once (file
+        reads and hashing release the GIL).
         """
         rec = self.record(key)
         p = self.path / rec.path
-        if not p.exists():
-            raise StoreError(f"{p}: block file missing (listed in the manifest); rerun its job")
+        mapped: np.ndarray | None = None
+        try:
+            size = p.stat().st_size
+        except FileNotFoundError:
+            raise StoreError(f"{p}: block file missing (listed in the manifest); rerun its job") from None
         if verify:
-            why = _check_record(self.path, rec, "sha256")
+            why = f"{size} bytes, manifest says {rec.bytes}" if size != rec.bytes else None
+            if why is None:
+                try:
+                    mapped = np.memmap(p, dtype=np.uint8, mode="r")
+                except (ValueError, OSError) as exc:
+                    raise StoreError(f"{p}: unreadable block file ({exc})") from exc
+                why = _check_bytes(mapped, rec)
             if why is not None:
                 raise StoreError(f"{p}: corrupt block file ({why}); rerun its job")
         try:
-            arrays = _member_arrays(p, mmap=True)
+            arrays = _member_arrays(p, mmap=True, mapped=mapped)
         except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
             raise StoreError(f"{p}: unreadable block file ({exc})") from exc
         _validate_block(rec, arrays, self.nch, self.nc, self._grids[rec.level].block_size, self.precision)

@@ -22,8 +22,14 @@
  *
  * Defines: AVR_SH_ORDER (L, nc = (L+1)^2), AVR_NTYPES, AVR_NCH (3 or 5), AVR_PER_VOXEL (0|1:
  * basis from block_basis, or evaluated per voxel into a private array of nc floats),
- * AVR_VOLUME_HALF (0|1: the RGBA volume is half4 through vstore_half4, else float4), AVR_FP64
- * (unused; the float type is float). Joined with: nothing.
+ * AVR_VOLUME_HALF (0|1: the RGBA volume is half4 through vstore_half4, else float4),
+ * AVR_VALUE_HALF (0|1: coefficient values are the store's float16, read with vload_half, else
+ * float), AVR_FP64 (unused; the float type is float). Joined with: nothing.
+ *
+ * Values are uploaded as stored: a row's series is sum(value * Y) times its block's
+ * power-of-two scale coef_scale[(block * NTYPES + t) * NCH + c] (docs/store.md), which equals
+ * scaling every value first (a power of two multiplies exactly) and keeps the host from
+ * upcasting every coefficient.
  */
 #define AVR_NC ((AVR_SH_ORDER + 1) * (AVR_SH_ORDER + 1))
 
@@ -81,10 +87,15 @@ inline float curve_eval(__global const float2 *nodes, const int n, const float x
 
 __kernel void avr_evaluate(
     __global const uint *entry_voxel,   // n_entries: linear index in the region volume, x fastest
-    __global const uint *entry_basis,   // n_entries: row of block_basis (the entry's block)
+    __global const uint *entry_basis,   // n_entries: the entry's block (row of block_basis, coef_scale)
     __global const uint *offsets,       // n_entries*NTYPES*NCH + 1: CSR row starts
     __global const ushort *lm,          // per coefficient: flat SH index l*l + l + m
-    __global const float *value,        // per coefficient: its value
+#if AVR_VALUE_HALF
+    __global const half *value,         // per coefficient: its stored float16 value
+#else
+    __global const float *value,        // per coefficient: its stored float32 value
+#endif
+    __global const float *coef_scale,   // (n_blocks, NTYPES, NCH): the blocks' value scales
     __global const float *block_basis,  // (rows, NC): SH at each block's view vector (per block)
     const int basis_by_block,           // 0: every entry uses row 0 (orthographic view)
     __global const float *sh_rec,       // SH recurrence constants (real_sh above; per voxel)
@@ -115,6 +126,7 @@ __kernel void avr_evaluate(
 #else
     __global const float *Y = block_basis + (size_t)(basis_by_block ? entry_basis[e] : 0) * AVR_NC;
 #endif
+    const uint blk = entry_basis[e];
     float area = 0.0f, tau = 0.0f;
     float3 ca = (float3)(0.0f);
     for (int t = 0; t < AVR_NTYPES; ++t) {
@@ -126,8 +138,12 @@ __kernel void avr_evaluate(
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
             for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
+#if AVR_VALUE_HALF
+                sum += vload_half(q, value) * Y[lm[q]];
+#else
                 sum += value[q] * Y[lm[q]];
-            ch[c] = sum;
+#endif
+            ch[c] = sum * coef_scale[((size_t)blk * AVR_NTYPES + t) * AVR_NCH + c];
         }
         const float3 tint = type_tint[t].xyz;
         area += st * ch[0];

@@ -10,11 +10,13 @@ so that the float64 numpy ray caster can check the kernel pixel by pixel.
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
 
 from avrcl.camera import Camera
+from avrcl.errors import StoreError
 from avrcl.grid import Grid
 from avrcl.lighting import (
     MaterialArrays,
@@ -28,10 +30,13 @@ from avrcl.render import (
     Renderer,
     RenderSettings,
     TypeStyle,
+    _dilate_cells,
+    _occupied_cells,
     channel_sums,
     choose_level,
     evaluate_reference,
     evaluation_difference,
+    load_region,
     raycast_reference,
 )
 from avrcl.scene import Light, Material, Scene
@@ -376,6 +381,74 @@ def test_roi_and_level_choice(rt, tmp_path):
     np.testing.assert_array_equal(hi, [12, 12, 12])
     # Every entry lies inside the box.
     assert r.region.n_entries == 8  # the line crosses 8 voxels of the box
+
+
+@pytest.mark.parametrize("dims,cell", [((1, 1, 1), 2), ((5, 9, 3), 2), ((17, 2, 31), 3), ((16, 24, 9), 8)])
+def test_occupied_cells_equal_dilated_occupancy(rng, dims, cell):
+    """Macro cells from the voxel list equal the dense dilation they replace (exact)."""
+    dims = np.array(dims)
+    n = int(np.prod(dims))
+    cdims = -(-dims // cell)
+    for k in (0, 1, 2, n // 7 + 1, n):
+        vox = np.sort(rng.choice(n, size=min(k, n), replace=False))
+        occ = np.zeros(n, bool)
+        occ[vox] = True
+        want = _dilate_cells(occ.reshape(dims[2], dims[1], dims[0]), cell, cdims)
+        np.testing.assert_array_equal(_occupied_cells(vox, dims, cell, cdims), want)
+
+
+@pytest.fixture(scope="module")
+def half_store(tmp_path_factory):
+    """Two line types, float16, on a 13^3 grid of 4^3 blocks (border blocks on three sides)."""
+    grid = Grid((0.0, 0.0, 0.0), 1.0, (13, 13, 13), 4)
+    segs = {"a": [line_x(grid, 6.5, 6.3, 0.01)], "b": [((0.2, 0.3, 0.4), (12.5, 12.1, 11.7), 0.02)]}
+    path = tmp_path_factory.mktemp("half") / "half.avr"
+    return build_store(path, [grid], segs, sun_scene((0.0, -0.6, 0.8)), precision="float16")
+
+
+def test_half_values_on_device_equal_widened_values(rt, half_store):
+    """float16 values scaled in the kernel give the volume of host-widened ones, and the reference's."""
+    cam = Camera((30.0, -20.0, 25.0), (6, 6, 6), width=8, height=8)
+    roi = ((1.5, 0.0, 2.0), (11.0, 13.0, 12.5))  # cuts blocks on every axis
+    for settings in (RenderSettings(volume_dtype="float32"), RenderSettings(volume_dtype="float32", roi=roi)):
+        vols, regions = [], []
+        for vdt in ("stored", "float32"):
+            r = Renderer(half_store, rt, value_dtype=vdt)
+            r.prepare(settings)
+            r.evaluate(cam, settings)
+            vols.append(r.volume())
+            regions.append(r.region)
+            want = evaluate_reference(r.region, cam, settings)
+            # float32 sums of ~40 terms as in test_evaluation_kernel_matches_numpy: 1e-5 relative.
+            assert np.max(np.abs(vols[-1] - want)) <= 1e-5 * np.abs(want).max(), vdt
+        assert regions[0].value.dtype == np.float16 and regions[1].value.dtype == np.float32
+        assert len(regions[0].types) == 2 and regions[0].n_entries > 0
+        np.testing.assert_array_equal(regions[0].values_float32(), regions[1].values_float32())
+        # The same float32 products in the same order (a power-of-two scale multiplies
+        # exactly), so only a compiler's different contraction could differ: 1e-6 relative.
+        assert np.max(np.abs(vols[0] - vols[1])) <= 1e-6 * np.abs(vols[1]).max()
+
+
+def test_threaded_load_equals_serial_load(half_store):
+    """The thread pool changes nothing: every array of the region is identical."""
+    lo, hi = np.array([1, 0, 2]), np.array([11, 13, 13])
+    a = load_region(half_store, 0, lo, hi, 4, threads=1)
+    b = load_region(half_store, 0, lo, hi, 4, threads=4)
+    for name in ("entry_voxel", "entry_block", "offsets", "lm", "value", "coef_scale", "cells", "block_centres"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+
+
+def test_renderer_refuses_corrupt_block_before_using_it(rt, tmp_path):
+    """A flipped byte in one block's values stops the render with the file's name (threaded load)."""
+    grid = Grid((0.0, 0.0, 0.0), 1.0, (12, 12, 12), 4)
+    store = build_store(tmp_path / "c.avr", [grid], {"lines": [line_x(grid, 6.5, 6.5, 0.01)]}, sun_scene())
+    rec = max(store.blocks(0), key=lambda r: r.bytes)
+    p = store.path / rec.path
+    data = bytearray(p.read_bytes())
+    data[-200] ^= 0x10  # inside the last arrays' data, not the zip structure
+    p.write_bytes(bytes(data))
+    with pytest.raises(StoreError, match=re.escape(str(p))):
+        Renderer(open_store(store.path), rt).render(None, RenderSettings())
 
 
 def test_float16_volume_close_to_float32(rt, line_store):
