@@ -4,9 +4,10 @@ One pass over the inputs in chunks (a first pass for the bounds only when neithe
 grid nor bounds are given). Each segment goes to every block its centreline passes
 through (exact segment/box test in the block frame; a segment touching a block only
 on a face or edge may go to that block too, the clipper clips it to nothing there).
-Copies are buffered in one memory pool and appended to a block's file only when that
-block has accumulated ``flush_segments`` copies or the pool is full (the paper's
-scheme, Section 3), through an LRU of at most ``max_open_files`` open files.
+Each chunk's copies are sorted by block into one reused buffer; a block's run is
+appended to its file only once the block has accumulated ``flush_segments`` copies
+(short runs wait in per-block buffers, written when the buffers are full: the
+paper's scheme, Section 3), through an LRU of at most ``max_open_files`` open files.
 
 Memory: the pool, the chunk and every temporary are sized from ``memory_cap_bytes``;
 the cap counts the partitioner's working memory, not the interpreter and numpy.
@@ -26,7 +27,8 @@ import os
 import shutil
 import tempfile
 import time
-from collections import Counter, OrderedDict
+import zlib
+from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -37,7 +39,7 @@ import numpy as np
 
 from .errors import InputError, SceneError, StoreError
 from .grid import BlockKey, Grid
-from .readers import InputSpec, read_chunks, validate_cols
+from .readers import Chunk, InputSpec, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
 MANIFEST = "manifest.json"
@@ -51,9 +53,15 @@ DEFAULT_MAX_OPEN_FILES = 64
 # block coordinates of both ends, integer indices, copy lists, the validated copy);
 # measured peak on scattered data is about 300, so 512 leaves room.
 _CHUNK_BYTES_PER_SEGMENT = 512
-# Pool bytes per buffered copy: record + block id, twice (what stays after a flush
-# is compacted into the second pool), plus the sort's permutation and sorted ids.
+# Budget per buffered copy (bytes) when sizing the block buffers from the cap: a
+# copy is its 32-byte record plus a share of its run's bookkeeping (counted as
+# _BlockWriter._RUN_OVERHEAD copies per run); generous, so the cap holds with room.
 _POOL_BYTES_PER_COPY = 2 * (SEGMENT_DTYPE.itemsize + 8) + 8 + 8 + 8
+# Segments per chunk at most, whatever the cap (2 MiB of records: see partition()).
+_CHUNK_SEGMENTS_MAX = 1 << 16
+# Default copies a block gathers before an append (256 KiB): larger appends are no
+# faster, and the buffers they need are memory touched for nothing.
+_FLUSH_SEGMENTS_MAX = 1 << 13
 
 ProgressCallback = Callable[[str, int, "int | None"], None]
 
@@ -72,6 +80,32 @@ def _blake2b_file(path: str, bufsize: int = 1 << 20) -> tuple[str, int]:
             h.update(mv[:k])  # hashlib releases the GIL for large buffers
             n += k
     return h.hexdigest(), n
+
+
+# Block files carry a CRC-32 (zlib's, several GB/s, GIL released) as an integrity
+# check, written "crc32:" + 8 hex digits in the manifest's "blake2b" field; a value
+# without the prefix is a blake2b hex digest (partitions written before the change).
+_CRC_PREFIX = "crc32:"
+
+
+def _crc32_file(path: str, bufsize: int = 1 << 20) -> str:
+    """``"crc32:xxxxxxxx"`` of a file, streamed (bounded memory)."""
+    crc = 0
+    buf = bytearray(bufsize)
+    mv = memoryview(buf)
+    with open(path, "rb", buffering=0) as f:
+        while True:
+            k = f.readinto(mv)
+            if not k:
+                break
+            crc = zlib.crc32(mv[:k], crc)
+    return f"{_CRC_PREFIX}{crc:08x}"
+
+
+def _block_checksum_ok(path: str, recorded: str) -> bool:
+    if recorded.startswith(_CRC_PREFIX):
+        return _crc32_file(path) == recorded
+    return _blake2b_file(path)[0] == recorded
 
 
 # --------------------------------------------------------------------------- binning
@@ -130,50 +164,136 @@ def assign_blocks_cols(c0: np.ndarray, c1: np.ndarray, grid: Grid) -> tuple[np.n
     if n == 0:
         z = np.zeros(0, np.int64)
         return z, z
-    eps = _float32_margin(grid)
-    nbx, nby, nbz = grid.n_blocks
-    if eps is None or nbx * nby * nbz >= 1 << 24:
-        slow = np.arange(n, dtype=np.int64)
-        fast_idx = slow[:0]
-        fast_bid = slow[:0]
-    else:
-        lo32 = grid.lo.astype(np.float32)[:, None]
-        inv = np.float32(1.0 / grid.block_edge)
-        thr = np.float32(0.5 - eps)
-        ok = None
-        fl0 = None
-        for c in (c0, c1):
-            q = c - lo32
-            q *= inv
-            fl = np.floor(q)
-            q -= fl  # fractional part in [0, 1)
-            q -= np.float32(0.5)
-            np.abs(q, out=q)
-            m = q < thr  # farther than the margin from both faces
-            safe = m[0] & m[1] & m[2]
-            if fl0 is None:
-                fl0, ok = fl, safe
-            else:
-                ok &= safe
-                same = fl == fl0
-                ok &= same[0] & same[1] & same[2]
-        nb32 = np.asarray(grid.n_blocks, dtype=np.float32)[:, None]
-        inside = (fl0 >= 0) & (fl0 < nb32)
-        ok &= inside[0] & inside[1] & inside[2]
-        # Flat block number in float32: exact below 2**24 blocks (checked above).
-        w = np.array([nby * nbz, nbz, 1], dtype=np.float32)
-        flat = w @ fl0
-        if ok.all():
-            return np.arange(n, dtype=np.int64), flat.astype(np.int64)
-        fast_idx = np.flatnonzero(ok)
-        fast_bid = flat[fast_idx].astype(np.int64)
-        slow = np.flatnonzero(~ok)
+    binner = _Binner(grid)
+    if not binner.fast:
+        return _assign_exact(c0.T, c1.T, grid)
+    ok, flat = binner.fast_test((c0[0], c0[1], c0[2]), (c1[0], c1[1], c1[2]), n, in_grid=True)
+    if ok.all():
+        return np.arange(n, dtype=np.int64), flat.astype(np.int64)
+    fast_idx = np.flatnonzero(ok)
+    fast_bid = flat[fast_idx].astype(np.int64)
+    slow = np.flatnonzero(~ok)
     seg_s, bid_s = _assign_exact(c0[:, slow].T, c1[:, slow].T, grid)
     seg = np.concatenate([fast_idx, slow[seg_s]])
     bid = np.concatenate([fast_bid, bid_s])
     # Two sorted runs: the stable sort (timsort for int64) merges them in linear time.
     order = np.argsort(seg, kind="stable")
     return seg[order], bid[order]
+
+
+class _Binner:
+    """The float32 fast test of :func:`assign_blocks` for one grid, with reused scratch.
+
+    Per axis, ``A = min(x0, x1) * inv - (lo * inv + e)`` and ``B = max(x0, x1) * inv -
+    (lo * inv - e)`` in float32 (block frame, shifted by the margin ``e``); when
+    ``floor(A) == floor(B)`` on every axis the whole segment lies in block ``floor(A)``
+    more than the rounding error away from its faces (``e`` is twice
+    :func:`_float32_margin`, which bounds that error), so no float64 work is needed.
+    """
+
+    def __init__(self, grid: Grid) -> None:
+        self.grid = grid
+        nb = grid.n_blocks
+        self.n_blocks = int(np.prod(nb))
+        eps = _float32_margin(grid)
+        # The flat block number is computed in float32: exact below 2**24 blocks.
+        self.fast = eps is not None and self.n_blocks < 1 << 24
+        self.key_dtype = np.dtype(np.uint16 if self.n_blocks <= 1 << 16 else np.int64)
+        self._n = -1
+        if self.fast:
+            assert eps is not None
+            inv = np.float32(1.0 / grid.block_edge)
+            base = np.asarray(grid.lo, dtype=np.float64) * float(inv)
+            self.inv = inv
+            self.c_lo = (base + 2.0 * eps).astype(np.float32)
+            self.c_hi = (base - 2.0 * eps).astype(np.float32)
+            self.w = (np.float32(nb[1] * nb[2]), np.float32(nb[2]))
+            self.nb32 = np.asarray(nb, dtype=np.float32)
+
+    def _scratch(self, n: int) -> None:
+        if n > self._n:  # grown rarely: chunks have one size but the last
+            self._a = np.empty(n, np.float32)
+            self._b = np.empty(n, np.float32)
+            self._t = np.empty(n, np.float32)
+            self._d = np.empty(n, np.float32)
+            self._flat = np.empty(n, np.float32)
+            self._eq = np.empty(n, bool)
+            self._ok = np.empty(n, bool)
+            self._n = n
+
+    def fast_test(
+        self,
+        x0: Sequence[np.ndarray],
+        x1: Sequence[np.ndarray],
+        n: int,
+        bounds32: tuple[np.ndarray, np.ndarray] | None = None,
+        in_grid: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, bool]:
+        """``(ok, flat)`` for ends given per axis (1-D float32, strided views are fine):
+        ``ok[i]``: segment ``i`` lies in block ``flat[i]`` (float32; garbage where not
+        ok). Both arrays are scratch, overwritten by the next call.
+
+        With ``bounds32 = (lo, hi)`` (float32, exact for these float32 ends: see
+        :func:`_bounds32`) also returns whether every segment surely passes
+        validation (finite, inside ``[lo, hi]``, non-zero length, radius not tested
+        here); False only means "run the exact validation". ``in_grid``: also require
+        the block inside the grid (not needed for ends checked against bounds inside
+        the grid: the margin keeps them off the top face).
+        """
+        self._scratch(n)
+        a, b, t, d = self._a[:n], self._b[:n], self._t[:n], self._d[:n]
+        flat, eq, ok = self._flat[:n], self._eq[:n], self._ok[:n]
+        good = True
+        with np.errstate(invalid="ignore", over="ignore"):
+            for k in range(3):
+                np.minimum(x0[k], x1[k], out=a)
+                np.maximum(x0[k], x1[k], out=b)
+                if bounds32 is not None:
+                    # min/max propagate NaN, and NaN fails every comparison.
+                    good = good and bool(a.min() >= bounds32[0][k]) and bool(b.max() <= bounds32[1][k])
+                    # Extents summed in t: some axis differs <=> the sum is > 0
+                    # (x - y == 0 only for x == y in IEEE arithmetic).
+                    if k == 0:
+                        np.subtract(b, a, out=t)
+                    else:
+                        np.subtract(b, a, out=d)
+                        t += d
+                        if k == 2:
+                            good = good and bool(t.min() > 0)
+                a *= self.inv
+                a -= self.c_lo[k]
+                np.floor(a, out=a)
+                b *= self.inv
+                b -= self.c_hi[k]
+                np.floor(b, out=b)
+                if k == 0:
+                    np.equal(a, b, out=ok)
+                    if in_grid:
+                        ok &= a >= 0
+                        ok &= b < self.nb32[0]
+                    np.multiply(a, self.w[0], out=flat)
+                else:
+                    np.equal(a, b, out=eq)
+                    ok &= eq
+                    if in_grid:
+                        ok &= a >= 0
+                        ok &= b < self.nb32[k]
+                    if k == 1:
+                        a *= self.w[1]
+                    flat += a
+        if bounds32 is None:
+            return ok, flat
+        return ok, flat, good
+
+
+def _bounds32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 ``(lo', hi')`` with ``lo <= x <=> lo' <= x`` and ``x <= hi <=> x <= hi'``
+    for every float32 ``x`` (the smallest float32 >= lo, the largest <= hi)."""
+    lo64, hi64 = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    l32, h32 = lo64.astype(np.float32), hi64.astype(np.float32)
+    l32 = np.where(l32.astype(np.float64) < lo64, np.nextafter(l32, np.float32(np.inf)), l32)
+    h32 = np.where(h32.astype(np.float64) > hi64, np.nextafter(h32, np.float32(-np.inf)), h32)
+    return l32.astype(np.float32), h32.astype(np.float32)
 
 
 def _assign_exact(p0: np.ndarray, p1: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
@@ -257,7 +377,7 @@ class BlockInfo:
     segments: int  # records in the file
     counts_by_type: dict[int, int]
     nbytes: int
-    blake2b: str
+    blake2b: str  # "crc32:" + 8 hex digits (a blake2b hex digest in older partitions)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -348,7 +468,8 @@ class PartitionManifest:
         """The block's segments, memory-mapped read-only (``SEGMENT_DTYPE``).
 
         Refuses blocks not in the manifest and files of the wrong size; with
-        ``verify`` also checks the blake2b checksum (reads the whole file).
+        ``verify`` also checks the checksum (reads the whole file): CRC-32 where the
+        manifest says ``crc32:...``, else blake2b (partitions written before).
         """
         info = self.block(key)
         path = self.root / info.file
@@ -359,8 +480,7 @@ class PartitionManifest:
         if size != info.nbytes or size != info.segments * SEGMENT_DTYPE.itemsize:
             raise StoreError(f"{path}: {size} bytes, the manifest says {info.nbytes}")
         if verify:
-            digest, _ = _blake2b_file(str(path))
-            if digest != info.blake2b:
+            if not _block_checksum_ok(str(path), info.blake2b):
                 raise StoreError(f"{path}: checksum mismatch (corrupt block file)")
         if info.segments == 0:
             return np.zeros(0, dtype=SEGMENT_DTYPE)
@@ -413,19 +533,43 @@ def block_filename(key: BlockKey) -> str:
 
 
 class _BlockWriter:
-    """Appends records to block files through an LRU of open handles; hashes as it goes."""
+    """Appends runs of records to block files, buffering short runs per block.
 
-    def __init__(self, root: Path, grid: Grid, max_open_files: int) -> None:
+    A block's run from a chunk is written straight from the caller's buffer (one
+    ``writev`` with whatever the block had buffered before it, so records keep input
+    order) once the block has ``flush_segments`` copies; shorter runs are copied into
+    the block's buffer. When the buffers hold more than ``capacity`` copies, the
+    fullest blocks are written until at most half remain (the paper's scheme:
+    append when a block's buffer fills). Files are opened through an LRU of at most
+    ``max_open_files`` handles; a CRC-32 and the counts per line type follow each
+    block's bytes.
+    """
+
+    # Bookkeeping of one buffered run, in copies (array header, list slot, malloc).
+    _RUN_OVERHEAD = 8
+
+    def __init__(
+        self, root: Path, grid: Grid, max_open_files: int, flush_segments: int, capacity: int, fsync: bool = True
+    ) -> None:
         self.root = root
         self.grid = grid
         self.max_open = max(1, int(max_open_files))
-        self.n_blocks = int(np.prod(grid.n_blocks))
+        self.flush_segments = max(1, int(flush_segments))
+        self.capacity = max(2, int(capacity))
         self.handles: OrderedDict[int, BinaryIO] = OrderedDict()
-        self.hashes: dict[int, Any] = {}
+        self.crc: dict[int, int] = {}
         self.nbytes: dict[int, int] = {}
         self.types: dict[int, np.ndarray] = {}
+        self.pending: dict[int, list[np.ndarray]] = {}
+        self.pending_n: dict[int, int] = {}
+        self.buffered = 0  # copies in pending, with the per-run overhead
         self.opens = 0
         self.flushes = 0
+        # With fsync, a thread flushes each block's data to disk as it grows, so the
+        # disk writes while the main thread bins and the final fsyncs find little left.
+        self.unsynced: dict[int, int] = {}
+        self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-sync") if fsync else None
+        self._syncs: deque[Future[None]] = deque()
 
     def _handle(self, bid: int) -> BinaryIO:
         f = self.handles.get(bid)
@@ -441,43 +585,116 @@ class _BlockWriter:
         self.handles[bid] = f
         return f
 
-    def append(self, bid: int, recs: np.ndarray) -> None:
-        data = memoryview(np.ascontiguousarray(recs)).cast("B")
-        f = self._handle(bid)
-        done = 0
-        while done < len(data):  # raw writes may be partial
-            done += f.write(data[done:])
-        h = self.hashes.get(bid)
-        if h is None:
-            h = self.hashes[bid] = hashlib.blake2b()
-        h.update(data)
-        self.nbytes[bid] = self.nbytes.get(bid, 0) + len(data)
-        t = np.bincount(recs["type"])
-        old = self.types.get(bid)
-        if old is None:
-            self.types[bid] = t
+    def add_runs(self, recs: np.ndarray, blocks: np.ndarray, starts: np.ndarray) -> None:
+        """Append ``recs[starts[i]:starts[i+1]]`` (the last to the end) to ``blocks[i]``."""
+        if len(recs) == 0:
+            return
+        ends_a = np.append(starts[1:], len(recs))
+        # Copies per (run, line type) in one bincount rather than one per run, unless
+        # large type numbers would make that table big.
+        types = recs["type"]
+        nt = int(types.max()) + 1
+        per_run: Any
+        if len(starts) * nt <= 4 * len(recs) + 4096:
+            run_of = np.repeat(np.arange(len(starts), dtype=np.int64), ends_a - starts)
+            run_of *= nt
+            run_of += types
+            per_run = np.bincount(run_of, minlength=len(starts) * nt).reshape(len(starts), nt)
         else:
-            if len(t) > len(old):
+            per_run = [np.bincount(types[s:e]) for s, e in zip(starts.tolist(), ends_a.tolist(), strict=True)]
+        fs = self.flush_segments
+        ends = ends_a.tolist()
+        raw = recs.view(np.uint8)
+        sz = SEGMENT_DTYPE.itemsize
+        for i, (blk, s, e) in enumerate(zip(blocks.tolist(), starts.tolist(), ends, strict=True)):
+            t = per_run[i]
+            old = self.types.get(blk)
+            if old is None:
+                self.types[blk] = t.copy()
+            elif len(t) > len(old):
+                t = t.copy()
                 t[: len(old)] += old
-                self.types[bid] = t
+                self.types[blk] = t
             else:
                 old[: len(t)] += t
-        self.flushes += 1
+            run = raw[s * sz : e * sz]
+            pn = self.pending_n.get(blk, 0)
+            if pn + (e - s) >= fs:
+                self._write(blk, run)
+            else:
+                self.pending.setdefault(blk, []).append(run.copy())
+                self.pending_n[blk] = pn + (e - s)
+                self.buffered += (e - s) + self._RUN_OVERHEAD
+        if self.buffered > self.capacity:
+            # Write the fullest blocks until at most half the capacity is buffered.
+            for blk in sorted(self.pending_n, key=self.pending_n.__getitem__, reverse=True):
+                if self.buffered <= self.capacity // 2:
+                    break
+                self._write(blk, None)
 
-    def close(self, fsync: bool) -> list[BlockInfo]:
+    def _write(self, blk: int, run: np.ndarray | None) -> None:
+        """One append to ``blk``'s file: its buffered runs, then ``run``."""
+        arrays = self.pending.pop(blk, [])
+        if arrays:
+            self.buffered -= self.pending_n[blk] + self._RUN_OVERHEAD * len(arrays)
+        self.pending_n.pop(blk, None)
+        if run is not None:
+            arrays.append(run)
+        if not arrays:
+            return
+        views = arrays  # uint8 views of records
+        crc = self.crc.get(blk, 0)
+        total = 0
+        for v in views:
+            crc = zlib.crc32(v, crc)  # releases the GIL
+            total += len(v)
+        self.crc[blk] = crc
+        fd = self._handle(blk).fileno()
+        for i in range(0, len(views), _IOV_MAX):
+            part = views[i : i + _IOV_MAX]
+            want = sum(len(v) for v in part)
+            done = os.writev(fd, part)
+            if done < want:  # a partial write: finish it piece by piece
+                rest = memoryview(b"".join(part))[done:]
+                while len(rest):
+                    rest = rest[os.write(fd, rest) :]
+        self.nbytes[blk] = self.nbytes.get(blk, 0) + total
+        self.flushes += 1
+        if self._syncer is not None:
+            u = self.unsynced.get(blk, 0) + total
+            while self._syncs and self._syncs[0].done():
+                self._syncs.popleft().result()  # an I/O error surfaces here
+            # A bounded queue (each holds a dup'd descriptor); when the disk lags, the
+            # final fsync does the rest.
+            if u >= _SYNC_BYTES and len(self._syncs) < _SYNC_QUEUE:
+                self._syncs.append(self._syncer.submit(_fdatasync_close, os.dup(fd)))
+                u = 0
+            self.unsynced[blk] = u
+
+    def abort(self) -> None:
+        """Close everything without writing what is buffered (after an error)."""
         for f in self.handles.values():
             f.close()
         self.handles.clear()
+        if self._syncer is not None:
+            self._syncer.shutdown(wait=True)
+
+    def close(self, fsync: bool) -> list[BlockInfo]:
+        for blk in sorted(self.pending):
+            self._write(blk, None)
+        for f in self.handles.values():
+            f.close()
+        self.handles.clear()
+        if self._syncer is not None:
+            self._syncer.shutdown(wait=True)
+            for fut in self._syncs:
+                fut.result()  # an I/O error of the early flushes surfaces here
         infos = []
         for bid in sorted(self.nbytes):
             key = self.grid.block_key(bid)
             name = block_filename(key)
             if fsync:
-                fd = os.open(self.root / name, os.O_RDONLY)
-                try:
-                    os.fsync(fd)
-                finally:
-                    os.close(fd)
+                _fsync_file(self.root / name)
             t = self.types[bid]
             infos.append(
                 BlockInfo(
@@ -486,94 +703,110 @@ class _BlockWriter:
                     self.nbytes[bid] // SEGMENT_DTYPE.itemsize,
                     {int(i): int(v) for i, v in enumerate(t) if v},
                     self.nbytes[bid],
-                    self.hashes[bid].hexdigest(),
+                    f"{_CRC_PREFIX}{self.crc[bid]:08x}",
                 )
             )
         return infos
 
 
-class _Pool:
-    """Buffered copies (record + block id) awaiting their block files.
+# Buffers per writev call (Linux's IOV_MAX).
+_IOV_MAX = 1024
+# Bytes a block file gathers before the sync thread flushes it to disk (small: the
+# last fsyncs then find almost nothing left; the syncs cost the main thread nothing).
+_SYNC_BYTES = 1 << 20
+_SYNC_QUEUE = 16
 
-    When full, the pool is sorted by block; blocks with at least ``flush_segments``
-    copies are appended to their files, then the largest others until the pool is at
-    most half full; the rest stay buffered.
+
+def _fdatasync_close(fd: int) -> None:
+    try:
+        os.fdatasync(fd)
+    finally:
+        os.close(fd)
+
+
+class _ChunkBinner:
+    """Validates a chunk and sorts its copies by block: the main pass's per-chunk work.
+
+    Segments passing the float32 test (:class:`_Binner`) go to one block without any
+    float64 work; the rest (crossing a face, near one, or invalid) are validated
+    exactly and cut in float64 (:func:`_assign_exact`). The copies are then gathered
+    into one reused buffer in (block, input order) order.
     """
 
-    def __init__(self, capacity: int, flush_segments: int, writer: _BlockWriter) -> None:
-        self.cap = max(2, int(capacity))
-        self.flush_segments = max(1, min(int(flush_segments), self.cap // 2))
-        self.recs = np.empty(self.cap, dtype=SEGMENT_DTYPE)
-        self.bid = np.empty(self.cap, dtype=np.int64)
-        self.recs2 = np.empty_like(self.recs)
-        self.bid2 = np.empty_like(self.bid)
-        self.scratch = np.empty(min(self.cap, 1 << 16), dtype=SEGMENT_DTYPE)
-        self.fill = 0
-        self.writer = writer
-        # (np.take with out= and the default mode="raise" copies through a buffer:
-        # 10x slower. Indices here are valid by construction, so "clip" is exact.)
+    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
+        self.grid = grid
+        self.binner = _Binner(grid)
+        self.lo, self.hi = lo, hi
+        self.bounds32 = _bounds32(lo, hi)
+        self.out = np.empty(0, dtype=SEGMENT_DTYPE)
+        self._key = np.empty(0, dtype=self.binner.key_dtype)
 
-    def add(self, segs: np.ndarray, seg_idx: np.ndarray, bid: np.ndarray) -> None:
-        """Buffer copies ``segs[seg_idx]`` for blocks ``bid``."""
-        pos = 0
-        n = len(seg_idx)
-        while pos < n:
-            room = self.cap - self.fill
-            if room == 0:
-                self.flush(final=False)
-                continue
-            k = min(room, n - pos)
-            dst = slice(self.fill, self.fill + k)
-            np.take(segs, seg_idx[pos : pos + k], out=self.recs[dst], mode="clip")
-            self.bid[dst] = bid[pos : pos + k]
-            self.fill += k
-            pos += k
-
-    def flush(self, final: bool) -> None:
-        n = self.fill
+    def bin(
+        self, chunk: Chunk, path: str, skip_invalid: bool, skipped: Counter[str]
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """``(valid, recs, blocks, starts)``: the number of valid segments, their
+        copies sorted by block (a view of a buffer reused by the next call), and the
+        blocks present with the index in ``recs`` where each one's run starts."""
+        segs = chunk.segments
+        if segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
+            segs = np.ascontiguousarray(segs, dtype=SEGMENT_DTYPE)
+            chunk = Chunk(segs, chunk.first, chunk.records, chunk.unit)
+        n = len(segs)
+        bn = self.binner
         if n == 0:
-            return
-        b = self.bid[:n]
-        # Stable, so a block's records stay in input order; numpy's stable sort is a
-        # linear radix sort for 16-bit keys.
-        key = b.astype(np.uint16) if self.writer.n_blocks <= 1 << 16 else b
-        order = np.argsort(key, kind="stable")
-        del key
-        bs = b[order]
-        starts = np.flatnonzero(np.concatenate(([True], bs[1:] != bs[:-1])))
-        ends = np.append(starts[1:], n)
-        counts = ends - starts
-        if final:
-            chosen = np.ones(len(starts), dtype=bool)
+            z = np.zeros(0, np.int64)
+            return 0, segs, z, z
+        if len(self._key) < n:
+            self._key = np.empty(n, dtype=bn.key_dtype)
+        key = self._key[:n]
+        good = False
+        ok: np.ndarray | None = None
+        if bn.fast:
+            f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
+            ok, flat, good = bn.fast_test((f[:, 0], f[:, 1], f[:, 2]), (f[:, 3], f[:, 4], f[:, 5]), n, self.bounds32)
+            if good:
+                r = bn._a[:n]  # free scratch; a contiguous copy reduces faster
+                np.copyto(r, f[:, 6])
+                with np.errstate(invalid="ignore"):
+                    good = bool(r.min() > 0) and bool(r.max() < np.inf)
+            with np.errstate(invalid="ignore"):
+                key[:] = flat  # garbage where not ok: replaced or dropped below
+        valid = None if good else valid_mask(chunk, path, self.lo, self.hi, skip_invalid, skipped)
+        if ok is None:
+            slow_m = np.ones(n, bool) if valid is None else valid
         else:
-            chosen = counts >= self.flush_segments
-            left = n - int(counts[chosen].sum())
-            if left > self.cap // 2:
-                # Flush the largest remaining blocks until at most half full.
-                rest = np.flatnonzero(~chosen)
-                rest = rest[np.argsort(-counts[rest], kind="stable")]
-                need = left - self.cap // 2
-                upto = int(np.searchsorted(np.cumsum(counts[rest]), need)) + 1
-                chosen[rest[:upto]] = True
-        # Gather each flushed block through a small reused scratch buffer rather than
-        # permuting the whole pool: a scattered first write to fresh pages is slow.
-        sc = self.scratch
-        for i in np.flatnonzero(chosen):
-            s, e, blk = int(starts[i]), int(ends[i]), int(bs[starts[i]])
-            for a in range(s, e, len(sc)):
-                z = min(e, a + len(sc)) - a
-                np.take(self.recs, order[a : a + z], out=sc[:z], mode="clip")
-                self.writer.append(blk, sc[:z])
-        if final:
-            self.fill = 0
-            return
-        kept = order[np.repeat(~chosen, counts)]
-        k = len(kept)
-        np.take(self.recs, kept, out=self.recs2[:k], mode="clip")
-        np.take(self.bid, kept, out=self.bid2[:k], mode="clip")
-        self.recs, self.recs2 = self.recs2, self.recs
-        self.bid, self.bid2 = self.bid2, self.bid
-        self.fill = k
+            slow_m = ~ok
+            if valid is not None:
+                slow_m &= valid
+        slow = np.flatnonzero(slow_m)
+        n_valid = n if valid is None else int(np.count_nonzero(valid))
+        if len(slow) == 0 and valid is None:
+            keys = key
+            rows = None
+        else:
+            seg_s, bid_s = _assign_exact(segs["p0"][slow], segs["p1"][slow], self.grid)
+            cnt = np.ones(n, np.intp) if valid is None else valid.astype(np.intp)
+            cnt[slow] = np.bincount(seg_s, minlength=len(slow))
+            rows = np.repeat(np.arange(n, dtype=np.intp), cnt)
+            keys = np.repeat(key, cnt)
+            # The exact path's copies come sorted by segment, in the slow rows' order.
+            keys[np.flatnonzero(np.repeat(slow_m, cnt))] = bid_s
+        # Stable, so a block's records keep input order; numpy's stable sort is a
+        # linear radix sort for 16-bit keys.
+        perm = np.argsort(keys, kind="stable")
+        src = perm if rows is None else rows[perm]
+        m = len(src)
+        if len(self.out) < m:
+            self.out = np.empty(max(m, n), dtype=SEGMENT_DTYPE)
+        out = self.out[:m]
+        # Through a void view: np.take moves opaque 32-byte items faster than records;
+        # indices are valid by construction, so mode="clip" is exact (and unbuffered).
+        v = np.dtype((np.void, SEGMENT_DTYPE.itemsize))
+        np.take(segs.view(v), src, out=out.view(v), mode="clip")
+        ks = keys[perm]
+        starts = np.flatnonzero(ks[1:] != ks[:-1]) + 1
+        starts = np.concatenate(([0], starts)) if m else starts
+        return n_valid, out, ks[starts].astype(np.int64), starts
 
 
 # --------------------------------------------------------------------------- the pass
@@ -581,6 +814,35 @@ class _Pool:
 
 def _as_specs(inputs: Sequence[InputSpec | str | os.PathLike[str]]) -> list[InputSpec]:
     return [x if isinstance(x, InputSpec) else InputSpec(x) for x in inputs]
+
+
+def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+    """Box of the ends of a chunk whose segments are all valid, else None (then the
+    exact validation decides). Reductions only: min/max propagate NaN. ``scratch``:
+    three float32 arrays reused from chunk to chunk (replaced when too short)."""
+    n = len(segs)
+    if n == 0 or segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
+        return None
+    f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
+    # Reductions over contiguous temporaries: numpy's min/max over a strided column
+    # do not vectorize and run several times slower.
+    if not scratch or len(scratch[0]) < n:
+        scratch[:] = [np.empty(n, np.float32) for _ in range(3)]
+    a, b, ext = (x[:n] for x in scratch)
+    ext.fill(0)
+    lo, hi = np.empty(3), np.empty(3)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for k in range(3):
+            np.minimum(f[:, k], f[:, 3 + k], out=a)
+            np.maximum(f[:, k], f[:, 3 + k], out=b)
+            lo[k], hi[k] = a.min(), b.max()
+            b -= a
+            ext += b
+        np.copyto(a, f[:, 6])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and a.min() > 0 and a.max() < np.inf):
+            return None
+        # Some axis differs <=> the extents sum to > 0 (x - y == 0 only for x == y).
+        return (lo, hi) if ext.min() > 0 else None
 
 
 def scan_bounds(
@@ -591,9 +853,15 @@ def scan_bounds(
     """World-frame bounding box of the valid segments' ends (first pass)."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
+    buffers: list[np.ndarray] = []
     for spec in inputs:
         scratch: Counter[str] = Counter()  # counted for real in the main pass
         for chunk in read_chunks(spec, chunk_segments, skip_invalid, scratch):
+            box = _fast_box(chunk.segments, buffers)
+            if box is not None:
+                lo = np.minimum(lo, box[0])
+                hi = np.maximum(hi, box[1])
+                continue
             segs, c0, c1 = validate_cols(chunk, str(spec.path), None, None, skip_invalid, scratch)
             if len(segs):
                 for c in (c0, c1):
@@ -642,66 +910,77 @@ def partition(
     if cap < (4 << 20):
         raise SceneError(f"memory_cap_bytes must be at least 4 MiB, got {cap}")
     # A quarter of the cap for the chunk being binned, half for the pool, the rest
-    # for readers' buffers, the hashing thread, file handles and the manifest.
-    chunk_segments = max(1024, cap // 4 // _CHUNK_BYTES_PER_SEGMENT)
+    # for readers' buffers, the hashing thread, file handles and the manifest. The
+    # chunk is kept small besides: its temporaries then stay in the CPU's cache and
+    # are reused, where bigger ones run at the speed of memory (or of first-touch
+    # page faults).
+    chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX))
     pool_capacity = max(4096, cap // 2 // _POOL_BYTES_PER_COPY)
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
     report = PartitionReport()
-
-    if isinstance(grid_or_resolution, Grid):
-        grid = grid_or_resolution
-        lo, hi = (grid.lo, grid.hi) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
-    else:
-        if bounds is None:
-            lo, hi = scan_bounds(specs, chunk_segments, skip_invalid)
-            report.bounds_pass = True
+    # The inputs' hashes from the start, on a thread (hashlib releases the GIL): they
+    # overlap the bounds pass too.
+    hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash")
+    digests: list[Future[tuple[str, int]]] = [hasher.submit(_blake2b_file, str(s.path)) for s in specs]
+    try:
+        if isinstance(grid_or_resolution, Grid):
+            grid = grid_or_resolution
+            lo, hi = (grid.lo, grid.hi) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
         else:
-            lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
-        grid = Grid.from_bounds(lo, hi, int(grid_or_resolution), block_size)
-    if np.any(lo < grid.lo) or np.any(hi > grid.hi):
-        raise SceneError(f"bounds [{lo.tolist()}, {hi.tolist()}] reach outside the grid [{grid.lo.tolist()}, {grid.hi.tolist()})")
+            if bounds is None:
+                lo, hi = scan_bounds(specs, chunk_segments, skip_invalid)
+                report.bounds_pass = True
+            else:
+                lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
+            grid = Grid.from_bounds(lo, hi, int(grid_or_resolution), block_size)
+        if np.any(lo < grid.lo) or np.any(hi > grid.hi):
+            raise SceneError(f"bounds [{lo.tolist()}, {hi.tolist()}] reach outside the grid [{grid.lo.tolist()}, {grid.hi.tolist()})")
 
-    out = Path(out_dir)
-    if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
-        raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
+        out = Path(out_dir)
+        if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
+            raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
+        out.parent.mkdir(parents=True, exist_ok=True)
+    except BaseException:
+        hasher.shutdown(wait=False, cancel_futures=True)
+        raise
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         (tmp / BLOCK_DIR).mkdir()
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash") as pool_ex:
-            digests: list[Future[tuple[str, int]]] = [pool_ex.submit(_blake2b_file, str(s.path)) for s in specs]
-            writer = _BlockWriter(tmp, grid, max_open_files)
-            fs = flush_segments if flush_segments is not None else max(1024, pool_capacity // 64)
-            pool = _Pool(pool_capacity, fs, writer)
-            done = 0
-            for spec in specs:
-                skipped: Counter[str] = Counter()
-                read0, written0 = report.segments_read, report.segments_written
-                path = str(spec.path)
-                for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
-                    report.segments_read += len(chunk.segments)
-                    segs, c0, c1 = validate_cols(chunk, path, lo, hi, skip_invalid, skipped)
-                    seg_idx, bid = assign_blocks_cols(c0, c1, grid)
-                    pool.add(segs, seg_idx, bid)
-                    report.segments_written += len(segs)
-                    report.copies_written += len(seg_idx)
-                    done += len(chunk.segments)
-                    if progress is not None:
-                        progress("partition", done, None)
-                report.per_input.append(
-                    {
-                        "path": path,
-                        "segments_read": report.segments_read - read0,
-                        "segments_written": report.segments_written - written0,
-                        "skipped": dict(sorted(skipped.items())),
-                    }
-                )
-                for k, v in skipped.items():
-                    report.skipped[k] = report.skipped.get(k, 0) + v
-            pool.flush(final=True)
-            del pool
-            blocks = writer.close(fsync)
+        with hasher:
+            fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), _FLUSH_SEGMENTS_MAX)
+            writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
+            try:
+                binner = _ChunkBinner(grid, lo, hi)
+                done = 0
+                for spec in specs:
+                    skipped: Counter[str] = Counter()
+                    read0, written0 = report.segments_read, report.segments_written
+                    path = str(spec.path)
+                    for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
+                        report.segments_read += len(chunk.segments)
+                        n_valid, recs, blocks, starts = binner.bin(chunk, path, skip_invalid, skipped)
+                        writer.add_runs(recs, blocks, starts)
+                        report.segments_written += n_valid
+                        report.copies_written += len(recs)
+                        done += len(chunk.segments)
+                        if progress is not None:
+                            progress("partition", done, None)
+                    report.per_input.append(
+                        {
+                            "path": path,
+                            "segments_read": report.segments_read - read0,
+                            "segments_written": report.segments_written - written0,
+                            "skipped": dict(sorted(skipped.items())),
+                        }
+                    )
+                    for k, v in skipped.items():
+                        report.skipped[k] = report.skipped.get(k, 0) + v
+                del binner
+                blocks = writer.close(fsync)
+            except BaseException:
+                writer.abort()  # close the files and the sync thread
+                raise
             report.flushes, report.file_opens = writer.flushes, writer.opens
             input_info = []
             for spec, fut in zip(specs, digests, strict=True):
@@ -737,9 +1016,18 @@ def partition(
             _fsync_dir(tmp)
         _replace_dir(tmp, out, fsync)
     except BaseException:
+        hasher.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_partition(out)
+
+
+def _fsync_file(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _fsync_dir(path: Path) -> None:

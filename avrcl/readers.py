@@ -753,6 +753,42 @@ def validate_cols(
     segs = chunk.segments
     c0 = np.ascontiguousarray(segs["p0"].T)
     c1 = np.ascontiguousarray(segs["p1"].T)
+    ok = _valid(chunk, path, lo, hi, skip_invalid, skipped, c0, c1)
+    if ok is None:
+        return segs, c0, c1
+    keep = np.flatnonzero(ok)
+    return segs[keep], c0[:, keep], c1[:, keep]
+
+
+def valid_mask(
+    chunk: Chunk,
+    path: str,
+    lo: np.ndarray | None = None,
+    hi: np.ndarray | None = None,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> np.ndarray | None:
+    """Which of the chunk's segments are valid (bool per segment), or None when all are.
+
+    The tests, errors and counts of :func:`validate`, without copying the segments.
+    """
+    segs = chunk.segments
+    return _valid(chunk, path, lo, hi, skip_invalid, skipped, segs["p0"].T, segs["p1"].T)
+
+
+def _valid(
+    chunk: Chunk,
+    path: str,
+    lo: np.ndarray | None,
+    hi: np.ndarray | None,
+    skip_invalid: bool,
+    skipped: Counter[str] | None,
+    c0: np.ndarray,
+    c1: np.ndarray,
+) -> np.ndarray | None:
+    """The record tests of :func:`validate` on (3, n) ends ``c0``, ``c1``: None when every
+    segment passes, else the bool mask of those that do (after raising or counting)."""
+    segs = chunk.segments
     r = np.ascontiguousarray(segs["radius"])
     with np.errstate(invalid="ignore"):
         f = np.isfinite(c0) & np.isfinite(c1)
@@ -774,7 +810,7 @@ def validate_cols(
             inside = m[0] & m[1] & m[2]
             ok &= inside
     if ok.all():
-        return segs, c0, c1
+        return None
     reasons = [(NON_FINITE, ~fin), (BAD_RADIUS, fin & ~rad_ok), (ZERO_LENGTH, fin & rad_ok & ~nonzero)]
     if inside is not None:
         reasons.append((OUT_OF_BOUNDS, fin & rad_ok & nonzero & ~inside))
@@ -792,5 +828,4 @@ def validate_cols(
         k = int(m.sum())
         if k:
             skipped[name] += k
-    keep = np.flatnonzero(ok)
-    return segs[keep], c0[:, keep], c1[:, keep]
+    return ok

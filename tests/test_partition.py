@@ -289,3 +289,68 @@ def test_memory_stays_under_cap_on_input_ten_times_larger(tmp_path: Path) -> Non
     # interpreter, numpy, avrcl) stays under the cap; page cache of the input and
     # output files is not RSS because the partitioner reads and writes, never maps.
     assert res["peak"] - res["base"] <= cap, res
+
+
+def test_fast_path_lattice_and_invalid_records_keep_exact_copies_in_order(tmp_path: Path) -> None:
+    # Ends snapped to block planes, segments in faces, and invalid records spread over
+    # several chunks (a 4 MiB cap gives 2048-segment chunks): the chunk binner's
+    # float32 test, its exact fallback and the validation mask must give, per block,
+    # exactly the copies assign_blocks gives, in input order.
+    rng = np.random.default_rng(11)
+    p0, p1 = _segments_on_lattice(rng, 9000, 4.0)
+    n = len(p0)
+    segs = make_segments(p0.astype(np.float32) / 4, p1.astype(np.float32) / 4, rng.uniform(1e-3, 1e-2, n), rng.integers(0, 3, n))
+    bad = rng.choice(n, 40, replace=False)
+    segs["p0"][bad[:20], 0] = np.nan
+    segs["p1"][bad[20:]] = segs["p0"][bad[20:]]
+    path = tmp_path / "lat.npy"
+    np.save(path, segs)
+    m = partition([path], tmp_path / "out", 16, 4, 4 << 20, 5, skip_invalid=True, bounds=((0, 0, 0), (1, 1, 1)))
+    good = np.ones(n, bool)
+    good[bad] = False
+    idx = np.flatnonzero(good)
+    seg, bid = assign_blocks(segs["p0"][idx], segs["p1"][idx], m.grid)
+    assert m.report.segments_written == len(idx) and m.report.copies_written == len(seg)
+    assert m.report.skipped == {NON_FINITE: 20, ZERO_LENGTH: 20}
+    for b in m.blocks:
+        flat = np.ravel_multi_index(b.key, m.grid.n_blocks)
+        want = segs[idx[seg[bid == flat]]]  # seg is sorted: input order
+        assert m.read_block(b.key).tobytes() == want.tobytes()
+    assert sum(b.segments for b in m.blocks) == len(seg)
+
+
+def test_block_checksums_are_crc32_and_legacy_blake2b_still_verifies(tmp_path: Path) -> None:
+    import hashlib
+    import zlib
+
+    path, _ = _write_inputs(tmp_path, np.random.default_rng(12), 1500)
+    out = tmp_path / "out"
+    m = partition([path], out, 16, 8, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    for b in m.blocks:
+        data = (out / b.file).read_bytes()
+        assert b.blake2b == f"crc32:{zlib.crc32(data):08x}"
+        m.read_block(b.key, verify=True)
+    # A manifest written before the change holds blake2b digests: still checked.
+    d = json.loads((out / "manifest.json").read_text())
+    for x in d["blocks"]:
+        x["blake2b"] = hashlib.blake2b((out / x["file"]).read_bytes()).hexdigest()
+    d["blocks"][0]["blake2b"] = "0" * 128
+    (out / "manifest.json").write_text(json.dumps(d))
+    old = open_partition(out)
+    old.read_block(old.blocks[1].key, verify=True)
+    with pytest.raises(StoreError, match="checksum"):
+        old.read_block(old.blocks[0].key, verify=True)
+
+
+def test_large_line_type_numbers_are_counted(tmp_path: Path) -> None:
+    # Type 60000 next to type 0: the writer's per-run type table must not be sized
+    # by the largest type number times the runs (it falls back to per-run counts).
+    rng = np.random.default_rng(13)
+    path, segs = _write_inputs(tmp_path, rng, 3000)
+    segs["type"] = np.where(rng.random(len(segs)) < 0.5, 0, 60000)
+    np.save(path, segs)
+    m = partition([path], tmp_path / "out", 32, 4, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    for b in m.blocks:
+        recs = m.read_block(b.key)
+        assert b.counts_by_type == {int(k): int(v) for k, v in Counter(recs["type"].tolist()).items()}
+    assert set(m.counts_by_type()) == {0, 60000}
