@@ -57,7 +57,10 @@ def parse_size(value: int | str, what: str = "size") -> int:
     m = _SIZE.match(str(value))
     if not m or (m.group(2) or "").lower() not in _UNITS:
         raise SceneError(f"{what}: cannot read {value!r} as a size (try '1GiB')")
-    n = int(float(m.group(1)) * _UNITS[(m.group(2) or "").lower()])
+    x = float(m.group(1)) * _UNITS[(m.group(2) or "").lower()]
+    if not math.isfinite(x) or x >= 2**63:
+        raise SceneError(f"{what}: {str(value)[:40]!r} is too large")
+    n = int(x)
     if n <= 0:
         raise SceneError(f"{what} must be positive, got {value!r}")
     return n
@@ -162,6 +165,17 @@ def scene_from_dict(d: dict[str, Any], line_types: tuple[str, ...], preset_scene
 
 def job_from_dict(d: dict[str, Any], base_dir: str | Path = ".", *, limits: dict[str, int] | None = None) -> JobSpec:
     """Validate a job table (from TOML or JSON) into a JobSpec; raises SceneError."""
+    try:
+        return _job_from_dict(d, base_dir, limits=limits)
+    except SceneError:
+        raise
+    except (ValueError, TypeError, OverflowError) as exc:
+        # A value of the wrong type deep in a table (text where a number belongs, a table
+        # where a path belongs): the user's mistake, so the project's error, with the reason.
+        raise SceneError(f"invalid job table: {type(exc).__name__}: {exc}") from exc
+
+
+def _job_from_dict(d: dict[str, Any], base_dir: str | Path = ".", *, limits: dict[str, int] | None = None) -> JobSpec:
     if not isinstance(d, dict):
         raise SceneError("a job must be a table")
     _reject_unknown("job file", d, {"job", "inputs", "grid", "scene", "sh", "resources"})
@@ -248,8 +262,10 @@ def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSp
             d = tomllib.load(f)
     except FileNotFoundError as exc:
         raise SceneError(f"{path}: job file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SceneError(f"{path}: not valid TOML: {exc}") from exc
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read the job file: {exc}") from exc
     try:
         return job_from_dict(d, path.parent, limits=limits)
     except SceneError as exc:

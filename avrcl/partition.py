@@ -420,9 +420,13 @@ class PartitionReport:
     file_opens: int = 0  # opens of block files (LRU misses)
     seconds: float = 0.0
     bounds_pass: bool = False
+    # segments whose radius is at least the voxel edge h: AVR assumes r < h (paper Sec. 4.1);
+    # their opacity per voxel saturates (docs/model.md), so the pipeline warns about them
+    thick_segments: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "thick_segments": self.thick_segments,
             "segments_read": self.segments_read,
             "segments_written": self.segments_written,
             "copies_written": self.copies_written,
@@ -963,6 +967,7 @@ def partition(
                         writer.add_runs(recs, blocks, starts)
                         report.segments_written += n_valid
                         report.copies_written += len(recs)
+                        report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
                         done += len(chunk.segments)
                         if progress is not None:
                             progress("partition", done, None)

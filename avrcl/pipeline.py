@@ -132,6 +132,10 @@ def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionIn
     for level, res in enumerate(level_resolutions(job)[1:], start=1):
         mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress))
     report = man0.report.to_dict()
+    if report.get("thick_segments"):
+        log.warning("%d segment(s) have a radius of at least the voxel edge h = %.6g: AVR assumes thin "
+                    "lines (r < h); their opacity per voxel saturates (see docs/model.md). Use a finer "
+                    "grid or thinner radii.", report["thick_segments"], man0.grid.h)
     return PartitionInfo(
         man0.grid, tuple(man0.keys), int(report["segments_written"]), report,
         grids=tuple(m.grid for m in mans),
@@ -139,9 +143,26 @@ def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionIn
     )
 
 
+#: Voxel edges the float32 kernels compute with: 1/(1.5 h^2) and 2 r l stay normal floats.
+H_RANGE = (1e-15, 1e15)
+
+
+def check_grid(grid: Grid) -> None:
+    """Refuse grids whose voxel edge the float32 kernels cannot represent (no silent zeros)."""
+    from .errors import SceneError
+
+    if not H_RANGE[0] <= grid.h <= H_RANGE[1]:
+        raise SceneError(f"voxel edge h = {grid.h:.3g} world units is outside {H_RANGE[0]:g}..{H_RANGE[1]:g}, "
+                         "where the float32 kernels overflow or underflow; rescale the coordinates "
+                         "(or give --bounds of a sensible size)")
+
+
 def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
     """Create the store skeleton (idempotent: an existing store with its blocks stays)."""
     from .store import StoreWriter
+
+    for grid in part.grids or (part.grid,):
+        check_grid(grid)
 
     path = Path(job.output)
     if (path / "manifest.json").exists():
@@ -349,6 +370,63 @@ def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
     return voxelize_block(job, key, device, level)
 
 
+#: Times a block is given to a fresh pool after its worker died, before the job fails.
+MAX_LOST_ATTEMPTS = 3
+
+
+def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, device: str | None,
+              done: int, total: int, emit: Progress) -> int:
+    """Voxelize ``todo`` on a process pool, committing in batches; returns blocks done.
+
+    A worker that dies (SIGKILL, out of memory) breaks the pool: what finished is
+    committed, the lost blocks go to a fresh pool, at most MAX_LOST_ATTEMPTS times each.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    from .errors import AvrclError
+
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    ctx = mp.get_context("spawn")  # no fork: OpenCL runtimes are not fork-safe
+    lost: dict[tuple[int, BlockKey], int] = {}
+    pending = list(todo)
+    batch: list[Any] = []
+    last = time.perf_counter()
+    try:
+        while pending:
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                     initargs=(threads, device)) as pool:
+                futs = {pool.submit(_run_task, (job, lv, k, device)): (lv, k) for lv, k in pending}
+                pending = []
+                while futs:
+                    finished, _ = wait(futs, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        task = futs.pop(fut)
+                        try:
+                            batch.extend(fut.result())
+                        except BrokenProcessPool:
+                            lost[task] = lost.get(task, 0) + 1
+                            if lost[task] >= MAX_LOST_ATTEMPTS:
+                                raise AvrclError(f"block {list(task[1])} (level {task[0]}): its worker died "
+                                                 f"{lost[task]} times; giving up") from None
+                            pending.append(task)
+                            continue
+                        done += 1
+                        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+                    # The manifest is rewritten whole on each commit: batch them.
+                    if batch and (len(batch) >= 64 or time.perf_counter() - last > 2.0):
+                        commit_blocks(job, batch)
+                        batch, last = [], time.perf_counter()
+            if pending:
+                log.warning("a worker died; resubmitting %d block(s) to a fresh pool", len(pending))
+    finally:  # what finished before a failure is kept, so a rerun resumes
+        if batch:
+            commit_blocks(job, batch)
+    return done
+
+
+
 @dataclass
 class JobReport:
     blocks: int
@@ -384,24 +462,6 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
             done += 1
             emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     else:
-        import multiprocessing as mp
-
-        threads = max(1, (os.cpu_count() or 1) // workers)
-        ctx = mp.get_context("spawn")  # no fork: OpenCL runtimes are not fork-safe
-        batch: list[Any] = []
-        last = time.perf_counter()
-        try:
-            with ctx.Pool(workers, initializer=_worker_init, initargs=(threads, device)) as pool:
-                for recs in pool.imap_unordered(_run_task, [(job, lv, k, device) for lv, k in todo]):
-                    batch.extend(recs)
-                    done += 1
-                    # The manifest is rewritten whole on each commit: batch them.
-                    if len(batch) >= 64 or time.perf_counter() - last > 2.0:
-                        commit_blocks(job, batch)
-                        batch, last = [], time.perf_counter()
-                    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-        finally:  # what finished before a failure is kept, so a rerun resumes
-            if batch:
-                commit_blocks(job, batch)
+        done = _run_pool(job, todo, workers, device, done, total, emit)
     t2 = time.perf_counter()
     return JobReport(total, part.n_segments, t1 - t0, t2 - t1, part.report)

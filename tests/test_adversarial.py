@@ -276,9 +276,6 @@ def test_radius_at_and_above_the_voxel_edge_is_clamped(tmp_path: Path, rng: np.r
     assert -math.log1p(-MAX_SEGMENT_COVERAGE) == pytest.approx(24 * math.log(2), rel=1e-12)
 
 
-@pytest.mark.xfail(strict=True, reason="no warning for segments with radius >= the voxel edge: the paper "
-                                       "assumes r < h and the clamp silently makes such a segment "
-                                       "opaque; pipeline.partition_job should log it (see docs/reliability.md)")
 def test_radius_above_the_voxel_edge_is_warned(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     grid = Grid.from_bounds(*UNIT, 8, 4)
     segs = _segments([[0.2, 0.2, 0.2]], [[0.6, 0.5, 0.4]], 1.5 * grid.h)
@@ -320,8 +317,7 @@ _HUGE = ("fh_kernel.FunkHeckeKernel.run raises ValueError('lengths and radii mus
          "overflows float32: a grid this large is neither refused with an avrcl error nor computed")
 _TINY = ("silently wrong: with h ~ 1e-37 the float32 kernel's 1/(1.5 h^2) overflows and r l underflows, "
          "the store holds zeros (area) and tau 0 where the reference has tau 0.92; the grid should be refused")
-EXTREME_BUGS = {"float32 max": _HUGE, "near float32 max": _HUGE, "huge extent, thin lines": _HUGE,
-                "subnormal extent": _TINY}
+EXTREME_BUGS: dict[str, str] = {}  # fixed: pipeline.check_grid refuses such grids (was _HUGE, _TINY)
 
 
 @pytest.mark.parametrize("case", [

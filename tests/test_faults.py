@@ -176,10 +176,6 @@ def test_rerun_after_a_worker_is_killed_is_byte_identical(worker_killed: Scenari
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="run_job's multiprocessing.Pool loses the task of a SIGKILLed worker "
-                                       "and imap_unordered waits for it forever: `avrcl preprocess` hangs "
-                                       "instead of failing or retrying (use concurrent.futures."
-                                       "ProcessPoolExecutor: BrokenProcessPool, then resubmit)")
 def test_a_killed_worker_does_not_hang_the_job(worker_killed: Scenario) -> None:
     s = worker_killed
     assert s.rc is not None, "the job hung after one of its workers was SIGKILLed"

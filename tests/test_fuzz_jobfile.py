@@ -36,14 +36,7 @@ FUZZ = settings(
 #: (exception type, regexp on "file:function" of the frame that raised, regexp on the
 #: message) of the bugs pinned at the end of this file; the any-type tests accept these
 #: and nothing else.
-KNOWN_BUGS: list[tuple[type[BaseException], str, str]] = [
-    (ValueError, r"^(scene\.py:(<genexpr>|__post_init__)|jobfile\.py:scene_from_dict)$",
-     r"could not convert string to float|invalid literal for int"),  # text where a number belongs
-    (TypeError, r"^pathlib\.py:", r"expected str, bytes or os\.PathLike"),  # job.output/workdir
-    (TypeError, r"^jobfile\.py:job_from_dict$", r"unhashable type|is not iterable"),  # inputs.type, grid.levels
-    (OverflowError, r"^jobfile\.py:parse_size$", r"cannot convert float infinity"),  # "9" * 400
-    (UnicodeDecodeError, r"^codecs\.py:|^tomllib", r"codec can't decode"),  # load_job of non-UTF-8
-]
+KNOWN_BUGS: list[tuple[type[BaseException], str, str]] = []  # all fixed
 
 
 def _raised_in(exc: BaseException) -> str:
@@ -210,9 +203,6 @@ def test_missing_job_file(tmp_path: Path) -> None:
         load_job(tmp_path / "nope.toml")
 
 
-@pytest.mark.xfail(strict=True, raises=UnicodeDecodeError,
-                   reason="load_job catches TOMLDecodeError and FileNotFoundError; tomllib.load raises "
-                          "UnicodeDecodeError on a file that is not UTF-8 (and OSError, e.g. a directory)")
 def test_binary_job_file_is_a_scene_error(tmp_path: Path) -> None:
     p = tmp_path / "bin.toml"
     p.write_bytes(b"\xff\xfe\x00[job]\n")
@@ -248,7 +238,9 @@ def _table(**over: Any) -> dict[str, Any]:
 
 
 def _bug(table: dict[str, Any], exc: type[BaseException], reason: str) -> Any:
-    return pytest.param(table, marks=pytest.mark.xfail(strict=True, raises=exc, reason=reason))
+    """A table that once raised ``exc`` (for ``reason``) instead of SceneError: fixed by
+    job_from_dict's boundary, kept as a regression case."""
+    return pytest.param(table, id=f"was-{exc.__name__}")
 
 
 @pytest.mark.parametrize("table", [
