@@ -16,8 +16,12 @@ through the optional ``vtk`` package.
 
 from __future__ import annotations
 
+import io
 import os
+import struct
+import tokenize
 import zipfile
+import zlib
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -143,14 +147,38 @@ def _check_spec(spec: InputSpec) -> None:
 # --------------------------------------------------------------------------- .npy
 
 
+#: numpy's own limit on a .npy header's length (numpy.lib.format._MAX_HEADER_SIZE).
+NPY_MAX_HEADER = 10000
+
+
 def _read_npy_header(fp: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np.dtype]:
+    """Shape, Fortran order and dtype of a .npy header; every parser failure is an InputError.
+
+    The magic and the header length are read here, so that a length field of 4 GiB is
+    refused before anything reads that many bytes (numpy would try), and numpy only
+    parses the bounded header text.
+    """
     try:
-        version = np.lib.format.read_magic(fp)
+        magic = fp.read(8)
+        if len(magic) < 8 or not magic.startswith(b"\x93NUMPY"):
+            raise ValueError("not a .npy file (bad magic string)")
+        version = (magic[6], magic[7])
+        if version not in ((1, 0), (2, 0), (3, 0)):
+            raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]}")
+        fmt = "<H" if version == (1, 0) else "<I"
+        raw = fp.read(struct.calcsize(fmt))
+        if len(raw) < struct.calcsize(fmt):
+            raise ValueError("truncated header length")
+        (n,) = struct.unpack(fmt, raw)
+        if n > NPY_MAX_HEADER:
+            raise ValueError(f"header of {n} bytes exceeds numpy's limit of {NPY_MAX_HEADER}")
+        buf = io.BytesIO(raw + fp.read(n))
         if version == (1, 0):
-            return np.lib.format.read_array_header_1_0(fp)
+            return np.lib.format.read_array_header_1_0(buf)
         # 3.0 differs from 2.0 only in allowing utf-8 field names.
-        return np.lib.format.read_array_header_2_0(fp)
-    except (ValueError, OSError, SyntaxError) as exc:
+        return np.lib.format.read_array_header_2_0(buf)
+    except (ValueError, OSError, SyntaxError, TypeError, EOFError, UnicodeDecodeError,
+            tokenize.TokenError) as exc:
         raise InputError(path, None, f"not a readable .npy header: {exc}") from exc
 
 
@@ -223,6 +251,11 @@ def read_npy_segments(
                 )
             skipped[TRUNCATED] += n - int(complete)
             n = int(complete)
+        elif size - start > n * dt.itemsize:
+            # More bytes than the header declares: a header rewritten short, or two files
+            # concatenated. Loading only the declared records would drop the rest unseen.
+            raise InputError(path, n, f"the header declares {n} records but the file holds "
+                                      f"{size - start - n * dt.itemsize} trailing bytes after them")
         names = dt.names or ()
         native = dt == SEGMENT_DTYPE
         cs = max(1, int(chunk_segments))
@@ -269,15 +302,26 @@ def read_npy_segments(
 # --------------------------------------------------------------------------- polylines
 
 
+# What zipfile raises on damaged or unsupported archives besides BadZipFile: unknown
+# compression or features (NotImplementedError), encrypted members (RuntimeError),
+# undecodable names (UnicodeDecodeError), short or corrupt member data (EOFError, zlib.error).
+_ZIP_ERRORS = (zipfile.BadZipFile, NotImplementedError, RuntimeError, UnicodeDecodeError, EOFError,
+               zlib.error)
+
+
 class _NpyStream:
     """Sequential row reader of one ``.npy`` member of a zip archive."""
 
     def __init__(self, zf: zipfile.ZipFile, member: str, path: str) -> None:
         self.path = f"{path}[{member}]"
         self.fp = zf.open(member)
-        self.shape, fortran, self.dtype = _read_npy_header(self.fp, self.path)  # type: ignore[arg-type]
-        if fortran and len(self.shape) > 1:
-            raise InputError(self.path, None, "Fortran-ordered arrays are not supported")
+        try:
+            self.shape, fortran, self.dtype = _read_npy_header(self.fp, self.path)  # type: ignore[arg-type]
+            if fortran and len(self.shape) > 1:
+                raise InputError(self.path, None, "Fortran-ordered arrays are not supported")
+        except BaseException:
+            self.fp.close()  # refused: no descriptor may outlive the error
+            raise
         self.rows = int(self.shape[0]) if self.shape else 1
         self.row_shape = tuple(self.shape[1:])
         self.done = 0
@@ -332,20 +376,23 @@ def read_npz_polylines(
     skipped = Counter() if skipped is None else skipped
     try:
         zf = zipfile.ZipFile(path)
-    except zipfile.BadZipFile as exc:
+    except _ZIP_ERRORS as exc:
         if not skip_invalid:
             raise InputError(path, None, f"truncated or not a .npz archive: {exc}") from exc
         skipped[TRUNCATED_LINES] += 1  # the number of lines lost is unknown; one file
         return
     with zf:
-        names = {n.removesuffix(".npy"): n for n in zf.namelist()}
+        try:
+            names = {n.removesuffix(".npy"): n for n in zf.namelist()}
+        except _ZIP_ERRORS as exc:
+            raise InputError(path, None, f"corrupt .npz directory: {exc}") from exc
         for need in ("points", "offsets"):
             if need not in names:
                 raise InputError(path, None, f"polyline .npz needs member {need!r}, has {sorted(names)}")
         streams: list[_NpyStream] = []
         try:
             yield from _polyline_stream(zf, names, path, spec, chunk_segments, skip_invalid, skipped, streams)
-        except zipfile.BadZipFile as exc:
+        except _ZIP_ERRORS as exc:
             if not skip_invalid:
                 raise InputError(path, None, f"truncated or corrupt .npz: {exc}") from exc
             skipped[TRUNCATED_LINES] += 1
@@ -642,6 +689,11 @@ def read_vtk_polylines(
     offsets = numpy_support.vtk_to_numpy(cells.GetOffsetsArray()).astype(np.int64)
     conn = numpy_support.vtk_to_numpy(cells.GetConnectivityArray()).astype(np.int64)
     n_lines = len(offsets) - 1
+    bad = np.flatnonzero((conn < 0) | (conn >= len(pts)))
+    if len(bad):  # the file's connectivity indexes points it does not have
+        line = int(np.searchsorted(offsets, bad[0], side="right") - 1)
+        raise InputError(path, line, f"line {line} refers to point {int(conn[bad[0]])}, "
+                                     f"but the file has {len(pts)} points")
     # Line cells come after vertex cells in VTK's cell numbering; cell data of lines
     # therefore starts at GetNumberOfVerts().
     cell0 = pd.GetNumberOfVerts()

@@ -67,14 +67,7 @@ def _mem_limit(file_bytes: int) -> int:
 
 
 #: (exception type, substring of the message) of bugs pinned by an xfail test below.
-KNOWN_BUGS: list[tuple[type[BaseException], str]] = [
-    (tokenize.TokenError, ""),  # test_npy_header_token_error_is_an_input_error
-    (NotImplementedError, ""),  # test_npz_unsupported_zip_features_are_input_errors
-    (RuntimeError, "encrypted"),  # the same test, "encrypted"
-    (UnicodeDecodeError, "can't decode"),  # the same test, "utf8 name"
-    (EOFError, ""),  # the same test's reason: short member data
-    (IndexError, "out of bounds"),  # test_vtk_connectivity_out_of_range_is_an_input_error
-]
+KNOWN_BUGS: list[tuple[type[BaseException], str]] = []  # all fixed so far
 
 
 def _known_bug(exc: BaseException) -> bool:
@@ -618,9 +611,6 @@ def test_vtk_mutated_bytes(tmp_path_factory: pytest.TempPathFactory, lines: list
 # --------------------------------------------------------------------------- bugs found
 
 
-@pytest.mark.xfail(strict=True, raises=tokenize.TokenError,
-                   reason="readers._read_npy_header catches ValueError/OSError/SyntaxError but numpy's "
-                          "header parser also raises tokenize.TokenError on an unclosed header dict")
 def test_npy_header_token_error_is_an_input_error(tmp_path: Path) -> None:
     text = b"{'descr': '<f4', 'fortran_order': False, 'shape': (3,"
     text = text + b" " * (63 - len(text) % 64) + b"\n"
@@ -676,23 +666,13 @@ _ZIP_BUGS = {"method": NotImplementedError, "patched": NotImplementedError, "ver
              "encrypted": RuntimeError, "utf8 name": UnicodeDecodeError}
 
 
-@pytest.mark.parametrize("field", [
-    pytest.param(f, marks=pytest.mark.xfail(
-        strict=True, raises=exc,
-        reason="read_npz_polylines catches only zipfile.BadZipFile around ZipFile(), namelist() and "
-               "zf.open(); zipfile also raises NotImplementedError (compression method, patched data, "
-               "version), RuntimeError (encrypted member), UnicodeDecodeError (UTF-8-flagged name) and "
-               "EOFError/zlib.error (short or bad member data)"))
-    for f, exc in _ZIP_BUGS.items()])
+@pytest.mark.parametrize("field", list(_ZIP_BUGS))  # each once raised its zipfile error unwrapped
 def test_npz_unsupported_zip_features_are_input_errors(tmp_path: Path, field: str) -> None:
     path = _patched_npz(tmp_path, field)
     with pytest.raises(InputError):
         list(read_chunks(InputSpec(path)))
 
 
-@pytest.mark.xfail(strict=True, raises=IndexError,
-                   reason="read_vtk_polylines indexes points with the file's connectivity unchecked: "
-                          "a point index outside 0..n_points-1 raises IndexError")
 def test_vtk_connectivity_out_of_range_is_an_input_error(tmp_path: Path) -> None:
     pytest.importorskip("vtk", reason="vtk is an optional extra")
     path = tmp_path / "c.vtk"
@@ -704,10 +684,6 @@ def test_vtk_connectivity_out_of_range_is_an_input_error(tmp_path: Path) -> None
         list(read_chunks(InputSpec(path)))
 
 
-@pytest.mark.xfail(strict=True, reason="_NpyStream.__init__ opens the zip member and does not close it "
-                                       "when its header is refused: the file stays open as long as "
-                                       "the InputError's traceback lives (a descriptor leak per bad "
-                                       "input in a long-running service)")
 def test_npz_member_with_bad_header_closes_its_file(tmp_path: Path) -> None:
     path = tmp_path / "badmember.npz"
     with zipfile.ZipFile(path, "w") as z:
@@ -730,9 +706,6 @@ def _readlink(p: Path) -> str:
         return ""
 
 
-@pytest.mark.xfail(strict=True, reason="read_npy_segments ignores bytes after the records the header "
-                                       "declares: a file with more data than its header says loads "
-                                       "partially without a word")
 def test_npy_trailing_records_are_not_ignored_silently(tmp_path: Path) -> None:
     segs = np.zeros(5, SEGMENT_DTYPE)
     segs["p1"] = 1
