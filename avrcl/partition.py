@@ -1020,6 +1020,12 @@ def partition(
             _fsync_dir(tmp / BLOCK_DIR)
             _fsync_dir(tmp)
         _replace_dir(tmp, out, fsync)
+    except OSError as exc:  # disk full, quota, I/O error: say where, leave nothing behind
+        hasher.shutdown(wait=False, cancel_futures=True)
+        shutil.rmtree(tmp, ignore_errors=True)
+        what = exc.strerror or str(exc)
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise StoreError(f"partitioning into {out}: {what}{where}; nothing was written, free space and rerun") from exc
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
         shutil.rmtree(tmp, ignore_errors=True)

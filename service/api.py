@@ -151,19 +151,29 @@ class _BodyLimit:
                     await self._reject(send, 413, f"request body over {self.limit} bytes")
                     return
         seen = 0
+        too_large = False
 
         async def limited() -> dict[str, Any]:
-            nonlocal seen
+            # Past the limit the app sees the body end (raising here would reach FastAPI's
+            # body parser, which turns any exception into a 400); its answer is then
+            # replaced by the 413.
+            nonlocal seen, too_large
+            if too_large:
+                return {"type": "http.disconnect"}
             msg = await receive()
             if msg["type"] == "http.request":
                 seen += len(msg.get("body", b""))
                 if seen > self.limit:
-                    raise _TooLarge
+                    too_large = True
+                    return {"type": "http.request", "body": b"", "more_body": False}
             return msg
 
-        try:
-            await self.app(scope, limited, send)
-        except _TooLarge:
+        async def guarded_send(message: dict[str, Any]) -> None:
+            if not too_large:
+                await send(message)
+
+        await self.app(scope, limited, guarded_send)
+        if too_large:
             await self._reject(send, 413, f"request body over {self.limit} bytes")
 
     @staticmethod
@@ -173,9 +183,6 @@ class _BodyLimit:
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
 
-
-class _TooLarge(Exception):
-    pass
 
 
 def _summary(store: JobStore, row: dict[str, Any], now: float) -> dict[str, Any]:
@@ -290,6 +297,8 @@ class _NotYet(Exception):
 
 
 def _err(status: int, detail: str, **headers: str) -> HTTPException:
+    # Messages quote user input, which may hold lone surrogates that UTF-8 cannot encode.
+    detail = detail.encode("utf-8", "backslashreplace").decode("utf-8")
     return HTTPException(status_code=status, detail=detail, headers=headers or None)
 
 

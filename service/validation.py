@@ -40,6 +40,12 @@ def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tupl
             len(spec["inputs"]) > config.limits.max_inputs:
         raise JobTooLarge(f"{len(spec['inputs'])} inputs; this service takes at most {config.limits.max_inputs}")
     job = job_from_dict(spec, base, limits=config.limits.for_jobfile())
+    for p in job.all_paths:
+        try:
+            p.encode("utf-8")
+        except UnicodeEncodeError:  # a lone surrogate: no file system or database takes it
+            raise JobInvalid(f"path {p.encode('utf-8', 'backslashreplace').decode()[:300]}: "
+                             "not valid Unicode") from None
     check_under_roots(job.all_paths, roots)
     total = 0
     for inp in job.inputs:

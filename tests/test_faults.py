@@ -287,11 +287,6 @@ def test_disk_full_during_store_writes_fails_clearly_and_rerun_completes(
         assert pending_blocks(job) == []
 
 
-@pytest.mark.xfail(strict=True,
-                   reason="partition() lets OSError(ENOSPC) from its block-file appends escape raw (no path, "
-                          "not an avrcl error) and leaves the _BlockWriter's files open: close the writer in a "
-                          "finally and wrap the write phase in `except OSError as exc: raise StoreError("
-                          "f'partitioning into {out}: {exc.strerror}; free space and rerun') from exc`")
 def test_disk_full_during_partitioning_is_a_store_error(
         small_data: tuple[Path, dict[str, str], int], monkeypatch: pytest.MonkeyPatch) -> None:
     folder, _, _ = small_data

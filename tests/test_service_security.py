@@ -101,9 +101,7 @@ def test_base_dir_escapes_are_refused(svc: Service, tmp_path: Path, what: str) -
 
 @pytest.mark.parametrize("value", [
     "tiny\x00.npy", "tiny.npy\x00../../x",
-    pytest.param("\udcff.npy", marks=pytest.mark.xfail(
-        strict=True, reason="a path with a lone surrogate (valid JSON: \\udcff) makes the service answer "
-                            "500 (UnicodeEncodeError in the path checks) instead of 400")),
+    "\udcff.npy",
 ])
 def test_odd_path_strings_are_4xx(svc: Service, value: str) -> None:
     """NUL bytes and lone surrogates in a path: a 4xx, never a 500."""
@@ -117,8 +115,6 @@ def test_odd_path_strings_are_4xx(svc: Service, value: str) -> None:
     assert svc.http.get("/jobs").json()["jobs"] == []
 
 
-@pytest.mark.xfail(strict=True, reason="a chunked body over max_request_bytes is answered 400 'There was an "
-                                       "error parsing the body' instead of the documented 413 (docs/service.md)")
 def test_oversized_chunked_body_is_cut_off(svc: Service) -> None:
     """No Content-Length: the body is counted as it arrives and refused past the limit."""
     def chunks():
