@@ -641,8 +641,7 @@ def _job(args: argparse.Namespace) -> Any:
     """The preprocess JobSpec these flags describe (scene, inputs and grid as preprocess sees them)."""
     import tomllib
 
-    from .jobfile import light_from_text
-    from .jobfile import job_from_dict
+    from .jobfile import job_from_dict, light_from_text
 
     d: dict[str, Any] = {}
     base = Path(".")

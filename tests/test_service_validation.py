@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
-from avrcl.segments import make_segments
 from avrcl.service.config import ServiceConfig
 from avrcl.service.validation import JobInvalid, validate_job
+
+from avrcl.segments import make_segments
 
 
 def test_extra_levels_are_refused_not_dropped(tmp_path):

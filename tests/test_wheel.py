@@ -40,7 +40,7 @@ def test_wheel_runs_a_kernel_outside_the_tree(tmp_path):
         "xb = cl.Buffer(rt.context, mf.COPY_HOST_PTR, hostbuf=x); yb = cl.Buffer(rt.context, mf.COPY_HOST_PTR, hostbuf=y)\n"
         "cl.Kernel(prg, 'axpy')(rt.queue, (5,), None, np.float32(3), xb, yb, np.uint32(5)); cl.enqueue_copy(rt.queue, y, yb)\n"
         "print(y.tolist())\n"
-    ) % str(env_dir)
+    ).replace("%r", repr(str(env_dir)))
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     r = subprocess.run([str(py), "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -7,7 +7,16 @@ contexts itself.
 from __future__ import annotations
 
 from .device import DeviceInfo, Runtime, ensure_pocl_cache_dir, get_runtime, list_devices, select_device
-from .program import BuildInfo, Built, build, build_kernels, build_options, kernel_dir, load_source, work_group_size
+from .program import (
+    BuildInfo,
+    Built,
+    build,
+    build_kernels,
+    build_options,
+    kernel_dir,
+    load_source,
+    work_group_size,
+)
 
 __all__ = [
     "BuildInfo",

@@ -20,7 +20,7 @@ import os
 import re
 import socket
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
 
 from ..errors import OpenCLUnavailable
@@ -177,7 +177,7 @@ class Runtime:
         return self.context.devices[0]  # type: ignore[attr-defined]
 
 
-@lru_cache(maxsize=None)
+@cache
 def _runtime_for(spec: str | None) -> Runtime:
     cl = _cl()
     info, device = select_device(spec)
