@@ -559,6 +559,35 @@ def write_npz_polylines(
 TRK_HEADER_BYTES = 1000
 
 
+def _trk_count_beyond_file(path: str) -> int | None:
+    """Index of the first streamline of a TrackVis file whose declared point count runs
+    past the end of the file, else None.
+
+    nibabel allocates ``n_points x record`` bytes per streamline as declared, so a
+    corrupt count (2^30 points in a 1 kB file) would ask for gigabytes; this walk reads
+    only the 4-byte counts (one seek per streamline), never the points.
+    """
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(TRK_HEADER_BYTES)
+        if len(head) < TRK_HEADER_BYTES:
+            return 0
+        endian = "<" if struct.unpack("<i", head[996:1000])[0] == TRK_HEADER_BYTES else ">"
+        n_s = struct.unpack(endian + "h", head[36:38])[0]  # scalars per point
+        n_p = struct.unpack(endian + "h", head[238:240])[0]  # properties per streamline
+        off, line = TRK_HEADER_BYTES, 0
+        count = struct.Struct(endian + "i")
+        while off + 4 <= size:
+            f.seek(off)
+            (n,) = count.unpack(f.read(4))
+            need = 4 + n * (3 + n_s) * 4 + n_p * 4
+            if n < 0 or off + need > size:
+                return line
+            off += need
+            line += 1
+    return None
+
+
 def read_tractogram(
     spec: InputSpec,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
@@ -581,6 +610,10 @@ def read_tractogram(
         # nibabel may read a cut-off TrackVis header as an empty tractogram
         raise InputError(path, None, f"truncated: a .trk header is {TRK_HEADER_BYTES} bytes, "
                                      f"the file has {os.path.getsize(path)}")
+    stop_at = _trk_count_beyond_file(path) if path.lower().endswith(".trk") else None
+    if stop_at is not None and not skip_invalid:
+        raise InputError(path, stop_at, "the streamline's point count runs past the end of the file "
+                                        "(truncated or corrupt .trk)")
     try:
         tf = nib.streamlines.load(path, lazy_load=True)
     except Exception as exc:  # nibabel raises many types for bad headers
@@ -615,6 +648,10 @@ def read_tractogram(
 
     it = iter(tf.streamlines)
     while True:
+        if line == stop_at:  # never ask nibabel for the streamline whose count is corrupt
+            skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
+            declared = None
+            break
         try:
             s = next(it)
         except StopIteration:

@@ -620,10 +620,6 @@ def test_npy_header_token_error_is_an_input_error(tmp_path: Path) -> None:
         list(read_chunks(InputSpec(path)))
 
 
-@pytest.mark.xfail(strict=True, reason="read_tractogram lets nibabel read a .trk whose streamline declares "
-                                       "2^30 points: nibabel asks for n x 12 bytes (12 GiB) before "
-                                       "finding the file short; pre-scan the point counts "
-                                       "(trk_counts_beyond_file) and refuse with InputError")
 def test_trk_point_count_is_checked_before_reading(tmp_path: Path) -> None:
     path = tmp_path / "long.trk"
     _save_tractogram(path, [np.full((4, 3), 1.0, np.float32) + np.arange(4, dtype=np.float32)[:, None]] * 2)
