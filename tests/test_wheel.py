@@ -31,7 +31,8 @@ def test_wheel_runs_a_kernel_outside_the_tree(tmp_path):
     subprocess.run([str(py), "-m", "pip", "install", "--no-deps", "-q", str(wheel)], check=True,
                    capture_output=True)
     code = (
-        "import numpy as np, pyopencl as cl, avrcl.service\n"
+        "import numpy as np, pyopencl as cl, avrcl.service, importlib.resources as res\n"
+        "assert (res.files('avrcl.service') / 'static' / 'index.html').is_file()\n"
         "from avrcl.ocl import get_runtime, build_kernels, kernel_dir\n"
         "rt = get_runtime(); assert str(kernel_dir()).startswith(%r), kernel_dir()\n"
         "prg = build_kernels(rt, ('axpy.cl',)).program\n"
