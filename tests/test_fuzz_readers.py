@@ -28,21 +28,17 @@ from __future__ import annotations
 import io
 import struct
 import time
-import tokenize
 import tracemalloc
 import warnings
 import zipfile
 from collections import Counter
 from pathlib import Path
-from typing import BinaryIO
-from unittest import mock
 
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from avrcl import readers
 from avrcl.errors import InputError
 from avrcl.readers import InputSpec, read_chunks, validate, write_npz_polylines
 from avrcl.segments import SEGMENT_DTYPE
@@ -115,15 +111,6 @@ def _outcome(spec: InputSpec, skip: bool = False, chunk: int = 7,
     size = Path(path).stat().st_size
     result, elapsed, peak = _read(spec, skip, chunk, known_bugs_ok)
     assert elapsed < _MAX_SECONDS, f"{path}: {elapsed:.1f} s"
-    if peak >= _mem_limit(size) and known_bugs_ok and path.endswith(".trk"):
-        # The known unbounded read of nibabel's .trk parser (test_trk_point_count_is_checked_...)?
-        assert trk_counts_beyond_file(path), f"{path}: {peak} bytes traced for a {size}-byte file"
-        return result
-    if peak >= _mem_limit(size) and known_bugs_ok:
-        # The known unbounded header read (test_npy_header_length_is_checked_before_reading)?
-        # Then the fix proposed there, applied here, must bring the file under the bound.
-        with mock.patch.object(readers, "_read_npy_header", bounded_read_npy_header):
-            result, elapsed, peak = _read(spec, skip, chunk, known_bugs_ok)
     assert peak < _mem_limit(size), f"{path}: {peak} bytes traced for a {size}-byte file"
     return result
 
@@ -147,36 +134,6 @@ def trk_counts_beyond_file(path: str) -> bool:
             return True
         off += need
     return False
-
-
-#: numpy's own limit on a header's length (numpy.lib.format._MAX_HEADER_SIZE).
-NPY_MAX_HEADER = 10000
-
-
-def bounded_read_npy_header(fp: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np.dtype]:
-    """The fix proposed for ``avrcl.readers._read_npy_header``: read the magic and the
-    header length ourselves, refuse a length above numpy's limit before reading that
-    many bytes, and hand numpy only the bounded header; every parser error is ours."""
-    try:
-        magic = fp.read(8)
-        if len(magic) < 8 or not magic.startswith(b"\x93NUMPY"):
-            raise ValueError("not a .npy file (bad magic string)")
-        version = (magic[6], magic[7])
-        if version not in ((1, 0), (2, 0), (3, 0)):
-            raise ValueError(f"unsupported .npy format version {version[0]}.{version[1]}")
-        fmt = "<H" if version == (1, 0) else "<I"
-        raw = fp.read(struct.calcsize(fmt))
-        if len(raw) < struct.calcsize(fmt):
-            raise ValueError("truncated header length")
-        (n,) = struct.unpack(fmt, raw)
-        if n > NPY_MAX_HEADER:
-            raise ValueError(f"header of {n} bytes exceeds numpy's {NPY_MAX_HEADER}")
-        buf = io.BytesIO(raw + fp.read(n))
-        if version == (1, 0):
-            return np.lib.format.read_array_header_1_0(buf)
-        return np.lib.format.read_array_header_2_0(buf)
-    except (ValueError, OSError, SyntaxError, TypeError, tokenize.TokenError, UnicodeDecodeError) as exc:
-        raise InputError(path, None, f"not a readable .npy header: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- strategies
