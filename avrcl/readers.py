@@ -624,6 +624,13 @@ def read_tractogram(
         declared = int(declared) if declared is not None else None
     except (TypeError, ValueError):  # .tck may say "count: ?" or similar
         declared = None
+    if path.lower().endswith(".trk"):
+        # nibabel reports the streamlines it found, not the header's n_count, for a
+        # cut-off file: read the declared count from the header itself.
+        with open(path, "rb") as f:
+            head = f.read(TRK_HEADER_BYTES)
+        endian = "<" if struct.unpack("<i", head[996:1000])[0] == TRK_HEADER_BYTES else ">"
+        declared = struct.unpack(endian + "i", head[988:992])[0]
     if declared == 0:
         declared = None  # TrackVis writes 0 when the count is unknown
     cs = max(2, int(chunk_segments))
