@@ -43,7 +43,7 @@ import numpy as np
 
 from .errors import KernelBuildError, SceneError
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
-from .ocl import Runtime, build_kernels, work_group_size
+from .ocl import BufferPool, Runtime, build_kernels, work_group_size
 from .scene import Scene, features
 from .sh import MAX_ORDER, _legendre_constants, even_indices, n_coeffs, real_sh_even, sh_lm
 
@@ -183,7 +183,7 @@ class FunkHeckeKernel:
         self.inv_cov = self.real.type(1.0 / (1.5 * self.h * self.h))
         self._tables()
         self._variants: dict[tuple[int, int], _Variant] = {}
-        self._buffers: dict[str, tuple[object, int]] = {}
+        self._pool = BufferPool(rt.context)
 
     # ------------------------------------------------------------------ constants
 
@@ -253,16 +253,7 @@ class FunkHeckeKernel:
         return self._variants[key]
 
     def _buffer(self, name: str, nbytes: int) -> object:
-        """A device buffer of at least ``nbytes``, reused across calls, grown only."""
-        import pyopencl as cl
-
-        nbytes = max(int(nbytes), 16)
-        buf, cap = self._buffers.get(name, (None, 0))
-        if cap < nbytes:
-            cap = max(nbytes, int(cap * 1.5))
-            buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=cap)
-            self._buffers[name] = (buf, cap)
-        return buf
+        return self._pool.get(name, nbytes)
 
     # ------------------------------------------------------------------------ run
 

@@ -46,7 +46,7 @@ import numpy as np
 
 from .errors import KernelBuildError
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
-from .ocl import Runtime, build_kernels, work_group_size
+from .ocl import BufferPool, Runtime, build_kernels, work_group_size
 from .scene import Scene, features, light_directions
 
 __all__ = ["LightKernel", "LightLayout", "MAT_STRIDE", "default_vector_width", "light_layout"]
@@ -173,7 +173,7 @@ class LightKernel:
         self.nsp = self.nchunks * vw  # padded sample count: the output's row stride
         padded = np.concatenate([self.directions, np.repeat(self.directions[-1:], self.nsp - self.nsamples, 0)])
         self._upload_constants(padded)
-        self._buffers: dict[str, tuple[object, int]] = {}
+        self._pool = BufferPool(rt.context)
 
     # ------------------------------------------------------------------ constants
 
@@ -234,16 +234,7 @@ class LightKernel:
     # -------------------------------------------------------------------- buffers
 
     def _buffer(self, name: str, nbytes: int) -> object:
-        """A device buffer of at least ``nbytes``, reused across calls, grown only."""
-        import pyopencl as cl
-
-        nbytes = max(int(nbytes), 16)
-        buf, cap = self._buffers.get(name, (None, 0))
-        if cap < nbytes:
-            cap = max(nbytes, int(cap * 1.5))
-            buf = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=cap)
-            self._buffers[name] = (buf, cap)
-        return buf
+        return self._pool.get(name, nbytes)
 
     def local_size(self) -> int:
         """Work-items per group along the view chunks (one voxel per group row).

@@ -6,6 +6,7 @@ contexts itself.
 
 from __future__ import annotations
 
+from .buffers import BufferPool
 from .device import DeviceInfo, Runtime, ensure_pocl_cache_dir, get_runtime, list_devices, select_device
 from .program import (
     BuildInfo,
@@ -19,6 +20,7 @@ from .program import (
 )
 
 __all__ = [
+    "BufferPool",
     "BuildInfo",
     "Built",
     "DeviceInfo",
