@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -227,6 +228,9 @@ class Voxelizer:
 
         self.scene = scene
         self.grid = grid
+        # Kernels and buffers are shared state: one block at a time per Voxelizer, even
+        # under an executor that runs blocks in threads.
+        self.lock = threading.Lock()
         self.rt = get_runtime(device)
         self.feat = features(scene)
         self.method = resolve_method(scene)
@@ -290,10 +294,24 @@ class Voxelizer:
                                           sub.materials)
 
 
+_voxelizer_lock = threading.Lock()
+
+
 @lru_cache(maxsize=4)
-def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxelizer:
-    """The process's Voxelizer for (scene, grid): built and compiled once per worker."""
+def _voxelizer(scene: Scene, grid: Grid, device: str | None) -> Voxelizer:
     return Voxelizer(scene, grid, device)
+
+
+def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxelizer:
+    """The process's Voxelizer for (scene, grid): built and compiled once per worker.
+
+    Built under a lock: executors that run blocks in threads would otherwise build it
+    twice at once, and pyopencl's mako templates then compile Python concurrently, which
+    CPython 3.11's AST constructor does not survive ("SystemError: AST constructor
+    recursion depth mismatch": its recursion counter is per interpreter, not per thread).
+    """
+    with _voxelizer_lock:
+        return _voxelizer(scene, grid, device)
 
 
 def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
@@ -341,7 +359,8 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
         mine = segs[segs["type"] == t]
         if len(mine) == 0:
             continue
-        ids, coeffs = _chunked_coefficients(vox, mine, key)
+        with vox.lock:
+            ids, coeffs = _chunked_coefficients(vox, mine, key)
         mask = truncate_block(coeffs, job.scene)
         offsets, lm, values = pack_coefficients(ids, coeffs, mask)
         records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision))
