@@ -235,6 +235,12 @@ class Voxelizer:
         self.feat = features(scene)
         self.method = resolve_method(scene)
         self.clipper = Clipper(self.rt, grid, grid.block_size)
+        # pyopencl builds its list-builder and sort kernels from mako templates on first
+        # use: do that now, while the caller holds AST_LOCK (see voxelizer_for).
+        from .segments import make_segments
+
+        lo = grid.lo
+        self.clipper.clip(make_segments([lo + 0.25 * grid.h], [lo + 0.5 * grid.h], 0.01 * grid.h), (0, 0, 0))
         order = scene.sh.order
         self.nc = shm.n_coeffs(order)
         self.even_cols = shm.even_indices(order)
@@ -294,7 +300,6 @@ class Voxelizer:
                                           sub.materials)
 
 
-_voxelizer_lock = threading.Lock()
 
 
 @lru_cache(maxsize=4)
@@ -305,12 +310,13 @@ def _voxelizer(scene: Scene, grid: Grid, device: str | None) -> Voxelizer:
 def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxelizer:
     """The process's Voxelizer for (scene, grid): built and compiled once per worker.
 
-    Built under a lock: executors that run blocks in threads would otherwise build it
-    twice at once, and pyopencl's mako templates then compile Python concurrently, which
-    CPython 3.11's AST constructor does not survive ("SystemError: AST constructor
-    recursion depth mismatch": its recursion counter is per interpreter, not per thread).
+    Built under :data:`avrcl.astlock.AST_LOCK`: building compiles pyopencl's mako
+    templates, which must not overlap other threads' parsing, and a thread executor
+    would otherwise build it twice at once.
     """
-    with _voxelizer_lock:
+    from .astlock import AST_LOCK
+
+    with AST_LOCK:
         return _voxelizer(scene, grid, device)
 
 

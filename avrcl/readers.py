@@ -30,6 +30,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from .astlock import AST_LOCK
 from .errors import InputError
 from .segments import SEGMENT_DTYPE
 
@@ -173,10 +174,11 @@ def _read_npy_header(fp: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np
         if n > NPY_MAX_HEADER:
             raise ValueError(f"header of {n} bytes exceeds numpy's limit of {NPY_MAX_HEADER}")
         buf = io.BytesIO(raw + fp.read(n))
-        if version == (1, 0):
-            return np.lib.format.read_array_header_1_0(buf)
-        # 3.0 differs from 2.0 only in allowing utf-8 field names.
-        return np.lib.format.read_array_header_2_0(buf)
+        with AST_LOCK:  # numpy parses the header with ast.literal_eval
+            if version == (1, 0):
+                return np.lib.format.read_array_header_1_0(buf)
+            # 3.0 differs from 2.0 only in allowing utf-8 field names.
+            return np.lib.format.read_array_header_2_0(buf)
     except (ValueError, OSError, SyntaxError, TypeError, EOFError, UnicodeDecodeError,
             tokenize.TokenError) as exc:
         raise InputError(path, None, f"not a readable .npy header: {exc}") from exc

@@ -50,6 +50,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .astlock import AST_LOCK
 from .errors import StoreError
 from .grid import Grid
 
@@ -264,10 +265,11 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None) -> 
             name_len, extra_len = struct.unpack("<HH", local[26:30])
             f.seek(info.header_offset + 30 + name_len + extra_len)
             major, _minor = np.lib.format.read_magic(f)
-            if major == 1:
-                shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-            else:
-                shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            with AST_LOCK:  # numpy parses the header with ast.literal_eval
+                if major == 1:
+                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                else:
+                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
             if dtype.hasobject:
                 raise StoreError(f"{path}: member {info.filename} holds Python objects")
             offset = f.tell()
