@@ -219,3 +219,34 @@ def frame_box(
     dist = radius / math.sin(half_min)
     eye = centre + d * dist
     return Camera(tuple(eye), tuple(centre), tuple(up_a), projection, fov_deg, 1.0, width, height)
+
+
+def camera_from_flags(args: Any, recorded: dict[str, Any] | None, default: Any) -> Camera:
+    """The camera that ``avrcl render``'s camera flags describe (``avrcl reference`` too).
+
+    ``recorded``: the camera of a ``--like`` image, used as it is unless a camera flag
+    is given. ``default(width, height, projection, direction, fov_deg)`` frames the data;
+    ``--eye``, ``--target``, ``--up``, ``--fov`` and ``--ortho-height`` then override it.
+    """
+    if args.size:
+        try:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise SceneError(f"--size must be WxH, got {args.size!r}") from None
+    elif recorded:
+        w, h = int(recorded["width"]), int(recorded["height"])
+    else:
+        w, h = 512, 512
+    explicit = any(x is not None for x in (args.eye, args.target, args.up, args.fov, args.ortho_height,
+                                           args.projection, args.view_dir))
+    if recorded is not None and not explicit:
+        return Camera.from_dict({**recorded, "width": w, "height": h})
+    projection = args.projection or (recorded or {}).get("projection", "perspective")
+    fov = args.fov or (recorded or {}).get("fov_deg", 30.0)
+    base = default(w, h, projection, args.view_dir or DEFAULT_VIEW_DIRECTION, fov)
+    changes: dict[str, Any] = {}
+    for k, v in (("eye", args.eye), ("target", args.target), ("up", args.up), ("fov_deg", args.fov),
+                 ("ortho_height", args.ortho_height)):
+        if v is not None:
+            changes[k] = list(v) if isinstance(v, tuple) else v
+    return base.with_(**changes) if changes else base

@@ -29,7 +29,7 @@ import tempfile
 import time
 import zlib
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -66,19 +66,21 @@ _FLUSH_SEGMENTS_MAX = 1 << 13
 ProgressCallback = Callable[[str, int, "int | None"], None]
 
 
+def _file_chunks(path: str, bufsize: int = 1 << 20) -> Iterator[memoryview]:
+    """A file's bytes in one reused buffer of ``bufsize`` (bounded memory, no copies)."""
+    buf = memoryview(bytearray(bufsize))
+    with open(path, "rb", buffering=0) as f:
+        while k := f.readinto(buf):
+            yield buf[:k]
+
+
 def _blake2b_file(path: str, bufsize: int = 1 << 20) -> tuple[str, int]:
     """blake2b hex digest and byte size of a file, streamed (bounded memory)."""
     h = hashlib.blake2b()
     n = 0
-    buf = bytearray(bufsize)
-    mv = memoryview(buf)
-    with open(path, "rb", buffering=0) as f:
-        while True:
-            k = f.readinto(mv)
-            if not k:
-                break
-            h.update(mv[:k])  # hashlib releases the GIL for large buffers
-            n += k
+    for part in _file_chunks(path, bufsize):
+        h.update(part)  # hashlib releases the GIL for large buffers
+        n += len(part)
     return h.hexdigest(), n
 
 
@@ -91,14 +93,8 @@ _CRC_PREFIX = "crc32:"
 def _crc32_file(path: str, bufsize: int = 1 << 20) -> str:
     """``"crc32:xxxxxxxx"`` of a file, streamed (bounded memory)."""
     crc = 0
-    buf = bytearray(bufsize)
-    mv = memoryview(buf)
-    with open(path, "rb", buffering=0) as f:
-        while True:
-            k = f.readinto(mv)
-            if not k:
-                break
-            crc = zlib.crc32(mv[:k], crc)
+    for part in _file_chunks(path, bufsize):
+        crc = zlib.crc32(part, crc)
     return f"{_CRC_PREFIX}{crc:08x}"
 
 

@@ -50,7 +50,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
+from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
 from .errors import SceneError
 from .scene import Light, Material, Scene, light_directions
 from .segments import SEGMENT_DTYPE
@@ -696,32 +696,13 @@ def camera_from_args(args: argparse.Namespace, segments: np.ndarray, like: dict[
                      resolution: int = 256, bounds: Any = None) -> Camera:
     """The camera ``avrcl render`` would build from the same flags on a default store of the data."""
     cam = dict(like["camera"]) if like and "camera" in like else None
-    if args.size:
-        try:
-            w, h = (int(x) for x in args.size.lower().split("x"))
-        except ValueError:
-            raise SceneError(f"--size must be WxH, got {args.size!r}") from None
-    elif cam:
-        w, h = int(cam["width"]), int(cam["height"])
-    else:
-        w, h = 512, 512
-    explicit = any(x is not None for x in (args.eye, args.target, args.up, args.fov, args.ortho_height,
-                                           args.projection, args.view_dir))
-    if cam is not None and not explicit:
-        return Camera.from_dict({**cam, "width": w, "height": h})
-    projection = args.projection or (cam or {}).get("projection", "perspective")
-    fov = args.fov or (cam or {}).get("fov_deg", 30.0)
-    direction = args.view_dir or DEFAULT_VIEW_DIRECTION
-    if len(segments) == 0 and (args.eye is None or args.target is None):
-        base = Camera((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), projection=projection, fov_deg=fov, width=w, height=h)
-    else:
-        base = default_camera(segments, w, h, projection, direction, fov, resolution, bounds)
-    changes: dict[str, Any] = {}
-    for k, v in (("eye", args.eye), ("target", args.target), ("up", args.up), ("fov_deg", args.fov),
-                 ("ortho_height", args.ortho_height)):
-        if v is not None:
-            changes[k] = list(v) if isinstance(v, tuple) else v
-    return base.with_(**changes) if changes else base
+
+    def frame(w: int, h: int, projection: str, direction: Any, fov: float) -> Camera:
+        if len(segments) == 0 and (args.eye is None or args.target is None):
+            return Camera((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), projection=projection, fov_deg=fov, width=w, height=h)
+        return default_camera(segments, w, h, projection, direction, fov, resolution, bounds)
+
+    return camera_from_flags(args, cam, frame)
 
 
 def reference_command(args: argparse.Namespace) -> int:

@@ -38,7 +38,7 @@ from typing import Any, Literal
 import numpy as np
 
 from . import __version__
-from .camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
+from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
 from .errors import SceneError, StoreError
 from .grid import Grid
 from .sh import real_sh
@@ -1249,29 +1249,9 @@ def render_command(args: argparse.Namespace) -> int:
     settings, cam = _settings_and_camera(args)
     store = open_store(args.store)
     renderer = Renderer(store, get_runtime(getattr(args, "device", None)), verify=not args.no_verify)
-    if args.size:
-        try:
-            w, h = (int(x) for x in args.size.lower().split("x"))
-        except ValueError:
-            raise SceneError(f"--size must be WxH, got {args.size!r}") from None
-    elif cam:
-        w, h = int(cam["width"]), int(cam["height"])
-    else:
-        w, h = 512, 512
-    explicit = any(x is not None for x in (args.eye, args.target, args.up, args.fov, args.ortho_height,
-                                           args.projection, args.view_dir))
-    if cam is not None and not explicit:
-        camera = Camera.from_dict({**cam, "width": w, "height": h})
-    else:
-        projection = args.projection or (cam or {}).get("projection", "perspective")
-        base = renderer.default_camera(settings, w, h, projection, args.view_dir or DEFAULT_VIEW_DIRECTION,
-                                       args.fov or (cam or {}).get("fov_deg", 30.0))
-        changes: dict[str, Any] = {}
-        for k, v in (("eye", args.eye), ("target", args.target), ("up", args.up), ("fov_deg", args.fov),
-                     ("ortho_height", args.ortho_height)):
-            if v is not None:
-                changes[k] = list(v) if isinstance(v, tuple) else v
-        camera = base.with_(**changes) if changes else base
+    camera = camera_from_flags(
+        args, cam, lambda w, h, projection, direction, fov: renderer.default_camera(
+            settings, w, h, projection, direction, fov))
     result = renderer.render(camera, settings)
     result.store_path = str(Path(args.store).resolve())
     write_image(args.output, result.image, result.metadata())
