@@ -21,15 +21,13 @@ complete.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
 import tempfile
 import time
-import zlib
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +35,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
+from . import checksums
 from .errors import InputError, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .readers import Chunk, InputSpec, read_chunks, valid_mask, validate_cols
@@ -64,44 +63,6 @@ _CHUNK_SEGMENTS_MAX = 1 << 16
 _FLUSH_SEGMENTS_MAX = 1 << 13
 
 ProgressCallback = Callable[[str, int, "int | None"], None]
-
-
-def _file_chunks(path: str, bufsize: int = 1 << 20) -> Iterator[memoryview]:
-    """A file's bytes in one reused buffer of ``bufsize`` (bounded memory, no copies)."""
-    buf = memoryview(bytearray(bufsize))
-    with open(path, "rb", buffering=0) as f:
-        while k := f.readinto(buf):
-            yield buf[:k]
-
-
-def _blake2b_file(path: str, bufsize: int = 1 << 20) -> tuple[str, int]:
-    """blake2b hex digest and byte size of a file, streamed (bounded memory)."""
-    h = hashlib.blake2b()
-    n = 0
-    for part in _file_chunks(path, bufsize):
-        h.update(part)  # hashlib releases the GIL for large buffers
-        n += len(part)
-    return h.hexdigest(), n
-
-
-# Block files carry a CRC-32 (zlib's, several GB/s, GIL released) as an integrity
-# check, written "crc32:" + 8 hex digits in the manifest's "blake2b" field; a value
-# without the prefix is a blake2b hex digest (partitions written before the change).
-_CRC_PREFIX = "crc32:"
-
-
-def _crc32_file(path: str, bufsize: int = 1 << 20) -> str:
-    """``"crc32:xxxxxxxx"`` of a file, streamed (bounded memory)."""
-    crc = 0
-    for part in _file_chunks(path, bufsize):
-        crc = zlib.crc32(part, crc)
-    return f"{_CRC_PREFIX}{crc:08x}"
-
-
-def _block_checksum_ok(path: str, recorded: str) -> bool:
-    if recorded.startswith(_CRC_PREFIX):
-        return _crc32_file(path) == recorded
-    return _blake2b_file(path)[0] == recorded
 
 
 # --------------------------------------------------------------------------- binning
@@ -373,7 +334,7 @@ class BlockInfo:
     segments: int  # records in the file
     counts_by_type: dict[int, int]
     nbytes: int
-    blake2b: str  # "crc32:" + 8 hex digits (a blake2b hex digest in older partitions)
+    checksum: str  # "xxh3:" + 16 hex digits (see avrcl.checksums for older kinds)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -382,7 +343,7 @@ class BlockInfo:
             "segments": self.segments,
             "counts_by_type": {str(k): v for k, v in sorted(self.counts_by_type.items())},
             "bytes": self.nbytes,
-            "blake2b": self.blake2b,
+            "checksum": self.checksum,
         }
 
     @classmethod
@@ -393,7 +354,7 @@ class BlockInfo:
             int(d["segments"]),
             {int(k): int(v) for k, v in d["counts_by_type"].items()},
             int(d["bytes"]),
-            str(d["blake2b"]),
+            str(d["checksum"] if "checksum" in d else d["blake2b"]),  # "blake2b": older partitions
         )
 
 
@@ -468,8 +429,8 @@ class PartitionManifest:
         """The block's segments, memory-mapped read-only (``SEGMENT_DTYPE``).
 
         Refuses blocks not in the manifest and files of the wrong size; with
-        ``verify`` also checks the checksum (reads the whole file): CRC-32 where the
-        manifest says ``crc32:...``, else blake2b (partitions written before).
+        ``verify`` also checks the checksum (reads the whole file; any kind
+        :mod:`avrcl.checksums` reads).
         """
         info = self.block(key)
         path = self.root / info.file
@@ -480,7 +441,7 @@ class PartitionManifest:
         if size != info.nbytes or size != info.segments * SEGMENT_DTYPE.itemsize:
             raise StoreError(f"{path}: {size} bytes, the manifest says {info.nbytes}")
         if verify:
-            if not _block_checksum_ok(str(path), info.blake2b):
+            if not checksums.matches(str(path), info.checksum):
                 raise StoreError(f"{path}: checksum mismatch (corrupt block file)")
         if info.segments == 0:
             return np.zeros(0, dtype=SEGMENT_DTYPE)
@@ -541,8 +502,8 @@ class _BlockWriter:
     the block's buffer. When the buffers hold more than ``capacity`` copies, the
     fullest blocks are written until at most half remain (the paper's scheme:
     append when a block's buffer fills). Files are opened through an LRU of at most
-    ``max_open_files`` handles; a CRC-32 and the counts per line type follow each
-    block's bytes.
+    ``max_open_files`` handles; an xxh3-64 checksum and the counts per line type
+    follow each block's bytes.
     """
 
     # Bookkeeping of one buffered run, in copies (array header, list slot, malloc).
@@ -557,7 +518,7 @@ class _BlockWriter:
         self.flush_segments = max(1, int(flush_segments))
         self.capacity = max(2, int(capacity))
         self.handles: OrderedDict[int, BinaryIO] = OrderedDict()
-        self.crc: dict[int, int] = {}
+        self.hashes: dict[int, checksums.Hasher] = {}
         self.nbytes: dict[int, int] = {}
         self.types: dict[int, np.ndarray] = {}
         self.pending: dict[int, list[np.ndarray]] = {}
@@ -643,12 +604,13 @@ class _BlockWriter:
         if not arrays:
             return
         views = arrays  # uint8 views of records
-        crc = self.crc.get(blk, 0)
+        h = self.hashes.get(blk)
+        if h is None:
+            h = self.hashes[blk] = checksums.new(checksums.BLOCK_KIND)
         total = 0
         for v in views:
-            crc = zlib.crc32(v, crc)  # releases the GIL
+            h.update(v)
             total += len(v)
-        self.crc[blk] = crc
         fd = self._handle(blk).fileno()
         for i in range(0, len(views), _IOV_MAX):
             part = views[i : i + _IOV_MAX]
@@ -703,7 +665,7 @@ class _BlockWriter:
                     self.nbytes[bid] // SEGMENT_DTYPE.itemsize,
                     {int(i): int(v) for i, v in enumerate(t) if v},
                     self.nbytes[bid],
-                    f"{_CRC_PREFIX}{self.crc[bid]:08x}",
+                    checksums.tag(checksums.BLOCK_KIND, self.hashes[bid]),
                 )
             )
         return infos
@@ -738,15 +700,19 @@ class _ChunkBinner:
         self.binner = _Binner(grid)
         self.lo, self.hi = lo, hi
         self.bounds32 = _bounds32(lo, hi)
-        self.out = np.empty(0, dtype=SEGMENT_DTYPE)
+        # Two output buffers used in turn: the writer thread appends one chunk's copies
+        # while the next chunk is binned into the other.
+        self._outs = [np.empty(0, dtype=SEGMENT_DTYPE), np.empty(0, dtype=SEGMENT_DTYPE)]
+        self._turn = 0
         self._key = np.empty(0, dtype=self.binner.key_dtype)
 
     def bin(
         self, chunk: Chunk, path: str, skip_invalid: bool, skipped: Counter[str]
     ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
         """``(valid, recs, blocks, starts)``: the number of valid segments, their
-        copies sorted by block (a view of a buffer reused by the next call), and the
-        blocks present with the index in ``recs`` where each one's run starts."""
+        copies sorted by block (a view of one of two buffers used in turn: valid
+        until the next call but one), and the blocks present with the index in
+        ``recs`` where each one's run starts."""
         segs = chunk.segments
         if segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
             segs = np.ascontiguousarray(segs, dtype=SEGMENT_DTYPE)
@@ -796,9 +762,11 @@ class _ChunkBinner:
         perm = np.argsort(keys, kind="stable")
         src = perm if rows is None else rows[perm]
         m = len(src)
-        if len(self.out) < m:
-            self.out = np.empty(max(m, n), dtype=SEGMENT_DTYPE)
-        out = self.out[:m]
+        t = self._turn
+        self._turn = 1 - t
+        if len(self._outs[t]) < m:
+            self._outs[t] = np.empty(max(m, n), dtype=SEGMENT_DTYPE)
+        out = self._outs[t][:m]
         # Through a void view: np.take moves opaque 32-byte items faster than records;
         # indices are valid by construction, so mode="clip" is exact (and unbuffered).
         v = np.dtype((np.void, SEGMENT_DTYPE.itemsize))
@@ -919,10 +887,12 @@ def partition(
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
     report = PartitionReport()
-    # The inputs' hashes from the start, on a thread (hashlib releases the GIL): they
+    # The inputs' hashes from the start, on a thread (xxhash releases the GIL): they
     # overlap the bounds pass too.
     hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash")
-    digests: list[Future[tuple[str, int]]] = [hasher.submit(_blake2b_file, str(s.path)) for s in specs]
+    digests: list[Future[tuple[str, int]]] = [
+        hasher.submit(checksums.file_checksum, str(s.path), checksums.INPUT_KIND) for s in specs
+    ]
     try:
         if isinstance(grid_or_resolution, Grid):
             grid = grid_or_resolution
@@ -950,9 +920,15 @@ def partition(
         with hasher:
             fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), _FLUSH_SEGMENTS_MAX)
             writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
+            appender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-append")
             try:
                 binner = _ChunkBinner(grid, lo, hi)
                 done = 0
+                # The writer appends chunk i's copies on its own thread while chunk i+1
+                # is read and binned (its checksum and writev release the GIL); one
+                # chunk in flight, so each of the binner's two buffers is free when
+                # reused.
+                appending: Future[None] | None = None
                 for spec in specs:
                     skipped: Counter[str] = Counter()
                     read0, written0 = report.segments_read, report.segments_written
@@ -960,7 +936,9 @@ def partition(
                     for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
                         report.segments_read += len(chunk.segments)
                         n_valid, recs, blocks, starts = binner.bin(chunk, path, skip_invalid, skipped)
-                        writer.add_runs(recs, blocks, starts)
+                        if appending is not None:
+                            appending.result()  # a write error surfaces here
+                        appending = appender.submit(writer.add_runs, recs, blocks, starts)
                         report.segments_written += n_valid
                         report.copies_written += len(recs)
                         report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
@@ -977,9 +955,13 @@ def partition(
                     )
                     for k, v in skipped.items():
                         report.skipped[k] = report.skipped.get(k, 0) + v
+                if appending is not None:
+                    appending.result()
                 del binner
+                appender.shutdown(wait=True)
                 blocks = writer.close(fsync)
             except BaseException:
+                appender.shutdown(wait=True, cancel_futures=True)  # before its files close
                 writer.abort()  # close the files and the sync thread
                 raise
             report.flushes, report.file_opens = writer.flushes, writer.opens
@@ -994,7 +976,7 @@ def partition(
                         "radius": spec.radius,
                         "material": spec.material,
                         "bytes": size,
-                        "blake2b": digest,
+                        "digest": digest,
                     }
                 )
         report.seconds = time.perf_counter() - t_start

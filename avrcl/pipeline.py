@@ -74,7 +74,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
 
 def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
-    from .partition import _blake2b_file
+    from . import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
@@ -84,7 +84,8 @@ def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
                 return False
         except OSError:
             return False
-        if _blake2b_file(spec.path)[0] != recorded["blake2b"]:
+        # "blake2b": partitions written before the tagged "digest"
+        if not checksums.matches(spec.path, recorded.get("digest", recorded.get("blake2b", ""))):
             return False
     return True
 

@@ -150,10 +150,10 @@ def test_partition_end_to_end(tmp_path: Path) -> None:
     # Re-opening gives the same manifest; the manifest lists the input's checksum.
     m2 = open_partition(tmp_path / "out")
     assert m2.blocks == m.blocks and m2.grid == m.grid
-    import hashlib
+    import xxhash
 
     d = json.loads((tmp_path / "out" / "manifest.json").read_text())
-    assert d["inputs"][0]["blake2b"] == hashlib.blake2b(path.read_bytes()).hexdigest()
+    assert d["inputs"][0]["digest"] == "xxh3_128:" + xxhash.xxh3_128(path.read_bytes()).hexdigest()
     assert not [p for p in tmp_path.iterdir() if ".partial" in p.name]
 
 
@@ -168,8 +168,8 @@ def test_buffers_and_open_file_limit_do_not_change_the_output(tmp_path: Path) ->
     )
     assert small.report.file_opens > big.report.file_opens  # the LRU really churned
     assert small.report.flushes > big.report.flushes
-    assert [(x.key, x.blake2b, x.counts_by_type) for x in big.blocks] == [
-        (x.key, x.blake2b, x.counts_by_type) for x in small.blocks
+    assert [(x.key, x.checksum, x.counts_by_type) for x in big.blocks] == [
+        (x.key, x.checksum, x.counts_by_type) for x in small.blocks
     ]
     assert small.counts_by_type()[1] > 0 and small.counts_by_type()[0] > 0
 
@@ -319,22 +319,29 @@ def test_fast_path_lattice_and_invalid_records_keep_exact_copies_in_order(tmp_pa
     assert sum(b.segments for b in m.blocks) == len(seg)
 
 
-def test_block_checksums_are_crc32_and_legacy_blake2b_still_verifies(tmp_path: Path) -> None:
+@pytest.mark.parametrize("legacy", ["crc32", "blake2b"])
+def test_block_checksums_are_xxh3_and_legacy_kinds_still_verify(tmp_path: Path, legacy: str) -> None:
     import hashlib
     import zlib
+
+    import xxhash
 
     path, _ = _write_inputs(tmp_path, np.random.default_rng(12), 1500)
     out = tmp_path / "out"
     m = partition([path], out, 16, 8, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    assert len(m.blocks) >= 2
     for b in m.blocks:
         data = (out / b.file).read_bytes()
-        assert b.blake2b == f"crc32:{zlib.crc32(data):08x}"
+        assert b.checksum == f"xxh3:{xxhash.xxh3_64(data).hexdigest()}"
         m.read_block(b.key, verify=True)
-    # A manifest written before the change holds blake2b digests: still checked.
+    # A manifest written by an earlier version (key "blake2b", holding a CRC-32 or a
+    # bare blake2b digest) is still read and checked; one wrong value is caught.
     d = json.loads((out / "manifest.json").read_text())
     for x in d["blocks"]:
-        x["blake2b"] = hashlib.blake2b((out / x["file"]).read_bytes()).hexdigest()
-    d["blocks"][0]["blake2b"] = "0" * 128
+        del x["checksum"]
+        data = (out / x["file"]).read_bytes()
+        x["blake2b"] = f"crc32:{zlib.crc32(data):08x}" if legacy == "crc32" else hashlib.blake2b(data).hexdigest()
+    d["blocks"][0]["blake2b"] = "crc32:00000000" if legacy == "crc32" else "0" * 128
     (out / "manifest.json").write_text(json.dumps(d))
     old = open_partition(out)
     old.read_block(old.blocks[1].key, verify=True)
@@ -354,3 +361,31 @@ def test_large_line_type_numbers_are_counted(tmp_path: Path) -> None:
         recs = m.read_block(b.key)
         assert b.counts_by_type == {int(k): int(v) for k, v in Counter(recs["type"].tolist()).items()}
     assert set(m.counts_by_type()) == {0, 60000}
+
+
+def test_checksum_kinds_round_trip_and_unknown_kinds_never_match(tmp_path: Path) -> None:
+    import hashlib
+
+    from avrcl import checksums
+
+    f = tmp_path / "x.bin"
+    # 3 MiB and a bit: several of the streamed reader's 1 MiB buffers and a short tail
+    data = np.random.default_rng(3).bytes((3 << 20) + 17)
+    f.write_bytes(data)
+    for kind in ("xxh3", "xxh3_128", "crc32", "blake2b"):
+        rec, n = checksums.file_checksum(str(f), kind)
+        assert n == len(data) and checksums.kind_of(rec) == kind
+        assert checksums.matches(str(f), rec)
+    assert checksums.file_checksum(str(f), "blake2b")[0] == hashlib.blake2b(data).hexdigest()
+    assert not checksums.matches(str(f), "md5:" + hashlib.md5(data).hexdigest())
+    f.write_bytes(data[:-1] + bytes([data[-1] ^ 1]))  # one bit flipped in the tail
+    for kind in ("xxh3", "xxh3_128", "crc32", "blake2b"):
+        assert not checksums.matches(str(f), checksums.tag(kind, _hash_of(kind, data)))
+
+
+def _hash_of(kind: str, data: bytes):  # type: ignore[no-untyped-def]
+    from avrcl import checksums
+
+    h = checksums.new(kind)
+    h.update(data)
+    return h

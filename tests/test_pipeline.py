@@ -251,3 +251,28 @@ def test_ambient_only_colour_is_order_zero(tmp_path):
             np.testing.assert_allclose(ca[:, ch][ok] / area[ok], want[ch], rtol=1e-4)
         checked += int(ok.sum())
     assert checked > 1000
+
+
+def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    import hashlib
+    import os
+    from types import SimpleNamespace
+
+    from avrcl import checksums
+    from avrcl.pipeline import _inputs_unchanged
+
+    f = tmp_path / "in.npy"
+    f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
+    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))])
+    path, size = os.path.abspath(f), f.stat().st_size
+    new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0]}
+    old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest()}
+    for rec in (new, old):
+        assert _inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
+    # same size, one byte changed: neither kind of digest lets the partition be reused
+    data = bytearray(f.read_bytes())
+    data[-1] ^= 0xFF
+    f.write_bytes(bytes(data))
+    for rec in (new, old):
+        assert not _inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
+    assert not _inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size}]), job)

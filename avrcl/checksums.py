@@ -1,0 +1,94 @@
+"""Checksums of partition files: tagged strings ``"kind:hex"`` so old kinds stay readable.
+
+Inputs are identified by xxh3-128 (a partition is reused only for the very same input
+bytes) and block files carry xxh3-64 (an integrity check). xxh3 runs at 8-9 GB/s
+here, where blake2b ran at 0.8 GB/s and zlib's CRC-32 at 2 GB/s
+(``benchmarks/bench_partition.py``): on a 2-core machine the hashes of a 10M-segment
+partition took a third of a core. Neither is cryptographic; the partition is a cache
+the user's own job writes, not a trust boundary (docs/partition.md).
+
+Recorded values written by earlier versions stay valid: ``"crc32:xxxxxxxx"`` and a
+bare blake2b hex digest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import zlib
+from collections.abc import Iterator
+from typing import Protocol
+
+import xxhash
+
+BLOCK_KIND = "xxh3"
+INPUT_KIND = "xxh3_128"
+_BUFSIZE = 1 << 20
+
+
+class Hasher(Protocol):
+    def update(self, data: bytes | memoryview, /) -> None: ...
+    def hexdigest(self) -> str: ...
+
+
+class _Crc32:
+    """zlib's CRC-32 behind the hasher interface (partitions written before xxh3)."""
+
+    def __init__(self) -> None:
+        self.crc = 0
+
+    def update(self, data: bytes | memoryview, /) -> None:
+        self.crc = zlib.crc32(data, self.crc)
+
+    def hexdigest(self) -> str:
+        return f"{self.crc:08x}"
+
+
+def new(kind: str) -> Hasher:
+    """A streaming hasher of ``kind`` ("xxh3", "xxh3_128", "crc32" or "blake2b")."""
+    if kind == "xxh3":
+        return xxhash.xxh3_64()
+    if kind == "xxh3_128":
+        return xxhash.xxh3_128()
+    if kind == "crc32":
+        return _Crc32()
+    if kind == "blake2b":
+        return hashlib.blake2b()
+    raise ValueError(f"unknown checksum kind {kind!r}")
+
+
+def tag(kind: str, h: Hasher) -> str:
+    """The recorded form: ``"kind:hex"`` (blake2b bare, as earlier versions wrote it)."""
+    return h.hexdigest() if kind == "blake2b" else f"{kind}:{h.hexdigest()}"
+
+
+def kind_of(recorded: str) -> str:
+    """The kind of a recorded value; a bare hex digest is blake2b (older partitions)."""
+    kind, sep, _ = recorded.partition(":")
+    return kind if sep else "blake2b"
+
+
+def file_chunks(path: str, bufsize: int = _BUFSIZE) -> Iterator[memoryview]:
+    """A file's bytes in one reused buffer of ``bufsize`` (bounded memory, no copies)."""
+    buf = memoryview(bytearray(bufsize))
+    with open(path, "rb", buffering=0) as f:
+        while k := f.readinto(buf):
+            yield buf[:k]
+
+
+def file_checksum(path: str, kind: str) -> tuple[str, int]:
+    """Recorded form of ``path``'s checksum of ``kind`` and its size in bytes (streamed)."""
+    h = new(kind)
+    n = 0
+    for part in file_chunks(path):
+        h.update(part)  # xxhash and hashlib release the GIL on large buffers
+        n += len(part)
+    return tag(kind, h), n
+
+
+def matches(path: str, recorded: str) -> bool:
+    """Whether ``path`` has the checksum ``recorded`` (of whatever kind it names)."""
+    try:
+        kind = kind_of(recorded)
+        return file_checksum(path, kind)[0] == recorded
+    except ValueError:  # an unknown kind: cannot be vouched for
+        return False
