@@ -524,6 +524,7 @@ class _BlockWriter:
         self.pending: dict[int, list[np.ndarray]] = {}
         self.pending_n: dict[int, int] = {}
         self.buffered = 0  # copies in pending, with the per-run overhead
+        self._types = np.empty(0, np.uint16)
         self.opens = 0
         self.flushes = 0
         # With fsync, a thread flushes each block's data to disk as it grows, so the
@@ -553,12 +554,20 @@ class _BlockWriter:
         ends_a = np.append(starts[1:], len(recs))
         # Copies per (run, line type) in one bincount rather than one per run, unless
         # large type numbers would make that table big.
-        types = recs["type"]
-        nt = int(types.max()) + 1
+        # A contiguous copy of the 2-byte field: reductions over the 32-byte stride
+        # run several times slower.
+        if len(self._types) < len(recs):
+            self._types = np.empty(len(recs), np.uint16)
+        types = self._types[: len(recs)]
+        np.copyto(types, recs["type"])
+        tmax = int(types.max())
+        nt = tmax + 1
         per_run: Any
-        if len(starts) * nt <= 4 * len(recs) + 4096:
-            run_of = np.repeat(np.arange(len(starts), dtype=np.int64), ends_a - starts)
-            run_of *= nt
+        if int(types.min()) == tmax:  # one line type in the chunk: the runs' lengths
+            per_run = np.zeros((len(starts), nt), np.int64)
+            per_run[:, tmax] = ends_a - starts
+        elif len(starts) * nt <= 4 * len(recs) + 4096:
+            run_of = np.repeat(np.arange(0, len(starts) * nt, nt, dtype=np.intp), ends_a - starts)
             run_of += types
             per_run = np.bincount(run_of, minlength=len(starts) * nt).reshape(len(starts), nt)
         else:
