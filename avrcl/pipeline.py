@@ -349,11 +349,15 @@ def _chunked_coefficients(vox: Voxelizer, segs: np.ndarray, key: BlockKey) -> tu
     return ids, total
 
 
-def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0) -> list[Any]:
+def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0,
+                   durable: bool = True) -> list[Any]:
     """Voxelize every line type of one block of ``level`` and write its store files.
 
     Runs in any process; deterministic, so running a block twice writes the same bytes.
-    Returns the store records for :func:`commit_blocks`.
+    Returns the store records for :func:`commit_blocks`. ``durable=False`` leaves the
+    files' fsyncs to that commit, which syncs every file it records: right when the
+    committing process shares this host's page cache (``run_job``'s own workers), so
+    the disk works while the worker computes. Workers on other nodes keep the default.
     """
     from .partition import open_partition
     from .store import pack_coefficients, write_block
@@ -370,7 +374,8 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
             ids, coeffs = _chunked_coefficients(vox, mine, key)
         mask = truncate_block(coeffs, job.scene)
         offsets, lm, values = pack_coefficients(ids, coeffs, mask)
-        records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision))
+        records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision,
+                                   durable=durable))
     return records
 
 
@@ -393,8 +398,12 @@ def _worker_init(threads: int, device: str | None) -> None:
 
 def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
     job, level, key, device = args
-    return voxelize_block(job, key, device, level)
+    return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
 
+
+#: Store records per manifest commit at most, and seconds between commits at most.
+COMMIT_BATCH = 64
+COMMIT_SECONDS = 2.0
 
 #: Times a block is given to a fresh pool after its worker died, before the job fails.
 MAX_LOST_ATTEMPTS = 3
@@ -441,7 +450,7 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
                         done += 1
                         emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
                     # The manifest is rewritten whole on each commit: batch them.
-                    if batch and (len(batch) >= 64 or time.perf_counter() - last > 2.0):
+                    if batch and (len(batch) >= COMMIT_BATCH or time.perf_counter() - last > COMMIT_SECONDS):
                         commit_blocks(job, batch)
                         batch, last = [], time.perf_counter()
             if pending:
@@ -483,10 +492,20 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     if executor != "local":
         raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
     if workers <= 1 or len(todo) <= 1:
-        for level, key in todo:
-            commit_blocks(job, voxelize_block(job, key, device, level))
-            done += 1
-            emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+        batch: list[Any] = []
+        last = time.perf_counter()
+        try:
+            for level, key in todo:
+                batch.extend(voxelize_block(job, key, device, level, durable=False))
+                done += 1
+                emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+                # The manifest is rewritten whole on each commit: batch them, as the pool does.
+                if len(batch) >= COMMIT_BATCH or time.perf_counter() - last > COMMIT_SECONDS:
+                    commit_blocks(job, batch)
+                    batch, last = [], time.perf_counter()
+        finally:  # what finished before a failure is kept, so a rerun resumes
+            if batch:
+                commit_blocks(job, batch)
     else:
         done = _run_pool(job, todo, workers, device, done, total, emit)
     t2 = time.perf_counter()

@@ -317,11 +317,29 @@ def _tmp_name(final: Path) -> Path:
     return final.with_name(f".{final.name}.tmp-{socket.gethostname()}-{os.getpid()}-{token}")
 
 
-def _atomic_write(final: Path, data: bytes) -> None:
+def _sync_files(root: Path, rels: Sequence[str]) -> None:
+    """fsync files under ``root`` and then their directories (each once)."""
+    try:
+        for rel in rels:
+            fd = os.open(root / rel, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        for d in sorted({(root / rel).parent for rel in rels}):
+            _fsync_dir(d)
+    except OSError as exc:
+        raise StoreError(f"{root}: syncing block files before the commit failed ({exc.strerror or exc})") from exc
+
+
+def _atomic_write(final: Path, data: bytes, durable: bool = True) -> None:
     """Write ``data`` to ``final`` via a temporary file, fsync and rename.
 
     Afterwards ``final`` holds either its old content (or nothing) or all of ``data``,
     whatever happens to this process; a failed write removes its temporary file.
+    ``durable=False`` skips the fsyncs (of the file and of its directory): the rename
+    is still atomic for readers, but after a power loss the file may be short, so
+    whoever relies on it must sync it first (:meth:`StoreWriter.commit` does).
     """
     tmp = _tmp_name(final)
     try:
@@ -331,7 +349,8 @@ def _atomic_write(final: Path, data: bytes) -> None:
             while view:
                 n = os.write(fd, view)
                 view = view[n:]
-            os.fsync(fd)
+            if durable:
+                os.fsync(fd)
         finally:
             os.close(fd)
         os.replace(tmp, final)
@@ -345,7 +364,8 @@ def _atomic_write(final: Path, data: bytes) -> None:
                 f"writing {final} {what} ({exc.strerror or exc}); the store is unchanged, fix that and rerun"
             ) from exc
         raise
-    _fsync_dir(final.parent)
+    if durable:
+        _fsync_dir(final.parent)
 
 
 def _sha256_file(path: Path) -> str:
@@ -369,6 +389,7 @@ def write_block(
     precision: str | None = None,
     *,
     nch: int | None = None,
+    durable: bool = True,
 ) -> BlockRecord:
     """Write one block file atomically; return its record for :meth:`StoreWriter.commit`.
 
@@ -379,7 +400,8 @@ def write_block(
     (pass it to spare workers the read). Overwrites an existing (say, corrupt) file of the same
     block. Equal input gives byte-identical files. Needs no shared state beyond the
     directory: safe in any worker process; the block is invisible to readers until
-    the coordinator commits the record.
+    the coordinator commits the record. ``durable=False`` leaves the fsyncs to that
+    commit (which syncs every file it records), so a worker never waits on the disk.
     """
     where = f"block L{level}/T{type_index}/{tuple(int(x) for x in block_xyz)}"
     vox = np.asarray(voxel_ids)
@@ -427,7 +449,7 @@ def write_block(
         final.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise StoreError(f"{where}: cannot create {final.parent}: {exc.strerror or exc}") from exc
-    _atomic_write(final, data)
+    _atomic_write(final, data, durable)
     return BlockRecord(
         path=rel,
         level=int(level),
@@ -700,8 +722,11 @@ class StoreWriter:
         """Merge block records into the manifest, atomically and under the store's lock.
 
         Each record's file must exist with the recorded size (``verify="sha256"`` also
-        rehashes it). A record replaces an earlier one of the same block. Commit in
-        batches: each call rewrites the whole manifest.
+        rehashes it), and is synced to disk with its directory before the manifest
+        names it (a no-op for files written durably; workers write with
+        ``durable=False`` so the disk works while they compute). A record replaces an
+        earlier one of the same block. Commit in batches: each call rewrites the
+        whole manifest.
         """
         recs = list(records)
         if not recs:
@@ -721,6 +746,7 @@ class StoreWriter:
             why = _check_record(self.path, r, verify)
             if why is not None:
                 raise StoreError(f"{self.path / r.path}: cannot commit, block file {why}")
+        _sync_files(self.path, [r.path for r in recs])
         with _manifest_lock(self.path):
             man = _read_manifest(self.path)  # fresh: another coordinator may have committed
             blocks = dict(man["blocks"])

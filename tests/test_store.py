@@ -599,3 +599,34 @@ def test_manifest_is_readable_json(tmp_path, rng):
         "voxels",
         "coeffs",
     }
+
+
+def test_non_durable_writes_are_synced_by_the_commit_before_the_manifest(tmp_path, rng, monkeypatch):
+    import avrcl.store as st
+
+    w = _make(tmp_path)
+    events: list[tuple[str, str]] = []
+    real_fsync, real_write_manifest = os.fsync, st._write_manifest
+
+    def fsync(fd: int) -> None:
+        events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
+        real_fsync(fd)
+
+    def write_manifest(path, man):  # type: ignore[no-untyped-def]
+        events.append(("manifest", str(path)))
+        real_write_manifest(path, man)
+
+    monkeypatch.setattr(st.os, "fsync", fsync)
+    monkeypatch.setattr(st, "_write_manifest", write_manifest)
+    vox, dense, mask = _random_block(rng, 40, 3, 25)
+    off, lm, val = pack_coefficients(vox, dense, mask)
+    recs = [write_block(w.path, 0, t, (0, 0, 0), vox, off, lm, val, "float32", nch=3, durable=False) for t in (0, 1)]
+    assert events == []  # the workers' writes wait on nothing
+    w.commit(recs)
+    files = [str((w.path / r.path).resolve()) for r in recs]
+    kinds = [e[0] for e in events]
+    # each block file, then its directory, is synced before the manifest is written
+    synced = [p for k, p in events[: kinds.index("manifest")] if k == "fsync"]
+    assert set(files) <= set(synced)
+    assert {str(Path(f).parent) for f in files} <= set(synced)
+    assert "manifest" in kinds
