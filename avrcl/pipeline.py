@@ -322,10 +322,26 @@ def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxeli
 
 
 def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
-    """Keep mask (nvox, nch, nc) by the scene's tolerance and cap, per voxel and channel."""
-    from .sh import truncate
+    """Keep mask (nvox, nch, nc) by the scene's tolerance and cap, per voxel and channel.
 
-    return truncate(coeffs, scene.sh.tolerance, scene.sh.max_coeffs)
+    Area and optical depth are even in V, and so is colour under headlights: their
+    odd orders are exactly zero (the projection and the Funk-Hecke kernel write
+    none), so only the even columns are sorted: the same mask, for less of the
+    largest host step of a block (docs/model.md, "Fitting and truncation").
+    """
+    from .sh import even_indices, n_coeffs, truncate
+
+    tol, cap = scene.sh.tolerance, scene.sh.max_coeffs
+    if coeffs.ndim != 3 or coeffs.shape[-1] != n_coeffs(scene.sh.order):
+        return truncate(coeffs, tol, cap)  # not this scene's layout: no shortcut
+    even = even_indices(scene.sh.order)
+    if features(scene).colour_even:
+        return truncate(coeffs, tol, cap, columns=even)
+    mask = np.zeros(coeffs.shape, dtype=bool)
+    ends = [0, coeffs.shape[1] - 1]
+    mask[:, ends] = truncate(coeffs[:, ends], tol, cap, columns=even)
+    mask[:, 1:-1] = truncate(coeffs[:, 1:-1], tol, cap)
+    return mask
 
 
 #: Segments clipped and lit at once: bounds a worker's memory whatever a block holds.

@@ -261,7 +261,8 @@ def orthonormality_error(subdivisions: int, order: int) -> float:
 # Nonlinear approximation (coefficient truncation)
 
 
-def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None) -> np.ndarray:
+def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None,
+             columns: np.ndarray | None = None) -> np.ndarray:
     """Which coefficients to keep: a boolean mask shaped like ``coeffs`` (..., nc).
 
     Per row, the smallest-|C| coefficients are discarded while the discarded energy
@@ -269,12 +270,49 @@ def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None
     ``max_coeffs`` of the largest survivors are kept (the cap wins over the tolerance).
     Ties are broken by the lower flat index being discarded first. A row of zeros
     keeps nothing.
+
+    ``columns``: the only flat indices that may be non-zero (say the even orders of a
+    function even in V); the others must be exactly zero (ValueError otherwise) and
+    are not sorted at all. The mask is the same as without ``columns``: zeros are
+    always discarded first and add exactly nothing to the sums.
     """
     if not 0.0 <= tolerance < 1.0:
         raise ValueError(f"tolerance must be in [0, 1), got {tolerance}")
     if max_coeffs is not None and max_coeffs < 0:
         raise ValueError(f"max_coeffs must be >= 0, got {max_coeffs}")
     c = np.asarray(coeffs, dtype=np.float64)
+    if columns is not None:
+        cols = np.asarray(columns, dtype=np.intp)
+        others = np.ones(c.shape[-1], bool)
+        others[cols] = False
+        if np.any(c[..., others]):
+            raise ValueError("coefficients outside `columns` must be zero")
+        return _truncate(c, tolerance, max_coeffs, cols)
+    return _truncate(c, tolerance, max_coeffs, None)
+
+
+#: Rows truncated at once: the temporaries (sorted energies, sums, masks) then stay
+#: in cache and in reused heap memory; whole-block arrays of tens of MB ran 1.5x
+#: slower, most of it first-touch page faults.
+TRUNCATE_ROWS = 2048
+
+
+def _truncate(c: np.ndarray, tolerance: float, max_coeffs: int | None, cols: np.ndarray | None) -> np.ndarray:
+    """:func:`truncate` of float64 ``c``, in chunks of rows, on columns ``cols`` (all if None)."""
+    nc = c.shape[-1]
+    flat = c.reshape(-1, nc)
+    mask = np.zeros(flat.shape, dtype=bool) if cols is not None else np.empty(flat.shape, dtype=bool)
+    for i in range(0, len(flat), TRUNCATE_ROWS):
+        part = flat[i : i + TRUNCATE_ROWS]
+        if cols is None:
+            mask[i : i + TRUNCATE_ROWS] = _truncate_rows(part, tolerance, max_coeffs, nc)
+        else:
+            mask[i : i + TRUNCATE_ROWS, cols] = _truncate_rows(part[:, cols], tolerance, max_coeffs, nc)
+    return mask.reshape(c.shape)
+
+
+def _truncate_rows(c: np.ndarray, tolerance: float, max_coeffs: int | None, terms: int) -> np.ndarray:
+    """:func:`_truncate` of (rows, nc)."""
     shape = c.shape
     nc = shape[-1]
     e = (c * c).reshape(-1, nc)
@@ -287,7 +325,7 @@ def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None
     total = cum[:, -1:]
     # Shrink the budget by the worst-case rounding of a sum of nc non-negative terms,
     # so that the bound holds for the discarded energy summed in any order.
-    budget = tolerance * total * (1.0 - 4.0 * nc * np.finfo(np.float64).eps)
+    budget = tolerance * total * (1.0 - 4.0 * terms * np.finfo(np.float64).eps)
     n_drop = np.sum(cum <= budget, axis=1)
     if max_coeffs is not None:
         n_drop = np.maximum(n_drop, nc - int(max_coeffs))

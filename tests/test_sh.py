@@ -319,3 +319,41 @@ def test_compress_round_trip(rng: np.random.Generator) -> None:
     assert off[-1] == mask.sum() and len(idx) == len(val) == mask.sum()
     dense = sh.expand(off, idx, val, 16)
     assert np.array_equal(dense, np.where(mask, c, 0.0).reshape(6, 16))
+
+
+@pytest.mark.parametrize("order", [0, 1, 4, 7])
+@pytest.mark.parametrize("tol,cap", [(0.0, None), (1e-3, None), (0.3, None), (1e-3, 4), (0.5, 1), (0.0, 0)])
+def test_truncate_on_even_columns_gives_the_full_mask(rng: np.random.Generator, order: int, tol: float, cap) -> None:
+    nc = sh.n_coeffs(order)
+    even = sh.even_indices(order)
+    c = np.zeros((41, 3, nc))
+    c[..., even] = rng.normal(size=(41, 3, len(even))) * np.exp(-0.2 * np.arange(len(even)))
+    c[0] = 0.0  # zero rows keep nothing
+    c[1, :, even[: len(even) // 2]] = 0.25  # ties among kept candidates
+    c[2, :, even[-1:]] = 0.0  # an even coefficient that is exactly zero
+    c[3] *= 1e-300  # tiny energies: products near underflow
+    full = sh.truncate(c, tol, cap)
+    assert np.array_equal(sh.truncate(c, tol, cap, columns=even), full)
+    assert not full[0].any()
+    if len(even) < nc:
+        c[5, 1, np.setdiff1d(np.arange(nc), even)[-1]] = 1e-30  # a non-zero odd one: refused, not dropped
+        with pytest.raises(ValueError, match="outside"):
+            sh.truncate(c, tol, cap, columns=even)
+
+
+def test_truncate_block_uses_even_columns_where_the_scene_allows(rng: np.random.Generator) -> None:
+    from avrcl.pipeline import truncate_block
+    from avrcl.scene import Light, Scene, SHSettings, features
+
+    order = 5
+    nc = sh.n_coeffs(order)
+    even = sh.even_indices(order)
+    head = Scene(sh=SHSettings(order=order))  # the default headlight
+    sun = Scene(lights=(Light("directional", direction=(0.3, 0.4, 0.866), frame="world"),), sh=SHSettings(order=order))
+    assert features(head).colour_even and not features(sun).colour_even
+    for scene, nch, odd_rows in ((head, 3, ()), (sun, 5, (1, 2, 3))):
+        c = np.zeros((30, nch, nc))
+        c[..., even] = rng.normal(size=(30, nch, len(even)))
+        for r in odd_rows:  # colour is not even under a sun
+            c[:, r] = rng.normal(size=(30, nc))
+        assert np.array_equal(truncate_block(c, scene), sh.truncate(c, scene.sh.tolerance, scene.sh.max_coeffs))
