@@ -759,7 +759,10 @@ class _ChunkBinner:
             keys = key
             rows = None
         else:
-            seg_s, bid_s = _assign_exact(segs["p0"][slow], segs["p1"][slow], self.grid)
+            # Whole 32-byte rows gathered as floats, then sliced: some 15x faster than
+            # gathering the structured fields.
+            rows_s = np.take(segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4), slow, axis=0)
+            seg_s, bid_s = _assign_exact(rows_s[:, 0:3], rows_s[:, 3:6], self.grid)
             cnt = np.ones(n, np.intp) if valid is None else valid.astype(np.intp)
             cnt[slow] = np.bincount(seg_s, minlength=len(slow))
             rows = np.repeat(np.arange(n, dtype=np.intp), cnt)
