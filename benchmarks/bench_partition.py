@@ -78,7 +78,10 @@ def main() -> None:
         inp = C.dataset("dark-current", n)
         nbytes = inp.stat().st_size
         dst = C.SCRATCH / f"copy-{n}.bin"
-        copy_s = [copy_once(inp, dst) for _ in range(a.repeats)]
+        copy_s = []
+        for _ in range(a.repeats):
+            dst.unlink(missing_ok=True)  # a fresh file each time, as the partition's are
+            copy_s.append(copy_once(inp, dst))
         dst.unlink()
         entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
                        "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
@@ -87,6 +90,9 @@ def main() -> None:
             out = C.SCRATCH / f"part-{n}"
             runs = []
             for _ in range(a.repeats):
+                # A fresh output each time: replacing the last run's partition would time
+                # its deletion too, which the copy does not pay.
+                shutil.rmtree(out, ignore_errors=True)
                 r = C.run_measured([C.PYTHON, __file__, "--memory-cap", str(a.memory_cap), "--child",
                                     str(inp), str(out), bounds])
                 rep = json.loads(r["stdout"])
