@@ -263,18 +263,24 @@ def choose_level(store: Any, roi: tuple[Vec3, Vec3] | None, max_voxels: int) -> 
 
 @dataclass(eq=False)
 class RegionData:
-    """A region's stored voxels of every line type, merged into one CSR table (host arrays).
+    """A region's stored voxels of every line type, as one CSR table per type (host arrays).
 
-    Entries are the region's voxels that are non-empty in some type, each once
-    (``entry_voxel``: region linear index; in increasing order when there are several
-    types, in block order for one). Rows are ``(entry, type, channel)``:
-    row ``(e*ntypes + t)*nch + c`` holds ``lm[offsets[row]:offsets[row+1]]`` and
-    ``value[...]`` (as stored: float32, or float16 before its scale), empty where type t
-    has nothing there. A coefficient is ``value * coef_scale[entry_block, t, c]``
-    (``coef_scale`` (nb, ntypes, nch) float32, the blocks' power-of-two scales;
-    :meth:`values_float32`). ``entry_block`` indexes ``block_centres`` (world, (nb, 3)).
-    ``cells`` (ntypes, cz, cy, cx) uint8: macro cells whose trilinear footprint holds a
-    voxel of that type.
+    *Slots* are the stored (voxel, type) series: the region's part of every block file,
+    concatenated in the order the blocks were read (type by type, then block), so loading
+    copies each file once and interleaves nothing. Rows are ``(slot, channel)``: row
+    ``s*nch + c`` holds ``lm[offsets[row]:offsets[row+1]]`` and ``value[...]`` (as stored:
+    float32, or float16 before its scale). One extra slot at the end, ``n_slots``, has
+    empty rows.
+
+    *Entries* are the region's voxels that are non-empty in some type, each once, grouped
+    by block (in :attr:`block_centres` order), increasing within a block
+    (``entry_voxel``: region linear index). ``entry_slot`` (n_entries, ntypes) uint32 is
+    the slot of entry e's type-t series, or ``n_slots`` (the empty slot) where type t has
+    nothing there; the evaluation kernel sums types through it. A coefficient is
+    ``value * coef_scale[entry_block, t, c]`` (``coef_scale`` (nb, ntypes, nch) float32,
+    the blocks' power-of-two scales; :meth:`values_float32`). ``entry_block`` indexes
+    ``block_centres`` (world, (nb, 3)). ``cells`` (ntypes, cz, cy, cx) uint8: macro cells
+    whose trilinear footprint holds a voxel of that type.
     """
 
     level: int
@@ -286,6 +292,7 @@ class RegionData:
     order: int
     entry_voxel: np.ndarray
     entry_block: np.ndarray
+    entry_slot: np.ndarray
     block_centres: np.ndarray
     offsets: np.ndarray
     lm: np.ndarray
@@ -297,6 +304,11 @@ class RegionData:
     @property
     def n_entries(self) -> int:
         return len(self.entry_voxel)
+
+    @property
+    def n_slots(self) -> int:
+        """Stored (voxel, type) series, not counting the empty slot at the end."""
+        return (len(self.offsets) - 1) // self.nch - 1
 
     @property
     def h(self) -> float:
@@ -318,13 +330,32 @@ class RegionData:
         ijk = np.stack([v % nx, (v // nx) % ny, v // (nx * ny)], axis=1)
         return self.origin + (ijk + 0.5) * self.grid.h
 
+    def slot_owners(self) -> tuple[np.ndarray, np.ndarray]:
+        """Entry and type (n_slots + 1,) int64 of every slot; -1 for the empty slot."""
+        ne, nt = self.entry_slot.shape
+        entry = np.full(self.n_slots + 1, -1, dtype=np.int64)
+        typ = np.full(self.n_slots + 1, -1, dtype=np.int64)
+        slots = self.entry_slot.astype(np.int64)
+        real = slots < self.n_slots
+        entry[slots[real]] = np.broadcast_to(np.arange(ne)[:, None], (ne, nt))[real]
+        typ[slots[real]] = np.broadcast_to(np.arange(nt)[None, :], (ne, nt))[real]
+        return entry, typ
+
+    def row_sums_to_entries(self, per_row: np.ndarray) -> np.ndarray:
+        """(n_entries, ntypes, nch, ...) from a per-row array ((n_slots + 1) * nch, ...); zero where
+        a type has nothing."""
+        per_slot = per_row.reshape(self.n_slots + 1, self.nch, *per_row.shape[1:])
+        out = per_slot[self.entry_slot.astype(np.int64)]
+        out[self.entry_slot == self.n_slots] = 0
+        return out
+
     def values_float32(self) -> np.ndarray:
         """Every coefficient (ncoef,) float32 with its block's scale applied."""
         nt, nch = len(self.types), self.nch
         counts = np.diff(self.offsets.astype(np.int64))
-        row = np.arange(len(counts), dtype=np.int64)
-        entry = row // (nt * nch)
-        srow = (self.entry_block.astype(np.int64)[entry] * nt + (row // nch) % nt) * nch + row % nch
+        entry, typ = self.slot_owners()
+        block = np.where(entry >= 0, self.entry_block.astype(np.int64)[np.maximum(entry, 0)], 0)
+        srow = ((block * nt + np.maximum(typ, 0))[:, None] * nch + np.arange(nch)).ravel()
         return self.value.astype(np.float32) * np.repeat(self.coef_scale.ravel()[srow], counts)
 
     def key(self) -> tuple[Any, ...]:
@@ -359,42 +390,58 @@ def _dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndar
 
 @dataclass(eq=False)
 class _BlockPart:
-    """One block's voxels inside the region, as :func:`_read_part` leaves them."""
+    """One block file's voxels inside the region, as :func:`_read_part` leaves them."""
 
     block: BlockXYZ
-    dense: np.ndarray  # (n,) int64 region linear index
-    row_offsets: np.ndarray  # (n*nch + 1,) int64 CSR row starts within the block
+    dense: np.ndarray  # (n,) int64 region linear index, in the file's order
+    row_offsets: np.ndarray  # (n*nch + 1,) uint32 CSR row starts within the block
     lm: np.ndarray  # (ncoef,) uint16
     value: np.ndarray  # (ncoef,) stored dtype
     scale: np.ndarray  # (nch,) float32
+    cells: np.ndarray  # flat indices (int64, unique) of the macro cells its voxels mark
 
 
-def _read_part(store: Any, rec: Any, verify: bool, lo: np.ndarray, hi: np.ndarray, nch: int) -> _BlockPart | None:
-    """Read (and verify) one block and keep its voxels in ``[lo, hi)``; None if none are.
+def _read_part(store: Any, rec: Any, verify: bool, lo: np.ndarray, hi: np.ndarray, nch: int,
+               cell_size: int, cdims: np.ndarray) -> _BlockPart | None:
+    """Read (and verify) one block, keep its voxels in ``[lo, hi)`` and mark their macro cells;
+    None if none are inside.
 
     Runs in a worker thread: the file read, sha256 and numpy work release the GIL.
     """
     bd = store.read_block(rec, verify)
     if bd.n == 0:
         return None
-    xyz = bd.voxel_xyz()
-    inside = np.all((xyz >= lo) & (xyz < hi), axis=1)
-    if not inside.any():
-        return None
-    off = np.asarray(bd.offsets, dtype=np.int64)
+    off = np.asarray(bd.offsets)
+    # Every row must lie inside the block's coefficients, checksum or not: the kernel
+    # reads lm/value at these offsets (shifted by the block's start) without bounds tests.
+    if int(off[0]) != 0 or int(off.max()) != int(off[-1]):
+        raise StoreError(f"{getattr(store, 'path', '')}/{rec.path}: corrupt block file: offsets leave the block")
+    B = int(bd.block_size)
+    v = np.asarray(bd.voxel).astype(np.int64)
+    ijk = [v % B, (v // B) % B, v // (B * B)]  # block frame
+    b0 = np.asarray(rec.block, dtype=np.int64) * B - lo  # block origin, region frame
+    dims = hi - lo
+    ijk = [a + int(o) for a, o in zip(ijk, b0, strict=True)]  # region frame
     lm_b, val_b = bd.lm, bd.value
-    if not inside.all():  # a block on the region's border: drop the voxels outside
-        counts = np.diff(off).reshape(bd.n, nch)
-        keep = np.repeat(np.repeat(inside, nch), counts.ravel())
-        xyz, lm_b, val_b = xyz[inside], lm_b[keep], val_b[keep]
-        off = np.zeros(len(xyz) * nch + 1, dtype=np.int64)
-        np.cumsum(counts[inside].ravel(), out=off[1:])
-    nx, ny = int(hi[0] - lo[0]), int(hi[1] - lo[1])
-    rel = xyz - lo
-    dense = rel[:, 0] + nx * (rel[:, 1] + ny * rel[:, 2])
+    if np.any(b0 < 0) or np.any(b0 + B > dims):  # a block on the region's border: drop the voxels outside
+        inside = np.ones(bd.n, dtype=bool)
+        for a, n in zip(ijk, dims, strict=True):
+            inside &= (a >= 0) & (a < n)
+        if not inside.any():
+            return None
+        if not inside.all():
+            counts = np.diff(off.astype(np.int64)).reshape(bd.n, nch)
+            keep = np.repeat(np.repeat(inside, nch), counts.ravel())
+            ijk, lm_b, val_b = [a[inside] for a in ijk], lm_b[keep], val_b[keep]
+            off64 = np.zeros(len(ijk[0]) * nch + 1, dtype=np.int64)
+            np.cumsum(counts[inside].ravel(), out=off64[1:])
+            off = off64.astype(np.uint32)
+    nx, ny = int(dims[0]), int(dims[1])
+    dense = ijk[0] + nx * (ijk[1] + ny * ijk[2])
+    cells = np.flatnonzero(_cell_marks(ijk, dims, cell_size, cdims))
     scale = np.asarray(bd.scale, dtype=np.float32)
     return _BlockPart(tuple(int(x) for x in rec.block), dense, off, lm_b, val_b,  # type: ignore[arg-type]
-                      scale if len(scale) == nch else np.ones(nch, np.float32))
+                      scale if len(scale) == nch else np.ones(nch, np.float32), cells)
 
 
 def _overlapping(store: Any, level: int, t: int, lo: np.ndarray, hi: np.ndarray) -> list[Any]:
@@ -417,12 +464,16 @@ def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_siz
                 value_dtype: Literal["stored", "float32"] = "stored") -> RegionData:
     """Read every block of every type overlapping the voxel box ``[lo, hi)`` of ``level``.
 
-    Blocks are read, checked (sha256 with ``verify``) and cut to the region by a pool of
-    ``threads`` (default :data:`LOAD_THREADS`); a corrupt or missing block raises
-    StoreError and nothing is returned. ``value_dtype``: "stored" keeps float16 values
-    as float16 (half the upload; on a GPU the kernel's half loads are free), "float32"
-    widens them while copying (a CPU device converts half slowly, every frame); either
-    way the blocks' scales stay apart, in :attr:`RegionData.coef_scale`.
+    Blocks are read, checked and cut to the region by a pool of ``threads`` (default
+    :data:`LOAD_THREADS`), then copied once each into the region's per-type tables
+    (:class:`RegionData`). With ``verify`` every file's size and sha256 are checked against
+    the manifest (:meth:`avrcl.store.Store.read_block`); without it only its structure
+    is (array sizes, index ranges, offsets within the block: enough for the kernel never
+    to read out of bounds, not to notice flipped values). A corrupt or missing block
+    raises StoreError and nothing is returned. ``value_dtype``: "stored" keeps float16
+    values as float16 (half the upload; on a GPU the kernel's half loads are free),
+    "float32" widens them while copying (a CPU device converts half slowly, every frame);
+    either way the blocks' scales stay apart, in :attr:`RegionData.coef_scale`.
     """
     import os
     from concurrent.futures import ThreadPoolExecutor
@@ -451,42 +502,78 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
     """:func:`load_region`'s work, its per-block steps mapped over ``pool`` (None: in this thread)."""
     nt = len(types)
     dims = hi - lo
-    nx, ny, nz = (int(x) for x in dims)
+    cdims = -(-dims // cell_size)
     pmap = pool.map if pool is not None else map
-    parts_all = list(pmap(lambda tr: _read_part(store, tr[1], verify, lo, hi, nch), recs))
+    read = list(pmap(lambda tr: _read_part(store, tr[1], verify, lo, hi, nch, cell_size, cdims), recs))
+    parts = [(t, p) for (t, _), p in zip(recs, read, strict=True) if p is not None]
+    del read
     vdtype = np.dtype(str(getattr(store, "precision", "float32")) if value_dtype == "stored" else "float32")
     block_index: dict[BlockXYZ, int] = {}
-    for p in parts_all:
-        if p is not None:
-            block_index.setdefault(p.block, len(block_index))
-    coef_scale = np.ones((max(1, len(block_index)), nt, nch), dtype=np.float32)
-    per_type: list[tuple[np.ndarray, ...]] = []
-    for t in range(nt):
-        parts = [p for (tt, _), p in zip(recs, parts_all, strict=True) if tt == t and p is not None]
-        for p in parts:
-            coef_scale[block_index[p.block], t] = p.scale
-        per_type.append(_concat_parts(parts, block_index, nch, vdtype, pmap))
-    del parts_all
-    if nt == 1:  # entries are the one type's voxels, in block order: nothing to merge
-        entry_voxel, entry_block, offsets, lm, value = per_type[0]
-    else:
-        entry_voxel, entry_block, offsets, lm, value = _merge_types(per_type, nt, nch)
-    if int(offsets[-1]) >= 1 << 32:
-        raise SceneError(f"{int(offsets[-1])} coefficients in the region exceed the renderer's uint32 offsets; "
-                         f"use a smaller roi")
-    centres = np.zeros((len(block_index), 3))
+    members: list[list[int]] = []  # per block: its parts (in type order)
+    for i, (_, p) in enumerate(parts):
+        bi = block_index.setdefault(p.block, len(block_index))
+        if bi == len(members):
+            members.append([])
+        members[bi].append(i)
+    nb = len(block_index)
+    coef_scale = np.ones((max(1, nb), nt, nch), dtype=np.float32)
+    cells = np.zeros((nt, *(int(c) for c in cdims[::-1])), dtype=np.uint8)
+    for t, p in parts:
+        coef_scale[block_index[p.block], t] = p.scale
+        cells[t].reshape(-1)[p.cells] = 1
+    s0s = np.concatenate([[0], np.cumsum([len(p.dense) for _, p in parts], dtype=np.int64)]).astype(np.int64)
+    c0s = np.concatenate([[0], np.cumsum([len(p.lm) for _, p in parts], dtype=np.int64)]).astype(np.int64)
+    n_slots, n_coef = int(s0s[-1]), int(c0s[-1])
+    if n_coef >= 1 << 32 or (n_slots + 1) * nch + 1 >= 1 << 32:
+        raise SceneError(f"{n_coef} coefficients in {n_slots} voxel series exceed the renderer's uint32 "
+                         f"offsets; use a smaller roi")
+    # Allocated once and written once, each block file's slice by one task: no
+    # interleaving of types on the host (evaluate.cl sums them through entry_slot).
+    offsets = _zeroed_pages((n_slots + 1) * nch + 1, np.uint32)
+    lm = _zeroed_pages(n_coef, np.uint16)
+    value = _zeroed_pages(n_coef, vdtype)
+    offsets[n_slots * nch :] = n_coef  # the empty slot
+
+    def copy(i: int) -> None:
+        p, s0, s1, c0, c1 = parts[i][1], int(s0s[i]), int(s0s[i + 1]), int(c0s[i]), int(c0s[i + 1])
+        np.add(p.row_offsets[:-1], np.uint32(c0), out=offsets[s0 * nch : s1 * nch])
+        lm[c0:c1] = p.lm
+        value[c0:c1] = p.value
+
+    def union(b: int) -> tuple[np.ndarray, np.ndarray]:
+        """Block b's entries: the union of its types' voxels, and their slots (n, nt)."""
+        own = members[b]
+        if len(own) == 1:
+            voxel, inverse = parts[own[0]][1].dense, None
+        else:
+            voxel, inverse = np.unique(np.concatenate([parts[i][1].dense for i in own]), return_inverse=True)
+        slots = np.full((len(voxel), nt), n_slots, dtype=np.uint32)
+        at = 0
+        for i in own:
+            t, n = parts[i][0], len(parts[i][1].dense)
+            where = slice(None) if inverse is None else inverse[at : at + n]
+            slots[where, t] = np.arange(s0s[i], s0s[i + 1], dtype=np.uint32)
+            at += n
+        return voxel, slots
+
+    tasks = [(copy, i) for i in range(len(parts))] + [(union, b) for b in range(nb)]
+    done = list(pmap(lambda task: task[0](task[1]), tasks))
+    unions: list[tuple[np.ndarray, np.ndarray]] = done[len(parts) :]
+    sizes = np.array([len(v) for v, _ in unions], dtype=np.int64)
+    ne = int(sizes.sum())
+    entry_voxel = _aligned_empty(ne, np.uint32)
+    entry_slot = _aligned_empty(ne * nt, np.uint32).reshape(ne, nt)
+    entry_block = _aligned_empty(ne, np.uint32)
+    if nb:
+        np.concatenate([v for v, _ in unions], out=entry_voxel, casting="unsafe")
+        np.concatenate([s for _, s in unions], out=entry_slot)
+        entry_block[:] = np.repeat(np.arange(nb, dtype=np.uint32), sizes)
+    centres = np.zeros((nb, 3))
     for xyz, bi in block_index.items():
         b_lo, b_hi = grid.block_bounds(xyz)
         centres[bi] = 0.5 * (b_lo + b_hi)
-    cdims = -(-dims // cell_size)
-    cells = np.zeros((nt, *(int(c) for c in cdims[::-1])), dtype=np.uint8)
-    for t in range(nt):
-        if len(per_type[t][0]):
-            cells[t] = _occupied_cells(per_type[t][0], dims, cell_size, cdims)
-    order = int(store.sh_order)
-    return RegionData(level, grid, lo, dims, types, nch, order, entry_voxel.astype(np.uint32, copy=False),
-                      entry_block.astype(np.uint32, copy=False), centres, offsets.astype(np.uint32, copy=False),
-                      lm.astype(np.uint16, copy=False), value, cells, cell_size, coef_scale)
+    return RegionData(level, grid, lo, dims, types, nch, int(store.sh_order), entry_voxel, entry_block, entry_slot,
+                      centres, offsets, lm, value, cells, cell_size, coef_scale)
 
 
 def _aligned_empty(n: int, dtype: Any, align: int = 4096) -> np.ndarray:
@@ -501,37 +588,63 @@ def _aligned_empty(n: int, dtype: Any, align: int = 4096) -> np.ndarray:
     return raw[start : start + n * dt.itemsize].view(dt)
 
 
-def _concat_parts(parts: list[_BlockPart], block_index: dict[BlockXYZ, int], nch: int,
-                  vdtype: np.dtype, pmap: Any = map) -> tuple[np.ndarray, ...]:
-    """One type's blocks as one CSR table (voxel, block, offsets, lm, value), in block order.
+#: Arrays at least this big come from :func:`_zeroed_pages` (bytes).
+_HUGE_MIN_BYTES = 4 << 20
+_HUGE = 2 << 20  # x86-64 and arm64 transparent huge page size
 
-    Every block is copied into its own slice, by ``pmap`` (a thread pool's map: the copies
-    release the GIL); float16 values are widened on the way when ``vdtype`` is float32.
+
+def _zeroed_pages(n: int, dtype: Any) -> np.ndarray:
+    """A zero-filled array (n,) of fresh anonymous memory, 2 MiB aligned, that the kernel may
+    back with transparent huge pages.
+
+    Why: the first write to every 4 KiB page of a fresh array faults; for the 324 MB of
+    a 1M-segment region that took 0.1 to 1.0 s on the 2-core development VM, 2 MiB pages
+    mostly 0.1 s (THP is usually in "madvise" mode, hence the advice). Small arrays and
+    systems without ``madvise`` get :func:`_aligned_empty` zeroed. Page aligned, so a CPU
+    OpenCL device uses it in place; the mapping is unmapped when the array is freed.
     """
-    nvox = np.array([len(p.dense) for p in parts], dtype=np.int64)
-    ncoef = np.array([len(p.lm) for p in parts], dtype=np.int64)
-    v0s = np.concatenate([[0], np.cumsum(nvox)])
-    c0s = np.concatenate([[0], np.cumsum(ncoef)])
-    ne, nc = int(v0s[-1]), int(c0s[-1])
-    entry_voxel = _aligned_empty(ne, np.uint32)
-    entry_block = _aligned_empty(ne, np.uint32)
-    # int64 past 2**32 coefficients, so that load_region can report the overflow
-    offsets = _aligned_empty(ne * nch + 1, np.uint32 if nc < 1 << 32 else np.int64)
-    lm = _aligned_empty(nc, np.uint16)
-    value = _aligned_empty(nc, vdtype)
+    import mmap
 
-    def copy(i: int) -> None:
-        p, v0, v1, c0, c1 = parts[i], int(v0s[i]), int(v0s[i + 1]), int(c0s[i]), int(c0s[i + 1])
-        entry_voxel[v0:v1] = p.dense
-        entry_block[v0:v1] = block_index[p.block]
-        offsets[v0 * nch : v1 * nch] = p.row_offsets[:-1] + c0
-        lm[c0:c1] = p.lm
-        value[c0:c1] = p.value
-
-    for _ in pmap(copy, range(len(parts))):
+    dt = np.dtype(dtype)
+    nbytes = n * dt.itemsize
+    advice = getattr(mmap, "MADV_HUGEPAGE", None)
+    if nbytes < _HUGE_MIN_BYTES or advice is None:
+        a = _aligned_empty(n, dt)
+        a.fill(0)
+        return a
+    m = mmap.mmap(-1, nbytes + _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
+    raw = np.frombuffer(m, dtype=np.uint8)
+    start = -raw.ctypes.data % _HUGE
+    try:
+        m.madvise(advice)
+    except OSError:  # THP disabled ("never") or not supported: 4 KiB pages then
         pass
-    offsets[-1] = nc
-    return entry_voxel, entry_block, offsets, lm, value
+    return raw[start : start + nbytes].view(dt)
+
+
+def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+    """Flat (cx*cy*cz,) uint8 macro-cell marks (x fastest) of the region voxels ``ijk`` (see
+    :func:`_occupied_cells`)."""
+    cx, cy, cz = (int(c) for c in cdims)
+    flat = np.zeros(cx * cy * cz, dtype=np.uint8)
+    if not len(ijk[0]):
+        return flat
+    # Per axis the first and last cell of the voxels' aprons, already weighted by the
+    # axis' stride in the flat index, so that the 8 corners are sums of three.
+    ends = []
+    for a, n, stride in zip(ijk, dims, (1, cx, cx * cy), strict=True):
+        first = np.maximum(a - 1, 0)
+        first //= cell_size
+        last = np.minimum(a + 1, int(n) - 1)
+        last //= cell_size
+        if stride != 1:
+            first *= stride
+            last *= stride
+        ends.append((first, last))
+    for ci in ends[0]:
+        for cjk in (ends[1][0] + ends[2][0], ends[1][0] + ends[2][1], ends[1][1] + ends[2][0], ends[1][1] + ends[2][1]):
+            flat[ci + cjk] = 1
+    return flat
 
 
 def _occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
@@ -542,50 +655,10 @@ def _occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims:
     region) spans on each axis the cells ``max(i-1, 0) // cs`` to ``min(i+1, n-1) // cs``,
     at most two since ``cell_size >= 2``, so marking the 8 corner combinations marks them all.
     """
-    nx, ny, nz = (int(x) for x in dims)
-    cx, cy, cz = (int(c) for c in cdims)
+    nx, ny, _ = (int(x) for x in dims)
     v = np.asarray(voxels, dtype=np.int64)
-    ijk = (v % nx, (v // nx) % ny, v // (nx * ny))
-    ends = [(np.maximum(a - 1, 0) // cell_size, np.minimum(a + 1, n - 1) // cell_size)
-            for a, n in zip(ijk, (nx, ny, nz), strict=True)]
-    flat = np.zeros(cx * cy * cz, dtype=np.uint8)
-    for ci in ends[0]:
-        for cj in ends[1]:
-            for ck in ends[2]:
-                flat[ci + cx * (cj + cy * ck)] = 1
-    return flat.reshape(cz, cy, cx)
-
-
-def _merge_types(per_type: list[tuple[np.ndarray, ...]], nt: int, nch: int) -> tuple[np.ndarray, ...]:
-    """One CSR table over the union of the types' voxels, rows (entry, type, channel)."""
-    all_dense = np.concatenate([p[0] for p in per_type])
-    all_block = np.concatenate([p[1] for p in per_type])
-    entry_voxel, first, inverse = np.unique(all_dense, return_index=True, return_inverse=True)
-    ne = len(entry_voxel)
-    entry_block = all_block[first]
-    counts = np.zeros((ne, nt, nch), dtype=np.int64)
-    starts = np.cumsum([0] + [len(p[0]) for p in per_type])
-    inv_t = [inverse[starts[t] : starts[t + 1]] for t in range(nt)]
-    cnt_t = [np.diff(per_type[t][2].astype(np.int64)).reshape(-1, nch) for t in range(nt)]
-    for t in range(nt):
-        counts[inv_t[t], t, :] = cnt_t[t]
-    offsets = np.zeros(ne * nt * nch + 1, dtype=np.int64)
-    np.cumsum(counts.ravel(), out=offsets[1:])
-    ncoef = int(offsets[-1])
-    lm = np.zeros(ncoef, dtype=np.uint16)
-    value = np.zeros(ncoef, dtype=per_type[0][4].dtype)
-    for t in range(nt):
-        _, _, _, lm_t, val_t = per_type[t]
-        if not len(lm_t):
-            continue
-        rows = ((inv_t[t] * nt + t)[:, None] * nch + np.arange(nch)[None, :]).ravel()
-        cnt = cnt_t[t].ravel()
-        src_start = np.concatenate([[0], np.cumsum(cnt)[:-1]])
-        # destination = row start + rank within the row: one repeat over the coefficients
-        pos = np.repeat(offsets[rows] - src_start, cnt) + np.arange(len(lm_t))
-        lm[pos] = lm_t
-        value[pos] = val_t
-    return entry_voxel, entry_block, offsets, lm, value
+    cx, cy, cz = (int(c) for c in cdims)
+    return _cell_marks((v % nx, (v // nx) % ny, v // (nx * ny)), dims, cell_size, cdims).reshape(cz, cy, cx)
 
 
 # ---------------------------------------------------------------------- numpy references
@@ -606,14 +679,14 @@ def block_view_vectors(region: RegionData, camera: Camera) -> np.ndarray:
 
 
 def channel_sums(region: RegionData, camera: Camera, evaluation: Evaluation) -> np.ndarray:
-    """Every row's series at the view, float64 (n_entries, ntypes, nch) (numpy reference)."""
+    """Every (entry, type, channel) series at the view, float64 (n_entries, ntypes, nch) (numpy reference)."""
     ne, nt, nch = region.n_entries, len(region.types), region.nch
-    nrows = ne * nt * nch
+    nrows = (region.n_slots + 1) * nch
     if ne == 0:
         return np.zeros((0, nt, nch))
     counts = np.diff(region.offsets.astype(np.int64))
     row = np.repeat(np.arange(nrows), counts)
-    entry = row // (nt * nch)
+    entry = region.slot_owners()[0][row // nch]  # >= 0: the empty slot holds no coefficient
     lm = region.lm.astype(np.int64)
     if evaluation == "voxel" and not camera.orthographic:
         Y = real_sh(camera.view_vectors(region.voxel_centres()), region.order)  # (ne, nc)
@@ -622,7 +695,7 @@ def channel_sums(region: RegionData, camera: Camera, evaluation: Evaluation) -> 
         Y = real_sh(block_view_vectors(region, camera), region.order)  # (nb, nc)
         y = Y[region.entry_block.astype(np.int64)[entry], lm]
     sums = np.bincount(row, weights=region.values_float32().astype(np.float64) * y, minlength=nrows)
-    return sums.reshape(ne, nt, nch)
+    return region.row_sums_to_entries(sums)
 
 
 def combine(sums: np.ndarray, region: RegionData, settings: RenderSettings) -> np.ndarray:
@@ -799,7 +872,11 @@ class Renderer:
     runtime (default :func:`avrcl.ocl.get_runtime`). The loaded region, its device
     buffers and the RGBA volume are kept until a frame asks for another level or region.
     ``value_dtype``: coefficient values on the device, see :func:`load_region` ("auto":
-    float32 on a CPU device, as stored otherwise).
+    as stored). The kernel reads float16 values with ``vload_half``, or on a CPU device
+    (where that is a library call per value) converts their bits with integer operations
+    (``evaluate.cl``); either gives the exact value, so both equal widening on the host,
+    which costs a first image more (54M coefficients: ~0.15 s of copying and 108 MB on
+    the 2-core VM) than the conversion costs a frame (~12% of the evaluation).
     """
 
     def __init__(self, store: Any, rt: Any = None, *, verify: bool = True,
@@ -816,6 +893,10 @@ class Renderer:
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
         self._kernels: dict[tuple[Any, ...], Any] = {}
+
+    @property
+    def _is_cpu(self) -> bool:
+        return bool(getattr(getattr(self.rt, "info", None), "is_cpu", False))
 
     # -- programs -------------------------------------------------------------------
 
@@ -853,7 +934,7 @@ class Renderer:
         a = np.ascontiguousarray(arr)
         if a.nbytes == 0:  # OpenCL has no empty buffers
             a = np.zeros(1, dtype=a.dtype)
-        if in_place and bool(getattr(getattr(self.rt, "info", None), "is_cpu", False)):
+        if in_place and self._is_cpu:
             # pyopencl keeps a reference to hostbuf for the buffer's lifetime
             return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.USE_HOST_PTR, hostbuf=a)
         return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=a)
@@ -881,12 +962,13 @@ class Renderer:
             self.region = None
             self._dev = {}
             vdt = self.value_dtype
-            if vdt == "auto":  # a CPU device converts float16 in software every frame: widen once
-                vdt = "float32" if bool(getattr(getattr(self.rt, "info", None), "is_cpu", False)) else "stored"
+            if vdt == "auto":
+                vdt = "stored"
             region = load_region(self.store, level, lo, hi, settings.cell_size, self.verify, value_dtype=vdt)
             self._dev = {
                 "entry_voxel": self._buffer(region.entry_voxel, in_place=True),
                 "entry_block": self._buffer(region.entry_block, in_place=True),
+                "entry_slot": self._buffer(region.entry_slot, in_place=True),
                 "offsets": self._buffer(region.offsets, in_place=True),
                 "lm": self._buffer(region.lm, in_place=True),
                 "value": self._buffer(region.value, in_place=True),
@@ -938,14 +1020,14 @@ class Renderer:
                              f"array of (L+1)^2 floats per work-item); the store has order {region.order}")
         defines = {"AVR_SH_ORDER": region.order, "AVR_NTYPES": len(region.types), "AVR_NCH": region.nch,
                    "AVR_PER_VOXEL": int(per_voxel), "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
-                   "AVR_VALUE_HALF": int(region.value.dtype == np.float16)}
+                   "AVR_VALUE_HALF": 0 if region.value.dtype != np.float16 else 2 if self._is_cpu else 1}
         k = self._kernel("avr_evaluate", defines)
         d = self._dev
         n = region.n_entries
         wg = min(work_group_size_for(k, self.rt, self.work_group), 256)
         gsize = -(-n // wg) * wg
         ev = k(self.rt.queue, (gsize,), (wg,),
-               d["entry_voxel"], d["entry_block"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
+               d["entry_voxel"], d["entry_block"], d["entry_slot"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
                self._buffer(basis.astype(np.float32)), np.int32(not camera.orthographic),
                self._sh_constants(region.order),
                _f4(camera.eye), _f4(region.origin), np.float32(region.h),
@@ -1072,17 +1154,19 @@ def alpha_difference_bound(region: RegionData, camera: Camera, settings: RenderS
     ``theta`` apart. alpha = curve(1 - exp(-s tau)) is Lipschitz in tau with constant
     ``max_slope * s``; types add with their scales.
     """
-    ne, nt, nch = region.n_entries, len(region.types), region.nch
+    ne, nch = region.n_entries, region.nch
     if ne == 0:
         return np.zeros(0)
     scale, _ = _style_arrays(region, settings)
     L = region.order
+    nrows = (region.n_slots + 1) * nch
     counts = np.diff(region.offsets.astype(np.int64))
-    row = np.repeat(np.arange(ne * nt * nch), counts)
+    row = np.repeat(np.arange(nrows), counts)
     lm = region.lm.astype(np.int64)
     l_of = np.floor(np.sqrt(lm + 0.5)).astype(np.int64)
-    energy = np.bincount(row * (L + 1) + l_of, weights=region.values_float32().astype(np.float64) ** 2,
-                         minlength=ne * nt * nch * (L + 1)).reshape(ne, nt, nch, L + 1)
+    energy = region.row_sums_to_entries(np.bincount(
+        row * (L + 1) + l_of, weights=region.values_float32().astype(np.float64) ** 2,
+        minlength=nrows * (L + 1)).reshape(nrows, L + 1))  # (ne, nt, nch, L + 1)
     ll = np.arange(L + 1, dtype=np.float64)
     grad_l = np.sqrt(ll * (ll + 1) * (2 * ll + 1) / (4 * np.pi))
     lipschitz_tau = (np.sqrt(energy[:, :, -1, :]) @ grad_l) @ scale  # (ne,) per radian

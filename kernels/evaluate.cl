@@ -1,10 +1,12 @@
 /* evaluate.cl: AVR voxels -> ordinary premultiplied RGBA voxels for one view (paper Section 6).
  *
- * One work-item per non-empty voxel ("entry") of the loaded region. Its coefficients are CSR
- * rows ordered (entry, line type, channel); a row is the truncated SH series of one channel
- * (docs/store.md): channel 0 area A, channels 1..NCH-2 colour x area CA (1 grey or 3 RGB),
- * channel NCH-1 optical depth tau. The series are evaluated at the view vector V (from the voxel
- * towards the eye), either from a per-block basis table (the paper's shortcut) or from V of the
+ * One work-item per non-empty voxel ("entry") of the loaded region. Coefficients are CSR rows
+ * (slot, channel), one slot per stored (voxel, line type) series, in the order the store's block
+ * files were loaded (each file's table copied as it is, render.py RegionData); the entry finds
+ * its type t series at slot entry_slot[e * NTYPES + t] (a slot with empty rows where type t has
+ * nothing there). A row is the truncated SH series of one channel (docs/store.md): channel 0
+ * area A, channels 1..NCH-2 colour x area CA (1 grey or 3 RGB), channel NCH-1 optical depth
+ * tau. The series are evaluated at the view vector V (from the voxel towards the eye), either from a per-block basis table (the paper's shortcut) or from V of the
  * voxel's own centre (exact, per voxel), and line types are recombined (docs/render.md):
  *
  *   tau = tau_scale * sum_t s_t tau_t,   colour = sum_t s_t tint_t CA_t / max(sum_t s_t A_t, floor)
@@ -23,8 +25,10 @@
  * Defines: AVR_SH_ORDER (L, nc = (L+1)^2), AVR_NTYPES, AVR_NCH (3 or 5), AVR_PER_VOXEL (0|1:
  * basis from block_basis, or evaluated per voxel into a private array of nc floats),
  * AVR_VOLUME_HALF (0|1: the RGBA volume is half4 through vstore_half4, else float4),
- * AVR_VALUE_HALF (0|1: coefficient values are the store's float16, read with vload_half, else
- * float), AVR_FP64 (unused; the float type is float). Joined with: nothing.
+ * AVR_VALUE_HALF (0: coefficient values are float; 1: the store's float16, read with vload_half;
+ * 2: the same float16 bits as ushort, converted with integer operations, half_bits_to_float:
+ * PoCL's vload_half on a CPU is a library call per value, twice as slow as the whole
+ * float32 evaluation), AVR_FP64 (unused; the float type is float). Joined with: nothing.
  *
  * Values are uploaded as stored: a row's series is sum(value * Y) times its block's
  * power-of-two scale coef_scale[(block * NTYPES + t) * NCH + c] (docs/store.md), which equals
@@ -32,6 +36,20 @@
  * upcasting every coefficient.
  */
 #define AVR_NC ((AVR_SH_ORDER + 1) * (AVR_SH_ORDER + 1))
+
+/* float16 bits -> float, exactly vload_half's value for every finite half: normal halves by
+ * moving exponent and mantissa into place (exponent bias 15 -> 127), subnormal ones as
+ * mantissa * 2^-24 (a normal float, so no float denormal is involved). Inf and NaN, which
+ * the store never holds, come out finite. */
+inline float half_bits_to_float(const ushort bits)
+{
+    const uint u = (uint)bits;
+    const uint mag = u & 0x7fffu;
+    const float normal = as_float((mag + (112u << 10)) << 13);
+    const float subnormal = (float)(u & 0x3ffu) * 0x1.0p-24f;
+    const float f = (mag < 0x400u) ? subnormal : normal;
+    return as_float(as_uint(f) | ((u & 0x8000u) << 16));
+}
 
 /* Real orthonormal SH up to AVR_SH_ORDER at the unit vector d, flat index l*l + l + m: the
  * same recurrences as avrcl/sh.py (normalised Legendre functions over sin^m theta, and
@@ -88,10 +106,13 @@ inline float curve_eval(__global const float2 *nodes, const int n, const float x
 __kernel void avr_evaluate(
     __global const uint *entry_voxel,   // n_entries: linear index in the region volume, x fastest
     __global const uint *entry_basis,   // n_entries: the entry's block (row of block_basis, coef_scale)
-    __global const uint *offsets,       // n_entries*NTYPES*NCH + 1: CSR row starts
+    __global const uint *entry_slot,    // n_entries*NTYPES: slot of the entry's type-t series
+    __global const uint *offsets,       // (n_slots + 1)*NCH + 1: CSR row starts, row slot*NCH + c
     __global const ushort *lm,          // per coefficient: flat SH index l*l + l + m
-#if AVR_VALUE_HALF
+#if AVR_VALUE_HALF == 1
     __global const half *value,         // per coefficient: its stored float16 value
+#elif AVR_VALUE_HALF == 2
+    __global const ushort *value,       // per coefficient: the bits of its stored float16 value
 #else
     __global const float *value,        // per coefficient: its stored float32 value
 #endif
@@ -134,12 +155,14 @@ __kernel void avr_evaluate(
         if (st == 0.0f)
             continue;
         float ch[AVR_NCH];
-        const size_t row0 = ((size_t)e * AVR_NTYPES + t) * AVR_NCH;
+        const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
             for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
-#if AVR_VALUE_HALF
+#if AVR_VALUE_HALF == 1
                 sum += vload_half(q, value) * Y[lm[q]];
+#elif AVR_VALUE_HALF == 2
+                sum += half_bits_to_float(value[q]) * Y[lm[q]];
 #else
                 sum += value[q] * Y[lm[q]];
 #endif

@@ -434,7 +434,8 @@ def test_threaded_load_equals_serial_load(half_store):
     lo, hi = np.array([1, 0, 2]), np.array([11, 13, 13])
     a = load_region(half_store, 0, lo, hi, 4, threads=1)
     b = load_region(half_store, 0, lo, hi, 4, threads=4)
-    for name in ("entry_voxel", "entry_block", "offsets", "lm", "value", "coef_scale", "cells", "block_centres"):
+    for name in ("entry_voxel", "entry_block", "entry_slot", "offsets", "lm", "value", "coef_scale", "cells",
+                 "block_centres"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
 
 
