@@ -26,6 +26,11 @@ What the kernel sums, and what the host adds
   come from the kernel. The decision uses the kernel's own rounding of ``a`` (same
   float type, same single multiplication), so no segment is counted twice or missed.
 
+Inputs: :meth:`FunkHeckeKernel.run` takes host arrays and packs them in numpy (the
+reference path); :meth:`FunkHeckeKernel.run_device` takes the clipper's
+:class:`avrcl.clip.DeviceSubsegments` and packs them on the device (``kernels/pack.cl``)
+with the same arithmetic, so the pieces never travel to the host and back.
+
 Accuracy (float32 kernel, ``tests/test_fh_kernel.py``): each coefficient within
 ``(32 + 4 l)`` ulp of S, the sum of its terms' magnitudes (optical depth: + one ulp per
 series term, + ``SERIES_RTOL`` of the summed ``g_0``); measured at most 0.1 of that bound
@@ -38,14 +43,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .errors import KernelBuildError, SceneError
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
+from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
 from .ocl import BufferPool, Runtime, build_kernels, work_group_size
 from .scene import Scene, features
 from .sh import MAX_ORDER, _legendre_constants, even_indices, n_coeffs, real_sh_even, sh_lm
+
+if TYPE_CHECKING:
+    from .clip import DeviceSubsegments
 
 __all__ = [
     "FunkHeckeKernel",
@@ -128,9 +138,11 @@ class FunkHeckeKernel:
     (default ``scene.kernel_dtype``). ``vector_width``: segments per work-item step
     (1, 2, 4, 8, 16; default 8 on CPUs, 1 on GPUs). ``block``: chunks per compensated
     block. ``work_group``: work-items (voxels) per group (default: 16 on CPUs, capped
-    by the queried size). Compiles each specialisation once (lazily: by-material
-    rows for 1 .. channels+1 occurring materials, or by-channel rows); constant tables
-    are uploaded once; device buffers only grow.
+    by the queried size). ``pack_fp64``: whether :meth:`run_device` renormalises
+    tangents in double (default: where the device has fp64). Compiles each
+    specialisation once (lazily: by-material rows for 1 .. channels+1 occurring
+    materials, or by-channel rows); constant tables are uploaded once; device buffers
+    only grow.
     """
 
     def __init__(
@@ -144,6 +156,7 @@ class FunkHeckeKernel:
         vector_width: int | None = None,
         block: int = DEFAULT_BLOCK,
         work_group: int | None = None,
+        pack_fp64: bool | None = None,
     ) -> None:
         self.rt = rt
         self.scene = scene
@@ -184,6 +197,8 @@ class FunkHeckeKernel:
         self._tables()
         self._variants: dict[tuple[int, int], _Variant] = {}
         self._pool = BufferPool(rt.context)
+        self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
+        self._pack = None  # pack_funk_hecke, built on first use of run_device
 
     # ------------------------------------------------------------------ constants
 
@@ -314,19 +329,13 @@ class FunkHeckeKernel:
         # Row mode: by material when few materials occur in this call.
         m16 = np.zeros(pad, dtype=np.uint16)
         present = np.flatnonzero(np.bincount(mat[lo:hi].astype(np.intp), minlength=self.nmat)) if hi > lo else np.zeros(1, np.intp)
-        if len(present) <= self.channels + 1:
-            var = self._variant(0, len(present) + 1)
-            if len(present) == 1:
-                m16[:n] = 0
-            else:
-                remap = np.zeros(self.nmat, dtype=np.uint16)
-                remap[present] = np.arange(len(present), dtype=np.uint16)
-                m16[:n] = remap[mat]
-        else:
-            var = self._variant(1, self.channels + 2)
+        var, pres, remap = self._rows(present)
+        if var.mode == 1:
             m16[:n] = mat
-        pres = np.zeros(max(len(present), 8), dtype=np.uint16)
-        pres[: len(present)] = present
+        elif len(present) == 1:
+            m16[:n] = 0
+        else:
+            m16[:n] = np.where(remap == 0xFFFF, 0, remap)[mat]
 
         q = self.rt.queue
         off32 = np.ascontiguousarray(off, dtype=np.uint32)
@@ -346,9 +355,33 @@ class FunkHeckeKernel:
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         out = res if self.fp64 else res.astype(np.float64)
 
-        # Thick segments: optical depth on the host. ``w * inv_cov`` is the kernel's own
-        # single rounding of a, so each segment is done exactly once.
-        thick = np.flatnonzero(w[lo:hi] * self.inv_cov > self.a_max) + lo
+        self._add_thick(out, off, lo, hi, soa, radii, lengths)
+        return out
+
+    def _rows(self, present: np.ndarray) -> tuple[_Variant, np.ndarray, np.ndarray]:
+        """Row mode for the materials ``present`` (sorted indices): the variant, the
+        material of each row padded to 8 (mode 0), and each material's row (the
+        present materials' rows 0 .. k-1, others 0xffff; mode 1: the identity)."""
+        remap = np.full(self.nmat, 0xFFFF, dtype=np.uint16)
+        if len(present) <= self.channels + 1:
+            var = self._variant(0, len(present) + 1)
+            remap[present] = np.arange(len(present), dtype=np.uint16)
+        else:
+            var = self._variant(1, self.channels + 2)
+            remap[:] = np.arange(self.nmat, dtype=np.uint16)
+        pres = np.zeros(max(len(present), 8), dtype=np.uint16)
+        pres[: len(present)] = present
+        return var, pres, remap
+
+    def _add_thick(self, out: np.ndarray, off: np.ndarray, lo: int, hi: int, soa: np.ndarray,
+                   radii: np.ndarray, lengths: np.ndarray) -> None:
+        """Thick segments: optical depth on the host, added to ``out`` in place.
+
+        ``soa``: the (4, pad) rows the kernel read. ``w * inv_cov`` is the kernel's own
+        single rounding of a, so each segment is done exactly once.
+        """
+        n = soa.shape[1] - self.vector_width
+        thick = np.flatnonzero(soa[3, lo:hi] * self.inv_cov > self.a_max) + lo
         if len(thick):
             vox = np.searchsorted(off, thick, side="right") - 1
             # a from the float64 inputs: near a = 1 the optical depth is very sensitive to a.
@@ -358,6 +391,77 @@ class FunkHeckeKernel:
             tw = 2.0 * math.pi * tau_legendre(a64, self.korder)
             Y = real_sh_even(soa[:3, thick].T.astype(np.float64), self.order)
             np.add.at(out[:, -1, :], (vox[:, None], self.cols[None, :]), tw[:, self.l_of_col] * Y)
+
+    def run_device(self, sub: DeviceSubsegments, materials: np.ndarray | None = None) -> np.ndarray:
+        """:meth:`run` on the clipper's device output, packed on the device: only the
+        coefficients (and one flag word) come back to the host.
+
+        ``materials``: sorted indices of every material the pieces may have (a superset
+        is fine: a material row without pieces sums to exact zeros; default: all of the
+        scene's); it chooses the row mode as ``run`` does from the pieces' own. Same
+        result as ``run`` on ``sub.get()`` for the same row mode (bit for bit when the
+        packer works in double, see ``pack_fp64``; else within a few ulp per tangent).
+
+        What ``run`` checks and the clipper guarantees is not checked again: CSR
+        offsets are ascending indices of its own pieces, from 0 to their count, piece
+        lengths finite and > 0, tangents its own ``d / |d|`` of a nonzero ``d``. What it
+        copies from the segments unchecked (radius, material) the packer flags, and
+        then ``run`` on the host copy raises as it would have. Pieces thick enough for
+        the host's optical depth (flagged with the kernel's own rounding) get it from
+        the packed rows, read back only then.
+        """
+        import pyopencl as cl
+
+        nvox = int(sub.voxel_ids.shape[0])
+        if nvox == 0:
+            return np.zeros((0, self.nch, self.nc))
+        n = len(sub)
+        if n >= 2**32 - self.vector_width:
+            raise ValueError("too many pieces for uint32 indices")
+        present = np.arange(self.nmat) if materials is None else np.unique(np.asarray(materials, dtype=np.intp))
+        present = present[(present >= 0) & (present < self.nmat)]
+        if len(present) == 0:
+            present = np.zeros(1, np.intp)
+        var, pres, remap = self._rows(present)
+        if self._pack is None:
+            self._pack = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), "pack_funk_hecke")
+        real = self.real
+        pad = n + self.vector_width
+        q = self.rt.queue
+        b_soa = self._buffer("segments", 4 * pad * real.itemsize)
+        b_mat = self._buffer("materials", 2 * pad)
+        b_pres = self._buffer("present", pres.nbytes)
+        b_remap = self._buffer("remap", remap.nbytes)
+        b_flags = self._buffer("flags", 4)
+        b_out = self._buffer("out", nvox * self.nch * self.nc * real.itemsize)
+        zero = np.zeros(1, np.uint32)
+        flags = np.zeros(1, np.uint32)
+        evs = [
+            cl.enqueue_copy(q, b_flags, zero, is_blocking=False),
+            cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
+            cl.enqueue_copy(q, b_remap, remap, is_blocking=False),
+        ]
+        if sub.event is not None:
+            evs.extend(sub.event if isinstance(sub.event, list) else [sub.event])
+        pev = launch_1d(self.rt, self._pack, pad, (
+            np.uint32(n), np.uint32(pad), sub.tangents.data, sub.lengths.data, sub.radii.data,
+            sub.materials.data, b_remap, np.uint32(self.nmat), self.inv_cov, self.a_max, b_soa, b_mat,
+            b_flags), wait_for=evs)
+        ev = self.enqueue(var, nvox, sub.voxel_offsets.data, b_soa, pad, b_mat, b_pres, b_out, wait_for=[pev])
+        fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
+        res = np.empty((nvox, self.nch, self.nc), dtype=real)
+        cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
+        fev.wait()
+        if flags[0] & PACK_INVALID:
+            h = sub.get()
+            return self.run(h.voxel_offsets, h.tangents, h.lengths, h.radii, h.materials)
+        if flags[0] & PACK_ABSENT:
+            raise ValueError("a piece has a material missing from `materials`")
+        out = res if self.fp64 else res.astype(np.float64)
+        if flags[0] & PACK_THICK:
+            soa = np.empty((4, pad), dtype=real)
+            cl.enqueue_copy(q, soa, b_soa, is_blocking=True)
+            self._add_thick(out, sub.voxel_offsets.get(), 0, n, soa, sub.radii.get(), sub.lengths.get())
         return out
 
     def enqueue(self, var: _Variant, nvox: int, offsets, segments, stride: int, seg_materials, present, out,

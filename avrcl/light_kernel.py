@@ -33,6 +33,10 @@ kernel works with ``lb = |L.B| >= 0``: ``alpha = atan2(lb, L.N)`` in ``[0, pi]``
 * A headlight (``L = V``): ``alpha = beta = 0``, ``d = pi |V_p| / 4``,
   ``s = |V_p|^k F(-pi/2, pi/2) / 2``; the colours of all headlights are summed.
 
+Inputs: :meth:`LightKernel.run` packs host arrays in numpy (:meth:`LightKernel.pack`, the
+reference path); :meth:`LightKernel.run_device` packs the clipper's device output with
+``kernels/pack.cl`` instead, so the pieces stay on the device.
+
 Degenerate cases follow the reference: ``|V_p| <= 64 ulp(1)`` of the kernel's float
 type is end-on (area 0), ``|L_p| <= 64 ulp(1)`` is a light along the axis (no light).
 """
@@ -41,6 +45,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -49,10 +54,48 @@ from .lighting import MAX_SEGMENT_COVERAGE, specular_table
 from .ocl import BufferPool, Runtime, build_kernels, work_group_size
 from .scene import Scene, features, light_directions
 
-__all__ = ["LightKernel", "LightLayout", "MAT_STRIDE", "default_vector_width", "light_layout"]
+if TYPE_CHECKING:
+    from .clip import DeviceSubsegments
+
+__all__ = ["LightKernel", "LightLayout", "MAT_STRIDE", "PACK_ABSENT", "PACK_INVALID", "PACK_THICK",
+           "default_vector_width", "light_layout", "pack_program"]
 
 MAT_STRIDE = 16  # reals per material row; the M_* offsets of light.cl
 _SOURCES = ("avrmath.cl", "light.cl")
+_PACK_SOURCES = ("avrmath.cl", "pack.cl")
+#: Bits of the pack kernels' flag word (kernels/pack.cl).
+PACK_INVALID, PACK_THICK, PACK_ABSENT = 1, 2, 4
+#: Work-items per group of the pack kernels (a bound: capped by the device's).
+_PACK_GROUP = 64
+
+
+def pack_program(rt: Runtime, fp64: bool, pack_fp64: bool) -> object:
+    """``kernels/pack.cl`` built for output type float64 (``fp64``) or float32, normalising
+    tangents in double (``pack_fp64``) or float; built once per process and options."""
+    import pyopencl as cl
+
+    from .ocl import build, build_options, load_source
+
+    if fp64 and not pack_fp64:
+        raise ValueError("float64 outputs are packed in double")
+    if pack_fp64 and not rt.info.fp64:
+        raise KernelBuildError(f"{rt.info.describe()} has no fp64; pack in float")
+    extra: tuple[str, ...] = ()
+    if rt.device.single_fp_config & cl.device_fp_config.CORRECTLY_ROUNDED_DIVIDE_SQRT:  # type: ignore[attr-defined]
+        # The float packer's renormalisation then rounds like numpy's (within 1 ulp of it).
+        extra = ("-cl-fp32-correctly-rounded-divide-sqrt",)
+    opts = build_options({"AVR_PACK_FP64": int(pack_fp64)}, fp64=fp64, extra=extra)
+    return build(rt, load_source(*_PACK_SOURCES), opts).program
+
+
+def launch_1d(rt: Runtime, kernel: object, items: int, args: tuple, wait_for: list | None = None) -> object:
+    """Enqueue ``kernel`` over ``items`` work-items (rounded up to whole groups; the
+    kernel tests its own bound); returns the event."""
+    import pyopencl as cl
+
+    wg = max(1, min(_PACK_GROUP, work_group_size(kernel, rt)))
+    kernel.set_args(*args)  # type: ignore[attr-defined]
+    return cl.enqueue_nd_range_kernel(rt.queue, kernel, (-(-max(items, 1) // wg) * wg,), (wg,), wait_for=wait_for)
 
 
 @dataclass(frozen=True)
@@ -111,6 +154,8 @@ class LightKernel:
     edge (world units). ``vector_width``: lanes per work-item (1, 2, 4, 8, 16; default
     :func:`default_vector_width`). ``dtype``: the kernel's float type (default
     ``scene.kernel_dtype``). ``work_group``: override of the queried work-group size.
+    ``pack_fp64``: whether :meth:`run_device` normalises tangents in double (default:
+    where the device has fp64; float otherwise, within a few ulp of :meth:`pack`).
     Compiles once; constant inputs are uploaded once; output buffers only grow.
     """
 
@@ -125,6 +170,7 @@ class LightKernel:
         *,
         work_group: int | None = None,
         headlight_closed_form: bool = True,
+        pack_fp64: bool | None = None,
     ) -> None:
         import pyopencl as cl
 
@@ -174,6 +220,8 @@ class LightKernel:
         padded = np.concatenate([self.directions, np.repeat(self.directions[-1:], self.nsp - self.nsamples, 0)])
         self._upload_constants(padded)
         self._pool = BufferPool(rt.context)
+        self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
+        self._pack = None  # pack_light, built on first use of run_device
 
     # ------------------------------------------------------------------ constants
 
@@ -297,7 +345,6 @@ class LightKernel:
         b_off = self._buffer("offsets", off32.nbytes)
         b_seg = self._buffer("segments", seg.nbytes)
         b_mat = self._buffer("materials", mat.nbytes)
-        out_shape = (nvox, self.nch, self.nsp)
         out_bytes = nvox * self.nch * self.nsp * self.real.itemsize
         b_out = self._buffer("out", out_bytes)
         evs = [cl.enqueue_copy(q, b_off, off32, is_blocking=False, wait_for=wait_for)]
@@ -305,10 +352,56 @@ class LightKernel:
             evs.append(cl.enqueue_copy(q, b_seg, seg, is_blocking=False, wait_for=wait_for))
             evs.append(cl.enqueue_copy(q, b_mat, mat, is_blocking=False, wait_for=wait_for))
         ev = self.enqueue(nvox, b_off, b_seg, b_mat, b_out, wait_for=evs)
-        out = np.empty(out_shape, dtype=self.real)
-        cl.enqueue_copy(q, out, b_out, wait_for=[ev], is_blocking=True)
+        return self._read_out(nvox, b_out, ev)
+
+    def _read_out(self, nvox: int, b_out: object, ev: object) -> np.ndarray:
+        import pyopencl as cl
+
+        out = np.empty((nvox, self.nch, self.nsp), dtype=self.real)
+        cl.enqueue_copy(self.rt.queue, out, b_out, wait_for=[ev], is_blocking=True)
         if self.nsp != self.nsamples:
             out = np.ascontiguousarray(out[:, :, : self.nsamples])
+        return out
+
+    def run_device(self, sub: DeviceSubsegments) -> np.ndarray:
+        """:meth:`run` on the clipper's device output, packed on the device: no host copy
+        of the pieces. Same result as ``run`` on ``sub.get()`` (bit for bit when the
+        packer works in double, see ``pack_fp64``; else within a few ulp of each tangent).
+
+        What ``run`` checks needs no check here: the clipper's CSR offsets are ascending
+        indices of its own pieces (fewer than 2**32), its lengths finite and > 0. Material
+        indices it copies from the segments unchecked: the packer flags those outside
+        the scene (reading them as 0, so the kernel stays in bounds), and then ``run``
+        on the host copy raises as it would have.
+        """
+        import pyopencl as cl
+
+        nvox = int(sub.voxel_ids.shape[0])
+        if nvox == 0:
+            return np.zeros((0, self.nch, self.nsamples), dtype=self.real)
+        n = len(sub)
+        if self._pack is None:
+            self._pack = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), "pack_light")
+        q = self.rt.queue
+        b_seg = self._buffer("segments", n * 4 * self.real.itemsize)
+        b_mat = self._buffer("materials", n * 2)
+        b_flags = self._buffer("flags", 4)
+        b_out = self._buffer("out", nvox * self.nch * self.nsp * self.real.itemsize)
+        zero = np.zeros(1, np.uint32)
+        flags = np.zeros(1, np.uint32)
+        evs = [cl.enqueue_copy(q, b_flags, zero, is_blocking=False)]
+        if sub.event is not None:
+            evs.extend(sub.event if isinstance(sub.event, list) else [sub.event])
+        pev = launch_1d(self.rt, self._pack, n, (
+            np.uint32(n), sub.tangents.data, sub.lengths.data, sub.radii.data, sub.materials.data,
+            np.uint32(len(self.scene.materials)), b_seg, b_mat, b_flags), wait_for=evs)
+        ev = self.enqueue(nvox, sub.voxel_offsets.data, b_seg, b_mat, b_out, wait_for=[pev])
+        fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
+        out = self._read_out(nvox, b_out, ev)
+        fev.wait()
+        if flags[0] & PACK_INVALID:
+            h = sub.get()
+            return self.run(h.voxel_offsets, h.tangents, h.lengths, h.radii, h.materials)
         return out
 
     def enqueue(self, nvox: int, offsets, segments, seg_materials, out, *, wait_for: list | None = None):

@@ -213,15 +213,22 @@ def pending_blocks(job: JobSpec) -> list[BlockKey]:
 # ------------------------------------------------------------------------------------
 # Per-block voxelization: one Voxelizer per process, compiled once, reused per block.
 
+#: Voxelizers made without ``passthrough`` feed the lighting kernels straight from the
+#: clipper's device arrays; False restores the host round trip (the reference path).
+PASSTHROUGH = True
+
 
 class Voxelizer:
     """Clip, light, accumulate, project and truncate one block's segments of one type.
 
     Holds the compiled OpenCL programs and device buffers for a scene and grid; made
-    once per worker process (see :func:`voxelizer_for`).
+    once per worker process (see :func:`voxelizer_for`). ``passthrough``: feed the
+    lighting kernels from the clipper's device arrays (default :data:`PASSTHROUGH`)
+    rather than from a host copy of them (the reference path, same results).
     """
 
-    def __init__(self, scene: Scene, grid: Grid, device: str | None = None) -> None:
+    def __init__(self, scene: Scene, grid: Grid, device: str | None = None, *,
+                 passthrough: bool | None = None) -> None:
         from . import sh as shm
         from .clip import Clipper
         from .ocl import get_runtime
@@ -229,6 +236,7 @@ class Voxelizer:
 
         self.scene = scene
         self.grid = grid
+        self.passthrough = PASSTHROUGH if passthrough is None else bool(passthrough)
         # Kernels and buffers are shared state: one block at a time per Voxelizer, even
         # under an executor that runs blocks in threads.
         self.lock = threading.Lock()
@@ -290,6 +298,8 @@ class Voxelizer:
 
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
         """Voxel ids and dense coefficients (nvox, nch, nc) of one block's segments of one type."""
+        if self.passthrough:
+            return self._coefficients_device(segments, key)
         sub = self.clipper.clip(segments, key)
         nvox = len(sub.voxel_ids)
         if nvox == 0:
@@ -300,6 +310,30 @@ class Voxelizer:
         return sub.voxel_ids, self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii,
                                           sub.materials)
 
+    def _coefficients_device(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`coefficients` without the pieces' round trip through the host: the
+        clipper's device arrays are packed on the device for the lighting kernel."""
+        import pyopencl as cl
+
+        dsub = self.clipper.clip_device(segments, key)
+        nvox = int(dsub.voxel_ids.shape[0]) if len(dsub) else 0
+        ids = np.empty(nvox, np.uint32)
+        if nvox == 0:
+            return ids, np.zeros((0, self.nch, self.nc))
+        # Queued before the lighting kernels (the queue is in order, so their blocking
+        # read finds it done); waited for explicitly all the same before ids is used.
+        ids_read = cl.enqueue_copy(self.rt.queue, ids, dsub.voxel_ids.data, is_blocking=False)
+        if self.method == "sampled":
+            coeffs = self.project(self.light.run_device(dsub))
+        else:
+            # The Funk-Hecke row mode from the segments' materials: a superset of the
+            # pieces' (a segment may leave no piece), which changes nothing but zero rows
+            # unless it crosses the by-material limit; a bincount of uint16 costs ~3 ns
+            # per segment.
+            mats = np.bincount(np.asarray(segments["material"], dtype=np.intp), minlength=self.fh.nmat)
+            coeffs = self.fh.run_device(dsub, np.flatnonzero(mats))
+        ids_read.wait()
+        return ids, coeffs
 
 
 
