@@ -27,7 +27,7 @@ import shutil
 import tempfile
 import time
 from collections import Counter, OrderedDict, deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -446,6 +446,33 @@ class PartitionManifest:
         if info.segments == 0:
             return np.zeros(0, dtype=SEGMENT_DTYPE)
         return np.memmap(path, dtype=SEGMENT_DTYPE, mode="r", shape=(info.segments,))
+
+    def iter_block(self, key: BlockKey | BlockInfo, chunk_segments: int) -> Iterator[np.ndarray]:
+        """The block's segments in chunks of at most ``chunk_segments``, read into one
+        reused buffer (each chunk is valid until the next): memory bounded by the
+        chunk, where :meth:`read_block`'s mapping makes the whole file resident.
+        Refuses what :meth:`read_block` refuses (no checksum: see its ``verify``)."""
+        info = self.block(key)
+        path = self.root / info.file
+        self.read_block(info)  # the manifest and size checks
+        if info.segments == 0:
+            return
+        k = max(1, int(chunk_segments))
+        buf = np.empty(min(k, info.segments), dtype=SEGMENT_DTYPE)
+        raw = memoryview(buf.view(np.uint8))
+        done = 0
+        with open(path, "rb", buffering=0) as f:
+            while done < info.segments:
+                n = min(k, info.segments - done)
+                want = n * SEGMENT_DTYPE.itemsize
+                got = 0
+                while got < want:
+                    r = f.readinto(raw[got:want])
+                    if not r:
+                        raise StoreError(f"{path}: block file shrank while being read")
+                    got += r
+                done += n
+                yield buf[:n]
 
     def counts_by_type(self) -> dict[int, int]:
         """Copies per line type over all blocks."""

@@ -382,21 +382,37 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
 VOXELIZE_CHUNK = 1 << 20
 
 
-def _chunked_coefficients(vox: Voxelizer, segs: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-    """Coefficients of a block's segments, summed over fixed-size chunks.
+class _Sums:
+    """Voxel ids and dense coefficients summed over chunks of one block and type.
 
-    Exact up to rounding, since every channel is a sum over segments; the chunk size
-    is fixed, so the result (and the block file) is still deterministic.
+    Exact up to rounding, since every channel is a sum over segments; the chunks are
+    fixed by the block file and VOXELIZE_CHUNK, so the result (and the block file) is
+    still deterministic. A block that fits one chunk is computed in one call, as
+    without chunking.
     """
-    ids, total = vox.coefficients(segs[:VOXELIZE_CHUNK], key)
-    for start in range(VOXELIZE_CHUNK, len(segs), VOXELIZE_CHUNK):
-        more_ids, more = vox.coefficients(segs[start:start + VOXELIZE_CHUNK], key)
-        union = np.union1d(ids, more_ids)
-        merged = np.zeros((len(union), *total.shape[1:]), dtype=np.result_type(total, more))
-        merged[np.searchsorted(union, ids)] = total
-        merged[np.searchsorted(union, more_ids)] += more
-        ids, total = union.astype(ids.dtype), merged
-    return ids, total
+
+    def __init__(self) -> None:
+        self.ids: np.ndarray | None = None
+        self.total: np.ndarray | None = None
+
+    def add(self, ids: np.ndarray, coeffs: np.ndarray) -> None:
+        if self.ids is None or self.total is None:
+            self.ids, self.total = ids, coeffs
+            return
+        union = np.union1d(self.ids, ids)
+        merged = np.zeros((len(union), *self.total.shape[1:]), dtype=np.result_type(self.total, coeffs))
+        merged[np.searchsorted(union, self.ids)] = self.total
+        merged[np.searchsorted(union, ids)] += coeffs
+        self.ids, self.total = union.astype(self.ids.dtype), merged
+
+
+def _chunked_coefficients(vox: Voxelizer, segs: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
+    """Coefficients of a block's segments (one type), summed over VOXELIZE_CHUNK-sized chunks."""
+    sums = _Sums()
+    for start in range(0, max(len(segs), 1), VOXELIZE_CHUNK):
+        sums.add(*vox.coefficients(segs[start:start + VOXELIZE_CHUNK], key))
+    assert sums.ids is not None and sums.total is not None
+    return sums.ids, sums.total
 
 
 def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0,
@@ -408,20 +424,33 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
     files' fsyncs to that commit, which syncs every file it records: right when the
     committing process shares this host's page cache (``run_job``'s own workers), so
     the disk works while the worker computes. Workers on other nodes keep the default.
+
+    The block file is read in chunks of VOXELIZE_CHUNK segments into one buffer and
+    each chunk's types are voxelized in turn, so a worker's memory is bounded by the
+    chunk and the voxels' sums, not by the block (10^8 segments put up to ~10^7 in one
+    block here).
     """
     from .partition import open_partition
     from .store import pack_coefficients, write_block
 
     man = open_partition(partition_dir(job, level))
-    segs = man.read_block(key)
+    info = man.block(key)
     vox = voxelizer_for(job.scene, man.grid, device)
+    ntypes = len(job.scene.line_types)
+    sums = [_Sums() for _ in range(ntypes)]
+    wanted = [t for t in range(ntypes) if info.counts_by_type.get(t, 0) > 0]
+    for chunk in man.iter_block(info, VOXELIZE_CHUNK):
+        types = chunk["type"]
+        for t in wanted:
+            mine = chunk[types == t] if len(wanted) > 1 or np.any(types != t) else chunk
+            if len(mine):
+                with vox.lock:
+                    sums[t].add(*vox.coefficients(mine, key))
     records = []
-    for t in range(len(job.scene.line_types)):
-        mine = segs[segs["type"] == t]
-        if len(mine) == 0:
+    for t in wanted:
+        ids, coeffs = sums[t].ids, sums[t].total
+        if ids is None or coeffs is None:
             continue
-        with vox.lock:
-            ids, coeffs = _chunked_coefficients(vox, mine, key)
         mask = truncate_block(coeffs, job.scene)
         offsets, lm, values = pack_coefficients(ids, coeffs, mask)
         records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision,

@@ -389,3 +389,19 @@ def _hash_of(kind: str, data: bytes):  # type: ignore[no-untyped-def]
     h = checksums.new(kind)
     h.update(data)
     return h
+
+
+def test_iter_block_reads_the_block_in_chunks(tmp_path: Path) -> None:
+    path, _ = _write_inputs(tmp_path, np.random.default_rng(21), 3001)
+    m = partition([path], tmp_path / "out", 16, 8, 8 << 20, 8, bounds=((0, 0, 0), (1, 1, 1)))
+    b = max(m.blocks, key=lambda x: x.segments)
+    whole = np.array(m.read_block(b.key))
+    for k in (1, 7, b.segments - 1, b.segments, b.segments + 5):
+        parts = [np.array(c) for c in m.iter_block(b.key, k)]  # copies: the buffer is reused
+        assert all(len(p) <= k for p in parts) and len(parts) == -(-b.segments // k)
+        assert np.concatenate(parts).tobytes() == whole.tobytes()
+    # a file shorter than the manifest says is refused, as read_block refuses it
+    with open(tmp_path / "out" / b.file, "r+b") as f:
+        f.truncate(b.nbytes - 32)
+    with pytest.raises(StoreError, match="bytes"):
+        list(m.iter_block(b.key, 5))

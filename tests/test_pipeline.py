@@ -276,3 +276,51 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     for rec in (new, old):
         assert not _inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
     assert not _inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size}]), job)
+
+
+def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monkeypatch):
+    """voxelize_block reads each block file in VOXELIZE_CHUNK pieces and voxelizes the
+    types of each piece: with chunks of 1/7 of the busiest block and two interleaved
+    line types, every stored coefficient equals the one-chunk store's to float32 rounding."""
+    import numpy as np
+
+    from avrcl import pipeline
+    from avrcl.partition import open_partition
+
+    src = tmp_path / "all.npy"
+    generate("spirals", 6000, 5, src)
+    segs = np.load(src)
+    np.save(tmp_path / "a.npy", segs[::2])
+    np.save(tmp_path / "b.npy", segs[1::2])
+    lo = np.minimum(segs["p0"].min(0), segs["p1"].min(0)).tolist()
+    hi = np.maximum(segs["p0"].max(0), segs["p1"].max(0)).tolist()
+    mat = {"ambient": [0.1, 0.05, 0.05], "diffuse": [0.8, 0.2, 0.2], "specular": [0.3, 0.3, 0.3], "shininess": 12.0}
+
+    def job(name: str):  # type: ignore[no-untyped-def]
+        return job_from_dict({
+            "job": {"output": str(tmp_path / f"{name}.avr")},
+            "inputs": [{"path": str(tmp_path / "a.npy"), "type": "a"}, {"path": str(tmp_path / "b.npy"), "type": "b"}],
+            "grid": {"resolution": 24, "block_size": 8, "bounds": [lo, hi]},
+            "scene": {"materials": [mat, mat], "lights": SUN, "precision": "float32"},
+            "sh": {"order": 4, "subdivisions": 2, "tolerance": 0.0, "method": "sampled"},
+            "resources": {"workers": 1},
+        }, tmp_path / name)
+
+    whole = job("whole")
+    run_job(whole)
+    busiest = max(open_partition(whole.workdir).blocks, key=lambda b: b.segments)
+    monkeypatch.setattr(pipeline, "VOXELIZE_CHUNK", max(1, busiest.segments // 7))
+    chunked = job("chunked")
+    run_job(chunked)
+    a, b = open_store(whole.output), open_store(chunked.output)
+    recs = a.blocks()
+    assert sorted(r.path for r in recs) == sorted(r.path for r in b.blocks()) and len(recs) > 2
+    assert {r.type for r in recs} == {0, 1}
+    for rec in recs:
+        x, y = a.read_block(rec.path), b.read_block(rec.path)
+        np.testing.assert_array_equal(x.voxel, y.voxel)
+        # tolerance 0: the same coefficients are kept; float32 sums in another grouping
+        # move each by a few ulp of the largest in its block
+        np.testing.assert_array_equal(x.offsets, y.offsets)
+        np.testing.assert_allclose(y.values_float32(), x.values_float32(), rtol=1e-5,
+                                   atol=1e-6 * np.abs(x.values_float32()).max())
