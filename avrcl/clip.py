@@ -336,6 +336,10 @@ def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
     return _compiled[key]
 
 
+#: Unused pool memory a clipper keeps for reuse at most (bytes; see :meth:`Clipper.trim`).
+POOL_HELD_BYTES = 192 << 20
+
+
 class Clipper:
     """Clips a block's segments to its voxels on OpenCL (float32, block-relative).
 
@@ -380,6 +384,16 @@ class Clipper:
             self._seg_dev[: len(words)].set(words)
         return self._seg_dev[: len(words)]
 
+    def trim(self, max_held_bytes: int | None = None) -> None:
+        """Release the memory pool's unused buffers once they exceed ``max_held_bytes``
+        (default :data:`POOL_HELD_BYTES`). The pool keeps every freed buffer for reuse
+        by size class, and blocks of ever other sizes kept adding classes: a worker
+        grew by ~100 MB per large block (2.1 GB at 10^8 segments). Freeing only past
+        the limit keeps the reuse that spares fresh memory's page faults."""
+        limit = POOL_HELD_BYTES if max_held_bytes is None else int(max_held_bytes)
+        if self._pool.managed_bytes - self._pool.active_bytes > limit:
+            self._pool.free_held()
+
     def frame(self, block: BlockKey) -> BlockFrame:
         return block_frame(self.grid, block, self.block_size)
 
@@ -394,6 +408,7 @@ class Clipper:
         """
         import pyopencl.array as cla
 
+        self.trim()
         if isinstance(segments, np.ndarray):
             seg_dev = self.upload(segments)
             n_seg = len(segments)

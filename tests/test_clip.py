@@ -384,3 +384,28 @@ def test_grid_object_and_dict_agree(rt, rng):
     np.testing.assert_array_equal(a.piece_voxel, b.piece_voxel)
     np.testing.assert_array_equal(a.lengths, b.lengths)
     np.testing.assert_array_equal(block_frame(g, (1, 2, 0)).origin, block_frame(GRID_A, (1, 2, 0)).origin)
+
+
+def test_pool_memory_held_for_reuse_is_bounded(rt, rng, monkeypatch):
+    """Blocks of many sizes used to add pool size classes without end: past the limit
+    the unused buffers are released, and the results do not change."""
+    import avrcl.clip as clip_mod
+
+    grid = GRID_A
+    seg = general_random_segments(rng, grid, (1, 1, 1), 400)
+    want = Clipper(rt, grid).clip(seg, (1, 1, 1))
+    held = {}
+    for limit in (1 << 16, 1 << 40):
+        monkeypatch.setattr(clip_mod, "POOL_HELD_BYTES", limit)
+        c = Clipper(rt, grid)
+        for k in range(1, 12):  # ever larger inputs: new size classes each time
+            c.clip(np.concatenate([seg] * k), (1, 1, 1))
+        held[limit] = c._pool.managed_bytes - c._pool.active_bytes
+        got = c.clip(seg, (1, 1, 1))
+        for f in Subsegments.__dataclass_fields__:
+            np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
+    # bounded: about the last call's temporaries (0.97 MB here) against all eleven (4.9 MB)
+    assert held[1 << 16] < 0.4 * held[1 << 40]
+    assert c._pool.held_blocks > 0
+    c.trim(0)
+    assert c._pool.held_blocks == 0  # (managed - active is the size classes' rounding of live buffers)
