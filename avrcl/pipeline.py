@@ -282,18 +282,29 @@ class Voxelizer:
             self.fh = FunkHeckeKernel(self.rt, scene, grid.h)
 
     def project(self, samples: np.ndarray) -> np.ndarray:
-        """SH coefficients (nvox, nch, nc) of light samples (nvox, nch, nsamples): one GEMM."""
+        """SH coefficients (nvox, nch, nc) of light samples (nvox, nch, nsamples): one GEMM.
+
+        The columns of one order l are contiguous in the flat layout, so the even (or
+        odd) orders are a few slices: copying the even-order product into them (and
+        zeroing the odd ones) costs a fraction of numpy's fancy-index scatter, which
+        at the default order took 5x the GEMM itself (benchmarks/bench_projection.py).
+        """
         nvox = samples.shape[0]
         flat = samples.reshape(nvox * self.nch, -1)
         if self.even_samples:  # headlights: every channel even, hemisphere samples
-            out = np.zeros((nvox, self.nch, self.nc), dtype=self.fit.dtype)
-            out[:, :, self.even_cols] = (flat @ self.fit).reshape(nvox, self.nch, -1)
+            even = (flat @ self.fit).reshape(nvox, self.nch, -1)
+            out = np.empty((nvox, self.nch, self.nc), dtype=even.dtype)
+            for a, b, src in _order_runs(self.nc, even=True):
+                out[:, :, a:b] = even[:, :, src:src + b - a]
+            for a, b, _ in _order_runs(self.nc, even=False):
+                out[:, :, a:b] = 0
             return out
         out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
         # Area and optical depth are even in V; on the antipodal sample set their
         # odd-order coefficients are zero up to rounding: make them exactly zero.
-        out[:, 0, self.odd_cols] = 0
-        out[:, -1, self.odd_cols] = 0
+        for a, b, _ in _order_runs(self.nc, even=False):
+            out[:, 0, a:b] = 0
+            out[:, -1, a:b] = 0
         return out
 
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
@@ -335,6 +346,21 @@ class Voxelizer:
         ids_read.wait()
         return ids, coeffs
 
+
+
+@lru_cache(maxsize=64)
+def _order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
+    """``(start, stop, source)`` per even (or odd) order l of the flat SH layout
+    (l*l + l + m): columns ``start:stop`` hold order l, and ``source`` is where they
+    begin among the even (odd) orders' columns alone."""
+    runs, src, l = [], 0, 0
+    while l * l < nc:
+        a, b = l * l, min((l + 1) ** 2, nc)
+        if (l % 2 == 0) == even:
+            runs.append((a, b, src))
+            src += b - a
+        l += 1
+    return tuple(runs)
 
 
 @lru_cache(maxsize=4)

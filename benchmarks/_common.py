@@ -261,3 +261,13 @@ def n_label(n: int) -> str:
     """1000000 -> '1e6'."""
     e = len(str(n)) - 1
     return f"1e{e}" if n == 10**e else f"{n:.3g}"
+
+
+def extract_commit(commit: str, dest: Path) -> Path:
+    """The avrcl package and kernels of ``commit`` under ``dest`` (importable with
+    ``PYTHONPATH=dest``, run from a directory outside the repository); returns ``dest``."""
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "avrcl", "kernels"], check=True,
+                         capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
+    shutil.move(str(dest / "kernels"), str(dest / "avrcl" / "kernels"))
+    return dest

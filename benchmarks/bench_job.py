@@ -6,8 +6,8 @@ For each size: ``avrcl generate dark-current -n N --seed 1`` (made once, cached 
 --workers 2 --json`` in a child process: wall time, the partition and voxelize times
 it reports, the peak RSS of its largest process and the sampled peak summed over its
 process tree (the two workers included), and the store size from ``avrcl info``.
-Default settings otherwise (order 8, 3 subdivisions; the preset's headlights select
-the Funk-Hecke path). The partition folder is removed after each size; stores are
+Default settings otherwise (since the trade study: order 6, 2 subdivisions, tolerance
+1e-3, float16 values; the preset's headlights select the Funk-Hecke path). The partition folder is removed after each size; stores are
 kept with ``--keep-stores`` for ``bench_render.py``. Heavy: each size runs once
 unless ``--repeats`` says otherwise. Writes ``results/job.json`` and ``.md``.
 

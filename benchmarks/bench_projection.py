@@ -61,84 +61,94 @@ def main() -> None:
     mach = C.machine()
     inp = C.dataset("dark-current", a.segments)
     work = tempfile.mkdtemp(prefix="proj-", dir=C.SCRATCH)
+    # Two scenes: the preset's headlights (colour even in V: hemisphere samples and the
+    # even orders only, written into the full SH layout) and a world-fixed sun (every
+    # order of colour, the full layout straight from the GEMM).
+    scenes = {
+        "headlight": {"preset": "dark-current"},
+        "world": {"preset": "dark-current", "lights": [
+            {"kind": "ambient", "color": [0.2, 0.2, 0.2]},
+            {"kind": "directional", "frame": "world", "direction": [0.3, 0.2, 1.0], "color": [1, 1, 1]}]},
+    }
+    rows, md = [], []
     try:
-        job = job_from_dict({"job": {"output": f"{work}/s.avr"}, "inputs": [{"path": str(inp)}],
-                             "scene": {"preset": "dark-current"}, "grid": {"resolution": 256},
-                             # the preset's headlights pick Funk-Hecke by default, which
-                             # has no projection step: force the sampled path here
-                             "sh": {"method": "sampled"}})
-        part = partition_job(job)
-        from avrcl.partition import open_partition
+        for scene_name, scene in scenes.items():
+            job = job_from_dict({"job": {"output": f"{work}/{scene_name}.avr"}, "inputs": [{"path": str(inp)}],
+                                 "scene": scene, "grid": {"resolution": 256},
+                                 # the preset's headlights pick Funk-Hecke by default, which
+                                 # has no projection step: force the sampled path here
+                                 "sh": {"method": "sampled"}})
+            part = partition_job(job)
+            from avrcl.partition import open_partition
 
-        man = open_partition(job.workdir)
-        vox = voxelizer_for(job.scene, man.grid)
-        assert vox.method == "sampled", vox.method
-        StoreWriter.create(f"{work}/s.avr", [man.grid.to_dict()], list(job.scene.line_types),
-                           ["area", "r", "g", "b", "od"][: vox.nch], job.scene.sh.order, job.scene.precision)
-        sizes = {b.key: len(man.read_block(b.key)) for b in man.blocks}
-        keys = sorted(sizes, key=lambda k: -sizes[k])[: a.blocks]
-        del part
-        rows, md = [], []
-        for key in keys:
-            segs = man.read_block(key)
-            segs = segs[segs["type"] == 0]
-            vox.coefficients(segs[:100], key)  # warm-up: compile
-            step: dict[str, list[float]] = {k: [] for k in ("clip", "light", "project", "truncate", "pack", "write")}
-            for _ in range(a.repeats):
-                t = time.perf_counter()
-                sub = vox.clipper.clip(segs, key)
-                step["clip"].append(time.perf_counter() - t)
-                t = time.perf_counter()
-                samples = vox.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
-                step["light"].append(time.perf_counter() - t)
-                t = time.perf_counter()
-                coeffs = library_projection(vox, samples)
-                step["project"].append(time.perf_counter() - t)
-                t = time.perf_counter()
-                mask = truncate_block(coeffs, job.scene)
-                step["truncate"].append(time.perf_counter() - t)
-                t = time.perf_counter()
-                packed = pack_coefficients(sub.voxel_ids, coeffs, mask)
-                step["pack"].append(time.perf_counter() - t)
-                t = time.perf_counter()
-                write_block(f"{work}/s.avr", 0, 0, key, sub.voxel_ids, *packed, job.scene.precision)
-                step["write"].append(time.perf_counter() - t)
-            nvox = samples.shape[0]
-            pairs = matmul_inputs(vox, samples)
+            man = open_partition(job.workdir)
+            vox = voxelizer_for(job.scene, man.grid)
+            assert vox.method == "sampled", vox.method
+            StoreWriter.create(f"{work}/{scene_name}.avr", [man.grid.to_dict()], list(job.scene.line_types),
+                               ["area", "r", "g", "b", "od"][: vox.nch], job.scene.sh.order, job.scene.precision)
+            sizes = {b.key: len(man.read_block(b.key)) for b in man.blocks}
+            keys = sorted(sizes, key=lambda k: -sizes[k])[: a.blocks]
+            del part
+            for key in keys:
+                segs = man.read_block(key)
+                segs = segs[segs["type"] == 0]
+                vox.coefficients(segs[:100], key)  # warm-up: compile
+                step: dict[str, list[float]] = {k: [] for k in ("clip", "light", "project", "truncate", "pack", "write")}
+                for _ in range(a.repeats):
+                    t = time.perf_counter()
+                    sub = vox.clipper.clip(segs, key)
+                    step["clip"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    samples = vox.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
+                    step["light"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    coeffs = library_projection(vox, samples)
+                    step["project"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    mask = truncate_block(coeffs, job.scene)
+                    step["truncate"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    packed = pack_coefficients(sub.voxel_ids, coeffs, mask)
+                    step["pack"].append(time.perf_counter() - t)
+                    t = time.perf_counter()
+                    write_block(f"{work}/{scene_name}.avr", 0, 0, key, sub.voxel_ids, *packed, job.scene.precision)
+                    step["write"].append(time.perf_counter() - t)
+                nvox = samples.shape[0]
+                pairs = matmul_inputs(vox, samples)
 
-            def baseline(pairs=pairs):
-                return [a_ @ m_ for a_, m_ in pairs]
+                def baseline(pairs=pairs):
+                    return [a_ @ m_ for a_, m_ in pairs]
 
-            lib_s, lib_out = C.repeat(lambda samples=samples: library_projection(vox, samples), a.repeats)
-            mm_s, mm_out = C.repeat(baseline, a.repeats)
-            # Same numbers either way (the same product; the library then scatters columns).
-            cols = vox.even_cols if vox.even_samples else np.arange(vox.nc)
-            ref = lib_out[:, 1:-1][:, :, cols]
-            got = mm_out[0].reshape(nvox, vox.nch, -1)[:, 1:-1]
-            agree = float(np.max(np.abs(ref - got)) / (np.max(np.abs(ref)) + 1e-300))
-            fl = flops(pairs)
-            entry = {
-                "block": list(key), "segments": len(segs), "subsegments": len(sub.tangents), "voxels": nvox,
-                "samples_shape": list(samples.shape), "samples_dtype": str(samples.dtype),
-                "matrices": [list(m.shape) for _, m in pairs], "flops": fl,
-                "library_seconds": C.stats(lib_s), "library_voxels_per_s": C.rate_stats(lib_s, nvox),
-                "library_gflops": C.rate_stats(lib_s, fl / 1e9),
-                "matmul_seconds": C.stats(mm_s), "matmul_voxels_per_s": C.rate_stats(mm_s, nvox),
-                "matmul_gflops": C.rate_stats(mm_s, fl / 1e9),
-                "ratio_library_over_matmul": C.stats(mm_s)["median"] / C.stats(lib_s)["median"],
-                "max_rel_diff": agree,
-                "block_steps_seconds": {k: C.stats(v) for k, v in step.items()},
-                "loadavg": C.loadavg(),
-            }
-            rows.append(entry)
-            print(json.dumps(entry), file=sys.stderr, flush=True)
-            st = entry["block_steps_seconds"]
-            md.append([str(tuple(key)), nvox, entry["library_voxels_per_s"]["median"] / 1e3,
-                       entry["matmul_voxels_per_s"]["median"] / 1e3, entry["ratio_library_over_matmul"],
-                       *(st[k]["median"] * 1e3 for k in ("clip", "light", "project", "truncate", "pack", "write"))])
+                lib_s, lib_out = C.repeat(lambda samples=samples, vox=vox: library_projection(vox, samples), a.repeats)
+                mm_s, mm_out = C.repeat(baseline, a.repeats)
+                # Same numbers either way (the same product; the library then scatters columns).
+                cols = vox.even_cols if vox.even_samples else np.arange(vox.nc)
+                ref = lib_out[:, 1:-1][:, :, cols]
+                got = mm_out[0].reshape(nvox, vox.nch, -1)[:, 1:-1]
+                agree = float(np.max(np.abs(ref - got)) / (np.max(np.abs(ref)) + 1e-300))
+                fl = flops(pairs)
+                entry = {
+                    "scene": scene_name, "block": list(key), "segments": len(segs), "subsegments": len(sub.tangents), "voxels": nvox,
+                    "samples_shape": list(samples.shape), "samples_dtype": str(samples.dtype),
+                    "matrices": [list(m.shape) for _, m in pairs], "flops": fl,
+                    "library_seconds": C.stats(lib_s), "library_voxels_per_s": C.rate_stats(lib_s, nvox),
+                    "library_gflops": C.rate_stats(lib_s, fl / 1e9),
+                    "matmul_seconds": C.stats(mm_s), "matmul_voxels_per_s": C.rate_stats(mm_s, nvox),
+                    "matmul_gflops": C.rate_stats(mm_s, fl / 1e9),
+                    "ratio_library_over_matmul": C.stats(mm_s)["median"] / C.stats(lib_s)["median"],
+                    "max_rel_diff": agree,
+                    "block_steps_seconds": {k: C.stats(v) for k, v in step.items()},
+                    "loadavg": C.loadavg(),
+                }
+                rows.append(entry)
+                print(json.dumps(entry), file=sys.stderr, flush=True)
+                st = entry["block_steps_seconds"]
+                md.append([scene_name, str(tuple(key)), nvox, entry["library_voxels_per_s"]["median"] / 1e3,
+                           entry["matmul_voxels_per_s"]["median"] / 1e3, entry["ratio_library_over_matmul"],
+                           *(st[k]["median"] * 1e3 for k in ("clip", "light", "project", "truncate", "pack", "write"))])
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    text = C.md_table(["block", "voxels", "library kvox/s", "matmul kvox/s", "ratio (target >= 0.7)",
+    text = C.md_table(["scene", "block", "voxels", "library kvox/s", "matmul kvox/s", "ratio (target >= 0.7)",
                        "clip ms", "light ms", "project ms", "truncate ms", "pack ms", "write ms"], md)
     C.write_results("projection", {"machine": mach, "scene": "dark-current", "segments": a.segments,
                                    "resolution": 256, "results": rows}, text)

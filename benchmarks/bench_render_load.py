@@ -29,8 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import shutil
-import subprocess
 import sys
 import tempfile
 import time
@@ -62,14 +60,6 @@ def child(store: str, warm: int, verify: bool) -> None:
                       "render_module": render_mod.__file__}))
 
 
-def extract(commit: str, root: Path, dest: Path) -> None:
-    """avrcl and kernels of ``commit`` under ``dest`` as an importable package."""
-    tar = subprocess.run(["git", "-C", str(root), "archive", commit, "avrcl", "kernels"], check=True,
-                         capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    shutil.move(str(dest / "kernels"), str(dest / "avrcl" / "kernels"))
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("stores", nargs="*")
@@ -93,7 +83,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:
         trees = {"after": str(C.ROOT)}
         if a.before:
-            extract(a.before, C.ROOT, Path(tmp))
+            C.extract_commit(a.before, Path(tmp))
             trees = {"before": tmp, **trees}
         verifies = [True, False] if a.no_verify else [True]
         results, rows = [], []

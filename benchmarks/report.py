@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
 import _common as C
@@ -67,7 +68,7 @@ def plot_scaling(rows: list[dict[str, Any]]) -> None:
     a.grid(True, which="both", alpha=0.3)
     a.legend(fontsize=8)
     b.loglog(n, [r["input_bytes"] / 1e6 for r in rows], "o--", label="input segments (32 B each)")
-    b.loglog(n, [r["store_bytes"] / 1e6 for r in rows], "s-", label="AVR store (order 8, float32)")
+    b.loglog(n, [r["store_bytes"] / 1e6 for r in rows], "s-", label="AVR store (default settings)")
     b.set_xlabel("segments")
     b.set_ylabel("MB")
     b.set_title("Storage")
@@ -159,6 +160,13 @@ def summary() -> str:
         if r["segments"] == 10_000_000:
             w = med(r["wall_s"])
             rows.append(["whole job, 10M dark-current, 256^3, s", "< 180", w, verdict(w < 180), r["loadavg"][0]])
+    rl = load("render_load")
+    if rl:
+        for r in rl["results"]:
+            if r.get("variant") == "after" and r.get("verify"):
+                ms = med(r["fresh_open_to_image_ms"])
+                rows.append([f"open store -> first 512x512 image, fresh process, {Path(r['store']).name} "
+                             "(bench_render_load), ms", "< 1000", ms, verdict(ms < 1000), r["loadavg"][0]])
     for r in renders():
         av, li = r.get("avr"), r.get("lines")
         if av:

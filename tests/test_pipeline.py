@@ -324,3 +324,42 @@ def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monk
         np.testing.assert_array_equal(x.offsets, y.offsets)
         np.testing.assert_allclose(y.values_float32(), x.values_float32(), rtol=1e-5,
                                    atol=1e-6 * np.abs(x.values_float32()).max())
+
+
+@pytest.mark.parametrize("order", [0, 1, 2, 5, 8])
+def test_order_runs_cover_the_even_and_odd_columns(order):
+    import numpy as np
+
+    from avrcl import sh
+    from avrcl.pipeline import _order_runs
+
+    nc = sh.n_coeffs(order)
+    for even, want in ((True, sh.even_indices(order)), (False, np.setdiff1d(np.arange(nc), sh.even_indices(order)))):
+        runs = _order_runs(nc, even)
+        assert [c for a, b, _ in runs for c in range(a, b)] == list(want)
+        # sources are the runs' positions among those columns alone, in order
+        assert [s for _, _, s in runs] == list(np.cumsum([0] + [b - a for a, b, _ in runs])[:-1])
+
+
+@pytest.mark.parametrize("lights", [None, SUN])
+def test_projection_equals_the_fancy_index_scatter(tmp_path, lights):
+    """Voxelizer.project's slices give exactly what the plain fancy-index formulation gives."""
+    import numpy as np
+
+    from avrcl.partition import open_partition
+    from avrcl.pipeline import voxelizer_for
+
+    job = _job(tmp_path, lights, method="sampled")
+    run_job(job)
+    vox = voxelizer_for(job.scene, open_partition(job.workdir).grid)
+    rng = np.random.default_rng(8)
+    samples = rng.normal(size=(37, vox.nch, vox.fit.shape[0])).astype(vox.fit.dtype)
+    prod = samples.reshape(37 * vox.nch, -1) @ vox.fit
+    if vox.even_samples:
+        want = np.zeros((37, vox.nch, vox.nc), dtype=prod.dtype)
+        want[:, :, vox.even_cols] = prod.reshape(37, vox.nch, -1)
+    else:
+        want = prod.reshape(37, vox.nch, vox.nc).copy()
+        want[:, 0, vox.odd_cols] = 0
+        want[:, -1, vox.odd_cols] = 0
+    assert np.array_equal(vox.project(samples), want)

@@ -1,0 +1,107 @@
+"""This tree against an earlier commit: the partition alone and the whole job, alternating.
+
+For each size, the dark-current input (``_common.dataset``) is partitioned at 256^3 into
+32^3 blocks with the bounds given (``bench_partition.py``'s child: ``partition()`` timed
+inside a fresh process, a fresh output each time), and run through ``avrcl preprocess
+--scene dark-current --workers 2 --memory-cap 1GiB --json`` (wall time, and the
+partition and voxelize times the job reports), once with this tree's avrcl and once
+with the avrcl of ``--before COMMIT`` (extracted with ``git archive``, imported through
+``PYTHONPATH`` from a directory outside the repository), alternating repeat by repeat
+so that drifts in the machine's load hit both. The stores of the two variants are
+compared block by block (their coefficient files' sha256). Writes
+``results/before_after.json`` and ``.md``.
+
+    python benchmarks/bench_before_after.py --before 72ce41b [--sizes 1000000 10000000] [--repeats 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import _common as C
+from bench_partition import input_bounds
+
+HERE = Path(__file__).resolve().parent
+
+
+def store_digest(store: Path) -> str:
+    """One sha256 over the store's block files, in path order (the manifest's timestamps aside)."""
+    h = hashlib.sha256()
+    for p in sorted(store.rglob("*.npz")):
+        h.update(str(p.relative_to(store)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--before", required=True, metavar="COMMIT")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out-name", default="before_after")
+    a = ap.parse_args()
+    mach = C.machine()
+    rows, md = [], []
+    with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:
+        trees = {"before": str(C.extract_commit(a.before, Path(tmp))), "after": str(C.ROOT)}
+        cwd = tempfile.gettempdir()  # not the repository: PYTHONPATH decides which avrcl runs
+        for n in a.sizes:
+            inp = C.dataset("dark-current", n)
+            box = json.dumps(input_bounds(inp))
+            got: dict[str, dict[str, list]] = {v: {"partition_s": [], "wall_s": [], "seconds_partition": [],
+                                                   "seconds_voxelize": [], "digest": []} for v in trees}
+            for _ in range(a.repeats):
+                for variant, tree in trees.items():
+                    env = {**os.environ, "PYTHONPATH": tree}
+                    out = C.SCRATCH / f"ba-part-{variant}-{n}"
+                    shutil.rmtree(out, ignore_errors=True)
+                    r = C.run_measured([C.PYTHON, str(HERE / "bench_partition.py"), "--child", str(inp), str(out), box],
+                                       cwd=cwd, env=env)
+                    got[variant]["partition_s"].append(json.loads(r["stdout"])["wall_s"])
+                    shutil.rmtree(out, ignore_errors=True)
+                    store = C.SCRATCH / f"ba-store-{variant}-{n}.avr"
+                    shutil.rmtree(store, ignore_errors=True)
+                    shutil.rmtree(str(store) + ".parts", ignore_errors=True)
+                    r = C.run_measured(C.avrcl_cmd("preprocess", str(inp), "--scene", "dark-current", "-o", str(store),
+                                                   "--resolution", "256", "--memory-cap", "1GiB", "--workers", "2",
+                                                   "--json"), cwd=cwd, env=env)
+                    rep = json.loads(r["stdout"])
+                    g = got[variant]
+                    g["wall_s"].append(r["wall_s"])
+                    g["seconds_partition"].append(rep["seconds_partition"])
+                    g["seconds_voxelize"].append(rep["seconds_voxelize"])
+                    g["digest"].append(store_digest(store))
+                    shutil.rmtree(store, ignore_errors=True)
+                    shutil.rmtree(str(store) + ".parts", ignore_errors=True)
+            entry: dict = {"segments": n, "loadavg": C.loadavg()}
+            for variant, g in got.items():
+                entry[variant] = {k: C.stats(v) for k, v in g.items() if k != "digest"}
+                entry[variant]["store_sha256"] = sorted(set(g["digest"]))
+            entry["same_stores"] = entry["before"]["store_sha256"] == entry["after"]["store_sha256"]
+            for k in ("partition_s", "wall_s", "seconds_partition", "seconds_voxelize"):
+                entry[f"speedup_{k}"] = entry["before"][k]["median"] / entry["after"][k]["median"]
+            rows.append(entry)
+            print(json.dumps(entry), file=sys.stderr, flush=True)
+            for k, label in (("partition_s", "partition alone (bounds given)"), ("wall_s", "whole job, wall"),
+                             ("seconds_partition", "job: partition"), ("seconds_voxelize", "job: voxelize")):
+                b, f = entry["before"][k], entry["after"][k]
+                md.append([C.n_label(n), label, f"{b['median']:.3f} ({b['min']:.3f}-{b['max']:.3f})",
+                           f"{f['median']:.3f} ({f['min']:.3f}-{f['max']:.3f})", entry[f"speedup_{k}"],
+                           entry["loadavg"][0]])
+    text = C.md_table(["segments", "what", f"before ({a.before}) s median (min-max)", "after s median (min-max)",
+                       "before/after", "load 1 min"], md)
+    text += "\n\nStores before and after: " + ", ".join(
+        f"{C.n_label(r['segments'])} {'byte-identical' if r['same_stores'] else 'differ'}" for r in rows) + "\n"
+    C.write_results(a.out_name, {"machine": mach, "before": a.before, "repeats": a.repeats, "results": rows}, text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
