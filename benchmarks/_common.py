@@ -179,7 +179,11 @@ def run_measured(cmd: Sequence[str], cwd: str | os.PathLike[str] | None = None,
                  env: dict[str, str] | None = None) -> dict[str, Any]:
     """Run ``cmd``; wall seconds, its stdout, the largest single process's peak RSS
     (the kernel's ``ru_maxrss`` of the child, which takes the max over its reaped
-    descendants too) and the sampled peak summed over the process tree (bytes)."""
+    descendants too) and the sampled peak summed over the process tree (bytes).
+
+    ``ru_maxrss`` counts the memory the child had between fork and exec, i.e. this
+    process's own peak RSS: keep the caller's peak small (no large memory maps) or
+    read ``tree_rss_peak_bytes`` instead."""
     import tempfile
 
     with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:

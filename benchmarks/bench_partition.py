@@ -26,14 +26,21 @@ from pathlib import Path
 import _common as C
 
 
-def input_bounds(inp: Path, chunk: int = 1 << 20) -> list[list[float]]:
-    """World-frame box of the segments' ends, read in chunks (outside the timed child)."""
+def input_bounds(inp: Path, chunk: int = 1 << 18) -> list[list[float]]:
+    """World-frame box of the segments' ends, read in chunks (outside the timed child).
+
+    Read with ``np.fromfile``, not a memory map: the kernel's peak-RSS figure of a child
+    (``ru_maxrss``) starts from its parent's peak at fork, and mapping the whole input
+    here showed as ~330 MB in every partition child.
+    """
     import numpy as np
 
     segs = np.load(inp, mmap_mode="r")
+    n, dtype, offset = len(segs), segs.dtype, segs.offset
+    del segs
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for i in range(0, len(segs), chunk):
-        s = segs[i : i + chunk]
+    for i in range(0, n, chunk):
+        s = np.fromfile(inp, dtype=dtype, count=min(chunk, n - i), offset=offset + i * dtype.itemsize)
         for f in ("p0", "p1"):
             lo = np.minimum(lo, s[f].min(axis=0))
             hi = np.maximum(hi, s[f].max(axis=0))
