@@ -136,7 +136,7 @@ def summary() -> str:
     proj = load("projection")
     if proj:
         for r in proj["results"]:
-            rows.append([f"projection / numpy matmul (block {tuple(r['block'])}, {r['voxels']} voxels)", ">= 0.7",
+            rows.append([f"projection / numpy matmul ({r.get('scene', 'headlight')}, block {tuple(r['block'])}, {r['voxels']} voxels)", ">= 0.7",
                          r["ratio_library_over_matmul"], verdict(r["ratio_library_over_matmul"] >= 0.7),
                          r["loadavg"][0]])
     part = load("partition")
