@@ -276,39 +276,40 @@ class Voxelizer:
             self.fit = np.ascontiguousarray(
                 shm.fit_matrix(scene.sh.subdivisions, order, scene.sh.fit, even=self.even_samples), dtype=real)
             self.odd_cols = np.setdiff1d(np.arange(self.nc), self.even_cols)
+            # The flat SH index of each coefficient column :meth:`coefficients` returns
+            # (None: all of them, in order).
+            self.coeff_cols = self.even_cols if self.even_samples else None
         else:
             from .fh_kernel import FunkHeckeKernel
 
             self.fh = FunkHeckeKernel(self.rt, scene, grid.h)
+            self.coeff_cols = None
 
     def project(self, samples: np.ndarray) -> np.ndarray:
-        """SH coefficients (nvox, nch, nc) of light samples (nvox, nch, nsamples): one GEMM.
+        """SH coefficients of light samples (nvox, nch, nsamples): one GEMM.
 
-        The columns of one order l are contiguous in the flat layout, so the even (or
-        odd) orders are a few slices: copying the even-order product into them (and
-        zeroing the odd ones) costs a fraction of numpy's fancy-index scatter, which
-        at the default order took 5x the GEMM itself (benchmarks/bench_projection.py).
+        (nvox, nch, nc) in the flat layout, or under headlights (every channel even in
+        V) only the even orders' columns, :attr:`coeff_cols` of it: spreading them into
+        the full layout took 3-5x the GEMM itself at the default order
+        (benchmarks/bench_projection.py), and truncation and packing need them only.
         """
         nvox = samples.shape[0]
         flat = samples.reshape(nvox * self.nch, -1)
-        if self.even_samples:  # headlights: every channel even, hemisphere samples
-            even = (flat @ self.fit).reshape(nvox, self.nch, -1)
-            out = np.empty((nvox, self.nch, self.nc), dtype=even.dtype)
-            for a, b, src in _order_runs(self.nc, even=True):
-                out[:, :, a:b] = even[:, :, src:src + b - a]
-            for a, b, _ in _order_runs(self.nc, even=False):
-                out[:, :, a:b] = 0
-            return out
+        if self.even_samples:  # headlights: every channel even: the even orders alone
+            return (flat @ self.fit).reshape(nvox, self.nch, -1)
         out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
         # Area and optical depth are even in V; on the antipodal sample set their
         # odd-order coefficients are zero up to rounding: make them exactly zero.
+        # (the odd orders of one l are contiguous columns: slices, not a fancy index)
         for a, b, _ in _order_runs(self.nc, even=False):
             out[:, 0, a:b] = 0
             out[:, -1, a:b] = 0
         return out
 
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-        """Voxel ids and dense coefficients (nvox, nch, nc) of one block's segments of one type."""
+        """Voxel ids and dense coefficients (nvox, nch, ncols) of one block's segments of
+        one type; column j holds flat SH index ``coeff_cols[j]`` (all nc of them, in
+        order, where ``coeff_cols`` is None)."""
         if self.passthrough:
             return self._coefficients_device(segments, key)
         sub = self.clipper.clip(segments, key)
@@ -353,13 +354,13 @@ def _order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
     """``(start, stop, source)`` per even (or odd) order l of the flat SH layout
     (l*l + l + m): columns ``start:stop`` hold order l, and ``source`` is where they
     begin among the even (odd) orders' columns alone."""
-    runs, src, l = [], 0, 0
-    while l * l < nc:
-        a, b = l * l, min((l + 1) ** 2, nc)
-        if (l % 2 == 0) == even:
+    runs, src, deg = [], 0, 0
+    while deg * deg < nc:
+        a, b = deg * deg, min((deg + 1) ** 2, nc)
+        if (deg % 2 == 0) == even:
             runs.append((a, b, src))
             src += b - a
-        l += 1
+        deg += 1
     return tuple(runs)
 
 
@@ -478,7 +479,7 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
         if ids is None or coeffs is None:
             continue
         mask = truncate_block(coeffs, job.scene)
-        offsets, lm, values = pack_coefficients(ids, coeffs, mask)
+        offsets, lm, values = pack_coefficients(ids, coeffs, mask, vox.coeff_cols)
         records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision,
                                    durable=durable))
     return records

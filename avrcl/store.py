@@ -139,14 +139,16 @@ def block_path(level: int, type_index: int, block_xyz: Sequence[int]) -> str:
 
 
 def pack_coefficients(
-    voxel_ids: np.ndarray, dense_coeffs: np.ndarray, keep_mask: np.ndarray
+    voxel_ids: np.ndarray, dense_coeffs: np.ndarray, keep_mask: np.ndarray, columns: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Dense truncated coefficients to the store's CSR arrays ``(offsets, lm, values)``.
 
     ``dense_coeffs``, ``keep_mask``: (n, nch, nc), one row per (voxel, channel) in the
     order of ``voxel_ids`` (n,). Returns ``offsets`` (n*nch + 1,) uint32, ``lm``
     (ncoef,) uint16 and ``values`` (ncoef,) float32. Pass only non-empty voxels: a
-    voxel whose rows keep nothing is still stored (as empty rows).
+    voxel whose rows keep nothing is still stored (as empty rows). ``columns``: the
+    flat SH index of each column, increasing, when the arrays hold only some (say the
+    even orders); None: column j is index j.
     """
     c = np.asarray(dense_coeffs)
     m = np.asarray(keep_mask, dtype=bool)
@@ -166,7 +168,13 @@ def pack_coefficients(
     if offsets[-1] >= 1 << 32:
         raise ValueError(f"{offsets[-1]} coefficients in one block overflow the uint32 offsets")
     r, col = np.nonzero(mr)  # row-major: lm increases within a row
-    return offsets.astype(np.uint32), col.astype(np.uint16), rows[r, col].astype(np.float32)
+    vals = rows[r, col].astype(np.float32)
+    if columns is not None:
+        cmap = np.asarray(columns, dtype=np.int64)
+        if len(cmap) != nc or (nc and (cmap.min() < 0 or cmap.max() >= 1 << 16 or np.any(np.diff(cmap) <= 0))):
+            raise ValueError(f"columns must be {nc} increasing indices below 65536")
+        col = cmap[col]
+    return offsets.astype(np.uint32), col.astype(np.uint16), vals
 
 
 def quantize(

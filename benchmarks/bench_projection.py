@@ -108,7 +108,7 @@ def main() -> None:
                     mask = truncate_block(coeffs, job.scene)
                     step["truncate"].append(time.perf_counter() - t)
                     t = time.perf_counter()
-                    packed = pack_coefficients(sub.voxel_ids, coeffs, mask)
+                    packed = pack_coefficients(sub.voxel_ids, coeffs, mask, vox.coeff_cols)
                     step["pack"].append(time.perf_counter() - t)
                     t = time.perf_counter()
                     write_block(f"{work}/{scene_name}.avr", 0, 0, key, sub.voxel_ids, *packed, job.scene.precision)
@@ -121,9 +121,9 @@ def main() -> None:
 
                 lib_s, lib_out = C.repeat(lambda samples=samples, vox=vox: library_projection(vox, samples), a.repeats)
                 mm_s, mm_out = C.repeat(baseline, a.repeats)
-                # Same numbers either way (the same product; the library then scatters columns).
-                cols = vox.even_cols if vox.even_samples else np.arange(vox.nc)
-                ref = lib_out[:, 1:-1][:, :, cols]
+                # Same numbers either way (the same product; under headlights the library
+                # returns the even orders' columns, vox.coeff_cols, as the GEMM makes them).
+                ref = lib_out[:, 1:-1]
                 got = mm_out[0].reshape(nvox, vox.nch, -1)[:, 1:-1]
                 agree = float(np.max(np.abs(ref - got)) / (np.max(np.abs(ref)) + 1e-300))
                 fl = flops(pairs)

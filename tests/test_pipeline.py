@@ -342,12 +342,16 @@ def test_order_runs_cover_the_even_and_odd_columns(order):
 
 
 @pytest.mark.parametrize("lights", [None, SUN])
-def test_projection_equals_the_fancy_index_scatter(tmp_path, lights):
-    """Voxelizer.project's slices give exactly what the plain fancy-index formulation gives."""
+def test_projection_layout_and_its_columns(tmp_path, lights):
+    """Voxelizer.project: under headlights the even orders alone, in coeff_cols order;
+    otherwise the full layout with the odd orders of area and optical depth exactly 0.
+    Packed through coeff_cols, both give the same store rows as the full layout."""
     import numpy as np
 
+    from avrcl import sh
     from avrcl.partition import open_partition
-    from avrcl.pipeline import voxelizer_for
+    from avrcl.pipeline import truncate_block, voxelizer_for
+    from avrcl.store import pack_coefficients
 
     job = _job(tmp_path, lights, method="sampled")
     run_job(job)
@@ -355,11 +359,20 @@ def test_projection_equals_the_fancy_index_scatter(tmp_path, lights):
     rng = np.random.default_rng(8)
     samples = rng.normal(size=(37, vox.nch, vox.fit.shape[0])).astype(vox.fit.dtype)
     prod = samples.reshape(37 * vox.nch, -1) @ vox.fit
+    got = vox.project(samples)
+    full = np.zeros((37, vox.nch, vox.nc), dtype=prod.dtype)
     if vox.even_samples:
-        want = np.zeros((37, vox.nch, vox.nc), dtype=prod.dtype)
-        want[:, :, vox.even_cols] = prod.reshape(37, vox.nch, -1)
+        assert vox.coeff_cols is not None and np.array_equal(vox.coeff_cols, sh.even_indices(job.scene.sh.order))
+        assert np.array_equal(got, prod.reshape(37, vox.nch, -1))
+        full[:, :, vox.coeff_cols] = got
     else:
-        want = prod.reshape(37, vox.nch, vox.nc).copy()
-        want[:, 0, vox.odd_cols] = 0
-        want[:, -1, vox.odd_cols] = 0
-    assert np.array_equal(vox.project(samples), want)
+        assert vox.coeff_cols is None
+        full = prod.reshape(37, vox.nch, vox.nc).copy()
+        full[:, 0, vox.odd_cols] = 0
+        full[:, -1, vox.odd_cols] = 0
+        assert np.array_equal(got, full)
+    ids = np.arange(37)
+    want = pack_coefficients(ids, full, truncate_block(full, job.scene))
+    mine = pack_coefficients(ids, got, truncate_block(got, job.scene), vox.coeff_cols)
+    for a, b in zip(want, mine, strict=True):
+        assert np.array_equal(a, b)

@@ -630,3 +630,17 @@ def test_non_durable_writes_are_synced_by_the_commit_before_the_manifest(tmp_pat
     assert set(files) <= set(synced)
     assert {str(Path(f).parent) for f in files} <= set(synced)
     assert "manifest" in kinds
+
+
+def test_pack_with_a_column_map_equals_packing_the_spread_array(rng):
+    vox, dense, mask = _random_block(rng, 23, 3, 9)
+    cols = np.array([0, 4, 5, 6, 7, 8, 16, 20, 24])  # some of a 25-column layout
+    full_d = np.zeros((23, 3, 25), np.float32)
+    full_m = np.zeros((23, 3, 25), bool)
+    full_d[:, :, cols], full_m[:, :, cols] = dense, mask
+    for a, b in zip(pack_coefficients(vox, full_d, full_m), pack_coefficients(vox, dense, mask, cols), strict=True):
+        np.testing.assert_array_equal(a, b)
+    with pytest.raises(ValueError, match="increasing"):
+        pack_coefficients(vox, dense, mask, cols[::-1])
+    with pytest.raises(ValueError, match="increasing"):
+        pack_coefficients(vox, dense, mask, cols[:-1])
