@@ -40,6 +40,7 @@ import hashlib
 import io
 import json
 import os
+import re
 import socket
 import struct
 import zipfile
@@ -255,12 +256,64 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+_LOCAL_HEADER = struct.Struct("<4sHHHHHIIIHH")  # a zip member's local header, 30 bytes
+# The .npy header numpy writes (and npz_bytes therefore): dict keys in this order, padded.
+_NPY_HEADER = re.compile(
+    rb"\{'descr': '([<>|=][a-zA-Z]\d+)', 'fortran_order': (False|True), 'shape': \(((?:\d+, )*\d*,?)\), \} *\n")
+
+
+def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
+    """:func:`_member_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
+
+    Walks the local headers and matches numpy's own .npy header text, without
+    ``zipfile`` and ``ast.literal_eval`` (1.1 ms against 0.06 ms a block here; the
+    latter serialised the loading threads on AST_LOCK). None for anything else (a data
+    descriptor, compression, zip64, another header): the caller then parses it the
+    general way.
+    """
+    out: dict[str, np.ndarray] = {}
+    mv = memoryview(mapped)
+    n, off = len(mapped), 0
+    while off + 30 <= n and mv[off:off + 4] == b"PK\x03\x04":
+        _, _, flags, method, _, _, _, csize, _, name_len, extra_len = _LOCAL_HEADER.unpack_from(mv, off)
+        if flags & 0x08 or method != 0 or csize == 0xFFFFFFFF:
+            return None
+        start = off + 30 + name_len + extra_len
+        end = start + csize
+        if end > n or mv[start:start + 6] != b"\x93NUMPY":
+            return None
+        name = bytes(mv[off + 30:off + 30 + name_len]).decode("ascii", "replace")
+        if mv[start + 6] == 1:
+            hlen, hdr = struct.unpack_from("<H", mv, start + 8)[0], start + 10
+        elif mv[start + 6] in (2, 3):
+            hlen, hdr = struct.unpack_from("<I", mv, start + 8)[0], start + 12
+        else:
+            return None
+        m = _NPY_HEADER.fullmatch(bytes(mv[hdr:hdr + hlen]))
+        if m is None:
+            return None
+        dtype = np.dtype(m.group(1).decode("ascii"))
+        shape = tuple(int(x) for x in m.group(3).decode("ascii").replace(",", " ").split())
+        data = hdr + hlen
+        nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+        if data + nbytes > end:
+            return None
+        order = "F" if m.group(2) == b"True" else "C"
+        out[name.removesuffix(".npy")] = mapped[data:data + nbytes].view(dtype).reshape(shape, order=order)
+        off = end
+    return out if off + 4 <= n and mv[off:off + 4] == b"PK\x01\x02" else None  # the central directory next
+
+
 def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False).
 
     With ``mapped`` (the whole file as a uint8 array, e.g. the np.memmap that was just
     verified) the arrays are views into it: the bytes checked are the bytes used.
     """
+    if mapped is not None:
+        fast = _member_arrays_fast(mapped)
+        if fast is not None:
+            return fast
     out: dict[str, np.ndarray] = {}
     with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
         for info in zf.infolist():

@@ -644,3 +644,32 @@ def test_pack_with_a_column_map_equals_packing_the_spread_array(rng):
         pack_coefficients(vox, dense, mask, cols[::-1])
     with pytest.raises(ValueError, match="increasing"):
         pack_coefficients(vox, dense, mask, cols[:-1])
+
+
+@pytest.mark.parametrize("precision", ["float32", "float16"])
+def test_fast_member_parse_equals_zipfile_and_numpy(tmp_path, rng, precision):
+    """The verified read's own parser gives exactly what zipfile + numpy's header parser
+    give, for blocks with and without voxels; other .npz layouts fall back to them."""
+    import io
+
+    from avrcl.store import _member_arrays, _member_arrays_fast
+
+    w = _make(tmp_path, precision)
+    recs = [_write_random(w.path, rng, (0, 0, (i, 0, 0)), n, precision=precision)[0] for i, n in enumerate((0, 1, 37, 600))]
+    for rec in recs:
+        p = w.path / rec.path
+        mapped = np.memmap(p, dtype=np.uint8, mode="r")
+        fast = _member_arrays_fast(mapped)
+        assert fast is not None
+        slow = _member_arrays(p, mmap=False)  # the zipfile path
+        assert fast.keys() == slow.keys() == {"voxel", "offsets", "lm", "value", "scale"}
+        for k in fast:
+            assert fast[k].dtype == slow[k].dtype and fast[k].shape == slow[k].shape
+            np.testing.assert_array_equal(fast[k], slow[k])
+    # compressed, truncated or foreign bytes: not parsed here (the general path decides)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, a=np.arange(10))
+    assert _member_arrays_fast(np.frombuffer(buf.getvalue(), np.uint8)) is None
+    whole = np.fromfile(w.path / recs[-1].path, dtype=np.uint8)
+    assert _member_arrays_fast(whole[: len(whole) // 2]) is None
+    assert _member_arrays_fast(np.zeros(100, np.uint8)) is None
