@@ -139,8 +139,9 @@ class FunkHeckeKernel:
     (1, 2, 4, 8, 16; default 8 on CPUs, 1 on GPUs). ``block``: chunks per compensated
     block. ``work_group``: work-items (voxels) per group (default: 16 on CPUs, capped
     by the queried size). ``pack_fp64``: whether :meth:`run_device` renormalises
-    tangents in double (default: where the device has fp64). Compiles each
-    specialisation once (lazily: by-material rows for 1 .. channels+1 occurring
+    tangents in double (default: where the device has fp64). ``compact``: return the
+    even orders' columns alone (``cols`` of the flat layout) instead of all ``nc``, odd
+    orders being zero. Compiles each specialisation once (lazily: by-material rows for 1 .. channels+1 occurring
     materials, or by-channel rows); constant tables are uploaded once; device buffers
     only grow.
     """
@@ -157,6 +158,7 @@ class FunkHeckeKernel:
         block: int = DEFAULT_BLOCK,
         work_group: int | None = None,
         pack_fp64: bool | None = None,
+        compact: bool = False,
     ) -> None:
         self.rt = rt
         self.scene = scene
@@ -192,6 +194,11 @@ class FunkHeckeKernel:
         self.nce = len(self.cols)
         self.nl = self.korder // 2 + 1
         self.l_of_col = sh_lm(self.nc)[0][self.cols]
+        # Output columns: all nc of the flat layout, or (compact) the even orders' alone,
+        # self.cols of it, as the voxelizer truncates and packs them.
+        self.compact = bool(compact)
+        self.out_nc = self.nce if self.compact else self.nc
+        self._out_cols = np.arange(self.nce) if self.compact else self.cols
         self.a_max = self.real.type(KERNEL_MAX_COVERAGE)
         self.inv_cov = self.real.type(1.0 / (1.5 * self.h * self.h))
         self._tables()
@@ -258,6 +265,7 @@ class FunkHeckeKernel:
                 "AVR_NTERMS": self.nterms,
                 "AVR_VW": self.vector_width,
                 "AVR_BLOCK": self.block,
+                "AVR_COMPACT": int(self.compact),
             }
             built = build_kernels(self.rt, _SOURCES, defines, fp64=self.fp64)
             k = cl.Kernel(built.program, "funk_hecke_voxels")
@@ -293,7 +301,7 @@ class FunkHeckeKernel:
         off = np.asarray(voxel_offsets, dtype=np.int64).reshape(-1)
         nvox = max(len(off) - 1, 0)
         if nvox == 0:
-            return np.zeros((0, self.nch, self.nc))
+            return np.zeros((0, self.nch, self.out_nc))
         real = self.real
         T = np.asarray(tangents).reshape(-1, 3)
         n = len(T)
@@ -343,7 +351,7 @@ class FunkHeckeKernel:
         b_soa = self._buffer("segments", soa.nbytes)
         b_mat = self._buffer("materials", m16.nbytes)
         b_pres = self._buffer("present", pres.nbytes)
-        b_out = self._buffer("out", nvox * self.nch * self.nc * real.itemsize)
+        b_out = self._buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
         evs = [
             cl.enqueue_copy(q, b_off, off32, is_blocking=False),
             cl.enqueue_copy(q, b_soa, soa, is_blocking=False),
@@ -351,7 +359,7 @@ class FunkHeckeKernel:
             cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
         ]
         ev = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
-        res = np.empty((nvox, self.nch, self.nc), dtype=real)
+        res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         out = res if self.fp64 else res.astype(np.float64)
 
@@ -390,7 +398,7 @@ class FunkHeckeKernel:
             a64 = 2.0 * r64 * l64 / (1.5 * self.h * self.h)
             tw = 2.0 * math.pi * tau_legendre(a64, self.korder)
             Y = real_sh_even(soa[:3, thick].T.astype(np.float64), self.order)
-            np.add.at(out[:, -1, :], (vox[:, None], self.cols[None, :]), tw[:, self.l_of_col] * Y)
+            np.add.at(out[:, -1, :], (vox[:, None], self._out_cols[None, :]), tw[:, self.l_of_col] * Y)
 
     def run_device(self, sub: DeviceSubsegments, materials: np.ndarray | None = None) -> np.ndarray:
         """:meth:`run` on the clipper's device output, packed on the device: only the
@@ -414,7 +422,7 @@ class FunkHeckeKernel:
 
         nvox = int(sub.voxel_ids.shape[0])
         if nvox == 0:
-            return np.zeros((0, self.nch, self.nc))
+            return np.zeros((0, self.nch, self.out_nc))
         n = len(sub)
         if n >= 2**32 - self.vector_width:
             raise ValueError("too many pieces for uint32 indices")
@@ -433,7 +441,7 @@ class FunkHeckeKernel:
         b_pres = self._buffer("present", pres.nbytes)
         b_remap = self._buffer("remap", remap.nbytes)
         b_flags = self._buffer("flags", 4)
-        b_out = self._buffer("out", nvox * self.nch * self.nc * real.itemsize)
+        b_out = self._buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
         zero = np.zeros(1, np.uint32)
         flags = np.zeros(1, np.uint32)
         evs = [
@@ -449,7 +457,7 @@ class FunkHeckeKernel:
             b_flags), wait_for=evs)
         ev = self.enqueue(var, nvox, sub.voxel_offsets.data, b_soa, pad, b_mat, b_pres, b_out, wait_for=[pev])
         fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
-        res = np.empty((nvox, self.nch, self.nc), dtype=real)
+        res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         fev.wait()
         if flags[0] & PACK_INVALID:

@@ -282,8 +282,10 @@ class Voxelizer:
         else:
             from .fh_kernel import FunkHeckeKernel
 
-            self.fh = FunkHeckeKernel(self.rt, scene, grid.h)
-            self.coeff_cols = None
+            # The even orders alone (odd ones are zero under headlights): what truncation
+            # and packing need, 28 of 49 columns at the default order.
+            self.fh = FunkHeckeKernel(self.rt, scene, grid.h, compact=True)
+            self.coeff_cols = self.fh.cols
 
     def project(self, samples: np.ndarray) -> np.ndarray:
         """SH coefficients of light samples (nvox, nch, nsamples): one GEMM.

@@ -107,6 +107,12 @@ typedef FH_CAT(ushort, FH_VSUF) ushortv;
 #define FH_NCE ((AVR_ORDER / 2 + 1) * (AVR_ORDER + 1))  /* even-l coefficients */
 #define FH_NACC (AVR_ROWS * FH_NCE)
 #define FH_NC ((AVR_OUT_ORDER + 1) * (AVR_OUT_ORDER + 1))  /* full layout of the output */
+/* AVR_COMPACT 1: the output holds the even orders' columns alone (FH_NCE a channel, in
+ * flat-index order), the layout the voxelizer truncates and packs; 0: the full layout. */
+#ifndef AVR_COMPACT
+#define AVR_COMPACT 0
+#endif
+#define FH_OUT_NC (AVR_COMPACT ? FH_NCE : FH_NC)
 
 /* Offsets into the recurrence table `rec` (avrcl/sh.py _legendre_constants):
  * a_lm at l * L1 + m, b_lm at L1^2 + l * L1 + m, Q_m^m at 2 L1^2 + m, sqrt(2m+3) after. */
@@ -335,16 +341,22 @@ __kernel void funk_hecke_voxels(
      * each material row's constants here; mode 1 rows already are the channels. */
     for (int i = 0; i < FH_NACC; ++i)
         tot[i] += cmp[i];
-    __global real *o = out + (size_t)vox * (AVR_CHANNELS + 2) * FH_NC;
+    __global real *o = out + (size_t)vox * (AVR_CHANNELS + 2) * FH_OUT_NC;
     for (int ch = 0; ch < AVR_CHANNELS + 2; ++ch) {
         for (int l = 0; l <= AVR_OUT_ORDER; ++l) {
-            __global real *ol = o + ch * FH_NC + l * l;
+            const int base = (l * (l - 1)) / 2;  /* even l: its first column among the even ones */
+#if AVR_COMPACT
+            if (l & 1)
+                continue;
+            __global real *ol = o + ch * FH_OUT_NC + base;
+#else
+            __global real *ol = o + ch * FH_OUT_NC + l * l;
             if (l & 1) {
                 for (int k = 0; k <= 2 * l; ++k)
                     ol[k] = (real)0;
                 continue;
             }
-            const int base = (l * (l - 1)) / 2;
+#endif
             for (int k = 0; k <= 2 * l; ++k) {
                 real v;
                 if (ch == AVR_CHANNELS + 1) {

@@ -372,3 +372,22 @@ def test_at_least_as_accurate_as_sampling(rt, rng, kernels, kind, order):
         # noise of the cross term when sampling's aliasing is far below the truncation.
         worse.append(rms_fh > rms_s * (1 + 1e-3))
     assert not np.any(worse)
+
+
+@pytest.mark.parametrize("kind,order,thick", [("grey", 8, 0.02), ("rgb_few", 5, 0.02), ("rgb_many", 6, 0.6)])
+def test_compact_output_is_the_full_output_s_even_columns(rt, rng, kernels, kind, order, thick):
+    """compact=True writes only the even orders' columns, the same values bit for bit
+    (the odd ones of the full layout are zero), thick segments' host sums included."""
+    scene = _scene(kind, order)
+    full = _kernel(rt, kernels, scene)
+    comp = _kernel(rt, kernels, scene, compact=True)
+    counts = rng.integers(0, 40, 23)
+    off, T, L, R, M = _segments(rng, counts, len(scene.materials), thick=thick)
+    a = full.run(off, T, L, R, M)
+    b = comp.run(off, T, L, R, M)
+    assert comp.out_nc == len(comp.cols) and b.shape == (*a.shape[:2], comp.out_nc)
+    assert np.array_equal(b, a[:, :, comp.cols])
+    odd = np.setdiff1d(np.arange(full.nc), full.cols)
+    assert not np.any(a[:, :, odd])
+    if thick > 0.5:  # some pieces took the host path for their optical depth
+        assert np.any(2 * R.astype(np.float64) * L / (1.5 * H * H) > KERNEL_MAX_COVERAGE)
