@@ -287,6 +287,11 @@ class Voxelizer:
             self.fh = FunkHeckeKernel(self.rt, scene, grid.h, compact=True)
             self.coeff_cols = self.fh.cols
 
+    @property
+    def ncols(self) -> int:
+        """Coefficient columns :meth:`coefficients` returns (see :attr:`coeff_cols`)."""
+        return self.nc if self.coeff_cols is None else len(self.coeff_cols)
+
     def project(self, samples: np.ndarray) -> np.ndarray:
         """SH coefficients of light samples (nvox, nch, nsamples): one GEMM.
 
@@ -317,7 +322,7 @@ class Voxelizer:
         sub = self.clipper.clip(segments, key)
         nvox = len(sub.voxel_ids)
         if nvox == 0:
-            return sub.voxel_ids, np.zeros((0, self.nch, self.nc))
+            return sub.voxel_ids, np.zeros((0, self.nch, self.ncols))
         if self.method == "sampled":
             samples = self.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
             return sub.voxel_ids, self.project(samples)
@@ -333,7 +338,7 @@ class Voxelizer:
         nvox = int(dsub.voxel_ids.shape[0]) if len(dsub) else 0
         ids = np.empty(nvox, np.uint32)
         if nvox == 0:
-            return ids, np.zeros((0, self.nch, self.nc))
+            return ids, np.zeros((0, self.nch, self.ncols))
         # Queued before the lighting kernels (the queue is in order, so their blocking
         # read finds it done); waited for explicitly all the same before ids is used.
         ids_read = cl.enqueue_copy(self.rt.queue, ids, dsub.voxel_ids.data, is_blocking=False)
