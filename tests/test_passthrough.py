@@ -130,7 +130,8 @@ def test_device_path_matches_host_path(rt, rng, voxelizers, name, dtype):
     # segments outside the block: nothing to light on either path
     far = _block_segments(rng, (0, 0, 0), 50, nmat)
     ids, c = dev.coefficients(far, (5, 5, 5))
-    assert len(ids) == 0 and c.shape == (0, dev.nch, dev.nc)
+    # the same columns as a non-empty result (the even orders alone under headlights)
+    assert len(ids) == 0 and c.shape == (0, dev.nch, dev.ncols)
 
 
 def test_one_piece_on_a_voxel_face(rt, voxelizers):
