@@ -440,15 +440,6 @@ class _Sums:
         self.ids, self.total = union.astype(self.ids.dtype), merged
 
 
-def _chunked_coefficients(vox: Voxelizer, segs: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-    """Coefficients of a block's segments (one type), summed over VOXELIZE_CHUNK-sized chunks."""
-    sums = _Sums()
-    for start in range(0, max(len(segs), 1), VOXELIZE_CHUNK):
-        sums.add(*vox.coefficients(segs[start:start + VOXELIZE_CHUNK], key))
-    assert sums.ids is not None and sums.total is not None
-    return sums.ids, sums.total
-
-
 def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0,
                    durable: bool = True) -> list[Any]:
     """Voxelize every line type of one block of ``level`` and write its store files.

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from avrcl import pipeline
+from avrcl.errors import KernelBuildError
 from avrcl.grid import Grid
 from avrcl.pipeline import Voxelizer
 from avrcl.scene import Light, Material, Scene, SHSettings
@@ -118,7 +119,10 @@ def _compare(host: Voxelizer, dev: Voxelizer, segs: np.ndarray, key, dtype: str)
 def test_device_path_matches_host_path(rt, rng, voxelizers, name, dtype):
     """Blocks of 0, 1, 2, 37 and 2000 segments, one or several materials, inner and partial blocks."""
     if dtype == "float64" and not rt.info.fp64:
-        pytest.skip("float64 kernels need a device with fp64")  # the host path refuses them too
+        # A device without fp64 (the PoCL CPU device has it) must refuse float64 kernels.
+        with pytest.raises(KernelBuildError, match="fp64"):
+            voxelizers(name, dtype)
+        return
     host, dev = voxelizers(name, dtype)
     assert dev.method == SCENES[name][2]
     nmat = len(SCENES[name][0])
@@ -155,7 +159,11 @@ def test_float_packer_stays_within_tolerance(rt, rng, voxelizers, name):
 def test_double_packer_is_bit_identical(rt, rng, voxelizers):
     """With fp64 the packer repeats the host's arithmetic exactly (measured: equal, see docstring)."""
     if not rt.info.fp64:
-        pytest.skip("no fp64 on this device: the float packer is tested above")
+        # Without fp64 the double packer must be refused (the float packer is tested above).
+        host, dev = voxelizers("fh_rgb", "float32", pack_fp64=True)
+        with pytest.raises(KernelBuildError, match="fp64"):
+            dev.coefficients(_block_segments(rng, (0, 0, 0), 10, 5), (0, 0, 0))
+        return
     for name in ("fh_rgb", "sampled_rgb"):
         host, dev = voxelizers(name, "float32", pack_fp64=True)
         segs = _block_segments(rng, (0, 0, 0), 1500, 5)
@@ -221,7 +229,9 @@ def test_thick_pieces_get_the_host_optical_depth(rt, rng, voxelizers, monkeypatc
     from avrcl.fh_kernel import KERNEL_MAX_COVERAGE, FunkHeckeKernel
 
     if dtype == "float64" and not rt.info.fp64:
-        pytest.skip("float64 kernels need a device with fp64")
+        with pytest.raises(KernelBuildError, match="fp64"):  # refused, as on the host path
+            voxelizers("fh_rgb", dtype)
+        return
     host, dev = voxelizers("fh_rgb", dtype)
     calls: list[int] = []
     orig = FunkHeckeKernel._add_thick

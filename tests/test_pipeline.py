@@ -206,7 +206,7 @@ def test_two_types_render_like_one(tmp_path):
     assert np.abs(half - img_one).max() > 10 * 4e-3
 
 
-def test_chunked_voxelization_sums_like_one_pass(tmp_path, monkeypatch):
+def test_chunked_voxelization_sums_like_one_pass(tmp_path):
     """Chunks bound memory and change nothing but rounding (channels are sums)."""
     from avrcl import pipeline
     from avrcl.partition import open_partition
@@ -218,8 +218,11 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path, monkeypatch):
     key = max(part.blocks, key=lambda b: b.segments).key
     segs = part.read_block(key)
     ids, whole = vox.coefficients(segs, key)
-    monkeypatch.setattr(pipeline, "VOXELIZE_CHUNK", max(1, len(segs) // 7))
-    cids, chunked = pipeline._chunked_coefficients(vox, segs, key)
+    step = max(1, len(segs) // 7)
+    sums = pipeline._Sums()  # what voxelize_block adds its chunks into
+    for start in range(0, len(segs), step):
+        sums.add(*vox.coefficients(segs[start:start + step], key))
+    cids, chunked = sums.ids, sums.total
     np.testing.assert_array_equal(cids, ids)
     # float32 kernels: a different summation order moves each sum by a few ulp.
     np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6 * np.abs(whole).max())
