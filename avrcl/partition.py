@@ -21,9 +21,12 @@ complete.
 
 from __future__ import annotations
 
+import importlib.util
 import json
+import logging
 import os
 import shutil
+import sys
 import tempfile
 import time
 from collections import Counter, OrderedDict, deque
@@ -38,6 +41,7 @@ import numpy as np
 from . import checksums
 from .errors import InputError, SceneError, StoreError
 from .grid import BlockKey, Grid
+from .hostmem import huge_empty
 from .readers import Chunk, InputSpec, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
@@ -58,9 +62,18 @@ _CHUNK_BYTES_PER_SEGMENT = 512
 _POOL_BYTES_PER_COPY = 2 * (SEGMENT_DTYPE.itemsize + 8) + 8 + 8 + 8
 # Segments per chunk at most, whatever the cap (2 MiB of records: see partition()).
 _CHUNK_SEGMENTS_MAX = 1 << 16
+# With the OpenCL block test (16 MiB of records): each launch costs ~0.3 ms however
+# small, and the run sort does not need the chunk in cache.
+_CHUNK_SEGMENTS_MAX_DEVICE = 1 << 19
+BINNING_MODES = ("auto", "device", "host")
+# "auto" starts the OpenCL block test only for inputs of at least this many bytes: it
+# costs ~0.1 s to start, numpy bins 32 MiB in about that.
+_AUTO_DEVICE_MIN_BYTES = 32 << 20
 # Default copies a block gathers before an append (256 KiB): larger appends are no
 # faster, and the buffers they need are memory touched for nothing.
 _FLUSH_SEGMENTS_MAX = 1 << 13
+
+log = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[str, int, "int | None"], None]
 
@@ -380,9 +393,15 @@ class PartitionReport:
     # segments whose radius is at least the voxel edge h: AVR assumes r < h (paper Sec. 4.1);
     # their opacity per voxel saturates (docs/model.md), so the pipeline warns about them
     thick_segments: int = 0
+    binning: str = "host"  # where the block test ran: "host" or "device (<the device>)"
+    chunks_on_device: int = 0  # chunks binned by the OpenCL kernel
+    chunks_on_host: int = 0  # chunks binned in numpy (all, or those before the kernel was made)
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "binning": self.binning,
+            "chunks_on_device": self.chunks_on_device,
+            "chunks_on_host": self.chunks_on_host,
             "thick_segments": self.thick_segments,
             "segments_read": self.segments_read,
             "segments_written": self.segments_written,
@@ -551,7 +570,6 @@ class _BlockWriter:
         self.pending: dict[int, list[np.ndarray]] = {}
         self.pending_n: dict[int, int] = {}
         self.buffered = 0  # copies in pending, with the per-run overhead
-        self._types = np.empty(0, np.uint16)
         self.opens = 0
         self.flushes = 0
         # With fsync, a thread flushes each block's data to disk as it grows, so the
@@ -574,31 +592,12 @@ class _BlockWriter:
         self.handles[bid] = f
         return f
 
-    def add_runs(self, recs: np.ndarray, blocks: np.ndarray, starts: np.ndarray) -> None:
-        """Append ``recs[starts[i]:starts[i+1]]`` (the last to the end) to ``blocks[i]``."""
+    def add_runs(self, recs: np.ndarray, blocks: np.ndarray, starts: np.ndarray, per_run: Any) -> None:
+        """Append ``recs[starts[i]:starts[i+1]]`` (the last to the end) to ``blocks[i]``;
+        ``per_run[i]``: its copies per line type (an int64 array indexed by type)."""
         if len(recs) == 0:
             return
         ends_a = np.append(starts[1:], len(recs))
-        # Copies per (run, line type) in one bincount rather than one per run, unless
-        # large type numbers would make that table big.
-        # A contiguous copy of the 2-byte field: reductions over the 32-byte stride
-        # run several times slower.
-        if len(self._types) < len(recs):
-            self._types = np.empty(len(recs), np.uint16)
-        types = self._types[: len(recs)]
-        np.copyto(types, recs["type"])
-        tmax = int(types.max())
-        nt = tmax + 1
-        per_run: Any
-        if int(types.min()) == tmax:  # one line type in the chunk: the runs' lengths
-            per_run = np.zeros((len(starts), nt), np.int64)
-            per_run[:, tmax] = ends_a - starts
-        elif len(starts) * nt <= 4 * len(recs) + 4096:
-            run_of = np.repeat(np.arange(0, len(starts) * nt, nt, dtype=np.intp), ends_a - starts)
-            run_of += types
-            per_run = np.bincount(run_of, minlength=len(starts) * nt).reshape(len(starts), nt)
-        else:
-            per_run = [np.bincount(types[s:e]) for s, e in zip(starts.tolist(), ends_a.tolist(), strict=True)]
         fs = self.flush_segments
         ends = ends_a.tolist()
         raw = recs.view(np.uint8)
@@ -665,7 +664,7 @@ class _BlockWriter:
             # A bounded queue (each holds a dup'd descriptor); when the disk lags, the
             # final fsync does the rest.
             if u >= _SYNC_BYTES and len(self._syncs) < _SYNC_QUEUE:
-                self._syncs.append(self._syncer.submit(_fdatasync_close, os.dup(fd)))
+                self._syncs.append(self._syncer.submit(_writeback_close, os.dup(fd)))
                 u = 0
             self.unsynced[blk] = u
 
@@ -687,12 +686,12 @@ class _BlockWriter:
             self._syncer.shutdown(wait=True)
             for fut in self._syncs:
                 fut.result()  # an I/O error of the early flushes surfaces here
+        if fsync:
+            _fsync_files([self.root / block_filename(self.grid.block_key(b)) for b in sorted(self.nbytes)], self.max_open)
         infos = []
         for bid in sorted(self.nbytes):
             key = self.grid.block_key(bid)
             name = block_filename(key)
-            if fsync:
-                _fsync_file(self.root / name)
             t = self.types[bid]
             infos.append(
                 BlockInfo(
@@ -709,15 +708,43 @@ class _BlockWriter:
 
 # Buffers per writev call (Linux's IOV_MAX).
 _IOV_MAX = 1024
-# Bytes a block file gathers before the sync thread flushes it to disk (small: the
-# last fsyncs then find almost nothing left; the syncs cost the main thread nothing).
+# Bytes a block file gathers before the sync thread starts writing it to disk (small:
+# the last fsyncs then find almost nothing left; the syncs cost the main thread nothing).
 _SYNC_BYTES = 1 << 20
 _SYNC_QUEUE = 16
 
 
-def _fdatasync_close(fd: int) -> None:
+def _sync_file_range() -> Callable[[int, int, int, int], int] | None:
+    """libc's ``sync_file_range`` (Linux), or None."""
+    if not sys.platform.startswith("linux"):
+        return None
     try:
-        os.fdatasync(fd)
+        import ctypes
+        import ctypes.util
+
+        f = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).sync_file_range
+    except (OSError, AttributeError):
+        return None
+    f.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
+    f.restype = ctypes.c_int
+    return f  # type: ignore[no-any-return]
+
+
+_SFR = _sync_file_range()
+_SFR_WRITE = 2  # SYNC_FILE_RANGE_WRITE: start writeback of the dirty pages, do not wait
+
+
+def _writeback_close(fd: int) -> None:
+    """Start writing ``fd``'s dirty pages to disk, then close it.
+
+    Durability still comes from the fsync of every block file at the end; this only
+    moves the disk's work into the pass. ``sync_file_range`` starts it without the
+    journal commit that each ``fdatasync`` of a growing file forces on ext4 (one per
+    MiB appended: measured 0.47 against 0.51 s for 10M segments); elsewhere, fdatasync.
+    """
+    try:
+        if _SFR is None or _SFR(fd, 0, 0, _SFR_WRITE) != 0:
+            os.fdatasync(fd)  # no sync_file_range, or it refused (some file systems)
     finally:
         os.close(fd)
 
@@ -725,98 +752,207 @@ def _fdatasync_close(fd: int) -> None:
 class _ChunkBinner:
     """Validates a chunk and sorts its copies by block: the main pass's per-chunk work.
 
-    Segments passing the float32 test (:class:`_Binner`) go to one block without any
-    float64 work; the rest (crossing a face, near one, or invalid) are validated
-    exactly and cut in float64 (:func:`_assign_exact`). The copies are then gathered
-    into one reused buffer in (block, input order) order.
+    Every segment gets a key ``(block << 16) | type``: from the OpenCL kernel
+    (:class:`avrcl.bin_kernel.BinKernel`) when one is given, else from the float32 test
+    (:class:`_Binner`). Segments the key leaves undecided (crossing a face, near one
+    in float32, or possibly invalid) are validated exactly and cut in float64
+    (:func:`_assign_exact`). The copies are then sorted by block in runs: line data is
+    coherent (a path's consecutive segments share a block), so the chunk's keys form a
+    few long runs of equal keys, and sorting the runs (stably, by block) orders the
+    copies in (block, input order) without a sort of the copies themselves. The type
+    in each key gives the counts per line type of each block from the runs' lengths.
     """
 
-    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
+    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, kernel: Any = None) -> None:
         self.grid = grid
         self.binner = _Binner(grid)
+        self.kernel = kernel
         self.lo, self.hi = lo, hi
         self.bounds32 = _bounds32(lo, hi)
+        self.key_dtype = np.dtype(np.uint32 if self.binner.n_blocks <= (1 << 16) - 2 else np.uint64)
+        # Keys of invalid rows: block bits all set (no block has that number).
+        self.drop_block = (1 << 16) - 1 if self.key_dtype == np.uint32 else (1 << 48) - 1
+        self.drop_key = self.key_dtype.type(self.drop_block << 16)
+        if kernel is not None and kernel.key_dtype != self.key_dtype:
+            raise ValueError("the kernel's keys do not match the grid's")
         # Two output buffers used in turn: the writer thread appends one chunk's copies
         # while the next chunk is binned into the other.
         self._outs = [np.empty(0, dtype=SEGMENT_DTYPE), np.empty(0, dtype=SEGMENT_DTYPE)]
         self._turn = 0
-        self._key = np.empty(0, dtype=self.binner.key_dtype)
+        self._key = np.empty(0, dtype=self.key_dtype)
+        self._types = np.empty(0, np.uint16)
+        self._arange = np.arange(0, dtype=np.intp)
+
+    def _host_keys(self, segs: np.ndarray, f: np.ndarray, chunk: Chunk, path: str, skip_invalid: bool,
+                   skipped: Counter[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+        """``(keys, slow, valid)`` from the numpy tests: keys (garbage at the ``slow``
+        rows, which are valid and need the float64 cut), and the validity mask or None."""
+        n = len(segs)
+        bn = self.binner
+        if len(self._key) < n:
+            self._key = np.empty(n, dtype=self.key_dtype)
+            self._types = np.empty(n, np.uint16)
+        key = self._key[:n]
+        if not bn.fast:
+            valid = valid_mask(chunk, path, self.lo, self.hi, skip_invalid, skipped)
+            return key, (np.arange(n) if valid is None else np.flatnonzero(valid)), valid
+        ok, flat, good = bn.fast_test((f[:, 0], f[:, 1], f[:, 2]), (f[:, 3], f[:, 4], f[:, 5]), n, self.bounds32)
+        if good:
+            r = bn._a[:n]  # free scratch; a contiguous copy reduces faster
+            np.copyto(r, f[:, 6])
+            with np.errstate(invalid="ignore"):
+                good = bool(r.min() > 0) and bool(r.max() < np.inf)
+        with np.errstate(invalid="ignore"):
+            np.copyto(key, flat, casting="unsafe")  # garbage where not ok: replaced or dropped
+        key <<= 16
+        types = self._types[:n]
+        np.copyto(types, segs["type"])  # a contiguous copy: the 32-byte stride is slow
+        key |= types
+        valid = None if good else valid_mask(chunk, path, self.lo, self.hi, skip_invalid, skipped)
+        slow_m = ~ok
+        if valid is not None:
+            slow_m &= valid
+        return key, np.flatnonzero(slow_m), valid
+
+    def _device_keys(self, segs: np.ndarray, chunk: Chunk, path: str, skip_invalid: bool,
+                     skipped: Counter[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple | None]:
+        """:meth:`_host_keys` from the kernel, with the second copies of the segments that
+        cross one block plane as ``(rows, keys)``. Only a chunk with a key marked "bad"
+        is validated on the host (the readers' tests, errors and counts)."""
+        k = self.kernel
+        key, key2 = k.keys(segs)
+        special = np.flatnonzero(key >= k.slow_key)
+        valid = None
+        if len(special) and bool((key[special] >= k.bad_key).any()):
+            valid = valid_mask(chunk, path, self.lo, self.hi, skip_invalid, skipped)
+        if valid is not None:
+            special = special[valid[special]]
+        two = np.flatnonzero(key2 < k.slow_key)
+        return key, special, valid, ((two, key2[two]) if len(two) else None)
 
     def bin(
         self, chunk: Chunk, path: str, skip_invalid: bool, skipped: Counter[str]
-    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """``(valid, recs, blocks, starts)``: the number of valid segments, their
+    ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, Any]:
+        """``(valid, recs, blocks, starts, counts)``: the number of valid segments, their
         copies sorted by block (a view of one of two buffers used in turn: valid
-        until the next call but one), and the blocks present with the index in
-        ``recs`` where each one's run starts."""
+        until the next call but one), the blocks present with the index in ``recs``
+        where each one's run starts, and the copies per line type of each of those
+        runs (a (blocks, types) array, or a list of per-type arrays)."""
         segs = chunk.segments
         if segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
             segs = np.ascontiguousarray(segs, dtype=SEGMENT_DTYPE)
             chunk = Chunk(segs, chunk.first, chunk.records, chunk.unit)
         n = len(segs)
-        bn = self.binner
+        z = np.zeros(0, np.int64)
         if n == 0:
-            z = np.zeros(0, np.int64)
-            return 0, segs, z, z
-        if len(self._key) < n:
-            self._key = np.empty(n, dtype=bn.key_dtype)
-        key = self._key[:n]
-        good = False
-        ok: np.ndarray | None = None
-        if bn.fast:
-            f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
-            ok, flat, good = bn.fast_test((f[:, 0], f[:, 1], f[:, 2]), (f[:, 3], f[:, 4], f[:, 5]), n, self.bounds32)
-            if good:
-                r = bn._a[:n]  # free scratch; a contiguous copy reduces faster
-                np.copyto(r, f[:, 6])
-                with np.errstate(invalid="ignore"):
-                    good = bool(r.min() > 0) and bool(r.max() < np.inf)
-            with np.errstate(invalid="ignore"):
-                key[:] = flat  # garbage where not ok: replaced or dropped below
-        valid = None if good else valid_mask(chunk, path, self.lo, self.hi, skip_invalid, skipped)
-        if ok is None:
-            slow_m = np.ones(n, bool) if valid is None else valid
+            return 0, segs, z, z, np.zeros((0, 1), np.int64)
+        f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
+        extra = None
+        if self.kernel is not None:
+            key, slow, valid, extra = self._device_keys(segs, chunk, path, skip_invalid, skipped)
         else:
-            slow_m = ~ok
-            if valid is not None:
-                slow_m &= valid
-        slow = np.flatnonzero(slow_m)
+            key, slow, valid = self._host_keys(segs, f, chunk, path, skip_invalid, skipped)
         n_valid = n if valid is None else int(np.count_nonzero(valid))
-        if len(slow) == 0 and valid is None:
-            keys = key
-            rows = None
-        else:
+        kd = self.key_dtype
+        sixteen = kd.type(16)
+        keys = key  # the caller's scratch: ours until the next chunk
+        extra_rows: np.ndarray | None = None
+        if extra is not None:
+            extra_rows, extra_keys = extra
+        if len(slow):
             # Whole 32-byte rows gathered as floats, then sliced: some 15x faster than
             # gathering the structured fields.
-            rows_s = np.take(segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4), slow, axis=0)
+            rows_s = np.take(f, slow, axis=0)
             seg_s, bid_s = _assign_exact(rows_s[:, 0:3], rows_s[:, 3:6], self.grid)
-            cnt = np.ones(n, np.intp) if valid is None else valid.astype(np.intp)
-            cnt[slow] = np.bincount(seg_s, minlength=len(slow))
-            rows = np.repeat(np.arange(n, dtype=np.intp), cnt)
-            keys = np.repeat(key, cnt)
-            # The exact path's copies come sorted by segment, in the slow rows' order.
-            keys[np.flatnonzero(np.repeat(slow_m, cnt))] = bid_s
-        # Stable, so a block's records keep input order; numpy's stable sort is a
-        # linear radix sort for 16-bit keys.
-        perm = np.argsort(keys, kind="stable")
-        src = perm if rows is None else rows[perm]
-        m = len(src)
+            types_s = rows_s[:, 7].view(np.uint32) & np.uint32(0xFFFF)
+            key_s = (bid_s.astype(kd) << sixteen) | types_s[seg_s].astype(kd)
+            # A segment's first copy takes its row's place; the others become runs of
+            # one copy inserted after the run holding the row (below).
+            first_s = np.ones(len(seg_s), bool)
+            first_s[1:] = seg_s[1:] != seg_s[:-1]
+            keys[slow] = key_s[first_s]
+            if len(seg_s) > len(slow):
+                rows_x, keys_x = slow[seg_s[~first_s]], key_s[~first_s]
+                if extra_rows is None:
+                    extra_rows, extra_keys = rows_x, keys_x
+                else:  # both sorted by row: merged so, stably
+                    extra_rows = np.concatenate([extra_rows, rows_x])
+                    order_x = np.argsort(extra_rows, kind="stable")
+                    extra_rows, extra_keys = extra_rows[order_x], np.concatenate([extra_keys, keys_x])[order_x]
+        if valid is not None:
+            keys[~valid] = self.drop_key  # sorted last, then dropped
+        # Runs of equal keys in input order.
+        brk = np.flatnonzero(keys[1:] != keys[:-1])
+        rs = np.empty(len(brk) + 1, np.intp)
+        rs[0] = 0
+        np.add(brk, 1, out=rs[1:])
+        rk = keys[rs]
+        rl = np.diff(rs, append=n)
+        if extra_rows is not None:
+            # After the run holding the row: the extra copies go to other blocks than
+            # the row's first copy, so each block keeps its copies in input order.
+            at = np.searchsorted(rs, extra_rows, side="right")
+            rs = np.insert(rs, at, extra_rows)
+            rl = np.insert(rl, at, 1)
+            rk = np.insert(rk, at, extra_keys)
+        # Sorted stably by block: the copies in (block, input order).
+        rb = (rk >> sixteen).astype(np.int64)
+        order = np.argsort(rb, kind="stable")
+        rs, rl, rb, rk = rs[order], rl[order], rb[order], rk[order]
+        if valid is not None and rb[-1] == self.drop_block:
+            keep = int(np.searchsorted(rb, self.drop_block))
+            rs, rl, rb, rk = rs[:keep], rl[:keep], rb[:keep], rk[:keep]
+        ro = np.cumsum(rl)
+        m = int(ro[-1]) if len(ro) else 0
+        ro -= rl  # where each run starts in the output
         t = self._turn
         self._turn = 1 - t
         if len(self._outs[t]) < m:
-            self._outs[t] = np.empty(max(m, n), dtype=SEGMENT_DTYPE)
+            # Huge pages: 16 MiB of fresh 4 KiB pages took ~40 ms to fault in here.
+            self._outs[t] = huge_empty(max(m, n), SEGMENT_DTYPE)
         out = self._outs[t][:m]
+        if m == 0:
+            return n_valid, out, z, z, np.zeros((0, 1), np.int64)
+        rt = (rk & kd.type(0xFFFF)).astype(np.intp)
+        if len(rs) == m:
+            src = rs  # runs of one copy each
+        else:
+            if len(self._arange) < m:
+                self._arange = np.arange(max(m, n), dtype=np.intp)
+            src = np.repeat(rs - ro, rl)
+            src += self._arange[:m]
         # Through a void view: np.take moves opaque 32-byte items faster than records;
         # indices are valid by construction, so mode="clip" is exact (and unbuffered).
         v = np.dtype((np.void, SEGMENT_DTYPE.itemsize))
         np.take(segs.view(v), src, out=out.view(v), mode="clip")
-        ks = keys[perm]
-        starts = np.flatnonzero(ks[1:] != ks[:-1]) + 1
-        starts = np.concatenate(([0], starts)) if m else starts
-        return n_valid, out, ks[starts].astype(np.int64), starts
+        first = np.flatnonzero(np.concatenate(([True], rb[1:] != rb[:-1])))
+        blocks, starts = rb[first], ro[first]
+        nb, nt = len(first), int(rt.max()) + 1
+        counts: Any
+        if nb * nt <= 4 * len(rs) + 4096:
+            run_block = np.repeat(np.arange(nb, dtype=np.intp), np.diff(first, append=len(rs)))
+            counts = np.bincount(run_block * nt + rt, weights=rl, minlength=nb * nt).astype(np.int64).reshape(nb, nt)
+        else:  # large type numbers: per block, as long as its largest type
+            ends = np.append(first[1:], len(rs))
+            counts = [np.bincount(rt[a:b], weights=rl[a:b]).astype(np.int64)
+                      for a, b in zip(first.tolist(), ends.tolist(), strict=True)]
+        return n_valid, out, blocks, starts, counts
 
 
 # --------------------------------------------------------------------------- the pass
+
+
+def _piece(chunk: Chunk, a: int, b: int) -> Chunk:
+    """Segments ``a:b`` of a chunk, still naming their records."""
+    recs = None if chunk.records is None else chunk.records[a:b]
+    return Chunk(chunk.segments[a:b], chunk.first + a, recs, chunk.unit)
+
+
+def _size(path: str | os.PathLike[str]) -> int:
+    try:
+        return os.path.getsize(path)
+    except OSError:
+        return 0  # the reader says what is wrong with it
 
 
 def _as_specs(inputs: Sequence[InputSpec | str | os.PathLike[str]]) -> list[InputSpec]:
@@ -895,6 +1031,8 @@ def partition(
     pool_segments: int | None = None,
     overwrite: bool = False,
     fsync: bool = True,
+    binning: str = "auto",
+    device: str | None = None,
 ) -> PartitionManifest:
     """Partition line files into block files under ``out_dir``; returns the manifest.
 
@@ -907,8 +1045,13 @@ def partition(
     (default: from the cap); ``pool_segments``: copies buffered over all blocks
     (default: half the cap's worth; a smaller value lowers memory, never raises
     it). ``progress(stage, segments_done, total_or_None)`` is
-    called per chunk, stage "bounds" or "partition".
+    called per chunk, stage "bounds" or "partition". ``binning``: where the block test
+    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``device``: an
+    OpenCL device spec as ``avrcl --device`` takes), "host" (numpy), or "auto" (the
+    kernel when OpenCL works here, else numpy); the partition is the same either way.
     """
+    if binning not in BINNING_MODES:
+        raise SceneError(f"binning must be one of {', '.join(BINNING_MODES)}, got {binning!r}")
     t_start = time.perf_counter()
     specs = _as_specs(inputs)
     if not specs:
@@ -922,6 +1065,9 @@ def partition(
     # are reused, where bigger ones run at the speed of memory (or of first-touch
     # page faults).
     chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX))
+    dev = _DeviceStart(binning, device, sum(_size(s.path) for s in specs))
+    if dev.wanted:
+        chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX_DEVICE))
     pool_capacity = max(4096, cap // 2 // _POOL_BYTES_PER_COPY)
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
@@ -950,8 +1096,10 @@ def partition(
         if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
             raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
         out.parent.mkdir(parents=True, exist_ok=True)
+        kernel = dev.start(grid, lo, hi)
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)
+        dev.close()
         raise
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
@@ -961,7 +1109,9 @@ def partition(
             writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
             appender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-append")
             try:
-                binner = _ChunkBinner(grid, lo, hi)
+                binner = _ChunkBinner(grid, lo, hi, kernel)
+                if kernel is not None:
+                    report.binning = f"device ({kernel.rt.info.describe()})"
                 done = 0
                 # The writer appends chunk i's copies on its own thread while chunk i+1
                 # is read and binned (its checksum and writev release the GIL); one
@@ -972,18 +1122,35 @@ def partition(
                     skipped: Counter[str] = Counter()
                     read0, written0 = report.segments_read, report.segments_written
                     path = str(spec.path)
-                    for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
-                        report.segments_read += len(chunk.segments)
-                        n_valid, recs, blocks, starts = binner.bin(chunk, path, skip_invalid, skipped)
-                        if appending is not None:
-                            appending.result()  # a write error surfaces here
-                        appending = appender.submit(writer.add_runs, recs, blocks, starts)
-                        report.segments_written += n_valid
-                        report.copies_written += len(recs)
-                        report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
-                        done += len(chunk.segments)
-                        if progress is not None:
-                            progress("partition", done, None)
+                    for whole in read_chunks(spec, chunk_segments, skip_invalid, skipped):
+                        report.segments_read += len(whole.segments)
+                        # While the kernel is being made, the chunk (sized for the
+                        # device) is binned in numpy in host-sized pieces, and the rest
+                        # of it on the device as soon as the kernel is there.
+                        at = 0
+                        while at < len(whole.segments) or at == 0:
+                            if kernel is None and (kernel := dev.poll()) is not None:
+                                binner.kernel = kernel
+                                report.binning = f"device ({kernel.rt.info.describe()})"
+                            end = len(whole.segments)
+                            if kernel is None and dev.pending:
+                                end = min(end, at + _CHUNK_SEGMENTS_MAX)
+                            chunk = whole if (at, end) == (0, len(whole.segments)) else _piece(whole, at, end)
+                            at = max(end, 1)
+                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
+                            if kernel is None:
+                                report.chunks_on_host += 1
+                            else:
+                                report.chunks_on_device += 1
+                            if appending is not None:
+                                appending.result()  # a write error surfaces here
+                            appending = appender.submit(writer.add_runs, recs, blocks, starts, counts)
+                            report.segments_written += n_valid
+                            report.copies_written += len(recs)
+                            report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
+                            done += len(chunk.segments)
+                            if progress is not None:
+                                progress("partition", done, None)
                     report.per_input.append(
                         {
                             "path": path,
@@ -996,10 +1163,12 @@ def partition(
                         report.skipped[k] = report.skipped.get(k, 0) + v
                 if appending is not None:
                     appending.result()
+                dev.close()
                 del binner
                 appender.shutdown(wait=True)
                 blocks = writer.close(fsync)
             except BaseException:
+                dev.close()
                 appender.shutdown(wait=True, cancel_futures=True)  # before its files close
                 writer.abort()  # close the files and the sync thread
                 raise
@@ -1045,17 +1214,95 @@ def partition(
         raise StoreError(f"partitioning into {out}: {what}{where}; nothing was written, free space and rerun") from exc
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
+        dev.close()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_partition(out)
 
 
-def _fsync_file(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
+def _bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
+    from .bin_kernel import BinKernel
+    from .ocl import get_runtime
+
+    return BinKernel(grid, lo, hi, get_runtime(device))
+
+
+def _warm_runtime(device: str | None) -> None:
+    from .ocl import get_runtime
+
+    get_runtime(device)  # the import, the platform and the context: the slow part
+
+
+class _DeviceStart:
+    """The OpenCL block test for ``binning``, and when the main pass may use it.
+
+    "device": made before the pass (an error if it cannot be). "auto", on inputs large
+    enough to gain from it: made on a thread (importing pyopencl, making a context
+    and loading the program take ~0.1 s), the runtime from the start and the kernel
+    once the grid is known, while the first chunks are binned in numpy; a failure
+    leaves the pass in numpy, saying why in the log. "host": never.
+    """
+
+    def __init__(self, binning: str, device: str | None, input_bytes: int) -> None:
+        self.binning, self.device = binning, device
+        self._ex: ThreadPoolExecutor | None = None
+        self._made: Future[Any] | None = None
+        if binning == "auto" and input_bytes >= _AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"):
+            self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
+            self._ex.submit(_warm_runtime, device)
+
+    @property
+    def pending(self) -> bool:
+        """Whether the kernel is still being made."""
+        return self._made is not None
+
+    @property
+    def wanted(self) -> bool:
+        """Whether the pass may run on the device (then chunks are sized for it)."""
+        return self.binning == "device" or self._ex is not None
+
+    def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
+        """The kernel now ("device"), or None while it is being made."""
+        if self.binning == "device":
+            return _bin_kernel(self.device, grid, lo, hi)
+        if self._ex is not None:
+            self._made = self._ex.submit(_bin_kernel, self.device, grid, lo, hi)
+        return None
+
+    def poll(self) -> Any:
+        """The kernel once it is made, else None (and None for good after a failure)."""
+        fut = self._made
+        if fut is None or not fut.done():
+            return None
+        self._made = None
+        try:
+            return fut.result()
+        except Exception as exc:  # no platform, a build error: numpy does it all
+            log.info("partition: binning on the host (numpy): %s", exc)
+            return None
+
+    def close(self) -> None:
+        if self._ex is not None:
+            self._ex.shutdown(wait=False, cancel_futures=True)
+
+
+def _fsync_files(paths: list[Path], at_once: int) -> None:
+    """fsync each file, having first started the writeback of ``at_once`` of them at a
+    time: the disk then writes them together instead of one file per round trip
+    (measured 21 against 43 ms for the last fsyncs of 72 blocks)."""
+    for i in range(0, len(paths), max(1, at_once)):
+        fds: list[int] = []
+        try:
+            for p in paths[i : i + max(1, at_once)]:
+                fds.append(os.open(p, os.O_RDONLY))
+            if _SFR is not None:
+                for fd in fds:
+                    _SFR(fd, 0, 0, _SFR_WRITE)  # a failure only loses the head start
+            for fd in fds:
+                os.fsync(fd)
+        finally:
+            for fd in fds:
+                os.close(fd)
 
 
 def _fsync_dir(path: Path) -> None:

@@ -90,7 +90,8 @@ def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
     return True
 
 
-def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None) -> Any:
+def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
+                     device: str | None = None) -> Any:
     from .errors import StoreError
     from .partition import open_partition, partition
     from .readers import InputSpec
@@ -115,24 +116,25 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
 
     return partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
                      job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                     progress=relay, overwrite=True)
+                     progress=relay, overwrite=True, device=device)
 
 
-def partition_job(job: JobSpec, progress: Progress | None = None) -> PartitionInfo:
+def partition_job(job: JobSpec, progress: Progress | None = None, device: str | None = None) -> PartitionInfo:
     """Partition the job's inputs into block files, one partition per level.
 
     A finished partition of the same input bytes is reused, so resuming a job does
-    not read its inputs again. Extra levels share level 0's bounds.
+    not read its inputs again. Extra levels share level 0's bounds. ``device``: the
+    OpenCL device of the block test (``partition(binning="auto")``), as for voxelizing.
     """
     grid_arg: Grid | int = job.grid.resolution
     if job.grid.bounds is not None:
         grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
                                     job.grid.block_size)
-    man0 = _partition_level(job, 0, grid_arg, progress)
+    man0 = _partition_level(job, 0, grid_arg, progress, device)
     mans = [man0]
     lo, hi = man0.bounds
     for level, res in enumerate(level_resolutions(job)[1:], start=1):
-        mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress))
+        mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress, device))
     report = man0.report.to_dict()
     if report.get("thick_segments"):
         log.warning("%d segment(s) have a radius of at least the voxel edge h = %.6g: AVR assumes thin "
@@ -584,7 +586,7 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
             progress: Progress | None = None, device: str | None = None) -> JobReport:
     """Partition, voxelize every pending block, commit; resumable and idempotent."""
     t0 = time.perf_counter()
-    part = partition_job(job, progress)
+    part = partition_job(job, progress, device)
     t1 = time.perf_counter()
     prepare_store(job, part)
     todo = pending_tasks(job)

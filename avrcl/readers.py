@@ -32,6 +32,7 @@ import numpy as np
 
 from .astlock import AST_LOCK
 from .errors import InputError
+from .hostmem import huge_empty
 from .segments import SEGMENT_DTYPE
 
 # Skip reasons, in the order a record is tested: a record bad in several ways is
@@ -261,8 +262,10 @@ def read_npy_segments(
         names = dt.names or ()
         native = dt == SEGMENT_DTYPE
         cs = max(1, int(chunk_segments))
-        raw = np.empty(min(cs, max(n, 1)), dtype=dt)
-        out = raw if native else np.empty(len(raw), dtype=SEGMENT_DTYPE)
+        # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
+        # in ten times faster than 4 KiB pages): avrcl.hostmem.
+        raw = huge_empty(min(cs, max(n, 1)), dt)
+        out = raw if native else huge_empty(len(raw), SEGMENT_DTYPE)
         done = 0
         while done < n:
             k = min(cs, n - done)

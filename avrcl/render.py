@@ -41,6 +41,7 @@ from . import __version__
 from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
 from .errors import SceneError, StoreError
 from .grid import Grid
+from .hostmem import aligned_empty, huge_empty
 from .sh import real_sh
 
 Vec3 = tuple[float, float, float]
@@ -561,9 +562,9 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
     unions: list[tuple[np.ndarray, np.ndarray]] = done[len(parts) :]
     sizes = np.array([len(v) for v, _ in unions], dtype=np.int64)
     ne = int(sizes.sum())
-    entry_voxel = _aligned_empty(ne, np.uint32)
-    entry_slot = _aligned_empty(ne * nt, np.uint32).reshape(ne, nt)
-    entry_block = _aligned_empty(ne, np.uint32)
+    entry_voxel = aligned_empty(ne, np.uint32)
+    entry_slot = aligned_empty(ne * nt, np.uint32).reshape(ne, nt)
+    entry_block = aligned_empty(ne, np.uint32)
     if nb:
         np.concatenate([v for v, _ in unions], out=entry_voxel, casting="unsafe")
         np.concatenate([s for _, s in unions], out=entry_slot)
@@ -576,50 +577,14 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
                       centres, offsets, lm, value, cells, cell_size, coef_scale)
 
 
-def _aligned_empty(n: int, dtype: Any, align: int = 4096) -> np.ndarray:
-    """``np.empty(n, dtype)`` starting on an ``align``-byte boundary.
-
-    A CPU OpenCL device can then use the array in place (CL_MEM_USE_HOST_PTR) instead
-    of copying it: PoCL copies a host pointer that is not aligned to its liking.
-    """
-    dt = np.dtype(dtype)
-    raw = np.empty(n * dt.itemsize + align, dtype=np.uint8)
-    start = -raw.ctypes.data % align
-    return raw[start : start + n * dt.itemsize].view(dt)
-
-
-#: Arrays at least this big come from :func:`_zeroed_pages` (bytes).
-_HUGE_MIN_BYTES = 4 << 20
-_HUGE = 2 << 20  # x86-64 and arm64 transparent huge page size
-
-
 def _zeroed_pages(n: int, dtype: Any) -> np.ndarray:
-    """A zero-filled array (n,) of fresh anonymous memory, 2 MiB aligned, that the kernel may
-    back with transparent huge pages.
+    """A zero-filled array (n,) in huge pages where big (:func:`avrcl.hostmem.huge_empty`).
 
     Why: the first write to every 4 KiB page of a fresh array faults; for the 324 MB of
     a 1M-segment region that took 0.1 to 1.0 s on the 2-core development VM, 2 MiB pages
-    mostly 0.1 s (THP is usually in "madvise" mode, hence the advice). Small arrays and
-    systems without ``madvise`` get :func:`_aligned_empty` zeroed. Page aligned, so a CPU
-    OpenCL device uses it in place; the mapping is unmapped when the array is freed.
+    mostly 0.1 s. Page aligned, so a CPU OpenCL device uses it in place.
     """
-    import mmap
-
-    dt = np.dtype(dtype)
-    nbytes = n * dt.itemsize
-    advice = getattr(mmap, "MADV_HUGEPAGE", None)
-    if nbytes < _HUGE_MIN_BYTES or advice is None:
-        a = _aligned_empty(n, dt)
-        a.fill(0)
-        return a
-    m = mmap.mmap(-1, nbytes + _HUGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    raw = np.frombuffer(m, dtype=np.uint8)
-    start = -raw.ctypes.data % _HUGE
-    try:
-        m.madvise(advice)
-    except OSError:  # THP disabled ("never") or not supported: 4 KiB pages then
-        pass
-    return raw[start : start + nbytes].view(dt)
+    return huge_empty(n, dtype)
 
 
 def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:

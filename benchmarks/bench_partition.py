@@ -4,7 +4,9 @@ For each size, the dark-current scene's ``.npy`` input is (a) copied to a new fi
 the same disk (``shutil.copyfile`` then ``fsync``: read N*32 bytes, write them once),
 and (b) partitioned at 256^3 into 32^3 blocks with the given memory cap, once with
 the bounds pass ``avrcl preprocess`` does when no bounds are given (the input is
-read twice) and once with the bounds given (one pass). Each partition runs in a child
+read twice) and once with the bounds given (one pass), both with the default
+``binning="auto"`` (the OpenCL block test, ``kernels/bin.cl``); and (c) with the bounds
+given and ``binning="host"`` (numpy), the baseline of the kernel in the same run. Each partition runs in a child
 process so that its peak RSS is its own. The input was just written, so both read
 from the page cache: the yardstick is the disk's write path and the copy loop, the
 same for both. ``ratio_copy_over_partition`` = copy time / partition time (target
@@ -47,13 +49,13 @@ def input_bounds(inp: Path, chunk: int = 1 << 18) -> list[list[float]]:
     return [lo.astype(float).tolist(), hi.astype(float).tolist()]
 
 
-def child(inp: str, out: str, cap: int, bounds: str) -> None:
+def child(inp: str, out: str, cap: int, bounds: str, binning: str) -> None:
     """One partition in this process (``bounds``: "0" or a JSON box); prints its report as JSON."""
     from avrcl.partition import partition
 
     b = json.loads(bounds) if bounds != "0" else None
     t0 = time.perf_counter()
-    man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True)
+    man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True, binning=binning)
     wall = time.perf_counter() - t0
     print(json.dumps({"wall_s": wall, "report": man.report.to_dict(), "blocks": len(man.keys)}))
 
@@ -74,10 +76,10 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--memory-cap", type=int, default=1 << 30, help="bytes (default 1 GiB)")
-    ap.add_argument("--child", nargs=3, metavar=("IN", "OUT", "BOUNDS"), help=argparse.SUPPRESS)
+    ap.add_argument("--child", nargs=4, metavar=("IN", "OUT", "BOUNDS", "BINNING"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        child(a.child[0], a.child[1], a.memory_cap, a.child[2])
+        child(a.child[0], a.child[1], a.memory_cap, a.child[2], a.child[3])
         return
     mach = C.machine()
     rows, md = [], []
@@ -93,7 +95,8 @@ def main() -> None:
         entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
                        "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
         box = json.dumps(input_bounds(inp))
-        for mode, bounds in (("with_bounds_pass", "0"), ("bounds_given", box)):
+        modes = (("with_bounds_pass", "0", "auto"), ("bounds_given", box, "auto"), ("bounds_given_host", box, "host"))
+        for mode, bounds, binning in modes:
             out = C.SCRATCH / f"part-{n}"
             runs = []
             for _ in range(a.repeats):
@@ -101,11 +104,13 @@ def main() -> None:
                 # its deletion too, which the copy does not pay.
                 shutil.rmtree(out, ignore_errors=True)
                 r = C.run_measured([C.PYTHON, __file__, "--memory-cap", str(a.memory_cap), "--child",
-                                    str(inp), str(out), bounds])
+                                    str(inp), str(out), bounds, binning])
                 rep = json.loads(r["stdout"])
                 runs.append({"wall_s": rep["wall_s"], "process_wall_s": r["wall_s"],
                              "max_rss": r["max_process_rss_bytes"], "copies": rep["report"]["copies_written"],
-                             "blocks": rep["blocks"]})
+                             "blocks": rep["blocks"], "binning": rep["report"].get("binning"),
+                             "chunks_on_device": rep["report"].get("chunks_on_device"),
+                             "chunks_on_host": rep["report"].get("chunks_on_host")})
             shutil.rmtree(out, ignore_errors=True)
             secs = [x["wall_s"] for x in runs]
             entry[mode] = {
@@ -116,18 +121,27 @@ def main() -> None:
                 "blocks": runs[0]["blocks"],
                 "peak_rss_bytes": max(x["max_rss"] for x in runs),
                 "ratio_copy_over_partition": C.stats(copy_s)["median"] / C.stats(secs)["median"],
+                "process_seconds": C.stats([x["process_wall_s"] for x in runs]),
+                "binning": runs[0]["binning"],
+                "chunks_on_device": [x["chunks_on_device"] for x in runs],
+                "chunks_on_host": [x["chunks_on_host"] for x in runs],
             }
         entry["memory_cap_bytes"] = a.memory_cap
         entry["loadavg"] = C.loadavg()
         rows.append(entry)
         print(json.dumps(entry), file=sys.stderr, flush=True)
-        for mode in ("with_bounds_pass", "bounds_given"):
+        entry["host_over_device_bounds_given"] = (entry["bounds_given_host"]["seconds"]["median"]
+                                                  / entry["bounds_given"]["seconds"]["median"])
+        for mode, _, _ in modes:
             e = entry[mode]
-            md.append([C.n_label(n), mode, e["seconds"]["median"], e["segments_per_s"]["median"] / 1e6,
-                       entry["copy"]["seconds"]["median"], e["ratio_copy_over_partition"],
+            sec, cp = e["seconds"], entry["copy"]["seconds"]
+            md.append([C.n_label(n), mode, (e["binning"] or "host").split(" (")[0],
+                       f"{sec['median']:.3f} ({sec['min']:.3f}-{sec['max']:.3f})", e["segments_per_s"]["median"] / 1e6,
+                       f"{cp['median']:.3f} ({cp['min']:.3f}-{cp['max']:.3f})", e["ratio_copy_over_partition"],
                        e["peak_rss_bytes"] / 2**20, a.memory_cap / 2**20])
-    text = C.md_table(["segments", "mode", "partition s (median)", "Msegments/s", "plain copy s",
-                       "copy/partition (target >= 0.5)", "peak RSS MiB", "cap MiB"], md)
+    text = C.md_table(["segments", "mode", "binning", "partition s, median (min-max)", "Msegments/s",
+                       "plain copy s, median (min-max)", "copy/partition (target >= 0.5)", "peak RSS MiB",
+                       "cap MiB"], md)
     C.write_results("partition", {"machine": mach, "scene": "dark-current", "resolution": 256, "block_size": 32,
                                   "results": rows}, text)
     print(text)

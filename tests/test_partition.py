@@ -243,7 +243,14 @@ _MEMORY_SCRIPT = textwrap.dedent(
     from avrcl.partition import partition
     from avrcl.readers import InputSpec
 
-    src, out, cap = sys.argv[1], sys.argv[2], int(sys.argv[3])
+    src, out, cap, binning = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
+    if binning == "device":
+        # The OpenCL runtime and the loaded program are the process's, like numpy's:
+        # loaded before the baseline (avrcl preprocess has them for voxelizing anyway).
+        from avrcl.bin_kernel import BinKernel
+        from avrcl.grid import Grid
+        lo, hi = np.zeros(3), np.ones(3)
+        BinKernel(Grid.from_bounds(lo, hi, 256, 32), lo, hi)
 
     def status(key):
         for line in open("/proc/self/status"):
@@ -256,15 +263,18 @@ _MEMORY_SCRIPT = textwrap.dedent(
     # is the peak during partition() alone, not the import's.
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
-    m = partition([InputSpec(src)], out, 256, 32, cap, 16, bounds=((0, 0, 0), (1, 1, 1)), fsync=False)
+    m = partition([InputSpec(src)], out, 256, 32, cap, 16, bounds=((0, 0, 0), (1, 1, 1)), fsync=False,
+                  binning=binning)
     print(json.dumps({"base": base, "peak": status("VmHWM:"), "copies": m.report.copies_written,
-                      "read": m.report.segments_read, "flushes": m.report.flushes}))
+                      "read": m.report.segments_read, "flushes": m.report.flushes,
+                      "binning": m.report.binning}))
     """
 )
 
 
 @pytest.mark.slow
-def test_memory_stays_under_cap_on_input_ten_times_larger(tmp_path: Path) -> None:
+@pytest.mark.parametrize("binning", ["host", "device"])
+def test_memory_stays_under_cap_on_input_ten_times_larger(tmp_path: Path, binning: str) -> None:
     cap = 32 << 20
     n = 10 * cap // SEGMENT_DTYPE.itemsize + 12345  # input > 10 x cap
     src = tmp_path / "big.npy"
@@ -279,12 +289,13 @@ def test_memory_stays_under_cap_on_input_ten_times_larger(tmp_path: Path) -> Non
     assert src.stat().st_size > 10 * cap
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     r = subprocess.run(
-        [sys.executable, "-c", _MEMORY_SCRIPT, str(src), str(tmp_path / "out"), str(cap)],
+        [sys.executable, "-c", _MEMORY_SCRIPT, str(src), str(tmp_path / "out"), str(cap), binning],
         capture_output=True, text=True, env=env, timeout=600,
     )
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["read"] == n and res["copies"] >= n
+    assert res["binning"].startswith(binning)
     # The partitioner's working memory (peak RSS minus the RSS before the call: the
     # interpreter, numpy, avrcl) stays under the cap; page cache of the input and
     # output files is not RSS because the partitioner reads and writes, never maps.

@@ -1,0 +1,287 @@
+"""The partitioner's OpenCL block test (kernels/bin.cl, avrcl/bin_kernel.py) against the
+host's float64 decision, and partitions binned on the device against numpy's, byte
+for byte.
+
+The kernel decides in float32 with per-axis thresholds what the host decides in
+float64 (floor of a rounded quotient): the data here sit on those thresholds and one
+or two float32 steps either side, in block faces, on the grid's own faces, and break
+every validity rule once."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from test_partition import _segments_on_lattice
+
+import avrcl.bin_kernel as bk
+import avrcl.partition as part
+from avrcl.bin_kernel import BinKernel, block_thresholds
+from avrcl.errors import InputError, OpenCLUnavailable
+from avrcl.grid import Grid
+from avrcl.hostmem import aligned_empty
+from avrcl.partition import _assign_exact, partition
+from avrcl.readers import Chunk, valid_mask
+from avrcl.segments import SEGMENT_DTYPE, make_segments
+
+
+def _host_index(x: np.ndarray, grid: Grid, axis: int) -> np.ndarray:
+    """The host's clamped block index (partition._assign_exact), for float32 x."""
+    with np.errstate(invalid="ignore"):
+        q = np.floor((x.astype(np.float64) - grid.lo[axis]) / grid.block_edge)
+        q = np.nan_to_num(q, nan=0.0)  # only invalid records (their keys say "bad")
+    return np.clip(q, 0, grid.n_blocks[axis] - 1).astype(np.int64)
+
+
+@settings(max_examples=60, deadline=None)
+@given(lo=st.floats(-1e4, 1e4), edge=st.floats(1e-3, 50.0), nb=st.integers(1, 40), axis=st.integers(0, 2))
+def test_thresholds_are_the_first_float32_of_each_block(lo: float, edge: float, nb: int, axis: int) -> None:
+    shape = [8, 8, 8]
+    shape[axis] = 8 * nb
+    origin = [0.0, 0.0, 0.0]
+    origin[axis] = lo
+    g = Grid(tuple(origin), edge / 8, tuple(shape), 8)
+    thr = block_thresholds(g)
+    nbs = g.n_blocks
+    t = thr[sum(n + 1 for n in nbs[:axis]) :][: nbs[axis] + 1]
+    assert t[0] == -np.inf and t[-1] == np.inf and np.all(t[1:] > t[:-1])
+    for j in range(1, nbs[axis]):
+        at = np.float32(t[j])
+        below = np.nextafter(at, np.float32(-np.inf))
+        q = np.floor((np.array([at, below], np.float64) - g.lo[axis]) / g.block_edge)
+        assert q[0] >= j > q[1]
+
+
+def _adversarial(grid: Grid, rng: np.random.Generator, n: int) -> np.ndarray:
+    """Segments whose ends sit on block thresholds, 0-2 float32 steps off them, on the
+    grid's faces, or anywhere; some lying in a block face, some crossing one plane,
+    some several."""
+    thr = block_thresholds(grid)
+    nbs = grid.n_blocks
+    offs = np.cumsum([0] + [k + 1 for k in nbs])
+    ends = []
+    for _ in range(2):
+        p = np.empty((n, 3), np.float32)
+        for a in range(3):
+            t = thr[offs[a] + 1 : offs[a] + nbs[a]]  # the inner thresholds
+            x = rng.uniform(grid.lo[a], grid.hi[a], n).astype(np.float32)
+            pick = rng.random(n)
+            if len(t):
+                on = pick < 0.5
+                x[on] = rng.choice(t, int(on.sum()))
+                steps = rng.integers(-2, 3, n)
+                for s in (-2, -1, 1, 2):
+                    m = on & (steps == s)
+                    for _ in range(abs(s)):
+                        x[m] = np.nextafter(x[m], np.float32(np.inf if s > 0 else -np.inf))
+            x[(pick > 0.5) & (pick < 0.55)] = np.float32(grid.lo[a])
+            p[:, a] = x
+        ends.append(p)
+    p0, p1 = ends
+    near = rng.random(n) < 0.5  # short segments: one block, or one plane crossed
+    p1[near] = p0[near] + rng.normal(0, 0.05 * grid.block_edge, (int(near.sum()), 3)).astype(np.float32)
+    face = rng.random(n) < 0.15
+    p1[face, 0] = p0[face, 0]
+    lo32 = np.nextafter(grid.lo.astype(np.float32), np.float32(np.inf))
+    hi32 = np.nextafter(grid.hi.astype(np.float32), np.float32(-np.inf))
+    p0, p1 = np.clip(p0, lo32, hi32), np.clip(p1, lo32, hi32)
+    return make_segments(p0, p1, rng.uniform(1e-4, 1e-3, n), rng.integers(0, 4, n))
+
+
+def _break_some(segs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Every validity rule broken once or more, at random records."""
+    segs = segs.copy()
+    idx = rng.choice(len(segs), 60, replace=False)
+    segs["p0"][idx[0:10], 1] = np.nan
+    segs["p1"][idx[10:15], 2] = np.inf
+    segs["p1"][idx[15:25]] = segs["p0"][idx[15:25]]
+    segs["radius"][idx[25:30]] = 0.0
+    segs["radius"][idx[30:35]] = -1.0
+    segs["radius"][idx[35:40]] = np.nan
+    segs["radius"][idx[40:45]] = np.inf
+    segs["p0"][idx[45:50], 0] = np.float32(1e30)
+    segs["p1"][idx[50:60], 2] = np.float32(-1e30)
+    return segs
+
+
+def _expected(segs: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, key_bits: int) -> tuple[np.ndarray, np.ndarray]:
+    """The keys the kernel must give, from the host's own tests."""
+    block_all = (1 << key_bits) - 1
+    bad, slow = block_all << 16, (block_all - 1) << 16
+    n = len(segs)
+    key = np.full(n, bad, np.uint64)
+    key2 = np.full(n, bad, np.uint64)
+    valid = valid_mask(Chunk(segs, 0), "test", lo, hi, skip_invalid=True, skipped=Counter())
+    ok = np.ones(n, bool) if valid is None else valid
+    b0 = np.stack([_host_index(segs["p0"][:, a], grid, a) for a in range(3)], 1)
+    b1 = np.stack([_host_index(segs["p1"][:, a], grid, a) for a in range(3)], 1)
+    nb = grid.n_blocks
+    flat0 = (b0[:, 0] * nb[1] + b0[:, 1]) * nb[2] + b0[:, 2]
+    flat1 = (b1[:, 0] * nb[1] + b1[:, 1]) * nb[2] + b1[:, 2]
+    planes = np.abs(b1 - b0).sum(1)
+    t = segs["type"].astype(np.uint64)
+    key |= t  # every first key carries the type; a missing second key does not
+    key[ok & (planes <= 1)] = (flat0[ok & (planes <= 1)].astype(np.uint64) << 16) | t[ok & (planes <= 1)]
+    key[ok & (planes > 1)] = slow | t[ok & (planes > 1)]
+    one = ok & (planes == 1)
+    key2[one] = (flat1[one].astype(np.uint64) << 16) | t[one]
+    # The exact cut agrees: one block, or the two end blocks, in that order.
+    idx = np.flatnonzero(ok & (planes <= 1))
+    seg_s, bid_s = _assign_exact(segs["p0"][idx], segs["p1"][idx], grid)
+    want_first = flat0[idx]
+    first = np.searchsorted(seg_s, np.arange(len(idx)))
+    assert np.array_equal(bid_s[first], want_first)
+    assert np.array_equal(np.bincount(seg_s, minlength=len(idx)), 1 + (planes[idx] == 1))
+    return key, key2
+
+
+@pytest.mark.parametrize(
+    "resolution, gather",
+    [(256, False), (256, True), (2048, True), (2048, False)],
+    ids=["8-blocks-count", "8-blocks-gather", "64-blocks-key64-gather", "64-blocks-key64-count"],
+)
+def test_kernel_keys_match_the_host_float64_decision(resolution: int, gather: bool,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(resolution + gather)
+    lo, hi = np.array([-3.25, 0.1, 17.0]), np.array([4.0, 2.7, 31.5])
+    grid = Grid.from_bounds(lo, hi, resolution, 32)
+    monkeypatch.setattr(bk, "_COUNT_MAX_BLOCKS", 0 if gather else 10**6)
+    kern = BinKernel(grid, lo, hi)
+    assert kern.gather == gather
+    assert kern.key64 == (int(np.prod(grid.n_blocks)) > 65534)
+    segs = _break_some(_adversarial(grid, rng, 20000), rng)
+    recs = aligned_empty(len(segs), SEGMENT_DTYPE)
+    recs[:] = segs
+    key, key2 = kern.keys(recs)
+    want, want2 = _expected(recs, grid, lo, hi, 48 if kern.key64 else 16)
+    assert key.dtype == kern.key_dtype
+    bad = want >> np.uint64(16) == np.uint64(kern.bad_key >> 16)
+    assert bad.sum() >= 60
+    np.testing.assert_array_equal(key.astype(np.uint64), want)
+    np.testing.assert_array_equal(key2.astype(np.uint64), want2)
+    # every kind of key occurs
+    blk = want >> np.uint64(16)
+    assert (blk == np.uint64(kern.slow_key >> 16)).any() and (want2 != want2.max()).any()
+
+
+def test_misaligned_records_are_copied_not_mapped() -> None:
+    rng = np.random.default_rng(3)
+    lo, hi = np.zeros(3), np.ones(3)
+    grid = Grid.from_bounds(lo, hi, 64, 16)
+    kern = BinKernel(grid, lo, hi)
+    segs = _adversarial(grid, rng, 5000)
+    raw = aligned_empty(len(segs) * SEGMENT_DTYPE.itemsize + 16, np.uint8)
+    shifted = raw[16 : 16 + segs.nbytes].view(SEGMENT_DTYPE)  # 16 bytes off alignment
+    shifted[:] = segs
+    assert shifted.ctypes.data % kern.align != 0
+    got = [k.copy() for k in kern.keys(shifted)]
+    aligned = aligned_empty(len(segs), SEGMENT_DTYPE)
+    aligned[:] = segs
+    want = kern.keys(aligned)
+    for g_, w in zip(got, want, strict=True):
+        np.testing.assert_array_equal(g_, w)
+    with pytest.raises(ValueError, match="contiguous"):
+        kern.keys(segs[::2])
+
+
+def _partition_bytes(out: Path) -> tuple[list, dict[str, bytes]]:
+    man = json.loads((out / "manifest.json").read_text())
+    return man["blocks"], {b["file"]: (out / b["file"]).read_bytes() for b in man["blocks"]}
+
+
+def _scenes(tmp: Path) -> list[tuple[str, Path, dict]]:
+    rng = np.random.default_rng(5)
+    out = []
+    p0, p1 = _segments_on_lattice(rng, 30000, 4.0)
+    lat = make_segments(p0.astype(np.float32) / 4, p1.astype(np.float32) / 4, rng.uniform(1e-3, 1e-2, len(p0)),
+                        rng.integers(0, 3, len(p0)))
+    np.save(tmp / "lattice.npy", lat)
+    out.append(("lattice", tmp / "lattice.npy", {"bounds": ((0, 0, 0), (1, 1, 1))}))
+    broken = _break_some(lat, rng)
+    np.save(tmp / "broken.npy", broken)
+    out.append(("broken-skipped", tmp / "broken.npy", {"bounds": ((0, 0, 0), (1, 1, 1)), "skip_invalid": True}))
+    # Long paths of short steps (the coherent case the run sort is for), one type each.
+    steps = rng.normal(0, 0.004, (40000, 3)).astype(np.float32)
+    path = np.cumsum(steps, 0) % 1.0
+    cut = np.abs(np.diff(path, axis=0)).max(1) < 0.5
+    walk = make_segments(path[:-1][cut], path[1:][cut], 1e-3, (np.arange(int(cut.sum())) // 5000) % 7)
+    np.save(tmp / "walk.npy", walk)
+    out.append(("walk-no-bounds", tmp / "walk.npy", {}))
+    return out
+
+
+@pytest.mark.parametrize("cap", [4 << 20, 64 << 20], ids=["4MiB-small-chunks", "64MiB"])
+def test_device_binning_writes_the_host_partition(tmp_path: Path, cap: int) -> None:
+    for name, path, kw in _scenes(tmp_path):
+        res = {}
+        for mode in ("host", "device"):
+            out = tmp_path / f"{name}-{mode}"
+            m = partition([path], out, 64, 8, cap, 7, binning=mode, **kw)
+            assert m.report.binning.startswith(mode)
+            if mode == "device":
+                assert m.report.chunks_on_device > 0 and m.report.chunks_on_host == 0
+            res[mode] = (_partition_bytes(out), m.report)
+        (bh, fh), rh = res["host"]
+        (bd, fd), rd = res["device"]
+        assert bh == bd, name  # keys, counts per type, sizes, checksums
+        assert fh == fd, name
+        assert (rh.segments_read, rh.segments_written, rh.copies_written, rh.skipped) == \
+               (rd.segments_read, rd.segments_written, rd.copies_written, rd.skipped), name
+
+
+def test_auto_bins_on_the_host_until_the_kernel_is_made(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # A kernel that takes 5 polls to appear: the first chunk is binned in host-sized
+    # pieces, the rest on the device; the partition is the same as numpy's.
+    (name, path, kw), *_ = _scenes(tmp_path)
+    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
+    monkeypatch.setattr(part, "_CHUNK_SEGMENTS_MAX", 2048)
+    polls = {"n": 0}
+    real_poll = part._DeviceStart.poll
+
+    def slow_poll(self):  # type: ignore[no-untyped-def]
+        if self._made is not None:
+            self._made.result()  # made, but reported late
+        polls["n"] += 1
+        return None if polls["n"] < 5 else real_poll(self)
+
+    monkeypatch.setattr(part._DeviceStart, "poll", slow_poll)
+    m = partition([path], tmp_path / "auto", 64, 8, 64 << 20, 7, binning="auto", **kw)
+    assert m.report.binning.startswith("device") and m.report.chunks_on_host == 4 and m.report.chunks_on_device >= 1
+    h = partition([path], tmp_path / "host", 64, 8, 64 << 20, 7, binning="host", **kw)
+    assert _partition_bytes(tmp_path / "auto") == _partition_bytes(tmp_path / "host")
+    assert m.report.copies_written == h.report.copies_written
+
+
+def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (name, path, kw), *_ = _scenes(tmp_path)
+
+    def unavailable(*a, **k):  # type: ignore[no-untyped-def]
+        raise OpenCLUnavailable("no OpenCL platform (test)")
+
+    monkeypatch.setattr(part, "_bin_kernel", unavailable)
+    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
+    m = partition([path], tmp_path / "auto", 64, 8, 64 << 20, 7, binning="auto", **kw)
+    assert m.report.binning == "host" and m.report.chunks_on_device == 0 and m.report.chunks_on_host > 0
+    with pytest.raises(OpenCLUnavailable, match="no OpenCL platform"):
+        partition([path], tmp_path / "dev", 64, 8, 64 << 20, 7, binning="device", **kw)
+    assert not (tmp_path / "dev").exists()
+    with pytest.raises(Exception, match="binning must be one of"):
+        partition([path], tmp_path / "bad", 64, 8, 64 << 20, 7, binning="gpu", **kw)
+
+
+@pytest.mark.parametrize("mode", ["host", "device"])
+def test_invalid_record_error_names_file_and_record(tmp_path: Path, mode: str) -> None:
+    rng = np.random.default_rng(8)
+    p0 = rng.uniform(0, 1, (5000, 3)).astype(np.float32)
+    segs = make_segments(p0, np.clip(p0 + 0.01, 0, 1), 1e-3, 0)
+    segs["p1"][3217, 1] = np.nan
+    path = tmp_path / "nan.npy"
+    np.save(path, segs)
+    with pytest.raises(InputError) as e:
+        partition([path], tmp_path / "out", 32, 8, 64 << 20, binning=mode, bounds=((0, 0, 0), (1, 1, 1)))
+    assert str(path) in str(e.value) and "3217" in str(e.value)
