@@ -394,14 +394,10 @@ class PartitionReport:
     # their opacity per voxel saturates (docs/model.md), so the pipeline warns about them
     thick_segments: int = 0
     binning: str = "host"  # where the block test ran: "host" or "device (<the device>)"
-    chunks_on_device: int = 0  # chunks binned by the OpenCL kernel
-    chunks_on_host: int = 0  # chunks binned in numpy (all, or those before the kernel was made)
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "binning": self.binning,
-            "chunks_on_device": self.chunks_on_device,
-            "chunks_on_host": self.chunks_on_host,
             "thick_segments": self.thick_segments,
             "segments_read": self.segments_read,
             "segments_written": self.segments_written,
@@ -942,12 +938,6 @@ class _ChunkBinner:
 # --------------------------------------------------------------------------- the pass
 
 
-def _piece(chunk: Chunk, a: int, b: int) -> Chunk:
-    """Segments ``a:b`` of a chunk, still naming their records."""
-    recs = None if chunk.records is None else chunk.records[a:b]
-    return Chunk(chunk.segments[a:b], chunk.first + a, recs, chunk.unit)
-
-
 def _size(path: str | os.PathLike[str]) -> int:
     try:
         return os.path.getsize(path)
@@ -1066,8 +1056,6 @@ def partition(
     # page faults).
     chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX))
     dev = _DeviceStart(binning, device, sum(_size(s.path) for s in specs))
-    if dev.wanted:
-        chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX_DEVICE))
     pool_capacity = max(4096, cap // 2 // _POOL_BYTES_PER_COPY)
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
@@ -1097,6 +1085,8 @@ def partition(
             raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
         out.parent.mkdir(parents=True, exist_ok=True)
         kernel = dev.start(grid, lo, hi)
+        if kernel is not None:
+            chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX_DEVICE))
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)
         dev.close()
@@ -1122,35 +1112,18 @@ def partition(
                     skipped: Counter[str] = Counter()
                     read0, written0 = report.segments_read, report.segments_written
                     path = str(spec.path)
-                    for whole in read_chunks(spec, chunk_segments, skip_invalid, skipped):
-                        report.segments_read += len(whole.segments)
-                        # While the kernel is being made, the chunk (sized for the
-                        # device) is binned in numpy in host-sized pieces, and the rest
-                        # of it on the device as soon as the kernel is there.
-                        at = 0
-                        while at < len(whole.segments) or at == 0:
-                            if kernel is None and (kernel := dev.poll()) is not None:
-                                binner.kernel = kernel
-                                report.binning = f"device ({kernel.rt.info.describe()})"
-                            end = len(whole.segments)
-                            if kernel is None and dev.pending:
-                                end = min(end, at + _CHUNK_SEGMENTS_MAX)
-                            chunk = whole if (at, end) == (0, len(whole.segments)) else _piece(whole, at, end)
-                            at = max(end, 1)
-                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
-                            if kernel is None:
-                                report.chunks_on_host += 1
-                            else:
-                                report.chunks_on_device += 1
-                            if appending is not None:
-                                appending.result()  # a write error surfaces here
-                            appending = appender.submit(writer.add_runs, recs, blocks, starts, counts)
-                            report.segments_written += n_valid
-                            report.copies_written += len(recs)
-                            report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
-                            done += len(chunk.segments)
-                            if progress is not None:
-                                progress("partition", done, None)
+                    for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
+                        report.segments_read += len(chunk.segments)
+                        n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
+                        if appending is not None:
+                            appending.result()  # a write error surfaces here
+                        appending = appender.submit(writer.add_runs, recs, blocks, starts, counts)
+                        report.segments_written += n_valid
+                        report.copies_written += len(recs)
+                        report.thick_segments += int(np.count_nonzero(chunk.segments["radius"] >= grid.h))
+                        done += len(chunk.segments)
+                        if progress is not None:
+                            progress("partition", done, None)
                     report.per_input.append(
                         {
                             "path": path,
@@ -1163,12 +1136,10 @@ def partition(
                         report.skipped[k] = report.skipped.get(k, 0) + v
                 if appending is not None:
                     appending.result()
-                dev.close()
                 del binner
                 appender.shutdown(wait=True)
                 blocks = writer.close(fsync)
             except BaseException:
-                dev.close()
                 appender.shutdown(wait=True, cancel_futures=True)  # before its files close
                 writer.abort()  # close the files and the sync thread
                 raise
@@ -1214,7 +1185,6 @@ def partition(
         raise StoreError(f"partitioning into {out}: {what}{where}; nothing was written, free space and rerun") from exc
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
-        dev.close()
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_partition(out)
@@ -1234,56 +1204,45 @@ def _warm_runtime(device: str | None) -> None:
 
 
 class _DeviceStart:
-    """The OpenCL block test for ``binning``, and when the main pass may use it.
+    """The OpenCL block test for ``binning``.
 
-    "device": made before the pass (an error if it cannot be). "auto", on inputs large
-    enough to gain from it: made on a thread (importing pyopencl, making a context
-    and loading the program take ~0.1 s), the runtime from the start and the kernel
-    once the grid is known, while the first chunks are binned in numpy; a failure
-    leaves the pass in numpy, saying why in the log. "host": never.
+    "device": always (an error if it cannot be made). "auto": on inputs large enough
+    to gain from it, when pyopencl is installed; a failure leaves the pass in numpy,
+    saying why in the log. "host": never. Importing pyopencl and making a context
+    (~50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
+    the kernel is made once the grid is known (~40 ms with PoCL's cache), before the
+    first chunk. (Binning the first chunks in numpy meanwhile was slower: 0.47
+    against 0.42 s for 10M segments, the two competing for the cores.)
     """
 
     def __init__(self, binning: str, device: str | None, input_bytes: int) -> None:
         self.binning, self.device = binning, device
+        self._warm: Future[None] | None = None
         self._ex: ThreadPoolExecutor | None = None
-        self._made: Future[Any] | None = None
-        if binning == "auto" and input_bytes >= _AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"):
+        big = binning == "device" or (input_bytes >= _AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"))
+        if binning != "host" and big:
             self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
-            self._ex.submit(_warm_runtime, device)
-
-    @property
-    def pending(self) -> bool:
-        """Whether the kernel is still being made."""
-        return self._made is not None
-
-    @property
-    def wanted(self) -> bool:
-        """Whether the pass may run on the device (then chunks are sized for it)."""
-        return self.binning == "device" or self._ex is not None
+            self._warm = self._ex.submit(_warm_runtime, device)
 
     def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
-        """The kernel now ("device"), or None while it is being made."""
-        if self.binning == "device":
-            return _bin_kernel(self.device, grid, lo, hi)
-        if self._ex is not None:
-            self._made = self._ex.submit(_bin_kernel, self.device, grid, lo, hi)
-        return None
-
-    def poll(self) -> Any:
-        """The kernel once it is made, else None (and None for good after a failure)."""
-        fut = self._made
-        if fut is None or not fut.done():
+        """The kernel, or None for numpy."""
+        if self._warm is None:
             return None
-        self._made = None
         try:
-            return fut.result()
-        except Exception as exc:  # no platform, a build error: numpy does it all
+            self._warm.result()
+            return _bin_kernel(self.device, grid, lo, hi)
+        except Exception as exc:  # no pyopencl, no platform, a build error
+            if self.binning == "device":
+                raise
             log.info("partition: binning on the host (numpy): %s", exc)
             return None
+        finally:
+            self.close()
 
     def close(self) -> None:
         if self._ex is not None:
             self._ex.shutdown(wait=False, cancel_futures=True)
+            self._ex = None
 
 
 def _fsync_files(paths: list[Path], at_once: int) -> None:

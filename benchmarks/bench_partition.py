@@ -9,8 +9,9 @@ read twice) and once with the bounds given (one pass), both with the default
 given and ``binning="host"`` (numpy), the baseline of the kernel in the same run. Each partition runs in a child
 process so that its peak RSS is its own. The input was just written, so both read
 from the page cache: the yardstick is the disk's write path and the copy loop, the
-same for both. ``ratio_copy_over_partition`` = copy time / partition time (target
->= 0.5). Writes ``results/partition.json`` and ``.md``.
+same for both. The copy and the modes take turns, repeat by repeat.
+``ratio_copy_over_partition`` = copy time / partition time (target >= 0.5), medians.
+Writes ``results/partition.json`` and ``.md``.
 
     python benchmarks/bench_partition.py [--sizes 1000000 10000000] [--repeats 3]
 """
@@ -87,44 +88,43 @@ def main() -> None:
         inp = C.dataset("dark-current", n)
         nbytes = inp.stat().st_size
         dst = C.SCRATCH / f"copy-{n}.bin"
-        copy_s = []
+        box = json.dumps(input_bounds(inp))
+        modes = (("with_bounds_pass", "0", "auto"), ("bounds_given", box, "auto"), ("bounds_given_host", box, "host"))
+        out = C.SCRATCH / f"part-{n}"
+        copy_s: list[float] = []
+        runs: dict[str, list[dict]] = {m: [] for m, _, _ in modes}
+        # Round-robin: each repeat runs the copy and every mode once, so a drift in the
+        # machine's load or disk state falls on all of them alike.
         for _ in range(a.repeats):
             dst.unlink(missing_ok=True)  # a fresh file each time, as the partition's are
             copy_s.append(copy_once(inp, dst))
-        dst.unlink()
-        entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
-                       "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
-        box = json.dumps(input_bounds(inp))
-        modes = (("with_bounds_pass", "0", "auto"), ("bounds_given", box, "auto"), ("bounds_given_host", box, "host"))
-        for mode, bounds, binning in modes:
-            out = C.SCRATCH / f"part-{n}"
-            runs = []
-            for _ in range(a.repeats):
+            dst.unlink()
+            for mode, bounds, binning in modes:
                 # A fresh output each time: replacing the last run's partition would time
                 # its deletion too, which the copy does not pay.
                 shutil.rmtree(out, ignore_errors=True)
                 r = C.run_measured([C.PYTHON, __file__, "--memory-cap", str(a.memory_cap), "--child",
                                     str(inp), str(out), bounds, binning])
                 rep = json.loads(r["stdout"])
-                runs.append({"wall_s": rep["wall_s"], "process_wall_s": r["wall_s"],
-                             "max_rss": r["max_process_rss_bytes"], "copies": rep["report"]["copies_written"],
-                             "blocks": rep["blocks"], "binning": rep["report"].get("binning"),
-                             "chunks_on_device": rep["report"].get("chunks_on_device"),
-                             "chunks_on_host": rep["report"].get("chunks_on_host")})
-            shutil.rmtree(out, ignore_errors=True)
-            secs = [x["wall_s"] for x in runs]
+                runs[mode].append({"wall_s": rep["wall_s"], "process_wall_s": r["wall_s"],
+                                   "max_rss": r["max_process_rss_bytes"], "copies": rep["report"]["copies_written"],
+                                   "blocks": rep["blocks"], "binning": rep["report"].get("binning")})
+        shutil.rmtree(out, ignore_errors=True)
+        entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
+                       "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
+        for mode, _, _ in modes:
+            rs = runs[mode]
+            secs = [x["wall_s"] for x in rs]
             entry[mode] = {
                 "seconds": C.stats(secs),
                 "segments_per_s": C.rate_stats(secs, n),
                 "input_bytes_per_s": C.rate_stats(secs, nbytes),
-                "copies_written": runs[0]["copies"],
-                "blocks": runs[0]["blocks"],
-                "peak_rss_bytes": max(x["max_rss"] for x in runs),
+                "copies_written": rs[0]["copies"],
+                "blocks": rs[0]["blocks"],
+                "peak_rss_bytes": max(x["max_rss"] for x in rs),
                 "ratio_copy_over_partition": C.stats(copy_s)["median"] / C.stats(secs)["median"],
-                "process_seconds": C.stats([x["process_wall_s"] for x in runs]),
-                "binning": runs[0]["binning"],
-                "chunks_on_device": [x["chunks_on_device"] for x in runs],
-                "chunks_on_host": [x["chunks_on_host"] for x in runs],
+                "process_seconds": C.stats([x["process_wall_s"] for x in rs]),
+                "binning": rs[0]["binning"],
             }
         entry["memory_cap_bytes"] = a.memory_cap
         entry["loadavg"] = C.loadavg()

@@ -223,8 +223,6 @@ def test_device_binning_writes_the_host_partition(tmp_path: Path, cap: int) -> N
             out = tmp_path / f"{name}-{mode}"
             m = partition([path], out, 64, 8, cap, 7, binning=mode, **kw)
             assert m.report.binning.startswith(mode)
-            if mode == "device":
-                assert m.report.chunks_on_device > 0 and m.report.chunks_on_host == 0
             res[mode] = (_partition_bytes(out), m.report)
         (bh, fh), rh = res["host"]
         (bd, fd), rd = res["device"]
@@ -234,27 +232,16 @@ def test_device_binning_writes_the_host_partition(tmp_path: Path, cap: int) -> N
                (rd.segments_read, rd.segments_written, rd.copies_written, rd.skipped), name
 
 
-def test_auto_bins_on_the_host_until_the_kernel_is_made(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    # A kernel that takes 5 polls to appear: the first chunk is binned in host-sized
-    # pieces, the rest on the device; the partition is the same as numpy's.
+def test_auto_uses_the_device_for_large_inputs_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (name, path, kw), *_ = _scenes(tmp_path)
-    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
-    monkeypatch.setattr(part, "_CHUNK_SEGMENTS_MAX", 2048)
-    polls = {"n": 0}
-    real_poll = part._DeviceStart.poll
-
-    def slow_poll(self):  # type: ignore[no-untyped-def]
-        if self._made is not None:
-            self._made.result()  # made, but reported late
-        polls["n"] += 1
-        return None if polls["n"] < 5 else real_poll(self)
-
-    monkeypatch.setattr(part._DeviceStart, "poll", slow_poll)
-    m = partition([path], tmp_path / "auto", 64, 8, 64 << 20, 7, binning="auto", **kw)
-    assert m.report.binning.startswith("device") and m.report.chunks_on_host == 4 and m.report.chunks_on_device >= 1
-    h = partition([path], tmp_path / "host", 64, 8, 64 << 20, 7, binning="host", **kw)
-    assert _partition_bytes(tmp_path / "auto") == _partition_bytes(tmp_path / "host")
-    assert m.report.copies_written == h.report.copies_written
+    size = path.stat().st_size
+    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", size + 1)
+    small = partition([path], tmp_path / "small", 64, 8, 64 << 20, 7, binning="auto", **kw)
+    assert small.report.binning == "host"
+    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", size)
+    large = partition([path], tmp_path / "large", 64, 8, 64 << 20, 7, binning="auto", **kw)
+    assert large.report.binning.startswith("device (")
+    assert _partition_bytes(tmp_path / "small") == _partition_bytes(tmp_path / "large")
 
 
 def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -266,7 +253,7 @@ def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monke
     monkeypatch.setattr(part, "_bin_kernel", unavailable)
     monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
     m = partition([path], tmp_path / "auto", 64, 8, 64 << 20, 7, binning="auto", **kw)
-    assert m.report.binning == "host" and m.report.chunks_on_device == 0 and m.report.chunks_on_host > 0
+    assert m.report.binning == "host"
     with pytest.raises(OpenCLUnavailable, match="no OpenCL platform"):
         partition([path], tmp_path / "dev", 64, 8, 64 << 20, 7, binning="device", **kw)
     assert not (tmp_path / "dev").exists()

@@ -79,15 +79,14 @@ class Built:
 _memo: dict[tuple[str, tuple[str, ...], int], object] = {}
 
 
-def _pocl_entries() -> set[str]:
+def _pocl_entries() -> set[tuple[str, int]]:
+    """PoCL's cache as (first-level directory, its mtime): a compile adds a program
+    directory under one of them, which changes that one's mtime. (Listing every
+    program directory took 4-5 ms a call on a cache of 1900; this takes ~1.)"""
     root = os.environ.get("POCL_CACHE_DIR")
     if not root or not os.path.isdir(root):
         return set()
-    out = set()
-    for sub in os.scandir(root):
-        if sub.is_dir():
-            out.update(f"{sub.name}/{e.name}" for e in os.scandir(sub.path))
-    return out
+    return {(sub.name, sub.stat().st_mtime_ns) for sub in os.scandir(root) if sub.is_dir()}
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:
