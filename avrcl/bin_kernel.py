@@ -111,8 +111,9 @@ class BinKernel:
         mf = cl.mem_flags
         self._params = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
         self._thr = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=block_thresholds(grid))
-        # Counting thresholds is cheaper than one gather up to some 16 blocks an axis
-        # (measured on PoCL 3.0 / AVX-512: 2.4 against 4.5 ns a record at 8).
+        # Counting thresholds is cheaper than one gather for few blocks an axis
+        # (benchmarks/bench_bin_kernel.py: 3.2-3.7 against 4.9-5.0 ns a record at
+        # 3 x 3 x 8 blocks; even, 6.1 against 6.0, at 12 x 12 x 32).
         self.gather = max(nb) > _COUNT_MAX_BLOCKS
         opts = build_options({"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         # Its own kernel object: arguments are per object, and partitions may run at once.

@@ -949,33 +949,56 @@ def _as_specs(inputs: Sequence[InputSpec | str | os.PathLike[str]]) -> list[Inpu
     return [x if isinstance(x, InputSpec) else InputSpec(x) for x in inputs]
 
 
+# Records per row of the reductions in _fast_box: 512 records of 8 words are one
+# contiguous 16 KiB row, so numpy's reduction over rows runs vectorised.
+_BOX_ROW = 512
+# Bytes 0-2 of a record's 8 comparison flags (little-endian uint64): x, y, z equal.
+_XYZ_EQUAL = np.uint64(0x010101)
+
+
 def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
     """Box of the ends of a chunk whose segments are all valid, else None (then the
     exact validation decides). Reductions only: min/max propagate NaN. ``scratch``:
-    three float32 arrays reused from chunk to chunk (replaced when too short)."""
+    a bool array reused from chunk to chunk (replaced when too short).
+
+    The records are reduced as they lie, 8 words each: the column minima and maxima
+    over rows of :data:`_BOX_ROW` records are contiguous elementwise reductions, and
+    ``p0 == p1`` is one comparison of the words with those 3 further on, read 8 flags
+    at a time as an integer: a few contiguous passes instead of some twenty over the
+    strided fields (the bounds pass of 10M segments: ~0.11 against ~0.16 s in one
+    process, most of it now the reading).
+    """
     n = len(segs)
     if n == 0 or segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
         return None
-    f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
-    # Reductions over contiguous temporaries: numpy's min/max over a strided column
-    # do not vectorize and run several times slower.
-    if not scratch or len(scratch[0]) < n:
-        scratch[:] = [np.empty(n, np.float32) for _ in range(3)]
-    a, b, ext = (x[:n] for x in scratch)
-    ext.fill(0)
-    lo, hi = np.empty(3), np.empty(3)
+    w = SEGMENT_DTYPE.itemsize // 4
+    f = segs.view(np.float32).reshape(-1)
+    full = n // _BOX_ROW * _BOX_ROW
     with np.errstate(invalid="ignore", over="ignore"):
-        for k in range(3):
-            np.minimum(f[:, k], f[:, 3 + k], out=a)
-            np.maximum(f[:, k], f[:, 3 + k], out=b)
-            lo[k], hi[k] = a.min(), b.max()
-            b -= a
-            ext += b
-        np.copyto(a, f[:, 6])
-        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and a.min() > 0 and a.max() < np.inf):
+        parts_lo, parts_hi = [], []
+        if full:
+            rows = f[: full * w].reshape(-1, _BOX_ROW * w)
+            parts_lo.append(np.minimum.reduce(rows, axis=0).reshape(_BOX_ROW, w).min(axis=0))
+            parts_hi.append(np.maximum.reduce(rows, axis=0).reshape(_BOX_ROW, w).max(axis=0))
+        if full < n:
+            rest = f[full * w :].reshape(-1, w)
+            parts_lo.append(rest.min(axis=0))
+            parts_hi.append(rest.max(axis=0))
+        mn = np.minimum.reduce(parts_lo).astype(np.float64)
+        mx = np.maximum.reduce(parts_hi).astype(np.float64)
+        lo, hi = np.minimum(mn[0:3], mn[3:6]), np.maximum(mx[0:3], mx[3:6])
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and mn[6] > 0 and mx[6] < np.inf):
             return None
-        # Some axis differs <=> the extents sum to > 0 (x - y == 0 only for x == y).
-        return (lo, hi) if ext.min() > 0 else None
+    if not scratch or len(scratch[0]) < n * w:
+        scratch[:] = [np.empty(n * w, bool)]
+    eq = scratch[0][: n * w]
+    np.equal(f[:-3], f[3:], out=eq[:-3])
+    eq[-3:] = False
+    flags = eq.view(np.uint64)  # one per record: byte k says word k equals word k + 3
+    flags &= _XYZ_EQUAL
+    if bool((flags == _XYZ_EQUAL).any()):  # some p0 == p1: zero length
+        return None
+    return lo, hi
 
 
 def scan_bounds(

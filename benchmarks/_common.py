@@ -27,8 +27,11 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 RESULTS = HERE / "results"
 PYTHON = sys.executable
+# Last, not first: a PYTHONPATH naming another tree (bench_before_after.py) must win.
+# (It was first until this round, so the "partition alone" rows of earlier
+# before/after runs timed this tree's avrcl on both sides.)
 if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+    sys.path.append(str(ROOT))
 
 
 # ------------------------------------------------------------------------- machine

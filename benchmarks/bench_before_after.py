@@ -62,7 +62,7 @@ def main() -> None:
                     env = {**os.environ, "PYTHONPATH": tree}
                     out = C.SCRATCH / f"ba-part-{variant}-{n}"
                     shutil.rmtree(out, ignore_errors=True)
-                    r = C.run_measured([C.PYTHON, str(HERE / "bench_partition.py"), "--child", str(inp), str(out), box],
+                    r = C.run_measured([C.PYTHON, str(HERE / "bench_partition.py"), "--child", str(inp), str(out), box, "auto"],
                                        cwd=cwd, env=env)
                     got[variant]["partition_s"].append(json.loads(r["stdout"])["wall_s"])
                     shutil.rmtree(out, ignore_errors=True)

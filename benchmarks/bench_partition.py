@@ -56,7 +56,10 @@ def child(inp: str, out: str, cap: int, bounds: str, binning: str) -> None:
 
     b = json.loads(bounds) if bounds != "0" else None
     t0 = time.perf_counter()
-    man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True, binning=binning)
+    # "auto" is the default: left out, the child also runs an older avrcl without the
+    # keyword (bench_before_after.py).
+    kw = {} if binning == "auto" else {"binning": binning}
+    man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True, **kw)
     wall = time.perf_counter() - t0
     print(json.dumps({"wall_s": wall, "report": man.report.to_dict(), "blocks": len(man.keys)}))
 

@@ -27,11 +27,13 @@
  *
  * Each work-item takes 8 consecutive records and holds them as 8-lane vectors
  * (x0 of 8 segments in one float8, ...), branch-free: PoCL 3.0 does not vectorise a
- * per-record scalar body (measured: 22 ns a record in double, against ~1 ns here).
+ * per-record scalar body well (a first version, one record a work-item, was several
+ * times slower).
  * Loads past the end reread record n - 1; the key buffer holds whole groups of 8.
  *
- * No double arithmetic: it runs on devices without fp64, and PoCL 3.0's vectors of
- * double divisions cost more than all the rest (6.4 against 2.9 ns a record).
+ * No double arithmetic: it runs on devices without fp64, and deciding in double as the
+ * host does (a vector of double divisions per coordinate) ran at 5.0-5.1 against
+ * 3.2-3.7 ns a record (benchmarks/bench_bin_kernel.py, PoCL 3.0 on 2 cores).
  *
  * Defines: AVR_KEY64 (0|1: KEY_T ulong with 48 block bits, else uint with 16),
  * AVR_GATHER (0|1: how block_of searches the thresholds).
@@ -70,9 +72,9 @@ typedef int8 mask8;
 /* The block of 8 coordinates on one axis, exactly as the host's float64 test. NaN
  * ends up in some block (such records are bad anyway).
  * AVR_GATHER=0: count the thresholds at or below x (nb - 1 vector comparisons with
- *   a broadcast: 2.4 ns a record at nb <= 8, 7 at 12-32).
+ *   a broadcast: 3.2-3.7 ns a record at 3 x 3 x 8 blocks, 6.1 at 12 x 12 x 32).
  * AVR_GATHER=1: the nearest plane j from the approximate quotient, then j - 1 below
- *   its threshold, j at or above it (one gather: 4.5 ns a record whatever nb). */
+ *   its threshold, j at or above it (one gather: 4.9-5.0 and 6.0 ns). */
 inline int8 block_of(float8 x, float org, float inv, int nb, __global const float *t) {
 #if AVR_GATHER
     const int8 j = convert_int8(clamp((x - org) * inv + 0.5f, 0.0f, (float)nb));

@@ -416,3 +416,38 @@ def test_iter_block_reads_the_block_in_chunks(tmp_path: Path) -> None:
         f.truncate(b.nbytes - 32)
     with pytest.raises(StoreError, match="bytes"):
         list(m.iter_block(b.key, 5))
+
+
+def test_fast_box_is_the_box_of_valid_chunks_and_refuses_the_others() -> None:
+    # The bounds pass's reductions over the records as they lie, against the box of
+    # the ends by columns; any invalid record (NaN, inf, zero length, bad radius) must
+    # send the chunk to the exact validation, two equal coordinates must not.
+    from avrcl.partition import _BOX_ROW, _fast_box
+
+    rng = np.random.default_rng(21)
+    scratch: list[np.ndarray] = []
+    for trial in range(200):
+        n = int(rng.integers(1, 3 * _BOX_ROW))
+        p0 = rng.normal(0, 10, (n, 3)).astype(np.float32)
+        p1 = (p0 + rng.normal(0, 1, (n, 3))).astype(np.float32)
+        segs = make_segments(p0, p1, rng.uniform(0.01, 1, n), rng.integers(0, 65536, n))
+        segs["material"] = rng.integers(0, 65536, n)  # any bits in the last word
+        kind, i = trial % 7, int(rng.integers(0, n))
+        if kind == 1:
+            segs["p0"][i, trial % 3] = np.nan
+        elif kind == 2:
+            segs["p1"][i] = segs["p0"][i]
+        elif kind == 3:
+            segs["radius"][i] = [0.0, -1.0, np.inf, np.nan][trial % 4]
+        elif kind == 4:
+            segs["p1"][i, 0] = -np.inf
+        elif kind == 5:
+            segs["p1"][i, :2] = segs["p0"][i, :2]  # valid: z differs
+        got = _fast_box(segs, scratch)
+        if kind in (1, 2, 3, 4):
+            assert got is None, trial
+            continue
+        assert got is not None, trial
+        a, b = segs["p0"].astype(float), segs["p1"].astype(float)
+        np.testing.assert_array_equal(got[0], np.minimum(a.min(0), b.min(0)))
+        np.testing.assert_array_equal(got[1], np.maximum(a.max(0), b.max(0)))
