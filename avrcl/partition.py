@@ -3,8 +3,10 @@
 One pass over the inputs in chunks (a first pass for the bounds only when neither a
 grid nor bounds are given). Each segment goes to every block its centreline passes
 through (exact segment/box test in the block frame; a segment touching a block only
-on a face or edge may go to that block too, the clipper clips it to nothing there).
-Each chunk's copies are sorted by block into one reused buffer; a block's run is
+on a face or edge may go to that block too, the clipper clips it to nothing there),
+decided by an OpenCL kernel (``kernels/bin.cl``, :mod:`avrcl.bin_kernel`) or in numpy,
+the same either way. Each chunk's copies are sorted by block, as runs of equal keys,
+into one of two reused buffers; a block's run is
 appended to its file only once the block has accumulated ``flush_segments`` copies
 (short runs wait in per-block buffers, written when the buffers are full: the
 paper's scheme, Section 3), through an LRU of at most ``max_open_files`` open files.
@@ -39,9 +41,13 @@ from typing import Any, BinaryIO
 import numpy as np
 
 from . import checksums
+
+# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
+from .bin_kernel import BinKernel
 from .errors import InputError, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .hostmem import huge_empty
+from .ocl import get_runtime
 from .readers import Chunk, InputSpec, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
@@ -1214,16 +1220,11 @@ def partition(
 
 
 def _bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
-    from .bin_kernel import BinKernel
-    from .ocl import get_runtime
-
     return BinKernel(grid, lo, hi, get_runtime(device))
 
 
 def _warm_runtime(device: str | None) -> None:
-    from .ocl import get_runtime
-
-    get_runtime(device)  # the import, the platform and the context: the slow part
+    get_runtime(device)  # the import of pyopencl, the platform and the context: the slow part
 
 
 class _DeviceStart:
