@@ -73,7 +73,8 @@ _CHUNK_SEGMENTS_MAX = 1 << 16
 _CHUNK_SEGMENTS_MAX_DEVICE = 1 << 19
 BINNING_MODES = ("auto", "device", "host")
 # "auto" starts the OpenCL block test only for inputs of at least this many bytes: it
-# costs ~0.1 s to start, numpy bins 32 MiB in about that.
+# costs ~0.15 s to start (importing pyopencl, the context, the program), and numpy
+# bins 32 MiB in less than that.
 _AUTO_DEVICE_MIN_BYTES = 32 << 20
 # Default copies a block gathers before an append (256 KiB): larger appends are no
 # faster, and the buffers they need are memory touched for nothing.
@@ -742,7 +743,8 @@ def _writeback_close(fd: int) -> None:
     Durability still comes from the fsync of every block file at the end; this only
     moves the disk's work into the pass. ``sync_file_range`` starts it without the
     journal commit that each ``fdatasync`` of a growing file forces on ext4 (one per
-    MiB appended: measured 0.47 against 0.51 s for 10M segments); elsewhere, fdatasync.
+    MiB appended): 0.51 against 0.59 s for 10M segments with fdatasync
+    (benchmarks/bench_partition_variants.py); elsewhere, fdatasync.
     """
     try:
         if _SFR is None or _SFR(fd, 0, 0, _SFR_WRITE) != 0:
