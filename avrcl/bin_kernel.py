@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import AvrclError
+from .errors import AvrclError, OpenCLUnavailable
 from .grid import Grid
 from .hostmem import huge_empty
 from .segments import SEGMENT_DTYPE
@@ -93,8 +93,15 @@ class BinKernel:
 
         eps = _float32_margin(grid)
         if eps is None or eps > _MAX_ESTIMATE_ERROR:
-            raise AvrclError("float32 is too coarse for this grid's block test; the host cuts it in float64")
+            raise AvrclError(
+                "the OpenCL block test works in float32, which cannot place these coordinates in blocks this "
+                "small (they lie far from the origin for the block edge); bin on the host (binning='host' or 'auto')"
+            )
         self.rt = rt if rt is not None else get_runtime()
+        if not self.rt.device.single_fp_config & cl.device_fp_config.DENORM:  # type: ignore[attr-defined]
+            # A device flushing subnormals would compare a coordinate of -1e-45 with a
+            # bound of 0 as equal and pass an end outside the bounds as valid.
+            raise AvrclError(f"{self.rt.info.describe()} flushes float32 subnormals; the block test needs them")
         nb = tuple(int(x) for x in grid.n_blocks)
         n_blocks = nb[0] * nb[1] * nb[2]
         self.key64 = n_blocks > (1 << 16) - 2
@@ -130,7 +137,16 @@ class BinKernel:
 
     def keys(self, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(key, key2)`` of ``segs`` (contiguous SEGMENT_DTYPE records; see
-        ``kernels/bin.cl``), in buffers reused by the next call."""
+        ``kernels/bin.cl``), in buffers reused by the next call. A failure of the
+        device (out of resources, say) raises :class:`OpenCLUnavailable`."""
+        import pyopencl as cl
+
+        try:
+            return self._keys_of(segs)
+        except cl.Error as exc:
+            raise OpenCLUnavailable(f"{self.rt.info.describe()}: the block test failed: {exc}") from exc
+
+    def _keys_of(self, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import pyopencl as cl
 
         n = len(segs)

@@ -44,7 +44,7 @@ from . import checksums
 
 # Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from .bin_kernel import BinKernel
-from .errors import InputError, SceneError, StoreError
+from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .hostmem import huge_empty
 from .ocl import get_runtime
@@ -66,11 +66,12 @@ _CHUNK_BYTES_PER_SEGMENT = 512
 # copy is its 32-byte record plus a share of its run's bookkeeping (counted as
 # _BlockWriter._RUN_OVERHEAD copies per run); generous, so the cap holds with room.
 _POOL_BYTES_PER_COPY = 2 * (SEGMENT_DTYPE.itemsize + 8) + 8 + 8 + 8
-# Segments per chunk at most, whatever the cap (2 MiB of records: see partition()).
-_CHUNK_SEGMENTS_MAX = 1 << 16
-# With the OpenCL block test (16 MiB of records): each launch costs ~0.3 ms however
-# small, and the run sort does not need the chunk in cache.
-_CHUNK_SEGMENTS_MAX_DEVICE = 1 << 19
+# Segments per chunk at most, whatever the cap (16 MiB of records): each launch of the
+# OpenCL block test costs ~0.3 ms however small, and sorting runs needs no cache-sized
+# chunks (numpy binning was as fast at 2^19 as at 2^16, alternating in development). One size for both binnings,
+# so that they also raise the same first error (a reader's check of a whole chunk, a
+# non-native type out of range say, against a bad record before it in that chunk).
+_CHUNK_SEGMENTS_MAX = 1 << 19
 BINNING_MODES = ("auto", "device", "host")
 # "auto" starts the OpenCL block test only for inputs of at least this many bytes: it
 # costs ~0.15 s to start (importing pyopencl, the context, the program), and numpy
@@ -723,9 +724,10 @@ def _sync_file_range() -> Callable[[int, int, int, int], int] | None:
         return None
     try:
         import ctypes
-        import ctypes.util
 
-        f = ctypes.CDLL(ctypes.util.find_library("c") or None, use_errno=True).sync_file_range
+        # The process's own symbols (libc among them): ctypes.util.find_library would
+        # run ldconfig in a subprocess at import.
+        f = ctypes.CDLL(None, use_errno=True).sync_file_range
     except (OSError, AttributeError):
         return None
     f.argtypes = [ctypes.c_int, ctypes.c_int64, ctypes.c_int64, ctypes.c_uint]
@@ -933,7 +935,7 @@ class _ChunkBinner:
         blocks, starts = rb[first], ro[first]
         nb, nt = len(first), int(rt.max()) + 1
         counts: Any
-        if nb * nt <= 4 * len(rs) + 4096:
+        if nb * nt <= 4 * m + 4096:
             run_block = np.repeat(np.arange(nb, dtype=np.intp), np.diff(first, append=len(rs)))
             counts = np.bincount(run_block * nt + rt, weights=rl, minlength=nb * nt).astype(np.int64).reshape(nb, nt)
         else:  # large type numbers: per block, as long as its largest type
@@ -1069,7 +1071,9 @@ def partition(
     called per chunk, stage "bounds" or "partition". ``binning``: where the block test
     runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``device``: an
     OpenCL device spec as ``avrcl --device`` takes), "host" (numpy), or "auto" (the
-    kernel when OpenCL works here, else numpy); the partition is the same either way.
+    kernel for inputs of 32 MiB or more when OpenCL works here, else numpy, which also
+    takes over if the device fails during the pass); the partition is the same either
+    way, byte for byte, and so is the first error.
     """
     if binning not in BINNING_MODES:
         raise SceneError(f"binning must be one of {', '.join(BINNING_MODES)}, got {binning!r}")
@@ -1081,10 +1085,7 @@ def partition(
     if cap < (4 << 20):
         raise SceneError(f"memory_cap_bytes must be at least 4 MiB, got {cap}")
     # A quarter of the cap for the chunk being binned, half for the pool, the rest
-    # for readers' buffers, the hashing thread, file handles and the manifest. The
-    # chunk is kept small besides: its temporaries then stay in the CPU's cache and
-    # are reused, where bigger ones run at the speed of memory (or of first-touch
-    # page faults).
+    # for readers' buffers, the hashing thread, file handles and the manifest.
     chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX))
     dev = _DeviceStart(binning, device, sum(_size(s.path) for s in specs))
     pool_capacity = max(4096, cap // 2 // _POOL_BYTES_PER_COPY)
@@ -1116,8 +1117,6 @@ def partition(
             raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
         out.parent.mkdir(parents=True, exist_ok=True)
         kernel = dev.start(grid, lo, hi)
-        if kernel is not None:
-            chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX_DEVICE))
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)
         dev.close()
@@ -1145,7 +1144,17 @@ def partition(
                     path = str(spec.path)
                     for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
                         report.segments_read += len(chunk.segments)
-                        n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
+                        try:
+                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
+                        except OpenCLUnavailable as exc:
+                            if binning != "auto" or binner.kernel is None:
+                                raise
+                            # Both binnings give the same copies: numpy takes over.
+                            log.warning("partition: the OpenCL block test failed, binning in numpy from "
+                                        "segment %d of %s: %s", chunk.first, path, exc)
+                            binner.kernel = None
+                            report.binning = f"host (the device failed at segment {chunk.first} of {path})"
+                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
                         if appending is not None:
                             appending.result()  # a write error surfaces here
                         appending = appender.submit(writer.add_runs, recs, blocks, starts, counts)
@@ -1234,7 +1243,8 @@ class _DeviceStart:
 
     "device": always (an error if it cannot be made). "auto": on inputs large enough
     to gain from it, when pyopencl is installed; a failure leaves the pass in numpy,
-    saying why in the log. "host": never. Importing pyopencl and making a context
+    saying why in the log (and a device failing during the pass hands the rest to
+    numpy: see partition()). "host": never. Importing pyopencl and making a context
     (~50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
     the kernel is made once the grid is known (~40 ms with PoCL's cache), before the
     first chunk. (Binning the first chunks in numpy meanwhile was slower: 0.47

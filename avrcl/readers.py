@@ -270,13 +270,19 @@ def read_npy_segments(
         while done < n:
             k = min(cs, n - done)
             got = _read_exact(fp, memoryview(raw[:k].view(np.uint8)))
+            # An error found in a chunk is raised after the records before it have been
+            # yielded: a consumer then meets the file's first bad record first, whatever
+            # the chunk size.
+            error: InputError | None = None
             if got < k * dt.itemsize:  # the file shrank under us
                 kk = got // dt.itemsize
                 if not skip_invalid:
-                    raise InputError(path, done + kk, "truncated while reading")
-                skipped[TRUNCATED] += n - done - kk
+                    error = InputError(path, done + kk, "truncated while reading")
+                else:
+                    skipped[TRUNCATED] += n - done - kk
                 k, n = kk, done + kk
             drop = None
+            first_bad = k
             if not native:
                 seg = out[:k]
                 seg["p0"] = raw["p0"][:k]
@@ -288,13 +294,20 @@ def read_npy_segments(
                         bad = (v < 0) | (v > 0xFFFF)
                         if bad.any():
                             if not skip_invalid:
-                                i = done + int(np.flatnonzero(bad)[0])
-                                raise InputError(path, i, f"{BAD_TYPE}: {name} outside 0..65535")
-                            drop = bad if drop is None else drop | bad
+                                i = int(np.flatnonzero(bad)[0])
+                                if i < first_bad:
+                                    first_bad = i
+                                    error = InputError(path, done + i, f"{BAD_TYPE}: {name} outside 0..65535")
+                            else:
+                                drop = bad if drop is None else drop | bad
                             v = np.where(bad, 0, v)
                         seg[name] = v
             seg = out[:k]
             _apply_spec(seg, spec, "type" in names, "material" in names)
+            if error is not None:
+                if first_bad:
+                    yield Chunk(seg[:first_bad], done)
+                raise error
             if drop is None:
                 yield Chunk(seg, done)
             else:
@@ -496,18 +509,30 @@ def _polyline_stream(
             segs["radius"] = pl_buf["radius"][seg_line - line0]
         has = {name: name in pl_buf for name in ("type", "material")}
         drop = None
+        error: InputError | None = None
+        first_bad = len(segs)
         for name in ("type", "material"):
             if has[name]:
                 v = pl_buf[name][seg_line - line0].astype(np.int64)
                 bad = (v < 0) | (v > 0xFFFF)
                 if bad.any():
                     if not skip_invalid:
-                        line_no = int(seg_line[np.flatnonzero(bad)[0]])
-                        raise InputError(path, line_no, f"{BAD_TYPE}: {name} outside 0..65535")
-                    drop = bad if drop is None else drop | bad
+                        i = int(np.flatnonzero(bad)[0])
+                        if i < first_bad:
+                            first_bad = i
+                            error = InputError(path, int(seg_line[i]), f"{BAD_TYPE}: {name} outside 0..65535")
+                    else:
+                        drop = bad if drop is None else drop | bad
                     v = np.where(bad, 0, v)
                 segs[name] = v
         _apply_spec(segs, spec, has["type"], has["material"])
+        if error is not None:
+            # The segments before the bad line first, as the .npy reader does: the
+            # file's first bad record is met first, whatever the chunk size.
+            before = seg_line < seg_line[first_bad]
+            if before.any():
+                yield Chunk(segs[before], seg_count, seg_line[before], "line")
+            raise error
         n_made = len(segs)
         if drop is not None:
             skipped[BAD_TYPE] += int(drop.sum())

@@ -77,7 +77,8 @@ typedef int8 mask8;
  *   its threshold, j at or above it (one gather: 4.9-5.0 and 6.0 ns). */
 inline int8 block_of(float8 x, float org, float inv, int nb, __global const float *t) {
 #if AVR_GATHER
-    const int8 j = convert_int8(clamp((x - org) * inv + 0.5f, 0.0f, (float)nb));
+    /* Saturating: defined for any x (NaN gives 0), then an index of the table. */
+    const int8 j = clamp(convert_int8_sat((x - org) * inv + 0.5f), 0, nb);
     return clamp(j + (x < GATHER(t, j)), 0, nb - 1);  /* a true comparison is -1 */
 #else
     int8 k = (int8)0;

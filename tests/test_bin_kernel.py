@@ -154,7 +154,7 @@ def test_kernel_keys_match_the_host_float64_decision(resolution: int, gather: bo
     kern = BinKernel(grid, lo, hi)
     assert kern.gather == gather
     assert kern.key64 == (int(np.prod(grid.n_blocks)) > 65534)
-    segs = _break_some(_adversarial(grid, rng, 20000), rng)
+    segs = _break_some(_adversarial(grid, rng, 20003), rng)  # not a multiple of 8
     recs = aligned_empty(len(segs), SEGMENT_DTYPE)
     recs[:] = segs
     key, key2 = kern.keys(recs)
@@ -167,6 +167,46 @@ def test_kernel_keys_match_the_host_float64_decision(resolution: int, gather: bo
     # every kind of key occurs
     blk = want >> np.uint64(16)
     assert (blk == np.uint64(kern.slow_key >> 16)).any() and (want2 != want2.max()).any()
+
+
+@pytest.mark.parametrize("n", [1, 7, 9, 513])
+def test_short_chunks_and_partial_work_groups(n: int) -> None:
+    # The kernel rereads record n - 1 past the end and writes whole groups of 8 keys:
+    # the first n keys must still be the host's.
+    rng = np.random.default_rng(n)
+    lo, hi = np.zeros(3), np.ones(3)
+    grid = Grid.from_bounds(lo, hi, 64, 16)
+    kern = BinKernel(grid, lo, hi)
+    segs = _adversarial(grid, rng, n)
+    recs = aligned_empty(n, SEGMENT_DTYPE)
+    recs[:] = segs
+    key, key2 = kern.keys(recs)
+    want, want2 = _expected(recs, grid, lo, hi, 16)
+    assert len(key) == n == len(key2)
+    np.testing.assert_array_equal(key.astype(np.uint64), want)
+    np.testing.assert_array_equal(key2.astype(np.uint64), want2)
+
+
+def test_devices_the_kernel_cannot_serve_are_refused_with_the_way_out() -> None:
+    from avrcl.errors import AvrclError
+    from avrcl.ocl import get_runtime
+
+    lo, hi = np.zeros(3), np.ones(3)
+    rt = get_runtime()
+
+    class NoSubnormals:  # a device that flushes float32 subnormals
+        single_fp_config = 0
+
+    class Flushing:
+        device = NoSubnormals()
+        info = rt.info
+
+    with pytest.raises(AvrclError, match="subnormals"):
+        BinKernel(Grid.from_bounds(lo, hi, 64, 16), lo, hi, Flushing())
+    # Coordinates far from the origin for tiny blocks: float32 cannot place them.
+    far_lo, far_hi = np.full(3, 1e6), np.full(3, 1e6 + 0.5)
+    with pytest.raises(AvrclError, match="binning='host'"):
+        BinKernel(Grid.from_bounds(far_lo, far_hi, 4096, 8), far_lo, far_hi, rt)
 
 
 def test_misaligned_records_are_copied_not_mapped() -> None:
@@ -259,6 +299,50 @@ def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monke
     assert not (tmp_path / "dev").exists()
     with pytest.raises(Exception, match="binning must be one of"):
         partition([path], tmp_path / "bad", 64, 8, 64 << 20, 7, binning="gpu", **kw)
+
+
+def test_a_device_failure_mid_pass_leaves_the_rest_to_numpy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (name, path, kw), *_ = _scenes(tmp_path)
+    real = BinKernel.keys
+    calls = {"n": 0}
+
+    def failing(self, segs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] > 2:
+            raise OpenCLUnavailable("out of resources (test)")
+        return real(self, segs)
+
+    monkeypatch.setattr(BinKernel, "keys", failing)
+    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
+    # 4 MiB cap: 2048-segment chunks, so the device bins two and numpy the rest.
+    m = partition([path], tmp_path / "auto", 64, 8, 4 << 20, 7, binning="auto", **kw)
+    assert m.report.binning.startswith("host (the device failed at segment 4096 ")
+    partition([path], tmp_path / "host", 64, 8, 4 << 20, 7, binning="host", **kw)
+    assert _partition_bytes(tmp_path / "auto") == _partition_bytes(tmp_path / "host")
+    calls["n"] = 0
+    with pytest.raises(OpenCLUnavailable, match="out of resources"):
+        partition([path], tmp_path / "dev", 64, 8, 4 << 20, 7, binning="device", **kw)
+
+
+def test_both_binnings_raise_the_first_error_in_record_order(tmp_path: Path) -> None:
+    # At the default cap, with a reader-level error (a type out of range in a
+    # non-native dtype) after a bad record in the same chunk: the first bad record is
+    # named either way.
+    rng = np.random.default_rng(12)
+    n = 200_000
+    dt = np.dtype([("p0", "<f4", (3,)), ("p1", "<f4", (3,)), ("radius", "<f4"), ("type", "<i4")])
+    recs = np.zeros(n, dt)
+    recs["p0"] = rng.uniform(0, 1, (n, 3))
+    recs["p1"] = np.clip(recs["p0"] + 0.001, 0, 1)
+    recs["radius"] = 1e-3
+    recs["p0"][10, 0] = np.nan
+    recs["type"][100_000] = 70_000
+    path = tmp_path / "i4.npy"
+    np.save(path, recs)
+    for mode in ("host", "device"):
+        with pytest.raises(InputError) as e:
+            partition([path], tmp_path / mode, 64, 8, binning=mode, bounds=((0, 0, 0), (1, 1, 1)))
+        assert "record 10" in str(e.value) and "non_finite" in str(e.value), (mode, str(e.value))
 
 
 @pytest.mark.parametrize("mode", ["host", "device"])

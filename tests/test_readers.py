@@ -122,6 +122,24 @@ def test_npy_type_out_of_range(tmp_path: Path) -> None:
     assert got["type"].tolist() == [0, 2] and skipped == {BAD_TYPE: 2}
 
 
+@pytest.mark.parametrize("chunk", [2, 5, 1000])
+def test_npy_chunk_errors_come_after_the_records_before_them(tmp_path: Path, chunk: int) -> None:
+    # Whatever the chunk size, the records before a bad one are yielded before its
+    # error, and the earliest bad field wins (the material here, before the type).
+    a = np.zeros(9, [("p0", "<f4", 3), ("p1", "<f4", 3), ("radius", "<f4"), ("type", "<i4"), ("material", "<i4")])
+    a["p1"] = 1
+    a["radius"] = 1
+    a["type"][7] = 70000
+    a["material"][6] = -5
+    np.save(tmp_path / "m.npy", a)
+    seen = []
+    with pytest.raises(InputError) as ei:
+        for c in read_chunks(InputSpec(tmp_path / "m.npy"), chunk):
+            seen.extend(range(c.first, c.first + len(c.segments)))
+    assert ei.value.record == 6 and "material" in ei.value.reason
+    assert seen == list(range(6))
+
+
 # --------------------------------------------------------------------------- validate
 
 
