@@ -530,9 +530,9 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
                          f"offsets; use a smaller roi")
     # Allocated once and written once, each block file's slice by one task: no
     # interleaving of types on the host (evaluate.cl sums them through entry_slot).
-    offsets = _zeroed_pages((n_slots + 1) * nch + 1, np.uint32)
-    lm = _zeroed_pages(n_coef, np.uint16)
-    value = _zeroed_pages(n_coef, vdtype)
+    offsets = huge_empty((n_slots + 1) * nch + 1, np.uint32)
+    lm = huge_empty(n_coef, np.uint16)
+    value = huge_empty(n_coef, vdtype)
     offsets[n_slots * nch :] = n_coef  # the empty slot
 
     def copy(i: int) -> None:
@@ -575,16 +575,6 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
         centres[bi] = 0.5 * (b_lo + b_hi)
     return RegionData(level, grid, lo, dims, types, nch, int(store.sh_order), entry_voxel, entry_block, entry_slot,
                       centres, offsets, lm, value, cells, cell_size, coef_scale)
-
-
-def _zeroed_pages(n: int, dtype: Any) -> np.ndarray:
-    """A zero-filled array (n,) in huge pages where big (:func:`avrcl.hostmem.huge_empty`).
-
-    Why: the first write to every 4 KiB page of a fresh array faults; for the 324 MB of
-    a 1M-segment region that took 0.1 to 1.0 s on the 2-core development VM, 2 MiB pages
-    mostly 0.1 s. Page aligned, so a CPU OpenCL device uses it in place.
-    """
-    return huge_empty(n, dtype)
 
 
 def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:

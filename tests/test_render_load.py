@@ -22,11 +22,11 @@ import pytest
 from avrcl.camera import Camera
 from avrcl.errors import StoreError
 from avrcl.grid import Grid
+from avrcl.hostmem import huge_empty
 from avrcl.render import (
     Renderer,
     RenderSettings,
     TypeStyle,
-    _zeroed_pages,
     combine,
     correct_for_step,
     load_region,
@@ -283,9 +283,9 @@ def test_offsets_leaving_the_block_are_refused_without_checksum(tmp_path):
 
 @pytest.mark.parametrize("n, dtype", [(0, np.uint32), (1, np.uint16), (1000, np.float32),
                                       ((4 << 20) // 2 + 5, np.uint16), ((6 << 20) // 4 - 3, np.float32)])
-def test_zeroed_pages(n, dtype):
+def test_huge_empty(n, dtype):
     """Zero-filled, the requested size and type, page aligned (huge-page aligned when big)."""
-    a = _zeroed_pages(n, dtype)
+    a = huge_empty(n, dtype)
     assert a.shape == (n,) and a.dtype == np.dtype(dtype) and a.flags.writeable and a.flags.c_contiguous
     assert not a.any()
     assert n == 0 or a.ctypes.data % mmap.PAGESIZE == 0  # (an empty view keeps its base's address)
