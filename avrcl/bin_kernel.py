@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .astlock import AST_LOCK
 from .errors import AvrclError, OpenCLUnavailable
 from .grid import Grid
 from .hostmem import huge_empty
@@ -124,7 +125,9 @@ class BinKernel:
         self.gather = max(nb) > _COUNT_MAX_BLOCKS
         opts = build_options({"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         # Its own kernel object: arguments are per object, and partitions may run at once.
-        self.kernel = cl.Kernel(build(self.rt, load_source(*_SOURCES), opts).program, "block_keys")
+        # Under AST_LOCK: pyopencl compiles Python for the kernel's argument setter.
+        with AST_LOCK:
+            self.kernel = cl.Kernel(build(self.rt, load_source(*_SOURCES), opts).program, "block_keys")
         self._nb = tuple(np.int32(x) for x in nb)
         self._keys = np.empty(0, self.key_dtype)
         self._keys2 = np.empty(0, self.key_dtype)

@@ -22,6 +22,11 @@ import numpy as np
 
 from .grid import BlockKey, Grid
 from .jobfile import JobSpec
+
+# At import, not on first use: a first import compiles the sources, and a worker
+# thread doing that beside another thread's parsing trips CPython 3.11's AST counter
+# (avrcl.astlock); the service imports this module under AST_LOCK.
+from .partition import open_partition, partition
 from .scene import Scene, features
 
 log = logging.getLogger(__name__)
@@ -93,7 +98,6 @@ def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
                      device: str | None = None) -> Any:
     from .errors import StoreError
-    from .partition import open_partition, partition
     from .readers import InputSpec
 
     out = partition_dir(job, level)
@@ -194,7 +198,6 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 
 def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
     """(level, block) pairs whose store files are not yet all valid, level 0 first."""
-    from .partition import open_partition
     from .store import StoreWriter
 
     done = StoreWriter.open(Path(job.output)).done_blocks()
@@ -457,7 +460,6 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
     chunk and the voxels' sums, not by the block (10^8 segments put up to ~10^7 in one
     block here).
     """
-    from .partition import open_partition
     from .store import pack_coefficients, write_block
 
     man = open_partition(partition_dir(job, level))

@@ -33,6 +33,8 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
+from avrcl.astlock import AST_LOCK
+
 log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------------------------
@@ -56,7 +58,8 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
             time.sleep(float(hooks["delay"]))
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
-    mod = importlib.import_module(pipeline)
+    with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
+        mod = importlib.import_module(pipeline)
     records = mod.voxelize_block(job, key)
     return list(records), time.perf_counter() - t0, os.getpid()
 

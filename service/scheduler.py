@@ -34,6 +34,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from avrcl.astlock import AST_LOCK
 from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
@@ -206,7 +207,8 @@ class Scheduler:
         except AvrclError as exc:
             self._finish(jid, JobState.FAILED, f"job no longer valid: {exc}")
             return
-        pipe = importlib.import_module(self.config.pipeline)
+        with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
+            pipe = importlib.import_module(self.config.pipeline)
 
         def on_progress(info: dict[str, Any]) -> None:
             self.live[jid] = dict(info)
