@@ -28,6 +28,7 @@ from .jobfile import JobSpec
 # (avrcl.astlock); the service imports this module under AST_LOCK.
 from .partition import open_partition, partition
 from .scene import Scene, features
+from .store import StoreWriter, pack_coefficients, write_block
 
 log = logging.getLogger(__name__)
 
@@ -167,7 +168,6 @@ def check_grid(grid: Grid) -> None:
 
 def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
     """Create the store skeleton (idempotent: an existing store with its blocks stays)."""
-    from .store import StoreWriter
 
     for grid in part.grids or (part.grid,):
         check_grid(grid)
@@ -198,7 +198,6 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 
 def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
     """(level, block) pairs whose store files are not yet all valid, level 0 first."""
-    from .store import StoreWriter
 
     done = StoreWriter.open(Path(job.output)).done_blocks()
     out = []
@@ -460,7 +459,6 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
     chunk and the voxels' sums, not by the block (10^8 segments put up to ~10^7 in one
     block here).
     """
-    from .store import pack_coefficients, write_block
 
     man = open_partition(partition_dir(job, level))
     info = man.block(key)
@@ -489,7 +487,6 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
 
 def commit_blocks(job: JobSpec, records: Iterable[Any]) -> None:
     """Record finished blocks in the store manifest (the single writer)."""
-    from .store import StoreWriter
 
     StoreWriter.open(Path(job.output)).commit(list(records))
 

@@ -107,6 +107,11 @@ class Scheduler:
                  owner: str | None = None, hooks: TestHooks | None = None) -> None:
         self.store = store
         self.config = config
+        # Loaded here, on the caller's thread, not first in a worker thread: a first
+        # import compiles sources, and that beside another thread's parsing trips
+        # CPython 3.11's AST counter (avrcl.astlock).
+        with AST_LOCK:
+            importlib.import_module(config.pipeline)
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.hooks = hooks if hooks is not None else TestHooks.from_env()
         self._executor = executor

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from avrcl.astlock import AST_LOCK
 from avrcl.segments import SEGMENT_DTYPE
 
 # ------------------------------------------------------------------------------------
@@ -45,8 +46,17 @@ class FakePartition:
 _CALLS = {"voxelize": 0}
 
 
+def _records(job: Any) -> int:
+    """Segments in the job's inputs. Under AST_LOCK: numpy parses .npy headers with
+    ast.literal_eval, and the service runs these fakes on several threads at once
+    (CPython 3.11's AST counter, avrcl.astlock; unguarded, this failed a block now
+    and then with "AST constructor recursion depth mismatch")."""
+    with AST_LOCK:
+        return sum(len(np.load(i.path, mmap_mode="r")) for i in job.inputs)
+
+
 def partition_job(job: Any, progress: Any = None) -> FakePartition:
-    n = sum(len(np.load(i.path, mmap_mode="r")) for i in job.inputs)
+    n = _records(job)
     nb = -(-job.grid.resolution // job.grid.block_size)
     blocks = tuple((x, y, z) for z in range(nb) for y in range(nb) for x in range(nb))
     wd = Path(job.workdir)
@@ -85,7 +95,7 @@ def block_name(key: Any) -> str:
 
 
 def block_bytes(job: Any, key: Any) -> bytes:
-    n = sum(len(np.load(i.path, mmap_mode="r")) for i in job.inputs)
+    n = _records(job)
     seed = hashlib.sha256(f"{tuple(key)}:{n}".encode()).digest()
     return seed * 64  # 2 KiB
 
