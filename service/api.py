@@ -36,6 +36,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from avrcl import __version__
+from avrcl.astlock import AST_LOCK
 from avrcl.errors import AvrclError, SceneError
 
 from .config import ServiceConfig
@@ -271,16 +272,20 @@ class _Previewer:
         with self._lock:
             if key in self._cache:
                 return self._cache[key]
-            try:
-                from avrcl.imageio import write_png
-                from avrcl.render import Renderer, RenderSettings
-                from avrcl.store import open_store
-            except ImportError as exc:
-                raise _NotYet(f"the renderer is not available in this installation ({exc})") from None
-            store = open_store(store_path)
-            if not store.blocks():
-                raise _NotYet("no block is in the store yet; try again when some are done")
-            renderer = Renderer(store)
+            # Under AST_LOCK: a first import compiles sources and building the renderer
+            # compiles pyopencl's Python, not beside the scheduler threads' parsing
+            # (CPython 3.11's AST counter, avrcl.astlock).
+            with AST_LOCK:
+                try:
+                    from avrcl.imageio import write_png
+                    from avrcl.render import Renderer, RenderSettings
+                    from avrcl.store import open_store
+                except ImportError as exc:
+                    raise _NotYet(f"the renderer is not available in this installation ({exc})") from None
+                store = open_store(store_path)
+                if not store.blocks():
+                    raise _NotYet("no block is in the store yet; try again when some are done")
+                renderer = Renderer(store)
             settings = RenderSettings()
             result = renderer.render(renderer.default_camera(settings, width, height), settings)
             with tempfile.TemporaryDirectory(prefix="avrcl-preview-") as d:
