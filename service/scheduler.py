@@ -212,8 +212,7 @@ class Scheduler:
         except AvrclError as exc:
             self._finish(jid, JobState.FAILED, f"job no longer valid: {exc}")
             return
-        with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
-            pipe = importlib.import_module(self.config.pipeline)
+        pipe = importlib.import_module(self.config.pipeline)  # loaded by __init__
 
         def on_progress(info: dict[str, Any]) -> None:
             self.live[jid] = dict(info)
