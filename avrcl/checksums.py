@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import zlib
 from collections.abc import Iterator
+from concurrent.futures import Executor, Future
 from typing import Protocol
 
 import xxhash
@@ -83,6 +84,55 @@ def file_checksum(path: str, kind: str) -> tuple[str, int]:
         h.update(part)  # xxhash and hashlib release the GIL on large buffers
         n += len(part)
     return tag(kind, h), n
+
+
+class StreamedChecksum:
+    """A file's checksum from the bytes its reader reads anyway, hashed on a thread.
+
+    The reader hands over each buffer it reads, in file order from the first byte, with
+    :meth:`feed`, and calls :meth:`wait` before it reuses one. :meth:`result` hashes
+    whatever the reader left unread (it stopped early, or skipped the data) and returns
+    what :func:`file_checksum` would. This spares the partition a second read of its
+    input: ~65 ms of CPU for 320 MB from the page cache, a tenth of the pass on 2
+    cores (benchmarks/bench_partition_variants.py).
+    """
+
+    def __init__(self, path: str, kind: str, pool: Executor) -> None:
+        self.path, self.kind = path, kind
+        self._pool = pool
+        self._h = new(kind)
+        self._pending: Future[None] | None = None
+        self.offset = 0  # bytes fed so far
+        self._done: tuple[str, int] | None = None
+
+    def feed(self, buf: bytes | memoryview) -> None:
+        """Hash ``buf``, the file's bytes at :attr:`offset`; it must stay unchanged
+        until the next :meth:`feed` or :meth:`wait`."""
+        if self._done is not None:
+            raise RuntimeError(f"{self.path}: checksum fed after its result")
+        self.wait()
+        self._pending = self._pool.submit(self._h.update, buf)
+        self.offset += len(buf)
+
+    def wait(self) -> None:
+        """Until the last buffer fed is hashed (its error, if any, is raised here)."""
+        if self._pending is not None:
+            p, self._pending = self._pending, None
+            p.result()
+
+    def result(self) -> tuple[str, int]:
+        """The recorded checksum and size of the whole file (the rest read here)."""
+        if self._done is None:
+            self.wait()
+            n = self.offset
+            buf = memoryview(bytearray(_BUFSIZE))
+            with open(self.path, "rb", buffering=0) as f:
+                f.seek(n)
+                while k := f.readinto(buf):
+                    self._h.update(buf[:k])
+                    n += k
+            self._done = (tag(self.kind, self._h), n)
+        return self._done
 
 
 def matches(path: str, recorded: str) -> bool:

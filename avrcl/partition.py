@@ -34,6 +34,7 @@ import time
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -48,7 +49,7 @@ from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .hostmem import huge_empty
 from .ocl import get_runtime
-from .readers import Chunk, InputSpec, read_chunks, valid_mask, validate_cols
+from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
 MANIFEST = "manifest.json"
@@ -1015,27 +1016,50 @@ def scan_bounds(
     inputs: Sequence[InputSpec],
     chunk_segments: int,
     skip_invalid: bool = False,
+    taps: Sequence[Tap | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """World-frame bounding box of the valid segments' ends (first pass)."""
+    """World-frame bounding box of the valid segments' ends (first pass); ``taps``: per
+    input, None or what to feed the bytes read (see :func:`avrcl.readers.read_chunks`)."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     buffers: list[np.ndarray] = []
-    for spec in inputs:
-        scratch: Counter[str] = Counter()  # counted for real in the main pass
-        for chunk in read_chunks(spec, chunk_segments, skip_invalid, scratch):
-            box = _fast_box(chunk.segments, buffers)
-            if box is not None:
-                lo = np.minimum(lo, box[0])
-                hi = np.maximum(hi, box[1])
-                continue
-            segs, c0, c1 = validate_cols(chunk, str(spec.path), None, None, skip_invalid, scratch)
-            if len(segs):
-                for c in (c0, c1):
-                    lo = np.minimum(lo, c.min(axis=1))
-                    hi = np.maximum(hi, c.max(axis=1))
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-read") as pool:
+        for spec, tap in zip(inputs, taps or [None] * len(inputs), strict=True):
+            # Skipped records are counted for real in the main pass.
+            with closing(_chunks(spec, chunk_segments, skip_invalid, Counter(), tap, pool)) as chunks:
+                lo, hi = _scan_box(chunks, str(spec.path), skip_invalid, buffers, lo, hi)
     if not np.all(np.isfinite(lo)):
         where = str(inputs[0].path) if inputs else "<no inputs>"
         raise InputError(where, None, "no valid segments in the inputs: cannot derive bounds")
+    return lo, hi
+
+
+def _chunks(spec: InputSpec, chunk_segments: int, skip_invalid: bool, skipped: Counter[str], tap: Tap | None,
+            pool: ThreadPoolExecutor) -> Iterator[Chunk]:
+    """The chunks of one input, read ahead on ``pool``'s thread where the format allows
+    (the next chunk is read, and its bytes hashed, while this one is worked on; each
+    chunk then stays valid until two more are read). ``skipped``: the reader's counts,
+    then updated on that thread: the caller's own counting needs another Counter."""
+    if spec.kind in TAPPED_KINDS:
+        return read_ahead(read_chunks(spec, chunk_segments, skip_invalid, skipped, tap, buffers=2), pool)
+    return read_chunks(spec, chunk_segments, skip_invalid, skipped)
+
+
+def _scan_box(chunks: Iterator[Chunk], path: str, skip_invalid: bool, buffers: list[np.ndarray],
+              lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``lo``, ``hi`` grown by the valid segments' ends in ``chunks``."""
+    scratch: Counter[str] = Counter()
+    for chunk in chunks:
+        box = _fast_box(chunk.segments, buffers)
+        if box is not None:
+            lo = np.minimum(lo, box[0])
+            hi = np.maximum(hi, box[1])
+            continue
+        segs, c0, c1 = validate_cols(chunk, path, None, None, skip_invalid, scratch)
+        if len(segs):
+            for c in (c0, c1):
+                lo = np.minimum(lo, c.min(axis=1))
+                hi = np.maximum(hi, c.max(axis=1))
     return lo, hi
 
 
@@ -1092,19 +1116,29 @@ def partition(
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
     report = PartitionReport()
-    # The inputs' hashes from the start, on a thread (xxhash releases the GIL): they
-    # overlap the bounds pass too.
-    hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash")
-    digests: list[Future[tuple[str, int]]] = [
-        hasher.submit(checksums.file_checksum, str(s.path), checksums.INPUT_KIND) for s in specs
-    ]
+    # The inputs' hashes on threads (xxhash releases the GIL). A .npy input is hashed
+    # from the chunks its first pass reads (no second read); other formats are read
+    # once more from the start, overlapping the passes. A thread for the chunks and
+    # one per other input, so that neither waits behind the other.
+    untapped = [s.kind not in TAPPED_KINDS for s in specs]
+    hasher = ThreadPoolExecutor(max_workers=1 + sum(untapped), thread_name_prefix="avrcl-hash")
+    taps: list[checksums.StreamedChecksum | None] = []
+    digests: list[Callable[[], tuple[str, int]]] = []
+    for s, other in zip(specs, untapped, strict=True):
+        if other:
+            taps.append(None)
+            digests.append(hasher.submit(checksums.file_checksum, str(s.path), checksums.INPUT_KIND).result)
+        else:
+            taps.append(checksums.StreamedChecksum(str(s.path), checksums.INPUT_KIND, hasher))
+            digests.append(taps[-1].result)
     try:
         if isinstance(grid_or_resolution, Grid):
             grid = grid_or_resolution
             lo, hi = (grid.lo, grid.hi) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
         else:
             if bounds is None:
-                lo, hi = scan_bounds(specs, chunk_segments, skip_invalid)
+                lo, hi = scan_bounds(specs, chunk_segments, skip_invalid, taps)
+                taps = [None] * len(specs)  # fed
                 report.bounds_pass = True
             else:
                 lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
@@ -1128,6 +1162,8 @@ def partition(
             fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), _FLUSH_SEGMENTS_MAX)
             writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
             appender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-append")
+            reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-read")
+            chunks: Iterator[Chunk] | None = None
             try:
                 binner = _ChunkBinner(grid, lo, hi, kernel)
                 if kernel is not None:
@@ -1138,11 +1174,13 @@ def partition(
                 # chunk in flight, so each of the binner's two buffers is free when
                 # reused.
                 appending: Future[None] | None = None
-                for spec in specs:
+                for spec, tap in zip(specs, taps, strict=True):
                     skipped: Counter[str] = Counter()
                     read0, written0 = report.segments_read, report.segments_written
                     path = str(spec.path)
-                    for chunk in read_chunks(spec, chunk_segments, skip_invalid, skipped):
+                    read_skipped: Counter[str] = Counter()  # the reader's, on its thread
+                    chunks = _chunks(spec, chunk_segments, skip_invalid, read_skipped, tap, reader)
+                    for chunk in chunks:
                         report.segments_read += len(chunk.segments)
                         try:
                             n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
@@ -1164,6 +1202,7 @@ def partition(
                         done += len(chunk.segments)
                         if progress is not None:
                             progress("partition", done, None)
+                    skipped.update(read_skipped)
                     report.per_input.append(
                         {
                             "path": path,
@@ -1178,15 +1217,19 @@ def partition(
                     appending.result()
                 del binner
                 appender.shutdown(wait=True)
+                reader.shutdown(wait=True)
                 blocks = writer.close(fsync)
             except BaseException:
+                if chunks is not None:
+                    chunks.close()  # type: ignore[attr-defined]  # a generator: its file, its read ahead
+                reader.shutdown(wait=True, cancel_futures=True)
                 appender.shutdown(wait=True, cancel_futures=True)  # before its files close
                 writer.abort()  # close the files and the sync thread
                 raise
             report.flushes, report.file_opens = writer.flushes, writer.opens
             input_info = []
-            for spec, fut in zip(specs, digests, strict=True):
-                digest, size = fut.result()
+            for spec, digest_of in zip(specs, digests, strict=True):
+                digest, size = digest_of()
                 input_info.append(
                     {
                         "path": os.path.abspath(spec.path),

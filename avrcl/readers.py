@@ -24,9 +24,10 @@ import zipfile
 import zlib
 from collections import Counter
 from collections.abc import Iterator
+from concurrent.futures import Executor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any, BinaryIO, Protocol
 
 import numpy as np
 
@@ -66,6 +67,15 @@ FORMATS = {
 }
 
 DEFAULT_CHUNK_SEGMENTS = 1 << 16
+
+
+class Tap(Protocol):
+    """What a reader hands the bytes it reads to (:class:`avrcl.checksums.StreamedChecksum`):
+    ``feed(buf)`` in file order from the first byte, ``buf`` unchanged until the next
+    ``feed`` or ``wait``; ``wait()`` before the reader reuses a buffer."""
+
+    def feed(self, buf: bytes | memoryview, /) -> None: ...
+    def wait(self) -> None: ...
 
 
 @dataclass(frozen=True)
@@ -224,16 +234,23 @@ def read_npy_segments(
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
     skip_invalid: bool = False,
     skipped: Counter[str] | None = None,
+    tap: Tap | None = None,
+    buffers: int = 1,
 ) -> Iterator[Chunk]:
     """Chunks of a native ``.npy`` segment file (structured records, see docs).
 
-    The chunk's array is reused by the next chunk: copy what you keep.
+    The chunks' arrays are ``buffers`` buffers used in turn: a chunk is valid until
+    ``buffers`` more have been read (with 2, a consumer may read the next chunk ahead,
+    :func:`read_ahead`); copy what you keep. ``tap``: given the file's bytes as they
+    are read, in order from the first (see :class:`Tap`).
     """
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
     with open(path, "rb") as fp:
         shape, _fortran, dt = _read_npy_header(fp, path)
         start = fp.tell()
+        if tap is not None:
+            tap.feed(os.pread(fp.fileno(), start, 0))
         if len(shape) != 1:
             raise InputError(path, None, f"expected a 1-D array of records, got shape {shape}")
         n = int(shape[0])
@@ -264,12 +281,20 @@ def read_npy_segments(
         cs = max(1, int(chunk_segments))
         # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
         # in ten times faster than 4 KiB pages): avrcl.hostmem.
-        raw = huge_empty(min(cs, max(n, 1)), dt)
-        out = raw if native else huge_empty(len(raw), SEGMENT_DTYPE)
+        nbuf = max(1, int(buffers))
+        raws = [huge_empty(min(cs, max(n, 1)), dt) for _ in range(min(nbuf, -(-n // cs) or 1))]
+        outs = raws if native else [huge_empty(len(raws[0]), SEGMENT_DTYPE) for _ in raws]
         done = 0
+        turn = 0
         while done < n:
             k = min(cs, n - done)
+            raw, out = raws[turn], outs[turn]
+            turn = (turn + 1) % len(raws)
+            if tap is not None:
+                tap.wait()  # done with the buffer's last contents
             got = _read_exact(fp, memoryview(raw[:k].view(np.uint8)))
+            if tap is not None and got:
+                tap.feed(memoryview(raw.view(np.uint8))[:got])
             # An error found in a chunk is raised after the records before it have been
             # yielded: a consumer then meets the file's first bad record first, whatever
             # the chunk size.
@@ -885,25 +910,66 @@ _READERS = {
 }
 
 
+#: Formats whose reader reads the whole file in order and can feed a :class:`Tap`.
+TAPPED_KINDS = frozenset({"segments"})
+
+
 def read_chunks(
     spec: InputSpec,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
     skip_invalid: bool = False,
     skipped: Counter[str] | None = None,
+    tap: Tap | None = None,
+    buffers: int = 1,
 ) -> Iterator[Chunk]:
     """Chunks of any supported file, the format chosen by :attr:`InputSpec.kind`.
 
     Chunks are not validated record by record: pass them through :func:`validate`.
+    For a format in :data:`TAPPED_KINDS` only: ``tap``, fed the bytes read, and
+    ``buffers``, chunk buffers used in turn (see :func:`read_npy_segments`); other
+    readers reuse theirs from chunk to chunk.
     """
     _check_spec(spec)
     path = str(spec.path)
     reader = _READERS[spec.kind]
+    if (tap is not None or buffers != 1) and spec.kind not in TAPPED_KINDS:
+        raise ValueError(f"{path}: the {spec.kind} reader takes neither a tap nor buffers")
     if not os.path.isfile(path):
         raise InputError(path, None, "no such file")
     try:
-        yield from reader(spec, chunk_segments, skip_invalid, skipped)
+        if spec.kind in TAPPED_KINDS:
+            yield from read_npy_segments(spec, chunk_segments, skip_invalid, skipped, tap, buffers)
+        else:
+            yield from reader(spec, chunk_segments, skip_invalid, skipped)
     except OSError as exc:
         raise InputError(path, None, f"cannot read: {exc}") from exc
+
+
+_END = object()
+
+
+def read_ahead(chunks: Iterator[Chunk], pool: Executor) -> Iterator[Chunk]:
+    """``chunks``, each read on ``pool``'s thread while the caller works on the one
+    before: reading then overlaps the caller's work (the reader must keep two buffers
+    in turn, ``buffers=2``). Errors surface in order, when their chunk is asked for."""
+    nxt = pool.submit(next, chunks, _END)
+    try:
+        while True:
+            item = nxt.result()
+            if item is _END:
+                return
+            nxt = pool.submit(next, chunks, _END)
+            yield item
+    finally:
+        # Not while the thread is inside the generator: closing it then would raise.
+        if not nxt.cancel():
+            try:
+                nxt.result()
+            except BaseException:  # noqa: BLE001 (the caller's own error is on its way)
+                pass
+        close = getattr(chunks, "close", None)
+        if close is not None:
+            close()
 
 
 def validate(

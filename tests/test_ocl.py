@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 
@@ -11,6 +12,7 @@ import pytest
 
 from avrcl.errors import KernelBuildError, OpenCLUnavailable
 from avrcl.ocl import build, build_kernels, build_options, kernel_dir, load_source, select_device
+from avrcl.ocl.program import BINARY_CACHE
 
 pytestmark = pytest.mark.opencl
 
@@ -61,23 +63,45 @@ def test_second_build_hits_cache(rt):
 
 
 def test_cache_is_shared_across_processes(rt, tmp_path):
-    """A second process building the same program is served by the ICD's cache."""
+    """A second process building the same program is served from a cache: on PoCL, the
+    program's binary kept under $POCL_CACHE_DIR; a damaged or missing binary falls back
+    to PoCL's own cache and is written again. Each process runs the kernel it got."""
     tag = f"x{os.getpid()}_{np.random.default_rng().integers(1 << 62)}"
     code = (
+        "import numpy as np, pyopencl as cl\n"
         "from avrcl.ocl import get_runtime, build, load_source, build_options\n"
         f"src = load_source('axpy.cl') + '\\n__kernel void {tag}(__global float *a) {{ a[0] = 2.0f; }}\\n'\n"
-        "b = build(get_runtime(), src, build_options({}))\n"
+        "rt = get_runtime()\n"
+        "b = build(rt, src, build_options({}))\n"
+        "y = np.arange(5, dtype=np.float32)\n"
+        "yb = cl.Buffer(rt.context, cl.mem_flags.READ_WRITE | cl.mem_flags.COPY_HOST_PTR, hostbuf=y)\n"
+        "xb = cl.Buffer(rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=np.ones(5, np.float32))\n"
+        "cl.Kernel(b.program, 'axpy')(rt.queue, (5,), None, np.float32(3), xb, yb, np.uint32(5))\n"
+        "cl.enqueue_copy(rt.queue, y, yb)\n"
+        "assert y.tolist() == [3, 4, 5, 6, 7], y\n"
         "print(b.info.cache_hit, b.info.how, b.info.seconds, sep='|')\n"
     )
     env = dict(os.environ)
     env["POCL_CACHE_DIR"] = str(tmp_path / "pocl")
-    outs = [subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
-            for _ in range(2)]
-    first, second = (o.strip().split('|') for o in outs)
+
+    def run() -> list[str]:
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip().splitlines()[-1].split("|")
+
+    first, second = run(), run()
     if not rt.info.is_pocl:
         pytest.xfail("cross-process cache detection is checked on PoCL only")
-    assert first[0] == "False" and first[1] == "pocl compile"
-    assert second[0] == "True" and second[1] == "pocl cache"
+    assert first[:2] == ["False", "pocl compile"]
+    assert second[:2] == ["True", "binary cache"]
+    binaries = list((tmp_path / "pocl" / BINARY_CACHE).glob("*.bin"))
+    assert len(binaries) == 1
+    binaries[0].write_bytes(b"not a program binary")
+    assert run()[:2] == ["True", "pocl cache"]  # refused, rebuilt, written again
+    assert run()[:2] == ["True", "binary cache"]
+    shutil.rmtree(tmp_path / "pocl" / BINARY_CACHE)
+    assert run()[:2] == ["True", "pocl cache"]
+    assert run()[:2] == ["True", "binary cache"]
 
 
 def test_build_error_carries_log(rt):

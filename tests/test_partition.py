@@ -186,6 +186,31 @@ def test_bounds_pass_and_given_grid(tmp_path: Path) -> None:
     assert m2.grid == g and m2.report.copies_written >= 999
 
 
+@pytest.mark.parametrize("bounds_pass", [True, False])
+def test_input_checksums_whichever_pass_reads_first(tmp_path: Path, bounds_pass: bool) -> None:
+    # .npy inputs are hashed from the chunks their first pass reads (the bounds pass
+    # when there is one); other formats by a read of their own. Each digest is the
+    # file's, and skipped records read ahead on a thread are counted once.
+    from avrcl import checksums
+    from avrcl.readers import TRUNCATED, write_npz_polylines
+
+    rng = np.random.default_rng(16)
+    a, _ = _write_inputs(tmp_path, rng, 3001, "a.npy")
+    b, segs_b = _write_inputs(tmp_path, rng, 777, "b.npy")
+    data = b.read_bytes()
+    b.write_bytes(data[: len(data) - 2 * 32 - 7])  # truncated: 2 records and a partial one short
+    pts = rng.random((9, 3)).astype(np.float32)
+    c = tmp_path / "c.npz"
+    write_npz_polylines(c, pts, np.array([0, 4, 9]), radius=np.full(9, 0.01, np.float32))
+    m = partition([a, b, c], tmp_path / "out", 16, 4, 8 << 20, 8, skip_invalid=True,
+                  bounds=None if bounds_pass else ((0, 0, 0), (1, 1, 1)))
+    assert m.report.bounds_pass is bounds_pass
+    for f, info in zip((a, b, c), json.loads((tmp_path / "out" / "manifest.json").read_text())["inputs"], strict=True):
+        assert (info["digest"], info["bytes"]) == checksums.file_checksum(str(f), checksums.INPUT_KIND)
+    assert m.report.per_input[1]["skipped"] == {TRUNCATED: 3}
+    assert m.report.segments_read == 3001 + 774 + 7
+
+
 def test_bad_input_strict_and_skipped(tmp_path: Path) -> None:
     rng = np.random.default_rng(7)
     path, segs = _write_inputs(tmp_path, rng, 300)

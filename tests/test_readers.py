@@ -21,6 +21,7 @@ from avrcl.readers import (
     ZERO_LENGTH,
     Chunk,
     InputSpec,
+    read_ahead,
     read_chunks,
     validate,
     write_npz_polylines,
@@ -138,6 +139,117 @@ def test_npy_chunk_errors_come_after_the_records_before_them(tmp_path: Path, chu
             seen.extend(range(c.first, c.first + len(c.segments)))
     assert ei.value.record == 6 and "material" in ei.value.reason
     assert seen == list(range(6))
+
+
+# --------------------------------------------------------------------------- taps, buffers, read-ahead
+
+
+def _tapped(path: Path, chunk: int, skip: bool = False, **kw: object) -> tuple[list[np.ndarray], tuple[str, int]]:
+    """Chunks read with a StreamedChecksum fed, and its result."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from avrcl import checksums
+
+    with ThreadPoolExecutor(1) as pool:
+        tap = checksums.StreamedChecksum(str(path), checksums.INPUT_KIND, pool)
+        parts = [c.segments.copy() for c in read_chunks(InputSpec(path), chunk, skip, Counter(), tap, **kw)]  # type: ignore[arg-type]
+        return parts, tap.result()
+
+
+@pytest.mark.parametrize("n, chunk", [(0, 4), (1, 4), (37, 5), (64, 64), (300, 7)])
+def test_tap_gets_every_byte_of_the_file(tmp_path: Path, n: int, chunk: int) -> None:
+    from avrcl import checksums
+
+    segs = _random_segments(np.random.default_rng(n), n)
+    np.save(tmp_path / "s.npy", segs)
+    parts, digest = _tapped(tmp_path / "s.npy", chunk, buffers=2)
+    assert digest == checksums.file_checksum(str(tmp_path / "s.npy"), checksums.INPUT_KIND)
+    got = np.concatenate(parts) if parts else np.zeros(0, SEGMENT_DTYPE)
+    assert got.tobytes() == segs.tobytes()
+
+
+def test_tap_completes_what_the_reader_left_unread(tmp_path: Path) -> None:
+    # A wrong dtype skipped (the data never read), a non-native dtype (converted after
+    # the bytes were fed), a truncated file skipped (a partial record left unread): the
+    # checksum is still the whole file's.
+    from avrcl import checksums
+
+    bad = np.zeros(6, [("p0", "<i4", 3), ("p1", "<f4", 3), ("radius", "<f4")])
+    np.save(tmp_path / "i.npy", bad)
+    other = np.zeros(11, [("radius", ">f8"), ("p1", "<f8", 3), ("p0", "<f8", 3)])
+    other["p1"] = 1
+    np.save(tmp_path / "o.npy", other)
+    segs = _random_segments(np.random.default_rng(2), 20)
+    np.save(tmp_path / "t.npy", segs)
+    data = (tmp_path / "t.npy").read_bytes()
+    (tmp_path / "t.npy").write_bytes(data[: len(data) - 3 * 32 - 5])
+    for name in ("i.npy", "o.npy", "t.npy"):
+        _parts, digest = _tapped(tmp_path / name, 4, skip=True)
+        assert digest == checksums.file_checksum(str(tmp_path / name), checksums.INPUT_KIND), name
+
+
+def test_streamed_checksum_is_fed_once() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    from avrcl import checksums
+
+    with ThreadPoolExecutor(1) as pool:
+        tap = checksums.StreamedChecksum("/dev/null", checksums.INPUT_KIND, pool)
+        tap.feed(b"abc")
+        assert tap.result() == (checksums.tag(checksums.INPUT_KIND, _xxh3_128(b"abc")), 3)
+        with pytest.raises(RuntimeError, match="after its result"):
+            tap.feed(b"d")
+
+
+def _xxh3_128(data: bytes):  # type: ignore[no-untyped-def]
+    import xxhash
+
+    return xxhash.xxh3_128(data)
+
+
+def test_two_buffers_keep_a_chunk_until_two_more_are_read(tmp_path: Path) -> None:
+    segs = _random_segments(np.random.default_rng(5), 40)
+    np.save(tmp_path / "s.npy", segs)
+    it = read_chunks(InputSpec(tmp_path / "s.npy"), 10, buffers=2)
+    a = next(it)
+    b = next(it)
+    assert a.segments.tobytes() == segs[:10].tobytes()  # intact after the next read
+    assert not np.shares_memory(a.segments, b.segments)
+    c = next(it)
+    assert np.shares_memory(a.segments, c.segments)  # reused by the one after
+    it.close()
+
+
+def test_taps_and_buffers_only_where_the_reader_can(tmp_path: Path) -> None:
+    pts = np.random.default_rng(0).random((7, 3)).astype(np.float32)
+    write_npz_polylines(tmp_path / "l.npz", pts, np.array([0, 3, 7]))
+    with pytest.raises(ValueError, match="neither a tap nor buffers"):
+        list(read_chunks(InputSpec(tmp_path / "l.npz"), 4, buffers=2))
+
+
+@pytest.mark.parametrize("chunk", [2, 5, 1000])
+def test_read_ahead_gives_the_same_chunks_and_errors_in_order(tmp_path: Path, chunk: int) -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    a = np.zeros(9, [("p0", "<f4", 3), ("p1", "<f4", 3), ("radius", "<f4"), ("type", "<i4"), ("material", "<i4")])
+    a["p1"] = 1
+    a["radius"] = 1
+    a["material"][6] = -5
+    np.save(tmp_path / "m.npy", a)
+    seen = []
+    with ThreadPoolExecutor(1) as pool, pytest.raises(InputError) as ei:
+        for c in read_ahead(read_chunks(InputSpec(tmp_path / "m.npy"), chunk, buffers=2), pool):
+            seen.extend(range(c.first, c.first + len(c.segments)))
+    assert ei.value.record == 6 and seen == list(range(6))
+    segs = _random_segments(np.random.default_rng(6), 50)
+    np.save(tmp_path / "s.npy", segs)
+    with ThreadPoolExecutor(1) as pool:
+        got = [c.segments.copy() for c in read_ahead(read_chunks(InputSpec(tmp_path / "s.npy"), chunk, buffers=2), pool)]
+        assert np.concatenate(got).tobytes() == segs.tobytes()
+        # Left early: the read ahead finishes and the reader is closed.
+        it = read_ahead(read_chunks(InputSpec(tmp_path / "s.npy"), chunk, buffers=2), pool)
+        next(it)
+        it.close()
 
 
 # --------------------------------------------------------------------------- validate

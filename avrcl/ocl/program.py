@@ -4,10 +4,14 @@ Sources live in the top-level ``kernels/`` folder, installed as ``avrcl/kernels`
 A program is the concatenation of one or more ``.cl`` files (concatenated rather than
 ``#include``d so that PoCL's cache key, a hash of the source text, sees every change).
 
-Caching across processes is the ICD's own: PoCL keeps compiled programs under
-``$POCL_CACHE_DIR`` (set per node by :func:`avrcl.ocl.device.ensure_pocl_cache_dir`),
-and pyopencl keeps a binary cache for other ICDs. Within a process, each
-(source, options, device) is built once and reused.
+Caching across processes: PoCL keeps compiled programs under ``$POCL_CACHE_DIR`` (set
+per node by :func:`avrcl.ocl.device.ensure_pocl_cache_dir`), and pyopencl keeps a
+binary cache for other ICDs. On PoCL, each program's binary is also kept, in
+``$POCL_CACHE_DIR/pyopencl-binaries``: a program made from its binary took 4-9 ms
+here, against 26-38 ms through PoCL's own cache (which hashes and reloads the
+source's bitcode), and the binning kernel's build sits on the partition's critical
+path.
+Within a process, each (source, options, device) is built once and reused.
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
@@ -24,6 +29,9 @@ from ..errors import KernelBuildError
 from .device import Runtime
 
 log = logging.getLogger(__name__)
+
+# Program binaries, under $POCL_CACHE_DIR (per node or worker, as PoCL's cache is).
+BINARY_CACHE = "pyopencl-binaries"
 
 
 def kernel_dir() -> Path:
@@ -67,7 +75,7 @@ class BuildInfo:
 
     seconds: float
     cache_hit: bool
-    how: str  # "in-process", "pocl cache", "pocl compile", "pyopencl cache", "compile"
+    how: str  # "in-process", "binary cache", "pocl cache", "pocl compile", "pyopencl cache", "compile"
 
 
 @dataclass
@@ -86,30 +94,94 @@ def _pocl_entries() -> set[tuple[str, int]]:
     root = os.environ.get("POCL_CACHE_DIR")
     if not root or not os.path.isdir(root):
         return set()
-    return {(sub.name, sub.stat().st_mtime_ns) for sub in os.scandir(root) if sub.is_dir()}
+    return {(sub.name, sub.stat().st_mtime_ns) for sub in os.scandir(root)
+            if sub.is_dir() and sub.name != BINARY_CACHE}
+
+
+def _binary_path(rt: Runtime, source: str, options: list[str]) -> Path | None:
+    """Where the program's binary is kept: ``$POCL_CACHE_DIR/pyopencl-binaries/<key>``,
+    the key a hash of the source, the options and everything that identifies the
+    compiler (platform and device names and versions, driver, pyopencl)."""
+    import pyopencl as cl
+
+    root = os.environ.get("POCL_CACHE_DIR")
+    if not root:
+        return None
+    d, p = rt.device, rt.device.platform
+    ident = [source, *options, p.vendor, p.name, p.version, d.vendor, d.name, d.version, d.driver_version,
+             cl.VERSION_TEXT]
+    h = hashlib.sha256("\0".join(ident).encode()).hexdigest()
+    return Path(root) / BINARY_CACHE / f"{h}.bin"
+
+
+def _from_binary(rt: Runtime, path: Path | None, options: list[str]) -> object | None:
+    """The program made from its kept binary, or None (none kept, or the ICD refused
+    it: a damaged or stale file, removed so the next build replaces it)."""
+    import pyopencl as cl
+
+    if path is None:
+        return None
+    try:
+        binary = path.read_bytes()
+    except OSError:
+        return None
+    try:
+        return cl.Program(rt.context, [rt.device], [binary]).build(options=options)
+    except (cl.Error, ValueError) as exc:
+        log.warning("OpenCL program binary %s refused (%s); building from source", path, exc)
+        path.unlink(missing_ok=True)
+        return None
+
+
+def _keep_binary(prg: object, path: Path | None) -> None:
+    """Write the program's binary for the next process (atomically: a concurrent reader
+    sees the whole file or none; failures only cost the next process a rebuild)."""
+    if path is None:
+        return
+    try:
+        binary = prg.binaries[0]  # type: ignore[attr-defined]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_bytes(binary)
+        os.replace(tmp, path)
+    except Exception as exc:  # noqa: BLE001 (a cache: never fatal)
+        log.warning("could not keep the OpenCL program binary %s: %s", path, exc)
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:
-    """Build ``source`` for ``rt``'s device once per process; report time and cache use."""
+    """Build ``source`` for ``rt``'s device once per process; report time and cache use.
+
+    On PoCL the program's binary is kept under ``$POCL_CACHE_DIR`` and later
+    processes make the program from it (see the module's doc): pyopencl's own binary
+    cache would do this, but it defeats PoCL's cache on every miss (it appends a
+    random constant to the source) and, in pyopencl 2026.1, raises ``KeyError`` on
+    a damaged entry instead of rebuilding.
+    """
     import pyopencl as cl
 
     key = (hashlib.sha256(source.encode()).hexdigest(), tuple(options), rt.device.int_ptr)
     if key in _memo:
         return Built(_memo[key], BuildInfo(0.0, True, "in-process"))
     pocl = rt.info.is_pocl
-    before = _pocl_entries() if pocl else set()
     t0 = time.perf_counter()
-    try:
-        prg = cl.Program(rt.context, source).build(options=options)
-    except cl.RuntimeError as exc:  # build failures carry the compiler log
-        raise KernelBuildError(f"OpenCL build failed with options {options}:\n{exc}") from exc
-    seconds = time.perf_counter() - t0
-    if pocl:
-        hit = not (_pocl_entries() - before)
-        how = "pocl cache" if hit else "pocl compile"
+    path = _binary_path(rt, source, options) if pocl else None
+    prg = _from_binary(rt, path, options)
+    if prg is not None:
+        hit, how = True, "binary cache"
     else:
-        hit = bool(getattr(prg, "_build_duration_info", (None, False))[1])
-        how = "pyopencl cache" if hit else "compile"
+        before = _pocl_entries() if pocl else set()
+        try:
+            prg = cl.Program(rt.context, source).build(options=options)
+        except cl.RuntimeError as exc:  # build failures carry the compiler log
+            raise KernelBuildError(f"OpenCL build failed with options {options}:\n{exc}") from exc
+        if pocl:
+            hit = not (_pocl_entries() - before)
+            how = "pocl cache" if hit else "pocl compile"
+            _keep_binary(prg, path)
+        else:
+            hit = bool(getattr(prg, "_build_duration_info", (None, False))[1])
+            how = "pyopencl cache" if hit else "compile"
+    seconds = time.perf_counter() - t0
     info = BuildInfo(seconds, hit, how)
     log.info("built OpenCL program in %.3f s (%s) with %s", seconds, how, " ".join(options))
     _memo[key] = prg
