@@ -129,8 +129,10 @@ class BinKernel:
         with AST_LOCK:
             self.kernel = cl.Kernel(build(self.rt, load_source(*_SOURCES), opts).program, "block_keys")
         self._nb = tuple(np.int32(x) for x in nb)
-        self._keys = np.empty(0, self.key_dtype)
-        self._keys2 = np.empty(0, self.key_dtype)
+        # Two sets of host outputs used in turn: one call's keys stay valid while the
+        # next call runs (the partition computes them a chunk ahead, on its reading thread).
+        self._outs = [(np.empty(0, self.key_dtype), np.empty(0, self.key_dtype)) for _ in range(2)]
+        self._turn = 0
         self._dev_keys: Any = None
         self._dev_keys2: Any = None
         self._dev_n = 0
@@ -140,8 +142,9 @@ class BinKernel:
 
     def keys(self, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(key, key2)`` of ``segs`` (contiguous SEGMENT_DTYPE records; see
-        ``kernels/bin.cl``), in buffers reused by the next call. A failure of the
-        device (out of resources, say) raises :class:`OpenCLUnavailable`."""
+        ``kernels/bin.cl``), in buffers reused by the next call but one. A failure of
+        the device (out of resources, say) raises :class:`OpenCLUnavailable`. One
+        thread at a time."""
         import pyopencl as cl
 
         try:
@@ -155,8 +158,10 @@ class BinKernel:
         n = len(segs)
         if segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
             raise ValueError("BinKernel.keys takes contiguous SEGMENT_DTYPE records")
+        t = self._turn
         if n == 0:
-            return self._keys[:0], self._keys2[:0]
+            return self._outs[t][0][:0], self._outs[t][1][:0]
+        self._turn = 1 - t
         items = -(-n // _LANES)
         glob = -(-items // _GROUP) * _GROUP
         if glob * _LANES > self._dev_n:
@@ -164,8 +169,8 @@ class BinKernel:
             nbytes = self._dev_n * self.key_dtype.itemsize
             self._dev_keys = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, nbytes)
             self._dev_keys2 = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, nbytes)
-            self._keys = huge_empty(self._dev_n, self.key_dtype)
-            self._keys2 = huge_empty(self._dev_n, self.key_dtype)
+        if len(self._outs[t][0]) < n:
+            self._outs[t] = (huge_empty(self._dev_n, self.key_dtype), huge_empty(self._dev_n, self.key_dtype))
         # The records as they are when aligned as the device asks (the readers' buffers
         # are: avrcl.readers.aligned_empty): a buffer made on the host's memory once
         # the chunk is read (zero-copy on CPU devices, one upload elsewhere), released
@@ -183,7 +188,7 @@ class BinKernel:
                     self._dev_keys, self._dev_keys2]
             self.kernel.set_args(*args)
             ev = cl.enqueue_nd_range_kernel(self.rt.queue, self.kernel, (glob,), (_GROUP,))
-            out, out2 = self._keys[:n], self._keys2[:n]
+            out, out2 = self._outs[t][0][:n], self._outs[t][1][:n]
             cl.enqueue_copy(self.rt.queue, out2, self._dev_keys2, wait_for=[ev], is_blocking=False)
             cl.enqueue_copy(self.rt.queue, out, self._dev_keys, wait_for=[ev], is_blocking=True)
         finally:

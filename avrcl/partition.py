@@ -30,6 +30,7 @@ import os
 import shutil
 import sys
 import tempfile
+import threading
 import time
 from collections import Counter, OrderedDict, deque
 from collections.abc import Callable, Iterator, Sequence
@@ -47,7 +48,7 @@ from . import checksums
 from .bin_kernel import BinKernel
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid
-from .hostmem import huge_empty
+from .hostmem import PAGE, huge_empty
 from .ocl import get_runtime
 from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
@@ -57,7 +58,7 @@ BLOCK_DIR = "blocks"
 FORMAT_NAME = "avrcl-partition"
 FORMAT_VERSION = 1
 DEFAULT_MEMORY_CAP = 1 << 30
-DEFAULT_MAX_OPEN_FILES = 64
+DEFAULT_MAX_OPEN_FILES = 256  # as a job file's resources.max_open_files
 
 # Working bytes per input segment of a chunk while it is binned (raw record, float64
 # block coordinates of both ends, integer indices, copy lists, the validated copy);
@@ -597,6 +598,26 @@ class _BlockWriter:
         self.handles[bid] = f
         return f
 
+    def hash_runs(self, recs: np.ndarray, blocks: np.ndarray, starts: np.ndarray) -> None:
+        """Checksum the runs :meth:`add_runs` will append (called first, in chunk order).
+
+        Each block's bytes are hashed in the order they are appended: its run of each
+        chunk, chunk after chunk, whatever the buffering. Done by the binning thread
+        just after the runs are gathered (cache-hot) and not by the writer's: the
+        writer thread was the pass's bottleneck, busy from the first chunk to the
+        last (benchmarks/bench_partition_variants.py --threads).
+        """
+        if len(recs) == 0:
+            return
+        raw = recs.view(np.uint8)
+        sz = SEGMENT_DTYPE.itemsize
+        ends = np.append(starts[1:], len(recs))
+        for blk, a, b in zip(blocks.tolist(), starts.tolist(), ends.tolist(), strict=True):
+            h = self.hashes.get(blk)
+            if h is None:
+                h = self.hashes[blk] = checksums.new(checksums.BLOCK_KIND)
+            h.update(raw[a * sz : b * sz])
+
     def add_runs(self, recs: np.ndarray, blocks: np.ndarray, starts: np.ndarray, per_run: Any) -> None:
         """Append ``recs[starts[i]:starts[i+1]]`` (the last to the end) to ``blocks[i]``;
         ``per_run[i]``: its copies per line type (an int64 array indexed by type)."""
@@ -644,13 +665,7 @@ class _BlockWriter:
         if not arrays:
             return
         views = arrays  # uint8 views of records
-        h = self.hashes.get(blk)
-        if h is None:
-            h = self.hashes[blk] = checksums.new(checksums.BLOCK_KIND)
-        total = 0
-        for v in views:
-            h.update(v)
-            total += len(v)
+        total = sum(len(v) for v in views)
         fd = self._handle(blk).fileno()
         for i in range(0, len(views), _IOV_MAX):
             part = views[i : i + _IOV_MAX]
@@ -770,25 +785,37 @@ class _ChunkBinner:
     in each key gives the counts per line type of each block from the runs' lengths.
     """
 
-    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, kernel: Any = None) -> None:
+    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, kernel: Any = None, reserve: int = 0) -> None:
         self.grid = grid
         self.binner = _Binner(grid)
-        self.kernel = kernel
+        self.kernel: Any = None
         self.lo, self.hi = lo, hi
         self.bounds32 = _bounds32(lo, hi)
         self.key_dtype = np.dtype(np.uint32 if self.binner.n_blocks <= (1 << 16) - 2 else np.uint64)
         # Keys of invalid rows: block bits all set (no block has that number).
         self.drop_block = (1 << 16) - 1 if self.key_dtype == np.uint32 else (1 << 48) - 1
         self.drop_key = self.key_dtype.type(self.drop_block << 16)
-        if kernel is not None and kernel.key_dtype != self.key_dtype:
-            raise ValueError("the kernel's keys do not match the grid's")
+        if kernel is not None:
+            self.use(kernel)
         # Two output buffers used in turn: the writer thread appends one chunk's copies
-        # while the next chunk is binned into the other.
+        # while the next chunk is binned into the other. ``reserve`` segments (and a
+        # sixteenth more for second copies) are made and faulted in now, ahead of the
+        # pass (a first write to fresh pages is several times slower than a reuse).
         self._outs = [np.empty(0, dtype=SEGMENT_DTYPE), np.empty(0, dtype=SEGMENT_DTYPE)]
+        if reserve:
+            self._outs = [huge_empty(reserve + reserve // 16, SEGMENT_DTYPE) for _ in range(2)]
+            for o in self._outs:
+                o.view(np.uint8)[::PAGE] = 0
         self._turn = 0
         self._key = np.empty(0, dtype=self.key_dtype)
         self._types = np.empty(0, np.uint16)
         self._arange = np.arange(0, dtype=np.intp)
+
+    def use(self, kernel: Any) -> None:
+        """Bin with ``kernel`` (a :class:`BinKernel` for this grid) from now on."""
+        if kernel.key_dtype != self.key_dtype:
+            raise ValueError("the kernel's keys do not match the grid's")
+        self.kernel = kernel
 
     def _host_keys(self, segs: np.ndarray, f: np.ndarray, chunk: Chunk, path: str, skip_invalid: bool,
                    skipped: Counter[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -822,12 +849,14 @@ class _ChunkBinner:
         return key, np.flatnonzero(slow_m), valid
 
     def _device_keys(self, segs: np.ndarray, chunk: Chunk, path: str, skip_invalid: bool,
-                     skipped: Counter[str]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple | None]:
-        """:meth:`_host_keys` from the kernel, with the second copies of the segments that
-        cross one block plane as ``(rows, keys)``. Only a chunk with a key marked "bad"
-        is validated on the host (the readers' tests, errors and counts)."""
+                     skipped: Counter[str], keys: tuple[np.ndarray, np.ndarray] | None,
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, tuple | None]:
+        """:meth:`_host_keys` from the kernel (or its ``keys`` of ``segs``, made ahead),
+        with the second copies of the segments that cross one block plane as ``(rows,
+        keys)``. Only a chunk with a key marked "bad" is validated on the host (the
+        readers' tests, errors and counts)."""
         k = self.kernel
-        key, key2 = k.keys(segs)
+        key, key2 = keys if keys is not None else k.keys(segs)
         special = np.flatnonzero(key >= k.slow_key)
         valid = None
         if len(special) and bool((key[special] >= k.bad_key).any()):
@@ -838,17 +867,17 @@ class _ChunkBinner:
         return key, special, valid, ((two, key2[two]) if len(two) else None)
 
     def bin(
-        self, chunk: Chunk, path: str, skip_invalid: bool, skipped: Counter[str]
+        self, chunk: Chunk, path: str, skip_invalid: bool, skipped: Counter[str],
+        keys: tuple[np.ndarray, np.ndarray] | None = None,
     ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, Any]:
         """``(valid, recs, blocks, starts, counts)``: the number of valid segments, their
         copies sorted by block (a view of one of two buffers used in turn: valid
         until the next call but one), the blocks present with the index in ``recs``
         where each one's run starts, and the copies per line type of each of those
-        runs (a (blocks, types) array, or a list of per-type arrays)."""
+        runs (a (blocks, types) array, or a list of per-type arrays). ``keys``: the
+        kernel's keys of ``chunk`` (see :func:`_keyed`), when made ahead."""
+        chunk = _native(chunk)
         segs = chunk.segments
-        if segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
-            segs = np.ascontiguousarray(segs, dtype=SEGMENT_DTYPE)
-            chunk = Chunk(segs, chunk.first, chunk.records, chunk.unit)
         n = len(segs)
         z = np.zeros(0, np.int64)
         if n == 0:
@@ -856,7 +885,7 @@ class _ChunkBinner:
         f = segs.view(np.float32).reshape(n, SEGMENT_DTYPE.itemsize // 4)
         extra = None
         if self.kernel is not None:
-            key, slow, valid, extra = self._device_keys(segs, chunk, path, skip_invalid, skipped)
+            key, slow, valid, extra = self._device_keys(segs, chunk, path, skip_invalid, skipped, keys)
         else:
             key, slow, valid = self._host_keys(segs, f, chunk, path, skip_invalid, skipped)
         n_valid = n if valid is None else int(np.count_nonzero(valid))
@@ -946,6 +975,56 @@ class _ChunkBinner:
         return n_valid, out, blocks, starts, counts
 
 
+def _native(chunk: Chunk) -> Chunk:
+    """``chunk`` with contiguous SEGMENT_DTYPE records (a copy only if needed)."""
+    segs = chunk.segments
+    if segs.dtype == SEGMENT_DTYPE and segs.flags.c_contiguous:
+        return chunk
+    return Chunk(np.ascontiguousarray(segs, dtype=SEGMENT_DTYPE), chunk.first, chunk.records, chunk.unit)
+
+
+class _Keys:
+    """The kernel as the reading thread sees it: it waits for the device's start
+    (:class:`_DeviceStart`) at its first chunk, which is read meanwhile; None once
+    numpy bins (``disable()``, by the binning thread after a device failure)."""
+
+    def __init__(self, start: _DeviceStart) -> None:
+        self._start: _DeviceStart | None = start
+        self._kernel: Any = None
+        self._lock = threading.Lock()
+
+    @property
+    def kernel(self) -> Any:
+        if self._start is not None:
+            with self._lock:
+                if self._start is not None:
+                    self._kernel = self._start.result()  # "device": its error is raised here
+                    self._start = None
+        return self._kernel
+
+    def disable(self) -> None:
+        with self._lock:
+            self._start, self._kernel = None, None
+
+
+def _keyed(chunks: Iterator[Chunk], dev: _Keys) -> Iterator[tuple[Chunk, Any]]:
+    """``(chunk, keys)``: each chunk with the kernel's keys of it, made as the chunk is
+    read, so on the read-ahead thread (:func:`_chunks`) they are made while the
+    binning thread sorts the chunk before; None without a kernel, or the
+    :class:`OpenCLUnavailable` the kernel raised (the binning thread decides)."""
+    for chunk in chunks:
+        k = dev.kernel
+        if k is None:
+            yield chunk, None
+            continue
+        chunk = _native(chunk)
+        try:
+            keys: Any = k.keys(chunk.segments)
+        except OpenCLUnavailable as exc:
+            keys = exc
+        yield chunk, keys
+
+
 # --------------------------------------------------------------------------- the pass
 
 
@@ -1001,7 +1080,7 @@ def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, 
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and mn[6] > 0 and mx[6] < np.inf):
             return None
     if not scratch or len(scratch[0]) < n * w:
-        scratch[:] = [np.empty(n * w, bool)]
+        scratch[:] = [huge_empty(n * w, np.bool_)]  # 4 MiB a chunk: huge pages fault in faster
     eq = scratch[0][: n * w]
     np.equal(f[:-3], f[3:], out=eq[:-3])
     eq[-3:] = False
@@ -1035,14 +1114,17 @@ def scan_bounds(
 
 
 def _chunks(spec: InputSpec, chunk_segments: int, skip_invalid: bool, skipped: Counter[str], tap: Tap | None,
-            pool: ThreadPoolExecutor) -> Iterator[Chunk]:
+            pool: ThreadPoolExecutor, dev: _Keys | None = None) -> Iterator[Any]:
     """The chunks of one input, read ahead on ``pool``'s thread where the format allows
     (the next chunk is read, and its bytes hashed, while this one is worked on; each
     chunk then stays valid until two more are read). ``skipped``: the reader's counts,
-    then updated on that thread: the caller's own counting needs another Counter."""
+    then updated on that thread: the caller's own counting needs another Counter.
+    With ``dev``, ``(chunk, keys)`` pairs (:func:`_keyed`), the keys made ahead too."""
     if spec.kind in TAPPED_KINDS:
-        return read_ahead(read_chunks(spec, chunk_segments, skip_invalid, skipped, tap, buffers=2), pool)
-    return read_chunks(spec, chunk_segments, skip_invalid, skipped)
+        chunks = read_chunks(spec, chunk_segments, skip_invalid, skipped, tap, buffers=2)
+        return read_ahead(chunks if dev is None else _keyed(chunks, dev), pool)  # type: ignore[arg-type]
+    chunks = read_chunks(spec, chunk_segments, skip_invalid, skipped)
+    return chunks if dev is None else _keyed(chunks, dev)
 
 
 def _scan_box(chunks: Iterator[Chunk], path: str, skip_invalid: bool, buffers: list[np.ndarray],
@@ -1150,7 +1232,7 @@ def partition(
         if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
             raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
         out.parent.mkdir(parents=True, exist_ok=True)
-        kernel = dev.start(grid, lo, hi)
+        dev.start(grid, lo, hi)  # the kernel is made on a thread; the pass starts reading
     except BaseException:
         hasher.shutdown(wait=False, cancel_futures=True)
         dev.close()
@@ -1165,9 +1247,8 @@ def partition(
             reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-read")
             chunks: Iterator[Chunk] | None = None
             try:
-                binner = _ChunkBinner(grid, lo, hi, kernel)
-                if kernel is not None:
-                    report.binning = f"device ({kernel.rt.info.describe()})"
+                keyer = _Keys(dev)
+                binner: _ChunkBinner | None = None
                 done = 0
                 # The writer appends chunk i's copies on its own thread while chunk i+1
                 # is read and binned (its checksum and writev release the GIL); one
@@ -1179,20 +1260,32 @@ def partition(
                     read0, written0 = report.segments_read, report.segments_written
                     path = str(spec.path)
                     read_skipped: Counter[str] = Counter()  # the reader's, on its thread
-                    chunks = _chunks(spec, chunk_segments, skip_invalid, read_skipped, tap, reader)
-                    for chunk in chunks:
+                    chunks = _chunks(spec, chunk_segments, skip_invalid, read_skipped, tap, reader, keyer)
+                    if binner is None:
+                        # Its buffers made (and faulted in) while the first chunk is read
+                        # and the device starts.
+                        reserve = min(chunk_segments, sum(_size(x.path) for x in specs) // SEGMENT_DTYPE.itemsize + 1)
+                        binner = _ChunkBinner(grid, lo, hi, None, reserve=reserve)
+                    for chunk, keys in chunks:
                         report.segments_read += len(chunk.segments)
-                        try:
-                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
-                        except OpenCLUnavailable as exc:
-                            if binning != "auto" or binner.kernel is None:
-                                raise
-                            # Both binnings give the same copies: numpy takes over.
-                            log.warning("partition: the OpenCL block test failed, binning in numpy from "
-                                        "segment %d of %s: %s", chunk.first, path, exc)
-                            binner.kernel = None
-                            report.binning = f"host (the device failed at segment {chunk.first} of {path})"
-                            n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped)
+                        if binner.kernel is None and keyer.kernel is not None:
+                            binner.use(keyer.kernel)  # ready: the first chunk waited for it
+                            report.binning = f"device ({keyer.kernel.rt.info.describe()})"
+                        if isinstance(keys, OpenCLUnavailable):
+                            if binning != "auto":
+                                raise keys
+                            if binner.kernel is not None:
+                                # Both binnings give the same copies: numpy takes over.
+                                log.warning("partition: the OpenCL block test failed, binning in numpy from "
+                                            "segment %d of %s: %s", chunk.first, path, keys)
+                                binner.kernel = None
+                                keyer.disable()
+                                report.binning = f"host (the device failed at segment {chunk.first} of {path})"
+                            keys = None
+                        elif binner.kernel is None:
+                            keys = None  # made ahead before the failure: numpy bins from there on
+                        n_valid, recs, blocks, starts, counts = binner.bin(chunk, path, skip_invalid, skipped, keys)
+                        writer.hash_runs(recs, blocks, starts)
                         if appending is not None:
                             appending.result()  # a write error surfaces here
                         appending = appender.submit(writer.add_runs, recs, blocks, starts, counts)
@@ -1216,10 +1309,12 @@ def partition(
                 if appending is not None:
                     appending.result()
                 del binner
+                dev.close()  # no chunk asked for the kernel (an empty input)
                 appender.shutdown(wait=True)
                 reader.shutdown(wait=True)
                 blocks = writer.close(fsync)
             except BaseException:
+                dev.close()
                 if chunks is not None:
                     chunks.close()  # type: ignore[attr-defined]  # a generator: its file, its read ahead
                 reader.shutdown(wait=True, cancel_futures=True)
@@ -1289,33 +1384,42 @@ class _DeviceStart:
     saying why in the log (and a device failing during the pass hands the rest to
     numpy: see partition()). "host": never. Importing pyopencl and making a context
     (~50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
-    the kernel is made once the grid is known (~40 ms with PoCL's cache), before the
-    first chunk. (Binning the first chunks in numpy meanwhile was slower: 0.47
-    against 0.42 s for 10M segments, the two competing for the cores.)
+    the kernel is made once the grid is known (~7 ms from a kept binary), before the
+    first chunk. (Binning the first chunks in numpy meanwhile was slower, the two
+    competing for the cores: 0.47 against 0.42 s for 10M segments, and again with
+    the kernel from a binary and the input hashed from its chunks, 0.54 against
+    0.46 s.)
     """
 
     def __init__(self, binning: str, device: str | None, input_bytes: int) -> None:
         self.binning, self.device = binning, device
         self._warm: Future[None] | None = None
+        self._kernel: Future[Any] | None = None
         self._ex: ThreadPoolExecutor | None = None
         big = binning == "device" or (input_bytes >= _AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"))
         if binning != "host" and big:
             self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
             self._warm = self._ex.submit(_warm_runtime, device)
 
-    def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
-        """The kernel, or None for numpy."""
-        if self._warm is None:
+    def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Make the kernel on the thread, once the runtime is up (see :meth:`result`)."""
+        if self._ex is not None and self._kernel is None:
+            self._kernel = self._ex.submit(_bin_kernel, self.device, grid, lo, hi)
+
+    def result(self) -> Any:
+        """The kernel (waiting for it), or None for numpy; "device" raises its error."""
+        if self._kernel is None:
             return None
         try:
-            self._warm.result()
-            return _bin_kernel(self.device, grid, lo, hi)
+            self._warm.result()  # type: ignore[union-attr]
+            return self._kernel.result()
         except Exception as exc:  # no pyopencl, no platform, a build error
             if self.binning == "device":
                 raise
             log.info("partition: binning on the host (numpy): %s", exc)
             return None
         finally:
+            self._kernel = None
             self.close()
 
     def close(self) -> None:

@@ -24,7 +24,7 @@ import zipfile
 import zlib
 from collections import Counter
 from collections.abc import Iterator
-from concurrent.futures import Executor
+from concurrent.futures import Executor, Future
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO, Protocol
@@ -948,11 +948,15 @@ def read_chunks(
 _END = object()
 
 
-def read_ahead(chunks: Iterator[Chunk], pool: Executor) -> Iterator[Chunk]:
+def read_ahead(chunks: Iterator[Any], pool: Executor) -> Iterator[Any]:
     """``chunks``, each read on ``pool``'s thread while the caller works on the one
     before: reading then overlaps the caller's work (the reader must keep two buffers
-    in turn, ``buffers=2``). Errors surface in order, when their chunk is asked for."""
-    nxt = pool.submit(next, chunks, _END)
+    in turn, ``buffers=2``). The first is read from the call on, not from the first
+    ``next``. Errors surface in order, when their chunk is asked for."""
+    return _ahead(chunks, pool, pool.submit(next, chunks, _END))
+
+
+def _ahead(chunks: Iterator[Any], pool: Executor, nxt: Future[Any]) -> Iterator[Any]:
     try:
         while True:
             item = nxt.result()

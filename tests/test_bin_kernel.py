@@ -187,6 +187,26 @@ def test_short_chunks_and_partial_work_groups(n: int) -> None:
     np.testing.assert_array_equal(key2.astype(np.uint64), want2)
 
 
+def test_keys_stay_valid_until_the_next_call_but_one() -> None:
+    # The partition makes a chunk's keys on its reading thread while the binning
+    # thread still uses the chunk before's: two sets of outputs, used in turn.
+    rng = np.random.default_rng(11)
+    lo, hi = np.zeros(3), np.ones(3)
+    grid = Grid.from_bounds(lo, hi, 64, 16)
+    kern = BinKernel(grid, lo, hi)
+    recs = [aligned_empty(n, SEGMENT_DTYPE) for n in (700, 500, 900)]
+    for r in recs:
+        r[:] = _adversarial(grid, rng, len(r))
+    wants = [_expected(r, grid, lo, hi, 16) for r in recs]
+    got = [kern.keys(recs[0])]
+    for i in (1, 2):
+        got.append(kern.keys(recs[i]))
+        prev, want_prev = got[i - 1], wants[i - 1]
+        np.testing.assert_array_equal(prev[0].astype(np.uint64), want_prev[0])  # untouched by call i
+        np.testing.assert_array_equal(prev[1].astype(np.uint64), want_prev[1])
+    assert np.shares_memory(got[0][0], got[2][0])  # the next call but one reuses them
+
+
 def test_devices_the_kernel_cannot_serve_are_refused_with_the_way_out() -> None:
     from avrcl.errors import AvrclError
     from avrcl.ocl import get_runtime
