@@ -1042,6 +1042,8 @@ def _as_specs(inputs: Sequence[InputSpec | str | os.PathLike[str]]) -> list[Inpu
 # Records per row of the reductions in _fast_box: 512 records of 8 words are one
 # contiguous 16 KiB row, so numpy's reduction over rows runs vectorised.
 _BOX_ROW = 512
+# Rows of _BOX_ROW records reduced at once in _fast_box: 32 x 16 KiB.
+_BOX_SLAB = 32
 # Bytes 0-2 of a record's 8 comparison flags (little-endian uint64): x, y, z equal.
 _XYZ_EQUAL = np.uint64(0x010101)
 
@@ -1049,45 +1051,52 @@ _XYZ_EQUAL = np.uint64(0x010101)
 def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
     """Box of the ends of a chunk whose segments are all valid, else None (then the
     exact validation decides). Reductions only: min/max propagate NaN. ``scratch``:
-    a bool array reused from chunk to chunk (replaced when too short).
+    buffers reused from chunk to chunk.
 
     The records are reduced as they lie, 8 words each: the column minima and maxima
     over rows of :data:`_BOX_ROW` records are contiguous elementwise reductions, and
     ``p0 == p1`` is one comparison of the words with those 3 further on, read 8 flags
     at a time as an integer: a few contiguous passes instead of some twenty over the
-    strided fields (the bounds pass of 10M segments: ~0.11 against ~0.16 s in one
-    process, most of it now the reading).
+    strided fields. They run slab by slab of :data:`_BOX_SLAB` rows (512 KiB, in
+    the core's cache), so that the chunk comes from memory once, not once a pass:
+    2.7 against 4.0 ms for a chunk of 2^19 records here.
     """
     n = len(segs)
     if n == 0 or segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
         return None
     w = SEGMENT_DTYPE.itemsize // 4
     f = segs.view(np.float32).reshape(-1)
+    width = _BOX_ROW * w
+    if len(scratch) != 3:
+        scratch[:] = [np.empty(_BOX_SLAB * width, bool), np.empty(width, np.float32), np.empty(width, np.float32)]
+    eqb, lo_acc, hi_acc = scratch
+    lo_acc.fill(np.inf)
+    hi_acc.fill(-np.inf)
     full = n // _BOX_ROW * _BOX_ROW
+    rows = f[: full * w].reshape(-1, width)
+    rest = f[full * w :].reshape(-1, w)
     with np.errstate(invalid="ignore", over="ignore"):
-        parts_lo, parts_hi = [], []
-        if full:
-            rows = f[: full * w].reshape(-1, _BOX_ROW * w)
-            parts_lo.append(np.minimum.reduce(rows, axis=0).reshape(_BOX_ROW, w).min(axis=0))
-            parts_hi.append(np.maximum.reduce(rows, axis=0).reshape(_BOX_ROW, w).max(axis=0))
-        if full < n:
-            rest = f[full * w :].reshape(-1, w)
-            parts_lo.append(rest.min(axis=0))
-            parts_hi.append(rest.max(axis=0))
-        mn = np.minimum.reduce(parts_lo).astype(np.float64)
-        mx = np.maximum.reduce(parts_hi).astype(np.float64)
+        slabs = [rows[a : a + _BOX_SLAB] for a in range(0, len(rows), _BOX_SLAB)]
+        for slab in slabs + ([rest] if len(rest) else []):
+            if slab is rest:  # the last records, fewer than a row: into the first record's words
+                np.minimum(lo_acc[:w], slab.min(axis=0), out=lo_acc[:w])
+                np.maximum(hi_acc[:w], slab.max(axis=0), out=hi_acc[:w])
+            else:
+                np.minimum(lo_acc, np.minimum.reduce(slab, axis=0), out=lo_acc)
+                np.maximum(hi_acc, np.maximum.reduce(slab, axis=0), out=hi_acc)
+            words = slab.reshape(-1)
+            eq = eqb[: len(words)]
+            np.equal(words[:-3], words[3:], out=eq[:-3])
+            eq[-3:] = False
+            flags = eq.view(np.uint64)  # one per record: byte k says word k equals word k + 3
+            flags &= _XYZ_EQUAL
+            if bool((flags == _XYZ_EQUAL).any()):  # some p0 == p1: zero length
+                return None
+        mn = lo_acc.reshape(_BOX_ROW, w).min(axis=0).astype(np.float64)
+        mx = hi_acc.reshape(_BOX_ROW, w).max(axis=0).astype(np.float64)
         lo, hi = np.minimum(mn[0:3], mn[3:6]), np.maximum(mx[0:3], mx[3:6])
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and mn[6] > 0 and mx[6] < np.inf):
             return None
-    if not scratch or len(scratch[0]) < n * w:
-        scratch[:] = [huge_empty(n * w, np.bool_)]  # 4 MiB a chunk: huge pages fault in faster
-    eq = scratch[0][: n * w]
-    np.equal(f[:-3], f[3:], out=eq[:-3])
-    eq[-3:] = False
-    flags = eq.view(np.uint64)  # one per record: byte k says word k equals word k + 3
-    flags &= _XYZ_EQUAL
-    if bool((flags == _XYZ_EQUAL).any()):  # some p0 == p1: zero length
-        return None
     return lo, hi
 
 

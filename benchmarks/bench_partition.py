@@ -9,7 +9,10 @@ read twice) and once with the bounds given (one pass), both with the default
 given and ``binning="host"`` (numpy), the baseline of the kernel in the same run. Each partition runs in a child
 process so that its peak RSS is its own. The input was just written, so both read
 from the page cache: the yardstick is the disk's write path and the copy loop, the
-same for both. The copy and the modes take turns, repeat by repeat.
+same for both. The copy and the modes take turns, repeat by repeat, each after the
+last run's output is deleted and ``os.sync()`` has committed that (this disk is
+mounted with ``discard``: without it, a copy's fsync once waited for the trimming
+of the partition deleted before it, 0.61 s against 0.27 s).
 ``ratio_copy_over_partition`` = copy time / partition time (target >= 0.5), medians.
 Writes ``results/partition.json`` and ``.md``.
 
@@ -100,12 +103,15 @@ def main() -> None:
         # machine's load or disk state falls on all of them alike.
         for _ in range(a.repeats):
             dst.unlink(missing_ok=True)  # a fresh file each time, as the partition's are
+            shutil.rmtree(out, ignore_errors=True)
+            os.sync()  # the deletions' journal commit (and discards) before, not inside, the timing
             copy_s.append(copy_once(inp, dst))
-            dst.unlink()
             for mode, bounds, binning in modes:
                 # A fresh output each time: replacing the last run's partition would time
                 # its deletion too, which the copy does not pay.
+                dst.unlink(missing_ok=True)
                 shutil.rmtree(out, ignore_errors=True)
+                os.sync()
                 r = C.run_measured([C.PYTHON, __file__, "--memory-cap", str(a.memory_cap), "--child",
                                     str(inp), str(out), bounds, binning])
                 rep = json.loads(r["stdout"])
@@ -113,6 +119,7 @@ def main() -> None:
                                    "max_rss": r["max_process_rss_bytes"], "copies": rep["report"]["copies_written"],
                                    "blocks": rep["blocks"], "binning": rep["report"].get("binning")})
         shutil.rmtree(out, ignore_errors=True)
+        dst.unlink(missing_ok=True)
         entry: dict = {"segments": n, "input_bytes": nbytes, "copy": {"seconds": C.stats(copy_s),
                        "bytes_per_s": C.rate_stats(copy_s, nbytes)}}
         for mode, _, _ in modes:

@@ -7,7 +7,9 @@ run a fresh process and a fresh output, the variants taking turns repeat by repe
 * ``fdatasync``: writeback by ``fdatasync`` every MiB (``partition._SFR = None``, the
   fallback where ``sync_file_range`` is missing);
 * ``host``: ``binning="host"`` (numpy);
-* ``pocl_1_thread``: ``POCL_MAX_PTHREAD_COUNT=1``.
+* ``pocl_1_thread``: ``POCL_MAX_PTHREAD_COUNT=1``;
+* ``max_open_64``: ``max_open_files=64`` (the default before it became 256, a job
+  file's default; here 72 blocks, so the LRU of handles reopens files).
 
 With ``--threads``, one more run of the default records per stage the CPU seconds of
 the thread that ran it (``time.thread_time`` around each call) against its wall time,
@@ -33,6 +35,7 @@ VARIANTS = {
     "fdatasync": ({"sfr": "off"}, {}),
     "host": ({"binning": "host"}, {}),
     "pocl_1_thread": ({}, {"POCL_MAX_PTHREAD_COUNT": "1"}),
+    "max_open_64": ({"max_open_files": 64}, {}),
 }
 
 
@@ -61,13 +64,34 @@ def child(inp: str, out: str, bounds: str, opts: str, threads: bool) -> None:
         P._SFR = None
     acc: dict[str, list[float]] = {}
     if threads:
-        _wrap(P._ChunkBinner, "bin", "binning (main thread)", acc)
+        _wrap(P, "_warm_runtime", "import pyopencl, context (opencl thread)", acc)
+        _wrap(P, "_bin_kernel", "kernel build (opencl thread)", acc)
+        _wrap(P.BinKernel, "keys", "block keys on the device (read-ahead thread)", acc)
+        _wrap(P._ChunkBinner, "bin", "binning: sort and gather (main thread)", acc)
+        _wrap(P._BlockWriter, "hash_runs", "block xxh3 (main thread)", acc)
         _wrap(P._BlockWriter, "add_runs", "appending (writer thread)", acc)
         _wrap(P._BlockWriter, "close", "closing: last writes and fsyncs (main)", acc)
-        _wrap(P.checksums, "file_checksum", "input xxh3 (hash thread)", acc)
         _wrap(P, "_writeback_close", "writeback starts (sync thread)", acc)
-        _wrap(P, "_warm_runtime", "import pyopencl, context (opencl thread)", acc)
-        _wrap(P, "_bin_kernel", "kernel build (main)", acc)
+        feed = P.checksums.StreamedChecksum.feed
+
+        def timed_feed(self, buf):  # type: ignore[no-untyped-def]
+            h = self._h
+
+            class Timed:  # the hash thread's update, timed there
+                def update(self, b):  # type: ignore[no-untyped-def]
+                    c0, w0 = time.thread_time(), time.perf_counter()
+                    h.update(b)
+                    d = acc.setdefault("input xxh3 of the chunks read (hash thread)", [0.0, 0.0])
+                    d[0] += time.thread_time() - c0
+                    d[1] += time.perf_counter() - w0
+
+            self._h = Timed()
+            try:
+                feed(self, buf)
+            finally:
+                self._h = h
+
+        P.checksums.StreamedChecksum.feed = timed_feed
         reader = P.read_chunks
 
         def read_chunks(*a, **k):  # type: ignore[no-untyped-def]
@@ -78,13 +102,13 @@ def child(inp: str, out: str, bounds: str, opts: str, threads: bool) -> None:
                     ch = next(it)
                 except StopIteration:
                     return
-                d = acc.setdefault("reading (main)", [0.0, 0.0])
+                d = acc.setdefault("reading (read-ahead thread)", [0.0, 0.0])
                 d[0] += time.thread_time() - c0
                 d[1] += time.perf_counter() - w0
                 yield ch
 
         P.read_chunks = read_chunks
-    kw = {"binning": o["binning"]} if "binning" in o else {}
+    kw = {k: o[k] for k in ("binning", "max_open_files") if k in o}
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     man = P.partition([inp], out, 256, 32, 1 << 30, bounds=json.loads(bounds), overwrite=True, **kw)

@@ -447,17 +447,21 @@ def test_fast_box_is_the_box_of_valid_chunks_and_refuses_the_others() -> None:
     # The bounds pass's reductions over the records as they lie, against the box of
     # the ends by columns; any invalid record (NaN, inf, zero length, bad radius) must
     # send the chunk to the exact validation, two equal coordinates must not.
-    from avrcl.partition import _BOX_ROW, _fast_box
+    from avrcl.partition import _BOX_ROW, _BOX_SLAB, _fast_box
 
     rng = np.random.default_rng(21)
     scratch: list[np.ndarray] = []
+    slab = _BOX_SLAB * _BOX_ROW  # records reduced at once
     for trial in range(200):
-        n = int(rng.integers(1, 3 * _BOX_ROW))
+        # Within a row, and over several slabs with a tail (every third trial).
+        n = int(rng.integers(1, 3 * _BOX_ROW)) if trial % 3 else int(rng.integers(slab - 5, 3 * slab + 700))
         p0 = rng.normal(0, 10, (n, 3)).astype(np.float32)
         p1 = (p0 + rng.normal(0, 1, (n, 3))).astype(np.float32)
         segs = make_segments(p0, p1, rng.uniform(0.01, 1, n), rng.integers(0, 65536, n))
         segs["material"] = rng.integers(0, 65536, n)  # any bits in the last word
         kind, i = trial % 7, int(rng.integers(0, n))
+        if trial % 3 == 0 and trial % 2:  # on a slab's last or first record, or the tail's
+            i = min(n - 1, [slab - 1, slab, n - 1][trial % 3 if trial % 9 else 2])
         if kind == 1:
             segs["p0"][i, trial % 3] = np.nan
         elif kind == 2:
