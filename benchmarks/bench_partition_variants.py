@@ -138,6 +138,7 @@ def main() -> None:
 
     def run(opts: dict, env: dict, threads: bool = False) -> dict:
         shutil.rmtree(out, ignore_errors=True)
+        os.sync()  # the deletion committed (and trimmed) before the timing, as in bench_partition
         cmd = [C.PYTHON, __file__, "--child", str(inp), str(out), box, json.dumps(opts)]
         if threads:
             cmd.append("--child-threads")
