@@ -1012,17 +1012,24 @@ def _keyed(chunks: Iterator[Chunk], dev: _Keys) -> Iterator[tuple[Chunk, Any]]:
     read, so on the read-ahead thread (:func:`_chunks`) they are made while the
     binning thread sorts the chunk before; None without a kernel, or the
     :class:`OpenCLUnavailable` the kernel raised (the binning thread decides)."""
-    for chunk in chunks:
-        k = dev.kernel
-        if k is None:
-            yield chunk, None
-            continue
-        chunk = _native(chunk)
-        try:
-            keys: Any = k.keys(chunk.segments)
-        except OpenCLUnavailable as exc:
-            keys = exc
-        yield chunk, keys
+    try:
+        for chunk in chunks:
+            k = dev.kernel
+            if k is None:
+                yield chunk, None
+                continue
+            chunk = _native(chunk)
+            try:
+                keys: Any = k.keys(chunk.segments)
+            except OpenCLUnavailable as exc:
+                keys = exc
+            yield chunk, keys
+            keys = None
+    finally:
+        # Closed with this generator, not when a traceback holding its frame goes.
+        close = getattr(chunks, "close", None)
+        if close is not None:
+            close()
 
 
 # --------------------------------------------------------------------------- the pass
@@ -1212,16 +1219,21 @@ def partition(
     # once more from the start, overlapping the passes. A thread for the chunks and
     # one per other input, so that neither waits behind the other.
     untapped = [s.kind not in TAPPED_KINDS for s in specs]
-    hasher = ThreadPoolExecutor(max_workers=1 + sum(untapped), thread_name_prefix="avrcl-hash")
+    hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash")
+    # One thread reads the other inputs one after another; the chunks fed by the
+    # reader go to a thread of their own (submitted after them, they would wait).
+    reads = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash-read") if any(untapped) else None
     taps: list[checksums.StreamedChecksum | None] = []
     digests: list[Callable[[], tuple[str, int]]] = []
     for s, other in zip(specs, untapped, strict=True):
         if other:
+            assert reads is not None
             taps.append(None)
-            digests.append(hasher.submit(checksums.file_checksum, str(s.path), checksums.INPUT_KIND).result)
+            digests.append(reads.submit(checksums.file_checksum, str(s.path), checksums.INPUT_KIND).result)
         else:
             taps.append(checksums.StreamedChecksum(str(s.path), checksums.INPUT_KIND, hasher))
             digests.append(taps[-1].result)
+    hashing = _Pools(hasher, reads)
     try:
         if isinstance(grid_or_resolution, Grid):
             grid = grid_or_resolution
@@ -1243,13 +1255,13 @@ def partition(
         out.parent.mkdir(parents=True, exist_ok=True)
         dev.start(grid, lo, hi)  # the kernel is made on a thread; the pass starts reading
     except BaseException:
-        hasher.shutdown(wait=False, cancel_futures=True)
+        hashing.shutdown(wait=False, cancel_futures=True)
         dev.close()
         raise
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
     try:
         (tmp / BLOCK_DIR).mkdir()
-        with hasher:
+        with hashing:
             fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), _FLUSH_SEGMENTS_MAX)
             writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
             appender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-append")
@@ -1318,6 +1330,8 @@ def partition(
                 if appending is not None:
                     appending.result()
                 del binner
+                if binning == "device":
+                    keyer.kernel  # noqa: B018  # raises if it could not be made, chunks or none
                 dev.close()  # no chunk asked for the kernel (an empty input)
                 appender.shutdown(wait=True)
                 reader.shutdown(wait=True)
@@ -1365,16 +1379,33 @@ def partition(
             _fsync_dir(tmp)
         _replace_dir(tmp, out, fsync)
     except OSError as exc:  # disk full, quota, I/O error: say where, leave nothing behind
-        hasher.shutdown(wait=False, cancel_futures=True)
+        hashing.shutdown(wait=False, cancel_futures=True)
         shutil.rmtree(tmp, ignore_errors=True)
         what = exc.strerror or str(exc)
         where = f" ({exc.filename})" if exc.filename else ""
         raise StoreError(f"partitioning into {out}: {what}{where}; nothing was written, free space and rerun") from exc
     except BaseException:
-        hasher.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
+        hashing.shutdown(wait=False, cancel_futures=True)  # a no-op once it has finished
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return open_partition(out)
+
+
+class _Pools:
+    """Thread pools shut down together."""
+
+    def __init__(self, *pools: ThreadPoolExecutor | None) -> None:
+        self.pools = [p for p in pools if p is not None]
+
+    def shutdown(self, wait: bool = True, cancel_futures: bool = False) -> None:
+        for p in self.pools:
+            p.shutdown(wait=wait, cancel_futures=cancel_futures)
+
+    def __enter__(self) -> _Pools:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.shutdown(wait=True)
 
 
 def _bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:

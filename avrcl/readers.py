@@ -278,6 +278,7 @@ def read_npy_segments(
                                       f"{size - start - n * dt.itemsize} trailing bytes after them")
         names = dt.names or ()
         native = dt == SEGMENT_DTYPE
+        overrides = spec.radius is not None or spec.line_type is not None or spec.material is not None
         cs = max(1, int(chunk_segments))
         # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
         # in ten times faster than 4 KiB pages): avrcl.hostmem.
@@ -328,6 +329,8 @@ def read_npy_segments(
                             v = np.where(bad, 0, v)
                         seg[name] = v
             seg = out[:k]
+            if tap is not None and native and overrides:
+                tap.wait()  # the overrides write into the bytes being hashed
             _apply_spec(seg, spec, "type" in names, "material" in names)
             if error is not None:
                 if first_bad:
@@ -956,21 +959,24 @@ def read_ahead(chunks: Iterator[Any], pool: Executor) -> Iterator[Any]:
     return _ahead(chunks, pool, pool.submit(next, chunks, _END))
 
 
-def _ahead(chunks: Iterator[Any], pool: Executor, nxt: Future[Any]) -> Iterator[Any]:
+def _ahead(chunks: Iterator[Any], pool: Executor, nxt: Future[Any] | None) -> Iterator[Any]:
     try:
-        while True:
-            item = nxt.result()
+        while nxt is not None:
+            fut, nxt = nxt, None  # a failed future is not kept (its traceback holds this frame)
+            item = fut.result()
+            del fut
             if item is _END:
                 return
             nxt = pool.submit(next, chunks, _END)
             yield item
     finally:
         # Not while the thread is inside the generator: closing it then would raise.
-        if not nxt.cancel():
+        if nxt is not None and not nxt.cancel():
             try:
                 nxt.result()
             except BaseException:  # noqa: BLE001 (the caller's own error is on its way)
                 pass
+        nxt = None
         close = getattr(chunks, "close", None)
         if close is not None:
             close()

@@ -9,6 +9,8 @@ every validity rule once."""
 
 from __future__ import annotations
 
+import os
+
 import json
 from collections import Counter
 from pathlib import Path
@@ -321,6 +323,29 @@ def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monke
         partition([path], tmp_path / "bad", 64, 8, 64 << 20, 7, binning="gpu", **kw)
 
 
+def test_device_refuses_without_a_kernel_even_with_nothing_to_bin(tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    def unavailable(*a, **k):  # type: ignore[no-untyped-def]
+        raise OpenCLUnavailable("no OpenCL platform (test)")
+
+    monkeypatch.setattr(part, "_bin_kernel", unavailable)
+    np.save(tmp_path / "empty.npy", np.zeros(0, SEGMENT_DTYPE))
+    with pytest.raises(OpenCLUnavailable, match="no OpenCL platform"):
+        partition([tmp_path / "empty.npy"], tmp_path / "dev", 64, 8, 64 << 20, 7, binning="device",
+                  bounds=((0, 0, 0), (1, 1, 1)))
+    assert not (tmp_path / "dev").exists()
+
+
+def _open_files() -> set[str]:
+    out = set()
+    for fd in Path("/proc/self/fd").iterdir():
+        try:
+            out.add(os.readlink(fd))
+        except OSError:
+            pass
+    return out
+
+
 def test_a_device_failure_mid_pass_leaves_the_rest_to_numpy(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (name, path, kw), *_ = _scenes(tmp_path)
     real = BinKernel.keys
@@ -342,6 +367,10 @@ def test_a_device_failure_mid_pass_leaves_the_rest_to_numpy(tmp_path: Path, monk
     calls["n"] = 0
     with pytest.raises(OpenCLUnavailable, match="out of resources"):
         partition([path], tmp_path / "dev", 64, 8, 4 << 20, 7, binning="device", **kw)
+    # The input is closed when the error leaves partition(), not when a garbage
+    # collection frees the traceback holding the read-ahead's frames.
+    if Path("/proc/self/fd").is_dir():
+        assert str(path) not in _open_files()
 
 
 def test_both_binnings_raise_the_first_error_in_record_order(tmp_path: Path) -> None:

@@ -96,12 +96,20 @@ def test_cache_is_shared_across_processes(rt, tmp_path):
     assert second[:2] == ["True", "binary cache"]
     binaries = list((tmp_path / "pocl" / BINARY_CACHE).glob("*.bin"))
     assert len(binaries) == 1
-    binaries[0].write_bytes(b"not a program binary")
-    assert run()[:2] == ["True", "pocl cache"]  # refused, rebuilt, written again
-    assert run()[:2] == ["True", "binary cache"]
+    kept = binaries[0].read_bytes()
+    # Damaged copies are rebuilt and written again, never handed to the ICD (PoCL 3.0
+    # segfaults on a binary cut short): not a binary, cut short, one byte flipped.
+    flipped = bytearray(kept)
+    flipped[len(kept) // 2] ^= 0xFF
+    for damaged in (b"not a program binary", kept[: len(kept) - 100], kept[:40], bytes(flipped)):
+        binaries[0].write_bytes(damaged)
+        assert run()[:2] == ["True", "pocl cache"]
+        assert binaries[0].read_bytes() != damaged  # written again
+        assert run()[:2] == ["True", "binary cache"]
     shutil.rmtree(tmp_path / "pocl" / BINARY_CACHE)
     assert run()[:2] == ["True", "pocl cache"]
     assert run()[:2] == ["True", "binary cache"]
+    assert [p.name for p in (tmp_path / "pocl" / BINARY_CACHE).iterdir()] == [binaries[0].name]  # no temporaries
 
 
 def test_build_error_carries_log(rt):

@@ -202,8 +202,9 @@ def test_input_checksums_whichever_pass_reads_first(tmp_path: Path, bounds_pass:
     pts = rng.random((9, 3)).astype(np.float32)
     c = tmp_path / "c.npz"
     write_npz_polylines(c, pts, np.array([0, 4, 9]), radius=np.full(9, 0.01, np.float32))
-    m = partition([a, b, c], tmp_path / "out", 16, 4, 8 << 20, 8, skip_invalid=True,
-                  bounds=None if bounds_pass else ((0, 0, 0), (1, 1, 1)))
+    # A's spec overrides fields the reader writes into the bytes it has just read.
+    m = partition([InputSpec(a, radius=0.004, line_type=2), b, c], tmp_path / "out", 16, 4, 8 << 20, 8,
+                  skip_invalid=True, bounds=None if bounds_pass else ((0, 0, 0), (1, 1, 1)))
     assert m.report.bounds_pass is bounds_pass
     for f, info in zip((a, b, c), json.loads((tmp_path / "out" / "manifest.json").read_text())["inputs"], strict=True):
         assert (info["digest"], info["bytes"]) == checksums.file_checksum(str(f), checksums.INPUT_KIND)

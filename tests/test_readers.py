@@ -144,7 +144,8 @@ def test_npy_chunk_errors_come_after_the_records_before_them(tmp_path: Path, chu
 # --------------------------------------------------------------------------- taps, buffers, read-ahead
 
 
-def _tapped(path: Path, chunk: int, skip: bool = False, **kw: object) -> tuple[list[np.ndarray], tuple[str, int]]:
+def _tapped(path: Path, chunk: int, skip: bool = False, spec: InputSpec | None = None,
+            **kw: object) -> tuple[list[np.ndarray], tuple[str, int]]:
     """Chunks read with a StreamedChecksum fed, and its result."""
     from concurrent.futures import ThreadPoolExecutor
 
@@ -152,7 +153,8 @@ def _tapped(path: Path, chunk: int, skip: bool = False, **kw: object) -> tuple[l
 
     with ThreadPoolExecutor(1) as pool:
         tap = checksums.StreamedChecksum(str(path), checksums.INPUT_KIND, pool)
-        parts = [c.segments.copy() for c in read_chunks(InputSpec(path), chunk, skip, Counter(), tap, **kw)]  # type: ignore[arg-type]
+        chunks = read_chunks(spec or InputSpec(path), chunk, skip, Counter(), tap, **kw)  # type: ignore[arg-type]
+        parts = [c.segments.copy() for c in chunks]
         return parts, tap.result()
 
 
@@ -166,6 +168,22 @@ def test_tap_gets_every_byte_of_the_file(tmp_path: Path, n: int, chunk: int) -> 
     assert digest == checksums.file_checksum(str(tmp_path / "s.npy"), checksums.INPUT_KIND)
     got = np.concatenate(parts) if parts else np.zeros(0, SEGMENT_DTYPE)
     assert got.tobytes() == segs.tobytes()
+
+
+def test_tap_hashes_the_file_not_the_overrides(tmp_path: Path) -> None:
+    # A spec's radius, type and material are written into the chunk, which for a
+    # native file is the buffer of bytes just read: the checksum must be of the file.
+    from avrcl import checksums
+
+    segs = _random_segments(np.random.default_rng(8), 3000)
+    np.save(tmp_path / "s.npy", segs)
+    want = checksums.file_checksum(str(tmp_path / "s.npy"), checksums.INPUT_KIND)
+    for spec in (InputSpec(tmp_path / "s.npy", radius=0.07), InputSpec(tmp_path / "s.npy", line_type=3),
+                 InputSpec(tmp_path / "s.npy", material=5)):
+        parts, digest = _tapped(tmp_path / "s.npy", 256, spec=spec, buffers=2)
+        assert digest == want
+        got = np.concatenate(parts)
+        assert got.tobytes() != segs.tobytes()  # the overrides did apply
 
 
 def test_tap_completes_what_the_reader_left_unread(tmp_path: Path) -> None:

@@ -19,11 +19,14 @@ from __future__ import annotations
 import hashlib
 import logging
 import os
+import struct
 import threading
 import time
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
+
+import xxhash
 
 from ..errors import KernelBuildError
 from .device import Runtime
@@ -114,16 +117,32 @@ def _binary_path(rt: Runtime, source: str, options: list[str]) -> Path | None:
     return Path(root) / BINARY_CACHE / f"{h}.bin"
 
 
+# A kept binary's header: magic, the binary's length and its xxh3-64, checked before
+# the ICD sees the bytes (PoCL 3.0 segfaults on a binary cut short).
+_MAGIC = b"AVRCLBIN"
+_HEADER = struct.Struct("<8sQQ")
+
+
 def _from_binary(rt: Runtime, path: Path | None, options: list[str]) -> object | None:
-    """The program made from its kept binary, or None (none kept, or the ICD refused
-    it: a damaged or stale file, removed so the next build replaces it)."""
+    """The program made from its kept binary, or None (none kept, or a damaged or stale
+    file: removed, so that the next build replaces it)."""
     import pyopencl as cl
 
     if path is None:
         return None
     try:
-        binary = path.read_bytes()
+        data = path.read_bytes()
     except OSError:
+        return None
+    if len(data) >= _HEADER.size:
+        magic, n, digest = _HEADER.unpack_from(data)
+        binary = data[_HEADER.size :]
+        intact = magic == _MAGIC and n == len(binary) and digest == xxhash.xxh3_64_intdigest(binary)
+    else:
+        intact = False
+    if not intact:
+        log.warning("OpenCL program binary %s is damaged; building from source", path)
+        path.unlink(missing_ok=True)
         return None
     try:
         return cl.Program(rt.context, [rt.device], [binary]).build(options=options)
@@ -134,18 +153,24 @@ def _from_binary(rt: Runtime, path: Path | None, options: list[str]) -> object |
 
 
 def _keep_binary(prg: object, path: Path | None) -> None:
-    """Write the program's binary for the next process (atomically: a concurrent reader
-    sees the whole file or none; failures only cost the next process a rebuild)."""
+    """Write the program's binary for the next process: the whole file or none (a
+    temporary file, fsynced, renamed); a failure only costs the next process a
+    rebuild."""
     if path is None:
         return
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
-        binary = prg.binaries[0]  # type: ignore[attr-defined]
+        binary = bytes(prg.binaries[0])  # type: ignore[attr-defined]
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_bytes(binary)
+        with open(tmp, "wb") as f:
+            f.write(_HEADER.pack(_MAGIC, len(binary), xxhash.xxh3_64_intdigest(binary)))
+            f.write(binary)
+            f.flush()
+            os.fsync(f.fileno())
         os.replace(tmp, path)
     except Exception as exc:  # noqa: BLE001 (a cache: never fatal)
         log.warning("could not keep the OpenCL program binary %s: %s", path, exc)
+        tmp.unlink(missing_ok=True)
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:
