@@ -975,6 +975,11 @@ class _ChunkBinner:
         return n_valid, out, blocks, starts, counts
 
 
+def _overrides(spec: InputSpec) -> bool:
+    """Whether the reader writes some of the spec's values into the records."""
+    return spec.radius is not None or spec.line_type is not None or spec.material is not None
+
+
 def _native(chunk: Chunk) -> Chunk:
     """``chunk`` with contiguous SEGMENT_DTYPE records (a copy only if needed)."""
     segs = chunk.segments
@@ -1240,8 +1245,13 @@ def partition(
             lo, hi = (grid.lo, grid.hi) if bounds is None else (np.asarray(bounds[0], float), np.asarray(bounds[1], float))
         else:
             if bounds is None:
-                lo, hi = scan_bounds(specs, chunk_segments, skip_invalid, taps)
-                taps = [None] * len(specs)  # fed
+                # An input whose spec overrides fields is hashed in the main pass: the
+                # reader writes the overrides into the bytes just read, after waiting
+                # for their hash, and the bounds pass (reading and a box) cannot hide
+                # that wait the way the main pass does, behind the binning.
+                first = [None if _overrides(s) else t for s, t in zip(specs, taps, strict=True)]
+                lo, hi = scan_bounds(specs, chunk_segments, skip_invalid, first)
+                taps = [t if f is None else None for t, f in zip(taps, first, strict=True)]  # the rest
                 report.bounds_pass = True
             else:
                 lo, hi = np.asarray(bounds[0], float), np.asarray(bounds[1], float)
