@@ -111,8 +111,8 @@ def _binary_path(rt: Runtime, source: str, options: list[str]) -> Path | None:
     if not root:
         return None
     d, p = rt.device, rt.device.platform
-    ident = [source, *options, p.vendor, p.name, p.version, d.vendor, d.name, d.version, d.driver_version,
-             cl.VERSION_TEXT]
+    ident = [_MAGIC.decode(), source, *options, p.vendor, p.name, p.version, d.vendor, d.name, d.version,
+             d.driver_version, cl.VERSION_TEXT]  # the file format first: versions never read each other's
     h = hashlib.sha256("\0".join(ident).encode()).hexdigest()
     return Path(root) / BINARY_CACHE / f"{h}.bin"
 
