@@ -68,10 +68,12 @@ def kind_of(recorded: str) -> str:
     return kind if sep else "blake2b"
 
 
-def file_chunks(path: str, bufsize: int = _BUFSIZE) -> Iterator[memoryview]:
-    """A file's bytes in one reused buffer of ``bufsize`` (bounded memory, no copies)."""
+def file_chunks(path: str, bufsize: int = _BUFSIZE, offset: int = 0) -> Iterator[memoryview]:
+    """A file's bytes from ``offset`` in one reused buffer of ``bufsize`` (bounded
+    memory, no copies)."""
     buf = memoryview(bytearray(bufsize))
     with open(path, "rb", buffering=0) as f:
+        f.seek(offset)
         while k := f.readinto(buf):
             yield buf[:k]
 
@@ -125,12 +127,9 @@ class StreamedChecksum:
         if self._done is None:
             self.wait()
             n = self.offset
-            buf = memoryview(bytearray(_BUFSIZE))
-            with open(self.path, "rb", buffering=0) as f:
-                f.seek(n)
-                while k := f.readinto(buf):
-                    self._h.update(buf[:k])
-                    n += k
+            for part in file_chunks(self.path, offset=n):
+                self._h.update(part)
+                n += len(part)
             self._done = (tag(self.kind, self._h), n)
         return self._done
 

@@ -975,11 +975,6 @@ class _ChunkBinner:
         return n_valid, out, blocks, starts, counts
 
 
-def _overrides(spec: InputSpec) -> bool:
-    """Whether the reader writes some of the spec's values into the records."""
-    return spec.radius is not None or spec.line_type is not None or spec.material is not None
-
-
 def _native(chunk: Chunk) -> Chunk:
     """``chunk`` with contiguous SEGMENT_DTYPE records (a copy only if needed)."""
     segs = chunk.segments
@@ -1071,7 +1066,7 @@ def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, 
     at a time as an integer: a few contiguous passes instead of some twenty over the
     strided fields. They run slab by slab of :data:`_BOX_SLAB` rows (512 KiB, in
     the core's cache), so that the chunk comes from memory once, not once a pass:
-    2.7 against 4.0 ms for a chunk of 2^19 records here.
+    2.9 against 4.0 ms for a chunk of 2^19 records here.
     """
     n = len(segs)
     if n == 0 or segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:
@@ -1220,9 +1215,8 @@ def partition(
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
     report = PartitionReport()
     # The inputs' hashes on threads (xxhash releases the GIL). A .npy input is hashed
-    # from the chunks its first pass reads (no second read); other formats are read
-    # once more from the start, overlapping the passes. A thread for the chunks and
-    # one per other input, so that neither waits behind the other.
+    # from the chunks a pass reads (no second read); other formats are read once more
+    # from the start, overlapping the passes.
     untapped = [s.kind not in TAPPED_KINDS for s in specs]
     hasher = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-hash")
     # One thread reads the other inputs one after another; the chunks fed by the
@@ -1249,7 +1243,7 @@ def partition(
                 # reader writes the overrides into the bytes just read, after waiting
                 # for their hash, and the bounds pass (reading and a box) cannot hide
                 # that wait the way the main pass does, behind the binning.
-                first = [None if _overrides(s) else t for s, t in zip(specs, taps, strict=True)]
+                first = [None if s.overrides else t for s, t in zip(specs, taps, strict=True)]
                 lo, hi = scan_bounds(specs, chunk_segments, skip_invalid, first)
                 taps = [t if f is None else None for t, f in zip(taps, first, strict=True)]  # the rest
                 report.bounds_pass = True
@@ -1433,9 +1427,9 @@ class _DeviceStart:
     to gain from it, when pyopencl is installed; a failure leaves the pass in numpy,
     saying why in the log (and a device failing during the pass hands the rest to
     numpy: see partition()). "host": never. Importing pyopencl and making a context
-    (~50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
-    the kernel is made once the grid is known (~7 ms from a kept binary), before the
-    first chunk. (Binning the first chunks in numpy meanwhile was slower, the two
+    (~40-50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
+    the kernel is made there once the grid is known (~7 ms from a kept binary), while
+    the first chunk is read (:class:`_Keys` waits for it). (Binning the first chunks in numpy meanwhile was slower, the two
     competing for the cores: 0.47 against 0.42 s for 10M segments, and again with
     the kernel from a binary and the input hashed from its chunks, 0.54 against
     0.46 s.)

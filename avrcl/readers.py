@@ -97,6 +97,11 @@ class InputSpec:
     format: str | None = None
 
     @property
+    def overrides(self) -> bool:
+        """Whether the reader writes some of these values into the records."""
+        return self.radius is not None or self.line_type is not None or self.material is not None
+
+    @property
     def kind(self) -> str:
         if self.format is not None:
             if self.format not in FORMATS.values():
@@ -278,7 +283,6 @@ def read_npy_segments(
                                       f"{size - start - n * dt.itemsize} trailing bytes after them")
         names = dt.names or ()
         native = dt == SEGMENT_DTYPE
-        overrides = spec.radius is not None or spec.line_type is not None or spec.material is not None
         cs = max(1, int(chunk_segments))
         # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
         # in ten times faster than 4 KiB pages): avrcl.hostmem.
@@ -329,7 +333,7 @@ def read_npy_segments(
                             v = np.where(bad, 0, v)
                         seg[name] = v
             seg = out[:k]
-            if tap is not None and native and overrides:
+            if tap is not None and native and spec.overrides:
                 tap.wait()  # the overrides write into the bytes being hashed
             _apply_spec(seg, spec, "type" in names, "material" in names)
             if error is not None:
@@ -940,10 +944,8 @@ def read_chunks(
     if not os.path.isfile(path):
         raise InputError(path, None, "no such file")
     try:
-        if spec.kind in TAPPED_KINDS:
-            yield from read_npy_segments(spec, chunk_segments, skip_invalid, skipped, tap, buffers)
-        else:
-            yield from reader(spec, chunk_segments, skip_invalid, skipped)
+        extra: dict[str, Any] = {"tap": tap, "buffers": buffers} if spec.kind in TAPPED_KINDS else {}
+        yield from reader(spec, chunk_segments, skip_invalid, skipped, **extra)
     except OSError as exc:
         raise InputError(path, None, f"cannot read: {exc}") from exc
 

@@ -19,7 +19,11 @@ from test_service_fakes import FAKE, job_spec, wait_for, write_segments
 from avrcl.jobfile import job_from_dict
 
 
-def test_workers_are_reused_with_their_own_pocl_env(tmp_path: Path) -> None:
+def test_workers_are_reused_with_their_own_pocl_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Each fake block takes 0.2 s in the workers (they inherit the variable), so both
+    # slots are still busy when the third submit comes: instant blocks could both
+    # finish first on a loaded machine, and the submit then rightly succeeded.
+    monkeypatch.setenv("FAKE_PIPE_DELAY", "0.2")
     write_segments(tmp_path / "tiny.npy", 50)
     job = job_from_dict(job_spec(), tmp_path)
     from test_service_fakes import partition_job, prepare_store
