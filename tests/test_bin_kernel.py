@@ -9,9 +9,8 @@ every validity rule once."""
 
 from __future__ import annotations
 
-import os
-
 import json
+import os
 from collections import Counter
 from pathlib import Path
 
