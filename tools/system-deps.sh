@@ -1,19 +1,34 @@
 #!/usr/bin/env bash
 # System packages avrcl's set-up and tests need, installed when missing (apt-get, as root).
-#   system-deps.sh venv   only what creating the virtual environment needs (python3-venv)
+#   system-deps.sh venv   what creating the virtual environment and running kernels need:
+#                         python3-venv, and Debian's PoCL (pocl-opencl-icd, LLVM 15), which
+#                         builds kernels on CPUs the PyPI wheel's LLVM 14 does not know
+#                         (AMD Zen 5 among them) and ran the lighting kernel 1.4x faster
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
 #                         (status page) and systemd-analyze (the deploy unit)
+# Without root or apt, a missing optional package is only reported: the PyPI wheel's
+# PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
-need=()
+need=()   # set-up fails without these
+want=()   # installed where we can, reported where we cannot
 python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
+# Debian's ICD file; its presence is what the OpenCL loader reads.
+[ -e /etc/OpenCL/vendors/pocl.icd ] || want+=(pocl-opencl-icd)
 if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
 fi
-[ ${#need[@]} -eq 0 ] && exit 0
+[ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
-  echo "missing system packages: ${need[*]} (install them with your package manager)" >&2
-  exit 1
+  if [ ${#want[@]} -gt 0 ]; then
+    echo "note: ${want[*]} not installed (needs root and apt-get); avrcl falls back to the PoCL" \
+         "from PyPI, which cannot build kernels on some newer CPUs. See README, 'OpenCL devices'." >&2
+  fi
+  if [ ${#need[@]} -gt 0 ]; then
+    echo "missing system packages: ${need[*]} (install them with your package manager)" >&2
+    exit 1
+  fi
+  exit 0
 fi
 apt-get update -qq
-DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}"
+DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need[@]}" "${want[@]}"
