@@ -14,12 +14,14 @@ queue logic can be tested with a fake clock.
 
 from __future__ import annotations
 
+import functools
 import json
 import sqlite3
 import threading
-from collections.abc import Iterable, Sequence
+import time
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from .state import (
     ACTIVE_JOB_STATES,
@@ -98,6 +100,28 @@ def _in(values: Sequence[str]) -> str:
     return "(" + ",".join("?" * len(values)) + ")"
 
 
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _writes(fn: _F) -> _F:
+    """Marks a method that writes: its outcome is the store's ``write_error`` (what
+    /healthz reports), the last write's error or None. The error is re-raised."""
+
+    @functools.wraps(fn)
+    def wrapper(self: JobStore, *args: Any, **kw: Any) -> Any:
+        try:
+            out = fn(self, *args, **kw)
+        except sqlite3.OperationalError as exc:
+            since = self.write_error[1] if self.write_error else time.time()
+            self.write_error = (str(exc), since)
+            self.write_failures += 1
+            raise
+        self.write_error = None
+        return out
+
+    return wrapper  # type: ignore[return-value]
+
+
 class JobStore:
     """The SQLite job database; one connection per thread, safe across processes."""
 
@@ -105,6 +129,8 @@ class JobStore:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
+        self.write_error: tuple[str, float] | None = None  # (message, failing since); see _writes
+        self.write_failures = 0  # failed writes since the store was opened
         c = self._conn()
         c.executescript(_SCHEMA)
         row = c.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -149,6 +175,7 @@ class JobStore:
         return JobStore._Tx(self._conn())
 
     # ---- jobs: submission and queries ---------------------------------------------
+    @_writes
     def submit(self, job_id: str, name: str, spec: dict[str, Any], base_dir: str, output: str,
                now: float) -> dict[str, Any]:
         self._conn().execute(
@@ -182,6 +209,7 @@ class JobStore:
                                     _TERMINAL).fetchone()[0]
 
     # ---- jobs: the coordinator's side ----------------------------------------------
+    @_writes
     def claim_job(self, owner: str, lease: float, now: float) -> dict[str, Any] | None:
         """Atomically take the oldest queued job, or an active one whose lease expired."""
         src = job_sources(JobState.PARTITIONING)
@@ -196,13 +224,30 @@ class JobStore:
         ).fetchone()
         return dict(row) if row else None
 
-    def renew(self, owner: str, lease: float, now: float) -> None:
-        """Heartbeat: extend every lease ``owner`` holds."""
+    @_writes
+    def renew(self, owner: str, lease: float, now: float, job_id: str | None = None) -> None:
+        """Heartbeat: extend the leases of the active jobs ``owner`` holds (only ``job_id``,
+        when given) and of their blocks. Only of those: a coordinator that was paused past
+        its lease and whose job another one took over must not keep that job's blocks
+        alive (they would never expire, and the job would wait for them for ever)."""
+        only, arg = ("AND id=?", (job_id,)) if job_id is not None else ("", ())
         with self._tx() as c:
-            c.execute(f"UPDATE jobs SET lease_expires=? WHERE owner=? AND state IN {_in(_ACTIVE)}",
-                      (now + lease, owner, *_ACTIVE))
-            c.execute("UPDATE blocks SET lease_expires=? WHERE owner=? AND state=?",
-                      (now + lease, owner, BlockState.RUNNING.value))
+            c.execute(f"UPDATE jobs SET lease_expires=? WHERE owner=? AND state IN {_in(_ACTIVE)} {only}",
+                      (now + lease, owner, *_ACTIVE, *arg))
+            c.execute(f"UPDATE blocks SET lease_expires=? WHERE owner=? AND state=? AND job_id IN "
+                      f"(SELECT id FROM jobs WHERE owner=? AND state IN {_in(_ACTIVE)} {only})",
+                      (now + lease, owner, BlockState.RUNNING.value, owner, *_ACTIVE, *arg))
+
+    @_writes
+    def release_blocks(self, job_id: str, owner: str) -> int:
+        """A coordinator that lost its job's lease gives back the blocks it still holds
+        (they go to pending without spending an attempt, as on a graceful stop), so the
+        new owner need not wait for their leases. Returns how many."""
+        cur = self._conn().execute(
+            "UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
+            "WHERE job_id=? AND owner=? AND state=?",
+            (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
+        return cur.rowcount
 
     def owns(self, job_id: str, owner: str) -> bool:
         row = self._conn().execute(
@@ -210,6 +255,7 @@ class JobStore:
             (job_id, owner, *_ACTIVE)).fetchone()
         return row is not None
 
+    @_writes
     def start_voxelizing(self, job_id: str, owner: str, n_blocks: int, n_segments: int,
                          skipped: int, now: float) -> bool:
         src = job_sources(JobState.VOXELIZING)
@@ -219,6 +265,7 @@ class JobStore:
             (JobState.VOXELIZING.value, n_blocks, n_segments, skipped, now, now, job_id, owner, *src))
         return cur.rowcount == 1
 
+    @_writes
     def finish_job(self, job_id: str, owner: str | None, state: JobState, reason: str | None,
                    now: float) -> bool:
         """End a job (DONE/FAILED/CANCELLED); its running blocks go back to pending."""
@@ -235,6 +282,7 @@ class JobStore:
                       "WHERE job_id=? AND state=?", (BlockState.PENDING.value, job_id, BlockState.RUNNING.value))
         return True
 
+    @_writes
     def release_job(self, job_id: str, owner: str, now: float) -> None:
         """A graceful stop: hand the job back to the queue at once (no lease wait); running
         blocks return to pending without spending an attempt."""
@@ -245,6 +293,7 @@ class JobStore:
                       "WHERE job_id=? AND owner=? AND state=?",
                       (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
 
+    @_writes
     def request_cancel(self, job_id: str, now: float) -> str | None:
         """Cancel: a queued job ends at once, an active one is flagged for its driver.
 
@@ -264,6 +313,7 @@ class JobStore:
             return row[0]
 
     # ---- blocks -----------------------------------------------------------------------
+    @_writes
     def reconcile_blocks(self, job_id: str, keys: Sequence[str], pending: Iterable[str], now: float) -> int:
         """Make the block rows agree with the store: insert missing rows, mark DONE the blocks the
         store holds, send DONE rows the store lacks back to PENDING. Returns how many are done."""
@@ -284,6 +334,7 @@ class JobStore:
                           (job_id, BlockState.DONE.value)).fetchone()[0]
         return int(n)
 
+    @_writes
     def claim_blocks(self, job_id: str, owner: str, n: int, lease: float, max_attempts: int,
                      now: float) -> list[tuple[str, int]]:
         """Atomically claim up to ``n`` pending blocks (or running ones whose lease expired:
@@ -309,6 +360,7 @@ class JobStore:
                 (run, owner, now + lease, now, job_id, job_id, *args, n, *args)).fetchall()
         return [(r[0], int(r[1])) for r in sorted(rows, key=lambda r: r[2])]
 
+    @_writes
     def block_failed(self, job_id: str, key: str, owner: str, attempt: int, error: str,
                      max_attempts: int, now: float) -> BlockState | None:
         """Record a failed attempt; the block is retried or fails for good. None when the
@@ -324,6 +376,7 @@ class JobStore:
             c.execute("INSERT INTO block_errors VALUES (?, ?, ?, ?, ?)", (job_id, key, attempt, error, now))
         return new
 
+    @_writes
     def blocks_done(self, job_id: str, owner: str, done: Sequence[tuple[str, int, float]], now: float) -> int:
         """Mark blocks DONE after their records reached the manifest: (key, attempt, seconds)."""
         src = block_sources(BlockState.DONE)
@@ -343,6 +396,32 @@ class JobStore:
         rows = self._conn().execute("SELECT state, COUNT(*) FROM blocks WHERE job_id=? GROUP BY state",
                                     (job_id,)).fetchall()
         return BlockCounts(**{r[0]: int(r[1]) for r in rows})
+
+    def expired_blocks(self, job_id: str, now: float) -> int:
+        """RUNNING blocks of the job whose lease ran out (their holder is gone)."""
+        return int(self._conn().execute(
+            "SELECT COUNT(*) FROM blocks WHERE job_id=? AND state=? AND lease_expires < ?",
+            (job_id, BlockState.RUNNING.value, now)).fetchone()[0])
+
+    def stuck(self, now: float, grace: float) -> list[str]:
+        """What has waited more than ``grace`` seconds past its lease with nobody taking it
+        over: active jobs, and running blocks of active jobs. One line each, for /healthz."""
+        c = self._conn()
+        out = [f"job {r[0]}: {r[1]}, its lease ran out {now - r[2]:.0f} s ago and no coordinator took it over"
+               for r in c.execute(f"SELECT id, state, lease_expires FROM jobs WHERE state IN {_in(_ACTIVE)} "
+                                  f"AND lease_expires < ? ORDER BY seq LIMIT 10", (*_ACTIVE, now - grace))]
+        out += [f"job {r[0]}: {r[1]} running block(s) past their lease for over {grace:.0f} s"
+                for r in c.execute(
+                    f"SELECT b.job_id, COUNT(*) FROM blocks b JOIN jobs j ON j.id=b.job_id "
+                    f"WHERE j.state IN {_in(_ACTIVE)} AND b.state=? AND b.lease_expires < ? "
+                    f"GROUP BY b.job_id LIMIT 10", (*_ACTIVE, BlockState.RUNNING.value, now - grace))]
+        return out
+
+    @_writes
+    def probe_write(self, now: float) -> None:
+        """One small write (the health check's): raises ``sqlite3.OperationalError`` when the
+        database cannot be written (disk full, read-only, locked past the busy timeout)."""
+        self._conn().execute("INSERT OR REPLACE INTO meta VALUES ('health_probe', ?)", (repr(now),))
 
     def block_errors(self, job_id: str, limit: int = 200) -> list[dict[str, Any]]:
         rows = self._conn().execute(

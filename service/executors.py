@@ -48,14 +48,16 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
     ``hooks`` carries the scheduler's fault-injection settings into the worker (test
     use only, see :class:`avrcl.service.scheduler.TestHooks`): ``fail`` (key texts that
     always raise), ``delay`` (seconds to sleep first, so a test can kill things
-    mid-block).
+    mid-block), ``slow`` (key text -> seconds: these blocks sleep that long instead,
+    so a test can have exactly one block running).
     """
     from .db import key_text
 
     t0 = time.perf_counter()
     if hooks:
-        if hooks.get("delay"):
-            time.sleep(float(hooks["delay"]))
+        pause = (hooks.get("slow") or {}).get(key_text(key), hooks.get("delay"))
+        if pause:
+            time.sleep(float(pause))
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
     with AST_LOCK:  # a first import compiles sources (ASTs) on this thread

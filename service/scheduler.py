@@ -10,23 +10,33 @@ executor, claimed in the database with a lease; finished blocks' records go to
 then are the blocks marked done. What to do next is decided by the pure
 :func:`avrcl.service.state.step`.
 
-A heartbeat thread renews the leases. If this process dies, its leases expire and
-another (or a restarted) service claims the job again and resumes it.
+A heartbeat thread renews the leases of the job being driven (and of its blocks),
+nothing else. If this process dies, or is paused past its lease, its leases expire
+and another (or a restarted) service claims the job again and resumes it; blocks
+whose lease ran out are claimed again whether or not others are pending.
+
+When the job database cannot be written (a full disk), nothing is failed for it:
+the driver and the loop log the error (the service's log filter folds repeats into
+one line with a count) and retry until the write goes through.
 
 Fault injection for tests (``TestHooks``), read from the environment of the
 *service* process and shipped to the workers with each task:
 ``AVRCL_SERVICE_FAIL_BLOCKS`` a JSON list of block keys that always fail,
-``AVRCL_SERVICE_BLOCK_DELAY`` seconds each block sleeps before it runs.
+``AVRCL_SERVICE_BLOCK_DELAY`` seconds each block sleeps before it runs,
+``AVRCL_SERVICE_SLOW_BLOCKS`` a JSON object block key text -> seconds those blocks
+sleep instead (``{"[1,1,1]": 60}``).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import importlib
 import json
 import logging
 import os
 import socket
+import sqlite3
 import threading
 import time
 import uuid
@@ -53,6 +63,8 @@ from .validation import validate_job
 
 log = logging.getLogger(__name__)
 
+DB_RETRY_SECONDS = 1.0  # between attempts while the job database cannot be written
+
 
 @dataclass(frozen=True)
 class TestHooks:
@@ -62,6 +74,7 @@ class TestHooks:
 
     fail: tuple[str, ...] = ()
     delay: float = 0.0
+    slow: tuple[tuple[str, float], ...] = ()  # (key text, seconds)
 
     @classmethod
     def from_env(cls, env: dict[str, str] | None = None) -> TestHooks:
@@ -70,12 +83,14 @@ class TestHooks:
         fail: tuple[str, ...] = ()
         if raw:
             fail = tuple(key_text(tuple(k) if isinstance(k, list) else k) for k in json.loads(raw))
-        return cls(fail, float(env.get("AVRCL_SERVICE_BLOCK_DELAY", "0") or 0))
+        raw = env.get("AVRCL_SERVICE_SLOW_BLOCKS", "").strip()
+        slow = tuple(sorted((k, float(v)) for k, v in json.loads(raw).items())) if raw else ()
+        return cls(fail, float(env.get("AVRCL_SERVICE_BLOCK_DELAY", "0") or 0), slow)
 
     def as_dict(self) -> dict[str, Any] | None:
-        if not self.fail and not self.delay:
+        if not self.fail and not self.delay and not self.slow:
             return None
-        return {"fail": list(self.fail), "delay": self.delay}
+        return {"fail": list(self.fail), "delay": self.delay, "slow": dict(self.slow)}
 
 
 def _error_text(exc: BaseException) -> str:
@@ -159,6 +174,9 @@ class Scheduler:
             try:
                 if not self.run_once():
                     self._stop.wait(self.config.poll_seconds)
+            except sqlite3.OperationalError as exc:  # disk full, locked: no bug, retry
+                log.error("scheduler: the job database cannot be written (%s); retrying", exc)
+                self._stop.wait(DB_RETRY_SECONDS)
             except Exception:  # a bug must not kill the service's only scheduler thread
                 log.exception("scheduler loop error")
                 self._stop.wait(1.0)
@@ -166,8 +184,13 @@ class Scheduler:
     def _heartbeat(self) -> None:
         period = self.config.lease_seconds / 3
         while not self._stop.wait(period):
+            jid = self.current_job
+            if jid is None:
+                continue  # a job this process no longer drives must expire, not live on
             try:
-                self.store.renew(self.owner, self.config.lease_seconds, time.time())
+                self.store.renew(self.owner, self.config.lease_seconds, time.time(), job_id=jid)
+            except sqlite3.OperationalError as exc:
+                log.error("lease renewal: the job database cannot be written (%s)", exc)
             except Exception:
                 log.exception("lease renewal failed")
 
@@ -187,6 +210,13 @@ class Scheduler:
         self.current_job = row["id"]
         try:
             self._drive(row, ex)
+        except sqlite3.OperationalError as exc:
+            # The database, not the job, failed (before voxelizing: that loop retries in
+            # place). Hand the job back; it is claimed again once writes go through.
+            log.error("job %s: the job database cannot be written (%s); handing the job back", row["id"], exc)
+            with contextlib.suppress(sqlite3.OperationalError):
+                self.store.release_job(row["id"], self.owner, time.time())
+            self._stop.wait(DB_RETRY_SECONDS)
         except Exception as exc:
             log.exception("job %s: internal error", row["id"])
             self.store.finish_job(row["id"], self.owner, JobState.FAILED, f"internal error: {_error_text(exc)}",
@@ -262,36 +292,46 @@ class Scheduler:
                 ex.cancel(fut)
             in_flight.clear()
 
-        while True:
+        def lost() -> None:
+            drop_in_flight()
+            # give back what we still hold, so the new owner need not wait for its leases
+            with contextlib.suppress(sqlite3.OperationalError):
+                self.store.release_blocks(jid, self.owner)
+
+        def one_round() -> bool:
+            """One round of the loop; True when the job is over for this driver."""
+            nonlocal first_failure
             if self._stop.is_set():
                 drop_in_flight()
                 commit()
                 self.store.release_job(jid, self.owner, time.time())
                 log.info("job %s: handed back to the queue (service stopping)", jid)
-                return
+                return True
             if not self.store.owns(jid, self.owner):
-                drop_in_flight()
+                lost()
                 log.warning("job %s: lease lost; another coordinator has it", jid)
-                return
+                return True
             row = self.store.get_job(jid)
+            now = time.time()
             counts = self.store.block_counts(jid)
             free = ex.free_slots()  # excludes our own in-flight tasks
             view = JobView(counts=counts, in_flight=len(in_flight), capacity=len(in_flight) + max(0, free),
                            uncommitted=len(finished),
                            commit_due=time.monotonic() - last_commit >= cfg.commit_interval,
                            cancel_requested=bool(row and row["cancel_requested"]), fail_fast=cfg.fail_fast,
-                           first_failure=first_failure)
-            if counts.failed and first_failure is None:  # failed by a lease sweep or an earlier run
+                           first_failure=first_failure, expired=self.store.expired_blocks(jid, now))
+            if counts.failed and view.first_failure is None:  # failed by a lease sweep or an earlier run
                 fb = self.store.failed_blocks(jid)
                 if fb:
-                    first_failure = (f"block {fb[0]['key']} failed after {fb[0]['attempts']} attempt(s): "
-                                     f"{fb[0]['error']}")
+                    first_failure = (f"block {fb[0]['key']} failed after {fb[0]['attempts']} "
+                                     f"attempt(s): {fb[0]['error']}")
                 view = replace(view, first_failure=first_failure)
             waiting = True
             for ins in step(view):
                 if isinstance(ins, Claim):
                     for k, attempt in self.store.claim_blocks(jid, self.owner, ins.n, cfg.lease_seconds,
                                                               cfg.max_attempts, time.time()):
+                        waiting = False
                         if k not in keymap:
                             self.store.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
                                                     cfg.max_attempts, time.time())
@@ -299,40 +339,55 @@ class Scheduler:
                         fut = ex.submit(run_block, cfg.pipeline, job, keymap[k], hooks)
                         in_flight[fut] = _Task(k, attempt)
                         self.stats["blocks_submitted"] += 1
-                    waiting = False
                 elif isinstance(ins, Commit):
                     try:
                         if not commit():
-                            drop_in_flight()
-                            return
+                            lost()
+                            return True
+                    except sqlite3.OperationalError:
+                        raise  # the database, not the store: retried by the caller
                     except Exception as exc:
                         drop_in_flight()
                         self._finish(jid, JobState.FAILED, f"committing to the store failed: {_error_text(exc)}")
-                        return
+                        return True
                     waiting = False
                 elif isinstance(ins, CancelInFlight):
                     drop_in_flight()
                 elif isinstance(ins, Finish):
                     self._finish(jid, ins.state, ins.reason)
-                    return
+                    return True
             if in_flight:
                 done, _ = cf.wait(list(in_flight), timeout=cfg.poll_seconds, return_when=cf.FIRST_COMPLETED)
                 for fut in done:
-                    task = in_flight.pop(fut)
+                    task = in_flight[fut]  # removed only once its outcome is recorded
                     if fut.cancelled() or self._stop.is_set():
+                        del in_flight[fut]
                         continue  # stopping: a worker ended under us is no failure of the block
                     exc = fut.exception()
                     if exc is None:
                         records, secs, _pid = fut.result()
                         finished.append(_Finished(task.key, task.attempt, secs, records))
                         self.stats["blocks_finished"] += 1
+                        del in_flight[fut]
                         continue
                     msg = _error_text(exc)
                     new = self.store.block_failed(jid, task.key, self.owner, task.attempt, msg,
                                                   cfg.max_attempts, time.time())
+                    del in_flight[fut]
                     log.warning("job %s block %s attempt %d failed: %s -> %s", jid, task.key, task.attempt,
                                 msg, new)
                     if new == "failed" and first_failure is None:
                         first_failure = f"block {task.key} failed after {task.attempt} attempt(s): {msg}"
             elif waiting:
                 self._stop.wait(cfg.poll_seconds)
+            return False
+
+        while True:
+            try:
+                if one_round():
+                    return
+            except sqlite3.OperationalError as exc:
+                # Nothing is lost: claims are atomic, finished blocks stay in `finished` and
+                # results not yet recorded stay in `in_flight` until their write succeeds.
+                log.error("job %s: the job database cannot be written (%s); retrying", jid, exc)
+                self._stop.wait(DB_RETRY_SECONDS)

@@ -117,7 +117,9 @@ class JobView:
 
     ``counts`` come from the database (``running`` includes this driver's own claims);
     ``in_flight`` counts tasks this driver has handed to its executor and not yet seen
-    finish; ``uncommitted`` counts finished blocks whose records wait for the manifest.
+    finish; ``uncommitted`` counts finished blocks whose records wait for the manifest;
+    ``expired`` counts RUNNING rows whose lease has run out (their coordinator or worker
+    is gone: a killed service, a paused one, a restarted one), part of ``running``.
     """
 
     counts: BlockCounts
@@ -128,6 +130,7 @@ class JobView:
     cancel_requested: bool = False
     fail_fast: bool = False
     first_failure: str | None = None  # "block KEY failed after N attempts: reason"
+    expired: int = 0  # RUNNING rows past their lease (see above)
 
 
 @dataclass(frozen=True)
@@ -167,8 +170,9 @@ def step(view: JobView) -> list[Instruction]:
     """The next instructions for a job in VOXELIZING.
 
     Rules: a cancel ends the job at once (finished blocks are still committed, they
-    are valid); otherwise keep the executor full while blocks are pending; a block that
-    failed for good stops new claims only under ``fail_fast``, else the other blocks
+    are valid); otherwise keep the executor full while blocks are pending or held under
+    an expired lease (claiming sweeps those: without it a job whose last block's worker
+    died would wait for ever); a block that failed for good stops new claims only under ``fail_fast``, else the other blocks
     still run (so a resubmission has only the bad block left) and the job fails at the
     end with that block's reason; finished blocks are committed in batches (when the
     interval is due or nothing else runs); a job ends once nothing is pending, running
@@ -186,8 +190,9 @@ def step(view: JobView) -> list[Instruction]:
         out.append(Commit())
     stop_claiming = view.fail_fast and c.failed > 0
     free = max(0, view.capacity - view.in_flight)
-    if not stop_claiming and c.pending > 0 and free > 0:
-        return [*out, Claim(min(free, c.pending))]
+    claimable = c.pending + view.expired
+    if not stop_claiming and claimable > 0 and free > 0:
+        return [*out, Claim(min(free, claimable))]
     if view.in_flight > 0 or out:
         return out or [Wait()]
     if c.failed > 0:
@@ -195,7 +200,8 @@ def step(view: JobView) -> list[Instruction]:
     if c.pending == 0 and c.running == 0:
         return [Finish(JobState.DONE)]
     # Rows RUNNING under someone else's live lease (not ours: in_flight is 0): wait
-    # for the lease to expire, then they are claimed again.
+    # for the lease to expire (a coordinator renews only its own jobs' blocks), then
+    # they are claimed again above.
     return [Wait()]
 
 

@@ -20,6 +20,7 @@ from test_service_fakes import (
     LiveServer,
     ThreadExecutor,
     block_name,
+    holding,
     job_spec,
     wait_for,
     write_segments,
@@ -42,7 +43,10 @@ def make_config(tmp_path: Path, **kw) -> ServiceConfig:
 
 class Service:
     def __init__(self, tmp_path: Path, hooks: TestHooks | None = None, bound_host: str | None = None,
-                 scheduler: bool = True, **kw) -> None:
+                 scheduler: bool = True, start: bool = True, **kw) -> None:
+        """``scheduler``: have one; ``start``: start it with the server (else the test
+        calls ``self.scheduler.start()`` once it has seen what must come first)."""
+        self.start = start
         self.config = make_config(tmp_path, **kw)
         self.data = Path(self.config.data_roots[0])
         write_segments(self.data / "tiny.npy", 500)
@@ -55,7 +59,7 @@ class Service:
 
     def __enter__(self) -> Service:
         self.live.__enter__()
-        if self.scheduler:
+        if self.scheduler and self.start:
             self.scheduler.start()
         self.http = httpx.Client(base_url=self.live.url, timeout=10)
         return self
@@ -81,23 +85,27 @@ def svc(tmp_path: Path):
         yield s
 
 
-def test_submit_poll_done(svc: Service) -> None:
-    r = svc.submit()
-    assert r.status_code == 201, r.text
-    job = r.json()
-    assert r.headers["location"] == f"/jobs/{job['id']}"
-    assert job["state"] == "queued" and job["blocks_total"] == 0
-    done = svc.wait_state(job["id"])
-    assert done["state"] == "done", done
-    assert done["blocks_done"] == done["blocks_total"] == 8  # 32^3 grid / 16^3 blocks
-    assert done["percent"] == 100.0 and done["eta_s"] == 0.0
-    assert done["n_segments"] == 500 and done["segments_per_second"] > 0
-    assert done["elapsed_s"] >= 0 and done["errors"] == [] and done["claims"] == 1
-    man = json.loads((svc.data / "tiny.avr" / "manifest.json").read_text())
-    assert len(man["blocks"]) == 8
-    listed = svc.http.get("/jobs").json()["jobs"]
-    assert [j["id"] for j in listed] == [job["id"]]
-    assert svc.http.get("/jobs", params={"state": "queued"}).json()["jobs"] == []
+def test_submit_poll_done(tmp_path: Path) -> None:
+    # Issue 16 item 6: with the scheduler running, it could claim the job before the
+    # 201 was written ('partitioning' == 'queued'); it starts once the answer is in.
+    with Service(tmp_path, start=False) as svc:
+        r = svc.submit()
+        assert r.status_code == 201, r.text
+        job = r.json()
+        assert r.headers["location"] == f"/jobs/{job['id']}"
+        assert job["state"] == "queued" and job["blocks_total"] == 0
+        svc.scheduler.start()
+        done = svc.wait_state(job["id"])
+        assert done["state"] == "done", done
+        assert done["blocks_done"] == done["blocks_total"] == 8  # 32^3 grid / 16^3 blocks
+        assert done["percent"] == 100.0 and done["eta_s"] == 0.0
+        assert done["n_segments"] == 500 and done["segments_per_second"] > 0
+        assert done["elapsed_s"] >= 0 and done["errors"] == [] and done["claims"] == 1
+        man = json.loads((svc.data / "tiny.avr" / "manifest.json").read_text())
+        assert len(man["blocks"]) == 8
+        listed = svc.http.get("/jobs").json()["jobs"]
+        assert [j["id"] for j in listed] == [job["id"]]
+        assert svc.http.get("/jobs", params={"state": "queued"}).json()["jobs"] == []
 
 
 def test_write_endpoints_need_the_token(svc: Service) -> None:
@@ -192,7 +200,8 @@ def test_same_output_twice_conflicts_and_cancel(tmp_path: Path) -> None:
 
 
 def test_cancel_a_running_job(tmp_path: Path) -> None:
-    with Service(tmp_path, hooks=TestHooks(delay=0.3)) as s:
+    # the last block is held running, so the job cannot end before the cancel does
+    with Service(tmp_path) as s, holding((1, 1, 1)):
         jid = s.submit().json()["id"]
         s.wait_state(jid, ("voxelizing",))
         assert s.http.post(f"/jobs/{jid}/cancel", headers=AUTH).status_code == 200
@@ -268,15 +277,17 @@ def test_status_page_is_served(svc: Service) -> None:
 
 
 def test_queue_survives_a_second_scheduler_on_the_same_database(tmp_path: Path) -> None:
-    # two coordinators share one database: every job runs once, each block once per job
-    with Service(tmp_path, hooks=TestHooks(delay=0.02)) as s:
-        other = Scheduler(s.store, s.config, executor=ThreadExecutor(2), hooks=TestHooks(delay=0.02))
+    # two coordinators share one database: every job runs once, each block once per job;
+    # job0's last block is held until job1 is claimed, so each coordinator runs one for sure
+    with Service(tmp_path) as s, holding((1, 1, 1), job="job0") as release:
+        other = Scheduler(s.store, s.config, executor=ThreadExecutor(2), hooks=TestHooks())
         other.start()
         try:
-            ids = []
-            for i in range(4):
-                spec = job_spec(f"job{i}")
-                ids.append(s.submit(spec).json()["id"])
+            ids = [s.submit(job_spec("job0")).json()["id"]]
+            wait_for(lambda: s.store.get_job(ids[0])["state"] == "voxelizing", 30, "job0 to run")
+            ids += [s.submit(job_spec(f"job{i}")).json()["id"] for i in range(1, 4)]
+            wait_for(lambda: s.store.get_job(ids[1])["state"] != "queued", 30, "job1 to be claimed")
+            release.set()
             jobs = [s.wait_state(j) for j in ids]
         finally:
             other.stop()
@@ -288,7 +299,9 @@ def test_queue_survives_a_second_scheduler_on_the_same_database(tmp_path: Path) 
 
 
 def test_a_stopping_service_hands_its_job_back_at_once(tmp_path: Path) -> None:
-    with Service(tmp_path, hooks=TestHooks(delay=0.2)) as s:
+    # the last block is held running (released when the executor closes), so the job is
+    # mid-way when the service stops
+    with Service(tmp_path) as s, holding((1, 1, 1)):
         jid = s.submit().json()["id"]
         wait_for(lambda: s.http.get(f"/jobs/{jid}").json()["blocks_done"] >= 2, 30, "some blocks done")
         s.scheduler.stop()  # what SIGTERM does

@@ -144,3 +144,49 @@ def test_concurrent_claims_from_processes_never_overlap(tmp_path: Path) -> None:
     flat = [k for r in results for k in r]
     assert sorted(flat) == sorted(keys)  # every block claimed exactly once
     assert len(set(flat)) == len(flat)
+
+
+def test_a_paused_owner_no_longer_renews_a_job_taken_over(tmp_path: Path) -> None:
+    # Issue 15 item 2: c1 is SIGSTOPped past its lease; c2 takes the job over. When c1
+    # wakes up its heartbeat must not keep the job's blocks alive (before: it renewed
+    # every RUNNING row it owned, so they never expired and the job hung at n-1 blocks).
+    db = _store(tmp_path)
+    _job(db)
+    db.claim_job("c1", 10, 0.0)
+    db.reconcile_blocks("j1", KEYS[:4], KEYS[:4], 0.0)
+    assert [k for k, _ in db.claim_blocks("j1", "c1", 2, lease=10, max_attempts=3, now=1.0)] == KEYS[:2]
+    assert db.claim_job("c2", 10, 12.0)["owner"] == "c2"  # c1's lease ran out at 10
+    db.renew("c1", lease=10, now=13.0)  # c1 wakes up
+    assert db.expired_blocks("j1", 13.5) == 2  # its rows stay expired: c2 may sweep them
+    got = db.claim_blocks("j1", "c2", 4, lease=10, max_attempts=3, now=13.5)
+    assert sorted(k for k, _ in got) == sorted(KEYS[:4])
+    db.renew("c2", lease=10, now=14.0)
+    assert db.expired_blocks("j1", 20.0) == 0  # the owner's renewals hold
+
+
+def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(tmp_path: Path) -> None:
+    db = _store(tmp_path)
+    _job(db, "a")
+    _job(db, "b")
+    db.claim_job("c1", 10, 0.0)
+    db.claim_job("c1", 10, 0.0)
+    db.renew("c1", lease=10, now=5.0, job_id="a")  # the job being driven, nothing else
+    assert db.get_job("a")["lease_expires"] == 15.0 and db.get_job("b")["lease_expires"] == 10.0
+    db.reconcile_blocks("a", KEYS[:3], KEYS[:3], 0.0)
+    db.claim_blocks("a", "c1", 3, lease=10, max_attempts=3, now=1.0)
+    assert db.release_blocks("a", "c1") == 3
+    c = db.block_counts("a")
+    assert (c.pending, c.running) == (3, 0) and db.block_errors("a") == []
+    assert db.claim_blocks("a", "c2", 3, lease=10, max_attempts=1, now=2.0) != []  # attempts not spent
+
+
+def test_stuck_names_jobs_and_blocks_past_their_lease(tmp_path: Path) -> None:
+    db = _store(tmp_path)
+    _job(db)
+    db.claim_job("c1", 10, 0.0)
+    db.reconcile_blocks("j1", KEYS[:2], KEYS[:2], 0.0)
+    db.claim_blocks("j1", "c1", 1, lease=10, max_attempts=3, now=0.0)
+    assert db.stuck(now=15.0, grace=10) == []
+    lines = db.stuck(now=25.0, grace=10)
+    assert len(lines) == 2 and all("j1" in ln for ln in lines)
+    assert "no coordinator took it over" in lines[0] and "1 running block(s)" in lines[1]

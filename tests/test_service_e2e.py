@@ -17,7 +17,15 @@ from pathlib import Path
 
 import httpx
 import pytest
-from test_service_fakes import python_env, tree_bytes, wait_for
+from test_service_fakes import (
+    FAKE,
+    fake_reference,
+    job_spec,
+    python_env,
+    tree_bytes,
+    wait_for,
+    write_segments,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -269,3 +277,74 @@ def test_service_killed_and_restarted_resumes_to_the_same_store(tmp_path: Path, 
     assert j["claims"] == 2  # taken over once, after the lease expired
     assert j["blocks_skipped"] >= before["blocks_done"]  # what the store held was not redone
     assert tree_bytes(root / "data" / "demo.avr") == demo["store"]
+
+
+# ------------------------------------------------------------------------------------
+# Issue 15 item 2: stale leases. The fake pipeline (tests/test_service_fakes.py) runs in
+# the services' real worker processes, so SIGKILL and SIGSTOP hit real processes; the
+# last block ([1,1,1] of 8) sleeps 10 min in the first service, so "only the last block
+# runs" is a state the test waits for, not a moment it hopes to catch.
+
+SLOW_LAST = {"AVRCL_SERVICE_SLOW_BLOCKS": json.dumps({"[1,1,1]": 600})}
+
+
+def _fake_service(tmp_path: Path) -> tuple[dict, Path]:
+    data = tmp_path / "data"
+    data.mkdir()
+    write_segments(data / "tiny.npy", 300)
+    cfg = {"server": {"state_dir": str(tmp_path / "state"), "data_roots": [str(data)], "token_env": "AVRCL_TOKEN"},
+           "scheduler": {"workers": 2, "pipeline": FAKE, "poll_seconds": 0.05, "commit_interval": 0.1,
+                         "lease_seconds": 2.0, "pocl_cache_dir": str(tmp_path / "pocl")}}
+    return cfg, data
+
+
+def _only_the_last_block_runs(svc: ServiceProcess, jid: str) -> None:
+    wait_for(lambda: (j := svc.job(jid))["blocks_done"] == 7 and j["blocks"]["running"] == 1, 60,
+             "7 of 8 blocks done and the last one running", poll=0.05)
+
+
+def test_service_killed_while_only_the_last_block_runs_finishes_after_a_restart(tmp_path: Path) -> None:
+    # Before: the restarted service claimed the job, found nothing pending and waited for
+    # ever on the dead service's RUNNING row ("voxelizing 7/8", /healthz "ok").
+    cfg, data = _fake_service(tmp_path)
+    svc = ServiceProcess(tmp_path, cfg, env=SLOW_LAST).start()
+    try:
+        jid = svc.submit(job_spec())
+        _only_the_last_block_runs(svc, jid)
+    finally:
+        svc.kill()
+    again = ServiceProcess(tmp_path, cfg).start()
+    try:
+        j = again.wait(jid, timeout=60)
+        health = again.http.get("/healthz")
+    finally:
+        again.stop()
+    assert j["state"] == "done" and j["blocks_done"] == 8 and j["claims"] == 2, j
+    assert j["blocks_skipped"] == 7  # the store's 7 blocks were not redone
+    assert [e["error"] for e in j["errors"]] == ["lease expired: the coordinator or worker was lost"]
+    assert health.status_code == 200 and health.json()["status"] == "ok"
+    assert tree_bytes(data / "tiny.avr") == fake_reference(tmp_path / "ref", data / "tiny.npy", job_spec())
+
+
+def test_two_services_owner_paused_past_its_lease_the_other_finishes_the_job(tmp_path: Path) -> None:
+    # Before: the paused owner, once resumed, kept renewing the RUNNING row of the job it
+    # had lost, so the other service waited at 7/8 for ever (and so would a restart).
+    cfg, data = _fake_service(tmp_path)
+    owner = ServiceProcess(tmp_path, cfg, env=SLOW_LAST).start()
+    other = None
+    try:
+        jid = owner.submit(job_spec())
+        _only_the_last_block_runs(owner, jid)
+        other = ServiceProcess(tmp_path, cfg).start()  # same database, no slow block
+        os.killpg(owner.proc.pid, signal.SIGSTOP)  # the owner and its workers, as a debugger or OOM pause would
+        try:
+            wait_for(lambda: other.job(jid)["claims"] == 2, 30, "the other service to take the job over", poll=0.1)
+        finally:
+            os.killpg(owner.proc.pid, signal.SIGCONT)  # awake again, renewing what it still owns
+        j = other.wait(jid, timeout=60)
+    finally:
+        owner.stop()
+        if other is not None:
+            other.stop()
+    assert j["state"] == "done" and j["blocks_done"] == 8, j
+    assert tree_bytes(data / "tiny.avr") == fake_reference(tmp_path / "ref", data / "tiny.npy", job_spec())

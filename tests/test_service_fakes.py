@@ -17,6 +17,7 @@ the manifest, or whose file's sha256 differs, is pending.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import hashlib
 import json
 import os
@@ -24,6 +25,7 @@ import socket
 import sys
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -44,6 +46,26 @@ class FakePartition:
 
 
 _CALLS = {"voxelize": 0}
+# Blocks held back (in-process executors only): voxelize_block of these (job name, key)
+# pairs waits until the event is set, so a test knows for sure that they still run.
+_HOLD: dict[str, Any] = {"blocks": frozenset(), "release": threading.Event()}
+
+
+@contextlib.contextmanager
+def holding(*keys: tuple[int, int, int], job: str = "tiny") -> Iterator[threading.Event]:
+    """Hold blocks ``keys`` of job ``job`` running until the context ends (or the returned
+    event is set, or a ThreadExecutor closes): deterministic "mid-job" moments."""
+    release = threading.Event()
+    _HOLD.update(blocks=frozenset((job, tuple(k)) for k in keys), release=release)
+    try:
+        yield release
+    finally:
+        release.set()
+        _HOLD["blocks"] = frozenset()
+
+
+def release_held() -> None:
+    _HOLD["release"].set()
 
 
 def _records(job: Any) -> int:
@@ -104,6 +126,8 @@ def voxelize_block(job: Any, key: Any) -> list[dict[str, Any]]:
     delay = float(os.environ.get("FAKE_PIPE_DELAY", "0") or 0)
     if delay:
         time.sleep(delay)
+    if (job.name, tuple(key)) in _HOLD["blocks"]:
+        assert _HOLD["release"].wait(120), f"block {key} held for 120 s: a test forgot to release it"
     _CALLS["voxelize"] += 1
     data = block_bytes(job, key)
     name = block_name(key)
@@ -188,6 +212,7 @@ class ThreadExecutor:
         return {"executor": self.name, "capacity": self.n}
 
     def close(self) -> None:
+        release_held()  # a held block would keep the pool from shutting down
         self._pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -240,6 +265,20 @@ def tree_bytes(root: Path, skip: tuple[str, ...] = ()) -> dict[str, bytes]:
         if p.is_file() and not p.name.startswith(".") and not any(rel.startswith(s) for s in skip):
             out[rel] = p.read_bytes()
     return out
+
+
+def fake_reference(folder: Path, segments: Path, spec: dict[str, Any]) -> dict[str, bytes]:
+    """The store an undisturbed run of the fake pipeline writes for ``spec`` (in ``folder``,
+    with ``segments`` linked in as the job's input)."""
+    from avrcl.jobfile import job_from_dict
+
+    folder.mkdir(parents=True, exist_ok=True)
+    os.link(segments, folder / spec["inputs"][0]["path"])
+    job = job_from_dict(spec, folder)
+    part = partition_job(job)
+    prepare_store(job, part)
+    commit_blocks(job, [r for k in part.blocks for r in voxelize_block(job, k)])
+    return tree_bytes(Path(job.output))
 
 
 def python_env(extra: dict[str, str] | None = None) -> dict[str, str]:

@@ -107,10 +107,43 @@ def test_step_waits_for_foreign_leases() -> None:
     assert step(view(running=2, in_flight=0, done=6)) == [Wait()]
 
 
+# Issue 15 item 2: expired leases are swept whether or not other blocks are pending.
+# Before the fix each of these returned [Wait()] for ever.
+
+
+def test_step_reclaims_the_last_block_when_its_worker_died() -> None:
+    # 7 of 8 done; the last one RUNNING under our own claim, but its worker died
+    # without a word (the executor lost it): nothing pending, nothing in flight
+    assert step(view(running=1, done=7, in_flight=0, expired=1)) == [Claim(1)]
+
+
+def test_step_takes_over_blocks_of_an_owner_paused_past_its_lease() -> None:
+    # another coordinator held 3 blocks and was SIGSTOPped; the job is ours now
+    assert step(view(running=3, done=5, in_flight=0, expired=3, capacity=2)) == [Claim(2)]
+    # with our executor busy on one of them, the next
+    assert step(view(running=3, done=5, in_flight=1, expired=2, capacity=2)) == [Claim(1)]
+    # pending blocks and expired ones are claimed together
+    assert step(view(pending=1, running=1, in_flight=0, expired=1, capacity=4)) == [Claim(2)]
+
+
+def test_step_after_the_owner_restarted() -> None:
+    # a restarted service (a new owner id) claims the job: the old process's RUNNING
+    # rows are not ours and expire; until then it waits, then claims them
+    assert step(view(running=2, done=6, in_flight=0, expired=0)) == [Wait()]
+    assert step(view(running=2, done=6, in_flight=0, expired=2)) == [Claim(2)]
+    # once everything is done or failed the job ends, it does not wait
+    assert step(view(done=8, in_flight=0)) == [Finish(JobState.DONE)]
+    assert step(view(done=7, failed=1, in_flight=0, first_failure="block x")) == [
+        Finish(JobState.FAILED, "block x")]
+
+
 class _Sim:
     """A driver over an in-memory block table, to drive step() with random outcomes."""
 
-    def __init__(self, n: int, max_attempts: int, fail_prob: float, always_fail: set[int], rng: random.Random):
+    def __init__(self, n: int, max_attempts: int, fail_prob: float, always_fail: set[int], rng: random.Random,
+                 lose_prob: float = 0.0):
+        self.lose_prob = lose_prob  # a task vanishes (worker or coordinator lost): its lease expires
+        self.expired: set[int] = set()
         self.state = {i: "pending" for i in range(n)}
         self.attempts = dict.fromkeys(range(n), 0)
         self.max_attempts, self.fail_prob, self.always_fail, self.rng = max_attempts, fail_prob, always_fail, rng
@@ -127,13 +160,20 @@ class _Sim:
     def run(self, capacity: int) -> tuple[JobState, int]:
         for steps in range(10_000):
             v = JobView(self.counts(), len(self.in_flight), capacity, len(self.uncommitted),
-                        commit_due=self.rng.random() < 0.3, first_failure=self.first_failure)
+                        commit_due=self.rng.random() < 0.3, first_failure=self.first_failure,
+                        expired=len(self.expired))
             for ins in step(v):
                 if isinstance(ins, Claim):
                     assert 0 < ins.n <= capacity - len(self.in_flight)
-                    todo = [b for b, s in self.state.items() if s == "pending"][: ins.n]
+                    todo = [b for b, s in self.state.items() if s == "pending" or b in self.expired][: ins.n]
                     assert len(todo) == ins.n
                     for b in todo:
+                        if b in self.expired:  # as JobStore.claim_blocks: the lost attempt counted
+                            self.expired.discard(b)
+                            if self.attempts[b] >= self.max_attempts:
+                                self.state[b] = "failed"
+                                self.first_failure = self.first_failure or f"block {b}"
+                                continue
                         self.state[b] = "running"
                         self.attempts[b] += 1
                         self.in_flight.append(b)
@@ -146,7 +186,9 @@ class _Sim:
                     return ins.state, steps
             if self.in_flight:  # one task finishes
                 b = self.in_flight.pop(self.rng.randrange(len(self.in_flight)))
-                if b in self.always_fail or self.rng.random() < self.fail_prob:
+                if self.rng.random() < self.lose_prob:
+                    self.expired.add(b)  # still RUNNING in the table, nobody renews it
+                elif b in self.always_fail or self.rng.random() < self.fail_prob:
                     self.state[b] = block_after_failure(self.attempts[b], self.max_attempts).value
                     if self.state[b] == "failed" and self.first_failure is None:
                         self.first_failure = f"block {b}"
@@ -157,11 +199,12 @@ class _Sim:
 
 @settings(max_examples=60, deadline=None)
 @given(n=st.integers(0, 40), capacity=st.integers(1, 6), max_attempts=st.integers(1, 4),
-       fail_prob=st.sampled_from([0.0, 0.2, 0.5]), n_bad=st.integers(0, 2), seed=st.integers(0, 2**31))
-def test_random_runs_end_correctly(n, capacity, max_attempts, fail_prob, n_bad, seed) -> None:
+       fail_prob=st.sampled_from([0.0, 0.2, 0.5]), n_bad=st.integers(0, 2), seed=st.integers(0, 2**31),
+       lose_prob=st.sampled_from([0.0, 0.0, 0.3]))
+def test_random_runs_end_correctly(n, capacity, max_attempts, fail_prob, n_bad, seed, lose_prob) -> None:
     rng = random.Random(seed)
     bad = set(rng.sample(range(n), min(n_bad, n)))
-    sim = _Sim(n, max_attempts, fail_prob, bad, rng)
+    sim = _Sim(n, max_attempts, fail_prob, bad, rng, lose_prob)
     final, _ = sim.run(capacity)
     assert all(a <= max_attempts for a in sim.attempts.values())
     failed = {b for b, s in sim.state.items() if s == "failed"}
