@@ -2,9 +2,19 @@
 
 Security: the bearer token is required for ``POST /jobs`` and ``POST /jobs/{id}/cancel``
 always, and for every endpoint (the status page included) when the server is bound
-to anything but a loopback address. Every error is a 4xx with a ``{"detail": ...}``
-message (FastAPI's own 422 for a body that is not JSON or not the documented shape);
-an unexpected exception becomes a 500 with a one-line message, never a traceback.
+to anything but a loopback address. A request whose ``Host`` header names another
+host than the bound address (or ``[server] allowed_hosts``) is refused with 400, so a
+DNS-rebinding page cannot read the loopback endpoints. Every error is a 4xx with a
+``{"detail": ...}`` message (FastAPI's own 422 for a body that is not JSON or not the
+documented shape); a job database that cannot be written (or read) answers 503 with the
+reason and ``Retry-After``, nothing changed; an unexpected exception becomes a 500
+with a one-line message, never a traceback.
+
+``/healthz`` answers 200 ``{"status": "ok"}``, or 503 ``{"status": "degraded",
+"reasons": [...]}`` when the job database cannot be written, a job or block waited past
+its lease with nobody taking it over, the scheduler thread is not running or the
+executor cannot start: the status code is what load balancers, Kubernetes probes and
+``curl -f`` look at, the reasons are for people.
 
 Endpoints (OpenAPI schema at ``/openapi.json``, docs at ``/docs``)::
 
@@ -20,8 +30,10 @@ Endpoints (OpenAPI schema at ``/openapi.json``, docs at ``/docs``)::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import sqlite3
 import tempfile
 import threading
 import time
@@ -41,11 +53,13 @@ from avrcl.errors import AvrclError, SceneError
 
 from .config import ServiceConfig
 from .db import JobStore
-from .security import PathNotAllowed, is_loopback, real_path, token_matches
+from .security import PathNotAllowed, allowed_hosts, host_name, is_loopback, real_path, token_matches
 from .state import TERMINAL_JOB_STATES, JobState, progress
 from .validation import JobInvalid, JobTooLarge, validate_job
 
 log = logging.getLogger(__name__)
+
+DB_RETRY_AFTER_S = 30  # Retry-After of a 503 for a job database that failed
 
 
 # ------------------------------------------------------------------------------------
@@ -120,7 +134,8 @@ class JobList(BaseModel):
 
 
 class Health(BaseModel):
-    status: str
+    status: str = Field(description="ok (HTTP 200) or degraded (HTTP 503)")
+    reasons: list[str] = Field(description="why degraded, one line each; empty when ok")
     version: str
     database: str
     scheduler: dict[str, Any]
@@ -184,6 +199,26 @@ class _BodyLimit:
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
 
+
+
+class _HostCheck:
+    """ASGI middleware: refuse (400) requests whose ``Host`` is not one of ``names``
+    (:func:`avrcl.service.security.allowed_hosts`); a request without one too."""
+
+    def __init__(self, app: Any, names: frozenset[str]) -> None:
+        self.app = app
+        self.names = names
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            given = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"), None)
+            if given is None or host_name(given) not in self.names:
+                shown = "no Host header" if given is None else f"Host {given[:100]!r}"
+                await _BodyLimit._reject(send, 400, f"{shown} is not a name this service answers to "
+                                                    f"(allowed: {', '.join(sorted(self.names))}; "
+                                                    f"set [server] allowed_hosts)")
+                return
+        await self.app(scope, receive, send)
 
 
 def _summary(store: JobStore, row: dict[str, Any], now: float) -> dict[str, Any]:
@@ -350,6 +385,15 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         log.exception("unexpected error on %s %s", request.method, request.url.path)
         return JSONResponse({"detail": f"internal error: {type(exc).__name__} (logged on the server)"}, 500)
 
+    @app.exception_handler(sqlite3.OperationalError)
+    async def _database(request: Request, exc: sqlite3.OperationalError) -> JSONResponse:
+        # A full disk or a lock held past the busy timeout: the statement was not applied
+        # (each change is one statement or transaction), so the client may simply retry.
+        log.error("%s %s: the job database failed: %s", request.method, request.url.path, exc)
+        what = "read" if request.method == "GET" else "written"
+        return JSONResponse({"detail": f"the job database cannot be {what} ({exc}); nothing was changed, "
+                                       f"try again later"}, 503, headers={"Retry-After": str(DB_RETRY_AFTER_S)})
+
     @app.post("/jobs", status_code=201, response_model=JobDetail, dependencies=[Depends(need_token)],
               responses={**common, **write_responses, 403: {"model": ErrorOut}, 409: {"model": ErrorOut},
                          413: {"model": ErrorOut}, 429: {"model": ErrorOut}})
@@ -427,14 +471,27 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
             raise _err(409, f"cannot render the store yet: {exc}") from None
         return Response(data, media_type="image/png")
 
-    @app.get("/healthz", response_model=Health, responses=common)
-    def healthz() -> dict[str, Any]:
-        """Liveness: the database answers; the scheduler's state."""
-        store.count_unfinished()
+    @app.get("/healthz", response_model=Health, responses={**common, 503: {"model": Health}})
+    def healthz() -> JSONResponse:
+        """200 when healthy; 503 with the reasons when the job database cannot be written, a job
+        or block is stuck past its lease, or the scheduler or its executor is down."""
+        now = time.time()
+        with contextlib.suppress(sqlite3.OperationalError):
+            store.probe_write(now)  # its outcome lands in store.write_error
+        reasons = []
+        if store.write_error is not None:
+            msg, since = store.write_error
+            reasons.append(f"the job database {store.path} cannot be written: {msg} (failing for "
+                           f"{now - since:.0f} s, {store.write_failures} failed writes)")
+        reasons += store.stuck(now, grace=2 * config.lease_seconds + 10)
         sched = scheduler.describe() if scheduler is not None else {"running": False}
-        ok = scheduler is None or (scheduler.running and not scheduler.executor_error)
-        return {"status": "ok" if ok else "degraded", "version": __version__, "database": str(store.path),
-                "scheduler": sched}
+        if scheduler is not None and not scheduler.running:
+            reasons.append("the scheduler thread is not running")
+        if scheduler is not None and scheduler.executor_error:
+            reasons.append(f"the {config.executor} executor cannot start: {scheduler.executor_error}")
+        body = {"status": "degraded" if reasons else "ok", "reasons": reasons, "version": __version__,
+                "database": str(store.path), "scheduler": sched}
+        return JSONResponse(body, 503 if reasons else 200)
 
     @app.get("/metrics", response_class=PlainTextResponse,
              responses={200: {"content": {"text/plain": {}}, "description": "Prometheus text format 0.0.4"},
@@ -450,4 +507,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         return HTMLResponse(html)
 
     app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
+    names = allowed_hosts(host, config.allowed_hosts)
+    if names is not None:
+        app.add_middleware(_HostCheck, names=names)  # added last: runs first
     return app

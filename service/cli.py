@@ -40,7 +40,8 @@ class ServiceClient:
         headers = {"Authorization": f"Bearer {token}"} if token else {}
         self._http = httpx.Client(base_url=self.url, headers=headers, timeout=timeout)
 
-    def request(self, method: str, path: str, **kw: Any) -> Any:
+    def request(self, method: str, path: str, accept: tuple[int, ...] = (), **kw: Any) -> Any:
+        """The answer's JSON; an error status (not in ``accept``) raises :class:`ServiceUnavailable`."""
         import httpx
 
         try:
@@ -48,7 +49,7 @@ class ServiceClient:
         except httpx.HTTPError as exc:
             raise ServiceUnavailable(f"cannot reach the avrcl service at {self.url}: {exc} "
                                      f"(is `avrcl serve` running? set --url or $AVRCL_URL)") from None
-        if r.status_code >= 400:
+        if r.status_code >= 400 and r.status_code not in accept:
             try:
                 detail = r.json().get("detail")
             except ValueError:
@@ -69,7 +70,7 @@ class ServiceClient:
         return self.request("POST", f"/jobs/{job_id}/cancel")
 
     def health(self) -> dict[str, Any]:
-        return self.request("GET", "/healthz")
+        return self.request("GET", "/healthz", accept=(503,))  # degraded: the body says why
 
     def close(self) -> None:
         self._http.close()
@@ -144,11 +145,9 @@ def serve_command(args: argparse.Namespace) -> int:
                     workers=args.workers, dask_scheduler=args.dask_scheduler,
                     lease_seconds=args.lease_seconds, max_attempts=args.max_attempts)
     cfg = cfg.validate()
-    import logging
+    from .logs import configure
 
-    logging.getLogger("avrcl").setLevel(args.log_level.upper())
-    if not logging.getLogger().handlers:
-        logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    configure(args.log_level)
     serve(cfg, fd=args.fd, log_level=args.log_level)
     return 0
 
@@ -219,9 +218,11 @@ def status_command(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps({"health": health, "jobs": jobs}, indent=2))
                 return 0
-            sch = health["scheduler"]
-            print(f"service {client.url}: {health['status']} (avrcl {health['version']}, "
+            sch = health.get("scheduler", {})  # a 503 of a failed database read has "detail" only
+            print(f"service {client.url}: {health.get('status', 'degraded')} (avrcl {health.get('version', '?')}, "
                   f"executor {sch.get('executor', '?')}, job running: {sch.get('current_job') or 'none'})")
+            for why in health.get("reasons", [health["detail"]] if "detail" in health else []):
+                print(f"  degraded: {why}")
             for j in jobs:
                 print(_line(j))
             return 0

@@ -53,6 +53,7 @@ class ServiceConfig:
     token_file: str = ""  # "" -> STATE_DIR/token (created by `serve` when missing)
     token_env: str = "AVRCL_TOKEN"  # env var that, when set, overrides the token file
     data_roots: tuple[str, ...] = ()  # () -> the current directory
+    allowed_hosts: tuple[str, ...] = ()  # Host header values accepted; () -> the bound address
     # [scheduler]
     executor: str = "local"  # local | dask | slurm | pbs
     workers: int = 2  # local pool processes; jobs for slurm/pbs
@@ -129,7 +130,8 @@ class ServiceConfig:
 
 
 _SECTIONS = {
-    "server": {"host", "port", "state_dir", "database", "token_file", "token_env", "data_roots"},
+    "server": {"host", "port", "state_dir", "database", "token_file", "token_env", "data_roots",
+               "allowed_hosts"},
     "scheduler": {"executor", "workers", "threads_per_worker", "pocl_cache_dir", "dask_scheduler",
                   "max_attempts", "lease_seconds", "poll_seconds", "commit_interval", "fail_fast",
                   "pipeline"},

@@ -131,6 +131,7 @@ class Scheduler:
         self.hooks = hooks if hooks is not None else TestHooks.from_env()
         self._executor = executor
         self.executor_error: str | None = None
+        self._db_down: tuple[float, int] | None = None  # (since, failed rounds) while writes fail
         self._stop = threading.Event()
         self._threads: list[threading.Thread] = []
         self.current_job: str | None = None
@@ -174,7 +175,9 @@ class Scheduler:
             try:
                 if not self.run_once():
                     self._stop.wait(self.config.poll_seconds)
+                self._database_back()
             except sqlite3.OperationalError as exc:  # disk full, locked: no bug, retry
+                self._database_failed(exc)
                 log.error("scheduler: the job database cannot be written (%s); retrying", exc)
                 self._stop.wait(DB_RETRY_SECONDS)
             except Exception:  # a bug must not kill the service's only scheduler thread
@@ -193,6 +196,18 @@ class Scheduler:
                 log.error("lease renewal: the job database cannot be written (%s)", exc)
             except Exception:
                 log.exception("lease renewal failed")
+
+    def _database_failed(self, exc: BaseException) -> None:
+        if self._db_down is None:
+            self._db_down = (time.monotonic(), 0)
+        self._db_down = (self._db_down[0], self._db_down[1] + 1)
+
+    def _database_back(self) -> None:
+        if self._db_down is not None:
+            since, n = self._db_down
+            self._db_down = None
+            log.warning("the job database takes writes again (%d round(s) failed over %.0f s)", n,
+                        time.monotonic() - since)
 
     # ---- one job -------------------------------------------------------------------
     def run_once(self) -> bool:
@@ -386,7 +401,9 @@ class Scheduler:
             try:
                 if one_round():
                     return
+                self._database_back()
             except sqlite3.OperationalError as exc:
+                self._database_failed(exc)
                 # Nothing is lost: claims are atomic, finished blocks stay in `finished` and
                 # results not yet recorded stay in `in_flight` until their write succeeds.
                 log.error("job %s: the job database cannot be written (%s); retrying", jid, exc)

@@ -32,6 +32,39 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+_WILDCARDS = ("0.0.0.0", "::", "[::]", "")
+
+
+def host_name(value: str) -> str:
+    """The host part of a ``Host`` header or a configured name: lower case, without port,
+    IPv6 brackets or a trailing dot (``[::1]:8642`` -> ``::1``, ``Localhost.`` -> ``localhost``)."""
+    v = value.strip().lower()
+    if v.startswith("["):
+        v = v[1:].split("]", 1)[0]
+    elif v.count(":") == 1:
+        v = v.split(":", 1)[0]
+    return v.rstrip(".")
+
+
+def allowed_hosts(bound: str, configured: Iterable[str] = ()) -> frozenset[str] | None:
+    """The ``Host`` names the service answers to, against DNS rebinding (a page on
+    evil.example whose name then resolves to 127.0.0.1 would otherwise read the token-free
+    loopback endpoints from the user's browser): the configured list when there is one
+    (``"*"``: any), else the bound address (and, bound to loopback, the loopback names).
+    None: any name, for a bind to every interface (where every endpoint needs the token)."""
+    names = {host_name(h) for h in configured}
+    if "*" in names:
+        return None
+    if names:
+        return frozenset(names)
+    if bound in _WILDCARDS:
+        return None
+    names = {host_name(bound)}
+    if is_loopback(bound):
+        names |= {"localhost", "127.0.0.1", "::1"}
+    return frozenset(names)
+
+
 class InvalidPath(AvrclError):
     """A path that is no path (a NUL byte, too long for the OS)."""
 

@@ -11,6 +11,7 @@ from typing import Any
 from .api import create_app
 from .config import ServiceConfig
 from .db import JobStore
+from .logs import install_all
 from .scheduler import Scheduler
 from .security import load_token
 
@@ -59,6 +60,7 @@ def serve(config: ServiceConfig, *, fd: int | None = None, log_level: str = "inf
 
     uv = uvicorn.Config(app, host=config.host, port=config.port, fd=fd, log_level=log_level,
                         lifespan="off", access_log=False, server_header=False)
+    install_all()  # uvicorn's handlers exist now: escape and fold theirs too
     server = Server(uv)
     if scheduler is not None:
         scheduler.start()

@@ -130,7 +130,7 @@ def test_oversized_chunked_body_is_cut_off(svc: Service) -> None:
 
 def test_lying_content_length_is_refused(svc: Service) -> None:
     with socket.create_connection(("127.0.0.1", svc.live.port), timeout=10) as s:
-        s.sendall(b"POST /jobs HTTP/1.1\r\nHost: x\r\nAuthorization: " + AUTH["Authorization"].encode()
+        s.sendall(b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nAuthorization: " + AUTH["Authorization"].encode()
                   + b"\r\nContent-Type: application/json\r\nContent-Length: 999999999\r\n\r\n{}")
         head = s.recv(200)
     assert b" 413 " in head.split(b"\r\n")[0], head
@@ -153,9 +153,9 @@ def test_slow_clients_do_not_block_others(svc: Service) -> None:
         for i in range(10):
             s = socket.create_connection(("127.0.0.1", svc.live.port), timeout=10)
             if i % 2:
-                s.sendall(b"GET /jobs HTTP/1.1\r\nHost: x\r\n")  # headers never finished
+                s.sendall(b"GET /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\n")  # headers never finished
             else:
-                s.sendall(b"POST /jobs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+                s.sendall(b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
                           + b"Authorization: " + AUTH["Authorization"].encode()
                           + b"\r\nContent-Length: 5000\r\n\r\n{\"spec\"")  # body never finished
             slow.append(s)
@@ -178,7 +178,7 @@ def test_bad_tokens_are_401(svc: Service, header: str) -> None:
     body = json.dumps({"spec": job_spec(), "base_dir": str(svc.data)}).encode()
     auth = b"Authorization: " + header.encode("latin-1") + b"\r\n" if header else b""
     with socket.create_connection(("127.0.0.1", svc.live.port), timeout=10) as s:
-        s.sendall(b"POST /jobs HTTP/1.1\r\nHost: x\r\nConnection: close\r\n" + auth
+        s.sendall(b"POST /jobs HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n" + auth
                   + b"Content-Type: application/json\r\nContent-Length: " + str(len(body)).encode()
                   + b"\r\n\r\n" + body)
         status = s.recv(100).split(b"\r\n")[0]
@@ -201,3 +201,42 @@ def test_the_same_job_submitted_twice(svc: Service) -> None:
     assert again.status_code == 201
     j = svc.wait_state(again.json()["id"])
     assert j["state"] == "done" and j["blocks_done"] == j["blocks_total"] == done["blocks_total"]
+
+
+# Issue 15 item 9: any Host header was accepted, so a DNS-rebinding page (evil.example,
+# then resolved to 127.0.0.1) could read the token-free loopback endpoints.
+
+
+def test_host_header_must_name_the_bound_address(svc: Service) -> None:
+    port = svc.live.port
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", "LOCALHOST.", f"[::1]:{port}"):
+        assert svc.http.get("/jobs", headers={"Host": host}).status_code == 200, host
+    for host in ("evil.example", f"evil.example:{port}", "127.0.0.1.evil.example", "10.0.0.1"):
+        r = svc.http.get("/jobs", headers={"Host": host})
+        assert r.status_code == 400, host
+        assert "is not a name this service answers to" in r.json()["detail"] and "allowed_hosts" in r.json()["detail"]
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as s:  # HTTP/1.0, no Host at all
+        s.sendall(b"GET /jobs HTTP/1.0\r\n\r\n")
+        assert b" 400 " in s.recv(4096).split(b"\r\n")[0]
+    assert svc.http.post("/jobs", json={"spec": job_spec(), "base_dir": str(svc.data)},
+                         headers={**AUTH, "Host": "evil.example"}).status_code == 400
+    assert svc.http.get("/jobs").json()["jobs"] == []
+
+
+def test_allowed_hosts_from_the_config(tmp_path: Path) -> None:
+    with Service(tmp_path, allowed_hosts=("avrcl.lab.example",)) as s:
+        assert s.http.get("/healthz", headers={"Host": "avrcl.lab.example:8642"}).status_code == 200
+        assert s.http.get("/healthz", headers={"Host": "evil.example"}).status_code == 400
+        assert s.http.get("/healthz").status_code == 400  # only the listed names
+
+
+def test_allowed_host_names() -> None:
+    from avrcl.service.security import allowed_hosts, host_name
+
+    assert host_name("[::1]:8642") == "::1" and host_name("Example.ORG.:80") == "example.org"
+    assert host_name("127.0.0.1") == "127.0.0.1" and host_name("::1") == "::1"
+    assert allowed_hosts("127.0.0.1") == {"127.0.0.1", "localhost", "::1"}
+    assert allowed_hosts("192.0.2.7") == {"192.0.2.7"}
+    assert allowed_hosts("0.0.0.0") is None  # every interface: every endpoint needs the token anyway
+    assert allowed_hosts("0.0.0.0", ["a.example", "B.example."]) == {"a.example", "b.example"}
+    assert allowed_hosts("127.0.0.1", ["*"]) is None
