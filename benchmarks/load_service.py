@@ -1,35 +1,41 @@
-"""Load on a live service: 50 clients poll job status for 60 s while jobs run.
+"""Load on a live service: 50 clients poll a running job's status; this code against a baseline.
 
-``avrcl serve --port 0`` (local executor, 2 workers; bench_service.py's start-up, config
-and PoCL cache layout) runs the README's demo job (``avrcl generate spirals -n 100000``,
-preset spirals, 256^3) back to back, each with a fresh output, in two phases:
+Per round, ``avrcl serve --port 0`` (local executor, 2 workers; bench_service.py's config
+and PoCL cache layout) starts on a fresh state dir, runs one warm-up job (workers start,
+kernels load), then runs the README's demo job (``avrcl generate spirals -n 100000``,
+preset spirals, 256^3) back to back while a separate process, pinned to one core with
+``taskset -c 1`` where taskset exists, runs ``--clients`` (default 50) asyncio clients,
+each on its own keep-alive connection, polling ``GET /jobs/{id}`` of the job running now
+as fast as answers come, for ``--seconds``. Rounds alternate between the baseline
+(``--baseline``, default ``main``: that commit's avrcl, kernels and service extracted with
+``git archive`` and run with ``PYTHONPATH``) and this checkout, ``--rounds`` of each, so
+both see the same (shared, busy) machine; the load average is recorded per round.
 
-* quiet: ``--quiet-seconds`` (default 30) of jobs with no other client: the baseline
-  throughput (segments per second of the jobs' own server-side time, submitted to
-  finished);
-* load: the same for ``--seconds`` (default 60) while a separate process runs
-  ``--clients`` (default 50) asyncio clients, each on its own keep-alive connection,
-  polling ``GET /jobs/{id}`` of the job currently running as fast as answers come.
-
-Reported: request latency percentiles (p50, p90, p99, max, ms, client side), requests
-per second, non-200 answers and transport errors; the throughput drop under load
-(1 - load / quiet); and that nothing is lost: every job ends ``done`` with all its
-blocks and its store's block files byte-identical (sha256) to the first job's. Writes
+Reported per round: request latency percentiles (p50, p90, p99, max, ms, client side),
+requests per second, non-200 answers and transport errors, and that nothing is lost
+(every job ``done`` with all its blocks, its store's block files byte-identical, sha256,
+to the first job's); per variant the median of each figure with its range. Writes
 ``results/load_service.json`` and ``.md``.
 
-    .venv/bin/python benchmarks/load_service.py [--seconds 60] [--clients 50]   # ~2.5 min
+    .venv/bin/python benchmarks/load_service.py [--rounds 3] [--seconds 20] [--baseline main]
+    .venv/bin/python benchmarks/load_service.py --smoke      # seconds: this code, 4 clients, one job
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
+import tomllib
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -38,10 +44,84 @@ sys.path.insert(0, str(HERE))
 import _common as C  # noqa: E402
 import bench_service as BS  # noqa: E402
 
+THIS = "this checkout"
+
 # --------------------------------------------------------------------------- load child
 
 
+async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, head: bytes) -> int:
+    """One keep-alive HTTP/1.1 GET: send ``head``, read the status line, headers and
+    Content-Length body; the status code."""
+    writer.write(head)
+    await writer.drain()
+    status = int((await reader.readline()).split(b" ", 2)[1])
+    length = 0
+    while (line := await reader.readline()) not in (b"\r\n", b""):
+        name, _, value = line.partition(b":")
+        if name.strip().lower() == b"content-length":
+            length = int(value)
+    await reader.readexactly(length)
+    return status
+
+
 async def _clients(url: str, token: str, current: Path, seconds: float, n: int) -> dict[str, Any]:
+    """``n`` clients, each on its own keep-alive connection, GET the current job as fast as
+    answers come. A bare asyncio HTTP/1.1 client (no httpx): at ~20 us of CPU a request the
+    generator is not what limits the rate (its CPU share is reported beside the figures)."""
+    import resource
+    from urllib.parse import urlsplit
+
+    u = urlsplit(url)
+    lat: list[float] = []
+    status: dict[str, int] = {}
+    errors: dict[str, int] = {}
+    stop = time.monotonic() + seconds
+
+    def job_id() -> str:
+        try:
+            return current.read_text().strip()
+        except OSError:
+            return ""
+
+    def head(jid: str) -> bytes:
+        path = f"/jobs/{jid}" if jid else "/jobs"
+        return (f"GET {path} HTTP/1.1\r\nHost: {u.hostname}:{u.port}\r\nAuthorization: Bearer {token}\r\n"
+                f"Accept: application/json\r\n\r\n").encode()
+
+    async def one() -> None:
+        jid, seen = job_id(), time.monotonic()
+        request = head(jid)
+        reader, writer = await asyncio.open_connection(u.hostname, u.port)
+        try:
+            while time.monotonic() < stop:
+                if time.monotonic() - seen > 1.0:  # follow the job the main process runs now
+                    jid, seen = job_id() or jid, time.monotonic()
+                    request = head(jid)
+                t0 = time.perf_counter()
+                try:
+                    code = await _get(reader, writer, request)
+                    lat.append(time.perf_counter() - t0)
+                    status[str(code)] = status.get(str(code), 0) + 1
+                except (OSError, ValueError, IndexError, asyncio.IncompleteReadError) as exc:
+                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                    writer.close()
+                    reader, writer = await asyncio.open_connection(u.hostname, u.port)
+        finally:
+            writer.close()
+
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    await asyncio.gather(*(one() for _ in range(n)))
+    wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    return _client_stats(n, wall, lat, status, errors, cpu0, cpu1)
+
+
+async def _clients_httpx(url: str, token: str, current: Path, seconds: float, n: int) -> dict[str, Any]:
+    """The same load through ``httpx.AsyncClient`` (``--client httpx``, the issue's set-up): about
+    1 ms of CPU a request, so on one shared core the generator itself limits the rate."""
+    import resource
+
     import httpx
 
     lat: list[float] = []
@@ -55,12 +135,11 @@ async def _clients(url: str, token: str, current: Path, seconds: float, n: int) 
         except OSError:
             return ""
 
-    async def one(k: int) -> None:
-        async with httpx.AsyncClient(base_url=url, timeout=30,
-                                     headers={"Authorization": f"Bearer {token}"}) as http:
+    async def one() -> None:
+        async with httpx.AsyncClient(base_url=url, timeout=30, headers={"Authorization": f"Bearer {token}"}) as http:
             jid, seen = job_id(), time.monotonic()
             while time.monotonic() < stop:
-                if time.monotonic() - seen > 1.0:  # follow the job the main process runs now
+                if time.monotonic() - seen > 1.0:
                     jid, seen = job_id() or jid, time.monotonic()
                 t0 = time.perf_counter()
                 try:
@@ -70,40 +149,101 @@ async def _clients(url: str, token: str, current: Path, seconds: float, n: int) 
                 except httpx.HTTPError as exc:
                     errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
 
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
-    await asyncio.gather(*(one(k) for k in range(n)))
+    await asyncio.gather(*(one() for _ in range(n)))
     wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    return _client_stats(n, wall, lat, status, errors, cpu0, cpu1)
+
+
+def _client_stats(n: int, wall: float, lat: list[float], status: dict[str, int], errors: dict[str, int],
+                  cpu0: Any, cpu1: Any) -> dict[str, Any]:
     lat.sort()
 
     def pct(q: float) -> float | None:
         return round(1000 * lat[min(len(lat) - 1, int(q * len(lat)))], 2) if lat else None
 
-    return {"clients": n, "seconds": round(wall, 1), "requests": len(lat), "requests_per_second": round(len(lat) / wall, 1),
+    return {"clients": n, "seconds": round(wall, 1), "requests": len(lat),
+            "requests_per_second": round(len(lat) / wall, 1),
+            "client_cpu_share": round((cpu1.ru_utime + cpu1.ru_stime - cpu0.ru_utime - cpu0.ru_stime) / wall, 3),
             "latency_ms": {"p50": pct(0.50), "p90": pct(0.90), "p99": pct(0.99),
                            "max": round(1000 * lat[-1], 2) if lat else None,
                            "mean": round(1000 * sum(lat) / len(lat), 2) if lat else None},
             "status": status, "transport_errors": errors}
 
 
-# --------------------------------------------------------------------------- jobs
+def _start_clients(svc: dict[str, Any], current: Path, seconds: float, clients: int,
+                   kind: str = "raw") -> subprocess.Popen[str]:
+    """The load generator, a separate process on one core (taskset), so the clients' own
+    CPU time is bounded and visible instead of hidden in the service's figures."""
+    pin = ["taskset", "-c", "1"] if shutil.which("taskset") and (os.cpu_count() or 1) > 1 else []
+    return subprocess.Popen([*pin, sys.executable, __file__, "--clients", str(clients), "--client", kind,
+                             "--child", svc["url"], svc["token_file"], str(current), str(seconds)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=BS._env())
+
+
+def _finish_clients(child: subprocess.Popen[str], seconds: float) -> dict[str, Any]:
+    out, err = child.communicate(timeout=seconds + 120)
+    if child.returncode != 0:
+        raise RuntimeError(f"load clients failed: {err[-2000:]}")
+    return json.loads(out)
+
+
+# --------------------------------------------------------------------------- services
+
+
+def extract(commit: str, dest: Path) -> Path:
+    """``commit``'s avrcl package with its kernels and service (the layout the wheel installs)."""
+    tar = subprocess.run(["git", "-C", str(C.ROOT), "archive", commit, "avrcl", "kernels", "service"], check=True,
+                         capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
+    for part in ("kernels", "service"):
+        shutil.move(str(dest / part), str(dest / "avrcl" / part))
+    return dest
+
+
+@contextlib.contextmanager
+def serve(root: Path, data: Path, cache: Path, pythonpath: Path | None) -> Iterator[dict[str, Any]]:
+    """bench_service.service(), with the code of ``pythonpath`` (None: this checkout)."""
+    if pythonpath is None:
+        with BS.service(root, data, cache, "local") as svc:
+            yield svc
+        return
+    real = BS._env
+
+    def env(**extra: str) -> dict[str, str]:
+        return {**real(**extra), "PYTHONPATH": str(pythonpath)}
+
+    BS._env = env  # the serve child only; restored at once
+    try:
+        with BS.service(root, data, cache, "local") as svc:
+            BS._env = real
+            yield svc
+    finally:
+        BS._env = real
 
 
 def run_jobs(svc: dict[str, Any], data: Path, inp: Path, seconds: float, tag: str, current: Path,
-             ref: dict[str, str] | None) -> tuple[list[dict[str, Any]], dict[str, str]]:
-    """Jobs back to back until ``seconds`` have passed; each checked and its store dropped."""
+             ref: dict[str, str] | None, spec_extra: dict[str, Any] | None = None,
+             wait: bool = True) -> tuple[list[dict[str, Any]], dict[str, str]]:
+    """Jobs back to back until ``seconds`` have passed (at least one); each checked and its
+    store dropped. ``wait=False``: submit one and return (the smoke run)."""
     http = svc["http"]
     jobs = []
     t_end = time.monotonic() + seconds
     i = 0
     while time.monotonic() < t_end or not jobs:
         label = f"{tag}-{i}"
-        import tomllib
-
         spec = tomllib.loads(BS.write_job(data, label, inp).read_text())
+        for table, values in (spec_extra or {}).items():
+            spec.setdefault(table, {}).update(values)
         r = http.post("/jobs", json={"spec": spec, "base_dir": str(data)})
         r.raise_for_status()
         jid = r.json()["id"]
         current.write_text(jid)
+        if not wait:
+            return [{"label": label, "id": jid}], ref or {}
         j = BS._bounded_wait(lambda jid=jid: (x := http.get(f"/jobs/{jid}").json())["state"] in BS.TERMINAL and x,
                              BS.SUBMIT_TIMEOUT_S, f"job {label}", poll=0.2)
         hashes = BS.store_hashes(data / f"{label}.avr")
@@ -117,29 +257,133 @@ def run_jobs(svc: dict[str, Any], data: Path, inp: Path, seconds: float, tag: st
     return jobs, ref
 
 
-def throughput(jobs: list[dict[str, Any]]) -> dict[str, Any]:
-    seg = sum(j["n_segments"] for j in jobs)
-    sec = sum(j["server_s"] for j in jobs)
-    return {"jobs": len(jobs), "segments": seg, "server_seconds": round(sec, 2),
-            "segments_per_second": round(seg / sec, 1) if sec else None,
+def _round(variant: str, pythonpath: Path | None, root: Path, data: Path, inp: Path, cache: Path,
+           current: Path, a: argparse.Namespace, ref: dict[str, str] | None, k: int
+           ) -> tuple[dict[str, Any], dict[str, str] | None]:
+    load_start = C.loadavg()
+    tag = "base" if pythonpath else "this"
+    with serve(root, data, cache, pythonpath) as svc:
+        _, ref = run_jobs(svc, data, inp, 0, f"{tag}{k}-warm", current, ref)  # workers start, kernels load
+        server = _serve_process()
+        cpu0, t0 = _cpu_seconds(server), time.perf_counter()
+        child = _start_clients(svc, current, a.seconds, a.clients, a.client)
+        time.sleep(1.0)  # let the clients connect before the first timed job
+        jobs, ref = run_jobs(svc, data, inp, a.seconds - 1.0, f"{tag}{k}-load", current, ref)
+        clients = _finish_clients(child, a.seconds)
+        cpu1, t1 = _cpu_seconds(server), time.perf_counter()
+        health = svc["http"].get("/healthz")
+    clients["service_cpu_share"] = round((cpu1 - cpu0) / (t1 - t0), 3) if server is not None else None
+    return {"variant": variant, "round": k, "loadavg_start": load_start, "loadavg_end": C.loadavg(),
+            "clients": clients, "jobs": jobs, "healthz_status": health.status_code,
             "all_done": all(j["state"] == "done" and j["blocks_done"] == j["blocks_total"] for j in jobs),
-            "all_stores_identical": all(j["store"]["block_files_identical"] for j in jobs)}
+            "all_stores_identical": all(j["store"]["block_files_identical"] for j in jobs)}, ref
+
+
+def _serve_process() -> Any:
+    """The ``avrcl serve`` child (its main process: API, scheduler; not the pool workers)."""
+    try:
+        import psutil
+    except ImportError:
+        return None
+    for c in psutil.Process().children():
+        with contextlib.suppress(psutil.Error):
+            if "serve" in c.cmdline():
+                return c
+    return None
+
+
+def _cpu_seconds(proc: Any) -> float:
+    if proc is None:
+        return 0.0
+    t = proc.cpu_times()
+    return t.user + t.system
+
+
+def _median_range(values: list[float | None]) -> dict[str, float | None]:
+    vals = [v for v in values if v is not None]
+    if not vals:
+        return {"median": None, "min": None, "max": None}
+    return {"median": round(statistics.median(vals), 2), "min": round(min(vals), 2), "max": round(max(vals), 2)}
+
+
+def summarize(rounds: list[dict[str, Any]]) -> dict[str, Any]:
+    out = {}
+    for variant in dict.fromkeys(r["variant"] for r in rounds):
+        rs = [r for r in rounds if r["variant"] == variant]
+        out[variant] = {
+            "rounds": len(rs),
+            **{q: _median_range([r["clients"]["latency_ms"][q] for r in rs]) for q in ("p50", "p90", "p99", "max")},
+            "requests_per_second": _median_range([r["clients"]["requests_per_second"] for r in rs]),
+            "client_cpu_share": _median_range([r["clients"].get("client_cpu_share") for r in rs]),
+            "service_cpu_share": _median_range([r["clients"].get("service_cpu_share") for r in rs]),
+            "errors": sum(sum(v for s, v in r["clients"]["status"].items() if s != "200")
+                          + sum(r["clients"]["transport_errors"].values()) for r in rs),
+            "jobs": sum(len(r["jobs"]) for r in rs),
+            "job_segments_per_second": _median_range([sum(j["n_segments"] for j in r["jobs"])
+                                                      / sum(j["server_s"] for j in r["jobs"]) for r in rs]),
+            "all_done": all(r["all_done"] for r in rs), "all_stores_identical": all(r["all_stores_identical"] for r in rs),
+            "loadavg_1min": _median_range([r["loadavg_start"][0] for r in rs])}
+    return out
+
+
+def _fmt(m: dict[str, float | None]) -> str:
+    return "-" if m["median"] is None else f"{m['median']:g} ({m['min']:g}-{m['max']:g})"
+
+
+def smoke(a: argparse.Namespace, out_dir: Path) -> int:
+    """Seconds, not minutes: this checkout's service, a tiny job submitted and cancelled,
+    4 clients polling it for 1.5 s; every answer a 200."""
+    root = Path(tempfile.mkdtemp(prefix="avrcl-load-smoke-"))
+    try:
+        data = root / "data"
+        data.mkdir()
+        src = C.dataset("spirals", 2000)
+        inp = data / src.name
+        shutil.copyfile(src, inp)
+        current = root / "current-job"
+        current.write_text("")
+        with BS.service(root, data, root / "pocl-cache", "local") as svc:
+            jobs, _ = run_jobs(svc, data, inp, 0, "smoke", current, None,
+                               spec_extra={"grid": {"resolution": 32, "block_size": 16}}, wait=False)
+            # cancelled at once: no kernel build to wait for when the service stops
+            svc["http"].post(f"/jobs/{jobs[0]['id']}/cancel").raise_for_status()
+            child = _start_clients(svc, current, 1.5, 4)
+            clients = _finish_clients(child, 1.5)
+        bad = {s: n for s, n in clients["status"].items() if s != "200"}
+        ok = clients["requests"] > 0 and not bad and not clients["transport_errors"]
+        C.write_results("load_service_smoke", {"smoke": True, "clients": clients, "ok": ok},
+                        f"smoke: {clients['requests']} requests, status {clients['status']}, "
+                        f"errors {clients['transport_errors']}\n", out_dir=out_dir)
+        if not ok:
+            print(f"smoke run failed: {clients}", file=sys.stderr)
+            return 1
+        print(f"smoke ok: {clients['requests']} requests, p99 {clients['latency_ms']['p99']} ms")
+        return 0
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--quiet-seconds", type=float, default=30.0)
+    ap.add_argument("--rounds", type=int, default=3, help="rounds per variant, alternating")
+    ap.add_argument("--seconds", type=float, default=20.0, help="load phase of each round")
     ap.add_argument("--clients", type=int, default=50)
     ap.add_argument("--segments", type=int, default=100_000)
+    ap.add_argument("--client", choices=("raw", "httpx"), default="raw",
+                    help="load generator: bare asyncio HTTP/1.1 (default) or httpx.AsyncClient")
+    ap.add_argument("--baseline", default="main", help="commit to compare with; '' for this checkout only")
+    ap.add_argument("--smoke", action="store_true", help="a few seconds: check that the script still works")
+    ap.add_argument("--out-dir", type=Path, default=None, help="where the JSON and Markdown go")
     ap.add_argument("--child", nargs=4, metavar=("URL", "TOKEN_FILE", "CURRENT", "SECONDS"), help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         url, token_file, current, secs = a.child
-        res = asyncio.run(_clients(url, Path(token_file).read_text().strip(), Path(current), float(secs),
-                                   a.clients))
+        fn = _clients_httpx if a.client == "httpx" else _clients
+        res = asyncio.run(fn(url, Path(token_file).read_text().strip(), Path(current), float(secs), a.clients))
         print(json.dumps(res))
         return 0
+    if a.smoke:
+        return smoke(a, a.out_dir or Path(tempfile.mkdtemp(prefix="avrcl-load-smoke-out-")))
     mach = C.machine()
     root = C.SCRATCH / "load"
     data = root / "data"
@@ -154,35 +398,36 @@ def main() -> int:
             shutil.copyfile(src, inp)
     current = root / "current-job"
     current.write_text("")
-    with BS.service(root, data, cache, "local") as svc:
-        warm, ref = run_jobs(svc, data, inp, 0, "warmup", current, None)  # workers start, kernels load
-        quiet, ref = run_jobs(svc, data, inp, a.quiet_seconds, "quiet", current, ref)
-        child = subprocess.Popen([sys.executable, __file__, "--clients", str(a.clients), "--child", svc["url"],
-                                  svc["token_file"], str(current), str(a.seconds)],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=BS._env())
-        time.sleep(1.0)  # let the clients connect before the first timed job
-        loaded, ref = run_jobs(svc, data, inp, a.seconds - 1.0, "load", current, ref)
-        out, err = child.communicate(timeout=a.seconds + 120)
-        if child.returncode != 0:
-            raise RuntimeError(f"load clients failed: {err[-2000:]}")
-        clients = json.loads(out)
-        health = svc["http"].get("/healthz").json()
-    q, ld = throughput(quiet), throughput(loaded)
-    drop = 1 - ld["segments_per_second"] / q["segments_per_second"] if q["segments_per_second"] else None
-    payload = {"machine": mach, "segments_per_job": a.segments, "warmup": warm, "quiet": q, "load": ld,
-               "clients": clients, "throughput_drop": round(drop, 4) if drop is not None else None,
-               "quiet_jobs": quiet, "load_jobs": loaded, "healthz_after": health}
-    lat = clients["latency_ms"]
+    rounds: list[dict[str, Any]] = []
+    ref = None
+    with tempfile.TemporaryDirectory(prefix="avrcl-load-base-") as tmp:
+        variants: list[tuple[str, Path | None]] = [(THIS, None)]
+        if a.baseline:
+            base = subprocess.run(["git", "-C", str(C.ROOT), "rev-parse", "--short", a.baseline], check=True,
+                                  capture_output=True, text=True).stdout.strip()
+            variants.insert(0, (f"{a.baseline} ({base})", extract(a.baseline, Path(tmp))))
+        for k in range(a.rounds):
+            for name, path in variants:
+                r, ref = _round(name, path, root, data, inp, cache, current, a, ref, k)
+                rounds.append(r)
+                lat = r["clients"]["latency_ms"]
+                print(f"round {k} {name}: p50 {lat['p50']} ms, p99 {lat['p99']} ms, "
+                      f"{r['clients']['requests_per_second']} req/s, load {r['loadavg_start']}", flush=True)
+    summary = summarize(rounds)
+    payload = {"machine": mach, "segments_per_job": a.segments, "clients": a.clients, "client": a.client,
+               "seconds": a.seconds,
+               "pinned_clients": bool(shutil.which("taskset")), "summary": summary, "rounds": rounds}
     md = C.md_table(
-        ["phase", "jobs", "segments/s (server)", "all done", "stores identical", "requests", "req/s",
-         "p50 ms", "p90 ms", "p99 ms", "max ms", "errors"],
-        [["quiet", q["jobs"], q["segments_per_second"], q["all_done"], q["all_stores_identical"], "", "", "", "", "",
-          "", ""],
-         [f"{a.clients} clients", ld["jobs"], ld["segments_per_second"], ld["all_done"], ld["all_stores_identical"],
-          clients["requests"], clients["requests_per_second"], lat["p50"], lat["p90"], lat["p99"], lat["max"],
-          sum(v for k, v in clients["status"].items() if k != "200") + sum(clients["transport_errors"].values())]])
-    md += f"\nThroughput drop under load: {100 * drop:.1f} %.\n" if drop is not None else ""
-    C.write_results("load_service", payload, md)
+        ["code", "rounds", "jobs", "job segments/s", "all done, stores identical", "req/s", "p50 ms", "p90 ms", "p99 ms", "max ms",
+         "errors", "service CPU (cores)", "client CPU (cores)", "load avg (1 min)"],
+        [[v, s["rounds"], s["jobs"], _fmt(s["job_segments_per_second"]), s["all_done"] and s["all_stores_identical"], _fmt(s["requests_per_second"]),
+          _fmt(s["p50"]), _fmt(s["p90"]), _fmt(s["p99"]), _fmt(s["max"]), s["errors"], _fmt(s["service_cpu_share"]),
+          _fmt(s["client_cpu_share"]), _fmt(s["loadavg_1min"])]
+         for v, s in summary.items()])
+    md += (f"\n\n{a.clients} clients ({a.client}) polling `GET /jobs/{{id}}` for {a.seconds:g} s per round from a process pinned "
+           f"to one core, while the demo job ({a.segments} segments) runs back to back; medians over rounds, "
+           f"range in brackets; rounds alternate between the variants.\n")
+    C.write_results("load_service" if a.client == "raw" else "load_service_httpx", payload, md, out_dir=a.out_dir)
     print(md)
     return 0
 

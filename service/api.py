@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
@@ -60,6 +61,7 @@ from .validation import JobInvalid, JobTooLarge, validate_job
 log = logging.getLogger(__name__)
 
 DB_RETRY_AFTER_S = 30  # Retry-After of a 503 for a job database that failed
+STATUS_TTL_S = 0.25  # how far GET /jobs and GET /jobs/{id} may lag the scheduler (see _Snapshots)
 
 
 # ------------------------------------------------------------------------------------
@@ -336,6 +338,34 @@ class _NotYet(Exception):
     pass
 
 
+class _Snapshots:
+    """Encoded answers of the status endpoints, shared by every client for ``ttl`` seconds
+    (a finished job's for good: it changes no more). Fifty clients polling one running
+    job cost one database read and one encoding per ``ttl``, not fifty: before, each poll
+    took a thread and five queries, and the pollers' threads queued behind each other and
+    the scheduler for the GIL (p99 in seconds). Submit and cancel clear it, so a client
+    sees its own change at once; the scheduler's changes show within ``ttl``."""
+
+    def __init__(self, ttl: float, max_entries: int = 2048) -> None:
+        self.ttl, self.max_entries = ttl, max_entries
+        self._lock = threading.Lock()
+        self._data: dict[tuple[Any, ...], tuple[float, bytes]] = {}
+
+    def get(self, key: tuple[Any, ...]) -> bytes | None:
+        hit = self._data.get(key)
+        return hit[1] if hit is not None and hit[0] > time.monotonic() else None
+
+    def put(self, key: tuple[Any, ...], data: bytes, final: bool = False) -> None:
+        with self._lock:
+            if len(self._data) >= self.max_entries:
+                self._data.clear()
+            self._data[key] = (float("inf") if final else time.monotonic() + self.ttl, data)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._data.clear()
+
+
 def _err(status: int, detail: str, **headers: str) -> HTTPException:
     # Messages quote user input, which may hold lone surrogates that UTF-8 cannot encode.
     detail = detail.encode("utf-8", "backslashreplace").decode("utf-8")
@@ -353,13 +383,14 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
                          f"create {config.token_path}")
     bearer = HTTPBearer(auto_error=False, description="the service token (file or $" + config.token_env + ")")
 
-    def need_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:  # noqa: B008
+    # async: a sync dependency would cost every request a trip to the thread pool
+    async def need_token(creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:  # noqa: B008
         given = creds.credentials if creds is not None and creds.scheme.lower() == "bearer" else None
         if not token_matches(token, given):
             raise _err(401, "a valid bearer token is required (Authorization: Bearer TOKEN)",
                        **{"WWW-Authenticate": "Bearer"})
 
-    def no_check() -> None:
+    async def no_check() -> None:
         return None
 
     read_auth = need_token if protect_all else no_check
@@ -377,6 +408,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
     app.state.store = store
     app.state.scheduler = scheduler
     previewer = _Previewer()
+    snapshots = _Snapshots(STATUS_TTL_S)
     write_responses = {401: {"model": ErrorOut}}
     common = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}} if protect_all else {400: {"model": ErrorOut}}
 
@@ -417,30 +449,51 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
             raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
         jid = uuid.uuid4().hex[:12]
         row = store.submit(jid, job.name, sub.spec, base, output, time.time())
+        snapshots.clear()  # this client, and the others, see the new job at once
         response.headers["Location"] = f"/jobs/{jid}"
         log.info("job %s submitted: %s -> %s", jid, job.name, output)
         return _detail(store, row, None, time.time())
 
-    @app.get("/jobs", response_model=JobList, responses=common)
-    def list_jobs(state: JobState | None = Query(None, description="only jobs in this state"),  # noqa: B008
-                  limit: int = Query(200, ge=1, le=10000)) -> dict[str, Any]:
-        """Job summaries, newest first."""
+    def render_list(state: str | None, limit: int) -> bytes:
         now = time.time()
         jobs = []
-        for row in store.list_jobs(state.value if state else None, limit):
+        for row in store.list_jobs(state, limit):
             s = _summary(store, row, now)
             s.pop("_counts")
             jobs.append(s)
-        return {"jobs": jobs}
+        return JobList(jobs=jobs).model_dump_json().encode()
 
-    @app.get("/jobs/{job_id}", response_model=JobDetail, responses={**common, 404: {"model": ErrorOut}})
-    def get_job(job_id: str) -> dict[str, Any]:
-        """State, blocks done of total, segments per second, elapsed, ETA and per-block errors."""
+    def render_job(job_id: str) -> tuple[bytes, bool]:
         row = store.get_job(job_id)
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         live = scheduler.live.get(job_id) if scheduler is not None else None
-        return _detail(store, row, live, time.time())
+        detail = JobDetail.model_validate(_detail(store, row, live, time.time()))
+        return detail.model_dump_json().encode(), row["state"] in TERMINAL_JOB_STATES
+
+    # The status endpoints are what pollers hit: async, so an answer from the snapshots
+    # costs the event loop microseconds and no thread; a miss reads the database in the
+    # thread pool, once per STATUS_TTL_S for all pollers of the same job.
+    @app.get("/jobs", response_model=JobList, responses=common)
+    async def list_jobs(state: JobState | None = Query(None, description="only jobs in this state"),  # noqa: B008
+                        limit: int = Query(200, ge=1, le=10000)) -> Response:
+        """Job summaries, newest first."""
+        key = ("list", state.value if state else None, limit)
+        data = snapshots.get(key)
+        if data is None:
+            data = await run_in_threadpool(render_list, key[1], limit)
+            snapshots.put(key, data)
+        return Response(data, media_type="application/json")
+
+    @app.get("/jobs/{job_id}", response_model=JobDetail, responses={**common, 404: {"model": ErrorOut}})
+    async def get_job(job_id: str) -> Response:
+        """State, blocks done of total, segments per second, elapsed, ETA and per-block errors."""
+        key = ("job", job_id)
+        data = snapshots.get(key)
+        if data is None:
+            data, final = await run_in_threadpool(render_job, job_id)
+            snapshots.put(key, data, final=final)
+        return Response(data, media_type="application/json")
 
     @app.post("/jobs/{job_id}/cancel", response_model=JobDetail, dependencies=[Depends(need_token)],
               responses={**common, **write_responses, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}})
@@ -452,6 +505,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         if row["state"] in TERMINAL_JOB_STATES:
             raise _err(409, f"job {job_id} is already {row['state']}")
         store.request_cancel(job_id, time.time())
+        snapshots.clear()
         return _detail(store, store.get_job(job_id), None, time.time())  # type: ignore[arg-type]
 
     @app.get("/jobs/{job_id}/preview.png", response_class=Response,

@@ -317,3 +317,31 @@ def test_a_stopping_service_hands_its_job_back_at_once(tmp_path: Path) -> None:
             nxt.stop()
     assert j["state"] == "done" and j["claims"] == 2 and j["errors"] == []
     assert j["blocks_skipped"] >= 2
+
+
+def test_pollers_share_one_status_snapshot_and_see_their_own_changes_at_once(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Issue 15 item 10: every poll of GET /jobs/{id} took a thread and five queries; 50
+    # pollers queued for the GIL (p99 in seconds). Within STATUS_TTL_S they share one read
+    # (an hour here, so that nothing but the API's own writes can refresh it).
+    from avrcl.service import api
+
+    monkeypatch.setattr(api, "STATUS_TTL_S", 3600.0)
+    with Service(tmp_path, scheduler=False) as s:
+        jid = s.submit().json()["id"]
+        reads = {"n": 0}
+        get_job = s.store.get_job
+
+        def counting(job_id: str):
+            reads["n"] += 1
+            return get_job(job_id)
+
+        s.store.get_job = counting  # type: ignore[method-assign]
+        first = s.http.get(f"/jobs/{jid}").json()
+        assert all(s.http.get(f"/jobs/{jid}").json() == first for _ in range(20))
+        assert reads["n"] == 1
+        # a cancel through the API is seen by the very next poll, and the list too
+        assert s.http.post(f"/jobs/{jid}/cancel", headers=AUTH).json()["state"] == "cancelled"
+        assert s.http.get(f"/jobs/{jid}").json()["state"] == "cancelled"
+        assert [j["state"] for j in s.http.get("/jobs").json()["jobs"]] == ["cancelled"]
+        assert s.http.get("/jobs/nope").status_code == 404
