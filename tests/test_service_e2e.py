@@ -254,20 +254,36 @@ def test_dask_worker_killed_mid_job(tmp_path: Path, demo: dict) -> None:
     assert tree_bytes(root / "data" / "demo.avr") == demo["store"]
 
 
+def _last_block(demo: dict) -> tuple[str, int]:
+    """The demo job's last block in partition order (the last one the service claims) and
+    the block count."""
+    from avrcl.service.db import key_text
+
+    from avrcl.jobfile import job_from_dict
+    from avrcl.pipeline import partition_job
+
+    part = partition_job(job_from_dict(demo_spec(), demo["input"].parent))
+    return key_text(part.blocks[-1]), len(part.blocks)
+
+
 def test_service_killed_and_restarted_resumes_to_the_same_store(tmp_path: Path, demo: dict) -> None:
+    # The issue's case with the real pipeline: SIGKILL while only the last block runs
+    # (it sleeps 10 min in the first service, so that state is waited for, not raced).
     root = _service_root(tmp_path, demo)
+    last, n = _last_block(demo)
     # a short lease so the restarted service takes the orphaned job over quickly
     cfg = _config(root, demo, lease_seconds=2.0)
-    svc = ServiceProcess(root, cfg, env={"AVRCL_SERVICE_BLOCK_DELAY": "0.8"}).start()
+    svc = ServiceProcess(root, cfg, env={"AVRCL_SERVICE_SLOW_BLOCKS": json.dumps({last: 600})}).start()
     jid = svc.submit(demo_spec())
     try:
-        wait_for(lambda: 2 <= svc.job(jid)["blocks_done"] < 8, 120, "some blocks done", poll=0.05)
+        wait_for(lambda: (j := svc.job(jid))["blocks_done"] == n - 1 and j["blocks"]["running"] == 1, 120,
+                 "all blocks but the last done", poll=0.05)
     except BaseException:
         svc.stop()
         raise
     before = svc.job(jid)
     svc.kill()
-    assert before["state"] == "voxelizing"
+    assert before["state"] == "voxelizing" and before["blocks_done"] == n - 1
     again = ServiceProcess(root, cfg).start()
     try:
         j = again.wait(jid)

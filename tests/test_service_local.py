@@ -61,13 +61,15 @@ def test_killed_local_worker_loses_only_its_attempt(tmp_path: Path) -> None:
     write_segments(data / "tiny.npy", 200)
     store = JobStore(cfg.database_path)
     ex = LocalExecutor(2, threads_per_worker=1, cache_dir=tmp_path / "pocl")
-    sched = Scheduler(store, cfg, executor=ex, hooks=TestHooks(delay=0.6))
+    # the first two blocks (one per worker) sleep 5 s before any work, so the kill lands
+    # mid-block however slow the machine (a 0.6 s sleep for every block raced it)
+    slow = TestHooks(slow=(("[0,0,0]", 5.0), ("[1,0,0]", 5.0)))
+    sched = Scheduler(store, cfg, executor=ex, hooks=slow)
     job = job_from_dict(job_spec(), data)
     store.submit("j1", "tiny", job_spec(), str(data), job.output, time.time())
     sched.start()
     try:
         wait_for(lambda: store.block_counts("j1").running == 2, 60, "two blocks running")
-        time.sleep(0.2)  # mid-block: the hook sleeps 0.6 s before any work
         victim = ex.worker_pids()[0]
         os.kill(victim, signal.SIGKILL)
         wait_for(lambda: store.get_job("j1")["state"] in ("done", "failed"), 90, "the job to end", poll=0.1)
@@ -124,7 +126,9 @@ def test_sigterm_to_the_process_group_hands_the_job_back_without_charging_attemp
     write_segments(tmp_path / "data" / "tiny.npy", 300)
     cfg = {"server": {"state_dir": str(tmp_path / "state"), "data_roots": [str(tmp_path / "data")]},
            "scheduler": {"workers": 2, "pipeline": FAKE, "poll_seconds": 0.05, "commit_interval": 0.1,
-                         "pocl_cache_dir": str(tmp_path / "pocl")}}
+                         "pocl_cache_dir": str(tmp_path / "pocl"),
+                         # a lease far longer than the restart may wait: taken over at once, or not at all
+                         "lease_seconds": 600.0}}
     svc = ServiceProcess(tmp_path, cfg, env={"AVRCL_SERVICE_BLOCK_DELAY": "0.4"}).start()
     try:
         jid = svc.submit(job_spec())
@@ -139,12 +143,10 @@ def test_sigterm_to_the_process_group_hands_the_job_back_without_charging_attemp
     assert store.block_counts(jid).running == 0 and store.block_errors(jid) == []
     again = ServiceProcess(tmp_path, cfg).start()
     try:
-        t0 = time.monotonic()
-        j = again.wait(jid, timeout=60)
+        j = again.wait(jid, timeout=60)  # well before the 600 s lease could expire
     finally:
         again.stop()
     assert j["state"] == "done" and j["claims"] == 2 and j["errors"] == [], j
-    assert time.monotonic() - t0 < 25  # taken at once, not after a 30 s lease
     # identical to an uninterrupted run of the same (deterministic) blocks
     ref = tmp_path / "ref"
     ref.mkdir()

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import socket
-import time
 from pathlib import Path
 from typing import Any
 
@@ -159,13 +158,11 @@ def test_slow_clients_do_not_block_others(svc: Service) -> None:
                           + b"Authorization: " + AUTH["Authorization"].encode()
                           + b"\r\nContent-Length: 5000\r\n\r\n{\"spec\"")  # body never finished
             slow.append(s)
-        t0 = time.monotonic()
+        # 20 health checks and a submission while ten clients stall; a request that waited
+        # for a stalled connection would never be answered and raise the client's timeout
         for _ in range(20):
             assert svc.http.get("/healthz").status_code == 200
         assert svc.submit().status_code == 201
-        # 20 health checks and a submission while ten clients stall: well under a second
-        # each on loopback; 10 s total means none waited for a stalled connection.
-        assert time.monotonic() - t0 < 10
     finally:
         for s in slow:
             s.close()
