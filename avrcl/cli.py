@@ -190,19 +190,16 @@ def _preprocess_args(p: argparse.ArgumentParser) -> None:
 
 def job_from_args(args: argparse.Namespace):
     """A JobSpec from a job file and/or flags (flags win)."""
-    import tomllib
     from pathlib import Path
 
     from .errors import SceneError
-    from .jobfile import job_from_dict, light_from_text
+    from .jobfile import flag_table, job_from_dict, light_from_text, read_job_table
 
     base = Path(".")
     d: dict = {}
+    where = args.job or "command line"
     if args.job:
-        try:
-            d = tomllib.loads(Path(args.job).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise SceneError(f"{args.job}: {exc}") from exc
+        d = read_job_table(args.job)
         base = Path(args.job).parent
     if args.inputs:
         items = []
@@ -216,16 +213,16 @@ def job_from_args(args: argparse.Namespace):
             items.append(item)
         d["inputs"] = items
         base = Path(".")
-    job = d.setdefault("job", {})
+    job = flag_table(d, "job", where)
     if args.output:
         job["output"] = args.output
-    grid = d.setdefault("grid", {})
+    grid = flag_table(d, "grid", where)
     for flag, key in (("resolution", "resolution"), ("block_size", "block_size")):
         if getattr(args, flag) is not None:
             grid[key] = getattr(args, flag)
     if args.bounds:
         grid["bounds"] = [args.bounds[:3], args.bounds[3:]]
-    scene = d.setdefault("scene", {})
+    scene = flag_table(d, "scene", where)
     if args.preset:
         scene["preset"] = args.preset
     if args.light:
@@ -233,11 +230,11 @@ def job_from_args(args: argparse.Namespace):
     for flag, key in (("precision", "precision"), ("kernel_dtype", "kernel_dtype")):
         if getattr(args, flag):
             scene[key] = getattr(args, flag)
-    sh = d.setdefault("sh", {})
+    sh = flag_table(d, "sh", where)
     for flag in ("order", "subdivisions", "tolerance", "max_coeffs", "fit", "method"):
         if getattr(args, flag) is not None:
             sh[flag] = getattr(args, flag)
-    res = d.setdefault("resources", {})
+    res = flag_table(d, "resources", where)
     for flag in ("memory_cap", "max_open_files", "workers"):
         if getattr(args, flag) is not None:
             res[flag] = getattr(args, flag)
@@ -245,7 +242,7 @@ def job_from_args(args: argparse.Namespace):
         res["skip_invalid"] = True
     if not d.get("inputs"):
         raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    return job_from_dict(d, base)
+    return job_from_dict(d, base, where=where)
 
 
 class ProgressPrinter:

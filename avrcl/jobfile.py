@@ -31,39 +31,23 @@ relative to the job file's folder. Example::
 
 from __future__ import annotations
 
-import math
-import re
 import tomllib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 from .errors import SceneError
+from .jobmodel import JobError, JobModel, parse_size, set_fields, validate_table
 from .scene import Light, Material, Scene, SHSettings
 
-_SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kmgt]?i?b?)?\s*$", re.IGNORECASE)
-_UNITS = {"": 1, "b": 1, "k": 1e3, "kb": 1e3, "kib": 2**10, "m": 1e6, "mb": 1e6, "mib": 2**20,
-          "g": 1e9, "gb": 1e9, "gib": 2**30, "t": 1e12, "tb": 1e12, "tib": 2**40}
+__all__ = ["GridSpec", "InputFile", "JobError", "JobSpec", "Resources", "job_from_dict", "light_from_text",
+           "load_job", "flag_table", "parse_size", "read_job_table"]
 
-
-def parse_size(value: int | str, what: str = "size") -> int:
-    """Bytes from ``1073741824``, ``"1GiB"``, ``"512 MB"``."""
-    if isinstance(value, bool):
-        raise SceneError(f"{what}: expected a size, got {value!r}")
-    if isinstance(value, int):
-        if value <= 0:
-            raise SceneError(f"{what} must be positive, got {value}")
-        return value
-    m = _SIZE.match(str(value))
-    if not m or (m.group(2) or "").lower() not in _UNITS:
-        raise SceneError(f"{what}: cannot read {value!r} as a size (try '1GiB')")
-    x = float(m.group(1)) * _UNITS[(m.group(2) or "").lower()]
-    if not math.isfinite(x) or x >= 2**63:
-        raise SceneError(f"{what}: {str(value)[:40]!r} is too large")
-    n = int(x)
-    if n <= 0:
-        raise SceneError(f"{what} must be positive, got {value!r}")
-    return n
+#: A job file is a few dozen lines; anything this large is a mistake (or an attack) and is
+#: refused before the TOML parser sees it.
+MAX_JOB_FILE_BYTES = 1 << 20
+#: Tables and arrays nested deeper than this are refused (a job table is 3 deep).
+MAX_JOB_DEPTH = 32
 
 
 @dataclass(frozen=True)
@@ -111,142 +95,73 @@ class JobSpec:
         return [i.path for i in self.inputs] + [self.output, self.workdir]
 
 
-def _table(d: dict[str, Any], key: str) -> dict[str, Any]:
-    v = d.get(key, {})
-    if not isinstance(v, dict):
-        raise SceneError(f"[{key}] must be a table, got {type(v).__name__}")
-    return v
+def job_from_dict(d: Any, base_dir: str | Path = ".", *, limits: dict[str, int] | None = None,
+                  where: str = "") -> JobSpec:
+    """Validate a job table (from TOML, flags or JSON) into a JobSpec; raises :class:`JobError`
+    (a :class:`SceneError`) naming ``where``, the key path and the reason.
+
+    ``d`` may be a validated :class:`~avrcl.jobmodel.JobModel`. Relative paths resolve
+    against ``base_dir``; ``limits``: a service's lower bounds (see ``validate_table``).
+    """
+    m = validate_table(d, where=where, limits=limits)
+    try:
+        return _job_from_model(m, Path(base_dir))
+    except JobError:
+        raise
+    except SceneError as exc:  # what needs more than one key: a preset, materials per line type
+        raise JobError(where, [(getattr(exc, "loc", ("scene",)), str(exc))]) from None
 
 
-def _reject_unknown(section: str, got: dict[str, Any], allowed: set[str]) -> None:
-    extra = set(got) - allowed
-    if extra:
-        raise SceneError(f"[{section}]: unknown key(s) {sorted(extra)}; allowed: {sorted(allowed)}")
+class _At(SceneError):
+    def __init__(self, loc: tuple[str | int, ...], msg: str) -> None:
+        self.loc = loc
+        super().__init__(msg)
 
 
-def _int(v: Any, what: str, lo: int, hi: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int | float) or (isinstance(v, float) and not v.is_integer()):
-        raise SceneError(f"{what} must be an integer, got {v!r}")
-    v = int(v)
-    if not lo <= v <= hi:
-        raise SceneError(f"{what} must be in {lo}..{hi}, got {v}")
-    return v
+def _job_from_model(m: JobModel, base: Path) -> JobSpec:
+    inputs = tuple(InputFile(str(_resolve(base, i.path)), i.type, i.radius) for i in m.inputs)
+    name = m.job.name or Path(inputs[0].path).stem
+    output = str(_resolve(base, m.job.output or f"{name}.avr"))
+    workdir = str(_resolve(base, m.job.workdir or f"{output}.parts"))
+    g = m.grid
+    bounds = None if g.bounds is None else (tuple(g.bounds[0]), tuple(g.bounds[1]))
+    grid = GridSpec(g.resolution, g.block_size, bounds, tuple(g.levels))  # type: ignore[arg-type]
 
+    line_types = tuple(dict.fromkeys(i.type or Path(i.path).stem for i in inputs))
+    s = m.scene
+    given = set_fields(s)
+    preset_scene = None
+    if s.preset is not None:
+        from .generate import suggested_scene
 
-def scene_from_dict(d: dict[str, Any], line_types: tuple[str, ...], preset_scene: Scene | None = None) -> Scene:
-    """A Scene from a [scene] table (materials, lights) merged over a preset."""
-    _reject_unknown("scene", d, {"preset", "materials", "lights", "precision", "kernel_dtype",
-                                 "specular_table_size"})
-    base = preset_scene or Scene(materials=tuple(Material() for _ in line_types), line_types=line_types)
-    materials = base.materials
-    if "materials" in d:
         try:
-            materials = tuple(Material(**m) for m in d["materials"])
-        except TypeError as exc:
-            raise SceneError(f"[[scene.materials]]: {exc}") from exc
-    lights = base.lights
-    if "lights" in d:
-        try:
-            lights = tuple(Light(**lt) for lt in d["lights"])
-        except TypeError as exc:
-            raise SceneError(f"[[scene.lights]]: {exc}") from exc
+            preset_scene = suggested_scene(s.preset)
+        except SceneError as exc:
+            raise _At(("scene", "preset"), str(exc)) from None
+        if len(inputs) == 1 and inputs[0].type is None:
+            line_types = preset_scene.line_types
+    base_scene = preset_scene or Scene(materials=tuple(Material() for _ in line_types), line_types=line_types)
+    materials = base_scene.materials
+    if "materials" in given:
+        materials = tuple(Material(**mt) for mt in given["materials"])
+    lights = base_scene.lights
+    if "lights" in given:
+        lights = tuple(Light(**lt) for lt in given["lights"])
     if len(materials) < len(line_types):
-        raise SceneError(f"{len(line_types)} line types but only {len(materials)} materials")
-    return Scene(
+        raise _At(("scene", "materials"), f"{len(line_types)} line types but only {len(materials)} materials")
+    scene = Scene(
         materials=materials,
         lights=lights,
         line_types=line_types,
-        sh=base.sh,
-        precision=d.get("precision", base.precision),
-        kernel_dtype=d.get("kernel_dtype", base.kernel_dtype),
-        specular_table_size=int(d.get("specular_table_size", base.specular_table_size)),
+        sh=SHSettings(**{**asdict(base_scene.sh), **set_fields(m.sh)}),
+        precision=given.get("precision", base_scene.precision),
+        kernel_dtype=given.get("kernel_dtype", base_scene.kernel_dtype),
+        specular_table_size=given.get("specular_table_size", base_scene.specular_table_size),
     )
-
-
-def job_from_dict(d: dict[str, Any], base_dir: str | Path = ".", *, limits: dict[str, int] | None = None) -> JobSpec:
-    """Validate a job table (from TOML or JSON) into a JobSpec; raises SceneError."""
-    try:
-        return _job_from_dict(d, base_dir, limits=limits)
-    except SceneError:
-        raise
-    except (ValueError, TypeError, OverflowError) as exc:
-        # A value of the wrong type deep in a table (text where a number belongs, a table
-        # where a path belongs): the user's mistake, so the project's error, with the reason.
-        raise SceneError(f"invalid job table: {type(exc).__name__}: {exc}") from exc
-
-
-def _job_from_dict(d: dict[str, Any], base_dir: str | Path = ".", *, limits: dict[str, int] | None = None) -> JobSpec:
-    if not isinstance(d, dict):
-        raise SceneError("a job must be a table")
-    _reject_unknown("job file", d, {"job", "inputs", "grid", "scene", "sh", "resources"})
-    base = Path(base_dir)
-    job = _table(d, "job")
-    _reject_unknown("job", job, {"name", "output", "workdir"})
-    raw_inputs = d.get("inputs")
-    if not isinstance(raw_inputs, list) or not raw_inputs:
-        raise SceneError("a job needs at least one [[inputs]] entry with a path")
-    inputs = []
-    for n, item in enumerate(raw_inputs):
-        if not isinstance(item, dict) or not isinstance(item.get("path"), str) or not item["path"]:
-            raise SceneError(f"[[inputs]] entry {n}: needs a 'path' string")
-        _reject_unknown(f"inputs {n}", item, {"path", "type", "radius"})
-        radius = item.get("radius")
-        if radius is not None and (not isinstance(radius, int | float) or not math.isfinite(radius) or radius <= 0):
-            raise SceneError(f"[[inputs]] entry {n}: radius must be a positive number, got {radius!r}")
-        inputs.append(InputFile(str(_resolve(base, item["path"])), item.get("type"),
-                                None if radius is None else float(radius)))
-    name = str(job.get("name") or Path(inputs[0].path).stem)
-    output = str(_resolve(base, job.get("output") or f"{name}.avr"))
-    workdir = str(_resolve(base, job.get("workdir") or f"{output}.parts"))
-
-    g = _table(d, "grid")
-    _reject_unknown("grid", g, {"resolution", "block_size", "bounds", "levels"})
-    lim = {"max_resolution": 2048, "max_block_size": 128, **(limits or {})}
-    resolution = _int(g.get("resolution", 256), "grid.resolution", 1, lim["max_resolution"])
-    block_size = _int(g.get("block_size", 32), "grid.block_size", 1, lim["max_block_size"])
-    levels = tuple(_int(v, "grid.levels entry", 1, lim["max_resolution"]) for v in g.get("levels", []))
-    bounds = None
-    if "bounds" in g:
-        try:
-            lo, hi = (tuple(float(x) for x in c) for c in g["bounds"])
-            assert len(lo) == 3 and len(hi) == 3
-        except (TypeError, ValueError, AssertionError) as exc:
-            raise SceneError("grid.bounds must be [[x0, y0, z0], [x1, y1, z1]]") from exc
-        if not all(math.isfinite(v) for v in lo + hi) or not all(a < b for a, b in zip(lo, hi, strict=True)):
-            raise SceneError(f"grid.bounds must be finite with min < max, got {g['bounds']}")
-        bounds = (lo, hi)
-
-    line_types = tuple(dict.fromkeys(i.type or Path(i.path).stem for i in inputs))
-    s = _table(d, "scene")
-    preset = s.get("preset")
-    preset_scene = None
-    if preset is not None:
-        from .generate import suggested_scene
-
-        preset_scene = suggested_scene(str(preset))
-        if len(inputs) == 1 and inputs[0].type is None:
-            line_types = preset_scene.line_types
-    scene = scene_from_dict(s, line_types, preset_scene)
-    sh_d = _table(d, "sh")
-    _reject_unknown("sh", sh_d, set(SHSettings.__dataclass_fields__))
-    try:
-        sh = SHSettings(**{**asdict(scene.sh), **sh_d})
-    except TypeError as exc:
-        raise SceneError(f"[sh]: {exc}") from exc
-    if sh.order > lim.get("max_order", 64):
-        raise SceneError(f"sh.order {sh.order} exceeds the limit {lim['max_order']}")
-    scene = scene.with_(sh=sh)
-
-    r = _table(d, "resources")
-    _reject_unknown("resources", r, {"memory_cap", "max_open_files", "workers", "skip_invalid"})
-    res = Resources(
-        memory_cap=parse_size(r.get("memory_cap", 1 << 30), "resources.memory_cap"),
-        max_open_files=_int(r.get("max_open_files", 256), "resources.max_open_files", 4, 1 << 16),
-        workers=_int(r.get("workers", 2), "resources.workers", 1, 4096),
-        skip_invalid=bool(r.get("skip_invalid", False)),
-    )
-    return JobSpec(name, tuple(inputs), output, workdir, GridSpec(resolution, block_size, bounds, levels),
-                   scene, res, None if preset is None else str(preset))
+    r = m.resources
+    res = Resources(memory_cap=r.memory_cap, max_open_files=r.max_open_files, workers=r.workers,
+                    skip_invalid=r.skip_invalid)
+    return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset)
 
 
 def _resolve(base: Path, p: str) -> Path:
@@ -254,22 +169,69 @@ def _resolve(base: Path, p: str) -> Path:
     return path if path.is_absolute() else (base / path)
 
 
-def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSpec:
-    """Read and validate a TOML job file; errors name the file."""
+def read_job_table(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML job file, unvalidated; :class:`JobError` naming the file when it
+    cannot be read, is not UTF-8 (with the byte offset), not TOML, too large or nested too deep."""
     path = Path(path)
     try:
         with path.open("rb") as f:
-            d = tomllib.load(f)
-    except FileNotFoundError as exc:
-        raise SceneError(f"{path}: job file not found") from exc
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise SceneError(f"{path}: not valid TOML: {exc}") from exc
+            data = f.read(MAX_JOB_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise _plain(path, "job file not found") from None
+    except IsADirectoryError:
+        raise _plain(path, "is a folder, not a job file") from None
     except OSError as exc:
-        raise SceneError(f"{path}: cannot read the job file: {exc}") from exc
+        raise _plain(path, f"cannot read the job file: {exc.strerror or exc}") from None
+    if len(data) > MAX_JOB_FILE_BYTES:
+        raise _plain(path, f"larger than {MAX_JOB_FILE_BYTES} bytes; a job file is a few lines of TOML")
     try:
-        return job_from_dict(d, path.parent, limits=limits)
-    except SceneError as exc:
-        raise SceneError(f"{path}: {exc}") from exc
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise _plain(path, f"not UTF-8 text: byte {exc.start} (0x{data[exc.start]:02x}) {exc.reason}; "
+                           "save the job file as UTF-8") from None
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise _plain(path, f"not valid TOML: {exc}") from None
+    except RecursionError:
+        raise _plain(path, f"not a job file: tables or arrays nested too deeply (a job is at most "
+                           f"{MAX_JOB_DEPTH} deep)") from None
+    if _depth(table) > MAX_JOB_DEPTH:
+        raise _plain(path, f"not a job file: tables or arrays nested more than {MAX_JOB_DEPTH} deep")
+    return table
+
+
+def _plain(path: Path, msg: str) -> SceneError:
+    return SceneError(f"{path}: {msg}")
+
+
+def _depth(value: Any) -> int:
+    """How deeply tables and arrays nest in ``value`` (iteratively: no recursion limit)."""
+    deepest = 0
+    stack = [(value, 0)]
+    while stack:
+        v, d = stack.pop()
+        if isinstance(v, dict | list):
+            deepest = max(deepest, d + 1)
+            if deepest > MAX_JOB_DEPTH:
+                break
+            stack.extend((x, d + 1) for x in (v.values() if isinstance(v, dict) else v))
+    return deepest
+
+
+def flag_table(d: dict[str, Any], key: str, where: str) -> dict[str, Any]:
+    """``d[key]`` (created empty when missing), for command-line flags to be merged into;
+    :class:`JobError` when the job file holds something other than a table there."""
+    table = d.setdefault(key, {})
+    if not isinstance(table, dict):
+        raise JobError(where, [((key,), f"must be a table (got {table!r:.60})")])
+    return table
+
+
+def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSpec:
+    """Read and validate a TOML job file; errors name the file."""
+    path = Path(path)
+    return job_from_dict(read_job_table(path), path.parent, limits=limits, where=str(path))
 
 
 def light_from_text(text: str) -> dict[str, object]:

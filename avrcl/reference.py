@@ -639,17 +639,13 @@ def configure_reference(p: argparse.ArgumentParser) -> None:
 
 def _job(args: argparse.Namespace) -> Any:
     """The preprocess JobSpec these flags describe (scene, inputs and grid as preprocess sees them)."""
-    import tomllib
-
-    from .jobfile import job_from_dict, light_from_text
+    from .jobfile import flag_table, job_from_dict, light_from_text, read_job_table
 
     d: dict[str, Any] = {}
     base = Path(".")
+    where = args.job or "command line"
     if args.job:
-        try:
-            d = tomllib.loads(Path(args.job).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise SceneError(f"{args.job}: {exc}") from exc
+        d = read_job_table(args.job)
         base = Path(args.job).parent
         d.pop("sh", None)
         d.pop("resources", None)
@@ -665,19 +661,19 @@ def _job(args: argparse.Namespace) -> Any:
         base = Path(".")
     if not d.get("inputs"):
         raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    grid = d.setdefault("grid", {})
+    grid = flag_table(d, "grid", where)
     grid.pop("levels", None)
     if args.resolution is not None:
         grid["resolution"] = args.resolution
     if args.bounds:
         grid["bounds"] = [list(args.bounds[:3]), list(args.bounds[3:])]
-    scene = d.setdefault("scene", {})
+    scene = flag_table(d, "scene", where)
     if args.preset:
         scene["preset"] = args.preset
     if args.light:
         scene["lights"] = [light_from_text(t) for t in args.light]
-    d.setdefault("job", {}).setdefault("output", "reference.avr")  # unused; job_from_dict wants one
-    return job_from_dict(d, base)
+    flag_table(d, "job", where).setdefault("output", "reference.avr")  # unused; job_from_dict wants one
+    return job_from_dict(d, base, where=where)
 
 
 def _scene_from_store(path: str) -> Scene | None:

@@ -42,6 +42,7 @@ from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
 from .errors import SceneError, StoreError
 from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
+from .scene import MAX_SH_ORDER
 from .sh import real_sh
 
 Vec3 = tuple[float, float, float]
@@ -55,8 +56,9 @@ OpacityPath = Literal["chord", "edge"]
 #: its projected area (docs/render.md, "Opacity path").
 OPACITY_PATHS: dict[str, float] = {"edge": 1.0, "chord": 2.0 / 3.0}
 
-#: Highest SH order the per-voxel evaluation kernel accepts (its private basis array).
-MAX_PER_VOXEL_ORDER = 32
+#: Highest SH order the per-voxel evaluation kernel accepts (its private basis array):
+#: the job bound itself, so every store a job can make renders in every mode.
+MAX_PER_VOXEL_ORDER = MAX_SH_ORDER
 
 #: Colour quotient floor, relative to S_c/4 = 1.5 h^2 (contract: "1e-12 * 1.5 h^2").
 AREA_FLOOR = 1e-12

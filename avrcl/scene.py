@@ -27,6 +27,25 @@ from .errors import SceneError
 
 Vec3 = tuple[float, float, float]
 
+# Bounds of what a scene may ask for, checked here and, with key paths, by the job model
+# (avrcl.jobmodel) for the job file, the command line and the REST API alike.
+
+#: Highest SH order: what every evaluation path supports, the per-voxel render kernel's
+#: private array of (L+1)^2 floats included (avrcl.render); order 12 already gains
+#: nothing measurable (docs/accuracy.md).
+MAX_SH_ORDER = 32
+#: Octahedron subdivisions k: 8 * 4**5 = 8192 view samples per voxel at most.
+MAX_SUBDIVISIONS = 5
+#: Specular table entries. Each distinct shininess keeps (size, 2) float64 on the host
+#: (and a copy on the device), allocated once per worker: 65536 entries are 1 MiB. The
+#: linear table's error falls as size**-2 (docs/model.md: 4.7e-6 at 1024, so ~1e-9 at
+#: 65536, the exact reference's own accuracy); a larger table buys nothing in any dtype.
+MIN_SPECULAR_TABLE_SIZE = 16
+MAX_SPECULAR_TABLE_SIZE = 65536
+#: Materials and lights a scene may name (one material per line type; at most 256 inputs).
+MAX_MATERIALS = 256
+MAX_LIGHTS = 64
+
 
 def _vec3(v: object, what: str) -> Vec3:
     try:
@@ -145,10 +164,10 @@ class SHSettings:
     method: Literal["auto", "sampled", "funk-hecke"] = "auto"
 
     def __post_init__(self) -> None:
-        if not (0 <= int(self.order) <= 64):
-            raise SceneError(f"SH order must be in 0..64, got {self.order}")
-        if not (0 <= int(self.subdivisions) <= 5):
-            raise SceneError(f"octahedron subdivisions must be in 0..5, got {self.subdivisions}")
+        if not (0 <= int(self.order) <= MAX_SH_ORDER):
+            raise SceneError(f"SH order must be in 0..{MAX_SH_ORDER}, got {self.order}")
+        if not (0 <= int(self.subdivisions) <= MAX_SUBDIVISIONS):
+            raise SceneError(f"octahedron subdivisions must be in 0..{MAX_SUBDIVISIONS}, got {self.subdivisions}")
         if not (0.0 <= float(self.tolerance) < 1.0):
             raise SceneError(f"tolerance must be in [0, 1), got {self.tolerance}")
         if self.max_coeffs is not None and int(self.max_coeffs) < 1:
@@ -187,8 +206,9 @@ class Scene:
             raise SceneError(f"precision must be float32 or float16, got {self.precision!r}")
         if self.kernel_dtype not in ("float32", "float64"):
             raise SceneError(f"kernel_dtype must be float32 or float64, got {self.kernel_dtype!r}")
-        if int(self.specular_table_size) < 16:
-            raise SceneError("specular_table_size must be at least 16")
+        if not MIN_SPECULAR_TABLE_SIZE <= int(self.specular_table_size) <= MAX_SPECULAR_TABLE_SIZE:
+            raise SceneError(f"specular_table_size must be in {MIN_SPECULAR_TABLE_SIZE}..{MAX_SPECULAR_TABLE_SIZE}, "
+                             f"got {self.specular_table_size}")
 
     def with_(self, **changes: object) -> Scene:
         return replace(self, **changes)  # type: ignore[arg-type]

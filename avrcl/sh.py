@@ -31,9 +31,10 @@ from typing import Literal
 
 import numpy as np
 
+from .scene import MAX_SH_ORDER
 from .sphere import hemisphere, octahedron_samples
 
-MAX_ORDER = 64
+MAX_ORDER = MAX_SH_ORDER  # one bound for every stage (avrcl.scene)
 
 
 def sh_index(l: int, m: int) -> int:  # noqa: E741 (l is the paper's name)

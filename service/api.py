@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 from fastapi import Depends, FastAPI, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
@@ -38,6 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from avrcl import __version__
 from avrcl.astlock import AST_LOCK
 from avrcl.errors import AvrclError, SceneError
+from avrcl.jobmodel import JobError, JobModel, describe_error
 
 from .config import ServiceConfig
 from .db import JobStore
@@ -56,8 +58,8 @@ class JobSubmission(BaseModel):
     """A job: the same table a TOML job file holds, as JSON."""
 
     model_config = ConfigDict(extra="forbid")
-    spec: dict[str, Any] = Field(description="the job table ([job], [[inputs]], [grid], [scene], [sh], "
-                                             "[resources]) as in a TOML job file")
+    spec: JobModel = Field(description="the job table ([job], [[inputs]], [grid], [scene], [sh], "
+                                       "[resources]) as in a TOML job file, checked by the same model")
     base_dir: str | None = Field(None, description="folder that relative paths in spec resolve against; "
                                                    "default: the first data root", max_length=4096)
 
@@ -301,10 +303,13 @@ class _NotYet(Exception):
     pass
 
 
-def _err(status: int, detail: str, **headers: str) -> HTTPException:
+def _safe(text: str) -> str:
     # Messages quote user input, which may hold lone surrogates that UTF-8 cannot encode.
-    detail = detail.encode("utf-8", "backslashreplace").decode("utf-8")
-    return HTTPException(status_code=status, detail=detail, headers=headers or None)
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _err(status: int, detail: str, **headers: str) -> HTTPException:
+    return HTTPException(status_code=status, detail=_safe(detail), headers=headers or None)
 
 
 def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, scheduler: Any | None = None,
@@ -345,6 +350,18 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
     write_responses = {401: {"model": ErrorOut}}
     common = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}} if protect_all else {400: {"model": ErrorOut}}
 
+    @app.exception_handler(RequestValidationError)
+    async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's 422 shape (loc, msg, type), in the job model's words for the job table, and
+        # without echoing the input: it may be large, or hold lone surrogates UTF-8 cannot encode.
+        detail = []
+        for e in exc.errors():
+            loc = tuple(e.get("loc", ()))
+            msg = describe_error(e, loc[2:]) if loc[:2] == ("body", "spec") else str(e.get("msg", ""))
+            detail.append({"loc": [x if isinstance(x, int) else _safe(str(x)) for x in loc], "msg": _safe(msg),
+                           "type": str(e.get("type", ""))})
+        return JSONResponse({"detail": detail}, 422)
+
     @app.exception_handler(Exception)
     async def _unexpected(request: Request, exc: Exception) -> JSONResponse:  # no traceback to clients
         log.exception("unexpected error on %s %s", request.method, request.url.path)
@@ -357,6 +374,11 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         """Validate and queue a job (paths under the data roots, sizes under the limits)."""
         try:
             job, base = validate_job(sub.spec, sub.base_dir, config)
+        except JobError as exc:
+            # What the schema cannot say (this service's lower limits, a preset's line types):
+            # FastAPI's own 422, key paths under body.spec, as for the schema's checks.
+            raise RequestValidationError([{"type": "value_error", "loc": ("body", "spec", *loc), "msg": msg}
+                                          for loc, msg in exc.problems]) from None
         except PathNotAllowed as exc:
             raise _err(403, str(exc)) from None
         except JobTooLarge as exc:
@@ -372,7 +394,8 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         if store.count_unfinished() >= config.limits.max_queued_jobs:
             raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
         jid = uuid.uuid4().hex[:12]
-        row = store.submit(jid, job.name, sub.spec, base, output, time.time())
+        # The table as given (defaults left out, sizes in bytes): the scheduler checks it again.
+        row = store.submit(jid, job.name, sub.spec.model_dump(exclude_unset=True), base, output, time.time())
         response.headers["Location"] = f"/jobs/{jid}"
         log.info("job %s submitted: %s -> %s", jid, job.name, output)
         return _detail(store, row, None, time.time())

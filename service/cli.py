@@ -13,7 +13,6 @@ import json
 import os
 import sys
 import time
-import tomllib
 from pathlib import Path
 from typing import Any
 
@@ -149,7 +148,13 @@ def serve_command(args: argparse.Namespace) -> int:
     logging.getLogger("avrcl").setLevel(args.log_level.upper())
     if not logging.getLogger().handlers:
         logging.basicConfig(format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    serve(cfg, fd=args.fd, log_level=args.log_level)
+    from .server import StartupError
+
+    try:
+        serve(cfg, fd=args.fd, log_level=args.log_level)
+    except StartupError as exc:
+        print(f"avrcl serve: error: {exc}", file=sys.stderr)
+        return 2  # refused to start: nothing ran
     return 0
 
 
@@ -165,14 +170,12 @@ def configure_submit(p: argparse.ArgumentParser) -> None:
 
 
 def submit_command(args: argparse.Namespace) -> int:
+    from avrcl.jobfile import read_job_table
+    from avrcl.jobmodel import validate_table
+
     path = Path(args.job)
-    try:
-        with path.open("rb") as f:
-            spec = tomllib.load(f)
-    except FileNotFoundError:
-        raise AvrclError(f"{path}: job file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise AvrclError(f"{path}: not valid TOML: {exc}") from None
+    spec = read_job_table(path)
+    validate_table(spec, where=str(path))  # the service's own model: say what is wrong before sending
     client = client_from_args(args)
     try:
         job = client.submit(spec, str(path.resolve().parent))

@@ -15,7 +15,8 @@ from pathlib import Path
 from typing import Any
 
 from avrcl.errors import AvrclError
-from avrcl.jobfile import parse_size
+from avrcl.jobmodel import MAX_BLOCK_SIZE, MAX_INPUTS, MAX_RESOLUTION, parse_size
+from avrcl.scene import MAX_SH_ORDER
 
 DEFAULT_PORT = 8642
 EXECUTORS = ("local", "dask", "slurm", "pbs")
@@ -27,15 +28,28 @@ class ConfigError(AvrclError):
 
 @dataclass(frozen=True)
 class Limits:
-    """Largest job the service accepts, checked before anything is allocated."""
+    """Largest job the service accepts, checked before anything is allocated.
 
-    max_resolution: int = 2048  # voxels along the longest grid axis
-    max_block_size: int = 128  # voxels per block edge
-    max_order: int = 16  # SH order
+    The job model's own bounds (:mod:`avrcl.jobmodel`) are the defaults and the most a
+    configuration may allow; a service may set lower ones.
+    """
+
+    max_resolution: int = MAX_RESOLUTION  # voxels along the longest grid axis
+    max_block_size: int = MAX_BLOCK_SIZE  # voxels per block edge
+    max_order: int = MAX_SH_ORDER  # SH order
     max_input_bytes: int = 1 << 40  # all input files together (bytes)
-    max_inputs: int = 256  # input files per job
+    max_inputs: int = MAX_INPUTS  # input files per job
     max_queued_jobs: int = 1000  # jobs not yet finished
     max_request_bytes: int = 1 << 20  # a request body (bytes)
+
+    def problems(self) -> list[str]:
+        """Limits outside what the job model allows (a configuration cannot raise them)."""
+        bounds = {"max_resolution": (1, MAX_RESOLUTION), "max_block_size": (1, MAX_BLOCK_SIZE),
+                  "max_order": (0, MAX_SH_ORDER), "max_inputs": (1, MAX_INPUTS),
+                  "max_queued_jobs": (1, 1 << 31), "max_input_bytes": (1, 1 << 62),
+                  "max_request_bytes": (1024, 1 << 30)}
+        return [f"limits.{k} must be in {lo}..{hi}, got {getattr(self, k)}"
+                for k, (lo, hi) in bounds.items() if not lo <= getattr(self, k) <= hi]
 
     def for_jobfile(self) -> dict[str, int]:
         """The ``limits`` dict that :func:`avrcl.jobfile.job_from_dict` takes."""
@@ -122,6 +136,8 @@ class ServiceConfig:
                 raise ConfigError(f"{where}{name} must be > 0, got {getattr(self, name)}")
         if self.lease_seconds < 3 * self.poll_seconds:
             raise ConfigError(f"{where}lease_seconds must be at least 3 x poll_seconds")
+        for problem in self.limits.problems():
+            raise ConfigError(f"{where}{problem}")
         for r in self.roots:
             if not r.is_dir():
                 raise ConfigError(f"{where}data root {r} is not a directory")

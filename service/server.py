@@ -5,8 +5,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
+import sqlite3
 import sys
 from typing import Any
+
+from avrcl.errors import AvrclError
 
 from .api import create_app
 from .config import ServiceConfig
@@ -17,11 +20,36 @@ from .security import load_token
 log = logging.getLogger(__name__)
 
 
+class StartupError(AvrclError):
+    """The service cannot start: its state folder, database or token file is unusable."""
+
+
+def _why(exc: BaseException) -> str:
+    if isinstance(exc, IsADirectoryError):
+        return f"{exc.filename} is a folder, not a file"
+    if isinstance(exc, FileExistsError):
+        return f"{exc.filename} is a file, not a folder"
+    if isinstance(exc, NotADirectoryError):
+        return f"a folder on the way to {exc.filename} is a file"
+    if isinstance(exc, sqlite3.Error):
+        return f"{exc} (is it a folder, or in a folder that is not writable?)"
+    return getattr(exc, "strerror", None) or str(exc)
+
+
 def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_host: str | None = None,
                   executor: Any = None) -> tuple[Any, JobStore, Scheduler | None]:
-    """The app, its job store and (unless ``start_scheduler`` is False) a scheduler, not started."""
-    store = JobStore(config.database_path)
-    token = load_token(config.token_path, config.token_env, create=True)
+    """The app, its job store and (unless ``start_scheduler`` is False) a scheduler, not started;
+    :class:`StartupError` when the state folder, database or token file cannot be used."""
+    try:
+        store = JobStore(config.database_path)
+    except (OSError, sqlite3.Error) as exc:
+        raise StartupError(f"cannot open the job database {config.database_path}: {_why(exc)} "
+                           f"(the state folder is {config.state_path})") from None
+    try:
+        token = load_token(config.token_path, config.token_env, create=True)
+    except OSError as exc:
+        store.close()
+        raise StartupError(f"cannot read or create the token file {config.token_path}: {_why(exc)}") from None
     scheduler = Scheduler(store, config, executor=executor) if start_scheduler else None
     app = create_app(config, store, token=token, scheduler=scheduler, bound_host=bound_host)
     return app, store, scheduler

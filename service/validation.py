@@ -1,9 +1,10 @@
 """Checking a submitted job before anything is queued or allocated.
 
 The same checks run again when a coordinator picks the job up (a symlink may have
-changed in between): the job table parses (:func:`avrcl.jobfile.job_from_dict` with
-the configured size limits), every path it reads or writes resolves under a data
-root, the inputs exist and together stay under ``limits.max_input_bytes``.
+changed in between): the job table passes the job model (:mod:`avrcl.jobmodel`, the
+one validation the job file and the command line use too, with the configured size
+limits on top), every path it reads or writes resolves under a data root, the inputs
+exist and together stay under ``limits.max_input_bytes``.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from typing import Any
 
 from avrcl.errors import AvrclError
 from avrcl.jobfile import JobSpec, job_from_dict
+from avrcl.jobmodel import JobModel
 
 from .config import ServiceConfig
 from .security import PathNotAllowed, check_under_roots, real_path
@@ -28,18 +30,19 @@ class JobInvalid(AvrclError):
 
 
 def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tuple[JobSpec, str]:
-    """The JobSpec and the real base directory of a submission; raises
-    :class:`~avrcl.errors.SceneError` (bad table), :class:`PathNotAllowed`,
-    :class:`JobTooLarge` or :class:`JobInvalid`, each with a message for the user."""
+    """The JobSpec and the real base directory of a submission (``spec``: a job table or a
+    validated :class:`~avrcl.jobmodel.JobModel`); raises :class:`~avrcl.jobmodel.JobError`
+    (bad table: key paths and reasons), :class:`PathNotAllowed`, :class:`JobTooLarge` or
+    :class:`JobInvalid`, each with a message for the user."""
     roots = config.roots
     base = real_path(base_dir) if base_dir else roots[0]
     check_under_roots([base], roots)
     if not os.path.isdir(base):
         raise JobInvalid(f"base_dir {base}: not a directory")
-    if isinstance(spec, dict) and isinstance(spec.get("inputs"), list) and \
-            len(spec["inputs"]) > config.limits.max_inputs:
-        raise JobTooLarge(f"{len(spec['inputs'])} inputs; this service takes at most {config.limits.max_inputs}")
-    job = job_from_dict(spec, base, limits=config.limits.for_jobfile())
+    inputs = spec.inputs if isinstance(spec, JobModel) else spec.get("inputs") if isinstance(spec, dict) else None
+    if isinstance(inputs, list) and len(inputs) > config.limits.max_inputs:
+        raise JobTooLarge(f"{len(inputs)} inputs; this service takes at most {config.limits.max_inputs}")
+    job = job_from_dict(spec, base, limits=config.limits.for_jobfile(), where="request body")
     for p in job.all_paths:
         try:
             p.encode("utf-8")

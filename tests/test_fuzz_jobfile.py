@@ -24,6 +24,7 @@ from hypothesis import strategies as st
 
 from avrcl.errors import SceneError
 from avrcl.jobfile import JobSpec, job_from_dict, load_job, parse_size
+from avrcl.scene import MAX_SH_ORDER
 
 FUZZ = settings(
     max_examples=300,
@@ -84,7 +85,7 @@ def valid_jobs(draw: st.DrawFn) -> dict[str, Any]:
                       {"kind": "directional", "frame": "world", "direction": [0.3, -1, 2], "color": [1, 0.5, 0]},
                   ]), min_size=1, max_size=3)),
                   "precision": draw(st.sampled_from(["float32", "float16"]))},
-        "sh": {"order": draw(st.integers(0, 64)), "subdivisions": draw(st.integers(0, 5)),
+        "sh": {"order": draw(st.integers(0, MAX_SH_ORDER)), "subdivisions": draw(st.integers(0, 5)),
                "tolerance": draw(st.floats(0, 0.999)), "fit": draw(st.sampled_from(["project", "lstsq"]))},
         "resources": {"memory_cap": draw(st.sampled_from(["64MiB", "1GiB", "512 MB", 1 << 30, "2.5g"])),
                       "workers": draw(st.integers(1, 64)), "skip_invalid": draw(st.booleans())},

@@ -145,18 +145,24 @@ def test_paths_outside_the_data_roots_are_refused(svc: Service, tmp_path: Path) 
 
 
 def test_limits_and_malformed_requests_get_clear_4xx(svc: Service) -> None:
-    r = svc.submit(job_spec(resolution=4096))
-    assert r.status_code == 400 and "grid.resolution must be in 1..64" in r.json()["detail"]
-    r = svc.submit(job_spec(order=40))
-    assert r.status_code == 400 and "sh.order" in r.json()["detail"]
-    r = svc.submit(job_spec(block_size=1000))
-    assert r.status_code == 400 and "block_size" in r.json()["detail"]
+    # job-model errors: FastAPI's 422 shape, the key path in loc, the job model's words in msg
+    def invalid(r: httpx.Response) -> list[tuple[str, str]]:
+        assert r.status_code == 422, r.text
+        return [(".".join(map(str, e["loc"])), e["msg"]) for e in r.json()["detail"]]
+
+    assert invalid(svc.submit(job_spec(resolution=4096))) == [
+        ("body.spec.grid.resolution", "Input should be less than or equal to 2048 (got 4096)")]
+    assert invalid(svc.submit(job_spec(resolution=128))) == [  # over this service's lower limit
+        ("body.spec.grid.resolution", "Input should be less than or equal to 64, this service's max_resolution "
+                                      "(got 128)")]
+    assert [k for k, _ in invalid(svc.submit(job_spec(order=40)))] == ["body.spec.sh.order"]
+    assert [k for k, _ in invalid(svc.submit(job_spec(order=8)))] == ["body.spec.sh.order"]
+    assert [k for k, _ in invalid(svc.submit(job_spec(block_size=1000)))] == ["body.spec.grid.block_size"]
     r = svc.submit(job_spec(inputs="missing.npy"))
     assert r.status_code == 400 and "no such file" in r.json()["detail"]
-    r = svc.submit({"inputs": "nope"})
-    assert r.status_code == 400 and "[[inputs]]" in r.json()["detail"]
-    r = svc.submit({**job_spec(), "bogus": {}})
-    assert r.status_code == 400 and "unknown key" in r.json()["detail"]
+    assert invalid(svc.submit({"inputs": "nope"})) == [("body.spec.inputs", "Input should be a valid list (got 'nope')")]
+    [(key, msg)] = invalid(svc.submit({**job_spec(), "bogus": {}}))
+    assert key == "body.spec.bogus" and msg.startswith("unknown key; allowed: grid, inputs, job")
     # not JSON at all / not an object / wrong shape: FastAPI's 422 with the location
     r = svc.http.post("/jobs", content=b"{not json", headers={**AUTH, "content-type": "application/json"})
     assert r.status_code == 422 and "JSON" in json.dumps(r.json())
