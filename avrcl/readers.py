@@ -204,6 +204,10 @@ def _segment_dtype_problem(dt: np.dtype) -> str | None:
     """Why a structured dtype is not a native segment record, or None when it is."""
     if dt.names is None:
         return f"expected a structured dtype with fields p0, p1, radius, got {dt}"
+    for name in dt.names:
+        # Python objects (pickled, or references) cannot be read as bytes, nor trusted.
+        if dt.fields[name][0].hasobject:
+            return f"field {name!r} holds Python objects ({dt.fields[name][0]}); a segment file holds numbers only"
     for name in ("p0", "p1"):
         if name not in dt.names:
             return f"missing field {name!r} (fields: {dt.names})"

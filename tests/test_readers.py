@@ -95,6 +95,25 @@ def test_npy_wrong_dtype(tmp_path: Path) -> None:
     assert skipped == {WRONG_DTYPE: 6}
 
 
+@pytest.mark.parametrize("pickled", [False, True], ids=["references", "pickled"])
+def test_npy_object_field_among_others_is_an_input_error(tmp_path: Path, pickled: bool) -> None:
+    """An object field beside p0, p1, radius: numpy cannot view it as bytes (TypeError before)."""
+    dt = np.dtype(SEGMENT_DTYPE.descr + [("note", "O")])
+    path = tmp_path / "o.npy"
+    if pickled:
+        np.save(path, np.zeros(4, dt), allow_pickle=True)
+    else:  # the header alone says "object"; the body is bytes of the declared size
+        with path.open("wb") as f:
+            np.lib.format.write_array_header_1_0(
+                f, {"descr": np.lib.format.dtype_to_descr(dt), "fortran_order": False, "shape": (4,)})
+            f.write(b"\0" * 4 * dt.itemsize)
+    with pytest.raises(InputError, match=r"o\.npy: wrong dtype: field 'note' holds Python objects"):
+        _read_all(InputSpec(path))
+    skipped: Counter[str] = Counter()
+    assert len(_read_all(InputSpec(path), skip=True, skipped=skipped)) == 0
+    assert skipped == {WRONG_DTYPE: 4}
+
+
 def test_npy_truncated(tmp_path: Path) -> None:
     segs = _random_segments(np.random.default_rng(2), 20)
     np.save(tmp_path / "t.npy", segs)
