@@ -133,7 +133,7 @@ Size = Annotated[int, BeforeValidator(_size), Field(ge=1, le=MAX_MEMORY_CAP),
 
 def _tolerance(v: Any) -> Any:
     if isinstance(v, bool) or not isinstance(v, int | float):
-        raise PydanticCustomError("float_type", "Input should be a valid number (got {v})", {"v": _short(v)})
+        raise PydanticCustomError("number", "Input should be a valid number (got {v})", {"v": _short(v)})
     if not (math.isfinite(v) and 0 <= v < 1):
         raise PydanticCustomError("range", "Input should be in [0, 1) (got {v})", {"v": _short(v)})
     return v  # an integer 0 stays one: the store's manifest records the value as given
@@ -200,9 +200,9 @@ class GridTable(_Table):
 class MaterialTable(_Table):
     """One ``[[scene.materials]]`` entry (OpenGL-style Phong)."""
 
-    ambient: Colour = [0.1, 0.1, 0.1]  # noqa: RUF012 - pydantic copies defaults
-    diffuse: Colour = [0.8, 0.8, 0.8]  # noqa: RUF012
-    specular: Colour = [0.0, 0.0, 0.0]  # noqa: RUF012
+    ambient: Colour = [0.1, 0.1, 0.1]
+    diffuse: Colour = [0.8, 0.8, 0.8]
+    specular: Colour = [0.0, 0.0, 0.0]
     shininess: Annotated[float, Field(strict=True, allow_inf_nan=False, ge=0)] = 16.0
 
 
@@ -210,7 +210,7 @@ class LightTable(_Table):
     """One ``[[scene.lights]]`` entry: ambient, or directional in the world or the eye frame."""
 
     kind: Literal["ambient", "directional"] = "directional"
-    color: Colour = [1.0, 1.0, 1.0]  # noqa: RUF012
+    color: Colour = [1.0, 1.0, 1.0]
     direction: Vec3 = Field([0.0, 0.0, 1.0], description="towards the light")
     frame: Literal["world", "eye"] = "eye"
 
@@ -306,7 +306,7 @@ def _walk(ann: Any) -> list[Any]:
     return out
 
 
-_SAYS_WHAT_IT_GOT = ("bounds", "direction", "size", "float_type", "range")
+_SAYS_WHAT_IT_GOT = ("bounds", "direction", "size", "number", "range")
 
 
 def problems_of(exc: ValidationError) -> list[tuple[tuple[str | int, ...], str]]:
