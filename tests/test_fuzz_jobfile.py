@@ -24,7 +24,8 @@ from hypothesis import strategies as st
 
 from avrcl.errors import SceneError
 from avrcl.jobfile import JobSpec, job_from_dict, load_job, parse_size
-from avrcl.scene import MAX_SH_ORDER
+from avrcl.jobmodel import MAX_INPUTS, MAX_RESOLUTION, JobError, JobModel, key_path
+from avrcl.scene import MAX_LIGHTS, MAX_MATERIALS, MAX_SH_ORDER, MAX_SPECULAR_TABLE_SIZE, MAX_SUBDIVISIONS
 
 FUZZ = settings(
     max_examples=300,
@@ -175,6 +176,14 @@ def test_any_table_parses_or_raises_scene_error(d: Any) -> None:
     assert job.resources.memory_cap > 0 and job.resources.workers >= 1
     assert all(isinstance(i.path, str) and i.path for i in job.inputs)
     assert all(i.radius is None or (math.isfinite(i.radius) and i.radius > 0) for i in job.inputs)
+    # Every size the job asks for is bounded, and has the type downstream code computes with.
+    sc = job.scene
+    assert type(sc.specular_table_size) is int and 16 <= sc.specular_table_size <= MAX_SPECULAR_TABLE_SIZE
+    assert type(sc.sh.order) is int and 0 <= sc.sh.order <= MAX_SH_ORDER
+    assert type(sc.sh.subdivisions) is int and 0 <= sc.sh.subdivisions <= MAX_SUBDIVISIONS
+    assert len(job.grid.levels) <= 8 and all(1 <= lv <= MAX_RESOLUTION for lv in job.grid.levels)
+    assert len(job.inputs) <= MAX_INPUTS and len(sc.materials) <= MAX_MATERIALS and len(sc.lights) <= MAX_LIGHTS
+    assert type(job.resources.skip_invalid) is bool and job.resources.memory_cap <= 1 << 40
 
 
 @FUZZ
@@ -197,6 +206,58 @@ def test_toml_text_loads_or_raises_scene_error_naming_the_file(tmp_path_factory:
     except Exception as exc:
         if not _known_bug(exc):
             raise
+
+
+#: (section, key) of every integer and boolean a job holds, and a valid value of each.
+INT_KEYS = {("grid", "resolution"): 16, ("grid", "block_size"): 8, ("scene", "specular_table_size"): 64,
+            ("sh", "order"): 4, ("sh", "subdivisions"): 1, ("sh", "max_coeffs"): 9,
+            ("resources", "max_open_files"): 16, ("resources", "workers"): 1}
+BOOL_KEYS = {("resources", "skip_invalid"): False}
+not_an_int = (st.floats(allow_nan=True) | st.text(max_size=6) | st.booleans()
+              | st.integers(-(2**70), 2**70).map(str) | st.lists(st.integers(0, 9), max_size=2))
+not_a_bool = st.integers() | st.text(max_size=6) | st.floats() | st.sampled_from(["false", "true", "0", "no"])
+
+
+@FUZZ
+@given(where=st.sampled_from(sorted(INT_KEYS) + sorted(BOOL_KEYS)), data=st.data())
+def test_no_text_or_float_where_an_integer_or_boolean_is_meant(where: tuple[str, str], data: st.DataObject) -> None:
+    """Strict types: the value is refused (never coerced) and the message names its key path."""
+    value = data.draw(not_a_bool if where in BOOL_KEYS else not_an_int)  # 2.0 too: no point in an integer
+    d = _table(**{f"{where[0]}__{where[1]}": value})
+    with pytest.raises(JobError) as info:
+        job_from_dict(d, "/data", where="fuzz.toml")
+    assert [key_path(loc) for loc, _ in info.value.problems] == [".".join(where)]
+    assert str(info.value).startswith(f"fuzz.toml: {'.'.join(where)}: Input should be a valid")
+
+
+@FUZZ
+@given(where=st.sampled_from(sorted(INT_KEYS)), delta=st.integers(1, 2**70), below=st.booleans())
+def test_integers_out_of_bounds_name_the_key_and_the_bound(where: tuple[str, str], delta: int, below: bool) -> None:
+    """The bounds the schema states (/openapi.json) are the bounds enforced, with the same words."""
+    section, key = where
+    schema = JobModel.model_json_schema()["$defs"]
+    prop = schema[{"grid": "GridTable", "scene": "SceneTable", "sh": "SHTable",
+                   "resources": "ResourcesTable"}[section]]["properties"][key]
+    prop = next((p for p in prop.get("anyOf", [prop]) if p.get("type") == "integer"), prop)
+    value = prop["minimum"] - delta if below else prop["maximum"] + delta
+    with pytest.raises(JobError) as info:
+        job_from_dict(_table(**{f"{section}__{key}": value}), "/data")
+    [(loc, msg)] = info.value.problems
+    assert key_path(loc) == f"{section}.{key}"
+    assert str(prop["minimum"] if below else prop["maximum"]) in msg and str(value) in msg
+
+
+@FUZZ
+@given(depth=st.integers(33, 3000), kind=st.sampled_from(["array", "inline", "header"]))
+def test_deeply_nested_toml_is_a_scene_error_naming_the_file(tmp_path_factory: pytest.TempPathFactory, depth: int,
+                                                            kind: str) -> None:
+    text = {"array": "x = " + "[" * depth + "]" * depth,
+            "inline": "x = " + "{a = " * depth + "1" + "}" * depth,
+            "header": "[" + ".".join(["a"] * depth) + "]"}[kind]
+    path = tmp_path_factory.mktemp("deep") / "job.toml"
+    path.write_text(text + "\n[[inputs]]\npath = 'a.npy'\n", encoding="utf-8")
+    with pytest.raises(SceneError, match=f"^{re.escape(str(path))}: .*nested"):
+        load_job(path)
 
 
 def test_missing_job_file(tmp_path: Path) -> None:
