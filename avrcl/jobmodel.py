@@ -12,7 +12,7 @@ Bounds (also in the schema, ``Field(le=...)``):
 
 * sizes that allocate: ``grid.resolution`` <= 2048, ``grid.block_size`` <= 128, at most 8
   ``grid.levels``, ``scene.specular_table_size`` <= 65536 (avrcl.scene says why),
-  ``sh.order`` <= 32, ``sh.subdivisions`` <= 5, ``resources.memory_cap`` <= 1 TiB;
+  ``sh.order`` <= 32, ``sh.subdivisions`` <= 5, ``resources.memory_cap`` 4 MiB to 1 TiB;
 * counts: 256 inputs, 256 materials, 64 lights, 1024 workers, 65536 open files;
 * text: paths 4096 characters (Linux's PATH_MAX), names and types 255 (NAME_MAX).
 """
@@ -54,7 +54,8 @@ MAX_LEVELS = 8  # extra resolutions besides level 0
 MAX_INPUTS = 256  # input files per job (each a line type, each with a material)
 MAX_WORKERS = 1024  # worker processes
 MAX_OPEN_FILES = 1 << 16  # block files the partitioner keeps open
-MAX_MEMORY_CAP = 1 << 40  # the partitioner's working memory (bytes)
+MIN_MEMORY_CAP = 4 << 20  # the partitioner's working memory (bytes): its own floor (avrcl.partition)
+MAX_MEMORY_CAP = 1 << 40
 MAX_PATH_CHARS = 4096  # Linux's PATH_MAX; the path module checks components
 MAX_NAME_CHARS = 255  # NAME_MAX: a job name and a line type become file and field names
 MAX_ORDER_COEFFS = (MAX_SH_ORDER + 1) ** 2
@@ -126,8 +127,8 @@ Vec3 = Annotated[list[Float], Field(min_length=3, max_length=3)]
 PathText = Annotated[str, Field(strict=True, min_length=1, max_length=MAX_PATH_CHARS)]
 Name = Annotated[str, Field(strict=True, max_length=MAX_NAME_CHARS)]  # "": the default
 OptionalPath = Annotated[str, Field(strict=True, max_length=MAX_PATH_CHARS)]  # "": the default
-Size = Annotated[int, BeforeValidator(_size), Field(ge=1, le=MAX_MEMORY_CAP),
-                 WithJsonSchema({"anyOf": [{"type": "integer", "minimum": 1, "maximum": MAX_MEMORY_CAP},
+Size = Annotated[int, BeforeValidator(_size), Field(ge=MIN_MEMORY_CAP, le=MAX_MEMORY_CAP),
+                 WithJsonSchema({"anyOf": [{"type": "integer", "minimum": MIN_MEMORY_CAP, "maximum": MAX_MEMORY_CAP},
                                            {"type": "string", "examples": ["1GiB", "512 MB"]}]})]
 
 

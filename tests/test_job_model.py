@@ -48,8 +48,7 @@ def _spec(**over: Any) -> dict[str, Any]:
 
 
 #: (overrides, key path, words of the reason): each refused by every entry point.
-BAD = [
-    # 15.5: sizes that allocate
+SIZES = [  # 15.5: every size a job can ask for
     ({"scene__specular_table_size": 2_000_000_000}, "scene.specular_table_size",
      "less than or equal to 65536 (got 2000000000)"),
     ({"scene__specular_table_size": 8}, "scene.specular_table_size", "greater than or equal to 16"),
@@ -64,6 +63,7 @@ BAD = [
     ({"resources__workers": 100_000}, "resources.workers", "less than or equal to 1024"),
     ({"resources__max_open_files": 10**9}, "resources.max_open_files", "less than or equal to 65536"),
     ({"resources__memory_cap": "5TiB"}, "resources.memory_cap", "less than or equal to 1099511627776"),
+    ({"resources__memory_cap": "1MiB"}, "resources.memory_cap", "greater than or equal to 4194304"),
     ({"inputs": [{"path": "l.npy"}] * 257}, "inputs", "at most 256 items"),
     ({"scene__materials": [{}] * 257}, "scene.materials", "at most 256 items"),
     ({"scene__lights": [{}] * 65}, "scene.lights", "at most 64 items"),
@@ -71,7 +71,8 @@ BAD = [
     ({"inputs": [{"path": "p" * 4097}]}, "inputs[0].path", "at most 4096 characters"),
     ({"job__name": "n" * 256}, "job.name", "at most 255 characters"),
     ({"inputs": [{"path": "l.npy", "type": "t" * 256}]}, "inputs[0].type", "at most 255 characters"),
-    # 15.7: strict types
+]
+TYPES = [  # 15.7: strict types, and values that are no values
     ({"resources__skip_invalid": "false"}, "resources.skip_invalid", "valid boolean (got 'false')"),
     ({"resources__skip_invalid": 0}, "resources.skip_invalid", "valid boolean (got 0)"),
     ({"sh__order": 2.7}, "sh.order", "valid integer (got 2.7)"),
@@ -88,6 +89,7 @@ BAD = [
     ({"grid__bounds": [[0, 0, 0], [1, 0, 1]]}, "grid.bounds", "min must be below max"),
     ({"grid__bogus": 1}, "grid.bogus", "unknown key; allowed: block_size, bounds, levels, resolution"),
 ]
+BAD = SIZES + TYPES
 IDS = [f"{key}={str(over)[:40]}" for over, key, _ in BAD]
 
 
@@ -117,7 +119,8 @@ def test_job_file_refuses(root: Path, over: dict[str, Any], key: str, words: str
     assert str(info.value).startswith(f"{path}: {key}: ") and words in str(info.value), str(info.value)
 
 
-@pytest.mark.parametrize("over, key, words", BAD[:12] + BAD[20:27], ids=IDS[:12] + IDS[20:27])
+@pytest.mark.parametrize("over, key, words", SIZES[:13] + TYPES[:7],
+                         ids=IDS[:13] + IDS[len(SIZES):len(SIZES) + 7])
 def test_preprocess_job_refuses(root: Path, capsys: pytest.CaptureFixture[str], over: dict[str, Any], key: str,
                                 words: str) -> None:
     path = _write(root / "job.toml", _spec(**over))

@@ -47,9 +47,10 @@ def test_api_conforms_to_its_schema(live: Service, with_token: bool) -> None:
         @settings(max_examples=25 if with_token else 8, deadline=None, suppress_health_check=list(HealthCheck),
                   database=None)
         def run(case) -> None:
-            # A job table is free-form in the schema and checked by meaning (its files
-            # must exist under a data root), so POST /jobs rejects schema-valid bodies
-            # with 400 by design; every other check runs everywhere.
+            # The schema holds the job model (types, bounds), but a job is also checked by
+            # meaning (its files must exist under a data root, this service's [limits]), so
+            # POST /jobs rejects schema-valid bodies with 400 or 422 by design; every other
+            # check runs everywhere.
             op = case.operation
             skip = [positive_data_acceptance] if op.path == "/jobs" and op.method.upper() == "POST" else None
             case.call_and_validate(headers=headers, excluded_checks=skip)
