@@ -324,7 +324,7 @@ def describe_error(e: Mapping[str, Any], loc: tuple[str | int, ...]) -> str:
         return "unknown key" + (f"; allowed: {', '.join(allowed)}" if allowed else "")
     if kind == "missing":
         return "required"
-    if kind in ("model_type", "dict_type"):
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
         return f"must be a table (got {_short(e.get('input'))})"
     msg = str(e.get("msg", ""))
     if "input" in e and kind not in _SAYS_WHAT_IT_GOT:

@@ -22,12 +22,14 @@ import tomli_w
 from avrcl.service.api import create_app
 from avrcl.service.config import Limits, ServiceConfig
 from avrcl.service.db import JobStore
+from hypothesis import HealthCheck, given, settings
+from test_fuzz_jobfile import any_jobs
 from test_service_fakes import LiveServer
 
 from avrcl import cli
 from avrcl.errors import SceneError
 from avrcl.jobfile import job_from_dict, load_job
-from avrcl.jobmodel import key_path
+from avrcl.jobmodel import JobError, key_path
 from avrcl.segments import make_segments
 
 TOKEN = "t0ken"
@@ -363,3 +365,24 @@ def test_serve_refuses_unusable_state_clearly(tmp_path: Path, monkeypatch: pytes
     err = capsys.readouterr().err
     assert f"avrcl serve: error: {words}" in err, err
     _no_traceback(err)
+
+
+# ------------------------------------------------------------------------------ the same words, fuzzed
+
+
+@settings(max_examples=60, deadline=None, derandomize=True, database=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(d=any_jobs())
+def test_api_and_job_file_refuse_the_same_tables_with_the_same_words(api: Api, d: Any) -> None:
+    """Any table: the API's 422 lists exactly the job model's problems (never a 5xx)."""
+    r = api.post("/jobs", content=json.dumps({"spec": d, "base_dir": str(api.root)}).encode(),
+                 headers={**AUTH, "content-type": "application/json"})
+    assert r.status_code < 500, r.text
+    try:
+        job_from_dict(d, api.root, limits={"max_resolution": 64, "max_order": 8})
+    except JobError as exc:
+        assert r.status_code == 422, r.text
+        assert [(key_path(e["loc"][2:]), e["msg"]) for e in r.json()["detail"]] == \
+            [(key_path(loc), msg) for loc, msg in exc.problems]
+        return
+    assert r.status_code in (201, 400, 403, 409), r.text  # valid: queued, or its files refused
