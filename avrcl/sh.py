@@ -31,10 +31,11 @@ from typing import Literal
 
 import numpy as np
 
-from .scene import MAX_SH_ORDER
 from .sphere import hemisphere, octahedron_samples
 
-MAX_ORDER = MAX_SH_ORDER  # one bound for every stage (avrcl.scene)
+#: Highest order the numerics here support (tested against scipy to order 40). A job asks
+#: for at most avrcl.scene.MAX_SH_ORDER, the bound every renderer supports.
+MAX_ORDER = 64
 
 
 def sh_index(l: int, m: int) -> int:  # noqa: E741 (l is the paper's name)

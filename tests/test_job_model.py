@@ -132,6 +132,13 @@ def test_preprocess_job_refuses(root: Path, capsys: pytest.CaptureFixture[str], 
     assert not (root / "j.avr").exists()
 
 
+def test_one_sh_order_bound() -> None:
+    from avrcl import render, scene, sh
+    from avrcl.service.config import Limits
+
+    assert scene.MAX_SH_ORDER == render.MAX_PER_VOXEL_ORDER == Limits().max_order == 32 <= sh.MAX_ORDER
+
+
 def test_skip_invalid_false_is_not_true(root: Path) -> None:
     """The issue's case: "false" (text) once turned skipping on."""
     assert load_job(_write(root / "ok.toml", _spec(resources__skip_invalid=False))).resources.skip_invalid is False
