@@ -68,6 +68,8 @@ def load_token(token_path: Path, env_var: str, *, create: bool = False) -> str |
             return tok
     except FileNotFoundError:
         pass
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AvrclError(f"cannot read the token file {token_path}: {os_reason(exc)}") from None
     if not create:
         return None
     token_path.parent.mkdir(parents=True, exist_ok=True)
@@ -76,6 +78,19 @@ def load_token(token_path: Path, env_var: str, *, create: bool = False) -> str |
     with os.fdopen(fd, "w") as f:
         f.write(tok + "\n")
     return tok
+
+
+def os_reason(exc: BaseException) -> str:
+    """Why a file operation failed, in words that name the path at fault."""
+    if isinstance(exc, IsADirectoryError):
+        return f"{exc.filename} is a folder, not a file"
+    if isinstance(exc, FileExistsError):
+        return f"{exc.filename} is a file, not a folder"
+    if isinstance(exc, NotADirectoryError):
+        return f"a folder on the way to {exc.filename} is a file"
+    if isinstance(exc, UnicodeDecodeError):
+        return f"not text (byte {exc.start})"
+    return getattr(exc, "strerror", None) or str(exc)
 
 
 def token_matches(expected: str | None, given: str | None) -> bool:

@@ -15,7 +15,7 @@ from .api import create_app
 from .config import ServiceConfig
 from .db import JobStore
 from .scheduler import Scheduler
-from .security import load_token
+from .security import load_token, os_reason
 
 log = logging.getLogger(__name__)
 
@@ -25,15 +25,9 @@ class StartupError(AvrclError):
 
 
 def _why(exc: BaseException) -> str:
-    if isinstance(exc, IsADirectoryError):
-        return f"{exc.filename} is a folder, not a file"
-    if isinstance(exc, FileExistsError):
-        return f"{exc.filename} is a file, not a folder"
-    if isinstance(exc, NotADirectoryError):
-        return f"a folder on the way to {exc.filename} is a file"
     if isinstance(exc, sqlite3.Error):
         return f"{exc} (is it a folder, or in a folder that is not writable?)"
-    return getattr(exc, "strerror", None) or str(exc)
+    return os_reason(exc)
 
 
 def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_host: str | None = None,
@@ -47,9 +41,10 @@ def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_
                            f"(the state folder is {config.state_path})") from None
     try:
         token = load_token(config.token_path, config.token_env, create=True)
-    except OSError as exc:
+    except (OSError, AvrclError) as exc:
         store.close()
-        raise StartupError(f"cannot read or create the token file {config.token_path}: {_why(exc)}") from None
+        raise StartupError(str(exc) if isinstance(exc, AvrclError) else
+                           f"cannot create the token file {config.token_path}: {_why(exc)}") from None
     scheduler = Scheduler(store, config, executor=executor) if start_scheduler else None
     app = create_app(config, store, token=token, scheduler=scheduler, bound_host=bound_host)
     return app, store, scheduler

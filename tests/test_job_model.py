@@ -359,7 +359,7 @@ def test_serve_refuses_unusable_state_clearly(tmp_path: Path, monkeypatch: pytes
         (tmp_path / "tok").mkdir()
         cfg = _write(tmp_path / "service.toml", {"server": {"token_file": "tok", "state_dir": "st"}})
         args += ["--config", str(cfg)]
-        words = f"cannot read or create the token file {tmp_path / 'tok'}: {tmp_path / 'tok'} is a folder"
+        words = f"cannot read the token file {tmp_path / 'tok'}: {tmp_path / 'tok'} is a folder, not a file"
     elif what == "state-dir-is-a-file":
         (tmp_path / "st").write_text("")
         args += ["--state-dir", str(tmp_path / "st")]
@@ -372,6 +372,17 @@ def test_serve_refuses_unusable_state_clearly(tmp_path: Path, monkeypatch: pytes
     err = capsys.readouterr().err
     assert f"avrcl serve: error: {words}" in err, err
     _no_traceback(err)
+
+
+def test_client_commands_with_a_token_path_that_is_a_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    monkeypatch.delenv("AVRCL_TOKEN", raising=False)
+    (tmp_path / "tok").mkdir()
+    (tmp_path / "data").mkdir()
+    cfg = _write(tmp_path / "service.toml", {"server": {"token_file": "tok", "data_roots": ["data"]}})
+    assert cli.main(["jobs", "--config", str(cfg), "--url", "http://127.0.0.1:9"]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot read the token file {tmp_path / 'tok'}: {tmp_path / 'tok'} is a folder, not a file" in err
 
 
 # ------------------------------------------------------------------------------ the same words, fuzzed
