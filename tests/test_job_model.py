@@ -133,8 +133,9 @@ def test_preprocess_job_refuses(root: Path, capsys: pytest.CaptureFixture[str], 
 
 
 def test_one_sh_order_bound() -> None:
-    from avrcl import render, scene, sh
     from avrcl.service.config import Limits
+
+    from avrcl import render, scene, sh
 
     assert scene.MAX_SH_ORDER == render.MAX_PER_VOXEL_ORDER == Limits().max_order == 32 <= sh.MAX_ORDER
 
