@@ -2,7 +2,9 @@
 
 A job names its inputs (one line type each), the grid, the scene (a preset and/or
 explicit materials and lights), SH settings and resources. Paths are resolved
-relative to the job file's folder. Example::
+relative to the job file's folder. Every table is checked by the job model
+(:mod:`avrcl.jobmodel`: strict types, bounded sizes), the one the command line and
+the service's API use too. Example::
 
     [job]
     name = "spirals"
