@@ -41,37 +41,50 @@ def _devices_args(p: argparse.ArgumentParser) -> None:
 @command("devices", "list OpenCL platforms and devices")(_devices_args)
 def _devices(args: argparse.Namespace) -> int:
     from .errors import OpenCLUnavailable
-    from .ocl import list_devices, select_device
+    from .ocl import can_build, list_devices, select_device
     from .ocl.device import NO_PLATFORM_FIX
 
     found = list_devices()
     if not found:
         print(NO_PLATFORM_FIX, file=sys.stderr)
         return 3
+    verdicts = [can_build(info, d) for info, d in found]
     try:
         chosen, _ = select_device(args.device)
     except OpenCLUnavailable as exc:
-        print(exc, file=sys.stderr)
+        chosen, failure = None, exc  # the list still shows why each device was refused
+    rows = [dict(info.as_dict(), selected=(info == chosen), can_build=v.ok, build_problem=v.cause or None)
+            for (info, _), v in zip(found, verdicts, strict=True)]
+    if chosen is None:
+        if args.json:
+            print(json.dumps({"devices": rows, "build": None, "error": str(failure)}, indent=2))
+        else:
+            _print_devices(rows)
+        print(f"avrcl devices: error: {failure}", file=sys.stderr)
         return 3
-    rows = [dict(info.as_dict(), selected=(info == chosen)) for info, _ in found]
     build_report = None
     if args.compile:
         build_report = _compile_report(args.device)
     if args.json:
         print(json.dumps({"devices": rows, "build": build_report}, indent=2))
         return 0
+    _print_devices(rows)
+    if build_report:
+        for b in build_report:
+            print(f"build {b['kernel']}: {b['seconds']:.3f} s, {b['how']}")
+    return 0
+
+
+def _print_devices(rows: list[dict[str, object]]) -> None:
     for r in rows:
         mark = "*" if r["selected"] else " "
         print(f"{mark} [{r['platform_index']}:{r['device_index']}] {r['platform']} | {r['platform_version']}")
         print(f"      device: {r['name']} ({r['type']}, {r['version']})")
         print(f"      fp64: {'yes' if r['fp64'] else 'no'}  compute units: {r['compute_units']}  "
               f"max work-group size: {r['max_work_group_size']}  "
-              f"global memory: {r['global_mem_bytes'] / 2**30:.1f} GiB")
+              f"global memory: {r['global_mem_bytes'] / 2**30:.1f} GiB")  # type: ignore[operator]
+        print(f"      builds kernels: {'yes' if r['can_build'] else 'no (' + str(r['build_problem']) + ')'}")
     print("(* = selected; choose with --device PLATFORM[:DEVICE] or AVRCL_DEVICE)")
-    if build_report:
-        for b in build_report:
-            print(f"build {b['kernel']}: {b['seconds']:.3f} s, {b['how']}")
-    return 0
 
 
 def _compile_report(spec: str | None) -> list[dict[str, object]]:

@@ -1,9 +1,84 @@
-"""Shared fixtures: the OpenCL runtime (honours AVRCL_DEVICE / PYOPENCL_CTX) and RNGs."""
+"""Shared fixtures: the OpenCL runtime (honours AVRCL_DEVICE / PYOPENCL_CTX) and RNGs.
+
+Tests that need an OpenCL device that can build kernels are found at collection:
+those marked ``opencl``, those using the ``rt`` fixture, and the few listed in
+:data:`DEVICE_MODULES` / :func:`_needs_device` that reach the device through the
+pipeline without either. Where no device can build kernels here (only the PyPI
+wheel's PoCL on a CPU its LLVM does not know), they are skipped with the reason and
+the rest of the suite runs. ``AVRCL_REQUIRE_DEVICE=1`` (set by ``.ci/run``) makes a
+missing device an error instead, so CI never passes by skipping.
+"""
 
 from __future__ import annotations
 
+import os
+from functools import cache
+
 import numpy as np
 import pytest
+
+#: Modules that need a device without saying so by marker or fixture; the names are
+#: their tests that do not (they run everywhere).
+DEVICE_MODULES: dict[str, frozenset[str]] = {
+    # BinKernel(...) makes its own runtime.
+    "test_bin_kernel.py": frozenset({"test_thresholds_are_the_first_float32_of_each_block"}),
+    "test_service_e2e.py": frozenset(),  # the real pipeline behind the service
+}
+
+
+def _needs_device(item: pytest.Item) -> bool:
+    if item.get_closest_marker("opencl") is not None or "rt" in getattr(item, "fixturenames", ()):
+        return True
+    # Tests run once per binning (test_partition's memory test, test_bin_kernel's
+    # error naming): the "device" case needs one, the "host" case does not.
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    for k in ("binning", "mode"):
+        if params.get(k) in ("host", "device"):
+            return params[k] == "device"
+    host_only = DEVICE_MODULES.get(item.path.name)
+    return host_only is not None and getattr(item, "originalname", item.name) not in host_only
+
+
+@cache
+def device_problem() -> str | None:
+    """None when an OpenCL device can build kernels here, else why not (the selection's
+    own message, naming the fix). Asked once per session, as the pipeline would."""
+    from avrcl.errors import OpenCLUnavailable
+    from avrcl.ocl import select_device
+
+    try:
+        select_device()
+    except OpenCLUnavailable as exc:
+        return str(exc)
+    return None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    needing = [it for it in items if _needs_device(it)]
+    if not needing:
+        return  # a host-only selection never touches OpenCL
+    problem = device_problem()
+    if problem is None:
+        return
+    if os.environ.get("AVRCL_REQUIRE_DEVICE", "") not in ("", "0"):
+        raise pytest.UsageError(
+            f"AVRCL_REQUIRE_DEVICE is set and {len(needing)} selected tests need an OpenCL device, "
+            f"but {problem}")
+    cause = problem.split(" Fix:", 1)[0].rstrip(".")  # the full message, fix included, ends the run's report
+    skip = pytest.mark.skipif(True, reason=f"{cause}; AVRCL_REQUIRE_DEVICE=1 makes this an error")
+    for it in needing:
+        it.add_marker(skip)
+    config.stash[_SKIPPED] = (len(needing), problem)
+
+
+_SKIPPED = pytest.StashKey[tuple[int, str]]()
+
+
+def pytest_terminal_summary(terminalreporter, exitstatus: int, config: pytest.Config) -> None:  # noqa: ANN001
+    if _SKIPPED in config.stash:
+        n, problem = config.stash[_SKIPPED]
+        terminalreporter.write_sep("-", f"{n} tests skipped: no OpenCL device can build kernels here")
+        terminalreporter.write_line(problem)
 
 
 @pytest.fixture(scope="session")

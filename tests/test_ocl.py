@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -145,3 +146,14 @@ def test_no_platform_message_names_the_fix(monkeypatch):
     monkeypatch.setattr(device, "list_devices", lambda: [])
     with pytest.raises(OpenCLUnavailable, match=r"pyopencl\[pocl\]"):
         device.select_device(None)
+
+
+def test_the_selected_device_passed_the_trial_build_and_its_verdict_is_kept(rt):
+    from avrcl.ocl import can_build, ensure_pocl_cache_dir
+    from avrcl.ocl.probe import VERDICTS_FILE, device_key
+
+    assert rt.info.driver_version  # part of the verdict's key
+    v = can_build(rt.info, rt.device)
+    assert v.ok and v.cause == ""
+    kept = json.loads((ensure_pocl_cache_dir() / VERDICTS_FILE).read_text())["devices"]
+    assert kept[device_key(rt.info)]["ok"] is True

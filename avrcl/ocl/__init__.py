@@ -7,7 +7,15 @@ contexts itself.
 from __future__ import annotations
 
 from .buffers import BufferPool
-from .device import DeviceInfo, Runtime, ensure_pocl_cache_dir, get_runtime, list_devices, select_device
+from .device import (
+    DeviceInfo,
+    Runtime,
+    can_build,
+    ensure_pocl_cache_dir,
+    get_runtime,
+    list_devices,
+    select_device,
+)
 from .program import (
     BuildInfo,
     Built,
@@ -28,6 +36,7 @@ __all__ = [
     "build",
     "build_kernels",
     "build_options",
+    "can_build",
     "ensure_pocl_cache_dir",
     "get_runtime",
     "kernel_dir",

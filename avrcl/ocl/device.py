@@ -4,9 +4,14 @@ Selection, first match wins:
 
 1. an explicit ``spec`` (the CLI's ``--device``), else ``$AVRCL_DEVICE``, else
    ``$PYOPENCL_CTX`` (pyopencl's own ``"P:D"`` index syntax, for test harnesses);
-2. otherwise the PoCL CPU device of the *newest* PoCL platform (Debian's PoCL 3.1
-   targets this machine's CPU better than the PyPI wheel's 3.0), else the first
-   CPU device, else any device.
+2. otherwise the PoCL CPU devices, the *newest* PoCL platform first (Debian's PoCL
+   3.1 targets this machine's CPU better than the PyPI wheel's 3.0), then the other
+   CPU devices, then any device.
+
+Of these, the first that can build kernels (a trial build, its verdict kept on disk:
+:mod:`avrcl.ocl.probe`) is used; each one skipped is named in one log line. When none
+can, or the one asked for cannot, :class:`OpenCLUnavailable` names the cause (the
+build log's error line) and the fix.
 
 A ``spec`` is ``PLATFORM[:DEVICE]`` where each part is a case-insensitive
 substring of the platform name/version or device name/type (``pocl``, ``pocl 3.1``,
@@ -16,6 +21,8 @@ never blindly by index 0: their order changes with the ICDs installed.
 
 from __future__ import annotations
 
+import logging
+import multiprocessing
 import os
 import re
 import socket
@@ -24,12 +31,24 @@ from functools import cache
 from pathlib import Path
 
 from ..errors import OpenCLUnavailable
+from . import probe
+
+log = logging.getLogger(__name__)
 
 NO_PLATFORM_FIX = (
     "No OpenCL platform found. Install the portable CPU runtime with "
     "`pip install 'pyopencl[pocl]'` (or `pip install -e '.[pocl]'` in this project), "
     "or Debian's `apt-get install pocl-opencl-icd`; for a GPU install its vendor ICD. "
     "`avrcl devices` lists what is visible."
+)
+
+CANNOT_BUILD_FIX = (
+    "Fix: install Debian's PoCL, whose LLVM knows newer CPUs: `sudo apt-get install "
+    "pocl-opencl-icd` (or `sudo make sysdeps` in the project). Without root (a cluster "
+    "login node): install PoCL from conda-forge (`conda install -c conda-forge pocl`) or "
+    "load your site's OpenCL module, and point the loader at its ICD folder, e.g. "
+    "`export OCL_ICD_VENDORS=$CONDA_PREFIX/etc/OpenCL/vendors`. See README, 'OpenCL "
+    "devices'; `avrcl devices` shows which devices can build."
 )
 
 
@@ -73,6 +92,7 @@ class DeviceInfo:
     max_work_group_size: int
     global_mem_bytes: int
     preferred_vector_width_float: int
+    driver_version: str = ""
 
     @property
     def is_pocl(self) -> bool:
@@ -84,6 +104,11 @@ class DeviceInfo:
 
     def describe(self) -> str:
         return f"{self.name} [{self.type}] on {self.platform} ({self.platform_version})"
+
+    def short(self) -> str:
+        """``PoCL 3.0-rc2 'pthread-AMD EPYC'``: enough to tell two platforms' devices apart."""
+        m = re.search(r"pocl\s+(\S+)", self.platform_version, re.IGNORECASE)
+        return f"{f'PoCL {m.group(1)}' if m else self.platform} '{self.name}'"
 
     def as_dict(self) -> dict[str, object]:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -104,6 +129,7 @@ def _info(pi: int, di: int, platform, device) -> DeviceInfo:
         max_work_group_size=int(device.max_work_group_size),
         global_mem_bytes=int(device.global_mem_size),
         preferred_vector_width_float=int(device.preferred_vector_width_float),
+        driver_version=str(device.driver_version).strip(),
     )
 
 
@@ -137,31 +163,67 @@ def _matches(part: str, index: int, *texts: str) -> bool:
     return any(part in t.lower() for t in texts)
 
 
+def can_build(info: DeviceInfo, device: object) -> probe.Verdict:
+    """Whether ``device`` builds kernels here (a trial build once, then the kept verdict)."""
+    return probe.verdict(info, device, ensure_pocl_cache_dir())
+
+
+def _default_order(found: list[tuple[DeviceInfo, object]]) -> list[tuple[DeviceInfo, object]]:
+    """PoCL CPU devices, newest PoCL first (a stable sort: ties keep their order), then
+    the other CPU devices, then the rest."""
+    def rank(x: tuple[DeviceInfo, object]) -> tuple[int, tuple[int, ...]]:
+        i = x[0]
+        if i.is_pocl and i.is_cpu:
+            return (0, tuple(-v for v in _pocl_version(i)))
+        return (1 if i.is_cpu else 2, ())
+
+    return sorted(found, key=rank)
+
+
+def _verdicts_file() -> Path:
+    return ensure_pocl_cache_dir() / probe.VERDICTS_FILE
+
+
 def select_device(spec: str | None = None) -> tuple[DeviceInfo, object]:
     """Choose a device following the module's rules; raises OpenCLUnavailable."""
     found = list_devices()
     if not found:
         raise OpenCLUnavailable(NO_PLATFORM_FIX)
     spec = spec or os.environ.get("AVRCL_DEVICE") or os.environ.get("PYOPENCL_CTX") or None
-    if spec:
-        pspec, _, dspec = spec.partition(":")
-        plat_ok = [
-            (i, d)
-            for i, d in found
-            if _matches(pspec, i.platform_index, i.platform, i.platform_version)
-        ]
-        if dspec:
-            # device indices count within the platform, as in PYOPENCL_CTX
-            plat_ok = [(i, d) for i, d in plat_ok if _matches(dspec, i.device_index, i.name, i.type)]
-        if not plat_ok:
-            names = "; ".join(i.describe() for i, _ in found)
-            raise OpenCLUnavailable(f"no OpenCL device matches {spec!r}; available: {names}")
-        return plat_ok[0]
-    pocl_cpu = [(i, d) for i, d in found if i.is_pocl and i.is_cpu]
-    if pocl_cpu:
-        return max(pocl_cpu, key=lambda x: _pocl_version(x[0]))
-    cpus = [(i, d) for i, d in found if i.is_cpu]
-    return (cpus or found)[0]
+    if not spec:
+        return _first_that_builds(_default_order(found), None)
+    pspec, _, dspec = spec.partition(":")
+    plat_ok = [
+        (i, d)
+        for i, d in found
+        if _matches(pspec, i.platform_index, i.platform, i.platform_version)
+    ]
+    if dspec:
+        # device indices count within the platform, as in PYOPENCL_CTX
+        plat_ok = [(i, d) for i, d in plat_ok if _matches(dspec, i.device_index, i.name, i.type)]
+    if not plat_ok:
+        names = "; ".join(i.describe() for i, _ in found)
+        raise OpenCLUnavailable(f"no OpenCL device matches {spec!r}; available: {names}")
+    return _first_that_builds(plat_ok, spec)
+
+
+def _first_that_builds(candidates: list[tuple[DeviceInfo, object]], spec: str | None
+                       ) -> tuple[DeviceInfo, object]:
+    skipped: dict[str, str] = {}  # short name -> cause (the wheel's PoCL can be listed twice)
+    for info, device in candidates:
+        v = can_build(info, device)
+        if v.ok:
+            # Pool workers repeat their parent's choice: only the parent says it aloud.
+            level = logging.INFO if multiprocessing.parent_process() else logging.WARNING
+            for name, cause in skipped.items():
+                log.log(level, "skipping %s: cannot build kernels here (%s); using %s", name, cause, info.short())
+            return info, device
+        skipped.setdefault(info.short(), v.cause)
+    causes = "; ".join(f"{name}: {cause}" for name, cause in skipped.items())
+    what = (f"no OpenCL device matching {spec!r} (from --device, AVRCL_DEVICE or PYOPENCL_CTX) can"
+            if spec else "no OpenCL device here can")
+    raise OpenCLUnavailable(f"{what} build kernels ({causes}). {CANNOT_BUILD_FIX} "
+                            f"(Verdicts are kept in {_verdicts_file()}; delete it to try again.)")
 
 
 @dataclass
