@@ -503,7 +503,17 @@ def _worker_init(threads: int, device: str | None) -> None:
 
 def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
     job, level, key, device = args
-    return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
+    try:
+        return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
+    except Exception as exc:
+        # Sent to the parent by pickling: pyopencl's errors do not pickle, and the
+        # user would see "cannot pickle '_ErrorRecord'" instead of the build log.
+        from .errors import portable
+
+        out = portable(exc)
+        if out is exc:
+            raise
+        raise out from exc
 
 
 #: Store records per manifest commit at most, and seconds between commits at most.

@@ -58,9 +58,19 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
             time.sleep(float(hooks["delay"]))
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
-    with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
-        mod = importlib.import_module(pipeline)
-    records = mod.voxelize_block(job, key)
+    try:
+        with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
+            mod = importlib.import_module(pipeline)
+        records = mod.voxelize_block(job, key)
+    except Exception as exc:
+        # Pickled back to the scheduler: pyopencl's errors do not pickle (their
+        # _ErrorRecord), so they go as the project's own error, message and log kept.
+        from avrcl.errors import portable
+
+        out = portable(exc)
+        if out is exc:
+            raise
+        raise out from exc
     return list(records), time.perf_counter() - t0, os.getpid()
 
 
