@@ -53,6 +53,7 @@ def device_problem() -> str | None:
     return None
 
 
+@pytest.hookimpl(trylast=True)  # after -m/-k deselection: only the tests that will run count
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     needing = [it for it in items if _needs_device(it)]
     if not needing:
