@@ -50,6 +50,8 @@ def device_problem() -> str | None:
         select_device()
     except OpenCLUnavailable as exc:
         return str(exc)
+    except ImportError as exc:  # pyopencl itself missing: the `pocl` extra not installed
+        return f"pyopencl cannot be imported ({exc}). Fix: pip install -e '.[pocl,test]'"
     return None
 
 

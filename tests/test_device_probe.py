@@ -259,3 +259,38 @@ def test_every_command_refuses_clearly_where_nothing_builds(tmp_path, command):
                        timeout=300, cwd=tmp_path)
     _assert_clear_refusal(r, command)
     assert "unknown target CPU 'generic'" in r.stderr
+
+
+# ------------------------------------------------------------------------------------
+# The suite itself (tests/conftest.py): skips what needs a device, with the reason, or
+# under AVRCL_REQUIRE_DEVICE=1 (as .ci/run sets it) fails the run.
+
+def _pytest_where_nothing_builds(tmp_path: Path, **extra: str) -> subprocess.CompletedProcess[str]:
+    (tmp_path / "nothing_builds_plugin.py").write_text(
+        "from avrcl.ocl import probe\n"
+        "probe._trial_build = lambda device: \"error: unknown target CPU 'generic'\"\n")
+    env = _env(tmp_path, **extra)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tmp_path), env.get("PYTHONPATH")]))
+    here = Path(__file__).resolve().parent
+    ids = ["tests/test_ocl.py::test_build_error_carries_log",  # needs a device (`rt`)
+           "tests/test_device_probe.py::test_cause_is_the_build_logs_error_line"]  # does not
+    return subprocess.run([sys.executable, "-m", "pytest", "-p", "nothing_builds_plugin", "-p", "no:cacheprovider",
+                           "-q", *ids], capture_output=True, text=True, env=env, timeout=300, cwd=here.parent)
+
+
+def test_the_suite_skips_device_tests_with_the_reason_where_nothing_builds(tmp_path):
+    r = _pytest_where_nothing_builds(tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "1 passed, 1 skipped" in r.stdout
+    assert ("SKIPPED [1] tests/test_ocl.py:" in r.stdout and "no OpenCL device here can build kernels "
+            "(PoCL" in r.stdout and "AVRCL_REQUIRE_DEVICE=1 makes this an error" in r.stdout), r.stdout
+    assert "1 tests skipped: no OpenCL device can build kernels here" in r.stdout
+    assert "sudo apt-get install pocl-opencl-icd" in r.stdout  # the fix, once, at the end
+
+
+def test_the_suite_fails_where_nothing_builds_when_a_device_is_required(tmp_path):
+    r = _pytest_where_nothing_builds(tmp_path, AVRCL_REQUIRE_DEVICE="1")
+    assert r.returncode == pytest.ExitCode.USAGE_ERROR, r.stdout + r.stderr
+    assert "AVRCL_REQUIRE_DEVICE is set and 1 selected tests need an OpenCL device, but no OpenCL device " \
+           "here can build kernels" in r.stderr
+    assert "passed" not in r.stdout
