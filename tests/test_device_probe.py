@@ -251,7 +251,9 @@ def test_every_command_refuses_clearly_where_nothing_builds(tmp_path, command):
     pre = ["preprocess", "s.npy", "--scene", "spirals", "--resolution", "32", "-o", "s.avr"]
     args = {"devices": ["devices"], "preprocess": pre, "render": ["render", "s.avr", "-o", "s.png"]}[command]
     if command == "render":  # a store made where a device builds, rendered where none does
-        made = _avrcl(env, *pre, cwd=tmp_path)
+        # (with this session's kernel cache: a cold one costs ~30 s of compiling here)
+        made = _avrcl(dict(env, POCL_CACHE_DIR=os.environ.get("POCL_CACHE_DIR", env["POCL_CACHE_DIR"])), *pre,
+                      cwd=tmp_path)
         assert made.returncode == 0, made.stderr
     # Its own verdicts file: the injected failure is never read from an earlier run's.
     nothing = dict(env, POCL_CACHE_DIR=str(tmp_path / "pocl-nothing-builds"))
