@@ -75,14 +75,14 @@ def _devices(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_devices(rows: list[dict[str, object]]) -> None:
+def _print_devices(rows: list[dict]) -> None:
     for r in rows:
         mark = "*" if r["selected"] else " "
         print(f"{mark} [{r['platform_index']}:{r['device_index']}] {r['platform']} | {r['platform_version']}")
         print(f"      device: {r['name']} ({r['type']}, {r['version']})")
         print(f"      fp64: {'yes' if r['fp64'] else 'no'}  compute units: {r['compute_units']}  "
               f"max work-group size: {r['max_work_group_size']}  "
-              f"global memory: {r['global_mem_bytes'] / 2**30:.1f} GiB")  # type: ignore[operator]
+              f"global memory: {r['global_mem_bytes'] / 2**30:.1f} GiB")
         print(f"      builds kernels: {'yes' if r['can_build'] else 'no (' + str(r['build_problem']) + ')'}")
     print("(* = selected; choose with --device PLATFORM[:DEVICE] or AVRCL_DEVICE)")
 
