@@ -79,7 +79,7 @@ def test_a_device_that_cannot_build_is_skipped_in_one_line(monkeypatch, tmp_path
     with caplog.at_level(logging.WARNING, logger="avrcl.ocl.device"):
         info, _ = dev.select_device()
     assert info == older
-    lines = [r.getMessage() for r in caplog.records]
+    lines = [r.getMessage() for r in caplog.records if r.name == "avrcl.ocl.device"]
     assert lines == ["skipping PoCL 3.1+debian 'pthread-fake-skylake-avx512': cannot build kernels here "
                      "(error: unknown target CPU 'generic'); using PoCL 3.0-rc2 'pthread-fake-ok'"]
     assert fake.trials == [newer_broken.name, older.name]
@@ -90,7 +90,7 @@ def test_the_first_device_that_builds_is_the_only_one_tried(monkeypatch, tmp_pat
     with caplog.at_level(logging.WARNING, logger="avrcl.ocl.device"):
         info, _ = dev.select_device()
     assert info == DEBIAN and fake.trials == [DEBIAN.name]  # the newest PoCL first, as before
-    assert caplog.records == []
+    assert [r for r in caplog.records if r.name == "avrcl.ocl.device"] == []
 
 
 def test_no_device_that_builds_names_the_cause_and_the_fix(monkeypatch, tmp_path):
