@@ -186,6 +186,16 @@ def _preprocess_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, help="worker processes (default 2)")
     p.add_argument("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
     p.add_argument("--json", action="store_true", help="print the job report as JSON")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing store made with other settings or inputs (an avrcl store only)")
+    p.add_argument("--keep-parts", action="store_true",
+                   help="keep the partition folder (STORE.avr.parts) after success")
+    p.epilog = ("The partition folder: the inputs are first split into one file of segments per block in "
+                "a working folder beside the output, STORE.avr.parts (the job file's workdir), about as large "
+                "as the inputs. It is removed once the store is complete, unless --keep-parts; after a "
+                "failure it stays, so that a rerun resumes without reading the inputs again. An existing "
+                "store made with the same settings and inputs is resumed (or left as it is when complete); "
+                "one made otherwise is refused, naming the differences, unless --force.")
 
 
 def job_from_args(args: argparse.Namespace):
@@ -298,7 +308,8 @@ def _preprocess(args: argparse.Namespace) -> int:
     job = job_from_args(args)
     progress = ProgressPrinter(job.name)
     try:
-        report = run_job(job, progress=progress, device=args.device)
+        report = run_job(job, progress=progress, device=args.device, force=args.force,
+                         keep_parts=args.keep_parts)
     finally:
         progress.close()
     summary = {

@@ -27,7 +27,9 @@ import importlib.util
 import json
 import logging
 import os
+import re
 import shutil
+import socket
 import sys
 import tempfile
 import threading
@@ -371,8 +373,13 @@ class BlockInfo:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> BlockInfo:
+        key = tuple(int(x) for x in d["key"])
+        if len(key) != 3 or str(d["file"]) != block_filename(key):  # type: ignore[arg-type]
+            # The manifest cannot point a reader outside the partition.
+            raise ValueError(f"block {list(key)}: file {str(d['file'])[:200]!r} is not its own "
+                             f"{BLOCK_DIR}/b_X_Y_Z.seg")
         return cls(
-            tuple(int(x) for x in d["key"]),  # type: ignore[arg-type]
+            key,  # type: ignore[arg-type]
             str(d["file"]),
             int(d["segments"]),
             {int(k): int(v) for k, v in d["counts_by_type"].items()},
@@ -583,6 +590,7 @@ class _BlockWriter:
         self.unsynced: dict[int, int] = {}
         self._syncer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-sync") if fsync else None
         self._syncs: deque[Future[None]] = deque()
+        self._dir_fd: int | None = None
 
     def _handle(self, bid: int) -> BinaryIO:
         f = self.handles.get(bid)
@@ -592,8 +600,12 @@ class _BlockWriter:
         while len(self.handles) >= self.max_open:
             _, old = self.handles.popitem(last=False)
             old.close()
-        path = self.root / block_filename(self.grid.block_key(bid))
-        f = open(path, "ab", buffering=0)
+        # Relative to the blocks folder's descriptor, never through a link (the
+        # folder is this pass's own temporary; a swapped-in link stops the pass).
+        name = block_filename(self.grid.block_key(bid)).removeprefix(f"{BLOCK_DIR}/")
+        fd = os.open(name, os.O_WRONLY | os.O_APPEND | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644,
+                     dir_fd=self._blocks_fd())
+        f = open(fd, "ab", buffering=0)
         self.opens += 1
         self.handles[bid] = f
         return f
@@ -688,11 +700,22 @@ class _BlockWriter:
                 u = 0
             self.unsynced[blk] = u
 
+    def _blocks_fd(self) -> int:
+        if self._dir_fd is None:
+            self._dir_fd = os.open(self.root / BLOCK_DIR, os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        return self._dir_fd
+
+    def _close_dir(self) -> None:
+        if self._dir_fd is not None:
+            os.close(self._dir_fd)
+            self._dir_fd = None
+
     def abort(self) -> None:
         """Close everything without writing what is buffered (after an error)."""
         for f in self.handles.values():
             f.close()
         self.handles.clear()
+        self._close_dir()
         if self._syncer is not None:
             self._syncer.shutdown(wait=True)
 
@@ -702,6 +725,7 @@ class _BlockWriter:
         for f in self.handles.values():
             f.close()
         self.handles.clear()
+        self._close_dir()
         if self._syncer is not None:
             self._syncer.shutdown(wait=True)
             for fut in self._syncs:
@@ -1254,15 +1278,21 @@ def partition(
             raise SceneError(f"bounds [{lo.tolist()}, {hi.tolist()}] reach outside the grid [{grid.lo.tolist()}, {grid.hi.tolist()})")
 
         out = Path(out_dir)
-        if out.exists() and not (out.is_dir() and not any(out.iterdir())) and not overwrite:
-            raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
+        if out.is_symlink() or (out.exists() and not (out.is_dir() and not any(out.iterdir()))):
+            if not overwrite:
+                raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
+            why = foreign_content(out)
+            if why is not None:
+                raise StoreError(f"{out}: refusing to replace it: {why}. avrcl replaces only an empty "
+                                 "folder or a partition it wrote; choose another working folder (workdir)")
         out.parent.mkdir(parents=True, exist_ok=True)
+        clean_stale_partials(out)
         dev.start(grid, lo, hi)  # the kernel is made on a thread; the pass starts reading
     except BaseException:
         hashing.shutdown(wait=False, cancel_futures=True)
         dev.close()
         raise
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=_partial_prefix(out), dir=out.parent))
     try:
         (tmp / BLOCK_DIR).mkdir()
         with hashing:
@@ -1510,16 +1540,111 @@ def _write_atomic(path: Path, data: bytes, fsync: bool) -> None:
 
 
 def _replace_dir(tmp: Path, out: Path, fsync: bool) -> None:
-    """Move the finished directory to ``out``; an existing ``out`` is replaced."""
+    """Move the finished directory to ``out``; an existing ``out`` (empty, or a
+    partition avrcl wrote: checked again here, just before) is replaced."""
     old = None
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
+    if out.exists() or out.is_symlink():
+        if out.is_dir() and not out.is_symlink() and not any(out.iterdir()):
             out.rmdir()
         else:
-            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            why = foreign_content(out)
+            if why is not None:
+                raise StoreError(f"{out}: refusing to replace it: {why}")
+            old = out.with_name(f"{_partial_prefix(out, 'old')}{os.urandom(4).hex()}")
             os.replace(out, old)
     os.replace(tmp, out)
     if fsync:
         _fsync_dir(out.parent)
     if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        remove_partition_dir(old)
+
+
+# ---------------------------------------------------------------- what avrcl wrote
+
+_BLOCK_RE = re.compile(r"b_\d+_\d+_\d+\.seg")
+
+
+def _partial_prefix(out: Path, kind: str = "partial") -> str:
+    # Host and pid in the name: a later run removes the leftovers of a dead writer only.
+    return f".{out.name}.{kind}-{socket.gethostname()}-{os.getpid()}-"
+
+
+def foreign_content(path: Path) -> str | None:
+    """None if ``path`` is a partition avrcl wrote (its manifest, of this format, and
+    block files, nothing else; no links), else what makes it someone else's."""
+    if path.is_symlink():
+        return "it is a symbolic link"
+    if not path.is_dir():
+        return "it is not a folder"
+    try:
+        with open(path / MANIFEST, "rb") as f:
+            fmt = json.loads(f.read(1 << 26)).get("format")
+    except (OSError, ValueError, AttributeError):
+        fmt = None
+    if fmt != FORMAT_NAME:
+        return f"it holds files avrcl did not write (no {MANIFEST} of format {FORMAT_NAME!r})"
+    with os.scandir(path) as entries:
+        for entry in entries:
+            if entry.name in (MANIFEST, MANIFEST + ".tmp") and entry.is_file(follow_symlinks=False):
+                continue
+            if entry.name == BLOCK_DIR and entry.is_dir(follow_symlinks=False):
+                with os.scandir(entry.path) as blocks:
+                    for b in blocks:
+                        if not (_BLOCK_RE.fullmatch(b.name) and b.is_file(follow_symlinks=False)):
+                            return f"{BLOCK_DIR}/{b.name} is not a block file avrcl wrote"
+                continue
+            return f"{entry.name} is not a file avrcl wrote"
+    return None
+
+
+def remove_partition_dir(path: Path) -> bool:
+    """Delete a partition folder avrcl wrote, file by known file (never a tree walk of
+    whatever is there): a file someone added survives, and so does its folder (logged)."""
+    blocks = path / BLOCK_DIR
+    try:
+        if blocks.is_dir() and not blocks.is_symlink():
+            with os.scandir(blocks) as it:
+                names = [b.path for b in it if _BLOCK_RE.fullmatch(b.name) and b.is_file(follow_symlinks=False)]
+            for b in names:
+                os.unlink(b)
+            blocks.rmdir()
+        for name in (MANIFEST, MANIFEST + ".tmp"):
+            p = path / name
+            if p.is_file() and not p.is_symlink():
+                p.unlink()
+        path.rmdir()
+    except OSError as exc:
+        log.warning("partition folder %s was not removed (%s): it holds files avrcl did not write",
+                    path, exc.strerror or exc)
+        return False
+    return True
+
+
+def clean_stale_partials(out: Path) -> list[Path]:
+    """Remove the ``.<out>.partial-*`` and ``.<out>.old-*`` folders beside ``out`` that a
+    killed run of this host left (their writer's pid is gone); returns them."""
+    host = socket.gethostname()
+    pat = re.compile(rf"\.{re.escape(out.name)}\.(partial|old)-{re.escape(host)}-(\d+)-\w+")
+    removed = []
+    try:
+        with os.scandir(out.parent) as it:
+            entries = list(it)
+    except OSError:
+        return removed
+    for e in entries:
+        m = pat.fullmatch(e.name)
+        if m is None or not e.is_dir(follow_symlinks=False) or _pid_alive(int(m[2])):
+            continue
+        if remove_partition_dir(Path(e.path)):
+            removed.append(Path(e.path))
+    return removed
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True

@@ -65,6 +65,8 @@ class PartitionInfo:
     report: dict[str, Any]
     grids: tuple[Grid, ...] = ()  # per level, level 0 first
     tasks: tuple[tuple[int, BlockKey], ...] = ()  # (level, block) over all levels
+    inputs: tuple[dict[str, Any], ...] = ()  # path, bytes, digest, radius per input (for the store)
+    files: int | None = None  # store block files the job writes: (level, type, block) with segments
 
 
 def partition_dir(job: JobSpec, level: int = 0) -> Path:
@@ -149,6 +151,9 @@ def partition_job(job: JobSpec, progress: Progress | None = None, device: str | 
         man0.grid, tuple(man0.keys), int(report["segments_written"]), report,
         grids=tuple(m.grid for m in mans),
         tasks=tuple((lv, k) for lv, m in enumerate(mans) for k in m.keys),
+        files=sum(1 for m in mans for b in m.blocks for n in b.counts_by_type.values() if n > 0),
+        inputs=tuple({"path": d["path"], "bytes": d["bytes"], "digest": d.get("digest", d.get("blake2b")),
+                      "radius": spec.radius} for d, spec in zip(man0.inputs, job.inputs, strict=True)),
     )
 
 
@@ -166,26 +171,166 @@ def check_grid(grid: Grid) -> None:
                          "(or give --bounds of a sensible size)")
 
 
-def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
-    """Create the store skeleton (idempotent: an existing store with its blocks stays)."""
+def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> None:
+    """Create the store skeleton, or reuse the one there when it was made with the same
+    settings and inputs (a re-run resumes: its blocks stay).
+
+    An existing store made otherwise is refused with the differences named, unless
+    ``force``, which replaces it (an avrcl store only: see :func:`avrcl.store.remove_store`);
+    a folder that is no avrcl store is never touched. Temporaries of killed writers are
+    removed.
+    """
+    from .errors import StoreError
+    from .store import foreign_store_content, remove_store, store_header
 
     for grid in part.grids or (part.grid,):
         check_grid(grid)
 
     path = Path(job.output)
-    if (path / "manifest.json").exists():
-        StoreWriter.open(path)  # validates format and version
-        return
+    grids = [g.to_dict() for g in (part.grids or (part.grid,))]
+    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
+                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
+    inputs = part.inputs
+    if _occupied(path):
+        why = foreign_store_content(path)
+        if why is not None:
+            raise StoreError(f"{path}: refusing to write the store there: {why}. avrcl replaces only "
+                             "an empty folder or a store it wrote; choose another output")
+        writer = StoreWriter.open(path)
+        diff = store_differences(writer.header, header, inputs)
+        if not diff:
+            writer.clean_temporaries()
+            return
+        if not force:
+            raise StoreError(rerun_message(path, diff))
+        log.warning("replacing %s (--force): %s", path, rerun_message(path, diff))
+        remove_store(path)
     StoreWriter.create(
         path,
-        grids_per_level=[g.to_dict() for g in (part.grids or (part.grid,))],
+        grids_per_level=grids,
         types=list(job.scene.line_types),
         channels=list(channel_names(job.scene)),
         sh_order=job.scene.sh.order,
         precision=job.scene.precision,
         scene_dict=scene_to_dict(job.scene),
         raw_segment_bytes=int(part.n_segments) * 32,
+        inputs=inputs or None,
+        expected_blocks=part.files,
     )
+
+
+def _occupied(path: Path) -> bool:
+    """Anything at ``path`` but nothing, an empty folder or a lone lock file (a create
+    killed before its manifest)."""
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        return True
+    if not path.exists():
+        return False
+    with os.scandir(path) as it:
+        return any(e.name != "manifest.lock" for e in it)
+
+
+def store_differences(old: dict[str, Any], new: dict[str, Any],
+                      inputs: tuple[dict[str, Any], ...] | None = None, *,
+                      bounds: bool = True) -> list[tuple[str, str, str]]:
+    """How an existing store's manifest ``old`` differs from the header ``new`` a job
+    would write (and its ``inputs``): ``(what, old, new)`` in words, empty when the same.
+    Inputs are compared only where both sides recorded them (stores before they were)."""
+    out: list[tuple[str, str, str]] = []
+
+    def grid_words(levels: list[dict[str, Any]]) -> tuple[str, str, str]:
+        g = [lv["grid"] for lv in levels]
+        res = ", ".join(str(max(x["shape"])) for x in g)
+        return (f"resolution {res}", f"block size {g[0]['block_size']}",
+                f"bounds {g[0]['bounds']}" if bounds else "")
+
+    for a, b in zip(grid_words(old["levels"]), grid_words(new["levels"]), strict=True):
+        if a != b:
+            out.append((a.rsplit(" ", 1)[0], a, b))
+    if old.get("sh", {}).get("order") != new["sh"]["order"]:
+        out.append(("order", f"order {old.get('sh', {}).get('order')}", f"order {new['sh']['order']}"))
+    for key in ("types", "channels", "precision"):
+        if old.get(key) != new[key]:
+            out.append((key, f"{key} {old.get(key)}", f"{key} {new[key]}"))
+    so, sn = old.get("scene") or {}, new["scene"]
+    for key in sorted(set(so) | set(sn)):
+        if so.get(key) == sn.get(key):
+            continue
+        if isinstance(sn.get(key), dict):  # sh settings: name the fields
+            for k in sorted(set(so.get(key) or {}) | set(sn[key])):
+                va, vb = (so.get(key) or {}).get(k), sn[key].get(k)
+                if va != vb and not (key == "sh" and k == "order"):
+                    out.append((f"{key}.{k}", f"{key}.{k} {va}", f"{key}.{k} {vb}"))
+        elif key in ("lights", "materials"):
+            out.append((key, f"{len(so.get(key) or [])} other {key}", f"{len(sn.get(key) or [])} {key} of its own"))
+        elif key != "line_types":  # named as "types" above
+            out.append((key, f"{key} {so.get(key)}", f"{key} {sn.get(key)}"))
+    if inputs and old.get("inputs"):
+        if [dict(d) for d in old["inputs"]] != [dict(d) for d in inputs]:
+            same = [(d.get("path"), d.get("bytes")) for d in old["inputs"]] == \
+                [(d.get("path"), d.get("bytes")) for d in inputs]
+            out.append(("inputs", _inputs_words(old["inputs"]),
+                        "the same inputs with other contents" if same else _inputs_words(list(inputs))))
+    return out
+
+
+def rerun_message(path: Path, diff: list[tuple[str, str, str]]) -> str:
+    """'s.avr was made with resolution 64, order 6; this job asks resolution 128, order 2; ...'"""
+    return (f"{path} was made with {', '.join(d[1] for d in diff)}; this job asks "
+            f"{', '.join(d[2] for d in diff)}; use --force to replace it (or choose another output)")
+
+
+def check_output(job: JobSpec, force: bool = False) -> None:
+    """Before any work: refuse an output that is not an avrcl store (never replaced) or,
+    without ``force``, a store made with other settings than this job's, as far as
+    they are known before partitioning (the grid's bounds and the inputs' digests are
+    compared again by :func:`prepare_store`)."""
+    from .errors import AvrclError, StoreError
+    from .store import foreign_store_content, store_header
+
+    path = Path(job.output)
+    if not _occupied(path):
+        return
+    why = foreign_store_content(path)
+    if why is not None:
+        raise StoreError(f"{path}: refusing to write the store there: {why}. avrcl replaces only "
+                         "an empty folder or a store it wrote; choose another output")
+    if force:
+        return
+    old = StoreWriter.open(path).header
+    # The grid as far as the job fixes it: the old bounds stand in where the data decide.
+    lv = old["levels"]
+    bounds = job.grid.bounds or (tuple(lv[0]["grid"]["bounds"][0]), tuple(lv[0]["grid"]["bounds"][1]))
+    try:
+        grids = [Grid.from_bounds(bounds[0], bounds[1], r, job.grid.block_size).to_dict()
+                 for r in level_resolutions(job)]
+    except AvrclError:  # an odd old box: leave the grid to prepare_store
+        return
+    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
+                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
+    diff = store_differences(old, header, None, bounds=job.grid.bounds is not None)
+    was = [(d.get("path"), d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
+    now = [(os.path.abspath(i.path), _size(i.path), i.radius) for i in job.inputs]
+    if was and was != now:
+        diff.append(("inputs", _inputs_words(old["inputs"]), _inputs_words(
+            [{"path": p, "bytes": n, "radius": r} for p, n, r in now])))
+    if diff:
+        raise StoreError(rerun_message(path, diff))
+
+
+def _inputs_words(inputs: list[dict[str, Any]]) -> str:
+    def one(d: dict[str, Any]) -> str:
+        r = f", radius {d['radius']}" if d.get("radius") is not None else ""
+        return f"{d.get('path')} ({d.get('bytes')} bytes{r})"
+
+    return "inputs " + ", ".join(one(d) for d in inputs)
+
+
+def _size(p: str) -> int | None:
+    try:
+        return os.path.getsize(p)
+    except OSError:
+        return None
 
 
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
@@ -581,13 +726,36 @@ class JobReport:
         return self.segments / total if total > 0 else 0.0
 
 
+def remove_parts(job: JobSpec) -> None:
+    """Delete the job's partition folders (every level), file by file avrcl wrote."""
+    from .partition import remove_partition_dir
+
+    for level in range(len(level_resolutions(job))):
+        d = partition_dir(job, level)
+        if (d / "manifest.json").is_file():
+            remove_partition_dir(d)
+
+
 def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
-            progress: Progress | None = None, device: str | None = None) -> JobReport:
-    """Partition, voxelize every pending block, commit; resumable and idempotent."""
+            progress: Progress | None = None, device: str | None = None, *,
+            force: bool = False, keep_parts: bool = True) -> JobReport:
+    """Partition, voxelize every pending block, commit; resumable and idempotent.
+
+    The paths are checked first (:func:`avrcl.paths.check_job_paths`, :func:`check_output`):
+    an existing store made with other settings is replaced only with ``force``. The
+    partition folders (``job.workdir``, about as large as the inputs) are removed once
+    the store is complete when ``keep_parts`` is False (``avrcl preprocess`` without
+    ``--keep-parts``); after a failure they stay, so a rerun resumes without reading
+    the inputs again.
+    """
+    from .paths import check_job_paths
+
+    check_job_paths(job)
+    check_output(job, force)
     t0 = time.perf_counter()
     part = partition_job(job, progress, device)
     t1 = time.perf_counter()
-    prepare_store(job, part)
+    prepare_store(job, part, force=force)
     todo = pending_tasks(job)
     workers = workers or job.resources.workers
     total = len(part.tasks)
@@ -614,4 +782,6 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     else:
         done = _run_pool(job, todo, workers, device, done, total, emit)
     t2 = time.perf_counter()
+    if not keep_parts:
+        remove_parts(job)
     return JobReport(total, part.n_segments, t1 - t0, t2 - t1, part.report)

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -43,6 +44,8 @@ from .errors import SceneError, StoreError
 from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
 from .sh import real_sh
+
+log = logging.getLogger(__name__)
 
 Vec3 = tuple[float, float, float]
 BlockXYZ = tuple[int, int, int]
@@ -1234,6 +1237,8 @@ def configure_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--volume-dtype", choices=("float16", "float32"), default=None,
                    help="precision of the evaluated RGBA volume (default float16: half the memory traffic)")
     p.add_argument("--no-verify", action="store_true", help="skip the block files' sha256 check")
+    p.add_argument("--allow-incomplete", action="store_true",
+                   help="render a store whose job has not finished (missing blocks are empty space)")
     p.add_argument("--timings", action="store_true", help="print the stages' times (ms) as JSON")
 
 
@@ -1287,6 +1292,14 @@ def render_command(args: argparse.Namespace) -> int:
     image_format(args.output)  # fail on a bad extension before any work
     settings, cam = _settings_and_camera(args)
     store = open_store(args.store)
+    missing = store.missing_blocks
+    if missing and not getattr(args, "allow_incomplete", False):
+        total = int(store.manifest["expected_blocks"])
+        raise StoreError(f"{args.store}: the store is incomplete, {missing} of {total} block files are missing "
+                         "(its job is still running or was stopped: rerun it to finish); pass "
+                         "--allow-incomplete to render what is there")
+    if missing:
+        log.warning("%s: rendering an incomplete store, %d block file(s) missing", args.store, missing)
     renderer = Renderer(store, get_runtime(getattr(args, "device", None)), verify=not args.no_verify)
     camera = camera_from_flags(
         args, cam, lambda w, h, projection, direction, fov: renderer.default_camera(

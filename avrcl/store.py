@@ -47,13 +47,14 @@ import zipfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, BinaryIO, Literal
 
 import numpy as np
 
 from .astlock import AST_LOCK
 from .errors import StoreError
 from .grid import Grid
+from .paths import dir_beneath, open_beneath
 
 FORMAT = "avrcl-store"
 VERSION = 1
@@ -113,9 +114,12 @@ class BlockRecord:
         }
 
     @classmethod
-    def from_manifest(cls, path: str, d: Mapping[str, Any]) -> BlockRecord:
+    def from_manifest(cls, path: str, d: Mapping[str, Any], manifest: str | os.PathLike[str] = "manifest") -> BlockRecord:
+        """The record of manifest entry ``path``; its path must be the block's own
+        :func:`block_path` (relative, normalised, inside the store), else StoreError
+        naming ``manifest`` and the entry: a manifest cannot point a reader elsewhere."""
         try:
-            return cls(
+            rec = cls(
                 path=str(path),
                 level=int(d["level"]),
                 type=int(d["type"]),
@@ -126,7 +130,12 @@ class BlockRecord:
                 coeffs=int(d["coeffs"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
-            raise StoreError(f"manifest entry {path!r} is malformed: {exc}") from exc
+            raise StoreError(f"{manifest}: entry {str(path)[:200]!r} is malformed: {exc}") from exc
+        if len(rec.block) != 3 or rec.path != block_path(rec.level, rec.type, rec.block):
+            raise StoreError(f"{manifest}: entry {str(path)[:200]!r} is not the path of its block "
+                             f"(level {rec.level}, type {rec.type}, block {list(rec.block)}); block paths "
+                             "must be L<level>/T<type>/b<x>_<y>_<z>.npz inside the store")
+        return rec
 
 
 def block_path(level: int, type_index: int, block_xyz: Sequence[int]) -> str:
@@ -304,18 +313,21 @@ def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
     return out if off + 4 <= n and mv[off:off + 4] == b"PK\x01\x02" else None  # the central directory next
 
 
-def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None) -> dict[str, np.ndarray]:
+def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
+                   file: BinaryIO | None = None) -> dict[str, np.ndarray]:
     """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False).
 
     With ``mapped`` (the whole file as a uint8 array, e.g. the np.memmap that was just
     verified) the arrays are views into it: the bytes checked are the bytes used.
+    ``file``: the block already open (``path`` then only names it in errors).
     """
     if mapped is not None:
         fast = _member_arrays_fast(mapped)
         if fast is not None:
             return fast
     out: dict[str, np.ndarray] = {}
-    with open(path, "rb") as f, zipfile.ZipFile(f) as zf:
+    opened = contextlib.nullcontext(file) if file is not None else open(path, "rb")
+    with opened as f, zipfile.ZipFile(f) as zf:
         for info in zf.infolist():
             if info.compress_type != zipfile.ZIP_STORED:
                 raise StoreError(f"{path}: member {info.filename} is compressed; not an avrcl block")
@@ -357,20 +369,6 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None) -> 
 # Durable file writes
 
 
-def _fsync_dir(d: Path) -> None:
-    # A rename is durable only once its directory is; some file systems refuse O_RDONLY dirs.
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def _tmp_name(final: Path) -> Path:
     # Unique per writer, in the same directory (rename must not cross file systems);
     # the leading dot keeps it out of block globs, host and pid say who left it.
@@ -382,19 +380,26 @@ def _sync_files(root: Path, rels: Sequence[str]) -> None:
     """fsync files under ``root`` and then their directories (each once)."""
     try:
         for rel in rels:
-            fd = os.open(root / rel, os.O_RDONLY)
+            fd = open_beneath(root, rel)
             try:
                 os.fsync(fd)
             finally:
                 os.close(fd)
-        for d in sorted({(root / rel).parent for rel in rels}):
-            _fsync_dir(d)
+        for d in sorted({rel.rpartition("/")[0] for rel in rels}):
+            with dir_beneath(root, d.split("/") if d else ()) as dfd:
+                with contextlib.suppress(OSError):
+                    os.fsync(dfd)
     except OSError as exc:
         raise StoreError(f"{root}: syncing block files before the commit failed ({exc.strerror or exc})") from exc
 
 
-def _atomic_write(final: Path, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``final`` via a temporary file, fsync and rename.
+def _atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to ``root/rel`` via a temporary file, fsync and rename.
+
+    The folders below ``root`` are made as needed and opened without following
+    symlinks (:func:`avrcl.paths.dir_beneath`), and the file is made and renamed
+    relative to its folder's descriptor: a folder swapped for a link mid-job makes
+    the write fail instead of landing outside the store.
 
     Afterwards ``final`` holds either its old content (or nothing) or all of ``data``,
     whatever happens to this process; a failed write removes its temporary file.
@@ -402,22 +407,31 @@ def _atomic_write(final: Path, data: bytes, durable: bool = True) -> None:
     is still atomic for readers, but after a power loss the file may be short, so
     whoever relies on it must sync it first (:meth:`StoreWriter.commit` does).
     """
-    tmp = _tmp_name(final)
+    final = root / rel
+    folder, _, name = rel.rpartition("/")
+    tmp = _tmp_name(final).name
     try:
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        try:
-            view = memoryview(data)
-            while view:
-                n = os.write(fd, view)
-                view = view[n:]
+        with dir_beneath(root, folder.split("/") if folder else (), create=True) as dfd:
+            try:
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=dfd)
+                try:
+                    view = memoryview(data)
+                    while view:
+                        n = os.write(fd, view)
+                        view = view[n:]
+                    if durable:
+                        os.fsync(fd)
+                finally:
+                    os.close(fd)
+                os.replace(tmp, name, src_dir_fd=dfd, dst_dir_fd=dfd)
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    os.unlink(tmp, dir_fd=dfd)
+                raise
             if durable:
-                os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, final)
+                with contextlib.suppress(OSError):
+                    os.fsync(dfd)
     except BaseException as exc:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
         if isinstance(exc, OSError):
             full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
             what = "ran out of space (disk full, quota or file size limit)" if full else "failed"
@@ -425,12 +439,10 @@ def _atomic_write(final: Path, data: bytes, durable: bool = True) -> None:
                 f"writing {final} {what} ({exc.strerror or exc}); the store is unchanged, fix that and rerun"
             ) from exc
         raise
-    if durable:
-        _fsync_dir(final.parent)
 
 
-def _sha256_file(path: Path) -> str:
-    with open(path, "rb") as f:
+def _sha256_fd(fd: int) -> str:
+    with os.fdopen(os.dup(fd), "rb") as f:
         return hashlib.file_digest(f, "sha256").hexdigest()
 
 
@@ -505,12 +517,7 @@ def write_block(
         }
     )
     rel = block_path(level, type_index, block_xyz)
-    final = Path(store_path) / rel
-    try:
-        final.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise StoreError(f"{where}: cannot create {final.parent}: {exc.strerror or exc}") from exc
-    _atomic_write(final, data, durable)
+    _atomic_write(Path(store_path), rel, data, durable)
     return BlockRecord(
         path=rel,
         level=int(level),
@@ -548,14 +555,15 @@ def _jsonable(obj: Any) -> Any:
 def _read_manifest(root: Path) -> dict[str, Any]:
     p = root / MANIFEST
     try:
-        text = p.read_text(encoding="utf-8")
+        with os.fdopen(open_beneath(root, MANIFEST), "rb") as f:
+            text = f.read().decode("utf-8")
     except FileNotFoundError as exc:
         raise StoreError(f"{root}: not an avrcl store (no {MANIFEST})") from exc
     except OSError as exc:
         raise StoreError(f"{p}: cannot read: {exc.strerror or exc}") from exc
     try:
         man = json.loads(text)
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise StoreError(f"{p}: not valid JSON ({exc})") from exc
     if not isinstance(man, dict) or man.get("format") != FORMAT:
         raise StoreError(f"{p}: not an avrcl store manifest (format {man.get('format')!r})")
@@ -577,14 +585,14 @@ def manifest_text(man: Mapping[str, Any]) -> str:
 
 
 def _write_manifest(root: Path, man: Mapping[str, Any]) -> None:
-    _atomic_write(root / MANIFEST, manifest_text(man).encode("utf-8"))
+    _atomic_write(root, MANIFEST, manifest_text(man).encode("utf-8"))
 
 
 @contextlib.contextmanager
 def _manifest_lock(root: Path) -> Iterator[None]:
     # flock(2) serialises read-modify-write of the manifest between processes, on
     # this host and (NFSv4; Lustre mounted with -o flock) across hosts.
-    fd = os.open(root / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = open_beneath(root, LOCK, os.O_RDWR | os.O_CREAT)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX)
         yield
@@ -615,17 +623,20 @@ class StoreCheck:
 
 def _check_record(root: Path, rec: BlockRecord, verify: str) -> str | None:
     """None if the block file matches its record, else why not ("missing" or a reason)."""
-    p = root / rec.path
     try:
-        size = p.stat().st_size
+        fd = open_beneath(root, rec.path)
     except FileNotFoundError:
         return "missing"
-    if size != rec.bytes:
-        return f"{size} bytes, manifest says {rec.bytes}"
-    if verify == "sha256":
-        got = _sha256_file(p)
-        if got != rec.sha256:
-            return f"sha256 {got[:12]}..., manifest says {rec.sha256[:12]}..."
+    try:
+        size = os.fstat(fd).st_size
+        if size != rec.bytes:
+            return f"{size} bytes, manifest says {rec.bytes}"
+        if verify == "sha256":
+            got = _sha256_fd(fd)
+            if got != rec.sha256:
+                return f"sha256 {got[:12]}..., manifest says {rec.sha256[:12]}..."
+    finally:
+        os.close(fd)
     return None
 
 
@@ -653,6 +664,51 @@ def check_blocks(root: Path, records: Iterable[BlockRecord], verify: str = "sha2
     return StoreCheck(tuple(ok), tuple(missing), tuple(corrupt))
 
 
+def store_header(
+    grids_per_level: Sequence[Grid | Mapping[str, Any]],
+    types: Sequence[str],
+    channels: Sequence[str],
+    sh_order: int,
+    precision: str = "float32",
+    scene_dict: Mapping[str, Any] | Any = None,
+) -> dict[str, Any]:
+    """The manifest's description of a store (everything but its blocks and sizes): what
+    :meth:`StoreWriter.create` writes and what a re-run is compared against."""
+    if not grids_per_level:
+        raise StoreError("a store needs at least one level")
+    if not types or len(set(types)) != len(types):
+        raise StoreError(f"line type names must be non-empty and unique, got {list(types)}")
+    if not channels or len(set(channels)) != len(channels):
+        raise StoreError(f"channel names must be non-empty and unique, got {list(channels)}")
+    if precision not in PRECISIONS:
+        raise StoreError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    order = int(sh_order)
+    if not 0 <= order <= 255:
+        raise StoreError(f"SH order must be in 0..255 (uint16 lm), got {sh_order}")
+    grids = [_grid_dict(g) for g in grids_per_level]
+    header: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "grid": grids[0],
+        "levels": [{"level": i, "grid": g} for i, g in enumerate(grids)],
+        "types": [str(t) for t in types],
+        "channels": [str(c) for c in channels],
+        "sh": {
+            "order": order,
+            "n_coeffs": (order + 1) ** 2,
+            "index": "l*l+l+m",
+            "basis": "real orthonormal spherical harmonics (avrcl.sh.real_sh)",
+        },
+        "precision": precision,
+        "scene": _jsonable(scene_dict) if scene_dict is not None else {},
+    }
+    try:
+        header = json.loads(json.dumps(header))  # tuples to lists, and fail early
+    except (TypeError, ValueError) as exc:
+        raise StoreError(f"scene description is not JSON-serialisable: {exc}") from exc
+    return header
+
+
 class StoreWriter:
     """The coordinator's handle on a store: creates it and commits block records.
 
@@ -678,6 +734,8 @@ class StoreWriter:
         scene_dict: Mapping[str, Any] | Any = None,
         raw_segment_bytes: int | Sequence[int] | None = None,
         exist_ok: bool = False,
+        inputs: Sequence[Mapping[str, Any]] | None = None,
+        expected_blocks: int | None = None,
     ) -> StoreWriter:
         """Create an empty store (no blocks) at ``path``.
 
@@ -687,40 +745,13 @@ class StoreWriter:
         (a dataclass is converted). ``raw_segment_bytes``: bytes of the input segments,
         total or per type (for Figure 8's comparison). With ``exist_ok`` an existing
         store of identical description is opened for resuming; a different one is an error.
+        ``inputs``: what the store was made from (path, bytes, digest per input file),
+        recorded so a re-run with other inputs is told apart (``manifest["inputs"]``).
+        ``expected_blocks``: block files the finished store will list (all levels and
+        types), so a reader can tell an incomplete store (``manifest["expected_blocks"]``).
         """
         root = Path(path)
-        if not grids_per_level:
-            raise StoreError("a store needs at least one level")
-        if not types or len(set(types)) != len(types):
-            raise StoreError(f"line type names must be non-empty and unique, got {list(types)}")
-        if not channels or len(set(channels)) != len(channels):
-            raise StoreError(f"channel names must be non-empty and unique, got {list(channels)}")
-        if precision not in PRECISIONS:
-            raise StoreError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        order = int(sh_order)
-        if not 0 <= order <= 255:
-            raise StoreError(f"SH order must be in 0..255 (uint16 lm), got {sh_order}")
-        grids = [_grid_dict(g) for g in grids_per_level]
-        header: dict[str, Any] = {
-            "format": FORMAT,
-            "version": VERSION,
-            "grid": grids[0],
-            "levels": [{"level": i, "grid": g} for i, g in enumerate(grids)],
-            "types": [str(t) for t in types],
-            "channels": [str(c) for c in channels],
-            "sh": {
-                "order": order,
-                "n_coeffs": (order + 1) ** 2,
-                "index": "l*l+l+m",
-                "basis": "real orthonormal spherical harmonics (avrcl.sh.real_sh)",
-            },
-            "precision": precision,
-            "scene": _jsonable(scene_dict) if scene_dict is not None else {},
-        }
-        try:
-            header = json.loads(json.dumps(header))  # tuples to lists, and fail early
-        except (TypeError, ValueError) as exc:
-            raise StoreError(f"scene description is not JSON-serialisable: {exc}") from exc
+        header = store_header(grids_per_level, types, channels, sh_order, precision, scene_dict)
         try:
             root.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
@@ -734,6 +765,8 @@ class StoreWriter:
                     header,
                     writer=f"avrcl {__version__}",
                     **_raw_fields(raw_segment_bytes, len(types)),
+                    **({"inputs": [dict(i) for i in inputs]} if inputs is not None else {}),
+                    **({"expected_blocks": int(expected_blocks)} if expected_blocks is not None else {}),
                     blocks={},
                 )
                 _write_manifest(root, man)
@@ -758,6 +791,11 @@ class StoreWriter:
     # -- description -------------------------------------------------------------
 
     @property
+    def header(self) -> dict[str, Any]:
+        """The manifest as read when opened (blocks as then)."""
+        return dict(self._header)
+
+    @property
     def precision(self) -> str:
         return str(self._header["precision"])
 
@@ -775,7 +813,7 @@ class StoreWriter:
     def records(self) -> list[BlockRecord]:
         """Committed block records, as the manifest holds them now."""
         man = _read_manifest(self.path)
-        return [BlockRecord.from_manifest(p, d) for p, d in man["blocks"].items()]
+        return [BlockRecord.from_manifest(p, d, self.path / MANIFEST) for p, d in man["blocks"].items()]
 
     # -- updates -------------------------------------------------------------------
 
@@ -854,18 +892,81 @@ class StoreWriter:
         """
         host = socket.gethostname()
         removed = []
-        for p in self.path.rglob(".*.tmp-*"):
-            try:
-                h, pid = p.name.rsplit(".tmp-", 1)[1].rsplit("-", 2)[:2]
-                pid_i = int(pid)
-            except ValueError:
-                continue
-            if h != host or _pid_alive(pid_i):
-                continue
-            with contextlib.suppress(FileNotFoundError):
-                p.unlink()
-                removed.append(p)
+        # The store's own folders only (the root and L*/T*), links not followed, and
+        # only names _tmp_name makes: .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
+        for folder, dirs, files in os.walk(self.path, followlinks=False):
+            rel = Path(folder).relative_to(self.path).parts
+            dirs[:] = [d for d in dirs if len(rel) < 2 and re.fullmatch(r"[LT]\d+", d)]
+            for name in files:
+                m = _TMP_RE.fullmatch(name)
+                if m is None or m["host"] != host or _pid_alive(int(m["pid"])):
+                    continue
+                if not (m["final"] in (MANIFEST, LOCK) if not rel else re.fullmatch(r"b\d+_\d+_\d+\.npz", m["final"])):
+                    continue
+                p = Path(folder) / name
+                with contextlib.suppress(FileNotFoundError):
+                    if not p.is_symlink() and p.is_file():
+                        p.unlink()
+                        removed.append(p)
         return removed
+
+
+# ------------------------------------------------------------------ what avrcl wrote
+
+_BLOCK_NAME_RE = re.compile(r"b\d+_\d+_\d+\.npz")
+
+
+def _own_files(root: Path) -> tuple[list[Path], list[Path], str | None]:
+    """(files, folders) of a store that avrcl wrote, deepest folders first, and None; or
+    what in it avrcl did not write (then the lists are incomplete)."""
+    files: list[Path] = []
+    folders: list[Path] = []
+    for folder, dirs, names in os.walk(root, topdown=True, followlinks=False):
+        rel = Path(folder).relative_to(root).parts
+        for d in dirs:
+            ok = len(rel) < 2 and re.fullmatch(r"L\d+" if not rel else r"T\d+", d)
+            if not ok or os.path.islink(os.path.join(folder, d)):
+                return files, folders, f"{Path(folder, d).relative_to(root)} is not a folder avrcl wrote"
+        for n in names:
+            m = _TMP_RE.fullmatch(n)
+            ours = (n in (MANIFEST, LOCK) or (m is not None and m["final"] == MANIFEST)) if not rel else \
+                len(rel) == 2 and (_BLOCK_NAME_RE.fullmatch(n) or (m is not None and _BLOCK_NAME_RE.fullmatch(m["final"])))
+            if not ours or os.path.islink(os.path.join(folder, n)):
+                return files, folders, f"{Path(folder, n).relative_to(root)} is not a file avrcl wrote"
+            files.append(Path(folder, n))
+        folders.append(Path(folder))
+    return files, folders[::-1], None
+
+
+def foreign_store_content(root: str | os.PathLike[str]) -> str | None:
+    """None if ``root`` is an avrcl store holding only what avrcl writes there (the
+    manifest of this format, its lock, L*/T*/b*.npz and their temporaries), else why not."""
+    r = Path(root)
+    if r.is_symlink() or not r.is_dir():
+        return "it is not a folder"
+    try:
+        _read_manifest(r)
+    except StoreError as exc:
+        return str(exc)
+    return _own_files(r)[2]
+
+
+def remove_store(root: str | os.PathLike[str]) -> None:
+    """Delete a store avrcl wrote, known file by known file; refuses (StoreError, naming
+    what is foreign) before deleting anything when it holds anything else."""
+    r = Path(root)
+    why = foreign_store_content(r)
+    if why is not None:
+        raise StoreError(f"{r}: refusing to delete it: {why}")
+    files, folders, _ = _own_files(r)
+    for f in files:
+        with contextlib.suppress(FileNotFoundError):
+            f.unlink()
+    for d in folders:
+        d.rmdir()
+
+
+_TMP_RE = re.compile(r"\.(?P<final>.+)\.tmp-(?P<host>.+)-(?P<pid>\d+)-[0-9a-f]{8}")
 
 
 def _pid_alive(pid: int) -> bool:
@@ -974,7 +1075,8 @@ class Store:
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
         self.manifest = _read_manifest(self.path)
-        self._records = {p: BlockRecord.from_manifest(p, d) for p, d in self.manifest["blocks"].items()}
+        where = self.path / MANIFEST
+        self._records = {p: BlockRecord.from_manifest(p, d, where) for p, d in self.manifest["blocks"].items()}
         self._grids = [Grid.from_dict(lv["grid"]) for lv in self.manifest["levels"]]
 
     # -- description -----------------------------------------------------------
@@ -1013,6 +1115,13 @@ class Store:
     @property
     def scene(self) -> dict[str, Any]:
         return dict(self.manifest.get("scene") or {})
+
+    @property
+    def missing_blocks(self) -> int | None:
+        """Block files the finished store will list that it does not yet (its job is
+        running or was stopped); None where the manifest does not say (older stores)."""
+        want = self.manifest.get("expected_blocks")
+        return max(0, int(want) - len(self._records)) if isinstance(want, int) else None
 
     def type_index(self, t: int | str) -> int:
         if isinstance(t, str):
@@ -1058,23 +1167,34 @@ class Store:
         p = self.path / rec.path
         mapped: np.ndarray | None = None
         try:
-            size = p.stat().st_size
+            # Opened below the store without following links (the record's path is its
+            # block's own, checked when the manifest was read).
+            f = os.fdopen(open_beneath(self.path, rec.path), "rb")
         except FileNotFoundError:
             raise StoreError(f"{p}: block file missing (listed in the manifest); rerun its job") from None
-        if verify:
-            why = f"{size} bytes, manifest says {rec.bytes}" if size != rec.bytes else None
-            if why is None:
+        except OSError as exc:
+            raise StoreError(f"{p}: unreadable block file ({exc.strerror or exc})") from None
+        with f:
+            size = os.fstat(f.fileno()).st_size
+            if verify:
+                why = f"{size} bytes, manifest says {rec.bytes}" if size != rec.bytes else None
+                if why is None:
+                    try:
+                        mapped = np.memmap(f, dtype=np.uint8, mode="r")
+                    except (ValueError, OSError) as exc:
+                        raise StoreError(f"{p}: unreadable block file ({exc})") from exc
+                    why = _check_bytes(mapped, rec)
+                if why is not None:
+                    raise StoreError(f"{p}: corrupt block file ({why}); rerun its job")
+            elif size:
                 try:
-                    mapped = np.memmap(p, dtype=np.uint8, mode="r")
+                    mapped = np.memmap(f, dtype=np.uint8, mode="r")
                 except (ValueError, OSError) as exc:
                     raise StoreError(f"{p}: unreadable block file ({exc})") from exc
-                why = _check_bytes(mapped, rec)
-            if why is not None:
-                raise StoreError(f"{p}: corrupt block file ({why}); rerun its job")
-        try:
-            arrays = _member_arrays(p, mmap=True, mapped=mapped)
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-            raise StoreError(f"{p}: unreadable block file ({exc})") from exc
+            try:
+                arrays = _member_arrays(p, mmap=True, mapped=mapped, file=f)
+            except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+                raise StoreError(f"{p}: unreadable block file ({exc})") from exc
         _validate_block(rec, arrays, self.nch, self.nc, self._grids[rec.level].block_size, self.precision)
         return BlockData(
             record=rec,

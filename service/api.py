@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from avrcl import __version__
 from avrcl.astlock import AST_LOCK
 from avrcl.errors import AvrclError, SceneError
+from avrcl.paths import conflicting_job
 
 from .config import ServiceConfig
 from .db import JobStore
@@ -301,6 +302,23 @@ class _NotYet(Exception):
     pass
 
 
+def _unfinished_jobs(store: JobStore, config: ServiceConfig) -> list[tuple[str, Any]]:
+    """(id, JobSpec) of the queued and running jobs, for the overlap check at submission."""
+    from avrcl.jobfile import job_from_dict
+
+    out = []
+    for state in JobState:
+        if state in TERMINAL_JOB_STATES:
+            continue
+        for row in store.list_jobs(state.value, config.limits.max_queued_jobs + 1):
+            try:
+                out.append((row["id"], job_from_dict(json.loads(row["spec"]), row["base_dir"],
+                                                     limits=config.limits.for_jobfile())))
+            except (AvrclError, ValueError):  # validated at its submission; a changed limit
+                continue
+    return out
+
+
 def _err(status: int, detail: str, **headers: str) -> HTTPException:
     # Messages quote user input, which may hold lone surrogates that UTF-8 cannot encode.
     detail = detail.encode("utf-8", "backslashreplace").decode("utf-8")
@@ -369,6 +387,9 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         other = store.unfinished_with_output(output)
         if other:
             raise _err(409, f"job {other} is already writing {output}")
+        clash = conflicting_job(job, _unfinished_jobs(store, config))
+        if clash:
+            raise _err(409, clash)
         if store.count_unfinished() >= config.limits.max_queued_jobs:
             raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
         jid = uuid.uuid4().hex[:12]

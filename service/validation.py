@@ -14,6 +14,7 @@ from typing import Any
 
 from avrcl.errors import AvrclError
 from avrcl.jobfile import JobSpec, job_from_dict
+from avrcl.paths import check_job_paths
 
 from .config import ServiceConfig
 from .security import PathNotAllowed, check_under_roots, real_path
@@ -47,6 +48,10 @@ def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tupl
             raise JobInvalid(f"path {p.encode('utf-8', 'backslashreplace').decode()[:300]}: "
                              "not valid Unicode") from None
     check_under_roots(job.all_paths, roots)
+    try:  # output and working folder apart from the inputs, from each other, not too long
+        check_job_paths(job)
+    except AvrclError as exc:
+        raise JobInvalid(str(exc)) from None
     total = 0
     for inp in job.inputs:
         try:

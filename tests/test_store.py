@@ -314,7 +314,7 @@ def test_interrupted_before_rename_leaves_block_absent(tmp_path, rng, monkeypatc
     vox, dense, mask = _random_block(rng, 40, 3, 25)
     off, lm, val = pack_coefficients(vox, dense, mask)
 
-    def interrupted(src, dst):
+    def interrupted(src, dst, **dir_fds):
         raise KeyboardInterrupt  # the process is stopped between fsync and rename
 
     monkeypatch.setattr(store_mod.os, "replace", interrupted)

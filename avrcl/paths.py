@@ -1,0 +1,206 @@
+"""Where a job may write: path checks shared by ``avrcl preprocess`` and the service.
+
+Two kinds of rule live here, both on resolved real paths (symlinks and ``..`` gone):
+
+* geometry: a job's output and working folders may not overlap its inputs, each
+  other, or what another running job reads or writes (one inside another counts;
+  :func:`overlaps`); path names must fit the file system (:func:`check_path_length`);
+* confinement: files below a store or partition folder are opened through directory
+  descriptors that never follow a symlink (:func:`open_beneath`, :func:`dir_beneath`),
+  so a folder swapped for a link in the middle of a job sends nothing outside.
+
+Whether an existing folder may be replaced (it carries avrcl's own marker) is decided
+by the stage that owns its format: :func:`avrcl.partition.partition` for a partition,
+:func:`avrcl.pipeline.prepare_store` for a store.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+from collections.abc import Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+from .errors import SceneError, StoreError
+
+#: Fallbacks where pathconf cannot answer (Linux's own values).
+_NAME_MAX, _PATH_MAX = 255, 4096
+
+
+def real(p: str | os.PathLike[str]) -> Path:
+    """``p`` with ``~``, ``..`` and symlinks resolved (as far as it exists)."""
+    return Path(os.path.realpath(os.path.expanduser(os.fspath(p))))
+
+
+def overlaps(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """True when ``a`` and ``b`` are the same path or one lies inside the other (real paths)."""
+    ra, rb = real(a), real(b)
+    return ra == rb or ra.is_relative_to(rb) or rb.is_relative_to(ra)
+
+
+def _existing_ancestor(p: Path) -> Path:
+    for q in (p, *p.parents):
+        try:
+            if q.exists():
+                return q
+        except OSError:  # a name too long to stat: its parent answers
+            continue
+    return Path("/")
+
+
+def check_path_length(p: str | os.PathLike[str], what: str) -> None:
+    """Refuse a path the file system cannot hold: a name over NAME_MAX or a whole over
+    PATH_MAX (asked of the nearest existing folder), so the job fails now, not at run time."""
+    text = os.fspath(p)
+    where = _existing_ancestor(Path(os.path.abspath(text)))
+    try:
+        name_max = os.pathconf(where, "PC_NAME_MAX")
+        path_max = os.pathconf(where, "PC_PATH_MAX")
+    except (OSError, ValueError):
+        name_max, path_max = _NAME_MAX, _PATH_MAX
+    full = os.path.abspath(text)
+    if len(os.fsencode(full)) >= path_max:
+        raise SceneError(f"{what} path is {len(os.fsencode(full))} bytes long, over this file system's "
+                         f"limit of {path_max - 1}: {full[:80]}...")
+    for part in Path(full).parts:
+        if len(os.fsencode(part)) > name_max:
+            raise SceneError(f"{what} path has a name of {len(os.fsencode(part))} bytes, over this file "
+                             f"system's limit of {name_max}: {part[:80]}...")
+
+
+def job_writes(job: Any) -> list[tuple[str, Path]]:
+    """(role, real path) of every folder a job writes: its output, its working folder
+    and the extra levels' working folders beside it (see :func:`avrcl.pipeline.partition_dir`)."""
+    work = Path(job.workdir)
+    out = [("output", real(job.output)), ("working folder", real(work))]
+    for level in range(1, 1 + len(job.grid.levels)):
+        out.append((f"level {level} working folder", real(work.with_name(f"{work.name}.L{level}"))))
+    return out
+
+
+def job_reads(job: Any) -> list[tuple[str, Path]]:
+    return [(f"input {i.path}", real(i.path)) for i in job.inputs]
+
+
+def check_job_paths(job: Any) -> None:
+    """Refuse a job whose own paths collide, with a message naming both paths.
+
+    Its output and working folders may not lie inside, contain or be one of its inputs
+    or each other (a working folder "." would otherwise hold the inputs it replaces),
+    may not be existing files, and a working folder may not be an avrcl store (nor the
+    output a partition): those are another job's results. Path lengths are checked too.
+    Whether an existing folder's contents may be replaced is checked where it is
+    replaced (it must be empty or carry avrcl's marker).
+    """
+    from . import partition, store
+
+    for role, p in [("input", Path(i.path)) for i in job.inputs] + [("output", Path(job.output)),
+                                                                     ("working folder", Path(job.workdir))]:
+        check_path_length(p, role)
+    writes = job_writes(job)
+    for i, (role, p) in enumerate(writes):
+        if p.exists() and not p.is_dir():
+            raise SceneError(f"the {role} {p} exists and is not a folder; refusing to replace it")
+        for other_role, q in job_reads(job) + writes[i + 1:]:
+            if overlaps(p, q):
+                raise SceneError(f"the {role} {p} overlaps the {other_role} ({q}): they must be separate "
+                                 "folders, neither inside the other")
+    for role, p in writes[1:]:
+        if (p / store.MANIFEST).is_file() and manifest_format(p / store.MANIFEST) == store.FORMAT:
+            raise SceneError(f"the {role} {p} is an avrcl store; refusing to use it as a working folder")
+    out = writes[0][1]
+    if (out / partition.MANIFEST).is_file() and manifest_format(out / partition.MANIFEST) == partition.FORMAT_NAME:
+        raise SceneError(f"the output {out} is an avrcl partition (a working folder); refusing to replace it")
+
+
+def manifest_format(path: Path) -> str | None:
+    """The ``format`` field of a JSON manifest, or None when it has none or cannot be read."""
+    import json
+
+    try:
+        with open(path, "rb") as f:
+            d = json.loads(f.read(1 << 26))
+    except (OSError, ValueError):
+        return None
+    return d.get("format") if isinstance(d, dict) and isinstance(d.get("format"), str) else None
+
+
+def conflicting_job(job: Any, others: Iterable[tuple[str, Any]]) -> str | None:
+    """A message naming the first of ``others`` (``(id, JobSpec)``, jobs queued or
+    running) whose paths overlap this job's writes, or whose writes overlap this job's
+    paths; None when there is none."""
+    mine_w = job_writes(job)
+    mine = mine_w + job_reads(job)
+    for jid, other in others:
+        theirs_w = job_writes(other)
+        for role, p in mine_w:
+            for their_role, q in theirs_w + job_reads(other):
+                if overlaps(p, q):
+                    return f"this job's {role} {p} overlaps the {their_role} {q} of job {jid}, which is queued or running"
+        for their_role, q in theirs_w:
+            for role, p in mine:
+                if overlaps(p, q):
+                    return f"this job's {role} {p} overlaps the {their_role} {q} of job {jid}, which is queued or running"
+    return None
+
+
+# ------------------------------------------------------------------------------------
+# Opening below a folder without following symlinks
+
+
+def _parts(rel: str) -> list[str]:
+    """The components of a relative POSIX path; refuses absolute paths, ``..``, ``.`` and empties."""
+    if not rel or rel.startswith("/") or "\\" in rel or "\0" in rel:
+        raise StoreError(f"{rel!r}: not a plain relative path")
+    parts = rel.split("/")
+    if any(p in ("", ".", "..") for p in parts):
+        raise StoreError(f"{rel!r}: not a plain relative path")
+    return parts
+
+
+_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+
+
+@contextlib.contextmanager
+def dir_beneath(root: str | os.PathLike[str], rel_dir: str | Sequence[str] = (), *,
+                create: bool = False) -> Iterator[int]:
+    """A descriptor of the folder ``root/rel_dir``, reached without following a symlink
+    below ``root`` (``create``: make missing folders). A link or a file on the way raises
+    StoreError naming the path: a folder swapped for a link mid-job stops the job there."""
+    parts = _parts(rel_dir) if isinstance(rel_dir, str) else list(rel_dir)
+    fd = os.open(root, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
+    try:
+        walked = Path(root)
+        for part in parts:
+            walked = walked / part
+            if create:
+                with contextlib.suppress(FileExistsError):
+                    os.mkdir(part, 0o777, dir_fd=fd)
+            try:
+                nfd = os.open(part, _DIR_FLAGS, dir_fd=fd)
+            except OSError as exc:
+                if exc.errno in (errno.ELOOP, errno.ENOTDIR):
+                    raise StoreError(f"{walked}: is a symbolic link or not a folder; avrcl writes and "
+                                     "reads only real folders inside the store") from None
+                raise
+            os.close(fd)
+            fd = nfd
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def open_beneath(root: str | os.PathLike[str], rel: str, flags: int = os.O_RDONLY, mode: int = 0o644) -> int:
+    """A descriptor of the file ``root/rel`` (a plain relative path), no symlink followed
+    below ``root``, the file itself included (O_NOFOLLOW)."""
+    parts = _parts(rel)
+    with dir_beneath(root, parts[:-1]) as d:
+        try:
+            return os.open(parts[-1], flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), mode, dir_fd=d)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise StoreError(f"{Path(root) / rel}: is a symbolic link; avrcl reads only real files "
+                                 "inside the store") from None
+            raise
