@@ -181,7 +181,7 @@ def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> Non
     removed.
     """
     from .errors import StoreError
-    from .store import foreign_store_content, remove_store, store_header
+    from .store import remove_store, store_header
 
     for grid in part.grids or (part.grid,):
         check_grid(grid)
@@ -192,11 +192,7 @@ def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> Non
                           job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
     inputs = part.inputs
     if _occupied(path):
-        why = foreign_store_content(path)
-        if why is not None:
-            raise StoreError(f"{path}: refusing to write the store there: {why}. avrcl replaces only "
-                             "an empty folder or a store it wrote; choose another output")
-        writer = StoreWriter.open(path)
+        writer = _own_store(path)
         diff = store_differences(writer.header, header, inputs)
         if not diff:
             writer.clean_temporaries()
@@ -217,6 +213,17 @@ def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> Non
         inputs=inputs or None,
         expected_blocks=part.files,
     )
+
+
+def _own_store(path: Path) -> StoreWriter:
+    """The avrcl store at ``path``, or StoreError refusing to write into what is none."""
+    from .errors import StoreError
+
+    try:
+        return StoreWriter.open(path)
+    except StoreError as exc:
+        raise StoreError(f"{path}: refusing to write the store there: {exc}. avrcl writes only into "
+                         "an empty folder or a store it wrote; choose another output") from None
 
 
 def _occupied(path: Path) -> bool:
@@ -262,7 +269,7 @@ def store_differences(old: dict[str, Any], new: dict[str, Any],
                 if va != vb and not (key == "sh" and k == "order"):
                     out.append((f"{key}.{k}", f"{key}.{k} {va}", f"{key}.{k} {vb}"))
         elif key in ("lights", "materials"):
-            out.append((key, f"{len(so.get(key) or [])} other {key}", f"{len(sn.get(key) or [])} {key} of its own"))
+            out.append((key, f"{key} {_brief(so.get(key))}", f"{key} {_brief(sn.get(key))}"))
         elif key != "line_types":  # named as "types" above
             out.append((key, f"{key} {so.get(key)}", f"{key} {sn.get(key)}"))
     if inputs and old.get("inputs"):
@@ -272,6 +279,22 @@ def store_differences(old: dict[str, Any], new: dict[str, Any],
             out.append(("inputs", _inputs_words(old["inputs"]),
                         "the same inputs with other contents" if same else _inputs_words(list(inputs))))
     return out
+
+
+def _brief(items: Any) -> str:
+    """Lights or materials in a few words: each one's fields, numbers short."""
+    import json
+
+    def short(v: Any) -> Any:
+        if isinstance(v, float):
+            return float(f"{v:.3g}")
+        if isinstance(v, list | tuple):
+            return [short(x) for x in v]
+        return v
+
+    text = " | ".join(" ".join(f"{k} {json.dumps(short(v))}" for k, v in d.items()) if isinstance(d, dict)
+                     else str(d) for d in items or [])
+    return f"[{text[:200]}{'...' if len(text) > 200 else ''}]"
 
 
 def rerun_message(path: Path, diff: list[tuple[str, str, str]]) -> str:
@@ -291,13 +314,13 @@ def check_output(job: JobSpec, force: bool = False) -> None:
     path = Path(job.output)
     if not _occupied(path):
         return
-    why = foreign_store_content(path)
-    if why is not None:
-        raise StoreError(f"{path}: refusing to write the store there: {why}. avrcl replaces only "
-                         "an empty folder or a store it wrote; choose another output")
+    old = _own_store(path).header
     if force:
+        why = foreign_store_content(path)
+        if why is not None:  # remove_store would refuse: say so before the work
+            raise StoreError(f"{path}: --force replaces only what avrcl wrote, and {why}; "
+                             "move it away or choose another output")
         return
-    old = StoreWriter.open(path).header
     # The grid as far as the job fixes it: the old bounds stand in where the data decide.
     lv = old["levels"]
     bounds = job.grid.bounds or (tuple(lv[0]["grid"]["bounds"][0]), tuple(lv[0]["grid"]["bounds"][1]))

@@ -389,8 +389,14 @@ def _dead_pid() -> int:
     return p.pid
 
 
-def test_temporaries_of_a_killed_writer_are_removed_and_only_those(tmp_path):
-    w = _fake_store(tmp_path / "s.avr")
+def test_temporaries_of_a_killed_writer_are_removed_at_the_next_run_and_only_those(tmp_path):
+    from avrcl.pipeline import PartitionInfo, prepare_store
+
+    d = _user_folder(tmp_path / "run1")
+    job = _job(d, output="s.avr")
+    part = PartitionInfo(GRID, (), 0, {}, grids=(GRID,))
+    prepare_store(job, part)  # the first run makes the store
+    w = StoreWriter.open(job.output)
     w.commit([write_block(w.path, 0, 0, (0, 0, 0), *_block_args())])
     host, pid = socket.gethostname(), _dead_pid()
     ours = [w.path / f".manifest.json.tmp-{host}-{pid}-0123abcd", w.path / f"L0/T0/.b1_0_0.npz.tmp-{host}-{pid}-89abcdef"]
@@ -399,8 +405,8 @@ def test_temporaries_of_a_killed_writer_are_removed_and_only_those(tmp_path):
               w.path / "L0/T0/.notes.txt.tmp-mine"]                          # not our naming
     for p in ours + theirs:
         p.write_bytes(b"partial")
-    removed = w.clean_temporaries()
-    assert sorted(removed) == sorted(ours)
+    prepare_store(job, part)  # the next run opens it for writing
+    assert not any(p.exists() for p in ours)
     assert all(p.exists() for p in theirs)
 
 
@@ -492,3 +498,46 @@ def test_a_failed_run_keeps_its_parts_and_the_rerun_resumes(tmp_path, small, mon
     report = pipeline.run_job(job, keep_parts=False)
     assert report.blocks >= 3 and open_store(job.output).missing_blocks == 0
     assert not Path(job.workdir).exists()
+
+
+def test_force_replaces_only_a_store_holding_nothing_but_its_own_files(tmp_path):
+    from avrcl.pipeline import check_output
+    from avrcl.store import remove_store
+
+    d = _user_folder(tmp_path / "run1")
+    w = _fake_store(d / "s.avr")
+    w.commit([write_block(w.path, 0, 0, (0, 0, 0), *_block_args())])
+    (w.path / "L0" / "T0" / "mine.txt").write_text("kept")
+    job = _job(d, output="s.avr")
+    with pytest.raises(StoreError, match="was made with"):  # other settings: refused
+        check_output(job)
+    with pytest.raises(StoreError, match=r"--force replaces only what avrcl wrote, and L0/T0/mine.txt"):
+        check_output(job, force=True)
+    with pytest.raises(StoreError, match="refusing to delete it"):
+        remove_store(w.path)
+    assert (w.path / "L0" / "T0" / "mine.txt").read_text() == "kept" and (w.path / "manifest.json").exists()
+    (w.path / "L0" / "T0" / "mine.txt").unlink()
+    remove_store(w.path)
+    assert not w.path.exists()
+
+
+def test_the_differences_name_lights_materials_and_sh_settings():
+    from dataclasses import replace
+
+    from avrcl.pipeline import rerun_message, scene_to_dict, store_differences
+    from avrcl.scene import Light, Material, Scene
+    from avrcl.store import store_header
+
+    def header(scene: Scene, res: int = 16) -> dict:
+        g = Grid.from_bounds((0, 0, 0), (1, 1, 1), res, 8)
+        return store_header([g], list(scene.line_types), ["area", "colour_area", "optical_depth"], scene.sh.order,
+                            scene.precision, scene_to_dict(scene))
+
+    a = Scene()
+    assert store_differences(header(a), header(a)) == []
+    b = a.with_(lights=(Light(kind="ambient", color=(0.3, 0.3, 0.3)),), materials=(Material(ambient=(0.5, 0.5, 0.5)),),
+                sh=replace(a.sh, tolerance=0.25))
+    msg = rerun_message(Path("s.avr"), store_differences(header(a), header(b, 32)))
+    for word in ("resolution 16", "resolution 32", "lights", "materials", "sh.tolerance"):
+        assert word in msg, (word, msg)
+    assert msg.startswith("s.avr was made with ") and msg.endswith("use --force to replace it (or choose another output)")
