@@ -65,7 +65,7 @@ class PartitionInfo:
     report: dict[str, Any]
     grids: tuple[Grid, ...] = ()  # per level, level 0 first
     tasks: tuple[tuple[int, BlockKey], ...] = ()  # (level, block) over all levels
-    inputs: tuple[dict[str, Any], ...] = ()  # path, bytes, digest, radius per input (for the store)
+    inputs: tuple[dict[str, Any], ...] = ()  # bytes, digest, radius per input (for the store)
     files: int | None = None  # store block files the job writes: (level, type, block) with segments
 
 
@@ -152,7 +152,9 @@ def partition_job(job: JobSpec, progress: Progress | None = None, device: str | 
         grids=tuple(m.grid for m in mans),
         tasks=tuple((lv, k) for lv, m in enumerate(mans) for k in m.keys),
         files=sum(1 for m in mans for b in m.blocks for n in b.counts_by_type.values() if n > 0),
-        inputs=tuple({"path": d["path"], "bytes": d["bytes"], "digest": d.get("digest", d.get("blake2b")),
+        # No path: the same bytes make the same store wherever they lie (and the store
+        # stays byte-identical across folders and machines).
+        inputs=tuple({"bytes": d["bytes"], "digest": d.get("digest", d.get("blake2b")),
                       "radius": spec.radius} for d, spec in zip(man0.inputs, job.inputs, strict=True)),
     )
 
@@ -274,10 +276,10 @@ def store_differences(old: dict[str, Any], new: dict[str, Any],
             out.append((key, f"{key} {so.get(key)}", f"{key} {sn.get(key)}"))
     if inputs and old.get("inputs"):
         if [dict(d) for d in old["inputs"]] != [dict(d) for d in inputs]:
-            same = [(d.get("path"), d.get("bytes")) for d in old["inputs"]] == \
-                [(d.get("path"), d.get("bytes")) for d in inputs]
+            same = [(d.get("bytes"), d.get("radius")) for d in old["inputs"]] == \
+                [(d.get("bytes"), d.get("radius")) for d in inputs]
             out.append(("inputs", _inputs_words(old["inputs"]),
-                        "the same inputs with other contents" if same else _inputs_words(list(inputs))))
+                        "inputs of the same sizes with other contents" if same else _inputs_words(list(inputs))))
     return out
 
 
@@ -332,11 +334,11 @@ def check_output(job: JobSpec, force: bool = False) -> None:
     header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
                           job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
     diff = store_differences(old, header, None, bounds=job.grid.bounds is not None)
-    was = [(d.get("path"), d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
-    now = [(os.path.abspath(i.path), _size(i.path), i.radius) for i in job.inputs]
+    was = [(d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
+    now = [(_size(i.path), i.radius) for i in job.inputs]
     if was and was != now:
         diff.append(("inputs", _inputs_words(old["inputs"]), _inputs_words(
-            [{"path": p, "bytes": n, "radius": r} for p, n, r in now])))
+            [{"path": i.path, "bytes": n, "radius": r} for i, (n, r) in zip(job.inputs, now, strict=True)])))
     if diff:
         raise StoreError(rerun_message(path, diff))
 
@@ -344,9 +346,9 @@ def check_output(job: JobSpec, force: bool = False) -> None:
 def _inputs_words(inputs: list[dict[str, Any]]) -> str:
     def one(d: dict[str, Any]) -> str:
         r = f", radius {d['radius']}" if d.get("radius") is not None else ""
-        return f"{d.get('path')} ({d.get('bytes')} bytes{r})"
+        return f"{d['path']} ({d.get('bytes')} bytes{r})" if d.get("path") else f"{d.get('bytes')} bytes{r}"
 
-    return "inputs " + ", ".join(one(d) for d in inputs)
+    return "inputs: " + ", ".join(one(d) for d in inputs)
 
 
 def _size(p: str) -> int | None:
@@ -367,7 +369,14 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
     """(level, block) pairs whose store files are not yet all valid, level 0 first."""
 
-    done = StoreWriter.open(Path(job.output)).done_blocks()
+    writer = StoreWriter.open(Path(job.output))
+    done = writer.done_blocks()
+    if not partition_dir(job, 0).exists():
+        # The partition folders go once the store is complete (run_job without
+        # keep_parts): a store holding every block it expects has nothing pending.
+        want = writer.header.get("expected_blocks")
+        if isinstance(want, int) and len(done) >= want:
+            return []
     out = []
     for level in range(len(level_resolutions(job))):
         man = open_partition(partition_dir(job, level))

@@ -466,10 +466,12 @@ def test_rerun_with_other_inputs_is_refused(tmp_path, small, capsys):
     assert _run_cli(capsys, *base)[0] == 0
     _segments(small, 2000, seed=9)  # same path and size, other segments
     rc, err = _run_cli(capsys, *base)
-    assert rc == 1 and "the same inputs with other contents" in err
+    assert rc == 1 and "inputs of the same sizes with other contents" in err
+    size_before = small.stat().st_size
     _segments(small, 1000, seed=9)
     rc, err = _run_cli(capsys, *base)
-    assert rc == 1 and f"{small} ({small.stat().st_size} bytes)" in err
+    assert rc == 1 and f"made with inputs: {size_before} bytes" in err
+    assert f"asks inputs: {small} ({small.stat().st_size} bytes)" in err
 
 
 @pytest.mark.opencl
