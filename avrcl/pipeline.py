@@ -280,6 +280,10 @@ def store_differences(old: dict[str, Any], new: dict[str, Any],
                 [(d.get("bytes"), d.get("radius")) for d in inputs]
             out.append(("inputs", _inputs_words(old["inputs"]),
                         "inputs of the same sizes with other contents" if same else _inputs_words(list(inputs))))
+    if not out and bounds:  # anything the words above miss still counts
+        keys = sorted(k for k in new if old.get(k) != new[k])
+        if keys:
+            out.append(("description", f"another {', '.join(keys)}", f"its own {', '.join(keys)}"))
     return out
 
 
