@@ -481,3 +481,31 @@ def test_fast_box_is_the_box_of_valid_chunks_and_refuses_the_others() -> None:
         a, b = segs["p0"].astype(float), segs["p1"].astype(float)
         np.testing.assert_array_equal(got[0], np.minimum(a.min(0), b.min(0)))
         np.testing.assert_array_equal(got[1], np.maximum(a.max(0), b.max(0)))
+
+
+def test_blocks_folder_swapped_for_a_link_gets_no_writes(tmp_path, monkeypatch):
+    """Block files are opened relative to the blocks folder's descriptor, never through
+    a link: a folder swapped for one before the first write stops the pass, clearly,
+    and leaves nothing outside (issue 15 item 3)."""
+    import avrcl.partition as part_mod
+
+    rng = np.random.default_rng(5)
+    p0 = rng.uniform(0.1, 0.9, (500, 3))
+    src = tmp_path / "s.npy"
+    np.save(src, make_segments(p0, np.clip(p0 + 0.03, 0, 1), 0.001))
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    real_add = part_mod._BlockWriter.add_runs
+
+    def swap_then_add(self, *a, **kw):
+        blocks = self.root / part_mod.BLOCK_DIR
+        if not blocks.is_symlink():
+            blocks.rmdir()
+            os.symlink(outside, blocks)
+        return real_add(self, *a, **kw)
+
+    monkeypatch.setattr(part_mod._BlockWriter, "add_runs", swap_then_add)
+    with pytest.raises(StoreError, match="partitioning into"):
+        partition([src], tmp_path / "p", 16, 8, 8 << 20, binning="host", flush_segments=1)
+    assert list(outside.iterdir()) == []
+    assert not (tmp_path / "p").exists() and not list(tmp_path.glob(".p.partial-*"))
