@@ -543,3 +543,13 @@ def test_the_differences_name_lights_materials_and_sh_settings():
     for word in ("resolution 16", "resolution 32", "lights", "materials", "sh.tolerance"):
         assert word in msg, (word, msg)
     assert msg.startswith("s.avr was made with ") and msg.endswith("use --force to replace it (or choose another output)")
+
+
+@pytest.mark.opencl
+def test_render_allow_incomplete_renders_what_is_there(tmp_path, capsys):
+    w = _fake_store(tmp_path / "s.avr", expected_blocks=3)
+    w.commit([write_block(w.path, 0, 0, (0, 0, 0), *_block_args())])
+    rc, err = _run_cli(capsys, "render", str(w.path), "-o", str(tmp_path / "x.png"), "--size", "16x16",
+                       "--allow-incomplete")
+    assert rc == 0, err
+    assert (tmp_path / "x.png").stat().st_size > 0
