@@ -94,6 +94,13 @@ def check_job_paths(job: Any) -> None:
     Whether an existing folder's contents may be replaced is checked where it is
     replaced (it must be empty or carry avrcl's marker).
     """
+    try:
+        _check_job_paths(job)
+    except OSError as exc:  # a path the OS cannot look at (permissions, odd names): the user's to fix
+        raise SceneError(f"cannot check the job's paths: {exc.strerror or exc} ({exc.filename})") from None
+
+
+def _check_job_paths(job: Any) -> None:
     from . import partition, store
 
     for role, p in [("input", Path(i.path)) for i in job.inputs] + [("output", Path(job.output)),
