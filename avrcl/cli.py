@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -98,20 +99,34 @@ def _info(args: argparse.Namespace) -> int:
     return info_command(args)
 
 
+DEVICE_HELP = ("OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: $AVRCL_DEVICE, else the "
+               "newest PoCL CPU device)")
+
+#: Sub-commands that run OpenCL: they take ``--device`` after their name too, and say
+#: when a first run compiles kernels.
+DEVICE_COMMANDS = frozenset({"devices", "preprocess", "render", "reference", "tradeoff"})
+
+#: Exit status after stdout's reader went away (``avrcl info | head``): 128 + SIGPIPE,
+#: what the shell reports for a tool the signal ended.
+EXIT_BROKEN_PIPE = 141
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avrcl",
         description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
     )
     parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
-    parser.add_argument("--device", default=None,
-                        help="OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: "
-                             "$AVRCL_DEVICE, else the newest PoCL CPU device)")
+    parser.add_argument("--device", default=None, help=DEVICE_HELP)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_, configure, handler in _COMMANDS:
         p = sub.add_parser(name, help=help_, description=help_)
         configure(p)
+        if name in DEVICE_COMMANDS:
+            # SUPPRESS: when not given here, the global option's value (before the
+            # sub-command) stands.
+            p.add_argument("--device", default=argparse.SUPPRESS, help=DEVICE_HELP)
         p.set_defaults(handler=handler)
     return parser
 
@@ -130,12 +145,36 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     t0 = time.perf_counter()
     try:
-        return int(args.handler(args) or 0)
+        with _build_notice(args.command):
+            status = int(args.handler(args) or 0)
+        sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+        return status
     except AvrclError as exc:
         print(f"avrcl {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
+        # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
+        # the flush at exit does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        print(f"avrcl {args.command}: interrupted", file=sys.stderr)
+        return 130
     finally:
         logging.getLogger(__name__).info("%s took %.2f s", args.command, time.perf_counter() - t0)
+
+
+def _build_notice(command: str):
+    """Say when a device command compiles kernels (:data:`avrcl.progress.NOTICE`)."""
+    from contextlib import nullcontext
+
+    if command not in DEVICE_COMMANDS:
+        return nullcontext()
+    from .progress import NOTICE
+
+    return NOTICE.listening()
 
 
 # ------------------------------------------------------------------------------------
@@ -248,47 +287,7 @@ def job_from_args(args: argparse.Namespace):
     return job_from_dict(d, base)
 
 
-class ProgressPrinter:
-    """A progress bar on a terminal, plain log lines elsewhere (batch jobs, CI)."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.tty = sys.stderr.isatty()
-        self.bar = None
-        self.t0 = time.perf_counter()
-        self.last = 0.0
-        self.stage = None
-
-    def __call__(self, event: dict) -> None:
-        stage = event.get("stage", "")
-        done = event.get("blocks_done", event.get("segments_done", 0))
-        total = event.get("blocks_total", event.get("segments_total"))
-        if self.tty:
-            from tqdm import tqdm
-
-            if stage != self.stage:
-                if self.bar:
-                    self.bar.close()
-                unit = "block" if "blocks_done" in event else "seg"
-                self.bar = tqdm(total=total, desc=f"{self.label}: {stage}", unit=unit, unit_scale=True,
-                                file=sys.stderr)
-                self.stage = stage
-            self.bar.n = done
-            self.bar.refresh()
-            return
-        now = time.perf_counter()
-        if stage != self.stage or now - self.last > 5 or (total and done >= total):
-            el = now - self.t0
-            eta = ""
-            if total and done:
-                eta = f", ETA {el / done * (total - done):.0f} s"
-            print(f"[{self.label}] {stage}: {done}/{total or '?'} after {el:.1f} s{eta}", file=sys.stderr)
-            self.last = now
-            self.stage = stage
-
-    def close(self) -> None:
-        if self.bar:
-            self.bar.close()
+from .progress import ProgressPrinter  # noqa: E402 - re-exported; cheap (no tqdm until a bar is drawn)
 
 
 @command("preprocess", "partition line files and voxelize them into a coefficient store")(_preprocess_args)
@@ -296,11 +295,8 @@ def _preprocess(args: argparse.Namespace) -> int:
     from .pipeline import run_job
 
     job = job_from_args(args)
-    progress = ProgressPrinter(job.name)
-    try:
+    with ProgressPrinter(job.name) as progress:
         report = run_job(job, progress=progress, device=args.device)
-    finally:
-        progress.close()
     summary = {
         "store": job.output,
         "blocks": report.blocks,

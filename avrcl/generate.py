@@ -44,6 +44,21 @@ def canonical_name(name: str) -> str:
     """The scene's canonical name, resolving :data:`ALIASES`."""
     return ALIASES.get(name, name)
 
+
+#: The names ``--help`` gives (the short ones), in the order it gives them.
+SHORT_NAMES = ("spirals", "dark-current", "streamlines")
+
+
+def unknown_scene(name: str) -> SceneError:
+    """The error for a scene name that is none of the built-in ones: the names ``--help``
+    gives, the closest first if one is close (``spiral``: ``spirals``)."""
+    import difflib
+
+    names = [*SHORT_NAMES, *SCENES, *ALIASES]
+    close = difflib.get_close_matches(name, names, n=1)
+    hint = f"did you mean {close[0]!r}? " if close else ""
+    return SceneError(f"unknown scene {name!r}; {hint}known: {', '.join(SHORT_NAMES)}")
+
 # World bounds of each scene (every generated point lies inside).
 BOUNDS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float]]] = {
     "vortex-spirals": ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0)),
@@ -195,7 +210,7 @@ def iter_segments(name: str, n_segments: int, seed: int) -> Iterator[np.ndarray]
     """The scene's segments (``SEGMENT_DTYPE``, world frame) in chunks, in file order."""
     name = canonical_name(name)
     if name not in _GENERATORS:
-        raise SceneError(f"unknown scene {name!r}; known: {', '.join(SCENES)}")
+        raise unknown_scene(name)
     n = int(n_segments)
     if n < 0:
         raise SceneError(f"n_segments must be >= 0, got {n_segments!r}")
@@ -279,4 +294,4 @@ def suggested_scene(name: str) -> Scene:
         return Scene(materials=(mat(red), mat(green)), lights=lights, line_types=("primaries", "secondaries"))
     if name == "abc-flow":
         return Scene(materials=(mat(blue), mat(orange)), lights=lights, line_types=("velocity", "vorticity"))
-    raise SceneError(f"unknown scene {name!r}; known: {', '.join(SCENES)}")
+    raise unknown_scene(name)

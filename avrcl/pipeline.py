@@ -567,6 +567,51 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
 
 
 
+#: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s).
+WARM_NOTICE_S = 2.0
+
+
+def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str | None = None) -> None:
+    """Build the voxelizers of ``todo``'s levels in this process, before any block.
+
+    A first run compiles the kernels for seconds: here, the builds are heard by this
+    process's :data:`avrcl.ocl.program.BUILD_LISTENERS` (the CLI says it is compiling),
+    they are not counted in the first block's time, and pool workers, spawned later,
+    load them from the cache instead of compiling them once each. One short segment
+    is voxelized too: PoCL compiles each kernel for the machine at its first launch
+    (most of a cold first run: 24 of 29 s here), and some programs are built at first use.
+    """
+    from .ocl import get_runtime
+    from .ocl.program import notify_build
+    from .segments import make_segments
+
+    # pyopencl's template kernels (the clipper's lists and sort) and PoCL's launch
+    # compiles are no avrcl build: when the warm-up is slow, that is what it does.
+    t0 = time.perf_counter()
+    detail: dict[str, object] = {"device": get_runtime(device).info.name, "since": t0}
+    announced = threading.Event()
+
+    def announce() -> None:
+        announced.set()
+        notify_build("start", detail)
+
+    slow = threading.Timer(WARM_NOTICE_S, announce)
+    slow.daemon = True
+    slow.start()
+    try:
+        for level in sorted({lv for lv, _ in todo}):
+            grid = open_partition(partition_dir(job, level)).grid
+            vox = voxelizer_for(job.scene, grid, device)
+            seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
+            with vox.lock:
+                vox.coefficients(seg, (0, 0, 0))
+    finally:
+        slow.cancel()
+        slow.join()
+        if announced.is_set():
+            notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
+
+
 @dataclass
 class JobReport:
     blocks: int
@@ -593,9 +638,12 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     total = len(part.tasks)
     done = total - len(todo)
     emit = progress or (lambda _: None)
-    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     if executor != "local":
         raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
+    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+    if todo:
+        warm_kernels(job, todo, device)
+        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
     if workers <= 1 or len(todo) <= 1:
         batch: list[Any] = []
         last = time.perf_counter()

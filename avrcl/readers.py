@@ -36,6 +36,9 @@ from .errors import InputError
 from .hostmem import huge_empty
 from .segments import SEGMENT_DTYPE
 
+#: How to give an input a radius, for the formats that have none.
+RADIUS_HINT = " (--radius R on the command line, radius = R in the job file's [[inputs]] entry)"
+
 # Skip reasons, in the order a record is tested: a record bad in several ways is
 # counted once, under the first.
 NON_FINITE = "non_finite"  # NaN or Inf in a coordinate
@@ -486,7 +489,7 @@ def _polyline_stream(
         else:
             raise InputError(path, None, f"radius has {r.rows} values; expected 1, {n_pts} (points) or {n_lines} (lines)")
     elif spec.radius is None:
-        raise InputError(path, None, "no radius in the file: give the input a radius option")
+        raise InputError(path, None, "no radius in the file: give the input a radius option" + RADIUS_HINT)
     for name in ("type", "material"):
         if name in names:
             s = _NpyStream(zf, names[name], path)
@@ -667,7 +670,7 @@ def read_tractogram(
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
     if spec.radius is None:
-        raise InputError(path, None, "tractograms have no radii: give the input a radius option")
+        raise InputError(path, None, "tractograms have no radii: give the input a radius option" + RADIUS_HINT)
     if path.lower().endswith(".trk") and os.path.getsize(path) < TRK_HEADER_BYTES:
         # nibabel may read a cut-off TrackVis header as an empty tractogram
         raise InputError(path, None, f"truncated: a .trk header is {TRK_HEADER_BYTES} bytes, "
@@ -873,7 +876,7 @@ def read_vtk_polylines(
         if rad_pt is None:
             rad_line = d["rad_line"]
             if rad_line is None:
-                raise InputError(path, None, "no 'radius' array in the file: give the input a radius option")
+                raise InputError(path, None, "no 'radius' array in the file: give the input a radius option" + RADIUS_HINT)
     type_line = d["type_line"]
     mat_line = d["mat_line"]
     for name, v in (("type", type_line), ("material", mat_line)):

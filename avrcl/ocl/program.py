@@ -22,6 +22,7 @@ import os
 import struct
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -88,6 +89,20 @@ class Built:
 
 
 _memo: dict[tuple[str, tuple[str, ...], int], object] = {}
+
+#: Called as ``fn(event, detail)`` around every build from source, that is one that
+#: neither this process's memo nor the binary cache served (a first run compiles for
+#: seconds: a front end says so, see :class:`avrcl.progress.BuildNotice`). ``event`` is
+#: ``"start"`` or ``"done"``; ``detail`` holds ``device`` (its name) and, when done,
+#: ``seconds``, ``how`` (:class:`BuildInfo`'s, or ``"failed"``); a start announced late
+#: may give ``since``, its ``time.perf_counter()``.
+BUILD_LISTENERS: list[Callable[[str, dict[str, object]], None]] = []
+
+
+def notify_build(event: str, detail: dict[str, object]) -> None:
+    """Tell :data:`BUILD_LISTENERS`; also for builds made elsewhere (pyopencl's templates)."""
+    for fn in list(BUILD_LISTENERS):
+        fn(event, detail)
 
 
 def _pocl_entries() -> set[tuple[str, int]]:
@@ -195,10 +210,14 @@ def build(rt: Runtime, source: str, options: list[str]) -> Built:
         hit, how = True, "binary cache"
     else:
         before = _pocl_entries() if pocl else set()
+        notify_build("start", {"device": rt.info.name})
         try:
             prg = cl.Program(rt.context, source).build(options=options)
-        except cl.RuntimeError as exc:  # build failures carry the compiler log
-            raise KernelBuildError(f"OpenCL build failed with options {options}:\n{exc}") from exc
+        except BaseException as exc:
+            notify_build("done", {"device": rt.info.name, "seconds": time.perf_counter() - t0, "how": "failed"})
+            if isinstance(exc, cl.RuntimeError):  # build failures carry the compiler log
+                raise KernelBuildError(f"OpenCL build failed with options {options}:\n{exc}") from exc
+            raise
         if pocl:
             hit = not (_pocl_entries() - before)
             how = "pocl cache" if hit else "pocl compile"
@@ -208,6 +227,8 @@ def build(rt: Runtime, source: str, options: list[str]) -> Built:
             how = "pyopencl cache" if hit else "compile"
     seconds = time.perf_counter() - t0
     info = BuildInfo(seconds, hit, how)
+    if how != "binary cache":
+        notify_build("done", {"device": rt.info.name, "seconds": seconds, "how": how})
     log.info("built OpenCL program in %.3f s (%s) with %s", seconds, how, " ".join(options))
     _memo[key] = prg
     return Built(prg, info)
