@@ -275,6 +275,26 @@ def _rgb(text: str) -> tuple[float, float, float]:
     return v  # type: ignore[return-value]
 
 
+#: What the ``analysis`` extra brings, by import name: SSIM and the colour maps.
+ANALYSIS_MODULES = {"skimage": "scikit-image", "matplotlib": "matplotlib"}
+
+
+def require_analysis(command: str, modules: tuple[str, ...] = tuple(ANALYSIS_MODULES)) -> None:
+    """Stop with the fix when the ``analysis`` extra is not installed (instead of a raw
+    ModuleNotFoundError halfway through the work)."""
+    import importlib
+
+    missing = []
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError:
+            missing.append(ANALYSIS_MODULES.get(name, name))
+    if missing:
+        raise AvrclError(f"avrcl {command} needs {' and '.join(missing)}, from the 'analysis' extra: "
+                         "pip install 'avrcl[analysis]'")
+
+
 def configure_compare(p: argparse.ArgumentParser) -> None:
     """Arguments of ``avrcl compare A B``."""
     p.add_argument("a", help="first image (.png or .exr), usually the reference")
@@ -292,6 +312,7 @@ def configure_compare(p: argparse.ArgumentParser) -> None:
 
 def compare_command(args: argparse.Namespace) -> int:
     """``avrcl compare``: print the metrics (a table, or JSON with ``--json``)."""
+    require_analysis("compare", ("skimage", "matplotlib") if args.diff else ("skimage",))
     c = compare_files(args.a, args.b, background=args.background, footprint_px=args.footprint,
                       voxel_size=args.voxel_size, blur_images=not args.no_blur, diff_path=args.diff)
     if args.json:

@@ -24,11 +24,19 @@ def configure_info(parser: argparse.ArgumentParser) -> None:
 
 
 def info_summary(path: str, verify: bool = False) -> dict[str, Any]:
-    """The dict that ``avrcl info --json`` prints (``Store.summary()``, plus ``check`` with verify)."""
+    """The dict that ``avrcl info --json`` prints: ``Store.summary()``, the input's
+    ``segments`` (and ``segments_per_type``; None where unknown), ``check`` with verify."""
+    from .segments import SEGMENT_DTYPE
     from .store import open_store
 
     store = open_store(path)
     out = store.summary()
+    # The writer records the input as raw_segment_bytes = segments x 32 bytes (the
+    # native record; avrcl.pipeline.prepare_store): the count is that, no new field.
+    raw = out.get("raw_segment_bytes")
+    out["segments"] = int(raw) // SEGMENT_DTYPE.itemsize if raw else None
+    per_type = out.get("raw_segment_bytes_per_type")
+    out["segments_per_type"] = [int(b) // SEGMENT_DTYPE.itemsize for b in per_type] if per_type else None
     if verify:
         chk = store.check("sha256")
         out["check"] = {
@@ -74,12 +82,17 @@ def format_summary(s: dict[str, Any]) -> str:
     )
     raw = s["raw_segment_bytes"]
     if raw:
+        n = s.get("segments")
+        per = s.get("segments_per_type")
+        count = f"{n:,} segments" if n is not None else "segments"
+        if per:
+            count += f" ({', '.join(f'{t} {k:,}' for t, k in zip(s['types'], per, strict=False))})"
         lines.append(
-            f"raw segments: {_mb(raw)}; store / raw = {s['bytes_vs_raw_segments']:.4f} "
+            f"input: {count}, {_mb(raw)} raw; store / raw = {s['bytes_vs_raw_segments']:.4f} "
             f"({'smaller' if s['bytes'] < raw else 'larger'} than the segments)"
         )
     else:
-        lines.append("raw segments: unknown (not recorded by the writer)")
+        lines.append("input: segments unknown (not recorded by the writer)")
     chk = s.get("check")
     if chk is not None:
         lines.append(

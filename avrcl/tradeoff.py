@@ -45,7 +45,6 @@ import logging
 import math
 import os
 import shutil
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -161,7 +160,7 @@ def job_dict(input_path: str, output: str, preset: str | None, case: LightCase, 
     base = base or {}
     d: dict[str, Any] = {
         "job": {"output": output, "name": Path(output).stem},
-        "inputs": [{"path": str(input_path)}],
+        "inputs": [{"path": str(input_path), **base.get("input", {})}],  # "input": e.g. the radius
         "grid": {**base.get("grid", {}), **dict(setting.grid)},
         "scene": {**base.get("scene", {}), "lights": [dict(lt) for lt in case.lights], **dict(setting.scene)},
         "sh": {**base.get("sh", {}), **dict(setting.sh)},
@@ -948,6 +947,7 @@ def configure_tradeoff(p: argparse.ArgumentParser) -> None:
     p.add_argument("--slack", type=float, default=0.05,
                    help="recommended: within this share of the best error and of the best full-resolution RMSE")
     p.add_argument("--resolution", type=int, default=None, help="base voxel resolution (default: the job default)")
+    p.add_argument("--radius", type=float, default=None, help="line radius for formats without one (tck, trk)")
     p.add_argument("--workers", type=int, default=None, help="preprocess worker processes")
     p.add_argument("--keep-stores", action="store_true", help="keep every store under OUTPUT/work")
     p.add_argument("--figure4", nargs="*", metavar="INPUT", default=None,
@@ -956,8 +956,31 @@ def configure_tradeoff(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
+def _check_input(input_path: str, preset: str | None, base: dict[str, Any]) -> None:
+    """Read the input's first records, so that a bad input (missing, no radius, wrong
+    format) fails at once with its reason, before any output folder is made."""
+    from collections import Counter
+
+    from .readers import InputSpec, read_chunks
+
+    job = _job(job_dict(input_path, "check.avr", preset, HEADLIGHT, Setting.make("", ""), base))
+    i = job.inputs[0]
+    types = job.scene.line_types
+    chunks = read_chunks(InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None,
+                                   radius=i.radius), 1024, False, Counter())
+    try:
+        next(iter(chunks), None)
+    finally:
+        close = getattr(chunks, "close", None)
+        if close is not None:
+            close()
+
+
 def tradeoff_command(args: argparse.Namespace) -> int:
     """``avrcl tradeoff``: run the study, print where the outputs went and the recommendation."""
+    from .compare import require_analysis
+
+    require_analysis("tradeoff")
     try:
         w, h = (int(x) for x in args.size.lower().split("x"))
     except ValueError:
@@ -977,19 +1000,24 @@ def tradeoff_command(args: argparse.Namespace) -> int:
             grid = [Setting.from_dict(d) for d in json.loads(Path(args.grid).read_text())]
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise SceneError(f"--grid {args.grid}: {exc}") from exc
-    base = {"grid": {"resolution": args.resolution}} if args.resolution else None
-    say = lambda m: print(m, file=sys.stderr)  # noqa: E731
+    base: dict[str, Any] = {}
+    if args.resolution:
+        base["grid"] = {"resolution": args.resolution}
+    if args.radius is not None:
+        base["input"] = {"radius": args.radius}
+    _check_input(args.input, args.preset, base)
+    from .progress import say
     fig4 = None
     if args.figure4 is not None:
         fig4 = figure4([args.input, *args.figure4], Path(args.output) / "figure4", preset=args.preset, width=w,
-                       height=h, supersample=args.supersample, base=base, workers=args.workers,
+                       height=h, supersample=args.supersample, base=base or None, workers=args.workers,
                        device=getattr(args, "device", None), progress=say)
     if not grid:
         if fig4 is not None:
             print(json.dumps(fig4, indent=1, default=_json_default) if args.json else f"figure 4: {fig4['plot']}")
         return 0
     result = run_study(args.input, args.output, preset=args.preset, cases=[CASES[c] for c in names], grid=grid,
-                       width=w, height=h, supersample=args.supersample, base=base, workers=args.workers,
+                       width=w, height=h, supersample=args.supersample, base=base or None, workers=args.workers,
                        device=getattr(args, "device", None), error=args.error, slack=args.slack,
                        keep_stores=args.keep_stores, progress=say)
     if args.json:
