@@ -52,3 +52,217 @@ def test_no_command_prints_help():
     r = _run()
     assert r.returncode == 2
     assert "usage: avrcl" in r.stdout
+
+
+# ------------------------------------------------------------------ progress output
+
+
+class _Stream:
+    """A text stream that says whether it is a terminal."""
+
+    def __init__(self, tty: bool) -> None:
+        import io
+
+        self.buf = io.StringIO()
+        self.tty = tty
+
+    def write(self, s: str) -> int:
+        return self.buf.write(s)
+
+    def flush(self) -> None:
+        pass
+
+    def isatty(self) -> bool:
+        return self.tty
+
+    def fileno(self) -> int:
+        raise OSError("no file descriptor")  # as a pty made without a size, tqdm draws in 80x24
+
+    @property
+    def text(self) -> str:
+        return self.buf.getvalue()
+
+
+def test_progress_bar_without_total_on_a_terminal():
+    """The partition stage reports no total; `if self.bar:` asked tqdm for its truth
+    (TypeError: bool() undefined when iterable == total == None)."""
+    from avrcl.progress import BuildNotice, ProgressPrinter
+
+    out = _Stream(tty=True)
+    with ProgressPrinter("job", stream=out, notice=BuildNotice(lambda s: None)) as p:
+        for done in (0, 1000, 2000):
+            p({"stage": "partitioning", "level": 0, "segments_done": done, "segments_total": None})
+        p({"stage": "partitioning", "level": 1, "segments_done": 5, "segments_total": None})
+        for done in range(5):
+            p({"stage": "voxelizing", "blocks_done": done, "blocks_total": 4})
+    assert "job: partitioning: 2.00k" in out.text
+    assert "job: partitioning (level 1)" in out.text  # a new level is a new bar, not the old one's total
+    assert "4/4" in out.text and "100%" in out.text
+
+
+def test_plain_lines_off_a_terminal_and_eta_only_from_completed_work(monkeypatch):
+    from avrcl import progress as pm
+
+    clock = iter([0.0, 0.0, 30.0, 31.0, 32.0, 33.0, 34.0])  # made; then block 1 took 30 s (start-up)
+    monkeypatch.setattr(pm.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(pm, "PLAIN_EVERY_S", 0.0)
+    out = _Stream(tty=False)
+    p = pm.ProgressPrinter("job", stream=out, notice=pm.BuildNotice(lambda s: None))
+    for done in range(6):
+        p({"stage": "voxelizing", "blocks_done": done, "blocks_total": 20})
+    lines = out.text.splitlines()
+    assert lines[0] == "[job: voxelizing] 0/20 blocks after 0.0 s"
+    assert all("ETA" not in line for line in lines[:4])  # not from the first block, not from one more
+    # From the end of block 1 (t = 30 s) to block 4 (t = 33 s): 1 block/s, 16 left.
+    assert lines[4].endswith("4/20 blocks after 33.0 s, ETA 16 s")
+    assert "\x1b" not in out.text and "\r" not in out.text  # no bar, no control characters
+
+
+def test_eta_needs_units_after_the_first():
+    from avrcl.progress import ETA_MIN_UNITS, Eta
+
+    e = Eta()
+    assert e.update(0.0, 0, 10) is None
+    assert e.update(20.0, 1, 10) is None  # the first completion: the reference point
+    got = [e.update(20.0 + k, 1 + k, 10) for k in range(1, ETA_MIN_UNITS + 1)]
+    assert got[:-1] == [None] * (ETA_MIN_UNITS - 1)
+    assert got[-1] == pytest.approx(10 - 1 - ETA_MIN_UNITS)  # 1 unit/s
+    assert Eta().update(0.0, 0, None) is None
+
+
+def test_build_notice_says_compiling_then_how_long(monkeypatch):
+    from avrcl import progress as pm
+    from avrcl.ocl.program import BUILD_LISTENERS, notify_build
+
+    now = [100.0]
+    monkeypatch.setattr(pm.time, "perf_counter", lambda: now[0])
+    said: list[str] = []
+    n = pm.BuildNotice(said.append)
+    with n.listening():
+        assert n in BUILD_LISTENERS
+        notify_build("start", {"device": "dev0"})
+        notify_build("start", {"device": "dev0"})  # one burst: one line
+        now[0] = 103.0
+        notify_build("done", {"device": "dev0", "seconds": 3.0, "how": "pocl compile"})
+        assert not n.finish()  # the second build still runs
+        now[0] = 112.3
+        notify_build("done", {"device": "dev0", "seconds": 9.3, "how": "pocl compile"})
+        assert n.finish()
+        assert not n.finish()
+        notify_build("start", {"device": "dev0", "since": 90.0})  # announced late
+        now[0] = 95.0
+    assert n not in BUILD_LISTENERS
+    assert said == ["compiling OpenCL kernels for dev0 (first run; cached afterwards)...", "built in 12.3 s",
+                    "compiling OpenCL kernels for dev0 (first run; cached afterwards)...", "built in 5.0 s"]
+
+
+@pytest.mark.opencl
+def test_first_build_from_source_is_heard(monkeypatch):
+    """A build the binary cache does not serve tells the listeners; a cached one does not."""
+    from avrcl.ocl import get_runtime
+    from avrcl.ocl import program as pg
+
+    heard: list[tuple[str, object]] = []
+    monkeypatch.setattr(pg, "BUILD_LISTENERS", [lambda ev, d: heard.append((ev, d.get("how")))])
+    rt = get_runtime(None)
+    import uuid
+
+    source = pg.load_source("axpy.cl") + f"\n// {uuid.uuid4()}\n"  # a source no cache has seen
+    pg.build(rt, source, pg.build_options({}))
+    assert [ev for ev, _ in heard] == ["start", "done"]
+    heard.clear()
+    pg.build(rt, source, pg.build_options({}))  # in-process memo
+    assert heard == []
+
+
+# --------------------------------------------------------------- command-line parsing
+
+
+@pytest.mark.parametrize("argv", [["render", "s.avr", "-o", "x.png", "--device", "0:1"],
+                                  ["--device", "0:1", "render", "s.avr", "-o", "x.png"],
+                                  ["preprocess", "a.npy", "--device", "0:1"],
+                                  ["reference", "a.npy", "-o", "x.png", "--device", "0:1"],
+                                  ["tradeoff", "a.npy", "-o", "d", "--device", "0:1"],
+                                  ["devices", "--device", "0:1"]])
+def test_device_before_or_after_the_sub_command(argv):
+    from avrcl.cli import build_parser
+
+    assert build_parser().parse_args(argv).device == "0:1"
+
+
+def test_device_defaults_to_none_and_the_global_value_stands():
+    from avrcl.cli import build_parser
+
+    assert build_parser().parse_args(["render", "s.avr", "-o", "x.png"]).device is None
+    assert build_parser().parse_args(["--device", "1", "info", "s.avr"]).device == "1"
+
+
+def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
+    from avrcl import info
+    from avrcl.cli import main
+
+    def interrupted(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(info, "info_command", interrupted)
+    assert main(["info", "nowhere.avr"]) == 130
+    assert capsys.readouterr().err == "avrcl info: interrupted\n"
+
+
+def test_unknown_scene_suggests_the_names_help_gives(tmp_path):
+    r = _run("generate", "spiral", "-o", str(tmp_path / "x.npy"))
+    assert r.returncode == 1
+    assert "did you mean 'spirals'?" in r.stderr
+    assert "known: spirals, dark-current, streamlines" in r.stderr
+    assert "vortex" not in r.stderr and "abc-flow" not in r.stderr
+    help_text = _run("generate", "--help").stdout
+    assert "spirals, dark-current or streamlines" in help_text
+
+
+def _without(modules: list[str], *argv: str) -> subprocess.CompletedProcess[str]:
+    """``avrcl ARGV`` as where the modules are not installed (None in sys.modules: their import fails)."""
+    code = ("import sys\n"
+            f"for m in {modules!r}: sys.modules[m] = None\n"
+            "from avrcl.cli import main\n"
+            f"sys.exit(main({list(argv)!r}))\n")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+
+
+def test_compare_and_tradeoff_without_the_analysis_extra(tmp_path):
+    import numpy as np
+
+    from avrcl.generate import generate
+    from avrcl.imageio import write_png
+
+    a = tmp_path / "a.png"
+    write_png(a, np.zeros((4, 4, 4), np.float32))
+    generate("spirals", 100, 1, tmp_path / "s.npy")
+    for modules, argv in ((["skimage"], ["compare", str(a), str(a)]),
+                          (["matplotlib"], ["compare", str(a), str(a), "--diff", str(tmp_path / "d.png")]),
+                          (["skimage", "matplotlib"], ["tradeoff", str(tmp_path / "s.npy"), "-o", str(tmp_path / "t")])):
+        r = _without(modules, *argv)
+        assert r.returncode == 1, r.stderr
+        assert "Traceback" not in r.stderr
+        assert "pip install 'avrcl[analysis]'" in r.stderr
+        assert f"avrcl {argv[0]}: error:" in r.stderr
+    assert not (tmp_path / "t").exists()
+
+
+def _tractogram(path) -> None:
+    import nibabel as nib
+    import numpy as np
+
+    lines = [np.cumsum(np.random.default_rng(k).normal(size=(6, 3)), axis=0).astype(np.float32) for k in range(4)]
+    nib.streamlines.save(nib.streamlines.Tractogram(lines, affine_to_rasmm=np.eye(4)), str(path))
+
+
+@pytest.mark.parametrize("command", ["preprocess", "tradeoff"])
+def test_tractogram_without_radius_names_the_flag_and_the_job_key(tmp_path, command):
+    tck = tmp_path / "brain.tck"
+    _tractogram(tck)
+    out = tmp_path / "out"
+    r = _run(command, str(tck), "-o", str(out))
+    assert r.returncode == 1, r.stderr
+    assert "Traceback" not in r.stderr
+    assert "--radius" in r.stderr and "[[inputs]]" in r.stderr and "brain.tck" in r.stderr
+    assert not out.exists()  # failed before making anything
