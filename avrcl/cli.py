@@ -132,6 +132,23 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``avrcl`` console script: the exit status (argparse's ``--help``, ``--version``
+    and usage errors raise SystemExit, as ever)."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+    except BrokenPipeError:
+        # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
+        # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
+        # the flush at exit does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from .errors import AvrclError
 
     parser = build_parser()
@@ -146,19 +163,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     t0 = time.perf_counter()
     try:
         with _build_notice(args.command):
-            status = int(args.handler(args) or 0)
-        sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
-        return status
+            return int(args.handler(args) or 0)
     except AvrclError as exc:
         print(f"avrcl {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    except BrokenPipeError:
-        # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
-        # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
-        # the flush at exit does not fail again.
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        return EXIT_BROKEN_PIPE
     except KeyboardInterrupt:
         print(f"avrcl {args.command}: interrupted", file=sys.stderr)
         return 130
