@@ -567,7 +567,8 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
 
 
 
-#: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s).
+#: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s;
+#: 0: always).
 WARM_NOTICE_S = 2.0
 
 
@@ -597,7 +598,10 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str
 
     slow = threading.Timer(WARM_NOTICE_S, announce)
     slow.daemon = True
-    slow.start()
+    if WARM_NOTICE_S > 0:
+        slow.start()
+    else:  # 0: always announced
+        announce()
     try:
         for level in sorted({lv for lv, _ in todo}):
             grid = open_partition(partition_dir(job, level)).grid
@@ -607,7 +611,8 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str
                 vox.coefficients(seg, (0, 0, 0))
     finally:
         slow.cancel()
-        slow.join()
+        if slow.is_alive():
+            slow.join()
         if announced.is_set():
             notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
 

@@ -266,3 +266,27 @@ def test_tractogram_without_radius_names_the_flag_and_the_job_key(tmp_path, comm
     assert "Traceback" not in r.stderr
     assert "--radius" in r.stderr and "[[inputs]]" in r.stderr and "brain.tck" in r.stderr
     assert not out.exists()  # failed before making anything
+
+
+@pytest.mark.opencl
+def test_kernels_are_warmed_before_the_blocks_and_a_slow_warm_up_is_announced(tmp_path, monkeypatch):
+    """run_job builds the voxelizer (and launches it once) before the first block, in
+    this process, where the CLI hears it; a warm-up slower than WARM_NOTICE_S (here 0)
+    is announced as compiling, with its start time."""
+    from avrcl import pipeline
+    from avrcl.generate import generate
+    from avrcl.jobfile import job_from_dict
+    from avrcl.ocl import program
+
+    generate("spirals", 500, 1, tmp_path / "s.npy")
+    job = job_from_dict({"job": {"output": str(tmp_path / "s.avr")}, "inputs": [{"path": str(tmp_path / "s.npy")}],
+                         "grid": {"resolution": 16}, "scene": {"preset": "spirals"}}, tmp_path)
+    log: list[tuple[str, object]] = []
+    monkeypatch.setattr(pipeline, "WARM_NOTICE_S", 0.0)
+    monkeypatch.setattr(program, "BUILD_LISTENERS", [lambda ev, d: log.append((ev, d))])
+    pipeline.run_job(job, progress=lambda e: log.append(("progress", dict(e))))
+    vox = [i for i, (ev, _) in enumerate(log) if ev == "progress" and log[i][1]["stage"] == "voxelizing"]
+    warm = [i for i, (ev, d) in enumerate(log) if ev in ("start", "done") and "since" in d]
+    assert len(warm) == 2 and log[warm[0]][0] == "start" and log[warm[1]][1]["how"] == "warm-up"
+    assert vox[0] < warm[0] < warm[1] < vox[1]  # announced between the stage's start and its work
+    assert log[vox[1]][1]["blocks_done"] == 0

@@ -205,3 +205,24 @@ def test_a_failing_command_is_one_line_on_every_output(work):
     r = piped("render", "nothere.avr", "-o", "x.png", cwd=work)
     _clean(r.stderr)
     assert r.returncode == 1 and r.stdout == "" and r.stderr.startswith("avrcl render: error:")
+
+
+@pytest.mark.slow
+def test_a_first_run_says_it_is_compiling_and_how_long(work, tmp_path):
+    """A cold kernel cache (a new POCL_CACHE_DIR): the first block took 14-19 s in silence
+    and the ETA said 2926 s. Now the compile is announced and timed before the blocks,
+    and no ETA comes from it."""
+    env = {**_env(), "POCL_CACHE_DIR": str(tmp_path / "cold-cache")}
+    r = subprocess.run([*AVRCL, "preprocess", "s.npy", "--scene", "spirals", "--resolution", "16",
+                        "--workers", "2", "-o", str(tmp_path / "c.avr")], capture_output=True, text=True,
+                       cwd=work, env=env, timeout=TIMEOUT, stdin=subprocess.DEVNULL)
+    _clean(r.stderr)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    compiling = [i for i, s in enumerate(lines) if s.startswith("compiling OpenCL kernels for ")]
+    built = [i for i, s in enumerate(lines) if s.startswith("built in ")]
+    assert compiling and built and compiling[0] < built[0], r.stderr
+    assert lines[compiling[0]].endswith("(first run; cached afterwards)...")
+    first_block = next(i for i, s in enumerate(lines) if s.startswith("[s: voxelizing] 1/"))
+    assert built[-1] < first_block, r.stderr  # compiled before the blocks, not inside the first
+    assert not any("ETA" in s for s in lines), r.stderr  # one block: never an ETA
