@@ -14,7 +14,8 @@ Bounds (also in the schema, ``Field(le=...)``):
   ``grid.levels``, ``scene.specular_table_size`` <= 65536 (avrcl.scene says why),
   ``sh.order`` <= 32, ``sh.subdivisions`` <= 5, ``resources.memory_cap`` 4 MiB to 1 TiB;
 * counts: 256 inputs, 256 materials, 64 lights, 1024 workers, 65536 open files;
-* text: paths 4096 characters (Linux's PATH_MAX), names and types 255 (NAME_MAX).
+* text: paths 16384 characters (whether they fit the file system is :mod:`avrcl.paths`'
+  check), job names and line types 255 (NAME_MAX).
 """
 
 from __future__ import annotations
@@ -56,7 +57,9 @@ MAX_WORKERS = 1024  # worker processes
 MAX_OPEN_FILES = 1 << 16  # block files the partitioner keeps open
 MIN_MEMORY_CAP = 4 << 20  # the partitioner's working memory (bytes): its own floor (avrcl.partition)
 MAX_MEMORY_CAP = 1 << 40
-MAX_PATH_CHARS = 4096  # Linux's PATH_MAX; the path module checks components
+#: A bound on the text only: whether a path fits the file system (PATH_MAX, NAME_MAX, asked
+#: of the folder it goes to) is avrcl.paths' check, with its own words.
+MAX_PATH_CHARS = 16384
 MAX_NAME_CHARS = 255  # NAME_MAX: a job name and a line type become file and field names
 MAX_ORDER_COEFFS = (MAX_SH_ORDER + 1) ** 2
 

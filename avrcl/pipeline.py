@@ -65,6 +65,8 @@ class PartitionInfo:
     report: dict[str, Any]
     grids: tuple[Grid, ...] = ()  # per level, level 0 first
     tasks: tuple[tuple[int, BlockKey], ...] = ()  # (level, block) over all levels
+    inputs: tuple[dict[str, Any], ...] = ()  # bytes, digest, radius per input (for the store)
+    files: int | None = None  # store block files the job writes: (level, type, block) with segments
 
 
 def partition_dir(job: JobSpec, level: int = 0) -> Path:
@@ -149,6 +151,11 @@ def partition_job(job: JobSpec, progress: Progress | None = None, device: str | 
         man0.grid, tuple(man0.keys), int(report["segments_written"]), report,
         grids=tuple(m.grid for m in mans),
         tasks=tuple((lv, k) for lv, m in enumerate(mans) for k in m.keys),
+        files=sum(1 for m in mans for b in m.blocks for n in b.counts_by_type.values() if n > 0),
+        # No path: the same bytes make the same store wherever they lie (and the store
+        # stays byte-identical across folders and machines).
+        inputs=tuple({"bytes": d["bytes"], "digest": d.get("digest", d.get("blake2b")),
+                      "radius": spec.radius} for d, spec in zip(man0.inputs, job.inputs, strict=True)),
     )
 
 
@@ -166,26 +173,193 @@ def check_grid(grid: Grid) -> None:
                          "(or give --bounds of a sensible size)")
 
 
-def prepare_store(job: JobSpec, part: PartitionInfo) -> None:
-    """Create the store skeleton (idempotent: an existing store with its blocks stays)."""
+def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> None:
+    """Create the store skeleton, or reuse the one there when it was made with the same
+    settings and inputs (a re-run resumes: its blocks stay).
+
+    An existing store made otherwise is refused with the differences named, unless
+    ``force``, which replaces it (an avrcl store only: see :func:`avrcl.store.remove_store`);
+    a folder that is no avrcl store is never touched. Temporaries of killed writers are
+    removed.
+    """
+    from .errors import StoreError
+    from .store import remove_store, store_header
 
     for grid in part.grids or (part.grid,):
         check_grid(grid)
 
     path = Path(job.output)
-    if (path / "manifest.json").exists():
-        StoreWriter.open(path)  # validates format and version
-        return
+    grids = [g.to_dict() for g in (part.grids or (part.grid,))]
+    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
+                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
+    inputs = part.inputs
+    if _occupied(path):
+        writer = _own_store(path)
+        diff = store_differences(writer.header, header, inputs)
+        if not diff:
+            writer.clean_temporaries()
+            return
+        if not force:
+            raise StoreError(rerun_message(path, diff))
+        log.warning("replacing %s (--force): %s", path, rerun_message(path, diff))
+        remove_store(path)
     StoreWriter.create(
         path,
-        grids_per_level=[g.to_dict() for g in (part.grids or (part.grid,))],
+        grids_per_level=grids,
         types=list(job.scene.line_types),
         channels=list(channel_names(job.scene)),
         sh_order=job.scene.sh.order,
         precision=job.scene.precision,
         scene_dict=scene_to_dict(job.scene),
         raw_segment_bytes=int(part.n_segments) * 32,
+        inputs=inputs or None,
+        expected_blocks=part.files,
     )
+
+
+def _own_store(path: Path) -> StoreWriter:
+    """The avrcl store at ``path``, or StoreError refusing to write into what is none."""
+    from .errors import StoreError
+
+    try:
+        return StoreWriter.open(path)
+    except StoreError as exc:
+        raise StoreError(f"{path}: refusing to write the store there: {exc}. avrcl writes only into "
+                         "an empty folder or a store it wrote; choose another output") from None
+
+
+def _occupied(path: Path) -> bool:
+    """Anything at ``path`` but nothing, an empty folder or a lone lock file (a create
+    killed before its manifest)."""
+    if path.is_symlink() or (path.exists() and not path.is_dir()):
+        return True
+    if not path.exists():
+        return False
+    with os.scandir(path) as it:
+        return any(e.name != "manifest.lock" for e in it)
+
+
+def store_differences(old: dict[str, Any], new: dict[str, Any],
+                      inputs: tuple[dict[str, Any], ...] | None = None, *,
+                      bounds: bool = True) -> list[tuple[str, str, str]]:
+    """How an existing store's manifest ``old`` differs from the header ``new`` a job
+    would write (and its ``inputs``): ``(what, old, new)`` in words, empty when the same.
+    Inputs are compared only where both sides recorded them (stores before they were)."""
+    out: list[tuple[str, str, str]] = []
+
+    def grid_words(levels: list[dict[str, Any]]) -> tuple[str, str, str]:
+        g = [lv["grid"] for lv in levels]
+        res = ", ".join(str(max(x["shape"])) for x in g)
+        return (f"resolution {res}", f"block size {g[0]['block_size']}",
+                f"bounds {g[0]['bounds']}" if bounds else "")
+
+    for a, b in zip(grid_words(old["levels"]), grid_words(new["levels"]), strict=True):
+        if a != b:
+            out.append((a.rsplit(" ", 1)[0], a, b))
+    if old.get("sh", {}).get("order") != new["sh"]["order"]:
+        out.append(("order", f"order {old.get('sh', {}).get('order')}", f"order {new['sh']['order']}"))
+    for key in ("types", "channels", "precision"):
+        if old.get(key) != new[key]:
+            out.append((key, f"{key} {old.get(key)}", f"{key} {new[key]}"))
+    so, sn = old.get("scene") or {}, new["scene"]
+    for key in sorted(set(so) | set(sn)):
+        if so.get(key) == sn.get(key):
+            continue
+        if isinstance(sn.get(key), dict):  # sh settings: name the fields
+            for k in sorted(set(so.get(key) or {}) | set(sn[key])):
+                va, vb = (so.get(key) or {}).get(k), sn[key].get(k)
+                if va != vb and not (key == "sh" and k == "order"):
+                    out.append((f"{key}.{k}", f"{key}.{k} {va}", f"{key}.{k} {vb}"))
+        elif key in ("lights", "materials"):
+            out.append((key, f"{key} {_brief(so.get(key))}", f"{key} {_brief(sn.get(key))}"))
+        elif key != "line_types":  # named as "types" above
+            out.append((key, f"{key} {so.get(key)}", f"{key} {sn.get(key)}"))
+    if inputs and old.get("inputs"):
+        if [dict(d) for d in old["inputs"]] != [dict(d) for d in inputs]:
+            same = [(d.get("bytes"), d.get("radius")) for d in old["inputs"]] == \
+                [(d.get("bytes"), d.get("radius")) for d in inputs]
+            out.append(("inputs", _inputs_words(old["inputs"]),
+                        "inputs of the same sizes with other contents" if same else _inputs_words(list(inputs))))
+    if not out and bounds:  # anything the words above miss still counts
+        keys = sorted(k for k in new if old.get(k) != new[k])
+        if keys:
+            out.append(("description", f"another {', '.join(keys)}", f"its own {', '.join(keys)}"))
+    return out
+
+
+def _brief(items: Any) -> str:
+    """Lights or materials in a few words: each one's fields, numbers short."""
+    import json
+
+    def short(v: Any) -> Any:
+        if isinstance(v, float):
+            return float(f"{v:.3g}")
+        if isinstance(v, list | tuple):
+            return [short(x) for x in v]
+        return v
+
+    text = " | ".join(" ".join(f"{k} {json.dumps(short(v))}" for k, v in d.items()) if isinstance(d, dict)
+                     else str(d) for d in items or [])
+    return f"[{text[:200]}{'...' if len(text) > 200 else ''}]"
+
+
+def rerun_message(path: Path, diff: list[tuple[str, str, str]]) -> str:
+    """'s.avr was made with resolution 64, order 6; this job asks resolution 128, order 2; ...'"""
+    return (f"{path} was made with {', '.join(d[1] for d in diff)}; this job asks "
+            f"{', '.join(d[2] for d in diff)}; use --force to replace it (or choose another output)")
+
+
+def check_output(job: JobSpec, force: bool = False) -> None:
+    """Before any work: refuse an output that is not an avrcl store (never replaced) or,
+    without ``force``, a store made with other settings than this job's, as far as
+    they are known before partitioning (the grid's bounds and the inputs' digests are
+    compared again by :func:`prepare_store`)."""
+    from .errors import AvrclError, StoreError
+    from .store import foreign_store_content, store_header
+
+    path = Path(job.output)
+    if not _occupied(path):
+        return
+    old = _own_store(path).header
+    if force:
+        why = foreign_store_content(path)
+        if why is not None:  # remove_store would refuse: say so before the work
+            raise StoreError(f"{path}: --force replaces only what avrcl wrote, and {why}; "
+                             "move it away or choose another output")
+        return
+    # The grid as far as the job fixes it: the old bounds stand in where the data decide.
+    lv = old["levels"]
+    bounds = job.grid.bounds or (tuple(lv[0]["grid"]["bounds"][0]), tuple(lv[0]["grid"]["bounds"][1]))
+    try:
+        grids = [Grid.from_bounds(bounds[0], bounds[1], r, job.grid.block_size).to_dict()
+                 for r in level_resolutions(job)]
+    except AvrclError:  # an odd old box: leave the grid to prepare_store
+        return
+    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
+                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
+    diff = store_differences(old, header, None, bounds=job.grid.bounds is not None)
+    was = [(d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
+    now = [(_size(i.path), i.radius) for i in job.inputs]
+    if was and was != now:
+        diff.append(("inputs", _inputs_words(old["inputs"]), _inputs_words(
+            [{"path": i.path, "bytes": n, "radius": r} for i, (n, r) in zip(job.inputs, now, strict=True)])))
+    if diff:
+        raise StoreError(rerun_message(path, diff))
+
+
+def _inputs_words(inputs: list[dict[str, Any]]) -> str:
+    def one(d: dict[str, Any]) -> str:
+        r = f", radius {d['radius']}" if d.get("radius") is not None else ""
+        return f"{d['path']} ({d.get('bytes')} bytes{r})" if d.get("path") else f"{d.get('bytes')} bytes{r}"
+
+    return "inputs: " + ", ".join(one(d) for d in inputs)
+
+
+def _size(p: str) -> int | None:
+    try:
+        return os.path.getsize(p)
+    except OSError:
+        return None
 
 
 def scene_to_dict(scene: Scene) -> dict[str, Any]:
@@ -199,7 +373,14 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
 def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
     """(level, block) pairs whose store files are not yet all valid, level 0 first."""
 
-    done = StoreWriter.open(Path(job.output)).done_blocks()
+    writer = StoreWriter.open(Path(job.output))
+    done = writer.done_blocks()
+    if not partition_dir(job, 0).exists():
+        # The partition folders go once the store is complete (run_job without
+        # keep_parts): a store holding every block it expects has nothing pending.
+        want = writer.header.get("expected_blocks")
+        if isinstance(want, int) and len(done) >= want:
+            return []
     out = []
     for level in range(len(level_resolutions(job))):
         man = open_partition(partition_dir(job, level))
@@ -503,7 +684,17 @@ def _worker_init(threads: int, device: str | None) -> None:
 
 def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
     job, level, key, device = args
-    return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
+    try:
+        return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
+    except Exception as exc:
+        # Sent to the parent by pickling: pyopencl's errors do not pickle, and the
+        # user would see "cannot pickle '_ErrorRecord'" instead of the build log.
+        from .errors import portable
+
+        out = portable(exc)
+        if out is exc:
+            raise
+        raise out from exc
 
 
 #: Store records per manifest commit at most, and seconds between commits at most.
@@ -567,6 +758,56 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
 
 
 
+#: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s;
+#: 0: always).
+WARM_NOTICE_S = 2.0
+
+
+def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str | None = None) -> None:
+    """Build the voxelizers of ``todo``'s levels in this process, before any block.
+
+    A first run compiles the kernels for seconds: here, the builds are heard by this
+    process's :data:`avrcl.ocl.program.BUILD_LISTENERS` (the CLI says it is compiling),
+    they are not counted in the first block's time, and pool workers, spawned later,
+    load them from the cache instead of compiling them once each. One short segment
+    is voxelized too: PoCL compiles each kernel for the machine at its first launch
+    (most of a cold first run: 24 of 29 s here), and some programs are built at first use.
+    """
+    from .ocl import get_runtime
+    from .ocl.program import notify_build
+    from .segments import make_segments
+
+    # pyopencl's template kernels (the clipper's lists and sort) and PoCL's launch
+    # compiles are no avrcl build: when the warm-up is slow, that is what it does.
+    t0 = time.perf_counter()
+    detail: dict[str, object] = {"device": get_runtime(device).info.name, "since": t0}
+    announced = threading.Event()
+
+    def announce() -> None:
+        announced.set()
+        notify_build("start", detail)
+
+    slow = threading.Timer(WARM_NOTICE_S, announce)
+    slow.daemon = True
+    if WARM_NOTICE_S > 0:
+        slow.start()
+    else:  # 0: always announced
+        announce()
+    try:
+        for level in sorted({lv for lv, _ in todo}):
+            grid = open_partition(partition_dir(job, level)).grid
+            vox = voxelizer_for(job.scene, grid, device)
+            seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
+            with vox.lock:
+                vox.coefficients(seg, (0, 0, 0))
+    finally:
+        slow.cancel()
+        if slow.is_alive():
+            slow.join()
+        if announced.is_set():
+            notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
+
+
 @dataclass
 class JobReport:
     blocks: int
@@ -581,21 +822,47 @@ class JobReport:
         return self.segments / total if total > 0 else 0.0
 
 
+def remove_parts(job: JobSpec) -> None:
+    """Delete the job's partition folders (every level), file by file avrcl wrote."""
+    from .partition import remove_partition_dir
+
+    for level in range(len(level_resolutions(job))):
+        d = partition_dir(job, level)
+        if (d / "manifest.json").is_file():
+            remove_partition_dir(d)
+
+
 def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
-            progress: Progress | None = None, device: str | None = None) -> JobReport:
-    """Partition, voxelize every pending block, commit; resumable and idempotent."""
+            progress: Progress | None = None, device: str | None = None, *,
+            force: bool = False, keep_parts: bool = True) -> JobReport:
+    """Partition, voxelize every pending block, commit; resumable and idempotent.
+
+    The paths are checked first (:func:`avrcl.paths.check_job_paths`, :func:`check_output`):
+    an existing store made with other settings is replaced only with ``force``. The
+    partition folders (``job.workdir``, about as large as the inputs) are removed once
+    the store is complete when ``keep_parts`` is False (``avrcl preprocess`` without
+    ``--keep-parts``); after a failure they stay, so a rerun resumes without reading
+    the inputs again.
+    """
+    from .paths import check_job_paths
+
+    check_job_paths(job)
+    check_output(job, force)
     t0 = time.perf_counter()
     part = partition_job(job, progress, device)
     t1 = time.perf_counter()
-    prepare_store(job, part)
+    prepare_store(job, part, force=force)
     todo = pending_tasks(job)
     workers = workers or job.resources.workers
     total = len(part.tasks)
     done = total - len(todo)
     emit = progress or (lambda _: None)
-    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     if executor != "local":
         raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
+    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+    if todo:
+        warm_kernels(job, todo, device)
+        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
     if workers <= 1 or len(todo) <= 1:
         batch: list[Any] = []
         last = time.perf_counter()
@@ -614,4 +881,6 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     else:
         done = _run_pool(job, todo, workers, device, done, total, emit)
     t2 = time.perf_counter()
+    if not keep_parts:
+        remove_parts(job)
     return JobReport(total, part.n_segments, t1 - t0, t2 - t1, part.report)

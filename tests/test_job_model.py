@@ -69,8 +69,8 @@ SIZES = [  # 15.5: every size a job can ask for
     ({"inputs": [{"path": "l.npy"}] * 257}, "inputs", "at most 256 items"),
     ({"scene__materials": [{}] * 257}, "scene.materials", "at most 256 items"),
     ({"scene__lights": [{}] * 65}, "scene.lights", "at most 64 items"),
-    ({"job__output": "x" * 4097}, "job.output", "at most 4096 characters"),
-    ({"inputs": [{"path": "p" * 4097}]}, "inputs[0].path", "at most 4096 characters"),
+    ({"job__output": "x" * 16385}, "job.output", "at most 16384 characters"),
+    ({"inputs": [{"path": "p" * 16385}]}, "inputs[0].path", "at most 16384 characters"),
     ({"job__name": "n" * 256}, "job.name", "at most 255 characters"),
     ({"inputs": [{"path": "l.npy", "type": "t" * 256}]}, "inputs[0].type", "at most 255 characters"),
 ]
