@@ -51,7 +51,7 @@ import numpy as np
 
 from .errors import KernelBuildError
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
-from .ocl import BufferPool, Runtime, build_kernels, work_group_size
+from .ocl import BufferPool, Runtime, build, build_options, load_source, work_group_size
 from .scene import Scene, features, light_directions
 
 if TYPE_CHECKING:
@@ -73,8 +73,6 @@ def pack_program(rt: Runtime, fp64: bool, pack_fp64: bool) -> object:
     """``kernels/pack.cl`` built for output type float64 (``fp64``) or float32, normalising
     tangents in double (``pack_fp64``) or float; built once per process and options."""
     import pyopencl as cl
-
-    from .ocl import build, build_options, load_source
 
     if fp64 and not pack_fp64:
         raise ValueError("float64 outputs are packed in double")
@@ -203,7 +201,9 @@ class LightKernel:
             AVR_HEADLIGHT_ONLY=int(not self.layout.world and not self.layout.eye),
         )
         self.defines = defines
-        self.built = build_kernels(rt, _SOURCES, defines, fp64=self.fp64)
+        #: The kernel's build options: never fast-math, its compensated sums need IEEE order.
+        self.build_options = build_options(defines, fp64=self.fp64)
+        self.built = build(rt, load_source(*_SOURCES), self.build_options)
         self.kernel = cl.Kernel(self.built.program, "light_voxels")
         self._wg_override = work_group
         self.max_work_group = work_group_size(self.kernel, rt, work_group)

@@ -21,8 +21,13 @@
  *
  * One work-item = one voxel x AVR_VW consecutive view directions (an explicit vector:
  * PoCL does not vectorise across work-items around an inner loop); it loops over the
- * voxel's segments, summing in blocks of AVR_BLOCK segments (two-level summation, so a
- * million tiny segments lose no more than ~(AVR_BLOCK + n / AVR_BLOCK) roundings).
+ * voxel's segments in blocks of AVR_BLOCK. Sums are compensated at both levels: a
+ * Kahan sum per lane within a block, its value added to a Kahan total per lane, so
+ * each channel's rounding error is a few ulp of the sum, independent of the segment
+ * count (a plain float sum of 10^6 identical terms drifted by ~1e-4 relative). The
+ * compensation needs IEEE evaluation order: never build this file with
+ * -cl-fast-relaxed-math or -cl-unsafe-math-optimizations (FMA contraction is harmless:
+ * the compensation steps have no products); tests/test_light_kernel.py checks it.
  *
  * Defines (all required unless noted):
  *   AVR_CHANNELS 1|3, AVR_AMBIENT, AVR_DIFFUSE, AVR_SPECULAR 0|1 (terms compiled in),
@@ -49,6 +54,17 @@
 #ifndef AVR_BLOCK
 #define AVR_BLOCK 64
 #endif
+
+/* s + x with Kahan's running correction c (the sum is s - c). The correction is fed
+ * back into the next term, so the error stays 2 ulp + O(n u^2) of the sum (Higham,
+ * Accuracy and Stability, 4.3); Neumaier's variant sums its corrections apart, which
+ * is (n u)^2 at second order: 1e-6 relative at 10^7 identical terms, measured. All
+ * terms here are >= 0, where Kahan's |x| <= |s| assumption holds after the first. */
+#define AVR_KAHAN_ADD(s, c, x) {                                                        \
+    const realv y_ = (x) - (c);                                                          \
+    const realv t_ = (s) + y_;                                                           \
+    (c) = (t_ - (s)) - y_;                                                               \
+    (s) = t_; }
 
 /* Rows of the materials table (AVR_MAT_STRIDE reals per material). */
 #define AVR_MAT_STRIDE 16
@@ -209,18 +225,22 @@ __kernel void light_voxels(
     const real4 HRGB = light_rgb[AVR_N_WORLD + AVR_N_EYE];
 #endif
 
+    /* Totals (acc*) and their Kahan corrections (cor*), per lane. */
     realv accA = (realv)AVR_F(0.0), accT = (realv)AVR_F(0.0);
-    realv accC[AVR_CHANNELS];
+    realv corA = (realv)AVR_F(0.0), corT = (realv)AVR_F(0.0);
+    realv accC[AVR_CHANNELS], corC[AVR_CHANNELS];
     for (int c = 0; c < AVR_CHANNELS; ++c)
-        accC[c] = (realv)AVR_F(0.0);
+        accC[c] = corC[c] = (realv)AVR_F(0.0);
 
     const uint s_end = voxel_offsets[vox + 1];
     for (uint s0 = voxel_offsets[vox]; s0 < s_end; s0 += AVR_BLOCK) {
         const uint s1 = min(s0 + AVR_BLOCK, s_end);
+        /* Block sums (b*) and their Kahan corrections (k*), per lane. */
         realv bA = (realv)AVR_F(0.0), bT = (realv)AVR_F(0.0);
-        realv bC[AVR_CHANNELS];
+        realv kA = (realv)AVR_F(0.0), kT = (realv)AVR_F(0.0);
+        realv bC[AVR_CHANNELS], kC[AVR_CHANNELS];
         for (int c = 0; c < AVR_CHANNELS; ++c)
-            bC[c] = (realv)AVR_F(0.0);
+            bC[c] = kC[c] = (realv)AVR_F(0.0);
         for (uint s = s0; s < s1; ++s) {
             const real4 T = seg[s];
             __global const real *mt = materials + AVR_MAT_STRIDE * (uint)seg_mat[s];
@@ -313,16 +333,20 @@ __kernel void light_voxels(
 #endif
 #endif /* AVR_DIFFUSE || AVR_SPECULAR */
 
-            bA += area;
-            bT -= avr_log1p_neg(-fmin(area * inv_coverage, AVR_MAX_COVERAGE));
+            AVR_KAHAN_ADD(bA, kA, area);
+            AVR_KAHAN_ADD(bT, kT, -avr_log1p_neg(-fmin(area * inv_coverage, AVR_MAX_COVERAGE)));
             for (int c = 0; c < AVR_CHANNELS; ++c)
-                bC[c] += area * col[c];
+                AVR_KAHAN_ADD(bC[c], kC[c], area * col[c]);
         }
-        accA += bA;
-        accT += bT;
+        AVR_KAHAN_ADD(accA, corA, bA - kA);
+        AVR_KAHAN_ADD(accT, corT, bT - kT);
         for (int c = 0; c < AVR_CHANNELS; ++c)
-            accC[c] += bC[c];
+            AVR_KAHAN_ADD(accC[c], corC[c], bC[c] - kC[c]);
     }
+    accA -= corA;
+    accT -= corT;
+    for (int c = 0; c < AVR_CHANNELS; ++c)
+        accC[c] -= corC[c];
 
     __global real *o = out + (size_t)vox * AVR_NCH * nsp;
     AVR_VSTORE(accA, chunk, o);

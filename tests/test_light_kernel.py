@@ -372,3 +372,84 @@ def test_million_segments_in_one_voxel(rt, rng):
     np.testing.assert_allclose(got[0, -1], ref.optical_depth, rtol=1e-4)
     np.testing.assert_allclose(got[0, 0], ref.area, rtol=1e-4)
     np.testing.assert_allclose(got[0, 1], ref.intensity[:, 0] * ref.area, rtol=1e-4)
+
+
+# ------------------------------------------------------ many identical segments (sums)
+
+# A world light with diffuse and specular, RGB; and the grey headlight build.
+IDENTICAL_SCENES = {
+    "rgb_sun_specular": Scene(materials=(Material((0.1, 0.2, 0.3), (0.8, 0.5, 0.2), (0.5, 0.5, 0.9), 2.0),),
+                              lights=(Light.ambient_light((0.2,) * 3), Light.sun((0.2, 0.4, 0.9), (1.0, 0.9, 0.8)))),
+    "grey_headlight": Scene(materials=(Material((0.1,) * 3, (0.8,) * 3, (0.4,) * 3, 8.0),),
+                            lights=(Light.ambient_light((0.2,) * 3), Light.headlight())),
+}  # fmt: skip
+
+
+def identical_segments(lk: LightKernel, n: int, tangent, length: float, radius: float) -> np.ndarray:
+    """``n`` copies of one segment in one voxel through :meth:`LightKernel.enqueue`: the
+    kernel's packed input built on the host in its own float type (a 10^7-segment
+    :meth:`LightKernel.run` would first pack in float64, 0.3 GB more)."""
+    import pyopencl as cl
+
+    ctx, q = lk.rt.context, lk.rt.queue
+    mf = cl.mem_flags
+    seg = np.ascontiguousarray(np.broadcast_to(lk.pack([tangent], [length], [radius]), (n, 4)))
+    b_off = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.array([0, n], np.uint32))
+    b_seg = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=seg)
+    del seg
+    b_mat = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.zeros(n, np.uint16))
+    out = np.empty((1, lk.nch, lk.nsp), lk.real)
+    b_out = cl.Buffer(ctx, mf.WRITE_ONLY, out.nbytes)
+    ev = lk.enqueue(1, b_off, b_seg, b_mat, b_out)
+    cl.enqueue_copy(q, out, b_out, wait_for=[ev], is_blocking=True)
+    return out[:, :, : lk.nsamples].astype(np.float64)
+
+
+def identical_reference(lk: LightKernel, n: int, tangent, length: float, radius: float) -> np.ndarray:
+    """n times the float64 reference of the segment *as the kernel reads it* (tangent,
+    2 r l and the views rounded to its float type), so that only the kernel's
+    arithmetic and its sums are measured, not the rounding of its inputs; n * x in
+    float64 is exact to 1e-16."""
+    seg = lk.pack([tangent], [length], [radius]).astype(np.float64)
+    views = lk.directions.astype(lk.real).astype(np.float64)
+    data = {"voxel_offsets": [0, 1], "tangents": seg[:, :3], "lengths": seg[:, 3] / 2, "radii": [1.0],
+            "materials": [0]}  # fmt: skip
+    return n * reference(lk.scene, data, views, lk.h)
+
+
+# Segment and voxel edge: the segment's share of the voxel's coverage is ~2e-10, so
+# 10^7 of them make an optical depth of ~2e-3 (away from the coverage clamp).
+IDENTICAL = {"tangent": (0.36, -0.48, 0.8), "length": 1e-4, "radius": 2e-5}
+IDENTICAL_H = 0.01
+
+
+@pytest.mark.parametrize("name", sorted(IDENTICAL_SCENES))
+@pytest.mark.parametrize("n", [10**6, 10**7])
+def test_identical_segments_in_one_voxel_stay_within_1e6(rt, name, n):
+    """n identical segments in one voxel, float32: every channel within 1e-6 relative of
+    the float64 reference for every view (a plain float32 sum drifted by 1.2e-4 at
+    10^6 and 8.3e-4 at 4 x 10^6), and within a few ulp of n times the kernel's own
+    one-segment result (the sums alone: Kahan at both levels, their error does not grow
+    with n). This also proves the build keeps IEEE order: reassociation (fast-math)
+    would cancel the corrections and the plain-sum drift would return.
+
+    Budget of the 1e-6: one segment's own float32 arithmetic is <= 7e-7 here (k = 2
+    specular powers; k = 4 reached 9e-7), the sums add ~1 ulp (6e-8)."""
+    lk = LightKernel(rt, IDENTICAL_SCENES[name], octahedron_samples(1).directions, IDENTICAL_H, dtype="float32")
+    got = identical_segments(lk, n, **IDENTICAL)
+    want = identical_reference(lk, n, **IDENTICAL)
+    assert np.all(want > 0), "the test segment must light every view"
+    rel = np.abs(got - want) / want
+    assert rel.max() <= 1e-6, f"worst relative error {rel.max():.3g} at {np.unravel_index(rel.argmax(), rel.shape)}"
+    one = identical_segments(lk, 1, **IDENTICAL)
+    # Kahan within blocks and over blocks: 2 ulp + O(n u^2) of the sum, plus the final rounding
+    np.testing.assert_allclose(got, n * one, rtol=4 * 2.0**-24, atol=0)
+
+
+def test_build_keeps_ieee_order(rt):
+    """The compensated sums (and avrmath.cl's rounding tricks) need IEEE evaluation
+    order: no fast-math family option may reach the lighting kernel's build."""
+    lk = LightKernel(rt, IDENTICAL_SCENES["grey_headlight"], octahedron_samples(0).directions, 0.01)
+    banned = ("-cl-fast-relaxed-math", "-cl-unsafe-math-optimizations", "-cl-finite-math-only",
+              "-cl-mad-enable", "-cl-no-signed-zeros", "-ffast-math")  # fmt: skip
+    assert lk.build_options and not [o for o in lk.build_options if o in banned]
