@@ -206,6 +206,22 @@ class FunkHeckeKernel:
         self._pool = BufferPool(rt.context)
         self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
         self._pack = None  # pack_funk_hecke, built on first use of run_device
+        self._last_event = None  # the kernel launch of the last run, for last_kernel_seconds
+
+    @property
+    def last_kernel_seconds(self) -> float | None:
+        """Device seconds of the kernel launch of the last :meth:`run` (its profiling
+        event: the kernel alone, without packing or transfers); None before the first
+        run or when the queue does not profile."""
+        import pyopencl as cl
+
+        if self._last_event is None:
+            return None
+        try:
+            self._last_event.wait()
+            return (self._last_event.profile.end - self._last_event.profile.start) * 1e-9
+        except cl.Error:  # PROFILING_INFO_NOT_AVAILABLE: a queue made without profiling
+            return None
 
     # ------------------------------------------------------------------ constants
 
@@ -358,7 +374,7 @@ class FunkHeckeKernel:
             cl.enqueue_copy(q, b_mat, m16, is_blocking=False),
             cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
         ]
-        ev = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
+        ev = self._last_event = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
         res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         out = res if self.fp64 else res.astype(np.float64)

@@ -268,16 +268,31 @@ class LightKernel:
                 mats[i, 11] = row_of[m.shininess] * size
                 # the headlight's F(-pi/2, pi/2), from the same table as the reference
                 mats[i, 12] = 0.5 * float(specular_table(m.shininess, size, "linear").integral(-0.5 * math.pi, 0.5 * math.pi))
+        self._host_constants = {"views": views, "world": world, "eye": eye, "rgb": rgb,
+                                "materials": mats.astype(real), "tables": tables.astype(real)}  # fmt: skip
         self._views = self._const(views)
         self._world = self._const(world)
         self._eye = self._const(eye)
         self._rgb = self._const(rgb)
-        self._mats = self._const(mats.astype(real))
-        self._tables = self._const(tables.astype(real))
+        self._mats = self._const(self._host_constants["materials"])
+        self._tables = self._const(self._host_constants["tables"])
         self._table_last = np.int32(size - 2)
         self._table_scale = real.type((size - 1) / (2.0 * math.pi))
         self._inv_cov = real.type(1.0 / (1.5 * self.h**2))
         assert MAX_SEGMENT_COVERAGE == 1.0 - 2.0**-24  # the constant compiled into light.cl
+
+    def constant_inputs(self) -> dict[str, object]:
+        """Copies of the constant inputs as uploaded, in the kernel's float type: ``views``
+        (3, nsp) unit view directions (world), ``world`` (n_world, 4) light directions,
+        ``eye`` (n_eye, 3, nsp) eye-light directions per sample, ``rgb``
+        (n_world + n_eye + 1, 4) colours (the last: the headlights' sum), ``materials``
+        (n_materials, MAT_STRIDE), ``tables`` (n_tables, size, 2) specular tables,
+        ``table_last`` and ``table_scale`` (nodes per radian), ``inv_coverage``
+        (1 / (1.5 h^2), world units^-2). For feeding the same arithmetic to another
+        implementation (``benchmarks/c/light_baseline.c``)."""
+        out: dict[str, object] = {k: v.copy() for k, v in self._host_constants.items()}
+        out.update(table_last=int(self._table_last), table_scale=self._table_scale, inv_coverage=self._inv_cov)
+        return out
 
     # -------------------------------------------------------------------- buffers
 

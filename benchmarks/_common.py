@@ -9,6 +9,7 @@ is the figure to quote, min/max show the spread on a shared machine.
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -225,8 +226,9 @@ def md_table(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
 
 
 def write_results(name: str, payload: dict[str, Any], markdown: str, out_dir: Path | None = None) -> Path:
-    """Write ``<name>.json`` (payload plus the load average at the end) and ``<name>.md``."""
-    d = out_dir or RESULTS
+    """Write ``<name>.json`` (payload plus the load average at the end) and ``<name>.md``
+    under ``out_dir`` (default :data:`OUT`: ``results/``, or the smoke run's folder)."""
+    d = out_dir or OUT
     d.mkdir(parents=True, exist_ok=True)
     payload = {"benchmark": name, **payload, "loadavg_end": loadavg(), "written_unix": time.time()}
     path = d / f"{name}.json"
@@ -244,6 +246,51 @@ def human_bytes(n: float) -> str:
             return f"{n:.1f} {unit}" if unit != "B" else f"{int(n)} B"
         n /= 1000
     return str(n)
+
+
+# ----------------------------------------------------------------------- smoke mode
+
+#: Where :func:`write_results` writes: ``results/`` unless :func:`parse_args` chose
+#: another folder (``--out-dir``, or a new temporary one for ``--smoke``).
+OUT = RESULTS
+#: Whether this run is a ``--smoke`` run (set by :func:`parse_args`).
+SMOKE = False
+
+
+def parse_args(ap: argparse.ArgumentParser, smoke: dict[str, Any], argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """``ap.parse_args`` with the options every benchmark has: ``--smoke`` (the
+    defaults in ``smoke``: tiny sizes, a few seconds, to check that the script still
+    runs; flags given explicitly still win) and ``--out-dir`` (where the JSON and
+    Markdown go; default ``results/``, with ``--smoke`` a new temporary folder, so a
+    smoke run never overwrites a measurement). A smoke run also keeps its generated
+    inputs under that folder instead of :data:`SCRATCH`."""
+    global OUT, SCRATCH, SMOKE
+    ap.add_argument("--smoke", action="store_true",
+                    help="tiny sizes, seconds: checks the script runs; writes to --out-dir or a temporary folder")
+    ap.add_argument("--out-dir", type=Path, default=None,
+                    help="folder for the JSON/MD results (default benchmarks/results; with --smoke a temporary one)")
+    pre, _ = ap.parse_known_args(argv)
+    if pre.smoke:
+        ap.set_defaults(**smoke)
+    args = ap.parse_args(argv)
+    SMOKE = bool(args.smoke)
+    if args.out_dir is not None:
+        OUT = Path(args.out_dir)
+    elif SMOKE:
+        import tempfile
+
+        OUT = Path(tempfile.mkdtemp(prefix="avrcl-bench-smoke-"))
+    if SMOKE:
+        SCRATCH = OUT / "scratch"
+        os.environ["AVRCL_BENCH_DIR"] = str(SCRATCH)  # child processes of this script follow
+        print(f"smoke run: results and inputs under {OUT}", file=sys.stderr)
+    return args
+
+
+def skipped(what: str, why: str) -> dict[str, str]:
+    """Say (on stderr, and in the JSON by the returned record) what a run left out."""
+    print(f"left out: {what} ({why})", file=sys.stderr)
+    return {"left_out": what, "reason": why}
 
 
 # ---------------------------------------------------------------------------- data

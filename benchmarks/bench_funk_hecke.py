@@ -12,31 +12,28 @@ Throughput is segments per second (median, min, max over repeats). Accuracy: bot
 paths' series evaluated at random directions against the exact headlight functions
 (:func:`avrcl.funk_hecke.headlight_voxel_functions`) on a subset of voxels, as RMS error
 relative to the RMS of the exact function, per channel (median and max over voxels).
-Writes ``benchmarks/results/funk_hecke.json``. Under two minutes on two cores.
+Writes ``results/funk_hecke.json`` and ``funk_hecke.md``. Under two minutes on two cores;
+``--smoke``: tiny sizes, a few seconds.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import platform
+import os
 import statistics
-import sys
 import time
-from pathlib import Path
 
+import _common as C
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-
-from avrcl import sh  # noqa: E402
-from avrcl.fh_kernel import FunkHeckeKernel  # noqa: E402
-from avrcl.funk_hecke import headlight_voxel_functions  # noqa: E402
-from avrcl.light_kernel import LightKernel  # noqa: E402
-from avrcl.ocl import get_runtime  # noqa: E402
-from avrcl.scene import Light, Material, Scene, SHSettings  # noqa: E402
-from avrcl.sphere import hemisphere, octahedron_samples  # noqa: E402
+from avrcl import sh
+from avrcl.fh_kernel import FunkHeckeKernel
+from avrcl.funk_hecke import headlight_voxel_functions
+from avrcl.light_kernel import LightKernel
+from avrcl.ocl import get_runtime
+from avrcl.scene import Light, Material, Scene, SHSettings
+from avrcl.sphere import hemisphere, octahedron_samples
 
 H = 0.01
 
@@ -108,21 +105,22 @@ def main() -> None:
     ap.add_argument("--per-voxel", type=int, default=32)
     ap.add_argument("--order", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--out", type=Path, default=HERE / "results" / "funk_hecke.json")
-    args = ap.parse_args()
+    ap.add_argument("--check-voxels", type=int, default=24, help="voxels whose error is measured")
+    args = C.parse_args(ap, {"voxels": 64, "per_voxel": 8, "order": 4, "repeats": 2, "check_voxels": 4})
 
-    import pyopencl as cl
-
+    mach = C.machine()
     rt = get_runtime()
     rng = np.random.default_rng(20041010)
     data = make_input(rng, args.voxels, args.per_voxel)
     n = len(data["lengths"])
     args_run = (data["offsets"], data["tangents"], data["lengths"], data["radii"], data["materials"])
-    check = rng.choice(args.voxels, 24, replace=False)
+    check = rng.choice(args.voxels, min(args.check_voxels, args.voxels), replace=False)
     result: dict = {
         "device": rt.info.describe(),
         "device_info": rt.info.as_dict(),
-        "machine": {"platform": platform.platform(), "processor": platform.processor(), "python": sys.version.split()[0]},
+        "machine": mach,
+        "smoke": C.SMOKE,
+        "pocl_max_pthread_count": os.environ.get("POCL_MAX_PTHREAD_COUNT"),
         "segments": n, "voxels": args.voxels, "order": args.order,
         "unit": "segments per second",
         "sampled_baseline": "avrcl.light_kernel.LightKernel + projection matmul (as avrcl.pipeline.Voxelizer)",
@@ -130,15 +128,15 @@ def main() -> None:
     }  # fmt: skip
     for name, scene in scenes(args.order).items():
         fh = FunkHeckeKernel(rt, scene, H)
-        ts_fh, c_fh = timed(lambda fh=fh: fh.run(*args_run), args.repeats)
-        var = next(iter(fh._variants.values()))
-        b = fh._buffers
-        kts = []
-        for _ in range(args.repeats):
-            ev = fh.enqueue(var, args.voxels, b["offsets"][0], b["segments"][0], n + fh.vector_width,
-                            b["materials"][0], b["present"][0], b["out"][0])  # fmt: skip
-            ev.wait()
-            kts.append((ev.profile.end - ev.profile.start) * 1e-9)
+        kts: list[float] = []
+
+        def run_fh(fh=fh, kts=kts) -> np.ndarray:
+            out = fh.run(*args_run)
+            kts.append(fh.last_kernel_seconds)  # the kernel alone, from its profiling event
+            return out
+
+        ts_fh, c_fh = timed(run_fh, args.repeats)
+        del kts[0]  # the warm-up's
 
         k = scene.sh.subdivisions
         hs = hemisphere(octahedron_samples(k))
@@ -164,10 +162,12 @@ def main() -> None:
             "speedup_median": r_fh["median"] / r_s["median"],
         }  # fmt: skip
         print(name, json.dumps(result["scenes"][name], indent=1))
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"wrote {args.out}")
-    del cl
+    rows = [[name, s["funk_hecke"]["run"]["median"] / 1e6, s["funk_hecke"]["kernel_only"]["median"] / 1e6,
+             s["sampled"]["run"]["median"] / 1e6, s["speedup_median"], max(s["funk_hecke"]["rel_rms_error"]["max"]),
+             max(s["sampled"]["rel_rms_error"]["max"])] for name, s in result["scenes"].items()]  # fmt: skip
+    md = C.md_table(["scene", "FH run (M seg/s)", "FH kernel (M seg/s)", "sampled run (M seg/s)", "speed-up",
+                     "FH max rel RMS err", "sampled max rel RMS err"], rows)  # fmt: skip
+    C.write_results("funk_hecke", result, md)
 
 
 if __name__ == "__main__":

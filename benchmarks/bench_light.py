@@ -8,11 +8,18 @@ shortcut build). For each, float32 and float64, the OpenCL kernel (vector widths
 ``gcc -O3 -march=native -fopenmp`` (+ ``-fno-math-errno -fno-trapping-math``, which
 change no result but let gcc vectorise sqrt and the selects; both the 256- and the
 512-bit preference are built and the faster is the yardstick) run on the same inputs
-in the same process run. Kernel rates are from the OpenCL profiling events (the
-kernel alone, as the C timing is its loop alone); ``*_with_transfers`` times
-``LightKernel.run`` end to end (packing, upload, read-back). Writes ``benchmarks/results/light.json``: median, min, max
-over repeats, ratio kernel/C (>= 0.8 is the target), the C/kernel agreement, machine
-and device. About a minute on two cores; run with ``python benchmarks/bench_light.py``.
+in the same process run. Both sum with the same two-level Kahan compensation. Kernel
+rates are from the OpenCL profiling events (the kernel alone, as the C timing is its
+loop alone); ``*_with_transfers`` times ``LightKernel.run`` end to end (packing,
+upload, read-back). Writes ``results/light.json`` and ``light.md``: median, min, max over
+repeats, ratio kernel/C (>= 0.8 is the target), the C/kernel agreement, machine and
+device. About a minute on two cores; run with ``python benchmarks/bench_light.py``.
+
+``--before COMMIT``: also the kernel alone with that commit's avrcl (``git archive``)
+against this tree's, in child processes taking turns (``--rounds`` pairs, the order
+swapped every round), so both saw the same load: the cost of a kernel change (the
+compensated sums) as the ratio after/before per round, median and spread.
+``--smoke``: tiny sizes, a few seconds (C loop included, 256-bit only).
 """
 
 from __future__ import annotations
@@ -20,24 +27,23 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import statistics
 import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
+import _common as C
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
+from avrcl.light_kernel import MAT_STRIDE, LightKernel
+from avrcl.ocl import get_runtime
+from avrcl.scene import Light, Material, Scene
+from avrcl.sphere import octahedron_samples
 
-from avrcl.light_kernel import LightKernel  # noqa: E402
-from avrcl.ocl import get_runtime  # noqa: E402
-from avrcl.scene import Light, Material, Scene  # noqa: E402
-from avrcl.sphere import octahedron_samples  # noqa: E402
+HERE = Path(__file__).resolve().parent
 
 SCENES = {
     "spec_world": Scene(
@@ -75,32 +81,25 @@ def c_defines(lk: LightKernel) -> list[str]:
 
 
 def write_c_input(path: Path, lk: LightKernel, data: dict[str, np.ndarray]) -> None:
-    """The kernel's own device inputs, read back, in the C program's raw layout."""
-    import pyopencl as cl
-
+    """The kernel's own inputs (:meth:`LightKernel.constant_inputs`, :meth:`LightKernel.pack`)
+    in the C program's raw layout."""
     real = lk.real
-    q = lk.rt.queue
-
-    def read(buf, dtype) -> np.ndarray:
-        a = np.empty(buf.size // np.dtype(dtype).itemsize, dtype=dtype)
-        cl.enqueue_copy(q, a, buf, is_blocking=True)
-        return a
-
+    k = lk.constant_inputs()
     seg = lk.pack(data["tangents"], data["lengths"], data["radii"])
     nw = len(lk.layout.world)
     size = lk.scene.specular_table_size
+    rgb = np.asarray(k["rgb"]).reshape(-1, 4)
     with open(path, "wb") as f:
         f.write(np.array([len(data["offsets"]) - 1, len(seg), lk.nsp, len(lk.scene.materials), size], np.int32).tobytes())
-        f.write(np.array([lk._table_scale, lk._inv_cov], real).tobytes())
+        f.write(np.array([k["table_scale"], k["inv_coverage"]], real).tobytes())
         f.write(np.asarray(data["offsets"], np.uint32).tobytes())
         f.write(seg.tobytes())
         f.write(np.asarray(data["materials"], np.uint16).tobytes())
-        f.write(read(lk._views, real)[: 3 * lk.nsp].tobytes())
-        f.write(read(lk._world, real)[: 4 * nw].tobytes())
-        rgb = read(lk._rgb, real).reshape(-1, 4)
-        f.write(np.concatenate([rgb[:nw], rgb[-1:]]).tobytes())
-        f.write(read(lk._mats, real)[: 16 * len(lk.scene.materials)].tobytes())
-        f.write(read(lk._tables, real).tobytes())
+        f.write(np.asarray(k["views"], real)[:, : lk.nsp].tobytes())
+        f.write(np.asarray(k["world"], real)[:nw].tobytes())
+        f.write(np.concatenate([rgb[:nw], rgb[-1:]]).astype(real).tobytes())
+        f.write(np.asarray(k["materials"], real).reshape(-1, MAT_STRIDE).tobytes())
+        f.write(np.asarray(k["tables"], real).tobytes())
 
 
 def build_c(workdir: Path, defines: list[str], width: int) -> Path:
@@ -116,53 +115,135 @@ def stats(seconds: list[float], evals: int) -> dict[str, float]:
     return {"median": statistics.median(rates), "min": min(rates), "max": max(rates), "repeats": len(rates)}
 
 
+def device_inputs(lk: LightKernel, data: dict[str, np.ndarray]) -> tuple[Any, ...]:
+    """The batch on the device as :meth:`LightKernel.enqueue` takes it (offsets, packed
+    segments, materials) and an output buffer: uploaded once, so that the kernel alone
+    is timed."""
+    import pyopencl as cl
+
+    ctx, mf = lk.rt.context, cl.mem_flags
+    arrays = (np.asarray(data["offsets"], np.uint32), lk.pack(data["tangents"], data["lengths"], data["radii"]),
+              np.asarray(data["materials"], np.uint16))  # fmt: skip
+    bufs = [cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(a)) for a in arrays]
+    nvox = len(data["offsets"]) - 1
+    return (*bufs, cl.Buffer(ctx, mf.WRITE_ONLY, nvox * lk.nch * lk.nsp * lk.real.itemsize))
+
+
+def kernel_seconds(lk: LightKernel, data: dict[str, np.ndarray], repeats: int) -> list[float]:
+    """Seconds of the kernel alone (profiling events) over ``repeats`` launches."""
+    bufs = device_inputs(lk, data)
+    nvox = len(data["offsets"]) - 1
+    lk.enqueue(nvox, *bufs).wait()  # warm-up
+    out = []
+    for _ in range(repeats):
+        ev = lk.enqueue(nvox, *bufs)
+        ev.wait()
+        out.append((ev.profile.end - ev.profile.start) * 1e-9)
+    return out
+
+
+def configs(rt: Any, args: argparse.Namespace) -> list[tuple[str, Scene, str, int]]:
+    return [(name, scene, dtype, vw) for name, scene in SCENES.items() for dtype in ("float32", "float64")
+            if dtype == "float32" or rt.info.fp64 for vw in (8, 16)]  # fmt: skip
+
+
+def inputs(args: argparse.Namespace) -> dict[str, dict[str, np.ndarray]]:
+    rng = np.random.default_rng(2004)
+    return {name: make_input(rng, args.voxels, args.per_voxel, len(scene.materials)) for name, scene in SCENES.items()}
+
+
+def kernel_only(args: argparse.Namespace) -> None:
+    """Child of ``--before``: median kernel-alone rate per configuration, one JSON line."""
+    rt = get_runtime()
+    samples = octahedron_samples(args.subdivisions)
+    data = inputs(args)
+    out = {}
+    for name, scene, dtype, vw in configs(rt, args):
+        lk = LightKernel(rt, scene, samples, 0.05, vector_width=vw, dtype=dtype)
+        evals = len(data[name]["tangents"]) * len(samples)
+        out[f"{name} {dtype} vw{vw}"] = stats(kernel_seconds(lk, data[name], args.repeats), evals)["median"]
+    print(json.dumps(out), flush=True)
+
+
+def before_after(args: argparse.Namespace) -> dict[str, Any]:
+    """This tree's kernel against ``args.before``'s, in child processes taking turns."""
+    child = [C.PYTHON, str(Path(__file__).resolve()), "--kernel-only", "--voxels", str(args.voxels),
+             "--per-voxel", str(args.per_voxel), "--subdivisions", str(args.subdivisions), "--repeats", str(args.repeats)]  # fmt: skip
+    env_after = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    rates: dict[str, dict[str, list[float]]] = {"before": {}, "after": {}}
+    ratios: dict[str, list[float]] = {}
+    with tempfile.TemporaryDirectory(prefix="light-before-") as tmp:
+        old = C.extract_commit(args.before, Path(tmp))
+        env_before = env_after | {"PYTHONPATH": str(old)}
+        for r in range(args.rounds):
+            order = ("before", "after") if r % 2 == 0 else ("after", "before")
+            got = {}
+            for side in order:
+                run = subprocess.run(child, env=env_before if side == "before" else env_after, cwd=tmp,
+                                     check=True, capture_output=True, text=True)  # fmt: skip
+                got[side] = json.loads(run.stdout.strip().splitlines()[-1])
+                for key, v in got[side].items():
+                    rates[side].setdefault(key, []).append(v)
+            for key in got["after"]:
+                ratios.setdefault(key, []).append(got["after"][key] / got["before"][key])
+            print(f"round {r + 1}/{args.rounds}: " + json.dumps({k: round(v[-1], 3) for k, v in ratios.items()}), flush=True)
+    return {"before": args.before, "rounds": args.rounds, "unit": "evaluations per second, kernel alone",
+            "configs": {key: {"before": C.stats(rates["before"][key]), "after": C.stats(rates["after"][key]),
+                              "ratio_after_over_before": C.stats(v)} for key, v in ratios.items()}}  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--voxels", type=int, default=1024)
     ap.add_argument("--per-voxel", type=int, default=32)
     ap.add_argument("--subdivisions", type=int, default=3, help="octahedron k: 8 * 4**k view samples")
     ap.add_argument("--repeats", type=int, default=7)
-    ap.add_argument("--out", type=Path, default=HERE / "results" / "light.json")
-    args = ap.parse_args()
+    ap.add_argument("--c-widths", type=int, nargs="+", default=[256, 512], help="gcc -mprefer-vector-width values")
+    ap.add_argument("--before", metavar="COMMIT", help="also time the kernel of this commit, alternating")
+    ap.add_argument("--rounds", type=int, default=6, help="with --before: child-process pairs")
+    ap.add_argument("--kernel-only", action="store_true", help=argparse.SUPPRESS)
+    args = C.parse_args(ap, {"voxels": 16, "per_voxel": 8, "subdivisions": 1, "repeats": 2, "c_widths": [256],
+                             "rounds": 2})  # fmt: skip
+    if args.kernel_only:
+        kernel_only(args)
+        return
 
+    mach = C.machine()
     rt = get_runtime()
     samples = octahedron_samples(args.subdivisions)
-    rng = np.random.default_rng(2004)
+    data_by_scene = inputs(args)
     have_gcc = shutil.which("gcc") is not None
+    left_out = [] if have_gcc else [C.skipped("the C loop", "gcc not found")]
     results = []
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         for name, scene in SCENES.items():
-            data = make_input(rng, args.voxels, args.per_voxel, len(scene.materials))
+            data = data_by_scene[name]
             evals = len(data["tangents"]) * len(samples)
             for dtype in ("float32", "float64"):
                 if dtype == "float64" and not rt.info.fp64:
+                    left_out.append(C.skipped(f"{name} float64", "the device has no fp64"))
                     continue
-                entry: dict[str, object] = {"scene": name, "dtype": dtype, "evaluations": evals}
+                entry: dict[str, Any] = {"scene": name, "dtype": dtype, "evaluations": evals}
                 kernel_out = None
                 for vw in (8, 16):
                     lk = LightKernel(rt, scene, samples, 0.05, vector_width=vw, dtype=dtype)
-                    lk.run(data["offsets"][:3], data["tangents"], data["lengths"], data["radii"], data["materials"])  # warm-up
-                    secs, device_secs = [], []
+                    run_args = (data["offsets"], data["tangents"], data["lengths"], data["radii"], data["materials"])
+                    lk.run(data["offsets"][:3], *run_args[1:])  # warm-up
+                    secs = []
                     for _ in range(args.repeats):
                         t0 = time.perf_counter()
-                        out = lk.run(data["offsets"], data["tangents"], data["lengths"], data["radii"], data["materials"])
+                        out = lk.run(*run_args)
                         secs.append(time.perf_counter() - t0)
-                    bufs = [lk._buffers[b][0] for b in ("offsets", "segments", "materials", "out")]
-                    for _ in range(args.repeats):  # the kernel alone, on the uploaded inputs
-                        ev = lk.enqueue(len(data["offsets"]) - 1, *bufs)
-                        ev.wait()
-                        device_secs.append((ev.profile.end - ev.profile.start) * 1e-9)
                     entry[f"kernel_vw{vw}_with_transfers"] = stats(secs, evals)
-                    secs = device_secs
-                    entry[f"kernel_vw{vw}"] = stats(secs, evals)
+                    entry[f"kernel_vw{vw}"] = stats(kernel_seconds(lk, data, args.repeats), evals)
                     kernel_out = out if kernel_out is None else kernel_out
                 if have_gcc:
                     inp, outp = work / "in.bin", work / "out.bin"
                     write_c_input(inp, lk, data)
                     best = None
-                    for width in (256, 512):
+                    for width in args.c_widths:
                         exe = build_c(work, c_defines(lk), width)
                         run = subprocess.run([str(exe), str(inp), str(outp), str(args.repeats)],
                                              check=True, capture_output=True, text=True)  # fmt: skip
@@ -172,33 +253,38 @@ def main() -> None:
                         if best is None or st["median"] > best["median"]:
                             best = st
                             c_out = np.fromfile(outp, dtype=lk.real).reshape(kernel_out.shape[0], lk.nch, lk.nsp)
-                    k_best = max(entry["kernel_vw8"]["median"], entry["kernel_vw16"]["median"])  # type: ignore[index]
-                    entry["ratio_kernel_over_c"] = k_best / best["median"]  # type: ignore[index]
+                    k_best = max(entry["kernel_vw8"]["median"], entry["kernel_vw16"]["median"])
+                    entry["ratio_kernel_over_c"] = k_best / best["median"]
                     scale = np.abs(c_out[:, :, : lk.nsamples]).max(axis=2, keepdims=True) + 1e-300
                     entry["max_rel_diff_kernel_vs_c"] = float(np.max(np.abs(kernel_out - c_out[:, :, : lk.nsamples]) / scale))
                 results.append(entry)
                 print(json.dumps(entry), flush=True)
 
-    cpu = ""
-    try:
-        cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    report = {
-        "benchmark": "light kernel: lighting evaluations (segment x view direction, all lights) per second",
+    report: dict[str, Any] = {
+        "what": "light kernel: lighting evaluations (segment x view direction, all lights) per second",
+        "smoke": C.SMOKE,
         "voxels": args.voxels,
         "segments_per_voxel": args.per_voxel,
         "samples": len(samples),
         "wall_seconds": time.perf_counter() - t_start,
-        "machine": {"cpu": cpu, "cores": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version(),
-                    "loadavg_1min": os.getloadavg()[0]},  # fmt: skip
-        "device": rt.info.as_dict(),
+        "machine": mach,
+        "pocl_max_pthread_count": os.environ.get("POCL_MAX_PTHREAD_COUNT"),
         "gcc": subprocess.run(["gcc", "--version"], capture_output=True, text=True).stdout.splitlines()[0] if have_gcc else None,
         "results": results,
+        "left_out": left_out,
     }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(report, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    rows = [[r["scene"], r["dtype"], r["kernel_vw8"]["median"] / 1e6, r["kernel_vw16"]["median"] / 1e6,
+             max(r.get(f"c_{w}bit", {}).get("median", 0) for w in args.c_widths) / 1e6 if have_gcc else "-",
+             r.get("ratio_kernel_over_c", "-"), r.get("max_rel_diff_kernel_vs_c", "-")] for r in results]  # fmt: skip
+    md = C.md_table(["scene", "dtype", "kernel vw8 (M/s)", "kernel vw16 (M/s)", "C best (M/s)", "kernel / C",
+                     "max rel diff"], rows)  # fmt: skip
+    if args.before:
+        report["before_after"] = ba = before_after(args)
+        md += f"\n\nKernel alone, this tree / {args.before} ({args.rounds} alternating rounds):\n\n" + C.md_table(
+            ["config", "before (M/s)", "after (M/s)", "after / before median", "min", "max"],
+            [[k, v["before"]["median"] / 1e6, v["after"]["median"] / 1e6, v["ratio_after_over_before"]["median"],
+              v["ratio_after_over_before"]["min"], v["ratio_after_over_before"]["max"]] for k, v in ba["configs"].items()])  # fmt: skip
+    C.write_results("light", report, md)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
  * written as a plain C loop for gcc -O3 -march=native -fopenmp: the yardstick that
  * benchmarks/bench_light.py compares the OpenCL kernel with.
  *
- * Same forms, same home-made maths (avrmath.cl), same two-level summation; the loop
+ * Same forms, same home-made maths (avrmath.cl), same two-level Kahan summation; the loop
  * over view directions is innermost (`omp simd`), voxels are spread over threads.
  * Compile-time flags mirror the kernel's: -DREAL_DOUBLE, -DCHANNELS=1|3, -DAMBIENT,
  * -DDIFFUSE, -DSPECULAR (0|1), -DN_WORLD, -DN_HEAD.
@@ -44,6 +44,9 @@ static inline real R_FMAX(real a, real b) { return a > b ? a : b; }
 static inline real R_FMIN(real a, real b) { return a < b ? a : b; }
 #define NCH (CHANNELS + 2)
 #define BLOCK 64
+/* s + x with Kahan's running correction c (the sum is s - c), as light.cl's AVR_KAHAN_ADD;
+ * built without -ffast-math, so gcc keeps the order. */
+#define KAHAN(s, c, x) { const real y_ = (x) - (c); const real t_ = (s) + y_; (c) = (t_ - (s)) - y_; (s) = t_; }
 #define PI 3.14159265358979323846
 #define MAXCOV 0.999999940395355224609375
 
@@ -161,7 +164,7 @@ static void shade_segment(const real *restrict T, const real *restrict mt, const
                           const real *restrict Vx, const real *restrict Vy, const real *restrict Vz,
                           const real *restrict LV, const real *restrict CH, const real *restrict rgb,
                           const real tscale, const int tlast, const real inv_cov, const int nsp,
-                          real *restrict blk)
+                          real *restrict blk, real *restrict kblk)
 {
     (void)k; (void)k1; (void)inv_k1; (void)tab; (void)lt; (void)cr; (void)wl; (void)LV; (void)CH;
     (void)rgb; (void)tscale; (void)tlast;
@@ -222,9 +225,10 @@ static void shade_segment(const real *restrict T, const real *restrict mt, const
             }
 #endif
 #endif
-            blk[i] += area;
-            for (int c = 0; c < CHANNELS; ++c) blk[(1 + c) * nsp + i] += area * col[c];
-            blk[(1 + CHANNELS) * nsp + i] -= r_log1p_neg(-R_FMIN(area * inv_cov, (real)MAXCOV));
+            KAHAN(blk[i], kblk[i], area);
+            for (int c = 0; c < CHANNELS; ++c) KAHAN(blk[(1 + c) * nsp + i], kblk[(1 + c) * nsp + i], area * col[c]);
+            KAHAN(blk[(1 + CHANNELS) * nsp + i], kblk[(1 + CHANNELS) * nsp + i],
+                  -r_log1p_neg(-R_FMIN(area * inv_cov, (real)MAXCOV)));
         }
 }
 
@@ -270,12 +274,15 @@ int main(int argc, char **argv)
 #pragma omp parallel
         {
             real *acc = malloc(sizeof(real) * NCH * nsp), *blk = malloc(sizeof(real) * NCH * nsp);
+            real *kacc = malloc(sizeof(real) * NCH * nsp), *kblk = malloc(sizeof(real) * NCH * nsp);
 #pragma omp for schedule(dynamic, 4)
             for (int v = 0; v < nvox; ++v) {
                 memset(acc, 0, sizeof(real) * NCH * nsp);
+                memset(kacc, 0, sizeof(real) * NCH * nsp);
                 for (uint32_t s0 = off[v]; s0 < off[v + 1]; s0 += BLOCK) {
                     uint32_t s1 = s0 + BLOCK < off[v + 1] ? s0 + BLOCK : off[v + 1];
                     memset(blk, 0, sizeof(real) * NCH * nsp);
+                    memset(kblk, 0, sizeof(real) * NCH * nsp);
                     for (uint32_t s = s0; s < s1; ++s) {
                         const real *T = seg + 4 * (size_t)s;
                         const real *mt = mats + 16 * smat[s];
@@ -290,13 +297,13 @@ int main(int argc, char **argv)
                             cr[j][2] = L[0] * T[1] - L[1] * T[0];
                             for (int c = 0; c < CHANNELS; ++c) { wl[j][c] = rgb[4 * j + c]; }
                         }
-                        shade_segment(T, mt, k, k1, inv_k1, tab, lt, cr, wl, Vx, Vy, Vz, LV, CH, rgb, tscale, tlast, inv_cov, nsp, blk);
+                        shade_segment(T, mt, k, k1, inv_k1, tab, lt, cr, wl, Vx, Vy, Vz, LV, CH, rgb, tscale, tlast, inv_cov, nsp, blk, kblk);
                     }
-                    for (int i = 0; i < NCH * nsp; ++i) acc[i] += blk[i];
+                    for (int i = 0; i < NCH * nsp; ++i) KAHAN(acc[i], kacc[i], blk[i] - kblk[i]);
                 }
-                memcpy(out + (size_t)v * NCH * nsp, acc, sizeof(real) * NCH * nsp);
+                for (int i = 0; i < NCH * nsp; ++i) out[(size_t)v * NCH * nsp + i] = acc[i] - kacc[i];
             }
-            free(acc); free(blk);
+            free(acc); free(blk); free(kacc); free(kblk);
         }
         printf("%s%.6f", rep ? ", " : "", now() - t0);
     }
