@@ -84,9 +84,12 @@ class BinKernel:
     """Block keys of chunks of records for one grid and bounds, on one device.
 
     ``lo``, ``hi``: the validity bounds (world frame, closed; inside the grid).
+    ``gather``: the kernel's block search, gathering thresholds (True) or counting them
+    (False); default by the grid (counting up to 16 blocks an axis).
     """
 
-    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, rt: Any = None) -> None:
+    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, rt: Any = None, *,
+                 gather: bool | None = None) -> None:
         import pyopencl as cl
 
         from .ocl import build, build_options, get_runtime, load_source
@@ -122,7 +125,7 @@ class BinKernel:
         # Counting thresholds is cheaper than one gather for few blocks an axis
         # (benchmarks/bench_bin_kernel.py: 3.2-3.7 against 4.9-5.0 ns a record at
         # 3 x 3 x 8 blocks; even, 6.1 against 6.0, at 12 x 12 x 32).
-        self.gather = max(nb) > _COUNT_MAX_BLOCKS
+        self.gather = max(nb) > _COUNT_MAX_BLOCKS if gather is None else bool(gather)
         opts = build_options({"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         # Its own kernel object: arguments are per object, and partitions may run at once.
         # Under AST_LOCK: pyopencl compiles Python for the kernel's argument setter.
@@ -139,6 +142,22 @@ class BinKernel:
         self._staging: Any = None  # device copy of a chunk not aligned for USE_HOST_PTR
         self._staging_bytes = 0
         self.align = max(SEGMENT_DTYPE.itemsize, int(self.rt.device.mem_base_addr_align) // 8)
+        self._last_event: Any = None
+
+    @property
+    def constant_args(self) -> tuple[Any, ...]:
+        """The kernel's constant arguments after ``(records, n)``: the parameter buffer
+        (float32 bounds, grid origin, 1 / block edge), the thresholds buffer and the
+        blocks per axis, for launching a variant of ``kernels/bin.cl`` on the same inputs."""
+        return (self._params, self._thr, *self._nb)
+
+    @property
+    def last_kernel_seconds(self) -> float | None:
+        """Device seconds of the last :meth:`keys` call's kernel (its profiling event:
+        without the transfers); None before the first call."""
+        if self._last_event is None:
+            return None
+        return (self._last_event.profile.end - self._last_event.profile.start) * 1e-9
 
     def keys(self, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(key, key2)`` of ``segs`` (contiguous SEGMENT_DTYPE records; see
@@ -187,7 +206,7 @@ class BinKernel:
             args = [self._staging if src is None else src, np.uint32(n), self._params, self._thr, *self._nb,
                     self._dev_keys, self._dev_keys2]
             self.kernel.set_args(*args)
-            ev = cl.enqueue_nd_range_kernel(self.rt.queue, self.kernel, (glob,), (_GROUP,))
+            ev = self._last_event = cl.enqueue_nd_range_kernel(self.rt.queue, self.kernel, (glob,), (_GROUP,))
             out, out2 = self._outs[t][0][:n], self._outs[t][1][:n]
             cl.enqueue_copy(self.rt.queue, out2, self._dev_keys2, wait_for=[ev], is_blocking=False)
             cl.enqueue_copy(self.rt.queue, out, self._dev_keys, wait_for=[ev], is_blocking=True)

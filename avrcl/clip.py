@@ -23,6 +23,7 @@ Frames and rules (see also :mod:`avrcl.grid`):
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -400,17 +401,22 @@ class Clipper:
     # -- the step --------------------------------------------------------------------
 
     def clip_device(self, segments: np.ndarray | Any, block: BlockKey, n_segments: int | None = None,
-                    wait_for: list | None = None) -> DeviceSubsegments:
+                    wait_for: list | None = None, *, timings: dict[str, float] | None = None) -> DeviceSubsegments:
         """Clip to block ``block``; results stay on the device.
 
         ``segments``: a host ``SEGMENT_DTYPE`` array, or a device float32 array of
         8 words per segment (``n_segments`` of them; :meth:`upload` makes one).
+        ``timings``: when given, each step is waited for and its wall seconds stored
+        under ``upload``, ``build_lists``, ``sort``, ``gather_heads`` (for benchmarks:
+        the steps then no longer overlap).
         """
         import pyopencl.array as cla
 
         self.trim()
+        t = self._step(timings, "", time.perf_counter())
         if isinstance(segments, np.ndarray):
             seg_dev = self.upload(segments)
+            t = self._step(timings, "upload", t)
             n_seg = len(segments)
         else:
             seg_dev = segments
@@ -425,11 +431,15 @@ class Clipper:
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
             allocator=self._pool, wait_for=wait_for)
         n = int(lists["voxel"].count)
+        t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
         (voxel, segi, length), evt = self._k.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
             queue=q, allocator=self._pool, key_bits=self.key_bits, wait_for=[evt])
+        if timings is not None:
+            evt.wait()
+            t = self._step(timings, "sort", t)
         tangent = cla.empty(q, (n, 3), np.float32, allocator=self._pool)
         radius = cla.empty(q, n, np.float32, allocator=self._pool)
         type_ = cla.empty(q, n, np.uint16, allocator=self._pool)
@@ -442,8 +452,22 @@ class Clipper:
         offsets = cla.empty(q, cap + 1, np.uint32, allocator=self._pool)
         hevt = self._k.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
         m = int(self._count.get(queue=q)[0])  # waits for the scan
+        if timings is not None:
+            gevt.wait()
+            self._step(timings, "gather_heads", t)
         return DeviceSubsegments(voxel, length, tangent, radius, material, type_, segi,
                                  voxels[:m], offsets[: m + 1], event=[gevt, hevt])
+
+    def _step(self, timings: dict[str, float] | None, name: str, t0: float) -> float:
+        """With ``timings``: finish the queue, store the seconds since ``t0`` under ``name``
+        (unless empty) and return now; without, nothing waits."""
+        if timings is None:
+            return t0
+        self.rt.queue.finish()
+        t = time.perf_counter()
+        if name:
+            timings[name] = t - t0
+        return t
 
     def clip(self, segments: np.ndarray, block: BlockKey) -> Subsegments:
         """Clip a block's segments (``SEGMENT_DTYPE``) to block ``block``; host arrays."""

@@ -12,6 +12,7 @@ compared block by block (their coefficient files' sha256). Writes
 ``results/before_after.json`` and ``.md``.
 
     python benchmarks/bench_before_after.py --before 72ce41b [--sizes 1000000 10000000] [--repeats 3]
+    python benchmarks/bench_before_after.py --smoke      # 2000 segments against HEAD, seconds
 """
 
 from __future__ import annotations
@@ -42,11 +43,13 @@ def store_digest(store: Path) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--before", required=True, metavar="COMMIT")
+    ap.add_argument("--before", metavar="COMMIT", help="required (with --smoke: HEAD)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--out-name", default="before_after")
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"before": "HEAD", "sizes": [2000], "repeats": 1})
+    if not a.before:
+        ap.error("--before COMMIT is required")
     mach = C.machine()
     rows, md = [], []
     with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:

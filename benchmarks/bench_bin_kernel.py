@@ -8,13 +8,16 @@ blocks: 3 x 3 x 8 and 12 x 12 x 32 blocks), ns per record of:
   queue, and ``keys()`` as the binner calls it (launch, wait, both keys back);
 * ``kernel_fp64_divide``: the rejected alternative, the same kernel deciding in double
   as ``_assign_exact`` does (a vector of double divisions per coordinate);
-* ``numpy_fast_test``: the host path's float32 test (``_Binner.fast_test``), which
-  still leaves the segments near a face to the float64 path.
+* ``numpy_assign_blocks``: the host path, :func:`avrcl.partition.assign_blocks_cols`
+  (its float32 test, and the float64 path for the few segments near a face). Results
+  before 2026-12-20 timed the float32 test alone (a private method), so their
+  ``numpy_over_kernel_count`` is a little lower than today's.
 
 Each figure is the median over ``--repeats`` alternating runs, with min and max.
 Writes ``results/bin_kernel.json`` and ``.md``.
 
     python benchmarks/bench_bin_kernel.py [--repeats 15]
+    python benchmarks/bench_bin_kernel.py --smoke
 """
 
 from __future__ import annotations
@@ -52,7 +55,7 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=10_000_000, help="dataset size the chunk is read from")
     ap.add_argument("--resolutions", type=int, nargs="+", default=[256, 1024],
                     help="grids (32^3 blocks): 3x3x8 and 12x12x32 blocks for the dark-current box")
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"repeats": 2, "segments": 20000, "resolutions": [64]})
 
     from bench_partition import input_bounds
 
@@ -61,7 +64,8 @@ def main() -> None:
 
     inp = C.dataset("dark-current", a.segments)
     lo, hi = (np.asarray(x, float) for x in input_bounds(inp))
-    n = 1 << 19
+    # whole work-groups of 64 items x 8 lanes: the raw launches below neither pad nor mask
+    n = min(1 << 19, a.segments) // 512 * 512
     src_all = np.load(inp, mmap_mode="r")
     segs = aligned_empty(n, src_all.dtype)
     segs[:] = src_all[:n]
@@ -74,10 +78,8 @@ def main() -> None:
         results.append(r)
         rows += [[res, "x".join(map(str, r["grid_blocks"])), name, s["median"], s["min"], s["max"]]
                  for name, s in r["ns_per_record"].items()]
-    import avrcl.bin_kernel as bk
-
     out = {"machine": C.machine(), "device": results[0]["device"], "records_per_chunk": n,
-           "count_max_blocks": bk._COUNT_MAX_BLOCKS, "results": results, "loadavg": C.loadavg()}
+           "results": results, "loadavg": C.loadavg()}
     text = C.md_table(["resolution", "blocks", "variant", "ns/record median", "min", "max"], rows)
     C.write_results("bin_kernel", out, text)
     print(text)
@@ -87,20 +89,14 @@ def measure(grid, lo: np.ndarray, hi: np.ndarray, segs: np.ndarray, repeats: int
     """Every variant on one grid, alternating, ``repeats`` times."""
     import pyopencl as cl
 
-    import avrcl.bin_kernel as bk
     from avrcl.bin_kernel import BinKernel
     from avrcl.ocl import build, build_options, load_source
-    from avrcl.partition import _Binner, _bounds32
+    from avrcl.partition import assign_blocks_cols
 
     n = len(segs)
-    kernels = {}
-    for name, gather in (("kernel_count", False), ("kernel_gather", True)):
-        old = bk._COUNT_MAX_BLOCKS
-        bk._COUNT_MAX_BLOCKS = 0 if gather else 10**6
-        try:
-            kernels[name] = BinKernel(grid, lo, hi)
-        finally:
-            bk._COUNT_MAX_BLOCKS = old
+    default = BinKernel(grid, lo, hi)
+    kernels = {name: BinKernel(grid, lo, hi, gather=gather) for name, gather in (("kernel_count", False),
+                                                                                 ("kernel_gather", True))}
     base = kernels["kernel_count"]
     rt = base.rt
     fp64 = None
@@ -114,24 +110,23 @@ def measure(grid, lo: np.ndarray, hi: np.ndarray, segs: np.ndarray, repeats: int
     glob = -(-(n // 8) // 64) * 64
 
     def kernel_time(kern) -> float:  # type: ignore[no-untyped-def]
-        kern.set_args(buf, np.uint32(n), base._params, base._thr, *base._nb, o1, o2)
+        kern.set_args(buf, np.uint32(n), *base.constant_args, o1, o2)
         ev = cl.enqueue_nd_range_kernel(rt.queue, kern, (glob,), (64,))
         ev.wait()
         return (ev.profile.end - ev.profile.start) * 1e-9
 
-    binner = _Binner(grid)
-    b32 = _bounds32(lo, hi)
     f = segs.view(np.float32).reshape(n, 8)
+    c0, c1 = np.ascontiguousarray(f[:, 0:3].T), np.ascontiguousarray(f[:, 3:6].T)
 
     def host_time() -> float:
         t0 = time.perf_counter()
-        binner.fast_test((f[:, 0], f[:, 1], f[:, 2]), (f[:, 3], f[:, 4], f[:, 5]), n, b32)
+        assign_blocks_cols(c0, c1, grid)
         return time.perf_counter() - t0
 
-    def keys_time(k: BinKernel) -> float:
+    def keys_time(k: BinKernel) -> tuple[float, float]:
         t0 = time.perf_counter()
         k.keys(segs)
-        return time.perf_counter() - t0
+        return time.perf_counter() - t0, k.last_kernel_seconds
 
     want = [x.copy() for x in base.keys(segs)]
     for k in kernels.values():
@@ -144,15 +139,16 @@ def measure(grid, lo: np.ndarray, hi: np.ndarray, segs: np.ndarray, repeats: int
     times: dict[str, list[float]] = {}
     for _ in range(repeats):
         for name, k in kernels.items():
-            times.setdefault(name, []).append(kernel_time(k.kernel))
-            times.setdefault(name + "_keys_call", []).append(keys_time(k))
+            call, kern = keys_time(k)
+            times.setdefault(name, []).append(kern)
+            times.setdefault(name + "_keys_call", []).append(call)
         if fp64 is not None:
             times.setdefault("kernel_fp64_divide", []).append(kernel_time(fp64))
-        times.setdefault("numpy_fast_test", []).append(host_time())
+        times.setdefault("numpy_assign_blocks", []).append(host_time())
     res = {name: C.stats([t / n * 1e9 for t in v]) for name, v in times.items()}
     return {"device": rt.info.describe(), "grid_blocks": [int(x) for x in grid.n_blocks], "ns_per_record": res,
-            "numpy_over_kernel_count": res["numpy_fast_test"]["median"] / res["kernel_count"]["median"],
-            "built_variant": "gather" if base.gather else "count"}
+            "numpy_over_kernel_count": res["numpy_assign_blocks"]["median"] / res["kernel_count"]["median"],
+            "built_variant": "gather" if default.gather else "count"}
 
 
 if __name__ == "__main__":

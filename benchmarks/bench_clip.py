@@ -7,6 +7,10 @@ apart, plus ``Clipper.clip`` with the download to host arrays. Writes
 ``results/clip.json`` and ``.md``.
 
     python benchmarks/bench_clip.py [--sizes 100000 1000000] [--repeats 5]
+    python benchmarks/bench_clip.py --smoke
+
+The steps apart come from ``Clipper.clip_device(..., timings=)``, which waits after
+each step (so the steps' sum exceeds the overlapped end-to-end time).
 """
 
 from __future__ import annotations
@@ -14,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 import _common as C
 import numpy as np
@@ -37,9 +40,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--repeats", type=int, default=5)
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"sizes": [5000], "repeats": 2})
 
-    from avrcl.clip import Clipper, _split
+    from avrcl.clip import Clipper
     from avrcl.ocl import get_runtime
 
     mach = C.machine()
@@ -62,26 +65,14 @@ def main() -> None:
         pieces = len(dev)
         host_secs, _ = C.repeat(lambda seg=seg: clipper.clip(seg, (0, 0, 0)), a.repeats, warmup=0)
 
-        # the steps apart (the same calls clip_device makes)
-        fr = clipper.frame((0, 0, 0))
-        corners = [np.float32(x) for c in (*_split(fr.origin), *_split(fr.top)) for x in c]
-        steps: dict[str, list[float]] = {"upload": [], "build_lists": [], "sort": []}
+        # the steps apart, each waited for
+        steps: dict[str, list[float]] = {}
         for _ in range(a.repeats):
             q.finish()
-            t = time.perf_counter()
-            sd = clipper.upload(seg)
-            q.finish()
-            steps["upload"].append(time.perf_counter() - t)
-            t = time.perf_counter()
-            lists, _ = clipper._k.builder(q, n, sd, *corners, np.float32(fr.h), *(np.int32(x) for x in fr.n),
-                                          np.int32(32), allocator=clipper._pool)
-            q.finish()
-            steps["build_lists"].append(time.perf_counter() - t)
-            t = time.perf_counter()
-            clipper._k.sort(lists["voxel"].lists, lists["seg"].lists, lists["length"].lists, queue=q,
-                            allocator=clipper._pool, key_bits=clipper.key_bits)
-            q.finish()
-            steps["sort"].append(time.perf_counter() - t)
+            timings: dict[str, float] = {}
+            clipper.clip_device(seg, (0, 0, 0), timings=timings)
+            for k, v in timings.items():
+                steps.setdefault(k, []).append(v)
         entry = {
             "segments": n,
             "subsegments": pieces,
@@ -98,9 +89,10 @@ def main() -> None:
         st = entry["steps_seconds"]
         md.append([C.n_label(n), pieces, entry["subsegments_per_s"]["median"] / 1e6,
                    entry["subsegments_per_s_with_download"]["median"] / 1e6, st["upload"]["median"] * 1e3,
-                   st["build_lists"]["median"] * 1e3, st["sort"]["median"] * 1e3, secs and np.median(secs) * 1e3])
+                   st["build_lists"]["median"] * 1e3, st["sort"]["median"] * 1e3, st["gather_heads"]["median"] * 1e3,
+                   secs and np.median(secs) * 1e3])
     text = C.md_table(["segments", "subsegments", "M subseg/s (device)", "M subseg/s (+download)", "upload ms",
-                       "build lists ms", "radix sort ms", "total ms"], md)
+                       "build lists ms", "radix sort ms", "gather + heads ms", "total ms"], md)
     C.write_results("clip", {"machine": mach, "block": "32^3, segments ~1 voxel long", "results": rows}, text)
     print(text)
 

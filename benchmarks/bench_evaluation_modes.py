@@ -6,6 +6,7 @@ and at a close-up camera (eye at 1.2x the grid's half diagonal), where the view 
 inside a block differ most. Writes results/evaluation_modes.json and .md.
 
     python benchmarks/bench_evaluation_modes.py [--segments 300000]
+    python benchmarks/bench_evaluation_modes.py --smoke     # 2000 segments, seconds
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ SCENES = ("spirals", "dark-current", "streamlines")
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--segments", type=int, default=300_000)
-    a = ap.parse_args()
+    ap.add_argument("--resolution", type=int, default=256, help="grid voxels along the longest axis")
+    a = C.parse_args(ap, {"segments": 2000, "resolution": 64})
     from avrcl import open_store
     from avrcl.generate import generate
     from avrcl.jobfile import job_from_dict
@@ -40,7 +42,7 @@ def main() -> None:
             src = work / f"{name}.npy"
             generate(name, a.segments, 1, src)
             job = job_from_dict({"inputs": [{"path": str(src)}], "job": {"output": str(work / f"{name}.avr")},
-                                 "scene": {"preset": name}}, work)
+                                 "scene": {"preset": name}, "grid": {"resolution": a.resolution}}, work)
             run_job(job)
             r = Renderer(open_store(job.output))
             cam = r.default_camera(RenderSettings())
@@ -59,7 +61,8 @@ def main() -> None:
         shutil.rmtree(work, ignore_errors=True)
     text = C.md_table(["scene", "camera", "voxels", "max angle (deg)", "max |d alpha|", "rms |d rgba|",
                        "alpha bound", "within bound"], md)
-    C.write_results("evaluation_modes", {"machine": mach, "segments": a.segments, "results": rows}, text)
+    C.write_results("evaluation_modes", {"machine": mach, "segments": a.segments, "resolution": a.resolution,
+                                         "results": rows}, text)
     print(text)
 
 

@@ -13,6 +13,7 @@ unless ``--repeats`` says otherwise. Writes ``results/job.json`` and ``.md``.
 
     python benchmarks/bench_job.py [--sizes 100000 1000000 10000000] [--keep-stores]
     python benchmarks/bench_job.py --sizes 100000000 --out-name job_1e8   # if `df -h /tmp` allows
+    python benchmarks/bench_job.py --smoke                                # 2000 segments, one worker
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ def main() -> None:
     ap.add_argument("--keep-stores", action="store_true", help="keep the stores for bench_render.py")
     ap.add_argument("--keep-inputs", action="store_true", help="keep generated inputs over 10^7 segments")
     ap.add_argument("--out-name", default="job", help="results/<name>.json")
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"sizes": [2000], "workers": 1})
     mach = C.machine()
     rows, md = [], []
     for n in a.sizes:

@@ -84,7 +84,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--memory-cap", type=int, default=1 << 30, help="bytes (default 1 GiB)")
     ap.add_argument("--child", nargs=4, metavar=("IN", "OUT", "BOUNDS", "BINNING"), help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"sizes": [2000], "repeats": 1})
     if a.child:
         child(a.child[0], a.child[1], a.memory_cap, a.child[2], a.child[3])
         return
