@@ -56,8 +56,10 @@ def main() -> None:
     ap.add_argument("--blocks", type=int, default=4, help="busiest blocks to time")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--methods", nargs="+", default=["funk-hecke", "sampled"])
-    ap.add_argument("--workdir", default="/tmp/pt")
-    a = ap.parse_args()
+    ap.add_argument("--workdir", default=None, help="where the input and its partition are kept (default $AVRCL_BENCH_DIR/passthrough)")
+    a = C.parse_args(ap, {"segments": 3000, "resolution": 64, "blocks": 2, "repeats": 2})
+    if a.workdir is None:
+        a.workdir = str(C.SCRATCH / "passthrough")
 
     from avrcl.partition import open_partition
     from avrcl.pipeline import Voxelizer

@@ -52,7 +52,7 @@ def main() -> None:
     ap.add_argument("--segments", type=int, default=1_000_000)
     ap.add_argument("--blocks", type=int, default=3, help="busiest blocks to measure")
     ap.add_argument("--repeats", type=int, default=5)
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"segments": 3000, "blocks": 1, "repeats": 2})
 
     from avrcl.jobfile import job_from_dict
     from avrcl.pipeline import partition_job, truncate_block, voxelizer_for
@@ -60,6 +60,7 @@ def main() -> None:
 
     mach = C.machine()
     inp = C.dataset("dark-current", a.segments)
+    C.SCRATCH.mkdir(parents=True, exist_ok=True)
     work = tempfile.mkdtemp(prefix="proj-", dir=C.SCRATCH)
     # Two scenes: the preset's headlights (colour even in V: hemisphere samples and the
     # even orders only, written into the full SH layout) and a world-fixed sun (every

@@ -19,6 +19,10 @@ read back (AVR's ray casting includes its image download too). Each VTK case run
 a child process so its peak RSS is its own. Writes ``results/render.json`` and ``.md``.
 
     python benchmarks/bench_render.py [--sizes 100000 1000000 10000000] [--frames 5]
+    python benchmarks/bench_render.py --smoke     # 2000 segments; makes its own store
+
+Without VTK (or without a working offscreen GL) the VTK cases are left out, with the
+reason in the JSON's ``left_out`` and on stderr, and AVR is still measured.
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ import argparse
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -164,18 +169,33 @@ def main() -> None:
     ap.add_argument("--no-vtk", action="store_true")
     ap.add_argument("--out-name", default="render")
     ap.add_argument("--vtk-child", nargs=2, metavar=("IN", "MODE"), help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    ap.add_argument("--vtk-probe", action="store_true", help=argparse.SUPPRESS)
+    a = C.parse_args(ap, {"sizes": [2000], "frames": 2})
     if a.vtk_child:
         vtk_child(a.vtk_child[0], a.vtk_child[1], a.frames, a.tube_sides)
         return
+    if a.vtk_probe:
+        print(json.dumps(vtk_backend()))
+        return
     mach = C.machine()
-    backend = None if a.no_vtk else vtk_backend()
+    left_out = []
+    backend = None
+    if not a.no_vtk:
+        # In a child: a missing VTK, or an offscreen GL that crashes, must not end the run.
+        probe = subprocess.run([C.PYTHON, __file__, "--vtk-probe"], capture_output=True, text=True)
+        if probe.returncode == 0:
+            backend = json.loads(probe.stdout.strip().splitlines()[-1])
+        else:
+            left_out.append(C.skipped("VTK lines and tubes", f"no working VTK offscreen window: {probe.stderr.strip()[-300:]}"))
+            a.no_vtk = True
     rows, md = [], []
-    from bench_job import store_path
+    from bench_job import one, store_path
 
     for n in a.sizes:
         entry: dict = {"segments": n}
         store = Path(store_path(n))
+        if C.SMOKE and not store.exists():
+            one(n, 1, "1GiB")  # a smoke run makes its own tiny store
         if store.exists():
             entry["avr"] = avr_case(store, a.frames)
         else:
@@ -213,7 +233,8 @@ def main() -> None:
                        "VTK lines frame ms", "lines build s", "lines first frame s", "VTK tubes frame ms",
                        "tubes build s", "tubes peak RSS MiB", "load 1 min"], md)
     C.write_results(a.out_name, {"machine": mach, "vtk_backend": backend, "image": [512, 512],
-                                 "tube_sides": a.tube_sides, "tube_max": a.tube_max, "results": rows}, text)
+                                 "tube_sides": a.tube_sides, "tube_max": a.tube_max, "results": rows,
+                                 "left_out": left_out}, text)
     print(text)
 
 

@@ -22,6 +22,7 @@ then ``avrcl preprocess s.npy --scene spirals --workers 2 -o s1m.avr`` (and like
 dark-current). Writes ``results/render_load.json`` and ``.md``::
 
     python benchmarks/bench_render_load.py STORE... [--repeats 5] [--warm 3] [--before 72ce41b]
+    python benchmarks/bench_render_load.py --smoke     # makes a 2000-segment store; no STORE needed
 """
 
 from __future__ import annotations
@@ -70,14 +71,19 @@ def main() -> None:
     ap.add_argument("--out-name", default="render_load")
     ap.add_argument("--child", metavar="STORE", help=argparse.SUPPRESS)
     ap.add_argument("--child-no-verify", action="store_true", help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    import _common as C  # after PYTHONPATH: its tree is appended last, so a child's --before tree wins
+
+    a = C.parse_args(ap, {"repeats": 1, "warm": 1})
     if a.child:
         child(a.child, a.warm, not a.child_no_verify)
         return
+    if C.SMOKE and not a.stores:
+        from bench_job import one, store_path
+
+        one(2000, 1, "1GiB")
+        a.stores = [store_path(2000)]
     if not a.stores:
         ap.error("name at least one store")
-
-    import _common as C
 
     mach = C.machine()
     with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:

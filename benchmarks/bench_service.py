@@ -44,6 +44,7 @@ every wait is bounded and every process started here is killed (its process grou
 in a ``finally``. Writes ``results/service.json`` and ``.md``.
 
     python benchmarks/bench_service.py [--repeats 3] [--budget 170] [--executors local dask]
+    python benchmarks/bench_service.py --smoke     # 2000 segments, one repeat (cold PoCL cache: ~1-2 min)
 """
 
 from __future__ import annotations
@@ -336,12 +337,16 @@ def main() -> None:
                     help="seconds: no repeat is started that would end past this (by the last one's length)")
     ap.add_argument("--executors", nargs="+", default=["local", "dask"], choices=["local", "dask"])
     ap.add_argument("--out-name", default="service")
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"segments": 2000, "repeats": 1, "budget": 60.0})
     t_start = time.perf_counter()
     mach = C.machine()
     root = C.SCRATCH / "service"
     data = root / "data"
     cache = root / "pocl-cache"
+    if C.SMOKE and os.environ.get("POCL_CACHE_DIR"):
+        # a smoke run's scratch is new each time: keep its kernel caches beside the caller's,
+        # so only the first smoke run compiles
+        cache = Path(os.environ["POCL_CACHE_DIR"]) / "bench-service-smoke"
     data.mkdir(parents=True, exist_ok=True)
     src = C.dataset("spirals", a.segments)  # avrcl generate spirals -n N --seed 1
     inp = data / src.name

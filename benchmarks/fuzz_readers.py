@@ -16,6 +16,9 @@ next. Output: ``results/fuzz.json`` (per target: executions, libFuzzer's coverag
 feature counts, corpus size, findings with a base64 example) and ``results/fuzz.md``.
 
     .venv/bin/python benchmarks/fuzz_readers.py --seconds 60    # ~2 min for both targets
+    .venv/bin/python benchmarks/fuzz_readers.py --smoke         # 2 s a target
+
+Without atheris (the ``fuzz`` extra) it writes a JSON saying so and exits 0.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from typing import Any
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+import _common as C  # noqa: E402
 from _common import ROOT, loadavg, machine, md_table, write_results  # noqa: E402
 
 TARGETS = ("npy", "npz")
@@ -214,11 +218,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--child", choices=TARGETS, help=argparse.SUPPRESS)
     p.add_argument("--findings", type=Path, help=argparse.SUPPRESS)
     p.add_argument("--corpus", type=Path, help=argparse.SUPPRESS)
-    a = p.parse_args(argv)
+    a = C.parse_args(p, {"seconds": 2}, argv)
     if a.child:
         child(a.child, a.seconds, a.per_input_timeout, a.alloc_every, a.findings, a.corpus)
         return 0
-    import atheris
+    try:
+        import atheris
+    except ImportError as exc:
+        why = C.skipped("fuzzing (every target)", f"atheris is not installed ({exc}); pip install atheris")
+        write_results("fuzz", {"machine": machine(opencl=False), "targets": {}, "left_out": [why]},
+                      "# Fuzzing the native readers (atheris)\n\nLeft out: atheris is not installed.\n")
+        return 0
 
     load0 = loadavg()
     results = {t: run_target(t, a.seconds, a.per_input_timeout, a.alloc_every) for t in a.targets}

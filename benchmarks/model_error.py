@@ -23,6 +23,7 @@ stdout gets a Markdown table varying one knob at a time around the default
 (order 8, k = 3, tol 1e-3, lstsq). About a minute on one core:
 
     .venv/bin/python benchmarks/model_error.py [--plot docs/img/model_error.png]
+    .venv/bin/python benchmarks/model_error.py --smoke    # 100 views, orders 2 and 4, k 2 and 3
 """
 
 from __future__ import annotations
@@ -31,14 +32,13 @@ import argparse
 import itertools
 import json
 import platform
-import sys
 import time
 from pathlib import Path
 
+import _common as C  # puts the repository on sys.path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
 
 from avrcl import sh as shm  # noqa: E402
 from avrcl.funk_hecke import funk_hecke_voxel  # noqa: E402
@@ -273,10 +273,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--views", type=int, default=2000)
     ap.add_argument("--seed", type=int, default=20040)
-    ap.add_argument("--out", type=Path, default=HERE / "results" / "model_error.json")
+    ap.add_argument("--out", type=Path, default=None, help="the JSON (default: model_error.json under --out-dir)")
     ap.add_argument("--plot", type=Path, default=None)
-    args = ap.parse_args()
+    args = C.parse_args(ap, {"views": 100})
+    global ORDERS, SUBDIVISIONS
+    if C.SMOKE:  # the cross product's size, not only the views, sets the time
+        ORDERS, SUBDIVISIONS = (2, 4), (2, 3)
+        DEFAULT.update(order=4)
     res = run(args.views, args.seed)
+    args.out = args.out or C.OUT / "model_error.json"
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=1) + "\n")
     print(markdown(res))

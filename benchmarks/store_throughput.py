@@ -1,6 +1,6 @@
 """Store throughput on a synthetic 256^3 grid (512 blocks of 32^3).
 
-Usage: python benchmarks/store_throughput.py [DIR] [--occupancy 0.125] [--keep 12] [--repeats 3]
+Usage: python benchmarks/store_throughput.py [DIR] [--occupancy 0.125] [--keep 12] [--repeats 3] [--smoke]
 Each block: occupancy * 32^3 non-empty voxels, 3 channels, SH order 8 (81 coefficients),
 ``keep`` kept coefficients per (voxel, channel) on average. Reads are warm-cache (the
 files were just written), since dropping the page cache needs root. Each precision is
@@ -92,7 +92,7 @@ def main() -> None:
     ap.add_argument("--occupancy", type=float, default=0.125)
     ap.add_argument("--keep", type=int, default=12)
     ap.add_argument("--repeats", type=int, default=3)
-    a = ap.parse_args()
+    a = C.parse_args(ap, {"repeats": 1, "keep": 2, "occupancy": 0.01})
     mach = C.machine(opencl=False)
     base = Path(a.dir or tempfile.mkdtemp(prefix="avrcl-bench-"))
     out, md = [], []

@@ -20,9 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 RESULTS = BENCH / "results"
 SCRIPTS = sorted(p.name for p in BENCH.glob("*.py") if not p.name.startswith("_"))
-#: Smoke runs that took over ~20 s here (2 shared cores, warm kernel cache).
-SLOW = {"bench_before_after.py", "bench_job.py", "bench_partition.py", "bench_partition_variants.py",
-        "bench_render.py", "bench_render_load.py", "bench_service.py", "fuzz_readers.py", "load_service.py"}  # fmt: skip
+#: Smoke runs over ~20 s here (2 cores shared with other work, warm kernel cache):
+#: whole jobs through process pools and services, and offscreen VTK.
+SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_job.py", "bench_render.py",
+        "bench_service.py", "load_service.py"}  # fmt: skip
 
 pytestmark = pytest.mark.opencl
 
