@@ -37,6 +37,12 @@ Inputs: :meth:`LightKernel.run` packs host arrays in numpy (:meth:`LightKernel.p
 reference path); :meth:`LightKernel.run_device` packs the clipper's device output with
 ``kernels/pack.cl`` instead, so the pieces stay on the device.
 
+Sums over a voxel's segments are compensated (Kahan within blocks of 64 and over the
+blocks, ``kernels/light.cl``): each channel is within a few ulp of the sum of its
+terms whatever the segment count (10^7 identical segments: 6e-8 in float32), which
+needs IEEE evaluation order, so :attr:`LightKernel.build_options` never holds
+fast-math options.
+
 Degenerate cases follow the reference: ``|V_p| <= 64 ulp(1)`` of the kernel's float
 type is end-on (area 0), ``|L_p| <= 64 ulp(1)`` is a light along the axis (no light).
 """
