@@ -20,10 +20,10 @@ ROOT = Path(__file__).resolve().parents[1]
 BENCH = ROOT / "benchmarks"
 RESULTS = BENCH / "results"
 SCRIPTS = sorted(p.name for p in BENCH.glob("*.py") if not p.name.startswith("_"))
-#: Smoke runs over ~20 s here (2 cores shared with other work, warm kernel cache):
-#: whole jobs through process pools and services, and offscreen VTK.
-SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_job.py", "bench_render.py",
-        "bench_service.py", "load_service.py"}  # fmt: skip
+#: Smoke runs that took over ~20 s here, or near it with the 2 cores busy (a whole
+#: suite run: bench_service 50 s; evaluation_modes and render 30 s under load 8).
+SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_render.py", "bench_service.py",
+        "load_service.py", "store_throughput.py"}  # fmt: skip
 
 pytestmark = pytest.mark.opencl
 
