@@ -15,10 +15,12 @@ upload, read-back). Writes ``results/light.json`` and ``light.md``: median, min,
 repeats, ratio kernel/C (>= 0.8 is the target), the C/kernel agreement, machine and
 device. About a minute on two cores; run with ``python benchmarks/bench_light.py``.
 
-``--before COMMIT``: also the kernel alone with that commit's avrcl (``git archive``)
-against this tree's, in child processes taking turns (``--rounds`` pairs, the order
-swapped every round), so both saw the same load: the cost of a kernel change (the
-compensated sums) as the ratio after/before per round, median and spread.
+``--before COMMIT``: also the kernel alone as ``kernels/light.cl`` (and ``avrmath.cl``) of
+that commit, built in this process with this tree's build options and launched on the
+same device buffers and arguments (so its signature must be today's), the two kernels
+taking turns launch by launch (``--pairs``), so that both see the same load: the cost
+of a kernel change (the compensated sums) as the ratio after/before of each pair,
+median and spread.
 ``--smoke``: tiny sizes, a few seconds (C loop included, 256-bit only).
 """
 
@@ -152,44 +154,56 @@ def inputs(args: argparse.Namespace) -> dict[str, dict[str, np.ndarray]]:
     return {name: make_input(rng, args.voxels, args.per_voxel, len(scene.materials)) for name, scene in SCENES.items()}
 
 
-def kernel_only(args: argparse.Namespace) -> None:
-    """Child of ``--before``: median kernel-alone rate per configuration, one JSON line."""
-    rt = get_runtime()
-    samples = octahedron_samples(args.subdivisions)
-    data = inputs(args)
-    out = {}
+def _launch(lk: LightKernel, kernel: Any, consts: tuple[Any, ...], nvox: int, bufs: tuple[Any, ...]) -> float:
+    """One launch of ``kernel`` (light.cl's signature) with ``lk``'s geometry; device seconds."""
+    import pyopencl as cl
+
+    off, seg, mat, out = bufs
+    views, world, eye, rgb, mats, tables, last, scale, inv_cov = consts
+    kernel.set_args(np.uint32(nvox), np.uint32(lk.nchunks), off, seg, mat, views, world, eye, rgb, mats, tables,
+                    np.int32(last), scale, inv_cov, out)  # fmt: skip
+    l0 = lk.local_size()
+    ev = cl.enqueue_nd_range_kernel(lk.rt.queue, kernel, (-(-lk.nchunks // l0) * l0, nvox), (l0, 1))
+    ev.wait()
+    return (ev.profile.end - ev.profile.start) * 1e-9
+
+
+def before_after(args: argparse.Namespace, rt: Any, samples: Any, data_by_scene: dict) -> dict[str, Any]:
+    """This tree's kernel against ``args.before``'s light.cl, alternating launches."""
+    import pyopencl as cl
+
+    from avrcl.ocl import build
+
+    def source(name: str) -> str:
+        return subprocess.run(["git", "-C", str(C.ROOT), "show", f"{args.before}:kernels/{name}"], check=True,
+                              capture_output=True, text=True).stdout  # fmt: skip
+
+    old_src = "\n".join(f'#line 1 "{n}"\n' + source(n) for n in ("avrmath.cl", "light.cl"))
+    out: dict[str, Any] = {}
     for name, scene, dtype, vw in configs(rt, args):
+        data = data_by_scene[name]
         lk = LightKernel(rt, scene, samples, 0.05, vector_width=vw, dtype=dtype)
-        evals = len(data[name]["tangents"]) * len(samples)
-        out[f"{name} {dtype} vw{vw}"] = stats(kernel_seconds(lk, data[name], args.repeats), evals)["median"]
-    print(json.dumps(out), flush=True)
-
-
-def before_after(args: argparse.Namespace) -> dict[str, Any]:
-    """This tree's kernel against ``args.before``'s, in child processes taking turns."""
-    child = [C.PYTHON, str(Path(__file__).resolve()), "--kernel-only", "--voxels", str(args.voxels),
-             "--per-voxel", str(args.per_voxel), "--subdivisions", str(args.subdivisions), "--repeats", str(args.repeats)]  # fmt: skip
-    env_after = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    rates: dict[str, dict[str, list[float]]] = {"before": {}, "after": {}}
-    ratios: dict[str, list[float]] = {}
-    with tempfile.TemporaryDirectory(prefix="light-before-") as tmp:
-        old = C.extract_commit(args.before, Path(tmp))
-        env_before = env_after | {"PYTHONPATH": str(old)}
-        for r in range(args.rounds):
-            order = ("before", "after") if r % 2 == 0 else ("after", "before")
-            got = {}
-            for side in order:
-                run = subprocess.run(child, env=env_before if side == "before" else env_after, cwd=tmp,
-                                     check=True, capture_output=True, text=True)  # fmt: skip
-                got[side] = json.loads(run.stdout.strip().splitlines()[-1])
-                for key, v in got[side].items():
-                    rates[side].setdefault(key, []).append(v)
-            for key in got["after"]:
-                ratios.setdefault(key, []).append(got["after"][key] / got["before"][key])
-            print(f"round {r + 1}/{args.rounds}: " + json.dumps({k: round(v[-1], 3) for k, v in ratios.items()}), flush=True)
-    return {"before": args.before, "rounds": args.rounds, "unit": "evaluations per second, kernel alone",
-            "configs": {key: {"before": C.stats(rates["before"][key]), "after": C.stats(rates["after"][key]),
-                              "ratio_after_over_before": C.stats(v)} for key, v in ratios.items()}}  # fmt: skip
+        old = cl.Kernel(build(rt, old_src, lk.build_options).program, "light_voxels")
+        k = lk.constant_inputs()
+        mf = cl.mem_flags
+        consts = (*(cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=np.ascontiguousarray(k[n]))
+                    if np.asarray(k[n]).nbytes else cl.Buffer(rt.context, mf.READ_ONLY, 16)
+                    for n in ("views", "world", "eye", "rgb", "materials", "tables")),
+                  k["table_last"], k["table_scale"], k["inv_coverage"])  # fmt: skip
+        bufs = device_inputs(lk, data)
+        nvox = len(data["offsets"]) - 1
+        evals = len(data["tangents"]) * len(samples)
+        _launch(lk, old, consts, nvox, bufs)  # warm-up
+        secs: dict[str, list[float]] = {"before": [], "after": []}
+        for i in range(args.pairs):  # the order swapped every pair
+            for side in (("before", "after") if i % 2 == 0 else ("after", "before")):
+                secs[side].append(_launch(lk, old if side == "before" else lk.kernel, consts, nvox, bufs))
+        ratios = [b / a for a, b in zip(secs["after"], secs["before"], strict=True)]  # rate after / rate before
+        out[f"{name} {dtype} vw{vw}"] = {"before": stats(secs["before"], evals), "after": stats(secs["after"], evals),
+                                         "ratio_after_over_before": C.stats(ratios)}  # fmt: skip
+        print(f"{name} {dtype} vw{vw}: after/before {C.stats(ratios)}", flush=True)
+    return {"before": args.before, "pairs": args.pairs, "unit": "evaluations per second, kernel alone",
+            "configs": out}
 
 
 def main() -> None:
@@ -199,14 +213,10 @@ def main() -> None:
     ap.add_argument("--subdivisions", type=int, default=3, help="octahedron k: 8 * 4**k view samples")
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--c-widths", type=int, nargs="+", default=[256, 512], help="gcc -mprefer-vector-width values")
-    ap.add_argument("--before", metavar="COMMIT", help="also time the kernel of this commit, alternating")
-    ap.add_argument("--rounds", type=int, default=6, help="with --before: child-process pairs")
-    ap.add_argument("--kernel-only", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--before", metavar="COMMIT", help="also time the light.cl of this commit, alternating")
+    ap.add_argument("--pairs", type=int, default=21, help="with --before: launches of each kernel, taking turns")
     args = C.parse_args(ap, {"voxels": 16, "per_voxel": 8, "subdivisions": 1, "repeats": 2, "c_widths": [256],
-                             "rounds": 2})  # fmt: skip
-    if args.kernel_only:
-        kernel_only(args)
-        return
+                             "pairs": 3})  # fmt: skip
 
     mach = C.machine()
     rt = get_runtime()
@@ -279,8 +289,8 @@ def main() -> None:
     md = C.md_table(["scene", "dtype", "kernel vw8 (M/s)", "kernel vw16 (M/s)", "C best (M/s)", "kernel / C",
                      "max rel diff"], rows)  # fmt: skip
     if args.before:
-        report["before_after"] = ba = before_after(args)
-        md += f"\n\nKernel alone, this tree / {args.before} ({args.rounds} alternating rounds):\n\n" + C.md_table(
+        report["before_after"] = ba = before_after(args, rt, samples, data_by_scene)
+        md += f"\n\nKernel alone, this tree / {args.before}'s light.cl ({args.pairs} alternating launches each):\n\n" + C.md_table(
             ["config", "before (M/s)", "after (M/s)", "after / before median", "min", "max"],
             [[k, v["before"]["median"] / 1e6, v["after"]["median"] / 1e6, v["ratio_after_over_before"]["median"],
               v["ratio_after_over_before"]["min"], v["ratio_after_over_before"]["max"]] for k, v in ba["configs"].items()])  # fmt: skip
