@@ -38,17 +38,18 @@ from avrcl.sphere import hemisphere, octahedron_samples
 H = 0.01
 
 
-def scenes(order: int) -> dict[str, Scene]:
+def scenes(order: int, subdivisions: int | None = None) -> dict[str, Scene]:
+    sh_settings = SHSettings(order=order) if subdivisions is None else SHSettings(order=order, subdivisions=subdivisions)
     return {
         "head_grey": Scene(
             materials=(Material((0.1,) * 3, (0.8,) * 3, (0.0,) * 3, 16.0),),
             lights=(Light.ambient_light((0.2,) * 3), Light.headlight()),
-            sh=SHSettings(order=order),
+            sh=sh_settings,
         ),
         "head_rgb_spec": Scene(
             materials=(Material((0.1, 0.2, 0.3), (0.8, 0.5, 0.2), (0.5, 0.5, 0.9), 16.0),),
             lights=(Light.ambient_light((0.2, 0.2, 0.2)), Light.headlight((1.0, 0.9, 0.8))),
-            sh=SHSettings(order=order),
+            sh=sh_settings,
         ),
     }
 
@@ -106,6 +107,9 @@ def main() -> None:
     ap.add_argument("--order", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--check-voxels", type=int, default=24, help="voxels whose error is measured")
+    ap.add_argument("--subdivisions", type=int, default=None,
+                    help="the sampled path's octahedron k (default: the scene default, SHSettings)")
+    ap.add_argument("--out-name", default="funk_hecke", help="results/<name>.json")
     args = C.parse_args(ap, {"voxels": 64, "per_voxel": 8, "order": 4, "repeats": 2, "check_voxels": 4})
 
     mach = C.machine()
@@ -126,7 +130,7 @@ def main() -> None:
         "sampled_baseline": "avrcl.light_kernel.LightKernel + projection matmul (as avrcl.pipeline.Voxelizer)",
         "scenes": {},
     }  # fmt: skip
-    for name, scene in scenes(args.order).items():
+    for name, scene in scenes(args.order, args.subdivisions).items():
         fh = FunkHeckeKernel(rt, scene, H)
         kts: list[float] = []
 
@@ -167,7 +171,7 @@ def main() -> None:
              max(s["sampled"]["rel_rms_error"]["max"])] for name, s in result["scenes"].items()]  # fmt: skip
     md = C.md_table(["scene", "FH run (M seg/s)", "FH kernel (M seg/s)", "sampled run (M seg/s)", "speed-up",
                      "FH max rel RMS err", "sampled max rel RMS err"], rows)  # fmt: skip
-    C.write_results("funk_hecke", result, md)
+    C.write_results(args.out_name, result, md)
 
 
 if __name__ == "__main__":
