@@ -49,3 +49,65 @@ def test_smoke(script, tmp_path):
     written = [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix in (".json", ".md")]
     assert written, f"{script} --smoke wrote no results under --out-dir:\n{run.stderr[-2000:]}"
     assert _results_state() == before, f"{script} --smoke changed benchmarks/results/"
+
+
+# ------------------------------------------- the public accessors the benchmarks use
+
+
+def test_bin_kernel_gather_switch_and_kernel_seconds(rt):
+    """BinKernel(gather=) forces either threshold search (same keys); last_kernel_seconds
+    is the kernel's profiled time of the last keys() call."""
+    import numpy as np
+
+    from avrcl.bin_kernel import BinKernel
+    from avrcl.grid import Grid
+    from avrcl.hostmem import aligned_empty
+    from avrcl.segments import SEGMENT_DTYPE, make_segments
+
+    rng = np.random.default_rng(3)
+    lo, hi = np.zeros(3), np.ones(3)
+    grid = Grid.from_bounds(lo, hi, 64, 16)
+    p0 = rng.uniform(0, 1, (1000, 3))
+    recs = aligned_empty(1000, SEGMENT_DTYPE)
+    recs[:] = make_segments(p0, np.clip(p0 + rng.normal(0, 0.02, (1000, 3)), 0, 1), 0.01)
+    count, gather = BinKernel(grid, lo, hi, gather=False), BinKernel(grid, lo, hi, gather=True)
+    assert (count.gather, gather.gather) == (False, True)
+    assert count.last_kernel_seconds is None
+    keys = [[k.copy() for k in b.keys(recs)] for b in (count, gather)]
+    np.testing.assert_array_equal(keys[0][0], keys[1][0])
+    np.testing.assert_array_equal(keys[0][1], keys[1][1])
+    assert count.last_kernel_seconds > 0 and len(count.constant_args) == 5
+
+
+def test_clipper_step_timings_change_nothing(rt):
+    """clip_device(timings=) records each step and returns the same pieces."""
+    import numpy as np
+
+    from avrcl.clip import Clipper
+    from avrcl.segments import make_segments
+
+    grid = {"origin": (0.0, 0.0, 0.0), "voxel_size": 0.1, "dims": (8, 8, 8), "block_size": 8}
+    rng = np.random.default_rng(4)
+    p0 = rng.uniform(0, 0.8, (500, 3))
+    seg = make_segments(p0, np.clip(p0 + rng.normal(0, 0.1, (500, 3)), 0, 0.8), 0.01)
+    c = Clipper(rt, grid)
+    plain = c.clip(seg, (0, 0, 0))
+    timings: dict[str, float] = {}
+    timed = c.clip_device(seg, (0, 0, 0), timings=timings).get()
+    assert set(timings) == {"upload", "build_lists", "sort", "gather_heads"} and min(timings.values()) >= 0
+    for f in ("piece_voxel", "lengths", "tangents", "radii", "segments", "voxel_ids", "voxel_offsets"):
+        np.testing.assert_array_equal(getattr(plain, f), getattr(timed, f))
+
+
+def test_funk_hecke_last_kernel_seconds(rt):
+    import numpy as np
+
+    from avrcl.fh_kernel import FunkHeckeKernel
+    from avrcl.scene import Light, Material, Scene
+
+    scene = Scene(materials=(Material((0.1,) * 3, (0.8,) * 3, (0.0,) * 3, 16.0),), lights=(Light.headlight(),))
+    fh = FunkHeckeKernel(rt, scene, 0.01)
+    assert fh.last_kernel_seconds is None
+    t = np.tile([[0.0, 0.6, 0.8]], (10, 1))
+    fh.run([0, 10], t, np.full(10, 0.005), np.full(10, 1e-4), np.zeros(10, int))
+    assert fh.last_kernel_seconds > 0

@@ -453,3 +453,18 @@ def test_build_keeps_ieee_order(rt):
     banned = ("-cl-fast-relaxed-math", "-cl-unsafe-math-optimizations", "-cl-finite-math-only",
               "-cl-mad-enable", "-cl-no-signed-zeros", "-ffast-math")  # fmt: skip
     assert lk.build_options and not [o for o in lk.build_options if o in banned]
+
+
+def test_constant_inputs_are_the_uploaded_ones(rt):
+    """LightKernel.constant_inputs (what benchmarks/bench_light.py hands the C loop): the
+    padded views in the kernel's type, 1 / (1.5 h^2), one row per material; copies."""
+    scene = SCENES["rgb_head_sun"]
+    views = octahedron_samples(1).directions
+    lk = LightKernel(rt, scene, views, 0.05, vector_width=16, dtype="float32")
+    k = lk.constant_inputs()
+    assert k["views"].dtype == np.float32 and k["views"].shape == (3, lk.nsp)
+    np.testing.assert_array_equal(k["views"][:, : lk.nsamples], lk.directions.T.astype(np.float32))
+    assert k["inv_coverage"] == np.float32(1.0 / (1.5 * 0.05**2))
+    assert k["materials"].shape[0] == len(scene.materials) and k["world"].shape == (1, 4)
+    k["views"][:] = 0
+    assert lk.constant_inputs()["views"].any()
