@@ -37,6 +37,12 @@ Inputs: :meth:`LightKernel.run` packs host arrays in numpy (:meth:`LightKernel.p
 reference path); :meth:`LightKernel.run_device` packs the clipper's device output with
 ``kernels/pack.cl`` instead, so the pieces stay on the device.
 
+Sums over a voxel's segments are compensated (Kahan within blocks of 64 and over the
+blocks, ``kernels/light.cl``): each channel is within a few ulp of the sum of its
+terms whatever the segment count (10^7 identical segments: 6e-8 in float32), which
+needs IEEE evaluation order, so :attr:`LightKernel.build_options` never holds
+fast-math options.
+
 Degenerate cases follow the reference: ``|V_p| <= 64 ulp(1)`` of the kernel's float
 type is end-on (area 0), ``|L_p| <= 64 ulp(1)`` is a light along the axis (no light).
 """
@@ -51,7 +57,7 @@ import numpy as np
 
 from .errors import KernelBuildError
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
-from .ocl import BufferPool, Runtime, build_kernels, work_group_size
+from .ocl import BufferPool, Runtime, build, build_options, load_source, work_group_size
 from .scene import Scene, features, light_directions
 
 if TYPE_CHECKING:
@@ -73,8 +79,6 @@ def pack_program(rt: Runtime, fp64: bool, pack_fp64: bool) -> object:
     """``kernels/pack.cl`` built for output type float64 (``fp64``) or float32, normalising
     tangents in double (``pack_fp64``) or float; built once per process and options."""
     import pyopencl as cl
-
-    from .ocl import build, build_options, load_source
 
     if fp64 and not pack_fp64:
         raise ValueError("float64 outputs are packed in double")
@@ -203,7 +207,9 @@ class LightKernel:
             AVR_HEADLIGHT_ONLY=int(not self.layout.world and not self.layout.eye),
         )
         self.defines = defines
-        self.built = build_kernels(rt, _SOURCES, defines, fp64=self.fp64)
+        #: The kernel's build options: never fast-math, its compensated sums need IEEE order.
+        self.build_options = build_options(defines, fp64=self.fp64)
+        self.built = build(rt, load_source(*_SOURCES), self.build_options)
         self.kernel = cl.Kernel(self.built.program, "light_voxels")
         self._wg_override = work_group
         self.max_work_group = work_group_size(self.kernel, rt, work_group)
@@ -268,16 +274,31 @@ class LightKernel:
                 mats[i, 11] = row_of[m.shininess] * size
                 # the headlight's F(-pi/2, pi/2), from the same table as the reference
                 mats[i, 12] = 0.5 * float(specular_table(m.shininess, size, "linear").integral(-0.5 * math.pi, 0.5 * math.pi))
+        self._host_constants = {"views": views, "world": world, "eye": eye, "rgb": rgb,
+                                "materials": mats.astype(real), "tables": tables.astype(real)}  # fmt: skip
         self._views = self._const(views)
         self._world = self._const(world)
         self._eye = self._const(eye)
         self._rgb = self._const(rgb)
-        self._mats = self._const(mats.astype(real))
-        self._tables = self._const(tables.astype(real))
+        self._mats = self._const(self._host_constants["materials"])
+        self._tables = self._const(self._host_constants["tables"])
         self._table_last = np.int32(size - 2)
         self._table_scale = real.type((size - 1) / (2.0 * math.pi))
         self._inv_cov = real.type(1.0 / (1.5 * self.h**2))
         assert MAX_SEGMENT_COVERAGE == 1.0 - 2.0**-24  # the constant compiled into light.cl
+
+    def constant_inputs(self) -> dict[str, object]:
+        """Copies of the constant inputs as uploaded, in the kernel's float type: ``views``
+        (3, nsp) unit view directions (world), ``world`` (n_world, 4) light directions,
+        ``eye`` (n_eye, 3, nsp) eye-light directions per sample, ``rgb``
+        (n_world + n_eye + 1, 4) colours (the last: the headlights' sum), ``materials``
+        (n_materials, MAT_STRIDE), ``tables`` (n_tables, size, 2) specular tables,
+        ``table_last`` and ``table_scale`` (nodes per radian), ``inv_coverage``
+        (1 / (1.5 h^2), world units^-2). For feeding the same arithmetic to another
+        implementation (``benchmarks/c/light_baseline.c``)."""
+        out: dict[str, object] = {k: v.copy() for k, v in self._host_constants.items()}
+        out.update(table_last=int(self._table_last), table_scale=self._table_scale, inv_coverage=self._inv_cov)
+        return out
 
     # -------------------------------------------------------------------- buffers
 
