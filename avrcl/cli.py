@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -41,25 +42,41 @@ def _devices_args(p: argparse.ArgumentParser) -> None:
 @command("devices", "list OpenCL platforms and devices")(_devices_args)
 def _devices(args: argparse.Namespace) -> int:
     from .errors import OpenCLUnavailable
-    from .ocl import list_devices, select_device
+    from .ocl import can_build, list_devices, select_device
     from .ocl.device import NO_PLATFORM_FIX
 
     found = list_devices()
     if not found:
         print(NO_PLATFORM_FIX, file=sys.stderr)
         return 3
+    verdicts = [can_build(info, d) for info, d in found]
     try:
         chosen, _ = select_device(args.device)
     except OpenCLUnavailable as exc:
-        print(exc, file=sys.stderr)
+        chosen, failure = None, exc  # the list still shows why each device was refused
+    rows = [dict(info.as_dict(), selected=(info == chosen), can_build=v.ok, build_problem=v.cause or None)
+            for (info, _), v in zip(found, verdicts, strict=True)]
+    if chosen is None:
+        if args.json:
+            print(json.dumps({"devices": rows, "build": None, "error": str(failure)}, indent=2))
+        else:
+            _print_devices(rows)
+        print(f"avrcl devices: error: {failure}", file=sys.stderr)
         return 3
-    rows = [dict(info.as_dict(), selected=(info == chosen)) for info, _ in found]
     build_report = None
     if args.compile:
         build_report = _compile_report(args.device)
     if args.json:
         print(json.dumps({"devices": rows, "build": build_report}, indent=2))
         return 0
+    _print_devices(rows)
+    if build_report:
+        for b in build_report:
+            print(f"build {b['kernel']}: {b['seconds']:.3f} s, {b['how']}")
+    return 0
+
+
+def _print_devices(rows: list[dict]) -> None:
     for r in rows:
         mark = "*" if r["selected"] else " "
         print(f"{mark} [{r['platform_index']}:{r['device_index']}] {r['platform']} | {r['platform_version']}")
@@ -67,11 +84,8 @@ def _devices(args: argparse.Namespace) -> int:
         print(f"      fp64: {'yes' if r['fp64'] else 'no'}  compute units: {r['compute_units']}  "
               f"max work-group size: {r['max_work_group_size']}  "
               f"global memory: {r['global_mem_bytes'] / 2**30:.1f} GiB")
+        print(f"      builds kernels: {'yes' if r['can_build'] else 'no (' + str(r['build_problem']) + ')'}")
     print("(* = selected; choose with --device PLATFORM[:DEVICE] or AVRCL_DEVICE)")
-    if build_report:
-        for b in build_report:
-            print(f"build {b['kernel']}: {b['seconds']:.3f} s, {b['how']}")
-    return 0
 
 
 def _compile_report(spec: str | None) -> list[dict[str, object]]:
@@ -98,25 +112,56 @@ def _info(args: argparse.Namespace) -> int:
     return info_command(args)
 
 
+DEVICE_HELP = ("OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: $AVRCL_DEVICE, else the "
+               "newest PoCL CPU device)")
+
+#: Sub-commands that run OpenCL: they take ``--device`` after their name too, and say
+#: when a first run compiles kernels.
+DEVICE_COMMANDS = frozenset({"devices", "preprocess", "render", "reference", "tradeoff"})
+
+#: Exit status after stdout's reader went away (``avrcl info | head``): 128 + SIGPIPE,
+#: what the shell reports for a tool the signal ended.
+EXIT_BROKEN_PIPE = 141
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="avrcl",
         description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
     )
     parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
-    parser.add_argument("--device", default=None,
-                        help="OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: "
-                             "$AVRCL_DEVICE, else the newest PoCL CPU device)")
+    parser.add_argument("--device", default=None, help=DEVICE_HELP)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, help_, configure, handler in _COMMANDS:
         p = sub.add_parser(name, help=help_, description=help_)
         configure(p)
+        if name in DEVICE_COMMANDS:
+            # SUPPRESS: when not given here, the global option's value (before the
+            # sub-command) stands.
+            p.add_argument("--device", default=argparse.SUPPRESS, help=DEVICE_HELP)
         p.set_defaults(handler=handler)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The ``avrcl`` console script: the exit status (argparse's ``--help``, ``--version``
+    and usage errors raise SystemExit, as ever)."""
+    try:
+        try:
+            return _main(argv)
+        finally:
+            sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+    except BrokenPipeError:
+        # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
+        # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
+        # the flush at exit does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv: Sequence[str] | None) -> int:
     from .errors import AvrclError
 
     parser = build_parser()
@@ -130,12 +175,27 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     t0 = time.perf_counter()
     try:
-        return int(args.handler(args) or 0)
+        with _build_notice(args.command):
+            return int(args.handler(args) or 0)
     except AvrclError as exc:
         print(f"avrcl {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print(f"avrcl {args.command}: interrupted", file=sys.stderr)
+        return 130
     finally:
         logging.getLogger(__name__).info("%s took %.2f s", args.command, time.perf_counter() - t0)
+
+
+def _build_notice(command: str):
+    """Say when a device command compiles kernels (:data:`avrcl.progress.NOTICE`)."""
+    from contextlib import nullcontext
+
+    if command not in DEVICE_COMMANDS:
+        return nullcontext()
+    from .progress import NOTICE
+
+    return NOTICE.listening()
 
 
 # ------------------------------------------------------------------------------------
@@ -186,23 +246,30 @@ def _preprocess_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--workers", type=int, help="worker processes (default 2)")
     p.add_argument("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
     p.add_argument("--json", action="store_true", help="print the job report as JSON")
+    p.add_argument("--force", action="store_true",
+                   help="replace an existing store made with other settings or inputs (an avrcl store only)")
+    p.add_argument("--keep-parts", action="store_true",
+                   help="keep the partition folder (STORE.avr.parts) after success")
+    p.epilog = ("The partition folder: the inputs are first split into one file of segments per block in "
+                "a working folder beside the output, STORE.avr.parts (the job file's workdir), about as large "
+                "as the inputs. It is removed once the store is complete, unless --keep-parts; after a "
+                "failure it stays, so that a rerun resumes without reading the inputs again. An existing "
+                "store made with the same settings and inputs is resumed (or left as it is when complete); "
+                "one made otherwise is refused, naming the differences, unless --force.")
 
 
 def job_from_args(args: argparse.Namespace):
     """A JobSpec from a job file and/or flags (flags win)."""
-    import tomllib
     from pathlib import Path
 
     from .errors import SceneError
-    from .jobfile import job_from_dict, light_from_text
+    from .jobfile import flag_table, job_from_dict, light_from_text, read_job_table
 
     base = Path(".")
     d: dict = {}
+    where = args.job or "command line"
     if args.job:
-        try:
-            d = tomllib.loads(Path(args.job).read_text())
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise SceneError(f"{args.job}: {exc}") from exc
+        d = read_job_table(args.job)
         base = Path(args.job).parent
     if args.inputs:
         items = []
@@ -216,16 +283,16 @@ def job_from_args(args: argparse.Namespace):
             items.append(item)
         d["inputs"] = items
         base = Path(".")
-    job = d.setdefault("job", {})
+    job = flag_table(d, "job", where)
     if args.output:
         job["output"] = args.output
-    grid = d.setdefault("grid", {})
+    grid = flag_table(d, "grid", where)
     for flag, key in (("resolution", "resolution"), ("block_size", "block_size")):
         if getattr(args, flag) is not None:
             grid[key] = getattr(args, flag)
     if args.bounds:
         grid["bounds"] = [args.bounds[:3], args.bounds[3:]]
-    scene = d.setdefault("scene", {})
+    scene = flag_table(d, "scene", where)
     if args.preset:
         scene["preset"] = args.preset
     if args.light:
@@ -233,11 +300,11 @@ def job_from_args(args: argparse.Namespace):
     for flag, key in (("precision", "precision"), ("kernel_dtype", "kernel_dtype")):
         if getattr(args, flag):
             scene[key] = getattr(args, flag)
-    sh = d.setdefault("sh", {})
+    sh = flag_table(d, "sh", where)
     for flag in ("order", "subdivisions", "tolerance", "max_coeffs", "fit", "method"):
         if getattr(args, flag) is not None:
             sh[flag] = getattr(args, flag)
-    res = d.setdefault("resources", {})
+    res = flag_table(d, "resources", where)
     for flag in ("memory_cap", "max_open_files", "workers"):
         if getattr(args, flag) is not None:
             res[flag] = getattr(args, flag)
@@ -245,50 +312,10 @@ def job_from_args(args: argparse.Namespace):
         res["skip_invalid"] = True
     if not d.get("inputs"):
         raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    return job_from_dict(d, base)
+    return job_from_dict(d, base, where=where)
 
 
-class ProgressPrinter:
-    """A progress bar on a terminal, plain log lines elsewhere (batch jobs, CI)."""
-
-    def __init__(self, label: str) -> None:
-        self.label = label
-        self.tty = sys.stderr.isatty()
-        self.bar = None
-        self.t0 = time.perf_counter()
-        self.last = 0.0
-        self.stage = None
-
-    def __call__(self, event: dict) -> None:
-        stage = event.get("stage", "")
-        done = event.get("blocks_done", event.get("segments_done", 0))
-        total = event.get("blocks_total", event.get("segments_total"))
-        if self.tty:
-            from tqdm import tqdm
-
-            if stage != self.stage:
-                if self.bar:
-                    self.bar.close()
-                unit = "block" if "blocks_done" in event else "seg"
-                self.bar = tqdm(total=total, desc=f"{self.label}: {stage}", unit=unit, unit_scale=True,
-                                file=sys.stderr)
-                self.stage = stage
-            self.bar.n = done
-            self.bar.refresh()
-            return
-        now = time.perf_counter()
-        if stage != self.stage or now - self.last > 5 or (total and done >= total):
-            el = now - self.t0
-            eta = ""
-            if total and done:
-                eta = f", ETA {el / done * (total - done):.0f} s"
-            print(f"[{self.label}] {stage}: {done}/{total or '?'} after {el:.1f} s{eta}", file=sys.stderr)
-            self.last = now
-            self.stage = stage
-
-    def close(self) -> None:
-        if self.bar:
-            self.bar.close()
+from .progress import ProgressPrinter  # noqa: E402 - re-exported; cheap (no tqdm until a bar is drawn)
 
 
 @command("preprocess", "partition line files and voxelize them into a coefficient store")(_preprocess_args)
@@ -296,11 +323,9 @@ def _preprocess(args: argparse.Namespace) -> int:
     from .pipeline import run_job
 
     job = job_from_args(args)
-    progress = ProgressPrinter(job.name)
-    try:
-        report = run_job(job, progress=progress, device=args.device)
-    finally:
-        progress.close()
+    with ProgressPrinter(job.name) as progress:
+        report = run_job(job, progress=progress, device=args.device, force=args.force,
+                         keep_parts=args.keep_parts)
     summary = {
         "store": job.output,
         "blocks": report.blocks,

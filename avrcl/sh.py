@@ -33,6 +33,8 @@ import numpy as np
 
 from .sphere import hemisphere, octahedron_samples
 
+#: Highest order the numerics here support (tested against scipy to order 40). A job asks
+#: for at most avrcl.scene.MAX_SH_ORDER, the bound every renderer supports.
 MAX_ORDER = 64
 
 
