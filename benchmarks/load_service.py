@@ -372,10 +372,8 @@ def main() -> int:
     ap.add_argument("--client", choices=("raw", "httpx"), default="raw",
                     help="load generator: bare asyncio HTTP/1.1 (default) or httpx.AsyncClient")
     ap.add_argument("--baseline", default="main", help="commit to compare with; '' for this checkout only")
-    ap.add_argument("--smoke", action="store_true", help="a few seconds: check that the script still works")
-    ap.add_argument("--out-dir", type=Path, default=None, help="where the JSON and Markdown go")
     ap.add_argument("--child", nargs=4, metavar=("URL", "TOKEN_FILE", "CURRENT", "SECONDS"), help=argparse.SUPPRESS)
-    a = ap.parse_args()
+    a = C.parse_args(ap, smoke={})  # --smoke and --out-dir, as every benchmark has them
     if a.child:
         url, token_file, current, secs = a.child
         fn = _clients_httpx if a.client == "httpx" else _clients
@@ -383,7 +381,7 @@ def main() -> int:
         print(json.dumps(res))
         return 0
     if a.smoke:
-        return smoke(a, a.out_dir or Path(tempfile.mkdtemp(prefix="avrcl-load-smoke-out-")))
+        return smoke(a, C.OUT)
     mach = C.machine()
     root = C.SCRATCH / "load"
     data = root / "data"
