@@ -198,6 +198,7 @@ class Scheduler:
                 log.exception("lease renewal failed")
 
     def _database_failed(self, exc: BaseException) -> None:
+        """Count a round lost to the database (``_database_back`` reports the outage once)."""
         if self._db_down is None:
             self._db_down = (time.monotonic(), 0)
         self._db_down = (self._db_down[0], self._db_down[1] + 1)
@@ -404,6 +405,11 @@ class Scheduler:
                 self._database_back()
             except sqlite3.OperationalError as exc:
                 self._database_failed(exc)
+                if self._stop.is_set():  # cannot hand the job back: its lease runs out instead
+                    drop_in_flight()
+                    log.error("job %s: stopping with the job database unwritable (%s); another service "
+                              "takes the job over once its lease expires", jid, exc)
+                    return
                 # Nothing is lost: claims are atomic, finished blocks stay in `finished` and
                 # results not yet recorded stay in `in_flight` until their write succeeds.
                 log.error("job %s: the job database cannot be written (%s); retrying", jid, exc)

@@ -220,3 +220,19 @@ def test_serve_installs_the_log_filters() -> None:
         if added is not None:
             root.removeHandler(added)
         logging.getLogger("avrcl").setLevel(logging.NOTSET)
+
+
+def test_stopping_while_the_database_cannot_be_written_does_not_spin(tmp_path: Path) -> None:
+    # the hand-back itself cannot be written: the driver gives up at once (the lease runs
+    # out instead) rather than retrying the write in a tight loop until stop() times out
+    with Service(tmp_path) as s, holding((1, 1, 1)):
+        disk = FullDisk(s.store)
+        jid = s.submit().json()["id"]
+        wait_for(lambda: s.store.block_counts(jid).done == 7, 30, "7 of 8 blocks done")
+        disk.full = True
+        s.scheduler.stop(timeout=30)
+        assert not s.scheduler.running
+        refused = disk.refused
+        disk.full = False
+    assert refused < 50  # a handful of attempts, not a spin
+    assert s.store.get_job(jid)["state"] == "voxelizing"  # still owned: taken over after its lease
