@@ -169,7 +169,8 @@ def _wheel_icd() -> Path | None:
 
 
 def _env(tmp_path: Path, **extra: str) -> dict[str, str]:
-    env = {k: v for k, v in os.environ.items() if k not in ("AVRCL_DEVICE", "PYOPENCL_CTX")}
+    # AVRCL_REQUIRE_DEVICE (.ci/run sets it) is the outer run's rule, not the inner one's.
+    env = {k: v for k, v in os.environ.items() if k not in ("AVRCL_DEVICE", "PYOPENCL_CTX", "AVRCL_REQUIRE_DEVICE")}
     env.update(POCL_CACHE_DIR=str(tmp_path / "pocl"), POCL_MAX_PTHREAD_COUNT="1", **extra)
     return env
 
