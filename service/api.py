@@ -120,9 +120,15 @@ class JobSummary(BaseModel):
     blocks_total: int
     percent: float
     n_segments: int | None
-    segments_per_second: float | None
+    segments_per_second: float | None = Field(description="this run's rate, once a few blocks finished "
+                                                          "after the kernels' warm-up")
     elapsed_s: float | None
-    eta_s: float | None
+    eta_s: float | None = Field(description="seconds left at this run's block rate (given with the rate)")
+    phase: str | None = Field(None, description="what the job does beyond its state: 'compiling OpenCL kernels "
+                                                "(first run; cached afterwards)' before the first blocks")
+    kernels_s: float | None = Field(None, description="seconds the workers took to get the OpenCL kernels "
+                                                      "ready before the first blocks (so far, while `phase` "
+                                                      "says so); null where this service did not drive the job")
 
 
 class JobDetail(JobSummary):
@@ -226,7 +232,9 @@ class _HostCheck:
         await self.app(scope, receive, send)
 
 
-def _summary(store: JobStore, row: dict[str, Any], now: float) -> dict[str, Any]:
+def _summary(store: JobStore, row: dict[str, Any], now: float,
+             phase: tuple[str | None, float | None] = (None, None)) -> dict[str, Any]:
+    """``phase``: (phase, kernels_s) from the scheduler driving the job (``Scheduler.job_phase``)."""
     counts = store.block_counts(row["id"])
     total = row["n_blocks"] if row["n_blocks"] is not None else counts.total
     p = progress(state=row["state"], blocks_done=counts.done, blocks_total=total or 0,
@@ -238,11 +246,13 @@ def _summary(store: JobStore, row: dict[str, Any], now: float) -> dict[str, Any]
             "finished_at": row["finished_at"], "blocks_done": p.blocks_done, "blocks_total": p.blocks_total,
             "percent": round(p.percent, 3), "n_segments": row["n_segments"],
             "segments_per_second": p.segments_per_second, "elapsed_s": p.elapsed_s, "eta_s": p.eta_s,
-            "_counts": counts}
+            "phase": phase[0] if row["state"] not in TERMINAL_JOB_STATES else None,
+            "kernels_s": None if phase[1] is None else round(phase[1], 3), "_counts": counts}
 
 
-def _detail(store: JobStore, row: dict[str, Any], live: dict[str, Any] | None, now: float) -> dict[str, Any]:
-    s = _summary(store, row, now)
+def _detail(store: JobStore, row: dict[str, Any], live: dict[str, Any] | None, now: float,
+            phase: tuple[str | None, float | None] = (None, None)) -> dict[str, Any]:
+    s = _summary(store, row, now, phase)
     c = s.pop("_counts")
     s["blocks"] = {"pending": c.pending, "running": c.running, "done": c.done, "failed": c.failed,
                    "total": c.total}
@@ -498,11 +508,14 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         log.info("job %s submitted: %s -> %s", jid, job.name, output)
         return _detail(store, row, None, time.time())
 
+    def phase_of(job_id: str) -> tuple[str | None, float | None]:
+        return scheduler.job_phase(job_id) if scheduler is not None else (None, None)
+
     def render_list(state: str | None, limit: int) -> bytes:
         now = time.time()
         jobs = []
         for row in store.list_jobs(state, limit):
-            s = _summary(store, row, now)
+            s = _summary(store, row, now, phase_of(row["id"]))
             s.pop("_counts")
             jobs.append(s)
         return JobList(jobs=jobs).model_dump_json().encode()
@@ -512,7 +525,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         live = scheduler.live.get(job_id) if scheduler is not None else None
-        detail = JobDetail.model_validate(_detail(store, row, live, time.time()))
+        detail = JobDetail.model_validate(_detail(store, row, live, time.time(), phase_of(job_id)))
         return detail.model_dump_json().encode(), row["state"] in TERMINAL_JOB_STATES
 
     # The status endpoints are what pollers hit: async, so an answer from the snapshots

@@ -106,10 +106,14 @@ def _fmt_s(s: float | None) -> str:
 
 
 def _line(j: dict[str, Any]) -> str:
-    rate = "-" if j.get("segments_per_second") is None else f"{j['segments_per_second']:.0f} seg/s"
-    eta = "" if j["state"] in ("done", "failed", "cancelled") else f" eta {_fmt_s(j.get('eta_s'))}"
+    """One job's line. Rate and ETA only once the service gives them (a few blocks
+    finished after the kernels' warm-up); while the kernels warm up, that phase instead."""
+    rate = "" if j.get("segments_per_second") is None else f"{j['segments_per_second']:.0f} seg/s"
+    eta = "" if j["state"] in ("done", "failed", "cancelled") or j.get("eta_s") is None \
+        else f" eta {_fmt_s(j['eta_s'])}"
+    phase = f"  {j['phase']}: {_fmt_s(j.get('kernels_s'))} so far" if j.get("phase") else ""
     return (f"{j['id']}  {j['state']:<12} {j['blocks_done']:>6}/{j['blocks_total']:<6} "
-            f"{j['percent']:5.1f}%  {rate:>14}  elapsed {_fmt_s(j.get('elapsed_s'))}{eta}  {j['name']}")
+            f"{j['percent']:5.1f}%  {rate:>14}  elapsed {_fmt_s(j.get('elapsed_s'))}{eta}{phase}  {j['name']}")
 
 
 # ------------------------------------------------------------------------------------
@@ -237,6 +241,8 @@ def status_command(args: argparse.Namespace) -> int:
         b = j["blocks"]
         print(f"  blocks: {b['done']} done, {b['running']} running, {b['pending']} pending, {b['failed']} failed "
               f"of {b['total']} ({j['blocks_skipped']} found in the store at start)")
+        if j.get("kernels_s") is not None and not j.get("phase"):
+            print(f"  kernels: ready on the workers in {j['kernels_s']:.1f} s before the first blocks")
         print(f"  output: {j['output']}")
         if j.get("reason"):
             print(f"  reason: {j['reason']}")

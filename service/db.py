@@ -266,6 +266,15 @@ class JobStore:
         return cur.rowcount == 1
 
     @_writes
+    def restart_run(self, job_id: str, owner: str, now: float) -> bool:
+        """This run's rate counts from ``now``: the kernels' warm-up before the first
+        blocks is no block work (no block ran meanwhile, so none is lost from the count)."""
+        cur = self._conn().execute(
+            "UPDATE jobs SET run_started_at=?, run_blocks_done=0, updated_at=? WHERE id=? AND owner=? AND state=?",
+            (now, now, job_id, owner, JobState.VOXELIZING.value))
+        return cur.rowcount == 1
+
+    @_writes
     def finish_job(self, job_id: str, owner: str | None, state: JobState, reason: str | None,
                    now: float) -> bool:
         """End a job (DONE/FAILED/CANCELLED); its running blocks go back to pending."""

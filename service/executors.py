@@ -3,7 +3,12 @@
 Both keep their worker processes for the life of the service, so each worker builds
 its OpenCL programs once (the pipeline caches them per process) and reuses them for
 every block it is given. Both hand back :class:`concurrent.futures.Future` objects, so
-the scheduler waits on either the same way.
+the scheduler waits on either the same way. Before a job's first blocks the scheduler
+runs :func:`warm_worker` once on every worker (:meth:`Executor.warm_up`): each worker
+has its own PoCL cache (below), so a warm-up in one process would leave the others
+to compile at their first block; warmed side by side, W workers compile in about
+the time of one (each build is single-threaded) and the job's status can say that
+it is compiling, instead of sitting at "0 blocks done".
 
 * :class:`LocalExecutor`: ``workers`` single-process pools, spawned (OpenCL runtimes
   are not fork-safe). One pool per worker, so a worker that dies (killed, segfault in
@@ -76,6 +81,30 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
     return list(records), time.perf_counter() - t0, os.getpid()
 
 
+def warm_worker(pipeline: str, job: Any, todo: list[tuple[int, Any]]) -> tuple[float, int]:
+    """Get ``job``'s OpenCL kernels ready in this worker: (seconds, worker pid).
+
+    Runs ``pipeline.warm_kernels(job, todo)`` (built and launched once, into this
+    process's memo and this worker's PoCL cache; ``todo`` names the levels, as
+    ``(level, key)`` pairs); a pipeline without one has nothing to warm.
+    """
+    t0 = time.perf_counter()
+    with AST_LOCK:
+        mod = importlib.import_module(pipeline)
+    warm = getattr(mod, "warm_kernels", None)
+    if warm is not None:
+        try:
+            warm(job, todo)
+        except Exception as exc:  # as in run_block: pyopencl's errors do not pickle
+            from avrcl.errors import portable
+
+            out = portable(exc)
+            if out is exc:
+                raise
+            raise out from exc
+    return time.perf_counter() - t0, os.getpid()
+
+
 class Executor:
     """What the scheduler needs: ``capacity`` tasks in flight, ``submit``, ``cancel``, ``close``."""
 
@@ -95,11 +124,21 @@ class Executor:
     def cancel(self, fut: cf.Future) -> None:
         fut.cancel()
 
+    def warm_up(self, fn: Callable[..., Any], *args: Any) -> list[cf.Future]:
+        """Run ``fn(*args)`` once on each worker, side by side (before a job's blocks)."""
+        return warm_each_slot(self, fn, *args)
+
     def describe(self) -> dict[str, Any]:
         return {"executor": self.name, "capacity": self.capacity}
 
     def close(self) -> None:
         pass
+
+
+def warm_each_slot(ex: Any, fn: Callable[..., Any], *args: Any) -> list[cf.Future]:
+    """One task per free slot: on the local pool each slot is its own worker process
+    (``submit`` takes the first free one and marks it busy)."""
+    return [ex.submit(fn, *args) for _ in range(max(0, ex.free_slots()))]
 
 
 # ------------------------------------------------------------------------------------
@@ -282,7 +321,21 @@ class DaskExecutor(Executor):
             return max(0, self.capacity - len(self._outstanding))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future:
-        dfut = self.client.submit(fn, *args, pure=False)
+        return self._wrap(self.client.submit(fn, *args, pure=False))
+
+    def warm_up(self, fn: Callable[..., Any], *args: Any) -> list[cf.Future]:
+        """One task per worker connected now, each asked of that worker (a worker that
+        leaves meanwhile hands its task to another: a cheap repeat, never a task
+        waiting for ever). Workers that join later compile at their first block."""
+        try:
+            workers = list(self.client.scheduler_info().get("workers", {}))
+        except Exception as exc:  # scheduler briefly unreachable: no warm-up, blocks compile
+            log.info("Dask workers unknown (%s); no kernel warm-up", exc)
+            return []
+        return [self._wrap(self.client.submit(fn, *args, pure=False, workers=[addr], allow_other_workers=True))
+                for addr in workers]
+
+    def _wrap(self, dfut: Any) -> cf.Future:
         out: cf.Future = cf.Future()
         out.set_running_or_notify_cancel()
         out._dask_future = dfut  # type: ignore[attr-defined]

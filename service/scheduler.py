@@ -5,7 +5,8 @@ services may share a database; each claims its own jobs). For a job it runs the
 pipeline's stages in order: ``partition_job`` and ``prepare_store`` here, in the
 coordinator; ``pending_blocks`` to learn what the store already holds (so a resumed
 job skips those); then every pending block as a ``voxelize_block`` task on the
-executor, claimed in the database with a lease; finished blocks' records go to
+executor, claimed in the database with a lease (first, the kernels are warmed on
+every worker, see :meth:`Scheduler._warm_up`); finished blocks' records go to
 ``commit_blocks`` (this process is the single manifest writer) in batches, and only
 then are the blocks marked done. What to do next is decided by the pure
 :func:`avrcl.service.state.step`.
@@ -40,6 +41,7 @@ import sqlite3
 import threading
 import time
 import uuid
+from collections import OrderedDict
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -49,7 +51,7 @@ from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
 from .db import JobStore, key_text
-from .executors import Executor, make_executor, run_block
+from .executors import Executor, make_executor, run_block, warm_each_slot, warm_worker
 from .state import (
     CancelInFlight,
     Claim,
@@ -64,6 +66,13 @@ from .validation import validate_job
 log = logging.getLogger(__name__)
 
 DB_RETRY_SECONDS = 1.0  # between attempts while the job database cannot be written
+
+#: Seconds of kernel warm-up after which a job's phase says it is compiling (loading
+#: from the cache takes well under a second; 0: always), as avrcl.pipeline.WARM_NOTICE_S.
+KERNEL_NOTICE_S = 2.0
+COMPILING = "compiling OpenCL kernels (first run; cached afterwards)"
+LOADING = "loading OpenCL kernels"
+KEEP_WARMUPS = 256  # jobs whose warm-up time is still reported after they ended
 
 
 @dataclass(frozen=True)
@@ -102,6 +111,23 @@ def _error_text(exc: BaseException) -> str:
 
 
 @dataclass
+class WarmUp:
+    """A job's kernel warm-up on the workers, before its first blocks (this process's run)."""
+
+    t0: float  # time.monotonic() at its start
+    workers: int = 0
+    seconds: float | None = None  # once over
+    errors: list[str] = field(default_factory=list)
+
+    def phase(self, now: float) -> tuple[str | None, float]:
+        """(what the job does now, or None once the kernels are ready; seconds so far or in all)."""
+        if self.seconds is not None:
+            return None, self.seconds
+        took = max(0.0, now - self.t0)
+        return (COMPILING if took >= KERNEL_NOTICE_S else LOADING), took
+
+
+@dataclass
 class _Task:
     key: str
     attempt: int
@@ -136,6 +162,7 @@ class Scheduler:
         self._threads: list[threading.Thread] = []
         self.current_job: str | None = None
         self.live: dict[str, dict[str, Any]] = {}  # job id -> latest stage progress
+        self.warmups: OrderedDict[str, WarmUp] = OrderedDict()  # job id -> its kernels' warm-up
         self.stats = {"blocks_submitted": 0, "blocks_finished": 0, "commits": 0, "commit_seconds": 0.0}
 
     # ---- lifecycle -------------------------------------------------------------------
@@ -169,6 +196,13 @@ class Scheduler:
         ex = self._executor.describe() if self._executor is not None else {"executor": self.config.executor}
         return {"owner": self.owner, "running": self.running, "current_job": self.current_job,
                 "executor_error": self.executor_error, **ex}
+
+    def job_phase(self, jid: str) -> tuple[str | None, float | None]:
+        """(phase, kernels_s) for the status: what the job does beyond its state (while
+        its kernels warm up) and the seconds that took (so far); (None, None) for a job
+        this process did not warm."""
+        w = self.warmups.get(jid)
+        return (None, None) if w is None else w.phase(time.monotonic())
 
     def _loop(self) -> None:
         while not self._stop.is_set():
@@ -277,7 +311,59 @@ class Scheduler:
             log.warning("job %s: lost before voxelizing (cancelled or lease taken)", jid)
             return
         log.info("job %s: %d blocks, %d already in the store", jid, len(keymap), done)
+        if pending:
+            self._warm_up(jid, job, pipe, ex, keymap[pending[0]])
         self._voxelize(jid, job, keymap, pipe, ex)
+
+    def _warm_up(self, jid: str, job: Any, pipe: Any, ex: Executor, key: Any) -> None:
+        """Get the job's kernels ready on every worker before its first block.
+
+        A cold cache compiles for tens of seconds: the job's phase says so meanwhile
+        (:meth:`job_phase`), and this run's rate and ETA count from its end (they are
+        block work, this is not). It ends early when the service stops, the job is
+        cancelled or its lease is lost: the voxelizing loop, next, acts on those. A
+        failed warm-up fails nothing: the blocks build the kernels themselves, and
+        their errors go the blocks' way (attempts, the job's reason).
+        """
+        if not hasattr(pipe, "warm_kernels"):
+            return  # a pipeline with nothing to warm
+        warm = WarmUp(time.monotonic())
+        self.warmups[jid] = warm
+        while len(self.warmups) > KEEP_WARMUPS:
+            self.warmups.popitem(last=False)
+        args = (self.config.pipeline, job, [(0, key)])
+        spread = getattr(ex, "warm_up", None)  # a test's executor may have none: one per free slot
+        futs = set(spread(warm_worker, *args) if spread is not None else warm_each_slot(ex, warm_worker, *args))
+        warm.workers = len(futs)
+        while futs:
+            if self._stop.is_set() or not self._still_wanted(jid):
+                for f in futs:
+                    ex.cancel(f)  # a local worker finishes its warm-up; its slot frees then
+                warm.seconds = time.monotonic() - warm.t0
+                return
+            done, futs = cf.wait(futs, timeout=self.config.poll_seconds)
+            for f in done:
+                exc = None if f.cancelled() else f.exception()
+                if exc is not None:
+                    warm.errors.append(_error_text(exc))
+                    log.warning("job %s: kernel warm-up failed on a worker (its blocks build them): %s", jid,
+                                warm.errors[-1])
+        warm.seconds = time.monotonic() - warm.t0
+        log.info("job %s: OpenCL kernels ready on %d worker(s) in %.1f s%s", jid, warm.workers, warm.seconds,
+                 " (compiled: a first run with these settings)" if warm.seconds >= KERNEL_NOTICE_S else "")
+        try:
+            self.store.restart_run(jid, self.owner, time.time())
+        except sqlite3.OperationalError as exc:  # the rate then counts the warm-up too: no harm
+            log.error("job %s: the job database cannot be written (%s)", jid, exc)
+
+    def _still_wanted(self, jid: str) -> bool:
+        """The job is still this driver's and not cancelled (a database that cannot be
+        read says nothing: yes)."""
+        try:
+            row = self.store.get_job(jid)
+            return self.store.owns(jid, self.owner) and not (row and row["cancel_requested"])
+        except sqlite3.OperationalError:
+            return True
 
     def _voxelize(self, jid: str, job: Any, keymap: dict[str, Any], pipe: Any, ex: Executor) -> None:
         cfg = self.config

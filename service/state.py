@@ -209,6 +209,11 @@ def step(view: JobView) -> list[Instruction]:
 # Progress: elapsed, rate and ETA from timestamps (seconds, any common epoch).
 
 
+#: Blocks finished in this run before a rate and an ETA are given: fewer say little
+#: (the first ones finish together on several workers), as avrcl.progress.ETA_MIN_UNITS.
+RATE_MIN_BLOCKS = 3
+
+
 @dataclass(frozen=True)
 class Progress:
     blocks_done: int
@@ -224,23 +229,25 @@ def progress(*, state: str, blocks_done: int, blocks_total: int, n_segments: int
              run_blocks_done: int, now: float) -> Progress:
     """Progress of a job.
 
-    ``run_started_at`` / ``run_blocks_done``: when this coordinator's voxelizing began
-    and how many blocks it finished since (blocks found done in the store at a restart
-    are excluded from the rate, they cost nothing). Segments per second counts the
-    segments of the blocks done in this run, pro rata to blocks, over the run's time.
+    ``run_started_at`` / ``run_blocks_done``: when this coordinator's blocks began (after
+    the kernels' warm-up) and how many it finished since (blocks found done in the store
+    at a restart are excluded from the rate, they cost nothing). Segments per second
+    counts the segments of the blocks done in this run, pro rata to blocks, over the
+    run's time. Rate and ETA are None until :data:`RATE_MIN_BLOCKS` blocks finished in
+    this run (a 0 seg/s before the first block would only say that none has finished).
     """
     percent = 100.0 * blocks_done / blocks_total if blocks_total else (100.0 if state == "done" else 0.0)
     elapsed = None if started_at is None else max(0.0, (finished_at or now) - started_at)
     rate = eta = None
-    if run_started_at is not None and blocks_total:
+    if run_started_at is not None and blocks_total and run_blocks_done >= RATE_MIN_BLOCKS:
         span = max(1e-9, (finished_at or now) - run_started_at)
         blocks_rate = run_blocks_done / span
         if n_segments is not None:
             rate = n_segments * (run_blocks_done / blocks_total) / span
-        if state == JobState.DONE:
-            eta = 0.0
-        elif blocks_rate > 0 and state not in TERMINAL_JOB_STATES:
+        if blocks_rate > 0 and state not in TERMINAL_JOB_STATES:
             eta = (blocks_total - blocks_done) / blocks_rate
-    if state == JobState.DONE and n_segments is not None and started_at is not None and finished_at:
-        rate = n_segments / max(1e-9, finished_at - started_at)
+    if state == JobState.DONE:
+        eta = 0.0
+        if n_segments is not None and started_at is not None and finished_at:
+            rate = n_segments / max(1e-9, finished_at - started_at)
     return Progress(blocks_done, blocks_total, percent, elapsed, rate, eta)

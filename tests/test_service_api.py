@@ -21,6 +21,7 @@ from test_service_fakes import (
     ThreadExecutor,
     block_name,
     holding,
+    holding_warmup,
     job_spec,
     wait_for,
     write_segments,
@@ -351,3 +352,41 @@ def test_pollers_share_one_status_snapshot_and_see_their_own_changes_at_once(
         assert s.http.get(f"/jobs/{jid}").json()["state"] == "cancelled"
         assert [j["state"] for j in s.http.get("/jobs").json()["jobs"]] == ["cancelled"]
         assert s.http.get("/jobs/nope").status_code == 404
+
+
+def test_a_first_job_says_it_compiles_then_gives_a_rate_once_blocks_finish(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # Issue 16 item 4: a first service job sat at "0/1 0 seg/s eta -" for 38 s while the
+    # workers compiled. Now the kernels are warmed on every worker before the first block,
+    # the status says so meanwhile, and rate and ETA come only after blocks finished.
+    import avrcl.service.scheduler as sched
+
+    monkeypatch.setattr(sched, "KERNEL_NOTICE_S", 0.0)  # "compiling" at once, not after 2 s
+    with Service(tmp_path) as svc, holding_warmup() as warm, holding((1, 1, 1)) as last:
+        jid = svc.submit().json()["id"]
+        j = wait_for(lambda: (j := svc.http.get(f"/jobs/{jid}").json())["phase"] and j, 30, "the warm-up")
+        assert j["phase"] == sched.COMPILING and j["blocks_done"] == 0
+        assert j["segments_per_second"] is None and j["eta_s"] is None and j["kernels_s"] >= 0
+        page = svc.http.get("/jobs").json()["jobs"][0]
+        assert page["phase"] == sched.COMPILING
+        time.sleep(0.3)
+        warm.set()
+        # 7 of 8 blocks finish, the last is held: rate and ETA now, the phase over
+        j = wait_for(lambda: (j := svc.http.get(f"/jobs/{jid}").json())["blocks_done"] == 7 and j, 30, "7 blocks")
+        assert j["phase"] is None and j["kernels_s"] >= 0.3
+        assert j["segments_per_second"] > 0 and j["eta_s"] is not None and j["eta_s"] >= 0
+        last.set()
+        done = svc.wait_state(jid)
+    assert done["state"] == "done" and done["phase"] is None and done["kernels_s"] >= 0.3
+    assert done["eta_s"] == 0.0
+
+
+def test_a_failed_warm_up_fails_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    # the blocks build the kernels themselves; their errors, if any, go the blocks' way
+    monkeypatch.setenv("FAKE_WARM_FAIL", "1")
+    with Service(tmp_path) as svc:
+        jid = svc.submit().json()["id"]
+        done = svc.wait_state(jid)
+        assert done["state"] == "done" and done["errors"] == []
+        w = svc.scheduler.warmups[jid]
+        assert w.workers == 2 and len(w.errors) == 2 and "fake kernel build failed" in w.errors[0]

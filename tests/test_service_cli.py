@@ -35,6 +35,7 @@ def test_submit_wait_status_jobs_cancel(tmp_path: Path, capsys) -> None:
         assert cli.main(["status", jid, *common]) == 0
         out = capsys.readouterr().out
         assert "7 done" in out and "1 failed" in out and "block [0,0,0] attempt 2: RuntimeError" in out
+        assert "kernels: ready on the workers in" in out  # the warm-up before the first blocks
         assert cli.main(["jobs", "--json", *common]) == 0
         assert [j["id"] for j in json.loads(capsys.readouterr().out)] == [jid]
         assert cli.main(["status", *common]) == 0
@@ -43,6 +44,18 @@ def test_submit_wait_status_jobs_cancel(tmp_path: Path, capsys) -> None:
         assert "HTTP 409" in capsys.readouterr().err
         assert cli.main(["submit", str(job_file), "--url", s.live.url, "--token-file", str(tmp_path / "none")]) == 1
         assert "cannot read the token" in capsys.readouterr().err
+
+
+def test_job_line_shows_the_warm_up_and_no_rate_before_blocks_finish() -> None:
+    j = {"id": "j1", "state": "voxelizing", "blocks_done": 0, "blocks_total": 8, "percent": 0.0,
+         "segments_per_second": None, "eta_s": None, "elapsed_s": 12.0, "name": "tiny",
+         "phase": "compiling OpenCL kernels (first run; cached afterwards)", "kernels_s": 11.5}
+    line = cli._line(j)
+    assert "compiling OpenCL kernels (first run; cached afterwards): 0m12s so far" in line, line
+    assert "seg/s" not in line and "eta" not in line, line
+    j.update(phase=None, blocks_done=4, percent=50.0, segments_per_second=250.0, eta_s=3.0)
+    line = cli._line(j)
+    assert "250 seg/s" in line and "eta " in line and "compiling" not in line, line
 
 
 def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:

@@ -68,6 +68,32 @@ def release_held() -> None:
     _HOLD["release"].set()
 
 
+# The kernels' warm-up (the real pipeline's warm_kernels compiles for seconds on a cold
+# cache): instant, unless a test holds it to look at the job meanwhile.
+_WARM: dict[str, Any] = {"calls": 0, "release": None}
+
+
+@contextlib.contextmanager
+def holding_warmup() -> Iterator[threading.Event]:
+    """Hold every warm_kernels call until the returned event is set (or the context ends)."""
+    release = threading.Event()
+    _WARM["release"] = release
+    try:
+        yield release
+    finally:
+        release.set()
+        _WARM["release"] = None
+
+
+def warm_kernels(job: Any, todo: Any) -> None:
+    _WARM["calls"] += 1
+    release = _WARM["release"]
+    if release is not None:
+        assert release.wait(120), "warm-up held for 120 s: a test forgot to release it"
+    if os.environ.get("FAKE_WARM_FAIL"):
+        raise RuntimeError("fake kernel build failed")
+
+
 def _records(job: Any) -> int:
     """Segments in the job's inputs. Under AST_LOCK: numpy parses .npy headers with
     ast.literal_eval, and the service runs these fakes on several threads at once

@@ -8,6 +8,7 @@ import pytest
 from avrcl.service.state import (
     BLOCK_TRANSITIONS,
     JOB_TRANSITIONS,
+    RATE_MIN_BLOCKS,
     BlockCounts,
     BlockState,
     CancelInFlight,
@@ -235,3 +236,16 @@ def test_progress_rate_and_eta() -> None:
     q = progress(state="queued", blocks_done=0, blocks_total=0, n_segments=None, started_at=None,
                  finished_at=None, run_started_at=None, run_blocks_done=0, now=5.0)
     assert q.percent == 0.0 and q.eta_s is None and q.elapsed_s is None
+    # Issue 16 item 4: no "0 seg/s, ETA 2926 s" from the first block or two: rate and ETA
+    # only once RATE_MIN_BLOCKS blocks finished in this run
+    for n in range(RATE_MIN_BLOCKS):
+        e = progress(state="voxelizing", blocks_done=n, blocks_total=40, n_segments=4000, started_at=0.0,
+                     finished_at=None, run_started_at=1.0, run_blocks_done=n, now=30.0)
+        assert e.segments_per_second is None and e.eta_s is None, n
+    e = progress(state="voxelizing", blocks_done=RATE_MIN_BLOCKS, blocks_total=40, n_segments=4000,
+                 started_at=0.0, finished_at=None, run_started_at=1.0, run_blocks_done=RATE_MIN_BLOCKS, now=4.0)
+    assert e.eta_s == pytest.approx((40 - RATE_MIN_BLOCKS) / (RATE_MIN_BLOCKS / 3.0), abs=1e-9)
+    # a job found complete at a restart (no block in this run) is done: ETA 0
+    z = progress(state="done", blocks_done=40, blocks_total=40, n_segments=4000, started_at=0.0,
+                 finished_at=2.0, run_started_at=1.0, run_blocks_done=0, now=9.0)
+    assert z.eta_s == 0.0 and z.segments_per_second == pytest.approx(2000.0, abs=1e-9)
