@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .durable import replacing
 from .errors import SceneError
 from .scene import Light, Material, Scene
 from .segments import SEGMENT_DTYPE
@@ -256,21 +257,16 @@ def generate(scene_name: str, n_segments: int, seed: int, out_path: str | os.Pat
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     n = int(n_segments)
-    tmp = out.with_name(out.name + ".partial")
     header = {"descr": np.lib.format.dtype_to_descr(SEGMENT_DTYPE), "fortran_order": False, "shape": (n,)}
     written = 0
-    try:
-        with open(tmp, "wb") as f:
-            np.lib.format.write_array_header_2_0(f, header)
-            for chunk in iter_segments(scene_name, n, seed):
-                f.write(chunk.tobytes())
-                written += len(chunk)
+    # Not fsynced: the same call makes the same file again (it is a function of the seed).
+    with replacing(out, durable=False) as tmp, open(tmp, "wb") as f:
+        np.lib.format.write_array_header_2_0(f, header)
+        for chunk in iter_segments(scene_name, n, seed):
+            f.write(chunk.tobytes())
+            written += len(chunk)
         if written != n:  # cannot happen unless a generator is broken
             raise SceneError(f"generator {scene_name!r} produced {written} of {n} segments")
-        os.replace(tmp, out)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
     return out
 
 

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .durable import replacing, write_atomic
 from .errors import AvrclError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -75,16 +76,6 @@ def _chunk(kind: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)  # as preprocess and generate do
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def write_png(path: str | os.PathLike[str], rgba: np.ndarray, metadata: dict[str, Any] | None = None) -> None:
     """Write premultiplied linear float RGBA (h, w, 4), or uint8 sRGB RGBA, as an sRGB PNG."""
     px = np.asarray(rgba)
@@ -106,7 +97,9 @@ def write_png(path: str | os.PathLike[str], rgba: np.ndarray, metadata: dict[str
         parts.append(_chunk(b"tEXt", METADATA_KEY.encode("latin-1") + b"\x00" + text.encode("latin-1")))
     parts.append(_chunk(b"IDAT", zlib.compress(raw, 6)))
     parts.append(_chunk(b"IEND", b""))
-    _atomic_write(Path(path), b"".join(parts))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # as preprocess and generate do
+    write_atomic(path, b"".join(parts))
 
 
 def read_png(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, Any]]:
@@ -160,10 +153,9 @@ def write_exr(path: str | os.PathLike[str], rgba: np.ndarray, metadata: dict[str
         header[METADATA_KEY] = json.dumps(metadata, sort_keys=True, allow_nan=False)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # The OpenEXR writer names its file itself; write beside the target, then rename.
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.exr")
-    OpenEXR.File(header, {"RGBA": px}).write(str(tmp))
-    os.replace(tmp, path)
+    # The OpenEXR writer opens its file by name (and goes by its ending).
+    with replacing(path, suffix=".exr") as tmp:
+        OpenEXR.File(header, {"RGBA": px}).write(str(tmp))
 
 
 def read_exr(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, Any]]:

@@ -48,6 +48,7 @@ from . import checksums
 
 # Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from .bin_kernel import BinKernel
+from .durable import TEMPORARY_RE, fsync_dir, pid_alive, write_atomic
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .hostmem import PAGE, huge_empty
@@ -1407,10 +1408,9 @@ def partition(
             "blocks": [b.to_dict() for b in blocks],
             "created_unix": time.time(),
         }
-        _write_atomic(tmp / MANIFEST, json.dumps(manifest, indent=1).encode(), fsync)
         if fsync:
-            _fsync_dir(tmp / BLOCK_DIR)
-            _fsync_dir(tmp)
+            fsync_dir(tmp / BLOCK_DIR)
+        write_atomic(tmp / MANIFEST, json.dumps(manifest, indent=1).encode(), durable=fsync)  # syncs tmp
         _replace_dir(tmp, out, fsync)
     except OSError as exc:  # disk full, quota, I/O error: say where, leave nothing behind
         hashing.shutdown(wait=False, cancel_futures=True)
@@ -1521,24 +1521,6 @@ def _fsync_files(paths: list[Path], at_once: int) -> None:
                 os.close(fd)
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_atomic(path: Path, data: bytes, fsync: bool) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        if fsync:
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def _replace_dir(tmp: Path, out: Path, fsync: bool) -> None:
     """Move the finished directory to ``out``; an existing ``out`` (empty, or a
     partition avrcl wrote: checked again here, just before) is replaced."""
@@ -1554,7 +1536,7 @@ def _replace_dir(tmp: Path, out: Path, fsync: bool) -> None:
             os.replace(out, old)
     os.replace(tmp, out)
     if fsync:
-        _fsync_dir(out.parent)
+        fsync_dir(out.parent)
     if old is not None:
         remove_partition_dir(old)
 
@@ -1567,6 +1549,15 @@ _BLOCK_RE = re.compile(r"b_\d+_\d+_\d+\.seg")
 def _partial_prefix(out: Path, kind: str = "partial") -> str:
     # Host and pid in the name: a later run removes the leftovers of a dead writer only.
     return f".{out.name}.{kind}-{socket.gethostname()}-{os.getpid()}-"
+
+
+def _is_manifest_file(name: str) -> bool:
+    """The manifest, or a temporary of it (:func:`avrcl.durable.temporary_name`; an
+    older avrcl wrote it as ``manifest.json.tmp``)."""
+    if name in (MANIFEST, MANIFEST + ".tmp"):
+        return True
+    m = TEMPORARY_RE.fullmatch(name)
+    return m is not None and m["final"] == MANIFEST and m["suffix"] is None
 
 
 def foreign_content(path: Path) -> str | None:
@@ -1585,7 +1576,7 @@ def foreign_content(path: Path) -> str | None:
         return f"it holds files avrcl did not write (no {MANIFEST} of format {FORMAT_NAME!r})"
     with os.scandir(path) as entries:
         for entry in entries:
-            if entry.name in (MANIFEST, MANIFEST + ".tmp") and entry.is_file(follow_symlinks=False):
+            if _is_manifest_file(entry.name) and entry.is_file(follow_symlinks=False):
                 continue
             if entry.name == BLOCK_DIR and entry.is_dir(follow_symlinks=False):
                 with os.scandir(entry.path) as blocks:
@@ -1608,10 +1599,10 @@ def remove_partition_dir(path: Path) -> bool:
             for b in names:
                 os.unlink(b)
             blocks.rmdir()
-        for name in (MANIFEST, MANIFEST + ".tmp"):
-            p = path / name
-            if p.is_file() and not p.is_symlink():
-                p.unlink()
+        with os.scandir(path) as it:
+            names = [e.path for e in it if _is_manifest_file(e.name) and e.is_file(follow_symlinks=False)]
+        for name in names:
+            os.unlink(name)
         path.rmdir()
     except OSError as exc:
         log.warning("partition folder %s was not removed (%s): it holds files avrcl did not write",
@@ -1633,18 +1624,8 @@ def clean_stale_partials(out: Path) -> list[Path]:
         return removed
     for e in entries:
         m = pat.fullmatch(e.name)
-        if m is None or not e.is_dir(follow_symlinks=False) or _pid_alive(int(m[2])):
+        if m is None or not e.is_dir(follow_symlinks=False) or pid_alive(int(m[2])):
             continue
         if remove_partition_dir(Path(e.path)):
             removed.append(Path(e.path))
     return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True

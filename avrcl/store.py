@@ -52,6 +52,7 @@ from typing import Any, BinaryIO, Literal
 import numpy as np
 
 from .astlock import AST_LOCK
+from .durable import TEMPORARY_RE, fsync_dir, pid_alive, write_atomic
 from .errors import StoreError
 from .grid import Grid
 from .paths import dir_beneath, open_beneath
@@ -369,13 +370,6 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
 # Durable file writes
 
 
-def _tmp_name(final: Path) -> Path:
-    # Unique per writer, in the same directory (rename must not cross file systems);
-    # the leading dot keeps it out of block globs, host and pid say who left it.
-    token = os.urandom(4).hex()
-    return final.with_name(f".{final.name}.tmp-{socket.gethostname()}-{os.getpid()}-{token}")
-
-
 def _sync_files(root: Path, rels: Sequence[str]) -> None:
     """fsync files under ``root`` and then their directories (each once)."""
     try:
@@ -387,50 +381,28 @@ def _sync_files(root: Path, rels: Sequence[str]) -> None:
                 os.close(fd)
         for d in sorted({rel.rpartition("/")[0] for rel in rels}):
             with dir_beneath(root, d.split("/") if d else ()) as dfd:
-                with contextlib.suppress(OSError):
-                    os.fsync(dfd)
+                fsync_dir(dfd)
     except OSError as exc:
         raise StoreError(f"{root}: syncing block files before the commit failed ({exc.strerror or exc})") from exc
 
 
 def _atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``root/rel`` via a temporary file, fsync and rename.
+    """Write ``data`` to ``root/rel`` with :func:`avrcl.durable.write_atomic`.
 
     The folders below ``root`` are made as needed and opened without following
     symlinks (:func:`avrcl.paths.dir_beneath`), and the file is made and renamed
     relative to its folder's descriptor: a folder swapped for a link mid-job makes
     the write fail instead of landing outside the store.
 
-    Afterwards ``final`` holds either its old content (or nothing) or all of ``data``,
-    whatever happens to this process; a failed write removes its temporary file.
     ``durable=False`` skips the fsyncs (of the file and of its directory): the rename
     is still atomic for readers, but after a power loss the file may be short, so
     whoever relies on it must sync it first (:meth:`StoreWriter.commit` does).
     """
     final = root / rel
     folder, _, name = rel.rpartition("/")
-    tmp = _tmp_name(final).name
     try:
         with dir_beneath(root, folder.split("/") if folder else (), create=True) as dfd:
-            try:
-                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=dfd)
-                try:
-                    view = memoryview(data)
-                    while view:
-                        n = os.write(fd, view)
-                        view = view[n:]
-                    if durable:
-                        os.fsync(fd)
-                finally:
-                    os.close(fd)
-                os.replace(tmp, name, src_dir_fd=dfd, dst_dir_fd=dfd)
-            except BaseException:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp, dir_fd=dfd)
-                raise
-            if durable:
-                with contextlib.suppress(OSError):
-                    os.fsync(dfd)
+            write_atomic(name, data, durable=durable, dir_fd=dfd, mode=0o644)
     except BaseException as exc:
         if isinstance(exc, OSError):
             full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -893,13 +865,14 @@ class StoreWriter:
         host = socket.gethostname()
         removed = []
         # The store's own folders only (the root and L*/T*), links not followed, and
-        # only names _tmp_name makes: .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
+        # only temporaries of the store's files (avrcl.durable.temporary_name):
+        # .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
         for folder, dirs, files in os.walk(self.path, followlinks=False):
             rel = Path(folder).relative_to(self.path).parts
             dirs[:] = [d for d in dirs if len(rel) < 2 and re.fullmatch(r"[LT]\d+", d)]
             for name in files:
-                m = _TMP_RE.fullmatch(name)
-                if m is None or m["host"] != host or _pid_alive(int(m["pid"])):
+                m = _temporary(name)
+                if m is None or m["host"] != host or pid_alive(int(m["pid"])):
                     continue
                 if not (m["final"] in (MANIFEST, LOCK) if not rel else re.fullmatch(r"b\d+_\d+_\d+\.npz", m["final"])):
                     continue
@@ -928,7 +901,7 @@ def _own_files(root: Path) -> tuple[list[Path], list[Path], str | None]:
             if not ok or os.path.islink(os.path.join(folder, d)):
                 return files, folders, f"{Path(folder, d).relative_to(root)} is not a folder avrcl wrote"
         for n in names:
-            m = _TMP_RE.fullmatch(n)
+            m = _temporary(n)
             ours = (n in (MANIFEST, LOCK) or (m is not None and m["final"] == MANIFEST)) if not rel else \
                 len(rel) == 2 and (_BLOCK_NAME_RE.fullmatch(n) or (m is not None and _BLOCK_NAME_RE.fullmatch(m["final"])))
             if not ours or os.path.islink(os.path.join(folder, n)):
@@ -966,17 +939,10 @@ def remove_store(root: str | os.PathLike[str]) -> None:
         d.rmdir()
 
 
-_TMP_RE = re.compile(r"\.(?P<final>.+)\.tmp-(?P<host>.+)-(?P<pid>\d+)-[0-9a-f]{8}")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _temporary(name: str) -> re.Match[str] | None:
+    """``name`` parsed as a temporary of a store file (those carry no suffix), or None."""
+    m = TEMPORARY_RE.fullmatch(name)
+    return m if m is not None and m["suffix"] is None else None
 
 
 def _raw_fields(raw: int | Sequence[int] | None, ntypes: int) -> dict[str, Any]:

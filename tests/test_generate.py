@@ -35,7 +35,7 @@ def test_exact_count_bounds_types_and_readable(tmp_path: Path, name: str) -> Non
         assert len(types) == 2 and types[1] > 3 * types[0] > 0  # secondaries outnumber primaries
     else:
         assert len(types) == 2 and min(types) > 0.3 * n
-    assert not (tmp_path / "s.npy.partial").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
 
 
 @pytest.mark.parametrize("name", SCENES)

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from avrcl.astlock import AST_LOCK
+from avrcl.durable import write_atomic
 from avrcl.segments import SEGMENT_DTYPE
 
 # ------------------------------------------------------------------------------------
@@ -119,7 +120,7 @@ def prepare_store(job: Any, part: FakePartition) -> None:
     out = Path(job.output)
     out.mkdir(parents=True, exist_ok=True)
     if not (out / "manifest.json").exists():
-        _write_atomic(out / "manifest.json", json.dumps({"blocks": {}}, sort_keys=True).encode())
+        write_atomic(out / "manifest.json", json.dumps({"blocks": {}}, sort_keys=True).encode())
 
 
 def _manifest(job: Any) -> dict[str, Any]:
@@ -157,7 +158,7 @@ def voxelize_block(job: Any, key: Any) -> list[dict[str, Any]]:
     _CALLS["voxelize"] += 1
     data = block_bytes(job, key)
     name = block_name(key)
-    _write_atomic(Path(job.output) / name, data)
+    write_atomic(Path(job.output) / name, data)
     return [{"path": name, "sha256": hashlib.sha256(data).hexdigest(), "pid": os.getpid(),
              "calls_in_process": _CALLS["voxelize"], "pocl_cache": os.environ.get("POCL_CACHE_DIR"),
              "pocl_threads": os.environ.get("POCL_MAX_PTHREAD_COUNT")}]
@@ -167,16 +168,7 @@ def commit_blocks(job: Any, records: Any) -> None:
     man = _manifest(job)
     for r in records:
         man["blocks"][r["path"]] = r["sha256"]
-    _write_atomic(Path(job.output) / "manifest.json", json.dumps(man, sort_keys=True).encode())
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    write_atomic(Path(job.output) / "manifest.json", json.dumps(man, sort_keys=True).encode())
 
 
 # ------------------------------------------------------------------------------------

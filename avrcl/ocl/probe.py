@@ -17,7 +17,6 @@ device 4-20 ms), every later one a file read (0.2 ms).
 from __future__ import annotations
 
 import json
-import os
 import re
 import socket
 import threading
@@ -25,6 +24,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from ..durable import write_atomic
 
 if TYPE_CHECKING:
     from .device import DeviceInfo
@@ -105,13 +106,12 @@ def _write(path: Path, key: str, verdict: Verdict) -> None:
     devices = _read(path)
     devices[key] = {"ok": verdict.ok, "cause": verdict.cause, "seconds": round(verdict.seconds, 4),
                     "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    text = json.dumps({"format": _FORMAT, "devices": devices}, indent=1, sort_keys=True)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"format": _FORMAT, "devices": devices}, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        write_atomic(path, text.encode(), durable=False)  # a cache: a lost verdict costs a trial build
     except OSError:  # a read-only cache only costs the next process a trial build
-        tmp.unlink(missing_ok=True)
+        pass
 
 
 def verdict(info: DeviceInfo, device: object, cache_dir: Path) -> Verdict:

@@ -20,7 +20,6 @@ import hashlib
 import logging
 import os
 import struct
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +28,7 @@ from pathlib import Path
 
 import xxhash
 
+from ..durable import write_atomic
 from ..errors import KernelBuildError
 from .device import Runtime
 
@@ -173,19 +173,12 @@ def _keep_binary(prg: object, path: Path | None) -> None:
     rebuild."""
     if path is None:
         return
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
     try:
         binary = bytes(prg.binaries[0])  # type: ignore[attr-defined]
         path.parent.mkdir(parents=True, exist_ok=True)
-        with open(tmp, "wb") as f:
-            f.write(_HEADER.pack(_MAGIC, len(binary), xxhash.xxh3_64_intdigest(binary)))
-            f.write(binary)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        write_atomic(path, _HEADER.pack(_MAGIC, len(binary), xxhash.xxh3_64_intdigest(binary)) + binary)
     except Exception as exc:  # noqa: BLE001 (a cache: never fatal)
         log.warning("could not keep the OpenCL program binary %s: %s", path, exc)
-        tmp.unlink(missing_ok=True)
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:
