@@ -52,7 +52,7 @@ from .funk_hecke import headlight_terms, power_moments, tau_legendre
 from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
 from .ocl import BufferPool, Runtime, build_kernels, work_group_size
 from .scene import Scene, features
-from .sh import MAX_ORDER, _legendre_constants, even_indices, n_coeffs, real_sh_even, sh_lm
+from .sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 
 if TYPE_CHECKING:
     from .clip import DeviceSubsegments
@@ -229,7 +229,7 @@ class FunkHeckeKernel:
         import pyopencl as cl
 
         L, real = self.korder, self.real
-        a, b, qmm = _legendre_constants(L)
+        a, b, qmm = legendre_constants(L)
         L1 = L + 1
         rec = np.concatenate([a.reshape(L1 * L1), b.reshape(L1 * L1), qmm, np.sqrt(2.0 * np.arange(L1) + 3.0)])
         terms = headlight_terms(self.scene)

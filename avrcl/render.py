@@ -874,11 +874,11 @@ class Renderer:
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
-        from .sh import _legendre_constants
+        from .sh import legendre_constants
 
         key = ("sh", order)
         if key not in self._kernels:
-            ra, rb, qmm = _legendre_constants(order)
+            ra, rb, qmm = legendre_constants(order)
             self._kernels[key] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
         return self._kernels[key]
 

@@ -87,12 +87,16 @@ def n_coeffs_even(order: int) -> int:
 
 
 @functools.cache
-def _legendre_constants(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def legendre_constants(order: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Recurrence constants for the normalised Legendre functions over sin^m.
 
     With Q_l^m = sqrt((2l+1)/(4 pi) (l-m)!/(l+m)!) P_l^m / sin(theta)^m:
     Q_m^m = -sqrt((2m+1)/(2m)) Q_{m-1}^{m-1},  Q_{m+1}^m = sqrt(2m+3) x Q_m^m,
     Q_l^m = a_lm (x Q_{l-1}^m - b_lm Q_{l-2}^m).
+
+    Returns ``(a, b, qmm)``: ``a``, ``b`` (order+1, order+1) float64 indexed ``[l, m]``
+    (zero where unused), ``qmm`` (order+1,) the Q_m^m. Cached per order and shared
+    with the CPU evaluation and the kernels' tables: do not modify them.
     """
     L = order + 1
     a = np.zeros((L, L))
@@ -132,7 +136,7 @@ def _real_sh(directions: np.ndarray, order: int, even_only: bool) -> np.ndarray:
     d = d / norm
     x, y, z = d[:, 0], d[:, 1], d[:, 2]
     n = len(d)
-    a, b, qmm = _legendre_constants(order)
+    a, b, qmm = legendre_constants(order)
     full = np.empty((n, n_coeffs(order)))
     sqrt2 = np.sqrt(2.0)
     # c + i s = (x + i y)^m = sin(theta)^m e^{i m phi}

@@ -114,7 +114,7 @@ typedef FH_CAT(ushort, FH_VSUF) ushortv;
 #endif
 #define FH_OUT_NC (AVR_COMPACT ? FH_NCE : FH_NC)
 
-/* Offsets into the recurrence table `rec` (avrcl/sh.py _legendre_constants):
+/* Offsets into the recurrence table `rec` (avrcl/sh.py legendre_constants):
  * a_lm at l * L1 + m, b_lm at L1^2 + l * L1 + m, Q_m^m at 2 L1^2 + m, sqrt(2m+3) after. */
 #define FH_REC_A 0
 #define FH_REC_B (FH_L1 * FH_L1)
