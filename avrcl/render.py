@@ -45,6 +45,7 @@ from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
 from .scene import MAX_SH_ORDER
 from .sh import real_sh
+from .store import blocks_in_box
 
 log = logging.getLogger(__name__)
 
@@ -450,17 +451,6 @@ def _read_part(store: Any, rec: Any, verify: bool, lo: np.ndarray, hi: np.ndarra
                       scale if len(scale) == nch else np.ones(nch, np.float32), cells)
 
 
-def _overlapping(store: Any, level: int, t: int, lo: np.ndarray, hi: np.ndarray) -> list[Any]:
-    """Records of type ``t`` at ``level`` whose block overlaps the voxel box ``[lo, hi)``."""
-    bsz = _grid_of(store, level).block_size
-    out = []
-    for rec in store.blocks(level, t):
-        b0 = np.asarray(rec.block, dtype=np.int64) * bsz
-        if np.all(b0 < hi) and np.all(b0 + bsz > lo):
-            out.append(rec)
-    return out
-
-
 #: Threads reading, verifying and cutting blocks in :func:`load_region` (None: the CPU count, at most 8).
 LOAD_THREADS: int | None = None
 
@@ -492,7 +482,7 @@ def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_siz
     nx, ny, nz = (int(x) for x in hi - lo)
     if nx * ny * nz >= 1 << 32:
         raise SceneError(f"region of {nx}x{ny}x{nz} voxels exceeds the renderer's 2**32 voxel index")
-    recs = [(t, rec) for t in range(len(types)) for rec in _overlapping(store, level, t, lo, hi)]
+    recs = [(t, rec) for t in range(len(types)) for rec in blocks_in_box(store.blocks(level, t), grid.block_size, lo, hi)]
     nthreads = threads or LOAD_THREADS or min(8, os.cpu_count() or 1)
     pool = ThreadPoolExecutor(nthreads, thread_name_prefix="avrcl-load") if nthreads > 1 and len(recs) > 1 else None
     try:

@@ -1193,13 +1193,8 @@ class Store:
 
         Whole blocks are yielded; filter with :meth:`BlockData.voxel_xyz` if needed.
         """
-        bsz = self._grids[level].block_size
-        lo = np.asarray(lo_voxel, dtype=np.int64)
-        hi = np.asarray(hi_voxel, dtype=np.int64)
-        for rec in self.blocks(level, type):
-            b0 = np.asarray(rec.block, dtype=np.int64) * bsz
-            if np.all(b0 < hi) and np.all(b0 + bsz > lo):
-                yield self.read_block(rec, verify)
+        for rec in blocks_in_box(self.blocks(level, type), self._grids[level].block_size, lo_voxel, hi_voxel):
+            yield self.read_block(rec, verify)
 
     def check(self, verify: Literal["size", "sha256"] = "sha256") -> StoreCheck:
         """Which listed block files are valid, missing or corrupt."""
@@ -1261,6 +1256,20 @@ class Store:
             "bytes_vs_raw_segments": (total / raw) if raw else None,
             "per_level_type": per,
         }
+
+
+def blocks_in_box(records: Iterable[BlockRecord], block_size: int, lo_voxel: Sequence[int],
+                  hi_voxel: Sequence[int]) -> list[BlockRecord]:
+    """The records whose block (of ``block_size``^3 voxels) overlaps the voxel box
+    ``[lo_voxel, hi_voxel)`` (voxel frame of their level), in their order."""
+    lo = np.asarray(lo_voxel, dtype=np.int64)
+    hi = np.asarray(hi_voxel, dtype=np.int64)
+    out = []
+    for rec in records:
+        b0 = np.asarray(rec.block, dtype=np.int64) * block_size
+        if np.all(b0 < hi) and np.all(b0 + block_size > lo):
+            out.append(rec)
+    return out
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
