@@ -26,6 +26,7 @@ it is compiling, instead of sitting at "0 blocks done".
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import importlib
 import logging
 import multiprocessing as mp
@@ -185,6 +186,8 @@ class LocalExecutor(Executor):
         self._ctx = mp.get_context("spawn")
         self._lock = threading.Lock()
         self._pools: list[cf.ProcessPoolExecutor | None] = [None] * self.workers
+        # Each pool's first task reports its worker's pid (see _pool).
+        self._pids: list[cf.Future | None] = [None] * self.workers
         self._busy: list[cf.Future | None] = [None] * self.workers
         self.restarts = 0
 
@@ -199,6 +202,9 @@ class LocalExecutor(Executor):
                 1, mp_context=self._ctx, initializer=_init_local_worker,
                 initargs=(i, self.threads, str(self.cache_root / f"worker-{i}"), os.getpid()))
             self._pools[i] = p
+            # The pool's one process runs its tasks in order, so this reports the pid
+            # before any block starts (ProcessPoolExecutor keeps its processes private).
+            self._pids[i] = p.submit(_pid)
         return p
 
     def free_slots(self) -> int:
@@ -231,6 +237,7 @@ class LocalExecutor(Executor):
     def _restart(self, i: int) -> None:
         p = self._pools[i]
         self._pools[i] = None
+        self._pids[i] = None
         self.restarts += 1
         if p is not None:
             p.shutdown(wait=False, cancel_futures=True)
@@ -239,13 +246,10 @@ class LocalExecutor(Executor):
     def worker_pids(self) -> list[int]:
         """Pids of the worker processes, one per slot (an idle slot's worker is started)."""
         with self._lock:
-            pids = []
             for i in range(self.workers):
-                pool = self._pool(i)
-                if not getattr(pool, "_processes", None):
-                    pool.submit(_pid).result()
-                pids.extend((getattr(pool, "_processes", None) or {}).keys())
-            return pids
+                self._pool(i)
+            futs = list(self._pids)
+        return [f.result() for f in futs if f is not None]
 
     def describe(self) -> dict[str, Any]:
         return {"executor": self.name, "capacity": self.capacity, "threads_per_worker": self.threads,
@@ -256,8 +260,15 @@ class LocalExecutor(Executor):
         back or cancelled; the block file, if any, is written atomically or not at all)."""
         with self._lock:
             pools = [p for p in self._pools if p is not None]
+            pid_futs = [f for f in self._pids if f is not None]
             self._pools = [None] * self.workers
-        procs = [pr for p in pools for pr in (getattr(p, "_processes", None) or {}).values()]
+            self._pids = [None] * self.workers
+        pids = set()
+        for f in pid_futs:
+            # A worker still starting reports first; one that died reports nothing.
+            with contextlib.suppress(Exception):
+                pids.add(f.result(timeout=10.0))
+        procs = [pr for pr in mp.active_children() if pr.pid in pids]
         for p in pools:
             p.shutdown(wait=False, cancel_futures=True)
         for pr in procs:
