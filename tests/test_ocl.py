@@ -13,7 +13,7 @@ import pytest
 
 from avrcl.errors import KernelBuildError, OpenCLUnavailable
 from avrcl.ocl import build, build_kernels, build_options, kernel_dir, load_source, select_device
-from avrcl.ocl.program import BINARY_CACHE
+from avrcl.ocl.program import BINARY_CACHE, PYOPENCL_CACHE
 
 pytestmark = pytest.mark.opencl
 
@@ -111,6 +111,34 @@ def test_cache_is_shared_across_processes(rt, tmp_path):
     assert run()[:2] == ["True", "pocl cache"]
     assert run()[:2] == ["True", "binary cache"]
     assert [p.name for p in (tmp_path / "pocl" / BINARY_CACHE).iterdir()] == [binaries[0].name]  # no temporaries
+
+
+def test_pyopencl_cache_hits_are_told_on_icds_without_a_cache_of_their_own(rt, tmp_path):
+    """Where pyopencl keeps the binary cache (an ICD that keeps none itself), a second
+    process is told it was served from it. Played on this device by making it look like
+    such an ICD to avrcl and to pyopencl (its public has_src_build_cache)."""
+    tag = f"y{os.getpid()}_{np.random.default_rng().integers(1 << 62)}"
+    code = (
+        "import dataclasses, pyopencl.characterize as ch\n"
+        "from avrcl.ocl import Runtime, get_runtime, build, build_options\n"
+        "ch.has_src_build_cache = lambda dev: None\n"
+        "rt = get_runtime()\n"
+        "other = Runtime(dataclasses.replace(rt.info, platform='Other', platform_version='OpenCL 3.0'), "
+        "rt.context, rt.queue)\n"
+        f"b = build(other, '__kernel void {tag}(__global float *a) {{ a[0] = 3.0f; }}', build_options({{}}))\n"
+        "print(b.info.cache_hit, b.info.how, sep='|')\n"
+    )
+    env = {**os.environ, "POCL_CACHE_DIR": str(tmp_path / "pocl")}
+    env.pop("PYOPENCL_NO_CACHE", None)
+
+    def run() -> list[str]:
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip().splitlines()[-1].split("|")
+
+    assert run() == ["False", "compile"]
+    assert run() == ["True", "pyopencl cache"]
+    assert any((tmp_path / "pocl" / PYOPENCL_CACHE).iterdir())
 
 
 def test_build_error_carries_log(rt):

@@ -6,7 +6,8 @@ A program is the concatenation of one or more ``.cl`` files (concatenated rather
 
 Caching across processes: PoCL keeps compiled programs under ``$POCL_CACHE_DIR`` (set
 per node by :func:`avrcl.ocl.device.ensure_pocl_cache_dir`), and pyopencl keeps a
-binary cache for other ICDs. On PoCL, each program's binary is also kept, in
+binary cache for ICDs that keep none themselves (``$POCL_CACHE_DIR/pyopencl-cache``
+here, see :func:`_pyopencl_cache_dir`). On PoCL, each program's binary is also kept, in
 ``$POCL_CACHE_DIR/pyopencl-binaries``: a program made from its binary took 4-9 ms
 here, against 26-38 ms through PoCL's own cache (which hashes and reloads the
 source's bitcode), and the binning kernel's build sits on the partition's critical
@@ -36,6 +37,8 @@ log = logging.getLogger(__name__)
 
 # Program binaries, under $POCL_CACHE_DIR (per node or worker, as PoCL's cache is).
 BINARY_CACHE = "pyopencl-binaries"
+# pyopencl's own cache, where it keeps one, beside them (see _pyopencl_cache_dir).
+PYOPENCL_CACHE = "pyopencl-cache"
 
 
 def kernel_dir() -> Path:
@@ -105,15 +108,33 @@ def notify_build(event: str, detail: dict[str, object]) -> None:
         fn(event, detail)
 
 
-def _pocl_entries() -> set[tuple[str, int]]:
-    """PoCL's cache as (first-level directory, its mtime): a compile adds a program
-    directory under one of them, which changes that one's mtime. (Listing every
-    program directory took 4-5 ms a call on a cache of 1900; this takes ~1.)"""
-    root = os.environ.get("POCL_CACHE_DIR")
+def _cache_entries(root: str | os.PathLike[str] | None) -> set[tuple[str, int]]:
+    """A compiler cache folder as (first-level folder, its mtime): a compile adds a
+    folder there (pyopencl's cache) or under one of them, changing that one's mtime
+    (PoCL's), so a build that changes nothing was served from the cache. (Listing
+    every program folder of PoCL's cache took 4-5 ms a call on a cache of 1900; this
+    takes ~1.)"""
     if not root or not os.path.isdir(root):
         return set()
     return {(sub.name, sub.stat().st_mtime_ns) for sub in os.scandir(root)
-            if sub.is_dir() and sub.name != BINARY_CACHE}
+            if sub.is_dir() and sub.name not in (BINARY_CACHE, PYOPENCL_CACHE)}
+
+
+def _pyopencl_cache_dir(rt: Runtime) -> Path | None:
+    """The folder given to pyopencl's binary cache, or None where pyopencl keeps none.
+
+    pyopencl caches builds itself only for ICDs without a cache of their own
+    (:func:`pyopencl.characterize.has_src_build_cache`: not PoCL, not NVIDIA's) and
+    unless ``PYOPENCL_NO_CACHE`` is set. Naming its folder (``Program.build``'s
+    ``cache_dir``) puts it beside PoCL's, per node or worker, and lets :func:`build`
+    see whether a build was served from it (:func:`_cache_entries`).
+    """
+    from pyopencl.characterize import has_src_build_cache
+
+    root = os.environ.get("POCL_CACHE_DIR")
+    if not root or os.environ.get("PYOPENCL_NO_CACHE") or has_src_build_cache(rt.device):
+        return None
+    return Path(root) / PYOPENCL_CACHE
 
 
 def _binary_path(rt: Runtime, source: str, options: list[str]) -> Path | None:
@@ -202,22 +223,27 @@ def build(rt: Runtime, source: str, options: list[str]) -> Built:
     if prg is not None:
         hit, how = True, "binary cache"
     else:
-        before = _pocl_entries() if pocl else set()
+        cache_dir = None if pocl else _pyopencl_cache_dir(rt)
+        watched = os.environ.get("POCL_CACHE_DIR") if pocl else cache_dir
+        before = _cache_entries(watched)
         notify_build("start", {"device": rt.info.name})
         try:
-            prg = cl.Program(rt.context, source).build(options=options)
+            prg = cl.Program(rt.context, source).build(
+                options=options, cache_dir=None if cache_dir is None else str(cache_dir))
         except BaseException as exc:
             notify_build("done", {"device": rt.info.name, "seconds": time.perf_counter() - t0, "how": "failed"})
             if isinstance(exc, cl.RuntimeError):  # build failures carry the compiler log
                 raise KernelBuildError(f"OpenCL build failed with options {options}:\n{exc}") from exc
             raise
         if pocl:
-            hit = not (_pocl_entries() - before)
+            hit = not (_cache_entries(watched) - before)
             how = "pocl cache" if hit else "pocl compile"
             _keep_binary(prg, path)
-        else:
-            hit = bool(getattr(prg, "_build_duration_info", (None, False))[1])
+        elif watched is not None:
+            hit = not (_cache_entries(watched) - before)
             how = "pyopencl cache" if hit else "compile"
+        else:  # the ICD's own cache (NVIDIA's) does not say whether it served the build
+            hit, how = False, "compile"
     seconds = time.perf_counter() - t0
     info = BuildInfo(seconds, hit, how)
     if how != "binary cache":
