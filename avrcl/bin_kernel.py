@@ -1,7 +1,7 @@
 """Host wrapper of ``kernels/bin.cl``: the partitioner's block test on the OpenCL device.
 
 The numpy test (:class:`avrcl.partition._Binner` and the float64 cut of
-``_assign_exact``) costs some 40 numpy passes per chunk over strided fields, about a
+``assign_blocks_exact``) costs some 40 numpy passes per chunk over strided fields, about a
 third of the whole partition; the kernel reads each 32-byte record once and writes one
 key. It decides every segment lying in one block exactly as the host's float64 test
 does, in float32 alone (per-axis block thresholds, :func:`block_thresholds`), so
@@ -23,7 +23,7 @@ import numpy as np
 
 from .astlock import AST_LOCK
 from .errors import AvrclError, OpenCLUnavailable
-from .grid import Grid
+from .grid import Grid, float32_bounds, float32_margin
 from .hostmem import huge_empty
 from .segments import SEGMENT_DTYPE
 
@@ -38,7 +38,7 @@ _GROUP = 64
 
 def _block_index(x: np.ndarray, lo: float, edge: float) -> np.ndarray:
     """The host's block coordinate of float32 ``x`` on one axis, before clamping
-    (``_assign_exact``: floor of the float64 quotient)."""
+    (``assign_blocks_exact``: floor of the float64 quotient)."""
     return np.floor((x.astype(np.float64) - lo) / edge)
 
 
@@ -74,10 +74,10 @@ def block_thresholds(grid: Grid) -> np.ndarray:
 
 
 # The kernel's nearest-plane estimate must err by less than half a block; the float32
-# rounding bound of partition._float32_margin (in blocks) is held far below that.
+# rounding bound of grid.float32_margin (in blocks) is held far below that.
 _MAX_ESTIMATE_ERROR = 0.25
 # Blocks along an axis up to which the kernel counts thresholds instead of gathering.
-_COUNT_MAX_BLOCKS = 16
+COUNT_MAX_BLOCKS = 16
 
 
 class BinKernel:
@@ -93,9 +93,8 @@ class BinKernel:
         import pyopencl as cl
 
         from .ocl import build, build_options, get_runtime, load_source
-        from .partition import _bounds32, _float32_margin
 
-        eps = _float32_margin(grid)
+        eps = float32_margin(grid)
         if eps is None or eps > _MAX_ESTIMATE_ERROR:
             raise AvrclError(
                 "the OpenCL block test works in float32, which cannot place these coordinates in blocks this "
@@ -113,7 +112,7 @@ class BinKernel:
         all_bits = (1 << 48) - 1 if self.key64 else (1 << 16) - 1
         self.bad_key = all_bits << 16
         self.slow_key = (all_bits - 1) << 16
-        l32, h32 = _bounds32(lo, hi)
+        l32, h32 = float32_bounds(lo, hi)
         params = np.zeros(10, np.float32)
         params[0:3], params[3:6] = l32, h32
         params[6:9] = np.asarray(grid.lo, np.float64).astype(np.float32)
@@ -125,7 +124,7 @@ class BinKernel:
         # Counting thresholds is cheaper than one gather for few blocks an axis
         # (benchmarks/bench_bin_kernel.py: 3.2-3.7 against 4.9-5.0 ns a record at
         # 3 x 3 x 8 blocks; even, 6.1 against 6.0, at 12 x 12 x 32).
-        self.gather = max(nb) > _COUNT_MAX_BLOCKS if gather is None else bool(gather)
+        self.gather = max(nb) > COUNT_MAX_BLOCKS if gather is None else bool(gather)
         opts = build_options({"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         # Its own kernel object: arguments are per object, and partitions may run at once.
         # Under AST_LOCK: pyopencl compiles Python for the kernel's argument setter.

@@ -364,9 +364,10 @@ class Clipper:
         self.key_bits = max(1, (self.block_size**3 - 1).bit_length())
         self._k = _compile(rt, radix_bits)
         self._gather_wg = work_group_size(self._k.gather, rt, work_group)
-        self._pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
+        #: The pyopencl memory pool its device arrays come from (see :meth:`trim`).
+        self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
-        self._count = cla.empty(rt.queue, 1, np.uint32, allocator=self._pool)
+        self._count = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -380,7 +381,7 @@ class Clipper:
         need = max(len(words), 8)
         if self._seg_dev is None or self._seg_dev.shape[0] < need:
             self._seg_dev = cla.empty(self.rt.queue, int(need * 1.25) + 8, np.float32,
-                                      allocator=self._pool)
+                                      allocator=self.pool)
         if len(words):
             self._seg_dev[: len(words)].set(words)
         return self._seg_dev[: len(words)]
@@ -392,8 +393,8 @@ class Clipper:
         grew by ~100 MB per large block (2.1 GB at 10^8 segments). Freeing only past
         the limit keeps the reuse that spares fresh memory's page faults."""
         limit = POOL_HELD_BYTES if max_held_bytes is None else int(max_held_bytes)
-        if self._pool.managed_bytes - self._pool.active_bytes > limit:
-            self._pool.free_held()
+        if self.pool.managed_bytes - self.pool.active_bytes > limit:
+            self.pool.free_held()
 
     def frame(self, block: BlockKey) -> BlockFrame:
         return block_frame(self.grid, block, self.block_size)
@@ -429,27 +430,27 @@ class Clipper:
         lists, evt = self._k.builder(
             q, n_seg, seg_dev, *corners, np.float32(fr.h),
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
-            allocator=self._pool, wait_for=wait_for)
+            allocator=self.pool, wait_for=wait_for)
         n = int(lists["voxel"].count)
         t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
         (voxel, segi, length), evt = self._k.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
-            queue=q, allocator=self._pool, key_bits=self.key_bits, wait_for=[evt])
+            queue=q, allocator=self.pool, key_bits=self.key_bits, wait_for=[evt])
         if timings is not None:
             evt.wait()
             t = self._step(timings, "sort", t)
-        tangent = cla.empty(q, (n, 3), np.float32, allocator=self._pool)
-        radius = cla.empty(q, n, np.float32, allocator=self._pool)
-        type_ = cla.empty(q, n, np.uint16, allocator=self._pool)
-        material = cla.empty(q, n, np.uint16, allocator=self._pool)
+        tangent = cla.empty(q, (n, 3), np.float32, allocator=self.pool)
+        radius = cla.empty(q, n, np.float32, allocator=self.pool)
+        type_ = cla.empty(q, n, np.uint16, allocator=self.pool)
+        material = cla.empty(q, n, np.uint16, allocator=self.pool)
         wg = self._gather_wg
         gevt = self._k.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
                             type_.data, material.data, np.uint32(n), wait_for=[evt])
         cap = min(n, self.block_size**3)
-        voxels = cla.empty(q, cap, np.uint32, allocator=self._pool)
-        offsets = cla.empty(q, cap + 1, np.uint32, allocator=self._pool)
+        voxels = cla.empty(q, cap, np.uint32, allocator=self.pool)
+        offsets = cla.empty(q, cap + 1, np.uint32, allocator=self.pool)
         hevt = self._k.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
         m = int(self._count.get(queue=q)[0])  # waits for the scan
         if timings is not None:
@@ -478,5 +479,5 @@ class Clipper:
 
         q = self.rt.queue
         e = Subsegments.empty()
-        return DeviceSubsegments(**{f: cla.to_device(q, getattr(e, f), allocator=self._pool)
+        return DeviceSubsegments(**{f: cla.to_device(q, getattr(e, f), allocator=self.pool)
                                     for f in Subsegments.__dataclass_fields__})

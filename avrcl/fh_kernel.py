@@ -291,7 +291,9 @@ class FunkHeckeKernel:
             self._variants[key] = _Variant(k, mode, rows, max(1, wg))
         return self._variants[key]
 
-    def _buffer(self, name: str, nbytes: int) -> object:
+    def buffer(self, name: str, nbytes: int) -> object:
+        """The device buffer ``name`` ("segments", "materials", "offsets", "present",
+        "out"), of at least ``nbytes``: kept between calls, grown when too small."""
         return self._pool.get(name, nbytes)
 
     # ------------------------------------------------------------------------ run
@@ -363,11 +365,11 @@ class FunkHeckeKernel:
 
         q = self.rt.queue
         off32 = np.ascontiguousarray(off, dtype=np.uint32)
-        b_off = self._buffer("offsets", off32.nbytes)
-        b_soa = self._buffer("segments", soa.nbytes)
-        b_mat = self._buffer("materials", m16.nbytes)
-        b_pres = self._buffer("present", pres.nbytes)
-        b_out = self._buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
+        b_off = self.buffer("offsets", off32.nbytes)
+        b_soa = self.buffer("segments", soa.nbytes)
+        b_mat = self.buffer("materials", m16.nbytes)
+        b_pres = self.buffer("present", pres.nbytes)
+        b_out = self.buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
         evs = [
             cl.enqueue_copy(q, b_off, off32, is_blocking=False),
             cl.enqueue_copy(q, b_soa, soa, is_blocking=False),
@@ -379,7 +381,7 @@ class FunkHeckeKernel:
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         out = res if self.fp64 else res.astype(np.float64)
 
-        self._add_thick(out, off, lo, hi, soa, radii, lengths)
+        self.add_thick(out, off, lo, hi, soa, radii, lengths)
         return out
 
     def _rows(self, present: np.ndarray) -> tuple[_Variant, np.ndarray, np.ndarray]:
@@ -397,7 +399,7 @@ class FunkHeckeKernel:
         pres[: len(present)] = present
         return var, pres, remap
 
-    def _add_thick(self, out: np.ndarray, off: np.ndarray, lo: int, hi: int, soa: np.ndarray,
+    def add_thick(self, out: np.ndarray, off: np.ndarray, lo: int, hi: int, soa: np.ndarray,
                    radii: np.ndarray, lengths: np.ndarray) -> None:
         """Thick segments: optical depth on the host, added to ``out`` in place.
 
@@ -452,12 +454,12 @@ class FunkHeckeKernel:
         real = self.real
         pad = n + self.vector_width
         q = self.rt.queue
-        b_soa = self._buffer("segments", 4 * pad * real.itemsize)
-        b_mat = self._buffer("materials", 2 * pad)
-        b_pres = self._buffer("present", pres.nbytes)
-        b_remap = self._buffer("remap", remap.nbytes)
-        b_flags = self._buffer("flags", 4)
-        b_out = self._buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
+        b_soa = self.buffer("segments", 4 * pad * real.itemsize)
+        b_mat = self.buffer("materials", 2 * pad)
+        b_pres = self.buffer("present", pres.nbytes)
+        b_remap = self.buffer("remap", remap.nbytes)
+        b_flags = self.buffer("flags", 4)
+        b_out = self.buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
         zero = np.zeros(1, np.uint32)
         flags = np.zeros(1, np.uint32)
         evs = [
@@ -485,7 +487,7 @@ class FunkHeckeKernel:
         if flags[0] & PACK_THICK:
             soa = np.empty((4, pad), dtype=real)
             cl.enqueue_copy(q, soa, b_soa, is_blocking=True)
-            self._add_thick(out, sub.voxel_offsets.get(), 0, n, soa, sub.radii.get(), sub.lengths.get())
+            self.add_thick(out, sub.voxel_offsets.get(), 0, n, soa, sub.radii.get(), sub.lengths.get())
         return out
 
     def enqueue(self, var: _Variant, nvox: int, offsets, segments, stride: int, seg_materials, present, out,

@@ -14,6 +14,9 @@ makes ``h`` a hair larger than ``extent / resolution`` (relative 1e-6) so that p
 the upper face of the stated bounds still fall inside the last voxel and the half-open
 rule needs no exception. Index functions clamp to the grid anyway, so a point that
 rounding puts a few ulps past the top lands in the last voxel, not outside.
+
+The float32 block tests (the partitioner's fast path and the OpenCL block test) rest
+on :func:`float32_margin` and :func:`float32_bounds`.
 """
 
 from __future__ import annotations
@@ -176,3 +179,29 @@ class Grid:
             return cls(tuple(d["origin"]), d["h"], tuple(d["shape"]), d.get("block_size", 32))
         except (KeyError, TypeError) as exc:
             raise SceneError(f"not a grid description: {d!r}") from exc
+
+
+# ------------------------------------------------ float32 tests of block membership
+
+
+def float32_margin(grid: Grid) -> float | None:
+    """Block-frame error bound of the float32 fast path, or None where it is too coarse.
+
+    ``(p - lo32) * inv32`` in float32 errs by the rounding of ``lo`` and of the
+    product; a margin of a few ulps of the largest world coordinate (over the block
+    edge) plus a few ulps of the largest block coordinate covers both.
+    """
+    big = float(np.max(np.abs(np.concatenate([grid.lo, grid.hi]))))
+    eps = 4.0 * float(np.spacing(np.float32(big))) / grid.block_edge
+    eps += 4.0 * float(np.spacing(np.float32(max(grid.n_blocks))))
+    return eps if eps < 1e-2 else None
+
+
+def float32_bounds(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """float32 ``(lo', hi')`` with ``lo <= x <=> lo' <= x`` and ``x <= hi <=> x <= hi'``
+    for every float32 ``x`` (the smallest float32 >= lo, the largest <= hi)."""
+    lo64, hi64 = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    l32, h32 = lo64.astype(np.float32), hi64.astype(np.float32)
+    l32 = np.where(l32.astype(np.float64) < lo64, np.nextafter(l32, np.float32(np.inf)), l32)
+    h32 = np.where(h32.astype(np.float64) > hi64, np.nextafter(h32, np.float32(-np.inf)), h32)
+    return l32.astype(np.float32), h32.astype(np.float32)

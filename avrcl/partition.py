@@ -50,7 +50,7 @@ from . import checksums
 from .bin_kernel import BinKernel
 from .durable import TEMPORARY_RE, fsync_dir, pid_alive, write_atomic
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
-from .grid import BlockKey, Grid
+from .grid import BlockKey, Grid, float32_bounds, float32_margin
 from .hostmem import PAGE, huge_empty
 from .ocl import get_runtime
 from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
@@ -69,7 +69,7 @@ DEFAULT_MAX_OPEN_FILES = 256  # as a job file's resources.max_open_files
 _CHUNK_BYTES_PER_SEGMENT = 512
 # Budget per buffered copy (bytes) when sizing the block buffers from the cap: a
 # copy is its 32-byte record plus a share of its run's bookkeeping (counted as
-# _BlockWriter._RUN_OVERHEAD copies per run); generous, so the cap holds with room.
+# BlockWriter._RUN_OVERHEAD copies per run); generous, so the cap holds with room.
 _POOL_BYTES_PER_COPY = 2 * (SEGMENT_DTYPE.itemsize + 8) + 8 + 8 + 8
 # Segments per chunk at most, whatever the cap (16 MiB of records): each launch of the
 # OpenCL block test costs ~0.3 ms however small, and sorting runs needs no cache-sized
@@ -81,7 +81,7 @@ BINNING_MODES = ("auto", "device", "host")
 # "auto" starts the OpenCL block test only for inputs of at least this many bytes: it
 # costs ~0.15 s to start (importing pyopencl, the context, the program), and numpy
 # bins 32 MiB in less than that.
-_AUTO_DEVICE_MIN_BYTES = 32 << 20
+AUTO_DEVICE_MIN_BYTES = 32 << 20
 # Default copies a block gathers before an append (256 KiB): larger appends are no
 # faster, and the buffers they need are memory touched for nothing.
 _FLUSH_SEGMENTS_MAX = 1 << 13
@@ -98,19 +98,6 @@ def _all3(m: np.ndarray) -> np.ndarray:
     """``m.all(axis=1)`` for (n, 3) booleans; numpy's reduction over a short axis is
     some 50 times slower than three column ands."""
     return m[:, 0] & m[:, 1] & m[:, 2]
-
-
-def _float32_margin(grid: Grid) -> float | None:
-    """Block-frame error bound of the float32 fast path, or None where it is too coarse.
-
-    ``(p - lo32) * inv32`` in float32 errs by the rounding of ``lo`` and of the
-    product; a margin of a few ulps of the largest world coordinate (over the block
-    edge) plus a few ulps of the largest block coordinate covers both.
-    """
-    big = float(np.max(np.abs(np.concatenate([grid.lo, grid.hi]))))
-    eps = 4.0 * float(np.spacing(np.float32(big))) / grid.block_edge
-    eps += 4.0 * float(np.spacing(np.float32(max(grid.n_blocks))))
-    return eps if eps < 1e-2 else None
 
 
 def columns(points: np.ndarray) -> np.ndarray:
@@ -149,14 +136,14 @@ def assign_blocks_cols(c0: np.ndarray, c1: np.ndarray, grid: Grid) -> tuple[np.n
         return z, z
     binner = _Binner(grid)
     if not binner.fast:
-        return _assign_exact(c0.T, c1.T, grid)
+        return assign_blocks_exact(c0.T, c1.T, grid)
     ok, flat = binner.fast_test((c0[0], c0[1], c0[2]), (c1[0], c1[1], c1[2]), n, in_grid=True)
     if ok.all():
         return np.arange(n, dtype=np.int64), flat.astype(np.int64)
     fast_idx = np.flatnonzero(ok)
     fast_bid = flat[fast_idx].astype(np.int64)
     slow = np.flatnonzero(~ok)
-    seg_s, bid_s = _assign_exact(c0[:, slow].T, c1[:, slow].T, grid)
+    seg_s, bid_s = assign_blocks_exact(c0[:, slow].T, c1[:, slow].T, grid)
     seg = np.concatenate([fast_idx, slow[seg_s]])
     bid = np.concatenate([fast_bid, bid_s])
     # Two sorted runs: the stable sort (timsort for int64) merges them in linear time.
@@ -171,14 +158,14 @@ class _Binner:
     (lo * inv - e)`` in float32 (block frame, shifted by the margin ``e``); when
     ``floor(A) == floor(B)`` on every axis the whole segment lies in block ``floor(A)``
     more than the rounding error away from its faces (``e`` is twice
-    :func:`_float32_margin`, which bounds that error), so no float64 work is needed.
+    :func:`avrcl.grid.float32_margin`, which bounds that error), so no float64 work is needed.
     """
 
     def __init__(self, grid: Grid) -> None:
         self.grid = grid
         nb = grid.n_blocks
         self.n_blocks = int(np.prod(nb))
-        eps = _float32_margin(grid)
+        eps = float32_margin(grid)
         # The flat block number is computed in float32: exact below 2**24 blocks.
         self.fast = eps is not None and self.n_blocks < 1 << 24
         self.key_dtype = np.dtype(np.uint16 if self.n_blocks <= 1 << 16 else np.int64)
@@ -217,7 +204,7 @@ class _Binner:
         ok). Both arrays are scratch, overwritten by the next call.
 
         With ``bounds32 = (lo, hi)`` (float32, exact for these float32 ends: see
-        :func:`_bounds32`) also returns whether every segment surely passes
+        :func:`avrcl.grid.float32_bounds`) also returns whether every segment surely passes
         validation (finite, inside ``[lo, hi]``, non-zero length, radius not tested
         here); False only means "run the exact validation". ``in_grid``: also require
         the block inside the grid (not needed for ends checked against bounds inside
@@ -269,17 +256,7 @@ class _Binner:
         return ok, flat, good
 
 
-def _bounds32(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """float32 ``(lo', hi')`` with ``lo <= x <=> lo' <= x`` and ``x <= hi <=> x <= hi'``
-    for every float32 ``x`` (the smallest float32 >= lo, the largest <= hi)."""
-    lo64, hi64 = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
-    l32, h32 = lo64.astype(np.float32), hi64.astype(np.float32)
-    l32 = np.where(l32.astype(np.float64) < lo64, np.nextafter(l32, np.float32(np.inf)), l32)
-    h32 = np.where(h32.astype(np.float64) > hi64, np.nextafter(h32, np.float32(-np.inf)), h32)
-    return l32.astype(np.float32), h32.astype(np.float32)
-
-
-def _assign_exact(p0: np.ndarray, p1: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+def assign_blocks_exact(p0: np.ndarray, p1: np.ndarray, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
     """The float64 path of :func:`assign_blocks` (same contract)."""
     n = len(p0)
     nb = np.asarray(grid.n_blocks, dtype=np.int64)
@@ -553,7 +530,7 @@ def block_filename(key: BlockKey) -> str:
     return f"{BLOCK_DIR}/b_{key[0]:04d}_{key[1]:04d}_{key[2]:04d}.seg"
 
 
-class _BlockWriter:
+class BlockWriter:
     """Appends runs of records to block files, buffering short runs per block.
 
     A block's run from a chunk is written straight from the caller's buffer (one
@@ -803,7 +780,7 @@ class _ChunkBinner:
     (:class:`avrcl.bin_kernel.BinKernel`) when one is given, else from the float32 test
     (:class:`_Binner`). Segments the key leaves undecided (crossing a face, near one
     in float32, or possibly invalid) are validated exactly and cut in float64
-    (:func:`_assign_exact`). The copies are then sorted by block in runs: line data is
+    (:func:`assign_blocks_exact`). The copies are then sorted by block in runs: line data is
     coherent (a path's consecutive segments share a block), so the chunk's keys form a
     few long runs of equal keys, and sorting the runs (stably, by block) orders the
     copies in (block, input order) without a sort of the copies themselves. The type
@@ -815,7 +792,7 @@ class _ChunkBinner:
         self.binner = _Binner(grid)
         self.kernel: Any = None
         self.lo, self.hi = lo, hi
-        self.bounds32 = _bounds32(lo, hi)
+        self.bounds32 = float32_bounds(lo, hi)
         self.key_dtype = np.dtype(np.uint32 if self.binner.n_blocks <= (1 << 16) - 2 else np.uint64)
         # Keys of invalid rows: block bits all set (no block has that number).
         self.drop_block = (1 << 16) - 1 if self.key_dtype == np.uint32 else (1 << 48) - 1
@@ -924,7 +901,7 @@ class _ChunkBinner:
             # Whole 32-byte rows gathered as floats, then sliced: some 15x faster than
             # gathering the structured fields.
             rows_s = np.take(f, slow, axis=0)
-            seg_s, bid_s = _assign_exact(rows_s[:, 0:3], rows_s[:, 3:6], self.grid)
+            seg_s, bid_s = assign_blocks_exact(rows_s[:, 0:3], rows_s[:, 3:6], self.grid)
             types_s = rows_s[:, 7].view(np.uint32) & np.uint32(0xFFFF)
             key_s = (bid_s.astype(kd) << sixteen) | types_s[seg_s].astype(kd)
             # A segment's first copy takes its row's place; the others become runs of
@@ -1071,25 +1048,25 @@ def _as_specs(inputs: Sequence[InputSpec | str | os.PathLike[str]]) -> list[Inpu
     return [x if isinstance(x, InputSpec) else InputSpec(x) for x in inputs]
 
 
-# Records per row of the reductions in _fast_box: 512 records of 8 words are one
+# Records per row of the reductions in fast_box: 512 records of 8 words are one
 # contiguous 16 KiB row, so numpy's reduction over rows runs vectorised.
-_BOX_ROW = 512
-# Rows of _BOX_ROW records reduced at once in _fast_box: 32 x 16 KiB.
-_BOX_SLAB = 32
+BOX_ROW = 512
+# Rows of BOX_ROW records reduced at once in fast_box: 32 x 16 KiB.
+BOX_SLAB = 32
 # Bytes 0-2 of a record's 8 comparison flags (little-endian uint64): x, y, z equal.
 _XYZ_EQUAL = np.uint64(0x010101)
 
 
-def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
+def fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray] | None:
     """Box of the ends of a chunk whose segments are all valid, else None (then the
     exact validation decides). Reductions only: min/max propagate NaN. ``scratch``:
     buffers reused from chunk to chunk.
 
     The records are reduced as they lie, 8 words each: the column minima and maxima
-    over rows of :data:`_BOX_ROW` records are contiguous elementwise reductions, and
+    over rows of :data:`BOX_ROW` records are contiguous elementwise reductions, and
     ``p0 == p1`` is one comparison of the words with those 3 further on, read 8 flags
     at a time as an integer: a few contiguous passes instead of some twenty over the
-    strided fields. They run slab by slab of :data:`_BOX_SLAB` rows (512 KiB, in
+    strided fields. They run slab by slab of :data:`BOX_SLAB` rows (512 KiB, in
     the core's cache), so that the chunk comes from memory once, not once a pass:
     2.9 against 4.0 ms for a chunk of 2^19 records here.
     """
@@ -1098,17 +1075,17 @@ def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, 
         return None
     w = SEGMENT_DTYPE.itemsize // 4
     f = segs.view(np.float32).reshape(-1)
-    width = _BOX_ROW * w
+    width = BOX_ROW * w
     if len(scratch) != 3:
-        scratch[:] = [np.empty(_BOX_SLAB * width, bool), np.empty(width, np.float32), np.empty(width, np.float32)]
+        scratch[:] = [np.empty(BOX_SLAB * width, bool), np.empty(width, np.float32), np.empty(width, np.float32)]
     eqb, lo_acc, hi_acc = scratch
     lo_acc.fill(np.inf)
     hi_acc.fill(-np.inf)
-    full = n // _BOX_ROW * _BOX_ROW
+    full = n // BOX_ROW * BOX_ROW
     rows = f[: full * w].reshape(-1, width)
     rest = f[full * w :].reshape(-1, w)
     with np.errstate(invalid="ignore", over="ignore"):
-        slabs = [rows[a : a + _BOX_SLAB] for a in range(0, len(rows), _BOX_SLAB)]
+        slabs = [rows[a : a + BOX_SLAB] for a in range(0, len(rows), BOX_SLAB)]
         for slab in slabs + ([rest] if len(rest) else []):
             if slab is rest:  # the last records, fewer than a row: into the first record's words
                 np.minimum(lo_acc[:w], slab.min(axis=0), out=lo_acc[:w])
@@ -1124,8 +1101,8 @@ def _fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, 
             flags &= _XYZ_EQUAL
             if bool((flags == _XYZ_EQUAL).any()):  # some p0 == p1: zero length
                 return None
-        mn = lo_acc.reshape(_BOX_ROW, w).min(axis=0).astype(np.float64)
-        mx = hi_acc.reshape(_BOX_ROW, w).max(axis=0).astype(np.float64)
+        mn = lo_acc.reshape(BOX_ROW, w).min(axis=0).astype(np.float64)
+        mx = hi_acc.reshape(BOX_ROW, w).max(axis=0).astype(np.float64)
         lo, hi = np.minimum(mn[0:3], mn[3:6]), np.maximum(mx[0:3], mx[3:6])
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and mn[6] > 0 and mx[6] < np.inf):
             return None
@@ -1173,7 +1150,7 @@ def _scan_box(chunks: Iterator[Chunk], path: str, skip_invalid: bool, buffers: l
     """``lo``, ``hi`` grown by the valid segments' ends in ``chunks``."""
     scratch: Counter[str] = Counter()
     for chunk in chunks:
-        box = _fast_box(chunk.segments, buffers)
+        box = fast_box(chunk.segments, buffers)
         if box is not None:
             lo = np.minimum(lo, box[0])
             hi = np.maximum(hi, box[1])
@@ -1298,7 +1275,7 @@ def partition(
         (tmp / BLOCK_DIR).mkdir()
         with hashing:
             fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), _FLUSH_SEGMENTS_MAX)
-            writer = _BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
+            writer = BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
             appender = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-append")
             reader = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-read")
             chunks: Iterator[Chunk] | None = None
@@ -1442,7 +1419,10 @@ class _Pools:
         self.shutdown(wait=True)
 
 
-def _bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
+def make_bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
+    """The OpenCL block test (:class:`avrcl.bin_kernel.BinKernel`) for ``grid`` and the
+    validity bounds ``[lo, hi]`` (world frame) on ``device``: the one place the
+    partitioner makes it (a test replaces it to play a machine without OpenCL)."""
     return BinKernel(grid, lo, hi, get_runtime(device))
 
 
@@ -1470,7 +1450,7 @@ class _DeviceStart:
         self._warm: Future[None] | None = None
         self._kernel: Future[Any] | None = None
         self._ex: ThreadPoolExecutor | None = None
-        big = binning == "device" or (input_bytes >= _AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"))
+        big = binning == "device" or (input_bytes >= AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"))
         if binning != "host" and big:
             self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
             self._warm = self._ex.submit(_warm_runtime, device)
@@ -1478,7 +1458,7 @@ class _DeviceStart:
     def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
         """Make the kernel on the thread, once the runtime is up (see :meth:`result`)."""
         if self._ex is not None and self._kernel is None:
-            self._kernel = self._ex.submit(_bin_kernel, self.device, grid, lo, hi)
+            self._kernel = self._ex.submit(make_bin_kernel, self.device, grid, lo, hi)
 
     def result(self) -> Any:
         """The kernel (waiting for it), or None for numpy; "device" raises its error."""

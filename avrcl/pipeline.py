@@ -80,7 +80,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
     return (job.grid.resolution, *job.grid.levels)
 
 
-def _inputs_unchanged(man: Any, job: JobSpec) -> bool:
+def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
     from . import checksums
 
@@ -107,7 +107,7 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
     if (out / "manifest.json").exists():
         try:
             man = open_partition(out)
-            if _inputs_unchanged(man, job) and (not isinstance(grid_arg, Grid) or man.grid == grid_arg):
+            if inputs_unchanged(man, job) and (not isinstance(grid_arg, Grid) or man.grid == grid_arg):
                 log.info("reusing partition in %s", out)
                 return man
         except StoreError as exc:
@@ -493,7 +493,7 @@ class Voxelizer:
         # Area and optical depth are even in V; on the antipodal sample set their
         # odd-order coefficients are zero up to rounding: make them exactly zero.
         # (the odd orders of one l are contiguous columns: slices, not a fancy index)
-        for a, b, _ in _order_runs(self.nc, even=False):
+        for a, b, _ in order_runs(self.nc, even=False):
             out[:, 0, a:b] = 0
             out[:, -1, a:b] = 0
         return out
@@ -503,7 +503,7 @@ class Voxelizer:
         one type; column j holds flat SH index ``coeff_cols[j]`` (all nc of them, in
         order, where ``coeff_cols`` is None)."""
         if self.passthrough:
-            return self._coefficients_device(segments, key)
+            return self.coefficients_device(segments, key)
         sub = self.clipper.clip(segments, key)
         nvox = len(sub.voxel_ids)
         if nvox == 0:
@@ -514,7 +514,7 @@ class Voxelizer:
         return sub.voxel_ids, self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii,
                                           sub.materials)
 
-    def _coefficients_device(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
+    def coefficients_device(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`coefficients` without the pieces' round trip through the host: the
         clipper's device arrays are packed on the device for the lighting kernel."""
         import pyopencl as cl
@@ -542,7 +542,7 @@ class Voxelizer:
 
 
 @lru_cache(maxsize=64)
-def _order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
+def order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
     """``(start, stop, source)`` per even (or odd) order l of the flat SH layout
     (l*l + l + m): columns ``start:stop`` hold order l, and ``source`` is where they
     begin among the even (odd) orders' columns alone."""
@@ -574,6 +574,12 @@ def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxeli
         return _voxelizer(scene, grid, device)
 
 
+def forget_voxelizers() -> None:
+    """Drop the process's Voxelizers (:func:`voxelizer_for`): the next block builds anew,
+    for instance after a module setting such as :data:`PASSTHROUGH` changed."""
+    _voxelizer.cache_clear()
+
+
 def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     """Keep mask (nvox, nch, nc) by the scene's tolerance and cap, per voxel and channel.
 
@@ -601,7 +607,7 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
 VOXELIZE_CHUNK = 1 << 20
 
 
-class _Sums:
+class BlockSums:
     """Voxel ids and dense coefficients summed over chunks of one block and type.
 
     Exact up to rounding, since every channel is a sum over segments; the chunks are
@@ -645,7 +651,7 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
     info = man.block(key)
     vox = voxelizer_for(job.scene, man.grid, device)
     ntypes = len(job.scene.line_types)
-    sums = [_Sums() for _ in range(ntypes)]
+    sums = [BlockSums() for _ in range(ntypes)]
     wanted = [t for t in range(ntypes) if info.counts_by_type.get(t, 0) > 0]
     for chunk in man.iter_block(info, VOXELIZE_CHUNK):
         types = chunk["type"]

@@ -227,7 +227,7 @@ def footprints(p0: np.ndarray, p1: np.ndarray, r: np.ndarray, camera: Camera) ->
     return Footprints(c0, c1, rad, zmin, visible)
 
 
-def _seg_dist2(px: np.ndarray, py: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
+def segment_distance2(px: np.ndarray, py: np.ndarray, c0: np.ndarray, c1: np.ndarray) -> np.ndarray:
     """Squared distance of points (px, py) to the 2D segments c0 -> c1 (broadcast)."""
     ex, ey = c1[..., 0] - c0[..., 0], c1[..., 1] - c0[..., 1]
     qx, qy = px - c0[..., 0], py - c0[..., 1]
@@ -307,7 +307,7 @@ def bin_band(fp: Footprints, ranges: tuple[np.ndarray, ...], tiles_x: int, band:
     # Exact cull: the capsule must reach the tile, i.e. come within R + half diagonal of its centre.
     cx, cy = (tx + 0.5) * tile, (ty + 0.5) * tile
     reach = fp.radius[seg] + tile * math.sqrt(0.5)
-    keep = _seg_dist2(cx, cy, fp.c0[seg], fp.c1[seg]) <= reach * reach
+    keep = segment_distance2(cx, cy, fp.c0[seg], fp.c1[seg]) <= reach * reach
     seg = seg[keep]
     tid = (ty[keep] - b0) * tiles_x + tx[keep]
     order = np.argsort(tid, kind="stable")  # stable: zmin order within a tile

@@ -376,7 +376,7 @@ def _check_channels(store: Any) -> int:
     return len(ch)
 
 
-def _dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+def dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Macro cells (cz, cy, cx) whose voxels plus a one-voxel apron hold an occupied voxel.
 
     ``occ`` is (nz, ny, nx) bool. The apron covers the trilinear footprint of every
@@ -574,7 +574,7 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
 
 def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Flat (cx*cy*cz,) uint8 macro-cell marks (x fastest) of the region voxels ``ijk`` (see
-    :func:`_occupied_cells`)."""
+    :func:`occupied_cells`)."""
     cx, cy, cz = (int(c) for c in cdims)
     flat = np.zeros(cx * cy * cz, dtype=np.uint8)
     if not len(ijk[0]):
@@ -597,10 +597,10 @@ def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdi
     return flat
 
 
-def _occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+def occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Macro cells (cz, cy, cx) uint8 whose voxels plus a one-voxel apron hold one of ``voxels``.
 
-    ``voxels``: region linear indices. The same cells as :func:`_dilate_cells` of their
+    ``voxels``: region linear indices. The same cells as :func:`dilate_cells` of their
     occupancy, from the voxels alone: a voxel's apron (its 3x3x3 neighbours inside the
     region) spans on each axis the cells ``max(i-1, 0) // cs`` to ``min(i+1, n-1) // cs``,
     at most two since ``cell_size >= 2``, so marking the 8 corner combinations marks them all.

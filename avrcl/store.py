@@ -272,8 +272,8 @@ _NPY_HEADER = re.compile(
     rb"\{'descr': '([<>|=][a-zA-Z]\d+)', 'fortran_order': (False|True), 'shape': \(((?:\d+, )*\d*,?)\), \} *\n")
 
 
-def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
-    """:func:`_member_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
+def npz_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
+    """:func:`npz_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
 
     Walks the local headers and matches numpy's own .npy header text, without
     ``zipfile`` and ``ast.literal_eval`` (1.1 ms against 0.06 ms a block here; the
@@ -314,7 +314,7 @@ def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
     return out if off + 4 <= n and mv[off:off + 4] == b"PK\x01\x02" else None  # the central directory next
 
 
-def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
+def npz_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
                    file: BinaryIO | None = None) -> dict[str, np.ndarray]:
     """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False).
 
@@ -323,7 +323,7 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
     ``file``: the block already open (``path`` then only names it in errors).
     """
     if mapped is not None:
-        fast = _member_arrays_fast(mapped)
+        fast = npz_arrays_fast(mapped)
         if fast is not None:
             return fast
     out: dict[str, np.ndarray] = {}
@@ -1158,7 +1158,7 @@ class Store:
                 except (ValueError, OSError) as exc:
                     raise StoreError(f"{p}: unreadable block file ({exc})") from exc
             try:
-                arrays = _member_arrays(p, mmap=True, mapped=mapped, file=f)
+                arrays = npz_arrays(p, mmap=True, mapped=mapped, file=f)
             except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
                 raise StoreError(f"{p}: unreadable block file ({exc})") from exc
         _validate_block(rec, arrays, self.nch, self.nc, self._grids[rec.level].block_size, self.precision)

@@ -7,7 +7,7 @@ blocks: 3 x 3 x 8 and 12 x 12 x 32 blocks), ns per record of:
   how block_of searches the per-axis thresholds), kernel time from the profiling
   queue, and ``keys()`` as the binner calls it (launch, wait, both keys back);
 * ``kernel_fp64_divide``: the rejected alternative, the same kernel deciding in double
-  as ``_assign_exact`` does (a vector of double divisions per coordinate);
+  as ``assign_blocks_exact`` does (a vector of double divisions per coordinate);
 * ``numpy_assign_blocks``: the host path, :func:`avrcl.partition.assign_blocks_cols`
   (its float32 test, and the float64 path for the few segments near a face). Results
   before 2026-12-20 timed the float32 test alone (a private method), so their

@@ -74,7 +74,7 @@ START_TIMEOUT_S = 60.0  # service / Dask cluster start
 # ------------------------------------------------------------------------- helpers
 
 
-def _env(**extra: str) -> dict[str, str]:
+def service_env(**extra: str) -> dict[str, str]:
     """This environment without anything that changes the service's behaviour or token."""
     env = {k: v for k, v in os.environ.items()
            if k not in ("AVRCL_TOKEN", "AVRCL_URL", "AVRCL_SERVICE_CONFIG", "AVRCL_SERVICE_FAIL_BLOCKS",
@@ -83,7 +83,7 @@ def _env(**extra: str) -> dict[str, str]:
     return env
 
 
-def _bounded_wait(pred: Any, timeout: float, what: str, poll: float = 0.1) -> Any:
+def bounded_wait(pred: Any, timeout: float, what: str, poll: float = 0.1) -> Any:
     deadline = time.monotonic() + timeout
     while True:
         v = pred()
@@ -156,7 +156,7 @@ def baseline(data: Path, label: str, inp: Path, cache_dir: Path) -> tuple[dict[s
     """``avrcl preprocess --job`` in a child: wall, partition and voxelize seconds; store hashes."""
     job = write_job(data, label, inp)
     r = C.run_measured(C.avrcl_cmd("preprocess", "--job", str(job), "--json"), cwd=str(data),
-                       env=_env(POCL_CACHE_DIR=str(cache_dir)))
+                       env=service_env(POCL_CACHE_DIR=str(cache_dir)))
     rep = json.loads(r["stdout"])
     hashes = store_hashes(data / f"{label}.avr")
     drop_store(data, label)
@@ -181,14 +181,14 @@ def dask_cluster(root: Path, cache: Path) -> Iterator[dict[str, Any]]:
     try:
         procs.append(subprocess.Popen(
             [str(bin_dir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
-             "--scheduler-file", str(sched_file)], stdout=log, stderr=subprocess.STDOUT, env=_env(),
+             "--scheduler-file", str(sched_file)], stdout=log, stderr=subprocess.STDOUT, env=service_env(),
             start_new_session=True))
-        _bounded_wait(lambda: sched_file.exists() and sched_file.stat().st_size > 0, START_TIMEOUT_S,
+        bounded_wait(lambda: sched_file.exists() and sched_file.stat().st_size > 0, START_TIMEOUT_S,
                       "the Dask scheduler file")
         address = json.loads(sched_file.read_text())["address"]
         for i in range(WORKERS):
             # the local executor's per-worker cache folders and thread count (cores / workers)
-            wenv = _env(POCL_CACHE_DIR=str(cache / f"worker-{i}"),
+            wenv = service_env(POCL_CACHE_DIR=str(cache / f"worker-{i}"),
                         POCL_MAX_PTHREAD_COUNT=str(max(1, (os.cpu_count() or 1) // WORKERS)))
             procs.append(subprocess.Popen(
                 [str(bin_dir / "dask"), "worker", "--scheduler-file", str(sched_file), "--nthreads", "1",
@@ -225,7 +225,7 @@ def service(root: Path, data: Path, cache: Path, executor: str, dask_file: str |
     t0 = time.perf_counter()
     with out.open("w") as fo, err.open("w") as fe:
         p = subprocess.Popen(C.avrcl_cmd("serve", "--config", str(cfg), "--log-level", "warning"), cwd=str(data),
-                             stdout=fo, stderr=fe, env=_env(), start_new_session=True)
+                             stdout=fo, stderr=fe, env=service_env(), start_new_session=True)
     http = None
     try:
         def listening() -> str | None:
@@ -236,12 +236,12 @@ def service(root: Path, data: Path, cache: Path, executor: str, dask_file: str |
                     return ln.split("listening on ", 1)[1].strip()
             return None
 
-        url = _bounded_wait(listening, START_TIMEOUT_S, "avrcl serve to print its port")
+        url = bounded_wait(listening, START_TIMEOUT_S, "avrcl serve to print its port")
         token_file = state / "token"
-        _bounded_wait(lambda: token_file.exists() and token_file.read_text().strip(), 10, "the token file")
+        bounded_wait(lambda: token_file.exists() and token_file.read_text().strip(), 10, "the token file")
         http = httpx.Client(base_url=url, timeout=10,
                             headers={"Authorization": f"Bearer {token_file.read_text().strip()}"})
-        _bounded_wait(lambda: http.get("/healthz").status_code == 200, START_TIMEOUT_S, "/healthz")
+        bounded_wait(lambda: http.get("/healthz").status_code == 200, START_TIMEOUT_S, "/healthz")
         yield {"url": url, "token_file": str(token_file), "http": http, "start_s": time.perf_counter() - t0,
                "log": str(err)}
     finally:
@@ -269,7 +269,7 @@ def submit(svc: dict[str, Any], data: Path, label: str, inp: Path, ref: dict[str
     t0 = time.perf_counter()
     r = subprocess.run(C.avrcl_cmd("submit", str(job), "--wait", "--json", "--url", svc["url"],
                                    "--token-file", svc["token_file"]),
-                       capture_output=True, text=True, env=_env(), timeout=SUBMIT_TIMEOUT_S)
+                       capture_output=True, text=True, env=service_env(), timeout=SUBMIT_TIMEOUT_S)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise RuntimeError(f"avrcl submit {label} failed ({r.returncode}):\n{r.stderr[-2000:]}\n"

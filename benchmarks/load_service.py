@@ -180,7 +180,7 @@ def _start_clients(svc: dict[str, Any], current: Path, seconds: float, clients: 
     pin = ["taskset", "-c", "1"] if shutil.which("taskset") and (os.cpu_count() or 1) > 1 else []
     return subprocess.Popen([*pin, sys.executable, __file__, "--clients", str(clients), "--client", kind,
                              "--child", svc["url"], svc["token_file"], str(current), str(seconds)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=BS._env())
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=BS.service_env())
 
 
 def _finish_clients(child: subprocess.Popen[str], seconds: float) -> dict[str, Any]:
@@ -210,18 +210,18 @@ def serve(root: Path, data: Path, cache: Path, pythonpath: Path | None) -> Itera
         with BS.service(root, data, cache, "local") as svc:
             yield svc
         return
-    real = BS._env
+    real = BS.service_env
 
     def env(**extra: str) -> dict[str, str]:
         return {**real(**extra), "PYTHONPATH": str(pythonpath)}
 
-    BS._env = env  # the serve child only; restored at once
+    BS.service_env = env  # the serve child only; restored at once
     try:
         with BS.service(root, data, cache, "local") as svc:
-            BS._env = real
+            BS.service_env = real
             yield svc
     finally:
-        BS._env = real
+        BS.service_env = real
 
 
 def run_jobs(svc: dict[str, Any], data: Path, inp: Path, seconds: float, tag: str, current: Path,
@@ -244,7 +244,7 @@ def run_jobs(svc: dict[str, Any], data: Path, inp: Path, seconds: float, tag: st
         current.write_text(jid)
         if not wait:
             return [{"label": label, "id": jid}], ref or {}
-        j = BS._bounded_wait(lambda jid=jid: (x := http.get(f"/jobs/{jid}").json())["state"] in BS.TERMINAL and x,
+        j = BS.bounded_wait(lambda jid=jid: (x := http.get(f"/jobs/{jid}").json())["state"] in BS.TERMINAL and x,
                              BS.SUBMIT_TIMEOUT_S, f"job {label}", poll=0.2)
         hashes = BS.store_hashes(data / f"{label}.avr")
         ref = ref or hashes

@@ -2,12 +2,12 @@
  *
  * One work-item per 32-byte record (avrcl/segments.py SEGMENT_DTYPE: p0, p1 as
  * float32 triples, radius float32, type and material ushort). Host wrapper:
- * avrcl/bin_kernel.py BinKernel; host reference: avrcl/partition.py (_assign_exact
+ * avrcl/bin_kernel.py BinKernel; host reference: avrcl/partition.py (assign_blocks_exact
  * for the blocks, readers._valid for validity).
  *
  * Output per record, one KEY_T: (block << 16) | type, where block is
  *   - the flat block number (C order over nb0, nb1, nb2) when both ends lie in the
- *     same block, exactly as the host's float64 test decides it (_assign_exact:
+ *     same block, exactly as the host's float64 test decides it (assign_blocks_exact:
  *     floor(((double)x - lo) / edge) clamped to the grid), in float32 alone: the
  *     host gives per axis the smallest float32 x of each block (its threshold, where
  *     that float64 floor first reaches the block), the kernel finds the nearest
@@ -20,7 +20,7 @@
  *     number, radius not > 0, an end outside the float32 bounds, zero length): the
  *     host then validates the chunk with the readers' own tests.
  * and a second key, key2: for a segment crossing exactly one block plane, the block of
- * its p1 (its first key is p0's; the host's _assign_exact takes these two blocks as
+ * its p1 (its first key is p0's; the host's assign_blocks_exact takes these two blocks as
  * the whole answer too), else KEY_BAD (no second copy).
  * The type in the low 16 bits lets the host count line types per block from runs of
  * equal keys, without reading the records again.
@@ -38,7 +38,7 @@
  * Defines: AVR_KEY64 (0|1: KEY_T ulong with 48 block bits, else uint with 16),
  * AVR_GATHER (0|1: how block_of searches the thresholds).
  *
- * params (float): lo32[3], hi32[3] (bounds, exact for float32 ends: partition._bounds32),
+ * params (float): lo32[3], hi32[3] (bounds, exact for float32 ends: grid.float32_bounds),
  *   org[3] (the grid's origin in float32), inv (1 / block edge in float32).
  * thr (float): per axis nb + 1 thresholds, -inf first and +inf last, axes one after
  *   the other (avrcl/bin_kernel.py block_thresholds).

@@ -105,7 +105,7 @@ def _fmt_s(s: float | None) -> str:
     return f"{s // 3600}h{s % 3600 // 60:02d}m{s % 60:02d}s" if s >= 3600 else f"{s // 60}m{s % 60:02d}s"
 
 
-def _line(j: dict[str, Any]) -> str:
+def job_line(j: dict[str, Any]) -> str:
     """One job's line. Rate and ETA only once the service gives them (a few blocks
     finished after the kernels' warm-up); while the kernels warm up, that phase instead."""
     rate = "" if j.get("segments_per_second") is None else f"{j['segments_per_second']:.0f} seg/s"
@@ -197,7 +197,7 @@ def _follow(client: ServiceClient, job_id: str, as_json: bool, poll: float = 1.0
     last = ""
     while True:
         j = client.job(job_id)
-        line = _line(j)
+        line = job_line(j)
         if line != last and not as_json:
             print(line, flush=True)
             last = line
@@ -231,13 +231,13 @@ def status_command(args: argparse.Namespace) -> int:
             for why in health.get("reasons", [health["detail"]] if "detail" in health else []):
                 print(f"  degraded: {why}")
             for j in jobs:
-                print(_line(j))
+                print(job_line(j))
             return 0
         j = client.job(args.job)
         if args.json:
             print(json.dumps(j, indent=2))
             return 0
-        print(_line(j))
+        print(job_line(j))
         b = j["blocks"]
         print(f"  blocks: {b['done']} done, {b['running']} running, {b['pending']} pending, {b['failed']} failed "
               f"of {b['total']} ({j['blocks_skipped']} found in the store at start)")
@@ -286,7 +286,7 @@ def jobs_command(args: argparse.Namespace) -> int:
             print("no jobs")
         else:
             for j in jobs:
-                print(_line(j))
+                print(job_line(j))
         return 0
     finally:
         client.close()

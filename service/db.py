@@ -131,7 +131,7 @@ class JobStore:
         self._local = threading.local()
         self.write_error: tuple[str, float] | None = None  # (message, failing since); see _writes
         self.write_failures = 0  # failed writes since the store was opened
-        c = self._conn()
+        c = self.connect()
         c.executescript(_SCHEMA)
         row = c.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         if row is None:
@@ -141,7 +141,8 @@ class JobStore:
 
             raise AvrclError(f"{self.path}: job database schema {row[0]}, this avrcl reads {SCHEMA_VERSION}")
 
-    def _conn(self) -> sqlite3.Connection:
+    def connect(self) -> sqlite3.Connection:
+        """This thread's connection to the database (made at its first use)."""
         c = getattr(self._local, "conn", None)
         if c is None:
             # isolation_level=None: autocommit; multi-statement changes use BEGIN IMMEDIATE
@@ -172,13 +173,13 @@ class JobStore:
             self.c.execute("ROLLBACK" if exc_type else "COMMIT")
 
     def _tx(self) -> JobStore._Tx:
-        return JobStore._Tx(self._conn())
+        return JobStore._Tx(self.connect())
 
     # ---- jobs: submission and queries ---------------------------------------------
     @_writes
     def submit(self, job_id: str, name: str, spec: dict[str, Any], base_dir: str, output: str,
                now: float) -> dict[str, Any]:
-        self._conn().execute(
+        self.connect().execute(
             "INSERT INTO jobs (id, name, spec, base_dir, output, state, submitted_at, updated_at) "
             "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
             (job_id, name, json.dumps(spec, sort_keys=True), base_dir, output, JobState.QUEUED.value, now, now),
@@ -186,26 +187,26 @@ class JobStore:
         return self.get_job(job_id)  # type: ignore[return-value]
 
     def get_job(self, job_id: str) -> dict[str, Any] | None:
-        row = self._conn().execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
+        row = self.connect().execute("SELECT * FROM jobs WHERE id=?", (job_id,)).fetchone()
         return dict(row) if row else None
 
     def list_jobs(self, state: str | None = None, limit: int = 1000) -> list[dict[str, Any]]:
         if state:
-            rows = self._conn().execute("SELECT * FROM jobs WHERE state=? ORDER BY seq DESC LIMIT ?",
+            rows = self.connect().execute("SELECT * FROM jobs WHERE state=? ORDER BY seq DESC LIMIT ?",
                                         (state, limit))
         else:
-            rows = self._conn().execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,))
+            rows = self.connect().execute("SELECT * FROM jobs ORDER BY seq DESC LIMIT ?", (limit,))
         return [dict(r) for r in rows]
 
     def unfinished_with_output(self, output: str) -> str | None:
         """Id of a queued or active job writing ``output``, if any."""
-        row = self._conn().execute(
+        row = self.connect().execute(
             f"SELECT id FROM jobs WHERE output=? AND state NOT IN {_in(_TERMINAL)} LIMIT 1",
             (output, *_TERMINAL)).fetchone()
         return row[0] if row else None
 
     def count_unfinished(self) -> int:
-        return self._conn().execute(f"SELECT COUNT(*) FROM jobs WHERE state NOT IN {_in(_TERMINAL)}",
+        return self.connect().execute(f"SELECT COUNT(*) FROM jobs WHERE state NOT IN {_in(_TERMINAL)}",
                                     _TERMINAL).fetchone()[0]
 
     # ---- jobs: the coordinator's side ----------------------------------------------
@@ -216,7 +217,7 @@ class JobStore:
         active = [s for s in src if s in _ACTIVE]
         cond = f"(state=? OR (state IN {_in(active)} AND lease_expires < ?))"
         args = (JobState.QUEUED.value, *active, now)
-        row = self._conn().execute(
+        row = self.connect().execute(
             f"UPDATE jobs SET state=?, owner=?, lease_expires=?, claims=claims+1, "
             f"started_at=COALESCE(started_at, ?), run_started_at=NULL, run_blocks_done=0, updated_at=? "
             f"WHERE id=(SELECT id FROM jobs WHERE {cond} ORDER BY seq LIMIT 1) AND {cond} RETURNING *",
@@ -243,14 +244,14 @@ class JobStore:
         """A coordinator that lost its job's lease gives back the blocks it still holds
         (they go to pending without spending an attempt, as on a graceful stop), so the
         new owner need not wait for their leases. Returns how many."""
-        cur = self._conn().execute(
+        cur = self.connect().execute(
             "UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
             "WHERE job_id=? AND owner=? AND state=?",
             (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
         return cur.rowcount
 
     def owns(self, job_id: str, owner: str) -> bool:
-        row = self._conn().execute(
+        row = self.connect().execute(
             f"SELECT 1 FROM jobs WHERE id=? AND owner=? AND state IN {_in(_ACTIVE)}",
             (job_id, owner, *_ACTIVE)).fetchone()
         return row is not None
@@ -259,7 +260,7 @@ class JobStore:
     def start_voxelizing(self, job_id: str, owner: str, n_blocks: int, n_segments: int,
                          skipped: int, now: float) -> bool:
         src = job_sources(JobState.VOXELIZING)
-        cur = self._conn().execute(
+        cur = self.connect().execute(
             f"UPDATE jobs SET state=?, n_blocks=?, n_segments=?, blocks_skipped=?, run_started_at=?, "
             f"run_blocks_done=0, updated_at=? WHERE id=? AND owner=? AND state IN {_in(src)}",
             (JobState.VOXELIZING.value, n_blocks, n_segments, skipped, now, now, job_id, owner, *src))
@@ -269,7 +270,7 @@ class JobStore:
     def restart_run(self, job_id: str, owner: str, now: float) -> bool:
         """This run's rate counts from ``now``: the kernels' warm-up before the first
         blocks is no block work (no block ran meanwhile, so none is lost from the count)."""
-        cur = self._conn().execute(
+        cur = self.connect().execute(
             "UPDATE jobs SET run_started_at=?, run_blocks_done=0, updated_at=? WHERE id=? AND owner=? AND state=?",
             (now, now, job_id, owner, JobState.VOXELIZING.value))
         return cur.rowcount == 1
@@ -402,20 +403,20 @@ class JobStore:
         return n
 
     def block_counts(self, job_id: str) -> BlockCounts:
-        rows = self._conn().execute("SELECT state, COUNT(*) FROM blocks WHERE job_id=? GROUP BY state",
+        rows = self.connect().execute("SELECT state, COUNT(*) FROM blocks WHERE job_id=? GROUP BY state",
                                     (job_id,)).fetchall()
         return BlockCounts(**{r[0]: int(r[1]) for r in rows})
 
     def expired_blocks(self, job_id: str, now: float) -> int:
         """RUNNING blocks of the job whose lease ran out (their holder is gone)."""
-        return int(self._conn().execute(
+        return int(self.connect().execute(
             "SELECT COUNT(*) FROM blocks WHERE job_id=? AND state=? AND lease_expires < ?",
             (job_id, BlockState.RUNNING.value, now)).fetchone()[0])
 
     def stuck(self, now: float, grace: float) -> list[str]:
         """What has waited more than ``grace`` seconds past its lease with nobody taking it
         over: active jobs, and running blocks of active jobs. One line each, for /healthz."""
-        c = self._conn()
+        c = self.connect()
         out = [f"job {r[0]}: {r[1]}, its lease ran out {now - r[2]:.0f} s ago and no coordinator took it over"
                for r in c.execute(f"SELECT id, state, lease_expires FROM jobs WHERE state IN {_in(_ACTIVE)} "
                                   f"AND lease_expires < ? ORDER BY seq LIMIT 10", (*_ACTIVE, now - grace))]
@@ -430,23 +431,23 @@ class JobStore:
     def probe_write(self, now: float) -> None:
         """One small write (the health check's): raises ``sqlite3.OperationalError`` when the
         database cannot be written (disk full, read-only, locked past the busy timeout)."""
-        self._conn().execute("INSERT OR REPLACE INTO meta VALUES ('health_probe', ?)", (repr(now),))
+        self.connect().execute("INSERT OR REPLACE INTO meta VALUES ('health_probe', ?)", (repr(now),))
 
     def block_errors(self, job_id: str, limit: int = 200) -> list[dict[str, Any]]:
-        rows = self._conn().execute(
+        rows = self.connect().execute(
             "SELECT key, attempt, error, at FROM block_errors WHERE job_id=? ORDER BY at, key, attempt LIMIT ?",
             (job_id, limit)).fetchall()
         return [dict(r) for r in rows]
 
     def failed_blocks(self, job_id: str) -> list[dict[str, Any]]:
-        rows = self._conn().execute(
+        rows = self.connect().execute(
             "SELECT key, attempts, error FROM blocks WHERE job_id=? AND state=? ORDER BY seq",
             (job_id, BlockState.FAILED.value)).fetchall()
         return [dict(r) for r in rows]
 
     # ---- metrics ------------------------------------------------------------------
     def metrics(self) -> dict[str, Any]:
-        c = self._conn()
+        c = self.connect()
         jobs = {r[0]: int(r[1]) for r in c.execute("SELECT state, COUNT(*) FROM jobs GROUP BY state")}
         blocks = {r[0]: int(r[1]) for r in c.execute("SELECT state, COUNT(*) FROM blocks GROUP BY state")}
         secs = c.execute("SELECT COUNT(seconds), COALESCE(SUM(seconds), 0) FROM blocks WHERE seconds IS NOT NULL"

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_partition import _segments_on_lattice
+from test_partition import segments_on_lattice
 
 import avrcl.bin_kernel as bk
 import avrcl.partition as part
@@ -26,13 +26,13 @@ from avrcl.bin_kernel import BinKernel, block_thresholds
 from avrcl.errors import InputError, OpenCLUnavailable
 from avrcl.grid import Grid
 from avrcl.hostmem import aligned_empty
-from avrcl.partition import _assign_exact, partition
+from avrcl.partition import assign_blocks_exact, partition
 from avrcl.readers import Chunk, valid_mask
 from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 
 def _host_index(x: np.ndarray, grid: Grid, axis: int) -> np.ndarray:
-    """The host's clamped block index (partition._assign_exact), for float32 x."""
+    """The host's clamped block index (partition.assign_blocks_exact), for float32 x."""
     with np.errstate(invalid="ignore"):
         q = np.floor((x.astype(np.float64) - grid.lo[axis]) / grid.block_edge)
         q = np.nan_to_num(q, nan=0.0)  # only invalid records (their keys say "bad")
@@ -133,7 +133,7 @@ def _expected(segs: np.ndarray, grid: Grid, lo: np.ndarray, hi: np.ndarray, key_
     key2[one] = (flat1[one].astype(np.uint64) << 16) | t[one]
     # The exact cut agrees: one block, or the two end blocks, in that order.
     idx = np.flatnonzero(ok & (planes <= 1))
-    seg_s, bid_s = _assign_exact(segs["p0"][idx], segs["p1"][idx], grid)
+    seg_s, bid_s = assign_blocks_exact(segs["p0"][idx], segs["p1"][idx], grid)
     want_first = flat0[idx]
     first = np.searchsorted(seg_s, np.arange(len(idx)))
     assert np.array_equal(bid_s[first], want_first)
@@ -151,7 +151,7 @@ def test_kernel_keys_match_the_host_float64_decision(resolution: int, gather: bo
     rng = np.random.default_rng(resolution + gather)
     lo, hi = np.array([-3.25, 0.1, 17.0]), np.array([4.0, 2.7, 31.5])
     grid = Grid.from_bounds(lo, hi, resolution, 32)
-    monkeypatch.setattr(bk, "_COUNT_MAX_BLOCKS", 0 if gather else 10**6)
+    monkeypatch.setattr(bk, "COUNT_MAX_BLOCKS", 0 if gather else 10**6)
     kern = BinKernel(grid, lo, hi)
     assert kern.gather == gather
     assert kern.key64 == (int(np.prod(grid.n_blocks)) > 65534)
@@ -258,7 +258,7 @@ def _partition_bytes(out: Path) -> tuple[list, dict[str, bytes]]:
 def _scenes(tmp: Path) -> list[tuple[str, Path, dict]]:
     rng = np.random.default_rng(5)
     out = []
-    p0, p1 = _segments_on_lattice(rng, 30000, 4.0)
+    p0, p1 = segments_on_lattice(rng, 30000, 4.0)
     lat = make_segments(p0.astype(np.float32) / 4, p1.astype(np.float32) / 4, rng.uniform(1e-3, 1e-2, len(p0)),
                         rng.integers(0, 3, len(p0)))
     np.save(tmp / "lattice.npy", lat)
@@ -296,10 +296,10 @@ def test_device_binning_writes_the_host_partition(tmp_path: Path, cap: int) -> N
 def test_auto_uses_the_device_for_large_inputs_only(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (name, path, kw), *_ = _scenes(tmp_path)
     size = path.stat().st_size
-    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", size + 1)
+    monkeypatch.setattr(part, "AUTO_DEVICE_MIN_BYTES", size + 1)
     small = partition([path], tmp_path / "small", 64, 8, 64 << 20, 7, binning="auto", **kw)
     assert small.report.binning == "host"
-    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", size)
+    monkeypatch.setattr(part, "AUTO_DEVICE_MIN_BYTES", size)
     large = partition([path], tmp_path / "large", 64, 8, 64 << 20, 7, binning="auto", **kw)
     assert large.report.binning.startswith("device (")
     assert _partition_bytes(tmp_path / "small") == _partition_bytes(tmp_path / "large")
@@ -311,8 +311,8 @@ def test_without_opencl_auto_uses_numpy_and_device_refuses(tmp_path: Path, monke
     def unavailable(*a, **k):  # type: ignore[no-untyped-def]
         raise OpenCLUnavailable("no OpenCL platform (test)")
 
-    monkeypatch.setattr(part, "_bin_kernel", unavailable)
-    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
+    monkeypatch.setattr(part, "make_bin_kernel", unavailable)
+    monkeypatch.setattr(part, "AUTO_DEVICE_MIN_BYTES", 0)
     m = partition([path], tmp_path / "auto", 64, 8, 64 << 20, 7, binning="auto", **kw)
     assert m.report.binning == "host"
     with pytest.raises(OpenCLUnavailable, match="no OpenCL platform"):
@@ -327,7 +327,7 @@ def test_device_refuses_without_a_kernel_even_with_nothing_to_bin(tmp_path: Path
     def unavailable(*a, **k):  # type: ignore[no-untyped-def]
         raise OpenCLUnavailable("no OpenCL platform (test)")
 
-    monkeypatch.setattr(part, "_bin_kernel", unavailable)
+    monkeypatch.setattr(part, "make_bin_kernel", unavailable)
     np.save(tmp_path / "empty.npy", np.zeros(0, SEGMENT_DTYPE))
     with pytest.raises(OpenCLUnavailable, match="no OpenCL platform"):
         partition([tmp_path / "empty.npy"], tmp_path / "dev", 64, 8, 64 << 20, 7, binning="device",
@@ -357,7 +357,7 @@ def test_a_device_failure_mid_pass_leaves_the_rest_to_numpy(tmp_path: Path, monk
         return real(self, segs)
 
     monkeypatch.setattr(BinKernel, "keys", failing)
-    monkeypatch.setattr(part, "_AUTO_DEVICE_MIN_BYTES", 0)
+    monkeypatch.setattr(part, "AUTO_DEVICE_MIN_BYTES", 0)
     # 4 MiB cap: 2048-segment chunks, so the device bins two and numpy the rest.
     m = partition([path], tmp_path / "auto", 64, 8, 4 << 20, 7, binning="auto", **kw)
     assert m.report.binning.startswith("host (the device failed at segment 4096 ")

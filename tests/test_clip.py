@@ -400,12 +400,12 @@ def test_pool_memory_held_for_reuse_is_bounded(rt, rng, monkeypatch):
         c = Clipper(rt, grid)
         for k in range(1, 12):  # ever larger inputs: new size classes each time
             c.clip(np.concatenate([seg] * k), (1, 1, 1))
-        held[limit] = c._pool.managed_bytes - c._pool.active_bytes
+        held[limit] = c.pool.managed_bytes - c.pool.active_bytes
         got = c.clip(seg, (1, 1, 1))
         for f in Subsegments.__dataclass_fields__:
             np.testing.assert_array_equal(getattr(got, f), getattr(want, f))
     # bounded: about the last call's temporaries (0.97 MB here) against all eleven (4.9 MB)
     assert held[1 << 16] < 0.4 * held[1 << 40]
-    assert c._pool.held_blocks > 0
+    assert c.pool.held_blocks > 0
     c.trim(0)
-    assert c._pool.held_blocks == 0  # (managed - active is the size classes' rounding of live buffers)
+    assert c.pool.held_blocks == 0  # (managed - active is the size classes' rounding of live buffers)

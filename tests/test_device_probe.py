@@ -58,9 +58,9 @@ class FakeDevices:
         monkeypatch.setenv("POCL_CACHE_DIR", str(self.cache))
         for var in ("AVRCL_DEVICE", "PYOPENCL_CTX"):
             monkeypatch.delenv(var, raising=False)
-        monkeypatch.setattr(probe, "_memo", {})
+        probe.forget_verdicts()  # this process's, kept from other tests
         monkeypatch.setattr(dev, "list_devices", lambda: [(i, i.name) for i in self.infos])
-        monkeypatch.setattr(probe, "_trial_build", self._trial)
+        monkeypatch.setattr(probe, "trial_build", self._trial)
 
     def _trial(self, device: object) -> str | None:
         self.trials.append(device)
@@ -68,7 +68,7 @@ class FakeDevices:
 
     def forget(self) -> None:
         """A new process: nothing in memory, only the file."""
-        probe._memo.clear()
+        probe.forget_verdicts()
 
 
 def test_a_device_that_cannot_build_is_skipped_in_one_line(monkeypatch, tmp_path, caplog):
@@ -234,7 +234,7 @@ _NOTHING_BUILDS = textwrap.dedent(
     """
     import sys
     from avrcl.ocl import probe
-    probe._trial_build = lambda device: "Build on fake:\\n\\nerror: unknown target CPU 'generic'\\n"
+    probe.trial_build = lambda device: "Build on fake:\\n\\nerror: unknown target CPU 'generic'\\n"
     if __name__ == "__main__":
         from avrcl.cli import main
         sys.exit(main(sys.argv[1:]))
@@ -271,7 +271,7 @@ def test_every_command_refuses_clearly_where_nothing_builds(tmp_path, command):
 def _pytest_where_nothing_builds(tmp_path: Path, **extra: str) -> subprocess.CompletedProcess[str]:
     (tmp_path / "nothing_builds_plugin.py").write_text(
         "from avrcl.ocl import probe\n"
-        "probe._trial_build = lambda device: \"error: unknown target CPU 'generic'\"\n")
+        "probe.trial_build = lambda device: \"error: unknown target CPU 'generic'\"\n")
     env = _env(tmp_path, **extra)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(tmp_path), env.get("PYTHONPATH")]))
     here = Path(__file__).resolve().parent

@@ -50,7 +50,7 @@ def _clip_lengths(q0: np.ndarray, q1: np.ndarray, nb: tuple[int, int, int]) -> t
     return length, touch
 
 
-def _segments_on_lattice(rng: np.random.Generator, n: int, extent: float) -> tuple[np.ndarray, np.ndarray]:
+def segments_on_lattice(rng: np.random.Generator, n: int, extent: float) -> tuple[np.ndarray, np.ndarray]:
     """Random segments, a third with ends snapped to block planes and a tenth lying in
     a block face: the cases where exactness matters."""
     p0 = rng.uniform(0, extent, (n, 3))
@@ -68,7 +68,7 @@ def _segments_on_lattice(rng: np.random.Generator, n: int, extent: float) -> tup
 def test_assign_blocks_matches_brute_force(seed: int) -> None:
     rng = np.random.default_rng(seed)
     g = Grid((0.0, 0.0, 0.0), 0.5, (10, 8, 6), 2)  # block edge 1.0, 5 x 4 x 3 blocks
-    p0, p1 = _segments_on_lattice(rng, 3000 + seed, 5.0)
+    p0, p1 = segments_on_lattice(rng, 3000 + seed, 5.0)
     p1[:, 1] = np.minimum(p1[:, 1], 3.999)
     p0[:, 1] = np.minimum(p0[:, 1], 3.999)
     p0[:, 2], p1[:, 2] = p0[:, 2] * 0.6, p1[:, 2] * 0.6
@@ -334,7 +334,7 @@ def test_fast_path_lattice_and_invalid_records_keep_exact_copies_in_order(tmp_pa
     # float32 test, its exact fallback and the validation mask must give, per block,
     # exactly the copies assign_blocks gives, in input order.
     rng = np.random.default_rng(11)
-    p0, p1 = _segments_on_lattice(rng, 9000, 4.0)
+    p0, p1 = segments_on_lattice(rng, 9000, 4.0)
     n = len(p0)
     segs = make_segments(p0.astype(np.float32) / 4, p1.astype(np.float32) / 4, rng.uniform(1e-3, 1e-2, n), rng.integers(0, 3, n))
     bad = rng.choice(n, 40, replace=False)
@@ -448,14 +448,14 @@ def test_fast_box_is_the_box_of_valid_chunks_and_refuses_the_others() -> None:
     # The bounds pass's reductions over the records as they lie, against the box of
     # the ends by columns; any invalid record (NaN, inf, zero length, bad radius) must
     # send the chunk to the exact validation, two equal coordinates must not.
-    from avrcl.partition import _BOX_ROW, _BOX_SLAB, _fast_box
+    from avrcl.partition import BOX_ROW, BOX_SLAB, fast_box
 
     rng = np.random.default_rng(21)
     scratch: list[np.ndarray] = []
-    slab = _BOX_SLAB * _BOX_ROW  # records reduced at once
+    slab = BOX_SLAB * BOX_ROW  # records reduced at once
     for trial in range(200):
         # Within a row, and over several slabs with a tail (every third trial).
-        n = int(rng.integers(1, 3 * _BOX_ROW)) if trial % 3 else int(rng.integers(slab - 5, 3 * slab + 700))
+        n = int(rng.integers(1, 3 * BOX_ROW)) if trial % 3 else int(rng.integers(slab - 5, 3 * slab + 700))
         p0 = rng.normal(0, 10, (n, 3)).astype(np.float32)
         p1 = (p0 + rng.normal(0, 1, (n, 3))).astype(np.float32)
         segs = make_segments(p0, p1, rng.uniform(0.01, 1, n), rng.integers(0, 65536, n))
@@ -473,7 +473,7 @@ def test_fast_box_is_the_box_of_valid_chunks_and_refuses_the_others() -> None:
             segs["p1"][i, 0] = -np.inf
         elif kind == 5:
             segs["p1"][i, :2] = segs["p0"][i, :2]  # valid: z differs
-        got = _fast_box(segs, scratch)
+        got = fast_box(segs, scratch)
         if kind in (1, 2, 3, 4):
             assert got is None, trial
             continue
@@ -495,7 +495,7 @@ def test_blocks_folder_swapped_for_a_link_gets_no_writes(tmp_path, monkeypatch):
     np.save(src, make_segments(p0, np.clip(p0 + 0.03, 0, 1), 0.001))
     outside = tmp_path / "outside"
     outside.mkdir()
-    real_add = part_mod._BlockWriter.add_runs
+    real_add = part_mod.BlockWriter.add_runs
 
     def swap_then_add(self, *a, **kw):
         blocks = self.root / part_mod.BLOCK_DIR
@@ -504,7 +504,7 @@ def test_blocks_folder_swapped_for_a_link_gets_no_writes(tmp_path, monkeypatch):
             os.symlink(outside, blocks)
         return real_add(self, *a, **kw)
 
-    monkeypatch.setattr(part_mod._BlockWriter, "add_runs", swap_then_add)
+    monkeypatch.setattr(part_mod.BlockWriter, "add_runs", swap_then_add)
     with pytest.raises(StoreError, match="partitioning into"):
         partition([src], tmp_path / "p", 16, 8, 8 << 20, binning="host", flush_segments=1)
     assert list(outside.iterdir()) == []

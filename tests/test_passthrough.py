@@ -188,8 +188,8 @@ def test_packed_rows_equal_the_host_packers(rt, rng, voxelizers):
     n, pad = len(h), len(h) + fh.vector_width
     soa = np.empty((4, pad), fh.real)
     m16 = np.empty(pad, np.uint16)
-    cl.enqueue_copy(rt.queue, soa, fh._buffer("segments", soa.nbytes), is_blocking=True)
-    cl.enqueue_copy(rt.queue, m16, fh._buffer("materials", m16.nbytes), is_blocking=True)
+    cl.enqueue_copy(rt.queue, soa, fh.buffer("segments", soa.nbytes), is_blocking=True)
+    cl.enqueue_copy(rt.queue, m16, fh.buffer("materials", m16.nbytes), is_blocking=True)
     np.testing.assert_array_equal(soa[:, n:], 0)
     np.testing.assert_array_equal(m16[n:], 0)
     np.testing.assert_array_equal(m16[:n], np.where(h.materials == 4, 1, 0))
@@ -234,13 +234,13 @@ def test_thick_pieces_get_the_host_optical_depth(rt, rng, voxelizers, monkeypatc
         return
     host, dev = voxelizers("fh_rgb", dtype)
     calls: list[int] = []
-    orig = FunkHeckeKernel._add_thick
+    orig = FunkHeckeKernel.add_thick
 
     def spy(self, out, off, lo, hi, soa, radii, lengths):
         calls.append(int(np.sum(soa[3, lo:hi] * self.inv_cov > self.a_max)))
         return orig(self, out, off, lo, hi, soa, radii, lengths)
 
-    monkeypatch.setattr(FunkHeckeKernel, "_add_thick", spy)
+    monkeypatch.setattr(FunkHeckeKernel, "add_thick", spy)
     key = (0, 0, 0)
     thin = _block_segments(rng, key, 800, 5)
     _compare(host, dev, thin, key, dtype)
@@ -282,18 +282,18 @@ def test_preprocess_stores_agree(tmp_path, monkeypatch):
     src = tmp_path / "spirals.npy"
     generate("spirals", 5000, 3, src)
     calls: list[int] = []
-    orig = Voxelizer._coefficients_device
+    orig = Voxelizer.coefficients_device
 
     def spy(self, segments, key):
         calls.append(len(segments))
         return orig(self, segments, key)
 
-    monkeypatch.setattr(Voxelizer, "_coefficients_device", spy)
+    monkeypatch.setattr(Voxelizer, "coefficients_device", spy)
     dense = {}
     for passthrough in (False, True):
         calls.clear()
         monkeypatch.setattr(pipeline, "PASSTHROUGH", passthrough)
-        pipeline._voxelizer.cache_clear()  # the process's cached Voxelizer was made with the other
+        pipeline.forget_voxelizers()  # the process's cached Voxelizer was made with the other
         out = tmp_path / f"out-{passthrough}.avr"
         # --workers 1: voxelized in this process, where the patched constant holds
         assert main(["preprocess", str(src), "-o", str(out), "--scene", "spirals", "--resolution", "20",
@@ -302,7 +302,7 @@ def test_preprocess_stores_agree(tmp_path, monkeypatch):
         assert bool(calls) is passthrough  # the path under test was the one taken
         store = open_store(out)
         dense[passthrough] = {tuple(r.block) + (r.type,): store.dense_block(r) for r in store.blocks(0)}
-    pipeline._voxelizer.cache_clear()
+    pipeline.forget_voxelizers()
     assert dense[True].keys() == dense[False].keys() and len(dense[True]) > 3
     for k, (ids, c) in dense[True].items():
         ids_h, c_h = dense[False][k]

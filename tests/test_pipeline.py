@@ -219,7 +219,7 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path):
     segs = part.read_block(key)
     ids, whole = vox.coefficients(segs, key)
     step = max(1, len(segs) // 7)
-    sums = pipeline._Sums()  # what voxelize_block adds its chunks into
+    sums = pipeline.BlockSums()  # what voxelize_block adds its chunks into
     for start in range(0, len(segs), step):
         sums.add(*vox.coefficients(segs[start:start + step], key))
     cids, chunked = sums.ids, sums.total
@@ -262,7 +262,7 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     from types import SimpleNamespace
 
     from avrcl import checksums
-    from avrcl.pipeline import _inputs_unchanged
+    from avrcl.pipeline import inputs_unchanged
 
     f = tmp_path / "in.npy"
     f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
@@ -271,14 +271,14 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0]}
     old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest()}
     for rec in (new, old):
-        assert _inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
+        assert inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
     # same size, one byte changed: neither kind of digest lets the partition be reused
     data = bytearray(f.read_bytes())
     data[-1] ^= 0xFF
     f.write_bytes(bytes(data))
     for rec in (new, old):
-        assert not _inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
-    assert not _inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size}]), job)
+        assert not inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
+    assert not inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size}]), job)
 
 
 def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monkeypatch):
@@ -334,11 +334,11 @@ def test_order_runs_cover_the_even_and_odd_columns(order):
     import numpy as np
 
     from avrcl import sh
-    from avrcl.pipeline import _order_runs
+    from avrcl.pipeline import order_runs
 
     nc = sh.n_coeffs(order)
     for even, want in ((True, sh.even_indices(order)), (False, np.setdiff1d(np.arange(nc), sh.even_indices(order)))):
-        runs = _order_runs(nc, even)
+        runs = order_runs(nc, even)
         assert [c for a, b, _ in runs for c in range(a, b)] == list(want)
         # sources are the runs' positions among those columns alone, in order
         assert [s for _, _, s in runs] == list(np.cumsum([0] + [b - a for a, b, _ in runs])[:-1])

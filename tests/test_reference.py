@@ -131,9 +131,9 @@ def test_footprints_contain_the_projected_cylinder(rng):
     pts = (p0[:, None] + u * axis[:, None]
            + r[:, None, None] * (np.cos(phi) * e1[:, None] + np.sin(phi) * e2[:, None]))
     xy, depth = cam.project(pts)
-    from avrcl.reference import _seg_dist2
+    from avrcl.reference import segment_distance2
 
-    d2 = _seg_dist2(xy[..., 0], xy[..., 1], fp.c0[:, None], fp.c1[:, None])
+    d2 = segment_distance2(xy[..., 0], xy[..., 1], fp.c0[:, None], fp.c1[:, None])
     assert np.all(np.sqrt(d2) <= fp.radius[:, None])
     assert np.all(depth >= fp.zmin[:, None])
     # Not grossly loose either: under 4x the radius projected at the nearest depth, plus slack.

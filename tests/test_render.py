@@ -30,13 +30,13 @@ from avrcl.render import (
     Renderer,
     RenderSettings,
     TypeStyle,
-    _dilate_cells,
-    _occupied_cells,
     channel_sums,
     choose_level,
+    dilate_cells,
     evaluate_reference,
     evaluation_difference,
     load_region,
+    occupied_cells,
     raycast_reference,
 )
 from avrcl.scene import Light, Material, Scene
@@ -393,8 +393,8 @@ def test_occupied_cells_equal_dilated_occupancy(rng, dims, cell):
         vox = np.sort(rng.choice(n, size=min(k, n), replace=False))
         occ = np.zeros(n, bool)
         occ[vox] = True
-        want = _dilate_cells(occ.reshape(dims[2], dims[1], dims[0]), cell, cdims)
-        np.testing.assert_array_equal(_occupied_cells(vox, dims, cell, cdims), want)
+        want = dilate_cells(occ.reshape(dims[2], dims[1], dims[0]), cell, cdims)
+        np.testing.assert_array_equal(occupied_cells(vox, dims, cell, cdims), want)
 
 
 @pytest.fixture(scope="module")

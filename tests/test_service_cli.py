@@ -50,11 +50,11 @@ def test_job_line_shows_the_warm_up_and_no_rate_before_blocks_finish() -> None:
     j = {"id": "j1", "state": "voxelizing", "blocks_done": 0, "blocks_total": 8, "percent": 0.0,
          "segments_per_second": None, "eta_s": None, "elapsed_s": 12.0, "name": "tiny",
          "phase": "compiling OpenCL kernels (first run; cached afterwards)", "kernels_s": 11.5}
-    line = cli._line(j)
+    line = cli.job_line(j)
     assert "compiling OpenCL kernels (first run; cached afterwards): 0m12s so far" in line, line
     assert "seg/s" not in line and "eta" not in line, line
     j.update(phase=None, blocks_done=4, percent=50.0, segments_per_second=250.0, eta_s=3.0)
-    line = cli._line(j)
+    line = cli.job_line(j)
     assert "250 seg/s" in line and "eta " in line and "compiling" not in line, line
 
 

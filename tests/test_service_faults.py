@@ -38,10 +38,10 @@ class FullDisk:
     def __init__(self, store: JobStore) -> None:
         self.full = False
         self.refused = 0
-        self._open = store._conn
-        store._conn = self._conn  # type: ignore[method-assign]
+        self._open = store.connect
+        store.connect = self.connect  # type: ignore[method-assign]
 
-    def _conn(self) -> Any:
+    def connect(self) -> Any:
         return _Conn(self._open(), self)
 
 

@@ -606,18 +606,19 @@ def test_non_durable_writes_are_synced_by_the_commit_before_the_manifest(tmp_pat
 
     w = _make(tmp_path)
     events: list[tuple[str, str]] = []
-    real_fsync, real_write_manifest = os.fsync, st._write_manifest
+    real_fsync, real_open = os.fsync, os.open
 
     def fsync(fd: int) -> None:
         events.append(("fsync", os.readlink(f"/proc/self/fd/{fd}")))
         real_fsync(fd)
 
-    def write_manifest(path, man):  # type: ignore[no-untyped-def]
-        events.append(("manifest", str(path)))
-        real_write_manifest(path, man)
+    def open_(path, *args, **kwargs):  # type: ignore[no-untyped-def]
+        if os.fspath(path).startswith(f".{store_mod.MANIFEST}.tmp-"):  # the manifest's write begins
+            events.append(("manifest", os.fspath(path)))
+        return real_open(path, *args, **kwargs)
 
     monkeypatch.setattr(st.os, "fsync", fsync)
-    monkeypatch.setattr(st, "_write_manifest", write_manifest)
+    monkeypatch.setattr(st.os, "open", open_)
     vox, dense, mask = _random_block(rng, 40, 3, 25)
     off, lm, val = pack_coefficients(vox, dense, mask)
     recs = [write_block(w.path, 0, t, (0, 0, 0), vox, off, lm, val, "float32", nch=3, durable=False) for t in (0, 1)]
@@ -652,16 +653,16 @@ def test_fast_member_parse_equals_zipfile_and_numpy(tmp_path, rng, precision):
     give, for blocks with and without voxels; other .npz layouts fall back to them."""
     import io
 
-    from avrcl.store import _member_arrays, _member_arrays_fast
+    from avrcl.store import npz_arrays, npz_arrays_fast
 
     w = _make(tmp_path, precision)
     recs = [_write_random(w.path, rng, (0, 0, (i, 0, 0)), n, precision=precision)[0] for i, n in enumerate((0, 1, 37, 600))]
     for rec in recs:
         p = w.path / rec.path
         mapped = np.memmap(p, dtype=np.uint8, mode="r")
-        fast = _member_arrays_fast(mapped)
+        fast = npz_arrays_fast(mapped)
         assert fast is not None
-        slow = _member_arrays(p, mmap=False)  # the zipfile path
+        slow = npz_arrays(p, mmap=False)  # the zipfile path
         assert fast.keys() == slow.keys() == {"voxel", "offsets", "lm", "value", "scale"}
         for k in fast:
             assert fast[k].dtype == slow[k].dtype and fast[k].shape == slow[k].shape
@@ -669,7 +670,7 @@ def test_fast_member_parse_equals_zipfile_and_numpy(tmp_path, rng, precision):
     # compressed, truncated or foreign bytes: not parsed here (the general path decides)
     buf = io.BytesIO()
     np.savez_compressed(buf, a=np.arange(10))
-    assert _member_arrays_fast(np.frombuffer(buf.getvalue(), np.uint8)) is None
+    assert npz_arrays_fast(np.frombuffer(buf.getvalue(), np.uint8)) is None
     whole = np.fromfile(w.path / recs[-1].path, dtype=np.uint8)
-    assert _member_arrays_fast(whole[: len(whole) // 2]) is None
-    assert _member_arrays_fast(np.zeros(100, np.uint8)) is None
+    assert npz_arrays_fast(whole[: len(whole) // 2]) is None
+    assert npz_arrays_fast(np.zeros(100, np.uint8)) is None

@@ -9,12 +9,12 @@ import json
 import numpy as np
 import pytest
 
+from avrcl.jobfile import job_from_dict
 from avrcl.tradeoff import (
     HEADLIGHT,
     WORLD,
     Row,
     Setting,
-    _job,
     configure_tradeoff,
     default_grid,
     effective_key,
@@ -88,7 +88,7 @@ def test_grid_skips_what_cannot_change_the_result(tmp_path):
     for case in (HEADLIGHT, WORLD):
         keys = []
         for s in default_grid():
-            job = _job(job_dict(str(tmp_path / "x.npy"), str(tmp_path / "x.avr"), "spirals", case, s))
+            job = job_from_dict(job_dict(str(tmp_path / "x.npy"), str(tmp_path / "x.avr"), "spirals", case, s), ".")
             keys.append((s.name, effective_key(job, s)))
         seen[case.name] = dict(keys)
     h, w = seen["headlight"], seen["world"]
@@ -101,7 +101,7 @@ def test_grid_skips_what_cannot_change_the_result(tmp_path):
     assert h["per-voxel evaluation"] != h["default"]
     # Underdetermined fits are refused by the voxelizer: the harness does not run them.
     s = Setting.make("bad", "combined", sh={"order": 16, "subdivisions": 2})
-    job = _job(job_dict(str(tmp_path / "x.npy"), str(tmp_path / "x.avr"), "spirals", WORLD, s))
+    job = job_from_dict(job_dict(str(tmp_path / "x.npy"), str(tmp_path / "x.avr"), "spirals", WORLD, s), ".")
     assert effective_key(job, s) is None
 
 

@@ -59,6 +59,12 @@ _memo: dict[str, Verdict] = {}
 _lock = threading.Lock()
 
 
+def forget_verdicts() -> None:
+    """Forget this process's verdicts (those in the file stay), as a new process would."""
+    with _lock:
+        _memo.clear()
+
+
 def device_key(info: DeviceInfo) -> str:
     """What the verdict depends on, readable in the file."""
     return " | ".join((socket.gethostname(), info.platform, info.platform_version, info.name,
@@ -75,7 +81,7 @@ def cause_of(log: str) -> str:
     return (lines[-1] if lines else "the build failed without a log")[:300]
 
 
-def _trial_build(device: object) -> str | None:
+def trial_build(device: object) -> str | None:
     """Build :data:`TRIAL_SOURCE` on ``device``: None when it built, else the build log.
 
     Tests replace this function to simulate a device that cannot build.
@@ -126,7 +132,7 @@ def verdict(info: DeviceInfo, device: object, cache_dir: Path) -> Verdict:
             v = Verdict(kept["ok"], str(kept.get("cause", "")), 0.0, True)
         else:
             t0 = time.perf_counter()
-            log = _trial_build(device)
+            log = trial_build(device)
             v = Verdict(log is None, "" if log is None else cause_of(log), time.perf_counter() - t0, False)
             _write(path, key, v)
         _memo[key] = v
