@@ -86,8 +86,17 @@ def _create_temporary(dir_fd: int, name: str, suffix: str, mode: int) -> tuple[s
     return tmp, os.open(tmp, _NEW_FILE, mode, dir_fd=dir_fd)
 
 
-def _put_in_place(dir_fd: int, tmp: str, name: str, durable: bool) -> None:
-    os.replace(tmp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+@contextlib.contextmanager
+def _put_in_place(dir_fd: int, tmp: str, name: str, durable: bool) -> Iterator[None]:
+    """Around the temporary's writing: renamed to ``name`` when the block ends (and the
+    folder fsynced when ``durable``), removed when anything fails."""
+    try:
+        yield
+        os.replace(tmp, name, src_dir_fd=dir_fd, dst_dir_fd=dir_fd)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp, dir_fd=dir_fd)
+        raise
     if durable:
         fsync_dir(dir_fd)
 
@@ -121,7 +130,7 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | bytearray | memoryv
         return
     name = os.fspath(path)
     tmp, fd = _create_temporary(dir_fd, name, "", mode)
-    try:
+    with _put_in_place(dir_fd, tmp, name, durable):
         try:
             view = memoryview(data).cast("B")
             while view:
@@ -130,11 +139,6 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | bytearray | memoryv
                 os.fsync(fd)
         finally:
             os.close(fd)
-        _put_in_place(dir_fd, tmp, name, durable)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp, dir_fd=dir_fd)
-        raise
 
 
 @contextlib.contextmanager
@@ -149,7 +153,7 @@ def replacing(path: str | os.PathLike[str], *, durable: bool = True, suffix: str
     with _folder(final) as dir_fd:
         tmp, fd = _create_temporary(dir_fd, final.name, suffix, 0o666)
         os.close(fd)
-        try:
+        with _put_in_place(dir_fd, tmp, final.name, durable):
             yield final.with_name(tmp)
             if durable:
                 fd = os.open(tmp, os.O_RDONLY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), dir_fd=dir_fd)
@@ -157,8 +161,3 @@ def replacing(path: str | os.PathLike[str], *, durable: bool = True, suffix: str
                     os.fsync(fd)
                 finally:
                     os.close(fd)
-            _put_in_place(dir_fd, tmp, final.name, durable)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                os.unlink(tmp, dir_fd=dir_fd)
-            raise
