@@ -85,15 +85,14 @@ def _client_args(p: argparse.ArgumentParser) -> None:
 def client_from_args(args: argparse.Namespace) -> ServiceClient:
     cfg = load_config(getattr(args, "config", None))
     url = args.url or os.environ.get("AVRCL_URL") or cfg.url
-    token = None
+    from .security import load_token, read_token_file
+
     if args.token_file:
         try:
-            token = Path(args.token_file).read_text().strip()
-        except OSError as exc:
-            raise AvrclError(f"{args.token_file}: cannot read the token: {exc.strerror}") from None
+            token: str | None = read_token_file(args.token_file)
+        except FileNotFoundError:
+            raise AvrclError(f"cannot read the token file {args.token_file}: no such file") from None
     else:
-        from .security import load_token
-
         token = load_token(cfg.token_path, cfg.token_env)
     return ServiceClient(url, token)
 

@@ -234,6 +234,8 @@ def load_config(path: str | Path | None = None) -> ServiceConfig:
         path = os.environ.get("AVRCL_SERVICE_CONFIG") or None
     if path is None:
         return ServiceConfig().validate()
+    from .security import os_reason
+
     p = Path(path)
     try:
         with p.open("rb") as f:
@@ -242,4 +244,10 @@ def load_config(path: str | Path | None = None) -> ServiceConfig:
         raise ConfigError(f"{p}: service config not found") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+    # What the job file reader refuses too (avrcl.jobfile.read_job_table): a folder, bytes
+    # that are not UTF-8, tables nested past the parser's recursion limit.
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{p}: cannot read the service config: {os_reason(exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: not a service config: tables or arrays nested too deeply") from None
     return config_from_dict(d, p.parent, source=str(p))

@@ -96,13 +96,11 @@ def load_token(token_path: Path, env_var: str, *, create: bool = False) -> str |
     if env:
         return env
     try:
-        tok = token_path.read_text().strip()
+        tok = read_token_file(token_path)
         if tok:
             return tok
     except FileNotFoundError:
         pass
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AvrclError(f"cannot read the token file {token_path}: {os_reason(exc)}") from None
     if not create:
         return None
     token_path.parent.mkdir(parents=True, exist_ok=True)
@@ -111,6 +109,17 @@ def load_token(token_path: Path, env_var: str, *, create: bool = False) -> str |
     with os.fdopen(fd, "w") as f:
         f.write(tok + "\n")
     return tok
+
+
+def read_token_file(token_path: str | Path) -> str:
+    """The token a file holds (stripped; "" when empty). FileNotFoundError when there is no
+    file; :class:`AvrclError` naming the file when it cannot be read (a folder, not text)."""
+    try:
+        return Path(token_path).read_text(encoding="utf-8").strip()
+    except FileNotFoundError:
+        raise
+    except (OSError, UnicodeDecodeError) as exc:
+        raise AvrclError(f"cannot read the token file {token_path}: {os_reason(exc)}") from None
 
 
 def os_reason(exc: BaseException) -> str:

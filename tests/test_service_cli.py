@@ -4,6 +4,7 @@ server, and the service config loader."""
 from __future__ import annotations
 
 import json
+import re
 import tomllib
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from avrcl.service.scheduler import TestHooks
 from avrcl.service.security import PathNotAllowed, check_under_roots, is_loopback, load_token
 from test_service_api import TOKEN, Service
 from test_service_fakes import job_spec
+
+from avrcl.errors import AvrclError
 
 
 def _args(url: str, tmp_path: Path) -> list[str]:
@@ -52,6 +55,36 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
     bad.write_text("[job\n")
     assert cli.main(["submit", str(bad), "--url", "http://127.0.0.1:9"]) == 1
     assert "not valid TOML" in capsys.readouterr().err
+
+
+CONFIGS_THAT_ARE_NONE = {  # what avrcl.jobfile.read_job_table refuses in a job file, in a service config
+    "a-folder": (lambda p: p.mkdir(), "is a folder, not a file"),
+    "not-utf8": (lambda p: p.write_bytes(b"\xff\xfe[server]\n"), "not text (byte 0)"),
+    "deep": (lambda p: p.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n"), "nested too deeply"),
+}
+
+
+@pytest.mark.parametrize("kind", list(CONFIGS_THAT_ARE_NONE))
+def test_a_config_that_is_no_config_file_is_one_line(tmp_path: Path, capsys, kind: str) -> None:
+    make, words = CONFIGS_THAT_ARE_NONE[kind]
+    p = tmp_path / "service.toml"
+    make(p)
+    with pytest.raises(ConfigError, match=f"^{re.escape(str(p))}: .*{re.escape(words)}"):
+        load_config(p)
+    for args in (["jobs", "--config", str(p), "--url", "http://127.0.0.1:9"], ["serve", "--config", str(p)]):
+        assert cli.main(args) in (1, 2)
+        err = capsys.readouterr().err
+        assert f"{p}: " in err and words in err and "Traceback" not in err, err
+
+
+def test_a_token_file_that_is_not_text_is_one_line(tmp_path: Path, capsys) -> None:
+    tok = tmp_path / "tok"
+    tok.write_bytes(b"\xff\xfe")
+    assert cli.main(["jobs", "--url", "http://127.0.0.1:9", "--token-file", str(tok)]) == 1
+    err = capsys.readouterr().err
+    assert f"cannot read the token file {tok}: not text (byte 0)" in err and "Traceback" not in err, err
+    with pytest.raises(AvrclError, match="not text"):  # the config's token file: the same words
+        load_token(tok, "")
 
 
 def test_config_from_dict_and_errors(tmp_path: Path) -> None:
