@@ -76,6 +76,10 @@ def format_summary(s: dict[str, Any]) -> str:
             f"{r['level']:>5} {r['type']:<16} {r['blocks']:>6}/{r['blocks_in_grid']:<6} {r['voxels']:>12} "
             f"{r['coeffs_per_voxel']:>10.2f} {r['coeffs_per_voxel_channel']:>11.2f} {r['bytes']:>14} {dense:>8}"
         )
+    if s.get("missing_blocks"):
+        from .store import incomplete_text
+
+        lines.append(f"incomplete: {incomplete_text(s['missing_blocks'], s['expected_blocks'])}")
     lines.append(
         f"total: {s['blocks']} blocks, {s['voxels']} voxels, {s['coeffs']} coefficients, "
         f"{_mb(s['bytes'])} ({s['block_bytes']} in blocks, {s['manifest_bytes']} manifest)"

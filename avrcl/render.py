@@ -1289,16 +1289,15 @@ def render_command(args: argparse.Namespace) -> int:
     """``avrcl render``: one image with metadata; ``--timings`` prints the stage times."""
     from .imageio import image_format, write_image
     from .ocl import get_runtime
-    from .store import open_store
+    from .store import incomplete_text, open_store
 
     image_format(args.output)  # fail on a bad extension before any work
     settings, cam = _settings_and_camera(args)
     store = open_store(args.store)
     missing = store.missing_blocks
     if missing and not getattr(args, "allow_incomplete", False):
-        total = int(store.manifest["expected_blocks"])
-        raise StoreError(f"{args.store}: the store is incomplete, {missing} of {total} block files are missing "
-                         "(its job is still running or was stopped: rerun it to finish); pass "
+        raise StoreError(f"{args.store}: the store is incomplete, "
+                         f"{incomplete_text(missing, int(store.expected_blocks or 0))}; pass "
                          "--allow-incomplete to render what is there")
     if missing:
         log.warning("%s: rendering an incomplete store, %d block file(s) missing", args.store, missing)

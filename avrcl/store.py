@@ -1117,11 +1117,18 @@ class Store:
         return dict(self.manifest.get("scene") or {})
 
     @property
+    def expected_blocks(self) -> int | None:
+        """Block files the finished store lists (all levels and types); None where the
+        manifest does not say (older stores)."""
+        want = self.manifest.get("expected_blocks")
+        return int(want) if isinstance(want, int) else None
+
+    @property
     def missing_blocks(self) -> int | None:
         """Block files the finished store will list that it does not yet (its job is
         running or was stopped); None where the manifest does not say (older stores)."""
-        want = self.manifest.get("expected_blocks")
-        return max(0, int(want) - len(self._records)) if isinstance(want, int) else None
+        want = self.expected_blocks
+        return max(0, want - len(self._records)) if want is not None else None
 
     def type_index(self, t: int | str) -> int:
         if isinstance(t, str):
@@ -1247,6 +1254,9 @@ class Store:
         ``bytes`` counts block files plus the manifest; ``bytes_vs_raw_segments`` is
         that over the input segments' bytes (the paper's Figure 8), None if unknown.
         ``dense_bytes`` is what the same voxels would take with all nc coefficients.
+        ``expected_blocks`` and ``missing_blocks`` are the manifest's count of block
+        files the finished store lists and how many of them it lacks (None where the
+        manifest does not say: older stores).
         """
         itemsize = 2 if self.precision == "float16" else 4
         manifest_bytes = (self.path / MANIFEST).stat().st_size
@@ -1285,6 +1295,8 @@ class Store:
             "n_coeffs": self.nc,
             "precision": self.precision,
             "blocks": len(self._records),
+            "expected_blocks": self.expected_blocks,
+            "missing_blocks": self.missing_blocks,
             "voxels": sum(r.voxels for r in self._records.values()),
             "coeffs": sum(r.coeffs for r in self._records.values()),
             "bytes": total,
@@ -1295,6 +1307,12 @@ class Store:
             "bytes_vs_raw_segments": (total / raw) if raw else None,
             "per_level_type": per,
         }
+
+
+def incomplete_text(missing: int, expected: int) -> str:
+    """How ``avrcl info`` and ``avrcl render`` say that a store lacks block files."""
+    return (f"{missing} of {expected} block files are missing "
+            "(its job is still running or was stopped: rerun it to finish)")
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:

@@ -431,6 +431,21 @@ def test_render_of_an_incomplete_store_exits_non_zero(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
+def test_info_says_a_store_is_incomplete(tmp_path, capsys):
+    w = _fake_store(tmp_path / "s.avr", expected_blocks=3)
+    w.commit([write_block(w.path, 0, 0, (0, 0, 0), *_block_args())])
+    assert main(["info", str(w.path)]) == 0
+    out = capsys.readouterr().out
+    assert "incomplete: 2 of 3 block files are missing" in out, out
+    assert main(["info", "--json", str(w.path)]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert (s["expected_blocks"], s["missing_blocks"]) == (3, 2)
+    w.commit([write_block(w.path, 0, 0, (1, 0, 0), *_block_args()),
+              write_block(w.path, 0, 0, (0, 1, 0), *_block_args())])
+    assert main(["info", str(w.path)]) == 0
+    assert "incomplete" not in capsys.readouterr().out
+
+
 # --------------------------------------------------------------------------- 16.5
 
 
