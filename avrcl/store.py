@@ -745,8 +745,9 @@ class StoreWriter:
         (a dataclass is converted). ``raw_segment_bytes``: bytes of the input segments,
         total or per type (for Figure 8's comparison). With ``exist_ok`` an existing
         store of identical description is opened for resuming; a different one is an error.
-        ``inputs``: what the store was made from (path, bytes, digest per input file),
-        recorded so a re-run with other inputs is told apart (``manifest["inputs"]``).
+        ``inputs``: what the store was made from (bytes, digest and radius per input
+        file, no path), recorded so a re-run with other inputs is told apart
+        (``manifest["inputs"]``).
         ``expected_blocks``: block files the finished store will list (all levels and
         types), so a reader can tell an incomplete store (``manifest["expected_blocks"]``).
         """
