@@ -317,11 +317,14 @@ def n_label(n: int) -> str:
     return f"1e{e}" if n == 10**e else f"{n:.3g}"
 
 
-def extract_commit(commit: str, dest: Path) -> Path:
-    """The avrcl package and kernels of ``commit`` under ``dest`` (importable with
-    ``PYTHONPATH=dest``, run from a directory outside the repository); returns ``dest``."""
-    tar = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "avrcl", "kernels"], check=True,
+def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels",)) -> Path:
+    """The avrcl package of ``commit`` under ``dest``, with the top-level ``parts``
+    (``kernels``; ``service`` too for a service) moved into it as the wheel installs
+    them, importable with ``PYTHONPATH=dest`` run from a directory outside the
+    repository; returns ``dest``."""
+    tar = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "avrcl", *parts], check=True,
                          capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    shutil.move(str(dest / "kernels"), str(dest / "avrcl" / "kernels"))
+    for part in parts:
+        shutil.move(str(dest / part), str(dest / "avrcl" / part))
     return dest

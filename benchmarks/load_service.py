@@ -35,7 +35,7 @@ import sys
 import tempfile
 import time
 import tomllib
-from collections.abc import Iterator
+from collections.abc import Awaitable, Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -64,24 +64,52 @@ async def _get(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, head:
     return status
 
 
+def _job_id(current: Path) -> str:
+    """The id of the job the main process runs now (written to ``current``); "" before any."""
+    try:
+        return current.read_text().strip()
+    except OSError:
+        return ""
+
+
+class _Tally:
+    """What the clients saw: latencies (s), answers by status code, transport errors by type."""
+
+    def __init__(self) -> None:
+        self.lat: list[float] = []
+        self.status: dict[str, int] = {}
+        self.errors: dict[str, int] = {}
+
+    def answer(self, code: int, seconds: float) -> None:
+        self.lat.append(seconds)
+        self.status[str(code)] = self.status.get(str(code), 0) + 1
+
+    def error(self, exc: BaseException) -> None:
+        self.errors[type(exc).__name__] = self.errors.get(type(exc).__name__, 0) + 1
+
+
+async def _measure(n: int, one: Callable[[], Awaitable[None]], tally: _Tally) -> dict[str, Any]:
+    """Run ``n`` copies of the client ``one`` to their end; the figures with the wall time
+    and this process's CPU share."""
+    import resource
+
+    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
+    t0 = time.perf_counter()
+    await asyncio.gather(*(one() for _ in range(n)))
+    wall = time.perf_counter() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
+    return _client_stats(n, wall, tally.lat, tally.status, tally.errors, cpu0, cpu1)
+
+
 async def _clients(url: str, token: str, current: Path, seconds: float, n: int) -> dict[str, Any]:
     """``n`` clients, each on its own keep-alive connection, GET the current job as fast as
     answers come. A bare asyncio HTTP/1.1 client (no httpx): at ~20 us of CPU a request the
     generator is not what limits the rate (its CPU share is reported beside the figures)."""
-    import resource
     from urllib.parse import urlsplit
 
     u = urlsplit(url)
-    lat: list[float] = []
-    status: dict[str, int] = {}
-    errors: dict[str, int] = {}
+    tally = _Tally()
     stop = time.monotonic() + seconds
-
-    def job_id() -> str:
-        try:
-            return current.read_text().strip()
-        except OSError:
-            return ""
 
     def head(jid: str) -> bytes:
         path = f"/jobs/{jid}" if jid else "/jobs"
@@ -89,72 +117,50 @@ async def _clients(url: str, token: str, current: Path, seconds: float, n: int) 
                 f"Accept: application/json\r\n\r\n").encode()
 
     async def one() -> None:
-        jid, seen = job_id(), time.monotonic()
+        jid, seen = _job_id(current), time.monotonic()
         request = head(jid)
         reader, writer = await asyncio.open_connection(u.hostname, u.port)
         try:
             while time.monotonic() < stop:
                 if time.monotonic() - seen > 1.0:  # follow the job the main process runs now
-                    jid, seen = job_id() or jid, time.monotonic()
+                    jid, seen = _job_id(current) or jid, time.monotonic()
                     request = head(jid)
                 t0 = time.perf_counter()
                 try:
                     code = await _get(reader, writer, request)
-                    lat.append(time.perf_counter() - t0)
-                    status[str(code)] = status.get(str(code), 0) + 1
+                    tally.answer(code, time.perf_counter() - t0)
                 except (OSError, ValueError, IndexError, asyncio.IncompleteReadError) as exc:
-                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                    tally.error(exc)
                     writer.close()
                     reader, writer = await asyncio.open_connection(u.hostname, u.port)
         finally:
             writer.close()
 
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-    t0 = time.perf_counter()
-    await asyncio.gather(*(one() for _ in range(n)))
-    wall = time.perf_counter() - t0
-    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-    return _client_stats(n, wall, lat, status, errors, cpu0, cpu1)
+    return await _measure(n, one, tally)
 
 
 async def _clients_httpx(url: str, token: str, current: Path, seconds: float, n: int) -> dict[str, Any]:
     """The same load through ``httpx.AsyncClient`` (``--client httpx``, the issue's set-up): about
     1 ms of CPU a request, so on one shared core the generator itself limits the rate."""
-    import resource
-
     import httpx
 
-    lat: list[float] = []
-    status: dict[str, int] = {}
-    errors: dict[str, int] = {}
+    tally = _Tally()
     stop = time.monotonic() + seconds
-
-    def job_id() -> str:
-        try:
-            return current.read_text().strip()
-        except OSError:
-            return ""
 
     async def one() -> None:
         async with httpx.AsyncClient(base_url=url, timeout=30, headers={"Authorization": f"Bearer {token}"}) as http:
-            jid, seen = job_id(), time.monotonic()
+            jid, seen = _job_id(current), time.monotonic()
             while time.monotonic() < stop:
                 if time.monotonic() - seen > 1.0:
-                    jid, seen = job_id() or jid, time.monotonic()
+                    jid, seen = _job_id(current) or jid, time.monotonic()
                 t0 = time.perf_counter()
                 try:
                     r = await http.get(f"/jobs/{jid}" if jid else "/jobs")
-                    lat.append(time.perf_counter() - t0)
-                    status[str(r.status_code)] = status.get(str(r.status_code), 0) + 1
+                    tally.answer(r.status_code, time.perf_counter() - t0)
                 except httpx.HTTPError as exc:
-                    errors[type(exc).__name__] = errors.get(type(exc).__name__, 0) + 1
+                    tally.error(exc)
 
-    cpu0 = resource.getrusage(resource.RUSAGE_SELF)
-    t0 = time.perf_counter()
-    await asyncio.gather(*(one() for _ in range(n)))
-    wall = time.perf_counter() - t0
-    cpu1 = resource.getrusage(resource.RUSAGE_SELF)
-    return _client_stats(n, wall, lat, status, errors, cpu0, cpu1)
+    return await _measure(n, one, tally)
 
 
 def _client_stats(n: int, wall: float, lat: list[float], status: dict[str, int], errors: dict[str, int],
@@ -191,16 +197,6 @@ def _finish_clients(child: subprocess.Popen[str], seconds: float) -> dict[str, A
 
 
 # --------------------------------------------------------------------------- services
-
-
-def extract(commit: str, dest: Path) -> Path:
-    """``commit``'s avrcl package with its kernels and service (the layout the wheel installs)."""
-    tar = subprocess.run(["git", "-C", str(C.ROOT), "archive", commit, "avrcl", "kernels", "service"], check=True,
-                         capture_output=True).stdout
-    subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
-    for part in ("kernels", "service"):
-        shutil.move(str(dest / part), str(dest / "avrcl" / part))
-    return dest
 
 
 @contextlib.contextmanager
@@ -403,7 +399,7 @@ def main() -> int:
         if a.baseline:
             base = subprocess.run(["git", "-C", str(C.ROOT), "rev-parse", "--short", a.baseline], check=True,
                                   capture_output=True, text=True).stdout.strip()
-            variants.insert(0, (f"{a.baseline} ({base})", extract(a.baseline, Path(tmp))))
+            variants.insert(0, (f"{a.baseline} ({base})", C.extract_commit(a.baseline, Path(tmp), ("kernels", "service"))))
         for k in range(a.rounds):
             for name, path in variants:
                 r, ref = _round(name, path, root, data, inp, cache, current, a, ref, k)
