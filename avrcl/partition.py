@@ -52,6 +52,7 @@ from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid
 from .hostmem import PAGE, huge_empty
 from .ocl import get_runtime
+from .paths import pid_alive
 from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
@@ -1633,18 +1634,8 @@ def clean_stale_partials(out: Path) -> list[Path]:
         return removed
     for e in entries:
         m = pat.fullmatch(e.name)
-        if m is None or not e.is_dir(follow_symlinks=False) or _pid_alive(int(m[2])):
+        if m is None or not e.is_dir(follow_symlinks=False) or pid_alive(int(m[2])):
             continue
         if remove_partition_dir(Path(e.path)):
             removed.append(Path(e.path))
     return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True

@@ -29,6 +29,20 @@ from .errors import SceneError, StoreError
 _NAME_MAX, _PATH_MAX = 255, 4096
 
 
+def pid_alive(pid: int) -> bool:
+    """Whether a process ``pid`` may still run on this host, so that what it left behind
+    (a temporary, a ``.partial-*`` folder) is not yet garbage. Unsure counts as alive:
+    another user's process (EPERM), or an id too large for the system (a name avrcl did
+    not make, left alone)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True
+    return True
+
+
 def real(p: str | os.PathLike[str]) -> Path:
     """``p`` with ``~``, ``..`` and symlinks resolved (as far as it exists)."""
     return Path(os.path.realpath(os.path.expanduser(os.fspath(p))))

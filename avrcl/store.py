@@ -54,7 +54,7 @@ import numpy as np
 from .astlock import AST_LOCK
 from .errors import StoreError
 from .grid import Grid
-from .paths import dir_beneath, open_beneath
+from .paths import dir_beneath, open_beneath, pid_alive
 
 FORMAT = "avrcl-store"
 VERSION = 1
@@ -900,7 +900,7 @@ class StoreWriter:
             dirs[:] = [d for d in dirs if len(rel) < 2 and re.fullmatch(r"[LT]\d+", d)]
             for name in files:
                 m = _TMP_RE.fullmatch(name)
-                if m is None or m["host"] != host or _pid_alive(int(m["pid"])):
+                if m is None or m["host"] != host or pid_alive(int(m["pid"])):
                     continue
                 if not (m["final"] in (MANIFEST, LOCK) if not rel else re.fullmatch(r"b\d+_\d+_\d+\.npz", m["final"])):
                     continue
@@ -968,16 +968,6 @@ def remove_store(root: str | os.PathLike[str]) -> None:
 
 
 _TMP_RE = re.compile(r"\.(?P<final>.+)\.tmp-(?P<host>.+)-(?P<pid>\d+)-[0-9a-f]{8}")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _raw_fields(raw: int | Sequence[int] | None, ntypes: int) -> dict[str, Any]:

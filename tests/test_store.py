@@ -9,6 +9,7 @@ import multiprocessing
 import os
 import re
 import signal
+import socket
 import subprocess
 import sys
 import zipfile
@@ -366,6 +367,29 @@ def test_writer_killed_half_way_leaves_block_absent_or_old(tmp_path):
     assert len(left) == 2  # the half-written temporaries, invisible to readers
     assert sorted(w.clean_temporaries()) == left  # their writers are gone: safe to remove
     assert not list(w.path.rglob(".*.tmp-*"))
+
+
+def test_clean_temporaries_keeps_what_a_live_or_impossible_pid_left(tmp_path):
+    """Only temporaries of this host whose writer is gone go; a pid that runs (ours) or
+    that no process can have (too large for the system: a name avrcl did not make)
+    stays, and neither stops the sweep (the latter raised OverflowError before)."""
+    w = _make(tmp_path)
+    host = socket.gethostname()
+    folder = w.path / "L0" / "T0"
+    folder.mkdir(parents=True, exist_ok=True)
+    live = folder / f".b0_0_0.npz.tmp-{host}-{os.getpid()}-0123abcd"
+    huge = folder / f".b0_0_0.npz.tmp-{host}-{10**20}-0123abcd"
+    gone = w.path / f".manifest.json.tmp-{host}-{_dead_pid()}-0123abcd"
+    for p in (live, huge, gone):
+        p.write_bytes(b"x")
+    assert w.clean_temporaries() == [gone]
+    assert live.exists() and huge.exists() and not gone.exists()
+
+
+def _dead_pid() -> int:
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
 
 
 def _corrupt_one_byte(p: Path) -> None:
