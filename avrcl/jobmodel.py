@@ -47,6 +47,8 @@ from .scene import (
     MAX_SPECULAR_TABLE_SIZE,
     MAX_SUBDIVISIONS,
     MIN_SPECULAR_TABLE_SIZE,
+    Scene,
+    SHSettings,
 )
 
 MAX_RESOLUTION = 2048  # voxels along the longest grid axis
@@ -235,20 +237,21 @@ class SceneTable(_Table):
         default_factory=list, description="one per line type, in the inputs' order; default: the preset's")
     lights: Annotated[list[LightTable], Field(max_length=MAX_LIGHTS)] = Field(
         default_factory=list, description="default: the preset's, else ambient + headlight")
-    precision: Literal["float32", "float16"] = "float16"
-    kernel_dtype: Literal["float32", "float64"] = "float32"
-    specular_table_size: TableSize = 1024
+    # The defaults are avrcl.scene's, stated once (the schema shows them).
+    precision: Literal["float32", "float16"] = Scene.precision
+    kernel_dtype: Literal["float32", "float64"] = Scene.kernel_dtype
+    specular_table_size: TableSize = Scene.specular_table_size
 
 
 class SHTable(_Table):
-    """``[sh]``: the Laplace series."""
+    """``[sh]``: the Laplace series; the defaults are :class:`avrcl.scene.SHSettings`'s."""
 
-    order: Order = 6
-    subdivisions: Subdivisions = 2
-    tolerance: Tolerance = 1e-3
-    max_coeffs: MaxCoeffs | None = None
-    fit: Literal["project", "lstsq"] = "lstsq"
-    method: Literal["auto", "sampled", "funk-hecke"] = "auto"
+    order: Order = SHSettings.order
+    subdivisions: Subdivisions = SHSettings.subdivisions
+    tolerance: Tolerance = SHSettings.tolerance
+    max_coeffs: MaxCoeffs | None = SHSettings.max_coeffs
+    fit: Literal["project", "lstsq"] = SHSettings.fit
+    method: Literal["auto", "sampled", "funk-hecke"] = SHSettings.method
 
 
 class ResourcesTable(_Table):

@@ -405,3 +405,18 @@ def test_api_and_job_file_refuse_the_same_tables_with_the_same_words(api: Api, d
             [(key_path(loc), msg) for loc, msg in exc.problems]
         return
     assert r.status_code in (201, 400, 403, 409), r.text  # valid: queued, or its files refused
+
+
+def test_the_models_defaults_are_the_scenes():
+    """The job model states no defaults of its own (the schema shows them): a minimal job
+    gets exactly avrcl.scene's SH settings and scene fields."""
+    from dataclasses import asdict
+
+    from avrcl.jobmodel import SceneTable, SHTable
+    from avrcl.scene import Scene, SHSettings
+
+    assert SHTable().model_dump() == asdict(SHSettings())
+    scene = SceneTable().model_dump()
+    assert {k: scene[k] for k in ("precision", "kernel_dtype", "specular_table_size")} == {
+        "precision": Scene.precision, "kernel_dtype": Scene.kernel_dtype,
+        "specular_table_size": Scene.specular_table_size}
