@@ -54,7 +54,7 @@ import numpy as np
 from .astlock import AST_LOCK
 from .errors import StoreError
 from .grid import Grid
-from .paths import dir_beneath, open_beneath
+from .paths import dir_beneath, open_beneath, pid_alive
 
 FORMAT = "avrcl-store"
 VERSION = 1
@@ -745,8 +745,9 @@ class StoreWriter:
         (a dataclass is converted). ``raw_segment_bytes``: bytes of the input segments,
         total or per type (for Figure 8's comparison). With ``exist_ok`` an existing
         store of identical description is opened for resuming; a different one is an error.
-        ``inputs``: what the store was made from (path, bytes, digest per input file),
-        recorded so a re-run with other inputs is told apart (``manifest["inputs"]``).
+        ``inputs``: what the store was made from (bytes, digest and radius per input
+        file, no path), recorded so a re-run with other inputs is told apart
+        (``manifest["inputs"]``).
         ``expected_blocks``: block files the finished store will list (all levels and
         types), so a reader can tell an incomplete store (``manifest["expected_blocks"]``).
         """
@@ -899,7 +900,7 @@ class StoreWriter:
             dirs[:] = [d for d in dirs if len(rel) < 2 and re.fullmatch(r"[LT]\d+", d)]
             for name in files:
                 m = _TMP_RE.fullmatch(name)
-                if m is None or m["host"] != host or _pid_alive(int(m["pid"])):
+                if m is None or m["host"] != host or pid_alive(int(m["pid"])):
                     continue
                 if not (m["final"] in (MANIFEST, LOCK) if not rel else re.fullmatch(r"b\d+_\d+_\d+\.npz", m["final"])):
                     continue
@@ -967,16 +968,6 @@ def remove_store(root: str | os.PathLike[str]) -> None:
 
 
 _TMP_RE = re.compile(r"\.(?P<final>.+)\.tmp-(?P<host>.+)-(?P<pid>\d+)-[0-9a-f]{8}")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def _raw_fields(raw: int | Sequence[int] | None, ntypes: int) -> dict[str, Any]:
@@ -1117,11 +1108,18 @@ class Store:
         return dict(self.manifest.get("scene") or {})
 
     @property
+    def expected_blocks(self) -> int | None:
+        """Block files the finished store lists (all levels and types); None where the
+        manifest does not say (older stores)."""
+        want = self.manifest.get("expected_blocks")
+        return int(want) if isinstance(want, int) else None
+
+    @property
     def missing_blocks(self) -> int | None:
         """Block files the finished store will list that it does not yet (its job is
         running or was stopped); None where the manifest does not say (older stores)."""
-        want = self.manifest.get("expected_blocks")
-        return max(0, int(want) - len(self._records)) if isinstance(want, int) else None
+        want = self.expected_blocks
+        return max(0, want - len(self._records)) if want is not None else None
 
     def type_index(self, t: int | str) -> int:
         if isinstance(t, str):
@@ -1247,6 +1245,9 @@ class Store:
         ``bytes`` counts block files plus the manifest; ``bytes_vs_raw_segments`` is
         that over the input segments' bytes (the paper's Figure 8), None if unknown.
         ``dense_bytes`` is what the same voxels would take with all nc coefficients.
+        ``expected_blocks`` and ``missing_blocks`` are the manifest's count of block
+        files the finished store lists and how many of them it lacks (None where the
+        manifest does not say: older stores).
         """
         itemsize = 2 if self.precision == "float16" else 4
         manifest_bytes = (self.path / MANIFEST).stat().st_size
@@ -1285,6 +1286,8 @@ class Store:
             "n_coeffs": self.nc,
             "precision": self.precision,
             "blocks": len(self._records),
+            "expected_blocks": self.expected_blocks,
+            "missing_blocks": self.missing_blocks,
             "voxels": sum(r.voxels for r in self._records.values()),
             "coeffs": sum(r.coeffs for r in self._records.values()),
             "bytes": total,
@@ -1295,6 +1298,12 @@ class Store:
             "bytes_vs_raw_segments": (total / raw) if raw else None,
             "per_level_type": per,
         }
+
+
+def incomplete_text(missing: int, expected: int) -> str:
+    """How ``avrcl info`` and ``avrcl render`` say that a store lacks block files."""
+    return (f"{missing} of {expected} block files are missing "
+            "(its job is still running or was stopped: rerun it to finish)")
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
