@@ -2,6 +2,15 @@
 
 After Schussman and Ma, "Anisotropic Volume Rendering for Extremely Dense, Thin Line
 Data" (IEEE Visualization 2004).
+
+From Python (``docs/python-api.md``)::
+
+    report = avrcl.preprocess(segments_or_paths, "lines.avr", resolution=128, order=6)
+    image = avrcl.render("lines.avr", size=(640, 480), view_dir=(1, 0, 0.3))  # (480, 640, 4) float32
+
+``avrcl.preprocess``, ``avrcl.open_store``, ``avrcl.render`` (:mod:`avrcl.api`; the
+module :mod:`avrcl.render` itself answers the call), ``avrcl.Scene`` and
+``avrcl.Camera``, imported on first use.
 """
 
 from __future__ import annotations
@@ -13,12 +22,21 @@ try:
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
-__all__ = ["__version__", "open_store"]
+__all__ = ["Camera", "Scene", "__version__", "open_store", "preprocess", "render"]
+
+#: The public names, and the module each is imported from on first use.
+_LAZY = {"preprocess": ".api", "open_store": ".api", "Scene": ".scene", "Camera": ".camera"}
 
 
 def __getattr__(name: str):  # lazy: keeps `avrcl --version` free of numpy
-    if name == "open_store":
-        from .store import open_store
+    import importlib
 
-        return open_store
+    if name == "render":  # the module avrcl.render is callable: avrcl.render(store, size=...)
+        return importlib.import_module(".render", __name__)
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name], __name__), name)
     raise AttributeError(f"module 'avrcl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted({*globals(), *__all__})

@@ -17,6 +17,7 @@ Frames and units
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any, Literal
 
@@ -221,32 +222,54 @@ def frame_box(
     return Camera(tuple(eye), tuple(centre), tuple(up_a), projection, fov_deg, 1.0, width, height)
 
 
-def camera_from_flags(args: Any, recorded: dict[str, Any] | None, default: Any) -> Camera:
-    """The camera that ``avrcl render``'s camera flags describe (``avrcl reference`` too).
+def image_size(size: str | Sequence[int] | None, what: str = "--size") -> tuple[int, int] | None:
+    """``(width, height)`` in pixels from ``"WxH"`` text or a pair (None stays None)."""
+    if size is None or (isinstance(size, str) and not size):
+        return None
+    try:
+        w, h = (int(x) for x in (size.lower().split("x") if isinstance(size, str) else size))
+    except (ValueError, TypeError):
+        raise SceneError(f"{what} must be WxH, got {size!r}") from None
+    return w, h
 
-    ``recorded``: the camera of a ``--like`` image, used as it is unless a camera flag
-    is given. ``default(width, height, projection, direction, fov_deg)`` frames the data;
-    ``--eye``, ``--target``, ``--up``, ``--fov`` and ``--ortho-height`` then override it.
+
+def camera_from_flags(args: Any, recorded: dict[str, Any] | None, default: Any) -> Camera:
+    """The camera that ``avrcl render``'s camera flags describe (``avrcl reference`` too):
+    :func:`camera_from_options` of the flags."""
+    return camera_from_options(args.size, recorded, default, projection=args.projection, eye=args.eye,
+                               target=args.target, up=args.up, view_dir=args.view_dir, fov=args.fov,
+                               ortho_height=args.ortho_height)
+
+
+def camera_from_options(size: str | Sequence[int] | None, recorded: dict[str, Any] | None, default: Any, *,
+                        projection: Projection | None = None, eye: Sequence[float] | None = None,
+                        target: Sequence[float] | None = None, up: Sequence[float] | None = None,
+                        view_dir: Sequence[float] | None = None, fov: float | None = None,
+                        ortho_height: float | None = None) -> Camera:
+    """The camera that the camera options of ``avrcl render`` and :func:`avrcl.render` describe.
+
+    ``size``: ``"WxH"`` or ``(width, height)`` pixels; default the recorded camera's,
+    else 512x512. ``recorded``: a camera (as :meth:`Camera.to_dict`, e.g. of a ``--like``
+    image), used as it is unless another camera option is given.
+    ``default(width, height, projection, direction, fov_deg)`` frames the data from
+    ``view_dir`` (world, from the data towards the eye); ``eye``, ``target``, ``up``
+    (world), ``fov`` (degrees) and ``ortho_height`` (world units) then override it.
     """
-    if args.size:
-        try:
-            w, h = (int(x) for x in args.size.lower().split("x"))
-        except ValueError:
-            raise SceneError(f"--size must be WxH, got {args.size!r}") from None
+    wh = image_size(size)
+    if wh is not None:
+        w, h = wh
     elif recorded:
         w, h = int(recorded["width"]), int(recorded["height"])
     else:
         w, h = 512, 512
-    explicit = any(x is not None for x in (args.eye, args.target, args.up, args.fov, args.ortho_height,
-                                           args.projection, args.view_dir))
+    explicit = any(x is not None for x in (eye, target, up, fov, ortho_height, projection, view_dir))
     if recorded is not None and not explicit:
         return Camera.from_dict({**recorded, "width": w, "height": h})
-    projection = args.projection or (recorded or {}).get("projection", "perspective")
-    fov = args.fov or (recorded or {}).get("fov_deg", 30.0)
-    base = default(w, h, projection, args.view_dir or DEFAULT_VIEW_DIRECTION, fov)
+    projection = projection or (recorded or {}).get("projection", "perspective")
+    fov = fov or (recorded or {}).get("fov_deg", 30.0)
+    base = default(w, h, projection, view_dir or DEFAULT_VIEW_DIRECTION, fov)
     changes: dict[str, Any] = {}
-    for k, v in (("eye", args.eye), ("target", args.target), ("up", args.up), ("fov_deg", args.fov),
-                 ("ortho_height", args.ortho_height)):
+    for k, v in (("eye", eye), ("target", target), ("up", up), ("fov_deg", fov), ("ortho_height", ortho_height)):
         if v is not None:
             changes[k] = list(v) if isinstance(v, tuple) else v
     return base.with_(**changes) if changes else base

@@ -259,20 +259,13 @@ def _preprocess_args(p: argparse.ArgumentParser) -> None:
 
 
 def job_from_args(args: argparse.Namespace):
-    """A JobSpec from a job file and/or flags (flags win)."""
-    from pathlib import Path
+    """A JobSpec from a job file and/or flags (flags win): :func:`avrcl.jobfile.job_from_settings`,
+    the mapping :func:`avrcl.preprocess` uses too."""
+    from .jobfile import job_from_settings, light_table
 
-    from .errors import SceneError
-    from .jobfile import flag_table, job_from_dict, light_from_text, read_job_table
-
-    base = Path(".")
-    d: dict = {}
-    where = args.job or "command line"
-    if args.job:
-        d = read_job_table(args.job)
-        base = Path(args.job).parent
+    inputs = None
     if args.inputs:
-        items = []
+        inputs = []
         for text in args.inputs:
             name, eq, path = text.partition("=")
             item: dict = {"path": path} if eq else {"path": text}
@@ -280,39 +273,26 @@ def job_from_args(args: argparse.Namespace):
                 item["type"] = name
             if args.radius:
                 item["radius"] = args.radius
-            items.append(item)
-        d["inputs"] = items
-        base = Path(".")
-    job = flag_table(d, "job", where)
+            inputs.append(item)
+    settings: dict = {}
     if args.output:
-        job["output"] = args.output
-    grid = flag_table(d, "grid", where)
-    for flag, key in (("resolution", "resolution"), ("block_size", "block_size")):
+        settings["output"] = args.output
+    for flag in ("resolution", "block_size", "order", "subdivisions", "tolerance", "max_coeffs", "fit", "method",
+                 "memory_cap", "max_open_files", "workers"):
         if getattr(args, flag) is not None:
-            grid[key] = getattr(args, flag)
+            settings[flag] = getattr(args, flag)
     if args.bounds:
-        grid["bounds"] = [args.bounds[:3], args.bounds[3:]]
-    scene = flag_table(d, "scene", where)
+        settings["bounds"] = [args.bounds[:3], args.bounds[3:]]
     if args.preset:
-        scene["preset"] = args.preset
+        settings["preset"] = args.preset
     if args.light:
-        scene["lights"] = [light_from_text(t) for t in args.light]
-    for flag, key in (("precision", "precision"), ("kernel_dtype", "kernel_dtype")):
+        settings["lights"] = [light_table(t) for t in args.light]
+    for flag in ("precision", "kernel_dtype"):
         if getattr(args, flag):
-            scene[key] = getattr(args, flag)
-    sh = flag_table(d, "sh", where)
-    for flag in ("order", "subdivisions", "tolerance", "max_coeffs", "fit", "method"):
-        if getattr(args, flag) is not None:
-            sh[flag] = getattr(args, flag)
-    res = flag_table(d, "resources", where)
-    for flag in ("memory_cap", "max_open_files", "workers"):
-        if getattr(args, flag) is not None:
-            res[flag] = getattr(args, flag)
+            settings[flag] = getattr(args, flag)
     if args.skip_invalid:
-        res["skip_invalid"] = True
-    if not d.get("inputs"):
-        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    return job_from_dict(d, base, where=where)
+        settings["skip_invalid"] = True
+    return job_from_settings(inputs, settings, job_file=args.job)
 
 
 from .progress import ProgressPrinter  # noqa: E402 - re-exported; cheap (no tqdm until a bar is drawn)

@@ -34,6 +34,7 @@ the service's API use too. Example::
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,8 +43,9 @@ from .errors import SceneError
 from .jobmodel import JobError, JobModel, parse_size, set_fields, validate_table
 from .scene import Light, Material, Scene, SHSettings
 
-__all__ = ["GridSpec", "InputFile", "JobError", "JobSpec", "Resources", "job_from_dict", "light_from_text",
-           "load_job", "flag_table", "parse_size", "read_job_table"]
+__all__ = ["SETTINGS", "SETTING_TABLES", "GridSpec", "InputFile", "JobError", "JobSpec", "Resources",
+           "job_from_dict", "job_from_settings", "light_from_text", "light_table", "load_job", "flag_table",
+           "parse_size", "read_job_table"]
 
 #: A job file is a few dozen lines; anything this large is a mistake (or an attack) and is
 #: refused before the TOML parser sees it.
@@ -228,6 +230,66 @@ def flag_table(d: dict[str, Any], key: str, where: str) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise JobError(where, [((key,), f"must be a table (got {table!r:.60})")])
     return table
+
+
+#: The tables of a job file that hold settings (every table but ``[[inputs]]``), in order.
+SETTING_TABLES = ("job", "grid", "scene", "sh", "resources")
+
+
+def _setting_names() -> dict[str, str]:
+    names: dict[str, str] = {}
+    for table in SETTING_TABLES:
+        for key in JobModel.model_fields[table].annotation.model_fields:  # type: ignore[union-attr]
+            assert key not in names, f"{key} is in two job tables: a flat name would not say which"
+            names[key] = table
+    return names
+
+
+#: Every setting's flat name and the job file's table holding it: ``resolution`` is
+#: ``[grid] resolution``, ``order`` is ``[sh] order``. The flags of ``avrcl preprocess``
+#: (``--block-size``: ``block_size``) and the keywords of :func:`avrcl.preprocess` use
+#: these names; a key the job model gains becomes one of them.
+SETTINGS: dict[str, str] = _setting_names()
+
+
+def job_from_settings(inputs: Sequence[Mapping[str, Any]] | None, settings: Mapping[str, Any], *,
+                      job_file: str | Path | None = None, where: str | None = None) -> JobSpec:
+    """A JobSpec from flat settings over an optional job file: the one mapping of
+    ``avrcl preprocess``'s flags and :func:`avrcl.preprocess`'s keywords onto a job.
+
+    ``inputs``: ``[[inputs]]`` entries (``path``, ``type``, ``radius``), replacing the
+    job file's, or None to keep them. ``settings``: flat name (a key of
+    :data:`SETTINGS`) to value, each put into its table over the job file's value.
+    Relative paths resolve against the job file's folder, or the current folder when
+    ``inputs`` are given. ``where`` names the source in errors (default: the job file,
+    else ``command line``). Raises :class:`JobError` (a :class:`SceneError`) as
+    :func:`job_from_dict`; :class:`KeyError` for a name not in :data:`SETTINGS`.
+    """
+    base = Path(".")
+    d: dict[str, Any] = {}
+    where = where if where is not None else (str(job_file) if job_file else "command line")
+    if job_file:
+        d = read_job_table(job_file)
+        base = Path(job_file).parent
+    if inputs:
+        d["inputs"] = [dict(i) for i in inputs]
+        base = Path(".")
+    tables = {t: flag_table(d, t, where) for t in SETTING_TABLES}
+    for name, value in settings.items():
+        tables[SETTINGS[name]][name] = value
+    if not d.get("inputs"):
+        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
+    return job_from_dict(d, base, where=where)
+
+
+def light_table(light: str | Light | Mapping[str, Any]) -> Any:
+    """A ``[[scene.lights]]`` entry from the ``--light`` text (:func:`light_from_text`), a
+    :class:`~avrcl.scene.Light` or a table (returned as it is, for the job model to check)."""
+    if isinstance(light, str):
+        return light_from_text(light)
+    if isinstance(light, Light):
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(light).items()}
+    return light
 
 
 def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSpec:

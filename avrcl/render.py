@@ -30,7 +30,9 @@ import argparse
 import json
 import logging
 import math
+import sys
 import time
+import types
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -39,7 +41,7 @@ from typing import Any, Literal
 import numpy as np
 
 from . import __version__
-from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
+from .camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
 from .errors import SceneError, StoreError
 from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
@@ -1244,71 +1246,40 @@ def configure_render(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timings", action="store_true", help="print the stages' times (ms) as JSON")
 
 
-def _settings_and_camera(args: argparse.Namespace) -> tuple[RenderSettings, dict[str, Any] | None]:
-    from .imageio import read_metadata
-
-    base: dict[str, Any] = {}
-    cam: dict[str, Any] | None = None
-    if args.like:
-        meta = read_metadata(args.like)
-        if "settings" not in meta:
-            raise SceneError(f"{args.like}: no avrcl metadata to start from")
-        base = dict(meta["settings"])
-        cam = dict(meta["camera"])
-    s = RenderSettings.from_dict(base) if base else RenderSettings()
-    ch: dict[str, Any] = {}
-    if args.background is not None:
-        ch["background"] = args.background
-    if args.evaluation is not None:
-        ch["evaluation"] = args.evaluation
-    if args.styles:
-        styles = dict(s.styles)
-        for name, kw in args.styles:
-            styles[name] = replace(styles.get(name, TypeStyle()), **kw)
-        ch["styles"] = tuple(styles.items())
-    if args.opacity_scale is not None or args.opacity_curve is not None:
-        ch["transfer"] = OpacityTransfer(
-            args.opacity_scale if args.opacity_scale is not None else s.transfer.scale,
-            args.opacity_curve if args.opacity_curve is not None else s.transfer.curve)
-    if args.step is not None:
-        ch["step"] = args.step
-    if args.opacity_path is not None:
-        ch["opacity_path"] = args.opacity_path
-    if args.roi is not None:
-        ch["roi"] = (args.roi[:3], args.roi[3:])
-    if args.level is not None:
-        ch["level"] = args.level
-    if args.max_voxels is not None:
-        ch["max_voxels"] = args.max_voxels
-    if args.volume_dtype is not None:
-        ch["volume_dtype"] = args.volume_dtype
-    return (s.with_(**ch) if ch else s), cam
-
-
 def render_command(args: argparse.Namespace) -> int:
-    """``avrcl render``: one image with metadata; ``--timings`` prints the stage times."""
-    from .imageio import image_format, write_image
-    from .ocl import get_runtime
-    from .store import open_store
+    """``avrcl render``: one image with metadata (:func:`avrcl.view.render_view`, as
+    :func:`avrcl.render` from Python); ``--timings`` prints the stage times."""
+    from .view import CAMERA_OPTIONS, STYLE_OPTIONS, render_view
 
-    image_format(args.output)  # fail on a bad extension before any work
-    settings, cam = _settings_and_camera(args)
-    store = open_store(args.store)
-    missing = store.missing_blocks
-    if missing and not getattr(args, "allow_incomplete", False):
-        total = int(store.manifest["expected_blocks"])
-        raise StoreError(f"{args.store}: the store is incomplete, {missing} of {total} block files are missing "
-                         "(its job is still running or was stopped: rerun it to finish); pass "
-                         "--allow-incomplete to render what is there")
-    if missing:
-        log.warning("%s: rendering an incomplete store, %d block file(s) missing", args.store, missing)
-    renderer = Renderer(store, get_runtime(getattr(args, "device", None)), verify=not args.no_verify)
-    camera = camera_from_flags(
-        args, cam, lambda w, h, projection, direction, fov: renderer.default_camera(
-            settings, w, h, projection, direction, fov))
-    result = renderer.render(camera, settings)
-    result.store_path = str(Path(args.store).resolve())
-    write_image(args.output, result.image, result.metadata())
+    result = render_view(args.store, args.output, like=args.like, size=args.size, verify=not args.no_verify,
+                         allow_incomplete=getattr(args, "allow_incomplete", False),
+                         device=getattr(args, "device", None),
+                         **{k: getattr(args, k) for k in STYLE_OPTIONS + CAMERA_OPTIONS})
     if args.timings:
         print(json.dumps({k: round(v, 3) for k, v in result.timings.items()}))
     return 0
+
+
+class _CallableModule(types.ModuleType):
+    """This module, callable: ``avrcl.render(store, size=...)`` is :func:`avrcl.api.render`.
+
+    The public function and this module share the name ``avrcl.render``; importing the
+    module rebinds the package's attribute to it, so the module itself answers the call
+    (the data model's "Customizing module attribute access": a ModuleType subclass).
+    """
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        from .api import render as api_render  # the API is above this floor: imported when called
+
+        return api_render(*args, **kwargs)
+
+    @property
+    def __signature__(self) -> Any:  # what help() and notebooks show for the call
+        import inspect
+
+        from .api import render as api_render
+
+        return inspect.signature(api_render)
+
+
+sys.modules[__name__].__class__ = _CallableModule
