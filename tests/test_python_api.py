@@ -45,6 +45,10 @@ def _readme_example() -> tuple[str, str]:
     return code, printed
 
 
+def _without_comments(code: str) -> list[str]:
+    return [re.sub(r"\s+#.*$", "", line) for line in code.splitlines()]
+
+
 # ------------------------------------------------------------------------------ the example
 
 
@@ -60,6 +64,10 @@ def test_readme_example_runs_and_prints_what_it_says(tmp_path, monkeypatch, caps
     assert image[..., :3].max() > 0.05  # the lines are there
     np.testing.assert_allclose(image[..., 3], 1.0, atol=1e-6)  # over the opaque default background
     assert sorted(p.name for p in tmp_path.iterdir()) == ["helix.avr", "helix.png"]  # nothing else written
+    # docs/python-api.md shows the same example (its comments aside).
+    docs = (README.parent / "docs" / "python-api.md").read_text().split("\n## Example", 1)[1]
+    doc_code = re.search(r"```python\n(.*?)```", docs, flags=re.S).group(1)
+    assert _without_comments(doc_code) == _without_comments(code)
     report = namespace["report"]
     assert isinstance(report, PreprocessReport) and report.output == "helix.avr"
     assert re.fullmatch(r"PreprocessReport\(output='helix.avr', blocks=1, segments=2000, seconds=\d+\.\d\d\)",
