@@ -1247,9 +1247,9 @@ def configure_render(p: argparse.ArgumentParser) -> None:
 
 
 def render_command(args: argparse.Namespace) -> int:
-    """``avrcl render``: one image with metadata (:func:`avrcl.view.render_view`, as
+    """``avrcl render``: one image with metadata (:func:`avrcl.render_options.render_view`, as
     :func:`avrcl.render` from Python); ``--timings`` prints the stage times."""
-    from .view import CAMERA_OPTIONS, STYLE_OPTIONS, render_view
+    from .render_options import CAMERA_OPTIONS, STYLE_OPTIONS, render_view
 
     result = render_view(args.store, args.output, like=args.like, size=args.size, verify=not args.no_verify,
                          allow_incomplete=getattr(args, "allow_incomplete", False),
