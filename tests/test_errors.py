@@ -115,6 +115,7 @@ def _run_worker_failure(tmp_path: Path, how: str) -> dict[str, str]:
     return json.loads(r.stdout.strip().splitlines()[-1])
 
 
+@pytest.mark.opencl  # run_job builds the kernels in the driver before the pool starts
 def test_a_pool_workers_pyopencl_error_reaches_the_user_with_its_log(tmp_path):
     got = _run_worker_failure(tmp_path, "injected")
     assert got["type"] == "KernelBuildError", got  # not "TypeError: cannot pickle '_ErrorRecord' object"
