@@ -14,7 +14,7 @@ matched by :data:`TEMPORARY_RE`. Hidden (a leading dot keeps them out of block
 globs), unique per call (a random token, made with ``O_EXCL``: two threads or
 processes never share one, unlike a fixed ``.tmp`` name), and saying who left them:
 a later run removes only leftovers whose writer is gone (host and pid,
-:func:`pid_alive`; :meth:`avrcl.store.StoreWriter.clean_temporaries`,
+:func:`avrcl.paths.pid_alive`; :meth:`avrcl.store.StoreWriter.clean_temporaries`,
 :func:`avrcl.partition.remove_partition_dir`).
 """
 
@@ -48,17 +48,6 @@ def temporary_name(name: str, suffix: str = "") -> str:
     """A fresh temporary file name for the final file name ``name`` (no folder): see
     the module's doc. ``suffix`` ends it (``".exr"``, for writers that go by it)."""
     return f".{name}.tmp-{socket.gethostname()}-{os.getpid()}-{os.urandom(4).hex()}{suffix}"
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists on this host (one we may not signal counts)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True
 
 
 def fsync_dir(folder: str | os.PathLike[str] | int) -> None:

@@ -48,11 +48,12 @@ from . import checksums
 
 # Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from .bin_kernel import BinKernel
-from .durable import TEMPORARY_RE, fsync_dir, pid_alive, write_atomic
+from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid, float32_bounds, float32_margin
 from .hostmem import PAGE, huge_empty
 from .ocl import get_runtime
+from .paths import pid_alive
 from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 

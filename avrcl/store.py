@@ -52,10 +52,10 @@ from typing import Any, BinaryIO, Literal
 import numpy as np
 
 from .astlock import AST_LOCK
-from .durable import TEMPORARY_RE, fsync_dir, pid_alive, write_atomic
+from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import StoreError
 from .grid import Grid
-from .paths import dir_beneath, open_beneath
+from .paths import dir_beneath, open_beneath, pid_alive
 
 FORMAT = "avrcl-store"
 VERSION = 1
@@ -717,8 +717,9 @@ class StoreWriter:
         (a dataclass is converted). ``raw_segment_bytes``: bytes of the input segments,
         total or per type (for Figure 8's comparison). With ``exist_ok`` an existing
         store of identical description is opened for resuming; a different one is an error.
-        ``inputs``: what the store was made from (path, bytes, digest per input file),
-        recorded so a re-run with other inputs is told apart (``manifest["inputs"]``).
+        ``inputs``: what the store was made from (bytes, digest and radius per input
+        file, no path), recorded so a re-run with other inputs is told apart
+        (``manifest["inputs"]``).
         ``expected_blocks``: block files the finished store will list (all levels and
         types), so a reader can tell an incomplete store (``manifest["expected_blocks"]``).
         """
@@ -1083,11 +1084,18 @@ class Store:
         return dict(self.manifest.get("scene") or {})
 
     @property
+    def expected_blocks(self) -> int | None:
+        """Block files the finished store lists (all levels and types); None where the
+        manifest does not say (older stores)."""
+        want = self.manifest.get("expected_blocks")
+        return int(want) if isinstance(want, int) else None
+
+    @property
     def missing_blocks(self) -> int | None:
         """Block files the finished store will list that it does not yet (its job is
         running or was stopped); None where the manifest does not say (older stores)."""
-        want = self.manifest.get("expected_blocks")
-        return max(0, int(want) - len(self._records)) if isinstance(want, int) else None
+        want = self.expected_blocks
+        return max(0, want - len(self._records)) if want is not None else None
 
     def type_index(self, t: int | str) -> int:
         if isinstance(t, str):
@@ -1208,6 +1216,9 @@ class Store:
         ``bytes`` counts block files plus the manifest; ``bytes_vs_raw_segments`` is
         that over the input segments' bytes (the paper's Figure 8), None if unknown.
         ``dense_bytes`` is what the same voxels would take with all nc coefficients.
+        ``expected_blocks`` and ``missing_blocks`` are the manifest's count of block
+        files the finished store lists and how many of them it lacks (None where the
+        manifest does not say: older stores).
         """
         itemsize = 2 if self.precision == "float16" else 4
         manifest_bytes = (self.path / MANIFEST).stat().st_size
@@ -1246,6 +1257,8 @@ class Store:
             "n_coeffs": self.nc,
             "precision": self.precision,
             "blocks": len(self._records),
+            "expected_blocks": self.expected_blocks,
+            "missing_blocks": self.missing_blocks,
             "voxels": sum(r.voxels for r in self._records.values()),
             "coeffs": sum(r.coeffs for r in self._records.values()),
             "bytes": total,
@@ -1270,6 +1283,12 @@ def blocks_in_box(records: Iterable[BlockRecord], block_size: int, lo_voxel: Seq
         if np.all(b0 < hi) and np.all(b0 + block_size > lo):
             out.append(rec)
     return out
+
+
+def incomplete_text(missing: int, expected: int) -> str:
+    """How ``avrcl info`` and ``avrcl render`` say that a store lacks block files."""
+    return (f"{missing} of {expected} block files are missing "
+            "(its job is still running or was stopped: rerun it to finish)")
 
 
 def open_store(path: str | os.PathLike[str]) -> Store:
