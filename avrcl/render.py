@@ -47,6 +47,7 @@ from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
 from .scene import MAX_SH_ORDER
 from .sh import real_sh
+from .store import blocks_in_box
 
 log = logging.getLogger(__name__)
 
@@ -377,7 +378,7 @@ def _check_channels(store: Any) -> int:
     return len(ch)
 
 
-def _dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+def dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Macro cells (cz, cy, cx) whose voxels plus a one-voxel apron hold an occupied voxel.
 
     ``occ`` is (nz, ny, nx) bool. The apron covers the trilinear footprint of every
@@ -452,17 +453,6 @@ def _read_part(store: Any, rec: Any, verify: bool, lo: np.ndarray, hi: np.ndarra
                       scale if len(scale) == nch else np.ones(nch, np.float32), cells)
 
 
-def _overlapping(store: Any, level: int, t: int, lo: np.ndarray, hi: np.ndarray) -> list[Any]:
-    """Records of type ``t`` at ``level`` whose block overlaps the voxel box ``[lo, hi)``."""
-    bsz = _grid_of(store, level).block_size
-    out = []
-    for rec in store.blocks(level, t):
-        b0 = np.asarray(rec.block, dtype=np.int64) * bsz
-        if np.all(b0 < hi) and np.all(b0 + bsz > lo):
-            out.append(rec)
-    return out
-
-
 #: Threads reading, verifying and cutting blocks in :func:`load_region` (None: the CPU count, at most 8).
 LOAD_THREADS: int | None = None
 
@@ -494,7 +484,7 @@ def load_region(store: Any, level: int, lo: np.ndarray, hi: np.ndarray, cell_siz
     nx, ny, nz = (int(x) for x in hi - lo)
     if nx * ny * nz >= 1 << 32:
         raise SceneError(f"region of {nx}x{ny}x{nz} voxels exceeds the renderer's 2**32 voxel index")
-    recs = [(t, rec) for t in range(len(types)) for rec in _overlapping(store, level, t, lo, hi)]
+    recs = [(t, rec) for t in range(len(types)) for rec in blocks_in_box(store.blocks(level, t), grid.block_size, lo, hi)]
     nthreads = threads or LOAD_THREADS or min(8, os.cpu_count() or 1)
     pool = ThreadPoolExecutor(nthreads, thread_name_prefix="avrcl-load") if nthreads > 1 and len(recs) > 1 else None
     try:
@@ -586,7 +576,7 @@ def _assemble(store: Any, grid: Grid, level: int, lo: np.ndarray, hi: np.ndarray
 
 def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Flat (cx*cy*cz,) uint8 macro-cell marks (x fastest) of the region voxels ``ijk`` (see
-    :func:`_occupied_cells`)."""
+    :func:`occupied_cells`)."""
     cx, cy, cz = (int(c) for c in cdims)
     flat = np.zeros(cx * cy * cz, dtype=np.uint8)
     if not len(ijk[0]):
@@ -609,10 +599,10 @@ def _cell_marks(ijk: Sequence[np.ndarray], dims: np.ndarray, cell_size: int, cdi
     return flat
 
 
-def _occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
+def occupied_cells(voxels: np.ndarray, dims: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarray:
     """Macro cells (cz, cy, cx) uint8 whose voxels plus a one-voxel apron hold one of ``voxels``.
 
-    ``voxels``: region linear indices. The same cells as :func:`_dilate_cells` of their
+    ``voxels``: region linear indices. The same cells as :func:`dilate_cells` of their
     occupancy, from the voxels alone: a voxel's apron (its 3x3x3 neighbours inside the
     region) spans on each axis the cells ``max(i-1, 0) // cs`` to ``min(i+1, n-1) // cs``,
     at most two since ``cell_size >= 2``, so marking the 8 corner combinations marks them all.
@@ -876,11 +866,11 @@ class Renderer:
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
-        from .sh import _legendre_constants
+        from .sh import legendre_constants
 
         key = ("sh", order)
         if key not in self._kernels:
-            ra, rb, qmm = _legendre_constants(order)
+            ra, rb, qmm = legendre_constants(order)
             self._kernels[key] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
         return self._kernels[key]
 

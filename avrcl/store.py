@@ -52,6 +52,7 @@ from typing import Any, BinaryIO, Literal
 import numpy as np
 
 from .astlock import AST_LOCK
+from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import StoreError
 from .grid import Grid
 from .paths import dir_beneath, open_beneath, pid_alive
@@ -271,8 +272,8 @@ _NPY_HEADER = re.compile(
     rb"\{'descr': '([<>|=][a-zA-Z]\d+)', 'fortran_order': (False|True), 'shape': \(((?:\d+, )*\d*,?)\), \} *\n")
 
 
-def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
-    """:func:`_member_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
+def npz_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
+    """:func:`npz_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
 
     Walks the local headers and matches numpy's own .npy header text, without
     ``zipfile`` and ``ast.literal_eval`` (1.1 ms against 0.06 ms a block here; the
@@ -313,7 +314,7 @@ def _member_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
     return out if off + 4 <= n and mv[off:off + 4] == b"PK\x01\x02" else None  # the central directory next
 
 
-def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
+def npz_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
                    file: BinaryIO | None = None) -> dict[str, np.ndarray]:
     """The arrays of a stored .npz, memory-mapped in place (or read, if ``mmap`` is False).
 
@@ -322,7 +323,7 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
     ``file``: the block already open (``path`` then only names it in errors).
     """
     if mapped is not None:
-        fast = _member_arrays_fast(mapped)
+        fast = npz_arrays_fast(mapped)
         if fast is not None:
             return fast
     out: dict[str, np.ndarray] = {}
@@ -369,13 +370,6 @@ def _member_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
 # Durable file writes
 
 
-def _tmp_name(final: Path) -> Path:
-    # Unique per writer, in the same directory (rename must not cross file systems);
-    # the leading dot keeps it out of block globs, host and pid say who left it.
-    token = os.urandom(4).hex()
-    return final.with_name(f".{final.name}.tmp-{socket.gethostname()}-{os.getpid()}-{token}")
-
-
 def _sync_files(root: Path, rels: Sequence[str]) -> None:
     """fsync files under ``root`` and then their directories (each once)."""
     try:
@@ -387,50 +381,28 @@ def _sync_files(root: Path, rels: Sequence[str]) -> None:
                 os.close(fd)
         for d in sorted({rel.rpartition("/")[0] for rel in rels}):
             with dir_beneath(root, d.split("/") if d else ()) as dfd:
-                with contextlib.suppress(OSError):
-                    os.fsync(dfd)
+                fsync_dir(dfd)
     except OSError as exc:
         raise StoreError(f"{root}: syncing block files before the commit failed ({exc.strerror or exc})") from exc
 
 
 def _atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``root/rel`` via a temporary file, fsync and rename.
+    """Write ``data`` to ``root/rel`` with :func:`avrcl.durable.write_atomic`.
 
     The folders below ``root`` are made as needed and opened without following
     symlinks (:func:`avrcl.paths.dir_beneath`), and the file is made and renamed
     relative to its folder's descriptor: a folder swapped for a link mid-job makes
     the write fail instead of landing outside the store.
 
-    Afterwards ``final`` holds either its old content (or nothing) or all of ``data``,
-    whatever happens to this process; a failed write removes its temporary file.
     ``durable=False`` skips the fsyncs (of the file and of its directory): the rename
     is still atomic for readers, but after a power loss the file may be short, so
     whoever relies on it must sync it first (:meth:`StoreWriter.commit` does).
     """
     final = root / rel
     folder, _, name = rel.rpartition("/")
-    tmp = _tmp_name(final).name
     try:
         with dir_beneath(root, folder.split("/") if folder else (), create=True) as dfd:
-            try:
-                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644, dir_fd=dfd)
-                try:
-                    view = memoryview(data)
-                    while view:
-                        n = os.write(fd, view)
-                        view = view[n:]
-                    if durable:
-                        os.fsync(fd)
-                finally:
-                    os.close(fd)
-                os.replace(tmp, name, src_dir_fd=dfd, dst_dir_fd=dfd)
-            except BaseException:
-                with contextlib.suppress(OSError):
-                    os.unlink(tmp, dir_fd=dfd)
-                raise
-            if durable:
-                with contextlib.suppress(OSError):
-                    os.fsync(dfd)
+            write_atomic(name, data, durable=durable, dir_fd=dfd, mode=0o644)
     except BaseException as exc:
         if isinstance(exc, OSError):
             full = exc.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
@@ -894,12 +866,13 @@ class StoreWriter:
         host = socket.gethostname()
         removed = []
         # The store's own folders only (the root and L*/T*), links not followed, and
-        # only names _tmp_name makes: .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
+        # only temporaries of the store's files (avrcl.durable.temporary_name):
+        # .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
         for folder, dirs, files in os.walk(self.path, followlinks=False):
             rel = Path(folder).relative_to(self.path).parts
             dirs[:] = [d for d in dirs if len(rel) < 2 and re.fullmatch(r"[LT]\d+", d)]
             for name in files:
-                m = _TMP_RE.fullmatch(name)
+                m = _temporary(name)
                 if m is None or m["host"] != host or pid_alive(int(m["pid"])):
                     continue
                 if not (m["final"] in (MANIFEST, LOCK) if not rel else re.fullmatch(r"b\d+_\d+_\d+\.npz", m["final"])):
@@ -929,7 +902,7 @@ def _own_files(root: Path) -> tuple[list[Path], list[Path], str | None]:
             if not ok or os.path.islink(os.path.join(folder, d)):
                 return files, folders, f"{Path(folder, d).relative_to(root)} is not a folder avrcl wrote"
         for n in names:
-            m = _TMP_RE.fullmatch(n)
+            m = _temporary(n)
             ours = (n in (MANIFEST, LOCK) or (m is not None and m["final"] == MANIFEST)) if not rel else \
                 len(rel) == 2 and (_BLOCK_NAME_RE.fullmatch(n) or (m is not None and _BLOCK_NAME_RE.fullmatch(m["final"])))
             if not ours or os.path.islink(os.path.join(folder, n)):
@@ -967,7 +940,10 @@ def remove_store(root: str | os.PathLike[str]) -> None:
         d.rmdir()
 
 
-_TMP_RE = re.compile(r"\.(?P<final>.+)\.tmp-(?P<host>.+)-(?P<pid>\d+)-[0-9a-f]{8}")
+def _temporary(name: str) -> re.Match[str] | None:
+    """``name`` parsed as a temporary of a store file (those carry no suffix), or None."""
+    m = TEMPORARY_RE.fullmatch(name)
+    return m if m is not None and m["suffix"] is None else None
 
 
 def _raw_fields(raw: int | Sequence[int] | None, ntypes: int) -> dict[str, Any]:
@@ -1190,7 +1166,7 @@ class Store:
                 except (ValueError, OSError) as exc:
                     raise StoreError(f"{p}: unreadable block file ({exc})") from exc
             try:
-                arrays = _member_arrays(p, mmap=True, mapped=mapped, file=f)
+                arrays = npz_arrays(p, mmap=True, mapped=mapped, file=f)
             except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
                 raise StoreError(f"{p}: unreadable block file ({exc})") from exc
         _validate_block(rec, arrays, self.nch, self.nc, self._grids[rec.level].block_size, self.precision)
@@ -1225,13 +1201,8 @@ class Store:
 
         Whole blocks are yielded; filter with :meth:`BlockData.voxel_xyz` if needed.
         """
-        bsz = self._grids[level].block_size
-        lo = np.asarray(lo_voxel, dtype=np.int64)
-        hi = np.asarray(hi_voxel, dtype=np.int64)
-        for rec in self.blocks(level, type):
-            b0 = np.asarray(rec.block, dtype=np.int64) * bsz
-            if np.all(b0 < hi) and np.all(b0 + bsz > lo):
-                yield self.read_block(rec, verify)
+        for rec in blocks_in_box(self.blocks(level, type), self._grids[level].block_size, lo_voxel, hi_voxel):
+            yield self.read_block(rec, verify)
 
     def check(self, verify: Literal["size", "sha256"] = "sha256") -> StoreCheck:
         """Which listed block files are valid, missing or corrupt."""
@@ -1298,6 +1269,20 @@ class Store:
             "bytes_vs_raw_segments": (total / raw) if raw else None,
             "per_level_type": per,
         }
+
+
+def blocks_in_box(records: Iterable[BlockRecord], block_size: int, lo_voxel: Sequence[int],
+                  hi_voxel: Sequence[int]) -> list[BlockRecord]:
+    """The records whose block (of ``block_size``^3 voxels) overlaps the voxel box
+    ``[lo_voxel, hi_voxel)`` (voxel frame of their level), in their order."""
+    lo = np.asarray(lo_voxel, dtype=np.int64)
+    hi = np.asarray(hi_voxel, dtype=np.int64)
+    out = []
+    for rec in records:
+        b0 = np.asarray(rec.block, dtype=np.int64) * block_size
+        if np.all(b0 < hi) and np.all(b0 + block_size > lo):
+            out.append(rec)
+    return out
 
 
 def incomplete_text(missing: int, expected: int) -> str:

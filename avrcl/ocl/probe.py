@@ -17,7 +17,6 @@ device 4-20 ms), every later one a file read (0.2 ms).
 from __future__ import annotations
 
 import json
-import os
 import re
 import socket
 import threading
@@ -25,6 +24,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
+
+from ..durable import write_atomic
 
 if TYPE_CHECKING:
     from .device import DeviceInfo
@@ -58,6 +59,12 @@ _memo: dict[str, Verdict] = {}
 _lock = threading.Lock()
 
 
+def forget_verdicts() -> None:
+    """Forget this process's verdicts (those in the file stay), as a new process would."""
+    with _lock:
+        _memo.clear()
+
+
 def device_key(info: DeviceInfo) -> str:
     """What the verdict depends on, readable in the file."""
     return " | ".join((socket.gethostname(), info.platform, info.platform_version, info.name,
@@ -74,7 +81,7 @@ def cause_of(log: str) -> str:
     return (lines[-1] if lines else "the build failed without a log")[:300]
 
 
-def _trial_build(device: object) -> str | None:
+def trial_build(device: object) -> str | None:
     """Build :data:`TRIAL_SOURCE` on ``device``: None when it built, else the build log.
 
     Tests replace this function to simulate a device that cannot build.
@@ -105,13 +112,12 @@ def _write(path: Path, key: str, verdict: Verdict) -> None:
     devices = _read(path)
     devices[key] = {"ok": verdict.ok, "cause": verdict.cause, "seconds": round(verdict.seconds, 4),
                     "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+    text = json.dumps({"format": _FORMAT, "devices": devices}, indent=1, sort_keys=True)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"format": _FORMAT, "devices": devices}, indent=1, sort_keys=True))
-        os.replace(tmp, path)
+        write_atomic(path, text.encode(), durable=False)  # a cache: a lost verdict costs a trial build
     except OSError:  # a read-only cache only costs the next process a trial build
-        tmp.unlink(missing_ok=True)
+        pass
 
 
 def verdict(info: DeviceInfo, device: object, cache_dir: Path) -> Verdict:
@@ -126,7 +132,7 @@ def verdict(info: DeviceInfo, device: object, cache_dir: Path) -> Verdict:
             v = Verdict(kept["ok"], str(kept.get("cause", "")), 0.0, True)
         else:
             t0 = time.perf_counter()
-            log = _trial_build(device)
+            log = trial_build(device)
             v = Verdict(log is None, "" if log is None else cause_of(log), time.perf_counter() - t0, False)
             _write(path, key, v)
         _memo[key] = v
