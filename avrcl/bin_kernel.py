@@ -21,10 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from .astlock import AST_LOCK
 from .errors import AvrclError, OpenCLUnavailable
 from .grid import Grid, float32_bounds, float32_margin
 from .hostmem import huge_empty
+from .ocl import OpenclProcessing, Runtime
 from .segments import SEGMENT_DTYPE
 
 log = logging.getLogger(__name__)
@@ -80,19 +80,20 @@ _MAX_ESTIMATE_ERROR = 0.25
 COUNT_MAX_BLOCKS = 16
 
 
-class BinKernel:
+class BinKernel(OpenclProcessing):
     """Block keys of chunks of records for one grid and bounds, on one device.
 
-    ``lo``, ``hi``: the validity bounds (world frame, closed; inside the grid).
-    ``gather``: the kernel's block search, gathering thresholds (True) or counting them
-    (False); default by the grid (counting up to 16 blocks an axis).
+    ``rt``: the OpenCL runtime. ``lo``, ``hi``: the validity bounds (world frame,
+    closed; inside the grid). ``gather``: the kernel's block search, gathering
+    thresholds (True) or counting them (False); default by the grid (counting up to 16
+    blocks an axis).
     """
 
-    def __init__(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, rt: Any = None, *,
+    kernel_files = _SOURCES
+
+    def __init__(self, rt: Runtime, grid: Grid, lo: np.ndarray, hi: np.ndarray, *,
                  gather: bool | None = None) -> None:
         import pyopencl as cl
-
-        from .ocl import build, build_options, get_runtime, load_source
 
         eps = float32_margin(grid)
         if eps is None or eps > _MAX_ESTIMATE_ERROR:
@@ -100,11 +101,11 @@ class BinKernel:
                 "the OpenCL block test works in float32, which cannot place these coordinates in blocks this "
                 "small (they lie far from the origin for the block edge); bin on the host (binning='host' or 'auto')"
             )
-        self.rt = rt if rt is not None else get_runtime()
-        if not self.rt.device.single_fp_config & cl.device_fp_config.DENORM:  # type: ignore[attr-defined]
+        if not rt.device.single_fp_config & cl.device_fp_config.DENORM:  # type: ignore[attr-defined]
             # A device flushing subnormals would compare a coordinate of -1e-45 with a
             # bound of 0 as equal and pass an end outside the bounds as valid.
-            raise AvrclError(f"{self.rt.info.describe()} flushes float32 subnormals; the block test needs them")
+            raise AvrclError(f"{rt.info.describe()} flushes float32 subnormals; the block test needs them")
+        super().__init__(rt)
         nb = tuple(int(x) for x in grid.n_blocks)
         n_blocks = nb[0] * nb[1] * nb[2]
         self.key64 = n_blocks > (1 << 16) - 2
@@ -117,19 +118,14 @@ class BinKernel:
         params[0:3], params[3:6] = l32, h32
         params[6:9] = np.asarray(grid.lo, np.float64).astype(np.float32)
         params[9] = np.float32(1.0 / float(grid.block_edge))
-        ctx = self.rt.context
-        mf = cl.mem_flags
-        self._params = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=params)
-        self._thr = cl.Buffer(ctx, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=block_thresholds(grid))
+        self._params = self.constant(params)
+        self._thr = self.constant(block_thresholds(grid))
         # Counting thresholds is cheaper than one gather for few blocks an axis
         # (benchmarks/bench_bin_kernel.py: 3.2-3.7 against 4.9-5.0 ns a record at
         # 3 x 3 x 8 blocks; even, 6.1 against 6.0, at 12 x 12 x 32).
         self.gather = max(nb) > COUNT_MAX_BLOCKS if gather is None else bool(gather)
-        opts = build_options({"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         # Its own kernel object: arguments are per object, and partitions may run at once.
-        # Under AST_LOCK: pyopencl compiles Python for the kernel's argument setter.
-        with AST_LOCK:
-            self.kernel = cl.Kernel(build(self.rt, load_source(*_SOURCES), opts).program, "block_keys")
+        self.kernel = self.get_kernel("block_keys", {"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})
         self._nb = tuple(np.int32(x) for x in nb)
         # Two sets of host outputs used in turn: one call's keys stay valid while the
         # next call runs (the partition computes them a chunk ahead, on its reading thread).
@@ -141,7 +137,6 @@ class BinKernel:
         self._staging: Any = None  # device copy of a chunk not aligned for USE_HOST_PTR
         self._staging_bytes = 0
         self.align = max(SEGMENT_DTYPE.itemsize, int(self.rt.device.mem_base_addr_align) // 8)
-        self._last_event: Any = None
 
     @property
     def constant_args(self) -> tuple[Any, ...]:
@@ -149,14 +144,6 @@ class BinKernel:
         (float32 bounds, grid origin, 1 / block edge), the thresholds buffer and the
         blocks per axis, for launching a variant of ``kernels/bin.cl`` on the same inputs."""
         return (self._params, self._thr, *self._nb)
-
-    @property
-    def last_kernel_seconds(self) -> float | None:
-        """Device seconds of the last :meth:`keys` call's kernel (its profiling event:
-        without the transfers); None before the first call."""
-        if self._last_event is None:
-            return None
-        return (self._last_event.profile.end - self._last_event.profile.start) * 1e-9
 
     def keys(self, segs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(key, key2)`` of ``segs`` (contiguous SEGMENT_DTYPE records; see
@@ -205,7 +192,7 @@ class BinKernel:
             args = [self._staging if src is None else src, np.uint32(n), self._params, self._thr, *self._nb,
                     self._dev_keys, self._dev_keys2]
             self.kernel.set_args(*args)
-            ev = self._last_event = cl.enqueue_nd_range_kernel(self.rt.queue, self.kernel, (glob,), (_GROUP,))
+            ev = self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, self.kernel, (glob,), (_GROUP,)))
             out, out2 = self._outs[t][0][:n], self._outs[t][1][:n]
             cl.enqueue_copy(self.rt.queue, out2, self._dev_keys2, wait_for=[ev], is_blocking=False)
             cl.enqueue_copy(self.rt.queue, out, self._dev_keys, wait_for=[ev], is_blocking=True)

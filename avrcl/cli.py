@@ -118,6 +118,9 @@ DEVICE_HELP = ("OpenCL device, PLATFORM[:DEVICE] substrings or indices (default:
 #: Sub-commands that run OpenCL: they take ``--device`` after their name too, and say
 #: when a first run compiles kernels.
 DEVICE_COMMANDS = frozenset({"devices", "preprocess", "render", "reference", "tradeoff"})
+#: Those taking ``--device`` after their name: the above and ``serve`` (its workers'
+#: device; a server prints no compile notices).
+DEVICE_FLAG_COMMANDS = DEVICE_COMMANDS | {"serve"}
 
 #: Exit status after stdout's reader went away (``avrcl info | head``): 128 + SIGPIPE,
 #: what the shell reports for a tool the signal ended.
@@ -136,7 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
     for name, help_, configure, handler in _COMMANDS:
         p = sub.add_parser(name, help=help_, description=help_)
         configure(p)
-        if name in DEVICE_COMMANDS:
+        if name in DEVICE_FLAG_COMMANDS:
             # SUPPRESS: when not given here, the global option's value (before the
             # sub-command) stands.
             p.add_argument("--device", default=argparse.SUPPRESS, help=DEVICE_HELP)

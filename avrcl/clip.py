@@ -29,8 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from .ocl import Runtime, build, build_options, load_source, work_group_size
-from .segments import SEGMENT_DTYPE
+from .astlock import parsing
+from .ocl import OpenclProcessing, Runtime, build, build_options, load_source
+from .segments import SEGMENT_DTYPE, make_segments
 
 BlockKey = tuple[int, int, int]
 
@@ -341,7 +342,7 @@ def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
 POOL_HELD_BYTES = 192 << 20
 
 
-class Clipper:
+class Clipper(OpenclProcessing):
     """Clips a block's segments to its voxels on OpenCL (float32, block-relative).
 
     ``grid``: an :class:`avrcl.grid.Grid` or grid dict (see :func:`grid_params`);
@@ -356,18 +357,24 @@ class Clipper:
         import pyopencl.array as cla
         import pyopencl.tools as cl_tools
 
-        self.rt = rt
+        super().__init__(rt)
         self.grid = grid
         _, _, _, bs = grid_params(grid)
         self.block_size = int(block_size or bs)
         # voxel ids < B^3: sort only the bits they use
         self.key_bits = max(1, (self.block_size**3 - 1).bit_length())
-        self._k = _compile(rt, radix_bits)
-        self._gather_wg = work_group_size(self._k.gather, rt, work_group)
         #: The pyopencl memory pool its device arrays come from (see :meth:`trim`).
         self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
         self._count = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
+        # pyopencl makes its list-builder, sort and scan kernels from mako templates,
+        # some at their first call: build and run them once now, under the AST lock
+        # (avrcl.astlock), so that no later block parses beside another thread.
+        with parsing():
+            self._k = _compile(rt, radix_bits)
+            self._gather_wg = self.work_group_size(self._k.gather, work_group)
+            origin, h, _, _ = grid_params(grid)
+            self.clip(make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h), (0, 0, 0))
 
     # -- helpers ---------------------------------------------------------------------
 

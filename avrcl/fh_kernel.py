@@ -50,7 +50,7 @@ import numpy as np
 from .errors import KernelBuildError, SceneError
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
 from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
-from .ocl import BufferPool, Runtime, build_kernels, work_group_size
+from .ocl import OpenclProcessing, Runtime
 from .scene import Scene, features
 from .sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 
@@ -129,7 +129,7 @@ class _Variant:
     local: int
 
 
-class FunkHeckeKernel:
+class FunkHeckeKernel(OpenclProcessing):
     """Funk-Hecke SH coefficients of headlight voxels for one scene and voxel edge.
 
     ``rt``: the OpenCL runtime. ``scene``: headlights and ambient lights only
@@ -146,6 +146,8 @@ class FunkHeckeKernel:
     only grow.
     """
 
+    kernel_files = _SOURCES
+
     def __init__(
         self,
         rt: Runtime,
@@ -160,7 +162,7 @@ class FunkHeckeKernel:
         pack_fp64: bool | None = None,
         compact: bool = False,
     ) -> None:
-        self.rt = rt
+        super().__init__(rt)
         self.scene = scene
         self.h = float(h)
         if not (math.isfinite(self.h) and self.h > 0):
@@ -203,30 +205,12 @@ class FunkHeckeKernel:
         self.inv_cov = self.real.type(1.0 / (1.5 * self.h * self.h))
         self._tables()
         self._variants: dict[tuple[int, int], _Variant] = {}
-        self._pool = BufferPool(rt.context)
         self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
         self._pack = None  # pack_funk_hecke, built on first use of run_device
-        self._last_event = None  # the kernel launch of the last run, for last_kernel_seconds
-
-    @property
-    def last_kernel_seconds(self) -> float | None:
-        """Device seconds of the kernel launch of the last :meth:`run` (its profiling
-        event: the kernel alone, without packing or transfers); None before the first
-        run or when the queue does not profile."""
-        import pyopencl as cl
-
-        if self._last_event is None:
-            return None
-        try:
-            self._last_event.wait()
-            return (self._last_event.profile.end - self._last_event.profile.start) * 1e-9
-        except cl.Error:  # PROFILING_INFO_NOT_AVAILABLE: a queue made without profiling
-            return None
 
     # ------------------------------------------------------------------ constants
 
     def _tables(self) -> None:
-        import pyopencl as cl
 
         L, real = self.korder, self.real
         a, b, qmm = legendre_constants(L)
@@ -249,13 +233,9 @@ class FunkHeckeKernel:
         self.nterms = len(thr)
         n = np.arange(1, self.nterms + 1)
         tt = two_pi * power_moments(n / 2.0, L)[:, lev] / n[:, None]  # (nterms, nl)
-        mf = cl.mem_flags
 
         def const(x: np.ndarray) -> object:
-            x = np.ascontiguousarray(x, dtype=real)
-            if x.nbytes == 0:
-                x = np.zeros(4, dtype=real)
-            return cl.Buffer(self.rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)
+            return self.constant(x, real)
 
         self._rec = const(rec)
         self._kmat = const(self.kconst)
@@ -267,7 +247,6 @@ class FunkHeckeKernel:
         self._thr = const(thr_r)
 
     def _variant(self, mode: int, rows: int) -> _Variant:
-        import pyopencl as cl
 
         key = (mode, rows)
         if key not in self._variants:
@@ -283,18 +262,12 @@ class FunkHeckeKernel:
                 "AVR_BLOCK": self.block,
                 "AVR_COMPACT": int(self.compact),
             }
-            built = build_kernels(self.rt, _SOURCES, defines, fp64=self.fp64)
-            k = cl.Kernel(built.program, "funk_hecke_voxels")
-            wg = work_group_size(k, self.rt, self._work_group)
+            k = self.get_kernel("funk_hecke_voxels", defines, fp64=self.fp64)
+            wg = self.work_group_size(k, self._work_group)
             if self._work_group is None:
                 wg = min(wg, 16 if self.rt.info.is_cpu else 64)
             self._variants[key] = _Variant(k, mode, rows, max(1, wg))
         return self._variants[key]
-
-    def buffer(self, name: str, nbytes: int) -> object:
-        """The device buffer ``name`` ("segments", "materials", "offsets", "present",
-        "out"), of at least ``nbytes``: kept between calls, grown when too small."""
-        return self._pool.get(name, nbytes)
 
     # ------------------------------------------------------------------------ run
 
@@ -376,7 +349,7 @@ class FunkHeckeKernel:
             cl.enqueue_copy(q, b_mat, m16, is_blocking=False),
             cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
         ]
-        ev = self._last_event = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
+        ev = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
         res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
         cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
         out = res if self.fp64 else res.astype(np.float64)
@@ -502,4 +475,4 @@ class FunkHeckeKernel:
         k = var.kernel
         k.set_args(np.uint32(nvox), offsets, segments, np.uint32(stride), seg_materials, self._rec, self._kmat, present, self._tt, self._thr,
                    self.inv_cov, self.a_max, out)  # fmt: skip
-        return cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0,), (l0,), wait_for=wait_for)
+        return self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0,), (l0,), wait_for=wait_for))

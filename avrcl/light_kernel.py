@@ -57,7 +57,7 @@ import numpy as np
 
 from .errors import KernelBuildError
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
-from .ocl import BufferPool, Runtime, build, build_options, load_source, work_group_size
+from .ocl import OpenclProcessing, Runtime, build, build_options, load_source, work_group_size
 from .scene import Scene, features, light_directions
 
 if TYPE_CHECKING:
@@ -149,7 +149,7 @@ def default_vector_width(rt: Runtime, fp64: bool) -> int:
     return 8
 
 
-class LightKernel:
+class LightKernel(OpenclProcessing):
     """Lights and accumulates voxels for one scene, sample set and voxel edge.
 
     ``rt``: the OpenCL runtime. ``samples``: (m, 3) view directions (world, towards the
@@ -162,6 +162,8 @@ class LightKernel:
     where the device has fp64; float otherwise, within a few ulp of :meth:`pack`).
     Compiles once; constant inputs are uploaded once; output buffers only grow.
     """
+
+    kernel_files = _SOURCES
 
     def __init__(
         self,
@@ -176,9 +178,7 @@ class LightKernel:
         headlight_closed_form: bool = True,
         pack_fp64: bool | None = None,
     ) -> None:
-        import pyopencl as cl
-
-        self.rt = rt
+        super().__init__(rt)
         self.scene = scene
         self.h = float(h)
         if not (math.isfinite(self.h) and self.h > 0):
@@ -209,10 +209,10 @@ class LightKernel:
         self.defines = defines
         #: The kernel's build options: never fast-math, its compensated sums need IEEE order.
         self.build_options = build_options(defines, fp64=self.fp64)
-        self.built = build(rt, load_source(*_SOURCES), self.build_options)
-        self.kernel = cl.Kernel(self.built.program, "light_voxels")
+        self.built = self.compile(options=self.build_options)
+        self.kernel = self.get_kernel("light_voxels", options=self.build_options)
         self._wg_override = work_group
-        self.max_work_group = work_group_size(self.kernel, rt, work_group)
+        self.max_work_group = self.work_group_size(self.kernel, work_group)
 
         directions = np.asarray(getattr(samples, "directions", samples), dtype=np.float64).reshape(-1, 3)
         norms = np.linalg.norm(directions, axis=1, keepdims=True)
@@ -225,19 +225,10 @@ class LightKernel:
         self.nsp = self.nchunks * vw  # padded sample count: the output's row stride
         padded = np.concatenate([self.directions, np.repeat(self.directions[-1:], self.nsp - self.nsamples, 0)])
         self._upload_constants(padded)
-        self._pool = BufferPool(rt.context)
         self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
         self._pack = None  # pack_light, built on first use of run_device
 
     # ------------------------------------------------------------------ constants
-
-    def _const(self, a: np.ndarray) -> object:
-        import pyopencl as cl
-
-        a = np.ascontiguousarray(a)
-        if a.nbytes == 0:  # OpenCL has no empty buffers; the kernel never reads it
-            a = np.zeros(4, dtype=self.real)
-        return cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
 
     def _upload_constants(self, padded: np.ndarray) -> None:
         scene, lay, real = self.scene, self.layout, self.real
@@ -276,12 +267,12 @@ class LightKernel:
                 mats[i, 12] = 0.5 * float(specular_table(m.shininess, size, "linear").integral(-0.5 * math.pi, 0.5 * math.pi))
         self._host_constants = {"views": views, "world": world, "eye": eye, "rgb": rgb,
                                 "materials": mats.astype(real), "tables": tables.astype(real)}  # fmt: skip
-        self._views = self._const(views)
-        self._world = self._const(world)
-        self._eye = self._const(eye)
-        self._rgb = self._const(rgb)
-        self._mats = self._const(self._host_constants["materials"])
-        self._tables = self._const(self._host_constants["tables"])
+        self._views = self.constant(views)
+        self._world = self.constant(world)
+        self._eye = self.constant(eye)
+        self._rgb = self.constant(rgb)
+        self._mats = self.constant(self._host_constants["materials"])
+        self._tables = self.constant(self._host_constants["tables"])
         self._table_last = np.int32(size - 2)
         self._table_scale = real.type((size - 1) / (2.0 * math.pi))
         self._inv_cov = real.type(1.0 / (1.5 * self.h**2))
@@ -301,9 +292,6 @@ class LightKernel:
         return out
 
     # -------------------------------------------------------------------- buffers
-
-    def _buffer(self, name: str, nbytes: int) -> object:
-        return self._pool.get(name, nbytes)
 
     def local_size(self) -> int:
         """Work-items per group along the view chunks (one voxel per group row).
@@ -363,11 +351,11 @@ class LightKernel:
         mat = np.ascontiguousarray(mat, dtype=np.uint16)
         off32 = off.astype(np.uint32)
         q = self.rt.queue
-        b_off = self._buffer("offsets", off32.nbytes)
-        b_seg = self._buffer("segments", seg.nbytes)
-        b_mat = self._buffer("materials", mat.nbytes)
+        b_off = self.buffer("offsets", off32.nbytes)
+        b_seg = self.buffer("segments", seg.nbytes)
+        b_mat = self.buffer("materials", mat.nbytes)
         out_bytes = nvox * self.nch * self.nsp * self.real.itemsize
-        b_out = self._buffer("out", out_bytes)
+        b_out = self.buffer("out", out_bytes)
         evs = [cl.enqueue_copy(q, b_off, off32, is_blocking=False, wait_for=wait_for)]
         if n:
             evs.append(cl.enqueue_copy(q, b_seg, seg, is_blocking=False, wait_for=wait_for))
@@ -404,10 +392,10 @@ class LightKernel:
         if self._pack is None:
             self._pack = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), "pack_light")
         q = self.rt.queue
-        b_seg = self._buffer("segments", n * 4 * self.real.itemsize)
-        b_mat = self._buffer("materials", n * 2)
-        b_flags = self._buffer("flags", 4)
-        b_out = self._buffer("out", nvox * self.nch * self.nsp * self.real.itemsize)
+        b_seg = self.buffer("segments", n * 4 * self.real.itemsize)
+        b_mat = self.buffer("materials", n * 2)
+        b_flags = self.buffer("flags", 4)
+        b_out = self.buffer("out", nvox * self.nch * self.nsp * self.real.itemsize)
         zero = np.zeros(1, np.uint32)
         flags = np.zeros(1, np.uint32)
         evs = [cl.enqueue_copy(q, b_flags, zero, is_blocking=False)]
@@ -438,4 +426,4 @@ class LightKernel:
             self._views, self._world, self._eye, self._rgb, self._mats, self._tables,
             self._table_last, self._table_scale, self._inv_cov, out,
         )  # fmt: skip
-        return cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0, nvox), (l0, 1), wait_for=wait_for)
+        return self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0, nvox), (l0, 1), wait_for=wait_for))

@@ -23,7 +23,6 @@ complete.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import logging
 import os
@@ -52,7 +51,7 @@ from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid, float32_bounds, float32_margin
 from .hostmem import PAGE, huge_empty
-from .ocl import get_runtime
+from .ocl import Runtime
 from .paths import pid_alive
 from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
@@ -1180,7 +1179,7 @@ def partition(
     overwrite: bool = False,
     fsync: bool = True,
     binning: str = "auto",
-    device: str | None = None,
+    rt: Runtime | None = None,
 ) -> PartitionManifest:
     """Partition line files into block files under ``out_dir``; returns the manifest.
 
@@ -1194,10 +1193,10 @@ def partition(
     (default: half the cap's worth; a smaller value lowers memory, never raises
     it). ``progress(stage, segments_done, total_or_None)`` is
     called per chunk, stage "bounds" or "partition". ``binning``: where the block test
-    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``device``: an
-    OpenCL device spec as ``avrcl --device`` takes), "host" (numpy), or "auto" (the
-    kernel for inputs of 32 MiB or more when OpenCL works here, else numpy, which also
-    takes over if the device fails during the pass); the partition is the same either
+    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``rt``: the
+    runtime the entry point resolved; an error without one), "host" (numpy), or "auto"
+    (the kernel for inputs of 32 MiB or more when ``rt`` is given, else numpy, which
+    also takes over if the device fails during the pass); the partition is the same either
     way, byte for byte, and so is the first error.
     """
     if binning not in BINNING_MODES:
@@ -1212,7 +1211,7 @@ def partition(
     # A quarter of the cap for the chunk being binned, half for the pool, the rest
     # for readers' buffers, the hashing thread, file handles and the manifest.
     chunk_segments = max(1024, min(cap // 4 // _CHUNK_BYTES_PER_SEGMENT, _CHUNK_SEGMENTS_MAX))
-    dev = _DeviceStart(binning, device, sum(_size(s.path) for s in specs))
+    dev = _DeviceStart(binning, rt, sum(_size(s.path) for s in specs))
     pool_capacity = max(4096, cap // 2 // _POOL_BYTES_PER_COPY)
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))
@@ -1420,15 +1419,13 @@ class _Pools:
         self.shutdown(wait=True)
 
 
-def make_bin_kernel(device: str | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
+def make_bin_kernel(rt: Runtime | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
     """The OpenCL block test (:class:`avrcl.bin_kernel.BinKernel`) for ``grid`` and the
-    validity bounds ``[lo, hi]`` (world frame) on ``device``: the one place the
+    validity bounds ``[lo, hi]`` (world frame) on ``rt``: the one place the
     partitioner makes it (a test replaces it to play a machine without OpenCL)."""
-    return BinKernel(grid, lo, hi, get_runtime(device))
-
-
-def _warm_runtime(device: str | None) -> None:
-    get_runtime(device)  # the import of pyopencl, the platform and the context: the slow part
+    if rt is None:
+        raise OpenCLUnavailable("binning='device' needs an OpenCL runtime (partition(rt=...)); none was given")
+    return BinKernel(rt, grid, lo, hi)
 
 
 class _DeviceStart:
@@ -1437,36 +1434,33 @@ class _DeviceStart:
     "device": always (an error if it cannot be made). "auto": on inputs large enough
     to gain from it, when pyopencl is installed; a failure leaves the pass in numpy,
     saying why in the log (and a device failing during the pass hands the rest to
-    numpy: see partition()). "host": never. Importing pyopencl and making a context
-    (~40-50 ms) start on a thread at once, overlapping the bounds pass and the set-up;
-    the kernel is made there once the grid is known (~7 ms from a kept binary), while
-    the first chunk is read (:class:`_Keys` waits for it). (Binning the first chunks in numpy meanwhile was slower, the two
+    numpy: see partition()). "host": never. The runtime comes made from the entry
+    point (which voxelizes on it too); the kernel is made on a thread once the grid is
+    known (~7 ms from a kept binary), while the first chunk is read (:class:`_Keys`
+    waits for it). (Binning the first chunks in numpy meanwhile was slower, the two
     competing for the cores: 0.47 against 0.42 s for 10M segments, and again with
     the kernel from a binary and the input hashed from its chunks, 0.54 against
     0.46 s.)
     """
 
-    def __init__(self, binning: str, device: str | None, input_bytes: int) -> None:
-        self.binning, self.device = binning, device
-        self._warm: Future[None] | None = None
+    def __init__(self, binning: str, rt: Runtime | None, input_bytes: int) -> None:
+        self.binning, self.rt = binning, rt
         self._kernel: Future[Any] | None = None
         self._ex: ThreadPoolExecutor | None = None
-        big = binning == "device" or (input_bytes >= AUTO_DEVICE_MIN_BYTES and importlib.util.find_spec("pyopencl"))
+        big = binning == "device" or (input_bytes >= AUTO_DEVICE_MIN_BYTES and rt is not None)
         if binning != "host" and big:
             self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
-            self._warm = self._ex.submit(_warm_runtime, device)
 
     def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
         """Make the kernel on the thread, once the runtime is up (see :meth:`result`)."""
         if self._ex is not None and self._kernel is None:
-            self._kernel = self._ex.submit(make_bin_kernel, self.device, grid, lo, hi)
+            self._kernel = self._ex.submit(make_bin_kernel, self.rt, grid, lo, hi)
 
     def result(self) -> Any:
         """The kernel (waiting for it), or None for numpy; "device" raises its error."""
         if self._kernel is None:
             return None
         try:
-            self._warm.result()  # type: ignore[union-attr]
             return self._kernel.result()
         except Exception as exc:  # no pyopencl, no platform, a build error
             if self.binning == "device":

@@ -22,10 +22,7 @@ import numpy as np
 
 from .grid import BlockKey, Grid
 from .jobfile import JobSpec
-
-# At import, not on first use: a first import compiles the sources, and a worker
-# thread doing that beside another thread's parsing trips CPython 3.11's AST counter
-# (avrcl.astlock); the service imports this module under AST_LOCK.
+from .ocl import Runtime
 from .partition import open_partition, partition
 from .scene import Scene, features
 from .store import StoreWriter, pack_coefficients, write_block
@@ -99,7 +96,7 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 
 
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
-                     device: str | None = None) -> Any:
+                     rt: Runtime | None = None) -> Any:
     from .errors import StoreError
     from .readers import InputSpec
 
@@ -123,25 +120,26 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
 
     return partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
                      job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                     progress=relay, overwrite=True, device=device)
+                     progress=relay, overwrite=True, rt=rt)
 
 
-def partition_job(job: JobSpec, progress: Progress | None = None, device: str | None = None) -> PartitionInfo:
+def partition_job(job: JobSpec, progress: Progress | None = None, rt: Runtime | None = None) -> PartitionInfo:
     """Partition the job's inputs into block files, one partition per level.
 
     A finished partition of the same input bytes is reused, so resuming a job does
-    not read its inputs again. Extra levels share level 0's bounds. ``device``: the
-    OpenCL device of the block test (``partition(binning="auto")``), as for voxelizing.
+    not read its inputs again. Extra levels share level 0's bounds. ``rt``: the OpenCL
+    runtime of the block test (``partition(binning="auto")``), the one voxelizing
+    uses; None bins on the host.
     """
     grid_arg: Grid | int = job.grid.resolution
     if job.grid.bounds is not None:
         grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
                                     job.grid.block_size)
-    man0 = _partition_level(job, 0, grid_arg, progress, device)
+    man0 = _partition_level(job, 0, grid_arg, progress, rt)
     mans = [man0]
     lo, hi = man0.bounds
     for level, res in enumerate(level_resolutions(job)[1:], start=1):
-        mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress, device))
+        mans.append(_partition_level(job, level, Grid.from_bounds(lo, hi, res, job.grid.block_size), progress, rt))
     report = man0.report.to_dict()
     if report.get("thick_segments"):
         log.warning("%d segment(s) have a radius of at least the voxel edge h = %.6g: AVR assumes thin "
@@ -412,11 +410,10 @@ class Voxelizer:
     rather than from a host copy of them (the reference path, same results).
     """
 
-    def __init__(self, scene: Scene, grid: Grid, device: str | None = None, *,
+    def __init__(self, scene: Scene, grid: Grid, rt: Runtime, *,
                  passthrough: bool | None = None) -> None:
         from . import sh as shm
         from .clip import Clipper
-        from .ocl import get_runtime
         from .sphere import hemisphere, octahedron_samples
 
         self.scene = scene
@@ -425,16 +422,10 @@ class Voxelizer:
         # Kernels and buffers are shared state: one block at a time per Voxelizer, even
         # under an executor that runs blocks in threads.
         self.lock = threading.Lock()
-        self.rt = get_runtime(device)
+        self.rt = rt
         self.feat = features(scene)
         self.method = resolve_method(scene)
         self.clipper = Clipper(self.rt, grid, grid.block_size)
-        # pyopencl builds its list-builder and sort kernels from mako templates on first
-        # use: do that now, while the caller holds AST_LOCK (see voxelizer_for).
-        from .segments import make_segments
-
-        lo = grid.lo
-        self.clipper.clip(make_segments([lo + 0.25 * grid.h], [lo + 0.5 * grid.h], 0.01 * grid.h), (0, 0, 0))
         order = scene.sh.order
         self.nc = shm.n_coeffs(order)
         self.even_cols = shm.even_indices(order)
@@ -557,21 +548,18 @@ def order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
 
 
 @lru_cache(maxsize=4)
-def _voxelizer(scene: Scene, grid: Grid, device: str | None) -> Voxelizer:
-    return Voxelizer(scene, grid, device)
+def _voxelizer(scene: Scene, grid: Grid, rt: Runtime) -> Voxelizer:
+    return Voxelizer(scene, grid, rt)
 
 
-def voxelizer_for(scene: Scene, grid: Grid, device: str | None = None) -> Voxelizer:
-    """The process's Voxelizer for (scene, grid): built and compiled once per worker.
+_voxelizers_lock = threading.Lock()
 
-    Built under :data:`avrcl.astlock.AST_LOCK`: building compiles pyopencl's mako
-    templates, which must not overlap other threads' parsing, and a thread executor
-    would otherwise build it twice at once.
-    """
-    from .astlock import AST_LOCK
 
-    with AST_LOCK:
-        return _voxelizer(scene, grid, device)
+def voxelizer_for(scene: Scene, grid: Grid, rt: Runtime) -> Voxelizer:
+    """The process's Voxelizer for (scene, grid, rt): built and compiled once per worker
+    (under a lock: a thread executor would otherwise build it twice at once)."""
+    with _voxelizers_lock:
+        return _voxelizer(scene, grid, rt)
 
 
 def forget_voxelizers() -> None:
@@ -631,9 +619,9 @@ class BlockSums:
         self.ids, self.total = union.astype(self.ids.dtype), merged
 
 
-def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level: int = 0,
+def voxelize_block(job: JobSpec, key: BlockKey, rt: Runtime, level: int = 0,
                    durable: bool = True) -> list[Any]:
-    """Voxelize every line type of one block of ``level`` and write its store files.
+    """Voxelize every line type of one block of ``level`` on ``rt`` and write its store files.
 
     Runs in any process; deterministic, so running a block twice writes the same bytes.
     Returns the store records for :func:`commit_blocks`. ``durable=False`` leaves the
@@ -649,7 +637,7 @@ def voxelize_block(job: JobSpec, key: BlockKey, device: str | None = None, level
 
     man = open_partition(partition_dir(job, level))
     info = man.block(key)
-    vox = voxelizer_for(job.scene, man.grid, device)
+    vox = voxelizer_for(job.scene, man.grid, rt)
     ntypes = len(job.scene.line_types)
     sums = [BlockSums() for _ in range(ntypes)]
     wanted = [t for t in range(ntypes) if info.counts_by_type.get(t, 0) > 0]
@@ -682,16 +670,35 @@ def commit_blocks(job: JobSpec, records: Iterable[Any]) -> None:
 # The whole job, for `avrcl preprocess`.
 
 
-def _worker_init(threads: int, device: str | None) -> None:
+def worker_runtime(device: str | None) -> Runtime:
+    """The runtime a service worker runs this pipeline's stages on: ``device`` (the
+    service's ``[scheduler] device``) resolved once per process (:func:`get_runtime`
+    keeps it)."""
+    from .ocl import get_runtime
+
+    return get_runtime(device)
+
+
+#: The device a pool worker voxelizes on: the coordinator's own, as ``"P:D"`` indices
+#: (:attr:`avrcl.ocl.Runtime.spec`), given once to the worker's initializer.
+_worker_device: str | None = None
+
+
+def _worker_init(threads: int, device: str) -> None:
+    # An initializer argument, not $AVRCL_DEVICE: the coordinator's resolved device
+    # travels once, explicitly, and nothing else in the worker reads it by accident.
+    global _worker_device
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
-    if device:
-        os.environ["AVRCL_DEVICE"] = device
+    _worker_device = device
 
 
-def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
-    job, level, key, device = args
+def _run_task(args: tuple[JobSpec, int, BlockKey]) -> list[Any]:
+    from .ocl import get_runtime
+
+    job, level, key = args
     try:
-        return voxelize_block(job, key, device, level, durable=False)  # the coordinator syncs at commit
+        # get_runtime keeps one runtime per process: the worker resolves its device once.
+        return voxelize_block(job, key, get_runtime(_worker_device), level, durable=False)  # the coordinator syncs at commit
     except Exception as exc:
         # Sent to the parent by pickling: pyopencl's errors do not pickle, and the
         # user would see "cannot pickle '_ErrorRecord'" instead of the build log.
@@ -711,7 +718,7 @@ COMMIT_SECONDS = 2.0
 MAX_LOST_ATTEMPTS = 3
 
 
-def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, device: str | None,
+def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, rt: Runtime,
               done: int, total: int, emit: Progress) -> int:
     """Voxelize ``todo`` on a process pool, committing in batches; returns blocks done.
 
@@ -733,8 +740,8 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
     try:
         while pending:
             with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                     initargs=(threads, device)) as pool:
-                futs = {pool.submit(_run_task, (job, lv, k, device)): (lv, k) for lv, k in pending}
+                                     initargs=(threads, rt.spec)) as pool:
+                futs = {pool.submit(_run_task, (job, lv, k)): (lv, k) for lv, k in pending}
                 pending = []
                 while futs:
                     finished, _ = wait(futs, return_when=FIRST_COMPLETED)
@@ -769,7 +776,7 @@ def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, devi
 WARM_NOTICE_S = 2.0
 
 
-def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str | None = None) -> None:
+def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime) -> None:
     """Build the voxelizers of ``todo``'s levels in this process, before any block.
 
     A first run compiles the kernels for seconds: here, the builds are heard by this
@@ -779,14 +786,13 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str
     is voxelized too: PoCL compiles each kernel for the machine at its first launch
     (most of a cold first run: 24 of 29 s here), and some programs are built at first use.
     """
-    from .ocl import get_runtime
     from .ocl.program import notify_build
     from .segments import make_segments
 
     # pyopencl's template kernels (the clipper's lists and sort) and PoCL's launch
     # compiles are no avrcl build: when the warm-up is slow, that is what it does.
     t0 = time.perf_counter()
-    detail: dict[str, object] = {"device": get_runtime(device).info.name, "since": t0}
+    detail: dict[str, object] = {"device": rt.info.name, "since": t0}
     announced = threading.Event()
 
     def announce() -> None:
@@ -802,7 +808,7 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], device: str
     try:
         for level in sorted({lv for lv, _ in todo}):
             grid = open_partition(partition_dir(job, level)).grid
-            vox = voxelizer_for(job.scene, grid, device)
+            vox = voxelizer_for(job.scene, grid, rt)
             seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
             with vox.lock:
                 vox.coefficients(seg, (0, 0, 0))
@@ -848,14 +854,17 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     partition folders (``job.workdir``, about as large as the inputs) are removed once
     the store is complete when ``keep_parts`` is False (``avrcl preprocess`` without
     ``--keep-parts``); after a failure they stay, so a rerun resumes without reading
-    the inputs again.
+    the inputs again. ``device``: an OpenCL device spec (``avrcl --device``), resolved
+    here once into the :class:`avrcl.ocl.Runtime` every stage and worker uses.
     """
+    from .ocl import get_runtime
     from .paths import check_job_paths
 
     check_job_paths(job)
     check_output(job, force)
+    rt = get_runtime(device)
     t0 = time.perf_counter()
-    part = partition_job(job, progress, device)
+    part = partition_job(job, progress, rt)
     t1 = time.perf_counter()
     prepare_store(job, part, force=force)
     todo = pending_tasks(job)
@@ -867,14 +876,14 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
         raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
     emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
     if todo:
-        warm_kernels(job, todo, device)
+        warm_kernels(job, todo, rt)
         emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
     if workers <= 1 or len(todo) <= 1:
         batch: list[Any] = []
         last = time.perf_counter()
         try:
             for level, key in todo:
-                batch.extend(voxelize_block(job, key, device, level, durable=False))
+                batch.extend(voxelize_block(job, key, rt, level, durable=False))
                 done += 1
                 emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
                 # The manifest is rewritten whole on each commit: batch them, as the pool does.
@@ -885,7 +894,7 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
             if batch:
                 commit_blocks(job, batch)
     else:
-        done = _run_pool(job, todo, workers, device, done, total, emit)
+        done = _run_pool(job, todo, workers, rt, done, total, emit)
     t2 = time.perf_counter()
     if not keep_parts:
         remove_parts(job)

@@ -31,7 +31,7 @@ from typing import Any, BinaryIO, Protocol
 
 import numpy as np
 
-from .astlock import AST_LOCK
+from .astlock import read_npy_header
 from .errors import InputError
 from .hostmem import huge_empty
 from .segments import SEGMENT_DTYPE
@@ -193,11 +193,7 @@ def _read_npy_header(fp: BinaryIO, path: str) -> tuple[tuple[int, ...], bool, np
         if n > NPY_MAX_HEADER:
             raise ValueError(f"header of {n} bytes exceeds numpy's limit of {NPY_MAX_HEADER}")
         buf = io.BytesIO(raw + fp.read(n))
-        with AST_LOCK:  # numpy parses the header with ast.literal_eval
-            if version == (1, 0):
-                return np.lib.format.read_array_header_1_0(buf)
-            # 3.0 differs from 2.0 only in allowing utf-8 field names.
-            return np.lib.format.read_array_header_2_0(buf)
+        return read_npy_header(buf, version[0])
     except (ValueError, OSError, SyntaxError, TypeError, EOFError, UnicodeDecodeError,
             tokenize.TokenError) as exc:
         raise InputError(path, None, f"not a readable .npy header: {exc}") from exc

@@ -52,6 +52,7 @@ import numpy as np
 from . import __version__
 from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
 from .errors import SceneError
+from .ocl import OpenclProcessing, Runtime
 from .scene import Light, Material, Scene, light_directions
 from .segments import SEGMENT_DTYPE
 
@@ -378,36 +379,27 @@ def _premultiplied(bg: tuple[float, float, float, float]) -> np.ndarray:
 # ------------------------------------------------------------------------ host wrapper
 
 
-class TubeRenderer:
+class TubeRenderer(OpenclProcessing):
     """Host wrapper of ``kernels/tubes.cl`` for one supersampling factor.
 
     Compiles once per ``supersample`` (the kernel's per-work-item hit arrays are sized at
     compile time). :meth:`render` uploads the segments, tables and tile lists of one frame.
     """
 
-    def __init__(self, rt: Any = None, supersample: int = 10, max_entries: int = DEFAULT_MAX_ENTRIES) -> None:
-        import pyopencl as cl
+    kernel_files = ("tubes.cl",)
 
-        from .ocl import build_kernels, get_runtime
-
+    def __init__(self, rt: Runtime, supersample: int = 10, max_entries: int = DEFAULT_MAX_ENTRIES) -> None:
         s = int(supersample)
         if not 1 <= s <= MAX_SUPERSAMPLE:
             raise SceneError(f"supersample must be in 1..{MAX_SUPERSAMPLE}, got {supersample!r}")
-        self.rt = rt or get_runtime()
+        super().__init__(rt)
         self.supersample = s
         self.max_entries = int(max_entries)
         t0 = time.perf_counter()
-        self.built = build_kernels(self.rt, ("tubes.cl",), {"TUBE_SS": s, "TUBE_TILE": TILE})
-        self.kernel = cl.Kernel(self.built.program, "tubes")
+        defines = {"TUBE_SS": s, "TUBE_TILE": TILE}
+        self.built = self.compile(defines)
+        self.kernel = self.get_kernel("tubes", defines)
         self.build_ms = (time.perf_counter() - t0) * 1e3
-
-    def _buf(self, a: np.ndarray) -> Any:
-        import pyopencl as cl
-
-        a = np.ascontiguousarray(a)
-        if a.nbytes == 0:
-            a = np.zeros(4, np.uint8)
-        return cl.Buffer(self.rt.context, cl.mem_flags.READ_ONLY | cl.mem_flags.COPY_HOST_PTR, hostbuf=a)
 
     def render(self, segments: np.ndarray, scene: Scene, camera: Camera,
                background: Sequence[float] = (0.0, 0.0, 0.0, 1.0)) -> ReferenceResult:
@@ -446,7 +438,7 @@ class TubeRenderer:
         timings["footprint_ms"] = (time.perf_counter() - t0) * 1e3
 
         ctx, q = self.rt.context, self.rt.queue
-        dev = {name: self._buf(a) for name, a in (("box", box), ("rz", rz), ("c", seg_c), ("t", seg_t),
+        dev = {name: self.constant(a) for name, a in (("box", box), ("rz", rz), ("c", seg_c), ("t", seg_t),
                                                    ("mat", mats), ("mats", material_table(scene)),
                                                    ("lights", light_table(scene)))}
         n_lights = sum(1 for lt in scene.lights if lt.kind == "directional")
@@ -467,7 +459,7 @@ class TubeRenderer:
             tb = time.perf_counter()
             lists = bin_band(fp, ranges, tiles_x, band)
             entries += int(lists.start[-1])
-            start_buf, seg_buf = self._buf(lists.start), self._buf(lists.seg)
+            start_buf, seg_buf = self.constant(lists.start), self.constant(lists.seg)
             bin_ms += (time.perf_counter() - tb) * 1e3
             rows = (band[1] - band[0]) * TILE
             ev = self.kernel(q, (tiles_x * TILE, rows), (TILE, TILE),
@@ -475,7 +467,7 @@ class TubeRenderer:
                              dev["mats"], dev["lights"], np.int32(n_lights), *cam_args,
                              np.int32(W), np.int32(H), np.int32(band[0] * TILE), np.int32(tiles_x),
                              f4(_premultiplied(bg)[:3], bg[3]), image_buf, cov_buf)
-            ev.wait()
+            self.profile(ev).wait()
             kernel_ms += (ev.profile.end - ev.profile.start) * 1e-6
         img = np.empty((H, W, 4), np.float32)
         cov = np.empty((H, W), np.float32)
@@ -489,9 +481,13 @@ class TubeRenderer:
 
 
 def render_tubes(segments: np.ndarray, scene: Scene, camera: Camera, supersample: int = 10,
-                 background: Sequence[float] = (0.0, 0.0, 0.0, 1.0), rt: Any = None) -> ReferenceResult:
-    """One reference frame (see :class:`TubeRenderer`)."""
-    return TubeRenderer(rt, supersample).render(segments, scene, camera, background)
+                 background: Sequence[float] = (0.0, 0.0, 0.0, 1.0), rt: Runtime | None = None) -> ReferenceResult:
+    """One reference frame (see :class:`TubeRenderer`) on ``rt``; an entry point, so None
+    resolves the default device (:func:`avrcl.ocl.get_runtime`)."""
+    from .ocl import get_runtime
+
+    return TubeRenderer(rt if rt is not None else get_runtime(), supersample).render(segments, scene, camera,
+                                                                                     background)
 
 
 # -------------------------------------------------------------------- float64 references

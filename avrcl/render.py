@@ -45,6 +45,7 @@ from .camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
 from .errors import SceneError, StoreError
 from .grid import Grid
 from .hostmem import aligned_empty, huge_empty
+from .ocl import OpenclProcessing, Runtime
 from .scene import MAX_SH_ORDER
 from .sh import real_sh
 from .store import blocks_in_box
@@ -817,11 +818,11 @@ def _event_ms(ev: Any) -> float:
         return float("nan")
 
 
-class Renderer:
+class Renderer(OpenclProcessing):
     """Host wrapper of both stages for one store: load a region once, render many frames.
 
     ``store``: an opened store (:func:`avrcl.store.open_store`). ``rt``: the OpenCL
-    runtime (default :func:`avrcl.ocl.get_runtime`). The loaded region, its device
+    runtime, resolved by the caller's entry point. The loaded region, its device
     buffers and the RGBA volume are kept until a frame asks for another level or region.
     ``value_dtype``: coefficient values on the device, see :func:`load_region` ("auto":
     as stored). The kernel reads float16 values with ``vload_half``, or on a CPU device
@@ -831,20 +832,18 @@ class Renderer:
     the 2-core VM) than the conversion costs a frame (~12% of the evaluation).
     """
 
-    def __init__(self, store: Any, rt: Any = None, *, verify: bool = True,
+    def __init__(self, store: Any, rt: Runtime, *, verify: bool = True,
                  work_group: int | None = None,
                  value_dtype: Literal["auto", "stored", "float32"] = "auto") -> None:
-        from .ocl import get_runtime
-
+        super().__init__(rt)
         self.store = store
-        self.rt = rt if rt is not None else get_runtime()
         self.verify = verify
         self.work_group = work_group
         self.value_dtype = value_dtype
         self.region: RegionData | None = None
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
-        self._kernels: dict[tuple[Any, ...], Any] = {}
+        self._sh_tables: dict[int, Any] = {}
 
     @property
     def _is_cpu(self) -> bool:
@@ -853,26 +852,17 @@ class Renderer:
     # -- programs -------------------------------------------------------------------
 
     def _kernel(self, name: str, defines: dict[str, int]) -> Any:
-        import pyopencl as cl
-
-        from .ocl import build_kernels
-
-        key = (name, tuple(sorted(defines.items())))
-        if key not in self._kernels:
-            src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
-            prg = build_kernels(self.rt, (src,), defines).program
-            self._kernels[key] = cl.Kernel(prg, name)
-        return self._kernels[key]
+        src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
+        return self.get_kernel(name, defines, files=(src,))
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
         from .sh import legendre_constants
 
-        key = ("sh", order)
-        if key not in self._kernels:
+        if order not in self._sh_tables:
             ra, rb, qmm = legendre_constants(order)
-            self._kernels[key] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
-        return self._kernels[key]
+            self._sh_tables[order] = self._buffer(np.concatenate([ra.ravel(), rb.ravel(), qmm]).astype(np.float32))
+        return self._sh_tables[order]
 
     def _buffer(self, arr: np.ndarray, in_place: bool = False) -> Any:
         """A read-only device copy of ``arr``.
@@ -976,7 +966,7 @@ class Renderer:
         k = self._kernel("avr_evaluate", defines)
         d = self._dev
         n = region.n_entries
-        wg = min(work_group_size_for(k, self.rt, self.work_group), 256)
+        wg = min(self.work_group_size(k, self.work_group), 256)
         gsize = -(-n // wg) * wg
         ev = k(self.rt.queue, (gsize,), (wg,),
                d["entry_voxel"], d["entry_block"], d["entry_slot"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
@@ -988,7 +978,7 @@ class Renderer:
                np.float32(settings.transfer.scale), self._buffer(curve), np.int32(len(curve)),
                np.float32(AREA_FLOOR * 1.5 * region.h**2), np.float32(step_ratio(settings)), np.uint32(n),
                d["volume"])
-        ev.wait()
+        self.profile(ev).wait()
         return (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
     def raycast(self, camera: Camera, settings: RenderSettings) -> tuple[np.ndarray, float, float]:
@@ -1007,7 +997,7 @@ class Renderer:
         W, H = camera.width, camera.height
         img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
         k = self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
-        local = (8, 8) if work_group_size_for(k, self.rt, None) >= 64 else None
+        local = (8, 8) if self.work_group_size(k) >= 64 else None
         gsize = (-(-W // 8) * 8, -(-H // 8) * 8) if local else (W, H)
         cz, cy, cx = cells.shape
         ev = k(self.rt.queue, gsize, local,
@@ -1016,6 +1006,7 @@ class Renderer:
                _f4(camera.eye), _f4(right * pitch), _f4(up * pitch), _f4(fwd), np.int32(camera.orthographic),
                np.int32(W), np.int32(H), np.float32(settings.step), np.float32(settings.alpha_stop),
                _f4(premultiplied_background(settings)), img_buf)
+        self.profile(ev)
         img = np.empty((H, W, 4), dtype=np.float32)
         cl.enqueue_copy(self.rt.queue, img, img_buf, wait_for=[ev])
         return img, (time.perf_counter() - t0) * 1e3, _event_ms(ev)
@@ -1056,20 +1047,17 @@ class Renderer:
             store_path=str(path) if path is not None else None, device=self.rt.info.describe())
 
 
-def work_group_size_for(kernel: Any, rt: Any, override: int | None) -> int:
-    from .ocl import work_group_size
-
-    return work_group_size(kernel, rt, override)
-
-
 def render(store: Any, camera: Camera | None = None, settings: RenderSettings | None = None,
-           rt: Any = None) -> RenderResult:
-    """One frame of ``store`` (an opened store or a path)."""
+           rt: Runtime | None = None) -> RenderResult:
+    """One frame of ``store`` (an opened store or a path) on ``rt``; an entry point, so
+    None resolves the default device (:func:`avrcl.ocl.get_runtime`)."""
+    from .ocl import get_runtime
+
     if isinstance(store, str | Path):
         from .store import open_store
 
         store = open_store(store)
-    return Renderer(store, rt).render(camera, settings)
+    return Renderer(store, rt if rt is not None else get_runtime()).render(camera, settings)
 
 
 # ------------------------------------------------------------- per-block vs per-voxel

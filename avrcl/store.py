@@ -51,7 +51,7 @@ from typing import Any, BinaryIO, Literal
 
 import numpy as np
 
-from .astlock import AST_LOCK
+from .astlock import read_npy_header
 from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import StoreError
 from .grid import Grid
@@ -339,11 +339,7 @@ def npz_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
             name_len, extra_len = struct.unpack("<HH", local[26:30])
             f.seek(info.header_offset + 30 + name_len + extra_len)
             major, _minor = np.lib.format.read_magic(f)
-            with AST_LOCK:  # numpy parses the header with ast.literal_eval
-                if major == 1:
-                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-                else:
-                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            shape, fortran, dtype = read_npy_header(f, major)
             if dtype.hasobject:
                 raise StoreError(f"{path}: member {info.filename} holds Python objects")
             offset = f.tell()

@@ -90,12 +90,13 @@ def measure(grid, lo: np.ndarray, hi: np.ndarray, segs: np.ndarray, repeats: int
     import pyopencl as cl
 
     from avrcl.bin_kernel import BinKernel
-    from avrcl.ocl import build, build_options, load_source
+    from avrcl.ocl import build, build_options, get_runtime, load_source
     from avrcl.partition import assign_blocks_cols
 
     n = len(segs)
-    default = BinKernel(grid, lo, hi)
-    kernels = {name: BinKernel(grid, lo, hi, gather=gather) for name, gather in (("kernel_count", False),
+    rt = get_runtime()
+    default = BinKernel(rt, grid, lo, hi)
+    kernels = {name: BinKernel(rt, grid, lo, hi, gather=gather) for name, gather in (("kernel_count", False),
                                                                                  ("kernel_gather", True))}
     base = kernels["kernel_count"]
     rt = base.rt

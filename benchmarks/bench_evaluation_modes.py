@@ -31,6 +31,7 @@ def main() -> None:
     from avrcl import open_store
     from avrcl.generate import generate
     from avrcl.jobfile import job_from_dict
+    from avrcl.ocl import get_runtime
     from avrcl.pipeline import run_job
     from avrcl.render import Renderer, RenderSettings, evaluation_difference
 
@@ -44,7 +45,7 @@ def main() -> None:
             job = job_from_dict({"inputs": [{"path": str(src)}], "job": {"output": str(work / f"{name}.avr")},
                                  "scene": {"preset": name}, "grid": {"resolution": a.resolution}}, work)
             run_job(job)
-            r = Renderer(open_store(job.output))
+            r = Renderer(open_store(job.output), get_runtime())
             cam = r.default_camera(RenderSettings())
             grid = open_store(job.output).grid(0)
             centre = (grid.lo + grid.hi) / 2

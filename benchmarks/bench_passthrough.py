@@ -61,6 +61,7 @@ def main() -> None:
     if a.workdir is None:
         a.workdir = str(C.SCRATCH / "passthrough")
 
+    from avrcl.ocl import get_runtime
     from avrcl.partition import open_partition
     from avrcl.pipeline import Voxelizer
 
@@ -71,8 +72,8 @@ def main() -> None:
     rows, md = [], []
     for method in a.methods:
         scene = job.scene.with_(sh=replace(job.scene.sh, method=method))
-        host = Voxelizer(scene, man.grid, passthrough=False)
-        dev = Voxelizer(scene, man.grid, passthrough=True)
+        host = Voxelizer(scene, man.grid, get_runtime(), passthrough=False)
+        dev = Voxelizer(scene, man.grid, get_runtime(), passthrough=True)
         q = dev.rt.queue
         for b in busiest:
             segs = man.read_block(b.key)

@@ -55,6 +55,7 @@ def main() -> None:
     a = C.parse_args(ap, {"segments": 3000, "blocks": 1, "repeats": 2})
 
     from avrcl.jobfile import job_from_dict
+    from avrcl.ocl import get_runtime
     from avrcl.pipeline import partition_job, truncate_block, voxelizer_for
     from avrcl.store import StoreWriter, pack_coefficients, write_block
 
@@ -83,7 +84,7 @@ def main() -> None:
             from avrcl.partition import open_partition
 
             man = open_partition(job.workdir)
-            vox = voxelizer_for(job.scene, man.grid)
+            vox = voxelizer_for(job.scene, man.grid, get_runtime())
             assert vox.method == "sampled", vox.method
             StoreWriter.create(f"{work}/{scene_name}.avr", [man.grid.to_dict()], list(job.scene.line_types),
                                ["area", "r", "g", "b", "od"][: vox.nch], job.scene.sh.order, job.scene.precision)

@@ -50,7 +50,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from avrcl import __version__
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import parsing
 from avrcl.errors import AvrclError, SceneError
 from avrcl.jobmodel import JobError, JobModel, describe_error
 from avrcl.paths import conflicting_job
@@ -306,9 +306,11 @@ def metrics_text(store: JobStore, scheduler: Any | None) -> str:
 
 
 class _Previewer:
-    """Renders a store with :mod:`avrcl.render`, one at a time, cached per manifest version."""
+    """Renders a store with :mod:`avrcl.render`, one at a time, cached per manifest version,
+    on ``device`` (the service's ``[scheduler] device``; None: the default choice)."""
 
-    def __init__(self) -> None:
+    def __init__(self, device: str | None = None) -> None:
+        self.device = device or None
         self._lock = threading.Lock()
         self._cache: dict[tuple[str, int, int, int], bytes] = {}
 
@@ -322,20 +324,18 @@ class _Previewer:
         with self._lock:
             if key in self._cache:
                 return self._cache[key]
-            # Under AST_LOCK: a first import compiles sources and building the renderer
-            # compiles pyopencl's Python, not beside the scheduler threads' parsing
-            # (CPython 3.11's AST counter, avrcl.astlock).
-            with AST_LOCK:
-                try:
+            try:
+                with parsing():  # a first import on a server thread (avrcl.astlock)
                     from avrcl.imageio import write_png
+                    from avrcl.ocl import get_runtime
                     from avrcl.render import Renderer, RenderSettings
                     from avrcl.store import open_store
-                except ImportError as exc:
-                    raise _NotYet(f"the renderer is not available in this installation ({exc})") from None
-                store = open_store(store_path)
-                if not store.blocks():
-                    raise _NotYet("no block is in the store yet; try again when some are done")
-                renderer = Renderer(store)
+            except ImportError as exc:
+                raise _NotYet(f"the renderer is not available in this installation ({exc})") from None
+            store = open_store(store_path)
+            if not store.blocks():
+                raise _NotYet("no block is in the store yet; try again when some are done")
+            renderer = Renderer(store, get_runtime(self.device))
             settings = RenderSettings()
             result = renderer.render(renderer.default_camera(settings, width, height), settings)
             with tempfile.TemporaryDirectory(prefix="avrcl-preview-") as d:
@@ -440,7 +440,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
     app.state.config = config
     app.state.store = store
     app.state.scheduler = scheduler
-    previewer = _Previewer()
+    previewer = _Previewer(config.device)
     snapshots = _Snapshots(STATUS_TTL_S)
     write_responses = {401: {"model": ErrorOut}}
     common = {400: {"model": ErrorOut}, 401: {"model": ErrorOut}} if protect_all else {400: {"model": ErrorOut}}

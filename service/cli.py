@@ -145,7 +145,8 @@ def serve_command(args: argparse.Namespace) -> int:
     cfg = cfg.with_(host=args.host, port=args.port, state_dir=args.state_dir, database=args.database,
                     data_roots=tuple(args.data_roots) if args.data_roots else None, executor=args.executor,
                     workers=args.workers, dask_scheduler=args.dask_scheduler,
-                    lease_seconds=args.lease_seconds, max_attempts=args.max_attempts)
+                    lease_seconds=args.lease_seconds, max_attempts=args.max_attempts,
+                    device=getattr(args, "device", None))  # `avrcl --device X serve`
     cfg = cfg.validate()
     from .logs import configure
 

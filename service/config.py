@@ -80,6 +80,7 @@ class ServiceConfig:
     commit_interval: float = 1.0  # seconds between manifest commits while blocks finish
     fail_fast: bool = False  # stop claiming blocks once one has failed for good
     pipeline: str = "avrcl.pipeline"  # module with the stage functions (tests swap it)
+    device: str = ""  # OpenCL device spec of the workers (as `avrcl --device`); "" -> the default choice
     # [cluster]: keyword arguments for dask_jobqueue.SLURMCluster / PBSCluster
     cluster: dict[str, Any] = field(default_factory=dict)
     limits: Limits = field(default_factory=Limits)
@@ -150,7 +151,7 @@ _SECTIONS = {
                "allowed_hosts"},
     "scheduler": {"executor", "workers", "threads_per_worker", "pocl_cache_dir", "dask_scheduler",
                   "max_attempts", "lease_seconds", "poll_seconds", "commit_interval", "fail_fast",
-                  "pipeline"},
+                  "pipeline", "device"},
 }
 _PATH_KEYS = {"state_dir", "database", "token_file", "pocl_cache_dir"}
 _SIZE_LIMITS = {"max_input_bytes", "max_request_bytes"}

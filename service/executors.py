@@ -39,12 +39,41 @@ from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import import_module
 
 log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------------------------
 # The task every executor runs: one block.
+
+#: The OpenCL device spec this worker process voxelizes on (``[scheduler] device``,
+#: ``avrcl --device X serve``; None: the default choice): set once per worker, by the
+#: local pool's initializer or, on Dask, by the task wrapper (:func:`_on_device`).
+_device: str | None = None
+
+
+def _runtime(mod: Any) -> tuple[Any, ...]:
+    """The runtime argument for ``mod``'s stage functions: ``(rt,)`` from the pipeline's
+    ``worker_runtime(device)`` (once per process: it keeps its runtime), or ``()`` for a
+    pipeline without OpenCL (a test's), whose stages take none."""
+    runtime = getattr(mod, "worker_runtime", None)
+    return () if runtime is None else (runtime(_device),)
+
+
+def worker_device(pipeline: str) -> str | None:
+    """The device this worker resolved for ``pipeline`` (its description), or None for
+    a pipeline without OpenCL: what a test asks a worker to prove the device arrived."""
+    mod = importlib.import_module(pipeline)
+    rt = _runtime(mod)
+    return rt[0].info.describe() if rt else None
+
+
+def _on_device(device: str | None, fn: Callable[..., Any], *args: Any) -> Any:
+    """Run ``fn(*args)`` with this worker's device set to ``device`` (a Dask worker is
+    not started by the service, so the device travels with each task)."""
+    global _device
+    _device = device
+    return fn(*args)
 
 
 def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = None
@@ -67,9 +96,8 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
     try:
-        with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
-            mod = importlib.import_module(pipeline)
-        records = mod.voxelize_block(job, key)
+        mod = import_module(pipeline)  # a first import on this thread (avrcl.astlock)
+        records = mod.voxelize_block(job, key, *_runtime(mod))
     except Exception as exc:
         # Pickled back to the scheduler: pyopencl's errors do not pickle (their
         # _ErrorRecord), so they go as the project's own error, message and log kept.
@@ -90,12 +118,11 @@ def warm_worker(pipeline: str, job: Any, todo: list[tuple[int, Any]]) -> tuple[f
     ``(level, key)`` pairs); a pipeline without one has nothing to warm.
     """
     t0 = time.perf_counter()
-    with AST_LOCK:
-        mod = importlib.import_module(pipeline)
+    mod = import_module(pipeline)
     warm = getattr(mod, "warm_kernels", None)
     if warm is not None:
         try:
-            warm(job, todo)
+            warm(job, todo, *_runtime(mod))
         except Exception as exc:  # as in run_block: pyopencl's errors do not pickle
             from avrcl.errors import portable
 
@@ -146,8 +173,10 @@ def warm_each_slot(ex: Any, fn: Callable[..., Any], *args: Any) -> list[cf.Futur
 # Local pool
 
 
-def _init_local_worker(index: int, threads: int, cache_dir: str, parent: int) -> None:
+def _init_local_worker(index: int, threads: int, cache_dir: str, parent: int, device: str | None = None) -> None:
     """Runs first in each spawned worker, before anything imports pyopencl."""
+    global _device
+    _device = device  # an initializer argument: given once, read by _runtime
     os.environ["POCL_MAX_PTHREAD_COUNT"] = str(threads)
     os.environ["POCL_CACHE_DIR"] = cache_dir
     os.environ["AVRCL_WORKER_INDEX"] = str(index)
@@ -174,13 +203,15 @@ def _pid() -> int:
 
 
 class LocalExecutor(Executor):
-    """``workers`` long-lived spawned worker processes, one block each at a time."""
+    """``workers`` long-lived spawned worker processes, one block each at a time, on
+    ``device`` (an OpenCL device spec; None: the default choice)."""
 
     name = "local"
 
     def __init__(self, workers: int = 2, threads_per_worker: int = 0, cache_dir: str | Path = "",
-                 env: dict[str, str] | None = None) -> None:
+                 env: dict[str, str] | None = None, *, device: str | None = None) -> None:
         self.workers = int(workers)
+        self.device = device or None
         self.threads = int(threads_per_worker) or max(1, (os.cpu_count() or 1) // self.workers)
         self.cache_root = Path(cache_dir) if cache_dir else Path.home() / ".cache" / "avrcl" / "pocl"
         self._ctx = mp.get_context("spawn")
@@ -200,7 +231,7 @@ class LocalExecutor(Executor):
         if p is None:
             p = cf.ProcessPoolExecutor(
                 1, mp_context=self._ctx, initializer=_init_local_worker,
-                initargs=(i, self.threads, str(self.cache_root / f"worker-{i}"), os.getpid()))
+                initargs=(i, self.threads, str(self.cache_root / f"worker-{i}"), os.getpid(), self.device))
             self._pools[i] = p
             # The pool's one process runs its tasks in order, so this reports the pid
             # before any block starts (ProcessPoolExecutor keeps its processes private).
@@ -253,7 +284,7 @@ class LocalExecutor(Executor):
 
     def describe(self) -> dict[str, Any]:
         return {"executor": self.name, "capacity": self.capacity, "threads_per_worker": self.threads,
-                "worker_restarts": self.restarts}
+                "worker_restarts": self.restarts, "device": self.device}
 
     def close(self) -> None:
         """Stop the workers now: a block still running is abandoned (its job was handed
@@ -296,9 +327,11 @@ class DaskExecutor(Executor):
 
     name = "dask"
 
-    def __init__(self, target: Any, *, tasks_per_thread: int = 2, timeout: float = 30.0) -> None:
+    def __init__(self, target: Any, *, tasks_per_thread: int = 2, timeout: float = 30.0,
+                 device: str | None = None) -> None:
         from distributed import Client
 
+        self.device = device or None
         self._cluster = None if isinstance(target, str) else target
         if isinstance(target, str) and "://" not in target:
             self.client = Client(scheduler_file=target, timeout=timeout)
@@ -332,7 +365,7 @@ class DaskExecutor(Executor):
             return max(0, self.capacity - len(self._outstanding))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future:
-        return self._wrap(self.client.submit(fn, *args, pure=False))
+        return self._wrap(self.client.submit(_on_device, self.device, fn, *args, pure=False))
 
     def warm_up(self, fn: Callable[..., Any], *args: Any) -> list[cf.Future]:
         """One task per worker connected now, each asked of that worker (a worker that
@@ -343,7 +376,8 @@ class DaskExecutor(Executor):
         except Exception as exc:  # scheduler briefly unreachable: no warm-up, blocks compile
             log.info("Dask workers unknown (%s); no kernel warm-up", exc)
             return []
-        return [self._wrap(self.client.submit(fn, *args, pure=False, workers=[addr], allow_other_workers=True))
+        return [self._wrap(self.client.submit(_on_device, self.device, fn, *args, pure=False, workers=[addr],
+                                              allow_other_workers=True))
                 for addr in workers]
 
     def _wrap(self, dfut: Any) -> cf.Future:
@@ -465,10 +499,11 @@ def make_jobqueue_cluster(kind: str, options: dict[str, Any]) -> Any:
 def make_executor(config: Any) -> Executor:
     """The executor a :class:`~avrcl.service.config.ServiceConfig` asks for."""
     if config.executor == "local":
-        return LocalExecutor(config.workers, config.threads_per_worker, config.pocl_cache_path)
+        return LocalExecutor(config.workers, config.threads_per_worker, config.pocl_cache_path,
+                             device=config.device)
     if config.executor == "dask":
-        return DaskExecutor(config.dask_scheduler)
+        return DaskExecutor(config.dask_scheduler, device=config.device)
     if config.executor in ("slurm", "pbs"):
         options = {"jobs": config.workers, **config.cluster}
-        return DaskExecutor(make_jobqueue_cluster(config.executor, options))
+        return DaskExecutor(make_jobqueue_cluster(config.executor, options), device=config.device)
     raise ValueError(f"unknown executor {config.executor!r}")

@@ -46,7 +46,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import import_module
 from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
@@ -148,11 +148,7 @@ class Scheduler:
                  owner: str | None = None, hooks: TestHooks | None = None) -> None:
         self.store = store
         self.config = config
-        # Loaded here, on the caller's thread, not first in a worker thread: a first
-        # import compiles sources, and that beside another thread's parsing trips
-        # CPython 3.11's AST counter (avrcl.astlock).
-        with AST_LOCK:
-            importlib.import_module(config.pipeline)
+        import_module(config.pipeline)  # loaded once, here (avrcl.astlock)
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.hooks = hooks if hooks is not None else TestHooks.from_env()
         self._executor = executor

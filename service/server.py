@@ -31,6 +31,19 @@ def _why(exc: BaseException) -> str:
     return os_reason(exc)
 
 
+def _check_device(spec: str, store: JobStore) -> None:
+    """Refuse to start when the local workers' device (``[scheduler] device``) is not
+    here: each worker would fail every block otherwise. (Dask workers choose on their
+    own hosts.)"""
+    from avrcl.ocl import select_device
+
+    try:
+        select_device(spec)
+    except AvrclError as exc:
+        store.close()
+        raise StartupError(f"[scheduler] device {spec!r}: {exc}") from None
+
+
 def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_host: str | None = None,
                   executor: Any = None) -> tuple[Any, JobStore, Scheduler | None]:
     """The app, its job store and (unless ``start_scheduler`` is False) a scheduler, not started;
@@ -46,6 +59,8 @@ def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_
         store.close()
         raise StartupError(str(exc) if isinstance(exc, AvrclError) else
                            f"cannot create the token file {config.token_path}: {_why(exc)}") from None
+    if config.device and config.executor == "local" and executor is None:
+        _check_device(config.device, store)
     scheduler = Scheduler(store, config, executor=executor) if start_scheduler else None
     app = create_app(config, store, token=token, scheduler=scheduler, bound_host=bound_host)
     return app, store, scheduler

@@ -70,7 +70,7 @@ def test_bin_kernel_gather_switch_and_kernel_seconds(rt):
     p0 = rng.uniform(0, 1, (1000, 3))
     recs = aligned_empty(1000, SEGMENT_DTYPE)
     recs[:] = make_segments(p0, np.clip(p0 + rng.normal(0, 0.02, (1000, 3)), 0, 1), 0.01)
-    count, gather = BinKernel(grid, lo, hi, gather=False), BinKernel(grid, lo, hi, gather=True)
+    count, gather = BinKernel(rt, grid, lo, hi, gather=False), BinKernel(rt, grid, lo, hi, gather=True)
     assert (count.gather, gather.gather) == (False, True)
     assert count.last_kernel_seconds is None
     keys = [[k.copy() for k in b.keys(recs)] for b in (count, gather)]

@@ -26,9 +26,16 @@ from avrcl.bin_kernel import BinKernel, block_thresholds
 from avrcl.errors import InputError, OpenCLUnavailable
 from avrcl.grid import Grid
 from avrcl.hostmem import aligned_empty
-from avrcl.partition import assign_blocks_exact, partition
+from avrcl.ocl import get_runtime
+from avrcl.partition import assign_blocks_exact
+from avrcl.partition import partition as _partition
 from avrcl.readers import Chunk, valid_mask
 from avrcl.segments import SEGMENT_DTYPE, make_segments
+
+
+def partition(*args, **kw):  # type: ignore[no-untyped-def]
+    """``avrcl.partition.partition`` with the runtime an entry point would hand it."""
+    return _partition(*args, rt=get_runtime(), **kw)
 
 
 def _host_index(x: np.ndarray, grid: Grid, axis: int) -> np.ndarray:
@@ -152,7 +159,7 @@ def test_kernel_keys_match_the_host_float64_decision(resolution: int, gather: bo
     lo, hi = np.array([-3.25, 0.1, 17.0]), np.array([4.0, 2.7, 31.5])
     grid = Grid.from_bounds(lo, hi, resolution, 32)
     monkeypatch.setattr(bk, "COUNT_MAX_BLOCKS", 0 if gather else 10**6)
-    kern = BinKernel(grid, lo, hi)
+    kern = BinKernel(get_runtime(), grid, lo, hi)
     assert kern.gather == gather
     assert kern.key64 == (int(np.prod(grid.n_blocks)) > 65534)
     segs = _break_some(_adversarial(grid, rng, 20003), rng)  # not a multiple of 8
@@ -177,7 +184,7 @@ def test_short_chunks_and_partial_work_groups(n: int) -> None:
     rng = np.random.default_rng(n)
     lo, hi = np.zeros(3), np.ones(3)
     grid = Grid.from_bounds(lo, hi, 64, 16)
-    kern = BinKernel(grid, lo, hi)
+    kern = BinKernel(get_runtime(), grid, lo, hi)
     segs = _adversarial(grid, rng, n)
     recs = aligned_empty(n, SEGMENT_DTYPE)
     recs[:] = segs
@@ -194,7 +201,7 @@ def test_keys_stay_valid_until_the_next_call_but_one() -> None:
     rng = np.random.default_rng(11)
     lo, hi = np.zeros(3), np.ones(3)
     grid = Grid.from_bounds(lo, hi, 64, 16)
-    kern = BinKernel(grid, lo, hi)
+    kern = BinKernel(get_runtime(), grid, lo, hi)
     recs = [aligned_empty(n, SEGMENT_DTYPE) for n in (700, 500, 900)]
     for r in recs:
         r[:] = _adversarial(grid, rng, len(r))
@@ -210,7 +217,6 @@ def test_keys_stay_valid_until_the_next_call_but_one() -> None:
 
 def test_devices_the_kernel_cannot_serve_are_refused_with_the_way_out() -> None:
     from avrcl.errors import AvrclError
-    from avrcl.ocl import get_runtime
 
     lo, hi = np.zeros(3), np.ones(3)
     rt = get_runtime()
@@ -223,18 +229,18 @@ def test_devices_the_kernel_cannot_serve_are_refused_with_the_way_out() -> None:
         info = rt.info
 
     with pytest.raises(AvrclError, match="subnormals"):
-        BinKernel(Grid.from_bounds(lo, hi, 64, 16), lo, hi, Flushing())
+        BinKernel(Flushing(), Grid.from_bounds(lo, hi, 64, 16), lo, hi)
     # Coordinates far from the origin for tiny blocks: float32 cannot place them.
     far_lo, far_hi = np.full(3, 1e6), np.full(3, 1e6 + 0.5)
     with pytest.raises(AvrclError, match="binning='host'"):
-        BinKernel(Grid.from_bounds(far_lo, far_hi, 4096, 8), far_lo, far_hi, rt)
+        BinKernel(rt, Grid.from_bounds(far_lo, far_hi, 4096, 8), far_lo, far_hi)
 
 
 def test_misaligned_records_are_copied_not_mapped() -> None:
     rng = np.random.default_rng(3)
     lo, hi = np.zeros(3), np.ones(3)
     grid = Grid.from_bounds(lo, hi, 64, 16)
-    kern = BinKernel(grid, lo, hi)
+    kern = BinKernel(get_runtime(), grid, lo, hi)
     segs = _adversarial(grid, rng, 5000)
     raw = aligned_empty(len(segs) * SEGMENT_DTYPE.itemsize + 16, np.uint8)
     shifted = raw[16 : 16 + segs.nbytes].view(SEGMENT_DTYPE)  # 16 bytes off alignment

@@ -77,11 +77,10 @@ _WORKER_FAILS = textwrap.dedent(
     import json, sys
     import avrcl.pipeline as pipeline
 
-    def voxelize_block(job, key, device=None, level=0, durable=True):
+    def voxelize_block(job, key, rt, level=0, durable=True):
         if sys.argv[2] == "real":  # a real build on the real device
             import pyopencl as cl
-            from avrcl.ocl import get_runtime
-            cl.Program(get_runtime(device).context, "__kernel void f() { this_is_not_c; }").build()
+            cl.Program(rt.context, "__kernel void f() { this_is_not_c; }").build()
         import pyopencl as cl
         raise cl.RuntimeError(cl._cl._ErrorRecord(
             "clBuildProgram failed: BUILD_PROGRAM_FAILURE\\n\\n" + LOG, -11, "clBuildProgram"))

@@ -267,6 +267,7 @@ _MEMORY_SCRIPT = textwrap.dedent(
     import json, os, sys
     import numpy as np
     from avrcl.partition import partition
+    from avrcl.ocl import get_runtime
     from avrcl.readers import InputSpec
 
     src, out, cap, binning = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
@@ -276,7 +277,7 @@ _MEMORY_SCRIPT = textwrap.dedent(
         from avrcl.bin_kernel import BinKernel
         from avrcl.grid import Grid
         lo, hi = np.zeros(3), np.ones(3)
-        BinKernel(Grid.from_bounds(lo, hi, 256, 32), lo, hi)
+        BinKernel(get_runtime(), Grid.from_bounds(lo, hi, 256, 32), lo, hi)
 
     def status(key):
         for line in open("/proc/self/status"):
@@ -290,7 +291,7 @@ _MEMORY_SCRIPT = textwrap.dedent(
     with open("/proc/self/clear_refs", "w") as f:
         f.write("5")
     m = partition([InputSpec(src)], out, 256, 32, cap, 16, bounds=((0, 0, 0), (1, 1, 1)), fsync=False,
-                  binning=binning)
+                  binning=binning, rt=get_runtime() if binning != "host" else None)
     print(json.dumps({"base": base, "peak": status("VmHWM:"), "copies": m.report.copies_written,
                       "read": m.report.segments_read, "flushes": m.report.flushes,
                       "binning": m.report.binning}))

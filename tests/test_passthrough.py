@@ -21,6 +21,7 @@ import pytest
 from avrcl import pipeline
 from avrcl.errors import KernelBuildError
 from avrcl.grid import Grid
+from avrcl.ocl import get_runtime
 from avrcl.pipeline import Voxelizer
 from avrcl.scene import Light, Material, Scene, SHSettings
 from avrcl.segments import make_segments
@@ -95,11 +96,11 @@ def voxelizers():
         k = (name, dtype, pack_fp64)
         if k not in cache:
             scene = _scene(name, dtype)
-            dev = Voxelizer(scene, GRID, passthrough=True)
+            dev = Voxelizer(scene, GRID, get_runtime(), passthrough=True)
             if pack_fp64 is not None:
                 kern = dev.light if dev.method == "sampled" else dev.fh
                 kern.pack_fp64 = pack_fp64
-            cache[k] = (Voxelizer(scene, GRID, passthrough=False), dev)
+            cache[k] = (Voxelizer(scene, GRID, get_runtime(), passthrough=False), dev)
         return cache[k]
 
     return get

@@ -12,6 +12,7 @@ from avrcl import open_store
 from avrcl.errors import SceneError
 from avrcl.generate import generate
 from avrcl.jobfile import job_from_dict
+from avrcl.ocl import get_runtime
 from avrcl.pipeline import pending_blocks, run_job
 
 pytestmark = pytest.mark.opencl
@@ -214,7 +215,7 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path):
     job = _job(tmp_path, SUN, method="sampled")
     run_job(job)
     part = open_partition(job.workdir)
-    vox = pipeline.voxelizer_for(job.scene, part.grid)
+    vox = pipeline.voxelizer_for(job.scene, part.grid, get_runtime())
     key = max(part.blocks, key=lambda b: b.segments).key
     segs = part.read_block(key)
     ids, whole = vox.coefficients(segs, key)
@@ -358,7 +359,7 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
 
     job = _job(tmp_path, lights, method="sampled")
     run_job(job)
-    vox = voxelizer_for(job.scene, open_partition(job.workdir).grid)
+    vox = voxelizer_for(job.scene, open_partition(job.workdir).grid, get_runtime())
     rng = np.random.default_rng(8)
     samples = rng.normal(size=(37, vox.nch, vox.fit.shape[0])).astype(vox.fit.dtype)
     prod = samples.reshape(37 * vox.nch, -1) @ vox.fit

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import parsing
 from avrcl.durable import write_atomic
 from avrcl.segments import SEGMENT_DTYPE
 
@@ -96,11 +96,11 @@ def warm_kernels(job: Any, todo: Any) -> None:
 
 
 def _records(job: Any) -> int:
-    """Segments in the job's inputs. Under AST_LOCK: numpy parses .npy headers with
+    """Segments in the job's inputs. Under avrcl.astlock.parsing: numpy parses .npy headers with
     ast.literal_eval, and the service runs these fakes on several threads at once
     (CPython 3.11's AST counter, avrcl.astlock; unguarded, this failed a block now
     and then with "AST constructor recursion depth mismatch")."""
-    with AST_LOCK:
+    with parsing():
         return sum(len(np.load(i.path, mmap_mode="r")) for i in job.inputs)
 
 

@@ -158,3 +158,43 @@ def test_sigterm_to_the_process_group_hands_the_job_back_without_charging_attemp
     prepare_store(rjob, part)
     commit_blocks(rjob, [r for k in part.blocks for r in voxelize_block(rjob, k)])
     assert tree_bytes(tmp_path / "data" / "tiny.avr") == tree_bytes(ref / "tiny.avr")
+
+
+@pytest.mark.opencl
+def test_local_workers_resolve_the_configured_device(tmp_path: Path, rt) -> None:  # noqa: ANN001
+    """``[scheduler] device`` (``avrcl --device X serve``) reaches every local worker,
+    which resolves it once: each reports the device it voxelizes on."""
+    from avrcl.service.config import config_from_dict
+    from avrcl.service.executors import make_executor, worker_device
+
+    cfg = config_from_dict({"server": {"state_dir": str(tmp_path / "state"), "data_roots": [str(tmp_path)]},
+                            "scheduler": {"workers": 2, "device": rt.spec,
+                                          "pocl_cache_dir": str(tmp_path / "pocl")}}, tmp_path)
+    assert cfg.device == rt.spec
+    ex = make_executor(cfg)
+    try:
+        assert ex.describe()["device"] == rt.spec
+        futs = [ex.submit(worker_device, "avrcl.pipeline") for _ in range(2)]
+        assert [f.result(timeout=120) for f in futs] == [rt.info.describe()] * 2
+        # A pipeline without OpenCL (the fakes) is called without a runtime.
+        wait_for(lambda: ex.free_slots() == 2, 10, "slots to free")
+        assert ex.submit(worker_device, FAKE).result(timeout=60) is None
+    finally:
+        ex.close()
+
+
+def test_an_unknown_device_fails_start_up_with_a_clear_error(tmp_path: Path) -> None:
+    from avrcl.service.server import StartupError, build_service
+
+    cfg = make_config(tmp_path).with_(device="no-such-platform:no-such-device")
+    with pytest.raises(StartupError, match="device 'no-such-platform:no-such-device': (no OpenCL device matches|No OpenCL platform)"):
+        build_service(cfg, start_scheduler=True)
+
+
+def test_serve_takes_the_device_before_or_after_the_subcommand() -> None:
+    from avrcl.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["--device", "pocl", "serve"]).device == "pocl"
+    assert parser.parse_args(["serve", "--device", "pocl"]).device == "pocl"
+    assert parser.parse_args(["serve"]).device is None

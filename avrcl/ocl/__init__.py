@@ -16,6 +16,7 @@ from .device import (
     list_devices,
     select_device,
 )
+from .processing import OpenclProcessing
 from .program import (
     BuildInfo,
     Built,
@@ -32,6 +33,7 @@ __all__ = [
     "BuildInfo",
     "Built",
     "DeviceInfo",
+    "OpenclProcessing",
     "Runtime",
     "build",
     "build_kernels",

@@ -226,9 +226,13 @@ def _first_that_builds(candidates: list[tuple[DeviceInfo, object]], spec: str | 
                             f"(Verdicts are kept in {_verdicts_file()}; delete it to try again.)")
 
 
-@dataclass
+@dataclass(eq=False)  # one runtime is one context: compared and hashed by identity
 class Runtime:
-    """A context and an in-order profiling queue on one device: what host wrappers take."""
+    """A context and an in-order profiling queue on one device: what host wrappers take.
+
+    Resolved once at each entry point (the CLI's commands, ``run_job``, the Python API,
+    the service's workers) and handed down; nothing below those chooses a device.
+    """
 
     info: DeviceInfo
     context: object
@@ -237,6 +241,12 @@ class Runtime:
     @property
     def device(self):
         return self.context.devices[0]  # type: ignore[attr-defined]
+
+    @property
+    def spec(self) -> str:
+        """``"P:D"``, the platform and device indices: a spec that selects this very
+        device again in another process on this host (a pool worker)."""
+        return f"{self.info.platform_index}:{self.info.device_index}"
 
 
 @cache

@@ -29,6 +29,7 @@ from pathlib import Path
 
 import xxhash
 
+from ..astlock import parsing
 from ..durable import write_atomic
 from ..errors import KernelBuildError
 from .device import Runtime
@@ -211,13 +212,20 @@ def build(rt: Runtime, source: str, options: list[str]) -> Built:
     random constant to the source) and, in pyopencl 2026.1, raises ``KeyError`` on
     a damaged entry instead of rebuilding.
     """
-    import pyopencl as cl
 
     key = (hashlib.sha256(source.encode()).hexdigest(), tuple(options), rt.device.int_ptr)
     if key in _memo:
         return Built(_memo[key], BuildInfo(0.0, True, "in-process"))
     pocl = rt.info.is_pocl
     t0 = time.perf_counter()
+    with parsing():  # pyopencl's build path generates Python (avrcl.astlock)
+        return _build(rt, source, options, key, pocl, t0)
+
+
+def _build(rt: Runtime, source: str, options: list[str], key: tuple[str, tuple[str, ...], int], pocl: bool,
+           t0: float) -> Built:
+    import pyopencl as cl
+
     path = _binary_path(rt, source, options) if pocl else None
     prg = _from_binary(rt, path, options)
     if prg is not None:

@@ -1,0 +1,72 @@
+"""The AST workaround (avrcl.astlock, python/cpython#106905): the operations it wraps
+run from many threads at once without "AST constructor recursion depth mismatch"."""
+
+from __future__ import annotations
+
+import ast
+import gc
+import io
+import threading
+
+import numpy as np
+
+from avrcl.astlock import import_module, parsing, read_npy_header
+
+THREADS = 16
+ROUNDS = 60
+
+
+def _hammer(work) -> list[BaseException]:  # type: ignore[no-untyped-def]
+    """``work()`` ROUNDS times on each of THREADS threads released together, with the
+    collector made eager (a collection inside the AST constructor is what lets another
+    thread in); the errors raised."""
+    errors: list[BaseException] = []
+    start = threading.Barrier(THREADS)
+
+    def run() -> None:
+        start.wait()
+        try:
+            for _ in range(ROUNDS):
+                work()
+        except BaseException as exc:  # noqa: BLE001 (collected for the assertion)
+            errors.append(exc)
+
+    old = gc.get_threshold()
+    gc.set_threshold(10, 1, 1)
+    try:
+        threads = [threading.Thread(target=run) for _ in range(THREADS)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+    finally:
+        gc.set_threshold(*old)
+    return errors
+
+
+def test_npy_headers_read_by_many_threads_at_once() -> None:
+    # A structured dtype of many fields: a long header, a large tree for literal_eval.
+    dtype = np.dtype([(f"field{i}", "<f4", (2,)) for i in range(48)])
+    buf = io.BytesIO()
+    np.save(buf, np.zeros(3, dtype))
+    data = buf.getvalue()
+
+    def work() -> None:
+        fp = io.BytesIO(data)
+        major, _ = np.lib.format.read_magic(fp)
+        shape, fortran, got = read_npy_header(fp, major)
+        assert (shape, fortran, got) == ((3,), False, dtype)
+
+    assert _hammer(work) == []
+
+
+def test_parsing_guards_ast_parse_and_imports_from_many_threads() -> None:
+    source = "f(" + ", ".join(f"[{i}, {{'k': ({i}, {i + 1})}}]" for i in range(60)) + ")"
+
+    def work() -> None:
+        with parsing():
+            tree = ast.parse(source)
+        assert isinstance(tree.body[0], ast.Expr)
+        assert import_module("avrcl.segments").SEGMENT_DTYPE.itemsize == 32
+
+    assert _hammer(work) == []
