@@ -60,6 +60,23 @@ def _runtime(mod: Any) -> tuple[Any, ...]:
     return () if runtime is None else (runtime(_device),)
 
 
+def coordinator_runtime(mod: Any, device: str | None) -> tuple[Any, ...]:
+    """The runtime argument for the coordinator's own stage calls (the partition's block
+    test, :func:`avrcl.partition.partition`): ``(rt,)`` on ``device``, or ``()`` where
+    the pipeline has no OpenCL or this host has no such device (a Dask coordinator
+    need not have one: the block test then runs on the host, the same bytes)."""
+    from avrcl.errors import OpenCLUnavailable
+
+    runtime = getattr(mod, "worker_runtime", None)
+    if runtime is None:
+        return ()
+    try:
+        return (runtime(device or None),)
+    except (OpenCLUnavailable, ImportError) as exc:
+        log.info("partitioning on the host: no OpenCL device here (%s)", exc)
+        return ()
+
+
 def worker_device(pipeline: str) -> str | None:
     """The device this worker resolved for ``pipeline`` (its description), or None for
     a pipeline without OpenCL: what a test asks a worker to prove the device arrived."""

@@ -51,7 +51,7 @@ from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
 from .db import JobStore, key_text
-from .executors import Executor, make_executor, run_block, warm_each_slot, warm_worker
+from .executors import Executor, coordinator_runtime, make_executor, run_block, warm_each_slot, warm_worker
 from .state import (
     CancelInFlight,
     Claim,
@@ -294,7 +294,7 @@ class Scheduler:
             self.live[jid] = dict(info)
 
         try:
-            part = pipe.partition_job(job, progress=on_progress)
+            part = pipe.partition_job(job, on_progress, *coordinator_runtime(pipe, self.config.device))
             pipe.prepare_store(job, part)
             pending = [key_text(k) for k in pipe.pending_blocks(job)]
         except Exception as exc:

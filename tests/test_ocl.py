@@ -185,3 +185,41 @@ def test_the_selected_device_passed_the_trial_build_and_its_verdict_is_kept(rt):
     assert v.ok and v.cause == ""
     kept = json.loads((ensure_pocl_cache_dir() / VERDICTS_FILE).read_text())["devices"]
     assert kept[device_key(rt.info)]["ok"] is True
+
+
+def test_opencl_processing_base_builds_once_reuses_buffers_and_times_its_launches(rt):
+    """The base of the kernel wrappers (avrcl.ocl.processing): one kernel object per
+    instance and options, named buffers reused and grown, the last launch timed."""
+    import pyopencl as cl
+
+    from avrcl.ocl import OpenclProcessing
+
+    class Axpy(OpenclProcessing):
+        kernel_files = ("axpy.cl",)
+
+        def run(self, a: float, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+            k = self.get_kernel("axpy")
+            xb = self.constant(x)
+            yb = self.buffer("y", y.nbytes)
+            cl.enqueue_copy(self.rt.queue, yb, y)
+            wg = self.work_group_size(k)
+            n = len(x)
+            k.set_args(np.float32(a), xb, yb, np.uint32(n))
+            ev = self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, k, (-(-n // wg) * wg,), (wg,)))
+            out = np.empty_like(y)
+            cl.enqueue_copy(self.rt.queue, out, yb, wait_for=[ev])
+            return out
+
+    one, two = Axpy(rt), Axpy(rt)
+    assert one.last_kernel_seconds is None
+    x, y = np.arange(1000, dtype=np.float32), np.ones(1000, np.float32)
+    np.testing.assert_array_equal(one.run(2.0, x, y), 2 * x + 1)  # exact: small integers
+    assert one.last_kernel_seconds is not None and one.last_kernel_seconds > 0
+    assert one.get_kernel("axpy") is one.get_kernel("axpy")  # built once per instance
+    assert one.get_kernel("axpy") is not two.get_kernel("axpy")  # arguments are per object
+    assert one.compile().program is two.compile().program  # the process memo: one build
+    first = one.buffer("y", 10)
+    assert one.buffer("y", 4000) is first  # reused while large enough
+    grown = one.buffer("y", 8000)
+    assert grown is not first and one.buffer("y", 10) is grown  # grown, then kept
+    assert one.work_group_size(one.get_kernel("axpy"), 7) == 7  # an override wins
