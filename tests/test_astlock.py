@@ -7,6 +7,7 @@ import ast
 import gc
 import io
 import threading
+import time
 
 import numpy as np
 
@@ -16,17 +17,39 @@ THREADS = 16
 ROUNDS = 60
 
 
+class _Yields:
+    """Garbage whose finaliser runs Python and sleeps: collected inside the AST
+    constructor, it hands the GIL to another thread there (the race's opening)."""
+
+    def __init__(self) -> None:
+        self.me = self
+
+    def __del__(self) -> None:
+        time.sleep(0)
+
+
+def _at_depth(n: int, fn) -> None:  # type: ignore[no-untyped-def]
+    # Threads at different stack depths: the constructor's shared counter starts from
+    # each caller's depth, so a mismatch shows only between unequal depths.
+    if n:
+        _at_depth(n - 1, fn)
+    else:
+        fn()
+
+
 def _hammer(work) -> list[BaseException]:  # type: ignore[no-untyped-def]
-    """``work()`` ROUNDS times on each of THREADS threads released together, with the
-    collector made eager (a collection inside the AST constructor is what lets another
-    thread in); the errors raised."""
+    """``work()`` ROUNDS times on each of THREADS threads released together, at unequal
+    stack depths, with the collector made eager and finalisers that switch threads;
+    the errors raised."""
     errors: list[BaseException] = []
     start = threading.Barrier(THREADS)
 
-    def run() -> None:
+    def rounds() -> None:
         start.wait()
         try:
             for _ in range(ROUNDS):
+                junk = [_Yields() for _ in range(8)]
+                del junk
                 work()
         except BaseException as exc:  # noqa: BLE001 (collected for the assertion)
             errors.append(exc)
@@ -34,7 +57,7 @@ def _hammer(work) -> list[BaseException]:  # type: ignore[no-untyped-def]
     old = gc.get_threshold()
     gc.set_threshold(10, 1, 1)
     try:
-        threads = [threading.Thread(target=run) for _ in range(THREADS)]
+        threads = [threading.Thread(target=_at_depth, args=(5 * i, rounds)) for i in range(THREADS)]
         for t in threads:
             t.start()
         for t in threads:
