@@ -2,8 +2,9 @@
 
 ``partition_job`` -> ``prepare_store`` -> ``voxelize_block`` (per block, any process)
 -> ``commit_blocks`` (the single manifest writer). ``run_job`` strings them together
-with a local process pool for ``avrcl preprocess``; the service schedules the same
-functions on its executors.
+for ``avrcl preprocess``, driving the blocks with :class:`avrcl.driver.Driver` on an
+:mod:`avrcl.executors` executor (here, a local pool or Dask); the service schedules
+the same functions through the same driver and executors.
 """
 
 from __future__ import annotations
@@ -703,65 +704,26 @@ def _run_task(args: tuple[JobSpec, int, BlockKey, str | None]) -> list[Any]:
         raise out from exc
 
 
-#: Store records per manifest commit at most, and seconds between commits at most.
-COMMIT_BATCH = 64
-COMMIT_SECONDS = 2.0
-
-#: Times a block is given to a fresh pool after its worker died, before the job fails.
-MAX_LOST_ATTEMPTS = 3
+def _run_here(job: JobSpec, level: int, key: BlockKey, device: str | None) -> list[Any]:
+    """One block in this process (the serial executor): its errors as they are."""
+    return voxelize_block(job, key, device, level, durable=False)  # committed (and synced) here
 
 
-def _run_pool(job: JobSpec, todo: list[tuple[int, BlockKey]], workers: int, device: str | None,
-              done: int, total: int, emit: Progress) -> int:
-    """Voxelize ``todo`` on a process pool, committing in batches; returns blocks done.
-
-    A worker that dies (SIGKILL, out of memory) breaks the pool: what finished is
-    committed, the lost blocks go to a fresh pool, at most MAX_LOST_ATTEMPTS times each.
-    """
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-    from concurrent.futures.process import BrokenProcessPool
-
-    from .errors import AvrclError
-
-    threads = max(1, (os.cpu_count() or 1) // workers)
-    ctx = mp.get_context("spawn")  # no fork: OpenCL runtimes are not fork-safe
-    lost: dict[tuple[int, BlockKey], int] = {}
-    pending = list(todo)
-    batch: list[Any] = []
-    last = time.perf_counter()
+def _run_remote(job: JobSpec, level: int, key: BlockKey, device: str | None) -> list[Any]:
+    """One block on a Dask worker, maybe on another node: written durably there."""
     try:
-        while pending:
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                     initargs=(threads, device)) as pool:
-                futs = {pool.submit(_run_task, (job, lv, k, device)): (lv, k) for lv, k in pending}
-                pending = []
-                while futs:
-                    finished, _ = wait(futs, return_when=FIRST_COMPLETED)
-                    for fut in finished:
-                        task = futs.pop(fut)
-                        try:
-                            batch.extend(fut.result())
-                        except BrokenProcessPool:
-                            lost[task] = lost.get(task, 0) + 1
-                            if lost[task] >= MAX_LOST_ATTEMPTS:
-                                raise AvrclError(f"block {list(task[1])} (level {task[0]}): its worker died "
-                                                 f"{lost[task]} times; giving up") from None
-                            pending.append(task)
-                            continue
-                        done += 1
-                        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-                    # The manifest is rewritten whole on each commit: batch them.
-                    if batch and (len(batch) >= COMMIT_BATCH or time.perf_counter() - last > COMMIT_SECONDS):
-                        commit_blocks(job, batch)
-                        batch, last = [], time.perf_counter()
-            if pending:
-                log.warning("a worker died; resubmitting %d block(s) to a fresh pool", len(pending))
-    finally:  # what finished before a failure is kept, so a rerun resumes
-        if batch:
-            commit_blocks(job, batch)
-    return done
+        return voxelize_block(job, key, device, level)
+    except Exception as exc:  # as in _run_task: pyopencl's errors do not pickle
+        from .errors import portable
 
+        out = portable(exc)
+        if out is exc:
+            raise
+        raise out from exc
+
+
+def _warm_remote(job: JobSpec, todo: list[tuple[int, BlockKey]], device: str | None) -> None:
+    warm_kernels(job, todo, device)
 
 
 #: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s;
@@ -838,9 +800,46 @@ def remove_parts(job: JobSpec) -> None:
             remove_partition_dir(d)
 
 
-def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
+#: What ``run_job(executor=...)`` accepts by name.
+EXECUTORS = ("serial", "local", "dask")
+
+
+def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers: int, device: str | None,
+                  scheduler: Any = None) -> tuple[Any, bool]:
+    """The executor ``run_job`` drives, and whether it is run_job's to close.
+
+    "local" with one worker or one block runs here (serial), as "serial" does; "dask"
+    needs ``scheduler``: a ``distributed.Client``, a scheduler address or a scheduler
+    file. Anything else with ``submit``/``free_slots``/``cancel`` is used as it is.
+    """
+    from .executors import DaskExecutor, LocalExecutor, SerialExecutor
+
+    check_executor(executor, scheduler)
+    if not isinstance(executor, str):
+        return executor, False
+    if executor == "serial" or (executor == "local" and (workers <= 1 or len(todo) <= 1)):
+        return SerialExecutor(), True
+    if executor == "local":
+        threads = int(os.environ.get("POCL_MAX_PTHREAD_COUNT") or 0)  # a user's setting is kept
+        # cache_dir None: the workers share this process's PoCL cache, which
+        # warm_kernels fills before they start.
+        return LocalExecutor(workers, threads, cache_dir=None, initializer=_worker_init,
+                             initargs=(threads or max(1, (os.cpu_count() or 1) // workers), device)), True
+    return DaskExecutor(scheduler), True
+
+
+def check_executor(executor: str | Any, scheduler: Any = None) -> None:
+    """ValueError unless ``executor`` is one :func:`run_job` can drive."""
+    if isinstance(executor, str) and executor not in EXECUTORS:
+        raise ValueError(f"executor must be one of {', '.join(EXECUTORS)} (or an executor object), "
+                         f"got {executor!r}")
+    if executor == "dask" and scheduler is None:
+        raise ValueError("executor 'dask' needs scheduler= (a distributed.Client, an address or a scheduler file)")
+
+
+def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = None,
             progress: Progress | None = None, device: str | None = None, *,
-            force: bool = False, keep_parts: bool = True) -> JobReport:
+            force: bool = False, keep_parts: bool = True, scheduler: Any = None) -> JobReport:
     """Partition, voxelize every pending block, commit; resumable and idempotent.
 
     The paths are checked first (:func:`avrcl.paths.check_job_paths`, :func:`check_output`):
@@ -849,9 +848,17 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     the store is complete when ``keep_parts`` is False (``avrcl preprocess`` without
     ``--keep-parts``); after a failure they stay, so a rerun resumes without reading
     the inputs again.
+
+    ``executor``: "local" (a pool of ``workers`` processes; in this process for one
+    worker or one block), "serial" (in this process), "dask" (on the cluster of
+    ``scheduler``: a ``distributed.Client``, left open, or a scheduler address or
+    file), or an :mod:`avrcl.executors` object. Every one is driven by
+    :class:`avrcl.driver.Driver`, and the store is the same bytes whichever ran it.
     """
+    from .driver import Driver, Finished
     from .paths import check_job_paths
 
+    check_executor(executor, scheduler)
     check_job_paths(job)
     check_output(job, force)
     t0 = time.perf_counter()
@@ -863,29 +870,35 @@ def run_job(job: JobSpec, executor: str = "local", workers: int | None = None,
     total = len(part.tasks)
     done = total - len(todo)
     emit = progress or (lambda _: None)
-    if executor != "local":
-        raise ValueError(f"run_job runs the local executor; use the service for {executor!r}")
     emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-    if todo:
-        warm_kernels(job, todo, device)
-        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
-    if workers <= 1 or len(todo) <= 1:
-        batch: list[Any] = []
-        last = time.perf_counter()
-        try:
-            for level, key in todo:
-                batch.extend(voxelize_block(job, key, device, level, durable=False))
+    ex, own = make_executor(executor, todo, workers, device, scheduler) if todo else (None, False)
+    try:
+        if todo:
+            remote = getattr(ex, "name", "") == "dask"
+            if remote:  # each worker, not this process, builds the kernels it launches
+                from concurrent.futures import wait
+
+                wait(ex.warm_up(_warm_remote, job, todo, device))
+            else:
+                warm_kernels(job, todo, device)
+            emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
+            task = _run_remote if remote else _run_here if getattr(ex, "name", "") == "serial" else _run_task
+
+            def call(t: tuple[int, BlockKey]) -> tuple[Any, tuple[Any, ...]]:
+                lv, k = t
+                return (task, (job, lv, k, device)) if task is not _run_task else (task, ((job, lv, k, device),))
+
+            def finished(_: Finished[tuple[int, BlockKey]]) -> None:
+                nonlocal done
                 done += 1
                 emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-                # The manifest is rewritten whole on each commit: batch them, as the pool does.
-                if len(batch) >= COMMIT_BATCH or time.perf_counter() - last > COMMIT_SECONDS:
-                    commit_blocks(job, batch)
-                    batch, last = [], time.perf_counter()
-        finally:  # what finished before a failure is kept, so a rerun resumes
-            if batch:
-                commit_blocks(job, batch)
-    else:
-        done = _run_pool(job, todo, workers, device, done, total, emit)
+
+            driver: Driver[tuple[int, BlockKey]] = Driver(
+                ex, lambda fin: commit_blocks(job, [r for f in fin for r in f.records]))
+            driver.run(todo, call, on_finished=finished)
+    finally:
+        if own and ex is not None:
+            ex.close()
     t2 = time.perf_counter()
     if not keep_parts:
         remove_parts(job)

@@ -8,8 +8,9 @@ job skips those); then every pending block as a ``voxelize_block`` task on the
 executor, claimed in the database with a lease (first, the kernels are warmed on
 every worker, see :meth:`Scheduler._warm_up`); finished blocks' records go to
 ``commit_blocks`` (this process is the single manifest writer) in batches, and only
-then are the blocks marked done. What to do next is decided by the pure
-:func:`avrcl.service.state.step`.
+then are the blocks marked done. The blocks are driven by :class:`avrcl.driver.Driver`,
+the driver ``avrcl preprocess`` uses, with the claims, failures and marking done in
+the database; what to do next is decided by the pure :func:`avrcl.service.state.step`.
 
 A heartbeat thread renews the leases of the job being driven (and of its blocks),
 nothing else. If this process dies, or is paused past its lease, its leases expire
@@ -47,6 +48,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from avrcl.astlock import AST_LOCK
+from avrcl.driver import Driver, Finished
 from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
@@ -127,18 +129,10 @@ class WarmUp:
         return (COMPILING if took >= KERNEL_NOTICE_S else LOADING), took
 
 
-@dataclass
+@dataclass(frozen=True)
 class _Task:
     key: str
     attempt: int
-
-
-@dataclass
-class _Finished:
-    key: str
-    attempt: int
-    seconds: float
-    records: list[Any] = field(default_factory=list)
 
 
 class Scheduler:
@@ -366,33 +360,31 @@ class Scheduler:
             return True
 
     def _voxelize(self, jid: str, job: Any, keymap: dict[str, Any], pipe: Any, ex: Executor) -> None:
+        """The job's blocks on ``ex`` through the one driver (:class:`avrcl.driver.Driver`):
+        what to do each round is :func:`~avrcl.service.state.step`'s decision over the
+        database; claims, failures and marking done are this method's, in the
+        database, and the commit hook marks blocks done only once the manifest has them."""
         cfg = self.config
-        in_flight: dict[cf.Future, _Task] = {}
-        finished: list[_Finished] = []
-        last_commit = time.monotonic()
         first_failure: str | None = None
         hooks = self.hooks.as_dict()
 
-        def commit() -> bool:
-            nonlocal last_commit
-            if not finished:
-                return True
+        def commit_hook(done: list[Finished[_Task]]) -> bool:
             if not self.store.owns(jid, self.owner):  # someone else is the manifest writer now
                 return False
             t0 = time.perf_counter()
-            pipe.commit_blocks(job, [r for f in finished for r in f.records])
-            self.store.blocks_done(jid, self.owner, [(f.key, f.attempt, f.seconds) for f in finished],
+            pipe.commit_blocks(job, [r for f in done for r in f.records])
+            self.store.blocks_done(jid, self.owner, [(f.task.key, f.task.attempt, f.seconds) for f in done],
                                    time.time())
             self.stats["commits"] += 1
             self.stats["commit_seconds"] += time.perf_counter() - t0
-            finished.clear()
-            last_commit = time.monotonic()
             return True
 
-        def drop_in_flight() -> None:
-            for fut in in_flight:
-                ex.cancel(fut)
-            in_flight.clear()
+        # No batch limit: the state machine decides when to commit (the interval, or
+        # nothing else running).
+        driver: Driver[_Task] = Driver(ex, commit_hook, batch=None, interval=cfg.commit_interval)
+        in_flight = driver.in_flight
+        commit = driver.commit
+        drop_in_flight = driver.cancel_in_flight
 
         def lost() -> None:
             drop_in_flight()
@@ -418,8 +410,7 @@ class Scheduler:
             counts = self.store.block_counts(jid)
             free = ex.free_slots()  # excludes our own in-flight tasks
             view = JobView(counts=counts, in_flight=len(in_flight), capacity=len(in_flight) + max(0, free),
-                           uncommitted=len(finished),
-                           commit_due=time.monotonic() - last_commit >= cfg.commit_interval,
+                           uncommitted=driver.uncommitted, commit_due=driver.commit_due(),
                            cancel_requested=bool(row and row["cancel_requested"]), fail_fast=cfg.fail_fast,
                            first_failure=first_failure, expired=self.store.expired_blocks(jid, now))
             if counts.failed and view.first_failure is None:  # failed by a lease sweep or an earlier run
@@ -438,8 +429,7 @@ class Scheduler:
                             self.store.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
                                                     cfg.max_attempts, time.time())
                             continue
-                        fut = ex.submit(run_block, cfg.pipeline, job, keymap[k], hooks)
-                        in_flight[fut] = _Task(k, attempt)
+                        driver.submit(_Task(k, attempt), run_block, cfg.pipeline, job, keymap[k], hooks)
                         self.stats["blocks_submitted"] += 1
                 elif isinstance(ins, Commit):
                     try:
@@ -459,23 +449,21 @@ class Scheduler:
                     self._finish(jid, ins.state, ins.reason)
                     return True
             if in_flight:
-                done, _ = cf.wait(list(in_flight), timeout=cfg.poll_seconds, return_when=cf.FIRST_COMPLETED)
-                for fut in done:
-                    task = in_flight[fut]  # removed only once its outcome is recorded
+                for fut in driver.wait(cfg.poll_seconds):
+                    task = in_flight[fut]  # out of flight only once its outcome is recorded
                     if fut.cancelled() or self._stop.is_set():
-                        del in_flight[fut]
+                        driver.forget(fut)
                         continue  # stopping: a worker ended under us is no failure of the block
                     exc = fut.exception()
                     if exc is None:
                         records, secs, _pid = fut.result()
-                        finished.append(_Finished(task.key, task.attempt, secs, records))
+                        driver.succeeded(fut, records, secs)
                         self.stats["blocks_finished"] += 1
-                        del in_flight[fut]
                         continue
                     msg = _error_text(exc)
                     new = self.store.block_failed(jid, task.key, self.owner, task.attempt, msg,
                                                   cfg.max_attempts, time.time())
-                    del in_flight[fut]
+                    driver.forget(fut)
                     log.warning("job %s block %s attempt %d failed: %s -> %s", jid, task.key, task.attempt,
                                 msg, new)
                     if new == "failed" and first_failure is None:
@@ -496,7 +484,8 @@ class Scheduler:
                     log.error("job %s: stopping with the job database unwritable (%s); another service "
                               "takes the job over once its lease expires", jid, exc)
                     return
-                # Nothing is lost: claims are atomic, finished blocks stay in `finished` and
-                # results not yet recorded stay in `in_flight` until their write succeeds.
+                # Nothing is lost: claims are atomic, finished blocks stay in the driver's
+                # `finished` and results not yet recorded stay in flight until their write
+                # succeeds.
                 log.error("job %s: the job database cannot be written (%s); retrying", jid, exc)
                 self._stop.wait(DB_RETRY_SECONDS)
