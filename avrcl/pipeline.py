@@ -882,11 +882,13 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
             else:
                 warm_kernels(job, todo, device)
             emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
-            task = _run_remote if remote else _run_here if getattr(ex, "name", "") == "serial" else _run_task
+            here = {"serial": _run_here, "dask": _run_remote}.get(getattr(ex, "name", ""))
 
             def call(t: tuple[int, BlockKey]) -> tuple[Any, tuple[Any, ...]]:
                 lv, k = t
-                return (task, (job, lv, k, device)) if task is not _run_task else (task, ((job, lv, k, device),))
+                if here is None:  # a pool's worker: _run_task takes one tuple
+                    return _run_task, ((job, lv, k, device),)
+                return here, (job, lv, k, device)
 
             def finished(_: Finished[tuple[int, BlockKey]]) -> None:
                 nonlocal done
