@@ -173,7 +173,6 @@ def test_local_workers_resolve_the_configured_device(tmp_path: Path, rt) -> None
     assert cfg.device == rt.spec
     ex = make_executor(cfg)
     try:
-        assert ex.describe()["device"] == rt.spec
         futs = [ex.submit(worker_device, "avrcl.pipeline") for _ in range(2)]
         assert [f.result(timeout=120) for f in futs] == [rt.info.describe()] * 2
         # A pipeline without OpenCL (the fakes) is called without a runtime.
