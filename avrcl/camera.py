@@ -233,14 +233,6 @@ def image_size(size: str | Sequence[int] | None, what: str = "--size") -> tuple[
     return w, h
 
 
-def camera_from_flags(args: Any, recorded: dict[str, Any] | None, default: Any) -> Camera:
-    """The camera that ``avrcl render``'s camera flags describe (``avrcl reference`` too):
-    :func:`camera_from_options` of the flags."""
-    return camera_from_options(args.size, recorded, default, projection=args.projection, eye=args.eye,
-                               target=args.target, up=args.up, view_dir=args.view_dir, fov=args.fov,
-                               ortho_height=args.ortho_height)
-
-
 def camera_from_options(size: str | Sequence[int] | None, recorded: dict[str, Any] | None, default: Any, *,
                         projection: Projection | None = None, eye: Sequence[float] | None = None,
                         target: Sequence[float] | None = None, up: Sequence[float] | None = None,

@@ -28,8 +28,6 @@ red: B brighter), symmetric about zero.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
 from dataclasses import asdict, dataclass
@@ -260,19 +258,7 @@ def compare_files(path_a: str | os.PathLike[str], path_b: str | os.PathLike[str]
     return result
 
 
-# ------------------------------------------------------------------------------- CLI
-
-
-def _rgb(text: str) -> tuple[float, float, float]:
-    try:
-        v = tuple(float(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected R,G,B, got {text!r}") from None
-    if len(v) == 1:
-        v = v * 3
-    if len(v) != 3:
-        raise argparse.ArgumentTypeError(f"expected R,G,B, got {text!r}")
-    return v  # type: ignore[return-value]
+# ----------------------------------------------------------------------- the extra
 
 
 #: What the ``analysis`` extra brings, by import name: SSIM and the colour maps.
@@ -293,40 +279,3 @@ def require_analysis(command: str, modules: tuple[str, ...] = tuple(ANALYSIS_MOD
     if missing:
         raise AvrclError(f"avrcl {command} needs {' and '.join(missing)}, from the 'analysis' extra: "
                          "pip install 'avrcl[analysis]'")
-
-
-def configure_compare(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``avrcl compare A B``."""
-    p.add_argument("a", help="first image (.png or .exr), usually the reference")
-    p.add_argument("b", help="second image, same size, usually the AVR render")
-    p.add_argument("--background", type=_rgb, default=None,
-                   help="opaque linear R,G,B both images are composited over (default: from the metadata, else black)")
-    p.add_argument("--footprint", type=float, default=None, metavar="PX",
-                   help="blur sigma in pixels (default: the projected voxel edge from the AVR image's metadata)")
-    p.add_argument("--voxel-size", type=float, default=None,
-                   help="voxel edge in world units, when the metadata's store is not at hand")
-    p.add_argument("--no-blur", action="store_true", help="full-resolution metrics only")
-    p.add_argument("--diff", metavar="PNG", help="write the signed luminance difference B - A as a PNG")
-    p.add_argument("--json", action="store_true", help="machine-readable output")
-
-
-def compare_command(args: argparse.Namespace) -> int:
-    """``avrcl compare``: print the metrics (a table, or JSON with ``--json``)."""
-    require_analysis("compare", ("skimage", "matplotlib") if args.diff else ("skimage",))
-    c = compare_files(args.a, args.b, background=args.background, footprint_px=args.footprint,
-                      voxel_size=args.voxel_size, blur_images=not args.no_blur, diff_path=args.diff)
-    if args.json:
-        print(json.dumps(c.to_dict(), indent=2))
-        return 0
-    print(f"{args.a} vs {args.b}: {c.width}x{c.height} px, linear RGB over background {c.background}, "
-          f"clipped to [0, 1]")
-    rows = [("full resolution", c.full)]
-    if c.blurred is not None:
-        rows.append((f"blurred, sigma {c.sigma_px:.2f} px", c.blurred))
-    for label, m in rows:
-        print(f"  {label:<28} RMSE {m.rmse:.5f}  PSNR {m.psnr:6.2f} dB  SSIM {m.ssim:.4f}")
-    if c.blurred is None and not args.no_blur:
-        print("  (no voxel footprint in the metadata: give --footprint PX for the blurred metrics)")
-    if args.diff:
-        print(f"  difference image: {args.diff}")
-    return 0

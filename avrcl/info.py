@@ -7,20 +7,7 @@ per voxel and bytes, and the whole store's bytes over the input segments' bytes.
 
 from __future__ import annotations
 
-import argparse
-import json
 from typing import Any
-
-
-def configure_info(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``avrcl info``."""
-    parser.add_argument("store", help="coefficient store directory (the one holding manifest.json)")
-    parser.add_argument("--json", action="store_true", help="machine-readable output")
-    parser.add_argument(
-        "--verify",
-        action="store_true",
-        help="also check every block file's sha256; exit status 1 if any is missing or corrupt",
-    )
 
 
 def info_summary(path: str, verify: bool = False) -> dict[str, Any]:
@@ -105,11 +92,3 @@ def format_summary(s: dict[str, Any]) -> str:
         lines += [f"  missing: {p}" for p in chk["missing"]]
         lines += [f"  corrupt: {c['path']}: {c['reason']}" for c in chk["corrupt"]]
     return "\n".join(lines)
-
-
-def info_command(args: argparse.Namespace) -> int:
-    """``avrcl info``: print the store's summary; 1 if ``--verify`` found bad blocks."""
-    s = info_summary(args.store, verify=bool(getattr(args, "verify", False)))
-    print(json.dumps(s, indent=2) if args.json else format_summary(s))
-    chk = s.get("check")
-    return 1 if chk and (chk["missing"] or chk["corrupt"]) else 0

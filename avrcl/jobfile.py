@@ -37,11 +37,14 @@ import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .errors import SceneError
 from .jobmodel import JobError, JobModel, parse_size, set_fields, validate_table
 from .scene import Light, Material, Scene, SHSettings
+
+if TYPE_CHECKING:
+    from .readers import InputSpec
 
 __all__ = ["SETTINGS", "SETTING_TABLES", "GridSpec", "InputFile", "JobError", "JobSpec", "Resources",
            "job_from_dict", "job_from_settings", "light_from_text", "light_table", "load_job", "flag_table",
@@ -97,6 +100,15 @@ class JobSpec:
     def all_paths(self) -> list[str]:
         """Every path the job reads or writes (for data-root checks)."""
         return [i.path for i in self.inputs] + [self.output, self.workdir]
+
+    def input_specs(self) -> list[InputSpec]:
+        """The inputs as the readers take them: each file's line type is its index in the
+        scene's ``line_types`` (None: the file's own type field), with the job's radius."""
+        from .readers import InputSpec
+
+        types = self.scene.line_types
+        return [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
+                for i in self.inputs]
 
 
 def job_from_dict(d: Any, base_dir: str | Path = ".", *, limits: dict[str, int] | None = None,
@@ -255,31 +267,9 @@ SETTINGS: dict[str, str] = _setting_names()
 def job_from_settings(inputs: Sequence[Mapping[str, Any]] | None, settings: Mapping[str, Any], *,
                       job_file: str | Path | None = None, where: str | None = None) -> JobSpec:
     """A JobSpec from flat settings over an optional job file: the one mapping of
-    ``avrcl preprocess``'s flags and :func:`avrcl.preprocess`'s keywords onto a job.
-
-    ``inputs``: ``[[inputs]]`` entries (``path``, ``type``, ``radius``), replacing the
-    job file's, or None to keep them. ``settings``: flat name (a key of
-    :data:`SETTINGS`) to value, each put into its table over the job file's value.
-    Relative paths resolve against the job file's folder, or the current folder when
-    ``inputs`` are given. ``where`` names the source in errors (default: the job file,
-    else ``command line``). Raises :class:`JobError` (a :class:`SceneError`) as
-    :func:`job_from_dict`; :class:`KeyError` for a name not in :data:`SETTINGS`.
-    """
-    base = Path(".")
-    d: dict[str, Any] = {}
-    where = where if where is not None else (str(job_file) if job_file else "command line")
-    if job_file:
-        d = read_job_table(job_file)
-        base = Path(job_file).parent
-    if inputs:
-        d["inputs"] = [dict(i) for i in inputs]
-        base = Path(".")
-    tables = {t: flag_table(d, t, where) for t in SETTING_TABLES}
-    for name, value in settings.items():
-        tables[SETTINGS[name]][name] = value
-    if not d.get("inputs"):
-        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    return job_from_dict(d, base, where=where)
+    ``avrcl preprocess``'s flags and :func:`avrcl.preprocess`'s keywords onto a job;
+    :func:`load_job` with ``inputs`` and ``settings``."""
+    return load_job(job_file, inputs=inputs, settings=settings, where=where)
 
 
 def light_table(light: str | Light | Mapping[str, Any]) -> Any:
@@ -292,10 +282,45 @@ def light_table(light: str | Light | Mapping[str, Any]) -> Any:
     return light
 
 
-def load_job(path: str | Path, *, limits: dict[str, int] | None = None) -> JobSpec:
-    """Read and validate a TOML job file; errors name the file."""
-    path = Path(path)
-    return job_from_dict(read_job_table(path), path.parent, limits=limits, where=str(path))
+def load_job(path: str | Path | None, *, inputs: Sequence[Mapping[str, Any]] | None = None,
+             settings: Mapping[str, Any] | None = None, ignore: Sequence[str] = (),
+             limits: dict[str, int] | None = None, where: str | None = None) -> JobSpec:
+    """Read and validate a TOML job file (or none), with command-line values over it: the one
+    loader of job files (``avrcl preprocess``, ``avrcl reference``, :func:`avrcl.preprocess`).
+
+    Without ``inputs`` and ``settings``, the file as it is; errors name the file. With
+    them (the command line's values; ``path`` may then be None): ``inputs``:
+    ``[[inputs]]`` entries (``path``, ``type``, ``radius``), replacing the job file's, or
+    None to keep them. ``settings``: flat name (a key of :data:`SETTINGS`) to value, each
+    put into its table over the job file's value. Relative paths resolve against the job
+    file's folder, or the current folder when ``inputs`` are given. ``ignore``: tables
+    (``sh``) or flat settings (``levels``) of the job file that the caller does not use,
+    dropped before validation. ``where`` names the source in errors (default: the job
+    file, else ``command line``). ``limits``: a service's lower bounds (see
+    ``validate_table``). Raises :class:`JobError` (a :class:`SceneError`) as
+    :func:`job_from_dict`; :class:`KeyError` for a name not in :data:`SETTINGS`.
+    """
+    base = Path(".")
+    d: dict[str, Any] = {}
+    where = where if where is not None else (str(path) if path else "command line")
+    if path:
+        d = read_job_table(path)
+        base = Path(path).parent
+    for name in ignore:
+        table = d if name in SETTING_TABLES else d.get(SETTINGS[name])
+        if isinstance(table, dict):
+            table.pop(name, None)
+    if inputs is None and settings is None:
+        return job_from_dict(d, base, limits=limits, where=where)
+    if inputs:
+        d["inputs"] = [dict(i) for i in inputs]
+        base = Path(".")
+    tables = {t: flag_table(d, t, where) for t in SETTING_TABLES}
+    for name, value in (settings or {}).items():
+        tables[SETTINGS[name]][name] = value
+    if not d.get("inputs"):
+        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
+    return job_from_dict(d, base, limits=limits, where=where)
 
 
 def light_from_text(text: str) -> dict[str, object]:

@@ -101,7 +101,6 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
                      device: str | None = None) -> Any:
     from .errors import StoreError
-    from .readers import InputSpec
 
     out = partition_dir(job, level)
     if (out / "manifest.json").exists():
@@ -112,9 +111,7 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
                 return man
         except StoreError as exc:
             log.warning("not reusing partition in %s: %s", out, exc)
-    types = job.scene.line_types
-    specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
-             for i in job.inputs]
+    specs = job.input_specs()
 
     def relay(stage: str, done: int, total: int | None) -> None:
         if progress is not None:

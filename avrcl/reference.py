@@ -37,7 +37,6 @@ nearer than its hits.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
@@ -50,7 +49,7 @@ from typing import Any
 import numpy as np
 
 from . import __version__
-from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_flags, frame_box
+from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_options, frame_box
 from .errors import SceneError
 from .scene import Light, Material, Scene, light_directions
 from .segments import SEGMENT_DTYPE
@@ -591,92 +590,10 @@ def render_tubes_numpy(segments: np.ndarray, scene: Scene, camera: Camera, super
     return img, cov
 
 
-# --------------------------------------------------------------------------------- CLI
+# ------------------------------------------------------------------------ framing
 
 
-def _floats(text: str, n: Sequence[int], what: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(x) for x in text.replace(" ", "").split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{what}: expected comma-separated numbers, got {text!r}") from None
-    if len(vals) not in n:
-        raise argparse.ArgumentTypeError(f"{what}: expected {' or '.join(map(str, n))} numbers, got {text!r}")
-    return vals
-
-
-def configure_reference(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``avrcl reference INPUT... -o OUT.exr|OUT.png``."""
-    p.add_argument("inputs", nargs="*", help="line files as for preprocess (TYPE=PATH for a named line type)")
-    p.add_argument("-o", "--output", required=True, help="image file, .exr (linear float) or .png (8-bit sRGB)")
-    p.add_argument("--job", help="TOML job file (inputs, grid, scene) as for preprocess; flags override it")
-    p.add_argument("--scene", dest="preset", help="scene preset for materials and lights (spirals, ...)")
-    p.add_argument("--light", action="append", help="headlight | sun:X,Y,Z[:R,G,B] | eye:X,Y,Z[:R,G,B] | "
-                                                    "ambient:R,G,B (repeat for several)")
-    p.add_argument("--radius", type=float, help="line radius for formats without one (tck, trk)")
-    p.add_argument("--skip-invalid", action="store_true", help="skip bad segments instead of failing")
-    p.add_argument("--supersample", "-N", type=int, default=10,
-                   help=f"N: N x N rays per pixel, averaged (default 10, at most {MAX_SUPERSAMPLE})")
-    p.add_argument("--resolution", type=int, default=None,
-                   help="grid resolution of the store to frame like (default 256, as preprocess)")
-    p.add_argument("--bounds", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
-                   help="grid bounds of the store to frame like (default: from the data)")
-    p.add_argument("--max-entries", type=int, default=DEFAULT_MAX_ENTRIES,
-                   help="tile-list entries per band (memory cap, 4 bytes each)")
-    p.add_argument("--like", metavar="IMAGE", help="reuse the camera and background recorded in IMAGE "
-                                                   "(an avrcl render or reference image)")
-    p.add_argument("--size", default=None, help="image size WxH in pixels (default 512x512)")
-    p.add_argument("--projection", choices=("perspective", "orthographic"), default=None)
-    p.add_argument("--eye", type=lambda s: _floats(s, (3,), "--eye"), help="eye position x,y,z (world)")
-    p.add_argument("--target", type=lambda s: _floats(s, (3,), "--target"), help="look-at point")
-    p.add_argument("--up", type=lambda s: _floats(s, (3,), "--up"), help="up vector (default 0,0,1)")
-    p.add_argument("--view-dir", type=lambda s: _floats(s, (3,), "--view-dir"),
-                   help="from the data's centre towards the eye, for the default framing")
-    p.add_argument("--fov", type=float, default=None, help="vertical field of view, degrees (perspective)")
-    p.add_argument("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
-    p.add_argument("--background", type=lambda s: _floats(s, (3, 4), "--background"), help="r,g,b[,a] linear")
-    p.add_argument("--timings", action="store_true", help="print the stages' times (ms) as JSON")
-
-
-def _job(args: argparse.Namespace) -> Any:
-    """The preprocess JobSpec these flags describe (scene, inputs and grid as preprocess sees them)."""
-    from .jobfile import flag_table, job_from_dict, light_from_text, read_job_table
-
-    d: dict[str, Any] = {}
-    base = Path(".")
-    where = args.job or "command line"
-    if args.job:
-        d = read_job_table(args.job)
-        base = Path(args.job).parent
-        d.pop("sh", None)
-        d.pop("resources", None)
-    if args.inputs:
-        items = []
-        for text in args.inputs:
-            name, eq, path = text.partition("=")
-            item: dict[str, Any] = {"path": path, "type": name} if eq else {"path": text}
-            if args.radius:
-                item["radius"] = args.radius
-            items.append(item)
-        d["inputs"] = items
-        base = Path(".")
-    if not d.get("inputs"):
-        raise SceneError("no inputs: give line files or a --job file with [[inputs]]")
-    grid = flag_table(d, "grid", where)
-    grid.pop("levels", None)
-    if args.resolution is not None:
-        grid["resolution"] = args.resolution
-    if args.bounds:
-        grid["bounds"] = [list(args.bounds[:3]), list(args.bounds[3:])]
-    scene = flag_table(d, "scene", where)
-    if args.preset:
-        scene["preset"] = args.preset
-    if args.light:
-        scene["lights"] = [light_from_text(t) for t in args.light]
-    flag_table(d, "job", where).setdefault("output", "reference.avr")  # unused; job_from_dict wants one
-    return job_from_dict(d, base, where=where)
-
-
-def _scene_from_store(path: str) -> Scene | None:
+def scene_from_store(path: str) -> Scene | None:
     """Materials and lights recorded in a store's manifest (None if unreadable)."""
     try:
         man = json.loads((Path(path) / "manifest.json").read_text())
@@ -688,49 +605,19 @@ def _scene_from_store(path: str) -> Scene | None:
         return None
 
 
-def camera_from_args(args: argparse.Namespace, segments: np.ndarray, like: dict[str, Any] | None,
-                     resolution: int = 256, bounds: Any = None) -> Camera:
-    """The camera ``avrcl render`` would build from the same flags on a default store of the data."""
-    cam = dict(like["camera"]) if like and "camera" in like else None
+def reference_camera(segments: np.ndarray, recorded: dict[str, Any] | None = None, *,
+                     size: str | Sequence[int] | None = None, resolution: int = 256, bounds: Any = None,
+                     **options: Any) -> Camera:
+    """The camera ``avrcl render`` would build from the same options on a default store of the
+    data (``resolution`` voxels along the longest axis, world ``bounds`` or the data's).
+
+    ``recorded``: a camera (:meth:`Camera.to_dict`, e.g. of a ``--like`` image);
+    ``size`` and ``options``: as :func:`avrcl.camera.camera_from_options`.
+    """
 
     def frame(w: int, h: int, projection: str, direction: Any, fov: float) -> Camera:
-        if len(segments) == 0 and (args.eye is None or args.target is None):
+        if len(segments) == 0 and (options.get("eye") is None or options.get("target") is None):
             return Camera((0.0, -4.0, 0.0), (0.0, 0.0, 0.0), projection=projection, fov_deg=fov, width=w, height=h)
         return default_camera(segments, w, h, projection, direction, fov, resolution, bounds)
 
-    return camera_from_flags(args, cam, frame)
-
-
-def reference_command(args: argparse.Namespace) -> int:
-    """``avrcl reference``: the supersampled cylinder image of the inputs, with metadata."""
-    from .imageio import image_format, read_metadata, write_image
-    from .ocl import get_runtime
-    from .readers import InputSpec
-
-    image_format(args.output)  # fail on a bad extension before any work
-    like = read_metadata(args.like) if args.like else None
-    job = _job(args)
-    scene = job.scene
-    if like and not (args.preset or args.light or args.job) and like.get("store"):
-        scene = _scene_from_store(like["store"]) or scene  # the AVR image's own materials and lights
-    types = job.scene.line_types
-    specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
-             for i in job.inputs]
-    t0 = time.perf_counter()
-    segments = load_segments(specs, args.skip_invalid)
-    read_ms = (time.perf_counter() - t0) * 1e3
-    camera = camera_from_args(args, segments, like, job.grid.resolution, job.grid.bounds)
-    if args.background is not None:
-        bg: Sequence[float] = args.background
-    elif like and "background" in like.get("settings", {}):
-        bg = like["settings"]["background"]
-    else:
-        bg = (0.0, 0.0, 0.0, 1.0)
-    renderer = TubeRenderer(get_runtime(getattr(args, "device", None)), args.supersample, args.max_entries)
-    result = renderer.render(segments, scene, camera, bg)
-    result.timings["read_ms"] = read_ms
-    result.inputs = [str(Path(i.path).resolve()) for i in job.inputs]
-    write_image(args.output, result.image, result.metadata())
-    if args.timings:
-        print(json.dumps({k: round(v, 3) for k, v in result.timings.items()}))
-    return 0
+    return camera_from_options(size, recorded, frame, **options)

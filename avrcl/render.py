@@ -26,7 +26,6 @@ numpy references the kernels are tested against.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
@@ -1158,96 +1157,6 @@ def evaluation_difference(renderer: Renderer, camera: Camera, settings: RenderSe
         within_bound=bool(np.all(diff[:, 3] <= bound + slop)),
         n_voxels=len(idx),
     )
-
-
-# ------------------------------------------------------------------------------- CLI
-
-
-def _floats(text: str, n: Sequence[int], what: str) -> tuple[float, ...]:
-    try:
-        vals = tuple(float(x) for x in text.replace(" ", "").split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{what}: expected comma-separated numbers, got {text!r}") from None
-    if len(vals) not in n:
-        raise argparse.ArgumentTypeError(f"{what}: expected {' or '.join(map(str, n))} numbers, got {text!r}")
-    return vals
-
-
-def _parse_style(text: str) -> tuple[str, dict[str, Any]]:
-    """``NAME:scale=2,tint=1:0.5:0,visible=0`` -> (name, TypeStyle kwargs)."""
-    name, _, rest = text.partition(":")
-    if not name:
-        raise argparse.ArgumentTypeError(f"--type needs NAME[:key=value,...], got {text!r}")
-    kw: dict[str, Any] = {}
-    for item in filter(None, rest.split(",")):
-        k, _, v = item.partition("=")
-        if k == "scale":
-            kw["scale"] = float(v)
-        elif k == "tint":
-            kw["tint"] = tuple(float(x) for x in v.split(":"))
-        elif k == "visible":
-            kw["visible"] = v.lower() not in ("0", "false", "no", "off")
-        else:
-            raise argparse.ArgumentTypeError(f"--type {name}: unknown key {k!r} (scale, tint, visible)")
-    return name, kw
-
-
-def _parse_curve(text: str) -> tuple[tuple[float, float], ...]:
-    try:
-        return tuple((float(a), float(b)) for a, b in (p.split(":") for p in text.split(",")))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--opacity-curve: expected IN:OUT,IN:OUT,..., got {text!r}") from None
-
-
-def configure_render(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``avrcl render STORE -o OUT.png|OUT.exr``."""
-    p.add_argument("store", help="coefficient store directory (STORE.avr)")
-    p.add_argument("-o", "--output", required=True, help="image file, .png (8-bit sRGB) or .exr (linear float)")
-    p.add_argument("--like", metavar="IMAGE", help="start from the camera and settings recorded in IMAGE")
-    p.add_argument("--size", default=None, help="image size WxH in pixels (default 512x512)")
-    p.add_argument("--projection", choices=("perspective", "orthographic"), default=None)
-    p.add_argument("--eye", type=lambda s: _floats(s, (3,), "--eye"), help="eye position x,y,z (world)")
-    p.add_argument("--target", type=lambda s: _floats(s, (3,), "--target"), help="look-at point (default: region centre)")
-    p.add_argument("--up", type=lambda s: _floats(s, (3,), "--up"), help="up vector (default 0,0,1)")
-    p.add_argument("--view-dir", type=lambda s: _floats(s, (3,), "--view-dir"),
-                   help="from the region centre towards the eye, for the default framing")
-    p.add_argument("--fov", type=float, default=None, help="vertical field of view, degrees (perspective)")
-    p.add_argument("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
-    p.add_argument("--background", type=lambda s: _floats(s, (3, 4), "--background"), help="r,g,b[,a] linear")
-    p.add_argument("--evaluation", choices=("block", "voxel"), default=None,
-                   help="SH basis once per block (paper, default) or per voxel (exact)")
-    p.add_argument("--type", dest="styles", action="append", type=_parse_style, default=None,
-                   metavar="NAME:scale=S,tint=R:G:B,visible=0|1", help="style of one line type (repeatable)")
-    p.add_argument("--opacity-scale", type=float, default=None, help="global scale of the optical depth")
-    p.add_argument("--opacity-curve", type=_parse_curve, default=None, metavar="IN:OUT,...",
-                   help="piecewise-linear opacity curve nodes")
-    p.add_argument("--step", type=float, default=None, help="sample spacing in voxel edges (default 0.5)")
-    p.add_argument("--opacity-path", choices=sorted(OPACITY_PATHS), default=None,
-                   help="path for which voxel opacity is defined: chord (2h/3, default) or edge (h)")
-    p.add_argument("--roi", type=lambda s: _floats(s, (6,), "--roi"), metavar="X0,Y0,Z0,X1,Y1,Z1",
-                   help="render only this world box")
-    p.add_argument("--level", type=int, default=None, help="store level (default: finest that fits --max-voxels)")
-    p.add_argument("--max-voxels", type=int, default=None, help="voxel budget for the automatic level choice")
-    p.add_argument("--volume-dtype", choices=("float16", "float32"), default=None,
-                   help="precision of the evaluated RGBA volume (default float16: half the memory traffic)")
-    p.add_argument("--no-verify", action="store_true", help="skip the block files' sha256 check")
-    p.add_argument("--allow-incomplete", action="store_true",
-                   help="render a store whose job has not finished (missing blocks are empty space)")
-    p.add_argument("--timings", action="store_true", help="print the stages' times (ms) as JSON")
-
-
-def render_command(args: argparse.Namespace) -> int:
-    """``avrcl render``: one image with metadata (:func:`avrcl.render_options.render_view`, as
-    :func:`avrcl.render` from Python); ``--timings`` prints the stage times."""
-    from .render_options import CAMERA_OPTIONS, STYLE_OPTIONS, render_view
-
-    result = render_view(args.store, args.output, like=args.like, size=args.size, verify=not args.no_verify,
-                         allow_incomplete=getattr(args, "allow_incomplete", False),
-                         device=getattr(args, "device", None),
-                         **{k: getattr(args, k) for k in STYLE_OPTIONS + CAMERA_OPTIONS})
-    if args.timings:
-        print(json.dumps({k: round(v, 3) for k, v in result.timings.items()}))
-    return 0
 
 
 class _CallableModule(types.ModuleType):

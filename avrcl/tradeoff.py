@@ -37,7 +37,6 @@ are, in every case, within ``slack`` (5 %) of the smallest in that case.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import hashlib
 import json
@@ -230,12 +229,9 @@ ReferenceFn = Callable[[ReferenceRequest], np.ndarray]
 
 def load_job_segments(job: Any) -> np.ndarray:
     """Every segment of a job's inputs, typed as ``avrcl preprocess`` types them."""
-    from .readers import InputSpec
     from .reference import load_segments
 
-    types = job.scene.line_types
-    return load_segments([InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None,
-                                    radius=i.radius) for i in job.inputs])
+    return load_segments(job.input_specs())
 
 
 def supersampled_reference(req: ReferenceRequest) -> np.ndarray:
@@ -775,13 +771,13 @@ def write_outputs(out: Path, result: StudyResult) -> dict[str, str]:
         md += [f"## {case}", "", markdown_table(result.rows, case), ""]
     paths["markdown"].write_text("\n".join(md))
     result.outputs = {k: str(v) for k, v in paths.items()}
-    paths["json"].write_text(json.dumps(result.to_dict(), indent=1, default=_json_default, allow_nan=True))
+    paths["json"].write_text(json.dumps(result.to_dict(), indent=1, default=json_default, allow_nan=True))
     if result.rows:
         plot(paths["plot"], result.rows, result.error)
     return {k: str(v) for k, v in paths.items()}
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
     if isinstance(o, np.generic):
         return o.item()
     return str(o)
@@ -891,7 +887,7 @@ def figure4(inputs: Sequence[str], out_dir: str | os.PathLike[str], *, preset: s
     _figure4_plot(out / "figure4.png", panels, crop)
     doc = {"results": results, "seconds": time.perf_counter() - t0, "case": case.name, "setting": setting.to_dict(),
            "plot": str(out / "figure4.png")}
-    (out / "figure4.json").write_text(json.dumps(doc, indent=1, default=_json_default))
+    (out / "figure4.json").write_text(json.dumps(doc, indent=1, default=json_default))
     return doc
 
 
@@ -928,102 +924,21 @@ def _figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], c
     plt.close(fig)
 
 
-# ------------------------------------------------------------------------------- CLI
+# ------------------------------------------------------------------------ input check
 
 
-def configure_tradeoff(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``avrcl tradeoff INPUT -o DIR``."""
-    p.add_argument("input", help="segment file (.npy), e.g. from avrcl generate spirals")
-    p.add_argument("-o", "--output", required=True, help="output folder (tables, plot, images, cached references)")
-    p.add_argument("--scene", dest="preset", default=None, help="scene preset for materials (e.g. spirals)")
-    p.add_argument("--cases", default="headlight,world", help="light cases: headlight, world (comma-separated)")
-    p.add_argument("--grid", default="default",
-                   help="'default', 'tiny', 'none', or a JSON file with a list of settings "
-                        "({name, knob, sh, grid, scene, render})")
-    p.add_argument("--size", default="512x512", help="image size WxH")
-    p.add_argument("--supersample", type=int, default=10, help="reference supersampling per axis (paper: 10)")
-    p.add_argument("--error", choices=ERROR_COLUMNS, default="rmse_blur",
-                   help="error of the fronts (default: RMSE after the default grid's voxel-footprint blur)")
-    p.add_argument("--slack", type=float, default=0.05,
-                   help="recommended: within this share of the best error and of the best full-resolution RMSE")
-    p.add_argument("--resolution", type=int, default=None, help="base voxel resolution (default: the job default)")
-    p.add_argument("--radius", type=float, default=None, help="line radius for formats without one (tck, trk)")
-    p.add_argument("--workers", type=int, default=None, help="preprocess worker processes")
-    p.add_argument("--keep-stores", action="store_true", help="keep every store under OUTPUT/work")
-    p.add_argument("--figure4", nargs="*", metavar="INPUT", default=None,
-                   help="also replicate the paper's Figure 4 on INPUT and these inputs (e.g. 1M spirals): AVR "
-                        "against 10x10 and converged (32x32) references; '--grid none' skips the grid")
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
-
-
-def _check_input(input_path: str, preset: str | None, base: dict[str, Any]) -> None:
+def check_input(input_path: str, preset: str | None, base: dict[str, Any]) -> None:
     """Read the input's first records, so that a bad input (missing, no radius, wrong
     format) fails at once with its reason, before any output folder is made."""
     from collections import Counter
 
-    from .readers import InputSpec, read_chunks
+    from .readers import read_chunks
 
     job = _job(job_dict(input_path, "check.avr", preset, HEADLIGHT, Setting.make("", ""), base))
-    i = job.inputs[0]
-    types = job.scene.line_types
-    chunks = read_chunks(InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None,
-                                   radius=i.radius), 1024, False, Counter())
+    chunks = read_chunks(job.input_specs()[0], 1024, False, Counter())
     try:
         next(iter(chunks), None)
     finally:
         close = getattr(chunks, "close", None)
         if close is not None:
             close()
-
-
-def tradeoff_command(args: argparse.Namespace) -> int:
-    """``avrcl tradeoff``: run the study, print where the outputs went and the recommendation."""
-    from .compare import require_analysis
-
-    require_analysis("tradeoff")
-    try:
-        w, h = (int(x) for x in args.size.lower().split("x"))
-    except ValueError:
-        raise SceneError(f"--size must be WxH, got {args.size!r}") from None
-    names = [c.strip() for c in args.cases.split(",") if c.strip()]
-    unknown = [c for c in names if c not in CASES]
-    if unknown or not names:
-        raise SceneError(f"--cases: unknown {unknown}; known: {sorted(CASES)}")
-    if args.grid == "none":
-        grid = []
-    elif args.grid == "default":
-        grid = default_grid()
-    elif args.grid == "tiny":
-        grid = tiny_grid()
-    else:
-        try:
-            grid = [Setting.from_dict(d) for d in json.loads(Path(args.grid).read_text())]
-        except (OSError, ValueError, KeyError, TypeError) as exc:
-            raise SceneError(f"--grid {args.grid}: {exc}") from exc
-    base: dict[str, Any] = {}
-    if args.resolution:
-        base["grid"] = {"resolution": args.resolution}
-    if args.radius is not None:
-        base["input"] = {"radius": args.radius}
-    _check_input(args.input, args.preset, base)
-    from .progress import say
-    fig4 = None
-    if args.figure4 is not None:
-        fig4 = figure4([args.input, *args.figure4], Path(args.output) / "figure4", preset=args.preset, width=w,
-                       height=h, supersample=args.supersample, base=base or None, workers=args.workers,
-                       device=getattr(args, "device", None), progress=say)
-    if not grid:
-        if fig4 is not None:
-            print(json.dumps(fig4, indent=1, default=_json_default) if args.json else f"figure 4: {fig4['plot']}")
-        return 0
-    result = run_study(args.input, args.output, preset=args.preset, cases=[CASES[c] for c in names], grid=grid,
-                       width=w, height=h, supersample=args.supersample, base=base or None, workers=args.workers,
-                       device=getattr(args, "device", None), error=args.error, slack=args.slack,
-                       keep_stores=args.keep_stores, progress=say)
-    if args.json:
-        print(json.dumps(result.to_dict(), indent=1, default=_json_default))
-    else:
-        for k, v in result.outputs.items():
-            print(f"{k}: {v}")
-        print(f"recommended: {result.recommended}  ({result.seconds:.0f} s)")
-    return 0

@@ -201,10 +201,10 @@ def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
     from avrcl import info
     from avrcl.cli import main
 
-    def interrupted(args):
+    def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(info, "info_command", interrupted)
+    monkeypatch.setattr(info, "info_summary", interrupted)
     assert main(["info", "nowhere.avr"]) == 130
     assert capsys.readouterr().err == "avrcl info: interrupted\n"
 

@@ -10,15 +10,14 @@ import numpy as np
 import pytest
 
 from avrcl.camera import Camera
+from avrcl.cli.analysis import compare_command, configure_compare
 from avrcl.compare import (
     ImageMismatchError,
     background_of,
     blur,
-    compare_command,
     compare_files,
     compare_images,
     composite,
-    configure_compare,
     difference_image,
     metrics,
     voxel_footprint_px,

@@ -10,14 +10,13 @@ import numpy as np
 import pytest
 
 from avrcl.camera import Camera
+from avrcl.cli.analysis import configure_reference, reference_command
 from avrcl.reference import (
     TubeRenderer,
-    configure_reference,
     cylinder_hit_numpy,
     default_camera,
     footprints,
     phong_numpy,
-    reference_command,
     render_tubes_numpy,
 )
 from avrcl.scene import Light, Material, Scene

@@ -572,7 +572,7 @@ def test_bad_image_paths(tmp_path):
 def _cli(argv):
     import argparse
 
-    from avrcl.render import configure_render, render_command
+    from avrcl.cli.render import configure_render, render_command
 
     p = argparse.ArgumentParser()
     p.add_argument("--device", default=None)

@@ -19,9 +19,9 @@ import numpy as np
 import pytest
 
 import avrcl.store as store_mod
+from avrcl.cli.preprocess import configure_info, info_command
 from avrcl.errors import StoreError
 from avrcl.grid import Grid
-from avrcl.info import configure_info, info_command
 from avrcl.store import (
     StoreWriter,
     block_path,

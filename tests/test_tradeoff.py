@@ -9,13 +9,13 @@ import json
 import numpy as np
 import pytest
 
+from avrcl.cli.analysis import configure_tradeoff
 from avrcl.jobfile import job_from_dict
 from avrcl.tradeoff import (
     HEADLIGHT,
     WORLD,
     Row,
     Setting,
-    configure_tradeoff,
     default_grid,
     effective_key,
     job_dict,

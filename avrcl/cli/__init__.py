@@ -1,0 +1,132 @@
+"""The ``avrcl`` command line: one registry of sub-commands, thin wrappers over the stages.
+
+Each command group is one module of this package and lists its commands in
+``COMMANDS`` (:class:`Command`): :mod:`.preprocess` (devices, info, generate,
+preprocess), :mod:`.render` (render), :mod:`.service` (serve, submit, status, cancel,
+jobs), :mod:`.analysis` (reference, compare, tradeoff). The flags that several commands
+share are added by one function each in :mod:`.flags` (device, camera, job). The group
+modules import the stages only when a command runs or its flags are built, so that
+``avrcl --version`` needs no OpenCL runtime.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+
+from .. import __version__
+from .flags import DEVICE_HELP, add_device
+
+__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "Command", "build_parser", "commands", "main"]
+
+Handler = Callable[[argparse.Namespace], int]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One sub-command: its name and one-line help, the function adding its flags, the one
+    running it (returning the exit status); ``device``: it runs OpenCL, so it takes
+    ``--device`` after its name too and says when a first run compiles kernels."""
+
+    name: str
+    help: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Handler
+    device: bool = False
+
+
+#: The command groups, modules of this package, in the order ``avrcl --help`` lists them.
+GROUPS = ("preprocess", "render", "service", "analysis")
+
+
+def commands(groups: Iterable[str] = GROUPS) -> list[Command]:
+    """Every registered command, group by group."""
+    return [c for g in groups for c in importlib.import_module(f"{__name__}.{g}").COMMANDS]
+
+
+#: Exit status after stdout's reader went away (``avrcl info | head``): 128 + SIGPIPE,
+#: what the shell reports for a tool the signal ended.
+EXIT_BROKEN_PIPE = 141
+
+
+def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl") -> argparse.ArgumentParser:
+    """The parser of ``avrcl`` (or of ``registered`` commands only, under ``prog``)."""
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
+    )
+    parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
+    add_device(parser, top=True)
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for c in commands() if registered is None else registered:
+        p = sub.add_parser(c.name, help=c.help, description=c.help)
+        c.configure(p)
+        if c.device:
+            add_device(p)
+        p.set_defaults(handler=c.run, device_command=c.device)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None = None,
+         prog: str = "avrcl") -> int:
+    """The ``avrcl`` console script: the exit status (argparse's ``--help``, ``--version``
+    and usage errors raise SystemExit, as ever): 0 done, 1 failed (an
+    :class:`~avrcl.errors.AvrclError`, one line), 2 usage, 3 no OpenCL device, 130
+    interrupted, 141 stdout closed. ``registered`` and ``prog``: another program over
+    some of the commands (``python -m avrcl.service``)."""
+    try:
+        try:
+            return _main(argv, registered, prog)
+        finally:
+            sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+    except BrokenPipeError:
+        # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
+        # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
+        # the flush at exit does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+
+
+def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog: str) -> int:
+    from ..errors import AvrclError
+
+    parser = build_parser(registered, prog)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.WARNING - 10 * min(args.verbose, 2),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    if not getattr(args, "handler", None):
+        parser.print_help()
+        return 2
+    t0 = time.perf_counter()
+    try:
+        with _build_notice(args.device_command):
+            return int(args.handler(args) or 0)
+    except AvrclError as exc:
+        print(f"avrcl {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"avrcl {args.command}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        logging.getLogger(__name__).info("%s took %.2f s", args.command, time.perf_counter() - t0)
+
+
+def _build_notice(device_command: bool):
+    """Say when a device command compiles kernels (:data:`avrcl.progress.NOTICE`)."""
+    from contextlib import nullcontext
+
+    if not device_command:
+        return nullcontext()
+    from ..progress import NOTICE
+
+    return NOTICE.listening()
