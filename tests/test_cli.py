@@ -197,6 +197,34 @@ def test_device_defaults_to_none_and_the_global_value_stands():
     assert build_parser().parse_args(["--device", "1", "info", "s.avr"]).device == "1"
 
 
+def test_one_registry_one_module_per_group():
+    """Every command is registered once, by its group's ``COMMANDS``, in ``avrcl --help``'s order;
+    ``python -m avrcl.service`` parses the service group of the same registry."""
+    from avrcl.cli import GROUPS, build_parser, commands
+
+    names = [c.name for c in commands()]
+    assert len(names) == len(set(names))
+    listed = [line.split()[0] for line in build_parser().format_help().splitlines()
+              if line.startswith("    ") and not line.startswith("     ")]
+    assert listed == names
+    assert [c.name for c in commands(("service",))] == ["serve", "submit", "status", "cancel", "jobs"]
+    assert set(GROUPS) == {"preprocess", "render", "service", "analysis"}
+    device = {c.name for c in commands() if c.device}
+    assert device == {"devices", "preprocess", "render", "reference", "tradeoff"}
+
+
+def test_camera_flags_are_one_group():
+    """``render`` and ``reference`` take the same camera flags, read back as
+    :func:`avrcl.camera.camera_from_options`'s keywords."""
+    from avrcl.cli import build_parser
+    from avrcl.cli.flags import camera_options
+
+    flags = ["--size", "40x30", "--eye", "1,2,3", "--fov", "20", "--view-dir", "0,-1,0"]
+    r = camera_options(build_parser().parse_args(["render", "s.avr", "-o", "x.png", *flags]))
+    f = camera_options(build_parser().parse_args(["reference", "a.npy", "-o", "x.png", *flags]))
+    assert r == f and r["size"] == "40x30" and r["eye"] == (1.0, 2.0, 3.0) and r["target"] is None
+
+
 def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
     from avrcl import info
     from avrcl.cli import main

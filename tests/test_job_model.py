@@ -420,3 +420,22 @@ def test_the_models_defaults_are_the_scenes():
     assert {k: scene[k] for k in ("precision", "kernel_dtype", "specular_table_size")} == {
         "precision": Scene.precision, "kernel_dtype": Scene.kernel_dtype,
         "specular_table_size": Scene.specular_table_size}
+
+
+def test_one_loader_of_job_files_for_preprocess_and_reference(root: Path) -> None:
+    """``load_job`` reads a job file alone, or under the command line's inputs and settings;
+    ``ignore`` drops what a command does not read (``reference``: ``[sh]``, ``[resources]``,
+    ``levels``), so a bad value there does not stop it. ``input_specs`` types the inputs."""
+    from avrcl.readers import InputSpec
+
+    path = _write(root / "j.toml", _spec(sh__order=99, grid__levels=[8], resources__workers=0,
+                                         inputs=[{"path": "l.npy", "type": "b"}, {"path": "l.npy", "type": "a"}]))
+    with pytest.raises(JobError, match="sh.order"):
+        load_job(path)
+    job = load_job(path, settings={"resolution": 32}, ignore=("sh", "resources", "levels"))
+    assert job.grid.resolution == 32 and job.grid.levels == () and job.scene.line_types == ("b", "a")
+    assert job.input_specs() == [InputSpec(str(root / "l.npy"), line_type=0), InputSpec(str(root / "l.npy"), line_type=1)]
+    flags = load_job(None, inputs=[{"path": str(root / "l.npy"), "radius": 0.5}], settings={})
+    assert flags.input_specs() == [InputSpec(str(root / "l.npy"), radius=0.5)]  # the file's own type
+    with pytest.raises(SceneError, match="no inputs"):
+        load_job(None, inputs=None, settings={"resolution": 32})
