@@ -225,6 +225,37 @@ def test_camera_flags_are_one_group():
     assert r == f and r["size"] == "40x30" and r["eye"] == (1.0, 2.0, 3.0) and r["target"] is None
 
 
+@pytest.mark.parametrize("before, after", [
+    (["--size", "40x30", "--eye", "1,2,3"], ["render", "s.avr", "-o", "x.png"]),
+    (["--size", "40x30", "--eye", "1,2,3"], ["reference", "a.npy", "-o", "x.png"]),
+    (["--job", "j.toml", "--scene", "spirals", "--light", "headlight", "--skip-invalid"], ["preprocess", "a.npy"]),
+    (["--job", "j.toml", "--radius", "0.5"], ["reference", "a.npy", "-o", "x.png"]),
+])
+def test_camera_and_job_groups_before_or_after_the_sub_command(before, after):
+    """``avrcl --size 40x30 render ...`` is ``avrcl render ... --size 40x30``; after the name wins."""
+    from avrcl.cli import build_parser
+    from avrcl.cli.flags import merge_top_groups
+
+    parser = build_parser()
+    first, second = parser.parse_args(before + after), parser.parse_args(after + before)
+    merge_top_groups(parser, first)
+    merge_top_groups(parser, second)
+    assert vars(first) == vars(second)
+    if "--size" in before:
+        later = parser.parse_args(before + after + ["--size", "8x8"])
+        merge_top_groups(parser, later)
+        assert later.size == "8x8" and later.eye == (1.0, 2.0, 3.0)
+
+
+def test_a_group_option_before_a_command_without_it_is_a_usage_error(capsys):
+    from avrcl.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--size", "40x30", "info", "s.avr"])
+    assert e.value.code == 2
+    assert "--size before the command: avrcl info takes no camera options" in capsys.readouterr().err
+
+
 def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
     from avrcl import info
     from avrcl.cli import main

@@ -46,3 +46,8 @@ def test_wheel_runs_a_kernel_outside_the_tree(tmp_path):
     r = subprocess.run([str(py), "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[1.0, 4.0, 7.0, 10.0, 13.0]"
+    # The console script of the wheel: the one CLI registry, every command group installed.
+    r = subprocess.run([str(env_dir / "bin" / "avrcl"), "--help"], cwd=tmp_path, env=env, capture_output=True,
+                       text=True)
+    assert r.returncode == 0, r.stderr
+    assert all(name in r.stdout for name in ("preprocess", "render", "serve", "reference", "tradeoff")), r.stdout

@@ -21,7 +21,7 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 
 from .. import __version__
-from .flags import DEVICE_HELP, add_device
+from .flags import DEVICE_HELP, add_device, add_top_groups, merge_top_groups
 
 __all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "Command", "build_parser", "commands", "main"]
 
@@ -60,10 +60,14 @@ def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
+        epilog="The job options (--job, --scene, --light, --radius, --skip-invalid) and the camera options "
+               "(--size, --projection, --eye, --target, --up, --view-dir, --fov, --ortho-height) of the "
+               "commands that take them may come before the command's name too.",
     )
     parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
     add_device(parser, top=True)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
+    add_top_groups(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for c in commands() if registered is None else registered:
         p = sub.add_parser(c.name, help=c.help, description=c.help)
@@ -100,6 +104,7 @@ def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog
 
     parser = build_parser(registered, prog)
     args = parser.parse_args(argv)
+    merge_top_groups(parser, args)
     logging.basicConfig(
         level=logging.WARNING - 10 * min(args.verbose, 2),
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -1,7 +1,13 @@
 """The flag groups that several commands share, one function each to add them and one to
 read them back: the device (:func:`add_device`, :func:`runtime_from`), the camera
 (:func:`add_camera`, :func:`camera_options`), the job's inputs and scene
-(:func:`add_job`, :func:`job_from`), output and ``--force``.
+(:func:`add_job`, :func:`job_from`), and ``--json``, ``--timings``.
+
+Every group works before or after the command's name: ``avrcl --size 64x64 render S -o
+X`` is ``avrcl render S -o X --size 64x64``. ``--device`` is an option of the top parser
+too (for every command, as ever); the camera and job options are added to it hidden
+(:func:`add_top_groups`) under a prefixed name and moved onto the command's own by
+:func:`merge_top_groups`, which refuses them before a command that does not take them.
 
 Cheap to import: argparse only; what a flag's value becomes is built where it is used.
 """
@@ -18,6 +24,32 @@ if TYPE_CHECKING:
 
 DEVICE_HELP = ("OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: $AVRCL_DEVICE, else the "
                "newest PoCL CPU device)")
+
+
+#: The prefix of a group option's name on the top parser.
+TOP = "top_"
+#: Each group option on the top parser: its prefixed name -> (group, ``--flag``).
+TOP_OPTIONS: dict[str, tuple[str, str]] = {}
+
+
+def _adder(p: argparse.ArgumentParser, group: str, top: bool) -> Any:
+    """``p.add_argument`` for a group's options: on a command's parser, as given (and the
+    group recorded in the ``flag_groups`` default); on the top parser (``top``), options
+    only, hidden, default None, their destination prefixed with :data:`TOP`."""
+    if not top:
+        p.set_defaults(flag_groups=(*(p.get_default("flag_groups") or ()), group))
+        return p.add_argument
+
+    def add(*names: str, **kw: Any) -> None:
+        if not names[0].startswith("-"):
+            return  # a positional comes after the command's name
+        flag = next(n for n in names if n.startswith("--"))
+        dest = TOP + (kw.get("dest") or flag[2:].replace("-", "_"))
+        TOP_OPTIONS[dest] = (group, flag)
+        kw.update(dest=dest, default=None, help=argparse.SUPPRESS)
+        p.add_argument(*names, **kw)
+
+    return add
 
 
 # ------------------------------------------------------------------------------------
@@ -67,19 +99,20 @@ def runtime_from(args: argparse.Namespace) -> Runtime:
 # camera
 
 
-def add_camera(p: argparse.ArgumentParser, centre: str) -> None:
+def add_camera(p: argparse.ArgumentParser, centre: str = "", *, top: bool = False) -> None:
     """The camera flags of ``avrcl render`` and ``avrcl reference``
     (:func:`avrcl.camera.camera_from_options`); ``centre``: what the default framing
-    looks at, in words."""
-    p.add_argument("--size", default=None, help="image size WxH in pixels (default 512x512)")
-    p.add_argument("--projection", choices=("perspective", "orthographic"), default=None)
-    p.add_argument("--eye", type=numbers((3,), "--eye"), help="eye position x,y,z (world)")
-    p.add_argument("--target", type=numbers((3,), "--target"), help=f"look-at point (default: {centre})")
-    p.add_argument("--up", type=numbers((3,), "--up"), help="up vector (default 0,0,1)")
-    p.add_argument("--view-dir", type=numbers((3,), "--view-dir"),
-                   help=f"from the {centre} towards the eye, for the default framing")
-    p.add_argument("--fov", type=float, default=None, help="vertical field of view, degrees (perspective)")
-    p.add_argument("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
+    looks at, in words; ``top``: on the top parser (see :func:`_adder`)."""
+    add = _adder(p, "camera", top)
+    add("--size", default=None, help="image size WxH in pixels (default 512x512)")
+    add("--projection", choices=("perspective", "orthographic"), default=None)
+    add("--eye", type=numbers((3,), "--eye"), help="eye position x,y,z (world)")
+    add("--target", type=numbers((3,), "--target"), help=f"look-at point (default: {centre})")
+    add("--up", type=numbers((3,), "--up"), help="up vector (default 0,0,1)")
+    add("--view-dir", type=numbers((3,), "--view-dir"),
+        help=f"from the {centre} towards the eye, for the default framing")
+    add("--fov", type=float, default=None, help="vertical field of view, degrees (perspective)")
+    add("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
 
 
 #: The keywords of :func:`avrcl.camera.camera_from_options` that :func:`add_camera` adds.
@@ -95,18 +128,20 @@ def camera_options(args: argparse.Namespace) -> dict[str, Any]:
 # job: inputs and scene
 
 
-def add_job(p: argparse.ArgumentParser) -> None:
+def add_job(p: argparse.ArgumentParser, *, top: bool = False) -> None:
     """The inputs and scene of a job, as a job file or flags (``avrcl preprocess``,
-    ``avrcl reference``); :func:`job_from` reads them back."""
-    p.add_argument("inputs", nargs="*", help="line files (.npy, .npz polylines, .tck, .trk, .vtp/.vtk); "
-                                             "one line type each, or TYPE=PATH")
-    p.add_argument("--job", help="TOML job file; flags override its values")
-    p.add_argument("--scene", dest="preset", help="scene preset for materials and lights "
-                                                  "(spirals, dark-current, streamlines)")
-    p.add_argument("--light", action="append", help="headlight | sun:X,Y,Z[:R,G,B] | eye:X,Y,Z[:R,G,B] | "
-                                                    "ambient:R,G,B (repeat for several)")
-    p.add_argument("--radius", type=float, help="line radius for formats without one (tck, trk)")
-    p.add_argument("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
+    ``avrcl reference``); :func:`job_from` reads them back. ``top``: on the top parser
+    (see :func:`_adder`)."""
+    add = _adder(p, "job", top)
+    add("inputs", nargs="*", help="line files (.npy, .npz polylines, .tck, .trk, .vtp/.vtk); "
+                                  "one line type each, or TYPE=PATH")
+    add("--job", help="TOML job file; flags override its values")
+    add("--scene", dest="preset", help="scene preset for materials and lights "
+                                       "(spirals, dark-current, streamlines)")
+    add("--light", action="append", help="headlight | sun:X,Y,Z[:R,G,B] | eye:X,Y,Z[:R,G,B] | "
+                                         "ambient:R,G,B (repeat for several)")
+    add("--radius", type=float, help="line radius for formats without one (tck, trk)")
+    add("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
 
 
 def job_from(args: argparse.Namespace, settings: Mapping[str, Any], ignore: Sequence[str] = ()) -> JobSpec:
@@ -132,6 +167,43 @@ def job_from(args: argparse.Namespace, settings: Mapping[str, Any], ignore: Sequ
     if args.skip_invalid:
         given["skip_invalid"] = True
     return load_job(args.job, inputs=inputs, settings=given, ignore=ignore)
+
+
+# ------------------------------------------------------------------------------------
+# before or after the command
+
+
+#: The groups that may come before the command's name, by name.
+TOP_GROUPS = {"camera": add_camera, "job": add_job}
+
+
+def add_top_groups(p: argparse.ArgumentParser) -> None:
+    """The camera and job options on the top parser, hidden (:func:`_adder`)."""
+    for add in TOP_GROUPS.values():
+        add(p, top=True)
+
+
+def merge_top_groups(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """Move the group options given before the command's name onto the command's own (the
+    value after the name wins); a usage error (exit 2) for a command that does not take
+    that group."""
+    taken = getattr(args, "flag_groups", None) or ()
+    for key in [k for k in vars(args) if k.startswith(TOP)]:
+        value = getattr(args, key)
+        delattr(args, key)
+        if value is None:
+            continue
+        group, flag = TOP_OPTIONS[key]
+        if args.command is None:
+            continue  # no command: the help is printed
+        if group not in taken:
+            parser.error(f"{flag} before the command: avrcl {args.command} takes no {group} options")
+        dest = key[len(TOP):]
+        now = getattr(args, dest, None)
+        if now is None or now is False:  # not given after the command's name
+            setattr(args, dest, value)
+    if hasattr(args, "flag_groups"):
+        del args.flag_groups
 
 
 # ------------------------------------------------------------------------------------
