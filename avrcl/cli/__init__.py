@@ -60,21 +60,24 @@ def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl
     parser = argparse.ArgumentParser(
         prog=prog,
         description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
-        epilog="The job options (--job, --scene, --light, --radius, --skip-invalid) and the camera options "
-               "(--size, --projection, --eye, --target, --up, --view-dir, --fov, --ortho-height) of the "
-               "commands that take them may come before the command's name too.",
     )
     parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
     add_device(parser, top=True)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     add_top_groups(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    grouped = False
     for c in commands() if registered is None else registered:
         p = sub.add_parser(c.name, help=c.help, description=c.help)
         c.configure(p)
         if c.device:
             add_device(p)
         p.set_defaults(handler=c.run, device_command=c.device)
+        grouped = grouped or bool(p.get_default("flag_groups"))
+    if grouped:
+        parser.epilog = ("The job options (--job, --scene, --light, --radius, --skip-invalid) and the camera options "
+                         "(--size, --projection, --eye, --target, --up, --view-dir, --fov, --ortho-height) of the "
+                         "commands that take them may come before the command's name too.")
     return parser
 
 
