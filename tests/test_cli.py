@@ -197,14 +197,73 @@ def test_device_defaults_to_none_and_the_global_value_stands():
     assert build_parser().parse_args(["--device", "1", "info", "s.avr"]).device == "1"
 
 
+def test_one_registry_one_module_per_group():
+    """Every command is registered once, by its group's ``COMMANDS``, in ``avrcl --help``'s order;
+    ``python -m avrcl.service`` parses the service group of the same registry."""
+    from avrcl.cli import GROUPS, build_parser, commands
+
+    names = [c.name for c in commands()]
+    assert len(names) == len(set(names))
+    listed = [line.split()[0] for line in build_parser().format_help().splitlines()
+              if line.startswith("    ") and not line.startswith("     ")]
+    assert listed == names
+    assert [c.name for c in commands(("service",))] == ["serve", "submit", "status", "cancel", "jobs"]
+    assert set(GROUPS) == {"preprocess", "render", "service", "analysis"}
+    device = {c.name for c in commands() if c.device}
+    assert device == {"devices", "preprocess", "render", "reference", "tradeoff"}
+
+
+def test_camera_flags_are_one_group():
+    """``render`` and ``reference`` take the same camera flags, read back as
+    :func:`avrcl.camera.camera_from_options`'s keywords."""
+    from avrcl.cli import build_parser
+    from avrcl.cli.flags import camera_options
+
+    flags = ["--size", "40x30", "--eye", "1,2,3", "--fov", "20", "--view-dir", "0,-1,0"]
+    r = camera_options(build_parser().parse_args(["render", "s.avr", "-o", "x.png", *flags]))
+    f = camera_options(build_parser().parse_args(["reference", "a.npy", "-o", "x.png", *flags]))
+    assert r == f and r["size"] == "40x30" and r["eye"] == (1.0, 2.0, 3.0) and r["target"] is None
+
+
+@pytest.mark.parametrize("before, after", [
+    (["--size", "40x30", "--eye", "1,2,3"], ["render", "s.avr", "-o", "x.png"]),
+    (["--size", "40x30", "--eye", "1,2,3"], ["reference", "a.npy", "-o", "x.png"]),
+    (["--job", "j.toml", "--scene", "spirals", "--light", "headlight", "--skip-invalid"], ["preprocess", "a.npy"]),
+    (["--job", "j.toml", "--radius", "0.5"], ["reference", "a.npy", "-o", "x.png"]),
+])
+def test_camera_and_job_groups_before_or_after_the_sub_command(before, after):
+    """``avrcl --size 40x30 render ...`` is ``avrcl render ... --size 40x30``; after the name wins."""
+    from avrcl.cli import build_parser
+    from avrcl.cli.flags import merge_top_groups
+
+    parser = build_parser()
+    first, second = parser.parse_args(before + after), parser.parse_args(after + before)
+    merge_top_groups(parser, first)
+    merge_top_groups(parser, second)
+    assert vars(first) == vars(second)
+    if "--size" in before:
+        later = parser.parse_args(before + after + ["--size", "8x8"])
+        merge_top_groups(parser, later)
+        assert later.size == "8x8" and later.eye == (1.0, 2.0, 3.0)
+
+
+def test_a_group_option_before_a_command_without_it_is_a_usage_error(capsys):
+    from avrcl.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(["--size", "40x30", "info", "s.avr"])
+    assert e.value.code == 2
+    assert "--size before the command: avrcl info takes no camera options" in capsys.readouterr().err
+
+
 def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
     from avrcl import info
     from avrcl.cli import main
 
-    def interrupted(args):
+    def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(info, "info_command", interrupted)
+    monkeypatch.setattr(info, "info_summary", interrupted)
     assert main(["info", "nowhere.avr"]) == 130
     assert capsys.readouterr().err == "avrcl info: interrupted\n"
 
