@@ -318,7 +318,7 @@ def test_interrupted_before_rename_leaves_block_absent(tmp_path, rng, monkeypatc
     def interrupted(src, dst, **dir_fds):
         raise KeyboardInterrupt  # the process is stopped between fsync and rename
 
-    monkeypatch.setattr(store_mod.os, "replace", interrupted)
+    monkeypatch.setattr(os, "replace", interrupted)
     with pytest.raises(KeyboardInterrupt):
         write_block(w.path, 0, 0, (0, 0, 0), vox, off, lm, val)
     monkeypatch.undo()
@@ -342,7 +342,7 @@ real_write = os.write
 def write_half_then_die(fd, data):
     real_write(fd, bytes(data[: len(data) // 2]))
     os.kill(os.getpid(), signal.SIGKILL)  # the node dies half way through the write
-avrcl.store.os.write = write_half_then_die
+os.write = write_half_then_die
 write_block(root, 0, 0, (1, 0, 0) if sys.argv[3] == "rewrite" else (2, 0, 0), *args)
 """
 
@@ -626,8 +626,6 @@ def test_manifest_is_readable_json(tmp_path, rng):
 
 
 def test_non_durable_writes_are_synced_by_the_commit_before_the_manifest(tmp_path, rng, monkeypatch):
-    import avrcl.store as st
-
     w = _make(tmp_path)
     events: list[tuple[str, str]] = []
     real_fsync, real_open = os.fsync, os.open
@@ -641,8 +639,8 @@ def test_non_durable_writes_are_synced_by_the_commit_before_the_manifest(tmp_pat
             events.append(("manifest", os.fspath(path)))
         return real_open(path, *args, **kwargs)
 
-    monkeypatch.setattr(st.os, "fsync", fsync)
-    monkeypatch.setattr(st.os, "open", open_)
+    monkeypatch.setattr(os, "fsync", fsync)
+    monkeypatch.setattr(os, "open", open_)
     vox, dense, mask = _random_block(rng, 40, 3, 25)
     off, lm, val = pack_coefficients(vox, dense, mask)
     recs = [write_block(w.path, 0, t, (0, 0, 0), vox, off, lm, val, "float32", nch=3, durable=False) for t in (0, 1)]
