@@ -478,7 +478,7 @@ def render(store: Store | str | os.PathLike[str], *, size: tuple[int, int] | str
     numpy.ndarray
         ``(height, width, 4)`` float32: linear RGB with premultiplied alpha,
         composited over ``background``, row 0 at the top: the pixels ``avrcl render``
-        writes to OpenEXR. ``avrcl.imageio.to_srgb8(image)`` gives the 8-bit sRGB
+        writes to OpenEXR. ``avrcl.io.imageio.to_srgb8(image)`` gives the 8-bit sRGB
         pixels of its PNG.
 
     Raises

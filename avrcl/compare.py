@@ -2,7 +2,7 @@
 
 What is compared
 ----------------
-Images are linear, premultiplied RGBA float (:mod:`avrcl.imageio`). Each is composited
+Images are linear, premultiplied RGBA float (:mod:`avrcl.io.imageio`). Each is composited
 over the *same* opaque background, ``rgb + (1 - alpha) * background`` (black unless told,
 or the background recorded in the first image's metadata), and the composited linear RGB
 is clipped to the displayable range [0, 1]. All metrics are computed on that (height,
@@ -218,7 +218,7 @@ def write_difference(path: str | os.PathLike[str], a: np.ndarray, b: np.ndarray,
                      background: tuple[float, float, float] = (0.0, 0.0, 0.0), scale: float | None = None,
                      metadata: dict[str, Any] | None = None) -> float:
     """Write :func:`difference_image` as a PNG; returns the scale used."""
-    from .imageio import write_png
+    from .io.imageio import write_png
 
     if Path(path).suffix.lower() != ".png":
         raise ImageMismatchError(f"{path}: the difference image is written as PNG; name it .png")
@@ -238,7 +238,7 @@ def compare_files(path_a: str | os.PathLike[str], path_b: str | os.PathLike[str]
     ``footprint_px``: blur sigma; default the voxel footprint from A's metadata, else
     B's (the AVR image is the one that has it); None there too: no blurred metrics.
     """
-    from .imageio import read_image
+    from .io.imageio import read_image
 
     a, meta_a = read_image(path_a)
     b, meta_b = read_image(path_b)

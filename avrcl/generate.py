@@ -31,8 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .durable import replacing
 from .errors import SceneError
+from .io.durable import replacing
 from .scene import Light, Material, Scene
 from .segments import SEGMENT_DTYPE
 

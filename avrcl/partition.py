@@ -44,17 +44,18 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from . import checksums
-
 # Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from .bin_kernel import BinKernel
-from .durable import TEMPORARY_RE, fsync_dir, write_atomic
 from .errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from .grid import BlockKey, Grid, float32_bounds, float32_margin
 from .hostmem import PAGE, huge_empty
+from .io import checksums
+from .io.durable import TEMPORARY_RE, fsync_dir, write_atomic
+from .io.inputs import Chunk, InputSpec, Tap
+from .io.readers import TAPPED_KINDS, read_ahead, read_chunks
+from .io.validate import valid_mask, validate_cols
 from .ocl import get_runtime
 from .paths import pid_alive
-from .readers import TAPPED_KINDS, Chunk, InputSpec, Tap, read_ahead, read_chunks, valid_mask, validate_cols
 from .segments import SEGMENT_DTYPE
 
 MANIFEST = "manifest.json"
@@ -338,7 +339,7 @@ class BlockInfo:
     segments: int  # records in the file
     counts_by_type: dict[int, int]
     nbytes: int
-    checksum: str  # "xxh3:" + 16 hex digits (see avrcl.checksums for older kinds)
+    checksum: str  # "xxh3:" + 16 hex digits (see avrcl.io.checksums for older kinds)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -373,7 +374,7 @@ class PartitionReport:
     not); ``segments_written``: those that passed validation (each once);
     ``copies_written``: records written over all blocks (>= segments_written, a
     segment crossing k blocks counts k times). ``skipped``: per reason (see
-    ``avrcl.readers.REASONS``), in segments, except ``truncated_lines`` (lines).
+    ``avrcl.io.inputs.REASONS``), in segments, except ``truncated_lines`` (lines).
     ``segments_read == segments_written + skipped`` of the record-level reasons.
     """
 
@@ -441,7 +442,7 @@ class PartitionManifest:
 
         Refuses blocks not in the manifest and files of the wrong size; with
         ``verify`` also checks the checksum (reads the whole file; any kind
-        :mod:`avrcl.checksums` reads).
+        :mod:`avrcl.io.checksums` reads).
         """
         info = self.block(key)
         path = self.root / info.file
@@ -1117,7 +1118,7 @@ def scan_bounds(
     taps: Sequence[Tap | None] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """World-frame bounding box of the valid segments' ends (first pass); ``taps``: per
-    input, None or what to feed the bytes read (see :func:`avrcl.readers.read_chunks`)."""
+    input, None or what to feed the bytes read (see :func:`avrcl.io.readers.read_chunks`)."""
     lo = np.full(3, np.inf)
     hi = np.full(3, -np.inf)
     buffers: list[np.ndarray] = []
@@ -1533,7 +1534,7 @@ def _partial_prefix(out: Path, kind: str = "partial") -> str:
 
 
 def _is_manifest_file(name: str) -> bool:
-    """The manifest, or a temporary of it (:func:`avrcl.durable.temporary_name`; an
+    """The manifest, or a temporary of it (:func:`avrcl.io.durable.temporary_name`; an
     older avrcl wrote it as ``manifest.json.tmp``)."""
     if name in (MANIFEST, MANIFEST + ".tmp"):
         return True

@@ -82,7 +82,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
 
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
-    from . import checksums
+    from .io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
@@ -101,7 +101,7 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
                      device: str | None = None) -> Any:
     from .errors import StoreError
-    from .readers import InputSpec
+    from .io.inputs import InputSpec
 
     out = partition_dir(job, level)
     if (out / "manifest.json").exists():

@@ -77,8 +77,10 @@ NEAR_FRACTION = 1e-6
 
 def load_segments(specs: Iterable[Any], skip_invalid: bool = False,
                   skipped: Counter[str] | None = None, chunk_segments: int | None = None) -> np.ndarray:
-    """All valid segments of the inputs (:class:`avrcl.readers.InputSpec`) as one array."""
-    from .readers import DEFAULT_CHUNK_SEGMENTS, read_chunks, validate_cols
+    """All valid segments of the inputs (:class:`avrcl.io.inputs.InputSpec`) as one array."""
+    from .io.inputs import DEFAULT_CHUNK_SEGMENTS
+    from .io.readers import read_chunks
+    from .io.validate import validate_cols
 
     parts = []
     counter = skipped if skipped is not None else Counter()
@@ -703,9 +705,9 @@ def camera_from_args(args: argparse.Namespace, segments: np.ndarray, like: dict[
 
 def reference_command(args: argparse.Namespace) -> int:
     """``avrcl reference``: the supersampled cylinder image of the inputs, with metadata."""
-    from .imageio import image_format, read_metadata, write_image
+    from .io.imageio import image_format, read_metadata, write_image
+    from .io.inputs import InputSpec
     from .ocl import get_runtime
-    from .readers import InputSpec
 
     image_format(args.output)  # fail on a bad extension before any work
     like = read_metadata(args.like) if args.like else None

@@ -48,7 +48,7 @@ def settings_from_options(like: str | Path | None = None, *, background: Sequenc
     :class:`~avrcl.render.RenderSettings` fields (``opacity_scale`` and
     ``opacity_curve`` its ``transfer``); None keeps the starting value.
     """
-    from .imageio import read_metadata
+    from .io.imageio import read_metadata
 
     base: dict[str, Any] = {}
     cam: dict[str, Any] | None = None
@@ -105,7 +105,7 @@ def render_view(store: Any, output: str | Path | None = None, *, like: str | Pat
     :func:`settings_from_options`) and :data:`CAMERA_OPTIONS` (see
     :func:`avrcl.camera.camera_from_options`).
     """
-    from .imageio import image_format, write_image
+    from .io.imageio import image_format, write_image
     from .ocl import get_runtime
     from .store import Store, incomplete_text, open_store
 

@@ -230,7 +230,7 @@ ReferenceFn = Callable[[ReferenceRequest], np.ndarray]
 
 def load_job_segments(job: Any) -> np.ndarray:
     """Every segment of a job's inputs, typed as ``avrcl preprocess`` types them."""
-    from .readers import InputSpec
+    from .io.inputs import InputSpec
     from .reference import load_segments
 
     types = job.scene.line_types
@@ -270,7 +270,7 @@ def reference_key(req: ReferenceRequest, case: LightCase, extra: str = "") -> st
 def cached_reference(cache_dir: Path, req: ReferenceRequest, case: LightCase, reference_fn: ReferenceFn,
                      label: str = "") -> tuple[np.ndarray, float, bool]:
     """The reference image from ``cache_dir`` or made now: (pixels, seconds, was_cached)."""
-    from .imageio import read_image, write_image
+    from .io.imageio import read_image, write_image
 
     cache_dir.mkdir(parents=True, exist_ok=True)
     path = cache_dir / (f"reference-{label or Path(req.input_path).stem}-{case.name}-{req.supersample}x-"
@@ -371,7 +371,7 @@ def run_point(input_path: str, work: Path, preset: str | None, case: LightCase, 
     ``blur_sigma``: pixels, for the blurred metrics; None: this point's own voxel footprint.
     """
     from .compare import compare_images
-    from .imageio import write_image
+    from .io.imageio import write_image
     from .ocl import get_runtime
     from .pipeline import resolve_method, run_job
     from .render import Renderer, RenderSettings
@@ -588,7 +588,7 @@ def side_by_side(path: Path, panels: Sequence[tuple[str, np.ndarray]], backgroun
     import matplotlib.pyplot as plt
 
     from .compare import composite
-    from .imageio import srgb_encode
+    from .io.imageio import srgb_encode
 
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.5), squeeze=False)
     for ax, (title, px) in zip(axes[0], panels, strict=True):
@@ -648,7 +648,7 @@ def run_study(input_path: str, out_dir: str | os.PathLike[str], *, preset: str |
     references: dict[str, dict[str, Any]] = {}
     pixels: dict[tuple[str, str], np.ndarray] = {}
     ref_pixels: dict[str, np.ndarray] = {}
-    from .imageio import write_image
+    from .io.imageio import write_image
     from .render import RenderSettings
 
     bg = RenderSettings().background
@@ -705,7 +705,7 @@ def run_study(input_path: str, out_dir: str | os.PathLike[str], *, preset: str |
 def reanalyse(out_dir: str | os.PathLike[str], error: str = "rmse_blur", slack: float = 0.05,
               resolution: int | None = 256) -> StudyResult:
     """Fronts, recommendation and outputs again from a finished study's ``tradeoff.json`` and images."""
-    from .imageio import read_image
+    from .io.imageio import read_image
 
     out = Path(out_dir)
     d = json.loads((out / "tradeoff.json").read_text())
@@ -902,7 +902,7 @@ def _figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], c
     import matplotlib.pyplot as plt
 
     from .compare import composite
-    from .imageio import srgb_encode
+    from .io.imageio import srgb_encode
 
     if not panels:
         return
@@ -961,7 +961,8 @@ def _check_input(input_path: str, preset: str | None, base: dict[str, Any]) -> N
     format) fails at once with its reason, before any output folder is made."""
     from collections import Counter
 
-    from .readers import InputSpec, read_chunks
+    from .io.inputs import InputSpec
+    from .io.readers import read_chunks
 
     job = _job(job_dict(input_path, "check.avr", preset, HEADLIGHT, Setting.make("", ""), base))
     i = job.inputs[0]

@@ -1,7 +1,7 @@
 """Coverage-guided fuzzing (atheris/libFuzzer) of the native readers, for a bounded time.
 
-Targets: ``npy`` (native segment files, :func:`avrcl.readers.read_npy_segments`) and
-``npz`` (native polylines, :func:`avrcl.readers.read_npz_polylines`), each read through
+Targets: ``npy`` (native segment files, :func:`avrcl.io.npy.read_npy_segments`) and
+``npz`` (native polylines, :func:`avrcl.io.polylines.read_npz_polylines`), each read through
 :func:`read_chunks` and :func:`validate`, strict or ``skip_invalid`` (the input's first
 byte chooses). The oracle is the one of tests/test_fuzz_readers.py: an input loads or
 raises :class:`~avrcl.errors.InputError` naming the file; anything else is a finding,
@@ -52,7 +52,7 @@ def _seeds(corpus: Path, target: str) -> None:
     """Small valid files of every flavour the reader accepts, plus one of each refusal."""
     import numpy as np
 
-    from avrcl.readers import write_npz_polylines
+    from avrcl.io.polylines import write_npz_polylines
     from avrcl.segments import make_segments
 
     rng = np.random.default_rng(1)
@@ -101,8 +101,10 @@ def child(target: str, seconds: int, per_input_timeout: int, alloc_every: int, f
     import atheris
 
     with atheris.instrument_imports(include=["avrcl"]):
-        from avrcl import readers
         from avrcl.errors import InputError
+        from avrcl.io.inputs import InputSpec
+        from avrcl.io.readers import read_chunks
+        from avrcl.io.validate import validate
     import collections
     import tracemalloc
     import warnings
@@ -139,8 +141,8 @@ def child(target: str, seconds: int, per_input_timeout: int, alloc_every: int, f
             skipped: collections.Counter[str] = collections.Counter()
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                for c in readers.read_chunks(readers.InputSpec(path), 64, skip, skipped):
-                    readers.validate(c, path, skip_invalid=skip, skipped=skipped)
+                for c in read_chunks(InputSpec(path), 64, skip, skipped):
+                    validate(c, path, skip_invalid=skip, skipped=skipped)
             counter["loaded"] += 1
         except InputError as exc:
             counter["refused"] += 1

@@ -327,7 +327,7 @@ class _Previewer:
             # (CPython 3.11's AST counter, avrcl.astlock).
             with AST_LOCK:
                 try:
-                    from avrcl.imageio import write_png
+                    from avrcl.io.imageio import write_png
                     from avrcl.render import Renderer, RenderSettings
                     from avrcl.store import open_store
                 except ImportError as exc:

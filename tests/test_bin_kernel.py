@@ -26,8 +26,9 @@ from avrcl.bin_kernel import BinKernel, block_thresholds
 from avrcl.errors import InputError, OpenCLUnavailable
 from avrcl.grid import Grid
 from avrcl.hostmem import aligned_empty
+from avrcl.io.inputs import Chunk
+from avrcl.io.validate import valid_mask
 from avrcl.partition import assign_blocks_exact, partition
-from avrcl.readers import Chunk, valid_mask
 from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 

@@ -232,7 +232,7 @@ def test_compare_and_tradeoff_without_the_analysis_extra(tmp_path):
     import numpy as np
 
     from avrcl.generate import generate
-    from avrcl.imageio import write_png
+    from avrcl.io.imageio import write_png
 
     a = tmp_path / "a.png"
     write_png(a, np.zeros((4, 4, 4), np.float32))

@@ -23,7 +23,7 @@ from avrcl.compare import (
     metrics,
     voxel_footprint_px,
 )
-from avrcl.imageio import read_png, write_image
+from avrcl.io.imageio import read_png, write_image
 
 
 def _opaque(rgb: np.ndarray) -> np.ndarray:

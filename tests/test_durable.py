@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from avrcl import durable
-from avrcl.durable import TEMPORARY_RE, fsync_dir, replacing, temporary_name, write_atomic
+from avrcl.io import durable
+from avrcl.io.durable import TEMPORARY_RE, fsync_dir, replacing, temporary_name, write_atomic
 
 
 def _hidden(folder: Path) -> list[str]:

@@ -40,7 +40,10 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from avrcl.errors import InputError
-from avrcl.readers import InputSpec, read_chunks, validate, write_npz_polylines
+from avrcl.io.inputs import InputSpec
+from avrcl.io.polylines import write_npz_polylines
+from avrcl.io.readers import read_chunks
+from avrcl.io.validate import validate
 from avrcl.segments import SEGMENT_DTYPE
 
 FUZZ = settings(

@@ -10,7 +10,9 @@ import pytest
 
 from avrcl.errors import SceneError
 from avrcl.generate import BOUNDS, SCENES, generate, iter_segments, radius_for, suggested_scene
-from avrcl.readers import InputSpec, read_chunks, validate
+from avrcl.io.inputs import InputSpec
+from avrcl.io.readers import read_chunks
+from avrcl.io.validate import validate
 from avrcl.segments import SEGMENT_DTYPE
 
 

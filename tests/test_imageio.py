@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image, PngImagePlugin
 
-from avrcl.imageio import ImageFormatError, read_image, read_png, write_image, write_png
+from avrcl.io.imageio import ImageFormatError, read_image, read_png, write_image, write_png
 
 
 @pytest.fixture

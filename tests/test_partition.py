@@ -17,8 +17,8 @@ import pytest
 
 from avrcl.errors import InputError, StoreError
 from avrcl.grid import Grid
+from avrcl.io.inputs import NON_FINITE, OUT_OF_BOUNDS, ZERO_LENGTH, InputSpec
 from avrcl.partition import assign_blocks, open_partition, partition
-from avrcl.readers import NON_FINITE, OUT_OF_BOUNDS, ZERO_LENGTH, InputSpec
 from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 
@@ -191,8 +191,9 @@ def test_input_checksums_whichever_pass_reads_first(tmp_path: Path, bounds_pass:
     # .npy inputs are hashed from the chunks their first pass reads (the bounds pass
     # when there is one); other formats by a read of their own. Each digest is the
     # file's, and skipped records read ahead on a thread are counted once.
-    from avrcl import checksums
-    from avrcl.readers import TRUNCATED, write_npz_polylines
+    from avrcl.io import checksums
+    from avrcl.io.inputs import TRUNCATED
+    from avrcl.io.polylines import write_npz_polylines
 
     rng = np.random.default_rng(16)
     a, _ = _write_inputs(tmp_path, rng, 3001, "a.npy")
@@ -267,7 +268,7 @@ _MEMORY_SCRIPT = textwrap.dedent(
     import json, os, sys
     import numpy as np
     from avrcl.partition import partition
-    from avrcl.readers import InputSpec
+    from avrcl.io.inputs import InputSpec
 
     src, out, cap, binning = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4]
     if binning == "device":
@@ -403,7 +404,7 @@ def test_large_line_type_numbers_are_counted(tmp_path: Path) -> None:
 def test_checksum_kinds_round_trip_and_unknown_kinds_never_match(tmp_path: Path) -> None:
     import hashlib
 
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     f = tmp_path / "x.bin"
     # 3 MiB and a bit: several of the streamed reader's 1 MiB buffers and a short tail
@@ -421,7 +422,7 @@ def test_checksum_kinds_round_trip_and_unknown_kinds_never_match(tmp_path: Path)
 
 
 def _hash_of(kind: str, data: bytes):  # type: ignore[no-untyped-def]
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     h = checksums.new(kind)
     h.update(data)

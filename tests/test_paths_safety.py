@@ -416,7 +416,7 @@ def test_partials_of_a_killed_partition_are_removed_at_the_next_run(tmp_path):
     stale = d / f".w.partial-{host}-{pid}-abc123"
     (stale / "blocks").mkdir(parents=True)
     (stale / "blocks" / "b_0000_0000_0000.seg").write_bytes(b"\0" * 32)
-    # killed while writing its manifest: the temporary (avrcl.durable's name, or the
+    # killed while writing its manifest: the temporary (avrcl.io.durable's name, or the
     # fixed name an older avrcl used) goes with the folder
     (stale / f".manifest.json.tmp-{host}-{pid}-0123abcd").write_bytes(b"{")
     (stale / "manifest.json.tmp").write_bytes(b"{")

@@ -261,7 +261,7 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     import os
     from types import SimpleNamespace
 
-    from avrcl import checksums
+    from avrcl.io import checksums
     from avrcl.pipeline import inputs_unchanged
 
     f = tmp_path / "in.npy"

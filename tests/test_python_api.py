@@ -210,7 +210,7 @@ def test_every_job_table_key_is_a_keyword_of_its_table():
 
 @pytest.mark.opencl
 def test_render_makes_the_pixels_avrcl_render_writes(tmp_path, capsys):
-    from avrcl.imageio import read_png, to_srgb8
+    from avrcl.io.imageio import read_png, to_srgb8
 
     report = avrcl.preprocess({"helix": _helix(1500)}, tmp_path / "h.avr", resolution=24, order=4, workers=1)
     flags = ["--size", "40x30", "--view-dir", "1,0.2,0.3", "--type", "helix:scale=0.5,tint=1:0.5:0.2",

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from avrcl.errors import InputError
-from avrcl.readers import (
+from avrcl.io.inputs import (
     BAD_RADIUS,
     BAD_TYPE,
     NON_FINITE,
@@ -21,11 +21,10 @@ from avrcl.readers import (
     ZERO_LENGTH,
     Chunk,
     InputSpec,
-    read_ahead,
-    read_chunks,
-    validate,
-    write_npz_polylines,
 )
+from avrcl.io.polylines import write_npz_polylines
+from avrcl.io.readers import read_ahead, read_chunks
+from avrcl.io.validate import validate
 from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 
@@ -168,7 +167,7 @@ def _tapped(path: Path, chunk: int, skip: bool = False, spec: InputSpec | None =
     """Chunks read with a StreamedChecksum fed, and its result."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     with ThreadPoolExecutor(1) as pool:
         tap = checksums.StreamedChecksum(str(path), checksums.INPUT_KIND, pool)
@@ -179,7 +178,7 @@ def _tapped(path: Path, chunk: int, skip: bool = False, spec: InputSpec | None =
 
 @pytest.mark.parametrize("n, chunk", [(0, 4), (1, 4), (37, 5), (64, 64), (300, 7)])
 def test_tap_gets_every_byte_of_the_file(tmp_path: Path, n: int, chunk: int) -> None:
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     segs = _random_segments(np.random.default_rng(n), n)
     np.save(tmp_path / "s.npy", segs)
@@ -192,7 +191,7 @@ def test_tap_gets_every_byte_of_the_file(tmp_path: Path, n: int, chunk: int) -> 
 def test_tap_hashes_the_file_not_the_overrides(tmp_path: Path) -> None:
     # A spec's radius, type and material are written into the chunk, which for a
     # native file is the buffer of bytes just read: the checksum must be of the file.
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     segs = _random_segments(np.random.default_rng(8), 3000)
     np.save(tmp_path / "s.npy", segs)
@@ -209,7 +208,7 @@ def test_tap_completes_what_the_reader_left_unread(tmp_path: Path) -> None:
     # A wrong dtype skipped (the data never read), a non-native dtype (converted after
     # the bytes were fed), a truncated file skipped (a partial record left unread): the
     # checksum is still the whole file's.
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     bad = np.zeros(6, [("p0", "<i4", 3), ("p1", "<f4", 3), ("radius", "<f4")])
     np.save(tmp_path / "i.npy", bad)
@@ -228,7 +227,7 @@ def test_tap_completes_what_the_reader_left_unread(tmp_path: Path) -> None:
 def test_streamed_checksum_is_fed_once() -> None:
     from concurrent.futures import ThreadPoolExecutor
 
-    from avrcl import checksums
+    from avrcl.io import checksums
 
     with ThreadPoolExecutor(1) as pool:
         tap = checksums.StreamedChecksum("/dev/null", checksums.INPUT_KIND, pool)

@@ -340,7 +340,7 @@ def test_missing_material_is_an_error(renderers):
 
 
 def test_load_segments_keeps_every_chunk(rng, tmp_path):
-    from avrcl.readers import InputSpec
+    from avrcl.io.inputs import InputSpec
     from avrcl.reference import load_segments
 
     n = 1000 + 37
@@ -361,7 +361,7 @@ def _args(argv: list[str]) -> argparse.Namespace:
 
 
 def test_cli_default_framing_like_and_metadata(rt, rng, tmp_path):
-    from avrcl.imageio import read_image
+    from avrcl.io.imageio import read_image
 
     n = 300
     c = rng.uniform(-1, 1, (n, 3)) * [1.0, 0.5, 0.8]
@@ -389,7 +389,7 @@ def test_cli_default_framing_like_and_metadata(rt, rng, tmp_path):
 def test_default_camera_is_avr_renders_default(rt, rng, tmp_path):
     """A store preprocessed from the same file at the same resolution frames identically."""
     from avrcl.cli import main
-    from avrcl.imageio import read_metadata
+    from avrcl.io.imageio import read_metadata
 
     n = 400
     c = rng.uniform(-1, 1, (n, 3)) * [1.0, 0.6, 0.8]

@@ -504,7 +504,7 @@ META = {"camera": {"eye": [1.0, 2.0, 3.0]}, "settings": {"step": 0.5, "name": "Ã
 def test_png_round_trip_with_metadata(rng, tmp_path):
     from PIL import Image
 
-    from avrcl.imageio import from_srgb8, read_image, read_png, to_srgb8, write_png
+    from avrcl.io.imageio import from_srgb8, read_image, read_png, to_srgb8, write_png
 
     img = _test_image(rng)
     p = tmp_path / "a.png"
@@ -529,7 +529,7 @@ def test_png_reader_handles_every_filter(rng, tmp_path):
     """Pillow's writer picks filters adaptively; the reader must undo all five."""
     from PIL import Image
 
-    from avrcl.imageio import read_png
+    from avrcl.io.imageio import read_png
 
     px = rng.integers(0, 256, (17, 23, 4), dtype=np.uint8)
     px[:, :10] = np.linspace(0, 255, 10, dtype=np.uint8)[None, :, None]  # smooth part: Sub/Paeth
@@ -545,7 +545,7 @@ def test_png_reader_handles_every_filter(rng, tmp_path):
 
 
 def test_exr_round_trip_with_metadata(rng, tmp_path):
-    from avrcl.imageio import read_exr, read_image, write_exr
+    from avrcl.io.imageio import read_exr, read_image, write_exr
 
     img = _test_image(rng) * np.float32(3.5)  # linear float: values above 1 survive
     p = tmp_path / "a.exr"
@@ -557,7 +557,7 @@ def test_exr_round_trip_with_metadata(rng, tmp_path):
 
 
 def test_bad_image_paths(tmp_path):
-    from avrcl.imageio import ImageFormatError, read_png, write_image
+    from avrcl.io.imageio import ImageFormatError, read_png, write_image
 
     with pytest.raises(ImageFormatError, match="extension"):
         write_image(tmp_path / "x.jpg", np.zeros((2, 2, 4), np.float32))
@@ -581,7 +581,7 @@ def _cli(argv):
 
 
 def test_cli_renders_and_reproduces_from_metadata(rt, line_store, tmp_path, capsys):
-    from avrcl.imageio import read_exr, read_png
+    from avrcl.io.imageio import read_exr, read_png
 
     out = tmp_path / "a.png"
     assert _cli([str(line_store.path), "-o", str(out), "--size", "24x16", "--type", "lines:scale=2,tint=1:0.5:0.2",

@@ -202,7 +202,7 @@ def test_demo_job_through_the_service_matches_run_job_local_and_dask(tmp_path: P
     finally:
         svc.stop()
     assert png.status_code == 200 and png.headers["content-type"] == "image/png", png.text[:300]
-    from avrcl.imageio import read_png
+    from avrcl.io.imageio import read_png
 
     (tmp_path / "preview.png").write_bytes(png.content)
     img, meta = read_png(tmp_path / "preview.png")

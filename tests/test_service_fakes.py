@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from avrcl.astlock import AST_LOCK
-from avrcl.durable import write_atomic
+from avrcl.io.durable import write_atomic
 from avrcl.segments import SEGMENT_DTYPE
 
 # ------------------------------------------------------------------------------------

@@ -115,7 +115,7 @@ def test_setting_round_trip():
 def test_tiny_study_end_to_end(tmp_path):
     """5k spirals at 32^3, 4 settings x 2 light cases, 96x96 px, 4x4 reference: < 30 s here."""
     from avrcl.generate import generate
-    from avrcl.imageio import read_image
+    from avrcl.io.imageio import read_image
 
     seg = generate("spirals", 5000, 1, tmp_path / "s.npy")
     calls = []

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..durable import write_atomic
+from ..io.durable import write_atomic
 
 if TYPE_CHECKING:
     from .device import DeviceInfo

@@ -29,8 +29,8 @@ from pathlib import Path
 
 import xxhash
 
-from ..durable import write_atomic
 from ..errors import KernelBuildError
+from ..io.durable import write_atomic
 from .device import Runtime
 
 log = logging.getLogger(__name__)

@@ -7,8 +7,8 @@ import os
 import re
 from pathlib import Path
 
-from ..durable import TEMPORARY_RE
 from ..errors import StoreError
+from ..io.durable import TEMPORARY_RE
 from .format import LOCK, MANIFEST
 from .manifest import read_manifest
 

@@ -8,8 +8,8 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..durable import fsync_dir, write_atomic
 from ..errors import StoreError
+from ..io.durable import fsync_dir, write_atomic
 from ..paths import dir_beneath, open_beneath
 
 # --------------------------------------------------------------------------------
@@ -33,7 +33,7 @@ def sync_files(root: Path, rels: Sequence[str]) -> None:
 
 
 def atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``root/rel`` with :func:`avrcl.durable.write_atomic`.
+    """Write ``data`` to ``root/rel`` with :func:`avrcl.io.durable.write_atomic`.
 
     The folders below ``root`` are made as needed and opened without following
     symlinks (:func:`avrcl.paths.dir_beneath`), and the file is made and renamed

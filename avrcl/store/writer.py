@@ -261,7 +261,7 @@ class StoreWriter:
         host = socket.gethostname()
         removed = []
         # The store's own folders only (the root and L*/T*), links not followed, and
-        # only temporaries of the store's files (avrcl.durable.temporary_name):
+        # only temporaries of the store's files (avrcl.io.durable.temporary_name):
         # .<manifest.json|bN_N_N.npz>.tmp-<host>-<pid>-<8 hex>.
         for folder, dirs, files in os.walk(self.path, followlinks=False):
             rel = Path(folder).relative_to(self.path).parts

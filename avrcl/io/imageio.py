@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import AvrclError
 from .durable import replacing, write_atomic
-from .errors import AvrclError
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 METADATA_KEY = "avrcl"

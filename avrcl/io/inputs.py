@@ -1,0 +1,144 @@
+"""What the readers share: an input's spec (:class:`InputSpec`), the :class:`Chunk` they yield, the skip reasons, the formats by extension."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from ..errors import InputError
+
+#: How to give an input a radius, for the formats that have none.
+RADIUS_HINT = " (--radius R on the command line, radius = R in the job file's [[inputs]] entry)"
+
+# Skip reasons, in the order a record is tested: a record bad in several ways is
+# counted once, under the first.
+NON_FINITE = "non_finite"  # NaN or Inf in a coordinate
+BAD_RADIUS = "bad_radius"  # radius <= 0, NaN or Inf
+ZERO_LENGTH = "zero_length"  # p0 == p1
+OUT_OF_BOUNDS = "out_of_bounds"  # a point outside the stated bounds
+BAD_TYPE = "bad_type"  # type or material outside 0..65535
+TRUNCATED = "truncated"  # segments a truncated file declares but lacks
+TRUNCATED_LINES = "truncated_lines"  # lines a truncated tractogram lacks (segments unknown)
+WRONG_DTYPE = "wrong_dtype"  # segments of a file skipped whole for its dtype
+REASONS = (
+    NON_FINITE,
+    BAD_RADIUS,
+    ZERO_LENGTH,
+    OUT_OF_BOUNDS,
+    BAD_TYPE,
+    TRUNCATED,
+    TRUNCATED_LINES,
+    WRONG_DTYPE,
+)
+
+FORMATS = {
+    ".npy": "segments",
+    ".npz": "polylines",
+    ".tck": "tck",
+    ".trk": "trk",
+    ".vtp": "vtk",
+    ".vtk": "vtk",
+}
+
+DEFAULT_CHUNK_SEGMENTS = 1 << 16
+
+
+class Tap(Protocol):
+    """What a reader hands the bytes it reads to (:class:`avrcl.io.checksums.StreamedChecksum`):
+    ``feed(buf)`` in file order from the first byte, ``buf`` unchanged until the next
+    ``feed`` or ``wait``; ``wait()`` before the reader reuses a buffer."""
+
+    def feed(self, buf: bytes | memoryview, /) -> None: ...
+    def wait(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class InputSpec:
+    """One input file of a partition job.
+
+    ``line_type``: line type index given to its segments (``None``: the file's own
+    ``type`` field where it has one, else 0). ``radius`` (world units): radius of every
+    segment, overriding the file's (required for formats without radii: .tck, .trk,
+    .vtp without a ``radius`` array). ``material``: material index (``None``: the
+    file's ``material`` field, else the line type). ``format``: override of the
+    format that the extension implies (one of ``FORMATS``' values).
+    """
+
+    path: str | os.PathLike[str]
+    line_type: int | None = None
+    radius: float | None = None
+    material: int | None = None
+    format: str | None = None
+
+    @property
+    def overrides(self) -> bool:
+        """Whether the reader writes some of these values into the records."""
+        return self.radius is not None or self.line_type is not None or self.material is not None
+
+    @property
+    def kind(self) -> str:
+        if self.format is not None:
+            if self.format not in FORMATS.values():
+                raise InputError(str(self.path), None, f"unknown format {self.format!r}")
+            return self.format
+        ext = Path(self.path).suffix.lower()
+        if ext not in FORMATS:
+            known = ", ".join(sorted(FORMATS))
+            raise InputError(str(self.path), None, f"unknown extension {ext!r} (known: {known})")
+        return FORMATS[ext]
+
+
+@dataclass
+class Chunk:
+    """Consecutive segments of one file.
+
+    ``records``: per segment, the file's record it came from (segment index for .npy,
+    line index for polylines and tractograms), for error messages; ``None`` means
+    ``first + arange(len(segments))``. ``unit``: "segment" or "line".
+    """
+
+    segments: np.ndarray
+    first: int
+    records: np.ndarray | None = None
+    unit: str = "segment"
+
+    def record(self, i: int) -> int:
+        return int(self.first + i if self.records is None else self.records[i])
+
+
+def check_u16(path: str, values: np.ndarray, what: str) -> None:
+    """Raise :class:`InputError` if any of ``values`` (type or material indices) lies outside 0..65535."""
+    v = np.asarray(values)
+    if v.size and (v.min() < 0 or v.max() > 0xFFFF):
+        raise InputError(path, None, f"{what} index outside 0..65535")
+
+
+def apply_spec(segs: np.ndarray, spec: InputSpec, has_type: bool, has_material: bool) -> None:
+    """Overrides of the spec, in place (type before material: material defaults to type)."""
+    if spec.radius is not None:
+        segs["radius"] = spec.radius
+    if spec.line_type is not None:
+        segs["type"] = spec.line_type
+    elif not has_type:
+        segs["type"] = 0
+    if spec.material is not None:
+        segs["material"] = spec.material
+    elif not has_material:
+        segs["material"] = segs["type"]
+
+
+def check_spec(spec: InputSpec) -> None:
+    """Check an input's own options (line type, material, radius); :class:`InputError` naming the file if one is out of range."""
+    p = str(spec.path)
+    for what, v in (("line_type", spec.line_type), ("material", spec.material)):
+        if v is not None and not (0 <= int(v) <= 0xFFFF):
+            raise InputError(p, None, f"{what} {v} outside 0..65535")
+    if spec.radius is not None and not (np.isfinite(spec.radius) and spec.radius > 0):
+        raise InputError(p, None, f"radius option must be finite and > 0, got {spec.radius!r}")
+
+
+# --------------------------------------------------------------------------- .npy

@@ -1,0 +1,108 @@
+"""Line-data readers: chunked, lazy, validating (formats documented in docs/input-formats.md).
+
+Every reader turns one input file into a stream of :class:`Chunk` s of at most
+``chunk_segments`` segments in ``SEGMENT_DTYPE`` (world frame, world units), in file
+order, without holding the whole file in memory (except VTK, whose readers load the
+whole file). Problems of the file as a whole (a wrong dtype, a truncated file) are
+found here; problems of single records (NaN, bad radius, zero length, outside the
+bounds) by :func:`validate`. Either raises :class:`~avrcl.errors.InputError` naming
+file, record and reason, or, with ``skip_invalid``, counts the skipped segments per
+reason in a :class:`collections.Counter` (never drops one silently).
+
+Formats, chosen by extension: ``.npy`` native segments, ``.npz`` native polylines,
+``.tck`` (MRtrix) and ``.trk`` (TrackVis) through nibabel, ``.vtp``/``.vtk`` polylines
+through the optional ``vtk`` package.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Iterator
+from concurrent.futures import Executor, Future
+from typing import Any
+
+from ..errors import InputError
+from .inputs import DEFAULT_CHUNK_SEGMENTS, Chunk, InputSpec, Tap, check_spec
+from .npy import read_npy_segments
+from .polylines import read_npz_polylines
+from .tractogram import read_tractogram
+from .vtk import read_vtk_polylines
+
+# --------------------------------------------------------------------------- dispatch
+
+
+_READERS = {
+    "segments": read_npy_segments,
+    "polylines": read_npz_polylines,
+    "tck": read_tractogram,
+    "trk": read_tractogram,
+    "vtk": read_vtk_polylines,
+}
+
+
+#: Formats whose reader reads the whole file in order and can feed a :class:`Tap`.
+TAPPED_KINDS = frozenset({"segments"})
+
+
+def read_chunks(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+    tap: Tap | None = None,
+    buffers: int = 1,
+) -> Iterator[Chunk]:
+    """Chunks of any supported file, the format chosen by :attr:`InputSpec.kind`.
+
+    Chunks are not validated record by record: pass them through :func:`validate`.
+    For a format in :data:`TAPPED_KINDS` only: ``tap``, fed the bytes read, and
+    ``buffers``, chunk buffers used in turn (see :func:`read_npy_segments`); other
+    readers reuse theirs from chunk to chunk.
+    """
+    check_spec(spec)
+    path = str(spec.path)
+    reader = _READERS[spec.kind]
+    if (tap is not None or buffers != 1) and spec.kind not in TAPPED_KINDS:
+        raise ValueError(f"{path}: the {spec.kind} reader takes neither a tap nor buffers")
+    if not os.path.isfile(path):
+        raise InputError(path, None, "no such file")
+    try:
+        extra: dict[str, Any] = {"tap": tap, "buffers": buffers} if spec.kind in TAPPED_KINDS else {}
+        yield from reader(spec, chunk_segments, skip_invalid, skipped, **extra)
+    except OSError as exc:
+        raise InputError(path, None, f"cannot read: {exc}") from exc
+
+
+_END = object()
+
+
+def read_ahead(chunks: Iterator[Any], pool: Executor) -> Iterator[Any]:
+    """``chunks``, each read on ``pool``'s thread while the caller works on the one
+    before: reading then overlaps the caller's work (the reader must keep two buffers
+    in turn, ``buffers=2``). The first is read from the call on, not from the first
+    ``next``. Errors surface in order, when their chunk is asked for."""
+    return _ahead(chunks, pool, pool.submit(next, chunks, _END))
+
+
+def _ahead(chunks: Iterator[Any], pool: Executor, nxt: Future[Any] | None) -> Iterator[Any]:
+    try:
+        while nxt is not None:
+            fut, nxt = nxt, None  # a failed future is not kept (its traceback holds this frame)
+            item = fut.result()
+            del fut
+            if item is _END:
+                return
+            nxt = pool.submit(next, chunks, _END)
+            yield item
+    finally:
+        # Not while the thread is inside the generator: closing it then would raise.
+        if nxt is not None and not nxt.cancel():
+            try:
+                nxt.result()
+            except BaseException:  # noqa: BLE001 (the caller's own error is on its way)
+                pass
+        nxt = None
+        close = getattr(chunks, "close", None)
+        if close is not None:
+            close()

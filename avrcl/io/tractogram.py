@@ -1,0 +1,143 @@
+"""MRtrix ``.tck`` and TrackVis ``.trk`` tractograms through nibabel, one polyline per streamline."""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections import Counter
+from collections.abc import Iterator
+
+import numpy as np
+
+from ..errors import InputError
+from .inputs import DEFAULT_CHUNK_SEGMENTS, RADIUS_HINT, TRUNCATED_LINES, Chunk, InputSpec, apply_spec
+from .polylines import segments_between
+
+#: Size of a TrackVis header (trackvis.org file format, version 2).
+TRK_HEADER_BYTES = 1000
+
+
+def _trk_count_beyond_file(path: str) -> int | None:
+    """Index of the first streamline of a TrackVis file whose declared point count runs
+    past the end of the file, else None.
+
+    nibabel allocates ``n_points x record`` bytes per streamline as declared, so a
+    corrupt count (2^30 points in a 1 kB file) would ask for gigabytes; this walk reads
+    only the 4-byte counts (one seek per streamline), never the points.
+    """
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(TRK_HEADER_BYTES)
+        if len(head) < TRK_HEADER_BYTES:
+            return 0
+        endian = "<" if struct.unpack("<i", head[996:1000])[0] == TRK_HEADER_BYTES else ">"
+        n_s = struct.unpack(endian + "h", head[36:38])[0]  # scalars per point
+        n_p = struct.unpack(endian + "h", head[238:240])[0]  # properties per streamline
+        off, line = TRK_HEADER_BYTES, 0
+        count = struct.Struct(endian + "i")
+        while off + 4 <= size:
+            f.seek(off)
+            (n,) = count.unpack(f.read(4))
+            need = 4 + n * (3 + n_s) * 4 + n_p * 4
+            if n < 0 or off + need > size:
+                return line
+            off += need
+            line += 1
+    return None
+
+
+def read_tractogram(
+    spec: InputSpec,
+    chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
+    skip_invalid: bool = False,
+    skipped: Counter[str] | None = None,
+) -> Iterator[Chunk]:
+    """Chunks of an MRtrix ``.tck`` or TrackVis ``.trk`` file, loaded lazily by nibabel.
+
+    Points are nibabel's RAS+ millimetres (world frame); the radius comes from the
+    spec (tractograms carry none). A file with fewer streamlines than its header
+    declares is truncated; the lost lines are counted under ``truncated_lines``.
+    """
+    import nibabel as nib  # a required dependency, imported late to keep imports light
+
+    path = str(spec.path)
+    skipped = Counter() if skipped is None else skipped
+    if spec.radius is None:
+        raise InputError(path, None, "tractograms have no radii: give the input a radius option" + RADIUS_HINT)
+    if path.lower().endswith(".trk") and os.path.getsize(path) < TRK_HEADER_BYTES:
+        # nibabel may read a cut-off TrackVis header as an empty tractogram
+        raise InputError(path, None, f"truncated: a .trk header is {TRK_HEADER_BYTES} bytes, "
+                                     f"the file has {os.path.getsize(path)}")
+    stop_at = _trk_count_beyond_file(path) if path.lower().endswith(".trk") else None
+    if stop_at is not None and not skip_invalid:
+        raise InputError(path, stop_at, "the streamline's point count runs past the end of the file "
+                                        "(truncated or corrupt .trk)")
+    try:
+        tf = nib.streamlines.load(path, lazy_load=True)
+    except Exception as exc:  # nibabel raises many types for bad headers
+        raise InputError(path, None, f"not a readable tractogram: {exc}") from exc
+    hdr = tf.header
+    declared = hdr.get("count", hdr.get("nb_streamlines"))
+    try:
+        declared = int(declared) if declared is not None else None
+    except (TypeError, ValueError):  # .tck may say "count: ?" or similar
+        declared = None
+    if path.lower().endswith(".trk"):
+        # nibabel reports the streamlines it found, not the header's n_count, for a
+        # cut-off file: read the declared count from the header itself.
+        with open(path, "rb") as f:
+            head = f.read(TRK_HEADER_BYTES)
+        endian = "<" if struct.unpack("<i", head[996:1000])[0] == TRK_HEADER_BYTES else ">"
+        declared = struct.unpack(endian + "i", head[988:992])[0]
+    if declared == 0:
+        declared = None  # TrackVis writes 0 when the count is unknown
+    cs = max(2, int(chunk_segments))
+    pts_list: list[np.ndarray] = []
+    n_pts = 0
+    line = 0
+    first_line = 0
+    seg_count = 0
+
+    def flush() -> Chunk:
+        nonlocal pts_list, n_pts, first_line, seg_count
+        counts = np.fromiter((len(p) for p in pts_list), dtype=np.int64, count=len(pts_list))
+        pts = np.concatenate(pts_list) if pts_list else np.zeros((0, 3), np.float32)
+        lid = np.repeat(np.arange(first_line, first_line + len(counts)), counts)
+        segs, seg_line = segments_between(pts, lid, None)
+        apply_spec(segs, spec, False, False)
+        chunk = Chunk(segs, seg_count, seg_line, "line")
+        seg_count += len(segs)
+        first_line += len(counts)
+        pts_list, n_pts = [], 0
+        return chunk
+
+    it = iter(tf.streamlines)
+    while True:
+        if line == stop_at:  # never ask nibabel for the streamline whose count is corrupt
+            skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
+            declared = None
+            break
+        try:
+            s = next(it)
+        except StopIteration:
+            break
+        except Exception as exc:  # a truncated file fails inside nibabel's parser
+            if not skip_invalid:
+                raise InputError(path, line, f"truncated or corrupt tractogram: {exc}") from exc
+            skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
+            declared = None
+            break
+        pts_list.append(np.asarray(s, dtype=np.float32).reshape(-1, 3))
+        n_pts += len(pts_list[-1])
+        line += 1
+        if n_pts >= cs:
+            c = flush()
+            if len(c.segments):
+                yield c
+    c = flush()
+    if len(c.segments):
+        yield c
+    if declared is not None and line < declared:
+        if not skip_invalid:
+            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
+        skipped[TRUNCATED_LINES] += declared - line
