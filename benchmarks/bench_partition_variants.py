@@ -13,7 +13,7 @@ Each run records the process's user and system CPU. Writes
 ``results/partition_variants.json`` and ``.md``.
 
 Two measurements of earlier rounds are left out because they reached into private
-names of ``avrcl/partition.py`` (the benchmarks use public interfaces only, so that
+names of ``avrcl/partition/`` (the benchmarks use public interfaces only, so that
 they cannot rot): the ``fdatasync`` writeback variant (``partition._SFR = None``) and
 ``--threads`` (CPU per stage, by wrapping private functions). They come back when
 ``partition()`` has a public writeback switch and stage timings.
@@ -93,7 +93,7 @@ def main() -> None:
     for r in res.values():
         r["over_default"] = r["seconds"]["median"] / base
     doc: dict = {"machine": C.machine(), "segments": a.segments, "variants": res, "loadavg": C.loadavg(),
-                 "left_out": ["fdatasync writeback and per-stage thread CPU: need private names of avrcl/partition.py"]}
+                 "left_out": ["fdatasync writeback and per-stage thread CPU: need private names of avrcl/partition/"]}
     rows = [[name, f"{r['seconds']['median']:.3f} ({r['seconds']['min']:.3f}-{r['seconds']['max']:.3f})",
              r["over_default"], r["user_s"]["median"], r["sys_s"]["median"]] for name, r in res.items()]
     text = C.md_table(["variant", "s, median (min-max)", "/ default", "user CPU s", "system CPU s"], rows)

@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from test_partition import segments_on_lattice
 
 import avrcl.bin_kernel as bk
-import avrcl.partition as part
+import avrcl.partition.device as part  # where the pass looks up make_bin_kernel and AUTO_DEVICE_MIN_BYTES
 from avrcl.bin_kernel import BinKernel, block_thresholds
 from avrcl.errors import InputError, OpenCLUnavailable
 from avrcl.grid import Grid
