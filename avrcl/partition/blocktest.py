@@ -6,7 +6,6 @@ from collections.abc import Sequence
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..grid import Grid, float32_margin
 
 

@@ -12,7 +12,6 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..grid import Grid
 from ..io import checksums
 from ..segments import SEGMENT_DTYPE

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..errors import OpenCLUnavailable
 from ..grid import Grid, float32_bounds
 from ..hostmem import PAGE, huge_empty

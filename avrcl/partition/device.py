@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
+# Neither bin_kernel nor ocl imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..bin_kernel import BinKernel
 from ..grid import Grid
 from ..ocl import get_runtime

@@ -8,7 +8,6 @@ import re
 import socket
 from pathlib import Path
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..errors import StoreError
 from ..io.durable import TEMPORARY_RE, fsync_dir
 from ..paths import pid_alive

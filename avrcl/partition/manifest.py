@@ -12,7 +12,6 @@ from typing import Any
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..errors import SceneError, StoreError
 from ..grid import BlockKey, Grid
 from ..io import checksums

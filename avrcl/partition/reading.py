@@ -11,7 +11,6 @@ from typing import Any
 
 import numpy as np
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..errors import InputError
 from ..io.inputs import Chunk, InputSpec, Tap
 from ..io.readers import TAPPED_KINDS, read_ahead, read_chunks

@@ -5,7 +5,6 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-# Neither imports pyopencl (that waits for get_runtime): the modules load with this one.
 from ..segments import SEGMENT_DTYPE
 
 MANIFEST = "manifest.json"
