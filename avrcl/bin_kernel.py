@@ -190,7 +190,7 @@ class BinKernel:
         if len(self._outs[t][0]) < n:
             self._outs[t] = (huge_empty(self._dev_n, self.key_dtype), huge_empty(self._dev_n, self.key_dtype))
         # The records as they are when aligned as the device asks (the readers' buffers
-        # are: avrcl.readers.aligned_empty): a buffer made on the host's memory once
+        # are: avrcl.hostmem.aligned_empty): a buffer made on the host's memory once
         # the chunk is read (zero-copy on CPU devices, one upload elsewhere), released
         # before the reader reuses it. Otherwise one copy to a device buffer.
         if segs.ctypes.data % self.align == 0:

@@ -44,7 +44,7 @@ from .jobmodel import JobError, JobModel, parse_size, set_fields, validate_table
 from .scene import Light, Material, Scene, SHSettings
 
 if TYPE_CHECKING:
-    from .readers import InputSpec
+    from .io.inputs import InputSpec
 
 __all__ = ["SETTINGS", "SETTING_TABLES", "GridSpec", "InputFile", "JobError", "JobSpec", "Resources",
            "job_from_dict", "job_from_settings", "light_from_text", "light_table", "load_job", "flag_table",
@@ -104,7 +104,7 @@ class JobSpec:
     def input_specs(self) -> list[InputSpec]:
         """The inputs as the readers take them: each file's line type is its index in the
         scene's ``line_types`` (None: the file's own type field), with the job's radius."""
-        from .readers import InputSpec
+        from .io.inputs import InputSpec
 
         types = self.scene.line_types
         return [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)

@@ -83,7 +83,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
 
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
-    from . import checksums
+    from .io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False

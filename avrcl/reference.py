@@ -76,8 +76,10 @@ NEAR_FRACTION = 1e-6
 
 def load_segments(specs: Iterable[Any], skip_invalid: bool = False,
                   skipped: Counter[str] | None = None, chunk_segments: int | None = None) -> np.ndarray:
-    """All valid segments of the inputs (:class:`avrcl.readers.InputSpec`) as one array."""
-    from .readers import DEFAULT_CHUNK_SEGMENTS, read_chunks, validate_cols
+    """All valid segments of the inputs (:class:`avrcl.io.inputs.InputSpec`) as one array."""
+    from .io.inputs import DEFAULT_CHUNK_SEGMENTS
+    from .io.readers import read_chunks
+    from .io.validate import validate_cols
 
     parts = []
     counter = skipped if skipped is not None else Counter()

@@ -21,13 +21,14 @@ from hypothesis import strategies as st
 from test_partition import segments_on_lattice
 
 import avrcl.bin_kernel as bk
-import avrcl.partition as part
+import avrcl.partition.device as part  # where the pass looks up make_bin_kernel and AUTO_DEVICE_MIN_BYTES
 from avrcl.bin_kernel import BinKernel, block_thresholds
 from avrcl.errors import InputError, OpenCLUnavailable
 from avrcl.grid import Grid
 from avrcl.hostmem import aligned_empty
+from avrcl.io.inputs import Chunk
+from avrcl.io.validate import valid_mask
 from avrcl.partition import assign_blocks_exact, partition
-from avrcl.readers import Chunk, valid_mask
 from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 

@@ -426,7 +426,7 @@ def test_one_loader_of_job_files_for_preprocess_and_reference(root: Path) -> Non
     """``load_job`` reads a job file alone, or under the command line's inputs and settings;
     ``ignore`` drops what a command does not read (``reference``: ``[sh]``, ``[resources]``,
     ``levels``), so a bad value there does not stop it. ``input_specs`` types the inputs."""
-    from avrcl.readers import InputSpec
+    from avrcl.io.inputs import InputSpec
 
     path = _write(root / "j.toml", _spec(sh__order=99, grid__levels=[8], resources__workers=0,
                                          inputs=[{"path": "l.npy", "type": "b"}, {"path": "l.npy", "type": "a"}]))

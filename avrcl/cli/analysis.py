@@ -55,7 +55,7 @@ REFERENCE_IGNORES = ("sh", "resources", "levels")
 
 def reference_command(args: argparse.Namespace) -> int:
     """``avrcl reference``: the supersampled cylinder image of the inputs, with metadata."""
-    from ..imageio import image_format, read_metadata, write_image
+    from ..io.imageio import image_format, read_metadata, write_image
     from ..reference import TubeRenderer, load_segments, reference_camera, scene_from_store
 
     image_format(args.output)  # fail on a bad extension before any work
