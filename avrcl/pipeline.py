@@ -80,7 +80,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
 
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
-    from . import checksums
+    from .io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
@@ -99,7 +99,6 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
                      rt: Runtime | None = None) -> Any:
     from .errors import StoreError
-    from .readers import InputSpec
 
     out = partition_dir(job, level)
     if (out / "manifest.json").exists():
@@ -110,9 +109,7 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
                 return man
         except StoreError as exc:
             log.warning("not reusing partition in %s: %s", out, exc)
-    types = job.scene.line_types
-    specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
-             for i in job.inputs]
+    specs = job.input_specs()
 
     def relay(stage: str, done: int, total: int | None) -> None:
         if progress is not None:

@@ -326,7 +326,7 @@ class _Previewer:
                 return self._cache[key]
             try:
                 with parsing():  # a first import on a server thread (avrcl.astlock)
-                    from avrcl.imageio import write_png
+                    from avrcl.io.imageio import write_png
                     from avrcl.ocl import get_runtime
                     from avrcl.render import Renderer, RenderSettings
                     from avrcl.store import open_store

@@ -30,8 +30,8 @@ from pathlib import Path
 import xxhash
 
 from ..astlock import parsing
-from ..durable import write_atomic
 from ..errors import KernelBuildError
+from ..io.durable import write_atomic
 from .device import Runtime
 
 log = logging.getLogger(__name__)
