@@ -55,13 +55,20 @@ def input_bounds(inp: Path, chunk: int = 1 << 18) -> list[list[float]]:
 
 def child(inp: str, out: str, cap: int, bounds: str, binning: str) -> None:
     """One partition in this process (``bounds``: "0" or a JSON box); prints its report as JSON."""
+    import inspect
+
     from avrcl.partition import partition
 
     b = json.loads(bounds) if bounds != "0" else None
-    t0 = time.perf_counter()
     # "auto" is the default: left out, the child also runs an older avrcl without the
     # keyword (bench_before_after.py).
-    kw = {} if binning == "auto" else {"binning": binning}
+    kw: dict = {} if binning == "auto" else {"binning": binning}
+    if binning != "host" and "rt" in inspect.signature(partition).parameters:
+        # The runtime an entry point hands the partition (an older avrcl made its own).
+        from avrcl.ocl import get_runtime
+
+        kw["rt"] = get_runtime()
+    t0 = time.perf_counter()
     man = partition([inp], out, 256, 32, cap, bounds=b, overwrite=True, **kw)
     wall = time.perf_counter() - t0
     print(json.dumps({"wall_s": wall, "report": man.report.to_dict(), "blocks": len(man.keys)}))

@@ -49,6 +49,10 @@ def child(inp: str, out: str, bounds: str, opts: str) -> None:
 
     o = json.loads(opts)
     kw = {k: o[k] for k in ("binning", "max_open_files") if k in o}
+    if kw.get("binning") != "host":  # the runtime an entry point hands the partition
+        from avrcl.ocl import get_runtime
+
+        kw["rt"] = get_runtime()
     r0 = resource.getrusage(resource.RUSAGE_SELF)
     t0 = time.perf_counter()
     man = P.partition([inp], out, 256, 32, 1 << 30, bounds=json.loads(bounds), overwrite=True, **kw)
