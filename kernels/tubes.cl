@@ -12,7 +12,7 @@
 // a ray counts as a hit only where it enters the infinite cylinder at |axial offset| <= hl
 // and t > 0. Its projected area is then exactly 2 r l |V_p| (orthographic), AVR's area.
 //
-// Acceleration (host side, avrcl/reference.py): segments are sorted by a lower bound of
+// Acceleration (host side, avrcl/analysis/reference.py): segments are sorted by a lower bound of
 // their depth (zmin); each TUBE_TILE x TUBE_TILE pixel tile has the list of segments whose
 // conservative 2D footprint (capsule: projected ends c0, c1, radius R in pixels) can reach
 // it, in zmin order. A pixel stops reading its list once every subsample has a hit nearer

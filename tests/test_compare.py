@@ -1,4 +1,4 @@
-"""avrcl.compare: metrics, compositing, the voxel-footprint blur, the difference image, the CLI."""
+"""avrcl.analysis.compare: metrics, compositing, the voxel-footprint blur, the difference image, the CLI."""
 
 from __future__ import annotations
 
@@ -9,9 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from avrcl.camera import Camera
-from avrcl.cli.analysis import compare_command, configure_compare
-from avrcl.compare import (
+from avrcl.analysis.compare import (
     ImageMismatchError,
     background_of,
     blur,
@@ -22,6 +20,8 @@ from avrcl.compare import (
     metrics,
     voxel_footprint_px,
 )
+from avrcl.camera import Camera
+from avrcl.cli.analysis import compare_command, configure_compare
 from avrcl.io.imageio import read_png, write_image
 
 

@@ -1,4 +1,4 @@
-"""The ground-truth tube renderer (avrcl/reference.py, kernels/tubes.cl) against analytic
+"""The ground-truth tube renderer (avrcl/analysis/reference.py, kernels/tubes.cl) against analytic
 results and float64 brute force."""
 
 from __future__ import annotations
@@ -9,9 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from avrcl.camera import Camera
-from avrcl.cli.analysis import configure_reference, reference_command
-from avrcl.reference import (
+from avrcl.analysis.reference import (
     TubeRenderer,
     cylinder_hit_numpy,
     default_camera,
@@ -19,6 +17,8 @@ from avrcl.reference import (
     phong_numpy,
     render_tubes_numpy,
 )
+from avrcl.camera import Camera
+from avrcl.cli.analysis import configure_reference, reference_command
 from avrcl.scene import Light, Material, Scene
 from avrcl.segments import make_segments
 
@@ -130,7 +130,7 @@ def test_footprints_contain_the_projected_cylinder(rng):
     pts = (p0[:, None] + u * axis[:, None]
            + r[:, None, None] * (np.cos(phi) * e1[:, None] + np.sin(phi) * e2[:, None]))
     xy, depth = cam.project(pts)
-    from avrcl.reference import segment_distance2
+    from avrcl.analysis.reference import segment_distance2
 
     d2 = segment_distance2(xy[..., 0], xy[..., 1], fp.c0[:, None], fp.c1[:, None])
     assert np.all(np.sqrt(d2) <= fp.radius[:, None])
@@ -339,8 +339,8 @@ def test_missing_material_is_an_error(renderers):
 
 
 def test_load_segments_keeps_every_chunk(rng, tmp_path):
+    from avrcl.analysis.reference import load_segments
     from avrcl.io.inputs import InputSpec
-    from avrcl.reference import load_segments
 
     n = 1000 + 37
     segs = make_segments(rng.standard_normal((n, 3)), rng.standard_normal((n, 3)), 0.01, 0)

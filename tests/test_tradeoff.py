@@ -1,4 +1,4 @@
-"""avrcl.tradeoff: Pareto fronts, the recommendation, the grid, and a tiny end-to-end study."""
+"""avrcl.analysis (the trade study): Pareto fronts, the recommendation, the grid, and a tiny end-to-end study."""
 
 from __future__ import annotations
 
@@ -9,22 +9,20 @@ import json
 import numpy as np
 import pytest
 
-from avrcl.cli.analysis import configure_tradeoff
-from avrcl.jobfile import job_from_dict
-from avrcl.tradeoff import (
+from avrcl.analysis.fronts import mark_fronts, pareto_front, recommend
+from avrcl.analysis.tradeoff_grid import (
     HEADLIGHT,
     WORLD,
-    Row,
     Setting,
     default_grid,
     effective_key,
     job_dict,
-    mark_fronts,
-    pareto_front,
-    recommend,
-    run_study,
     tiny_grid,
 )
+from avrcl.analysis.tradeoff_result import Row
+from avrcl.analysis.tradeoff_run import run_study
+from avrcl.cli.analysis import configure_tradeoff
+from avrcl.jobfile import job_from_dict
 
 
 def _brute_front(cost, err):
@@ -121,7 +119,7 @@ def test_tiny_study_end_to_end(tmp_path):
     calls = []
 
     def counted_reference(req):
-        from avrcl.tradeoff import supersampled_reference
+        from avrcl.analysis.tradeoff_reference import supersampled_reference
 
         calls.append(req.supersample)
         return supersampled_reference(req)

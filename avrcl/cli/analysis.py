@@ -29,7 +29,7 @@ from .flags import (
 
 def configure_reference(p: argparse.ArgumentParser) -> None:
     """Flags of ``avrcl reference INPUT... -o OUT.exr|OUT.png``."""
-    from ..reference import DEFAULT_MAX_ENTRIES, MAX_SUPERSAMPLE
+    from ..analysis.reference import DEFAULT_MAX_ENTRIES, MAX_SUPERSAMPLE
 
     add_job(p)
     p.add_argument("-o", "--output", required=True, help="image file, .exr (linear float) or .png (8-bit sRGB)")
@@ -55,8 +55,8 @@ REFERENCE_IGNORES = ("sh", "resources", "levels")
 
 def reference_command(args: argparse.Namespace) -> int:
     """``avrcl reference``: the supersampled cylinder image of the inputs, with metadata."""
+    from ..analysis.reference import TubeRenderer, load_segments, reference_camera, scene_from_store
     from ..io.imageio import image_format, read_metadata, write_image
-    from ..reference import TubeRenderer, load_segments, reference_camera, scene_from_store
 
     image_format(args.output)  # fail on a bad extension before any work
     like = read_metadata(args.like) if args.like else None
@@ -125,7 +125,7 @@ def configure_compare(p: argparse.ArgumentParser) -> None:
 
 def compare_command(args: argparse.Namespace) -> int:
     """``avrcl compare``: print the metrics (a table, or JSON with ``--json``)."""
-    from ..compare import compare_files, require_analysis
+    from ..analysis.compare import compare_files, require_analysis
 
     require_analysis("compare", ("skimage", "matplotlib") if args.diff else ("skimage",))
     c = compare_files(args.a, args.b, background=args.background, footprint_px=args.footprint,
@@ -153,7 +153,7 @@ def compare_command(args: argparse.Namespace) -> int:
 
 def configure_tradeoff(p: argparse.ArgumentParser) -> None:
     """Flags of ``avrcl tradeoff INPUT -o DIR``."""
-    from ..tradeoff import ERROR_COLUMNS
+    from ..analysis.fronts import ERROR_COLUMNS
 
     p.add_argument("input", help="segment file (.npy), e.g. from avrcl generate spirals")
     p.add_argument("-o", "--output", required=True, help="output folder (tables, plot, images, cached references)")
@@ -180,19 +180,13 @@ def configure_tradeoff(p: argparse.ArgumentParser) -> None:
 
 def tradeoff_command(args: argparse.Namespace) -> int:
     """``avrcl tradeoff``: run the study, print where the outputs went and the recommendation."""
-    from ..compare import require_analysis
+    from ..analysis.compare import require_analysis
+    from ..analysis.figure4 import figure4
+    from ..analysis.tradeoff_grid import CASES, Setting, check_input, default_grid, tiny_grid
+    from ..analysis.tradeoff_result import json_default
+    from ..analysis.tradeoff_run import run_study
     from ..errors import SceneError
     from ..progress import say
-    from ..tradeoff import (
-        CASES,
-        Setting,
-        check_input,
-        default_grid,
-        figure4,
-        json_default,
-        run_study,
-        tiny_grid,
-    )
 
     require_analysis("tradeoff")
     try:

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import AvrclError
+from ..errors import AvrclError
 
 #: Rec. 709 luminance weights of linear RGB, for the difference image.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
@@ -162,7 +162,7 @@ def voxel_footprint_px(metadata: dict[str, Any], voxel_size: float | None = None
     the grid edge of the recorded store level (the store is opened, manifest only). None
     when the metadata has no camera or the voxel edge cannot be found.
     """
-    from .camera import Camera
+    from ..camera import Camera
 
     cam_d = metadata.get("camera")
     if not cam_d:
@@ -171,7 +171,7 @@ def voxel_footprint_px(metadata: dict[str, Any], voxel_size: float | None = None
     h = voxel_size if voxel_size is not None else metadata.get("voxel_size")
     if h is None and metadata.get("store"):
         try:
-            from .store import open_store
+            from ..store import open_store
 
             h = open_store(metadata["store"]).grid(int(metadata.get("level") or 0)).h
         except (AvrclError, OSError, KeyError, ValueError):
@@ -216,7 +216,7 @@ def write_difference(path: str | os.PathLike[str], a: np.ndarray, b: np.ndarray,
                      background: tuple[float, float, float] = (0.0, 0.0, 0.0), scale: float | None = None,
                      metadata: dict[str, Any] | None = None) -> float:
     """Write :func:`difference_image` as a PNG; returns the scale used."""
-    from .io.imageio import write_png
+    from ..io.imageio import write_png
 
     if Path(path).suffix.lower() != ".png":
         raise ImageMismatchError(f"{path}: the difference image is written as PNG; name it .png")
@@ -236,7 +236,7 @@ def compare_files(path_a: str | os.PathLike[str], path_b: str | os.PathLike[str]
     ``footprint_px``: blur sigma; default the voxel footprint from A's metadata, else
     B's (the AVR image is the one that has it); None there too: no blurred metrics.
     """
-    from .io.imageio import read_image
+    from ..io.imageio import read_image
 
     a, meta_a = read_image(path_a)
     b, meta_b = read_image(path_b)

@@ -48,11 +48,11 @@ from typing import Any
 
 import numpy as np
 
-from . import __version__
-from .camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_options, frame_box
-from .errors import SceneError
-from .scene import Light, Material, Scene, light_directions
-from .segments import SEGMENT_DTYPE
+from .. import __version__
+from ..camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_options, frame_box
+from ..errors import SceneError
+from ..scene import Light, Material, Scene, light_directions
+from ..segments import SEGMENT_DTYPE
 
 #: Tile edge in pixels; the kernel's work-group is TILE x TILE work-items.
 TILE = 8
@@ -77,9 +77,9 @@ NEAR_FRACTION = 1e-6
 def load_segments(specs: Iterable[Any], skip_invalid: bool = False,
                   skipped: Counter[str] | None = None, chunk_segments: int | None = None) -> np.ndarray:
     """All valid segments of the inputs (:class:`avrcl.io.inputs.InputSpec`) as one array."""
-    from .io.inputs import DEFAULT_CHUNK_SEGMENTS
-    from .io.readers import read_chunks
-    from .io.validate import validate_cols
+    from ..io.inputs import DEFAULT_CHUNK_SEGMENTS
+    from ..io.readers import read_chunks
+    from ..io.validate import validate_cols
 
     parts = []
     counter = skipped if skipped is not None else Counter()
@@ -111,7 +111,7 @@ def default_camera(segments: np.ndarray, width: int = 512, height: int = 512,
     with ``resolution`` voxels along the longest axis of ``bounds`` (default: the box of
     the segments' ends). Same data, same ``--resolution``/``--bounds`` -> same camera.
     """
-    from .grid import Grid
+    from ..grid import Grid
 
     lo, hi = (np.asarray(b, np.float64) for b in bounds) if bounds is not None else data_bounds(segments)
     g = Grid.from_bounds(lo, hi, resolution, block_size)
@@ -389,7 +389,7 @@ class TubeRenderer:
     def __init__(self, rt: Any = None, supersample: int = 10, max_entries: int = DEFAULT_MAX_ENTRIES) -> None:
         import pyopencl as cl
 
-        from .ocl import build_kernels, get_runtime
+        from ..ocl import build_kernels, get_runtime
 
         s = int(supersample)
         if not 1 <= s <= MAX_SUPERSAMPLE:
