@@ -18,9 +18,10 @@ import importlib
 import logging
 import os
 import time
+from collections.abc import Callable
 from typing import Any
 
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import import_module
 from avrcl.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
 
 __all__ = ["DaskExecutor", "Executor", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
@@ -30,6 +31,74 @@ log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------------------------
 # The task every executor runs: one block.
+
+#: The OpenCL device spec this worker process voxelizes on (``[scheduler] device``,
+#: ``avrcl --device X serve``; None: the default choice): set once per worker, by the
+#: local pool's initializer or, on Dask, by the task wrapper (:func:`_on_device`).
+_device: str | None = None
+
+
+def _runtime(mod: Any) -> tuple[Any, ...]:
+    """The runtime argument for ``mod``'s stage functions: ``(rt,)`` from the pipeline's
+    ``worker_runtime(device)`` (once per process: it keeps its runtime), or ``()`` for a
+    pipeline without OpenCL (a test's), whose stages take none."""
+    runtime = getattr(mod, "worker_runtime", None)
+    return () if runtime is None else (runtime(_device),)
+
+
+def coordinator_runtime(mod: Any, device: str | None) -> tuple[Any, ...]:
+    """The runtime argument for the coordinator's own stage calls (the partition's block
+    test, :func:`avrcl.partition.partition`): ``(rt,)`` on ``device``, or ``()`` where
+    the pipeline has no OpenCL or this host has no such device (a Dask coordinator
+    need not have one: the block test then runs on the host, the same bytes)."""
+    from avrcl.errors import OpenCLUnavailable
+
+    runtime = getattr(mod, "worker_runtime", None)
+    if runtime is None:
+        return ()
+    try:
+        return (runtime(device or None),)
+    except (OpenCLUnavailable, ImportError) as exc:
+        log.info("partitioning on the host: no OpenCL device here (%s)", exc)
+        return ()
+
+
+def worker_device(pipeline: str) -> str | None:
+    """The device this worker resolved for ``pipeline`` (its description), or None for
+    a pipeline without OpenCL: what a test asks a worker to prove the device arrived."""
+    mod = importlib.import_module(pipeline)
+    rt = _runtime(mod)
+    return rt[0].info.describe() if rt else None
+
+
+def _set_device(device: str | None) -> None:
+    """A local worker's initializer: its device, given once."""
+    global _device
+    _device = device or None
+
+
+def _on_device(device: str | None, fn: Callable[..., Any], *args: Any) -> Any:
+    """Run ``fn(*args)`` with this worker's device set to ``device`` (a Dask worker is
+    not started by the service, so the device travels with each task)."""
+    _set_device(device)
+    return fn(*args)
+
+
+class _DaskOnDevice(DaskExecutor):
+    """A :class:`DaskExecutor` whose tasks carry the service's device (:func:`_on_device`)."""
+
+    def __init__(self, target: Any, device: str | None) -> None:
+        super().__init__(target)
+        self.device = device or None
+
+    def submit(self, fn: Callable[..., Any], *args: Any) -> Any:
+        return super().submit(_on_device, self.device, fn, *args)
+
+    def warm_up(self, fn: Callable[..., Any], *args: Any) -> list[Any]:
+        return super().warm_up(_on_device, self.device, fn, *args)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "device": self.device}
 
 
 def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = None
@@ -52,9 +121,8 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
     try:
-        with AST_LOCK:  # a first import compiles sources (ASTs) on this thread
-            mod = importlib.import_module(pipeline)
-        records = mod.voxelize_block(job, key)
+        mod = import_module(pipeline)  # a first import on this thread (avrcl.astlock)
+        records = mod.voxelize_block(job, key, *_runtime(mod))
     except Exception as exc:
         # Pickled back to the scheduler: pyopencl's errors do not pickle (their
         # _ErrorRecord), so they go as the project's own error, message and log kept.
@@ -75,12 +143,11 @@ def warm_worker(pipeline: str, job: Any, todo: list[tuple[int, Any]]) -> tuple[f
     ``(level, key)`` pairs); a pipeline without one has nothing to warm.
     """
     t0 = time.perf_counter()
-    with AST_LOCK:
-        mod = importlib.import_module(pipeline)
+    mod = import_module(pipeline)
     warm = getattr(mod, "warm_kernels", None)
     if warm is not None:
         try:
-            warm(job, todo)
+            warm(job, todo, *_runtime(mod))
         except Exception as exc:  # as in run_block: pyopencl's errors do not pickle
             from avrcl.errors import portable
 
@@ -163,10 +230,12 @@ def make_jobqueue_cluster(kind: str, options: dict[str, Any]) -> Any:
 def make_executor(config: Any) -> Executor:
     """The executor a :class:`~avrcl.service.config.ServiceConfig` asks for."""
     if config.executor == "local":
-        return LocalExecutor(config.workers, config.threads_per_worker, config.pocl_cache_path)
+        # The device as an initializer argument: each worker gets it once, at its start.
+        return LocalExecutor(config.workers, config.threads_per_worker, config.pocl_cache_path,
+                             initializer=_set_device, initargs=(config.device,))
     if config.executor == "dask":
-        return DaskExecutor(config.dask_scheduler)
+        return _DaskOnDevice(config.dask_scheduler, config.device)
     if config.executor in ("slurm", "pbs"):
         options = {"jobs": config.workers, **config.cluster}
-        return DaskExecutor(make_jobqueue_cluster(config.executor, options))
+        return _DaskOnDevice(make_jobqueue_cluster(config.executor, options), config.device)
     raise ValueError(f"unknown executor {config.executor!r}")

@@ -47,13 +47,13 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from avrcl.astlock import AST_LOCK
+from avrcl.astlock import import_module
 from avrcl.driver import Driver, Finished
 from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
 from .db import JobStore, key_text
-from .executors import Executor, make_executor, run_block, warm_each_slot, warm_worker
+from .executors import Executor, coordinator_runtime, make_executor, run_block, warm_each_slot, warm_worker
 from .state import (
     CancelInFlight,
     Claim,
@@ -142,11 +142,7 @@ class Scheduler:
                  owner: str | None = None, hooks: TestHooks | None = None) -> None:
         self.store = store
         self.config = config
-        # Loaded here, on the caller's thread, not first in a worker thread: a first
-        # import compiles sources, and that beside another thread's parsing trips
-        # CPython 3.11's AST counter (avrcl.astlock).
-        with AST_LOCK:
-            importlib.import_module(config.pipeline)
+        import_module(config.pipeline)  # loaded once, here (avrcl.astlock)
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.hooks = hooks if hooks is not None else TestHooks.from_env()
         self._executor = executor
@@ -292,7 +288,7 @@ class Scheduler:
             self.live[jid] = dict(info)
 
         try:
-            part = pipe.partition_job(job, progress=on_progress)
+            part = pipe.partition_job(job, on_progress, *coordinator_runtime(pipe, self.config.device))
             pipe.prepare_store(job, part)
             pending = [key_text(k) for k in pipe.pending_blocks(job)]
         except Exception as exc:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from . import Command
-from .flags import add_json
+from .flags import add_device, add_json, device_from
 
 
 def add_client(p: argparse.ArgumentParser) -> None:
@@ -52,6 +52,9 @@ def configure_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lease-seconds", type=float, default=None, help="claim lease (default 30 s)")
     p.add_argument("--max-attempts", type=int, default=None, help="attempts per block before the job fails")
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    # The workers' device ([scheduler] device), before or after `serve`; no compile
+    # notices (a server is no device command).
+    add_device(p)
 
 
 def serve_command(args: argparse.Namespace) -> int:
@@ -62,7 +65,7 @@ def serve_command(args: argparse.Namespace) -> int:
     cfg = cfg.with_(host=args.host, port=args.port, state_dir=args.state_dir, database=args.database,
                     data_roots=tuple(args.data_roots) if args.data_roots else None, executor=args.executor,
                     workers=args.workers, dask_scheduler=args.dask_scheduler,
-                    lease_seconds=args.lease_seconds, max_attempts=args.max_attempts)
+                    lease_seconds=args.lease_seconds, max_attempts=args.max_attempts, device=device_from(args))
     cfg = cfg.validate()
     from ..service.logs import configure
 

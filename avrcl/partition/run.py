@@ -21,6 +21,7 @@ from ..io import checksums
 from ..io.durable import fsync_dir, write_atomic
 from ..io.inputs import Chunk, InputSpec
 from ..io.readers import TAPPED_KINDS
+from ..ocl import Runtime
 from ..segments import SEGMENT_DTYPE
 from .blockwriter import BlockWriter
 from .chunkbin import ChunkBinner, DeviceKeys
@@ -61,7 +62,7 @@ def partition(
     overwrite: bool = False,
     fsync: bool = True,
     binning: str = "auto",
-    device: str | None = None,
+    rt: Runtime | None = None,
 ) -> PartitionManifest:
     """Partition line files into block files under ``out_dir``; returns the manifest.
 
@@ -75,10 +76,10 @@ def partition(
     (default: half the cap's worth; a smaller value lowers memory, never raises
     it). ``progress(stage, segments_done, total_or_None)`` is
     called per chunk, stage "bounds" or "partition". ``binning``: where the block test
-    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``device``: an
-    OpenCL device spec as ``avrcl --device`` takes), "host" (numpy), or "auto" (the
-    kernel for inputs of 32 MiB or more when OpenCL works here, else numpy, which also
-    takes over if the device fails during the pass); the partition is the same either
+    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``rt``: the
+    runtime the entry point resolved; an error without one), "host" (numpy), or "auto"
+    (the kernel for inputs of 32 MiB or more when ``rt`` is given, else numpy, which
+    also takes over if the device fails during the pass); the partition is the same either
     way, byte for byte, and so is the first error.
     """
     if binning not in BINNING_MODES:
@@ -93,7 +94,7 @@ def partition(
     # A quarter of the cap for the chunk being binned, half for the pool, the rest
     # for readers' buffers, the hashing thread, file handles and the manifest.
     chunk_segments = max(1024, min(cap // 4 // CHUNK_BYTES_PER_SEGMENT, CHUNK_SEGMENTS_MAX))
-    dev = DeviceStart(binning, device, sum(input_size(s.path) for s in specs))
+    dev = DeviceStart(binning, rt, sum(input_size(s.path) for s in specs))
     pool_capacity = max(4096, cap // 2 // POOL_BYTES_PER_COPY)
     if pool_segments is not None:
         pool_capacity = max(2, min(pool_capacity, int(pool_segments)))

@@ -13,7 +13,7 @@ from typing import BinaryIO
 
 import numpy as np
 
-from ..astlock import AST_LOCK
+from ..astlock import read_npy_header
 from ..errors import StoreError
 from .format import ALIGN, PAD_EXTRA_ID, ZIP_EPOCH
 
@@ -122,11 +122,7 @@ def npz_arrays(path: Path, mmap: bool, mapped: np.ndarray | None = None,
             name_len, extra_len = struct.unpack("<HH", local[26:30])
             f.seek(info.header_offset + 30 + name_len + extra_len)
             major, _minor = np.lib.format.read_magic(f)
-            with AST_LOCK:  # numpy parses the header with ast.literal_eval
-                if major == 1:
-                    shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-                else:
-                    shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+            shape, fortran, dtype = read_npy_header(f, major)
             if dtype.hasobject:
                 raise StoreError(f"{path}: member {info.filename} holds Python objects")
             offset = f.tell()
