@@ -3,7 +3,7 @@
 The same path the command line takes: :func:`preprocess` maps its keywords onto a job
 with :func:`avrcl.jobfile.job_from_settings` (the mapping of ``avrcl preprocess``'s
 flags) and runs :func:`avrcl.pipeline.run_job`; :func:`render` is
-:func:`avrcl.render_options.render_view`, the whole of ``avrcl render``. Setting names are the
+:func:`avrcl.render.options.render_view`, the whole of ``avrcl render``. Setting names are the
 job file's keys (``resolution`` is ``[grid] resolution``: :data:`avrcl.jobfile.SETTINGS`)
 and the flags' names with ``_`` for ``-``. Reference and example: ``docs/python-api.md``.
 """
@@ -498,7 +498,7 @@ def render(store: Store | str | os.PathLike[str], *, size: tuple[int, int] | str
     ((48, 64, 4), dtype('float32'))
     """
     from .camera import image_size
-    from .render_options import render_view
+    from .render.options import render_view
 
     if unknown:
         name = sorted(unknown)[0]

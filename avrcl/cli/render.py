@@ -69,9 +69,9 @@ def configure_render(p: argparse.ArgumentParser) -> None:
 
 
 def render_command(args: argparse.Namespace) -> int:
-    """``avrcl render``: one image with metadata (:func:`avrcl.render_options.render_view`, as
+    """``avrcl render``: one image with metadata (:func:`avrcl.render.options.render_view`, as
     :func:`avrcl.render` from Python); ``--timings`` prints the stage times."""
-    from ..render_options import STYLE_OPTIONS, render_view
+    from ..render.options import STYLE_OPTIONS, render_view
 
     result = render_view(args.store, args.output, like=args.like, verify=not args.no_verify,
                          allow_incomplete=args.allow_incomplete, device=device_from(args),

@@ -16,9 +16,11 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from .camera import Camera, camera_from_options
-from .errors import SceneError, StoreError
-from .render import OpacityTransfer, Renderer, RenderResult, RenderSettings, TypeStyle
+from ..camera import Camera, camera_from_options
+from ..errors import SceneError, StoreError
+from .renderer import Renderer
+from .result import RenderResult
+from .settings import OpacityTransfer, RenderSettings, TypeStyle
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +50,7 @@ def settings_from_options(like: str | Path | None = None, *, background: Sequenc
     :class:`~avrcl.render.RenderSettings` fields (``opacity_scale`` and
     ``opacity_curve`` its ``transfer``); None keeps the starting value.
     """
-    from .io.imageio import read_metadata
+    from ..io.imageio import read_metadata
 
     base: dict[str, Any] = {}
     cam: dict[str, Any] | None = None
@@ -105,9 +107,9 @@ def render_view(store: Any, output: str | Path | None = None, *, like: str | Pat
     :func:`settings_from_options`) and :data:`CAMERA_OPTIONS` (see
     :func:`avrcl.camera.camera_from_options`).
     """
-    from .io.imageio import image_format, write_image
-    from .ocl import get_runtime
-    from .store import Store, incomplete_text, open_store
+    from ..io.imageio import image_format, write_image
+    from ..ocl import get_runtime
+    from ..store import Store, incomplete_text, open_store
 
     if output is not None:
         image_format(output)  # fail on a bad extension before any work
