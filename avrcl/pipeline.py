@@ -15,42 +15,22 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from .grid import BlockKey, Grid
 from .jobfile import JobSpec
 from .ocl import Runtime
 from .partition import open_partition, partition
-from .scene import Scene, features
-from .store import StoreWriter, pack_coefficients, write_block
+from .scene import Scene
+from .store import StoreWriter
+from .store.differences import inputs_words, rerun_message, store_differences
+from .voxelize.block import write_block_files
+from .voxelize.voxelizer import channel_names, resolve_method, voxelizer_for
 
 log = logging.getLogger(__name__)
 
 Progress = Callable[[dict[str, Any]], None]
-
-CHANNEL_NAMES_GREY = ("area", "colour_area", "optical_depth")
-CHANNEL_NAMES_RGB = ("area", "colour_area_r", "colour_area_g", "colour_area_b", "optical_depth")
-
-
-def channel_names(scene: Scene) -> tuple[str, ...]:
-    return CHANNEL_NAMES_GREY if features(scene).channels == 1 else CHANNEL_NAMES_RGB
-
-
-def resolve_method(scene: Scene) -> str:
-    """"sampled" or "funk-hecke": Funk-Hecke is exact only with headlights (and ambient)."""
-    f = features(scene)
-    if scene.sh.method == "funk-hecke" and not f.headlight_only:
-        from .errors import SceneError
-
-        raise SceneError("the Funk-Hecke path needs headlights only (every directional light eye-fixed "
-                         "along the view); use method 'sampled' or 'auto' for world-fixed lights")
-    if scene.sh.method == "auto":
-        return "funk-hecke" if f.headlight_only else "sampled"
-    return scene.sh.method
 
 
 @dataclass(frozen=True)
@@ -235,76 +215,6 @@ def _occupied(path: Path) -> bool:
         return any(e.name != "manifest.lock" for e in it)
 
 
-def store_differences(old: dict[str, Any], new: dict[str, Any],
-                      inputs: tuple[dict[str, Any], ...] | None = None, *,
-                      bounds: bool = True) -> list[tuple[str, str, str]]:
-    """How an existing store's manifest ``old`` differs from the header ``new`` a job
-    would write (and its ``inputs``): ``(what, old, new)`` in words, empty when the same.
-    Inputs are compared only where both sides recorded them (stores before they were)."""
-    out: list[tuple[str, str, str]] = []
-
-    def grid_words(levels: list[dict[str, Any]]) -> tuple[str, str, str]:
-        g = [lv["grid"] for lv in levels]
-        res = ", ".join(str(max(x["shape"])) for x in g)
-        return (f"resolution {res}", f"block size {g[0]['block_size']}",
-                f"bounds {g[0]['bounds']}" if bounds else "")
-
-    for a, b in zip(grid_words(old["levels"]), grid_words(new["levels"]), strict=True):
-        if a != b:
-            out.append((a.rsplit(" ", 1)[0], a, b))
-    if old.get("sh", {}).get("order") != new["sh"]["order"]:
-        out.append(("order", f"order {old.get('sh', {}).get('order')}", f"order {new['sh']['order']}"))
-    for key in ("types", "channels", "precision"):
-        if old.get(key) != new[key]:
-            out.append((key, f"{key} {old.get(key)}", f"{key} {new[key]}"))
-    so, sn = old.get("scene") or {}, new["scene"]
-    for key in sorted(set(so) | set(sn)):
-        if so.get(key) == sn.get(key):
-            continue
-        if isinstance(sn.get(key), dict):  # sh settings: name the fields
-            for k in sorted(set(so.get(key) or {}) | set(sn[key])):
-                va, vb = (so.get(key) or {}).get(k), sn[key].get(k)
-                if va != vb and not (key == "sh" and k == "order"):
-                    out.append((f"{key}.{k}", f"{key}.{k} {va}", f"{key}.{k} {vb}"))
-        elif key in ("lights", "materials"):
-            out.append((key, f"{key} {_brief(so.get(key))}", f"{key} {_brief(sn.get(key))}"))
-        elif key != "line_types":  # named as "types" above
-            out.append((key, f"{key} {so.get(key)}", f"{key} {sn.get(key)}"))
-    if inputs and old.get("inputs"):
-        if [dict(d) for d in old["inputs"]] != [dict(d) for d in inputs]:
-            same = [(d.get("bytes"), d.get("radius")) for d in old["inputs"]] == \
-                [(d.get("bytes"), d.get("radius")) for d in inputs]
-            out.append(("inputs", _inputs_words(old["inputs"]),
-                        "inputs of the same sizes with other contents" if same else _inputs_words(list(inputs))))
-    if not out and bounds:  # anything the words above miss still counts
-        keys = sorted(k for k in new if old.get(k) != new[k])
-        if keys:
-            out.append(("description", f"another {', '.join(keys)}", f"its own {', '.join(keys)}"))
-    return out
-
-
-def _brief(items: Any) -> str:
-    """Lights or materials in a few words: each one's fields, numbers short."""
-    import json
-
-    def short(v: Any) -> Any:
-        if isinstance(v, float):
-            return float(f"{v:.3g}")
-        if isinstance(v, list | tuple):
-            return [short(x) for x in v]
-        return v
-
-    text = " | ".join(" ".join(f"{k} {json.dumps(short(v))}" for k, v in d.items()) if isinstance(d, dict)
-                     else str(d) for d in items or [])
-    return f"[{text[:200]}{'...' if len(text) > 200 else ''}]"
-
-
-def rerun_message(path: Path, diff: list[tuple[str, str, str]]) -> str:
-    """'s.avr was made with resolution 64, order 6; this job asks resolution 128, order 2; ...'"""
-    return (f"{path} was made with {', '.join(d[1] for d in diff)}; this job asks "
-            f"{', '.join(d[2] for d in diff)}; use --force to replace it (or choose another output)")
-
-
 def check_output(job: JobSpec, force: bool = False) -> None:
     """Before any work: refuse an output that is not an avrcl store (never replaced) or,
     without ``force``, a store made with other settings than this job's, as far as
@@ -337,18 +247,10 @@ def check_output(job: JobSpec, force: bool = False) -> None:
     was = [(d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
     now = [(_size(i.path), i.radius) for i in job.inputs]
     if was and was != now:
-        diff.append(("inputs", _inputs_words(old["inputs"]), _inputs_words(
+        diff.append(("inputs", inputs_words(old["inputs"]), inputs_words(
             [{"path": i.path, "bytes": n, "radius": r} for i, (n, r) in zip(job.inputs, now, strict=True)])))
     if diff:
         raise StoreError(rerun_message(path, diff))
-
-
-def _inputs_words(inputs: list[dict[str, Any]]) -> str:
-    def one(d: dict[str, Any]) -> str:
-        r = f", radius {d['radius']}" if d.get("radius") is not None else ""
-        return f"{d['path']} ({d.get('bytes')} bytes{r})" if d.get("path") else f"{d.get('bytes')} bytes{r}"
-
-    return "inputs: " + ", ".join(one(d) for d in inputs)
 
 
 def _size(p: str) -> int | None:
@@ -392,229 +294,7 @@ def pending_blocks(job: JobSpec) -> list[BlockKey]:
 
 
 # ------------------------------------------------------------------------------------
-# Per-block voxelization: one Voxelizer per process, compiled once, reused per block.
-
-#: Voxelizers made without ``passthrough`` feed the lighting kernels straight from the
-#: clipper's device arrays; False restores the host round trip (the reference path).
-PASSTHROUGH = True
-
-
-class Voxelizer:
-    """Clip, light, accumulate, project and truncate one block's segments of one type.
-
-    Holds the compiled OpenCL programs and device buffers for a scene and grid; made
-    once per worker process (see :func:`voxelizer_for`). ``passthrough``: feed the
-    lighting kernels from the clipper's device arrays (default :data:`PASSTHROUGH`)
-    rather than from a host copy of them (the reference path, same results).
-    """
-
-    def __init__(self, scene: Scene, grid: Grid, rt: Runtime, *,
-                 passthrough: bool | None = None) -> None:
-        from . import sh as shm
-        from .clip import Clipper
-        from .sphere import hemisphere, octahedron_samples
-
-        self.scene = scene
-        self.grid = grid
-        self.passthrough = PASSTHROUGH if passthrough is None else bool(passthrough)
-        # Kernels and buffers are shared state: one block at a time per Voxelizer, even
-        # under an executor that runs blocks in threads.
-        self.lock = threading.Lock()
-        self.rt = rt
-        self.feat = features(scene)
-        self.method = resolve_method(scene)
-        self.clipper = Clipper(self.rt, grid, grid.block_size)
-        order = scene.sh.order
-        self.nc = shm.n_coeffs(order)
-        self.even_cols = shm.even_indices(order)
-        self.nch = 2 + self.feat.channels
-        if self.method == "sampled":
-            from .light_kernel import LightKernel
-
-            full = octahedron_samples(scene.sh.subdivisions)
-            self.even_samples = self.feat.colour_even
-            samples = hemisphere(full) if self.even_samples else full
-            fitted = len(self.even_cols) if self.even_samples else self.nc
-            if fitted > len(samples):
-                from .errors import SceneError
-
-                # Fewer samples than coefficients: the fit is underdetermined and the
-                # measured error runs to 60-1800 % (docs/model.md).
-                raise SceneError(
-                    f"SH order {order} needs {fitted} coefficients but {scene.sh.subdivisions} octahedron "
-                    f"subdivisions give only {len(samples)} view samples; raise --subdivisions or lower --order")
-            self.light = LightKernel(self.rt, scene, samples, grid.h, dtype=scene.kernel_dtype)
-            # One GEMM in the kernel's float type per block: float32 sums over <= 8192
-            # samples are ~1e-6 relative, far below the truncation tolerance.
-            real = np.float64 if scene.kernel_dtype == "float64" else np.float32
-            self.fit = np.ascontiguousarray(
-                shm.fit_matrix(scene.sh.subdivisions, order, scene.sh.fit, even=self.even_samples), dtype=real)
-            self.odd_cols = np.setdiff1d(np.arange(self.nc), self.even_cols)
-            # The flat SH index of each coefficient column :meth:`coefficients` returns
-            # (None: all of them, in order).
-            self.coeff_cols = self.even_cols if self.even_samples else None
-        else:
-            from .fh_kernel import FunkHeckeKernel
-
-            # The even orders alone (odd ones are zero under headlights): what truncation
-            # and packing need, 28 of 49 columns at the default order.
-            self.fh = FunkHeckeKernel(self.rt, scene, grid.h, compact=True)
-            self.coeff_cols = self.fh.cols
-
-    @property
-    def ncols(self) -> int:
-        """Coefficient columns :meth:`coefficients` returns (see :attr:`coeff_cols`)."""
-        return self.nc if self.coeff_cols is None else len(self.coeff_cols)
-
-    def project(self, samples: np.ndarray) -> np.ndarray:
-        """SH coefficients of light samples (nvox, nch, nsamples): one GEMM.
-
-        (nvox, nch, nc) in the flat layout, or under headlights (every channel even in
-        V) only the even orders' columns, :attr:`coeff_cols` of it: spreading them into
-        the full layout took 3-5x the GEMM itself at the default order
-        (benchmarks/bench_projection.py), and truncation and packing need them only.
-        """
-        nvox = samples.shape[0]
-        flat = samples.reshape(nvox * self.nch, -1)
-        if self.even_samples:  # headlights: every channel even: the even orders alone
-            return (flat @ self.fit).reshape(nvox, self.nch, -1)
-        out = (flat @ self.fit).reshape(nvox, self.nch, self.nc)
-        # Area and optical depth are even in V; on the antipodal sample set their
-        # odd-order coefficients are zero up to rounding: make them exactly zero.
-        # (the odd orders of one l are contiguous columns: slices, not a fancy index)
-        for a, b, _ in order_runs(self.nc, even=False):
-            out[:, 0, a:b] = 0
-            out[:, -1, a:b] = 0
-        return out
-
-    def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-        """Voxel ids and dense coefficients (nvox, nch, ncols) of one block's segments of
-        one type; column j holds flat SH index ``coeff_cols[j]`` (all nc of them, in
-        order, where ``coeff_cols`` is None)."""
-        if self.passthrough:
-            return self.coefficients_device(segments, key)
-        sub = self.clipper.clip(segments, key)
-        nvox = len(sub.voxel_ids)
-        if nvox == 0:
-            return sub.voxel_ids, np.zeros((0, self.nch, self.ncols))
-        if self.method == "sampled":
-            samples = self.light.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii, sub.materials)
-            return sub.voxel_ids, self.project(samples)
-        return sub.voxel_ids, self.fh.run(sub.voxel_offsets, sub.tangents, sub.lengths, sub.radii,
-                                          sub.materials)
-
-    def coefficients_device(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`coefficients` without the pieces' round trip through the host: the
-        clipper's device arrays are packed on the device for the lighting kernel."""
-        import pyopencl as cl
-
-        dsub = self.clipper.clip_device(segments, key)
-        nvox = int(dsub.voxel_ids.shape[0]) if len(dsub) else 0
-        ids = np.empty(nvox, np.uint32)
-        if nvox == 0:
-            return ids, np.zeros((0, self.nch, self.ncols))
-        # Queued before the lighting kernels (the queue is in order, so their blocking
-        # read finds it done); waited for explicitly all the same before ids is used.
-        ids_read = cl.enqueue_copy(self.rt.queue, ids, dsub.voxel_ids.data, is_blocking=False)
-        if self.method == "sampled":
-            coeffs = self.project(self.light.run_device(dsub))
-        else:
-            # The Funk-Hecke row mode from the segments' materials: a superset of the
-            # pieces' (a segment may leave no piece), which changes nothing but zero rows
-            # unless it crosses the by-material limit; a bincount of uint16 costs ~3 ns
-            # per segment.
-            mats = np.bincount(np.asarray(segments["material"], dtype=np.intp), minlength=self.fh.nmat)
-            coeffs = self.fh.run_device(dsub, np.flatnonzero(mats))
-        ids_read.wait()
-        return ids, coeffs
-
-
-
-@lru_cache(maxsize=64)
-def order_runs(nc: int, even: bool) -> tuple[tuple[int, int, int], ...]:
-    """``(start, stop, source)`` per even (or odd) order l of the flat SH layout
-    (l*l + l + m): columns ``start:stop`` hold order l, and ``source`` is where they
-    begin among the even (odd) orders' columns alone."""
-    runs, src, deg = [], 0, 0
-    while deg * deg < nc:
-        a, b = deg * deg, min((deg + 1) ** 2, nc)
-        if (deg % 2 == 0) == even:
-            runs.append((a, b, src))
-            src += b - a
-        deg += 1
-    return tuple(runs)
-
-
-@lru_cache(maxsize=4)
-def _voxelizer(scene: Scene, grid: Grid, rt: Runtime) -> Voxelizer:
-    return Voxelizer(scene, grid, rt)
-
-
-_voxelizers_lock = threading.Lock()
-
-
-def voxelizer_for(scene: Scene, grid: Grid, rt: Runtime) -> Voxelizer:
-    """The process's Voxelizer for (scene, grid, rt): built and compiled once per worker
-    (under a lock: a thread executor would otherwise build it twice at once)."""
-    with _voxelizers_lock:
-        return _voxelizer(scene, grid, rt)
-
-
-def forget_voxelizers() -> None:
-    """Drop the process's Voxelizers (:func:`voxelizer_for`): the next block builds anew,
-    for instance after a module setting such as :data:`PASSTHROUGH` changed."""
-    _voxelizer.cache_clear()
-
-
-def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
-    """Keep mask (nvox, nch, nc) by the scene's tolerance and cap, per voxel and channel.
-
-    Area and optical depth are even in V, and so is colour under headlights: their
-    odd orders are exactly zero (the projection and the Funk-Hecke kernel write
-    none), so only the even columns are sorted: the same mask, for less of the
-    largest host step of a block (docs/model.md, "Fitting and truncation").
-    """
-    from .sh import even_indices, n_coeffs, truncate
-
-    tol, cap = scene.sh.tolerance, scene.sh.max_coeffs
-    if coeffs.ndim != 3 or coeffs.shape[-1] != n_coeffs(scene.sh.order):
-        return truncate(coeffs, tol, cap)  # not this scene's layout: no shortcut
-    even = even_indices(scene.sh.order)
-    if features(scene).colour_even:
-        return truncate(coeffs, tol, cap, columns=even)
-    mask = np.zeros(coeffs.shape, dtype=bool)
-    ends = [0, coeffs.shape[1] - 1]
-    mask[:, ends] = truncate(coeffs[:, ends], tol, cap, columns=even)
-    mask[:, 1:-1] = truncate(coeffs[:, 1:-1], tol, cap)
-    return mask
-
-
-#: Segments clipped and lit at once: bounds a worker's memory whatever a block holds.
-VOXELIZE_CHUNK = 1 << 20
-
-
-class BlockSums:
-    """Voxel ids and dense coefficients summed over chunks of one block and type.
-
-    Exact up to rounding, since every channel is a sum over segments; the chunks are
-    fixed by the block file and VOXELIZE_CHUNK, so the result (and the block file) is
-    still deterministic. A block that fits one chunk is computed in one call, as
-    without chunking.
-    """
-
-    def __init__(self) -> None:
-        self.ids: np.ndarray | None = None
-        self.total: np.ndarray | None = None
-
-    def add(self, ids: np.ndarray, coeffs: np.ndarray) -> None:
-        if self.ids is None or self.total is None:
-            self.ids, self.total = ids, coeffs
-            return
-        union = np.union1d(self.ids, ids)
-        merged = np.zeros((len(union), *self.total.shape[1:]), dtype=np.result_type(self.total, coeffs))
-        merged[np.searchsorted(union, self.ids)] = self.total
-        merged[np.searchsorted(union, ids)] += coeffs
-        self.ids, self.total = union.astype(self.ids.dtype), merged
+# Per block, in any process: the voxelization itself is avrcl.voxelize's.
 
 
 def voxelize_block(job: JobSpec, key: BlockKey, rt: Runtime, level: int = 0,
@@ -627,35 +307,14 @@ def voxelize_block(job: JobSpec, key: BlockKey, rt: Runtime, level: int = 0,
     committing process shares this host's page cache (``run_job``'s own workers), so
     the disk works while the worker computes. Workers on other nodes keep the default.
 
-    The block file is read in chunks of VOXELIZE_CHUNK segments into one buffer and
-    each chunk's types are voxelized in turn, so a worker's memory is bounded by the
-    chunk and the voxels' sums, not by the block (10^8 segments put up to ~10^7 in one
-    block here).
+    The block file is read in chunks (:data:`avrcl.voxelize.block.VOXELIZE_CHUNK`
+    segments), so a worker's memory is bounded by the chunk and the voxels' sums, not
+    by the block (see :func:`avrcl.voxelize.block.write_block_files`).
     """
 
     man = open_partition(partition_dir(job, level))
-    info = man.block(key)
     vox = voxelizer_for(job.scene, man.grid, rt)
-    ntypes = len(job.scene.line_types)
-    sums = [BlockSums() for _ in range(ntypes)]
-    wanted = [t for t in range(ntypes) if info.counts_by_type.get(t, 0) > 0]
-    for chunk in man.iter_block(info, VOXELIZE_CHUNK):
-        types = chunk["type"]
-        for t in wanted:
-            mine = chunk[types == t] if len(wanted) > 1 or np.any(types != t) else chunk
-            if len(mine):
-                with vox.lock:
-                    sums[t].add(*vox.coefficients(mine, key))
-    records = []
-    for t in wanted:
-        ids, coeffs = sums[t].ids, sums[t].total
-        if ids is None or coeffs is None:
-            continue
-        mask = truncate_block(coeffs, job.scene)
-        offsets, lm, values = pack_coefficients(ids, coeffs, mask, vox.coeff_cols)
-        records.append(write_block(job.output, level, t, key, ids, offsets, lm, values, job.scene.precision,
-                                   durable=durable))
-    return records
+    return write_block_files(man, key, vox, job.scene, job.output, level, durable=durable)
 
 
 def commit_blocks(job: JobSpec, records: Iterable[Any]) -> None:

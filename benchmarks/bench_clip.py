@@ -42,8 +42,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     a = C.parse_args(ap, {"sizes": [5000], "repeats": 2})
 
-    from avrcl.clip import Clipper
     from avrcl.ocl import get_runtime
+    from avrcl.voxelize.clip import Clipper
 
     mach = C.machine()
     rt = get_runtime()

@@ -2,15 +2,15 @@
 
 Same headlight scene and segments for both paths, in the same process run:
 
-* ``funk_hecke``: :class:`avrcl.fh_kernel.FunkHeckeKernel.run` end to end (host packing,
+* ``funk_hecke``: :class:`avrcl.voxelize.fh_kernel.FunkHeckeKernel.run` end to end (host packing,
   transfers, kernel, float64 result) and the kernel alone (event profiling);
-* ``sampled``: :class:`avrcl.light_kernel.LightKernel` on the hemisphere of the scene's
+* ``sampled``: :class:`avrcl.voxelize.light_kernel.LightKernel` on the hemisphere of the scene's
   octahedron samples (k = ``scene.sh.subdivisions``) plus the projection matmul the
   pipeline does (``samples[:, c, :] @ fit_matrix``), end to end.
 
 Throughput is segments per second (median, min, max over repeats). Accuracy: both
 paths' series evaluated at random directions against the exact headlight functions
-(:func:`avrcl.funk_hecke.headlight_voxel_functions`) on a subset of voxels, as RMS error
+(:func:`avrcl.voxelize.funk_hecke.headlight_voxel_functions`) on a subset of voxels, as RMS error
 relative to the RMS of the exact function, per channel (median and max over voxels).
 Writes ``results/funk_hecke.json`` and ``funk_hecke.md``. Under two minutes on two cores;
 ``--smoke``: tiny sizes, a few seconds.
@@ -28,12 +28,12 @@ import _common as C
 import numpy as np
 
 from avrcl import sh
-from avrcl.fh_kernel import FunkHeckeKernel
-from avrcl.funk_hecke import headlight_voxel_functions
-from avrcl.light_kernel import LightKernel
 from avrcl.ocl import get_runtime
 from avrcl.scene import Light, Material, Scene, SHSettings
 from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.voxelize.fh_kernel import FunkHeckeKernel
+from avrcl.voxelize.funk_hecke import headlight_voxel_functions
+from avrcl.voxelize.light_kernel import LightKernel
 
 H = 0.01
 
@@ -127,7 +127,7 @@ def main() -> None:
         "pocl_max_pthread_count": os.environ.get("POCL_MAX_PTHREAD_COUNT"),
         "segments": n, "voxels": args.voxels, "order": args.order,
         "unit": "segments per second",
-        "sampled_baseline": "avrcl.light_kernel.LightKernel + projection matmul (as avrcl.pipeline.Voxelizer)",
+        "sampled_baseline": "avrcl.voxelize.light_kernel.LightKernel + projection matmul (as avrcl.voxelize.voxelizer.Voxelizer)",
         "scenes": {},
     }  # fmt: skip
     for name, scene in scenes(args.order, args.subdivisions).items():

@@ -63,7 +63,7 @@ def main() -> None:
 
     from avrcl.ocl import get_runtime
     from avrcl.partition import open_partition
-    from avrcl.pipeline import Voxelizer
+    from avrcl.voxelize.voxelizer import Voxelizer
 
     mach = C.machine()
     job = make_partition(Path(a.workdir), a.segments, a.resolution, a.block_size)

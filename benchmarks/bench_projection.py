@@ -1,7 +1,7 @@
 """Projection (fit) throughput in voxels/s against numpy's BLAS matrix product of the same shape;
 and where one block's voxelization time goes.
 
-The projection is the step of ``avrcl.pipeline.Voxelizer.coefficients`` that turns a
+The projection is the step of ``avrcl.voxelize.voxelizer.Voxelizer.coefficients`` that turns a
 block's light samples ``[nvox, nch, nsamples]`` into SH coefficients: per channel
 group, ``samples[:, c, :] @ M`` written into columns of a float64 ``[nvox, nch, nc]``
 array. The code below repeats those lines exactly (they are inline in the library,
@@ -56,8 +56,10 @@ def main() -> None:
 
     from avrcl.jobfile import job_from_dict
     from avrcl.ocl import get_runtime
-    from avrcl.pipeline import partition_job, truncate_block, voxelizer_for
+    from avrcl.pipeline import partition_job
     from avrcl.store import StoreWriter, pack_coefficients, write_block
+    from avrcl.voxelize.block import truncate_block
+    from avrcl.voxelize.voxelizer import voxelizer_for
 
     mach = C.machine()
     inp = C.dataset("dark-current", a.segments)

@@ -4,11 +4,11 @@ For three kinds of voxel (one segment; a bundle of 1000 nearly parallel segments
 segments with isotropic tangents) under a world-fixed light (sampled path) and a
 headlight (sampled path on hemisphere samples, and the exact Funk-Hecke path), the
 additive channels area A, colour x area CA and optical depth tau are fitted to real SH
-exactly as ``avrcl.pipeline.Voxelizer`` does (area and tau on even orders only; colour on
+exactly as ``avrcl.voxelize.voxelizer.Voxelizer`` does (area and tau on even orders only; colour on
 all orders, or even orders only under headlights), truncated with ``avrcl.sh.truncate``
 and evaluated at ``--views`` Fibonacci-sphere directions as the contract says
 (colour = CA / max(A, floor), floor = 1e-12 * 1.5 h^2, colour 0 where A <= floor;
-opacity = 1 - exp(-max(tau, 0))). The reference is ``avrcl.lighting.voxel_shade`` at the
+opacity = 1 - exp(-max(tau, 0))). The reference is ``avrcl.voxelize.lighting.voxel_shade`` at the
 same directions with the exact specular integral. View samples are shaded with the
 1024-entry linear specular table, as the OpenCL kernel does (its own error, ~1e-5 of the
 specular term, is far below every SH error here).
@@ -41,10 +41,10 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 
 from avrcl import sh as shm  # noqa: E402
-from avrcl.funk_hecke import funk_hecke_voxel  # noqa: E402
-from avrcl.lighting import voxel_shade  # noqa: E402
 from avrcl.scene import Light, Material, Scene  # noqa: E402
 from avrcl.sphere import hemisphere, octahedron_samples  # noqa: E402
+from avrcl.voxelize.funk_hecke import funk_hecke_voxel  # noqa: E402
+from avrcl.voxelize.lighting import voxel_shade  # noqa: E402
 
 ORDERS = (2, 4, 8, 16)
 SUBDIVISIONS = (2, 3, 4)

@@ -2,7 +2,7 @@
  *
  * Under headlights a segment's area, colour-times-area and optical depth depend on the
  * view V only through V.T (T its unit tangent), so their real-SH coefficients are
- * weight_l * Y_lm(T) (avrcl/funk_hecke.py, the float64 reference, derives the weights).
+ * weight_l * Y_lm(T) (avrcl/voxelize/funk_hecke.py, the float64 reference, derives the weights).
  * Per voxel this kernel sums, over the voxel's segments s and for even l only,
  *
  *     acc[r][lm] = sum_s W_r,l(s) Y_lm(T_s)          r = 0 .. AVR_ROWS - 1

@@ -6,9 +6,9 @@
  *   optical depth t(V)  = -sum_i log1p(-min(A_i / (1.5 h^2), 1 - 2^-24))
  *
  * C_i is the cylinder-averaged Phong colour of paper Section 4 (Eqs. 8-17) exactly as
- * defined by the float64 reference avrcl/lighting.py (segment_intensity with the
+ * defined by the float64 reference avrcl/voxelize/lighting.py (segment_intensity with the
  * scene's specular table, linear interpolation). Forms used here, all algebraically
- * equal to the reference's (derivation in avrcl/light_kernel.py's module docstring):
+ * equal to the reference's (derivation in avrcl/voxelize/light_kernel.py's module docstring):
  *   with lb' = |L.B| (the integrand is symmetric in theta -> -theta), alpha in [0, pi]:
  *   diffuse   d = 1/4 (lb' + (pi - alpha) L.N)                          (Eq. 11)
  *   specular  s = 1/(2|H'|) [E0 H'.N F + lb' (E1 - E2)/(k+1)]           (Eq. 17)

@@ -1,10 +1,10 @@
 /* pack.cl: the lighting kernels' segment layouts, made on the device from the clipper's output.
  *
- * The clipper (clip.cl, avrcl/clip.py Clipper.clip_device) leaves per piece a float32
+ * The clipper (clip.cl, avrcl/voxelize/clip.py Clipper.clip_device) leaves per piece a float32
  * tangent (3 words), float32 length and radius (world units) and a ushort material on
  * the device. These kernels turn them into what the lighting kernels read, with the
- * same arithmetic as the host packers they replace (avrcl/fh_kernel.py
- * FunkHeckeKernel.run, avrcl/light_kernel.py LightKernel.pack), so that nothing goes
+ * same arithmetic as the host packers they replace (avrcl/voxelize/fh_kernel.py
+ * FunkHeckeKernel.run, avrcl/voxelize/light_kernel.py LightKernel.pack), so that nothing goes
  * to the host and back between clipping and lighting:
  *
  *   pack_funk_hecke: (4, stride) SoA rows x, y, z (unit tangent), w = 2 r l in `real`,

@@ -30,14 +30,14 @@ import numpy as np
 import pytest
 
 from avrcl import open_store
-from avrcl.clip import block_frame, clip_reference, inside_length
 from avrcl.errors import AvrclError, InputError
-from avrcl.funk_hecke import funk_hecke_voxel
 from avrcl.grid import Grid
 from avrcl.jobfile import JobSpec, job_from_dict
-from avrcl.lighting import MAX_SEGMENT_COVERAGE
 from avrcl.pipeline import pending_blocks, run_job
 from avrcl.segments import make_segments
+from avrcl.voxelize.clip import block_frame, clip_reference, inside_length
+from avrcl.voxelize.funk_hecke import funk_hecke_voxel
+from avrcl.voxelize.lighting import MAX_SEGMENT_COVERAGE
 
 pytestmark = pytest.mark.opencl
 

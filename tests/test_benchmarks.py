@@ -83,8 +83,8 @@ def test_clipper_step_timings_change_nothing(rt):
     """clip_device(timings=) records each step and returns the same pieces."""
     import numpy as np
 
-    from avrcl.clip import Clipper
     from avrcl.segments import make_segments
+    from avrcl.voxelize.clip import Clipper
 
     grid = {"origin": (0.0, 0.0, 0.0), "voxel_size": 0.1, "dims": (8, 8, 8), "block_size": 8}
     rng = np.random.default_rng(4)
@@ -102,8 +102,8 @@ def test_clipper_step_timings_change_nothing(rt):
 def test_funk_hecke_last_kernel_seconds(rt):
     import numpy as np
 
-    from avrcl.fh_kernel import FunkHeckeKernel
     from avrcl.scene import Light, Material, Scene
+    from avrcl.voxelize.fh_kernel import FunkHeckeKernel
 
     scene = Scene(materials=(Material((0.1,) * 3, (0.8,) * 3, (0.0,) * 3, 16.0),), lights=(Light.headlight(),))
     fh = FunkHeckeKernel(rt, scene, 0.01)

@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from avrcl.clip import (
+from avrcl.segments import SEGMENT_DTYPE, make_segments
+from avrcl.voxelize.clip import (
     Clipper,
     Subsegments,
     block_frame,
@@ -17,7 +18,6 @@ from avrcl.clip import (
     grid_params,
     inside_length,
 )
-from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 pytestmark = pytest.mark.opencl
 
@@ -389,7 +389,7 @@ def test_grid_object_and_dict_agree(rt, rng):
 def test_pool_memory_held_for_reuse_is_bounded(rt, rng, monkeypatch):
     """Blocks of many sizes used to add pool size classes without end: past the limit
     the unused buffers are released, and the results do not change."""
-    import avrcl.clip as clip_mod
+    import avrcl.voxelize.clip as clip_mod
 
     grid = GRID_A
     seg = general_random_segments(rng, grid, (1, 1, 1), 400)

@@ -1,5 +1,5 @@
-"""The Funk-Hecke OpenCL kernel (kernels/funk_hecke.cl, avrcl.fh_kernel) against the float64
-reference (avrcl.funk_hecke) and against the sampled path.
+"""The Funk-Hecke OpenCL kernel (kernels/funk_hecke.cl, avrcl.voxelize.fh_kernel) against the float64
+reference (avrcl.voxelize.funk_hecke) and against the sampled path.
 
 Tolerances are per coefficient and scale with the *magnitude sum* of its terms,
 S = sum_s |weight_{s,l}| * Ymax_l (Ymax_l = sqrt((2l+1)/(2 pi)) bounds |Y_lm|), the
@@ -16,17 +16,17 @@ import pytest
 
 from avrcl import sh
 from avrcl.errors import SceneError
-from avrcl.fh_kernel import KERNEL_MAX_COVERAGE, SERIES_RTOL_F32, SERIES_RTOL_F64, FunkHeckeKernel
-from avrcl.funk_hecke import (
+from avrcl.scene import Light, Material, Scene, SHSettings
+from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.voxelize.fh_kernel import KERNEL_MAX_COVERAGE, SERIES_RTOL_F32, SERIES_RTOL_F64, FunkHeckeKernel
+from avrcl.voxelize.funk_hecke import (
     funk_hecke_voxel,
     headlight_terms,
     headlight_voxel_functions,
     power_moments,
     segment_weights,
 )
-from avrcl.lighting import voxel_shade
-from avrcl.scene import Light, Material, Scene, SHSettings
-from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.voxelize.lighting import voxel_shade
 
 pytestmark = pytest.mark.opencl
 

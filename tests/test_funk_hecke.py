@@ -1,4 +1,4 @@
-"""Direct Funk-Hecke SH accumulation under headlights (avrcl.funk_hecke)."""
+"""Direct Funk-Hecke SH accumulation under headlights (avrcl.voxelize.funk_hecke)."""
 
 from __future__ import annotations
 
@@ -11,11 +11,12 @@ from scipy import integrate
 from scipy.integrate import tanhsinh
 from scipy.special import roots_jacobi
 
-from avrcl import funk_hecke as fh
-from avrcl import lighting, sh
+from avrcl import sh
 from avrcl.errors import SceneError
 from avrcl.scene import Light, Material, Scene
 from avrcl.sphere import octahedron_samples
+from avrcl.voxelize import funk_hecke as fh
+from avrcl.voxelize import lighting
 
 
 def unit(rng: np.random.Generator, n: int) -> np.ndarray:

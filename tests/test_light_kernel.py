@@ -1,6 +1,6 @@
-"""The lighting kernel (kernels/light.cl via avrcl.light_kernel) against the float64 reference.
+"""The lighting kernel (kernels/light.cl via avrcl.voxelize.light_kernel) against the float64 reference.
 
-Reference: :func:`avrcl.lighting.voxel_shade` with the scene's specular table (linear),
+Reference: :func:`avrcl.voxelize.lighting.voxel_shade` with the scene's specular table (linear),
 which is the table the kernel reads, so table error is common to both and not counted.
 Comparisons are per voxel and per view; all channels are sums of non-negative terms, so
 a relative tolerance of the value bounds the relative error of every term as well.
@@ -11,11 +11,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avrcl.light_kernel import LightKernel
-from avrcl.lighting import voxel_shade
 from avrcl.ocl import build, build_options, load_source
 from avrcl.scene import Light, Material, Scene, features
 from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.voxelize.light_kernel import LightKernel
+from avrcl.voxelize.lighting import voxel_shade
 
 pytestmark = pytest.mark.opencl
 

@@ -1,4 +1,4 @@
-"""The averaged-lighting reference (avrcl.lighting) against quadrature and brute force.
+"""The averaged-lighting reference (avrcl.voxelize.lighting) against quadrature and brute force.
 
 Three independent checks of the closed forms:
 * direct quadrature of Eq. 2/4 in the paper's frame (scipy quad, tolerance 1e-12),
@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 from scipy.integrate import quad, quad_vec
 
-from avrcl import lighting as lg
 from avrcl.scene import Light, Material, Scene
+from avrcl.voxelize import lighting as lg
 
 HALF_PI = 0.5 * math.pi
 # Closed form vs quadrature: both are float64 with quad asked for epsrel=1e-12 and a

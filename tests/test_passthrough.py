@@ -18,13 +18,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avrcl import pipeline
 from avrcl.errors import KernelBuildError
 from avrcl.grid import Grid
 from avrcl.ocl import get_runtime
-from avrcl.pipeline import Voxelizer
 from avrcl.scene import Light, Material, Scene, SHSettings
 from avrcl.segments import make_segments
+from avrcl.voxelize import voxelizer
+from avrcl.voxelize.voxelizer import Voxelizer
 
 pytestmark = pytest.mark.opencl
 
@@ -227,7 +227,7 @@ def test_an_absent_material_row_changes_nothing(rt, rng, voxelizers):
 def test_thick_pieces_get_the_host_optical_depth(rt, rng, voxelizers, monkeypatch, dtype):
     """Pieces with coverage a = 2 r l / (1.5 h^2) > KERNEL_MAX_COVERAGE: the packer flags
     them, the host adds their optical depth from the read-back rows, as on the host path."""
-    from avrcl.fh_kernel import KERNEL_MAX_COVERAGE, FunkHeckeKernel
+    from avrcl.voxelize.fh_kernel import KERNEL_MAX_COVERAGE, FunkHeckeKernel
 
     if dtype == "float64" and not rt.info.fp64:
         with pytest.raises(KernelBuildError, match="fp64"):  # refused, as on the host path
@@ -293,8 +293,8 @@ def test_preprocess_stores_agree(tmp_path, monkeypatch):
     dense = {}
     for passthrough in (False, True):
         calls.clear()
-        monkeypatch.setattr(pipeline, "PASSTHROUGH", passthrough)
-        pipeline.forget_voxelizers()  # the process's cached Voxelizer was made with the other
+        monkeypatch.setattr(voxelizer, "PASSTHROUGH", passthrough)
+        voxelizer.forget_voxelizers()  # the process's cached Voxelizer was made with the other
         out = tmp_path / f"out-{passthrough}.avr"
         # --workers 1: voxelized in this process, where the patched constant holds
         assert main(["preprocess", str(src), "-o", str(out), "--scene", "spirals", "--resolution", "20",
@@ -303,7 +303,7 @@ def test_preprocess_stores_agree(tmp_path, monkeypatch):
         assert bool(calls) is passthrough  # the path under test was the one taken
         store = open_store(out)
         dense[passthrough] = {tuple(r.block) + (r.type,): store.dense_block(r) for r in store.blocks(0)}
-    pipeline.forget_voxelizers()
+    voxelizer.forget_voxelizers()
     assert dense[True].keys() == dense[False].keys() and len(dense[True]) > 3
     for k, (ids, c) in dense[True].items():
         ids_h, c_h = dense[False][k]

@@ -545,9 +545,10 @@ def test_force_replaces_only_a_store_holding_nothing_but_its_own_files(tmp_path)
 def test_the_differences_name_lights_materials_and_sh_settings():
     from dataclasses import replace
 
-    from avrcl.pipeline import rerun_message, scene_to_dict, store_differences
+    from avrcl.pipeline import scene_to_dict
     from avrcl.scene import Light, Material, Scene
     from avrcl.store import store_header
+    from avrcl.store.differences import rerun_message, store_differences
 
     def header(scene: Scene, res: int = 16) -> dict:
         g = Grid.from_bounds((0, 0, 0), (1, 1, 1), res, 8)

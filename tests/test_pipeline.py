@@ -51,10 +51,10 @@ SUN = [{"kind": "ambient", "color": [0.2, 0.2, 0.2]},
 def test_sampled_store_matches_float64_reference(tmp_path):
     """Each voxel's coefficients equal the float64 reference lighting projected on SH."""
     from avrcl import sh
-    from avrcl.clip import clip_reference
-    from avrcl.lighting import voxel_shade
     from avrcl.partition import open_partition
     from avrcl.sphere import octahedron_samples
+    from avrcl.voxelize.clip import clip_reference
+    from avrcl.voxelize.lighting import voxel_shade
 
     job = job_from_dict({**_job_dict(tmp_path, SUN, method="sampled"),
                          "scene": {"preset": "spirals", "lights": SUN, "precision": "float32"}}, tmp_path)
@@ -209,18 +209,19 @@ def test_two_types_render_like_one(tmp_path):
 
 def test_chunked_voxelization_sums_like_one_pass(tmp_path):
     """Chunks bound memory and change nothing but rounding (channels are sums)."""
-    from avrcl import pipeline
     from avrcl.partition import open_partition
+    from avrcl.voxelize.block import BlockSums
+    from avrcl.voxelize.voxelizer import voxelizer_for
 
     job = _job(tmp_path, SUN, method="sampled")
     run_job(job)
     part = open_partition(job.workdir)
-    vox = pipeline.voxelizer_for(job.scene, part.grid, get_runtime())
+    vox = voxelizer_for(job.scene, part.grid, get_runtime())
     key = max(part.blocks, key=lambda b: b.segments).key
     segs = part.read_block(key)
     ids, whole = vox.coefficients(segs, key)
     step = max(1, len(segs) // 7)
-    sums = pipeline.BlockSums()  # what voxelize_block adds its chunks into
+    sums = BlockSums()  # what voxelize_block adds its chunks into
     for start in range(0, len(segs), step):
         sums.add(*vox.coefficients(segs[start:start + step], key))
     cids, chunked = sums.ids, sums.total
@@ -288,8 +289,8 @@ def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monk
     line types, every stored coefficient equals the one-chunk store's to float32 rounding."""
     import numpy as np
 
-    from avrcl import pipeline
     from avrcl.partition import open_partition
+    from avrcl.voxelize import block
 
     src = tmp_path / "all.npy"
     generate("spirals", 6000, 5, src)
@@ -313,7 +314,7 @@ def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monk
     whole = job("whole")
     run_job(whole)
     busiest = max(open_partition(whole.workdir).blocks, key=lambda b: b.segments)
-    monkeypatch.setattr(pipeline, "VOXELIZE_CHUNK", max(1, busiest.segments // 7))
+    monkeypatch.setattr(block, "VOXELIZE_CHUNK", max(1, busiest.segments // 7))
     chunked = job("chunked")
     run_job(chunked)
     a, b = open_store(whole.output), open_store(chunked.output)
@@ -335,7 +336,7 @@ def test_order_runs_cover_the_even_and_odd_columns(order):
     import numpy as np
 
     from avrcl import sh
-    from avrcl.pipeline import order_runs
+    from avrcl.voxelize.voxelizer import order_runs
 
     nc = sh.n_coeffs(order)
     for even, want in ((True, sh.even_indices(order)), (False, np.setdiff1d(np.arange(nc), sh.even_indices(order)))):
@@ -354,8 +355,9 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
 
     from avrcl import sh
     from avrcl.partition import open_partition
-    from avrcl.pipeline import truncate_block, voxelizer_for
     from avrcl.store import pack_coefficients
+    from avrcl.voxelize.block import truncate_block
+    from avrcl.voxelize.voxelizer import voxelizer_for
 
     job = _job(tmp_path, lights, method="sampled")
     run_job(job)

@@ -2,7 +2,7 @@
 
 Stores are built here without the voxelizer: segments are clipped exactly to voxels, the
 contract's channels (A = 2 r l |V_p|, CA = C(V) A, tau = -log(1 - A / 1.5 h^2)) are sampled
-on octahedron directions with :mod:`avrcl.lighting` and projected onto SH with
+on octahedron directions with :mod:`avrcl.voxelize.lighting` and projected onto SH with
 :mod:`avrcl.sh`, and written with :mod:`avrcl.store`. Images are small (tens of pixels),
 so that the float64 numpy ray caster can check the kernel pixel by pixel.
 """
@@ -18,13 +18,6 @@ import pytest
 from avrcl.camera import Camera
 from avrcl.errors import StoreError
 from avrcl.grid import Grid
-from avrcl.lighting import (
-    MaterialArrays,
-    projected_area,
-    scene_lights,
-    segment_intensity,
-    segment_optical_depth,
-)
 from avrcl.render import (
     OpacityTransfer,
     Renderer,
@@ -43,6 +36,13 @@ from avrcl.scene import Light, Material, Scene
 from avrcl.sh import fit_matrix
 from avrcl.sphere import octahedron_samples
 from avrcl.store import StoreWriter, open_store, write_block
+from avrcl.voxelize.lighting import (
+    MaterialArrays,
+    projected_area,
+    scene_lights,
+    segment_intensity,
+    segment_optical_depth,
+)
 
 pytestmark = pytest.mark.opencl
 
@@ -263,7 +263,7 @@ def test_off_centre_line_within_half_voxel(rt, tmp_path):
 
 def test_brightness_follows_diffuse_lighting_as_view_turns(rt, line_store):
     """Rotating the view about the line (|V_p| = 1) changes only the diffuse factor."""
-    from avrcl.lighting import diffuse_average
+    from avrcl.voxelize.lighting import diffuse_average
 
     L = np.array([0.0, -0.6, 0.8])
     r = Renderer(line_store, rt)

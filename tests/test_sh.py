@@ -342,8 +342,8 @@ def test_truncate_on_even_columns_gives_the_full_mask(rng: np.random.Generator, 
 
 
 def test_truncate_block_uses_even_columns_where_the_scene_allows(rng: np.random.Generator) -> None:
-    from avrcl.pipeline import truncate_block
     from avrcl.scene import Light, Scene, SHSettings, features
+    from avrcl.voxelize.block import truncate_block
 
     order = 5
     nc = sh.n_coeffs(order)

@@ -141,8 +141,8 @@ def effective_key(job: Any, setting: Setting) -> str | None:
     The Funk-Hecke path reads neither the view samples nor the specular table, so those
     knobs are dropped from its key (a point equal to another is not run twice).
     """
-    from ..pipeline import resolve_method
     from ..sh import n_coeffs
+    from ..voxelize.voxelizer import resolve_method
 
     scene = job.scene
     try:

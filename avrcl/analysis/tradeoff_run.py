@@ -83,9 +83,10 @@ def run_point(input_path: str, work: Path, preset: str | None, case: LightCase, 
     """
     from ..io.imageio import write_image
     from ..ocl import get_runtime
-    from ..pipeline import resolve_method, run_job
+    from ..pipeline import run_job
     from ..render import Renderer, RenderSettings
     from ..store import open_store
+    from ..voxelize.voxelizer import resolve_method
     from .compare import compare_images
 
     slug = _slug(f"{case.name}-{setting.name}")

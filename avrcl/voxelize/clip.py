@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from .astlock import parsing
-from .ocl import OpenclProcessing, Runtime, build, build_options, load_source
-from .segments import SEGMENT_DTYPE, make_segments
+from ..astlock import parsing
+from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source
+from ..segments import SEGMENT_DTYPE, make_segments
 
 BlockKey = tuple[int, int, int]
 

@@ -3,7 +3,7 @@
 Under headlights (and ambient lights) every segment's area, colour times area and
 optical depth are zonal about its tangent ``T``, so its real-SH coefficients are
 ``weight_l * Y_lm(T)`` (Funk-Hecke; weights and their derivation in
-:mod:`avrcl.funk_hecke`, the float64 reference this kernel is tested against).
+:mod:`avrcl.voxelize.funk_hecke`, the float64 reference this kernel is tested against).
 :class:`FunkHeckeKernel` sums those per voxel on the OpenCL device and returns the
 shared contract's channels ``[area, colour_area (1 or 3), optical_depth]`` as dense
 coefficients ``(nvox, nch, (order+1)**2)`` float64, odd-l columns exactly zero.
@@ -17,18 +17,18 @@ What the kernel sums, and what the host adds
   in float64. Otherwise rows "by channel": the kernel applies those constants per lane.
 * Optical depth ``2 pi sum_n a^n M_l(n/2) / n`` with ``a = 2 r l / (1.5 h^2)``, truncated
   per chunk of segments at the fewest terms whose remainder bound (the reference's,
-  :func:`avrcl.funk_hecke.tau_series_terms`) is below :data:`SERIES_RTOL_F32` (float32)
+  :func:`avrcl.voxelize.funk_hecke.tau_series_terms`) is below :data:`SERIES_RTOL_F32` (float32)
   or :data:`SERIES_RTOL_F64` (float64) of the segment's ``g_0``.
 * **Rule for thick segments:** a segment with ``a > KERNEL_MAX_COVERAGE`` (0.75, i.e.
   ``r l > 0.5625 h^2``) gets its optical depth on the host from the reference
-  :func:`avrcl.funk_hecke.tau_legendre` (series or graded quadrature, with the
+  :func:`avrcl.voxelize.funk_hecke.tau_legendre` (series or graded quadrature, with the
   reference's clamp at ``MAX_SEGMENT_COVERAGE``) in float64; its area and colour still
   come from the kernel. The decision uses the kernel's own rounding of ``a`` (same
   float type, same single multiplication), so no segment is counted twice or missed.
 
 Inputs: :meth:`FunkHeckeKernel.run` takes host arrays and packs them in numpy (the
 reference path); :meth:`FunkHeckeKernel.run_device` takes the clipper's
-:class:`avrcl.clip.DeviceSubsegments` and packs them on the device (``kernels/pack.cl``)
+:class:`avrcl.voxelize.clip.DeviceSubsegments` and packs them on the device (``kernels/pack.cl``)
 with the same arithmetic, so the pieces never travel to the host and back.
 
 Accuracy (float32 kernel, ``tests/test_fh_kernel.py``): each coefficient within
@@ -47,12 +47,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import KernelBuildError, SceneError
+from ..errors import KernelBuildError, SceneError
+from ..ocl import OpenclProcessing, Runtime
+from ..scene import Scene, features
+from ..sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
 from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
-from .ocl import OpenclProcessing, Runtime
-from .scene import Scene, features
-from .sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 
 if TYPE_CHECKING:
     from .clip import DeviceSubsegments
@@ -83,7 +83,7 @@ DEFAULT_BLOCK = 16
 def series_thresholds(rtol: float, a_max: float) -> np.ndarray:
     """Largest ``a`` that ``N`` series terms resolve to ``rtol``, ``N = 1 .. len``: ascending.
 
-    Bound (reference :func:`avrcl.funk_hecke.tau_series_terms`): the remainder of every
+    Bound (reference :func:`avrcl.voxelize.funk_hecke.tau_series_terms`): the remainder of every
     ``g_l`` after ``N`` terms is at most ``M_0((N+1)/2) a^(N+1) / ((N+1)(1-a))``, and
     ``g_0 >= a M_0(1/2) = a pi/2``. The table runs to the first ``N`` whose threshold
     reaches ``a_max``.

@@ -7,11 +7,11 @@ eye), the kernel returns the additive channels of the shared contract in the lay
 optical_depth), so that projection onto spherical harmonics is one matrix product
 ``out.reshape(-1, nsamples) @ fit_matrix`` done by the caller.
 
-Semantics are those of the float64 reference :func:`avrcl.lighting.voxel_shade` with
+Semantics are those of the float64 reference :func:`avrcl.voxelize.lighting.voxel_shade` with
 ``table_size=scene.specular_table_size, interpolation="linear"``:
 ``area = A``, ``colour_area = intensity * A`` (first channel only for grey scenes),
 ``optical_depth = tau``. The specular table *is* the reference's
-:class:`avrcl.lighting.SpecularTable` (same nodes, same values), so its own error
+:class:`avrcl.voxelize.lighting.SpecularTable` (same nodes, same values), so its own error
 against the exact integral is the reference's business (``SpecularTable.error_bound``).
 
 Forms used by the kernel (equal to the reference's in exact arithmetic)
@@ -55,10 +55,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .errors import KernelBuildError
+from ..errors import KernelBuildError
+from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source, work_group_size
+from ..scene import Scene, features, light_directions
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
-from .ocl import OpenclProcessing, Runtime, build, build_options, load_source, work_group_size
-from .scene import Scene, features, light_directions
 
 if TYPE_CHECKING:
     from .clip import DeviceSubsegments

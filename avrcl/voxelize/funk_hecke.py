@@ -36,10 +36,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import gammaln
 
-from .errors import SceneError
+from ..errors import SceneError
+from ..scene import Material, Scene, features
+from ..sh import even_indices, n_coeffs, real_sh_even, sh_lm
 from .lighting import MAX_SEGMENT_COVERAGE
-from .scene import Material, Scene, features
-from .sh import even_indices, n_coeffs, real_sh_even, sh_lm
 
 #: Relative truncation target of the optical-depth series (relative to g_0).
 SERIES_RTOL = 1e-12
@@ -213,8 +213,8 @@ def tau_legendre(a: np.ndarray | float, order: int) -> np.ndarray:
     ``a = 2 r l / (1.5 h^2)`` per segment. Series sum_n a^n / n M_l(n/2), truncated
     per segment by :func:`tau_series_terms`; where it would exceed SERIES_MAX_TERMS
     terms (a above about 0.89) graded Gauss-Legendre quadrature in theta instead.
-    The clamp is :data:`avrcl.lighting.MAX_SEGMENT_COVERAGE`, as in the sampled path
-    (:func:`avrcl.lighting.segment_optical_depth`); it only acts for a > 1 - 2^-24.
+    The clamp is :data:`avrcl.voxelize.lighting.MAX_SEGMENT_COVERAGE`, as in the sampled path
+    (:func:`avrcl.voxelize.lighting.segment_optical_depth`); it only acts for a > 1 - 2^-24.
     """
     a = np.atleast_1d(np.asarray(a, dtype=np.float64))
     if np.any(~np.isfinite(a)) or np.any(a < 0):

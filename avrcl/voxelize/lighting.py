@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from scipy import special
 
-from .scene import Scene, light_directions
+from ..scene import Scene, light_directions
 
 __all__ = [
     "DEGENERATE",
