@@ -4,7 +4,8 @@
 -> ``commit_blocks`` (the single manifest writer). ``run_job`` strings them together
 for ``avrcl preprocess``, driving the blocks with :class:`avrcl.driver.Driver` on an
 :mod:`avrcl.executors` executor (here, a local pool or Dask); the service schedules
-the same functions through the same driver and executors.
+the same functions through the same driver and executors. One block's voxelization
+itself is :mod:`avrcl.voxelize`'s (:func:`avrcl.voxelize.block.write_block_files`).
 """
 
 from __future__ import annotations

@@ -16,13 +16,14 @@ import numpy as np
 from ..grid import BlockKey, Grid
 from ..ocl import Runtime
 from ..scene import Scene, features
-from .clip import Clipper
 
 CHANNEL_NAMES_GREY = ("area", "colour_area", "optical_depth")
 CHANNEL_NAMES_RGB = ("area", "colour_area_r", "colour_area_g", "colour_area_b", "optical_depth")
 
 
 def channel_names(scene: Scene) -> tuple[str, ...]:
+    """The store channels a scene's voxels carry: area, colour area (grey, or r, g, b),
+    optical depth."""
     return CHANNEL_NAMES_GREY if features(scene).channels == 1 else CHANNEL_NAMES_RGB
 
 
@@ -57,6 +58,7 @@ class Voxelizer:
                  passthrough: bool | None = None) -> None:
         from .. import sh as shm
         from ..sphere import hemisphere, octahedron_samples
+        from .clip import Clipper
 
         self.scene = scene
         self.grid = grid
