@@ -1,13 +1,10 @@
 """Where a job may write: path checks shared by ``avrcl preprocess`` and the service.
 
-Two kinds of rule live here, both on resolved real paths (symlinks and ``..`` gone):
-
-* geometry: a job's output and working folders may not overlap its inputs, each
-  other, or what another running job reads or writes (one inside another counts;
-  :func:`overlaps`); path names must fit the file system (:func:`check_path_length`);
-* confinement: files below a store or partition folder are opened through directory
-  descriptors that never follow a symlink (:func:`open_beneath`, :func:`dir_beneath`),
-  so a folder swapped for a link in the middle of a job sends nothing outside.
+The rules hold on resolved real paths (symlinks and ``..`` gone): a job's output and
+working folders may not overlap its inputs, each other, or what another running job
+reads or writes (one inside another counts; :func:`overlaps`); path names must fit the
+file system (:func:`check_path_length`). Files below a store or partition folder are
+then opened without following links (:mod:`avrcl.io.confine`).
 
 Whether an existing folder may be replaced (it carries avrcl's own marker) is decided
 by the stage that owns its format: :func:`avrcl.partition.partition` for a partition,
@@ -16,31 +13,17 @@ by the stage that owns its format: :func:`avrcl.partition.partition` for a parti
 
 from __future__ import annotations
 
-import contextlib
-import errno
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from .errors import SceneError, StoreError
+from . import partition, store
+from .errors import SceneError
 
 #: Fallbacks where pathconf cannot answer (Linux's own values).
 _NAME_MAX, _PATH_MAX = 255, 4096
 
-
-def pid_alive(pid: int) -> bool:
-    """Whether a process ``pid`` may still run on this host, so that what it left behind
-    (a temporary, a ``.partial-*`` folder) is not yet garbage. Unsure counts as alive:
-    another user's process (EPERM), or an id too large for the system (a name avrcl did
-    not make, left alone)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OverflowError):
-        return True
-    return True
 
 
 def real(p: str | os.PathLike[str]) -> Path:
@@ -115,8 +98,6 @@ def check_job_paths(job: Any) -> None:
 
 
 def _check_job_paths(job: Any) -> None:
-    from . import partition, store
-
     for role, p in [("input", Path(i.path)) for i in job.inputs] + [("output", Path(job.output)),
                                                                      ("working folder", Path(job.workdir))]:
         check_path_length(p, role)
@@ -165,63 +146,3 @@ def conflicting_job(job: Any, others: Iterable[tuple[str, Any]]) -> str | None:
                 if overlaps(p, q):
                     return f"this job's {role} {p} overlaps the {their_role} {q} of job {jid}, which is queued or running"
     return None
-
-
-# ------------------------------------------------------------------------------------
-# Opening below a folder without following symlinks
-
-
-def _parts(rel: str) -> list[str]:
-    """The components of a relative POSIX path; refuses absolute paths, ``..``, ``.`` and empties."""
-    if not rel or rel.startswith("/") or "\\" in rel or "\0" in rel:
-        raise StoreError(f"{rel!r}: not a plain relative path")
-    parts = rel.split("/")
-    if any(p in ("", ".", "..") for p in parts):
-        raise StoreError(f"{rel!r}: not a plain relative path")
-    return parts
-
-
-_DIR_FLAGS = os.O_RDONLY | os.O_DIRECTORY | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
-
-
-@contextlib.contextmanager
-def dir_beneath(root: str | os.PathLike[str], rel_dir: str | Sequence[str] = (), *,
-                create: bool = False) -> Iterator[int]:
-    """A descriptor of the folder ``root/rel_dir``, reached without following a symlink
-    below ``root`` (``create``: make missing folders). A link or a file on the way raises
-    StoreError naming the path: a folder swapped for a link mid-job stops the job there."""
-    parts = _parts(rel_dir) if isinstance(rel_dir, str) else list(rel_dir)
-    fd = os.open(root, os.O_RDONLY | os.O_DIRECTORY | getattr(os, "O_CLOEXEC", 0))
-    try:
-        walked = Path(root)
-        for part in parts:
-            walked = walked / part
-            if create:
-                with contextlib.suppress(FileExistsError):
-                    os.mkdir(part, 0o777, dir_fd=fd)
-            try:
-                nfd = os.open(part, _DIR_FLAGS, dir_fd=fd)
-            except OSError as exc:
-                if exc.errno in (errno.ELOOP, errno.ENOTDIR):
-                    raise StoreError(f"{walked}: is a symbolic link or not a folder; avrcl writes and "
-                                     "reads only real folders inside the store") from None
-                raise
-            os.close(fd)
-            fd = nfd
-        yield fd
-    finally:
-        os.close(fd)
-
-
-def open_beneath(root: str | os.PathLike[str], rel: str, flags: int = os.O_RDONLY, mode: int = 0o644) -> int:
-    """A descriptor of the file ``root/rel`` (a plain relative path), no symlink followed
-    below ``root``, the file itself included (O_NOFOLLOW)."""
-    parts = _parts(rel)
-    with dir_beneath(root, parts[:-1]) as d:
-        try:
-            return os.open(parts[-1], flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), mode, dir_fd=d)
-        except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                raise StoreError(f"{Path(root) / rel}: is a symbolic link; avrcl reads only real files "
-                                 "inside the store") from None
-            raise

@@ -14,7 +14,7 @@ matched by :data:`TEMPORARY_RE`. Hidden (a leading dot keeps them out of block
 globs), unique per call (a random token, made with ``O_EXCL``: two threads or
 processes never share one, unlike a fixed ``.tmp`` name), and saying who left them:
 a later run removes only leftovers whose writer is gone (host and pid,
-:func:`avrcl.paths.pid_alive`; :meth:`avrcl.store.StoreWriter.clean_temporaries`,
+:func:`avrcl.io.confine.pid_alive`; :meth:`avrcl.store.StoreWriter.clean_temporaries`,
 :func:`avrcl.partition.remove_partition_dir`).
 """
 
@@ -107,7 +107,7 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | bytearray | memoryv
     ``dir_fd``: ``path`` is then a plain file name in the folder that descriptor
     opens, and the temporary is made (``O_EXCL``, ``O_NOFOLLOW``) and renamed
     relative to it: nothing is reached through a symlink, wherever the folder's path
-    now leads (the store writes so, see :func:`avrcl.paths.dir_beneath`). Otherwise
+    now leads (the store writes so, see :func:`avrcl.io.confine.dir_beneath`). Otherwise
     ``path``'s folder must exist. ``durable``: fsync the file before the rename and
     the folder after it; without, the rename is still atomic for readers, but after a
     power loss the file may be short. ``mode``: the new file's permissions (less the

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..errors import StoreError
 from ..io.durable import TEMPORARY_RE, fsync_dir
-from ..paths import pid_alive
+from ..io.confine import pid_alive
 from .settings import BLOCK_DIR, FORMAT_NAME, MANIFEST, log
 
 

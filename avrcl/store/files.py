@@ -10,7 +10,7 @@ from pathlib import Path
 
 from ..errors import StoreError
 from ..io.durable import fsync_dir, write_atomic
-from ..paths import dir_beneath, open_beneath
+from ..io.confine import dir_beneath, open_beneath
 
 # --------------------------------------------------------------------------------
 # Durable file writes
@@ -36,7 +36,7 @@ def atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> Non
     """Write ``data`` to ``root/rel`` with :func:`avrcl.io.durable.write_atomic`.
 
     The folders below ``root`` are made as needed and opened without following
-    symlinks (:func:`avrcl.paths.dir_beneath`), and the file is made and renamed
+    symlinks (:func:`avrcl.io.confine.dir_beneath`), and the file is made and renamed
     relative to its folder's descriptor: a folder swapped for a link mid-job makes
     the write fail instead of landing outside the store.
 

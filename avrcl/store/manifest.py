@@ -17,7 +17,7 @@ import numpy as np
 
 from ..errors import StoreError
 from ..grid import Grid
-from ..paths import open_beneath
+from ..io.confine import open_beneath
 from .files import atomic_write, sha256_fd
 from .format import FORMAT, LOCK, MANIFEST, VERSION, BlockRecord
 

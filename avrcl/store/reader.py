@@ -13,7 +13,7 @@ import numpy as np
 
 from ..errors import StoreError
 from ..grid import Grid
-from ..paths import open_beneath
+from ..io.confine import open_beneath
 from .format import (
     ARRAYS,
     FORMAT,

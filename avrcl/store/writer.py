@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from ..errors import StoreError
 from ..grid import Grid
-from ..paths import pid_alive
+from ..io.confine import pid_alive
 from .cleanup import store_temporary
 from .files import sync_files
 from .format import FORMAT, LOCK, MANIFEST, PRECISIONS, VERSION, BlockKey, BlockRecord, block_path
