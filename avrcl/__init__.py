@@ -10,7 +10,8 @@ From Python (``docs/python-api.md``)::
 
 ``avrcl.preprocess``, ``avrcl.open_store``, ``avrcl.render`` (:mod:`avrcl.api`; the
 module :mod:`avrcl.render` itself answers the call), ``avrcl.Scene`` and
-``avrcl.Camera``, imported on first use.
+``avrcl.Camera``, and ``avrcl.make_segments`` with its ``avrcl.SEGMENT_DTYPE`` for
+segments held in memory, imported on first use.
 """
 
 from __future__ import annotations
@@ -22,10 +23,12 @@ try:
 except PackageNotFoundError:  # a source tree that was never installed
     __version__ = "0.0.0+unknown"
 
-__all__ = ["Camera", "Scene", "__version__", "open_store", "preprocess", "render"]
+__all__ = ["SEGMENT_DTYPE", "Camera", "Scene", "__version__", "make_segments", "open_store", "preprocess",
+           "render"]
 
 #: The public names, and the module each is imported from on first use.
-_LAZY = {"preprocess": ".api", "open_store": ".api", "Scene": ".scene", "Camera": ".camera"}
+_LAZY = {"preprocess": ".api", "open_store": ".api", "Scene": ".core.scene", "Camera": ".core.camera",
+         "make_segments": ".core.segments", "SEGMENT_DTYPE": ".core.segments"}
 
 
 def __getattr__(name: str):  # lazy: keeps `avrcl --version` free of numpy

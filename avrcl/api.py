@@ -1,10 +1,10 @@
 """The Python API: ``avrcl.preprocess``, ``avrcl.open_store``, ``avrcl.render``.
 
 The same path the command line takes: :func:`preprocess` maps its keywords onto a job
-with :func:`avrcl.jobfile.job_from_settings` (the mapping of ``avrcl preprocess``'s
-flags) and runs :func:`avrcl.pipeline.run_job`; :func:`render` is
+with :func:`avrcl.jobs.jobfile.job_from_settings` (the mapping of ``avrcl preprocess``'s
+flags) and runs :func:`avrcl.jobs.pipeline.run_job`; :func:`render` is
 :func:`avrcl.render.options.render_view`, the whole of ``avrcl render``. Setting names are the
-job file's keys (``resolution`` is ``[grid] resolution``: :data:`avrcl.jobfile.SETTINGS`)
+job file's keys (``resolution`` is ``[grid] resolution``: :data:`avrcl.jobs.jobfile.SETTINGS`)
 and the flags' names with ``_`` for ``-``. Reference and example: ``docs/python-api.md``.
 """
 
@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     import numpy as np
 
-    from .camera import Camera
+    from .core.camera import Camera
     from .render import TypeStyle
     from .store import Store
 
@@ -99,7 +99,7 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
     inputs : path, array, sequence of them, mapping of line type name to them, or None
         Line files (``.npy`` segments, ``.npz`` polylines, ``.tck``, ``.trk``,
         ``.vtp``/``.vtk``) and in-memory segment arrays (``SEGMENT_DTYPE``, as
-        :func:`avrcl.segments.make_segments` returns). Each input is one line type,
+        :func:`avrcl.core.segments.make_segments` returns). Each input is one line type,
         named by the mapping's key, else by the file's stem (an array: ``array0``,
         ``array1``, ... by its position), or the segments' own ``type`` field when a
         ``scene`` preset names the types of a single input. An array is written to a
@@ -137,7 +137,7 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
         ``memory_cap``, ``workers``, ``skip_invalid``, ...; see
         ``docs/python-api.md``), and the command line's ``scene`` (= ``preset``) and
         ``light`` (= ``lights``). ``lights`` take the ``--light`` texts
-        (``"headlight"``, ``"sun:1,0,0"``), :class:`avrcl.scene.Light` or tables;
+        (``"headlight"``, ``"sun:1,0,0"``), :class:`avrcl.core.scene.Light` or tables;
         ``bounds`` ``[[x0, y0, z0], [x1, y1, z1]]`` or six numbers. None is "not given".
 
     Returns
@@ -150,17 +150,17 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
     TypeError
         An unknown keyword (naming the close matches) or an input that is neither a
         path nor a segment array.
-    avrcl.jobfile.JobError
+    avrcl.jobs.jobfile.JobError
         An invalid value, in the job file's words: ``avrcl.preprocess: grid.resolution:
         Input should be less than or equal to 2048 (got 5000)``.
-    avrcl.errors.AvrclError
-        Bad line data (:class:`~avrcl.errors.InputError`), a store in the way
-        (:class:`~avrcl.errors.StoreError`), no OpenCL device, ...
+    avrcl.core.errors.AvrclError
+        Bad line data (:class:`~avrcl.core.errors.InputError`), a store in the way
+        (:class:`~avrcl.core.errors.StoreError`), no OpenCL device, ...
 
     Examples
     --------
     >>> import numpy as np, avrcl
-    >>> from avrcl.segments import make_segments
+    >>> from avrcl.core.segments import make_segments
     >>> t = np.linspace(0, 8 * np.pi, 2001)
     >>> pts = np.stack([np.cos(t), np.sin(t), t / 10], axis=1)
     >>> segs = make_segments(pts[:-1], pts[1:], radius=0.002)
@@ -168,7 +168,7 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
     >>> report.segments  # doctest: +SKIP
     2000
     """
-    from .jobfile import job_from_settings
+    from .jobs.jobfile import job_from_settings
 
     given = _settings({"resolution": resolution, **settings} if resolution is not None else settings)
     if output is not None:
@@ -199,7 +199,7 @@ _PREPROCESS_OPTIONS = ("job", "radius", "device", "force", "keep_parts", "progre
 def _settings(settings: Mapping[str, Any]) -> dict[str, Any]:
     """The flat job settings given (None left out, the CLI's names made the job file's,
     values made plain: lists, Python numbers, tables)."""
-    from .jobfile import SETTINGS, light_table
+    from .jobs.jobfile import SETTINGS, light_table
 
     out: dict[str, Any] = {}
     for name, value in settings.items():
@@ -264,7 +264,7 @@ def _input_items(inputs: Inputs | None, radius: float | None) -> list[tuple[dict
             array = _segment_array(item, i)
         else:
             raise TypeError(f"preprocess(): input {i} is a {type(item).__name__}, neither a path nor a segment "
-                            "array (avrcl.segments.make_segments)")
+                            "array (avrcl.core.segments.make_segments)")
         if line_type is not None:
             entry["type"] = line_type
         if radius is not None:
@@ -286,12 +286,12 @@ def _is_array(x: Any) -> bool:
 def _segment_array(a: Any, i: int) -> Any:
     import numpy as np
 
-    from .segments import SEGMENT_DTYPE
+    from .core.segments import SEGMENT_DTYPE
 
     if a.dtype != SEGMENT_DTYPE:
         if a.dtype.names is None or set(a.dtype.names) != set(SEGMENT_DTYPE.names or ()):
             raise TypeError(f"preprocess(): input {i} is an array of {a.dtype}, not of segments: pack them with "
-                            f"avrcl.segments.make_segments (fields {', '.join(SEGMENT_DTYPE.names or ())})")
+                            f"avrcl.core.segments.make_segments (fields {', '.join(SEGMENT_DTYPE.names or ())})")
         a = a.astype(SEGMENT_DTYPE)
     if a.ndim != 1:
         raise ValueError(f"preprocess(): input {i} has shape {a.shape}; segments are a 1-D array")
@@ -300,7 +300,7 @@ def _segment_array(a: Any, i: int) -> Any:
 
 def _run(spec: Any, arrays: list[tuple[int, Any]], folder: Path, *, device: str | None, force: bool,
          keep_parts: bool, progress: bool | Callable[[dict[str, Any]], None]) -> PreprocessReport:
-    from .pipeline import run_job
+    from .jobs.pipeline import run_job
 
     written: list[Path] = []
     try:
@@ -309,7 +309,7 @@ def _run(spec: Any, arrays: list[tuple[int, Any]], folder: Path, *, device: str 
         with ExitStack() as stack:
             emit: Callable[[dict[str, Any]], None] | None = None
             if progress is True:
-                from .progress import NOTICE, ProgressPrinter
+                from .core.progress import NOTICE, ProgressPrinter
 
                 stack.enter_context(NOTICE.listening())
                 emit = stack.enter_context(ProgressPrinter(spec.name))
@@ -329,7 +329,7 @@ def _write_arrays(folder: Path, arrays: list[tuple[Path, Any]]) -> list[Path]:
     """Each array as a ``.npy`` (written whole, then renamed into place); the files written."""
     import numpy as np
 
-    from .errors import SceneError
+    from .core.errors import SceneError
 
     if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
         raise SceneError(f"{folder}: exists and is not a folder; the in-memory inputs are written there")
@@ -379,7 +379,7 @@ def open_store(path: str | os.PathLike[str]) -> Store:
 
     Raises
     ------
-    avrcl.errors.StoreError
+    avrcl.core.errors.StoreError
         No store there, an unknown format version or a corrupt manifest.
 
     Examples
@@ -486,9 +486,9 @@ def render(store: Store | str | os.PathLike[str], *, size: tuple[int, int] | str
     TypeError
         An unknown keyword (naming the close matches), or ``camera`` with camera
         keywords.
-    avrcl.errors.StoreError
+    avrcl.core.errors.StoreError
         No store, a corrupt block, or an incomplete store without ``allow_incomplete``.
-    avrcl.errors.SceneError
+    avrcl.core.errors.SceneError
         An invalid camera or style value (``step must be in [0.01, 4] voxel edges``).
 
     Examples
@@ -497,7 +497,7 @@ def render(store: Store | str | os.PathLike[str], *, size: tuple[int, int] | str
     >>> image.shape, image.dtype  # doctest: +SKIP
     ((48, 64, 4), dtype('float32'))
     """
-    from .camera import image_size
+    from .core.camera import image_size
     from .render.options import render_view
 
     if unknown:

@@ -59,8 +59,8 @@ def main() -> None:
 
     from bench_partition import input_bounds
 
-    from avrcl.grid import Grid
-    from avrcl.hostmem import aligned_empty
+    from avrcl.core.grid import Grid
+    from avrcl.core.hostmem import aligned_empty
 
     inp = C.dataset("dark-current", a.segments)
     lo, hi = (np.asarray(x, float) for x in input_bounds(inp))
@@ -89,9 +89,9 @@ def measure(grid, lo: np.ndarray, hi: np.ndarray, segs: np.ndarray, repeats: int
     """Every variant on one grid, alternating, ``repeats`` times."""
     import pyopencl as cl
 
-    from avrcl.bin_kernel import BinKernel
     from avrcl.ocl import build, build_options, get_runtime, load_source
     from avrcl.partition import assign_blocks_cols
+    from avrcl.partition.bin_kernel import BinKernel
 
     n = len(segs)
     rt = get_runtime()

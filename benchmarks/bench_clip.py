@@ -24,7 +24,7 @@ import numpy as np
 
 
 def make_block(n: int, grid: dict, seed: int = 2) -> np.ndarray:
-    from avrcl.segments import make_segments
+    from avrcl.core.segments import make_segments
 
     rng = np.random.default_rng(seed)
     h = grid["voxel_size"]

@@ -29,10 +29,10 @@ def main() -> None:
     ap.add_argument("--resolution", type=int, default=256, help="grid voxels along the longest axis")
     a = C.parse_args(ap, {"segments": 2000, "resolution": 64})
     from avrcl import open_store
-    from avrcl.generate import generate
-    from avrcl.jobfile import job_from_dict
+    from avrcl.io.generate import generate
+    from avrcl.jobs.jobfile import job_from_dict
+    from avrcl.jobs.pipeline import run_job
     from avrcl.ocl import get_runtime
-    from avrcl.pipeline import run_job
     from avrcl.render import Renderer, RenderSettings, evaluation_difference
 
     mach = C.machine()

@@ -27,10 +27,10 @@ import time
 import _common as C
 import numpy as np
 
-from avrcl import sh
+from avrcl.core import sh
+from avrcl.core.scene import Light, Material, Scene, SHSettings
+from avrcl.core.sphere import hemisphere, octahedron_samples
 from avrcl.ocl import get_runtime
-from avrcl.scene import Light, Material, Scene, SHSettings
-from avrcl.sphere import hemisphere, octahedron_samples
 from avrcl.voxelize.fh_kernel import FunkHeckeKernel
 from avrcl.voxelize.funk_hecke import headlight_voxel_functions
 from avrcl.voxelize.light_kernel import LightKernel

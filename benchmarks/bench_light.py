@@ -40,9 +40,9 @@ from typing import Any
 import _common as C
 import numpy as np
 
+from avrcl.core.scene import Light, Material, Scene
+from avrcl.core.sphere import octahedron_samples
 from avrcl.ocl import get_runtime
-from avrcl.scene import Light, Material, Scene
-from avrcl.sphere import octahedron_samples
 from avrcl.voxelize.light_kernel import MAT_STRIDE, LightKernel
 
 HERE = Path(__file__).resolve().parent

@@ -30,8 +30,8 @@ import numpy as np
 
 def make_partition(workdir: Path, n: int, resolution: int, block_size: int):
     """Generate dark-current segments and partition them (reused when present)."""
-    from avrcl.jobfile import job_from_dict
-    from avrcl.pipeline import partition_job
+    from avrcl.jobs.jobfile import job_from_dict
+    from avrcl.jobs.pipeline import partition_job
 
     workdir.mkdir(parents=True, exist_ok=True)
     src = workdir / f"dark-current-{n}.npy"

@@ -54,9 +54,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     a = C.parse_args(ap, {"segments": 3000, "blocks": 1, "repeats": 2})
 
-    from avrcl.jobfile import job_from_dict
+    from avrcl.jobs.jobfile import job_from_dict
+    from avrcl.jobs.pipeline import partition_job
     from avrcl.ocl import get_runtime
-    from avrcl.pipeline import partition_job
     from avrcl.store import StoreWriter, pack_coefficients, write_block
     from avrcl.voxelize.block import truncate_block
     from avrcl.voxelize.voxelizer import voxelizer_for

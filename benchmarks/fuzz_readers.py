@@ -4,7 +4,7 @@ Targets: ``npy`` (native segment files, :func:`avrcl.io.npy.read_npy_segments`) 
 ``npz`` (native polylines, :func:`avrcl.io.polylines.read_npz_polylines`), each read through
 :func:`read_chunks` and :func:`validate`, strict or ``skip_invalid`` (the input's first
 byte chooses). The oracle is the one of tests/test_fuzz_readers.py: an input loads or
-raises :class:`~avrcl.errors.InputError` naming the file; anything else is a finding,
+raises :class:`~avrcl.core.errors.InputError` naming the file; anything else is a finding,
 and so is an input that takes over ``--per-input-timeout`` s (libFuzzer's -timeout)
 or makes the reader trace more than 8 MiB + 16 x its size (tracemalloc, sampled on
 every ``--alloc-every``-th input, as tracing slows the fuzzer threefold).
@@ -52,8 +52,8 @@ def _seeds(corpus: Path, target: str) -> None:
     """Small valid files of every flavour the reader accepts, plus one of each refusal."""
     import numpy as np
 
+    from avrcl.core.segments import make_segments
     from avrcl.io.polylines import write_npz_polylines
-    from avrcl.segments import make_segments
 
     rng = np.random.default_rng(1)
     corpus.mkdir(parents=True, exist_ok=True)
@@ -101,7 +101,7 @@ def child(target: str, seconds: int, per_input_timeout: int, alloc_every: int, f
     import atheris
 
     with atheris.instrument_imports(include=["avrcl"]):
-        from avrcl.errors import InputError
+        from avrcl.core.errors import InputError
         from avrcl.io.inputs import InputSpec
         from avrcl.io.readers import read_chunks
         from avrcl.io.validate import validate

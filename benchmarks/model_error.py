@@ -5,7 +5,7 @@ segments with isotropic tangents) under a world-fixed light (sampled path) and a
 headlight (sampled path on hemisphere samples, and the exact Funk-Hecke path), the
 additive channels area A, colour x area CA and optical depth tau are fitted to real SH
 exactly as ``avrcl.voxelize.voxelizer.Voxelizer`` does (area and tau on even orders only; colour on
-all orders, or even orders only under headlights), truncated with ``avrcl.sh.truncate``
+all orders, or even orders only under headlights), truncated with ``avrcl.core.sh.truncate``
 and evaluated at ``--views`` Fibonacci-sphere directions as the contract says
 (colour = CA / max(A, floor), floor = 1e-12 * 1.5 h^2, colour 0 where A <= floor;
 opacity = 1 - exp(-max(tau, 0))). The reference is ``avrcl.voxelize.lighting.voxel_shade`` at the
@@ -40,9 +40,9 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 
-from avrcl import sh as shm  # noqa: E402
-from avrcl.scene import Light, Material, Scene  # noqa: E402
-from avrcl.sphere import hemisphere, octahedron_samples  # noqa: E402
+from avrcl.core import sh as shm  # noqa: E402
+from avrcl.core.scene import Light, Material, Scene  # noqa: E402
+from avrcl.core.sphere import hemisphere, octahedron_samples  # noqa: E402
 from avrcl.voxelize.funk_hecke import funk_hecke_voxel  # noqa: E402
 from avrcl.voxelize.lighting import voxel_shade  # noqa: E402
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import _common as C
 import numpy as np
 
-from avrcl.grid import Grid
+from avrcl.core.grid import Grid
 from avrcl.store import StoreWriter, open_store, write_block
 
 RATES = ("write_MB_s", "write_blocks_s", "read_verify_dense_MB_s", "read_verify_dense_blocks_s",

@@ -1,8 +1,8 @@
 /* bin.cl: the block of every segment of a chunk, for the partitioner.
  *
- * One work-item per 32-byte record (avrcl/segments.py SEGMENT_DTYPE: p0, p1 as
+ * One work-item per 32-byte record (avrcl/core/segments.py SEGMENT_DTYPE: p0, p1 as
  * float32 triples, radius float32, type and material ushort). Host wrapper:
- * avrcl/bin_kernel.py BinKernel; host reference: avrcl/partition.py (assign_blocks_exact
+ * avrcl/partition/bin_kernel.py BinKernel; host reference: avrcl/partition.py (assign_blocks_exact
  * for the blocks, readers._valid for validity).
  *
  * Output per record, one KEY_T: (block << 16) | type, where block is
@@ -41,7 +41,7 @@
  * params (float): lo32[3], hi32[3] (bounds, exact for float32 ends: grid.float32_bounds),
  *   org[3] (the grid's origin in float32), inv (1 / block edge in float32).
  * thr (float): per axis nb + 1 thresholds, -inf first and +inf last, axes one after
- *   the other (avrcl/bin_kernel.py block_thresholds).
+ *   the other (avrcl/partition/bin_kernel.py block_thresholds).
  */
 
 /* numpy does no fused multiply-adds: neither may we. */

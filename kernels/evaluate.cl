@@ -52,7 +52,7 @@ inline float half_bits_to_float(const ushort bits)
 }
 
 /* Real orthonormal SH up to AVR_SH_ORDER at the unit vector d, flat index l*l + l + m: the
- * same recurrences as avrcl/sh.py (normalised Legendre functions over sin^m theta, and
+ * same recurrences as avrcl/core/sh.py (normalised Legendre functions over sin^m theta, and
  * (x + i y)^m), so nothing divides by sin theta. rec holds sh.legendre_constants(L):
  * a[l][m] and b[l][m] ((L+1)^2 each, row l), then Q_m^m ((L+1)). */
 inline void real_sh(const float3 d, __global const float *rec, float *Y)

@@ -18,7 +18,7 @@
  * largest a of the chunk (thresholds thr[N-1], ascending). Segments with
  * a > a_max get no optical depth here: the host adds theirs (quadrature fallback).
  *
- * Y_lm: the normalised recurrence of avrcl/sh.py (Q_l^m over sin^m theta; cos m phi,
+ * Y_lm: the normalised recurrence of avrcl/core/sh.py (Q_l^m over sin^m theta; cos m phi,
  * sin m phi times sin^m theta from (x + i y)^m): no trigonometry, no division, finite
  * at the poles. Even-only flat index of (l, m): l (l - 1) / 2 + l + m.
  *
@@ -114,7 +114,7 @@ typedef FH_CAT(ushort, FH_VSUF) ushortv;
 #endif
 #define FH_OUT_NC (AVR_COMPACT ? FH_NCE : FH_NC)
 
-/* Offsets into the recurrence table `rec` (avrcl/sh.py legendre_constants):
+/* Offsets into the recurrence table `rec` (avrcl/core/sh.py legendre_constants):
  * a_lm at l * L1 + m, b_lm at L1^2 + l * L1 + m, Q_m^m at 2 L1^2 + m, sqrt(2m+3) after. */
 #define FH_REC_A 0
 #define FH_REC_B (FH_L1 * FH_L1)

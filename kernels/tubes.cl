@@ -2,7 +2,7 @@
 //
 // Computes, per pixel, TUBE_SS x TUBE_SS subsample rays through the points
 // (col + (i + 1/2)/TUBE_SS, row + (j + 1/2)/TUBE_SS) of continuous pixel coordinates
-// (avrcl/camera.py), intersects each exactly with the segments binned to the pixel's
+// (avrcl/core/camera.py), intersects each exactly with the segments binned to the pixel's
 // screen tile, keeps the nearest hit, shades it with OpenGL Phong at the hit point
 // and averages the subsamples: premultiplied RGBA over a premultiplied background,
 // plus the pixel's coverage (hit fraction).
@@ -99,7 +99,7 @@ inline float3 phong(const float3 n, const float3 V, const int m,
     const float4 spe = mats[4 * m + 2];
     const float k = mats[4 * m + 3].x;
     float3 c = amb.xyz;
-    // Eye frame of V (avrcl/scene.py eye_frame), for lights given in the eye frame.
+    // Eye frame of V (avrcl/core/scene.py eye_frame), for lights given in the eye frame.
     const float3 U = fabs(V.z) > 0.999f ? (float3)(0.0f, 1.0f, 0.0f) : (float3)(0.0f, 0.0f, 1.0f);
     const float3 xe = normalize(cross(U, V));
     const float3 ye = cross(V, xe);

@@ -50,10 +50,10 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ConfigDict, Field
 
 from avrcl import __version__
-from avrcl.astlock import parsing
-from avrcl.errors import AvrclError, SceneError
-from avrcl.jobmodel import JobError, JobModel, describe_error
-from avrcl.paths import conflicting_job
+from avrcl.core.astlock import parsing
+from avrcl.core.errors import AvrclError, SceneError
+from avrcl.jobs.model import JobError, JobModel, describe_error
+from avrcl.jobs.paths import conflicting_job
 
 from .config import ServiceConfig
 from .db import JobStore
@@ -325,7 +325,7 @@ class _Previewer:
             if key in self._cache:
                 return self._cache[key]
             try:
-                with parsing():  # a first import on a server thread (avrcl.astlock)
+                with parsing():  # a first import on a server thread (avrcl.core.astlock)
                     from avrcl.io.imageio import write_png
                     from avrcl.ocl import get_runtime
                     from avrcl.render import Renderer, RenderSettings
@@ -381,7 +381,7 @@ class _Snapshots:
 
 def _unfinished_jobs(store: JobStore, config: ServiceConfig) -> list[tuple[str, Any]]:
     """(id, JobSpec) of the queued and running jobs, for the overlap check at submission."""
-    from avrcl.jobfile import job_from_dict
+    from avrcl.jobs.jobfile import job_from_dict
 
     out = []
     for state in JobState:

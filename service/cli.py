@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from avrcl.errors import AvrclError
+from avrcl.core.errors import AvrclError
 
 from .config import load_config
 

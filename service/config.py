@@ -14,9 +14,9 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from avrcl.errors import AvrclError
-from avrcl.jobmodel import MAX_BLOCK_SIZE, MAX_INPUTS, MAX_RESOLUTION, parse_size
-from avrcl.scene import MAX_SH_ORDER
+from avrcl.core.errors import AvrclError
+from avrcl.core.scene import MAX_SH_ORDER
+from avrcl.jobs.model import MAX_BLOCK_SIZE, MAX_INPUTS, MAX_RESOLUTION, parse_size
 
 DEFAULT_PORT = 8642
 EXECUTORS = ("local", "dask", "slurm", "pbs")
@@ -30,7 +30,7 @@ class ConfigError(AvrclError):
 class Limits:
     """Largest job the service accepts, checked before anything is allocated.
 
-    The job model's own bounds (:mod:`avrcl.jobmodel`) are the defaults and the most a
+    The job model's own bounds (:mod:`avrcl.jobs.model`) are the defaults and the most a
     configuration may allow; a service may set lower ones.
     """
 
@@ -52,7 +52,7 @@ class Limits:
                 for k, (lo, hi) in bounds.items() if not lo <= getattr(self, k) <= hi]
 
     def for_jobfile(self) -> dict[str, int]:
-        """The ``limits`` dict that :func:`avrcl.jobfile.job_from_dict` takes."""
+        """The ``limits`` dict that :func:`avrcl.jobs.jobfile.job_from_dict` takes."""
         return {"max_resolution": self.max_resolution, "max_block_size": self.max_block_size,
                 "max_order": self.max_order}
 
@@ -79,7 +79,7 @@ class ServiceConfig:
     poll_seconds: float = 0.25  # driver loop / queue poll interval
     commit_interval: float = 1.0  # seconds between manifest commits while blocks finish
     fail_fast: bool = False  # stop claiming blocks once one has failed for good
-    pipeline: str = "avrcl.pipeline"  # module with the stage functions (tests swap it)
+    pipeline: str = "avrcl.jobs.pipeline"  # module with the stage functions (tests swap it)
     device: str = ""  # OpenCL device spec of the workers (as `avrcl --device`); "" -> the default choice
     # [cluster]: keyword arguments for dask_jobqueue.SLURMCluster / PBSCluster
     cluster: dict[str, Any] = field(default_factory=dict)
@@ -245,7 +245,7 @@ def load_config(path: str | Path | None = None) -> ServiceConfig:
         raise ConfigError(f"{p}: service config not found") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
-    # What the job file reader refuses too (avrcl.jobfile.read_job_table): a folder, bytes
+    # What the job file reader refuses too (avrcl.jobs.jobfile.read_job_table): a folder, bytes
     # that are not UTF-8, tables nested past the parser's recursion limit.
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read the service config: {os_reason(exc)}") from None

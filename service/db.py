@@ -137,7 +137,7 @@ class JobStore:
         if row is None:
             c.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
         elif int(row[0]) != SCHEMA_VERSION:
-            from avrcl.errors import AvrclError
+            from avrcl.core.errors import AvrclError
 
             raise AvrclError(f"{self.path}: job database schema {row[0]}, this avrcl reads {SCHEMA_VERSION}")
 

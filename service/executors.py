@@ -1,7 +1,7 @@
 """What the service runs on its executors, and the executor its configuration names.
 
 The executors themselves (:class:`LocalExecutor`, :class:`DaskExecutor`) are
-:mod:`avrcl.executors`'s, the same classes ``avrcl preprocess`` drives: they keep
+:mod:`avrcl.jobs.executors`'s, the same classes ``avrcl preprocess`` drives: they keep
 their worker processes for the life of the service, so each worker builds its
 OpenCL programs once (the pipeline caches them per process). Before a job's first
 blocks the scheduler runs :func:`warm_worker` once on every worker
@@ -21,8 +21,8 @@ import time
 from collections.abc import Callable
 from typing import Any
 
-from avrcl.astlock import import_module
-from avrcl.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
+from avrcl.core.astlock import import_module
+from avrcl.jobs.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
 
 __all__ = ["DaskExecutor", "Executor", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
            "make_jobqueue_cluster", "run_block", "warm_each_slot", "warm_worker"]
@@ -51,7 +51,7 @@ def coordinator_runtime(mod: Any, device: str | None) -> tuple[Any, ...]:
     test, :func:`avrcl.partition.partition`): ``(rt,)`` on ``device``, or ``()`` where
     the pipeline has no OpenCL or this host has no such device (a Dask coordinator
     need not have one: the block test then runs on the host, the same bytes)."""
-    from avrcl.errors import OpenCLUnavailable
+    from avrcl.core.errors import OpenCLUnavailable
 
     runtime = getattr(mod, "worker_runtime", None)
     if runtime is None:
@@ -121,12 +121,12 @@ def run_block(pipeline: str, job: Any, key: Any, hooks: dict[str, Any] | None = 
         if key_text(key) in hooks.get("fail", ()):
             raise RuntimeError(f"injected failure for block {key_text(key)} (AVRCL_SERVICE_FAIL_BLOCKS)")
     try:
-        mod = import_module(pipeline)  # a first import on this thread (avrcl.astlock)
+        mod = import_module(pipeline)  # a first import on this thread (avrcl.core.astlock)
         records = mod.voxelize_block(job, key, *_runtime(mod))
     except Exception as exc:
         # Pickled back to the scheduler: pyopencl's errors do not pickle (their
         # _ErrorRecord), so they go as the project's own error, message and log kept.
-        from avrcl.errors import portable
+        from avrcl.core.errors import portable
 
         out = portable(exc)
         if out is exc:
@@ -149,7 +149,7 @@ def warm_worker(pipeline: str, job: Any, todo: list[tuple[int, Any]]) -> tuple[f
         try:
             warm(job, todo, *_runtime(mod))
         except Exception as exc:  # as in run_block: pyopencl's errors do not pickle
-            from avrcl.errors import portable
+            from avrcl.core.errors import portable
 
             out = portable(exc)
             if out is exc:

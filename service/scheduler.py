@@ -8,7 +8,7 @@ job skips those); then every pending block as a ``voxelize_block`` task on the
 executor, claimed in the database with a lease (first, the kernels are warmed on
 every worker, see :meth:`Scheduler._warm_up`); finished blocks' records go to
 ``commit_blocks`` (this process is the single manifest writer) in batches, and only
-then are the blocks marked done. The blocks are driven by :class:`avrcl.driver.Driver`,
+then are the blocks marked done. The blocks are driven by :class:`avrcl.jobs.driver.Driver`,
 the driver ``avrcl preprocess`` uses, with the claims, failures and marking done in
 the database; what to do next is decided by the pure :func:`avrcl.service.state.step`.
 
@@ -47,9 +47,9 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from avrcl.astlock import import_module
-from avrcl.driver import Driver, Finished
-from avrcl.errors import AvrclError
+from avrcl.core.astlock import import_module
+from avrcl.core.errors import AvrclError
+from avrcl.jobs.driver import Driver, Finished
 
 from .config import ServiceConfig
 from .db import JobStore, key_text
@@ -70,7 +70,7 @@ log = logging.getLogger(__name__)
 DB_RETRY_SECONDS = 1.0  # between attempts while the job database cannot be written
 
 #: Seconds of kernel warm-up after which a job's phase says it is compiling (loading
-#: from the cache takes well under a second; 0: always), as avrcl.pipeline.WARM_NOTICE_S.
+#: from the cache takes well under a second; 0: always), as avrcl.jobs.pipeline.WARM_NOTICE_S.
 KERNEL_NOTICE_S = 2.0
 COMPILING = "compiling OpenCL kernels (first run; cached afterwards)"
 LOADING = "loading OpenCL kernels"
@@ -142,7 +142,7 @@ class Scheduler:
                  owner: str | None = None, hooks: TestHooks | None = None) -> None:
         self.store = store
         self.config = config
-        import_module(config.pipeline)  # loaded once, here (avrcl.astlock)
+        import_module(config.pipeline)  # loaded once, here (avrcl.core.astlock)
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
         self.hooks = hooks if hooks is not None else TestHooks.from_env()
         self._executor = executor
@@ -356,7 +356,7 @@ class Scheduler:
             return True
 
     def _voxelize(self, jid: str, job: Any, keymap: dict[str, Any], pipe: Any, ex: Executor) -> None:
-        """The job's blocks on ``ex`` through the one driver (:class:`avrcl.driver.Driver`):
+        """The job's blocks on ``ex`` through the one driver (:class:`avrcl.jobs.driver.Driver`):
         what to do each round is :func:`~avrcl.service.state.step`'s decision over the
         database; claims, failures and marking done are this method's, in the
         database, and the commit hook marks blocks done only once the manifest has them."""

@@ -15,7 +15,7 @@ import secrets
 from collections.abc import Iterable
 from pathlib import Path
 
-from avrcl.errors import AvrclError
+from avrcl.core.errors import AvrclError
 
 
 class PathNotAllowed(AvrclError):

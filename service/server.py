@@ -9,7 +9,7 @@ import sqlite3
 import sys
 from typing import Any
 
-from avrcl.errors import AvrclError
+from avrcl.core.errors import AvrclError
 
 from .api import create_app
 from .config import ServiceConfig

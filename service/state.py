@@ -210,7 +210,7 @@ def step(view: JobView) -> list[Instruction]:
 
 
 #: Blocks finished in this run before a rate and an ETA are given: fewer say little
-#: (the first ones finish together on several workers), as avrcl.progress.ETA_MIN_UNITS.
+#: (the first ones finish together on several workers), as avrcl.core.progress.ETA_MIN_UNITS.
 RATE_MIN_BLOCKS = 3
 
 

@@ -1,7 +1,7 @@
 """Checking a submitted job before anything is queued or allocated.
 
 The same checks run again when a coordinator picks the job up (a symlink may have
-changed in between): the job table passes the job model (:mod:`avrcl.jobmodel`, the
+changed in between): the job table passes the job model (:mod:`avrcl.jobs.model`, the
 one validation the job file and the command line use too, with the configured size
 limits on top), every path it reads or writes resolves under a data root, the inputs
 exist and together stay under ``limits.max_input_bytes``.
@@ -13,10 +13,10 @@ import os
 import stat
 from typing import Any
 
-from avrcl.errors import AvrclError
-from avrcl.jobfile import JobSpec, job_from_dict
-from avrcl.jobmodel import JobModel
-from avrcl.paths import check_job_paths
+from avrcl.core.errors import AvrclError
+from avrcl.jobs.jobfile import JobSpec, job_from_dict
+from avrcl.jobs.model import JobModel
+from avrcl.jobs.paths import check_job_paths
 
 from .config import ServiceConfig
 from .security import PathNotAllowed, check_under_roots, real_path
@@ -32,7 +32,7 @@ class JobInvalid(AvrclError):
 
 def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tuple[JobSpec, str]:
     """The JobSpec and the real base directory of a submission (``spec``: a job table or a
-    validated :class:`~avrcl.jobmodel.JobModel`); raises :class:`~avrcl.jobmodel.JobError`
+    validated :class:`~avrcl.jobs.model.JobModel`); raises :class:`~avrcl.jobs.model.JobError`
     (bad table: key paths and reasons), :class:`PathNotAllowed`, :class:`JobTooLarge` or
     :class:`JobInvalid`, each with a message for the user."""
     roots = config.roots

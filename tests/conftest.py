@@ -43,7 +43,7 @@ def _needs_device(item: pytest.Item) -> bool:
 def device_problem() -> str | None:
     """None when an OpenCL device can build kernels here, else why not (the selection's
     own message, naming the fix). Asked once per session, as the pipeline would."""
-    from avrcl.errors import OpenCLUnavailable
+    from avrcl.core.errors import OpenCLUnavailable
     from avrcl.ocl import select_device
 
     try:

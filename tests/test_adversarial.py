@@ -30,11 +30,11 @@ import numpy as np
 import pytest
 
 from avrcl import open_store
-from avrcl.errors import AvrclError, InputError
-from avrcl.grid import Grid
-from avrcl.jobfile import JobSpec, job_from_dict
-from avrcl.pipeline import pending_blocks, run_job
-from avrcl.segments import make_segments
+from avrcl.core.errors import AvrclError, InputError
+from avrcl.core.grid import Grid
+from avrcl.core.segments import make_segments
+from avrcl.jobs.jobfile import JobSpec, job_from_dict
+from avrcl.jobs.pipeline import pending_blocks, run_job
 from avrcl.voxelize.clip import block_frame, clip_reference, inside_length
 from avrcl.voxelize.funk_hecke import funk_hecke_voxel
 from avrcl.voxelize.lighting import MAX_SEGMENT_COVERAGE
@@ -287,7 +287,7 @@ def test_radius_above_the_voxel_edge_is_warned(tmp_path: Path, caplog: pytest.Lo
 
 def test_empty_input(tmp_path: Path) -> None:
     """No segments: without bounds a clear InputError; with bounds an empty, valid store."""
-    from avrcl.segments import SEGMENT_DTYPE
+    from avrcl.core.segments import SEGMENT_DTYPE
 
     empty = np.zeros(0, SEGMENT_DTYPE)
     job = _job(tmp_path, empty, 8, 4, name="nobounds")

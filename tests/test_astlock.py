@@ -1,4 +1,4 @@
-"""The AST workaround (avrcl.astlock, python/cpython#106905): the operations it wraps
+"""The AST workaround (avrcl.core.astlock, python/cpython#106905): the operations it wraps
 run from many threads at once without "AST constructor recursion depth mismatch"."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from avrcl.astlock import import_module, parsing, read_npy_header
+from avrcl.core.astlock import import_module, parsing, read_npy_header
 
 THREADS = 16
 ROUNDS = 60
@@ -90,6 +90,6 @@ def test_parsing_guards_ast_parse_and_imports_from_many_threads() -> None:
         with parsing():
             tree = ast.parse(source)
         assert isinstance(tree.body[0], ast.Expr)
-        assert import_module("avrcl.segments").SEGMENT_DTYPE.itemsize == 32
+        assert import_module("avrcl.core.segments").SEGMENT_DTYPE.itemsize == 32
 
     assert _hammer(work) == []

@@ -59,10 +59,10 @@ def test_bin_kernel_gather_switch_and_kernel_seconds(rt):
     is the kernel's profiled time of the last keys() call."""
     import numpy as np
 
-    from avrcl.bin_kernel import BinKernel
-    from avrcl.grid import Grid
-    from avrcl.hostmem import aligned_empty
-    from avrcl.segments import SEGMENT_DTYPE, make_segments
+    from avrcl.core.grid import Grid
+    from avrcl.core.hostmem import aligned_empty
+    from avrcl.core.segments import SEGMENT_DTYPE, make_segments
+    from avrcl.partition.bin_kernel import BinKernel
 
     rng = np.random.default_rng(3)
     lo, hi = np.zeros(3), np.ones(3)
@@ -83,7 +83,7 @@ def test_clipper_step_timings_change_nothing(rt):
     """clip_device(timings=) records each step and returns the same pieces."""
     import numpy as np
 
-    from avrcl.segments import make_segments
+    from avrcl.core.segments import make_segments
     from avrcl.voxelize.clip import Clipper
 
     grid = {"origin": (0.0, 0.0, 0.0), "voxel_size": 0.1, "dims": (8, 8, 8), "block_size": 8}
@@ -102,7 +102,7 @@ def test_clipper_step_timings_change_nothing(rt):
 def test_funk_hecke_last_kernel_seconds(rt):
     import numpy as np
 
-    from avrcl.scene import Light, Material, Scene
+    from avrcl.core.scene import Light, Material, Scene
     from avrcl.voxelize.fh_kernel import FunkHeckeKernel
 
     scene = Scene(materials=(Material((0.1,) * 3, (0.8,) * 3, (0.0,) * 3, 16.0),), lights=(Light.headlight(),))

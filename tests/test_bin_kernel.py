@@ -1,4 +1,4 @@
-"""The partitioner's OpenCL block test (kernels/bin.cl, avrcl/bin_kernel.py) against the
+"""The partitioner's OpenCL block test (kernels/bin.cl, avrcl/partition/bin_kernel.py) against the
 host's float64 decision, and partitions binned on the device against numpy's, byte
 for byte.
 
@@ -20,18 +20,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_partition import segments_on_lattice
 
-import avrcl.bin_kernel as bk
+import avrcl.partition.bin_kernel as bk
 import avrcl.partition.device as part  # where the pass looks up make_bin_kernel and AUTO_DEVICE_MIN_BYTES
-from avrcl.bin_kernel import BinKernel, block_thresholds
-from avrcl.errors import InputError, OpenCLUnavailable
-from avrcl.grid import Grid
-from avrcl.hostmem import aligned_empty
+from avrcl.core.errors import InputError, OpenCLUnavailable
+from avrcl.core.grid import Grid
+from avrcl.core.hostmem import aligned_empty
+from avrcl.core.segments import SEGMENT_DTYPE, make_segments
 from avrcl.io.inputs import Chunk
 from avrcl.io.validate import valid_mask
 from avrcl.ocl import get_runtime
 from avrcl.partition import assign_blocks_exact
 from avrcl.partition import partition as _partition
-from avrcl.segments import SEGMENT_DTYPE, make_segments
+from avrcl.partition.bin_kernel import BinKernel, block_thresholds
 
 
 def partition(*args, **kw):  # type: ignore[no-untyped-def]
@@ -217,7 +217,7 @@ def test_keys_stay_valid_until_the_next_call_but_one() -> None:
 
 
 def test_devices_the_kernel_cannot_serve_are_refused_with_the_way_out() -> None:
-    from avrcl.errors import AvrclError
+    from avrcl.core.errors import AvrclError
 
     lo, hi = np.zeros(3), np.ones(3)
     rt = get_runtime()

@@ -7,8 +7,8 @@ import itertools
 import numpy as np
 import pytest
 
-from avrcl.camera import Camera, frame_box
-from avrcl.errors import SceneError
+from avrcl.core.camera import Camera, frame_box
+from avrcl.core.errors import SceneError
 
 
 def test_perspective_projects_known_points():

@@ -86,7 +86,7 @@ class _Stream:
 def test_progress_bar_without_total_on_a_terminal():
     """The partition stage reports no total; `if self.bar:` asked tqdm for its truth
     (TypeError: bool() undefined when iterable == total == None)."""
-    from avrcl.progress import BuildNotice, ProgressPrinter
+    from avrcl.core.progress import BuildNotice, ProgressPrinter
 
     out = _Stream(tty=True)
     with ProgressPrinter("job", stream=out, notice=BuildNotice(lambda s: None)) as p:
@@ -101,7 +101,7 @@ def test_progress_bar_without_total_on_a_terminal():
 
 
 def test_plain_lines_off_a_terminal_and_eta_only_from_completed_work(monkeypatch):
-    from avrcl import progress as pm
+    from avrcl.core import progress as pm
 
     clock = iter([0.0, 0.0, 30.0, 31.0, 32.0, 33.0, 34.0])  # made; then block 1 took 30 s (start-up)
     monkeypatch.setattr(pm.time, "perf_counter", lambda: next(clock))
@@ -119,7 +119,7 @@ def test_plain_lines_off_a_terminal_and_eta_only_from_completed_work(monkeypatch
 
 
 def test_eta_needs_units_after_the_first():
-    from avrcl.progress import ETA_MIN_UNITS, Eta
+    from avrcl.core.progress import ETA_MIN_UNITS, Eta
 
     e = Eta()
     assert e.update(0.0, 0, 10) is None
@@ -131,7 +131,7 @@ def test_eta_needs_units_after_the_first():
 
 
 def test_build_notice_says_compiling_then_how_long(monkeypatch):
-    from avrcl import progress as pm
+    from avrcl.core import progress as pm
     from avrcl.ocl.program import BUILD_LISTENERS, notify_build
 
     now = [100.0]
@@ -215,7 +215,7 @@ def test_one_registry_one_module_per_group():
 
 def test_camera_flags_are_one_group():
     """``render`` and ``reference`` take the same camera flags, read back as
-    :func:`avrcl.camera.camera_from_options`'s keywords."""
+    :func:`avrcl.core.camera.camera_from_options`'s keywords."""
     from avrcl.cli import build_parser
     from avrcl.cli.flags import camera_options
 
@@ -257,8 +257,8 @@ def test_a_group_option_before_a_command_without_it_is_a_usage_error(capsys):
 
 
 def test_ctrl_c_is_a_quiet_exit_130(monkeypatch, capsys):
-    from avrcl import info
     from avrcl.cli import main
+    from avrcl.store import info
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
@@ -290,7 +290,7 @@ def _without(modules: list[str], *argv: str) -> subprocess.CompletedProcess[str]
 def test_compare_and_tradeoff_without_the_analysis_extra(tmp_path):
     import numpy as np
 
-    from avrcl.generate import generate
+    from avrcl.io.generate import generate
     from avrcl.io.imageio import write_png
 
     a = tmp_path / "a.png"
@@ -332,9 +332,9 @@ def test_kernels_are_warmed_before_the_blocks_and_a_slow_warm_up_is_announced(tm
     """run_job builds the voxelizer (and launches it once) before the first block, in
     this process, where the CLI hears it; a warm-up slower than WARM_NOTICE_S (here 0)
     is announced as compiling, with its start time."""
-    from avrcl import pipeline
-    from avrcl.generate import generate
-    from avrcl.jobfile import job_from_dict
+    from avrcl.io.generate import generate
+    from avrcl.jobs import pipeline
+    from avrcl.jobs.jobfile import job_from_dict
     from avrcl.ocl import program
 
     generate("spirals", 500, 1, tmp_path / "s.npy")

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from avrcl.segments import SEGMENT_DTYPE, make_segments
+from avrcl.core.segments import SEGMENT_DTYPE, make_segments
 from avrcl.voxelize.clip import (
     Clipper,
     Subsegments,
@@ -375,7 +375,7 @@ def test_device_variant_and_buffer_reuse(rt, rng):
 
 
 def test_grid_object_and_dict_agree(rt, rng):
-    from avrcl.grid import Grid
+    from avrcl.core.grid import Grid
 
     g = Grid(origin=GRID_A["origin"], h=GRID_A["voxel_size"], shape=GRID_A["dims"], block_size=16)
     seg = general_random_segments(rng, GRID_A, (1, 1, 1), 200)

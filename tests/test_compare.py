@@ -20,8 +20,8 @@ from avrcl.analysis.compare import (
     metrics,
     voxel_footprint_px,
 )
-from avrcl.camera import Camera
 from avrcl.cli.analysis import compare_command, configure_compare
+from avrcl.core.camera import Camera
 from avrcl.io.imageio import read_png, write_image
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 
 import pytest
 
-from avrcl.errors import OpenCLUnavailable
+from avrcl.core.errors import OpenCLUnavailable
 from avrcl.ocl import device as dev
 from avrcl.ocl import probe
 from avrcl.ocl.device import DeviceInfo

@@ -1,4 +1,4 @@
-"""The one job driver (avrcl.driver): batching, failure accounting, cancellation, and
+"""The one job driver (avrcl.jobs.driver): batching, failure accounting, cancellation, and
 the same store bytes from every executor run_job accepts."""
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from typing import Any
 
 import pytest
 
-from avrcl.driver import Driver, Finished, lost_worker_retry
-from avrcl.errors import AvrclError
-from avrcl.executors import SerialExecutor
+from avrcl.core.errors import AvrclError
+from avrcl.jobs.driver import Driver, Finished, lost_worker_retry
+from avrcl.jobs.executors import SerialExecutor
 
 
 class Clock:
@@ -135,8 +135,8 @@ def test_a_refused_commit_keeps_the_finished_tasks() -> None:
 
 
 def _job(tmp: Path, name: str) -> Any:
-    from avrcl.generate import generate
-    from avrcl.jobfile import job_from_dict
+    from avrcl.io.generate import generate
+    from avrcl.jobs.jobfile import job_from_dict
 
     src = tmp / "spirals.npy"
     if not src.exists():
@@ -159,7 +159,7 @@ def _same_tree(a: Path, b: Path) -> None:
 
 
 def test_an_unknown_executor_is_refused(tmp_path: Path) -> None:
-    from avrcl.pipeline import run_job
+    from avrcl.jobs.pipeline import run_job
 
     with pytest.raises(ValueError, match="serial, local, dask"):
         run_job(_job(tmp_path, "x"), executor="slurm")
@@ -171,7 +171,7 @@ def test_an_unknown_executor_is_refused(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_serial_local_and_dask_write_the_same_store(tmp_path: Path) -> None:
     distributed = pytest.importorskip("distributed")
-    from avrcl.pipeline import pending_blocks, run_job
+    from avrcl.jobs.pipeline import pending_blocks, run_job
 
     serial = _job(tmp_path, "serial")
     run_job(serial, executor="serial")

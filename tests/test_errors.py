@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from avrcl.errors import (
+from avrcl.core.errors import (
     AvrclError,
     InputError,
     KernelBuildError,
@@ -75,7 +75,7 @@ def test_portable_turns_pyopencl_errors_into_the_projects():
 _WORKER_FAILS = textwrap.dedent(
     """
     import json, sys
-    import avrcl.pipeline as pipeline
+    import avrcl.jobs.pipeline as pipeline
 
     def voxelize_block(job, key, rt, level=0, durable=True):
         if sys.argv[2] == "real":  # a real build on the real device
@@ -89,8 +89,8 @@ _WORKER_FAILS = textwrap.dedent(
     pipeline.voxelize_block = voxelize_block
 
     if __name__ == "__main__":
-        from avrcl.generate import generate
-        from avrcl.jobfile import job_from_dict
+        from avrcl.io.generate import generate
+        from avrcl.jobs.jobfile import job_from_dict
         root = sys.argv[1]
         generate("spirals", 3000, 1, root + "/s.npy")
         job = job_from_dict({"job": {"name": "t", "output": root + "/s.avr"}, "inputs": [{"path": root + "/s.npy"}],

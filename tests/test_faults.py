@@ -34,10 +34,10 @@ import pytest
 import tomli_w
 
 from avrcl import open_store
-from avrcl.errors import AvrclError, StoreError
-from avrcl.generate import generate
-from avrcl.jobfile import JobSpec, load_job
-from avrcl.pipeline import pending_blocks, run_job
+from avrcl.core.errors import AvrclError, StoreError
+from avrcl.io.generate import generate
+from avrcl.jobs.jobfile import JobSpec, load_job
+from avrcl.jobs.pipeline import pending_blocks, run_job
 
 psutil = pytest.importorskip("psutil", reason="psutil (the bench extra) finds the pool's workers")
 

@@ -14,10 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from avrcl import sh
-from avrcl.errors import SceneError
-from avrcl.scene import Light, Material, Scene, SHSettings
-from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.core import sh
+from avrcl.core.errors import SceneError
+from avrcl.core.scene import Light, Material, Scene, SHSettings
+from avrcl.core.sphere import hemisphere, octahedron_samples
 from avrcl.voxelize.fh_kernel import KERNEL_MAX_COVERAGE, SERIES_RTOL_F32, SERIES_RTOL_F64, FunkHeckeKernel
 from avrcl.voxelize.funk_hecke import (
     funk_hecke_voxel,
@@ -209,7 +209,7 @@ def _assert_within(err: np.ndarray, tol: np.ndarray) -> None:
 
 
 def scene_nch(scene: Scene) -> int:
-    from avrcl.scene import features
+    from avrcl.core.scene import features
 
     return features(scene).channels + 2
 

@@ -11,10 +11,10 @@ from scipy import integrate
 from scipy.integrate import tanhsinh
 from scipy.special import roots_jacobi
 
-from avrcl import sh
-from avrcl.errors import SceneError
-from avrcl.scene import Light, Material, Scene
-from avrcl.sphere import octahedron_samples
+from avrcl.core import sh
+from avrcl.core.errors import SceneError
+from avrcl.core.scene import Light, Material, Scene
+from avrcl.core.sphere import octahedron_samples
 from avrcl.voxelize import funk_hecke as fh
 from avrcl.voxelize import lighting
 

@@ -3,7 +3,7 @@
 Three generators: (1) well-typed job tables drawn from the documented ranges, which must
 parse and keep every value; (2) tables whose every key may hold a value of any JSON/TOML
 type (nested lists and tables, NaN, Inf, huge integers, odd strings), which must parse or
-raise :class:`~avrcl.errors.SceneError` (never TypeError, ValueError, OverflowError...);
+raise :class:`~avrcl.core.errors.SceneError` (never TypeError, ValueError, OverflowError...);
 (3) TOML text, valid and mutated, through :func:`load_job`, whose errors must name the
 file. Hypothesis runs derandomized without a database, so failures reproduce. Bugs found
 are pinned as strict xfails at the end; :data:`KNOWN_BUGS` lets the any-type generator
@@ -22,10 +22,16 @@ import tomli_w
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from avrcl.errors import SceneError
-from avrcl.jobfile import JobSpec, job_from_dict, load_job, parse_size
-from avrcl.jobmodel import MAX_INPUTS, MAX_RESOLUTION, JobError, JobModel, key_path
-from avrcl.scene import MAX_LIGHTS, MAX_MATERIALS, MAX_SH_ORDER, MAX_SPECULAR_TABLE_SIZE, MAX_SUBDIVISIONS
+from avrcl.core.errors import SceneError
+from avrcl.core.scene import (
+    MAX_LIGHTS,
+    MAX_MATERIALS,
+    MAX_SH_ORDER,
+    MAX_SPECULAR_TABLE_SIZE,
+    MAX_SUBDIVISIONS,
+)
+from avrcl.jobs.jobfile import JobSpec, job_from_dict, load_job, parse_size
+from avrcl.jobs.model import MAX_INPUTS, MAX_RESOLUTION, JobError, JobModel, key_path
 
 FUZZ = settings(
     max_examples=300,

@@ -6,7 +6,7 @@ The contract checked on each generated file (:func:`_outcome`): reading it throu
 * loads, and then every declared record is accounted for: loaded + skipped (per
   reason) equals what the file declares, and the loaded segments equal a brute-force
   construction from the arrays that were written (no silent partial load); or
-* raises :class:`~avrcl.errors.InputError` whose ``path`` is the file (or one member
+* raises :class:`~avrcl.core.errors.InputError` whose ``path`` is the file (or one member
   of an ``.npz``) and whose message names it; a record-level problem names the first
   bad record, found here independently of the reader;
 
@@ -39,12 +39,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from avrcl.errors import InputError
+from avrcl.core.errors import InputError
+from avrcl.core.segments import SEGMENT_DTYPE
 from avrcl.io.inputs import InputSpec
 from avrcl.io.polylines import write_npz_polylines
 from avrcl.io.readers import read_chunks
 from avrcl.io.validate import validate
-from avrcl.segments import SEGMENT_DTYPE
 
 FUZZ = settings(
     max_examples=150,

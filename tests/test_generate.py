@@ -8,12 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avrcl.errors import SceneError
-from avrcl.generate import BOUNDS, SCENES, generate, iter_segments, radius_for, suggested_scene
+from avrcl.core.errors import SceneError
+from avrcl.core.segments import SEGMENT_DTYPE
+from avrcl.io.generate import BOUNDS, SCENES, generate, iter_segments, radius_for, suggested_scene
 from avrcl.io.inputs import InputSpec
 from avrcl.io.readers import read_chunks
 from avrcl.io.validate import validate
-from avrcl.segments import SEGMENT_DTYPE
 
 
 @pytest.mark.parametrize("name", SCENES)

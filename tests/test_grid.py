@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from avrcl.errors import SceneError
-from avrcl.grid import Grid
+from avrcl.core.errors import SceneError
+from avrcl.core.grid import Grid
 
 
 def test_from_bounds_longest_axis_gets_resolution() -> None:

@@ -27,10 +27,10 @@ from test_fuzz_jobfile import any_jobs
 from test_service_fakes import LiveServer
 
 from avrcl import cli
-from avrcl.errors import SceneError
-from avrcl.jobfile import job_from_dict, load_job
-from avrcl.jobmodel import JobError, key_path
-from avrcl.segments import make_segments
+from avrcl.core.errors import SceneError
+from avrcl.core.segments import make_segments
+from avrcl.jobs.jobfile import job_from_dict, load_job
+from avrcl.jobs.model import JobError, key_path
 
 TOKEN = "t0ken"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -135,7 +135,8 @@ def test_preprocess_job_refuses(root: Path, capsys: pytest.CaptureFixture[str], 
 def test_one_sh_order_bound() -> None:
     from avrcl.service.config import Limits
 
-    from avrcl import render, scene, sh
+    from avrcl import render
+    from avrcl.core import scene, sh
 
     assert scene.MAX_SH_ORDER == render.MAX_PER_VOXEL_ORDER == Limits().max_order == 32 <= sh.MAX_ORDER
 
@@ -149,7 +150,7 @@ def test_skip_invalid_false_is_not_true(root: Path) -> None:
 
 def test_values_that_were_valid_still_parse_unchanged(root: Path) -> None:
     """The documented example and typical tables: same JobSpec fields as before, ints kept ints."""
-    text = Path(__file__).parents[1].joinpath("avrcl", "jobfile.py").read_text()
+    text = Path(__file__).parents[1].joinpath("avrcl", "jobs", "jobfile.py").read_text()
     example = text.split("Example::", 1)[1].split('"""', 1)[0]
     (root / "doc.toml").write_text("\n".join(line[4:] for line in example.splitlines()), encoding="utf-8")
     job = load_job(root / "doc.toml")
@@ -409,11 +410,11 @@ def test_api_and_job_file_refuse_the_same_tables_with_the_same_words(api: Api, d
 
 def test_the_models_defaults_are_the_scenes():
     """The job model states no defaults of its own (the schema shows them): a minimal job
-    gets exactly avrcl.scene's SH settings and scene fields."""
+    gets exactly avrcl.core.scene's SH settings and scene fields."""
     from dataclasses import asdict
 
-    from avrcl.jobmodel import SceneTable, SHTable
-    from avrcl.scene import Scene, SHSettings
+    from avrcl.core.scene import Scene, SHSettings
+    from avrcl.jobs.model import SceneTable, SHTable
 
     assert SHTable().model_dump() == asdict(SHSettings())
     scene = SceneTable().model_dump()

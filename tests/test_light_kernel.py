@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from avrcl.core.scene import Light, Material, Scene, features
+from avrcl.core.sphere import hemisphere, octahedron_samples
 from avrcl.ocl import build, build_options, load_source
-from avrcl.scene import Light, Material, Scene, features
-from avrcl.sphere import hemisphere, octahedron_samples
 from avrcl.voxelize.light_kernel import LightKernel
 from avrcl.voxelize.lighting import voxel_shade
 

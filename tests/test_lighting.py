@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.integrate import quad, quad_vec
 
-from avrcl.scene import Light, Material, Scene
+from avrcl.core.scene import Light, Material, Scene
 from avrcl.voxelize import lighting as lg
 
 HALF_PI = 0.5 * math.pi

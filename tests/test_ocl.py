@@ -11,7 +11,7 @@ import sys
 import numpy as np
 import pytest
 
-from avrcl.errors import KernelBuildError, OpenCLUnavailable
+from avrcl.core.errors import KernelBuildError, OpenCLUnavailable
 from avrcl.ocl import build, build_kernels, build_options, kernel_dir, load_source, select_device
 from avrcl.ocl.program import BINARY_CACHE, PYOPENCL_CACHE
 

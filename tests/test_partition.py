@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avrcl.errors import InputError, StoreError
-from avrcl.grid import Grid
+from avrcl.core.errors import InputError, StoreError
+from avrcl.core.grid import Grid
+from avrcl.core.segments import SEGMENT_DTYPE, make_segments
 from avrcl.io.inputs import NON_FINITE, OUT_OF_BOUNDS, ZERO_LENGTH, InputSpec
 from avrcl.partition import assign_blocks, open_partition, partition
-from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 
 def _clip_lengths(q0: np.ndarray, q1: np.ndarray, nb: tuple[int, int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -275,8 +275,8 @@ _MEMORY_SCRIPT = textwrap.dedent(
     if binning == "device":
         # The OpenCL runtime and the loaded program are the process's, like numpy's:
         # loaded before the baseline (avrcl preprocess has them for voxelizing anyway).
-        from avrcl.bin_kernel import BinKernel
-        from avrcl.grid import Grid
+        from avrcl.partition.bin_kernel import BinKernel
+        from avrcl.core.grid import Grid
         lo, hi = np.zeros(3), np.ones(3)
         BinKernel(get_runtime(), Grid.from_bounds(lo, hi, 256, 32), lo, hi)
 

@@ -18,11 +18,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from avrcl.errors import KernelBuildError
-from avrcl.grid import Grid
+from avrcl.core.errors import KernelBuildError
+from avrcl.core.grid import Grid
+from avrcl.core.scene import Light, Material, Scene, SHSettings
+from avrcl.core.segments import make_segments
 from avrcl.ocl import get_runtime
-from avrcl.scene import Light, Material, Scene, SHSettings
-from avrcl.segments import make_segments
 from avrcl.voxelize import voxelizer
 from avrcl.voxelize.voxelizer import Voxelizer
 
@@ -278,7 +278,7 @@ def test_preprocess_stores_agree(tmp_path, monkeypatch):
     """``avrcl preprocess`` with and without the round trip: the stores decode alike."""
     from avrcl import open_store
     from avrcl.cli import main
-    from avrcl.generate import generate
+    from avrcl.io.generate import generate
 
     src = tmp_path / "spirals.npy"
     generate("spirals", 5000, 3, src)

@@ -19,12 +19,12 @@ import numpy as np
 import pytest
 
 from avrcl.cli import main
-from avrcl.errors import AvrclError, SceneError, StoreError
-from avrcl.grid import Grid
-from avrcl.jobfile import job_from_dict
+from avrcl.core.errors import AvrclError, SceneError, StoreError
+from avrcl.core.grid import Grid
+from avrcl.core.segments import SEGMENT_DTYPE
+from avrcl.jobs.jobfile import job_from_dict
+from avrcl.jobs.paths import check_job_paths, conflicting_job, overlaps
 from avrcl.partition import partition
-from avrcl.paths import check_job_paths, conflicting_job, overlaps
-from avrcl.segments import SEGMENT_DTYPE
 from avrcl.store import StoreWriter, open_store, pack_coefficients, write_block
 
 GRID = Grid.from_bounds((0, 0, 0), (1, 1, 1), 16, 8)
@@ -297,7 +297,7 @@ def test_a_level_folder_swapped_for_a_link_gets_no_writes(tmp_path):
 
 @pytest.mark.opencl
 def test_a_swap_between_blocks_fails_the_job_and_writes_nothing_outside(tmp_path, monkeypatch):
-    from avrcl import pipeline
+    from avrcl.jobs import pipeline
 
     d = _user_folder(tmp_path / "run1")
     job = _job(d, output="s.avr")
@@ -390,7 +390,7 @@ def _dead_pid() -> int:
 
 
 def test_temporaries_of_a_killed_writer_are_removed_at_the_next_run_and_only_those(tmp_path):
-    from avrcl.pipeline import PartitionInfo, prepare_store
+    from avrcl.jobs.pipeline import PartitionInfo, prepare_store
 
     d = _user_folder(tmp_path / "run1")
     job = _job(d, output="s.avr")
@@ -495,7 +495,7 @@ def test_rerun_with_other_inputs_is_refused(tmp_path, small, capsys):
 
 @pytest.mark.opencl
 def test_a_failed_run_keeps_its_parts_and_the_rerun_resumes(tmp_path, small, monkeypatch):
-    from avrcl import pipeline
+    from avrcl.jobs import pipeline
 
     job = job_from_dict({"job": {"output": str(tmp_path / "s.avr")}, "inputs": [{"path": str(small)}],
                          "grid": {"resolution": 16, "block_size": 8}, "sh": {"order": 2, "subdivisions": 1},
@@ -522,7 +522,7 @@ def test_a_failed_run_keeps_its_parts_and_the_rerun_resumes(tmp_path, small, mon
 
 
 def test_force_replaces_only_a_store_holding_nothing_but_its_own_files(tmp_path):
-    from avrcl.pipeline import check_output
+    from avrcl.jobs.pipeline import check_output
     from avrcl.store import remove_store
 
     d = _user_folder(tmp_path / "run1")
@@ -545,8 +545,8 @@ def test_force_replaces_only_a_store_holding_nothing_but_its_own_files(tmp_path)
 def test_the_differences_name_lights_materials_and_sh_settings():
     from dataclasses import replace
 
-    from avrcl.pipeline import scene_to_dict
-    from avrcl.scene import Light, Material, Scene
+    from avrcl.core.scene import Light, Material, Scene
+    from avrcl.jobs.pipeline import scene_to_dict
     from avrcl.store import store_header
     from avrcl.store.differences import rerun_message, store_differences
 

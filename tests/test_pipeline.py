@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from avrcl import open_store
-from avrcl.errors import SceneError
-from avrcl.generate import generate
-from avrcl.jobfile import job_from_dict
+from avrcl.core.errors import SceneError
+from avrcl.io.generate import generate
+from avrcl.jobs.jobfile import job_from_dict
+from avrcl.jobs.pipeline import pending_blocks, run_job
 from avrcl.ocl import get_runtime
-from avrcl.pipeline import pending_blocks, run_job
 
 pytestmark = pytest.mark.opencl
 
@@ -50,9 +50,9 @@ SUN = [{"kind": "ambient", "color": [0.2, 0.2, 0.2]},
 
 def test_sampled_store_matches_float64_reference(tmp_path):
     """Each voxel's coefficients equal the float64 reference lighting projected on SH."""
-    from avrcl import sh
+    from avrcl.core import sh
+    from avrcl.core.sphere import octahedron_samples
     from avrcl.partition import open_partition
-    from avrcl.sphere import octahedron_samples
     from avrcl.voxelize.clip import clip_reference
     from avrcl.voxelize.lighting import voxel_shade
 
@@ -136,7 +136,7 @@ def test_headlight_funk_hecke_agrees_with_sampled(tmp_path):
 
 
 def test_extra_levels_share_bounds_and_fill_the_store(tmp_path):
-    from avrcl.pipeline import partition_dir
+    from avrcl.jobs.pipeline import partition_dir
 
     job = job_from_dict({**_job_dict(tmp_path, SUN, method="sampled"), "grid": {"resolution": 16, "block_size": 8, "levels": [32]}},
                         tmp_path)
@@ -232,7 +232,7 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path):
 
 def test_ambient_only_colour_is_order_zero(tmp_path):
     """With ambient light only, each material's colour CA/A is one constant at every view."""
-    from avrcl import sh
+    from avrcl.core import sh
 
     amb = [{"kind": "ambient", "color": [0.5, 0.4, 0.3]}]
     d = _job_dict(tmp_path, amb, order=6, tolerance=1e-3)
@@ -264,7 +264,7 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     from types import SimpleNamespace
 
     from avrcl.io import checksums
-    from avrcl.pipeline import inputs_unchanged
+    from avrcl.jobs.pipeline import inputs_unchanged
 
     f = tmp_path / "in.npy"
     f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
@@ -335,7 +335,7 @@ def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monk
 def test_order_runs_cover_the_even_and_odd_columns(order):
     import numpy as np
 
-    from avrcl import sh
+    from avrcl.core import sh
     from avrcl.voxelize.voxelizer import order_runs
 
     nc = sh.n_coeffs(order)
@@ -353,7 +353,7 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
     Packed through coeff_cols, both give the same store rows as the full layout."""
     import numpy as np
 
-    from avrcl import sh
+    from avrcl.core import sh
     from avrcl.partition import open_partition
     from avrcl.store import pack_coefficients
     from avrcl.voxelize.block import truncate_block

@@ -15,12 +15,12 @@ import pytest
 
 import avrcl
 from avrcl.api import PreprocessReport
-from avrcl.camera import Camera
 from avrcl.cli import main as cli_main
-from avrcl.errors import SceneError
-from avrcl.jobfile import SETTINGS, JobError, load_job
-from avrcl.scene import Light, Material, Scene
-from avrcl.segments import make_segments
+from avrcl.core.camera import Camera
+from avrcl.core.errors import SceneError
+from avrcl.core.scene import Light, Material, Scene
+from avrcl.core.segments import make_segments
+from avrcl.jobs.jobfile import SETTINGS, JobError, load_job
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -152,7 +152,7 @@ def test_arrays_are_removed_when_the_job_fails(tmp_path):
 
 @pytest.mark.parametrize(("bad", "words"), [
     ([1, 2, 3], "input 0 is a int, neither a path nor a segment array"),
-    (np.zeros((5, 7), np.float32), "not of segments: pack them with avrcl.segments.make_segments"),
+    (np.zeros((5, 7), np.float32), "not of segments: pack them with avrcl.core.segments.make_segments"),
 ])
 def test_an_input_neither_path_nor_segments_is_a_type_error(tmp_path, bad, words):
     with pytest.raises(TypeError, match=re.escape(words)):
@@ -197,7 +197,7 @@ def test_an_invalid_value_is_refused_in_the_job_files_words(tmp_path, keywords, 
 
 
 def test_every_job_table_key_is_a_keyword_of_its_table():
-    from avrcl.jobmodel import JobModel
+    from avrcl.jobs.model import JobModel
 
     for table in ("job", "grid", "scene", "sh", "resources"):
         for key in JobModel.model_fields[table].annotation.model_fields:

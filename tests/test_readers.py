@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from avrcl.errors import InputError
+from avrcl.core.errors import InputError
+from avrcl.core.segments import SEGMENT_DTYPE, make_segments
 from avrcl.io.inputs import (
     BAD_RADIUS,
     BAD_TYPE,
@@ -25,7 +26,6 @@ from avrcl.io.inputs import (
 from avrcl.io.polylines import write_npz_polylines
 from avrcl.io.readers import read_ahead, read_chunks
 from avrcl.io.validate import validate
-from avrcl.segments import SEGMENT_DTYPE, make_segments
 
 
 def _read_all(spec: InputSpec, chunk: int = 7, skip: bool = False, skipped: Counter[str] | None = None) -> np.ndarray:

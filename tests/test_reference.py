@@ -17,10 +17,10 @@ from avrcl.analysis.reference import (
     phong_numpy,
     render_tubes_numpy,
 )
-from avrcl.camera import Camera
 from avrcl.cli.analysis import configure_reference, reference_command
-from avrcl.scene import Light, Material, Scene
-from avrcl.segments import make_segments
+from avrcl.core.camera import Camera
+from avrcl.core.scene import Light, Material, Scene
+from avrcl.core.segments import make_segments
 
 pytestmark = pytest.mark.opencl
 
@@ -327,7 +327,7 @@ def test_phong_numpy_k0_and_unlit():
 
 
 def test_missing_material_is_an_error(renderers):
-    from avrcl.errors import SceneError
+    from avrcl.core.errors import SceneError
 
     cam = ortho_side_camera(8, 8)
     seg = make_segments([[-1.0, 0.0, 0.0]], [[1.0, 0.0, 0.0]], 1.0, 0, material=5)

@@ -3,7 +3,7 @@
 Stores are built here without the voxelizer: segments are clipped exactly to voxels, the
 contract's channels (A = 2 r l |V_p|, CA = C(V) A, tau = -log(1 - A / 1.5 h^2)) are sampled
 on octahedron directions with :mod:`avrcl.voxelize.lighting` and projected onto SH with
-:mod:`avrcl.sh`, and written with :mod:`avrcl.store`. Images are small (tens of pixels),
+:mod:`avrcl.core.sh`, and written with :mod:`avrcl.store`. Images are small (tens of pixels),
 so that the float64 numpy ray caster can check the kernel pixel by pixel.
 """
 
@@ -15,9 +15,12 @@ import re
 import numpy as np
 import pytest
 
-from avrcl.camera import Camera
-from avrcl.errors import StoreError
-from avrcl.grid import Grid
+from avrcl.core.camera import Camera
+from avrcl.core.errors import StoreError
+from avrcl.core.grid import Grid
+from avrcl.core.scene import Light, Material, Scene
+from avrcl.core.sh import fit_matrix
+from avrcl.core.sphere import octahedron_samples
 from avrcl.render import (
     OpacityTransfer,
     Renderer,
@@ -32,9 +35,6 @@ from avrcl.render import (
     occupied_cells,
     raycast_reference,
 )
-from avrcl.scene import Light, Material, Scene
-from avrcl.sh import fit_matrix
-from avrcl.sphere import octahedron_samples
 from avrcl.store import StoreWriter, open_store, write_block
 from avrcl.voxelize.lighting import (
     MaterialArrays,

@@ -19,10 +19,11 @@ import mmap
 import numpy as np
 import pytest
 
-from avrcl.camera import Camera
-from avrcl.errors import StoreError
-from avrcl.grid import Grid
-from avrcl.hostmem import huge_empty
+from avrcl.core.camera import Camera
+from avrcl.core.errors import StoreError
+from avrcl.core.grid import Grid
+from avrcl.core.hostmem import huge_empty
+from avrcl.core.sh import real_sh
 from avrcl.render import (
     Renderer,
     RenderSettings,
@@ -33,7 +34,6 @@ from avrcl.render import (
     raycast_reference,
     step_ratio,
 )
-from avrcl.sh import real_sh
 from avrcl.store import StoreWriter, npz_bytes, open_store, write_block
 
 pytestmark = pytest.mark.opencl

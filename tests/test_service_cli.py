@@ -17,7 +17,7 @@ from avrcl.service.security import PathNotAllowed, check_under_roots, is_loopbac
 from test_service_api import TOKEN, Service
 from test_service_fakes import job_spec
 
-from avrcl.errors import AvrclError
+from avrcl.core.errors import AvrclError
 
 
 def _args(url: str, tmp_path: Path) -> list[str]:
@@ -70,7 +70,7 @@ def test_cli_errors_are_one_line(tmp_path: Path, capsys) -> None:
     assert "not valid TOML" in capsys.readouterr().err
 
 
-CONFIGS_THAT_ARE_NONE = {  # what avrcl.jobfile.read_job_table refuses in a job file, in a service config
+CONFIGS_THAT_ARE_NONE = {  # what avrcl.jobs.jobfile.read_job_table refuses in a job file, in a service config
     "a-folder": (lambda p: p.mkdir(), "is a folder, not a file"),
     "not-utf8": (lambda p: p.write_bytes(b"\xff\xfe[server]\n"), "not text (byte 0)"),
     "deep": (lambda p: p.write_text("x = " + "[" * 5000 + "]" * 5000 + "\n"), "nested too deeply"),

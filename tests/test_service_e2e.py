@@ -1,7 +1,7 @@
 """End to end with real parts: the service as a subprocess (``python -m avrcl.service serve``
 on a socket bound to 127.0.0.1 port 0), the real pipeline, a real ``dask scheduler``
 with two ``dask worker`` processes; stores compared byte for byte with one made by
-``avrcl.pipeline.run_job`` locally. Faults: a Dask worker killed mid-job, the service
+``avrcl.jobs.pipeline.run_job`` locally. Faults: a Dask worker killed mid-job, the service
 killed mid-job and restarted."""
 
 from __future__ import annotations
@@ -44,9 +44,9 @@ def demo_spec(name: str = "demo") -> dict:
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """The demo input and its reference store, made by run_job in this process."""
-    from avrcl.generate import generate
-    from avrcl.jobfile import job_from_dict
-    from avrcl.pipeline import run_job
+    from avrcl.io.generate import generate
+    from avrcl.jobs.jobfile import job_from_dict
+    from avrcl.jobs.pipeline import run_job
 
     root = Path(tmp_path_factory.mktemp("demo-ref"))
     generate("vortex-spirals", 3000, 1, root / "demo.npy")
@@ -259,8 +259,8 @@ def _last_block(demo: dict) -> tuple[str, int]:
     the block count."""
     from avrcl.service.db import key_text
 
-    from avrcl.jobfile import job_from_dict
-    from avrcl.pipeline import partition_job
+    from avrcl.jobs.jobfile import job_from_dict
+    from avrcl.jobs.pipeline import partition_job
 
     part = partition_job(job_from_dict(demo_spec(), demo["input"].parent))
     return key_text(part.blocks[-1]), len(part.blocks)

@@ -1,4 +1,4 @@
-"""A stand-in for ``avrcl.pipeline`` with the same five functions, cheap and deterministic,
+"""A stand-in for ``avrcl.jobs.pipeline`` with the same five functions, cheap and deterministic,
 so the service's queue, executors and API can be tested in seconds; plus shared helpers
 (job files, a thread executor, a live server) for the ``test_service_*`` modules.
 
@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
-from avrcl.astlock import parsing
+from avrcl.core.astlock import parsing
+from avrcl.core.segments import SEGMENT_DTYPE
 from avrcl.io.durable import write_atomic
-from avrcl.segments import SEGMENT_DTYPE
 
 # ------------------------------------------------------------------------------------
 # The fake pipeline
@@ -96,9 +96,9 @@ def warm_kernels(job: Any, todo: Any) -> None:
 
 
 def _records(job: Any) -> int:
-    """Segments in the job's inputs. Under avrcl.astlock.parsing: numpy parses .npy headers with
+    """Segments in the job's inputs. Under avrcl.core.astlock.parsing: numpy parses .npy headers with
     ast.literal_eval, and the service runs these fakes on several threads at once
-    (CPython 3.11's AST counter, avrcl.astlock; unguarded, this failed a block now
+    (CPython 3.11's AST counter, avrcl.core.astlock; unguarded, this failed a block now
     and then with "AST constructor recursion depth mismatch")."""
     with parsing():
         return sum(len(np.load(i.path, mmap_mode="r")) for i in job.inputs)
@@ -288,7 +288,7 @@ def tree_bytes(root: Path, skip: tuple[str, ...] = ()) -> dict[str, bytes]:
 def fake_reference(folder: Path, segments: Path, spec: dict[str, Any]) -> dict[str, bytes]:
     """The store an undisturbed run of the fake pipeline writes for ``spec`` (in ``folder``,
     with ``segments`` linked in as the job's input)."""
-    from avrcl.jobfile import job_from_dict
+    from avrcl.jobs.jobfile import job_from_dict
 
     folder.mkdir(parents=True, exist_ok=True)
     os.link(segments, folder / spec["inputs"][0]["path"])
@@ -316,7 +316,7 @@ PY = sys.executable
 
 
 def test_fake_pipeline_resumes_and_is_deterministic(tmp_path: Path) -> None:
-    from avrcl.jobfile import job_from_dict
+    from avrcl.jobs.jobfile import job_from_dict
 
     write_segments(tmp_path / "tiny.npy", 100)
     job = job_from_dict(job_spec(), tmp_path)

@@ -25,7 +25,7 @@ from test_service_fakes import (
     wait_for,
 )
 
-from avrcl.jobfile import job_from_dict
+from avrcl.jobs.jobfile import job_from_dict
 
 FULL = "database or disk is full"
 _WRITES = ("INSERT", "UPDATE", "DELETE", "REPLACE", "BEGIN")

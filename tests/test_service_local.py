@@ -16,7 +16,7 @@ from avrcl.service.scheduler import Scheduler, TestHooks
 from test_service_api import make_config
 from test_service_fakes import FAKE, job_spec, wait_for, write_segments
 
-from avrcl.jobfile import job_from_dict
+from avrcl.jobs.jobfile import job_from_dict
 
 
 def test_workers_are_reused_with_their_own_pocl_env(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -173,7 +173,7 @@ def test_local_workers_resolve_the_configured_device(tmp_path: Path, rt) -> None
     assert cfg.device == rt.spec
     ex = make_executor(cfg)
     try:
-        futs = [ex.submit(worker_device, "avrcl.pipeline") for _ in range(2)]
+        futs = [ex.submit(worker_device, "avrcl.jobs.pipeline") for _ in range(2)]
         assert [f.result(timeout=120) for f in futs] == [rt.info.describe()] * 2
         # A pipeline without OpenCL (the fakes) is called without a runtime.
         wait_for(lambda: ex.free_slots() == 2, 10, "slots to free")

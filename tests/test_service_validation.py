@@ -7,7 +7,7 @@ import pytest
 from avrcl.service.config import ServiceConfig
 from avrcl.service.validation import JobInvalid, validate_job
 
-from avrcl.segments import make_segments
+from avrcl.core.segments import make_segments
 
 
 def test_extra_levels_are_refused_not_dropped(tmp_path):

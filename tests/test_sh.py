@@ -1,4 +1,4 @@
-"""Real spherical harmonics, projection, least squares and truncation (avrcl.sh)."""
+"""Real spherical harmonics, projection, least squares and truncation (avrcl.core.sh)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.special import sph_harm_y
 
-from avrcl import sh
-from avrcl.sphere import hemisphere, octahedron_samples
+from avrcl.core import sh
+from avrcl.core.sphere import hemisphere, octahedron_samples
 
 
 def unit(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -39,7 +39,7 @@ def product_rule(order: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def scipy_real_sh(d: np.ndarray, order: int) -> np.ndarray:
-    """The convention of avrcl.sh built from scipy's complex SH (Condon-Shortley included)."""
+    """The convention of avrcl.core.sh built from scipy's complex SH (Condon-Shortley included)."""
     # arctan2 keeps theta accurate next to the poles, where arccos(z) rounds to 0.
     theta = np.arctan2(np.hypot(d[:, 0], d[:, 1]), d[:, 2])
     phi = np.arctan2(d[:, 1], d[:, 0])
@@ -342,7 +342,7 @@ def test_truncate_on_even_columns_gives_the_full_mask(rng: np.random.Generator, 
 
 
 def test_truncate_block_uses_even_columns_where_the_scene_allows(rng: np.random.Generator) -> None:
-    from avrcl.scene import Light, Scene, SHSettings, features
+    from avrcl.core.scene import Light, Scene, SHSettings, features
     from avrcl.voxelize.block import truncate_block
 
     order = 5

@@ -1,11 +1,11 @@
-"""The subdivided-octahedron view samples (avrcl.sphere)."""
+"""The subdivided-octahedron view samples (avrcl.core.sphere)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from avrcl.sphere import hemisphere, octahedron_samples, spherical_triangle_area
+from avrcl.core.sphere import hemisphere, octahedron_samples, spherical_triangle_area
 
 KS = range(6)
 

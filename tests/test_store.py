@@ -20,8 +20,8 @@ import pytest
 
 import avrcl.store as store_mod
 from avrcl.cli.preprocess import configure_info, info_command
-from avrcl.errors import StoreError
-from avrcl.grid import Grid
+from avrcl.core.errors import StoreError
+from avrcl.core.grid import Grid
 from avrcl.store import (
     StoreWriter,
     block_path,
@@ -458,7 +458,7 @@ def test_missing_block_reported(tmp_path, rng):
 
 _DISK_FULL_CHILD = """
 import json, os, resource, signal, sys, numpy as np
-from avrcl.errors import StoreError
+from avrcl.core.errors import StoreError
 from avrcl.store import StoreWriter, write_block, pack_coefficients
 root = sys.argv[1]
 w = StoreWriter.open(root)

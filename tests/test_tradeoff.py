@@ -22,7 +22,7 @@ from avrcl.analysis.tradeoff_grid import (
 from avrcl.analysis.tradeoff_result import Row
 from avrcl.analysis.tradeoff_run import run_study
 from avrcl.cli.analysis import configure_tradeoff
-from avrcl.jobfile import job_from_dict
+from avrcl.jobs.jobfile import job_from_dict
 
 
 def _brute_front(cost, err):
@@ -112,7 +112,7 @@ def test_setting_round_trip():
 @pytest.mark.opencl
 def test_tiny_study_end_to_end(tmp_path):
     """5k spirals at 32^3, 4 settings x 2 light cases, 96x96 px, 4x4 reference: < 30 s here."""
-    from avrcl.generate import generate
+    from avrcl.io.generate import generate
     from avrcl.io.imageio import read_image
 
     seg = generate("spirals", 5000, 1, tmp_path / "s.npy")

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import AvrclError
+from ..core.errors import AvrclError
 
 #: Rec. 709 luminance weights of linear RGB, for the difference image.
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
@@ -162,7 +162,7 @@ def voxel_footprint_px(metadata: dict[str, Any], voxel_size: float | None = None
     the grid edge of the recorded store level (the store is opened, manifest only). None
     when the metadata has no camera or the voxel edge cannot be found.
     """
-    from ..camera import Camera
+    from ..core.camera import Camera
 
     cam_d = metadata.get("camera")
     if not cam_d:

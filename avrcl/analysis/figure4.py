@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import SceneError
+from ..core.errors import SceneError
 from .tradeoff_grid import HEADLIGHT, LightCase, Setting, build_job, job_dict
 from .tradeoff_reference import (
     ReferenceFn,

@@ -6,7 +6,7 @@ instead of polygons: every one of the N x N subsample rays of a pixel is interse
 exactly with the segments' outer lateral surfaces, the nearest hit is shaded with OpenGL
 Phong evaluated at the hit point, and the subsamples are averaged (linear) over the
 background. Nothing here goes through the AVR path's averaged integrals; only materials,
-lights (:mod:`avrcl.scene`) and cameras (:mod:`avrcl.camera`) are shared with it.
+lights (:mod:`avrcl.core.scene`) and cameras (:mod:`avrcl.core.camera`) are shared with it.
 
 Frames and units: world frame and world units for the segments; continuous pixel
 coordinates ``(col, row)`` (row 0 at the top) for footprints, as :class:`Camera` defines
@@ -49,11 +49,11 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_options, frame_box
-from ..errors import SceneError
+from ..core.camera import DEFAULT_VIEW_DIRECTION, Camera, camera_from_options, frame_box
+from ..core.errors import SceneError
+from ..core.scene import Light, Material, Scene, light_directions
+from ..core.segments import SEGMENT_DTYPE
 from ..ocl import OpenclProcessing, Runtime
-from ..scene import Light, Material, Scene, light_directions
-from ..segments import SEGMENT_DTYPE
 
 #: Tile edge in pixels; the kernel's work-group is TILE x TILE work-items.
 TILE = 8
@@ -112,7 +112,7 @@ def default_camera(segments: np.ndarray, width: int = 512, height: int = 512,
     with ``resolution`` voxels along the longest axis of ``bounds`` (default: the box of
     the segments' ends). Same data, same ``--resolution``/``--bounds`` -> same camera.
     """
-    from ..grid import Grid
+    from ..core.grid import Grid
 
     lo, hi = (np.asarray(b, np.float64) for b in bounds) if bounds is not None else data_bounds(segments)
     g = Grid.from_bounds(lo, hi, resolution, block_size)
@@ -610,7 +610,7 @@ def reference_camera(segments: np.ndarray, recorded: dict[str, Any] | None = Non
     data (``resolution`` voxels along the longest axis, world ``bounds`` or the data's).
 
     ``recorded``: a camera (:meth:`Camera.to_dict`, e.g. of a ``--like`` image);
-    ``size`` and ``options``: as :func:`avrcl.camera.camera_from_options`.
+    ``size`` and ``options``: as :func:`avrcl.core.camera.camera_from_options`.
     """
 
     def frame(w: int, h: int, projection: str, direction: Any, fov: float) -> Camera:

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
-from ..errors import SceneError
+from ..core.errors import SceneError
 
 # ------------------------------------------------------------------------------ cases
 
@@ -128,9 +128,9 @@ def job_dict(input_path: str, output: str, preset: str | None, case: LightCase, 
 
 
 def build_job(d: dict[str, Any]) -> Any:
-    """The :class:`avrcl.jobfile.JobSpec` of a job-file table (relative paths from the
+    """The :class:`avrcl.jobs.jobfile.JobSpec` of a job-file table (relative paths from the
     current directory), validated as ``avrcl preprocess --job`` validates it."""
-    from ..jobfile import job_from_dict
+    from ..jobs.jobfile import job_from_dict
 
     return job_from_dict(d, ".")
 
@@ -141,7 +141,7 @@ def effective_key(job: Any, setting: Setting) -> str | None:
     The Funk-Hecke path reads neither the view samples nor the specular table, so those
     knobs are dropped from its key (a point equal to another is not run twice).
     """
-    from ..sh import n_coeffs
+    from ..core.sh import n_coeffs
     from ..voxelize.voxelizer import resolve_method
 
     scene = job.scene
@@ -156,7 +156,7 @@ def effective_key(job: Any, setting: Setting) -> str | None:
         sh.pop("subdivisions")
         spec = None
     else:
-        from ..scene import features
+        from ..core.scene import features
 
         n_samples = 8 * 4 ** scene.sh.subdivisions // (2 if features(scene).colour_even else 1)
         fitted = (scene.sh.order + 1) * (scene.sh.order + 2) // 2 if features(scene).colour_even else n_coeffs(scene.sh.order)

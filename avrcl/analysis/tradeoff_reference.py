@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
+from ..core.camera import Camera
 from .tradeoff_grid import LightCase
 
 # ----------------------------------------------------------------------------- reference
@@ -59,7 +59,7 @@ def _file_fingerprint(path: str) -> str:
 
 def reference_key(req: ReferenceRequest, case: LightCase, extra: str = "") -> str:
     """Cache key of a reference image: input, lights, materials, view, supersampling."""
-    from ..pipeline import scene_to_dict
+    from ..jobs.pipeline import scene_to_dict
 
     scene = scene_to_dict(req.job.scene)
     for k in ("sh", "precision", "kernel_dtype", "specular_table_size"):
@@ -101,7 +101,7 @@ def fixed_camera(job: Any, width: int, height: int) -> Camera:
 
 def footprint_px(job: Any, camera: Camera) -> float:
     """Projected edge (pixels, at the camera's target) of a voxel of the job's level-0 grid."""
-    from ..grid import Grid
+    from ..core.grid import Grid
     from .reference import data_bounds
 
     lo, hi = job.grid.bounds if job.grid.bounds is not None else data_bounds(load_job_segments(job))

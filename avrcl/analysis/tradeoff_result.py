@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
+from ..core.camera import Camera
 
 
 @dataclass

@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from ..camera import Camera
-from ..errors import SceneError
+from ..core.camera import Camera
+from ..core.errors import SceneError
 from .fronts import ERROR_COLUMNS, mark_fronts, recommend
 from .tradeoff_grid import (
     HEADLIGHT,
@@ -82,8 +82,8 @@ def run_point(input_path: str, work: Path, preset: str | None, case: LightCase, 
     ``blur_sigma``: pixels, for the blurred metrics; None: this point's own voxel footprint.
     """
     from ..io.imageio import write_image
+    from ..jobs.pipeline import run_job
     from ..ocl import get_runtime
-    from ..pipeline import run_job
     from ..render import Renderer, RenderSettings
     from ..store import open_store
     from ..voxelize.voxelizer import resolve_method
@@ -256,7 +256,7 @@ def reanalyse(out_dir: str | os.PathLike[str], error: str = "rmse_blur", slack: 
 def warm_up(input_path: str, work: Path, preset: str | None, case: LightCase, base: dict[str, Any] | None,
             workers: int | None, device: str | None) -> None:
     """Preprocess the defaults once at 16^3, untimed, so no point pays for a cold kernel cache."""
-    from ..pipeline import run_job
+    from ..jobs.pipeline import run_job
 
     d = job_dict(input_path, str(work / "warm-up.avr"), preset, case, Setting.make("", ""), base, workers)
     d["grid"]["resolution"] = 16

@@ -85,7 +85,7 @@ def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None
          prog: str = "avrcl") -> int:
     """The ``avrcl`` console script: the exit status (argparse's ``--help``, ``--version``
     and usage errors raise SystemExit, as ever): 0 done, 1 failed (an
-    :class:`~avrcl.errors.AvrclError`, one line), 2 usage, 3 no OpenCL device, 130
+    :class:`~avrcl.core.errors.AvrclError`, one line), 2 usage, 3 no OpenCL device, 130
     interrupted, 141 stdout closed. ``registered`` and ``prog``: another program over
     some of the commands (``python -m avrcl.service``)."""
     try:
@@ -103,7 +103,7 @@ def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None
 
 
 def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog: str) -> int:
-    from ..errors import AvrclError
+    from ..core.errors import AvrclError
 
     parser = build_parser(registered, prog)
     args = parser.parse_args(argv)
@@ -130,11 +130,11 @@ def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog
 
 
 def _build_notice(device_command: bool):
-    """Say when a device command compiles kernels (:data:`avrcl.progress.NOTICE`)."""
+    """Say when a device command compiles kernels (:data:`avrcl.core.progress.NOTICE`)."""
     from contextlib import nullcontext
 
     if not device_command:
         return nullcontext()
-    from ..progress import NOTICE
+    from ..core.progress import NOTICE
 
     return NOTICE.listening()

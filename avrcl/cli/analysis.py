@@ -185,8 +185,8 @@ def tradeoff_command(args: argparse.Namespace) -> int:
     from ..analysis.tradeoff_grid import CASES, Setting, check_input, default_grid, tiny_grid
     from ..analysis.tradeoff_result import json_default
     from ..analysis.tradeoff_run import run_study
-    from ..errors import SceneError
-    from ..progress import say
+    from ..core.errors import SceneError
+    from ..core.progress import say
 
     require_analysis("tradeoff")
     try:

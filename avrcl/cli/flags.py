@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
-    from ..jobfile import JobSpec
+    from ..jobs.jobfile import JobSpec
     from ..ocl import Runtime
 
 DEVICE_HELP = ("OpenCL device, PLATFORM[:DEVICE] substrings or indices (default: $AVRCL_DEVICE, else the "
@@ -101,7 +101,7 @@ def runtime_from(args: argparse.Namespace) -> Runtime:
 
 def add_camera(p: argparse.ArgumentParser, centre: str = "", *, top: bool = False) -> None:
     """The camera flags of ``avrcl render`` and ``avrcl reference``
-    (:func:`avrcl.camera.camera_from_options`); ``centre``: what the default framing
+    (:func:`avrcl.core.camera.camera_from_options`); ``centre``: what the default framing
     looks at, in words; ``top``: on the top parser (see :func:`_adder`)."""
     add = _adder(p, "camera", top)
     add("--size", default=None, help="image size WxH in pixels (default 512x512)")
@@ -115,12 +115,12 @@ def add_camera(p: argparse.ArgumentParser, centre: str = "", *, top: bool = Fals
     add("--ortho-height", type=float, default=None, help="world height of the image (orthographic)")
 
 
-#: The keywords of :func:`avrcl.camera.camera_from_options` that :func:`add_camera` adds.
+#: The keywords of :func:`avrcl.core.camera.camera_from_options` that :func:`add_camera` adds.
 CAMERA_FLAGS = ("size", "projection", "eye", "target", "up", "view_dir", "fov", "ortho_height")
 
 
 def camera_options(args: argparse.Namespace) -> dict[str, Any]:
-    """The camera flags' values, as keywords of :func:`avrcl.camera.camera_from_options`."""
+    """The camera flags' values, as keywords of :func:`avrcl.core.camera.camera_from_options`."""
     return {k: getattr(args, k) for k in CAMERA_FLAGS}
 
 
@@ -146,9 +146,9 @@ def add_job(p: argparse.ArgumentParser, *, top: bool = False) -> None:
 
 def job_from(args: argparse.Namespace, settings: Mapping[str, Any], ignore: Sequence[str] = ()) -> JobSpec:
     """The JobSpec of :func:`add_job`'s flags and ``settings`` (flat names of
-    :data:`avrcl.jobfile.SETTINGS`) over the ``--job`` file: :func:`avrcl.jobfile.load_job`.
+    :data:`avrcl.jobs.jobfile.SETTINGS`) over the ``--job`` file: :func:`avrcl.jobs.jobfile.load_job`.
     ``ignore``: job-file tables or settings the command does not use."""
-    from ..jobfile import light_table, load_job
+    from ..jobs.jobfile import light_table, load_job
 
     inputs = None
     if args.inputs:

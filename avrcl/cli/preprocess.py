@@ -24,7 +24,7 @@ def configure_devices(p: argparse.ArgumentParser) -> None:
 
 def devices_command(args: argparse.Namespace) -> int:
     """``avrcl devices``: the platforms and devices, the selected one marked; 3 when none."""
-    from ..errors import OpenCLUnavailable
+    from ..core.errors import OpenCLUnavailable
     from ..ocl import can_build, list_devices, select_device
     from ..ocl.device import NO_PLATFORM_FIX
 
@@ -102,7 +102,7 @@ def configure_info(p: argparse.ArgumentParser) -> None:
 
 def info_command(args: argparse.Namespace) -> int:
     """``avrcl info``: print the store's summary; 1 if ``--verify`` found bad blocks."""
-    from ..info import format_summary, info_summary
+    from ..store.info import format_summary, info_summary
 
     s = info_summary(args.store, verify=bool(getattr(args, "verify", False)))
     print(json.dumps(s, indent=2) if args.json else format_summary(s))
@@ -124,7 +124,7 @@ def configure_generate(p: argparse.ArgumentParser) -> None:
 
 def generate_command(args: argparse.Namespace) -> int:
     """``avrcl generate``: write a demo scene's segments."""
-    from ..generate import generate
+    from ..io.generate import generate
 
     t0 = time.perf_counter()
     path = generate(args.scene, args.segments, args.seed, args.output)
@@ -169,7 +169,7 @@ def configure_preprocess(p: argparse.ArgumentParser) -> None:
 
 
 #: The flags of ``avrcl preprocess`` that are job settings under their flat names
-#: (:data:`avrcl.jobfile.SETTINGS`), beyond the job group's.
+#: (:data:`avrcl.jobs.jobfile.SETTINGS`), beyond the job group's.
 SETTING_FLAGS = ("resolution", "block_size", "order", "subdivisions", "tolerance", "max_coeffs", "fit",
                  "method", "memory_cap", "max_open_files", "workers", "precision", "kernel_dtype")
 
@@ -186,8 +186,8 @@ def job_from_args(args: argparse.Namespace) -> Any:
 
 def preprocess_command(args: argparse.Namespace) -> int:
     """``avrcl preprocess``: run the job, print its report."""
-    from ..pipeline import run_job
-    from ..progress import ProgressPrinter
+    from ..core.progress import ProgressPrinter
+    from ..jobs.pipeline import run_job
 
     job = job_from_args(args)
     with ProgressPrinter(job.name) as progress:

@@ -92,8 +92,8 @@ def configure_submit(p: argparse.ArgumentParser) -> None:
 
 
 def submit_command(args: argparse.Namespace) -> int:
-    from ..jobfile import read_job_table
-    from ..jobmodel import validate_table
+    from ..jobs.jobfile import read_job_table
+    from ..jobs.model import validate_table
 
     path = Path(args.job)
     spec = read_job_table(path)

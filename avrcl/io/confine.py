@@ -15,7 +15,7 @@ import os
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from ..errors import StoreError
+from ..core.errors import StoreError
 
 
 def pid_alive(pid: int) -> bool:

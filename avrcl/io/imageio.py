@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import AvrclError
+from ..core.errors import AvrclError
 from .durable import replacing, write_atomic
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -9,7 +9,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 
 #: How to give an input a radius, for the formats that have none.
 RADIUS_HINT = " (--radius R on the command line, radius = R in the job file's [[inputs]] entry)"

@@ -12,10 +12,10 @@ from typing import BinaryIO
 
 import numpy as np
 
-from ..astlock import read_npy_header as _parse_header
-from ..errors import InputError
-from ..hostmem import huge_empty
-from ..segments import SEGMENT_DTYPE
+from ..core.astlock import read_npy_header as _parse_header
+from ..core.errors import InputError
+from ..core.hostmem import huge_empty
+from ..core.segments import SEGMENT_DTYPE
 from .inputs import (
     BAD_TYPE,
     DEFAULT_CHUNK_SEGMENTS,
@@ -148,7 +148,7 @@ def read_npy_segments(
         native = dt == SEGMENT_DTYPE
         cs = max(1, int(chunk_segments))
         # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
-        # in ten times faster than 4 KiB pages): avrcl.hostmem.
+        # in ten times faster than 4 KiB pages): avrcl.core.hostmem.
         nbuf = max(1, int(buffers))
         raws = [huge_empty(min(cs, max(n, 1)), dt) for _ in range(min(nbuf, -(-n // cs) or 1))]
         outs = raws if native else [huge_empty(len(raws[0]), SEGMENT_DTYPE) for _ in raws]

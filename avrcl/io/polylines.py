@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..segments import SEGMENT_DTYPE
+from ..core.errors import InputError
+from ..core.segments import SEGMENT_DTYPE
 from .inputs import (
     BAD_TYPE,
     DEFAULT_CHUNK_SEGMENTS,

@@ -5,7 +5,7 @@ Every reader turns one input file into a stream of :class:`Chunk` s of at most
 order, without holding the whole file in memory (except VTK, whose readers load the
 whole file). Problems of the file as a whole (a wrong dtype, a truncated file) are
 found here; problems of single records (NaN, bad radius, zero length, outside the
-bounds) by :func:`validate`. Either raises :class:`~avrcl.errors.InputError` naming
+bounds) by :func:`validate`. Either raises :class:`~avrcl.core.errors.InputError` naming
 file, record and reason, or, with ``skip_invalid``, counts the skipped segments per
 reason in a :class:`collections.Counter` (never drops one silently).
 
@@ -22,7 +22,7 @@ from collections.abc import Iterator
 from concurrent.futures import Executor, Future
 from typing import Any
 
-from ..errors import InputError
+from ..core.errors import InputError
 from .inputs import DEFAULT_CHUNK_SEGMENTS, Chunk, InputSpec, Tap, check_spec
 from .npy import read_npy_segments
 from .polylines import read_npz_polylines

@@ -9,7 +9,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 from .inputs import DEFAULT_CHUNK_SEGMENTS, RADIUS_HINT, TRUNCATED_LINES, Chunk, InputSpec, apply_spec
 from .polylines import segments_between
 

@@ -6,7 +6,7 @@ from collections import Counter
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
 from .inputs import BAD_RADIUS, NON_FINITE, OUT_OF_BOUNDS, ZERO_LENGTH, Chunk
 
 

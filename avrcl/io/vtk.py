@@ -9,8 +9,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
-from ..segments import SEGMENT_DTYPE
+from ..core.errors import InputError
+from ..core.segments import SEGMENT_DTYPE
 from .inputs import (
     DEFAULT_CHUNK_SEGMENTS,
     RADIUS_HINT,

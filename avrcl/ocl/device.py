@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
-from ..errors import OpenCLUnavailable
+from ..core.errors import OpenCLUnavailable
 from . import probe
 
 log = logging.getLogger(__name__)

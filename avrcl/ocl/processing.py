@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..astlock import parsing
+from ..core.astlock import parsing
 from .buffers import BufferPool
 from .device import Runtime
 from .program import Built, build, build_options, load_source, work_group_size

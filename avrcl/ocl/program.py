@@ -29,8 +29,8 @@ from pathlib import Path
 
 import xxhash
 
-from ..astlock import parsing
-from ..errors import KernelBuildError
+from ..core.astlock import parsing
+from ..core.errors import KernelBuildError
 from ..io.durable import write_atomic
 from .device import Runtime
 
@@ -96,7 +96,7 @@ _memo: dict[tuple[str, tuple[str, ...], int], object] = {}
 
 #: Called as ``fn(event, detail)`` around every build from source, that is one that
 #: neither this process's memo nor the binary cache served (a first run compiles for
-#: seconds: a front end says so, see :class:`avrcl.progress.BuildNotice`). ``event`` is
+#: seconds: a front end says so, see :class:`avrcl.core.progress.BuildNotice`). ``event`` is
 #: ``"start"`` or ``"done"``; ``detail`` holds ``device`` (its name) and, when done,
 #: ``seconds``, ``how`` (:class:`BuildInfo`'s, or ``"failed"``); a start announced late
 #: may give ``since``, its ``time.perf_counter()``.
@@ -218,7 +218,7 @@ def build(rt: Runtime, source: str, options: list[str]) -> Built:
         return Built(_memo[key], BuildInfo(0.0, True, "in-process"))
     pocl = rt.info.is_pocl
     t0 = time.perf_counter()
-    with parsing():  # pyopencl's build path generates Python (avrcl.astlock)
+    with parsing():  # pyopencl's build path generates Python (avrcl.core.astlock)
         return _build(rt, source, options, key, pocl, t0)
 
 

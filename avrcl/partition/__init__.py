@@ -4,7 +4,7 @@ One pass over the inputs in chunks (a first pass for the bounds only when neithe
 grid nor bounds are given). Each segment goes to every block its centreline passes
 through (exact segment/box test in the block frame; a segment touching a block only
 on a face or edge may go to that block too, the clipper clips it to nothing there),
-decided by an OpenCL kernel (``kernels/bin.cl``, :mod:`avrcl.bin_kernel`) or in numpy,
+decided by an OpenCL kernel (``kernels/bin.cl``, :mod:`avrcl.partition.bin_kernel`) or in numpy,
 the same either way. Each chunk's copies are sorted by block, as runs of equal keys,
 into one of two reused buffers; a block's run is
 appended to its file only once the block has accumulated ``flush_segments`` copies

@@ -6,7 +6,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..grid import Grid, float32_margin
+from ..core.grid import Grid, float32_margin
 
 
 def _all3(m: np.ndarray) -> np.ndarray:
@@ -73,7 +73,7 @@ class Binner:
     (lo * inv - e)`` in float32 (block frame, shifted by the margin ``e``); when
     ``floor(A) == floor(B)`` on every axis the whole segment lies in block ``floor(A)``
     more than the rounding error away from its faces (``e`` is twice
-    :func:`avrcl.grid.float32_margin`, which bounds that error), so no float64 work is needed.
+    :func:`avrcl.core.grid.float32_margin`, which bounds that error), so no float64 work is needed.
     """
 
     def __init__(self, grid: Grid) -> None:
@@ -119,7 +119,7 @@ class Binner:
         ok). Both arrays are scratch, overwritten by the next call.
 
         With ``bounds32 = (lo, hi)`` (float32, exact for these float32 ends: see
-        :func:`avrcl.grid.float32_bounds`) also returns whether every segment surely passes
+        :func:`avrcl.core.grid.float32_bounds`) also returns whether every segment surely passes
         validation (finite, inside ``[lo, hi]``, non-zero length, radius not tested
         here); False only means "run the exact validation". ``in_grid``: also require
         the block inside the grid (not needed for ends checked against bounds inside

@@ -12,9 +12,9 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from ..grid import Grid
+from ..core.grid import Grid
+from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
-from ..segments import SEGMENT_DTYPE
 from .manifest import BlockInfo, block_filename
 from .settings import BLOCK_DIR
 

@@ -9,12 +9,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import OpenCLUnavailable
-from ..grid import Grid, float32_bounds
-from ..hostmem import PAGE, huge_empty
+from ..core.errors import OpenCLUnavailable
+from ..core.grid import Grid, float32_bounds
+from ..core.hostmem import PAGE, huge_empty
+from ..core.segments import SEGMENT_DTYPE
 from ..io.inputs import Chunk
 from ..io.validate import valid_mask
-from ..segments import SEGMENT_DTYPE
 from .blocktest import Binner, assign_blocks_exact
 from .device import DeviceStart
 
@@ -23,7 +23,7 @@ class ChunkBinner:
     """Validates a chunk and sorts its copies by block: the main pass's per-chunk work.
 
     Every segment gets a key ``(block << 16) | type``: from the OpenCL kernel
-    (:class:`avrcl.bin_kernel.BinKernel`) when one is given, else from the float32 test
+    (:class:`avrcl.partition.bin_kernel.BinKernel`) when one is given, else from the float32 test
     (:class:`Binner`). Segments the key leaves undecided (crossing a face, near one
     in float32, or possibly invalid) are validated exactly and cut in float64
     (:func:`assign_blocks_exact`). The copies are then sorted by block in runs: line data is

@@ -7,16 +7,17 @@ from typing import Any
 
 import numpy as np
 
-# Neither bin_kernel nor ocl imports pyopencl (the runtime the caller made did): the modules load with this one.
-from ..bin_kernel import BinKernel
-from ..errors import OpenCLUnavailable
-from ..grid import Grid
+from ..core.errors import OpenCLUnavailable
+from ..core.grid import Grid
 from ..ocl import Runtime
+
+# Neither bin_kernel nor ocl imports pyopencl (the runtime the caller made did): the modules load with this one.
+from .bin_kernel import BinKernel
 from .settings import AUTO_DEVICE_MIN_BYTES, log
 
 
 def make_bin_kernel(rt: Runtime | None, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> Any:
-    """The OpenCL block test (:class:`avrcl.bin_kernel.BinKernel`) for ``grid`` and the
+    """The OpenCL block test (:class:`avrcl.partition.bin_kernel.BinKernel`) for ``grid`` and the
     validity bounds ``[lo, hi]`` (world frame) on ``rt``: the one place the
     partitioner makes it (a test replaces it to play a machine without OpenCL)."""
     if rt is None:

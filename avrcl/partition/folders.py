@@ -8,9 +8,9 @@ import re
 import socket
 from pathlib import Path
 
-from ..errors import StoreError
-from ..io.durable import TEMPORARY_RE, fsync_dir
+from ..core.errors import StoreError
 from ..io.confine import pid_alive
+from ..io.durable import TEMPORARY_RE, fsync_dir
 from .settings import BLOCK_DIR, FORMAT_NAME, MANIFEST, log
 
 

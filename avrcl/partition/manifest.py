@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import SceneError, StoreError
-from ..grid import BlockKey, Grid
+from ..core.errors import SceneError, StoreError
+from ..core.grid import BlockKey, Grid
+from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
-from ..segments import SEGMENT_DTYPE
 from .settings import BLOCK_DIR, FORMAT_NAME, FORMAT_VERSION, MANIFEST
 
 

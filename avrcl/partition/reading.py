@@ -11,11 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError
+from ..core.errors import InputError
+from ..core.segments import SEGMENT_DTYPE
 from ..io.inputs import Chunk, InputSpec, Tap
 from ..io.readers import TAPPED_KINDS, read_ahead, read_chunks
 from ..io.validate import validate_cols
-from ..segments import SEGMENT_DTYPE
 from .chunkbin import DeviceKeys, keyed_chunks
 
 # --------------------------------------------------------------------------- the pass

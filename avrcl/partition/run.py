@@ -15,14 +15,14 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import InputError, OpenCLUnavailable, SceneError, StoreError
-from ..grid import Grid
+from ..core.errors import InputError, OpenCLUnavailable, SceneError, StoreError
+from ..core.grid import Grid
+from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
 from ..io.durable import fsync_dir, write_atomic
 from ..io.inputs import Chunk, InputSpec
 from ..io.readers import TAPPED_KINDS
 from ..ocl import Runtime
-from ..segments import SEGMENT_DTYPE
 from .blockwriter import BlockWriter
 from .chunkbin import ChunkBinner, DeviceKeys
 from .device import DeviceStart
@@ -76,7 +76,7 @@ def partition(
     (default: half the cap's worth; a smaller value lowers memory, never raises
     it). ``progress(stage, segments_done, total_or_None)`` is
     called per chunk, stage "bounds" or "partition". ``binning``: where the block test
-    runs: "device" (the OpenCL kernel, :mod:`avrcl.bin_kernel`, on ``rt``: the
+    runs: "device" (the OpenCL kernel, :mod:`avrcl.partition.bin_kernel`, on ``rt``: the
     runtime the entry point resolved; an error without one), "host" (numpy), or "auto"
     (the kernel for inputs of 32 MiB or more when ``rt`` is given, else numpy, which
     also takes over if the device fails during the pass); the partition is the same either

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from ..segments import SEGMENT_DTYPE
+from ..core.segments import SEGMENT_DTYPE
 
 MANIFEST = "manifest.json"
 BLOCK_DIR = "blocks"

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..camera import Camera
+from ..core.camera import Camera
 from .evaluate import block_view_vectors, style_arrays
 from .renderer import Renderer
 from .settings import OPACITY_PATHS, RenderSettings

@@ -9,16 +9,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera
-from ..errors import SceneError
-from ..sh import real_sh
+from ..core.camera import Camera
+from ..core.errors import SceneError
+from ..core.sh import real_sh
 from .settings import AREA_FLOOR, OPACITY_PATHS, Evaluation, RenderSettings
 from .volume import RegionData
 
 
 def style_arrays(region: RegionData, settings: RenderSettings) -> tuple[np.ndarray, np.ndarray]:
     """Per line type of the region, in its order: effective scale (ntypes,) and linear RGB tint
-    (ntypes, 3), float64. Raises :class:`~avrcl.errors.SceneError` for styles of unknown types."""
+    (ntypes, 3), float64. Raises :class:`~avrcl.core.errors.SceneError` for styles of unknown types."""
     unknown = sorted(set(dict(settings.styles)) - set(region.types))
     if unknown:
         raise SceneError(f"styles name line types {unknown} that the store lacks; it has {list(region.types)}")

@@ -2,7 +2,7 @@
 
 :func:`render_view` is the whole of ``avrcl render`` but for parsing flags: the
 settings (:func:`settings_from_options`, over those a ``like`` image records), the
-camera (:func:`avrcl.camera.camera_from_options`), the refusal of an incomplete store,
+camera (:func:`avrcl.core.camera.camera_from_options`), the refusal of an incomplete store,
 the frame, and the image file with its metadata. The command line and the Python API
 call it with the same names (a flag's name with ``_`` for ``-``), so they make the
 same pixels.
@@ -16,8 +16,8 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from ..camera import Camera, camera_from_options
-from ..errors import SceneError, StoreError
+from ..core.camera import Camera, camera_from_options
+from ..core.errors import SceneError, StoreError
 from .renderer import Renderer
 from .result import RenderResult
 from .settings import OpacityTransfer, RenderSettings, TypeStyle
@@ -28,7 +28,7 @@ log = logging.getLogger(__name__)
 #: ``--background``, ``--type`` (``styles``), ``--opacity-scale``, ...).
 STYLE_OPTIONS = ("background", "evaluation", "styles", "opacity_scale", "opacity_curve", "step",
                  "opacity_path", "roi", "level", "max_voxels", "volume_dtype")
-#: The camera options (keywords of :func:`avrcl.camera.camera_from_options` but ``size``).
+#: The camera options (keywords of :func:`avrcl.core.camera.camera_from_options` but ``size``).
 CAMERA_OPTIONS = ("projection", "eye", "target", "up", "view_dir", "fov", "ortho_height")
 
 Styles = Mapping[str, TypeStyle | Mapping[str, Any]] | Sequence[tuple[str, TypeStyle | Mapping[str, Any]]]
@@ -102,10 +102,10 @@ def render_view(store: Any, output: str | Path | None = None, *, like: str | Pat
     ``like`` image records. ``size``: ``"WxH"`` or ``(width, height)``. ``verify``:
     check the block files' sha256. ``allow_incomplete``: render a store whose job has
     not finished (missing blocks are empty space) instead of raising
-    :class:`~avrcl.errors.StoreError` (whose message says to pass ``incomplete_hint``). ``device``: the OpenCL device
+    :class:`~avrcl.core.errors.StoreError` (whose message says to pass ``incomplete_hint``). ``device``: the OpenCL device
     (:func:`avrcl.ocl.get_runtime`). ``options``: :data:`STYLE_OPTIONS` (see
     :func:`settings_from_options`) and :data:`CAMERA_OPTIONS` (see
-    :func:`avrcl.camera.camera_from_options`).
+    :func:`avrcl.core.camera.camera_from_options`).
     """
     from ..io.imageio import image_format, write_image
     from ..ocl import get_runtime

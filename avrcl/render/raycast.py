@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..camera import Camera
+from ..core.camera import Camera
 from .settings import RenderSettings
 
 

@@ -15,10 +15,10 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
-from ..errors import SceneError
+from ..core.camera import DEFAULT_VIEW_DIRECTION, Camera, frame_box
+from ..core.errors import SceneError
+from ..core.sh import real_sh
 from ..ocl import OpenclProcessing, Runtime
-from ..sh import real_sh
 from .evaluate import block_view_vectors, step_ratio, style_arrays
 from .raycast import premultiplied_background
 from .result import RenderResult
@@ -93,7 +93,7 @@ class Renderer(OpenclProcessing):
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
-        from ..sh import legendre_constants
+        from ..core.sh import legendre_constants
 
         if order not in self._sh_tables:
             ra, rb, qmm = legendre_constants(order)

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from .. import __version__
-from ..camera import Camera
+from ..core.camera import Camera
 from .settings import RenderSettings
 
 

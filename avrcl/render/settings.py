@@ -14,8 +14,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..errors import SceneError
-from ..scene import MAX_SH_ORDER
+from ..core.errors import SceneError
+from ..core.scene import MAX_SH_ORDER
 
 Vec3 = tuple[float, float, float]
 BlockXYZ = tuple[int, int, int]

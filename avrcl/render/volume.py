@@ -14,9 +14,9 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..errors import SceneError, StoreError
-from ..grid import Grid
-from ..hostmem import aligned_empty, huge_empty
+from ..core.errors import SceneError, StoreError
+from ..core.grid import Grid
+from ..core.hostmem import aligned_empty, huge_empty
 from ..store import blocks_in_box
 from .settings import BlockXYZ, Vec3
 
@@ -24,7 +24,7 @@ from .settings import BlockXYZ, Vec3
 
 
 def grid_of(store: Any, level: int) -> Grid:
-    """The :class:`~avrcl.grid.Grid` of ``store``'s ``level`` (world frame), whatever form the store gives it in."""
+    """The :class:`~avrcl.core.grid.Grid` of ``store``'s ``level`` (world frame), whatever form the store gives it in."""
     g = store.grid(level)
     return g if isinstance(g, Grid) else Grid.from_dict(g)
 

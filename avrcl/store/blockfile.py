@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import StoreError
+from ..core.errors import StoreError
 from .files import atomic_write
 from .format import BlockRecord, block_path, quantize, row_channel
 from .manifest import read_manifest

@@ -7,7 +7,7 @@ import os
 import re
 from pathlib import Path
 
-from ..errors import StoreError
+from ..core.errors import StoreError
 from ..io.durable import TEMPORARY_RE
 from .format import LOCK, MANIFEST
 from .manifest import read_manifest

@@ -8,9 +8,9 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-from ..errors import StoreError
-from ..io.durable import fsync_dir, write_atomic
+from ..core.errors import StoreError
 from ..io.confine import dir_beneath, open_beneath
+from ..io.durable import fsync_dir, write_atomic
 
 # --------------------------------------------------------------------------------
 # Durable file writes

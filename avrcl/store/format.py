@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import StoreError
+from ..core.errors import StoreError
 
 FORMAT = "avrcl-store"
 VERSION = 1

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import StoreError
-from ..grid import Grid
+from ..core.errors import StoreError
+from ..core.grid import Grid
 from ..io.confine import open_beneath
 from .files import atomic_write, sha256_fd
 from .format import FORMAT, LOCK, MANIFEST, VERSION, BlockRecord

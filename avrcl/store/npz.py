@@ -13,8 +13,8 @@ from typing import BinaryIO
 
 import numpy as np
 
-from ..astlock import read_npy_header
-from ..errors import StoreError
+from ..core.astlock import read_npy_header
+from ..core.errors import StoreError
 from .format import ALIGN, PAD_EXTRA_ID, ZIP_EPOCH
 
 # --------------------------------------------------------------------------------

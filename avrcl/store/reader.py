@@ -11,8 +11,8 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ..errors import StoreError
-from ..grid import Grid
+from ..core.errors import StoreError
+from ..core.grid import Grid
 from ..io.confine import open_beneath
 from .format import (
     ARRAYS,

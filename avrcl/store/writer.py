@@ -11,8 +11,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
-from ..errors import StoreError
-from ..grid import Grid
+from ..core.errors import StoreError
+from ..core.grid import Grid
 from ..io.confine import pid_alive
 from .cleanup import store_temporary
 from .files import sync_files
@@ -64,7 +64,7 @@ def store_header(
             "order": order,
             "n_coeffs": (order + 1) ** 2,
             "index": "l*l+l+m",
-            "basis": "real orthonormal spherical harmonics (avrcl.sh.real_sh)",
+            "basis": "real orthonormal spherical harmonics (avrcl.core.sh.real_sh)",
         },
         "precision": precision,
         "scene": jsonable(scene_dict) if scene_dict is not None else {},

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from ..grid import BlockKey
-from ..scene import Scene, features
+from ..core.grid import BlockKey
+from ..core.scene import Scene, features
 from ..store import pack_coefficients, write_block
 from .voxelizer import Voxelizer
 
@@ -22,7 +22,7 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     none), so only the even columns are sorted: the same mask, for less of the
     largest host step of a block (docs/model.md, "Fitting and truncation").
     """
-    from ..sh import even_indices, n_coeffs, truncate
+    from ..core.sh import even_indices, n_coeffs, truncate
 
     tol, cap = scene.sh.tolerance, scene.sh.max_coeffs
     if coeffs.ndim != 3 or coeffs.shape[-1] != n_coeffs(scene.sh.order):
@@ -73,7 +73,7 @@ def write_block_files(man: Any, key: BlockKey, vox: Voxelizer, scene: Scene, out
     The block file is read in chunks of :data:`VOXELIZE_CHUNK` segments into one buffer
     and each chunk's types are voxelized in turn, so memory is bounded by the chunk and
     the voxels' sums, not by the block. ``durable``: as in
-    :func:`avrcl.pipeline.voxelize_block`.
+    :func:`avrcl.jobs.pipeline.voxelize_block`.
     """
     info = man.block(key)
     ntypes = len(scene.line_types)

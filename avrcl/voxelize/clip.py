@@ -6,7 +6,7 @@ it passes through with nonzero length. Subsegments are grouped by voxel (voxel i
 ascending; within a voxel, in input segment order) with CSR offsets over the
 non-empty voxels, so that the lighting kernel loops over each voxel's pieces.
 
-Frames and rules (see also :mod:`avrcl.grid`):
+Frames and rules (see also :mod:`avrcl.core.grid`):
 
 * voxel ``(i, j, k)`` of a block covers ``[i h, (i+1) h)`` etc. from the block's low
   corner, and its linear index in the block is ``i + B*(j + B*k)`` (x fastest);
@@ -29,9 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from ..astlock import parsing
+from ..core.astlock import parsing
+from ..core.segments import SEGMENT_DTYPE, make_segments
 from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source
-from ..segments import SEGMENT_DTYPE, make_segments
 
 BlockKey = tuple[int, int, int]
 
@@ -56,7 +56,7 @@ class BlockFrame:
 
 
 def grid_params(grid: Any) -> tuple[np.ndarray, float, tuple[int, int, int], int]:
-    """(origin, h, shape, block_size) of an :class:`avrcl.grid.Grid` or a grid dict.
+    """(origin, h, shape, block_size) of an :class:`avrcl.core.grid.Grid` or a grid dict.
 
     Dicts may use the contract's keys (``origin``, ``voxel_size``, ``dims``,
     ``block_size``) or :meth:`Grid.to_dict`'s (``origin``, ``h``, ``shape``).
@@ -345,7 +345,7 @@ POOL_HELD_BYTES = 192 << 20
 class Clipper(OpenclProcessing):
     """Clips a block's segments to its voxels on OpenCL (float32, block-relative).
 
-    ``grid``: an :class:`avrcl.grid.Grid` or grid dict (see :func:`grid_params`);
+    ``grid``: an :class:`avrcl.core.grid.Grid` or grid dict (see :func:`grid_params`);
     ``block_size`` overrides its block size. Programs are compiled once per process
     and context; each clipper keeps its device buffers in a memory pool reused
     across blocks. :meth:`clip` returns host arrays, :meth:`clip_device` pyopencl
@@ -369,7 +369,7 @@ class Clipper(OpenclProcessing):
         self._count = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
         # pyopencl makes its list-builder, sort and scan kernels from mako templates,
         # some at their first call: build and run them once now, under the AST lock
-        # (avrcl.astlock), so that no later block parses beside another thread.
+        # (avrcl.core.astlock), so that no later block parses beside another thread.
         with parsing():
             self._k = _compile(rt, radix_bits)
             self._gather_wg = self.work_group_size(self._k.gather, work_group)

@@ -47,10 +47,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import KernelBuildError, SceneError
+from ..core.errors import KernelBuildError, SceneError
+from ..core.scene import Scene, features
+from ..core.sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 from ..ocl import OpenclProcessing, Runtime
-from ..scene import Scene, features
-from ..sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
 from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
 

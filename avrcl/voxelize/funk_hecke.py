@@ -36,9 +36,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import gammaln
 
-from ..errors import SceneError
-from ..scene import Material, Scene, features
-from ..sh import even_indices, n_coeffs, real_sh_even, sh_lm
+from ..core.errors import SceneError
+from ..core.scene import Material, Scene, features
+from ..core.sh import even_indices, n_coeffs, real_sh_even, sh_lm
 from .lighting import MAX_SEGMENT_COVERAGE
 
 #: Relative truncation target of the optical-depth series (relative to g_0).
@@ -375,7 +375,7 @@ def funk_hecke_voxel(
     ``lengths``, ``radii`` (nseg,) world units of the segments clipped to the voxel,
     ``material_ids`` (nseg,) indices into ``scene.materials``, ``h`` the voxel edge.
     Headlights and ambient lights only (SceneError otherwise). ``even=True`` returns
-    the even-l columns only (the layout of :func:`avrcl.sh.real_sh_even`).
+    the even-l columns only (the layout of :func:`avrcl.core.sh.real_sh_even`).
     """
     terms = headlight_terms(scene)
     T, length, r, mat = _segment_inputs(tangents, lengths, radii, material_ids, h)

@@ -55,9 +55,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..errors import KernelBuildError
+from ..core.errors import KernelBuildError
+from ..core.scene import Scene, features, light_directions
 from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source, work_group_size
-from ..scene import Scene, features, light_directions
 from .lighting import MAX_SEGMENT_COVERAGE, specular_table
 
 if TYPE_CHECKING:
@@ -108,7 +108,7 @@ class LightLayout:
 
     ``world``: indices (into ``scene.lights``) of world-fixed lights, uploaded once as
     directions. ``eye``: eye-fixed lights other than headlights, uploaded once as a
-    world direction per sample (:func:`avrcl.scene.light_directions`). ``head``:
+    world direction per sample (:func:`avrcl.core.scene.light_directions`). ``head``:
     headlights, in closed form. ``ambient``: summed ambient light colour (3,).
     """
 
@@ -153,7 +153,7 @@ class LightKernel(OpenclProcessing):
     """Lights and accumulates voxels for one scene, sample set and voxel edge.
 
     ``rt``: the OpenCL runtime. ``samples``: (m, 3) view directions (world, towards the
-    eye), or an :class:`avrcl.sphere.SphereSamples` / ``HemisphereSamples`` (under
+    eye), or an :class:`avrcl.core.sphere.SphereSamples` / ``HemisphereSamples`` (under
     headlights only, colour is even in V and the hemisphere suffices). ``h``: voxel
     edge (world units). ``vector_width``: lanes per work-item (1, 2, 4, 8, 16; default
     :func:`default_vector_width`). ``dtype``: the kernel's float type (default

@@ -8,7 +8,7 @@ Frames and conventions (all vectors in the world frame, unit length expected; in
 normalised here anyway, and a zero vector stays zero)
 ------------------------------------------------------------------------------------
 * ``T``: cylinder axis (segment tangent). ``V``: from the segment *towards* the eye.
-  ``L``: *towards* a directional light (see :func:`avrcl.scene.light_directions`).
+  ``L``: *towards* a directional light (see :func:`avrcl.core.scene.light_directions`).
 * Cylinder frame (paper 4.1): ``V_p = V - (V.T) T``, ``N = V_p / |V_p|``, ``B = T x N``.
   A surface normal is ``n(theta) = N cos(theta) + B sin(theta)``, so ``theta`` turns from
   ``N`` towards ``B`` (right-handed about ``T``); the visible half is
@@ -35,7 +35,7 @@ from typing import Literal
 import numpy as np
 from scipy import special
 
-from ..scene import Scene, light_directions
+from ..core.scene import Scene, light_directions
 
 __all__ = [
     "DEGENERATE",
@@ -432,7 +432,7 @@ def scene_lights(scene: Scene, V: np.ndarray) -> tuple[np.ndarray, np.ndarray, n
     """The scene's lights for views ``V`` (..., 3).
 
     Returns world directions of the directional lights (..., n_dir, 3) (from
-    :func:`avrcl.scene.light_directions`; the headlight is ``L = V``), their colours
+    :func:`avrcl.core.scene.light_directions`; the headlight is ``L = V``), their colours
     (n_dir, 3), and the summed ambient light colour (3,).
     """
     V = np.asarray(V, dtype=np.float64)

@@ -13,9 +13,9 @@ from functools import lru_cache
 
 import numpy as np
 
-from ..grid import BlockKey, Grid
+from ..core.grid import BlockKey, Grid
+from ..core.scene import Scene, features
 from ..ocl import Runtime
-from ..scene import Scene, features
 
 CHANNEL_NAMES_GREY = ("area", "colour_area", "optical_depth")
 CHANNEL_NAMES_RGB = ("area", "colour_area_r", "colour_area_g", "colour_area_b", "optical_depth")
@@ -31,7 +31,7 @@ def resolve_method(scene: Scene) -> str:
     """"sampled" or "funk-hecke": Funk-Hecke is exact only with headlights (and ambient)."""
     f = features(scene)
     if scene.sh.method == "funk-hecke" and not f.headlight_only:
-        from ..errors import SceneError
+        from ..core.errors import SceneError
 
         raise SceneError("the Funk-Hecke path needs headlights only (every directional light eye-fixed "
                          "along the view); use method 'sampled' or 'auto' for world-fixed lights")
@@ -56,8 +56,8 @@ class Voxelizer:
 
     def __init__(self, scene: Scene, grid: Grid, rt: Runtime, *,
                  passthrough: bool | None = None) -> None:
-        from .. import sh as shm
-        from ..sphere import hemisphere, octahedron_samples
+        from ..core import sh as shm
+        from ..core.sphere import hemisphere, octahedron_samples
         from .clip import Clipper
 
         self.scene = scene
@@ -82,7 +82,7 @@ class Voxelizer:
             samples = hemisphere(full) if self.even_samples else full
             fitted = len(self.even_cols) if self.even_samples else self.nc
             if fitted > len(samples):
-                from ..errors import SceneError
+                from ..core.errors import SceneError
 
                 # Fewer samples than coefficients: the fit is underdetermined and the
                 # measured error runs to 60-1800 % (docs/model.md).

@@ -8,7 +8,7 @@ then opened without following links (:mod:`avrcl.io.confine`).
 
 Whether an existing folder may be replaced (it carries avrcl's own marker) is decided
 by the stage that owns its format: :func:`avrcl.partition.partition` for a partition,
-:func:`avrcl.pipeline.prepare_store` for a store.
+:func:`avrcl.jobs.pipeline.prepare_store` for a store.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from . import partition, store
-from .errors import SceneError
+from .. import partition, store
+from ..core.errors import SceneError
 
 #: Fallbacks where pathconf cannot answer (Linux's own values).
 _NAME_MAX, _PATH_MAX = 255, 4096
@@ -69,7 +69,7 @@ def check_path_length(p: str | os.PathLike[str], what: str) -> None:
 
 def job_writes(job: Any) -> list[tuple[str, Path]]:
     """(role, real path) of every folder a job writes: its output, its working folder
-    and the extra levels' working folders beside it (see :func:`avrcl.pipeline.partition_dir`)."""
+    and the extra levels' working folders beside it (see :func:`avrcl.jobs.pipeline.partition_dir`)."""
     work = Path(job.workdir)
     out = [("output", real(job.output)), ("working folder", real(work))]
     for level in range(1, 1 + len(job.grid.levels)):

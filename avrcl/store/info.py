@@ -13,13 +13,13 @@ from typing import Any
 def info_summary(path: str, verify: bool = False) -> dict[str, Any]:
     """The dict that ``avrcl info --json`` prints: ``Store.summary()``, the input's
     ``segments`` (and ``segments_per_type``; None where unknown), ``check`` with verify."""
-    from .segments import SEGMENT_DTYPE
-    from .store import open_store
+    from ..core.segments import SEGMENT_DTYPE
+    from . import open_store
 
     store = open_store(path)
     out = store.summary()
     # The writer records the input as raw_segment_bytes = segments x 32 bytes (the
-    # native record; avrcl.pipeline.prepare_store): the count is that, no new field.
+    # native record; avrcl.jobs.pipeline.prepare_store): the count is that, no new field.
     raw = out.get("raw_segment_bytes")
     out["segments"] = int(raw) // SEGMENT_DTYPE.itemsize if raw else None
     per_type = out.get("raw_segment_bytes_per_type")
@@ -64,7 +64,7 @@ def format_summary(s: dict[str, Any]) -> str:
             f"{r['coeffs_per_voxel']:>10.2f} {r['coeffs_per_voxel_channel']:>11.2f} {r['bytes']:>14} {dense:>8}"
         )
     if s.get("missing_blocks"):
-        from .store import incomplete_text
+        from . import incomplete_text
 
         lines.append(f"incomplete: {incomplete_text(s['missing_blocks'], s['expected_blocks'])}")
     lines.append(

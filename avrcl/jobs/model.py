@@ -11,10 +11,10 @@ the job came from (a file, ``request body``, ``command line``), the key path
 Bounds (also in the schema, ``Field(le=...)``):
 
 * sizes that allocate: ``grid.resolution`` <= 2048, ``grid.block_size`` <= 128, at most 8
-  ``grid.levels``, ``scene.specular_table_size`` <= 65536 (avrcl.scene says why),
+  ``grid.levels``, ``scene.specular_table_size`` <= 65536 (avrcl.core.scene says why),
   ``sh.order`` <= 32, ``sh.subdivisions`` <= 5, ``resources.memory_cap`` 4 MiB to 1 TiB;
 * counts: 256 inputs, 256 materials, 64 lights, 1024 workers, 65536 open files;
-* text: paths 16384 characters (whether they fit the file system is :mod:`avrcl.paths`'
+* text: paths 16384 characters (whether they fit the file system is :mod:`avrcl.jobs.paths`'
   check), job names and line types 255 (NAME_MAX).
 """
 
@@ -39,8 +39,8 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
-from .errors import SceneError
-from .scene import (
+from ..core.errors import SceneError
+from ..core.scene import (
     MAX_LIGHTS,
     MAX_MATERIALS,
     MAX_SH_ORDER,
@@ -60,7 +60,7 @@ MAX_OPEN_FILES = 1 << 16  # block files the partitioner keeps open
 MIN_MEMORY_CAP = 4 << 20  # the partitioner's working memory (bytes): its own floor (avrcl.partition)
 MAX_MEMORY_CAP = 1 << 40
 #: A bound on the text only: whether a path fits the file system (PATH_MAX, NAME_MAX, asked
-#: of the folder it goes to) is avrcl.paths' check, with its own words.
+#: of the folder it goes to) is avrcl.jobs.paths' check, with its own words.
 MAX_PATH_CHARS = 16384
 MAX_NAME_CHARS = 255  # NAME_MAX: a job name and a line type become file and field names
 MAX_ORDER_COEFFS = (MAX_SH_ORDER + 1) ** 2
@@ -237,14 +237,14 @@ class SceneTable(_Table):
         default_factory=list, description="one per line type, in the inputs' order; default: the preset's")
     lights: Annotated[list[LightTable], Field(max_length=MAX_LIGHTS)] = Field(
         default_factory=list, description="default: the preset's, else ambient + headlight")
-    # The defaults are avrcl.scene's, stated once (the schema shows them).
+    # The defaults are avrcl.core.scene's, stated once (the schema shows them).
     precision: Literal["float32", "float16"] = Scene.precision
     kernel_dtype: Literal["float32", "float64"] = Scene.kernel_dtype
     specular_table_size: TableSize = Scene.specular_table_size
 
 
 class SHTable(_Table):
-    """``[sh]``: the Laplace series; the defaults are :class:`avrcl.scene.SHSettings`'s."""
+    """``[sh]``: the Laplace series; the defaults are :class:`avrcl.core.scene.SHSettings`'s."""
 
     order: Order = SHSettings.order
     subdivisions: Subdivisions = SHSettings.subdivisions

@@ -34,7 +34,7 @@ import numpy as np
 from .sphere import hemisphere, octahedron_samples
 
 #: Highest order the numerics here support (tested against scipy to order 40). A job asks
-#: for at most avrcl.scene.MAX_SH_ORDER, the bound every renderer supports.
+#: for at most avrcl.core.scene.MAX_SH_ORDER, the bound every renderer supports.
 MAX_ORDER = 64
 
 
@@ -239,7 +239,7 @@ def fit_matrix(
 ) -> np.ndarray:
     """Cached read-only fitting operator (n, nc) for octahedron samples.
 
-    ``even``: samples are the :func:`avrcl.sphere.hemisphere` (doubled weights) and the
+    ``even``: samples are the :func:`avrcl.core.sphere.hemisphere` (doubled weights) and the
     basis holds even orders only, valid for functions even in V.
     """
     full = octahedron_samples(subdivisions)

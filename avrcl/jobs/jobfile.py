@@ -3,7 +3,7 @@
 A job names its inputs (one line type each), the grid, the scene (a preset and/or
 explicit materials and lights), SH settings and resources. Paths are resolved
 relative to the job file's folder. Every table is checked by the job model
-(:mod:`avrcl.jobmodel`: strict types, bounded sizes), the one the command line and
+(:mod:`avrcl.jobs.model`: strict types, bounded sizes), the one the command line and
 the service's API use too. Example::
 
     [job]
@@ -19,7 +19,7 @@ the service's API use too. Example::
     block_size = 32
 
     [scene]
-    preset = "spirals"      # materials per type and lights, see avrcl.generate
+    preset = "spirals"      # materials per type and lights, see avrcl.io.generate
 
     [sh]
     order = 6
@@ -39,12 +39,12 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .errors import SceneError
-from .jobmodel import JobError, JobModel, parse_size, set_fields, validate_table
-from .scene import Light, Material, Scene, SHSettings
+from ..core.errors import SceneError
+from ..core.scene import Light, Material, Scene, SHSettings
+from .model import JobError, JobModel, parse_size, set_fields, validate_table
 
 if TYPE_CHECKING:
-    from .io.inputs import InputSpec
+    from ..io.inputs import InputSpec
 
 __all__ = ["SETTINGS", "SETTING_TABLES", "GridSpec", "InputFile", "JobError", "JobSpec", "Resources",
            "job_from_dict", "job_from_settings", "light_from_text", "light_table", "load_job", "flag_table",
@@ -104,7 +104,7 @@ class JobSpec:
     def input_specs(self) -> list[InputSpec]:
         """The inputs as the readers take them: each file's line type is its index in the
         scene's ``line_types`` (None: the file's own type field), with the job's radius."""
-        from .io.inputs import InputSpec
+        from ..io.inputs import InputSpec
 
         types = self.scene.line_types
         return [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
@@ -116,7 +116,7 @@ def job_from_dict(d: Any, base_dir: str | Path = ".", *, limits: dict[str, int] 
     """Validate a job table (from TOML, flags or JSON) into a JobSpec; raises :class:`JobError`
     (a :class:`SceneError`) naming ``where``, the key path and the reason.
 
-    ``d`` may be a validated :class:`~avrcl.jobmodel.JobModel`. Relative paths resolve
+    ``d`` may be a validated :class:`~avrcl.jobs.model.JobModel`. Relative paths resolve
     against ``base_dir``; ``limits``: a service's lower bounds (see ``validate_table``).
     """
     m = validate_table(d, where=where, limits=limits)
@@ -148,7 +148,7 @@ def _job_from_model(m: JobModel, base: Path) -> JobSpec:
     given = set_fields(s)
     preset_scene = None
     if s.preset is not None:
-        from .generate import suggested_scene
+        from ..io.generate import suggested_scene
 
         try:
             preset_scene = suggested_scene(s.preset)
@@ -274,7 +274,7 @@ def job_from_settings(inputs: Sequence[Mapping[str, Any]] | None, settings: Mapp
 
 def light_table(light: str | Light | Mapping[str, Any]) -> Any:
     """A ``[[scene.lights]]`` entry from the ``--light`` text (:func:`light_from_text`), a
-    :class:`~avrcl.scene.Light` or a table (returned as it is, for the job model to check)."""
+    :class:`~avrcl.core.scene.Light` or a table (returned as it is, for the job model to check)."""
     if isinstance(light, str):
         return light_from_text(light)
     if isinstance(light, Light):

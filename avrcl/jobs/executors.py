@@ -1,8 +1,8 @@
 """Where tasks run: in this process, a local process pool, or a Dask cluster.
 
 Every executor hands back :class:`concurrent.futures.Future` objects and says how
-many more tasks it takes now (``free_slots``), so one driver (:mod:`avrcl.driver`)
-waits on any of them the same way: ``avrcl preprocess`` (:func:`avrcl.pipeline.run_job`)
+many more tasks it takes now (``free_slots``), so one driver (:mod:`avrcl.jobs.driver`)
+waits on any of them the same way: ``avrcl preprocess`` (:func:`avrcl.jobs.pipeline.run_job`)
 and the service's scheduler use these same classes.
 
 * :class:`SerialExecutor`: runs each task at ``submit``, in the calling process.

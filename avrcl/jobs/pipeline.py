@@ -2,8 +2,8 @@
 
 ``partition_job`` -> ``prepare_store`` -> ``voxelize_block`` (per block, any process)
 -> ``commit_blocks`` (the single manifest writer). ``run_job`` strings them together
-for ``avrcl preprocess``, driving the blocks with :class:`avrcl.driver.Driver` on an
-:mod:`avrcl.executors` executor (here, a local pool or Dask); the service schedules
+for ``avrcl preprocess``, driving the blocks with :class:`avrcl.jobs.driver.Driver` on an
+:mod:`avrcl.jobs.executors` executor (here, a local pool or Dask); the service schedules
 the same functions through the same driver and executors. One block's voxelization
 itself is :mod:`avrcl.voxelize`'s (:func:`avrcl.voxelize.block.write_block_files`).
 """
@@ -19,15 +19,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .grid import BlockKey, Grid
+from ..core.grid import BlockKey, Grid
+from ..core.scene import Scene
+from ..ocl import Runtime
+from ..partition import open_partition, partition
+from ..store import StoreWriter
+from ..store.differences import inputs_words, rerun_message, store_differences
+from ..voxelize.block import write_block_files
+from ..voxelize.voxelizer import channel_names, resolve_method, voxelizer_for
 from .jobfile import JobSpec
-from .ocl import Runtime
-from .partition import open_partition, partition
-from .scene import Scene
-from .store import StoreWriter
-from .store.differences import inputs_words, rerun_message, store_differences
-from .voxelize.block import write_block_files
-from .voxelize.voxelizer import channel_names, resolve_method, voxelizer_for
 
 log = logging.getLogger(__name__)
 
@@ -61,7 +61,7 @@ def level_resolutions(job: JobSpec) -> tuple[int, ...]:
 
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
-    from .io import checksums
+    from ..io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
@@ -79,7 +79,7 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
                      rt: Runtime | None = None) -> Any:
-    from .errors import StoreError
+    from ..core.errors import StoreError
 
     out = partition_dir(job, level)
     if (out / "manifest.json").exists():
@@ -142,7 +142,7 @@ H_RANGE = (1e-15, 1e15)
 
 def check_grid(grid: Grid) -> None:
     """Refuse grids whose voxel edge the float32 kernels cannot represent (no silent zeros)."""
-    from .errors import SceneError
+    from ..core.errors import SceneError
 
     if not H_RANGE[0] <= grid.h <= H_RANGE[1]:
         raise SceneError(f"voxel edge h = {grid.h:.3g} world units is outside {H_RANGE[0]:g}..{H_RANGE[1]:g}, "
@@ -159,8 +159,8 @@ def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> Non
     a folder that is no avrcl store is never touched. Temporaries of killed writers are
     removed.
     """
-    from .errors import StoreError
-    from .store import remove_store, store_header
+    from ..core.errors import StoreError
+    from ..store import remove_store, store_header
 
     for grid in part.grids or (part.grid,):
         check_grid(grid)
@@ -196,7 +196,7 @@ def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> Non
 
 def _own_store(path: Path) -> StoreWriter:
     """The avrcl store at ``path``, or StoreError refusing to write into what is none."""
-    from .errors import StoreError
+    from ..core.errors import StoreError
 
     try:
         return StoreWriter.open(path)
@@ -221,8 +221,8 @@ def check_output(job: JobSpec, force: bool = False) -> None:
     without ``force``, a store made with other settings than this job's, as far as
     they are known before partitioning (the grid's bounds and the inputs' digests are
     compared again by :func:`prepare_store`)."""
-    from .errors import AvrclError, StoreError
-    from .store import foreign_store_content, store_header
+    from ..core.errors import AvrclError, StoreError
+    from ..store import foreign_store_content, store_header
 
     path = Path(job.output)
     if not _occupied(path):
@@ -332,7 +332,7 @@ def worker_runtime(device: str | None) -> Runtime:
     """The runtime a service worker runs this pipeline's stages on: ``device`` (the
     service's ``[scheduler] device``) resolved once per process (:func:`get_runtime`
     keeps it)."""
-    from .ocl import get_runtime
+    from ..ocl import get_runtime
 
     return get_runtime(device)
 
@@ -351,7 +351,7 @@ def _worker_init(threads: int, device: str) -> None:
 
 
 def _run_task(args: tuple[JobSpec, int, BlockKey]) -> list[Any]:
-    from .ocl import get_runtime
+    from ..ocl import get_runtime
 
     job, level, key = args
     try:
@@ -360,7 +360,7 @@ def _run_task(args: tuple[JobSpec, int, BlockKey]) -> list[Any]:
     except Exception as exc:
         # Sent to the parent by pickling: pyopencl's errors do not pickle, and the
         # user would see "cannot pickle '_ErrorRecord'" instead of the build log.
-        from .errors import portable
+        from ..core.errors import portable
 
         out = portable(exc)
         if out is exc:
@@ -381,7 +381,7 @@ def _run_remote(job: JobSpec, level: int, key: BlockKey, device: str | None) -> 
     try:
         return voxelize_block(job, key, worker_runtime(device), level)
     except Exception as exc:  # as in _run_task: pyopencl's errors do not pickle
-        from .errors import portable
+        from ..core.errors import portable
 
         out = portable(exc)
         if out is exc:
@@ -408,8 +408,8 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
     is voxelized too: PoCL compiles each kernel for the machine at its first launch
     (most of a cold first run: 24 of 29 s here), and some programs are built at first use.
     """
-    from .ocl.program import notify_build
-    from .segments import make_segments
+    from ..core.segments import make_segments
+    from ..ocl.program import notify_build
 
     # pyopencl's template kernels (the clipper's lists and sort) and PoCL's launch
     # compiles are no avrcl build: when the warm-up is slow, that is what it does.
@@ -458,7 +458,7 @@ class JobReport:
 
 def remove_parts(job: JobSpec) -> None:
     """Delete the job's partition folders (every level), file by file avrcl wrote."""
-    from .partition import remove_partition_dir
+    from ..partition import remove_partition_dir
 
     for level in range(len(level_resolutions(job))):
         d = partition_dir(job, level)
@@ -512,7 +512,7 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
             force: bool = False, keep_parts: bool = True, scheduler: Any = None) -> JobReport:
     """Partition, voxelize every pending block, commit; resumable and idempotent.
 
-    The paths are checked first (:func:`avrcl.paths.check_job_paths`, :func:`check_output`):
+    The paths are checked first (:func:`avrcl.jobs.paths.check_job_paths`, :func:`check_output`):
     an existing store made with other settings is replaced only with ``force``. The
     partition folders (``job.workdir``, about as large as the inputs) are removed once
     the store is complete when ``keep_parts`` is False (``avrcl preprocess`` without
@@ -522,17 +522,17 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     ``executor``: "local" (a pool of ``workers`` processes; in this process for one
     worker or one block), "serial" (in this process), "dask" (on the cluster of
     ``scheduler``: a ``distributed.Client``, left open, or a scheduler address or
-    file), or an :mod:`avrcl.executors` object. Every one is driven by
-    :class:`avrcl.driver.Driver`, and the store is the same bytes whichever ran it.
+    file), or an :mod:`avrcl.jobs.executors` object. Every one is driven by
+    :class:`avrcl.jobs.driver.Driver`, and the store is the same bytes whichever ran it.
 
     ``device``: an OpenCL device spec (``avrcl --device``), resolved here once into the
     :class:`avrcl.ocl.Runtime` the partition, the warm-up and the blocks of this process
     and of its pool's workers use (Dask workers resolve the spec themselves; a
     coordinator without such a device then partitions on the host, the same bytes).
     """
+    from ..core.errors import OpenCLUnavailable
+    from ..ocl import get_runtime
     from .driver import Driver, Finished
-    from .errors import OpenCLUnavailable
-    from .ocl import get_runtime
     from .paths import check_job_paths
 
     check_executor(executor, scheduler)

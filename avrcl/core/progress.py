@@ -95,7 +95,7 @@ class BuildNotice:
     @contextmanager
     def listening(self) -> Iterator[BuildNotice]:
         """Hear the builds of the block inside; the burst still open at its end is ended."""
-        from .ocl.program import BUILD_LISTENERS
+        from ..ocl.program import BUILD_LISTENERS
 
         BUILD_LISTENERS.append(self)
         try:

@@ -28,11 +28,11 @@ from .errors import SceneError
 Vec3 = tuple[float, float, float]
 
 # Bounds of what a scene may ask for, checked here and, with key paths, by the job model
-# (avrcl.jobmodel) for the job file, the command line and the REST API alike.
+# (avrcl.jobs.model) for the job file, the command line and the REST API alike.
 
 #: Highest SH order a job may ask for: what every evaluation path supports, the per-voxel
 #: render kernel's private array of (L+1)^2 floats included (avrcl.render imports it),
-#: within the SH numerics' range (avrcl.sh.MAX_ORDER, 64); order 12 already gains nothing
+#: within the SH numerics' range (avrcl.core.sh.MAX_ORDER, 64); order 12 already gains nothing
 #: measurable (docs/accuracy.md).
 MAX_SH_ORDER = 32
 #: Octahedron subdivisions k: 8 * 4**5 = 8192 view samples per voxel at most.

@@ -21,11 +21,11 @@ from typing import Any
 
 import numpy as np
 
-from .errors import AvrclError, OpenCLUnavailable
-from .grid import Grid, float32_bounds, float32_margin
-from .hostmem import huge_empty
-from .ocl import OpenclProcessing, Runtime
-from .segments import SEGMENT_DTYPE
+from ..core.errors import AvrclError, OpenCLUnavailable
+from ..core.grid import Grid, float32_bounds, float32_margin
+from ..core.hostmem import huge_empty
+from ..core.segments import SEGMENT_DTYPE
+from ..ocl import OpenclProcessing, Runtime
 
 log = logging.getLogger(__name__)
 
@@ -177,7 +177,7 @@ class BinKernel(OpenclProcessing):
         if len(self._outs[t][0]) < n:
             self._outs[t] = (huge_empty(self._dev_n, self.key_dtype), huge_empty(self._dev_n, self.key_dtype))
         # The records as they are when aligned as the device asks (the readers' buffers
-        # are: avrcl.hostmem.aligned_empty): a buffer made on the host's memory once
+        # are: avrcl.core.hostmem.aligned_empty): a buffer made on the host's memory once
         # the chunk is read (zero-copy on CPU devices, one upload elsewhere), released
         # before the reader reuses it. Otherwise one copy to a device buffer.
         if segs.ctypes.data % self.align == 0:

@@ -31,10 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import SceneError
-from .io.durable import replacing
-from .scene import Light, Material, Scene
-from .segments import SEGMENT_DTYPE
+from ..core.errors import SceneError
+from ..core.scene import Light, Material, Scene
+from ..core.segments import SEGMENT_DTYPE
+from .durable import replacing
 
 SCENES = ("vortex-spirals", "dark-current", "abc-flow")
 #: Short names accepted everywhere a scene name is.

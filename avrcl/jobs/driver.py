@@ -1,10 +1,10 @@
 """One job driver: tasks on an executor, finished records committed in batches.
 
 Every way of running a job's blocks goes through :class:`Driver`: ``avrcl preprocess``
-in this process or on a local pool (:func:`avrcl.pipeline.run_job`, executor
+in this process or on a local pool (:func:`avrcl.jobs.pipeline.run_job`, executor
 "serial" or "local"), on a Dask cluster (executor "dask"), and the service's
 scheduler (:mod:`avrcl.service.scheduler`). The driver holds what is in flight on
-the executor (:mod:`avrcl.executors`: anything with ``submit``, ``free_slots`` and
+the executor (:mod:`avrcl.jobs.executors`: anything with ``submit``, ``free_slots`` and
 ``cancel``) and what finished but is not yet in the manifest, and commits those
 through one hook, in batches: the manifest is rewritten whole on each commit.
 
@@ -181,8 +181,8 @@ class Driver(Generic[T]):
 def lost_worker_retry(max_attempts: int = MAX_LOST_ATTEMPTS) -> Callable[[Any, BaseException], bool]:
     """The local failure rule: a task whose worker died (``BrokenProcessPool``) runs
     again, up to ``max_attempts`` deaths; any other error, or more deaths, end the job
-    (:class:`avrcl.errors.AvrclError` for the deaths)."""
-    from .errors import AvrclError
+    (:class:`avrcl.core.errors.AvrclError` for the deaths)."""
+    from ..core.errors import AvrclError
 
     lost: dict[Any, int] = {}
 
