@@ -132,7 +132,8 @@ def test_eta_needs_units_after_the_first():
 
 def test_build_notice_says_compiling_then_how_long(monkeypatch):
     from avrcl.core import progress as pm
-    from avrcl.ocl.program import BUILD_LISTENERS, notify_build
+    from avrcl.core.progress import BUILD_LISTENERS
+    from avrcl.ocl.program import notify_build
 
     now = [100.0]
     monkeypatch.setattr(pm.time, "perf_counter", lambda: now[0])

@@ -2,7 +2,7 @@
 
 ``avrcl preprocess`` hands :class:`ProgressPrinter` the pipeline's progress events
 (``stage``, ``level``, ``blocks_done``/``blocks_total`` or ``segments_done``/
-``segments_total``). :data:`NOTICE` hears :data:`avrcl.ocl.program.BUILD_LISTENERS`:
+``segments_total``). :data:`NOTICE` is one of the :data:`BUILD_LISTENERS`:
 a first run compiles the OpenCL kernels for seconds, which would otherwise look like a
 hang, so it says that it is compiling and then how long it took.
 """
@@ -44,6 +44,16 @@ def _fixed_size(stream: TextIO) -> tuple[int, int] | None:
         pass
     fallback = shutil.get_terminal_size()  # $COLUMNS and $LINES, else 80 x 24
     return fallback.columns, fallback.lines
+
+
+#: Called as ``fn(event, detail)`` by :func:`avrcl.ocl.program.notify_build` around every
+#: build from source, that is one that
+#: neither this process's memo nor the binary cache served (a first run compiles for
+#: seconds: a front end says so, see :class:`BuildNotice`). ``event`` is
+#: ``"start"`` or ``"done"``; ``detail`` holds ``device`` (its name) and, when done,
+#: ``seconds``, ``how`` (:class:`avrcl.ocl.program.BuildInfo`'s, or ``"failed"``); a start announced late
+#: may give ``since``, its ``time.perf_counter()``.
+BUILD_LISTENERS: list[Callable[[str, dict[str, object]], None]] = []
 
 
 class BuildNotice:
@@ -95,8 +105,6 @@ class BuildNotice:
     @contextmanager
     def listening(self) -> Iterator[BuildNotice]:
         """Hear the builds of the block inside; the burst still open at its end is ended."""
-        from ..ocl.program import BUILD_LISTENERS
-
         BUILD_LISTENERS.append(self)
         try:
             yield self

@@ -402,7 +402,7 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
     """Build the voxelizers of ``todo``'s levels in this process, before any block.
 
     A first run compiles the kernels for seconds: here, the builds are heard by this
-    process's :data:`avrcl.ocl.program.BUILD_LISTENERS` (the CLI says it is compiling),
+    process's :data:`avrcl.core.progress.BUILD_LISTENERS` (the CLI says it is compiling),
     they are not counted in the first block's time, and pool workers, spawned later,
     load them from the cache instead of compiling them once each. One short segment
     is voxelized too: PoCL compiles each kernel for the machine at its first launch

@@ -22,7 +22,6 @@ import logging
 import os
 import struct
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -31,6 +30,7 @@ import xxhash
 
 from ..core.astlock import parsing
 from ..core.errors import KernelBuildError
+from ..core.progress import BUILD_LISTENERS  # who hears builds (the front ends' notices)
 from ..io.durable import write_atomic
 from .device import Runtime
 
@@ -94,17 +94,9 @@ class Built:
 
 _memo: dict[tuple[str, tuple[str, ...], int], object] = {}
 
-#: Called as ``fn(event, detail)`` around every build from source, that is one that
-#: neither this process's memo nor the binary cache served (a first run compiles for
-#: seconds: a front end says so, see :class:`avrcl.core.progress.BuildNotice`). ``event`` is
-#: ``"start"`` or ``"done"``; ``detail`` holds ``device`` (its name) and, when done,
-#: ``seconds``, ``how`` (:class:`BuildInfo`'s, or ``"failed"``); a start announced late
-#: may give ``since``, its ``time.perf_counter()``.
-BUILD_LISTENERS: list[Callable[[str, dict[str, object]], None]] = []
-
-
 def notify_build(event: str, detail: dict[str, object]) -> None:
-    """Tell :data:`BUILD_LISTENERS`; also for builds made elsewhere (pyopencl's templates)."""
+    """Tell :data:`avrcl.core.progress.BUILD_LISTENERS` about a build from source (one
+    that neither this process's memo nor the binary cache served); also for builds made elsewhere (pyopencl's templates)."""
     for fn in list(BUILD_LISTENERS):
         fn(event, detail)
 

@@ -81,7 +81,7 @@ __all__ = [
 ]
 
 class _CallableModule(types.ModuleType):
-    """This module, callable: ``avrcl.render(store, size=...)`` is :func:`avrcl.api.render`.
+    """This module, callable: ``avrcl.render(store, size=...)`` is :func:`avrcl.render.keywords.render`.
 
     The public function and this module share the name ``avrcl.render``; importing the
     module rebinds the package's attribute to it, so the module itself answers the call
@@ -89,7 +89,7 @@ class _CallableModule(types.ModuleType):
     """
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        from ..api import render as api_render  # the API is above this floor: imported when called
+        from .keywords import render as api_render  # imported when called: numpy-free import
 
         return api_render(*args, **kwargs)
 
@@ -97,7 +97,7 @@ class _CallableModule(types.ModuleType):
     def __signature__(self) -> Any:  # what help() and notebooks show for the call
         import inspect
 
-        from ..api import render as api_render
+        from .keywords import render as api_render
 
         return inspect.signature(api_render)
 
