@@ -126,6 +126,36 @@ def test_no_import_cycle_through_deferred_imports():
     assert _cycles(top_level_only=False) == []
 
 
+#: The floors of the house, lowest first (docs/architecture.md): a module may import its
+#: own floor and those below. ``avrcl`` itself (the version, lazy public names) is
+#: everyone's; the CLI and the service are one floor (each calls the other's commands).
+FLOORS = [{"core"}, {"io"}, {"ocl"}, {"partition"}, {"store"}, {"voxelize"}, {"render"}, {"jobs"},
+          {"analysis"}, {"api"}, {"cli", "service", "__main__"}]
+
+
+def _floor(module: str) -> int | None:
+    part = module.split(".")[1] if "." in module else None
+    for i, names in enumerate(FLOORS):
+        if part in names:
+            return i
+    return None
+
+
+def test_no_floor_imports_a_higher_one():
+    up = []
+    for m in MODULES:
+        mine = _floor(m)
+        for t in _imports(m, top_level_only=False):
+            theirs = _floor(t)
+            if mine is not None and theirs is not None and theirs > mine:
+                up.append(f"{m} -> {t}")
+    assert not up, "imports reaching up a floor:\n" + "\n".join(sorted(up))
+
+
+def test_every_module_has_a_floor():
+    assert sorted(m for m in MODULES if m != "avrcl" and _floor(m) is None) == []
+
+
 def _private_uses(path: Path) -> list[str]:
     """``from avrcl.x import _name`` and ``x._name`` for an imported avrcl module x."""
     tree = ast.parse(path.read_text())
@@ -177,6 +207,7 @@ def test_the_checks_see_what_they_check(tmp_path):
     # would pass on nothing.
     assert len(MODULES) > 60
     assert "avrcl.store" in _imports("avrcl.api", top_level_only=False)
+    assert _floor("avrcl.core.grid") < _floor("avrcl.voxelize.clip") < _floor("avrcl.cli.render")
     sample = tmp_path / "sample.py"
     sample.write_text("from avrcl.api import _x\nimport avrcl.api as a\na._y()\n"
                       "from avrcl import api\napi._z\n")
