@@ -120,9 +120,10 @@ class BinKernel(OpenclProcessing):
         params[9] = np.float32(1.0 / float(grid.block_edge))
         self._params = self.constant(params)
         self._thr = self.constant(block_thresholds(grid))
-        # Counting thresholds is cheaper than one gather for few blocks an axis
-        # (benchmarks/bench_bin_kernel.py: 3.2-3.7 against 4.9-5.0 ns a record at
-        # 3 x 3 x 8 blocks; even, 6.1 against 6.0, at 12 x 12 x 32).
+        # Counting thresholds (vector comparisons with a broadcast) is cheaper than one
+        # gather while an axis has few blocks; the count's cost grows with the blocks and
+        # the two are even by the time an axis has tens of them (docs/performance.md,
+        # "Design measurements").
         self.gather = max(nb) > COUNT_MAX_BLOCKS if gather is None else bool(gather)
         # Its own kernel object: arguments are per object, and partitions may run at once.
         self.kernel = self.get_kernel("block_keys", {"AVR_KEY64": int(self.key64), "AVR_GATHER": int(self.gather)})

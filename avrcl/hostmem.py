@@ -1,10 +1,11 @@
 """Host arrays that OpenCL CPU devices use in place and that fault in cheaply.
 
-Two facts of the development VM (docs/performance.md) shape these: PoCL uses a host
-buffer in place (``CL_MEM_USE_HOST_PTR``) only when it is aligned to its liking, and
-copies it otherwise (PoCL 3.0 crashed outright on a 16 MiB buffer at numpy's usual
-16-byte offset); and the first write to each 4 KiB page of fresh memory faults, at
-about 0.4 GiB/s, where 2 MiB transparent huge pages fault in some 10 times faster.
+Two facts of CPU OpenCL devices on Linux shape these: PoCL uses a host buffer in
+place (``CL_MEM_USE_HOST_PTR``) only when it is aligned to its liking, and copies it
+otherwise (PoCL 3.0 crashed outright on a 16 MiB buffer at numpy's usual 16-byte
+offset); and the first write to each 4 KiB page of fresh memory takes a page fault,
+where one fault maps a whole 2 MiB transparent huge page, so fresh buffers of many
+MiB fault in far faster from huge pages (docs/performance.md, "Design measurements").
 """
 
 from __future__ import annotations

@@ -393,8 +393,8 @@ def _warm_remote(job: JobSpec, todo: list[tuple[int, BlockKey]], device: str | N
     warm_kernels(job, todo, worker_runtime(device))
 
 
-#: Seconds of kernel warm-up after which it is announced as compiling (cached: ~0.3 s;
-#: 0: always).
+#: Seconds of kernel warm-up after which it is announced as compiling (a warm-up from
+#: the caches stays well under it: docs/performance.md, "Design measurements"; 0: always).
 WARM_NOTICE_S = 2.0
 
 
@@ -406,7 +406,7 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
     they are not counted in the first block's time, and pool workers, spawned later,
     load them from the cache instead of compiling them once each. One short segment
     is voxelized too: PoCL compiles each kernel for the machine at its first launch
-    (most of a cold first run: 24 of 29 s here), and some programs are built at first use.
+    (most of a cold first run's time), and some programs are built at first use.
     """
     from .ocl.program import notify_build
     from .segments import make_segments

@@ -298,8 +298,8 @@ def truncate(coeffs: np.ndarray, tolerance: float, max_coeffs: int | None = None
 
 
 #: Rows truncated at once: the temporaries (sorted energies, sums, masks) then stay
-#: in cache and in reused heap memory; whole-block arrays of tens of MB ran 1.5x
-#: slower, most of it first-touch page faults.
+#: in cache and in reused heap memory; whole-block arrays of tens of MB are slower,
+#: most of it first-touch page faults (docs/performance.md, "Design measurements").
 TRUNCATE_ROWS = 2048
 
 

@@ -32,8 +32,8 @@
  * Loads past the end reread record n - 1; the key buffer holds whole groups of 8.
  *
  * No double arithmetic: it runs on devices without fp64, and deciding in double as the
- * host does (a vector of double divisions per coordinate) ran at 5.0-5.1 against
- * 3.2-3.7 ns a record (benchmarks/bench_bin_kernel.py, PoCL 3.0 on 2 cores).
+ * host does (a vector of double divisions per coordinate) is slower on CPU devices
+ * too (docs/performance.md, "Design measurements").
  *
  * Defines: AVR_KEY64 (0|1: KEY_T ulong with 48 block bits, else uint with 16),
  * AVR_GATHER (0|1: how block_of searches the thresholds).
@@ -72,9 +72,10 @@ typedef int8 mask8;
 /* The block of 8 coordinates on one axis, exactly as the host's float64 test. NaN
  * ends up in some block (such records are bad anyway).
  * AVR_GATHER=0: count the thresholds at or below x (nb - 1 vector comparisons with
- *   a broadcast: 3.2-3.7 ns a record at 3 x 3 x 8 blocks, 6.1 at 12 x 12 x 32).
+ *   a broadcast: the cheaper for few blocks an axis, its cost growing with nb).
  * AVR_GATHER=1: the nearest plane j from the approximate quotient, then j - 1 below
- *   its threshold, j at or above it (one gather: 4.9-5.0 and 6.0 ns). */
+ *   its threshold, j at or above it (one gather, whatever nb). The host picks
+ *   (avrcl/bin_kernel.py COUNT_MAX_BLOCKS; docs/performance.md, "Design measurements"). */
 inline int8 block_of(float8 x, float org, float inv, int nb, __global const float *t) {
 #if AVR_GATHER
     /* Saturating: defined for any x (NaN gives 0), then an index of the table. */

@@ -1,11 +1,12 @@
 """Checksums of partition files: tagged strings ``"kind:hex"`` so old kinds stay readable.
 
 Inputs are identified by xxh3-128 (a partition is reused only for the very same input
-bytes) and block files carry xxh3-64 (an integrity check). xxh3 runs at 8-9 GB/s
-here, where blake2b ran at 0.8 GB/s and zlib's CRC-32 at 2 GB/s
-(``benchmarks/bench_partition.py``): on a 2-core machine the hashes of a 10M-segment
-partition took a third of a core. Neither is cryptographic; the partition is a cache
-the user's own job writes, not a trust boundary (docs/partition.md).
+bytes) and block files carry xxh3-64 (an integrity check). xxh3 because it hashes
+many times faster than blake2b or zlib's CRC-32, and the partition is CPU-bound: every
+byte read and every byte written is hashed on the pass's own cores, so the hash rate
+shows in its wall time (docs/performance.md, "Design measurements"). Neither is
+cryptographic; the partition is a cache the user's own job writes, not a trust
+boundary (docs/partition.md).
 
 Recorded values written by earlier versions stay valid: ``"crc32:xxxxxxxx"`` and a
 bare blake2b hex digest.
@@ -95,8 +96,8 @@ class StreamedChecksum:
     :meth:`feed`, and calls :meth:`wait` before it reuses one. :meth:`result` hashes
     whatever the reader left unread (it stopped early, or skipped the data) and returns
     what :func:`file_checksum` would. This spares the partition a second read of its
-    input: ~65 ms of CPU for 320 MB from the page cache, a tenth of the pass on 2
-    cores (benchmarks/bench_partition_variants.py).
+    input, CPU time the pass would otherwise take from its own binning and writing
+    (docs/performance.md, "Design measurements").
     """
 
     def __init__(self, path: str, kind: str, pool: Executor) -> None:

@@ -108,7 +108,8 @@ def read_png(path: str | os.PathLike[str]) -> tuple[np.ndarray, dict[str, Any]]:
 
     Greyscale becomes grey RGB, no alpha becomes opaque, 16 bits are rounded to 8.
     Metadata is the parsed JSON of the ``avrcl`` text chunk, ``{}`` when there is none.
-    Decoded by Pillow: a pure-Python reader took 7.5 s for 1920x1080, Pillow 0.1 s.
+    Decoded by Pillow: a pure-Python decoder is far too slow for full-HD images
+    (docs/performance.md, "Design measurements").
     """
     from PIL import Image, UnidentifiedImageError
 

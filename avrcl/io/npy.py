@@ -147,8 +147,8 @@ def read_npy_segments(
         names = dt.names or ()
         native = dt == SEGMENT_DTYPE
         cs = max(1, int(chunk_segments))
-        # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (it faults
-        # in ten times faster than 4 KiB pages): avrcl.hostmem.
+        # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (one page
+        # fault per 2 MiB instead of per 4 KiB): avrcl.hostmem.
         nbuf = max(1, int(buffers))
         raws = [huge_empty(min(cs, max(n, 1)), dt) for _ in range(min(nbuf, -(-n // cs) or 1))]
         outs = raws if native else [huge_empty(len(raws[0]), SEGMENT_DTYPE) for _ in raws]

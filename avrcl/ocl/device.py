@@ -4,9 +4,10 @@ Selection, first match wins:
 
 1. an explicit ``spec`` (the CLI's ``--device``), else ``$AVRCL_DEVICE``, else
    ``$PYOPENCL_CTX`` (pyopencl's own ``"P:D"`` index syntax, for test harnesses);
-2. otherwise the PoCL CPU devices, the *newest* PoCL platform first (Debian's PoCL
-   3.1 targets this machine's CPU better than the PyPI wheel's 3.0), then the other
-   CPU devices, then any device.
+2. otherwise the PoCL CPU devices, the *newest* PoCL platform first (a newer PoCL's
+   LLVM knows newer CPUs: Debian's PoCL 3.1 builds kernels on AMD Zen 5, where the
+   PyPI wheel's 3.0 offers a generic device that fails every build, see
+   :mod:`avrcl.ocl.probe`), then the other CPU devices, then any device.
 
 Of these, the first that can build kernels (a trial build, its verdict kept on disk:
 :mod:`avrcl.ocl.probe`) is used; each one skipped is named in one log line. When none

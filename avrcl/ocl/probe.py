@@ -10,8 +10,8 @@ The verdict is kept in ``$POCL_CACHE_DIR/avrcl-devices.json`` (per node by defau
 like PoCL's own cache), keyed by everything that decides it: the host, the platform's
 name and version, the device's name and version and the driver version. A new PoCL
 or driver is a new key, so it is tried again. The first selection pays the trial build
-(PoCL 3.1 here: 0.75-1.1 s with PoCL's cache cold, 30-50 ms with it warm; a failing
-device 4-20 ms), every later one a file read (0.2 ms).
+(a compile, which PoCL's own cache shortens but does not skip), every later one only a
+file read (docs/performance.md, "Design measurements").
 """
 
 from __future__ import annotations

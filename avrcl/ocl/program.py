@@ -6,12 +6,12 @@ A program is the concatenation of one or more ``.cl`` files (concatenated rather
 
 Caching across processes: PoCL keeps compiled programs under ``$POCL_CACHE_DIR`` (set
 per node by :func:`avrcl.ocl.device.ensure_pocl_cache_dir`), and pyopencl keeps a
-binary cache for ICDs that keep none themselves (``$POCL_CACHE_DIR/pyopencl-cache``
-here, see :func:`_pyopencl_cache_dir`). On PoCL, each program's binary is also kept, in
-``$POCL_CACHE_DIR/pyopencl-binaries``: a program made from its binary took 4-9 ms
-here, against 26-38 ms through PoCL's own cache (which hashes and reloads the
-source's bitcode), and the binning kernel's build sits on the partition's critical
-path.
+binary cache for ICDs that keep none themselves (``$POCL_CACHE_DIR/pyopencl-cache``,
+see :func:`_pyopencl_cache_dir`). On PoCL, each program's binary is also kept, in
+``$POCL_CACHE_DIR/pyopencl-binaries``: a program made from its binary skips PoCL's own
+cache, which hashes the source and reloads its bitcode at every build and is several
+times slower (docs/performance.md, "Design measurements"), and the binning kernel's
+build sits on the partition's critical path.
 Within a process, each (source, options, device) is built once and reused.
 """
 
@@ -112,9 +112,9 @@ def notify_build(event: str, detail: dict[str, object]) -> None:
 def _cache_entries(root: str | os.PathLike[str] | None) -> set[tuple[str, int]]:
     """A compiler cache folder as (first-level folder, its mtime): a compile adds a
     folder there (pyopencl's cache) or under one of them, changing that one's mtime
-    (PoCL's), so a build that changes nothing was served from the cache. (Listing
-    every program folder of PoCL's cache took 4-5 ms a call on a cache of 1900; this
-    takes ~1.)"""
+    (PoCL's), so a build that changes nothing was served from the cache. (Only the
+    first level: listing every program folder of PoCL's cache costs time that grows
+    with the cache, around every build; docs/performance.md, "Design measurements".)"""
     if not root or not os.path.isdir(root):
         return set()
     return {(sub.name, sub.stat().st_mtime_ns) for sub in os.scandir(root)

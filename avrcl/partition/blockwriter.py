@@ -86,7 +86,8 @@ class BlockWriter:
         chunk, chunk after chunk, whatever the buffering. Done by the binning thread
         just after the runs are gathered (cache-hot) and not by the writer's: the
         writer thread was the pass's bottleneck, busy from the first chunk to the
-        last (benchmarks/bench_partition_variants.py --threads).
+        last (docs/performance.md, the partition's stages: the timeline and the CPU
+        of each thread).
         """
         if len(recs) == 0:
             return
@@ -254,8 +255,9 @@ def _writeback_close(fd: int) -> None:
     Durability still comes from the fsync of every block file at the end; this only
     moves the disk's work into the pass. ``sync_file_range`` starts it without the
     journal commit that each ``fdatasync`` of a growing file forces on ext4 (one per
-    MiB appended): 0.51 against 0.59 s for 10M segments with fdatasync
-    (benchmarks/bench_partition_variants.py); elsewhere, fdatasync.
+    MiB appended: the file's size changed, and fdatasync must make the new size
+    durable too), so the pass does not wait on the journal (docs/performance.md,
+    "Design measurements"); elsewhere, fdatasync.
     """
     try:
         if _SFR is None or _SFR(fd, 0, 0, _SFR_WRITE) != 0:
@@ -266,8 +268,9 @@ def _writeback_close(fd: int) -> None:
 
 def fsync_files(paths: list[Path], at_once: int) -> None:
     """fsync each file, having first started the writeback of ``at_once`` of them at a
-    time: the disk then writes them together instead of one file per round trip
-    (measured 21 against 43 ms for the last fsyncs of 72 blocks)."""
+    time: the disk then writes them together instead of one file per round trip, and
+    each fsync finds its file mostly written (docs/performance.md, "Design
+    measurements")."""
     for i in range(0, len(paths), max(1, at_once)):
         fds: list[int] = []
         try:

@@ -192,7 +192,8 @@ class ChunkBinner:
         t = self._turn
         self._turn = 1 - t
         if len(self._outs[t]) < m:
-            # Huge pages: 16 MiB of fresh 4 KiB pages took ~40 ms to fault in here.
+            # Huge pages: a fresh buffer of 4 KiB pages takes a fault per page on first
+            # write, in the middle of the pass (avrcl.hostmem).
             self._outs[t] = huge_empty(max(m, n), SEGMENT_DTYPE)
         out = self._outs[t][:m]
         if m == 0:

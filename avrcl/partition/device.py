@@ -33,11 +33,11 @@ class DeviceStart:
     saying why in the log (and a device failing during the pass hands the rest to
     numpy: see partition()). "host": never. The runtime comes made from the entry
     point (which voxelizes on it too); the kernel is made on a thread once the grid is
-    known (~7 ms from a kept binary), while the first chunk is read
-    (:class:`DeviceKeys` waits for it). (Binning the first chunks in numpy meanwhile
-    was slower, the two competing for the cores: 0.47 against 0.42 s for 10M
-    segments, and again with the kernel from a binary and the input hashed from its
-    chunks, 0.54 against 0.46 s.)
+    known (quick from a kept binary: :mod:`avrcl.ocl.program`), while the first chunk
+    is read (:class:`DeviceKeys` waits for it). (The first chunks are not binned in
+    numpy meanwhile: on a CPU device numpy and the kernel's start compete for the same
+    cores, and the pass was slower that way; docs/performance.md, "Design
+    measurements".)
     """
 
     def __init__(self, binning: str, rt: Runtime | None, input_bytes: int) -> None:

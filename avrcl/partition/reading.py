@@ -53,8 +53,8 @@ def fast_box(segs: np.ndarray, scratch: list[np.ndarray]) -> tuple[np.ndarray, n
     ``p0 == p1`` is one comparison of the words with those 3 further on, read 8 flags
     at a time as an integer: a few contiguous passes instead of some twenty over the
     strided fields. They run slab by slab of :data:`BOX_SLAB` rows (512 KiB, in
-    the core's cache), so that the chunk comes from memory once, not once a pass:
-    2.9 against 4.0 ms for a chunk of 2^19 records here.
+    the core's cache), so that the chunk comes from memory once, not once a pass
+    (docs/performance.md, "Design measurements").
     """
     n = len(segs)
     if n == 0 or segs.dtype != SEGMENT_DTYPE or not segs.flags.c_contiguous:

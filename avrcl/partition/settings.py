@@ -23,15 +23,16 @@ CHUNK_BYTES_PER_SEGMENT = 512
 # BlockWriter._RUN_OVERHEAD copies per run); generous, so the cap holds with room.
 POOL_BYTES_PER_COPY = 2 * (SEGMENT_DTYPE.itemsize + 8) + 8 + 8 + 8
 # Segments per chunk at most, whatever the cap (16 MiB of records): each launch of the
-# OpenCL block test costs ~0.3 ms however small, and sorting runs needs no cache-sized
-# chunks (numpy binning was as fast at 2^19 as at 2^16, alternating in development). One size for both binnings,
+# OpenCL block test has a fixed cost however small, and sorting runs needs no cache-sized
+# chunks (numpy binning gains nothing from smaller ones: docs/performance.md, "Design
+# measurements"). One size for both binnings,
 # so that they also raise the same first error (a reader's check of a whole chunk, a
 # non-native type out of range say, against a bad record before it in that chunk).
 CHUNK_SEGMENTS_MAX = 1 << 19
 BINNING_MODES = ("auto", "device", "host")
-# "auto" starts the OpenCL block test only for inputs of at least this many bytes: it
-# costs ~0.15 s to start (importing pyopencl, the context, the program), and numpy
-# bins 32 MiB in less than that.
+# "auto" starts the OpenCL block test only for inputs of at least this many bytes: its
+# start (importing pyopencl, the context, the program) takes longer than numpy takes
+# to bin 32 MiB (docs/performance.md, "Design measurements").
 AUTO_DEVICE_MIN_BYTES = 32 << 20
 # Default copies a block gathers before an append (256 KiB): larger appends are no
 # faster, and the buffers they need are memory touched for nothing.

@@ -64,8 +64,9 @@ class Renderer(OpenclProcessing):
     as stored). The kernel reads float16 values with ``vload_half``, or on a CPU device
     (where that is a library call per value) converts their bits with integer operations
     (``evaluate.cl``); either gives the exact value, so both equal widening on the host,
-    which costs a first image more (54M coefficients: ~0.15 s of copying and 108 MB on
-    the 2-core VM) than the conversion costs a frame (~12% of the evaluation).
+    which costs a first image more (a copy of every coefficient, and twice their
+    float16 bytes on the device) than the conversion costs a frame
+    (docs/performance.md, "Design measurements").
     """
 
     def __init__(self, store: Any, rt: Runtime, *, verify: bool = True,

@@ -59,8 +59,9 @@ def npz_arrays_fast(mapped: np.ndarray) -> dict[str, np.ndarray] | None:
     """:func:`npz_arrays` of a whole .npz in memory, for what :func:`npz_bytes` writes.
 
     Walks the local headers and matches numpy's own .npy header text, without
-    ``zipfile`` and ``ast.literal_eval`` (1.1 ms against 0.06 ms a block here; the
-    latter serialised the loading threads on AST_LOCK). None for anything else (a data
+    ``zipfile`` and ``ast.literal_eval`` (which cost a block far more than the match,
+    and the latter serialises the loading threads on AST_LOCK; docs/performance.md,
+    "Design measurements"). None for anything else (a data
     descriptor, compression, zip64, another header): the caller then parses it the
     general way.
     """

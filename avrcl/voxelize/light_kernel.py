@@ -139,8 +139,8 @@ def default_vector_width(rt: Runtime, fp64: bool) -> int:
     """Lanes per work-item: 1 on GPUs (their SIMT lanes are the work-items); on CPUs 8,
     or 16 floats where the device prefers 16-float vectors (AVX-512: one register).
 
-    Measured on PoCL 3.0-rc2 / AVX-512 (benchmarks/bench_light.py): float16 ran 1.3-1.5x
-    faster than float8, double16 2x slower than double8.
+    On AVX-512, float16 (one register) is faster than float8, and double16 (two
+    registers) slower than double8 (docs/performance.md, "Design measurements").
     """
     if not rt.info.is_cpu:
         return 1

@@ -117,8 +117,9 @@ class Voxelizer:
 
         (nvox, nch, nc) in the flat layout, or under headlights (every channel even in
         V) only the even orders' columns, :attr:`coeff_cols` of it: spreading them into
-        the full layout took 3-5x the GEMM itself at the default order
-        (benchmarks/bench_projection.py), and truncation and packing need them only.
+        the full layout cost several times the GEMM itself at the default order
+        (docs/performance.md, "Design measurements"), and truncation and packing need
+        them only.
         """
         nvox = samples.shape[0]
         flat = samples.reshape(nvox * self.nch, -1)
@@ -167,8 +168,8 @@ class Voxelizer:
         else:
             # The Funk-Hecke row mode from the segments' materials: a superset of the
             # pieces' (a segment may leave no piece), which changes nothing but zero rows
-            # unless it crosses the by-material limit; a bincount of uint16 costs ~3 ns
-            # per segment.
+            # unless it crosses the by-material limit; one bincount over the segments,
+            # cheap next to the kernel (docs/performance.md, "Design measurements").
             mats = np.bincount(np.asarray(segments["material"], dtype=np.intp), minlength=self.fh.nmat)
             coeffs = self.fh.run_device(dsub, np.flatnonzero(mats))
         ids_read.wait()
