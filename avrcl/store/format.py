@@ -28,7 +28,9 @@ ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 _F16_TOP_EXP = 15
 
 BlockXYZ = tuple[int, int, int]
-BlockKey = tuple[int, int, BlockXYZ]  # (level, type index, (bx, by, bz))
+# (level, line-type index, block xyz): a block file's address in a store (the grid's
+# BlockKey is the block xyz alone).
+StoreKey = tuple[int, int, BlockXYZ]
 
 
 # --------------------------------------------------------------------------------
@@ -54,7 +56,7 @@ class BlockRecord:
     coeffs: int
 
     @property
-    def key(self) -> BlockKey:
+    def key(self) -> StoreKey:
         return (self.level, self.type, self.block)
 
     def to_manifest(self) -> dict[str, Any]:

@@ -19,8 +19,8 @@ from .format import (
     FORMAT,
     MANIFEST,
     VERSION,
-    BlockKey,
     BlockRecord,
+    StoreKey,
     block_path,
     dequantize,
     row_channel,
@@ -198,7 +198,7 @@ class Store:
         ti = None if type is None else self.type_index(type)
         return [r for r in self._records.values() if r.level == level and (ti is None or r.type == ti)]
 
-    def record(self, key: BlockKey | BlockRecord | str) -> BlockRecord:
+    def record(self, key: StoreKey | BlockRecord | str) -> BlockRecord:
         """The manifest record of a block; StoreError if the block does not exist."""
         if isinstance(key, BlockRecord):
             path = key.path
@@ -212,7 +212,7 @@ class Store:
         except KeyError:
             raise StoreError(f"{self.path}: block {path} is not in the store") from None
 
-    def read_block(self, key: BlockKey | BlockRecord | str, verify: bool = True) -> BlockData:
+    def read_block(self, key: StoreKey | BlockRecord | str, verify: bool = True) -> BlockData:
         """One block's arrays: memory-mapped, or with ``verify`` views into the verified bytes.
 
         With ``verify`` the file is read once into memory, its size and sha256 are
@@ -267,7 +267,7 @@ class Store:
         )
 
     def dense_block(
-        self, key: BlockKey | BlockRecord | str, verify: bool = True
+        self, key: StoreKey | BlockRecord | str, verify: bool = True
     ) -> tuple[np.ndarray, np.ndarray]:
         """``(voxel_ids (n,) uint32, coeffs (n, nch, nc) float32)`` of one block."""
         b = self.read_block(key, verify)

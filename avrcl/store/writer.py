@@ -16,7 +16,7 @@ from ..grid import Grid
 from ..paths import pid_alive
 from .cleanup import store_temporary
 from .files import sync_files
-from .format import FORMAT, LOCK, MANIFEST, PRECISIONS, VERSION, BlockKey, BlockRecord, block_path
+from .format import FORMAT, LOCK, MANIFEST, PRECISIONS, VERSION, BlockRecord, StoreKey, block_path
 from .manifest import (
     StoreCheck,
     check_blocks,
@@ -222,7 +222,7 @@ class StoreWriter:
             man["blocks"] = sort_blocks(blocks)
             write_manifest(self.path, man)
 
-    def forget(self, keys: Iterable[BlockKey | BlockRecord]) -> None:
+    def forget(self, keys: Iterable[StoreKey | BlockRecord]) -> None:
         """Drop blocks from the manifest (their files stay; readers no longer see them)."""
         paths = {k.path if isinstance(k, BlockRecord) else block_path(k[0], k[1], k[2]) for k in keys}
         with manifest_lock(self.path):
@@ -244,7 +244,7 @@ class StoreWriter:
         """Committed blocks whose files are valid, missing, or corrupt."""
         return check_blocks(self.path, self.records(), verify)
 
-    def done_blocks(self, verify: Literal["size", "sha256"] = "sha256") -> set[BlockKey]:
+    def done_blocks(self, verify: Literal["size", "sha256"] = "sha256") -> set[StoreKey]:
         """Keys ``(level, type, (bx, by, bz))`` of committed blocks whose files are valid.
 
         Anything else (never written, interrupted, missing, corrupt) is to be redone:

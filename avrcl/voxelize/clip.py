@@ -30,10 +30,9 @@ from typing import Any
 import numpy as np
 
 from ..astlock import parsing
+from ..grid import BlockKey
 from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source
 from ..segments import SEGMENT_DTYPE, make_segments
-
-BlockKey = tuple[int, int, int]
 
 
 @dataclass(frozen=True)
