@@ -56,7 +56,7 @@ from avrcl.jobmodel import JobError, JobModel, describe_error
 from avrcl.paths import conflicting_job
 
 from .config import ServiceConfig
-from .db import JobStore
+from .db import JobDatabase
 from .security import PathNotAllowed, allowed_hosts, host_name, is_loopback, real_path, token_matches
 from .state import TERMINAL_JOB_STATES, JobState, progress
 from .validation import JobInvalid, JobTooLarge, validate_job
@@ -232,10 +232,10 @@ class _HostCheck:
         await self.app(scope, receive, send)
 
 
-def _summary(store: JobStore, row: dict[str, Any], now: float,
+def _summary(db: JobDatabase, row: dict[str, Any], now: float,
              phase: tuple[str | None, float | None] = (None, None)) -> dict[str, Any]:
     """``phase``: (phase, kernels_s) from the scheduler driving the job (``Scheduler.job_phase``)."""
-    counts = store.block_counts(row["id"])
+    counts = db.block_counts(row["id"])
     total = row["n_blocks"] if row["n_blocks"] is not None else counts.total
     p = progress(state=row["state"], blocks_done=counts.done, blocks_total=total or 0,
                  n_segments=row["n_segments"], started_at=row["started_at"], finished_at=row["finished_at"],
@@ -250,18 +250,18 @@ def _summary(store: JobStore, row: dict[str, Any], now: float,
             "kernels_s": None if phase[1] is None else round(phase[1], 3), "_counts": counts}
 
 
-def _detail(store: JobStore, row: dict[str, Any], live: dict[str, Any] | None, now: float,
+def _detail(db: JobDatabase, row: dict[str, Any], live: dict[str, Any] | None, now: float,
             phase: tuple[str | None, float | None] = (None, None)) -> dict[str, Any]:
-    s = _summary(store, row, now, phase)
+    s = _summary(db, row, now, phase)
     c = s.pop("_counts")
     s["blocks"] = {"pending": c.pending, "running": c.running, "done": c.done, "failed": c.failed,
                    "total": c.total}
     s["blocks_skipped"] = row["blocks_skipped"]
     s["claims"] = row["claims"]
     s["failed_blocks"] = [{"block": b["key"], "attempts": b["attempts"], "error": b["error"]}
-                          for b in store.failed_blocks(row["id"])]
+                          for b in db.failed_blocks(row["id"])]
     s["errors"] = [{"block": e["key"], "attempt": e["attempt"], "error": e["error"], "at": e["at"]}
-                   for e in store.block_errors(row["id"])]
+                   for e in db.block_errors(row["id"])]
     s["stage"] = live
     return s
 
@@ -272,9 +272,9 @@ def _prom_labels(**kw: str) -> str:
     return "{" + inner + "}" if inner else ""
 
 
-def metrics_text(store: JobStore, scheduler: Any | None) -> str:
+def metrics_text(db: JobDatabase, scheduler: Any | None) -> str:
     """Prometheus text exposition format 0.0.4."""
-    m = store.metrics()
+    m = db.metrics()
     out: list[str] = []
 
     def metric(name: str, kind: str, help_: str, samples: list[tuple[dict[str, str], float]]) -> None:
@@ -379,7 +379,7 @@ class _Snapshots:
             self._data.clear()
 
 
-def _unfinished_jobs(store: JobStore, config: ServiceConfig) -> list[tuple[str, Any]]:
+def _unfinished_jobs(db: JobDatabase, config: ServiceConfig) -> list[tuple[str, Any]]:
     """(id, JobSpec) of the queued and running jobs, for the overlap check at submission."""
     from avrcl.jobfile import job_from_dict
 
@@ -387,7 +387,7 @@ def _unfinished_jobs(store: JobStore, config: ServiceConfig) -> list[tuple[str, 
     for state in JobState:
         if state in TERMINAL_JOB_STATES:
             continue
-        for row in store.list_jobs(state.value, config.limits.max_queued_jobs + 1):
+        for row in db.list_jobs(state.value, config.limits.max_queued_jobs + 1):
             try:
                 out.append((row["id"], job_from_dict(json.loads(row["spec"]), row["base_dir"],
                                                      limits=config.limits.for_jobfile())))
@@ -405,9 +405,9 @@ def _err(status: int, detail: str, **headers: str) -> HTTPException:
     return HTTPException(status_code=status, detail=_safe(detail), headers=headers or None)
 
 
-def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, scheduler: Any | None = None,
+def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, scheduler: Any | None = None,
                bound_host: str | None = None) -> FastAPI:
-    """The FastAPI app over ``store``; ``bound_host`` (default ``config.host``) decides whether
+    """The FastAPI app over ``db``; ``bound_host`` (default ``config.host``) decides whether
     every endpoint needs the token (any non-loopback address) or only submit and cancel."""
     host = bound_host if bound_host is not None else config.host
     protect_all = not is_loopback(host)
@@ -438,7 +438,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         def openapi() -> JSONResponse:
             return JSONResponse(app.openapi())
     app.state.config = config
-    app.state.store = store
+    app.state.db = db
     app.state.scheduler = scheduler
     previewer = _Previewer(config.device)
     snapshots = _Snapshots(STATUS_TTL_S)
@@ -492,21 +492,21 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         except AvrclError as exc:
             raise _err(400, str(exc)) from None
         output = str(real_path(job.output))
-        other = store.unfinished_with_output(output)
+        other = db.unfinished_with_output(output)
         if other:
             raise _err(409, f"job {other} is already writing {output}")
-        clash = conflicting_job(job, _unfinished_jobs(store, config))
+        clash = conflicting_job(job, _unfinished_jobs(db, config))
         if clash:
             raise _err(409, clash)
-        if store.count_unfinished() >= config.limits.max_queued_jobs:
+        if db.count_unfinished() >= config.limits.max_queued_jobs:
             raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
         jid = uuid.uuid4().hex[:12]
         # The table as given (defaults left out, sizes in bytes): the scheduler checks it again.
-        row = store.submit(jid, job.name, sub.spec.model_dump(exclude_unset=True), base, output, time.time())
+        row = db.submit(jid, job.name, sub.spec.model_dump(exclude_unset=True), base, output, time.time())
         snapshots.clear()  # this client, and the others, see the new job at once
         response.headers["Location"] = f"/jobs/{jid}"
         log.info("job %s submitted: %s -> %s", jid, job.name, output)
-        return _detail(store, row, None, time.time())
+        return _detail(db, row, None, time.time())
 
     def phase_of(job_id: str) -> tuple[str | None, float | None]:
         return scheduler.job_phase(job_id) if scheduler is not None else (None, None)
@@ -514,18 +514,18 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
     def render_list(state: str | None, limit: int) -> bytes:
         now = time.time()
         jobs = []
-        for row in store.list_jobs(state, limit):
-            s = _summary(store, row, now, phase_of(row["id"]))
+        for row in db.list_jobs(state, limit):
+            s = _summary(db, row, now, phase_of(row["id"]))
             s.pop("_counts")
             jobs.append(s)
         return JobList(jobs=jobs).model_dump_json().encode()
 
     def render_job(job_id: str) -> tuple[bytes, bool]:
-        row = store.get_job(job_id)
+        row = db.get_job(job_id)
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         live = scheduler.live.get(job_id) if scheduler is not None else None
-        detail = JobDetail.model_validate(_detail(store, row, live, time.time(), phase_of(job_id)))
+        detail = JobDetail.model_validate(_detail(db, row, live, time.time(), phase_of(job_id)))
         return detail.model_dump_json().encode(), row["state"] in TERMINAL_JOB_STATES
 
     # The status endpoints are what pollers hit: async, so an answer from the snapshots
@@ -556,14 +556,14 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
               responses={**common, **write_responses, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}})
     def cancel(job_id: str) -> dict[str, Any]:
         """Cancel a job: a queued one at once, a running one at its driver's next step."""
-        row = store.get_job(job_id)
+        row = db.get_job(job_id)
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         if row["state"] in TERMINAL_JOB_STATES:
             raise _err(409, f"job {job_id} is already {row['state']}")
-        store.request_cancel(job_id, time.time())
+        db.request_cancel(job_id, time.time())
         snapshots.clear()
-        return _detail(store, store.get_job(job_id), None, time.time())  # type: ignore[arg-type]
+        return _detail(db, db.get_job(job_id), None, time.time())  # type: ignore[arg-type]
 
     @app.get("/jobs/{job_id}/preview.png", response_class=Response,
              responses={200: {"content": {"image/png": {}}, "description": "sRGB PNG"},
@@ -571,7 +571,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
     def preview(job_id: str, width: int = Query(256, ge=16, le=2048),
                 height: int = Query(256, ge=16, le=2048)) -> Response:
         """The job's store rendered as far as it is done (409 while nothing is)."""
-        row = store.get_job(job_id)
+        row = db.get_job(job_id)
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         try:
@@ -588,20 +588,20 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
         or block is stuck past its lease, or the scheduler or its executor is down."""
         now = time.time()
         with contextlib.suppress(sqlite3.OperationalError):
-            store.probe_write(now)  # its outcome lands in store.write_error
+            db.probe_write(now)  # its outcome lands in db.write_error
         reasons = []
-        if store.write_error is not None:
-            msg, since = store.write_error
-            reasons.append(f"the job database {store.path} cannot be written: {msg} (failing for "
-                           f"{now - since:.0f} s, {store.write_failures} failed writes)")
-        reasons += store.stuck(now, grace=2 * config.lease_seconds + 10)
+        if db.write_error is not None:
+            msg, since = db.write_error
+            reasons.append(f"the job database {db.path} cannot be written: {msg} (failing for "
+                           f"{now - since:.0f} s, {db.write_failures} failed writes)")
+        reasons += db.stuck(now, grace=2 * config.lease_seconds + 10)
         sched = scheduler.describe() if scheduler is not None else {"running": False}
         if scheduler is not None and not scheduler.running:
             reasons.append("the scheduler thread is not running")
         if scheduler is not None and scheduler.executor_error:
             reasons.append(f"the {config.executor} executor cannot start: {scheduler.executor_error}")
         body = {"status": "degraded" if reasons else "ok", "reasons": reasons, "version": __version__,
-                "database": str(store.path), "scheduler": sched}
+                "database": str(db.path), "scheduler": sched}
         return JSONResponse(body, 503 if reasons else 200)
 
     @app.get("/metrics", response_class=PlainTextResponse,
@@ -609,7 +609,7 @@ def create_app(config: ServiceConfig, store: JobStore, *, token: str | None, sch
                         **common})
     def metrics() -> PlainTextResponse:
         """Prometheus metrics."""
-        return PlainTextResponse(metrics_text(store, scheduler), media_type="text/plain; version=0.0.4")
+        return PlainTextResponse(metrics_text(db, scheduler), media_type="text/plain; version=0.0.4")
 
     @app.get("/", response_class=HTMLResponse, responses={200: {"content": {"text/html": {}}}, **common})
     def index() -> HTMLResponse:

@@ -1,4 +1,4 @@
-"""The job store: an embedded SQLite database (WAL) that survives restarts.
+"""The job database: an embedded SQLite database (WAL) that survives restarts.
 
 Nothing here assumes one process. Every state change is one atomic statement of the
 form ``UPDATE ... WHERE state IN (allowed sources) [AND owner = me]`` (sources from
@@ -104,11 +104,11 @@ _F = TypeVar("_F", bound=Callable[..., Any])
 
 
 def _writes(fn: _F) -> _F:
-    """Marks a method that writes: its outcome is the store's ``write_error`` (what
+    """Marks a method that writes: its outcome is the database's ``write_error`` (what
     /healthz reports), the last write's error or None. The error is re-raised."""
 
     @functools.wraps(fn)
-    def wrapper(self: JobStore, *args: Any, **kw: Any) -> Any:
+    def wrapper(self: JobDatabase, *args: Any, **kw: Any) -> Any:
         try:
             out = fn(self, *args, **kw)
         except sqlite3.OperationalError as exc:
@@ -122,7 +122,7 @@ def _writes(fn: _F) -> _F:
     return wrapper  # type: ignore[return-value]
 
 
-class JobStore:
+class JobDatabase:
     """The SQLite job database; one connection per thread, safe across processes."""
 
     def __init__(self, path: str | Path) -> None:
@@ -130,7 +130,7 @@ class JobStore:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._local = threading.local()
         self.write_error: tuple[str, float] | None = None  # (message, failing since); see _writes
-        self.write_failures = 0  # failed writes since the store was opened
+        self.write_failures = 0  # failed writes since the database was opened
         c = self.connect()
         c.executescript(_SCHEMA)
         row = c.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -172,8 +172,8 @@ class JobStore:
         def __exit__(self, exc_type, exc, tb) -> None:
             self.c.execute("ROLLBACK" if exc_type else "COMMIT")
 
-    def _tx(self) -> JobStore._Tx:
-        return JobStore._Tx(self.connect())
+    def _tx(self) -> JobDatabase._Tx:
+        return JobDatabase._Tx(self.connect())
 
     # ---- jobs: submission and queries ---------------------------------------------
     @_writes

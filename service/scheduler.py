@@ -52,7 +52,7 @@ from avrcl.driver import Driver, Finished
 from avrcl.errors import AvrclError
 
 from .config import ServiceConfig
-from .db import JobStore, key_text
+from .db import JobDatabase, key_text
 from .executors import Executor, coordinator_runtime, make_executor, run_block, warm_each_slot, warm_worker
 from .state import (
     CancelInFlight,
@@ -138,9 +138,9 @@ class _Task:
 class Scheduler:
     """Claims queued (or orphaned) jobs and runs them; ``start()`` it in a service."""
 
-    def __init__(self, store: JobStore, config: ServiceConfig, *, executor: Executor | None = None,
+    def __init__(self, db: JobDatabase, config: ServiceConfig, *, executor: Executor | None = None,
                  owner: str | None = None, hooks: TestHooks | None = None) -> None:
-        self.store = store
+        self.db = db
         self.config = config
         import_module(config.pipeline)  # loaded once, here (avrcl.astlock)
         self.owner = owner or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:8]}"
@@ -215,7 +215,7 @@ class Scheduler:
             if jid is None:
                 continue  # a job this process no longer drives must expire, not live on
             try:
-                self.store.renew(self.owner, self.config.lease_seconds, time.time(), job_id=jid)
+                self.db.renew(self.owner, self.config.lease_seconds, time.time(), job_id=jid)
             except sqlite3.OperationalError as exc:
                 log.error("lease renewal: the job database cannot be written (%s)", exc)
             except Exception:
@@ -244,7 +244,7 @@ class Scheduler:
             log.error("cannot start the %s executor: %s", self.config.executor, self.executor_error)
             self._stop.wait(5.0)
             return False
-        row = self.store.claim_job(self.owner, self.config.lease_seconds, time.time())
+        row = self.db.claim_job(self.owner, self.config.lease_seconds, time.time())
         if row is None:
             return False
         self.current_job = row["id"]
@@ -255,19 +255,19 @@ class Scheduler:
             # place). Hand the job back; it is claimed again once writes go through.
             log.error("job %s: the job database cannot be written (%s); handing the job back", row["id"], exc)
             with contextlib.suppress(sqlite3.OperationalError):
-                self.store.release_job(row["id"], self.owner, time.time())
+                self.db.release_job(row["id"], self.owner, time.time())
             self._stop.wait(DB_RETRY_SECONDS)
         except Exception as exc:
             log.exception("job %s: internal error", row["id"])
-            self.store.finish_job(row["id"], self.owner, JobState.FAILED, f"internal error: {_error_text(exc)}",
-                                  time.time())
+            self.db.finish_job(row["id"], self.owner, JobState.FAILED, f"internal error: {_error_text(exc)}",
+                               time.time())
         finally:
             self.current_job = None
             self.live.pop(row["id"], None)
         return True
 
     def _finish(self, jid: str, state: JobState, reason: str | None) -> None:
-        if not self.store.finish_job(jid, self.owner, state, reason, time.time()):
+        if not self.db.finish_job(jid, self.owner, state, reason, time.time()):
             log.warning("job %s: could not record %s (lease lost?)", jid, state)
         else:
             log.info("job %s: %s%s", jid, state.value, f" ({reason})" if reason else "")
@@ -296,8 +296,8 @@ class Scheduler:
             return
         keymap = {key_text(k): k for k in part.blocks}
         now = time.time()
-        done = self.store.reconcile_blocks(jid, list(keymap), pending, now)
-        if not self.store.start_voxelizing(jid, self.owner, len(keymap), int(part.n_segments), done, now):
+        done = self.db.reconcile_blocks(jid, list(keymap), pending, now)
+        if not self.db.start_voxelizing(jid, self.owner, len(keymap), int(part.n_segments), done, now):
             log.warning("job %s: lost before voxelizing (cancelled or lease taken)", jid)
             return
         log.info("job %s: %d blocks, %d already in the store", jid, len(keymap), done)
@@ -342,7 +342,7 @@ class Scheduler:
         log.info("job %s: OpenCL kernels ready on %d worker(s) in %.1f s%s", jid, warm.workers, warm.seconds,
                  " (compiled: a first run with these settings)" if warm.seconds >= KERNEL_NOTICE_S else "")
         try:
-            self.store.restart_run(jid, self.owner, time.time())
+            self.db.restart_run(jid, self.owner, time.time())
         except sqlite3.OperationalError as exc:  # the rate then counts the warm-up too: no harm
             log.error("job %s: the job database cannot be written (%s)", jid, exc)
 
@@ -350,8 +350,8 @@ class Scheduler:
         """The job is still this driver's and not cancelled (a database that cannot be
         read says nothing: yes)."""
         try:
-            row = self.store.get_job(jid)
-            return self.store.owns(jid, self.owner) and not (row and row["cancel_requested"])
+            row = self.db.get_job(jid)
+            return self.db.owns(jid, self.owner) and not (row and row["cancel_requested"])
         except sqlite3.OperationalError:
             return True
 
@@ -365,12 +365,12 @@ class Scheduler:
         hooks = self.hooks.as_dict()
 
         def commit_hook(done: list[Finished[_Task]]) -> bool:
-            if not self.store.owns(jid, self.owner):  # someone else is the manifest writer now
+            if not self.db.owns(jid, self.owner):  # someone else is the manifest writer now
                 return False
             t0 = time.perf_counter()
             pipe.commit_blocks(job, [r for f in done for r in f.records])
-            self.store.blocks_done(jid, self.owner, [(f.task.key, f.task.attempt, f.seconds) for f in done],
-                                   time.time())
+            self.db.blocks_done(jid, self.owner, [(f.task.key, f.task.attempt, f.seconds) for f in done],
+                                time.time())
             self.stats["commits"] += 1
             self.stats["commit_seconds"] += time.perf_counter() - t0
             return True
@@ -386,7 +386,7 @@ class Scheduler:
             drop_in_flight()
             # give back what we still hold, so the new owner need not wait for its leases
             with contextlib.suppress(sqlite3.OperationalError):
-                self.store.release_blocks(jid, self.owner)
+                self.db.release_blocks(jid, self.owner)
 
         def one_round() -> bool:
             """One round of the loop; True when the job is over for this driver."""
@@ -394,23 +394,23 @@ class Scheduler:
             if self._stop.is_set():
                 drop_in_flight()
                 commit()
-                self.store.release_job(jid, self.owner, time.time())
+                self.db.release_job(jid, self.owner, time.time())
                 log.info("job %s: handed back to the queue (service stopping)", jid)
                 return True
-            if not self.store.owns(jid, self.owner):
+            if not self.db.owns(jid, self.owner):
                 lost()
                 log.warning("job %s: lease lost; another coordinator has it", jid)
                 return True
-            row = self.store.get_job(jid)
+            row = self.db.get_job(jid)
             now = time.time()
-            counts = self.store.block_counts(jid)
+            counts = self.db.block_counts(jid)
             free = ex.free_slots()  # excludes our own in-flight tasks
             view = JobView(counts=counts, in_flight=len(in_flight), capacity=len(in_flight) + max(0, free),
                            uncommitted=driver.uncommitted, commit_due=driver.commit_due(),
                            cancel_requested=bool(row and row["cancel_requested"]), fail_fast=cfg.fail_fast,
-                           first_failure=first_failure, expired=self.store.expired_blocks(jid, now))
+                           first_failure=first_failure, expired=self.db.expired_blocks(jid, now))
             if counts.failed and view.first_failure is None:  # failed by a lease sweep or an earlier run
-                fb = self.store.failed_blocks(jid)
+                fb = self.db.failed_blocks(jid)
                 if fb:
                     first_failure = (f"block {fb[0]['key']} failed after {fb[0]['attempts']} "
                                      f"attempt(s): {fb[0]['error']}")
@@ -418,12 +418,12 @@ class Scheduler:
             waiting = True
             for ins in step(view):
                 if isinstance(ins, Claim):
-                    for k, attempt in self.store.claim_blocks(jid, self.owner, ins.n, cfg.lease_seconds,
-                                                              cfg.max_attempts, time.time()):
+                    for k, attempt in self.db.claim_blocks(jid, self.owner, ins.n, cfg.lease_seconds,
+                                                           cfg.max_attempts, time.time()):
                         waiting = False
                         if k not in keymap:
-                            self.store.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
-                                                    cfg.max_attempts, time.time())
+                            self.db.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
+                                                 cfg.max_attempts, time.time())
                             continue
                         driver.submit(_Task(k, attempt), run_block, cfg.pipeline, job, keymap[k], hooks)
                         self.stats["blocks_submitted"] += 1
@@ -457,8 +457,8 @@ class Scheduler:
                         self.stats["blocks_finished"] += 1
                         continue
                     msg = _error_text(exc)
-                    new = self.store.block_failed(jid, task.key, self.owner, task.attempt, msg,
-                                                  cfg.max_attempts, time.time())
+                    new = self.db.block_failed(jid, task.key, self.owner, task.attempt, msg,
+                                               cfg.max_attempts, time.time())
                     driver.forget(fut)
                     log.warning("job %s block %s attempt %d failed: %s -> %s", jid, task.key, task.attempt,
                                 msg, new)

@@ -1,4 +1,4 @@
-"""Running the service: the job store, the scheduler thread and uvicorn in one process."""
+"""Running the service: the job database, the scheduler thread and uvicorn in one process."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from avrcl.errors import AvrclError
 
 from .api import create_app
 from .config import ServiceConfig
-from .db import JobStore
+from .db import JobDatabase
 from .logs import install_all
 from .scheduler import Scheduler
 from .security import load_token, os_reason
@@ -31,7 +31,7 @@ def _why(exc: BaseException) -> str:
     return os_reason(exc)
 
 
-def _check_device(spec: str, store: JobStore) -> None:
+def _check_device(spec: str, db: JobDatabase) -> None:
     """Refuse to start when the local workers' device (``[scheduler] device``) is not
     here: each worker would fail every block otherwise. (Dask workers choose on their
     own hosts.)"""
@@ -40,30 +40,30 @@ def _check_device(spec: str, store: JobStore) -> None:
     try:
         select_device(spec)
     except AvrclError as exc:
-        store.close()
+        db.close()
         raise StartupError(f"[scheduler] device {spec!r}: {exc}") from None
 
 
 def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_host: str | None = None,
-                  executor: Any = None) -> tuple[Any, JobStore, Scheduler | None]:
-    """The app, its job store and (unless ``start_scheduler`` is False) a scheduler, not started;
+                  executor: Any = None) -> tuple[Any, JobDatabase, Scheduler | None]:
+    """The app, its job database and (unless ``start_scheduler`` is False) a scheduler, not started;
     :class:`StartupError` when the state folder, database or token file cannot be used."""
     try:
-        store = JobStore(config.database_path)
+        db = JobDatabase(config.database_path)
     except (OSError, sqlite3.Error) as exc:
         raise StartupError(f"cannot open the job database {config.database_path}: {_why(exc)} "
                            f"(the state folder is {config.state_path})") from None
     try:
         token = load_token(config.token_path, config.token_env, create=True)
     except (OSError, AvrclError) as exc:
-        store.close()
+        db.close()
         raise StartupError(str(exc) if isinstance(exc, AvrclError) else
                            f"cannot create the token file {config.token_path}: {_why(exc)}") from None
     if config.device and config.executor == "local" and executor is None:
-        _check_device(config.device, store)
-    scheduler = Scheduler(store, config, executor=executor) if start_scheduler else None
-    app = create_app(config, store, token=token, scheduler=scheduler, bound_host=bound_host)
-    return app, store, scheduler
+        _check_device(config.device, db)
+    scheduler = Scheduler(db, config, executor=executor) if start_scheduler else None
+    app = create_app(config, db, token=token, scheduler=scheduler, bound_host=bound_host)
+    return app, db, scheduler
 
 
 def serve(config: ServiceConfig, *, fd: int | None = None, log_level: str = "info",
@@ -79,7 +79,7 @@ def serve(config: ServiceConfig, *, fd: int | None = None, log_level: str = "inf
     if fd is not None:
         with socket.socket(fileno=socket.dup(fd)) as s:
             bound = s.getsockname()[0]
-    app, store, scheduler = build_service(config, start_scheduler=start_scheduler, bound_host=bound)
+    app, db, scheduler = build_service(config, start_scheduler=start_scheduler, bound_host=bound)
 
     class Server(uvicorn.Server):
         async def shutdown(self, sockets: list[socket.socket] | None = None) -> None:
@@ -102,11 +102,11 @@ def serve(config: ServiceConfig, *, fd: int | None = None, log_level: str = "inf
     server = Server(uv)
     if scheduler is not None:
         scheduler.start()
-    print(f"avrcl serve: database {store.path}, executor {config.executor}, data roots "
+    print(f"avrcl serve: database {db.path}, executor {config.executor}, data roots "
           f"{', '.join(map(str, config.roots))}", file=sys.stderr, flush=True)
     try:
         server.run()
     finally:
         if scheduler is not None:
             scheduler.stop()
-        store.close()
+        db.close()

@@ -21,7 +21,7 @@ import pytest
 import tomli_w
 from avrcl.service.api import create_app
 from avrcl.service.config import Limits, ServiceConfig
-from avrcl.service.db import JobStore
+from avrcl.service.db import JobDatabase
 from hypothesis import HealthCheck, given, settings
 from test_fuzz_jobfile import any_jobs
 from test_service_fakes import LiveServer
@@ -271,8 +271,8 @@ class Api:
         self.root = root
         cfg = ServiceConfig(state_dir=str(root / "state"), data_roots=(str(root),),
                             token_env="AVRCL_TEST_NO_SUCH_VAR", limits=Limits(max_resolution=64, max_order=8))
-        self.store = JobStore(cfg.validate().database_path)
-        self.live = LiveServer(create_app(cfg, self.store, token=TOKEN))
+        self.db = JobDatabase(cfg.validate().database_path)
+        self.live = LiveServer(create_app(cfg, self.db, token=TOKEN))
         self.http = httpx.Client(timeout=30)
 
     def post(self, path: str, **kw: Any) -> httpx.Response:
@@ -288,7 +288,7 @@ def api(tmp_path_factory: pytest.TempPathFactory):
     with a.live:
         yield a
     a.http.close()
-    a.store.close()
+    a.db.close()
 
 
 def _post(api: Api, spec: Any) -> httpx.Response:
@@ -324,7 +324,7 @@ def test_api_accepts_and_stores_what_the_file_would(api: Api) -> None:
     spec["job"]["output"] = "stored.avr"
     r = _post(api, spec)
     assert r.status_code == 201, r.text
-    stored = json.loads(api.store.get_job(r.json()["id"])["spec"])
+    stored = json.loads(api.db.get_job(r.json()["id"])["spec"])
     assert stored["sh"] == {"tolerance": 0} and stored["resources"]["memory_cap"] == 64 * 2**20
     assert job_from_dict(stored, api.root) == job_from_dict(spec, api.root)
 

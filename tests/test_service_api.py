@@ -13,7 +13,7 @@ import httpx
 import pytest
 from avrcl.service.api import create_app
 from avrcl.service.config import Limits, ServiceConfig
-from avrcl.service.db import JobStore
+from avrcl.service.db import JobDatabase
 from avrcl.service.scheduler import Scheduler, TestHooks
 from test_service_fakes import (
     FAKE,
@@ -51,10 +51,10 @@ class Service:
         self.config = make_config(tmp_path, **kw)
         self.data = Path(self.config.data_roots[0])
         write_segments(self.data / "tiny.npy", 500)
-        self.store = JobStore(self.config.database_path)
-        self.scheduler = (Scheduler(self.store, self.config, executor=ThreadExecutor(2), hooks=hooks or TestHooks())
+        self.db = JobDatabase(self.config.database_path)
+        self.scheduler = (Scheduler(self.db, self.config, executor=ThreadExecutor(2), hooks=hooks or TestHooks())
                           if scheduler else None)
-        self.app = create_app(self.config, self.store, token=TOKEN, scheduler=self.scheduler,
+        self.app = create_app(self.config, self.db, token=TOKEN, scheduler=self.scheduler,
                               bound_host=bound_host)
         self.live = LiveServer(self.app)
 
@@ -129,7 +129,7 @@ def test_every_endpoint_needs_the_token_off_loopback(tmp_path: Path) -> None:
             assert r.status_code == 401, (path, r.status_code)
         assert s.http.get("/jobs", headers=AUTH).status_code == 200
     with pytest.raises(Exception, match="without a token"):
-        create_app(make_config(tmp_path), JobStore(tmp_path / "x.sqlite"), token=None, bound_host="10.1.2.3")
+        create_app(make_config(tmp_path), JobDatabase(tmp_path / "x.sqlite"), token=None, bound_host="10.1.2.3")
 
 
 def test_paths_outside_the_data_roots_are_refused(svc: Service, tmp_path: Path) -> None:
@@ -287,13 +287,13 @@ def test_queue_survives_a_second_scheduler_on_the_same_database(tmp_path: Path) 
     # two coordinators share one database: every job runs once, each block once per job;
     # job0's last block is held until job1 is claimed, so each coordinator runs one for sure
     with Service(tmp_path) as s, holding((1, 1, 1), job="job0") as release:
-        other = Scheduler(s.store, s.config, executor=ThreadExecutor(2), hooks=TestHooks())
+        other = Scheduler(s.db, s.config, executor=ThreadExecutor(2), hooks=TestHooks())
         other.start()
         try:
             ids = [s.submit(job_spec("job0")).json()["id"]]
-            wait_for(lambda: s.store.get_job(ids[0])["state"] == "voxelizing", 30, "job0 to run")
+            wait_for(lambda: s.db.get_job(ids[0])["state"] == "voxelizing", 30, "job0 to run")
             ids += [s.submit(job_spec(f"job{i}")).json()["id"] for i in range(1, 4)]
-            wait_for(lambda: s.store.get_job(ids[1])["state"] != "queued", 30, "job1 to be claimed")
+            wait_for(lambda: s.db.get_job(ids[1])["state"] != "queued", 30, "job1 to be claimed")
             release.set()
             jobs = [s.wait_state(j) for j in ids]
         finally:
@@ -312,11 +312,11 @@ def test_a_stopping_service_hands_its_job_back_at_once(tmp_path: Path) -> None:
         jid = s.submit().json()["id"]
         wait_for(lambda: s.http.get(f"/jobs/{jid}").json()["blocks_done"] >= 2, 30, "some blocks done")
         s.scheduler.stop()  # what SIGTERM does
-        row = s.store.get_job(jid)
+        row = s.db.get_job(jid)
         assert row["state"] == "voxelizing" and row["lease_expires"] <= time.time()
-        assert s.store.block_counts(jid).running == 0
-        assert s.store.block_errors(jid) == []  # handing back costs no attempt
-        nxt = Scheduler(s.store, s.config, executor=ThreadExecutor(2), hooks=TestHooks())
+        assert s.db.block_counts(jid).running == 0
+        assert s.db.block_errors(jid) == []  # handing back costs no attempt
+        nxt = Scheduler(s.db, s.config, executor=ThreadExecutor(2), hooks=TestHooks())
         nxt.start()  # no lease to wait for
         try:
             j = s.wait_state(jid, timeout=10)
@@ -337,13 +337,13 @@ def test_pollers_share_one_status_snapshot_and_see_their_own_changes_at_once(
     with Service(tmp_path, scheduler=False) as s:
         jid = s.submit().json()["id"]
         reads = {"n": 0}
-        get_job = s.store.get_job
+        get_job = s.db.get_job
 
         def counting(job_id: str):
             reads["n"] += 1
             return get_job(job_id)
 
-        s.store.get_job = counting  # type: ignore[method-assign]
+        s.db.get_job = counting  # type: ignore[method-assign]
         first = s.http.get(f"/jobs/{jid}").json()
         assert all(s.http.get(f"/jobs/{jid}").json() == first for _ in range(20))
         assert reads["n"] == 1

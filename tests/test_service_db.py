@@ -1,4 +1,4 @@
-"""The SQLite job store: atomic claims across processes, leases, reconciliation, restarts."""
+"""The SQLite job database: atomic claims across processes, leases, reconciliation, restarts."""
 
 from __future__ import annotations
 
@@ -6,33 +6,33 @@ import multiprocessing as mp
 import sqlite3
 from pathlib import Path
 
-from avrcl.service.db import JobStore, key_text
+from avrcl.service.db import JobDatabase, key_text
 from avrcl.service.state import BlockState, JobState
 
 KEYS = [key_text((x, y, z)) for z in range(3) for y in range(3) for x in range(3)]  # 27 blocks
 
 
-def _store(tmp_path: Path) -> JobStore:
-    return JobStore(tmp_path / "jobs.sqlite")
+def _db(tmp_path: Path) -> JobDatabase:
+    return JobDatabase(tmp_path / "jobs.sqlite")
 
 
-def _job(db: JobStore, jid: str = "j1", now: float = 0.0) -> None:
+def _job(db: JobDatabase, jid: str = "j1", now: float = 0.0) -> None:
     db.submit(jid, "tiny", {"job": {}}, "/data", f"/data/{jid}.avr", now)
 
 
 def test_wal_mode_and_survives_reopen(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.close()
     c = sqlite3.connect(tmp_path / "jobs.sqlite")
     assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     c.close()
-    again = _store(tmp_path)
+    again = _db(tmp_path)
     assert again.get_job("j1")["state"] == "queued"
 
 
 def test_claim_job_is_exclusive_and_in_order(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db, "a", 1.0)
     _job(db, "b", 2.0)
     first = db.claim_job("c1", lease=10, now=5.0)
@@ -49,7 +49,7 @@ def test_claim_job_is_exclusive_and_in_order(tmp_path: Path) -> None:
 
 
 def test_block_claims_leases_and_bounded_attempts(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     assert db.reconcile_blocks("j1", KEYS, KEYS, 0.0) == 0
@@ -76,7 +76,7 @@ def test_block_claims_leases_and_bounded_attempts(tmp_path: Path) -> None:
 
 
 def test_reconcile_follows_the_store(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     assert db.reconcile_blocks("j1", KEYS, KEYS[5:], 0.0) == 5  # 5 already in the store
@@ -90,7 +90,7 @@ def test_reconcile_follows_the_store(tmp_path: Path) -> None:
 
 
 def test_cancel_queued_at_once_running_by_flag(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db, "q")
     _job(db, "r")
     assert db.request_cancel("q", 1.0) == "cancelled"
@@ -104,7 +104,7 @@ def test_cancel_queued_at_once_running_by_flag(tmp_path: Path) -> None:
 
 
 def test_release_job_returns_blocks_without_spending_attempts(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS, KEYS, 0.0)
@@ -116,7 +116,7 @@ def test_release_job_returns_blocks_without_spending_attempts(tmp_path: Path) ->
 
 
 def _claimer(path: str, owner: str, out: mp.Queue) -> None:
-    db = JobStore(path)
+    db = JobDatabase(path)
     got = []
     while True:
         claimed = db.claim_blocks("j1", owner, 2, lease=1000, max_attempts=3, now=1.0)
@@ -128,7 +128,7 @@ def _claimer(path: str, owner: str, out: mp.Queue) -> None:
 
 def test_concurrent_claims_from_processes_never_overlap(tmp_path: Path) -> None:
     path = tmp_path / "jobs.sqlite"
-    db = JobStore(path)
+    db = JobDatabase(path)
     _job(db)
     db.claim_job("c0", 1000, 0.0)
     keys = [key_text((i, 0, 0)) for i in range(300)]
@@ -150,7 +150,7 @@ def test_a_paused_owner_no_longer_renews_a_job_taken_over(tmp_path: Path) -> Non
     # Issue 15 item 2: c1 is SIGSTOPped past its lease; c2 takes the job over. When c1
     # wakes up its heartbeat must not keep the job's blocks alive (before: it renewed
     # every RUNNING row it owned, so they never expired and the job hung at n-1 blocks).
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS[:4], KEYS[:4], 0.0)
@@ -165,7 +165,7 @@ def test_a_paused_owner_no_longer_renews_a_job_taken_over(tmp_path: Path) -> Non
 
 
 def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db, "a")
     _job(db, "b")
     db.claim_job("c1", 10, 0.0)
@@ -181,7 +181,7 @@ def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(tmp_path: Path) -> 
 
 
 def test_stuck_names_jobs_and_blocks_past_their_lease(tmp_path: Path) -> None:
-    db = _store(tmp_path)
+    db = _db(tmp_path)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS[:2], KEYS[:2], 0.0)

@@ -167,7 +167,7 @@ def test_sample_config_loads_and_serves(tmp_path: Path) -> None:
     assert cfg.roots == (tmp_path / "data",) and cfg.database_path == tmp_path / "state" / "jobs.sqlite"
     assert cfg.limits.max_input_bytes == 2**40 and cfg.limits.max_request_bytes == 2**20
     assert cfg.max_attempts == 3 and cfg.lease_seconds == 30.0 and cfg.cluster == {}
-    app, store, scheduler = build_service(cfg, start_scheduler=False)
+    app, db, scheduler = build_service(cfg, start_scheduler=False)
     with LiveServer(app) as live:
         h = httpx.get(live.url + "/healthz").json()
     assert h["status"] == "ok" and h["database"] == str(tmp_path / "state" / "jobs.sqlite")

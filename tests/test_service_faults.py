@@ -12,7 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from avrcl.service.db import JobStore, key_text
+from avrcl.service.db import JobDatabase, key_text
 from avrcl.service.logs import EscapeControl, FoldRepeats, escape_control, install
 from test_service_api import AUTH, Service
 from test_service_fakes import (
@@ -32,14 +32,14 @@ _WRITES = ("INSERT", "UPDATE", "DELETE", "REPLACE", "BEGIN")
 
 
 class FullDisk:
-    """Makes a JobStore's writes fail as SQLite's do on a full file system (reads still
+    """Makes a JobDatabase's writes fail as SQLite's do on a full file system (reads still
     work, as they do there); ``full`` switches it."""
 
-    def __init__(self, store: JobStore) -> None:
+    def __init__(self, db: JobDatabase) -> None:
         self.full = False
         self.refused = 0
-        self._open = store.connect
-        store.connect = self.connect  # type: ignore[method-assign]
+        self._open = db.connect
+        db.connect = self.connect  # type: ignore[method-assign]
 
     def connect(self) -> Any:
         return _Conn(self._open(), self)
@@ -89,9 +89,9 @@ def test_database_disk_full_degrades_health_503s_writes_and_resumes(tmp_path: Pa
     lines = _capture()
     try:
         with Service(tmp_path) as s, holding((1, 1, 1)) as release:
-            disk = FullDisk(s.store)
+            disk = FullDisk(s.db)
             jid = s.submit().json()["id"]
-            wait_for(lambda: s.store.block_counts(jid).done == 7, 30, "7 of 8 blocks done")
+            wait_for(lambda: s.db.block_counts(jid).done == 7, 30, "7 of 8 blocks done")
             assert s.http.get("/healthz").status_code == 200
             disk.full = True
             release.set()  # the last block finishes into a database that cannot take it
@@ -122,7 +122,7 @@ def test_database_disk_full_degrades_health_503s_writes_and_resumes(tmp_path: Pa
 def test_health_names_a_job_stuck_past_its_lease(tmp_path: Path) -> None:
     with Service(tmp_path, scheduler=False) as s:
         jid = s.submit().json()["id"]
-        s.store.claim_job("gone:1", 5.0, time.time() - 1000)  # claimed long ago by a dead service
+        s.db.claim_job("gone:1", 5.0, time.time() - 1000)  # claimed long ago by a dead service
         h = s.http.get("/healthz")
         assert h.status_code == 503 and h.json()["status"] == "degraded"
         assert any(jid in r and "no coordinator took it over" in r for r in h.json()["reasons"])
@@ -139,12 +139,12 @@ def test_a_service_that_died_holding_the_last_block_is_taken_over(tmp_path: Path
         prepare_store(job, part)
         keys = [key_text(k) for k in part.blocks]
         past = time.time() - 1000
-        s.store.claim_job("dead:1", s.config.lease_seconds, past)
-        s.store.reconcile_blocks(jid, keys, keys, past)
-        s.store.start_voxelizing(jid, "dead:1", 8, part.n_segments, 0, past)
-        assert len(s.store.claim_blocks(jid, "dead:1", 8, s.config.lease_seconds, 3, past)) == 8
+        s.db.claim_job("dead:1", s.config.lease_seconds, past)
+        s.db.reconcile_blocks(jid, keys, keys, past)
+        s.db.start_voxelizing(jid, "dead:1", 8, part.n_segments, 0, past)
+        assert len(s.db.claim_blocks(jid, "dead:1", 8, s.config.lease_seconds, 3, past)) == 8
         commit_blocks(job, [r for k in part.blocks[:7] for r in voxelize_block(job, k)])
-        assert s.store.blocks_done(jid, "dead:1", [(k, 1, 0.1) for k in keys[:7]], past) == 7
+        assert s.db.blocks_done(jid, "dead:1", [(k, 1, 0.1) for k in keys[:7]], past) == 7
         s.scheduler.start()
         j = s.wait_state(jid)
     assert j["state"] == "done" and j["blocks_done"] == 8 and j["claims"] == 2, j
@@ -226,13 +226,13 @@ def test_stopping_while_the_database_cannot_be_written_does_not_spin(tmp_path: P
     # the hand-back itself cannot be written: the driver gives up at once (the lease runs
     # out instead) rather than retrying the write in a tight loop until stop() times out
     with Service(tmp_path) as s, holding((1, 1, 1)):
-        disk = FullDisk(s.store)
+        disk = FullDisk(s.db)
         jid = s.submit().json()["id"]
-        wait_for(lambda: s.store.block_counts(jid).done == 7, 30, "7 of 8 blocks done")
+        wait_for(lambda: s.db.block_counts(jid).done == 7, 30, "7 of 8 blocks done")
         disk.full = True
         s.scheduler.stop(timeout=30)
         assert not s.scheduler.running
         refused = disk.refused
         disk.full = False
     assert refused < 50  # a handful of attempts, not a spin
-    assert s.store.get_job(jid)["state"] == "voxelizing"  # still owned: taken over after its lease
+    assert s.db.get_job(jid)["state"] == "voxelizing"  # still owned: taken over after its lease

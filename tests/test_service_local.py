@@ -10,7 +10,7 @@ import time
 from pathlib import Path
 
 import pytest
-from avrcl.service.db import JobStore
+from avrcl.service.db import JobDatabase
 from avrcl.service.executors import LocalExecutor, run_block
 from avrcl.service.scheduler import Scheduler, TestHooks
 from test_service_api import make_config
@@ -59,28 +59,28 @@ def test_killed_local_worker_loses_only_its_attempt(tmp_path: Path) -> None:
     cfg = make_config(tmp_path, max_attempts=3, commit_interval=0.05)
     data = Path(cfg.data_roots[0])
     write_segments(data / "tiny.npy", 200)
-    store = JobStore(cfg.database_path)
+    db = JobDatabase(cfg.database_path)
     ex = LocalExecutor(2, threads_per_worker=1, cache_dir=tmp_path / "pocl")
     # the first two blocks (one per worker) sleep 5 s before any work, so the kill lands
     # mid-block however slow the machine (a 0.6 s sleep for every block raced it)
     slow = TestHooks(slow=(("[0,0,0]", 5.0), ("[1,0,0]", 5.0)))
-    sched = Scheduler(store, cfg, executor=ex, hooks=slow)
+    sched = Scheduler(db, cfg, executor=ex, hooks=slow)
     job = job_from_dict(job_spec(), data)
-    store.submit("j1", "tiny", job_spec(), str(data), job.output, time.time())
+    db.submit("j1", "tiny", job_spec(), str(data), job.output, time.time())
     sched.start()
     try:
-        wait_for(lambda: store.block_counts("j1").running == 2, 60, "two blocks running")
+        wait_for(lambda: db.block_counts("j1").running == 2, 60, "two blocks running")
         victim = ex.worker_pids()[0]
         os.kill(victim, signal.SIGKILL)
-        wait_for(lambda: store.get_job("j1")["state"] in ("done", "failed"), 90, "the job to end", poll=0.1)
+        wait_for(lambda: db.get_job("j1")["state"] in ("done", "failed"), 90, "the job to end", poll=0.1)
     finally:
         sched.stop()
-    row = store.get_job("j1")
+    row = db.get_job("j1")
     assert row["state"] == "done", row["reason"]
-    errors = store.block_errors("j1")
+    errors = db.block_errors("j1")
     assert len(errors) == 1 and "worker process died" in errors[0]["error"]  # one attempt lost, no other
     assert ex.restarts == 1
-    assert store.block_counts("j1").done == 8
+    assert db.block_counts("j1").done == 8
 
 
 def test_worker_exits_when_its_parent_dies(tmp_path: Path) -> None:
@@ -137,10 +137,10 @@ def test_sigterm_to_the_process_group_hands_the_job_back_without_charging_attemp
         svc.proc.wait(30)
     finally:
         svc.stop()
-    store = JobStore(tmp_path / "state" / "jobs.sqlite")
-    row = store.get_job(jid)
+    db = JobDatabase(tmp_path / "state" / "jobs.sqlite")
+    row = db.get_job(jid)
     assert row["state"] == "voxelizing" and row["lease_expires"] <= time.time()  # handed back, no lease wait
-    assert store.block_counts(jid).running == 0 and store.block_errors(jid) == []
+    assert db.block_counts(jid).running == 0 and db.block_errors(jid) == []
     again = ServiceProcess(tmp_path, cfg).start()
     try:
         j = again.wait(jid, timeout=60)  # well before the 600 s lease could expire

@@ -169,7 +169,7 @@ class _Sim:
                     todo = [b for b, s in self.state.items() if s == "pending" or b in self.expired][: ins.n]
                     assert len(todo) == ins.n
                     for b in todo:
-                        if b in self.expired:  # as JobStore.claim_blocks: the lost attempt counted
+                        if b in self.expired:  # as JobDatabase.claim_blocks: the lost attempt counted
                             self.expired.discard(b)
                             if self.attempts[b] >= self.max_attempts:
                                 self.state[b] = "failed"
