@@ -75,7 +75,7 @@ typedef int8 mask8;
  *   a broadcast: the cheaper for few blocks an axis, its cost growing with nb).
  * AVR_GATHER=1: the nearest plane j from the approximate quotient, then j - 1 below
  *   its threshold, j at or above it (one gather, whatever nb). The host picks
- *   (avrcl/bin_kernel.py COUNT_MAX_BLOCKS; docs/performance.md, "Design measurements"). */
+ *   (avrcl/partition/bin_kernel.py COUNT_MAX_BLOCKS; docs/performance.md, "Design measurements"). */
 inline int8 block_of(float8 x, float org, float inv, int nb, __global const float *t) {
 #if AVR_GATHER
     /* Saturating: defined for any x (NaN gives 0), then an index of the table. */

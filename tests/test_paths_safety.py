@@ -298,13 +298,14 @@ def test_a_level_folder_swapped_for_a_link_gets_no_writes(tmp_path):
 @pytest.mark.opencl
 def test_a_swap_between_blocks_fails_the_job_and_writes_nothing_outside(tmp_path, monkeypatch):
     from avrcl.jobs import pipeline
+    from avrcl.voxelize import block
 
     d = _user_folder(tmp_path / "run1")
     job = _job(d, output="s.avr")
     outside = tmp_path / "outside"
     outside.mkdir()
     calls = []
-    real_write = pipeline.write_block
+    real_write = block.write_block
 
     def swap_after_first(store, level, *a, **kw):
         if calls:  # the hook: between blocks, L0 becomes a link out of the store
@@ -317,7 +318,7 @@ def test_a_swap_between_blocks_fails_the_job_and_writes_nothing_outside(tmp_path
         calls.append(1)
         return real_write(store, level, *a, **kw)
 
-    monkeypatch.setattr(pipeline, "write_block", swap_after_first)
+    monkeypatch.setattr(block, "write_block", swap_after_first)
     with pytest.raises(StoreError, match="symbolic link"):
         pipeline.run_job(job, workers=1)
     assert len(calls) >= 2

@@ -193,7 +193,7 @@ class ChunkBinner:
         self._turn = 1 - t
         if len(self._outs[t]) < m:
             # Huge pages: a fresh buffer of 4 KiB pages takes a fault per page on first
-            # write, in the middle of the pass (avrcl.hostmem).
+            # write, in the middle of the pass (avrcl.core.hostmem).
             self._outs[t] = huge_empty(max(m, n), SEGMENT_DTYPE)
         out = self._outs[t][:m]
         if m == 0:

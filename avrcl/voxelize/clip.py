@@ -30,10 +30,9 @@ from typing import Any
 import numpy as np
 
 from ..core.astlock import parsing
+from ..core.grid import BlockKey
 from ..core.segments import SEGMENT_DTYPE, make_segments
 from ..ocl import OpenclProcessing, Runtime, build, build_options, load_source
-
-BlockKey = tuple[int, int, int]
 
 
 @dataclass(frozen=True)
