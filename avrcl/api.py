@@ -262,7 +262,7 @@ def _input_items(inputs: Inputs | None, radius: float | None) -> list[tuple[dict
             array = _segment_array(item, i)
         else:
             raise TypeError(f"preprocess(): input {i} is a {type(item).__name__}, neither a path nor a segment "
-                            "array (avrcl.core.segments.make_segments)")
+                            "array (avrcl.make_segments)")
         if line_type is not None:
             entry["type"] = line_type
         if radius is not None:
@@ -289,7 +289,7 @@ def _segment_array(a: Any, i: int) -> Any:
     if a.dtype != SEGMENT_DTYPE:
         if a.dtype.names is None or set(a.dtype.names) != set(SEGMENT_DTYPE.names or ()):
             raise TypeError(f"preprocess(): input {i} is an array of {a.dtype}, not of segments: pack them with "
-                            f"avrcl.core.segments.make_segments (fields {', '.join(SEGMENT_DTYPE.names or ())})")
+                            f"avrcl.make_segments (fields {', '.join(SEGMENT_DTYPE.names or ())})")
         a = a.astype(SEGMENT_DTYPE)
     if a.ndim != 1:
         raise ValueError(f"preprocess(): input {i} has shape {a.shape}; segments are a 1-D array")

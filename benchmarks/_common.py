@@ -317,11 +317,12 @@ def n_label(n: int) -> str:
     return f"1e{e}" if n == 10**e else f"{n:.3g}"
 
 
-def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels",)) -> Path:
+def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels", "service")) -> Path:
     """The avrcl package of ``commit`` under ``dest``, with the top-level ``parts``
-    (``kernels``; ``service`` too for a service) moved into it as the wheel installs
-    them, importable with ``PYTHONPATH=dest`` run from a directory outside the
-    repository; returns ``dest``."""
+    (``kernels``, ``service``) moved into it as the wheel installs them, importable with
+    ``PYTHONPATH=dest`` run from a directory outside the repository; returns ``dest``.
+    Both parts by default: that commit's command line registers its service commands,
+    and without its own ``avrcl/service`` the editable install's would answer."""
     tar = subprocess.run(["git", "-C", str(ROOT), "archive", commit, "avrcl", *parts], check=True,
                          capture_output=True).stdout
     subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)

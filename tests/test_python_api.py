@@ -152,7 +152,7 @@ def test_arrays_are_removed_when_the_job_fails(tmp_path):
 
 @pytest.mark.parametrize(("bad", "words"), [
     ([1, 2, 3], "input 0 is a int, neither a path nor a segment array"),
-    (np.zeros((5, 7), np.float32), "not of segments: pack them with avrcl.core.segments.make_segments"),
+    (np.zeros((5, 7), np.float32), "not of segments: pack them with avrcl.make_segments"),
 ])
 def test_an_input_neither_path_nor_segments_is_a_type_error(tmp_path, bad, words):
     with pytest.raises(TypeError, match=re.escape(words)):

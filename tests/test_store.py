@@ -613,6 +613,9 @@ def test_manifest_is_readable_json(tmp_path, rng):
     assert man["format"] == "avrcl-store" and man["version"] == 1
     assert man["grid"] == GRID.to_dict() and man["levels"][0]["grid"] == GRID.to_dict()
     assert man["channels"] == CH3 and man["sh"]["order"] == 4 and man["scene"] == {"name": "test"}
+    # Fixed words of the format (docs/store.md): a module moving must not change stores.
+    assert man["sh"] == {"order": 4, "n_coeffs": 25, "index": "l*l+l+m",
+                         "basis": "real orthonormal spherical harmonics (avrcl.sh.real_sh)"}
     ((path, entry),) = man["blocks"].items()
     assert path == "L0/T0/b1_1_1.npz" and set(entry) == {
         "level",

@@ -64,7 +64,9 @@ def store_header(
             "order": order,
             "n_coeffs": (order + 1) ** 2,
             "index": "l*l+l+m",
-            "basis": "real orthonormal spherical harmonics (avrcl.core.sh.real_sh)",
+            # Part of the format: the words every store has carried, so that stores stay
+            # byte-identical across versions (the function is avrcl.core.sh.real_sh now).
+            "basis": "real orthonormal spherical harmonics (avrcl.sh.real_sh)",
         },
         "precision": precision,
         "scene": jsonable(scene_dict) if scene_dict is not None else {},
