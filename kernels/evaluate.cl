@@ -2,7 +2,7 @@
  *
  * One work-item per non-empty voxel ("entry") of the loaded region. Coefficients are CSR rows
  * (slot, channel), one slot per stored (voxel, line type) series, in the order the store's block
- * files were loaded (each file's table copied as it is, render.py RegionData); the entry finds
+ * files were loaded (each file's table copied as it is, avrcl/render/volume.py RegionData); the entry finds
  * its type t series at slot entry_slot[e * NTYPES + t] (a slot with empty rows where type t has
  * nothing there). A row is the truncated SH series of one channel (docs/store.md): channel 0
  * area A, channels 1..NCH-2 colour x area CA (1 grey or 3 RGB), channel NCH-1 optical depth
