@@ -5,7 +5,9 @@ names its kernel files, builds them once (through :func:`avrcl.ocl.program.build
 so the process memo, the kept binaries and the build notices apply), keeps its
 device buffers by name, sizes work-groups from the device, holds a lock for callers
 that share one instance between threads, and keeps its last kernel launch for
-profiling. Subclasses hold the arithmetic; this class holds the preamble.
+profiling. It also checks the two choices every wrapper offers its callers, the
+kernel's float type and its vector width. Subclasses hold the arithmetic; this class
+holds the preamble.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..core.astlock import parsing
+from ..core.errors import KernelBuildError
 from .buffers import BufferPool
 from .device import Runtime
 from .program import Built, build, build_options, load_source, work_group_size
@@ -32,6 +35,10 @@ class OpenclProcessing:
 
     #: The ``.cl`` files of the step's program, in order (see :func:`load_source`).
     kernel_files: tuple[str, ...] = ()
+    #: Set by :meth:`set_float_type`: whether the kernel computes in double, and the
+    #: numpy dtype of its reals.
+    fp64: bool
+    real: np.dtype
 
     def __init__(self, rt: Runtime) -> None:
         self.rt = rt
@@ -41,6 +48,27 @@ class OpenclProcessing:
         self._buffers = BufferPool(rt.context)
         self._kernels: dict[tuple[Any, ...], Any] = {}
         self._last_event: Any = None
+
+    # -- float type and vector width ---------------------------------------------
+
+    def set_float_type(self, dtype: str) -> None:
+        """Take ``dtype`` ("float32" or "float64") as the kernel's float type: sets
+        :attr:`fp64` and :attr:`real`; KernelBuildError where the device has no fp64."""
+        if dtype not in ("float32", "float64"):
+            raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
+        self.fp64 = dtype == "float64"
+        if self.fp64 and not self.rt.info.fp64:
+            raise KernelBuildError(f"{self.rt.info.describe()} has no fp64; use dtype='float32'")
+        self.real = np.dtype(np.float64 if self.fp64 else np.float32)
+
+    @staticmethod
+    def checked_vector_width(vector_width: int | None, default: int) -> int:
+        """``vector_width`` (``default`` where None or 0) as an int, one of OpenCL's
+        vector sizes 1, 2, 4, 8, 16."""
+        width = int(vector_width or default)
+        if width not in (1, 2, 4, 8, 16):
+            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, got {vector_width!r}")
+        return width
 
     # -- programs ----------------------------------------------------------------
 

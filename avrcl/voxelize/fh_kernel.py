@@ -47,12 +47,12 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..core.errors import KernelBuildError, SceneError
+from ..core.errors import SceneError
 from ..core.scene import Scene, features
 from ..core.sh import MAX_ORDER, even_indices, legendre_constants, n_coeffs, real_sh_even, sh_lm
-from ..ocl import OpenclProcessing, Runtime
+from ..ocl import Runtime
 from .funk_hecke import headlight_terms, power_moments, tau_legendre
-from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, launch_1d, pack_program
+from .light_kernel import PACK_ABSENT, PACK_INVALID, PACK_THICK, PackingKernel, voxel_edge
 
 if TYPE_CHECKING:
     from .clip import DeviceSubsegments
@@ -129,7 +129,7 @@ class _Variant:
     local: int
 
 
-class FunkHeckeKernel(OpenclProcessing):
+class FunkHeckeKernel(PackingKernel):
     """Funk-Hecke SH coefficients of headlight voxels for one scene and voxel edge.
 
     ``rt``: the OpenCL runtime. ``scene``: headlights and ambient lights only
@@ -162,11 +162,9 @@ class FunkHeckeKernel(OpenclProcessing):
         pack_fp64: bool | None = None,
         compact: bool = False,
     ) -> None:
-        super().__init__(rt)
+        super().__init__(rt, pack_fp64)
         self.scene = scene
-        self.h = float(h)
-        if not (math.isfinite(self.h) and self.h > 0):
-            raise ValueError(f"voxel edge must be finite and > 0, got {h!r}")
+        self.h = voxel_edge(h)
         self.features = features(scene)
         if not self.features.headlight_only:
             raise SceneError("the Funk-Hecke kernel needs every directional light to be the headlight")
@@ -174,16 +172,8 @@ class FunkHeckeKernel(OpenclProcessing):
         if not 0 <= self.order <= MAX_ORDER:
             raise ValueError(f"SH order must be in 0..{MAX_ORDER}, got {self.order}")
         self.korder = self.order - (self.order % 2)  # odd orders of even functions vanish
-        dtype = dtype or scene.kernel_dtype
-        if dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
-        self.fp64 = dtype == "float64"
-        if self.fp64 and not rt.info.fp64:
-            raise KernelBuildError(f"{rt.info.describe()} has no fp64; use dtype='float32'")
-        self.real = np.dtype(np.float64 if self.fp64 else np.float32)
-        self.vector_width = int(vector_width or _default_vector_width(rt))
-        if self.vector_width not in (1, 2, 4, 8, 16):
-            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, got {vector_width!r}")
+        self.set_float_type(dtype or scene.kernel_dtype)
+        self.vector_width = self.checked_vector_width(vector_width, _default_vector_width(rt))
         self.block = int(block)
         if self.block < 1:
             raise ValueError("block must be >= 1")
@@ -205,8 +195,6 @@ class FunkHeckeKernel(OpenclProcessing):
         self.inv_cov = self.real.type(1.0 / (1.5 * self.h * self.h))
         self._tables()
         self._variants: dict[tuple[int, int], _Variant] = {}
-        self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
-        self._pack = None  # pack_funk_hecke, built on first use of run_device
 
     # ------------------------------------------------------------------ constants
 
@@ -350,12 +338,18 @@ class FunkHeckeKernel(OpenclProcessing):
             cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
         ]
         ev = self.enqueue(var, nvox, b_off, b_soa, pad, b_mat, b_pres, b_out, wait_for=evs)
-        res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
-        cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
-        out = res if self.fp64 else res.astype(np.float64)
+        out = self._read_out(nvox, b_out, ev)
 
         self.add_thick(out, off, lo, hi, soa, radii, lengths)
         return out
+
+    def _read_out(self, nvox: int, b_out: object, ev: object) -> np.ndarray:
+        """The kernel's output ``(nvox, nch, out_nc)`` once ``ev`` is done, as float64."""
+        import pyopencl as cl
+
+        res = np.empty((nvox, self.nch, self.out_nc), dtype=self.real)
+        cl.enqueue_copy(self.rt.queue, res, b_out, wait_for=[ev], is_blocking=True)
+        return res if self.fp64 else res.astype(np.float64)
 
     def _rows(self, present: np.ndarray) -> tuple[_Variant, np.ndarray, np.ndarray]:
         """Row mode for the materials ``present`` (sorted indices): the variant, the
@@ -422,8 +416,6 @@ class FunkHeckeKernel(OpenclProcessing):
         if len(present) == 0:
             present = np.zeros(1, np.intp)
         var, pres, remap = self._rows(present)
-        if self._pack is None:
-            self._pack = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), "pack_funk_hecke")
         real = self.real
         pad = n + self.vector_width
         q = self.rt.queue
@@ -431,32 +423,22 @@ class FunkHeckeKernel(OpenclProcessing):
         b_mat = self.buffer("materials", 2 * pad)
         b_pres = self.buffer("present", pres.nbytes)
         b_remap = self.buffer("remap", remap.nbytes)
-        b_flags = self.buffer("flags", 4)
         b_out = self.buffer("out", nvox * self.nch * self.out_nc * real.itemsize)
-        zero = np.zeros(1, np.uint32)
-        flags = np.zeros(1, np.uint32)
         evs = [
-            cl.enqueue_copy(q, b_flags, zero, is_blocking=False),
             cl.enqueue_copy(q, b_pres, pres, is_blocking=False),
             cl.enqueue_copy(q, b_remap, remap, is_blocking=False),
         ]
-        if sub.event is not None:
-            evs.extend(sub.event if isinstance(sub.event, list) else [sub.event])
-        pev = launch_1d(self.rt, self._pack, pad, (
+        pev, flags, fev = self.launch_pack("pack_funk_hecke", pad, (
             np.uint32(n), np.uint32(pad), sub.tangents.data, sub.lengths.data, sub.radii.data,
-            sub.materials.data, b_remap, np.uint32(self.nmat), self.inv_cov, self.a_max, b_soa, b_mat,
-            b_flags), wait_for=evs)
+            sub.materials.data, b_remap, np.uint32(self.nmat), self.inv_cov, self.a_max, b_soa, b_mat),
+            sub, wait_for=evs)
         ev = self.enqueue(var, nvox, sub.voxel_offsets.data, b_soa, pad, b_mat, b_pres, b_out, wait_for=[pev])
-        fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
-        res = np.empty((nvox, self.nch, self.out_nc), dtype=real)
-        cl.enqueue_copy(q, res, b_out, wait_for=[ev], is_blocking=True)
+        out = self._read_out(nvox, b_out, ev)
         fev.wait()
         if flags[0] & PACK_INVALID:
-            h = sub.get()
-            return self.run(h.voxel_offsets, h.tangents, h.lengths, h.radii, h.materials)
+            return self.run_host_copy(sub)
         if flags[0] & PACK_ABSENT:
             raise ValueError("a piece has a material missing from `materials`")
-        out = res if self.fp64 else res.astype(np.float64)
         if flags[0] & PACK_THICK:
             soa = np.empty((4, pad), dtype=real)
             cl.enqueue_copy(q, soa, b_soa, is_blocking=True)

@@ -64,7 +64,7 @@ if TYPE_CHECKING:
     from .clip import DeviceSubsegments
 
 __all__ = ["LightKernel", "LightLayout", "MAT_STRIDE", "PACK_ABSENT", "PACK_INVALID", "PACK_THICK",
-           "default_vector_width", "light_layout", "pack_program"]
+           "PackingKernel", "default_vector_width", "light_layout", "pack_program", "voxel_edge"]
 
 MAT_STRIDE = 16  # reals per material row; the M_* offsets of light.cl
 _SOURCES = ("avrmath.cl", "light.cl")
@@ -100,6 +100,57 @@ def launch_1d(rt: Runtime, kernel: object, items: int, args: tuple, wait_for: li
     wg = max(1, min(_PACK_GROUP, work_group_size(kernel, rt)))
     kernel.set_args(*args)  # type: ignore[attr-defined]
     return cl.enqueue_nd_range_kernel(rt.queue, kernel, (-(-max(items, 1) // wg) * wg,), (wg,), wait_for=wait_for)
+
+
+def voxel_edge(h: float) -> float:
+    """``h``, the voxel edge (world units), as a float: finite and > 0."""
+    edge = float(h)
+    if not (math.isfinite(edge) and edge > 0):
+        raise ValueError(f"voxel edge must be finite and > 0, got {h!r}")
+    return edge
+
+
+class PackingKernel(OpenclProcessing):
+    """What the voxel kernels' ``run_device`` shares (:class:`LightKernel`,
+    :class:`avrcl.voxelize.fh_kernel.FunkHeckeKernel`): the clipper's pieces packed on
+    the device by a kernel of ``kernels/pack.cl``, which raises bits of a flag word.
+
+    ``pack_fp64``: whether the packer normalises tangents in double (default: where the
+    device has fp64). Subclasses set :attr:`fp64` (:meth:`set_float_type`) and have a
+    host ``run(voxel_offsets, tangents, lengths, radii, materials)``.
+    """
+
+    def __init__(self, rt: Runtime, pack_fp64: bool | None = None) -> None:
+        super().__init__(rt)
+        self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
+        self._packers: dict[str, object] = {}  # pack kernels by name, built on first use
+
+    def launch_pack(self, name: str, items: int, args: tuple, sub: DeviceSubsegments,
+                    wait_for: list | tuple = ()) -> tuple[object, np.ndarray, object]:
+        """Zero the flag word, launch pack kernel ``name`` over ``items`` work-items on
+        ``args`` and the flag buffer (its last argument) once ``wait_for`` and the
+        clipper's events are done, and read the flag word back. Returns the pack's event,
+        the host flag word (valid once the third, its read's event, is done)."""
+        import pyopencl as cl
+
+        if name not in self._packers:
+            self._packers[name] = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), name)
+        q = self.rt.queue
+        b_flags = self.buffer("flags", 4)
+        zero = np.zeros(1, np.uint32)
+        flags = np.zeros(1, np.uint32)
+        evs = [cl.enqueue_copy(q, b_flags, zero, is_blocking=False), *wait_for]
+        if sub.event is not None:
+            evs.extend(sub.event if isinstance(sub.event, list) else [sub.event])
+        pev = launch_1d(self.rt, self._packers[name], items, (*args, b_flags), wait_for=evs)
+        fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
+        return pev, flags, fev
+
+    def run_host_copy(self, sub: DeviceSubsegments) -> np.ndarray:
+        """``run`` on the host copy of ``sub``: where the packer flags an invalid piece,
+        ``run`` raises as it would have."""
+        h = sub.get()
+        return self.run(h.voxel_offsets, h.tangents, h.lengths, h.radii, h.materials)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)
@@ -149,7 +200,7 @@ def default_vector_width(rt: Runtime, fp64: bool) -> int:
     return 8
 
 
-class LightKernel(OpenclProcessing):
+class LightKernel(PackingKernel):
     """Lights and accumulates voxels for one scene, sample set and voxel edge.
 
     ``rt``: the OpenCL runtime. ``samples``: (m, 3) view directions (world, towards the
@@ -178,21 +229,11 @@ class LightKernel(OpenclProcessing):
         headlight_closed_form: bool = True,
         pack_fp64: bool | None = None,
     ) -> None:
-        super().__init__(rt)
+        super().__init__(rt, pack_fp64)
         self.scene = scene
-        self.h = float(h)
-        if not (math.isfinite(self.h) and self.h > 0):
-            raise ValueError(f"voxel edge must be finite and > 0, got {h!r}")
-        dtype = dtype or scene.kernel_dtype
-        if dtype not in ("float32", "float64"):
-            raise ValueError(f"dtype must be float32 or float64, got {dtype!r}")
-        self.fp64 = dtype == "float64"
-        if self.fp64 and not rt.info.fp64:
-            raise KernelBuildError(f"{rt.info.describe()} has no fp64; use dtype='float32'")
-        self.real = np.dtype(np.float64 if self.fp64 else np.float32)
-        self.vector_width = int(vector_width or default_vector_width(rt, self.fp64))
-        if self.vector_width not in (1, 2, 4, 8, 16):
-            raise ValueError(f"vector_width must be 1, 2, 4, 8 or 16, got {vector_width!r}")
+        self.h = voxel_edge(h)
+        self.set_float_type(dtype or scene.kernel_dtype)
+        self.vector_width = self.checked_vector_width(vector_width, default_vector_width(rt, self.fp64))
 
         self.features = features(scene)
         self.layout = light_layout(scene, headlight_closed_form=headlight_closed_form)
@@ -225,8 +266,6 @@ class LightKernel(OpenclProcessing):
         self.nsp = self.nchunks * vw  # padded sample count: the output's row stride
         padded = np.concatenate([self.directions, np.repeat(self.directions[-1:], self.nsp - self.nsamples, 0)])
         self._upload_constants(padded)
-        self.pack_fp64 = bool(rt.info.fp64 if pack_fp64 is None else pack_fp64)
-        self._pack = None  # pack_light, built on first use of run_device
 
     # ------------------------------------------------------------------ constants
 
@@ -383,34 +422,21 @@ class LightKernel(OpenclProcessing):
         the scene (reading them as 0, so the kernel stays in bounds), and then ``run``
         on the host copy raises as it would have.
         """
-        import pyopencl as cl
-
         nvox = int(sub.voxel_ids.shape[0])
         if nvox == 0:
             return np.zeros((0, self.nch, self.nsamples), dtype=self.real)
         n = len(sub)
-        if self._pack is None:
-            self._pack = cl.Kernel(pack_program(self.rt, self.fp64, self.pack_fp64), "pack_light")
-        q = self.rt.queue
         b_seg = self.buffer("segments", n * 4 * self.real.itemsize)
         b_mat = self.buffer("materials", n * 2)
-        b_flags = self.buffer("flags", 4)
         b_out = self.buffer("out", nvox * self.nch * self.nsp * self.real.itemsize)
-        zero = np.zeros(1, np.uint32)
-        flags = np.zeros(1, np.uint32)
-        evs = [cl.enqueue_copy(q, b_flags, zero, is_blocking=False)]
-        if sub.event is not None:
-            evs.extend(sub.event if isinstance(sub.event, list) else [sub.event])
-        pev = launch_1d(self.rt, self._pack, n, (
+        pev, flags, fev = self.launch_pack("pack_light", n, (
             np.uint32(n), sub.tangents.data, sub.lengths.data, sub.radii.data, sub.materials.data,
-            np.uint32(len(self.scene.materials)), b_seg, b_mat, b_flags), wait_for=evs)
+            np.uint32(len(self.scene.materials)), b_seg, b_mat), sub)
         ev = self.enqueue(nvox, sub.voxel_offsets.data, b_seg, b_mat, b_out, wait_for=[pev])
-        fev = cl.enqueue_copy(q, flags, b_flags, wait_for=[pev], is_blocking=False)
         out = self._read_out(nvox, b_out, ev)
         fev.wait()
         if flags[0] & PACK_INVALID:
-            h = sub.get()
-            return self.run(h.voxel_offsets, h.tangents, h.lengths, h.radii, h.materials)
+            return self.run_host_copy(sub)
         return out
 
     def enqueue(self, nvox: int, offsets, segments, seg_materials, out, *, wait_for: list | None = None):
