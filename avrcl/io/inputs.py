@@ -117,6 +117,33 @@ def check_u16(path: str, values: np.ndarray, what: str) -> None:
         raise InputError(path, None, f"{what} index outside 0..65535")
 
 
+def store_u16(segs: np.ndarray, columns: list[tuple[str, np.ndarray]],
+              skip_invalid: bool) -> tuple[tuple[int, str] | None, np.ndarray | None]:
+    """Store each ``(name, values)`` of ``columns`` (type, material) in ``segs[name]``,
+    values outside 0..65535 as 0.
+
+    Returns the first bad segment, ``(index, reason)`` (the lowest index over the
+    columns, the earlier column on a tie; None when none is bad or with
+    ``skip_invalid``), and with ``skip_invalid`` the mask of the segments to drop (None
+    when none is bad).
+    """
+    first: tuple[int, str] | None = None
+    drop = None
+    for name, values in columns:
+        v = values.astype(np.int64)
+        bad = (v < 0) | (v > 0xFFFF)
+        if bad.any():
+            if not skip_invalid:
+                i = int(np.flatnonzero(bad)[0])
+                if first is None or i < first[0]:
+                    first = (i, f"{BAD_TYPE}: {name} outside 0..65535")
+            else:
+                drop = bad if drop is None else drop | bad
+            v = np.where(bad, 0, v)
+        segs[name] = v
+    return first, drop
+
+
 def apply_spec(segs: np.ndarray, spec: InputSpec, has_type: bool, has_material: bool) -> None:
     """Overrides of the spec, in place (type before material: material defaults to type)."""
     if spec.radius is not None:

@@ -25,6 +25,7 @@ from .inputs import (
     InputSpec,
     Tap,
     apply_spec,
+    store_u16,
 )
 
 #: numpy's own limit on a .npy header's length (numpy.lib.format._MAX_HEADER_SIZE).
@@ -181,20 +182,11 @@ def read_npy_segments(
                 seg["p0"] = raw["p0"][:k]
                 seg["p1"] = raw["p1"][:k]
                 seg["radius"] = raw["radius"][:k]
-                for name in ("type", "material"):
-                    if name in names:
-                        v = raw[name][:k].astype(np.int64)
-                        bad = (v < 0) | (v > 0xFFFF)
-                        if bad.any():
-                            if not skip_invalid:
-                                i = int(np.flatnonzero(bad)[0])
-                                if i < first_bad:
-                                    first_bad = i
-                                    error = InputError(path, done + i, f"{BAD_TYPE}: {name} outside 0..65535")
-                            else:
-                                drop = bad if drop is None else drop | bad
-                            v = np.where(bad, 0, v)
-                        seg[name] = v
+                cols = [(name, raw[name][:k]) for name in ("type", "material") if name in names]
+                bad, drop = store_u16(seg, cols, skip_invalid)
+                if bad is not None:
+                    first_bad = bad[0]
+                    error = InputError(path, done + first_bad, bad[1])
             seg = out[:k]
             if tap is not None and native and spec.overrides:
                 tap.wait()  # the overrides write into the bytes being hashed

@@ -21,6 +21,7 @@ from .inputs import (
     Chunk,
     InputSpec,
     apply_spec,
+    store_u16,
 )
 from .npy import read_npy_header
 
@@ -212,31 +213,17 @@ def _polyline_stream(
         if "radius" in pl_buf:
             segs["radius"] = pl_buf["radius"][seg_line - line0]
         has = {name: name in pl_buf for name in ("type", "material")}
-        drop = None
-        error: InputError | None = None
-        first_bad = len(segs)
-        for name in ("type", "material"):
-            if has[name]:
-                v = pl_buf[name][seg_line - line0].astype(np.int64)
-                bad = (v < 0) | (v > 0xFFFF)
-                if bad.any():
-                    if not skip_invalid:
-                        i = int(np.flatnonzero(bad)[0])
-                        if i < first_bad:
-                            first_bad = i
-                            error = InputError(path, int(seg_line[i]), f"{BAD_TYPE}: {name} outside 0..65535")
-                    else:
-                        drop = bad if drop is None else drop | bad
-                    v = np.where(bad, 0, v)
-                segs[name] = v
+        cols = [(name, pl_buf[name][seg_line - line0]) for name in ("type", "material") if has[name]]
+        bad, drop = store_u16(segs, cols, skip_invalid)
         apply_spec(segs, spec, has["type"], has["material"])
-        if error is not None:
+        if bad is not None:
             # The segments before the bad line first, as the .npy reader does: the
             # file's first bad record is met first, whatever the chunk size.
+            first_bad, reason = bad
             before = seg_line < seg_line[first_bad]
             if before.any():
                 yield Chunk(segs[before], seg_count, seg_line[before], "line")
-            raise error
+            raise InputError(path, int(seg_line[first_bad]), reason)
         n_made = len(segs)
         if drop is not None:
             skipped[BAD_TYPE] += int(drop.sum())
