@@ -180,8 +180,8 @@ class BlockWriter:
             os.close(self._dir_fd)
             self._dir_fd = None
 
-    def abort(self) -> None:
-        """Close everything without writing what is buffered (after an error)."""
+    def _release(self) -> None:
+        """Close the block files and the directory, and wait for the early flushes."""
         for f in self.handles.values():
             f.close()
         self.handles.clear()
@@ -189,17 +189,16 @@ class BlockWriter:
         if self._syncer is not None:
             self._syncer.shutdown(wait=True)
 
+    def abort(self) -> None:
+        """Close everything without writing what is buffered (after an error)."""
+        self._release()
+
     def close(self, fsync: bool) -> list[BlockInfo]:
         for blk in sorted(self.pending):
             self._write(blk, None)
-        for f in self.handles.values():
-            f.close()
-        self.handles.clear()
-        self._close_dir()
-        if self._syncer is not None:
-            self._syncer.shutdown(wait=True)
-            for fut in self._syncs:
-                fut.result()  # an I/O error of the early flushes surfaces here
+        self._release()
+        for fut in self._syncs:  # queued only when there is a syncer
+            fut.result()  # an I/O error of the early flushes surfaces here
         if fsync:
             fsync_files([self.root / block_filename(self.grid.block_key(b)) for b in sorted(self.nbytes)], self.max_open)
         infos = []
