@@ -24,23 +24,13 @@ from typing import Any, Literal
 import numpy as np
 
 from .errors import SceneError
+from .scene import Vec3, vec3
 
-Vec3 = tuple[float, float, float]
 Projection = Literal["perspective", "orthographic"]
 
 #: Default direction from the data's centre towards the eye when framing a box: a
 #: three-quarter view from above, so that no axis is seen end-on.
 DEFAULT_VIEW_DIRECTION: Vec3 = (1.0, -1.4, 0.9)
-
-
-def _vec3(v: object, what: str) -> Vec3:
-    try:
-        t = tuple(float(x) for x in v)  # type: ignore[union-attr]
-    except TypeError as exc:
-        raise SceneError(f"camera {what}: expected three numbers, got {v!r}") from exc
-    if len(t) != 3 or not all(math.isfinite(x) for x in t):
-        raise SceneError(f"camera {what}: expected three finite numbers, got {v!r}")
-    return t  # type: ignore[return-value]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -68,7 +58,7 @@ class Camera:
 
     def __post_init__(self) -> None:
         for name in ("eye", "target", "up"):
-            object.__setattr__(self, name, _vec3(getattr(self, name), name))
+            object.__setattr__(self, name, vec3(getattr(self, name), f"camera {name}"))
         if self.projection not in ("perspective", "orthographic"):
             raise SceneError(f"camera projection must be perspective or orthographic, got {self.projection!r}")
         fov = float(self.fov_deg)

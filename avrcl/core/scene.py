@@ -48,7 +48,8 @@ MAX_MATERIALS = 256
 MAX_LIGHTS = 64
 
 
-def _vec3(v: object, what: str) -> Vec3:
+def vec3(v: object, what: str) -> Vec3:
+    """``v`` as three finite floats; SceneError naming ``what`` otherwise."""
     try:
         t = tuple(float(x) for x in v)  # type: ignore[union-attr]
     except TypeError as exc:
@@ -69,7 +70,7 @@ class Material:
 
     def __post_init__(self) -> None:
         for name in ("ambient", "diffuse", "specular"):
-            v = _vec3(getattr(self, name), f"material {name}")
+            v = vec3(getattr(self, name), f"material {name}")
             if min(v) < 0:
                 raise SceneError(f"material {name} must be non-negative, got {v}")
             object.__setattr__(self, name, v)
@@ -109,11 +110,11 @@ class Light:
             raise SceneError(f"light kind must be 'ambient' or 'directional', got {self.kind!r}")
         if self.frame not in ("world", "eye"):
             raise SceneError(f"light frame must be 'world' or 'eye', got {self.frame!r}")
-        c = _vec3(self.color, "light color")
+        c = vec3(self.color, "light color")
         if min(c) < 0:
             raise SceneError(f"light color must be non-negative, got {c}")
         object.__setattr__(self, "color", c)
-        d = np.asarray(_vec3(self.direction, "light direction"))
+        d = np.asarray(vec3(self.direction, "light direction"))
         n = float(np.linalg.norm(d))
         if self.kind == "directional":
             if n < 1e-12:
