@@ -12,7 +12,7 @@ Tolerance (``_assert_matches_reference``), per voxel and channel, the sum of two
 magnitudes (tests/test_fh_kernel.py), 48 ulp = 2.9e-6 at order 4 of a sum that
 |Y_lm| / Y_00 <= 3 bounds by 3 x the channel's l = 0 coefficient, plus one float32 store
 rounding: 2e-5 of the largest coefficient; (ii) the float32 clipper's piece lengths are
-within ``_piece_error`` (world units; the bound of tests/test_clip.py::piece_tolerance)
+within ``piece_tolerance`` (world units; the bound of tests/test_clip.py, derived there)
 of the float64 ones, and every coefficient is at most 3 x (its l = 0 coefficient per unit
 length) per unit length: 5 x c_00 x (summed piece-length bound) / (summed length).
 Never a missing or extra voxel.
@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+from test_clip import piece_tolerance
 
 from avrcl import open_store
 from avrcl.core.errors import AvrclError, InputError
@@ -35,7 +36,7 @@ from avrcl.core.grid import Grid
 from avrcl.core.segments import make_segments
 from avrcl.jobs.jobfile import JobSpec, job_from_dict
 from avrcl.jobs.pipeline import pending_blocks, run_job
-from avrcl.voxelize.clip import block_frame, clip_reference, inside_length
+from avrcl.voxelize.clip import clip_reference, inside_length
 from avrcl.voxelize.funk_hecke import funk_hecke_voxel
 from avrcl.voxelize.lighting import MAX_SEGMENT_COVERAGE
 
@@ -63,23 +64,6 @@ def _job(tmp: Path, segs: np.ndarray, resolution: int, block: int,
     return job_from_dict(d, tmp)
 
 
-EPS32 = float(np.finfo(np.float32).eps)
-
-
-def _piece_error(segs: np.ndarray, grid: Grid, key: tuple[int, int, int]) -> np.ndarray:
-    """Per segment, a bound on the float32 clipper's error in one piece length (world
-    units): the bound of tests/test_clip.py::piece_tolerance, derived there."""
-    fr = block_frame(grid, key)
-    p0, p1 = segs["p0"].astype(np.float64), segs["p1"].astype(np.float64)
-    u0, u1 = (p0 - fr.origin) / fr.h, (p1 - fr.origin) / fr.h
-    du = u1 - u0
-    norm = np.linalg.norm(du, axis=1)
-    cos = np.abs(du) / np.maximum(norm, 1e-300)[:, None]
-    cos_min = np.min(np.where(cos > 0, cos, 1.0), axis=1)
-    umax = np.maximum(np.abs(u0).max(axis=1), np.abs(u1).max(axis=1)) + 1.0
-    return 8 * EPS32 * fr.h * (umax / cos_min + norm) + 8 * EPS32 * norm * fr.h
-
-
 def _reference_block(segs: np.ndarray, grid: Grid, key: tuple[int, int, int], job: JobSpec
                      ) -> dict[int, tuple[np.ndarray, float]]:
     """Per voxel of the block: (float64 coefficients (nch, nc), relative length error bound)."""
@@ -87,7 +71,7 @@ def _reference_block(segs: np.ndarray, grid: Grid, key: tuple[int, int, int], jo
     out = {}
     if not len(ref):
         return out
-    err = _piece_error(segs, grid, key)[ref.segments]
+    err = piece_tolerance(segs, grid, key)[ref.segments]
     for vid in np.unique(ref.piece_voxel):
         sel = ref.piece_voxel == vid
         fv = funk_hecke_voxel(ref.tangents[sel], ref.lengths[sel], ref.radii[sel], ref.materials[sel],
