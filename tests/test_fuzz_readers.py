@@ -38,6 +38,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from test_readers import write_vtk
 
 from avrcl.core.errors import InputError
 from avrcl.core.segments import SEGMENT_DTYPE
@@ -524,43 +525,13 @@ def test_tractogram_mutated_bytes(tmp_path_factory: pytest.TempPathFactory, line
 # --------------------------------------------------------------------------- VTK
 
 
-def _write_vtk(path: Path, lines: list[np.ndarray], binary: bool) -> None:
-    import vtk
-    from vtk.util import numpy_support
-
-    pd = vtk.vtkPolyData()
-    pts = vtk.vtkPoints()
-    allp = np.concatenate(lines).astype(np.float32) if lines else np.zeros((0, 3), np.float32)
-    pts.SetData(numpy_support.numpy_to_vtk(allp, deep=True))
-    pd.SetPoints(pts)
-    cells = vtk.vtkCellArray()
-    base = 0
-    for ln in lines:
-        cells.InsertNextCell(len(ln))
-        for j in range(len(ln)):
-            cells.InsertCellPoint(base + j)
-        base += len(ln)
-    pd.SetLines(cells)
-    a = numpy_support.numpy_to_vtk(np.full(len(allp), 0.05, np.float32), deep=True)
-    a.SetName("radius")
-    pd.GetPointData().AddArray(a)
-    w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkPolyDataWriter()
-    w.SetFileName(str(path))
-    w.SetInputData(pd)
-    if path.suffix == ".vtp" and not binary:
-        w.SetDataModeToAscii()
-    elif path.suffix == ".vtk" and binary:
-        w.SetFileTypeToBinary()
-    w.Write()
-
-
 @FUZZ
 @given(lines=streamlines(), ext=st.sampled_from([".vtp", ".vtk"]), binary=st.booleans(), ops=mutations)
 def test_vtk_mutated_bytes(tmp_path_factory: pytest.TempPathFactory, lines: list[np.ndarray], ext: str,
                            binary: bool, ops: list[tuple[int, int, int]]) -> None:
     pytest.importorskip("vtk", reason="vtk is an optional extra")
     path = tmp_path_factory.mktemp("vtk") / f"m{ext}"
-    _write_vtk(path, lines, binary)
+    write_vtk(path, lines, 0.05, dtype=np.float32, binary=binary)
     status, got, _ = _outcome(InputSpec(path), skip=True)  # the clean file loads, all counted
     assert status == "ok" and len(got) + sum(_.values()) == sum(len(ln) - 1 for ln in lines)
     path.write_bytes(_mutate(path.read_bytes(), ops))

@@ -431,13 +431,18 @@ def test_tck_truncated(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- VTK
 
 
-def _write_vtk(path: Path, lines: list[np.ndarray], radius: list[np.ndarray] | None, types: list[int]) -> None:
+def write_vtk(path: Path, lines: list[np.ndarray], radius: list[np.ndarray] | float | None = None,
+              types: list[int] | None = None, *, dtype: type = np.float64, binary: bool | None = None) -> None:
+    """A ``.vtp`` or ``.vtk`` file (by ``path``'s suffix) of polylines ``lines``: points in
+    ``dtype``, point data ``radius`` (per point, per line, or one value for all) and cell
+    data ``type`` where given; ``binary``: the writer's data mode (None: its default).
+    tests/test_fuzz_readers.py writes its files with it too."""
     import vtk
     from vtk.util import numpy_support
 
     pd = vtk.vtkPolyData()
     pts = vtk.vtkPoints()
-    allp = np.concatenate(lines).astype(np.float64)
+    allp = np.concatenate(lines).astype(dtype) if lines else np.zeros((0, 3), dtype)
     pts.SetData(numpy_support.numpy_to_vtk(allp, deep=True))
     pd.SetPoints(pts)
     cells = vtk.vtkCellArray()
@@ -449,15 +454,21 @@ def _write_vtk(path: Path, lines: list[np.ndarray], radius: list[np.ndarray] | N
         base += len(ln)
     pd.SetLines(cells)
     if radius is not None:
-        a = numpy_support.numpy_to_vtk(np.concatenate(radius).astype(np.float32), deep=True)
+        r = np.full(len(allp), radius) if np.isscalar(radius) else np.concatenate(radius)  # type: ignore[arg-type]
+        a = numpy_support.numpy_to_vtk(r.astype(np.float32), deep=True)
         a.SetName("radius")
         pd.GetPointData().AddArray(a)
-    t = numpy_support.numpy_to_vtk(np.array(types, dtype=np.int32), deep=True)
-    t.SetName("type")
-    pd.GetCellData().AddArray(t)
+    if types is not None:
+        t = numpy_support.numpy_to_vtk(np.array(types, dtype=np.int32), deep=True)
+        t.SetName("type")
+        pd.GetCellData().AddArray(t)
     w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkPolyDataWriter()
     w.SetFileName(str(path))
     w.SetInputData(pd)
+    if path.suffix == ".vtp" and binary is False:
+        w.SetDataModeToAscii()
+    elif path.suffix == ".vtk" and binary:
+        w.SetFileTypeToBinary()
     w.Write()
 
 
@@ -469,7 +480,7 @@ def test_vtk_polylines(tmp_path: Path, ext: str) -> None:
     lines = _lines(rng, lengths)
     radius = [rng.uniform(0.01, 0.1, k).astype(np.float32) for k in lengths]
     path = tmp_path / f"l{ext}"
-    _write_vtk(path, lines, radius, [1, 0, 3, 2])
+    write_vtk(path, lines, radius, [1, 0, 3, 2])
     got = _read_all(InputSpec(path), chunk=4)
     ref = _brute_segments(lines, radius)
     # legacy .vtk is ASCII with 6-ish significant digits; .vtp is binary and exact.
