@@ -227,29 +227,16 @@ def test_non_finite_values_refused(tmp_path):
 def test_bad_block_arrays_refused(tmp_path):
     w = _make(tmp_path)
     z = np.zeros
+
+    def write(voxels: list[int], offsets_len: int, **kw):
+        """Block (0, 0, 0) of level 0 with these voxel ids, offsets of zeros, no data."""
+        write_block(w.path, 0, 0, (0, 0, 0), np.array(voxels, np.uint32), z(offsets_len, np.uint32),
+                    z(0, np.uint16), z(0, np.float32), **kw)
+
     with pytest.raises(StoreError, match="strictly increasing"):
-        write_block(
-            w.path,
-            0,
-            0,
-            (0, 0, 0),
-            np.array([5, 2], np.uint32),
-            z(7, np.uint32),
-            z(0, np.uint16),
-            z(0, np.float32),
-        )
+        write([5, 2], 7)
     with pytest.raises(StoreError, match="offsets"):
-        write_block(
-            w.path,
-            0,
-            0,
-            (0, 0, 0),
-            np.array([2, 5], np.uint32),
-            z(6, np.uint32),
-            z(0, np.uint16),
-            z(0, np.float32),
-            nch=3,
-        )
+        write([2, 5], 6, nch=3)
 
 
 # --------------------------------------------------------------------------------
