@@ -271,19 +271,31 @@ def test_npy_structured(tmp_path_factory: pytest.TempPathFactory, arr: tuple[str
         return
     first_type = int(np.flatnonzero(types_bad)[0]) if types_bad.any() else None
     first_geom = _first_bad_segment(native)
-    # Type fields are checked as a chunk is read, geometry as it is validated: within
-    # one chunk the type error wins, across chunks the earlier chunk's error does.
+    # Type fields are checked as a chunk is read, geometry as it is validated; the
+    # reader hands on the records before a bad type first, so the earliest bad record
+    # is the one named, within a chunk or across chunks.
     bad = [i for i in (first_type, first_geom) if i is not None]
     if not bad:
         assert status == "ok"
         np.testing.assert_array_equal(got, native)
         return
     assert status == "err"
-    first = min(bad)
-    expect = {first}
-    if first_type is not None and first_geom is not None and first_type // chunk == first_geom // chunk:
-        expect = {first_type}
-    assert got.record in expect, (str(got), expect)
+    assert got.record == min(bad), (str(got), min(bad))
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 64])
+def test_the_earliest_bad_record_is_named_within_a_chunk(tmp_path: Path, chunk: int) -> None:
+    """A zero-length record before one with a type out of range, in one chunk or two
+    (the example hypothesis found): the zero-length record 0 is named."""
+    fields = [(n, "<f8", SEGMENT_DTYPE[n].shape) if SEGMENT_DTYPE[n].base.kind == "f" else (n, "<i8")
+              for n in SEGMENT_DTYPE.names]
+    a = np.zeros(2, fields)
+    a["p1"][1] = (1, 0, 0)
+    a["radius"] = 0.1
+    a["type"][1] = -1
+    np.save(tmp_path / "s.npy", a)
+    status, got, _ = _outcome(InputSpec(tmp_path / "s.npy"), False, chunk)
+    assert status == "err" and got.record == 0 and "zero_length" in str(got)
 
 
 @FUZZ
