@@ -38,6 +38,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
+from test_readers import write_vtk
 
 from avrcl.core.errors import InputError
 from avrcl.core.segments import SEGMENT_DTYPE
@@ -270,19 +271,31 @@ def test_npy_structured(tmp_path_factory: pytest.TempPathFactory, arr: tuple[str
         return
     first_type = int(np.flatnonzero(types_bad)[0]) if types_bad.any() else None
     first_geom = _first_bad_segment(native)
-    # Type fields are checked as a chunk is read, geometry as it is validated: within
-    # one chunk the type error wins, across chunks the earlier chunk's error does.
+    # Type fields are checked as a chunk is read, geometry as it is validated; the
+    # reader hands on the records before a bad type first, so the earliest bad record
+    # is the one named, within a chunk or across chunks.
     bad = [i for i in (first_type, first_geom) if i is not None]
     if not bad:
         assert status == "ok"
         np.testing.assert_array_equal(got, native)
         return
     assert status == "err"
-    first = min(bad)
-    expect = {first}
-    if first_type is not None and first_geom is not None and first_type // chunk == first_geom // chunk:
-        expect = {first_type}
-    assert got.record in expect, (str(got), expect)
+    assert got.record == min(bad), (str(got), min(bad))
+
+
+@pytest.mark.parametrize("chunk", [1, 3, 64])
+def test_the_earliest_bad_record_is_named_within_a_chunk(tmp_path: Path, chunk: int) -> None:
+    """A zero-length record before one with a type out of range, in one chunk or two
+    (the example hypothesis found): the zero-length record 0 is named."""
+    fields = [(n, "<f8", SEGMENT_DTYPE[n].shape) if SEGMENT_DTYPE[n].base.kind == "f" else (n, "<i8")
+              for n in SEGMENT_DTYPE.names]
+    a = np.zeros(2, fields)
+    a["p1"][1] = (1, 0, 0)
+    a["radius"] = 0.1
+    a["type"][1] = -1
+    np.save(tmp_path / "s.npy", a)
+    status, got, _ = _outcome(InputSpec(tmp_path / "s.npy"), False, chunk)
+    assert status == "err" and got.record == 0 and "zero_length" in str(got)
 
 
 @FUZZ
@@ -524,43 +537,13 @@ def test_tractogram_mutated_bytes(tmp_path_factory: pytest.TempPathFactory, line
 # --------------------------------------------------------------------------- VTK
 
 
-def _write_vtk(path: Path, lines: list[np.ndarray], binary: bool) -> None:
-    import vtk
-    from vtk.util import numpy_support
-
-    pd = vtk.vtkPolyData()
-    pts = vtk.vtkPoints()
-    allp = np.concatenate(lines).astype(np.float32) if lines else np.zeros((0, 3), np.float32)
-    pts.SetData(numpy_support.numpy_to_vtk(allp, deep=True))
-    pd.SetPoints(pts)
-    cells = vtk.vtkCellArray()
-    base = 0
-    for ln in lines:
-        cells.InsertNextCell(len(ln))
-        for j in range(len(ln)):
-            cells.InsertCellPoint(base + j)
-        base += len(ln)
-    pd.SetLines(cells)
-    a = numpy_support.numpy_to_vtk(np.full(len(allp), 0.05, np.float32), deep=True)
-    a.SetName("radius")
-    pd.GetPointData().AddArray(a)
-    w = vtk.vtkXMLPolyDataWriter() if path.suffix == ".vtp" else vtk.vtkPolyDataWriter()
-    w.SetFileName(str(path))
-    w.SetInputData(pd)
-    if path.suffix == ".vtp" and not binary:
-        w.SetDataModeToAscii()
-    elif path.suffix == ".vtk" and binary:
-        w.SetFileTypeToBinary()
-    w.Write()
-
-
 @FUZZ
 @given(lines=streamlines(), ext=st.sampled_from([".vtp", ".vtk"]), binary=st.booleans(), ops=mutations)
 def test_vtk_mutated_bytes(tmp_path_factory: pytest.TempPathFactory, lines: list[np.ndarray], ext: str,
                            binary: bool, ops: list[tuple[int, int, int]]) -> None:
     pytest.importorskip("vtk", reason="vtk is an optional extra")
     path = tmp_path_factory.mktemp("vtk") / f"m{ext}"
-    _write_vtk(path, lines, binary)
+    write_vtk(path, lines, 0.05, dtype=np.float32, binary=binary)
     status, got, _ = _outcome(InputSpec(path), skip=True)  # the clean file loads, all counted
     assert status == "ok" and len(got) + sum(_.values()) == sum(len(ln) - 1 for ln in lines)
     path.write_bytes(_mutate(path.read_bytes(), ops))
