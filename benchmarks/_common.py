@@ -181,9 +181,11 @@ class TreeRSS:
 
 def run_measured(cmd: Sequence[str], cwd: str | os.PathLike[str] | None = None,
                  env: dict[str, str] | None = None) -> dict[str, Any]:
-    """Run ``cmd``; wall seconds, its stdout, the largest single process's peak RSS
-    (the kernel's ``ru_maxrss`` of the child, which takes the max over its reaped
-    descendants too) and the sampled peak summed over the process tree (bytes).
+    """Run ``cmd``; wall seconds, CPU seconds (user + system of the child and of the
+    descendants it reaped: its threads, its worker processes), its stdout, the largest
+    single process's peak RSS (the kernel's ``ru_maxrss`` of the child, which takes the
+    max over its reaped descendants too) and the sampled peak summed over the process
+    tree (bytes).
 
     ``ru_maxrss`` counts the memory the child had between fork and exec, i.e. this
     process's own peak RSS: keep the caller's peak small (no large memory maps) or
@@ -202,7 +204,7 @@ def run_measured(cmd: Sequence[str], cwd: str | os.PathLike[str] | None = None,
         out, err = fo.read(), fe.read()
     if p.returncode != 0:
         raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({p.returncode}):\n{err[-4000:]}")
-    return {"wall_s": wall, "stdout": out, "stderr_tail": err[-2000:], "max_process_rss_bytes": ru.ru_maxrss * 1024,
+    return {"wall_s": wall, "cpu_s": ru.ru_utime + ru.ru_stime, "stdout": out, "stderr_tail": err[-2000:], "max_process_rss_bytes": ru.ru_maxrss * 1024,
             "tree_rss_peak_bytes": tree.peak}
 
 

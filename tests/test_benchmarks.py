@@ -22,8 +22,8 @@ RESULTS = BENCH / "results"
 SCRIPTS = sorted(p.name for p in BENCH.glob("*.py") if not p.name.startswith("_"))
 #: Smoke runs that took over ~20 s here, or near it with the 2 cores busy (a whole
 #: suite run: bench_service 50 s; evaluation_modes and render 30 s under load 8).
-SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_render.py", "bench_service.py",
-        "store_throughput.py"}  # fmt: skip
+SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_peers.py", "bench_render.py",
+        "bench_service.py", "store_throughput.py"}  # fmt: skip
 
 pytestmark = pytest.mark.opencl
 
@@ -49,6 +49,28 @@ def test_smoke(script, tmp_path):
     written = [p for p in tmp_path.rglob("*") if p.is_file() and p.suffix in (".json", ".md")]
     assert written, f"{script} --smoke wrote no results under --out-dir:\n{run.stderr[-2000:]}"
     assert _results_state() == before, f"{script} --smoke changed benchmarks/results/"
+
+
+@pytest.mark.slow
+def test_peers_smoke_without_tckmap(tmp_path):
+    """bench_peers.py on a machine without MRtrix3 (``--tckmap`` naming no program):
+    tckmap is left out with the reason, in the JSON too, and avrcl is still measured.
+    (``test_smoke`` covers the run with tckmap, where it is installed.)"""
+    import json
+
+    env = os.environ.copy()
+    env.pop("AVRCL_BENCH_DIR", None)
+    run = subprocess.run([sys.executable, str(BENCH / "bench_peers.py"), "--smoke", "--no-vtk", "--tckmap",
+                          str(tmp_path / "no-such-tckmap"), "--out-dir", str(tmp_path)], cwd=ROOT, env=env,
+                         capture_output=True, text=True, timeout=540)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-4000:]
+    assert "left out: tckmap -tod" in run.stderr
+    got = json.loads((tmp_path / "peers.json").read_text())
+    assert "not found" in got["peers"]["tckmap"]["skipped"]
+    assert {x["left_out"] for x in got["left_out"]} == {"tckmap -tod", "VTK lines"}
+    row = got["results"][0]
+    assert "skipped" in row["tckmap -tod"] and "skipped" in row["VTK lines"]
+    assert row["avrcl headlight"]["wall_s"]["median"] > 0 and row["avrcl render"]["frame_ms"]["median"] > 0
 
 
 # ------------------------------------------- the public accessors the benchmarks use

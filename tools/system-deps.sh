@@ -5,7 +5,9 @@
 #                         builds kernels on CPUs the PyPI wheel's LLVM 14 does not know
 #                         (AMD Zen 5 among them) and ran the lighting kernel 1.4x faster
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
-#                         (status page) and systemd-analyze (the deploy unit)
+#                         (status page) and systemd-analyze (the deploy unit); and, wanted
+#                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
+#                         measures against; without it that benchmark leaves tckmap out)
 # Without root or apt, a missing optional package is only reported: the PyPI wheel's
 # PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
@@ -17,13 +19,20 @@ python3 -c 'import venv, ensurepip' 2>/dev/null || need+=(python3-venv)
 if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
+  command -v tckmap >/dev/null || want+=(mrtrix3)
 fi
 [ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
-  if [ ${#want[@]} -gt 0 ]; then
-    echo "note: ${want[*]} not installed (needs root and apt-get); avrcl falls back to the PoCL" \
-         "from PyPI, which cannot build kernels on some newer CPUs. See README, 'OpenCL devices'." >&2
-  fi
+  for p in "${want[@]}"; do
+    case $p in
+      pocl-opencl-icd)
+        echo "note: $p not installed (needs root and apt-get); avrcl falls back to the PoCL" \
+             "from PyPI, which cannot build kernels on some newer CPUs. See README, 'OpenCL devices'." >&2 ;;
+      mrtrix3)
+        echo "note: $p not installed (needs root and apt-get); benchmarks/bench_peers.py" \
+             "leaves tckmap out." >&2 ;;
+    esac
+  done
   if [ ${#need[@]} -gt 0 ]; then
     echo "missing system packages: ${need[*]} (install them with your package manager)" >&2
     exit 1
@@ -31,4 +40,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
   exit 0
 fi
 apt-get update -qq
-DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${need[@]}" "${want[@]}"
+install() { DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "$@"; }
+[ ${#need[@]} -eq 0 ] || install "${need[@]}"
+# One at a time: a wanted package this release lacks must not stop the others.
+for p in "${want[@]}"; do
+  install "$p" || echo "note: could not install $p (wanted, not needed); going on without it" >&2
+done
