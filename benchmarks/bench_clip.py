@@ -1,10 +1,11 @@
 """Clip throughput: subsegments (segment pieces inside one voxel) per second, on OpenCL.
 
 One 32^3 block, segments about one voxel long with random directions (so each makes
-about two pieces), ``Clipper.clip_device`` end to end (upload, list builder, radix
-sort by voxel, gather, voxel heads; the result stays on the device) and each step
-apart, plus ``Clipper.clip`` with the download to host arrays. Writes
-``results/clip.json`` and ``.md``.
+about two pieces), ``Clipper.clip_device`` end to end (upload, list builder, grouping
+by voxel: the host's argsort on CPU devices, else the device's radix sort; gather,
+voxel heads; the result stays on the device) and each step apart, plus
+``Clipper.clip`` with the download to host arrays. Writes ``results/clip.json``
+and ``.md``.
 
     python benchmarks/bench_clip.py [--sizes 100000 1000000] [--repeats 5]
     python benchmarks/bench_clip.py --smoke
@@ -92,7 +93,7 @@ def main() -> None:
                    st["build_lists"]["median"] * 1e3, st["sort"]["median"] * 1e3, st["gather_heads"]["median"] * 1e3,
                    secs and np.median(secs) * 1e3])
     text = C.md_table(["segments", "subsegments", "M subseg/s (device)", "M subseg/s (+download)", "upload ms",
-                       "build lists ms", "radix sort ms", "gather + heads ms", "total ms"], md)
+                       "build lists ms", "grouping ms", "gather + heads ms", "total ms"], md)
     C.write_results("clip", {"machine": mach, "block": "32^3, segments ~1 voxel long", "results": rows}, text)
     print(text)
 

@@ -409,3 +409,29 @@ def test_pool_memory_held_for_reuse_is_bounded(rt, rng, monkeypatch):
     assert c.pool.held_blocks > 0
     c.trim(0)
     assert c.pool.held_blocks == 0  # (managed - active is the size classes' rounding of live buffers)
+
+
+@pytest.mark.parametrize("grid", [GRID_A, GRID_B, LATTICE], ids=["A", "B", "lattice"])
+def test_host_and_device_grouping_agree_byte_for_byte(rt, rng, grid):
+    """The host's stable argsort (CPU devices' default) and the device's radix sort give
+    the same pieces in the same order, byte for byte: grouped by voxel ascending, within
+    a voxel in input segment order (many segments share voxels here: stability counts)."""
+    host, device = Clipper(rt, grid, host_sort=True), Clipper(rt, grid, host_sort=False)
+    assert host.host_sort and not device.host_sort
+    for block in [(0, 0, 0), (1, 1, 1), (2, 2, 2)]:
+        seg = random_segments(rng, grid, block, 3000)
+        if block == (1, 1, 1):  # crowd a few voxels: long runs of equal voxel ids
+            seg = np.concatenate([seg, seg[::-1], seg[:50]])
+        got, want = host.clip(seg, block), device.clip(seg, block)
+        check_grouping(got)
+        for f in Subsegments.__dataclass_fields__:
+            a, b = getattr(got, f), getattr(want, f)
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
+
+
+def test_host_grouping_needs_16_bit_voxel_ids(rt):
+    big = {"origin": (0.0, 0.0, 0.0), "voxel_size": 1.0, "dims": (64, 64, 64), "block_size": 64}
+    assert not Clipper(rt, big).host_sort  # 2^18 ids: the device's radix sort
+    with pytest.raises(ValueError, match="16 bits"):
+        Clipper(rt, big, host_sort=True)
+    assert Clipper(rt, GRID_B).host_sort == bool(rt.info.is_cpu)

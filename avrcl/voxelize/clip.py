@@ -18,6 +18,23 @@ Frames and rules (see also :mod:`avrcl.core.grid`):
 
 :class:`Clipper` runs on OpenCL in float32 with block-relative coordinates;
 :func:`clip_reference` is the float64 numpy reference that the tests compare with.
+
+The chain of :meth:`Clipper.clip_device`: a list builder (pyopencl's
+``ListOfListsBuilder``: count pieces per segment, scan, write ``(voxel, seg, length)``)
+gives the pieces in input segment order; they are then grouped by voxel with a
+*stable* sort, so that within a voxel they keep that order, and the CSR heads and
+the per-piece gather (tangent, radius, type, material) follow. The grouping runs
+
+* on CPU devices (whose buffers are host memory) with 16-bit voxel ids (``B <= 40``),
+  on the host: numpy's stable argsort of the ids as ``uint16`` (an O(n) LSD radix
+  sort), the heads from the per-voxel counts (``np.bincount``), and the sorted
+  columns uploaded back; about 10x cheaper than the device sort on PoCL
+  (``benchmarks/bench_clip_sort.py``, docs/performance.md);
+* elsewhere (GPUs, larger blocks, or ``Clipper(host_sort=False)``), on the device:
+  pyopencl's ``RadixSort`` by voxel id (LSD, hence stable) carrying seg and length,
+  and a scan for the heads.
+
+Both give the same arrays byte for byte (tests/test_clip.py holds them to it).
 """
 
 from __future__ import annotations
@@ -293,6 +310,14 @@ class _Compiled:
 _compiled: dict[tuple[int, int], _Compiled] = {}
 
 
+@dataclass
+class _Gathered:
+    """clip_gather's outputs (tangent, radius, material, type) and its event."""
+
+    outputs: tuple[Any, Any, Any, Any]
+    event: Any
+
+
 def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
     """Build (once per process, context and radix width) everything the clipper runs."""
     import pyopencl as cl
@@ -349,10 +374,13 @@ class Clipper(OpenclProcessing):
     and context; each clipper keeps its device buffers in a memory pool reused
     across blocks. :meth:`clip` returns host arrays, :meth:`clip_device` pyopencl
     arrays that stay on the device. Not thread-safe (kernel arguments are shared).
+    ``host_sort``: group the pieces by voxel on the host (default: on CPU devices when
+    voxel ids fit 16 bits) or on the device (``False``); the results are the same.
     """
 
     def __init__(self, rt: Runtime, grid: Any, block_size: int | None = None,
-                 radix_bits: int = 3, work_group: int | None = None) -> None:
+                 radix_bits: int = 3, work_group: int | None = None,
+                 host_sort: bool | None = None) -> None:
         import pyopencl.array as cla
         import pyopencl.tools as cl_tools
 
@@ -362,6 +390,15 @@ class Clipper(OpenclProcessing):
         self.block_size = int(block_size or bs)
         # voxel ids < B^3: sort only the bits they use
         self.key_bits = max(1, (self.block_size**3 - 1).bit_length())
+        #: Whether the grouping by voxel runs on the host (see :meth:`clip_device`):
+        #: by default on CPU devices, whose buffers are host memory, when the voxel
+        #: ids fit in 16 bits (B <= 40), where numpy's stable argsort is a radix sort.
+        fits = self.key_bits <= 16
+        if host_sort is None:
+            host_sort = bool(rt.info.is_cpu) and fits
+        elif host_sort and not fits:
+            raise ValueError(f"host_sort needs voxel ids of at most 16 bits (block size {self.block_size})")
+        self.host_sort = bool(host_sort)
         #: The pyopencl memory pool its device arrays come from (see :meth:`trim`).
         self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
@@ -415,7 +452,12 @@ class Clipper(OpenclProcessing):
         8 words per segment (``n_segments`` of them; :meth:`upload` makes one).
         ``timings``: when given, each step is waited for and its wall seconds stored
         under ``upload``, ``build_lists``, ``sort``, ``gather_heads`` (for benchmarks:
-        the steps then no longer overlap).
+        the steps then no longer overlap). With :attr:`host_sort`, ``sort`` is the
+        host's grouping with its heads and uploads, ``gather_heads`` the gather alone.
+
+        The chain: list builder (pieces in segment order) -> stable grouping by voxel
+        (host argsort on CPU devices, device radix sort elsewhere: see the module
+        docstring) -> gather and CSR heads.
         """
         import pyopencl.array as cla
 
@@ -441,19 +483,22 @@ class Clipper(OpenclProcessing):
         t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
+        if self.host_sort:
+            voxel, segi, length, voxels, offsets = self._group_on_host(lists)
+            t = self._step(timings, "sort", t)
+            g = self._gather(seg_dev, segi, n, [])
+            if timings is not None:
+                g.event.wait()
+                self._step(timings, "gather_heads", t)
+            return DeviceSubsegments(voxel, length, *g.outputs, segi, voxels, offsets, event=[g.event])
         (voxel, segi, length), evt = self._k.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
             queue=q, allocator=self.pool, key_bits=self.key_bits, wait_for=[evt])
         if timings is not None:
             evt.wait()
             t = self._step(timings, "sort", t)
-        tangent = cla.empty(q, (n, 3), np.float32, allocator=self.pool)
-        radius = cla.empty(q, n, np.float32, allocator=self.pool)
-        type_ = cla.empty(q, n, np.uint16, allocator=self.pool)
-        material = cla.empty(q, n, np.uint16, allocator=self.pool)
-        wg = self._gather_wg
-        gevt = self._k.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
-                            type_.data, material.data, np.uint32(n), wait_for=[evt])
+        g = self._gather(seg_dev, segi, n, [evt])
+        gevt = g.event
         cap = min(n, self.block_size**3)
         voxels = cla.empty(q, cap, np.uint32, allocator=self.pool)
         offsets = cla.empty(q, cap + 1, np.uint32, allocator=self.pool)
@@ -462,8 +507,49 @@ class Clipper(OpenclProcessing):
         if timings is not None:
             gevt.wait()
             self._step(timings, "gather_heads", t)
-        return DeviceSubsegments(voxel, length, tangent, radius, material, type_, segi,
+        return DeviceSubsegments(voxel, length, *g.outputs, segi,
                                  voxels[:m], offsets[: m + 1], event=[gevt, hevt])
+
+    def _gather(self, seg_dev: Any, segi: Any, n: int, wait_for: list) -> _Gathered:
+        """Enqueue clip_gather: each piece's tangent, radius, type and material."""
+        import pyopencl.array as cla
+
+        q = self.rt.queue
+        tangent = cla.empty(q, (n, 3), np.float32, allocator=self.pool)
+        radius = cla.empty(q, n, np.float32, allocator=self.pool)
+        type_ = cla.empty(q, n, np.uint16, allocator=self.pool)
+        material = cla.empty(q, n, np.uint16, allocator=self.pool)
+        wg = self._gather_wg
+        evt = self._k.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
+                             type_.data, material.data, np.uint32(n), wait_for=wait_for)
+        return _Gathered((tangent, radius, material, type_), evt)
+
+    def _group_on_host(self, lists: dict) -> tuple[Any, Any, Any, Any, Any]:
+        """Group the builder's pieces by voxel on the host (CPU devices): the same
+        order as the device's stable radix sort, whose input is in segment order.
+
+        numpy's stable argsort of 16-bit keys is an LSD radix sort (O(n)); the voxel
+        column and the CSR heads follow from the per-voxel counts alone. Returns the
+        sorted (voxel, seg, length) and (voxel_ids, voxel_offsets) as device arrays.
+        """
+        import pyopencl.array as cla
+
+        q = self.rt.queue
+        voxel = lists["voxel"].lists.get(queue=q)
+        key = voxel.astype(np.uint16)
+        order = np.argsort(key, kind="stable")
+        counts = np.bincount(key, minlength=1)
+        ids = np.flatnonzero(counts).astype(np.uint32)
+        rows = counts[ids]
+        offsets = np.zeros(len(ids) + 1, np.uint32)
+        np.cumsum(rows, out=offsets[1:])
+        seg = lists["seg"].lists.get(queue=q)[order]
+        length = lists["length"].lists.get(queue=q)[order]
+
+        def dev(a: np.ndarray) -> Any:
+            return cla.to_device(q, a, allocator=self.pool)
+
+        return (dev(np.repeat(ids, rows)), dev(seg), dev(length), dev(ids), dev(offsets))
 
     def _step(self, timings: dict[str, float] | None, name: str, t0: float) -> float:
         """With ``timings``: finish the queue, store the seconds since ``t0`` under ``name``
