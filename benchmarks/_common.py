@@ -317,6 +317,19 @@ def n_label(n: int) -> str:
     return f"1e{e}" if n == 10**e else f"{n:.3g}"
 
 
+def copy_tree(dest: Path, parts: Sequence[str] = ("kernels", "service")) -> Path:
+    """This working tree's avrcl package under ``dest``, laid out as :func:`extract_commit`
+    lays out a commit's (``kernels`` and ``service`` moved into it), uncommitted changes
+    included; returns ``dest``. Importing this tree through ``PYTHONPATH=ROOT`` instead
+    finds ``avrcl.kernels`` and ``avrcl.service`` through an editable install of another
+    checkout, whose kernels then run with this tree's Python."""
+    ignore = shutil.ignore_patterns("__pycache__", "*.pyc")
+    shutil.copytree(ROOT / "avrcl", dest / "avrcl", ignore=ignore)
+    for part in parts:
+        shutil.copytree(ROOT / part, dest / "avrcl" / part, ignore=ignore)
+    return dest
+
+
 def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels", "service")) -> Path:
     """The avrcl package of ``commit`` under ``dest``, with the top-level ``parts``
     (``kernels``, ``service``) moved into it as the wheel installs them, importable with

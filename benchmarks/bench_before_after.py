@@ -7,7 +7,9 @@ inside a fresh process, a fresh output each time), and run through ``avrcl prepr
 partition and voxelize times the job reports), once with this tree's avrcl and once
 with the avrcl of ``--before COMMIT`` (extracted with ``git archive``, imported through
 ``PYTHONPATH`` from a directory outside the repository), alternating repeat by repeat
-so that drifts in the machine's load hit both. The stores of the two variants are
+so that drifts in the machine's load hit both. This tree runs from a copy in the same
+layout (``_common.copy_tree``, uncommitted changes included), so that its own kernels
+run whatever editable install the interpreter has. The stores of the two variants are
 compared block by block (their coefficient files' sha256). Writes
 ``results/before_after.json`` and ``.md``.
 
@@ -53,7 +55,10 @@ def main() -> None:
     mach = C.machine()
     rows, md = [], []
     with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:
-        trees = {"before": str(C.extract_commit(a.before, Path(tmp))), "after": str(C.ROOT)}
+        (Path(tmp) / "before").mkdir()
+        (Path(tmp) / "after").mkdir()
+        trees = {"before": str(C.extract_commit(a.before, Path(tmp) / "before")),
+                 "after": str(C.copy_tree(Path(tmp) / "after"))}
         cwd = tempfile.gettempdir()  # not the repository: PYTHONPATH decides which avrcl runs
         for n in a.sizes:
             inp = C.dataset("dark-current", n)

@@ -1,13 +1,16 @@
-"""The clip's grouping by voxel: pyopencl's RadixSort on the device (the old chain)
-against numpy's stable 16-bit radix argsort on the host (the chain CPU devices use now).
+"""The clip's chain, old against new: pyopencl's list builder and RadixSort on the device
+(the old chain); the list builder and numpy's stable 16-bit radix argsort on the host;
+one walk into bounded slots (``clip_bound``, ``clip_write_slots``) and the host's
+argsort (the chain CPU devices use now).
 
 On the busiest blocks of the dark-current scene (``--segments``, 256^3 grid, 32^3
 blocks, one line type at a time as the voxelizer clips them) the same block is
-clipped by two clippers, ``Clipper(host_sort=False)`` and ``Clipper(host_sort=True)``,
-alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
+clipped by three clippers, ``Clipper(host_sort=False)``, ``Clipper(single_walk=False)``
+and ``Clipper()`` (on a CPU device), alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
 grouping, gather, heads; the result stays on the device) and each step apart
-(``timings=``, which waits after each step). Every result of both is compared field
-by field, byte for byte. Also the synthetic block of ``bench_clip.py``. Writes
+(``timings=``, which waits after each step). Every result is compared with the old
+chain's field by field, byte for byte; ``speedup_over_old`` is each variant's median
+time against the old chain's in the same run. Also the synthetic block of ``bench_clip.py``. Writes
 ``results/clip_sort.json`` and ``.md``.
 
     python benchmarks/bench_clip_sort.py [--segments 10000000] [--blocks 4] [--repeats 5]
@@ -27,14 +30,15 @@ import _common as C
 import numpy as np
 from bench_clip import make_block
 
-VARIANTS = {"radix_sort_device": False, "argsort_host": True}
+VARIANTS = {"old": {"host_sort": False}, "builder_argsort_host": {"host_sort": True, "single_walk": False},
+            "single_walk_argsort_host": {"host_sort": True, "single_walk": True}}
 
 
-def same(a, b) -> bool:
+def same(a, *others) -> bool:
     from avrcl.voxelize.clip import Subsegments
 
     return all(getattr(a, f).dtype == getattr(b, f).dtype and getattr(a, f).tobytes() == getattr(b, f).tobytes()
-               for f in Subsegments.__dataclass_fields__)
+               for b in others for f in Subsegments.__dataclass_fields__)
 
 
 def measure(clippers, q, segs, key, repeats: int) -> dict:
@@ -55,13 +59,13 @@ def measure(clippers, q, segs, key, repeats: int) -> dict:
             c.clip_device(segs, key, timings=timings)
             for k, x in timings.items():
                 steps[v].setdefault(k, []).append(x)
-    old, new = (C.stats(secs[v])["median"] for v in VARIANTS)
+    old = C.stats(secs["old"])["median"]
     return {
         "block": list(key), "segments": len(segs), "subsegments": pieces, "identical": identical,
         "variants": {v: {"seconds": C.stats(secs[v]), "subsegments_per_s": C.rate_stats(secs[v], pieces),
                          "segments_per_s": C.rate_stats(secs[v], len(segs)),
-                         "steps_seconds": {k: C.stats(x) for k, x in steps[v].items()}} for v in clippers},
-        "speedup_new_over_old": old / new,
+                         "steps_seconds": {k: C.stats(x) for k, x in steps[v].items()},
+                         "speedup_over_old": old / C.stats(secs[v])["median"]} for v in clippers},
         "loadavg": C.loadavg(),
     }
 
@@ -88,18 +92,19 @@ def main() -> None:
     def record(label: str, entry: dict) -> None:
         rows.append({"input": label, **entry})
         print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-        o, n = (entry["variants"][v] for v in VARIANTS)
-        md.append([label, str(tuple(entry["block"])), entry["segments"], entry["subsegments"],
-                   o["subsegments_per_s"]["median"] / 1e6, n["subsegments_per_s"]["median"] / 1e6,
-                   f"{o['seconds']['median'] * 1e3:.1f} ({o['seconds']['min'] * 1e3:.1f}-{o['seconds']['max'] * 1e3:.1f})",
-                   f"{n['seconds']['median'] * 1e3:.1f} ({n['seconds']['min'] * 1e3:.1f}-{n['seconds']['max'] * 1e3:.1f})",
-                   o["steps_seconds"]["build_lists"]["median"] * 1e3, o["steps_seconds"]["sort"]["median"] * 1e3,
-                   n["steps_seconds"]["sort"]["median"] * 1e3, entry["speedup_new_over_old"],
-                   "yes" if entry["identical"] else "NO"])
+        for v, r in entry["variants"].items():
+            sec, st = r["seconds"], r["steps_seconds"]
+            md.append([label, str(tuple(entry["block"])), entry["segments"], entry["subsegments"], v,
+                       f"{r['subsegments_per_s']['median'] / 1e6:.2f} ({r['subsegments_per_s']['min'] / 1e6:.2f}"
+                       f"-{r['subsegments_per_s']['max'] / 1e6:.2f})", r["segments_per_s"]["median"] / 1e6,
+                       f"{sec['median'] * 1e3:.1f} ({sec['min'] * 1e3:.1f}-{sec['max'] * 1e3:.1f})",
+                       st["build_lists"]["median"] * 1e3, st["sort"]["median"] * 1e3,
+                       st["gather_heads"]["median"] * 1e3, r["speedup_over_old"],
+                       "yes" if entry["identical"] else "NO"])
 
     if a.synthetic:
         grid = {"origin": (10.0, -20.0, 5.0), "voxel_size": 0.1, "dims": (32, 32, 32), "block_size": 32}
-        clippers = {v: Clipper(rt, grid, host_sort=hs) for v, hs in VARIANTS.items()}
+        clippers = {v: Clipper(rt, grid, **kw) for v, kw in VARIANTS.items()}
         record("synthetic", measure(clippers, q, make_block(a.synthetic, grid), (0, 0, 0), a.repeats))
 
     inp = C.dataset("dark-current", a.segments)
@@ -110,7 +115,7 @@ def main() -> None:
                              "scene": {"preset": "dark-current"}, "grid": {"resolution": 256}})
         partition_job(job)
         man = open_partition(job.workdir)
-        clippers = {v: Clipper(rt, man.grid, man.grid.block_size, host_sort=hs) for v, hs in VARIANTS.items()}
+        clippers = {v: Clipper(rt, man.grid, man.grid.block_size, **kw) for v, kw in VARIANTS.items()}
         sizes = {b.key: len(man.read_block(b.key)) for b in man.blocks}
         for key in sorted(sizes, key=lambda k: -sizes[k])[: a.blocks]:
             segs = man.read_block(key)
@@ -118,12 +123,11 @@ def main() -> None:
             record(f"dark-current {C.n_label(a.segments)}", measure(clippers, q, segs[segs["type"] == t0], key, a.repeats))
     finally:
         shutil.rmtree(work, ignore_errors=True)
-    text = C.md_table(["input", "block", "segments", "subsegments", "old M subseg/s", "new M subseg/s",
-                       "old ms median (min-max)", "new ms median (min-max)", "build lists ms", "radix sort ms",
-                       "host argsort ms", "old/new", "byte-identical"], md)
+    text = C.md_table(["input", "block", "segments", "subsegments", "chain", "M subseg/s median (min-max)",
+                       "M seg/s", "ms median (min-max)", "lists/walk ms", "grouping ms", "gather+heads ms",
+                       "old/this", "byte-identical"], md)
     C.write_results("clip_sort", {"machine": mach, "segments": a.segments, "resolution": 256,
-                                  "variants": {"radix_sort_device": "Clipper(host_sort=False): pyopencl RadixSort",
-                                               "argsort_host": "Clipper(host_sort=True): numpy stable argsort"},
+                                  "variants": {v: f"Clipper(**{kw})" for v, kw in VARIANTS.items()},
                                   "results": rows}, text)
     print(text)
 

@@ -22,7 +22,8 @@
  * Defines: AVR_FP64 (0|1, unused: float32 throughout). Joined with: pyopencl's
  * ListOfListsBuilder template, which defines PLB_COUNT_STAGE or PLB_WRITE_STAGE and
  * the APPEND_* macros; this file is passed as its generate template. Without those
- * macros (the host's own program) it defines the gather kernel instead.
+ * macros (the host's own program) it defines clip_bound and clip_write_slots (one walk
+ * into bounded slots, for the host's grouping on CPU devices) and the gather kernel.
  */
 
 #ifndef AVR_CLIP_CL
@@ -194,6 +195,83 @@ void generate(LIST_ARG_DECL USER_ARG_DECL index_type i)
 }
 
 #else
+
+/* One walk instead of the list builder's two (count, then write), for the host's
+ * grouping: segment i writes its pieces into slots start[i] .. start[i + 1] - 1, whose
+ * number clip_bound gave, and fills the rest with the voxel id CLIP_SLOT_EMPTY, which
+ * the host's sort puts last. More pieces than slots (a bound broken by rounding) sets
+ * *overflow and the host builds the lists instead. */
+#define CLIP_SLOT_EMPTY 0xffffu
+
+/* Slots for segment i: an upper bound of its pieces, 1 + the integer planes between
+ * its clamped ends along each axis, plus one where an end lies within 1e-3 voxel of a
+ * plane (the walk's crossings, computed from t, could fall on either side of it). */
+__kernel void clip_bound(
+    __global const float *seg, float ohx, float ohy, float ohz, float olx, float oly, float olz,
+    float h, int nx, int ny, int nz,
+    __global uint *bound,             // out: slots per segment, nseg
+    const uint nseg)
+{
+    const size_t i = get_global_id(0);
+    if (i >= nseg)
+        return;
+    __global const float *s = seg + 8 * i;
+    const float3 p0 = (float3)(s[0], s[1], s[2]);
+    const float3 p1 = (float3)(s[3], s[4], s[5]);
+    const float3 oh = (float3)(ohx, ohy, ohz), ol = (float3)(olx, oly, olz);
+    const float3 u0 = ((p0 - oh) - ol) / h;
+    const float3 u1 = ((p1 - oh) - ol) / h;
+    const float3 n = convert_float3((int3)(nx, ny, nz));
+    const float3 lo_raw = fmin(u0, u1), hi_raw = fmax(u0, u1);
+    const float d = 1e-3f;
+    if (!(length(p1 - p0) > 0.0f) || any(hi_raw < -d) || any(lo_raw > n + d)) {
+        bound[i] = 0;
+        return;
+    }
+    const float3 lo = clamp(lo_raw, (float3)(0.0f), n), hi = clamp(hi_raw, (float3)(0.0f), n);
+    const float3 flo = floor(lo), fhi = floor(hi);
+    const int3 planes = convert_int3(fhi - flo);
+    const int3 near = -((lo - flo) < d) - ((hi - fhi) > 1.0f - d);  // -(true) == 1 for vectors
+    const int3 c = planes + near;
+    bound[i] = (uint)(1 + c.x + c.y + c.z);
+}
+
+__kernel void clip_write_slots(
+    __global const float *seg, float ohx, float ohy, float ohz, float olx, float oly, float olz,
+    float thx, float thy, float thz, float tlx, float tly, float tlz, float h,
+    int nx, int ny, int nz, int bsize,
+    __global const uint *start,       // first slot of each segment, nseg + 1
+    __global uint *voxel_out,         // out: voxel id per slot (CLIP_SLOT_EMPTY: none)
+    __global uint *seg_out,           // out: segment per filled slot
+    __global float *length_out,       // out: piece length per filled slot
+    __global uint *overflow,          // out: set to 1 when a segment has more pieces than slots
+    const uint nseg)
+{
+    const size_t i = get_global_id(0);
+    if (i >= nseg)
+        return;
+    uint at = start[i];
+    const uint end = start[i + 1];
+    clip_walk w;
+    const int3 n = (int3)(nx, ny, nz);
+    if (clip_begin(&w, seg + 8 * i, (float3)(ohx, ohy, ohz), (float3)(olx, oly, olz),
+                   (float3)(thx, thy, thz), (float3)(tlx, tly, tlz), h, n)) {
+        uint voxel;
+        float piece;
+        while (clip_next(&w, bsize, &voxel, &piece)) {
+            if (at == end) {
+                overflow[0] = 1u;
+                break;
+            }
+            voxel_out[at] = voxel;
+            seg_out[at] = (uint)i;
+            length_out[at] = piece;
+            ++at;
+        }
+    }
+    for (; at < end; ++at)
+        voxel_out[at] = CLIP_SLOT_EMPTY;
+}
 
 /* Per-piece attributes from its segment, for pieces already sorted by voxel. */
 __kernel void clip_gather(

@@ -413,20 +413,49 @@ def test_pool_memory_held_for_reuse_is_bounded(rt, rng, monkeypatch):
 
 @pytest.mark.parametrize("grid", [GRID_A, GRID_B, LATTICE], ids=["A", "B", "lattice"])
 def test_host_and_device_grouping_agree_byte_for_byte(rt, rng, grid):
-    """The host's stable argsort (CPU devices' default) and the device's radix sort give
-    the same pieces in the same order, byte for byte: grouped by voxel ascending, within
-    a voxel in input segment order (many segments share voxels here: stability counts)."""
-    host, device = Clipper(rt, grid, host_sort=True), Clipper(rt, grid, host_sort=False)
-    assert host.host_sort and not device.host_sort
+    """The chains give the same pieces in the same order, byte for byte: grouped by voxel
+    ascending, within a voxel in input segment order (many segments share voxels here:
+    stability counts). The device's list builder and radix sort (GPUs' chain); the list
+    builder and the host's stable argsort; one walk into bounded slots and the host's
+    argsort (CPU devices' default)."""
+    device = Clipper(rt, grid, host_sort=False)
+    others = [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True)]
+    assert not device.host_sort and all(c.host_sort for c in others)
     for block in [(0, 0, 0), (1, 1, 1), (2, 2, 2)]:
         seg = random_segments(rng, grid, block, 3000)
         if block == (1, 1, 1):  # crowd a few voxels: long runs of equal voxel ids
             seg = np.concatenate([seg, seg[::-1], seg[:50]])
-        got, want = host.clip(seg, block), device.clip(seg, block)
-        check_grouping(got)
-        for f in Subsegments.__dataclass_fields__:
-            a, b = getattr(got, f), getattr(want, f)
-            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
+        want = device.clip(seg, block)
+        for c in others:
+            got = c.clip(seg, block)
+            check_grouping(got)
+            for f in Subsegments.__dataclass_fields__:
+                a, b = getattr(got, f), getattr(want, f)
+                assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
+
+
+def test_single_walk_falls_back_when_slots_run_out(rt, rng):
+    """A segment with more pieces than its slots sets the overflow flag; the clipper then
+    builds the lists instead, and the result does not change."""
+    import dataclasses
+
+    import pyopencl as cl
+
+    grid = GRID_A
+    seg = random_segments(rng, grid, (1, 1, 1), 2000)
+    want = Clipper(rt, grid, host_sort=False).clip(seg, (1, 1, 1))
+    c = Clipper(rt, grid, host_sort=True)
+    real = c._k.bound
+
+    def one_slot_each(queue, gsize, lsize, *args, **kw):  # the bound kernel, then 1 slot a segment
+        real(queue, gsize, lsize, *args, **kw)
+        return cl.enqueue_fill_buffer(queue, args[-2], np.uint32(1), 0, 4 * int(args[-1]))
+
+    c._k = dataclasses.replace(c._k, bound=one_slot_each)  # this clipper's copy only
+    got = c.clip(seg, (1, 1, 1))
+    assert int(c._overflow.get()[0]) == 1 and len(got) > len(seg)  # slots did run out
+    for f in Subsegments.__dataclass_fields__:
+        assert getattr(got, f).tobytes() == getattr(want, f).tobytes(), f
 
 
 def test_host_grouping_needs_16_bit_voxel_ids(rt):

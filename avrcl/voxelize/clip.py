@@ -19,22 +19,28 @@ Frames and rules (see also :mod:`avrcl.core.grid`):
 :class:`Clipper` runs on OpenCL in float32 with block-relative coordinates;
 :func:`clip_reference` is the float64 numpy reference that the tests compare with.
 
-The chain of :meth:`Clipper.clip_device`: a list builder (pyopencl's
-``ListOfListsBuilder``: count pieces per segment, scan, write ``(voxel, seg, length)``)
-gives the pieces in input segment order; they are then grouped by voxel with a
-*stable* sort, so that within a voxel they keep that order, and the CSR heads and
-the per-piece gather (tangent, radius, type, material) follow. The grouping runs
+The chain of :meth:`Clipper.clip_device`: the pieces ``(voxel, seg, length)`` are
+made in input segment order, grouped by voxel with a *stable* sort (so that within a
+voxel they keep that order), and the CSR heads and the per-piece gather (tangent,
+radius, type, material) follow. Two chains, chosen per device:
 
-* on CPU devices (whose buffers are host memory) with 16-bit voxel ids (``B <= 40``),
-  on the host: numpy's stable argsort of the ids as ``uint16`` (an O(n) LSD radix
-  sort), the heads from the per-voxel counts (``np.bincount``), and the sorted
-  columns uploaded back; about 10x cheaper than the device sort on PoCL
-  (``benchmarks/bench_clip_sort.py``, docs/performance.md);
+* CPU devices (whose buffers are host memory) with 16-bit voxel ids (``B <= 40``):
+  each segment is walked once, into slots whose number per segment ``clip_bound``
+  gives (an upper bound of its pieces; a host cumsum gives the starts), by
+  ``clip_write_slots``, which marks empty slots with :data:`SLOT_EMPTY`; then the host
+  groups: numpy's stable argsort of the ids as ``uint16`` (an O(n) LSD radix sort;
+  the empty slots sort last and are dropped), the heads from the per-voxel counts
+  (``np.bincount``), the sorted columns uploaded back. Should a segment have more
+  pieces than slots (the kernel flags it), the list builder below makes the pieces
+  instead, and the host still groups them (``single_walk=False`` always does so);
 * elsewhere (GPUs, larger blocks, or ``Clipper(host_sort=False)``), on the device:
-  pyopencl's ``RadixSort`` by voxel id (LSD, hence stable) carrying seg and length,
-  and a scan for the heads.
+  pyopencl's ``ListOfListsBuilder`` (walk to count pieces per segment, scan, walk to
+  write them), pyopencl's ``RadixSort`` by voxel id (LSD, hence stable) carrying seg
+  and length, and a scan for the heads.
 
-Both give the same arrays byte for byte (tests/test_clip.py holds them to it).
+All give the same arrays byte for byte (tests/test_clip.py holds them to it). On PoCL
+the CPU chain clips 1.6-3.1x faster (``benchmarks/bench_clip_sort.py``,
+docs/performance.md).
 """
 
 from __future__ import annotations
@@ -305,6 +311,8 @@ class _Compiled:
     sort: Any      # RadixSort by voxel id, stable, carrying seg and length
     heads: Any     # GenericScanKernel: unique voxel ids and CSR offsets
     gather: Any    # clip_gather: per-piece tangent, radius, type, material
+    bound: Any     # clip_bound: slots per segment (the host's grouping)
+    write: Any     # clip_write_slots: one walk into those slots
 
 
 _compiled: dict[tuple[int, int], _Compiled] = {}
@@ -357,10 +365,15 @@ def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
             if (i + 1 == N) { offsets[item] = N; count[0] = item; }
             """,
         options=options)
-    gather = cl.Kernel(build(rt, source, options).program, "clip_gather")
-    _compiled[key] = _Compiled(builder, sort, heads, gather)
+    program = build(rt, source, options).program
+    _compiled[key] = _Compiled(builder, sort, heads, cl.Kernel(program, "clip_gather"),
+                               cl.Kernel(program, "clip_bound"), cl.Kernel(program, "clip_write_slots"))
     return _compiled[key]
 
+
+#: The voxel id of an empty slot of ``clip_write_slots`` (``CLIP_SLOT_EMPTY`` in
+#: kernels/clip.cl): above every id of a block the host groups (``B^3 <= 64000``).
+SLOT_EMPTY = 0xFFFF
 
 #: Unused pool memory a clipper keeps for reuse at most (bytes; see :meth:`Clipper.trim`).
 POOL_HELD_BYTES = 192 << 20
@@ -375,12 +388,14 @@ class Clipper(OpenclProcessing):
     across blocks. :meth:`clip` returns host arrays, :meth:`clip_device` pyopencl
     arrays that stay on the device. Not thread-safe (kernel arguments are shared).
     ``host_sort``: group the pieces by voxel on the host (default: on CPU devices when
-    voxel ids fit 16 bits) or on the device (``False``); the results are the same.
+    voxel ids fit 16 bits) or on the device (``False``); ``single_walk`` (with
+    ``host_sort``): make the pieces in one walk into bounded slots, not with the list
+    builder. The results are the same.
     """
 
     def __init__(self, rt: Runtime, grid: Any, block_size: int | None = None,
                  radix_bits: int = 3, work_group: int | None = None,
-                 host_sort: bool | None = None) -> None:
+                 host_sort: bool | None = None, single_walk: bool = True) -> None:
         import pyopencl.array as cla
         import pyopencl.tools as cl_tools
 
@@ -399,6 +414,9 @@ class Clipper(OpenclProcessing):
         elif host_sort and not fits:
             raise ValueError(f"host_sort needs voxel ids of at most 16 bits (block size {self.block_size})")
         self.host_sort = bool(host_sort)
+        #: With :attr:`host_sort`: walk each segment once into bounded slots
+        #: (``clip_bound``, ``clip_write_slots``) instead of the list builder's two walks.
+        self.single_walk = bool(single_walk)
         #: The pyopencl memory pool its device arrays come from (see :meth:`trim`).
         self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
@@ -409,6 +427,9 @@ class Clipper(OpenclProcessing):
         with parsing():
             self._k = _compile(rt, radix_bits)
             self._gather_wg = self.work_group_size(self._k.gather, work_group)
+            self._bound_wg = self.work_group_size(self._k.bound, work_group)
+            self._write_wg = self.work_group_size(self._k.write, work_group)
+            self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
             origin, h, _, _ = grid_params(grid)
             self.clip(make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h), (0, 0, 0))
 
@@ -455,9 +476,10 @@ class Clipper(OpenclProcessing):
         the steps then no longer overlap). With :attr:`host_sort`, ``sort`` is the
         host's grouping with its heads and uploads, ``gather_heads`` the gather alone.
 
-        The chain: list builder (pieces in segment order) -> stable grouping by voxel
-        (host argsort on CPU devices, device radix sort elsewhere: see the module
-        docstring) -> gather and CSR heads.
+        The chain (see the module docstring): pieces in segment order (one walk into
+        bounded slots on CPU devices, else the list builder) -> stable grouping by
+        voxel (the host's argsort on CPU devices, else the device's radix sort) ->
+        gather and CSR heads. With :attr:`host_sort`, ``build_lists`` times the walk.
         """
         import pyopencl.array as cla
 
@@ -475,6 +497,26 @@ class Clipper(OpenclProcessing):
         if n_seg == 0 or min(fr.n) <= 0:
             return self._empty_device()
         corners = [np.float32(x) for c in (*_split(fr.origin), *_split(fr.top)) for x in c]
+        if self.host_sort:
+            pieces = self._walk_into_slots(seg_dev, n_seg, fr, corners, wait_for) if self.single_walk else None
+            if pieces is None:  # the list builder (or a bound broken by rounding)
+                lists, _ = self._k.builder(
+                    q, n_seg, seg_dev, *corners, np.float32(fr.h),
+                    *(np.int32(x) for x in fr.n), np.int32(self.block_size),
+                    allocator=self.pool, wait_for=wait_for)
+                pieces = (lists["voxel"].lists, lists["seg"].lists, lists["length"].lists)
+            t = self._step(timings, "build_lists", t)
+            grouped = self._group_on_host(*pieces)
+            if grouped is None:
+                return self._empty_device()
+            voxel, segi, length, voxels, offsets = grouped
+            n = int(voxel.shape[0])
+            t = self._step(timings, "sort", t)
+            g = self._gather(seg_dev, segi, n, [])
+            if timings is not None:
+                g.event.wait()
+                self._step(timings, "gather_heads", t)
+            return DeviceSubsegments(voxel, length, *g.outputs, segi, voxels, offsets, event=[g.event])
         lists, evt = self._k.builder(
             q, n_seg, seg_dev, *corners, np.float32(fr.h),
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
@@ -483,14 +525,6 @@ class Clipper(OpenclProcessing):
         t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
-        if self.host_sort:
-            voxel, segi, length, voxels, offsets = self._group_on_host(lists)
-            t = self._step(timings, "sort", t)
-            g = self._gather(seg_dev, segi, n, [])
-            if timings is not None:
-                g.event.wait()
-                self._step(timings, "gather_heads", t)
-            return DeviceSubsegments(voxel, length, *g.outputs, segi, voxels, offsets, event=[g.event])
         (voxel, segi, length), evt = self._k.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
             queue=q, allocator=self.pool, key_bits=self.key_bits, wait_for=[evt])
@@ -524,27 +558,64 @@ class Clipper(OpenclProcessing):
                              type_.data, material.data, np.uint32(n), wait_for=wait_for)
         return _Gathered((tangent, radius, material, type_), evt)
 
-    def _group_on_host(self, lists: dict) -> tuple[Any, Any, Any, Any, Any]:
-        """Group the builder's pieces by voxel on the host (CPU devices): the same
-        order as the device's stable radix sort, whose input is in segment order.
+    def _walk_into_slots(self, seg_dev: Any, n_seg: int, fr: BlockFrame, corners: list,
+                         wait_for: list | None) -> tuple[Any, Any, Any] | None:
+        """One walk of every segment into bounded slots (``clip_bound``, a host cumsum,
+        ``clip_write_slots``): (voxel, seg, length) per slot in segment order, the
+        empty slots' voxel :data:`SLOT_EMPTY`; None when a segment had more pieces
+        than its slots (then the caller builds the lists)."""
+        import pyopencl.array as cla
+
+        q = self.rt.queue
+        frame = (*corners[:6], np.float32(fr.h), *(np.int32(x) for x in fr.n))
+        bound = cla.empty(q, n_seg, np.uint32, allocator=self.pool)
+        wg = self._bound_wg
+        self._k.bound(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.base_data, *frame, bound.data,
+                      np.uint32(n_seg), wait_for=wait_for)
+        total = np.zeros(n_seg + 1, np.int64)
+        np.cumsum(bound.get(queue=q), out=total[1:])
+        n_slots = int(total[-1])
+        if n_slots >= 1 << 32:
+            return None
+        start = cla.to_device(q, total.astype(np.uint32), allocator=self.pool)
+        voxel = cla.empty(q, max(n_slots, 1), np.uint32, allocator=self.pool)
+        segi = cla.empty(q, max(n_slots, 1), np.uint32, allocator=self.pool)
+        length = cla.empty(q, max(n_slots, 1), np.float32, allocator=self.pool)
+        self._overflow.fill(0, queue=q)
+        wg = self._write_wg
+        self._k.write(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.base_data, *corners, np.float32(fr.h),
+                      *(np.int32(x) for x in fr.n), np.int32(self.block_size), start.data, voxel.data,
+                      segi.data, length.data, self._overflow.data, np.uint32(n_seg))
+        if int(self._overflow.get(queue=q)[0]):
+            return None
+        return voxel[:n_slots], segi[:n_slots], length[:n_slots]
+
+    def _group_on_host(self, voxel_d: Any, seg_d: Any, length_d: Any) -> tuple[Any, Any, Any, Any, Any] | None:
+        """Group pieces by voxel on the host (CPU devices): the same order as the
+        device's stable radix sort, the pieces given in segment order (slots with the
+        voxel id :data:`SLOT_EMPTY` are dropped: the sort puts them last).
 
         numpy's stable argsort of 16-bit keys is an LSD radix sort (O(n)); the voxel
         column and the CSR heads follow from the per-voxel counts alone. Returns the
-        sorted (voxel, seg, length) and (voxel_ids, voxel_offsets) as device arrays.
+        sorted (voxel, seg, length) and (voxel_ids, voxel_offsets) as device arrays,
+        or None when there are no pieces.
         """
         import pyopencl.array as cla
 
         q = self.rt.queue
-        voxel = lists["voxel"].lists.get(queue=q)
-        key = voxel.astype(np.uint16)
+        key = voxel_d.get(queue=q).astype(np.uint16)
         order = np.argsort(key, kind="stable")
-        counts = np.bincount(key, minlength=1)
+        counts = np.bincount(key, minlength=1)[:SLOT_EMPTY]
         ids = np.flatnonzero(counts).astype(np.uint32)
         rows = counts[ids]
         offsets = np.zeros(len(ids) + 1, np.uint32)
         np.cumsum(rows, out=offsets[1:])
-        seg = lists["seg"].lists.get(queue=q)[order]
-        length = lists["length"].lists.get(queue=q)[order]
+        n = int(offsets[-1])
+        if n == 0:
+            return None
+        order = order[:n]
+        seg = seg_d.get(queue=q)[order]
+        length = length_d.get(queue=q)[order]
 
         def dev(a: np.ndarray) -> Any:
             return cla.to_device(q, a, allocator=self.pool)
