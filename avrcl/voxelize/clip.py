@@ -318,14 +318,6 @@ class _Compiled:
 _compiled: dict[tuple[int, int], _Compiled] = {}
 
 
-@dataclass
-class _Gathered:
-    """clip_gather's outputs (tangent, radius, material, type) and its event."""
-
-    outputs: tuple[Any, Any, Any, Any]
-    event: Any
-
-
 def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
     """Build (once per process, context and radix width) everything the clipper runs."""
     import pyopencl as cl
@@ -431,7 +423,12 @@ class Clipper(OpenclProcessing):
             self._write_wg = self.work_group_size(self._k.write, work_group)
             self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
             origin, h, _, _ = grid_params(grid)
-            self.clip(make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h), (0, 0, 0))
+            warm = make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h)
+            self.clip(warm, (0, 0, 0))
+            if self.host_sort and self.single_walk:  # the list builder too: the fallback
+                self.single_walk = False
+                self.clip(warm, (0, 0, 0))
+                self.single_walk = True
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -512,11 +509,11 @@ class Clipper(OpenclProcessing):
             voxel, segi, length, voxels, offsets = grouped
             n = int(voxel.shape[0])
             t = self._step(timings, "sort", t)
-            g = self._gather(seg_dev, segi, n, [])
+            gathered, gevt = self._gather(seg_dev, segi, n, [])
             if timings is not None:
-                g.event.wait()
+                gevt.wait()
                 self._step(timings, "gather_heads", t)
-            return DeviceSubsegments(voxel, length, *g.outputs, segi, voxels, offsets, event=[g.event])
+            return DeviceSubsegments(voxel, length, *gathered, segi, voxels, offsets, event=[gevt])
         lists, evt = self._k.builder(
             q, n_seg, seg_dev, *corners, np.float32(fr.h),
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
@@ -531,8 +528,7 @@ class Clipper(OpenclProcessing):
         if timings is not None:
             evt.wait()
             t = self._step(timings, "sort", t)
-        g = self._gather(seg_dev, segi, n, [evt])
-        gevt = g.event
+        gathered, gevt = self._gather(seg_dev, segi, n, [evt])
         cap = min(n, self.block_size**3)
         voxels = cla.empty(q, cap, np.uint32, allocator=self.pool)
         offsets = cla.empty(q, cap + 1, np.uint32, allocator=self.pool)
@@ -541,11 +537,11 @@ class Clipper(OpenclProcessing):
         if timings is not None:
             gevt.wait()
             self._step(timings, "gather_heads", t)
-        return DeviceSubsegments(voxel, length, *g.outputs, segi,
+        return DeviceSubsegments(voxel, length, *gathered, segi,
                                  voxels[:m], offsets[: m + 1], event=[gevt, hevt])
 
-    def _gather(self, seg_dev: Any, segi: Any, n: int, wait_for: list) -> _Gathered:
-        """Enqueue clip_gather: each piece's tangent, radius, type and material."""
+    def _gather(self, seg_dev: Any, segi: Any, n: int, wait_for: list) -> tuple[tuple, Any]:
+        """Enqueue clip_gather: ((tangent, radius, material, type), its event)."""
         import pyopencl.array as cla
 
         q = self.rt.queue
@@ -556,7 +552,7 @@ class Clipper(OpenclProcessing):
         wg = self._gather_wg
         evt = self._k.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
                              type_.data, material.data, np.uint32(n), wait_for=wait_for)
-        return _Gathered((tangent, radius, material, type_), evt)
+        return (tangent, radius, material, type_), evt
 
     def _walk_into_slots(self, seg_dev: Any, n_seg: int, fr: BlockFrame, corners: list,
                          wait_for: list | None) -> tuple[Any, Any, Any] | None:
