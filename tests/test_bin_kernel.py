@@ -35,8 +35,9 @@ from avrcl.partition.bin_kernel import BinKernel, block_thresholds
 
 
 def partition(*args, **kw):  # type: ignore[no-untyped-def]
-    """``avrcl.partition.partition`` with the runtime an entry point would hand it."""
-    return _partition(*args, rt=get_runtime(), **kw)
+    """``avrcl.partition.partition`` with the runtime an entry point would hand it (none
+    for host binning, which needs no device: a coordinator without one bins so)."""
+    return _partition(*args, rt=None if kw.get("binning") == "host" else get_runtime(), **kw)
 
 
 def _host_index(x: np.ndarray, grid: Grid, axis: int) -> np.ndarray:
