@@ -19,9 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from .render.keywords import render
-
 if TYPE_CHECKING:
+    from .render.keywords import render
     from .store import Store
 
 __all__ = ["PreprocessReport", "open_store", "preprocess", "render"]
@@ -389,3 +388,13 @@ def open_store(path: str | os.PathLike[str]) -> Store:
     from .store import open_store as _open
 
     return _open(path)
+
+
+def __getattr__(name: str) -> Any:
+    # render (avrcl/render/keywords.py) on first use: importing this module stays free
+    # of numpy and the render stack, as `import avrcl` is.
+    if name == "render":
+        from .render.keywords import render
+
+        return render
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -160,11 +160,12 @@ def test_build_notice_says_compiling_then_how_long(monkeypatch):
 @pytest.mark.opencl
 def test_first_build_from_source_is_heard(monkeypatch):
     """A build the binary cache does not serve tells the listeners; a cached one does not."""
+    from avrcl.core import progress
     from avrcl.ocl import get_runtime
     from avrcl.ocl import program as pg
 
     heard: list[tuple[str, object]] = []
-    monkeypatch.setattr(pg, "BUILD_LISTENERS", [lambda ev, d: heard.append((ev, d.get("how")))])
+    monkeypatch.setattr(progress, "BUILD_LISTENERS", [lambda ev, d: heard.append((ev, d.get("how")))])
     rt = get_runtime(None)
     import uuid
 
@@ -335,17 +336,17 @@ def test_kernels_are_warmed_before_the_blocks_and_a_slow_warm_up_is_announced(tm
     """run_job builds the voxelizer (and launches it once) before the first block, in
     this process, where the CLI hears it; a warm-up slower than WARM_NOTICE_S (here 0)
     is announced as compiling, with its start time."""
+    from avrcl.core import progress
     from avrcl.io.generate import generate
     from avrcl.jobs import pipeline
     from avrcl.jobs.jobfile import job_from_dict
-    from avrcl.ocl import program
 
     generate("spirals", 500, 1, tmp_path / "s.npy")
     job = job_from_dict({"job": {"output": str(tmp_path / "s.avr")}, "inputs": [{"path": str(tmp_path / "s.npy")}],
                          "grid": {"resolution": 16}, "scene": {"preset": "spirals"}}, tmp_path)
     log: list[tuple[str, object]] = []
     monkeypatch.setattr(pipeline, "WARM_NOTICE_S", 0.0)
-    monkeypatch.setattr(program, "BUILD_LISTENERS", [lambda ev, d: log.append((ev, d))])
+    monkeypatch.setattr(progress, "BUILD_LISTENERS", [lambda ev, d: log.append((ev, d))])
     pipeline.run_job(job, progress=lambda e: log.append(("progress", dict(e))))
     vox = [i for i, (ev, _) in enumerate(log) if ev == "progress" and log[i][1]["stage"] == "voxelizing"]
     warm = [i for i, (ev, d) in enumerate(log) if ev in ("start", "done") and "since" in d]

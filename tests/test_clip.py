@@ -434,6 +434,70 @@ def test_host_and_device_grouping_agree_byte_for_byte(rt, rng, grid):
                 assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
 
 
+#: B = 40: the largest block whose voxel ids fit 16 bits (40^3 - 1 = 63999), the ids
+#: nearest the empty-slot marker 0xFFFF.
+GRID_40 = {"origin": (0.5, -0.25, 3.0), "voxel_size": 0.125, "dims": (80, 40, 44), "block_size": 40}
+
+
+def _chains(rt, grid):
+    device = Clipper(rt, grid, host_sort=False)
+    return device, [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True)]
+
+
+def _same(got, want):
+    for f in Subsegments.__dataclass_fields__:
+        a, b = getattr(got, f), getattr(want, f)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
+
+
+def test_chains_agree_at_the_largest_host_block(rt, rng):
+    """B = 40 (voxel ids up to 63999 beside the empty-slot id), a whole and a partial
+    block (the grid's last along z is 4 voxels deep)."""
+    device, others = _chains(rt, GRID_40)
+    assert all(c.host_sort for c in others) and not device.host_sort
+    for block in [(0, 0, 0), (1, 0, 1)]:
+        seg = random_segments(rng, GRID_40, block, 4000, max_len_vox=12.0)
+        want = device.clip(seg, block)
+        assert len(want) > 0
+        if block == (0, 0, 0):
+            assert int(want.piece_voxel.max()) > 60000  # the top ids are exercised
+        for c in others:
+            got = c.clip(seg, block)
+            check_grouping(got)
+            _same(got, want)
+
+
+def test_chains_agree_on_a_block_with_segments_but_no_pieces(rt, rng):
+    """Segments that all miss the block, or have zero length: every chain gives nothing."""
+    device, others = _chains(rt, GRID_A)
+    fr = block_frame(GRID_A, (1, 1, 1))
+    far = fr.top + 5 * (fr.top - fr.origin)
+    seg = np.concatenate([
+        make_segments(np.repeat([far], 50, 0), np.repeat([far + 0.3], 50, 0), 0.01),
+        make_segments(np.repeat([fr.origin + 0.3 * (fr.top - fr.origin)], 20, 0),
+                      np.repeat([fr.origin + 0.3 * (fr.top - fr.origin)], 20, 0), 0.01),
+    ])
+    for c in [device, *others]:
+        got = c.clip(seg, (1, 1, 1))
+        assert len(got) == 0 and len(got.voxel_ids) == 0 and list(got.voxel_offsets) == [0]
+
+
+def test_chains_agree_on_device_input_after_an_event(rt, rng):
+    """Segments already on the device (clip_device with n_segments and wait_for, as the
+    voxelizer hands them): the same pieces as from host arrays."""
+    import pyopencl.array as cla
+
+    device, others = _chains(rt, GRID_B)
+    seg = random_segments(rng, GRID_B, (1, 0, 1), 2500)
+    want = device.clip(seg, (1, 0, 1))
+    for c in others:
+        words = cla.empty(rt.queue, len(seg) * 8, np.float32)
+        words.set(seg.view(np.float32).reshape(-1), async_=True)
+        evt = words.events[-1]  # the upload's event: the clip must wait for it
+        got = c.clip_device(words, (1, 0, 1), n_segments=len(seg), wait_for=[evt]).get()
+        _same(got, want)
+
+
 def test_single_walk_falls_back_when_slots_run_out(rt, rng):
     """A segment with more pieces than its slots sets the overflow flag; the clipper then
     builds the lists instead, and the result does not change."""
@@ -445,15 +509,15 @@ def test_single_walk_falls_back_when_slots_run_out(rt, rng):
     seg = random_segments(rng, grid, (1, 1, 1), 2000)
     want = Clipper(rt, grid, host_sort=False).clip(seg, (1, 1, 1))
     c = Clipper(rt, grid, host_sort=True)
-    real = c._k.bound
+    real = c.kernels.bound
 
     def one_slot_each(queue, gsize, lsize, *args, **kw):  # the bound kernel, then 1 slot a segment
         real(queue, gsize, lsize, *args, **kw)
         return cl.enqueue_fill_buffer(queue, args[-2], np.uint32(1), 0, 4 * int(args[-1]))
 
-    c._k = dataclasses.replace(c._k, bound=one_slot_each)  # this clipper's copy only
+    c.kernels = dataclasses.replace(c.kernels, bound=one_slot_each)  # this clipper's copy only
     got = c.clip(seg, (1, 1, 1))
-    assert int(c._overflow.get()[0]) == 1 and len(got) > len(seg)  # slots did run out
+    assert c.last_walk_overflowed and len(got) > len(seg)  # slots did run out
     for f in Subsegments.__dataclass_fields__:
         assert getattr(got, f).tobytes() == getattr(want, f).tobytes(), f
 

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import xxhash
 
+from ..core import progress  # progress.BUILD_LISTENERS: who hears builds (the front ends' notices)
 from ..core.astlock import parsing
 from ..core.errors import KernelBuildError
-from ..core.progress import BUILD_LISTENERS  # who hears builds (the front ends' notices)
 from ..io.durable import write_atomic
 from .device import Runtime
 
@@ -97,7 +97,7 @@ _memo: dict[tuple[str, tuple[str, ...], int], object] = {}
 def notify_build(event: str, detail: dict[str, object]) -> None:
     """Tell :data:`avrcl.core.progress.BUILD_LISTENERS` about a build from source (one
     that neither this process's memo nor the binary cache served); also for builds made elsewhere (pyopencl's templates)."""
-    for fn in list(BUILD_LISTENERS):
+    for fn in list(progress.BUILD_LISTENERS):
         fn(event, detail)
 
 

@@ -89,7 +89,7 @@ class _CallableModule(types.ModuleType):
     """
 
     def __call__(self, *args: Any, **kwargs: Any) -> Any:
-        from .keywords import render as api_render  # imported when called: numpy-free import
+        from .keywords import render as api_render
 
         return api_render(*args, **kwargs)
 

@@ -409,6 +409,9 @@ class Clipper(OpenclProcessing):
         #: With :attr:`host_sort`: walk each segment once into bounded slots
         #: (``clip_bound``, ``clip_write_slots``) instead of the list builder's two walks.
         self.single_walk = bool(single_walk)
+        #: Whether the last single walk found a segment with more pieces than its slots
+        #: (and the lists were built instead).
+        self.last_walk_overflowed = False
         #: The pyopencl memory pool its device arrays come from (see :meth:`trim`).
         self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
@@ -417,10 +420,13 @@ class Clipper(OpenclProcessing):
         # some at their first call: build and run them once now, under the AST lock
         # (avrcl.core.astlock), so that no later block parses beside another thread.
         with parsing():
-            self._k = _compile(rt, radix_bits)
-            self._gather_wg = self.work_group_size(self._k.gather, work_group)
-            self._bound_wg = self.work_group_size(self._k.bound, work_group)
-            self._write_wg = self.work_group_size(self._k.write, work_group)
+            #: The compiled kernels (the list builder, radix sort, heads scan, gather,
+            #: bound and slot walk), shared per context; a test or benchmark may hand
+            #: one clipper a copy with a kernel wrapped (``dataclasses.replace``).
+            self.kernels = _compile(rt, radix_bits)
+            self._gather_wg = self.work_group_size(self.kernels.gather, work_group)
+            self._bound_wg = self.work_group_size(self.kernels.bound, work_group)
+            self._write_wg = self.work_group_size(self.kernels.write, work_group)
             self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
             origin, h, _, _ = grid_params(grid)
             warm = make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h)
@@ -497,7 +503,7 @@ class Clipper(OpenclProcessing):
         if self.host_sort:
             pieces = self._walk_into_slots(seg_dev, n_seg, fr, corners, wait_for) if self.single_walk else None
             if pieces is None:  # the list builder (or a bound broken by rounding)
-                lists, _ = self._k.builder(
+                lists, _ = self.kernels.builder(
                     q, n_seg, seg_dev, *corners, np.float32(fr.h),
                     *(np.int32(x) for x in fr.n), np.int32(self.block_size),
                     allocator=self.pool, wait_for=wait_for)
@@ -514,7 +520,7 @@ class Clipper(OpenclProcessing):
                 gevt.wait()
                 self._step(timings, "gather_heads", t)
             return DeviceSubsegments(voxel, length, *gathered, segi, voxels, offsets, event=[gevt])
-        lists, evt = self._k.builder(
+        lists, evt = self.kernels.builder(
             q, n_seg, seg_dev, *corners, np.float32(fr.h),
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
             allocator=self.pool, wait_for=wait_for)
@@ -522,7 +528,7 @@ class Clipper(OpenclProcessing):
         t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
-        (voxel, segi, length), evt = self._k.sort(
+        (voxel, segi, length), evt = self.kernels.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
             queue=q, allocator=self.pool, key_bits=self.key_bits, wait_for=[evt])
         if timings is not None:
@@ -532,7 +538,7 @@ class Clipper(OpenclProcessing):
         cap = min(n, self.block_size**3)
         voxels = cla.empty(q, cap, np.uint32, allocator=self.pool)
         offsets = cla.empty(q, cap + 1, np.uint32, allocator=self.pool)
-        hevt = self._k.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
+        hevt = self.kernels.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
         m = int(self._count.get(queue=q)[0])  # waits for the scan
         if timings is not None:
             gevt.wait()
@@ -550,7 +556,7 @@ class Clipper(OpenclProcessing):
         type_ = cla.empty(q, n, np.uint16, allocator=self.pool)
         material = cla.empty(q, n, np.uint16, allocator=self.pool)
         wg = self._gather_wg
-        evt = self._k.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
+        evt = self.kernels.gather(q, (-(-n // wg) * wg,), (wg,), seg_dev.data, segi.data, tangent.data, radius.data,
                              type_.data, material.data, np.uint32(n), wait_for=wait_for)
         return (tangent, radius, material, type_), evt
 
@@ -566,7 +572,7 @@ class Clipper(OpenclProcessing):
         frame = (*corners[:6], np.float32(fr.h), *(np.int32(x) for x in fr.n))
         bound = cla.empty(q, n_seg, np.uint32, allocator=self.pool)
         wg = self._bound_wg
-        self._k.bound(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.base_data, *frame, bound.data,
+        self.kernels.bound(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.data, *frame, bound.data,
                       np.uint32(n_seg), wait_for=wait_for)
         total = np.zeros(n_seg + 1, np.int64)
         np.cumsum(bound.get(queue=q), out=total[1:])
@@ -579,10 +585,11 @@ class Clipper(OpenclProcessing):
         length = cla.empty(q, max(n_slots, 1), np.float32, allocator=self.pool)
         self._overflow.fill(0, queue=q)
         wg = self._write_wg
-        self._k.write(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.base_data, *corners, np.float32(fr.h),
+        self.kernels.write(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.data, *corners, np.float32(fr.h),
                       *(np.int32(x) for x in fr.n), np.int32(self.block_size), start.data, voxel.data,
-                      segi.data, length.data, self._overflow.data, np.uint32(n_seg))
-        if int(self._overflow.get(queue=q)[0]):
+                      segi.data, length.data, self._overflow.data, np.uint32(n_seg), wait_for=wait_for)
+        self.last_walk_overflowed = bool(self._overflow.get(queue=q)[0])
+        if self.last_walk_overflowed:
             return None
         return voxel[:n_slots], segi[:n_slots], length[:n_slots]
 
