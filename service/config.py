@@ -178,6 +178,8 @@ def config_from_dict(d: dict[str, Any], base_dir: str | Path = ".", source: str 
             kw[k] = _coerce(k, v, types[k], where + f"[{section}] {k}")
             if k in _PATH_KEYS and kw[k]:
                 kw[k] = str(_resolve(base, kw[k]))
+    if kw.get("pipeline"):
+        _check_pipeline(kw["pipeline"], where)
     if "data_roots" in kw:
         kw["data_roots"] = tuple(str(_resolve(base, r)) for r in kw["data_roots"])
     if "dask_scheduler" in kw and kw["dask_scheduler"] and "://" not in kw["dask_scheduler"]:
@@ -199,6 +201,20 @@ def config_from_dict(d: dict[str, Any], base_dir: str | Path = ".", source: str 
     if not isinstance(cluster, dict):
         raise ConfigError(f"{where}[cluster] must be a table")
     return ServiceConfig(**kw, cluster=dict(cluster), limits=Limits(**lim_kw), source=source).validate()
+
+
+def _check_pipeline(name: str, where: str) -> None:
+    """Refuse a ``[scheduler] pipeline`` module that cannot be found, at start-up rather
+    than at the first job (``avrcl.pipeline`` moved to ``avrcl.jobs.pipeline``)."""
+    import importlib.util
+
+    try:
+        found = importlib.util.find_spec(name) is not None
+    except (ImportError, ValueError):
+        found = False
+    if not found:
+        moved = " (the stage functions live in avrcl.jobs.pipeline)" if name == "avrcl.pipeline" else ""
+        raise ConfigError(f"{where}[scheduler] pipeline: no module {name!r}{moved}")
 
 
 def _coerce(key: str, v: Any, typ: Any, what: str) -> Any:

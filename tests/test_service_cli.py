@@ -112,7 +112,10 @@ def test_config_from_dict_and_errors(tmp_path: Path) -> None:
            ({"scheduler": {"executor": "dask"}}, "needs dask_scheduler"), ({"server": {"port": "80"}}, "integer"),
            ({"scheduler": {"max_attempts": 0}}, ">= 1"), ({"limits": {"max_order": 1.5}}, "integer"),
            ({"server": {"data_roots": ["nope"]}}, "not a directory"), ({"extra": {}}, "unknown section"),
-           ({"scheduler": {"lease_seconds": 0.1}}, "3 x poll")]
+           ({"scheduler": {"lease_seconds": 0.1}}, "3 x poll"),
+           ({"scheduler": {"pipeline": "avrcl.pipeline"}}, "no module 'avrcl.pipeline' .the stage functions live in "
+                                                           "avrcl.jobs.pipeline"),
+           ({"scheduler": {"pipeline": "no.such.module"}}, "no module 'no.such.module'")]
     for d, msg in bad:
         with pytest.raises(ConfigError, match=msg):
             config_from_dict(d, tmp_path, source="x.toml")
