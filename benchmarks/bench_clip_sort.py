@@ -116,7 +116,7 @@ def main() -> None:
         partition_job(job)
         man = open_partition(job.workdir)
         clippers = {v: Clipper(rt, man.grid, man.grid.block_size, **kw) for v, kw in VARIANTS.items()}
-        sizes = {b.key: len(man.read_block(b.key)) for b in man.blocks}
+        sizes = {b.key: b.segments for b in man.blocks}  # the manifest's counts: no block read to rank them
         for key in sorted(sizes, key=lambda k: -sizes[k])[: a.blocks]:
             segs = man.read_block(key)
             t0 = np.unique(segs["type"])[0]

@@ -213,7 +213,9 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
     npy = C.dataset("dark-current", n)
     tck = C.SCRATCH / f"dark-current-{n}.tck"
     t0 = time.perf_counter()
-    if not tck.exists():
+    # A .tck from an earlier run is reused only if it is newer than its .npy (a dataset
+    # made again makes it again).
+    if not tck.exists() or tck.stat().st_mtime < npy.stat().st_mtime:
         conv = json.loads(subprocess.run([C.PYTHON, __file__, "--write-tck", str(npy), str(tck)], check=True,
                                          capture_output=True, text=True).stdout.strip().splitlines()[-1])
     else:
@@ -229,10 +231,14 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
     template = C.SCRATCH / f"peers-template-{n}.nii"
     subprocess.run([C.PYTHON, __file__, "--write-template", json.dumps(grid), str(template)], check=True)
     mif = C.SCRATCH / f"peers-tod-{n}.mif"
-    tck_grid = None
+    tck_grid, left_out = None, []
+    if tckmap:  # warm-up, and the grid check; a tckmap that fails is left out, said why
+        warm = subprocess.run([tckmap, "-quiet", "-force", "-tod", "6", "-template", str(template), "-nthreads", "2",
+                               str(tck), str(mif)], capture_output=True, text=True)
+        if warm.returncode != 0:
+            left_out.append(C.skipped("tckmap -tod", f"exit {warm.returncode}: {warm.stderr.strip()[-300:]}"))
+            tckmap = None
     if tckmap:
-        subprocess.run([tckmap, "-quiet", "-force", "-tod", "6", "-template", str(template), "-nthreads", "2",
-                        str(tck), str(mif)], check=True, capture_output=True)  # warm-up, and the grid check
         if shutil.which("mrinfo"):
             dims = subprocess.run(["mrinfo", "-size", str(mif)], capture_output=True, text=True).stdout.split()
             vox = subprocess.run(["mrinfo", "-spacing", str(mif)], capture_output=True, text=True).stdout.split()
@@ -257,7 +263,7 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
                   file=sys.stderr, flush=True)
     entry: dict = {"segments": n, "radius": radius, "tck": {"path": str(tck), "bytes": tck.stat().st_size,
                                                               "written_s_if_new": write_s, "conversion": conv},
-                   "grid": grid, "tckmap_output_grid": tck_grid}
+                   "grid": grid, "tckmap_output_grid": tck_grid, "left_out": left_out}
     for name in PREPROCESS:
         if name in runs:
             entry[name] = summarise(runs[name], ("wall_s", "cpu_s", "max_process_rss_bytes", "tree_rss_peak_bytes"))

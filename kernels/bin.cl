@@ -2,8 +2,8 @@
  *
  * One work-item per 32-byte record (avrcl/core/segments.py SEGMENT_DTYPE: p0, p1 as
  * float32 triples, radius float32, type and material ushort). Host wrapper:
- * avrcl/partition/bin_kernel.py BinKernel; host reference: avrcl/partition.py (assign_blocks_exact
- * for the blocks, readers._valid for validity).
+ * avrcl/partition/bin_kernel.py BinKernel; host references: assign_blocks_exact
+ * (avrcl/partition/blocktest.py) for the blocks, valid_mask (avrcl/io/validate.py) for validity.
  *
  * Output per record, one KEY_T: (block << 16) | type, where block is
  *   - the flat block number (C order over nb0, nb1, nb2) when both ends lie in the

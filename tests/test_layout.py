@@ -78,7 +78,12 @@ def _imports(name: str, top_level_only: bool) -> set[str]:
 
 
 def _cycles(top_level_only: bool) -> list[list[str]]:
-    graph = {m: _imports(m, top_level_only) for m in MODULES}
+    return _strongly_connected({m: _imports(m, top_level_only) for m in MODULES})
+
+
+def _strongly_connected(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The import cycles of ``graph`` (module -> modules it imports): Tarjan's strongly
+    connected components of more than one module."""
     # A package's __init__ importing its own submodules is how a package re-exports;
     # the submodule importing a sibling through the package is the cycle that bites.
     index, low, stack, on, out = {}, {}, [], set(), []
@@ -212,3 +217,6 @@ def test_the_checks_see_what_they_check(tmp_path):
     sample.write_text("from avrcl.api import _x\nimport avrcl.api as a\na._y()\n"
                       "from avrcl import api\napi._z\n")
     assert len(_private_uses(sample)) == 3, _private_uses(sample)
+    # A cycle is found, through a third module too; a chain is not a cycle.
+    assert _strongly_connected({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _strongly_connected({"a": {"b"}, "b": {"c"}, "c": set()}) == []
