@@ -317,9 +317,9 @@ def _tractogram(path) -> None:
     nib.streamlines.save(nib.streamlines.Tractogram(lines, affine_to_rasmm=np.eye(4)), str(path))
 
 
-# preprocess resolves the device before it reads an input (a job that cannot run is
-# refused before its partition), so its input errors need a device that builds.
-@pytest.mark.parametrize("command", [pytest.param("preprocess", marks=pytest.mark.opencl), "tradeoff"])
+# No device needed: what the inputs' names and specs tell is checked before the device
+# is resolved (run_job's check_inputs_and_folders; wheel-only machines run this too).
+@pytest.mark.parametrize("command", ["preprocess", "tradeoff"])
 def test_tractogram_without_radius_names_the_flag_and_the_job_key(tmp_path, command):
     tck = tmp_path / "brain.tck"
     _tractogram(tck)

@@ -120,9 +120,9 @@ def test_cli_workdir_the_input_file_is_refused(tmp_path, capsys):
     assert _snapshot(d) == before and not list(d.glob(".s.npy*"))
 
 
-@pytest.mark.opencl  # the partition runs after the device is resolved (without one, nothing is touched)
 def test_cli_workdir_a_user_folder_is_refused(tmp_path, capsys):
-    """The folder does not overlap anything: the partition itself refuses to replace it."""
+    """The folder does not overlap anything: it is refused before any work (and the
+    partition would refuse it again where it replaces it), with no device needed."""
     d = _user_folder(tmp_path / "run1")
     (d / "userdir").mkdir()
     (d / "userdir" / "precious.txt").write_text("do not delete\n")

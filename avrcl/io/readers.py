@@ -26,7 +26,7 @@ from ..core.errors import InputError
 from .inputs import DEFAULT_CHUNK_SEGMENTS, Chunk, InputSpec, Tap, check_spec
 from .npy import read_npy_segments
 from .polylines import read_npz_polylines
-from .tractogram import read_tractogram
+from .tractogram import check_tractogram_spec, read_tractogram
 from .vtk import read_vtk_polylines
 
 # --------------------------------------------------------------------------- dispatch
@@ -45,6 +45,18 @@ _READERS = {
 TAPPED_KINDS = frozenset({"segments"})
 
 
+def check_input(spec: InputSpec) -> None:
+    """What can be said of an input without reading it: a format avrcl reads, the file
+    there, a radius where the format has none (tractograms). An entry point checks this
+    before it resolves the device, so a job that cannot read its inputs says so first."""
+    check_spec(spec)
+    reader = _READERS[spec.kind]  # (an unknown extension is refused here, before the file)
+    if not os.path.isfile(spec.path):
+        raise InputError(str(spec.path), None, "no such file")
+    if reader is read_tractogram:
+        check_tractogram_spec(spec)
+
+
 def read_chunks(
     spec: InputSpec,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
@@ -60,13 +72,11 @@ def read_chunks(
     ``buffers``, chunk buffers used in turn (see :func:`read_npy_segments`); other
     readers reuse theirs from chunk to chunk.
     """
-    check_spec(spec)
+    check_input(spec)
     path = str(spec.path)
     reader = _READERS[spec.kind]
     if (tap is not None or buffers != 1) and spec.kind not in TAPPED_KINDS:
         raise ValueError(f"{path}: the {spec.kind} reader takes neither a tap nor buffers")
-    if not os.path.isfile(path):
-        raise InputError(path, None, "no such file")
     try:
         extra: dict[str, Any] = {"tap": tap, "buffers": buffers} if spec.kind in TAPPED_KINDS else {}
         yield from reader(spec, chunk_segments, skip_invalid, skipped, **extra)

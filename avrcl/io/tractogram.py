@@ -46,6 +46,13 @@ def _trk_count_beyond_file(path: str) -> int | None:
     return None
 
 
+def check_tractogram_spec(spec: InputSpec) -> None:
+    """A tractogram's lines carry no radius: the spec must give one."""
+    if spec.radius is None:
+        raise InputError(str(spec.path), None, "tractograms have no radii: give the input a radius option"
+                         + RADIUS_HINT)
+
+
 def read_tractogram(
     spec: InputSpec,
     chunk_segments: int = DEFAULT_CHUNK_SEGMENTS,
@@ -62,8 +69,7 @@ def read_tractogram(
 
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
-    if spec.radius is None:
-        raise InputError(path, None, "tractograms have no radii: give the input a radius option" + RADIUS_HINT)
+    check_tractogram_spec(spec)
     if path.lower().endswith(".trk") and os.path.getsize(path) < TRK_HEADER_BYTES:
         # nibabel may read a cut-off TrackVis header as an empty tractogram
         raise InputError(path, None, f"truncated: a .trk header is {TRK_HEADER_BYTES} bytes, "

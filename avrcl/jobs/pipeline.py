@@ -21,8 +21,9 @@ from typing import Any
 
 from ..core.grid import BlockKey, Grid
 from ..core.scene import Scene
+from ..io.readers import check_input
 from ..ocl import Runtime
-from ..partition import open_partition, partition
+from ..partition import check_replaceable, open_partition, partition
 from ..store import StoreWriter
 from ..store.differences import inputs_words, rerun_message, store_differences
 from ..voxelize.block import write_block_files
@@ -507,6 +508,17 @@ def check_executor(executor: str | Any, scheduler: Any = None) -> None:
         raise ValueError("executor 'dask' needs scheduler= (a distributed.Client, an address or a scheduler file)")
 
 
+def check_inputs_and_folders(job: JobSpec) -> None:
+    """Before the device is resolved: every input readable as far as its name and the
+    spec tell (:func:`avrcl.io.readers.check_input`), and every partition folder the job
+    would replace empty, absent or avrcl's own (:func:`avrcl.partition.check_replaceable`).
+    A job that cannot run for these reasons says so first, on any machine."""
+    for spec in job.input_specs():
+        check_input(spec)
+    for level in range(len(job.grid.levels) + 1):
+        check_replaceable(partition_dir(job, level))
+
+
 def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = None,
             progress: Progress | None = None, device: str | None = None, *,
             force: bool = False, keep_parts: bool = True, scheduler: Any = None) -> JobReport:
@@ -538,6 +550,7 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     check_executor(executor, scheduler)
     check_job_paths(job)
     check_output(job, force)
+    check_inputs_and_folders(job)
     remote = executor == "dask" or getattr(executor, "name", "") == "dask"
     try:
         rt: Runtime | None = get_runtime(device)

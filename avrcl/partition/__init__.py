@@ -26,7 +26,14 @@ from .blocktest import Binner, assign_blocks, assign_blocks_cols, assign_blocks_
 from .blockwriter import BlockWriter, fsync_files
 from .chunkbin import ChunkBinner, DeviceKeys, keyed_chunks
 from .device import DeviceStart, make_bin_kernel
-from .folders import clean_stale_partials, foreign_content, partial_prefix, remove_partition_dir, replace_dir
+from .folders import (
+    check_replaceable,
+    clean_stale_partials,
+    foreign_content,
+    partial_prefix,
+    remove_partition_dir,
+    replace_dir,
+)
 from .manifest import BlockInfo, PartitionManifest, PartitionReport, block_filename, open_partition
 from .reading import BOX_ROW, BOX_SLAB, as_specs, fast_box, input_chunks, input_size, scan_bounds
 from .run import partition
@@ -79,6 +86,7 @@ __all__ = [
     "clean_stale_partials",
     "columns",
     "fast_box",
+    "check_replaceable",
     "foreign_content",
     "fsync_files",
     "input_chunks",

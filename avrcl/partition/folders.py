@@ -54,6 +54,17 @@ def _is_manifest_file(name: str) -> bool:
     return m is not None and m["final"] == MANIFEST and m["suffix"] is None
 
 
+def check_replaceable(out: Path) -> None:
+    """Refuse ``out`` unless it is absent, an empty folder or a partition avrcl wrote
+    (what a partition with ``overwrite`` replaces), naming why: before any work, and
+    again where it is replaced."""
+    if out.is_symlink() or (out.exists() and not (out.is_dir() and not any(out.iterdir()))):
+        why = foreign_content(out)
+        if why is not None:
+            raise StoreError(f"{out}: refusing to replace it: {why}. avrcl replaces only an empty "
+                             "folder or a partition it wrote; choose another working folder (workdir)")
+
+
 def foreign_content(path: Path) -> str | None:
     """None if ``path`` is a partition avrcl wrote (its manifest, of this format, and
     block files, nothing else; no links), else what makes it someone else's."""

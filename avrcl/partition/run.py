@@ -26,7 +26,7 @@ from ..ocl import Runtime
 from .blockwriter import BlockWriter
 from .chunkbin import ChunkBinner, DeviceKeys
 from .device import DeviceStart
-from .folders import clean_stale_partials, foreign_content, partial_prefix, replace_dir
+from .folders import check_replaceable, clean_stale_partials, partial_prefix, replace_dir
 from .manifest import BlockInfo, PartitionManifest, PartitionReport, open_partition
 from .reading import as_specs, input_chunks, input_size, scan_bounds
 from .settings import (
@@ -201,10 +201,7 @@ def _prepare_out(out: Path, overwrite: bool) -> Path:
     if out.is_symlink() or (out.exists() and not (out.is_dir() and not any(out.iterdir()))):
         if not overwrite:
             raise StoreError(f"{out}: exists and is not empty (pass overwrite=True to replace it)")
-        why = foreign_content(out)
-        if why is not None:
-            raise StoreError(f"{out}: refusing to replace it: {why}. avrcl replaces only an empty "
-                             "folder or a partition it wrote; choose another working folder (workdir)")
+        check_replaceable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     clean_stale_partials(out)
     return out
