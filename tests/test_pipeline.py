@@ -382,3 +382,32 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
     mine = pack_coefficients(ids, got, truncate_block(got, job.scene), vox.coeff_cols)
     for a, b in zip(want, mine, strict=True):
         assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("layout", ["compact", "full", "float32", "empty"])
+def test_truncate_pack_is_truncate_block_then_pack(layout):
+    """The chunked, fused truncation and packing gives the arrays of the two calls."""
+    from avrcl.core import sh
+    from avrcl.core.scene import Scene, SHSettings
+    from avrcl.store import pack_coefficients
+    from avrcl.voxelize.block import truncate_block, truncate_pack
+
+    rng = np.random.default_rng(7)
+    order = 6
+    even = sh.even_indices(order)
+    scene = Scene(sh=SHSettings(order=order, tolerance=1e-3))
+    n = 0 if layout == "empty" else 3000  # more rows than one chunk
+    cols = None if layout == "full" else even
+    nc = sh.n_coeffs(order) if layout == "full" else len(even)
+    c = rng.normal(size=(n, 5, nc)) * np.exp(-0.2 * np.arange(nc))
+    if n:
+        c[:40] = rng.choice([0.0, 0.5, 1.0], size=(40, 5, nc))  # ties at the thresholds
+    if layout == "full":  # odd orders zero under headlights: the even-column shortcut
+        c[..., np.setdiff1d(np.arange(nc), even)] = 0.0
+    if layout == "float32":
+        c = c.astype(np.float32)
+    ids = np.arange(n, dtype=np.uint32)
+    want = pack_coefficients(ids, c, truncate_block(c, scene), cols)
+    got = truncate_pack(ids, c, scene, cols)
+    for w, g in zip(want, got, strict=True):
+        assert w.dtype == g.dtype and np.array_equal(w, g)

@@ -357,3 +357,41 @@ def test_truncate_block_uses_even_columns_where_the_scene_allows(rng: np.random.
         for r in odd_rows:  # colour is not even under a sun
             c[:, r] = rng.normal(size=(30, nc))
         assert np.array_equal(truncate_block(c, scene), sh.truncate(c, scene.sh.tolerance, scene.sh.max_coeffs))
+
+
+def truncate_sorted_reference(c: np.ndarray, tol: float, cap: int | None) -> np.ndarray:
+    """The earlier vectorised truncation (np.cumsum, every tie compared and counted)."""
+    nc = c.shape[1]
+    e = c * c
+    es = np.sort(e, axis=1)
+    cum = np.cumsum(es, axis=1)
+    budget = tol * cum[:, -1:] * (1.0 - 4.0 * nc * np.finfo(np.float64).eps)
+    n_drop = np.sum(cum <= budget, axis=1)
+    if cap is not None:
+        n_drop = np.maximum(n_drop, nc - cap)
+    rows = np.arange(len(e))
+    thr = np.where(n_drop > 0, es[rows, np.maximum(n_drop - 1, 0)], -np.inf)[:, None]
+    mask = e > thr
+    tied = e == thr
+    drop_tied = n_drop - np.sum(e < thr, axis=1)
+    partial = np.flatnonzero(np.sum(tied, axis=1) > drop_tied)
+    t = tied[partial]
+    mask[partial] |= t & (np.cumsum(t, axis=1) > drop_tied[partial, None])
+    return mask
+
+
+@pytest.mark.parametrize("nc", [1, 2, 7, 28, 49])
+@pytest.mark.parametrize("tol,cap", [(0.0, None), (1e-3, None), (0.3, None), (1e-3, 3), (0.5, 0), (0.2, 100)])
+def test_truncate_rows_counts_is_the_reference_mask_and_its_counts(rng: np.random.Generator, nc: int, tol: float,
+                                                                   cap) -> None:
+    c = rng.normal(size=(300, nc)) * np.exp(-0.3 * np.arange(nc))
+    c[:60] = rng.choice([0.0, 0.5, -0.5, 1.0, 2.0], size=(60, nc))  # ties everywhere, at every threshold
+    c[60] = 0.0
+    c[61] *= 1e-160  # energies underflowing to zero
+    c[62, 0] = np.nan
+    c[63, -1] = np.inf
+    c[64, 0], c[64, -1] = np.inf, np.nan
+    with np.errstate(invalid="ignore", over="ignore", under="ignore"):
+        mask, counts = sh.truncate_rows_counts(c, tol, cap, nc)
+        assert np.array_equal(mask, truncate_sorted_reference(c, tol, cap))
+    assert np.array_equal(counts, mask.sum(axis=1))

@@ -686,3 +686,76 @@ def test_fast_member_parse_equals_zipfile_and_numpy(tmp_path, rng, precision):
     whole = np.fromfile(w.path / recs[-1].path, dtype=np.uint8)
     assert npz_arrays_fast(whole[: len(whole) // 2]) is None
     assert npz_arrays_fast(np.zeros(100, np.uint8)) is None
+
+
+def npz_bytes_writestr(arrays) -> bytes:
+    """The earlier npz writer: each member's .npy bytes made whole and passed to writestr."""
+    import io
+    import struct
+    import zipfile
+
+    from avrcl.store import ALIGN, PAD_EXTRA_ID, ZIP_EPOCH
+
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, arr in arrays.items():
+            one = io.BytesIO()
+            np.lib.format.write_array(one, np.ascontiguousarray(arr), version=(1, 0), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH)
+            info.compress_type = zipfile.ZIP_STORED
+            info.create_system = 3
+            info.external_attr = 0o100644 << 16
+            buf.seek(0, io.SEEK_END)
+            start = buf.tell() + 30 + len(info.filename.encode("ascii"))
+            pad = (-(start + 4)) % ALIGN
+            info.extra = struct.pack("<HH", PAD_EXTRA_ID, pad) + b"\0" * pad
+            zf.writestr(info, one.getvalue())
+    return buf.getvalue()
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 1000])
+def test_npz_streamed_members_are_the_writestr_bytes(rng, n):
+    from avrcl.store import npz_bytes
+    from avrcl.store.npz import npz_buffer
+
+    arrays = {"voxel": np.sort(rng.choice(1 << 20, n, replace=False)).astype(np.uint32),
+              "offsets": np.arange(3 * n + 1, dtype=np.uint32),
+              "lm": rng.integers(0, 49, 5 * n).astype(np.uint16),
+              "value": rng.normal(size=5 * n).astype(np.float16),
+              "scale": np.ones(3 if n else 0, np.float32),
+              "grid": rng.normal(size=(n, 3))[:, ::2]}  # not contiguous, 2-D
+    want = npz_bytes_writestr(arrays)
+    assert npz_bytes(arrays) == want
+    assert npz_buffer(arrays).getbuffer() == want
+
+
+@pytest.mark.parametrize("nch", [1, 3, 5])
+def test_quantize_rows_is_quantize(rng, nch):
+    from avrcl.store import quantize, row_channel
+    from avrcl.store.format import quantize_rows
+
+    rows = 400 * nch
+    counts = rng.integers(0, 6, rows)
+    counts[rng.random(rows) < 0.3] = 0  # empty rows
+    if nch > 1:
+        counts[1::nch] = 0  # a channel with nothing stored
+    off = np.concatenate([[0], np.cumsum(counts)]).astype(np.uint32)
+    k = int(off[-1])
+    # Every magnitude float32 has, subnormals included, and exact zeros of both signs.
+    v = (rng.choice([-1.0, 1.0], k) * 2.0 ** rng.uniform(-149, 127, k)).astype(np.float32)
+    v[rng.random(k) < 0.05] = 0.0
+    v[rng.random(k) < 0.05] = -0.0
+    ch = row_channel(off, nch)
+    if nch > 2:
+        v[ch == 2] *= np.float32(2.0**-100)  # a channel of tiny values only: the scale clamps
+    for precision in ("float16", "float32"):
+        want, want_scale = quantize(v, ch, nch, precision)
+        got, got_scale = quantize_rows(v, off, nch, precision)
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+        assert got_scale.dtype == want_scale.dtype and got_scale.tobytes() == want_scale.tobytes()
+    got, got_scale = quantize_rows(np.zeros(0, np.float32), np.zeros(1, np.uint32), 0, "float16")
+    assert got.shape == (0,) and got_scale.shape == (0,)
+    bad = v.copy()
+    bad[k // 2] = np.nan
+    with pytest.raises(ValueError, match=f"coefficient {k // 2} is not finite"):
+        quantize_rows(bad, off, nch, "float16")

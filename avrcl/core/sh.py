@@ -319,34 +319,61 @@ def _truncate(c: np.ndarray, tolerance: float, max_coeffs: int | None, cols: np.
 
 def _truncate_rows(c: np.ndarray, tolerance: float, max_coeffs: int | None, terms: int) -> np.ndarray:
     """:func:`_truncate` of (rows, nc)."""
+    return truncate_rows_counts(c, tolerance, max_coeffs, terms)[0]
+
+
+def truncate_rows_counts(c: np.ndarray, tolerance: float, max_coeffs: int | None,
+                         terms: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_truncate` of float64 (rows, nc) ``c``, and the coefficients each row keeps.
+
+    Each step is a pass over the rows' sorted energies or one value per row; the
+    threshold's ties are found from the sorted row (the entry after the threshold is
+    equal to it) instead of comparing and counting every entry, and the kept counts
+    follow from the number dropped, so packing needs no count of its own.
+    """
     shape = c.shape
     nc = shape[-1]
     e = (c * c).reshape(-1, nc)
     if nc == 0 or len(e) == 0:
-        return np.zeros(shape, dtype=bool)
+        return np.zeros(shape, dtype=bool), np.zeros(len(e), dtype=np.int64)
     # Sorting values (not indices) and thresholding is ~2x faster than an argsort
     # and gives the same mask: the stable order only matters among equal energies.
-    es = np.sort(e, axis=1)  # ascending energy
-    cum = np.cumsum(es, axis=1)
-    total = cum[:, -1:]
+    es = np.sort(e, axis=1)  # ascending energy (NaN last)
+    # Running sums column by column: the same additions in the same order as
+    # np.cumsum(es, axis=1) (an accumulate is sequential), ~1.5x faster on short rows.
+    cum = np.empty_like(es)
+    cum[:, 0] = es[:, 0]
+    for j in range(1, nc):
+        np.add(cum[:, j - 1], es[:, j], out=cum[:, j])
+    total = cum[:, -1]
     # Shrink the budget by the worst-case rounding of a sum of nc non-negative terms,
     # so that the bound holds for the discarded energy summed in any order.
     budget = tolerance * total * (1.0 - 4.0 * terms * np.finfo(np.float64).eps)
-    n_drop = np.sum(cum <= budget, axis=1)
+    fits = cum <= budget[:, None]  # True up to n_drop, False after (the sums only grow)
+    if nc % 4 == 0 and fits.flags.c_contiguous and hasattr(np, "bitwise_count"):
+        # Bools are bytes 0 or 1: a uint32's set bits count four of them (~1.7x count_nonzero).
+        n_drop = np.bitwise_count(fits.view(np.uint32)).sum(axis=1, dtype=np.intp)
+    else:
+        n_drop = np.count_nonzero(fits, axis=1)
     if max_coeffs is not None:
         n_drop = np.maximum(n_drop, nc - int(max_coeffs))
     rows = np.arange(len(e))
-    thr = np.where(n_drop > 0, es[rows, np.maximum(n_drop - 1, 0)], -np.inf)[:, None]
-    # Of the entries equal to the threshold, the first (lowest flat index) ones go.
-    mask = e > thr
-    tied = e == thr
-    n_tied = np.sum(tied, axis=1)
-    drop_tied = n_drop - np.sum(e < thr, axis=1)
-    partial = np.flatnonzero(n_tied > drop_tied)  # rows keeping some tied entries: rare
+    thr = np.where(n_drop > 0, es[rows, np.maximum(n_drop - 1, 0)], -np.inf)
+    mask = e > thr[:, None]
+    # Some entries equal to the threshold stay (the first, lowest flat index, ones go)
+    # exactly where the sorted entry after the dropped ones equals it: rare.
+    partial = np.flatnonzero((n_drop > 0) & (n_drop < nc) & (es[rows, np.minimum(n_drop, nc - 1)] <= thr))
+    counts = nc - n_drop
     if len(partial):
-        t = tied[partial]
-        mask[partial] |= t & (np.cumsum(t, axis=1) > drop_tied[partial, None])
-    return mask.reshape(shape)
+        ep, tp = e[partial], thr[partial, None]
+        t = ep == tp
+        drop_tied = n_drop[partial] - np.sum(ep < tp, axis=1)
+        mask[partial] |= t & (np.cumsum(t, axis=1) > drop_tied[:, None])
+    # Rows with a tie kept, or with a non-finite entry (never kept if NaN): counted.
+    odd = np.union1d(partial, np.flatnonzero(~np.isfinite(total)))
+    if len(odd):
+        counts[odd] = np.count_nonzero(mask[odd], axis=1)
+    return mask.reshape(shape), counts
 
 
 def compress(coeffs: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -11,9 +11,9 @@ import numpy as np
 
 from ..core.errors import StoreError
 from .files import atomic_write
-from .format import BlockRecord, block_path, quantize, row_channel
+from .format import BlockRecord, block_path, quantize_rows
 from .manifest import read_manifest
-from .npz import npz_bytes
+from .npz import npz_buffer
 
 # --------------------------------------------------------------------------------
 # Worker side: one block
@@ -73,27 +73,29 @@ def write_block(
     if precision is None:
         precision = str(read_manifest(Path(store_path))["precision"])
     try:
-        stored, scale = quantize(val, row_channel(off, nch_i), nch_i, precision)
+        stored, scale = quantize_rows(val, off, nch_i, precision)
     except ValueError as exc:
         raise StoreError(f"{where}: {exc}") from exc
-    data = npz_bytes(
+    buf = npz_buffer(
         {
-            "voxel": vox.astype(np.uint32),
-            "offsets": off.astype(np.uint32),
-            "lm": lmi.astype(np.uint16),
+            "voxel": vox.astype(np.uint32, copy=False),
+            "offsets": off.astype(np.uint32, copy=False),
+            "lm": lmi.astype(np.uint16, copy=False),
             "value": stored,
             "scale": scale,
         }
     )
     rel = block_path(level, type_index, block_xyz)
-    atomic_write(Path(store_path), rel, data, durable)
+    with buf.getbuffer() as data:  # the zip's own memory: no copy to write and hash
+        atomic_write(Path(store_path), rel, data, durable)
+        digest, size = hashlib.sha256(data).hexdigest(), data.nbytes
     return BlockRecord(
         path=rel,
         level=int(level),
         type=int(type_index),
         block=tuple(int(x) for x in block_xyz),  # type: ignore[arg-type]
-        sha256=hashlib.sha256(data).hexdigest(),
-        bytes=len(data),
+        sha256=digest,
+        bytes=size,
         voxels=n,
         coeffs=len(val),
     )

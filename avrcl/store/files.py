@@ -32,7 +32,7 @@ def sync_files(root: Path, rels: Sequence[str]) -> None:
         raise StoreError(f"{root}: syncing block files before the commit failed ({exc.strerror or exc})") from exc
 
 
-def atomic_write(root: Path, rel: str, data: bytes, durable: bool = True) -> None:
+def atomic_write(root: Path, rel: str, data: bytes | bytearray | memoryview, durable: bool = True) -> None:
     """Write ``data`` to ``root/rel`` with :func:`avrcl.io.durable.write_atomic`.
 
     The folders below ``root`` are made as needed and opened without following

@@ -134,14 +134,15 @@ def pack_coefficients(
     np.cumsum(counts, out=offsets[1:])
     if offsets[-1] >= 1 << 32:
         raise ValueError(f"{offsets[-1]} coefficients in one block overflow the uint32 offsets")
-    r, col = np.nonzero(mr)  # row-major: lm increases within a row
-    vals = rows[r, col].astype(np.float32)
-    if columns is not None:
-        cmap = np.asarray(columns, dtype=np.int64)
-        if len(cmap) != nc or (nc and (cmap.min() < 0 or cmap.max() >= 1 << 16 or np.any(np.diff(cmap) <= 0))):
-            raise ValueError(f"columns must be {nc} increasing indices below 65536")
-        col = cmap[col]
-    return offsets.astype(np.uint32), col.astype(np.uint16), vals
+    cmap = np.arange(nc) if columns is None else np.asarray(columns, dtype=np.int64)
+    if len(cmap) != nc or (nc and (cmap.min() < 0 or cmap.max() >= 1 << 16 or np.any(np.diff(cmap) <= 0))):
+        raise ValueError(f"columns must be {nc} increasing indices below 65536")
+    # np.compress walks the mask row-major (lm increases within a row), as np.nonzero
+    # would, without the index arrays and their gather (and faster than a boolean index).
+    flat = mr.reshape(-1)
+    vals = np.compress(flat, rows.reshape(-1)).astype(np.float32)
+    lm = np.compress(flat, np.broadcast_to(cmap.astype(np.uint16), mr.shape).reshape(-1))
+    return offsets.astype(np.uint32), lm, vals
 
 
 def quantize(
@@ -173,6 +174,40 @@ def quantize(
     # float16 then holds the channel's largest value a little lower, still finite).
     scale = np.ldexp(1.0, np.clip(exp, -149, 127)).astype(np.float32)
     stored = (v.astype(np.float64) / scale.astype(np.float64)[channel]).astype(np.float16)
+    return stored, scale
+
+
+def quantize_rows(
+    values: np.ndarray, offsets: np.ndarray, nch: int, precision: str
+) -> tuple[np.ndarray, np.ndarray]:
+    """``quantize(values, row_channel(offsets, nch), nch, precision)``: the same arrays,
+    from the CSR row starts instead of a channel per coefficient.
+
+    Each channel's peak is the largest of its rows' (one ``maximum.reduceat`` over
+    the rows, no ``maximum.at`` scatter), and float16 values are ``value / scale``
+    in float32, where the quotient by a power of two is exact (or, below float32's
+    normal range, rounds to the same float16 zero) like the float64 one. Anything
+    unusual (non-finite values, rows that do not fill the channels) takes
+    :func:`quantize` itself, with its messages.
+    """
+    v = np.asarray(values, dtype=np.float32)
+    off = np.asarray(offsets, dtype=np.int64)
+    rows = len(off) - 1
+    if (precision != "float16" or nch <= 0 or rows < 0 or rows % nch or int(off[0]) != 0
+            or int(off[-1]) != len(v) or not np.all(np.isfinite(v))):
+        channel = row_channel(off, nch) if precision == "float16" else np.zeros(len(v), np.int64)
+        return quantize(v, channel, nch, precision)
+    counts = np.diff(off)
+    row_peak = np.zeros(rows, dtype=np.float32)
+    full = np.flatnonzero(counts)
+    if len(full):
+        # Segments run from one non-empty row's start to the next's (= its own end).
+        row_peak[full] = np.maximum.reduceat(np.abs(v), off[full])
+    peak = row_peak.reshape(-1, nch).max(axis=0, initial=0.0).astype(np.float64)
+    _, exp = np.frexp(peak)
+    exp = np.where(peak > 0, exp - _F16_TOP_EXP, 0)
+    scale = np.ldexp(1.0, np.clip(exp, -149, 127)).astype(np.float32)
+    stored = (v / np.repeat(np.tile(scale, rows // nch), counts)).astype(np.float16)
     return stored, scale
 
 

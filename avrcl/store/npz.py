@@ -33,10 +33,26 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
     Timestamps are the zip epoch, permissions fixed, and each member's local header
     carries an extra-field pad so its .npy (hence its data) starts 64-byte aligned.
     """
+    return npz_buffer(arrays).getvalue()
+
+
+def npz_buffer(arrays: Mapping[str, np.ndarray]) -> io.BytesIO:
+    """:func:`npz_bytes` in the buffer it was written to (``getbuffer()`` spares a copy).
+
+    Each member is what ``zipfile.ZipFile.writestr`` of its ``.npy`` bytes writes
+    (writestr is that ``open(info, "w")`` and one write): here the ``.npy`` header
+    and the array's own memory are written in turn, so the array is copied once,
+    into the zip, instead of through three intermediate ``bytes``.
+    """
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, arr in arrays.items():
-            payload = _npy_bytes(arr)
+            a = np.ascontiguousarray(arr)
+            if a.dtype.hasobject:
+                raise ValueError(f"{name}: object arrays are not stored")
+            head = io.BytesIO()  # what np.lib.format.write_array writes before the data, version 1.0
+            np.lib.format.write_array_header_1_0(head, np.lib.format.header_data_from_array_1_0(a))
+            header = head.getvalue()
             info = zipfile.ZipInfo(f"{name}.npy", date_time=ZIP_EPOCH)
             info.compress_type = zipfile.ZIP_STORED
             info.create_system = 3  # Unix, on every host
@@ -45,8 +61,11 @@ def npz_bytes(arrays: Mapping[str, np.ndarray]) -> bytes:
             start = buf.tell() + 30 + len(info.filename.encode("ascii"))  # 30: local header
             pad = (-(start + 4)) % ALIGN  # 4: the extra field's own id and length
             info.extra = struct.pack("<HH", PAD_EXTRA_ID, pad) + b"\0" * pad
-            zf.writestr(info, payload)
-    return buf.getvalue()
+            info.file_size = len(header) + a.nbytes
+            with zf.open(info, mode="w") as dest:
+                dest.write(header)
+                dest.write(a.reshape(-1).view(np.uint8))
+    return buf
 
 
 _LOCAL_HEADER = struct.Struct("<4sHHHHHIIIHH")  # a zip member's local header, 30 bytes

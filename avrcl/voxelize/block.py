@@ -37,6 +37,47 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     return mask
 
 
+def truncate_pack(ids: np.ndarray, coeffs: np.ndarray, scene: Scene,
+                  columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``pack_coefficients(ids, coeffs, truncate_block(coeffs, scene), columns)``, the
+    same arrays, with the mask made and packed a chunk of rows at a time.
+
+    Where every column is truncated together (the compact layouts, the even orders
+    alone) each chunk's mask is packed while it is in cache, with the kept counts
+    the truncation already has: the whole block's mask is never made, nor counted
+    and searched again. Any other layout takes the two calls.
+    """
+    from ..core.sh import TRUNCATE_ROWS, n_coeffs, truncate_rows_counts
+
+    tol, cap = scene.sh.tolerance, scene.sh.max_coeffs
+    c = np.asarray(coeffs)
+    n = len(np.asarray(ids))
+    nc = c.shape[-1] if c.ndim else 0
+    cols = None if columns is None else np.asarray(columns, dtype=np.int64)
+    plain = (c.ndim == 3 and c.shape[0] == n and nc != n_coeffs(scene.sh.order) and nc <= 1 << 16
+             and 0.0 <= tol < 1.0 and (cap is None or cap >= 0)
+             and (cols is None or (len(cols) == nc and (nc == 0 or (cols.min() >= 0 and cols.max() < 1 << 16
+                                                                  and bool(np.all(np.diff(cols) > 0)))))))
+    if not plain:  # another layout, or input the two calls refuse (with their messages)
+        return pack_coefficients(ids, coeffs, truncate_block(coeffs, scene), columns)
+    flat = c.reshape(-1, nc)
+    lm_row = (np.arange(nc) if cols is None else cols).astype(np.uint16)
+    lm_tile = np.tile(lm_row, (min(TRUNCATE_ROWS, len(flat)), 1))
+    counts = np.empty(len(flat), dtype=np.int64)
+    vals, lms = [np.zeros(0, np.float32)], [np.zeros(0, np.uint16)]
+    for i in range(0, len(flat), TRUNCATE_ROWS):
+        part = flat[i : i + TRUNCATE_ROWS]
+        keep, counts[i : i + TRUNCATE_ROWS] = truncate_rows_counts(part.astype(np.float64, copy=False), tol, cap, nc)
+        flat_keep = keep.reshape(-1)  # np.compress: ~4x faster than a boolean index here
+        vals.append(np.compress(flat_keep, part.reshape(-1)).astype(np.float32))
+        lms.append(np.compress(flat_keep, lm_tile[: len(part)].reshape(-1)))
+    offsets = np.zeros(len(flat) + 1, dtype=np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    if offsets[-1] >= 1 << 32:
+        raise ValueError(f"{offsets[-1]} coefficients in one block overflow the uint32 offsets")
+    return offsets.astype(np.uint32), np.concatenate(lms), np.concatenate(vals)
+
+
 #: Segments clipped and lit at once: bounds a worker's memory whatever a block holds.
 VOXELIZE_CHUNK = 1 << 20
 
@@ -91,8 +132,7 @@ def write_block_files(man: Any, key: BlockKey, vox: Voxelizer, scene: Scene, out
         ids, coeffs = sums[t].ids, sums[t].total
         if ids is None or coeffs is None:
             continue
-        mask = truncate_block(coeffs, scene)
-        offsets, lm, values = pack_coefficients(ids, coeffs, mask, vox.coeff_cols)
+        offsets, lm, values = truncate_pack(ids, coeffs, scene, vox.coeff_cols)
         records.append(write_block(output, level, t, key, ids, offsets, lm, values, scene.precision,
                                    durable=durable))
     return records
