@@ -10,7 +10,8 @@ copy in the wheel layout, ``--before COMMIT`` extracted with ``git archive``; as
 ``bench_before_after.py``) loads them all and runs the three steps over every block
 ``--passes`` times, timing each step (wall, summed over the blocks); the variants
 alternate round by round so that drifts in the machine's load hit both. Each pass
-writes a fresh store folder; the block files' sha256 (in path order) must agree
+writes a fresh store folder (a tree with ``truncate_pack`` reports it as ``pack_s``, ``truncate_s`` 0;
+``truncate_pack_s`` compares); the block files' sha256 (in path order) must agree
 between the variants. Writes ``results/<--out-name>.json`` and ``.md``.
 
     python benchmarks/bench_truncate_pack.py --before c5f873e [--segments 10000000] [--rounds 4] [--passes 2]
