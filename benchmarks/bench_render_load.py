@@ -10,18 +10,22 @@ the store's files are in the page cache from earlier runs), the others are *warm
 what ``avrcl render STORE -o x.png`` costs. Stage times are the renderer's own
 (``load_ms``: read, verify, tables, upload; ``evaluate_ms``; ``raycast_ms``).
 
-Variants: ``after`` is this source tree; ``before`` (with ``--before COMMIT``) is the
+Variants: ``after`` is this source tree (run from a copy in the wheel layout,
+``_common.copy_tree``, uncommitted changes included, so that its own kernels are built
+whatever editable install the interpreter has); ``before`` (with ``--before COMMIT``) is the
 avrcl package of that commit, extracted with ``git archive`` into a temporary folder
 (its ``kernels/`` placed as ``avrcl/kernels``, so that nothing of this tree is imported)
 and run the same way, alternating with ``after``. The first image of each child is hashed:
 ``identical_images`` says whether both variants drew the same bytes. ``--no-verify``
-also measures without the blocks' sha256 check.
+also measures without the blocks' sha256 check. ``--cold`` gives every child a fresh,
+empty ``POCL_CACHE_DIR`` (PoCL's kernel cache, and avrcl's program binaries under it),
+so that its first image includes building every kernel: the cold-cache figure (issue 18).
 
 Build the stores first, e.g. ``avrcl generate spirals -n 1000000 --seed 1 -o s.npy``
 then ``avrcl preprocess s.npy --scene spirals --workers 2 -o s1m.avr`` (and likewise
 dark-current). Writes ``results/render_load.json`` and ``.md``::
 
-    python benchmarks/bench_render_load.py STORE... [--repeats 5] [--warm 3] [--before 72ce41b]
+    python benchmarks/bench_render_load.py STORE... [--repeats 5] [--warm 3] [--before 72ce41b] [--cold]
     python benchmarks/bench_render_load.py --smoke     # makes a 2000-segment store; no STORE needed
 """
 
@@ -30,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -68,6 +73,7 @@ def main() -> None:
     ap.add_argument("--warm", type=int, default=3, help="warm renders per child after the first")
     ap.add_argument("--before", metavar="COMMIT", help="also measure the avrcl of this commit")
     ap.add_argument("--no-verify", action="store_true", help="also measure without sha256 verification")
+    ap.add_argument("--cold", action="store_true", help="a fresh, empty POCL_CACHE_DIR for every child")
     ap.add_argument("--out-name", default="render_load")
     ap.add_argument("--child", metavar="STORE", help=argparse.SUPPRESS)
     ap.add_argument("--child-no-verify", action="store_true", help=argparse.SUPPRESS)
@@ -87,10 +93,11 @@ def main() -> None:
 
     mach = C.machine()
     with tempfile.TemporaryDirectory(prefix="avrcl-before-") as tmp:
-        trees = {"after": str(C.ROOT)}
+        trees = {"after": str(C.copy_tree(Path(tmp) / "after"))}
         if a.before:
-            C.extract_commit(a.before, Path(tmp))
-            trees = {"before": tmp, **trees}
+            (Path(tmp) / "before").mkdir()
+            C.extract_commit(a.before, Path(tmp) / "before")
+            trees = {"before": str(Path(tmp) / "before"), **trees}
         verifies = [True, False] if a.no_verify else [True]
         results, rows = [], []
         for store in a.stores:
@@ -99,6 +106,8 @@ def main() -> None:
                 for _ in range(a.repeats):
                     for variant, tree in trees.items():  # alternate, so drifts in load hit both
                         env = {**os.environ, "PYTHONPATH": tree}
+                        if a.cold:
+                            env["POCL_CACHE_DIR"] = tempfile.mkdtemp(prefix="pocl-cold-", dir=tmp)
                         cmd = [C.PYTHON, __file__, "--child", store, "--warm", str(a.warm)]
                         if not verify:
                             cmd.append("--child-no-verify")
@@ -147,7 +156,10 @@ def main() -> None:
             for r in results if "identical_images" in r]
     if same:
         text += "\n\nFirst image, before vs after: " + ", ".join(same) + "\n"
-    C.write_results(a.out_name, {"machine": mach, "before": a.before, "repeats": a.repeats, "warm": a.warm,
+    before = a.before and subprocess.run(["git", "-C", str(C.ROOT), "rev-parse", "--short", a.before],
+                                         capture_output=True, text=True).stdout.strip() or a.before
+    C.write_results(a.out_name, {"machine": mach, "before": before, "repeats": a.repeats, "warm": a.warm,
+                                 "cold_kernel_cache": a.cold,
                                  "image": [512, 512], "results": results}, text)
     print(text)
 

@@ -602,3 +602,48 @@ def test_cli_renders_and_reproduces_from_metadata(rt, line_store, tmp_path, caps
     direct = Renderer(line_store, rt).render(cam, RenderSettings.from_dict(meta["settings"])).image
     np.testing.assert_array_equal(again, direct)  # same computation, same bits
     assert np.abs(direct - np.float32([0.1, 0.1, 0.1, 1.0])).max() > 0.05
+
+
+def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line_store, tmp_path):
+    """The stages keep their programs' binaries once the image is in hand (issue 18: not
+    on its path); a later process makes its programs from them and draws the same bytes
+    as this one."""
+    import os
+    import subprocess
+    import sys
+
+    from avrcl.ocl.program import BINARY_CACHE
+
+    if not rt.info.is_pocl:
+        pytest.skip("program binaries are kept on PoCL only")
+    cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=19, height=17)
+    want = Renderer(line_store, rt).render(cam, RenderSettings()).image
+    code = ("import sys, numpy as np\n"
+            "from avrcl.core.camera import Camera\n"
+            "from avrcl.ocl import get_runtime\n"
+            "from avrcl.render import Renderer, RenderSettings\n"
+            "from avrcl.store import open_store\n"
+            "cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=19, height=17)\n"
+            "img = Renderer(open_store(sys.argv[1]), get_runtime()).render(cam, RenderSettings()).image\n"
+            "np.save(sys.argv[2], img)\n")
+    env = {**os.environ, "POCL_CACHE_DIR": str(tmp_path / "pocl")}
+    for i in range(2):  # from source (binaries kept after the image), then from the binaries
+        out = subprocess.run([sys.executable, "-c", code, str(line_store.path), str(tmp_path / f"{i}.npy")],
+                             env=env, capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        assert len(list((tmp_path / "pocl" / BINARY_CACHE).glob("*.bin"))) == 2  # evaluate, raycast
+        assert np.array_equal(np.load(tmp_path / f"{i}.npy"), want)
+
+def test_binaries_kept_later_are_kept_by_keep_binaries(rt, tmp_path, monkeypatch):
+    """A build inside ``binaries_kept_later`` leaves its binary to ``keep_binaries``."""
+    from avrcl.ocl.program import BINARY_CACHE, binaries_kept_later, build, keep_binaries
+
+    if not rt.info.is_pocl:
+        pytest.skip("program binaries are kept on PoCL only")
+    monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path))
+    source = f"__kernel void k(__global float *x) {{ x[0] = {np.random.default_rng().integers(1 << 30)}.0f; }}"
+    with binaries_kept_later() as pending:
+        build(rt, source, [])
+    assert len(pending) == 1 and not list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))
+    keep_binaries(pending)
+    assert not pending and len(list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))) == 1

@@ -17,11 +17,14 @@ Within a process, each (source, options, device) is built once and reused.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import os
 import struct
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -195,6 +198,31 @@ def _keep_binary(prg: object, path: Path | None) -> None:
         log.warning("could not keep the OpenCL program binary %s: %s", path, exc)
 
 
+_deferred = threading.local()  # .pending: this thread's binaries to keep later (binaries_kept_later)
+
+
+@contextlib.contextmanager
+def binaries_kept_later() -> Iterator[list[tuple[object, Path | None]]]:
+    """Within the block, this thread's builds from source keep their binaries later:
+    each (program, path) is appended to the list yielded, for :func:`keep_binaries`.
+    (PoCL makes a program's binary by compiling its kernels once more, about 0.1 s a
+    program on the 2 cores here, which a build on the first image's path can leave
+    to after the image: docs/performance.md, "Open to first image with a cold kernel cache".)"""
+    pending: list[tuple[object, Path | None]] = []
+    before = getattr(_deferred, "pending", None)
+    _deferred.pending = pending
+    try:
+        yield pending
+    finally:
+        _deferred.pending = before
+
+
+def keep_binaries(pending: list[tuple[object, Path | None]]) -> None:
+    """Keep the binaries :func:`binaries_kept_later` collected (and empty the list)."""
+    while pending:
+        _keep_binary(*pending.pop(0))
+
+
 def build(rt: Runtime, source: str, options: list[str]) -> Built:
     """Build ``source`` for ``rt``'s device once per process; report time and cache use.
 
@@ -238,7 +266,11 @@ def _build(rt: Runtime, source: str, options: list[str], key: tuple[str, tuple[s
         if pocl:
             hit = not (_cache_entries(watched) - before)
             how = "pocl cache" if hit else "pocl compile"
-            _keep_binary(prg, path)
+            later = getattr(_deferred, "pending", None)
+            if later is None:
+                _keep_binary(prg, path)
+            else:
+                later.append((prg, path))
         elif watched is not None:
             hit = not (_cache_entries(watched) - before)
             how = "pyopencl cache" if hit else "compile"
