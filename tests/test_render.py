@@ -605,9 +605,9 @@ def test_cli_renders_and_reproduces_from_metadata(rt, line_store, tmp_path, caps
 
 
 def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line_store, tmp_path):
-    """The stages keep their programs' binaries once the image is in hand (issue 18: not
-    on its path); a later process makes its programs from them and draws the same bytes
-    as this one."""
+    """The stages keep their programs' binaries when the process exits (issue 18: not on
+    the first image's path); a later process makes its programs from them and draws the
+    same bytes as this one."""
     import os
     import subprocess
     import sys
@@ -627,7 +627,7 @@ def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line
             "img = Renderer(open_store(sys.argv[1]), get_runtime()).render(cam, RenderSettings()).image\n"
             "np.save(sys.argv[2], img)\n")
     env = {**os.environ, "POCL_CACHE_DIR": str(tmp_path / "pocl")}
-    for i in range(2):  # from source (binaries kept after the image), then from the binaries
+    for i in range(2):  # from source (binaries kept at exit), then from the binaries
         out = subprocess.run([sys.executable, "-c", code, str(line_store.path), str(tmp_path / f"{i}.npy")],
                              env=env, capture_output=True, text=True)
         assert out.returncode == 0, out.stderr

@@ -17,6 +17,7 @@ Within a process, each (source, options, device) is built once and reused.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import hashlib
 import logging
@@ -221,6 +222,28 @@ def keep_binaries(pending: list[tuple[object, Path | None]]) -> None:
     """Keep the binaries :func:`binaries_kept_later` collected (and empty the list)."""
     while pending:
         _keep_binary(*pending.pop(0))
+
+
+_at_exit: list[tuple[object, Path | None]] = []
+_at_exit_lock = threading.Lock()
+
+
+def keep_binaries_at_exit(pending: list[tuple[object, Path | None]]) -> None:
+    """Keep the binaries :func:`binaries_kept_later` collected when the interpreter exits
+    (and empty the list): they serve the next process, and making them now would cost
+    this one's next images (a thread making them beside the next frames slowed a second
+    image by up to 0.3 s, docs/performance.md). A process that ends without running
+    ``atexit`` (killed, ``os._exit``) keeps none; the next one builds them again."""
+    with _at_exit_lock:
+        if not _at_exit and pending:
+            atexit.register(_keep_at_exit)
+        _at_exit.extend(pending)
+        pending.clear()
+
+
+def _keep_at_exit() -> None:
+    with _at_exit_lock:
+        keep_binaries(_at_exit)
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:

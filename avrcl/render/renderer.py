@@ -8,7 +8,6 @@ style table; it runs ``kernels/evaluate.cl`` then ``kernels/raycast.cl`` (world 
 
 from __future__ import annotations
 
-import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -55,18 +54,6 @@ def _event_ms(ev: Any) -> float:
         return float("nan")
 
 
-def _keep_binaries_niced(pending: list[tuple[object, Any]]) -> None:
-    import os
-
-    from ..ocl.program import keep_binaries
-
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, 19)  # 0: this thread, on Linux
-    except (AttributeError, OSError):
-        pass
-    keep_binaries(pending)
-
-
 class Renderer(OpenclProcessing):
     """Host wrapper of both stages for one store: load a region once, render many frames.
 
@@ -94,7 +81,6 @@ class Renderer(OpenclProcessing):
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
         self._sh_tables: dict[int, Any] = {}
-        self._pending_binaries: list[tuple[object, Any]] = []
 
     @property
     def _is_cpu(self) -> bool:
@@ -103,24 +89,17 @@ class Renderer(OpenclProcessing):
     # -- programs -------------------------------------------------------------------
 
     def _kernel(self, name: str, defines: dict[str, int]) -> Any:
-        from ..ocl.program import binaries_kept_later
+        from ..ocl.program import binaries_kept_later, keep_binaries_at_exit
 
         src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
-        with binaries_kept_later() as pending:  # kept once the image is in hand (raycast, volume)
+        # PoCL makes a program's binary by compiling its kernels once more (~0.1 s each
+        # on the 2 cores here), a quarter of the kernel builds on a cold first image's
+        # path: kept at exit instead (docs/performance.md, "Open to first image with a
+        # cold kernel cache").
+        with binaries_kept_later() as pending:
             k = self.get_kernel(name, defines, files=(src,))
-        self._pending_binaries.extend(pending)
+        keep_binaries_at_exit(pending)
         return k
-
-    def _keep_binaries_later(self) -> None:
-        """Keep the binaries of the programs the stages built (for the next process) on a
-        thread at the lowest priority, once the image is in hand: PoCL makes a binary by
-        compiling the program's kernels once more (~0.1 s each on the 2 cores here), which
-        on the first image's path was a quarter of its kernel builds (docs/performance.md,
-        "Open to first image with a cold kernel cache"). Linux nice values are per thread, so the next frames come
-        first; not a daemon thread: the interpreter waits for it at exit."""
-        if self._pending_binaries:
-            pending, self._pending_binaries = self._pending_binaries, []
-            threading.Thread(target=_keep_binaries_niced, args=(pending,), name="avrcl-keep-binaries").start()
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
@@ -276,9 +255,7 @@ class Renderer(OpenclProcessing):
         self.profile(ev)
         img = np.empty((H, W, 4), dtype=np.float32)
         cl.enqueue_copy(self.rt.queue, img, img_buf, wait_for=[ev])
-        ms = (time.perf_counter() - t0) * 1e3
-        self._keep_binaries_later()
-        return img, ms, _event_ms(ev)
+        return img, (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
     def volume(self) -> np.ndarray:
         """The device RGBA volume as float32 (nz, ny, nx, 4), without its padding.
@@ -295,7 +272,6 @@ class Renderer(OpenclProcessing):
         B = BRICK
         raw = np.empty((bz, by, bx, B, B, B, 4), dtype=dt)
         cl.enqueue_copy(self.rt.queue, raw, self._dev["volume"])
-        self._keep_binaries_later()
         full = raw.transpose(0, 3, 1, 4, 2, 5, 6).reshape(bz * B, by * B, bx * B, 4)
         return full[1 : nz + 1, 1 : ny + 1, 1 : nx + 1].astype(np.float32)
 
