@@ -89,8 +89,17 @@ class Renderer(OpenclProcessing):
     # -- programs -------------------------------------------------------------------
 
     def _kernel(self, name: str, defines: dict[str, int]) -> Any:
+        from ..ocl.program import binaries_kept_later, keep_binaries_at_exit
+
         src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
-        return self.get_kernel(name, defines, files=(src,))
+        # PoCL makes a program's binary by compiling its kernels once more (~0.1 s each
+        # on the 2 cores here), a quarter of the kernel builds on a cold first image's
+        # path: kept at exit instead (docs/performance.md, "Open to first image with a
+        # cold kernel cache").
+        with binaries_kept_later() as pending:
+            k = self.get_kernel(name, defines, files=(src,))
+        keep_binaries_at_exit(pending)
+        return k
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
