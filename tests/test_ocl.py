@@ -223,3 +223,27 @@ def test_opencl_processing_base_builds_once_reuses_buffers_and_times_its_launche
     grown = one.buffer("y", 8000)
     assert grown is not first and one.buffer("y", 10) is grown  # grown, then kept
     assert one.work_group_size(one.get_kernel("axpy"), 7) == 7  # an override wins
+
+
+@pytest.mark.parametrize("remove_cache", [False, True])
+def test_binaries_kept_at_exit_go_only_into_a_cache_that_is_still_there(tmp_path, remove_cache):
+    """keep_binaries_at_exit writes at interpreter exit, whole (header and bytes); into a
+    POCL_CACHE_DIR removed before then it writes nothing and makes no folder again."""
+    root = tmp_path / "cache"
+    code = (
+        "import shutil\n"
+        "from pathlib import Path\n"
+        "from avrcl.ocl.program import keep_binaries_at_exit\n"
+        f"root = Path({str(root)!r}); root.mkdir()\n"
+        "class Program:\n"
+        "    binaries = [b'binary bytes']\n"
+        "keep_binaries_at_exit([(Program(), root / 'pyopencl-binaries' / 'k.bin')])\n"
+        + ("shutil.rmtree(root)\n" if remove_cache else "")
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "could not keep" not in r.stderr, r.stderr
+    kept = root / "pyopencl-binaries" / "k.bin"
+    if remove_cache:
+        assert not root.exists()
+    else:
+        assert kept.is_file() and kept.read_bytes().endswith(b"binary bytes")

@@ -206,9 +206,9 @@ _deferred = threading.local()  # .pending: this thread's binaries to keep later 
 def binaries_kept_later() -> Iterator[list[tuple[object, Path | None]]]:
     """Within the block, this thread's builds from source keep their binaries later:
     each (program, path) is appended to the list yielded, for :func:`keep_binaries`.
-    (PoCL makes a program's binary by compiling its kernels once more, about 0.1 s a
-    program on the 2 cores here, which a build on the first image's path can leave
-    to after the image: docs/performance.md, "Open to first image with a cold kernel cache".)"""
+    (PoCL makes a program's binary by compiling its kernels once more, which a build on
+    the first image's path can leave to after the image: docs/performance.md, "Open to
+    first image with a cold kernel cache".)"""
     pending: list[tuple[object, Path | None]] = []
     before = getattr(_deferred, "pending", None)
     _deferred.pending = pending
@@ -242,8 +242,11 @@ def keep_binaries_at_exit(pending: list[tuple[object, Path | None]]) -> None:
 
 
 def _keep_at_exit() -> None:
+    # Only into caches that still exist: a POCL_CACHE_DIR removed before exit (a test's
+    # temporary folder, a job's scratch) is not made again for binaries nobody will read.
     with _at_exit_lock:
-        keep_binaries(_at_exit)
+        keep_binaries([(prg, path) for prg, path in _at_exit if path is None or path.parent.parent.is_dir()])
+        _at_exit.clear()
 
 
 def build(rt: Runtime, source: str, options: list[str]) -> Built:

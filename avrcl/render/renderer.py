@@ -92,10 +92,10 @@ class Renderer(OpenclProcessing):
         from ..ocl.program import binaries_kept_later, keep_binaries_at_exit
 
         src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
-        # PoCL makes a program's binary by compiling its kernels once more (~0.1 s each
-        # on the 2 cores here), a quarter of the kernel builds on a cold first image's
-        # path: kept at exit instead (docs/performance.md, "Open to first image with a
-        # cold kernel cache").
+        # PoCL makes a program's binary by compiling its kernels once more, which on a
+        # cold first image's path is a quarter of the builds: the binaries are kept at
+        # exit instead, for the next process (docs/performance.md, "Open to first image
+        # with a cold kernel cache").
         with binaries_kept_later() as pending:
             k = self.get_kernel(name, defines, files=(src,))
         keep_binaries_at_exit(pending)
