@@ -35,7 +35,7 @@ VARIANTS = {"old": {"host_sort": False}, "builder_argsort_host": {"host_sort": T
 
 
 def same(a, *others) -> bool:
-    from avrcl.voxelize.clip import Subsegments
+    from avrcl.voxelize.pieces import Subsegments
 
     return all(getattr(a, f).dtype == getattr(b, f).dtype and getattr(a, f).tobytes() == getattr(b, f).tobytes()
                for b in others for f in Subsegments.__dataclass_fields__)

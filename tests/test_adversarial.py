@@ -36,9 +36,9 @@ from avrcl.core.grid import Grid
 from avrcl.core.segments import make_segments
 from avrcl.jobs.jobfile import JobSpec, job_from_dict
 from avrcl.jobs.pipeline import pending_blocks, run_job
-from avrcl.voxelize.clip import clip_reference, inside_length
 from avrcl.voxelize.funk_hecke import funk_hecke_voxel
 from avrcl.voxelize.lighting import MAX_SEGMENT_COVERAGE
+from avrcl.voxelize.pieces import clip_reference, inside_length
 
 pytestmark = pytest.mark.opencl
 

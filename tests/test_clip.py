@@ -10,14 +10,8 @@ import numpy as np
 import pytest
 
 from avrcl.core.segments import SEGMENT_DTYPE, make_segments
-from avrcl.voxelize.clip import (
-    Clipper,
-    Subsegments,
-    block_frame,
-    clip_reference,
-    grid_params,
-    inside_length,
-)
+from avrcl.voxelize.clip import Clipper
+from avrcl.voxelize.pieces import Subsegments, block_frame, clip_reference, grid_params, inside_length
 
 pytestmark = pytest.mark.opencl
 

@@ -53,8 +53,8 @@ def test_sampled_store_matches_float64_reference(tmp_path):
     from avrcl.core import sh
     from avrcl.core.sphere import octahedron_samples
     from avrcl.partition import open_partition
-    from avrcl.voxelize.clip import clip_reference
     from avrcl.voxelize.lighting import voxel_shade
+    from avrcl.voxelize.pieces import clip_reference
 
     job = job_from_dict({**_job_dict(tmp_path, SUN, method="sampled"),
                          "scene": {"preset": "spirals", "lights": SUN, "precision": "float32"}}, tmp_path)
