@@ -55,6 +55,7 @@ from pathlib import Path
 
 import _common as C
 import numpy as np
+from bench_render import time_vtk_frames
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")  # as bench_render.py: no libOSMesa here
 SUN = "sun:0.3,-0.5,0.8"
@@ -112,38 +113,7 @@ def vtk_child(tck: str, frames: int) -> None:
     poly.SetPoints(points)
     poly.SetLines(cells)
     build_s = time.perf_counter() - t0
-    mapper = vtk.vtkPolyDataMapper()
-    mapper.SetInputData(poly)
-    mapper.ScalarVisibilityOff()
-    actor = vtk.vtkActor()
-    actor.SetMapper(mapper)
-    actor.GetProperty().SetColor(0.9, 0.6, 0.3)
-    ren = vtk.vtkRenderer()
-    ren.AddActor(actor)
-    ren.SetBackground(0, 0, 0)
-    win = vtk.vtkRenderWindow()
-    win.SetOffScreenRendering(1)
-    win.SetSize(512, 512)
-    win.AddRenderer(ren)
-    ren.ResetCamera()
-    cam = ren.GetActiveCamera()
-    cam.Azimuth(30)
-    cam.Elevation(20)
-    cam.SetViewAngle(30)
-
-    def frame() -> None:
-        win.Render()
-        win.GetRGBACharPixelData(0, 0, 511, 511, 1)  # read back: the frame is finished
-
-    t = time.perf_counter()
-    frame()
-    first_s = time.perf_counter() - t
-    ms = []
-    for _ in range(frames):
-        cam.Azimuth(3)
-        t = time.perf_counter()
-        frame()
-        ms.append((time.perf_counter() - t) * 1e3)
+    first_s, ms, win = time_vtk_frames(vtk, poly, frames)
     print(json.dumps({"segments": int(len(pts) - len(counts)), "streamlines": len(counts), "build_s": build_s,
                       "first_render_s": first_s, "frame_ms": C.stats(ms), "window_class": type(win).__name__}))
 

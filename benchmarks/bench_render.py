@@ -35,6 +35,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import _common as C
 import numpy as np
@@ -93,36 +94,10 @@ def vtk_backend() -> dict:
     return out
 
 
-def vtk_child(inp: str, mode: str, frames: int, sides: int) -> None:
-    """One VTK case in this process; prints JSON."""
-    import vtk
-    from vtk.util import numpy_support as ns
-
-    t0 = time.perf_counter()
-    segs = np.load(inp, mmap_mode="r")
-    n = len(segs)
-    pts = np.empty((2 * n, 3), np.float32)
-    pts[0::2] = segs["p0"]
-    pts[1::2] = segs["p1"]
-    points = vtk.vtkPoints()
-    points.SetData(ns.numpy_to_vtk(pts, deep=False))
-    conn = ns.numpy_to_vtkIdTypeArray(np.arange(2 * n, dtype=np.int64), deep=True)
-    offs = ns.numpy_to_vtkIdTypeArray(np.arange(0, 2 * n + 1, 2, dtype=np.int64), deep=True)
-    cells = vtk.vtkCellArray()
-    cells.SetData(offs, conn)
-    poly = vtk.vtkPolyData()
-    poly.SetPoints(points)
-    poly.SetLines(cells)
-    data = poly
-    if mode == "tubes":
-        tube = vtk.vtkTubeFilter()
-        tube.SetInputData(poly)
-        tube.SetNumberOfSides(sides)
-        tube.SetRadius(float(np.median(segs["radius"][: 100000])))
-        tube.CappingOff()
-        tube.Update()
-        data = tube.GetOutput()
-    build_s = time.perf_counter() - t0
+def time_vtk_frames(vtk: Any, data: Any, frames: int) -> tuple[float, list[float], Any]:
+    """Render ``data`` offscreen at 512x512 (a fixed orange, the camera reset then turned
+    30/20 degrees), then ``frames`` more frames turning 3 degrees each, each read back so
+    that it is finished: (first frame s, frame ms list, the render window)."""
     mapper = vtk.vtkPolyDataMapper()
     mapper.SetInputData(data)
     mapper.ScalarVisibilityOff()
@@ -155,6 +130,40 @@ def vtk_child(inp: str, mode: str, frames: int, sides: int) -> None:
         t = time.perf_counter()
         frame()
         ms.append((time.perf_counter() - t) * 1e3)
+    return first_s, ms, win
+
+
+def vtk_child(inp: str, mode: str, frames: int, sides: int) -> None:
+    """One VTK case in this process; prints JSON."""
+    import vtk
+    from vtk.util import numpy_support as ns
+
+    t0 = time.perf_counter()
+    segs = np.load(inp, mmap_mode="r")
+    n = len(segs)
+    pts = np.empty((2 * n, 3), np.float32)
+    pts[0::2] = segs["p0"]
+    pts[1::2] = segs["p1"]
+    points = vtk.vtkPoints()
+    points.SetData(ns.numpy_to_vtk(pts, deep=False))
+    conn = ns.numpy_to_vtkIdTypeArray(np.arange(2 * n, dtype=np.int64), deep=True)
+    offs = ns.numpy_to_vtkIdTypeArray(np.arange(0, 2 * n + 1, 2, dtype=np.int64), deep=True)
+    cells = vtk.vtkCellArray()
+    cells.SetData(offs, conn)
+    poly = vtk.vtkPolyData()
+    poly.SetPoints(points)
+    poly.SetLines(cells)
+    data = poly
+    if mode == "tubes":
+        tube = vtk.vtkTubeFilter()
+        tube.SetInputData(poly)
+        tube.SetNumberOfSides(sides)
+        tube.SetRadius(float(np.median(segs["radius"][: 100000])))
+        tube.CappingOff()
+        tube.Update()
+        data = tube.GetOutput()
+    build_s = time.perf_counter() - t0
+    first_s, ms, win = time_vtk_frames(vtk, data, frames)
     print(json.dumps({"segments": n, "mode": mode, "build_s": build_s, "first_render_s": first_s,
                       "frame_ms": C.stats(ms), "cells": data.GetNumberOfCells(),
                       "points": data.GetNumberOfPoints(), "window_class": type(win).__name__}))

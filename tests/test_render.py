@@ -615,7 +615,8 @@ def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line
     from avrcl.ocl.program import BINARY_CACHE
 
     if not rt.info.is_pocl:
-        pytest.skip("program binaries are kept on PoCL only")
+        pytest.skip("avrcl keeps program binaries on PoCL only (other drivers cache their own builds); "
+                    "this device has none to keep, by design")
     cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=19, height=17)
     want = Renderer(line_store, rt).render(cam, RenderSettings()).image
     code = ("import sys, numpy as np\n"
@@ -639,7 +640,8 @@ def test_binaries_kept_later_are_kept_by_keep_binaries(rt, tmp_path, monkeypatch
     from avrcl.ocl.program import BINARY_CACHE, binaries_kept_later, build, keep_binaries
 
     if not rt.info.is_pocl:
-        pytest.skip("program binaries are kept on PoCL only")
+        pytest.skip("avrcl keeps program binaries on PoCL only (other drivers cache their own builds); "
+                    "this device has none to keep, by design")
     monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path))
     source = f"__kernel void k(__global float *x) {{ x[0] = {np.random.default_rng().integers(1 << 30)}.0f; }}"
     with binaries_kept_later() as pending:
