@@ -614,9 +614,9 @@ def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line
 
     from avrcl.ocl.program import BINARY_CACHE
 
-    if not rt.info.is_pocl:
-        pytest.skip("avrcl keeps program binaries on PoCL only (other drivers cache their own builds); "
-                    "this device has none to keep, by design")
+    # avrcl keeps binaries on PoCL only (other drivers cache their own builds): there,
+    # none may appear, and the images must still agree.
+    kept = 2 if rt.info.is_pocl else 0  # evaluate, raycast
     cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=19, height=17)
     want = Renderer(line_store, rt).render(cam, RenderSettings()).image
     code = ("import sys, numpy as np\n"
@@ -632,20 +632,19 @@ def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line
         out = subprocess.run([sys.executable, "-c", code, str(line_store.path), str(tmp_path / f"{i}.npy")],
                              env=env, capture_output=True, text=True)
         assert out.returncode == 0, out.stderr
-        assert len(list((tmp_path / "pocl" / BINARY_CACHE).glob("*.bin"))) == 2  # evaluate, raycast
+        assert len(list((tmp_path / "pocl" / BINARY_CACHE).glob("*.bin"))) == kept
         assert np.array_equal(np.load(tmp_path / f"{i}.npy"), want)
+
 
 def test_binaries_kept_later_are_kept_by_keep_binaries(rt, tmp_path, monkeypatch):
     """A build inside ``binaries_kept_later`` leaves its binary to ``keep_binaries``."""
     from avrcl.ocl.program import BINARY_CACHE, binaries_kept_later, build, keep_binaries
 
-    if not rt.info.is_pocl:
-        pytest.skip("avrcl keeps program binaries on PoCL only (other drivers cache their own builds); "
-                    "this device has none to keep, by design")
+    kept = 1 if rt.info.is_pocl else 0  # PoCL only: other drivers cache their own builds
     monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path))
     source = f"__kernel void k(__global float *x) {{ x[0] = {np.random.default_rng().integers(1 << 30)}.0f; }}"
     with binaries_kept_later() as pending:
         build(rt, source, [])
-    assert len(pending) == 1 and not list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))
+    assert len(pending) == kept and not list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))
     keep_binaries(pending)
-    assert not pending and len(list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))) == 1
+    assert not pending and len(list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))) == kept
