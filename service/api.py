@@ -502,17 +502,17 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
             raise _err(429, f"{config.limits.max_queued_jobs} jobs are already queued or running; try later")
         jid = uuid.uuid4().hex[:12]
         # The table as given (defaults left out, sizes in bytes): the scheduler checks it again.
-        row = db.submit(jid, job.name, sub.spec.model_dump(exclude_unset=True), base, output, time.time())
+        row = db.submit(jid, job.name, sub.spec.model_dump(exclude_unset=True), base, output, db.now())
         snapshots.clear()  # this client, and the others, see the new job at once
         response.headers["Location"] = f"/jobs/{jid}"
         log.info("job %s submitted: %s -> %s", jid, job.name, output)
-        return _detail(db, row, None, time.time())
+        return _detail(db, row, None, db.now())
 
     def phase_of(job_id: str) -> tuple[str | None, float | None]:
         return scheduler.job_phase(job_id) if scheduler is not None else (None, None)
 
     def render_list(state: str | None, limit: int) -> bytes:
-        now = time.time()
+        now = db.now()
         jobs = []
         for row in db.list_jobs(state, limit):
             s = _summary(db, row, now, phase_of(row["id"]))
@@ -525,7 +525,7 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
         if row is None:
             raise _err(404, f"no job {job_id!r}")
         live = scheduler.live.get(job_id) if scheduler is not None else None
-        detail = JobDetail.model_validate(_detail(db, row, live, time.time(), phase_of(job_id)))
+        detail = JobDetail.model_validate(_detail(db, row, live, db.now(), phase_of(job_id)))
         return detail.model_dump_json().encode(), row["state"] in TERMINAL_JOB_STATES
 
     # The status endpoints are what pollers hit: async, so an answer from the snapshots
@@ -561,9 +561,9 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
             raise _err(404, f"no job {job_id!r}")
         if row["state"] in TERMINAL_JOB_STATES:
             raise _err(409, f"job {job_id} is already {row['state']}")
-        db.request_cancel(job_id, time.time())
+        db.request_cancel(job_id, db.now())
         snapshots.clear()
-        return _detail(db, db.get_job(job_id), None, time.time())  # type: ignore[arg-type]
+        return _detail(db, db.get_job(job_id), None, db.now())  # type: ignore[arg-type]
 
     @app.get("/jobs/{job_id}/preview.png", response_class=Response,
              responses={200: {"content": {"image/png": {}}, "description": "sRGB PNG"},
@@ -586,7 +586,7 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
     def healthz() -> JSONResponse:
         """200 when healthy; 503 with the reasons when the job database cannot be written, a job
         or block is stuck past its lease, or the scheduler or its executor is down."""
-        now = time.time()
+        now = db.now()
         with contextlib.suppress(sqlite3.OperationalError):
             db.probe_write(now)  # its outcome lands in db.write_error
         reasons = []

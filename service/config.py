@@ -63,7 +63,7 @@ class ServiceConfig:
     host: str = "127.0.0.1"
     port: int = DEFAULT_PORT
     state_dir: str = ""  # "" -> $AVRCL_STATE_DIR or ~/.local/state/avrcl
-    database: str = ""  # "" -> STATE_DIR/jobs.sqlite
+    database: str = ""  # "" -> STATE_DIR/jobs.sqlite; a path, sqlite:///PATH or postgresql://user@host:port/db
     token_file: str = ""  # "" -> STATE_DIR/token (created by `serve` when missing)
     token_env: str = "AVRCL_TOKEN"  # env var that, when set, overrides the token file
     data_roots: tuple[str, ...] = ()  # () -> the current directory
@@ -95,8 +95,19 @@ class ServiceConfig:
         return Path(env) if env else Path.home() / ".local" / "state" / "avrcl"
 
     @property
+    def database_target(self) -> Path | str:
+        """The job database: an SQLite file's path, or a ``postgresql://`` URL as written
+        (:func:`database_target`)."""
+        return database_target(self.database, self.state_path, self.source)
+
+    @property
     def database_path(self) -> Path:
-        return Path(self.database) if self.database else self.state_path / "jobs.sqlite"
+        """The SQLite file (a PostgreSQL URL has none: :attr:`database_target`)."""
+        target = self.database_target
+        if not isinstance(target, Path):
+            where = f"{self.source}: " if self.source else ""
+            raise ConfigError(f"{where}[server] database is a PostgreSQL URL, not a file")
+        return target
 
     @property
     def token_path(self) -> Path:
@@ -128,6 +139,7 @@ class ServiceConfig:
             raise ConfigError(f"{where}executor must be one of {EXECUTORS}, got {self.executor!r}")
         if self.executor == "dask" and not self.dask_scheduler:
             raise ConfigError(f"{where}executor 'dask' needs dask_scheduler (an address or scheduler file)")
+        self.database_target  # noqa: B018 (a scheme it does not know is refused here)
         if not 0 <= self.port <= 65535:
             raise ConfigError(f"{where}port must be 0..65535, got {self.port}")
         for name in ("workers", "max_attempts"):
@@ -176,7 +188,10 @@ def config_from_dict(d: dict[str, Any], base_dir: str | Path = ".", source: str 
             raise ConfigError(f"{where}[{section}]: unknown key(s) {sorted(unknown)}; allowed: {sorted(keys)}")
         for k, v in table.items():
             kw[k] = _coerce(k, v, types[k], where + f"[{section}] {k}")
-            if k in _PATH_KEYS and kw[k]:
+            if k == "database" and kw[k]:
+                target = database_target(kw[k], base, source)  # a URL stays as written
+                kw[k] = kw[k] if isinstance(target, str) else str(_resolve(base, str(target)))
+            elif k in _PATH_KEYS and kw[k]:
                 kw[k] = str(_resolve(base, kw[k]))
     if kw.get("pipeline"):
         _check_pipeline(kw["pipeline"], where)
@@ -201,6 +216,29 @@ def config_from_dict(d: dict[str, Any], base_dir: str | Path = ".", source: str 
     if not isinstance(cluster, dict):
         raise ConfigError(f"{where}[cluster] must be a table")
     return ServiceConfig(**kw, cluster=dict(cluster), limits=Limits(**lim_kw), source=source).validate()
+
+
+def database_target(value: str, state_dir: Path, source: str = "") -> Path | str:
+    """What ``[server] database`` names: ``""`` STATE_DIR/jobs.sqlite; a path, or
+    ``sqlite:///PATH`` (``sqlite:////abs/path`` for an absolute one, as SQLAlchemy writes
+    them): that SQLite file; ``postgresql://user[:password]@host[:port]/dbname[?options]``
+    (or ``postgres://``): that PostgreSQL database, the URL returned as written."""
+    if not value:
+        return state_dir / "jobs.sqlite"
+    if "://" not in value:
+        return Path(value).expanduser()
+    scheme, rest = value.split("://", 1)
+    if scheme.lower() in ("postgresql", "postgres"):
+        return value
+    where = f"{source}: " if source else ""
+    if scheme.lower() == "sqlite":
+        path = rest[1:] if rest.startswith("/") else rest
+        if not path:
+            raise ConfigError(f"{where}[server] database {value!r}: no file after sqlite:/// "
+                              f"(sqlite:///jobs.sqlite, sqlite:////abs/jobs.sqlite)")
+        return Path(path).expanduser()
+    raise ConfigError(f"{where}[server] database: unknown scheme {scheme!r} (a path, sqlite:///PATH "
+                      f"or postgresql://user@host:port/dbname)")
 
 
 def _check_pipeline(name: str, where: str) -> None:

@@ -1,28 +1,38 @@
-"""The job database: an embedded SQLite database (WAL) that survives restarts.
+"""The job database: an embedded SQLite database (WAL) that survives restarts, or a
+PostgreSQL database that services on several hosts share.
 
 Nothing here assumes one process. Every state change is one atomic statement of the
 form ``UPDATE ... WHERE state IN (allowed sources) [AND owner = me]`` (sources from
-:mod:`avrcl.service.state`), or a ``BEGIN IMMEDIATE`` transaction where a change
-spans statements, so several coordinators (threads or processes, on one host: SQLite
-needs a local file system) can share one database. Claims carry a lease: a job or
-block claimed by a coordinator that stops renewing it (crashed) is claimed again
-once the lease has expired.
+:mod:`avrcl.service.state`), or a transaction where a change spans statements
+(SQLite's ``BEGIN IMMEDIATE``; on PostgreSQL one advisory lock), so several
+coordinators can share one database: threads or processes on one host with SQLite
+(it needs a local file system), services on several hosts with PostgreSQL. Claims
+carry a lease: a job or block claimed by a coordinator that stops renewing it
+(crashed) is claimed again once the lease has expired.
 
-Times are seconds since the epoch (``time.time()``), passed in by the caller so the
-queue logic can be tested with a fake clock.
+The queries are written once, in the SQL both speak (``?`` placeholders, ``INSERT ...
+ON CONFLICT``, ``UPDATE ... RETURNING``); the backend (:mod:`avrcl.service.db_sqlite`,
+:mod:`avrcl.service.db_postgres`) gives the connections, the transaction's opening and
+the row locking of claims. Which one is the ``database`` the service is configured with:
+a path (or ``sqlite:///PATH``) or a ``postgresql://`` URL.
+
+Times are seconds since the epoch, passed in by the caller so the queue logic can be
+tested with a fake clock; the service takes them from :meth:`JobDatabase.now` (this
+host's clock for SQLite, the server's for PostgreSQL, so that the clocks of several
+hosts need not agree).
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import sqlite3
-import threading
-import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .db_sqlite import SqliteBackend
 from .state import (
     ACTIVE_JOB_STATES,
     TERMINAL_JOB_STATES,
@@ -85,7 +95,19 @@ CREATE TABLE IF NOT EXISTS block_errors (
     at REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS block_errors_job ON block_errors(job_id, key);
+CREATE TABLE IF NOT EXISTS job_claims (             -- who took a job, each time (claim_history)
+    job_id TEXT NOT NULL,
+    claim INTEGER NOT NULL,                      -- jobs.claims after this claim: 1, 2, ...
+    owner TEXT NOT NULL,
+    at REAL NOT NULL,
+    PRIMARY KEY (job_id, claim)
+);
 """
+# job_claims came after schema 1 without changing it: CREATE ... IF NOT EXISTS adds it to
+# an older database, whose earlier claims it does not list.
+
+#: ``attempts - 1``, not below 0 (SQLite's two-argument MAX is not PostgreSQL's GREATEST).
+_ATTEMPT_BACK = "CASE WHEN attempts > 0 THEN attempts - 1 ELSE 0 END"
 
 _ACTIVE = tuple(s.value for s in ACTIVE_JOB_STATES)
 _TERMINAL = tuple(s.value for s in TERMINAL_JOB_STATES)
@@ -112,7 +134,7 @@ def _writes(fn: _F) -> _F:
         try:
             out = fn(self, *args, **kw)
         except sqlite3.OperationalError as exc:
-            since = self.write_error[1] if self.write_error else time.time()
+            since = self.write_error[1] if self.write_error else self.now()
             self.write_error = (str(exc), since)
             self.write_failures += 1
             raise
@@ -122,58 +144,74 @@ def _writes(fn: _F) -> _F:
     return wrapper  # type: ignore[return-value]
 
 
-class JobDatabase:
-    """The SQLite job database; one connection per thread, safe across processes."""
+def open_backend(target: str | Path) -> Any:
+    """The backend for ``target``: a ``postgresql://`` URL, else an SQLite file's path."""
+    from .db_postgres import is_postgres_url
 
-    def __init__(self, path: str | Path) -> None:
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._local = threading.local()
+    if is_postgres_url(target):
+        from .db_postgres import PostgresBackend
+
+        return PostgresBackend(str(target))
+    return SqliteBackend(target)
+
+
+class JobDatabase:
+    """The job database at ``target`` (an SQLite file's path or a ``postgresql://`` URL); one
+    connection per thread, safe across processes (and, on PostgreSQL, across hosts)."""
+
+    def __init__(self, target: str | Path) -> None:
+        self.backend = open_backend(target)
+        self.path: Path | str = self.backend.path  # the file, or the URL without its password
         self.write_error: tuple[str, float] | None = None  # (message, failing since); see _writes
         self.write_failures = 0  # failed writes since the database was opened
         c = self.connect()
-        c.executescript(_SCHEMA)
+        self.backend.create_schema(c, _SCHEMA)
         row = c.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         if row is None:
-            c.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            c.execute("INSERT INTO meta VALUES ('schema_version', ?) ON CONFLICT DO NOTHING", (str(SCHEMA_VERSION),))
         elif int(row[0]) != SCHEMA_VERSION:
             from avrcl.core.errors import AvrclError
 
             raise AvrclError(f"{self.path}: job database schema {row[0]}, this avrcl reads {SCHEMA_VERSION}")
 
-    def connect(self) -> sqlite3.Connection:
-        """This thread's connection to the database (made at its first use)."""
-        c = getattr(self._local, "conn", None)
-        if c is None:
-            # isolation_level=None: autocommit; multi-statement changes use BEGIN IMMEDIATE
-            # (take the write lock up front, so two writers never deadlock on upgrade).
-            c = sqlite3.connect(self.path, timeout=30.0, isolation_level=None, check_same_thread=False)
-            c.row_factory = sqlite3.Row
-            c.execute("PRAGMA journal_mode=WAL")
-            c.execute("PRAGMA synchronous=NORMAL")  # WAL + NORMAL: durable across process crashes
-            c.execute("PRAGMA busy_timeout=30000")
-            self._local.conn = c
-        return c
+    def connect(self) -> Any:
+        """This thread's connection to the database (made at its first use): an
+        ``sqlite3.Connection``, or its PostgreSQL counterpart
+        (:class:`avrcl.service.db_postgres.PgConnection`)."""
+        return self.backend.connect()
 
     def close(self) -> None:
-        c = getattr(self._local, "conn", None)
-        if c is not None:
-            c.close()
-            self._local.conn = None
+        self.backend.close()
+
+    def now(self) -> float:
+        """The time to pass as ``now``: the clock leases are measured in (seconds since the
+        epoch; the database server's for PostgreSQL)."""
+        return self.backend.now()
 
     class _Tx:
-        def __init__(self, c: sqlite3.Connection) -> None:
-            self.c = c
+        def __init__(self, c: Any, begin: Sequence[str]) -> None:
+            self.c, self.begin = c, begin
 
-        def __enter__(self) -> sqlite3.Connection:
-            self.c.execute("BEGIN IMMEDIATE")
+        def __enter__(self) -> Any:
+            self.c.execute(self.begin[0])
+            try:
+                for st in self.begin[1:]:
+                    self.c.execute(st)
+            except BaseException:
+                with contextlib.suppress(Exception):
+                    self.c.execute("ROLLBACK")
+                raise
             return self.c
 
         def __exit__(self, exc_type, exc, tb) -> None:
-            self.c.execute("ROLLBACK" if exc_type else "COMMIT")
+            if exc_type is None:
+                self.c.execute("COMMIT")
+                return
+            with contextlib.suppress(Exception):  # the error that ended it is the one to raise
+                self.c.execute("ROLLBACK")
 
     def _tx(self) -> JobDatabase._Tx:
-        return JobDatabase._Tx(self.connect())
+        return JobDatabase._Tx(self.connect(), self.backend.begin)
 
     # ---- jobs: submission and queries ---------------------------------------------
     @_writes
@@ -212,18 +250,32 @@ class JobDatabase:
     # ---- jobs: the coordinator's side ----------------------------------------------
     @_writes
     def claim_job(self, owner: str, lease: float, now: float) -> dict[str, Any] | None:
-        """Atomically take the oldest queued job, or an active one whose lease expired."""
+        """Atomically take the oldest queued job, or an active one whose lease expired; the
+        claim is recorded in :meth:`claim_history`."""
         src = job_sources(JobState.PARTITIONING)
         active = [s for s in src if s in _ACTIVE]
         cond = f"(state=? OR (state IN {_in(active)} AND lease_expires < ?))"
         args = (JobState.QUEUED.value, *active, now)
-        row = self.connect().execute(
-            f"UPDATE jobs SET state=?, owner=?, lease_expires=?, claims=claims+1, "
-            f"started_at=COALESCE(started_at, ?), run_started_at=NULL, run_blocks_done=0, updated_at=? "
-            f"WHERE id=(SELECT id FROM jobs WHERE {cond} ORDER BY seq LIMIT 1) AND {cond} RETURNING *",
-            (JobState.PARTITIONING.value, owner, now + lease, now, now, *args, *args),
-        ).fetchone()
-        return dict(row) if row else None
+        with self._tx() as c:
+            rows = c.execute(
+                f"UPDATE jobs SET state=?, owner=?, lease_expires=?, claims=claims+1, "
+                f"started_at=COALESCE(started_at, ?), run_started_at=NULL, run_blocks_done=0, updated_at=? "
+                f"WHERE id=(SELECT id FROM jobs WHERE {cond} ORDER BY seq LIMIT 1{self.backend.skip_locked}) "
+                f"AND {cond} RETURNING *",
+                (JobState.PARTITIONING.value, owner, now + lease, now, now, *args, *args),
+            ).fetchall()
+            if not rows:
+                return None
+            row = dict(rows[0])
+            c.execute("INSERT INTO job_claims (job_id, claim, owner, at) VALUES (?, ?, ?, ?)",
+                      (row["id"], row["claims"], owner, now))
+        return row
+
+    def claim_history(self, job_id: str) -> list[dict[str, Any]]:
+        """Who claimed the job, in order: ``{"claim": 1, "owner": ..., "at": ...}`` each time."""
+        rows = self.connect().execute("SELECT claim, owner, at FROM job_claims WHERE job_id=? ORDER BY claim",
+                                      (job_id,)).fetchall()
+        return [dict(r) for r in rows]
 
     @_writes
     def renew(self, owner: str, lease: float, now: float, job_id: str | None = None) -> None:
@@ -244,11 +296,12 @@ class JobDatabase:
         """A coordinator that lost its job's lease gives back the blocks it still holds
         (they go to pending without spending an attempt, as on a graceful stop), so the
         new owner need not wait for their leases. Returns how many."""
-        cur = self.connect().execute(
-            "UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
-            "WHERE job_id=? AND owner=? AND state=?",
-            (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
-        return cur.rowcount
+        with self._tx() as c:  # several rows: in a transaction (no deadlock with one on PostgreSQL)
+            cur = c.execute(
+                f"UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts={_ATTEMPT_BACK} "
+                "WHERE job_id=? AND owner=? AND state=?",
+                (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
+            return cur.rowcount
 
     def owns(self, job_id: str, owner: str) -> bool:
         row = self.connect().execute(
@@ -288,7 +341,7 @@ class JobDatabase:
                 (state.value, reason, now, now, job_id, *src, *(() if owner is None else (owner,))))
             if cur.rowcount != 1:
                 return False
-            c.execute("UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
+            c.execute(f"UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts={_ATTEMPT_BACK} "
                       "WHERE job_id=? AND state=?", (BlockState.PENDING.value, job_id, BlockState.RUNNING.value))
         return True
 
@@ -299,7 +352,7 @@ class JobDatabase:
         with self._tx() as c:
             c.execute(f"UPDATE jobs SET lease_expires=?, updated_at=? WHERE id=? AND owner=? "
                       f"AND state IN {_in(_ACTIVE)}", (now, now, job_id, owner, *_ACTIVE))
-            c.execute("UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts=MAX(attempts-1, 0) "
+            c.execute(f"UPDATE blocks SET state=?, owner=NULL, lease_expires=NULL, attempts={_ATTEMPT_BACK} "
                       "WHERE job_id=? AND owner=? AND state=?",
                       (BlockState.PENDING.value, job_id, owner, BlockState.RUNNING.value))
 
@@ -330,7 +383,7 @@ class JobDatabase:
         pending = set(pending)
         with self._tx() as c:
             c.executemany(
-                "INSERT OR IGNORE INTO blocks (job_id, key, seq, state) VALUES (?, ?, ?, ?)",
+                "INSERT INTO blocks (job_id, key, seq, state) VALUES (?, ?, ?, ?) ON CONFLICT DO NOTHING",
                 [(job_id, k, i, BlockState.PENDING.value) for i, k in enumerate(keys)])
             have_done = [k for k in keys if k not in pending]
             c.executemany(
@@ -363,11 +416,14 @@ class JobDatabase:
                       f"AND attempts >= ?", (fail, "lease expired on every attempt", job_id, run, now, max_attempts))
             cond = f"attempts < ? AND (state=? OR ({expired}))"
             args = (max_attempts, pend, run, now)
+            # The rows are picked once (a MATERIALIZED CTE): a sub-select in the WHERE may be run
+            # again for every row on PostgreSQL, and with SKIP LOCKED each run finds others.
             rows = c.execute(
+                f"WITH picked AS MATERIALIZED (SELECT key FROM blocks WHERE job_id=? AND {cond} "
+                f"ORDER BY seq LIMIT ?{self.backend.skip_locked}) "
                 f"UPDATE blocks SET state=?, attempts=attempts+1, owner=?, lease_expires=?, started_at=? "
-                f"WHERE job_id=? AND key IN (SELECT key FROM blocks WHERE job_id=? AND {cond} "
-                f"ORDER BY seq LIMIT ?) AND {cond} RETURNING key, attempts, seq",
-                (run, owner, now + lease, now, job_id, job_id, *args, n, *args)).fetchall()
+                f"WHERE job_id=? AND key IN (SELECT key FROM picked) AND {cond} RETURNING key, attempts, seq",
+                (job_id, *args, n, run, owner, now + lease, now, job_id, *args)).fetchall()
         return [(r[0], int(r[1])) for r in sorted(rows, key=lambda r: r[2])]
 
     @_writes
@@ -430,8 +486,10 @@ class JobDatabase:
     @_writes
     def probe_write(self, now: float) -> None:
         """One small write (the health check's): raises ``sqlite3.OperationalError`` when the
-        database cannot be written (disk full, read-only, locked past the busy timeout)."""
-        self.connect().execute("INSERT OR REPLACE INTO meta VALUES ('health_probe', ?)", (repr(now),))
+        database cannot be written (disk full, read-only, locked past the busy timeout; on
+        PostgreSQL also unreachable)."""
+        self.connect().execute("INSERT INTO meta VALUES ('health_probe', ?) "
+                               "ON CONFLICT (key) DO UPDATE SET value=excluded.value", (repr(now),))
 
     def block_errors(self, job_id: str, limit: int = 200) -> list[dict[str, Any]]:
         rows = self.connect().execute(

@@ -215,7 +215,7 @@ class Scheduler:
             if jid is None:
                 continue  # a job this process no longer drives must expire, not live on
             try:
-                self.db.renew(self.owner, self.config.lease_seconds, time.time(), job_id=jid)
+                self.db.renew(self.owner, self.config.lease_seconds, self.db.now(), job_id=jid)
             except sqlite3.OperationalError as exc:
                 log.error("lease renewal: the job database cannot be written (%s)", exc)
             except Exception:
@@ -244,7 +244,7 @@ class Scheduler:
             log.error("cannot start the %s executor: %s", self.config.executor, self.executor_error)
             self._stop.wait(5.0)
             return False
-        row = self.db.claim_job(self.owner, self.config.lease_seconds, time.time())
+        row = self.db.claim_job(self.owner, self.config.lease_seconds, self.db.now())
         if row is None:
             return False
         self.current_job = row["id"]
@@ -255,19 +255,19 @@ class Scheduler:
             # place). Hand the job back; it is claimed again once writes go through.
             log.error("job %s: the job database cannot be written (%s); handing the job back", row["id"], exc)
             with contextlib.suppress(sqlite3.OperationalError):
-                self.db.release_job(row["id"], self.owner, time.time())
+                self.db.release_job(row["id"], self.owner, self.db.now())
             self._stop.wait(DB_RETRY_SECONDS)
         except Exception as exc:
             log.exception("job %s: internal error", row["id"])
             self.db.finish_job(row["id"], self.owner, JobState.FAILED, f"internal error: {_error_text(exc)}",
-                               time.time())
+                               self.db.now())
         finally:
             self.current_job = None
             self.live.pop(row["id"], None)
         return True
 
     def _finish(self, jid: str, state: JobState, reason: str | None) -> None:
-        if not self.db.finish_job(jid, self.owner, state, reason, time.time()):
+        if not self.db.finish_job(jid, self.owner, state, reason, self.db.now()):
             log.warning("job %s: could not record %s (lease lost?)", jid, state)
         else:
             log.info("job %s: %s%s", jid, state.value, f" ({reason})" if reason else "")
@@ -295,7 +295,7 @@ class Scheduler:
             self._finish(jid, JobState.FAILED, f"partitioning failed: {_error_text(exc)}")
             return
         keymap = {key_text(k): k for k in part.blocks}
-        now = time.time()
+        now = self.db.now()
         done = self.db.reconcile_blocks(jid, list(keymap), pending, now)
         if not self.db.start_voxelizing(jid, self.owner, len(keymap), int(part.n_segments), done, now):
             log.warning("job %s: lost before voxelizing (cancelled or lease taken)", jid)
@@ -342,7 +342,7 @@ class Scheduler:
         log.info("job %s: OpenCL kernels ready on %d worker(s) in %.1f s%s", jid, warm.workers, warm.seconds,
                  " (compiled: a first run with these settings)" if warm.seconds >= KERNEL_NOTICE_S else "")
         try:
-            self.db.restart_run(jid, self.owner, time.time())
+            self.db.restart_run(jid, self.owner, self.db.now())
         except sqlite3.OperationalError as exc:  # the rate then counts the warm-up too: no harm
             log.error("job %s: the job database cannot be written (%s)", jid, exc)
 
@@ -370,7 +370,7 @@ class Scheduler:
             t0 = time.perf_counter()
             pipe.commit_blocks(job, [r for f in done for r in f.records])
             self.db.blocks_done(jid, self.owner, [(f.task.key, f.task.attempt, f.seconds) for f in done],
-                                time.time())
+                                self.db.now())
             self.stats["commits"] += 1
             self.stats["commit_seconds"] += time.perf_counter() - t0
             return True
@@ -394,7 +394,7 @@ class Scheduler:
             if self._stop.is_set():
                 drop_in_flight()
                 commit()
-                self.db.release_job(jid, self.owner, time.time())
+                self.db.release_job(jid, self.owner, self.db.now())
                 log.info("job %s: handed back to the queue (service stopping)", jid)
                 return True
             if not self.db.owns(jid, self.owner):
@@ -402,7 +402,7 @@ class Scheduler:
                 log.warning("job %s: lease lost; another coordinator has it", jid)
                 return True
             row = self.db.get_job(jid)
-            now = time.time()
+            now = self.db.now()
             counts = self.db.block_counts(jid)
             free = ex.free_slots()  # excludes our own in-flight tasks
             view = JobView(counts=counts, in_flight=len(in_flight), capacity=len(in_flight) + max(0, free),
@@ -419,11 +419,11 @@ class Scheduler:
             for ins in step(view):
                 if isinstance(ins, Claim):
                     for k, attempt in self.db.claim_blocks(jid, self.owner, ins.n, cfg.lease_seconds,
-                                                           cfg.max_attempts, time.time()):
+                                                           cfg.max_attempts, self.db.now()):
                         waiting = False
                         if k not in keymap:
                             self.db.block_failed(jid, k, self.owner, attempt, "not a block of the partition",
-                                                 cfg.max_attempts, time.time())
+                                                 cfg.max_attempts, self.db.now())
                             continue
                         driver.submit(_Task(k, attempt), run_block, cfg.pipeline, job, keymap[k], hooks)
                         self.stats["blocks_submitted"] += 1
@@ -458,7 +458,7 @@ class Scheduler:
                         continue
                     msg = _error_text(exc)
                     new = self.db.block_failed(jid, task.key, self.owner, task.attempt, msg,
-                                               cfg.max_attempts, time.time())
+                                               cfg.max_attempts, self.db.now())
                     driver.forget(fut)
                     log.warning("job %s block %s attempt %d failed: %s -> %s", jid, task.key, task.attempt,
                                 msg, new)

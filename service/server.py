@@ -14,6 +14,7 @@ from avrcl.core.errors import AvrclError
 from .api import create_app
 from .config import ServiceConfig
 from .db import JobDatabase
+from .db_postgres import PostgresUnavailable, redact
 from .logs import install_all
 from .scheduler import Scheduler
 from .security import load_token, os_reason
@@ -26,6 +27,8 @@ class StartupError(AvrclError):
 
 
 def _why(exc: BaseException) -> str:
+    if isinstance(exc, PostgresUnavailable | AvrclError):
+        return str(exc)
     if isinstance(exc, sqlite3.Error):
         return f"{exc} (is it a folder, or in a folder that is not writable?)"
     return os_reason(exc)
@@ -48,11 +51,13 @@ def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_
                   executor: Any = None) -> tuple[Any, JobDatabase, Scheduler | None]:
     """The app, its job database and (unless ``start_scheduler`` is False) a scheduler, not started;
     :class:`StartupError` when the state folder, database or token file cannot be used."""
+    target = config.database_target
     try:
-        db = JobDatabase(config.database_path)
-    except (OSError, sqlite3.Error) as exc:
-        raise StartupError(f"cannot open the job database {config.database_path}: {_why(exc)} "
-                           f"(the state folder is {config.state_path})") from None
+        db = JobDatabase(target)
+    except (OSError, sqlite3.Error, AvrclError) as exc:  # a URL is named without its password
+        where = redact(target) if isinstance(target, str) else f"{target}"
+        state = "" if isinstance(target, str) else f" (the state folder is {config.state_path})"
+        raise StartupError(f"cannot open the job database {where}: {_why(exc)}{state}") from None
     try:
         token = load_token(config.token_path, config.token_env, create=True)
     except (OSError, AvrclError) as exc:

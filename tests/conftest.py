@@ -95,3 +95,19 @@ def rt():
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20041010)
+
+
+@pytest.fixture(scope="session")
+def postgres():
+    """A real PostgreSQL server for the session (tests/pg_server.py), stopped and removed
+    after; the test is skipped, with the reason, where PostgreSQL or psycopg is not installed."""
+    from pg_server import PostgresServer, unavailable
+
+    why = unavailable()
+    if why is not None:
+        pytest.skip(why)
+    server = PostgresServer()
+    try:
+        yield server.start()
+    finally:
+        server.stop()

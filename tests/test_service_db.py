@@ -1,4 +1,5 @@
-"""The SQLite job database: atomic claims across processes, leases, reconciliation, restarts."""
+"""The job database, on each backend (SQLite and a real PostgreSQL server, the ``target``
+fixture): atomic claims across processes, leases, reconciliation, restarts."""
 
 from __future__ import annotations
 
@@ -6,14 +7,24 @@ import multiprocessing as mp
 import sqlite3
 from pathlib import Path
 
+import pytest
 from avrcl.service.db import JobDatabase, key_text
 from avrcl.service.state import BlockState, JobState
 
 KEYS = [key_text((x, y, z)) for z in range(3) for y in range(3) for x in range(3)]  # 27 blocks
 
 
-def _db(tmp_path: Path) -> JobDatabase:
-    return JobDatabase(tmp_path / "jobs.sqlite")
+@pytest.fixture(params=["sqlite", "postgresql"])
+def target(request: pytest.FixtureRequest, tmp_path: Path) -> Path | str:
+    """Where a test's job database is: an SQLite file, or a new database on the session's
+    PostgreSQL server (conftest's ``postgres``)."""
+    if request.param == "sqlite":
+        return tmp_path / "jobs.sqlite"
+    return request.getfixturevalue("postgres").new_database()
+
+
+def _db(target: Path | str) -> JobDatabase:
+    return JobDatabase(target)
 
 
 def _job(db: JobDatabase, jid: str = "j1", now: float = 0.0) -> None:
@@ -21,18 +32,28 @@ def _job(db: JobDatabase, jid: str = "j1", now: float = 0.0) -> None:
 
 
 def test_wal_mode_and_survives_reopen(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+    db = _db(tmp_path / "jobs.sqlite")
     _job(db)
     db.close()
     c = sqlite3.connect(tmp_path / "jobs.sqlite")
     assert c.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     c.close()
-    again = _db(tmp_path)
+    again = _db(tmp_path / "jobs.sqlite")
     assert again.get_job("j1")["state"] == "queued"
 
 
-def test_claim_job_is_exclusive_and_in_order(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_survives_reopen(target: Path | str) -> None:
+    db = _db(target)
+    _job(db)
+    db.claim_job("c1", 10, 1.0)
+    db.close()
+    again = _db(target)
+    assert again.get_job("j1")["state"] == "partitioning"
+    assert again.claim_history("j1") == [{"claim": 1, "owner": "c1", "at": 1.0}]
+
+
+def test_claim_job_is_exclusive_and_in_order(target: Path | str) -> None:
+    db = _db(target)
     _job(db, "a", 1.0)
     _job(db, "b", 2.0)
     first = db.claim_job("c1", lease=10, now=5.0)
@@ -48,8 +69,8 @@ def test_claim_job_is_exclusive_and_in_order(tmp_path: Path) -> None:
     assert not db.owns("a", "c1") and db.owns("a", "c3")
 
 
-def test_block_claims_leases_and_bounded_attempts(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_block_claims_leases_and_bounded_attempts(target: Path | str) -> None:
+    db = _db(target)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     assert db.reconcile_blocks("j1", KEYS, KEYS, 0.0) == 0
@@ -75,8 +96,8 @@ def test_block_claims_leases_and_bounded_attempts(tmp_path: Path) -> None:
     assert (c.done, c.failed, c.total) == (1, 1, 27)
 
 
-def test_reconcile_follows_the_store(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_reconcile_follows_the_store(target: Path | str) -> None:
+    db = _db(target)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     assert db.reconcile_blocks("j1", KEYS, KEYS[5:], 0.0) == 5  # 5 already in the store
@@ -89,8 +110,8 @@ def test_reconcile_follows_the_store(tmp_path: Path) -> None:
     assert db.block_counts("j1").pending == 1
 
 
-def test_cancel_queued_at_once_running_by_flag(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_cancel_queued_at_once_running_by_flag(target: Path | str) -> None:
+    db = _db(target)
     _job(db, "q")
     _job(db, "r")
     assert db.request_cancel("q", 1.0) == "cancelled"
@@ -103,8 +124,8 @@ def test_cancel_queued_at_once_running_by_flag(tmp_path: Path) -> None:
     assert db.request_cancel("nope", 1.0) is None
 
 
-def test_release_job_returns_blocks_without_spending_attempts(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_release_job_returns_blocks_without_spending_attempts(target: Path | str) -> None:
+    db = _db(target)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS, KEYS, 0.0)
@@ -115,7 +136,7 @@ def test_release_job_returns_blocks_without_spending_attempts(tmp_path: Path) ->
     assert db.claim_blocks("j1", "c2", 1, 10, 3, 3.0) == [(KEYS[0], 1)]
 
 
-def _claimer(path: str, owner: str, out: mp.Queue) -> None:
+def _claimer(path: str, owner: str, out: mp.Queue) -> None:  # path: the target, a file or a URL
     db = JobDatabase(path)
     got = []
     while True:
@@ -126,8 +147,8 @@ def _claimer(path: str, owner: str, out: mp.Queue) -> None:
     out.put(got)
 
 
-def test_concurrent_claims_from_processes_never_overlap(tmp_path: Path) -> None:
-    path = tmp_path / "jobs.sqlite"
+def test_concurrent_claims_from_processes_never_overlap(target: Path | str) -> None:
+    path = target
     db = JobDatabase(path)
     _job(db)
     db.claim_job("c0", 1000, 0.0)
@@ -146,11 +167,11 @@ def test_concurrent_claims_from_processes_never_overlap(tmp_path: Path) -> None:
     assert len(set(flat)) == len(flat)
 
 
-def test_a_paused_owner_no_longer_renews_a_job_taken_over(tmp_path: Path) -> None:
+def test_a_paused_owner_no_longer_renews_a_job_taken_over(target: Path | str) -> None:
     # Issue 15 item 2: c1 is SIGSTOPped past its lease; c2 takes the job over. When c1
     # wakes up its heartbeat must not keep the job's blocks alive (before: it renewed
     # every RUNNING row it owned, so they never expired and the job hung at n-1 blocks).
-    db = _db(tmp_path)
+    db = _db(target)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS[:4], KEYS[:4], 0.0)
@@ -164,8 +185,8 @@ def test_a_paused_owner_no_longer_renews_a_job_taken_over(tmp_path: Path) -> Non
     assert db.expired_blocks("j1", 20.0) == 0  # the owner's renewals hold
 
 
-def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(target: Path | str) -> None:
+    db = _db(target)
     _job(db, "a")
     _job(db, "b")
     db.claim_job("c1", 10, 0.0)
@@ -180,8 +201,8 @@ def test_renew_of_one_job_and_release_of_a_lost_job_s_blocks(tmp_path: Path) -> 
     assert db.claim_blocks("a", "c2", 3, lease=10, max_attempts=1, now=2.0) != []  # attempts not spent
 
 
-def test_stuck_names_jobs_and_blocks_past_their_lease(tmp_path: Path) -> None:
-    db = _db(tmp_path)
+def test_stuck_names_jobs_and_blocks_past_their_lease(target: Path | str) -> None:
+    db = _db(target)
     _job(db)
     db.claim_job("c1", 10, 0.0)
     db.reconcile_blocks("j1", KEYS[:2], KEYS[:2], 0.0)
