@@ -101,6 +101,12 @@ class PostgresServer:
             raise RuntimeError(f"pg_ctl start failed ({r.returncode}):\n{r.stdout}\n{r.stderr}\n{log}")
         return self
 
+    def restart(self) -> None:
+        """Stop the server (cutting every connection) and start it again on the same port."""
+        r = self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-m", "fast", "-w", "restart")
+        if r.returncode != 0:
+            raise RuntimeError(f"pg_ctl restart failed ({r.returncode}):\n{r.stdout}\n{r.stderr}")
+
     def url(self, dbname: str = "postgres") -> str:
         return f"postgresql://{USER}@{self.host}:{self.port}/{dbname}"
 
