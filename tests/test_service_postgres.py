@@ -80,8 +80,8 @@ def test_a_restarted_server_is_reconnected_to(postgres) -> None:  # noqa: ANN001
 def test_a_bad_or_unreachable_database_url_stops_start_up_with_the_url_redacted(tmp_path: Path) -> None:
     port = free_port()  # nothing listens there
     url = f"postgresql://avrcl:s3cret@127.0.0.1:{port}/jobs"
-    (tmp_path / "svc.toml").write_text(tomli_w.dumps({"server": {"state_dir": str(tmp_path / "state"), "database": url,
-                                                         "data_roots": [str(tmp_path)]}}))
+    server = {"state_dir": str(tmp_path / "state"), "database": url, "data_roots": [str(tmp_path)]}
+    (tmp_path / "svc.toml").write_text(tomli_w.dumps({"server": server}))
     r = subprocess.run([sys.executable, "-m", "avrcl", "serve", "--config", str(tmp_path / "svc.toml")],
                        capture_output=True, text=True, timeout=60, env=python_env({"AVRCL_TOKEN": ""}))
     out = r.stdout + r.stderr

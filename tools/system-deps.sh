@@ -7,7 +7,9 @@
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
 #                         (status page) and systemd-analyze (the deploy unit); and, wanted
 #                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
-#                         measures against; without it that benchmark leaves tckmap out)
+#                         measures against; without it that benchmark leaves tckmap out) and
+#                         PostgreSQL (postgresql: initdb, pg_ctl; the tests start a server to
+#                         share a job database between services; without it they are skipped)
 # Without root or apt, a missing optional package is only reported: the PyPI wheel's
 # PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
@@ -20,6 +22,8 @@ if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
   command -v tckmap >/dev/null || want+=(mrtrix3)
+  # Debian puts the server's programs off PATH, in /usr/lib/postgresql/N/bin
+  { command -v pg_ctl || ls /usr/lib/postgresql/*/bin/pg_ctl; } >/dev/null 2>&1 || want+=(postgresql)
 fi
 [ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
@@ -31,6 +35,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
       mrtrix3)
         echo "note: $p not installed (needs root and apt-get); benchmarks/bench_peers.py" \
              "leaves tckmap out." >&2 ;;
+      postgresql)
+        echo "note: $p not installed (needs root and apt-get); the tests of the job database" \
+             "on PostgreSQL are skipped." >&2 ;;
     esac
   done
   if [ ${#need[@]} -gt 0 ]; then

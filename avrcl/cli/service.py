@@ -43,7 +43,8 @@ def configure_serve(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=None, help="port (default 8642; 0 picks a free one and prints it)")
     p.add_argument("--fd", type=int, default=None, help="serve on this already bound socket (file descriptor)")
     p.add_argument("--state-dir", default=None, help="database and token folder")
-    p.add_argument("--database", default=None, help="SQLite job database (default STATE_DIR/jobs.sqlite)")
+    p.add_argument("--database", default=None, help="job database: an SQLite file (default STATE_DIR/jobs.sqlite) or a "
+                   "postgresql://user@host:port/dbname URL")
     p.add_argument("--data-root", action="append", default=None, dest="data_roots",
                    help="folder jobs may read and write under (repeatable; replaces the config's)")
     p.add_argument("--executor", choices=("local", "dask", "slurm", "pbs"), default=None)
