@@ -68,10 +68,11 @@ class PostgresServer:
                 with contextlib.suppress(KeyError):
                     self.user = pwd.getpwnam(name)
                     break
-        # in memory where there is a tmpfs: the cluster's 40 MB of small files take seconds
-        # to write and remove on a busy disk
+        # in memory where there is a tmpfs with room (a container's may have 64 MB): the
+        # cluster's 1,600 files, 55 MB, take seconds to write and remove on a busy disk
         shm = Path("/dev/shm")
-        where = shm if shm.is_dir() and os.access(shm, os.W_OK | os.X_OK) else None
+        roomy = shm.is_dir() and os.access(shm, os.W_OK | os.X_OK) and shutil.disk_usage(shm).free > 1 << 29
+        where = shm if roomy else None
         self.root = Path(tempfile.mkdtemp(prefix="avrcl-pg-", dir=where))
         if self.user is not None:
             os.chown(self.root, self.user.pw_uid, self.user.pw_gid)

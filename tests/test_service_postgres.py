@@ -77,6 +77,7 @@ def test_a_restarted_server_is_reconnected_to(postgres) -> None:  # noqa: ANN001
     db.close()
 
 
+@pytest.mark.slow
 def test_a_bad_or_unreachable_database_url_stops_start_up_with_the_url_redacted(tmp_path: Path) -> None:
     port = free_port()  # nothing listens there
     url = f"postgresql://avrcl:s3cret@127.0.0.1:{port}/jobs"
