@@ -32,6 +32,7 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
+from .db_postgres import PostgresBackend, is_postgres_url
 from .db_sqlite import SqliteBackend
 from .state import (
     ACTIVE_JOB_STATES,
@@ -146,12 +147,8 @@ def _writes(fn: _F) -> _F:
 
 def open_backend(target: str | Path) -> Any:
     """The backend for ``target``: a ``postgresql://`` URL, else an SQLite file's path."""
-    from .db_postgres import is_postgres_url
-
     if is_postgres_url(target):
-        from .db_postgres import PostgresBackend
-
-        return PostgresBackend(str(target))
+        return PostgresBackend(str(target))  # psycopg is imported here, when used
     return SqliteBackend(target)
 
 

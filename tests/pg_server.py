@@ -57,9 +57,13 @@ def free_port() -> int:
 
 
 class PostgresServer:
-    """One PostgreSQL server in a temporary folder; :meth:`start`, then :meth:`stop`."""
+    """One PostgreSQL server in a temporary folder; :meth:`start`, then :meth:`stop`.
 
-    def __init__(self) -> None:
+    ``host``: the address it listens on (and the URLs name), e.g. a network namespace's
+    10.x address; ``clients``: networks (CIDR) besides this host whose connections it
+    trusts, such as ``("10.0.0.0/8",)`` for services in other namespaces."""
+
+    def __init__(self, host: str = "127.0.0.1", clients: tuple[str, ...] = ()) -> None:
         self.bin = server_bin_dir()
         assert self.bin is not None, unavailable()
         self.user: pwd.struct_passwd | None = None
@@ -79,7 +83,8 @@ class PostgresServer:
         self.data = self.root / "data"
         self.log = self.root / "server.log"
         self.port = free_port()
-        self.host = "127.0.0.1"
+        self.host = host
+        self.clients = clients
 
     def _run(self, *args: str, timeout: float = 60) -> subprocess.CompletedProcess:
         kw = {}
@@ -94,6 +99,9 @@ class PostgresServer:
                       "--no-instructions")
         if r.returncode != 0:
             raise RuntimeError(f"initdb failed ({r.returncode}):\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}")
+        if self.clients:
+            with (self.data / "pg_hba.conf").open("a") as f:
+                f.writelines(f"host all all {net} trust\n" for net in self.clients)
         opts = (f"-p {self.port} -k {self.root} -c listen_addresses={self.host} -c fsync=off "
                 f"-c synchronous_commit=off -c full_page_writes=off -c max_connections=200")
         r = self._run("pg_ctl", "-D", str(self.data), "-l", str(self.log), "-w", "-t", "60", "-o", opts, "start")
