@@ -134,7 +134,7 @@ def test_no_import_cycle_through_deferred_imports():
 #: The floors of the house, lowest first (docs/architecture.md): a module may import its
 #: own floor and those below. ``avrcl`` itself (the version, lazy public names) is
 #: everyone's; the CLI and the service are one floor (each calls the other's commands).
-FLOORS = [{"core"}, {"io"}, {"ocl"}, {"partition"}, {"store"}, {"voxelize"}, {"render"}, {"jobs"},
+FLOORS = [{"core"}, {"io"}, {"ocl"}, {"partition"}, {"store"}, {"voxelize"}, {"render"}, {"export"}, {"jobs"},
           {"analysis"}, {"api"}, {"cli", "service", "__main__"}]
 
 
