@@ -18,8 +18,15 @@ import numpy as np
 import pytest
 
 from avrcl.core.sh import n_coeffs, real_sh, sh_lm
-from avrcl.export.mrtrix_sh import (area_kernel, area_to_tod, from_mrtrix, mrtrix_n_volumes, mrtrix_volume,
-                                    odd_share, to_mrtrix)
+from avrcl.export.mrtrix_sh import (
+    area_kernel,
+    area_to_tod,
+    from_mrtrix,
+    mrtrix_n_volumes,
+    mrtrix_volume,
+    odd_share,
+    to_mrtrix,
+)
 
 RADIUS = 0.02
 ORDER = 6
@@ -30,6 +37,16 @@ RESOLUTION = 16  # h = 0.5
 def _run(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess[str]:
     return subprocess.run([sys.executable, "-m", "avrcl", *args], capture_output=True, text=True, timeout=300,
                           cwd=cwd)
+
+
+def _cli(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str]:
+    """``avrcl ARGS`` in this process (the console script's own ``main``): exit status and
+    stderr. The subprocess runs (:func:`_run`) show the same from outside."""
+    from avrcl.cli import main
+
+    capsys.readouterr()
+    rc = main(list(args))
+    return rc, capsys.readouterr().err
 
 
 def _directions(n: int, seed: int) -> np.ndarray:
@@ -84,10 +101,10 @@ def test_mrtrix_layout_is_avrcls_even_series_by_brute_force():
 def test_area_kernel_is_the_funk_hecke_eigenvalue_by_quadrature():
     """2 pi g_l Y_lm(T) are the SH coefficients of sqrt(1 - (V.T)^2), projected by a product
     quadrature (Gauss-Legendre in cos theta x uniform phi). The kernel's kink at V = +-T
-    limits the quadrature's accuracy to about 1e-5 at 400 nodes; 1e-4 is the bound."""
+    limits the quadrature's accuracy: about 1.5e-6 at 120 x 240 nodes; 1e-5 is the bound."""
     T = _directions(3, 11)
-    x, w = np.polynomial.legendre.leggauss(400)
-    phi = np.linspace(0, 2 * np.pi, 800, endpoint=False)
+    x, w = np.polynomial.legendre.leggauss(120)
+    phi = np.linspace(0, 2 * np.pi, 240, endpoint=False)
     ct, ph = np.meshgrid(x, phi, indexing="ij")
     st = np.sqrt(1 - ct**2)
     V = np.stack([st * np.cos(ph), st * np.sin(ph), ct], axis=-1).reshape(-1, 3)
@@ -96,8 +113,9 @@ def test_area_kernel_is_the_funk_hecke_eigenvalue_by_quadrature():
     for t in T:
         f = np.sqrt(np.maximum(0.0, 1 - (V @ t) ** 2))
         coeffs = (f * W) @ Y
-        np.testing.assert_allclose(coeffs, area_kernel(ORDER) * mrtrix_basis(t[None], ORDER)[0], atol=1e-4)
-        np.testing.assert_allclose(area_to_tod(coeffs), mrtrix_basis(t[None], ORDER)[0], atol=1e-3)
+        np.testing.assert_allclose(coeffs, area_kernel(ORDER) * mrtrix_basis(t[None], ORDER)[0], atol=1e-5)
+        # Deconvolved: 1/|2 pi g_6| ~ 25 amplifies the quadrature's error.
+        np.testing.assert_allclose(area_to_tod(coeffs), mrtrix_basis(t[None], ORDER)[0], atol=5e-4)
 
 
 # ------------------------------------------------------------------------- one shared store
@@ -175,7 +193,7 @@ def test_nifti_reads_back_with_the_grids_affine(store: Path, tmp_path: Path):
 
 
 @pytest.mark.opencl
-def test_vti_reads_back_as_cell_data(store: Path, tmp_path: Path):
+def test_vti_reads_back_as_cell_data(store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     """The .vti: origin the grid's low corner, spacing h, one cell per voxel, and each cell
     array equal to the NIfTI export's voxel for voxel (VTK's x-fastest cell order)."""
     import nibabel as nib
@@ -185,8 +203,8 @@ def test_vti_reads_back_as_cell_data(store: Path, tmp_path: Path):
     from avrcl.store import open_store
 
     for name in ("x.vti", "x.nii.gz"):
-        r = _run("export", str(store), "-o", str(tmp_path / name), "--eye", "4,-30,12")
-        assert r.returncode == 0, r.stderr
+        rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / name), "--eye", "4,-30,12")
+        assert rc == 0, err
     reader = vtkXMLImageDataReader()
     reader.SetFileName(str(tmp_path / "x.vti"))
     reader.Update()
@@ -335,33 +353,44 @@ def test_tod_matches_tckmap_tod_voxel_by_voxel(store: Path, tmp_path: Path):
 
 
 @pytest.mark.opencl
-def test_refusals(store: Path, tmp_path: Path):
+def test_refusals(store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]):
     """Unknown suffix, missing store, existing output (without --force), another program's
     file (even with --force), a missing folder: exit 1, one line naming the file, nothing
     written or changed; --force replaces the command's own file."""
+    r = _run("export", str(store), "-o", str(tmp_path / "x.png"))  # once as a separate process
+    assert r.returncode == 1 and "Traceback" not in r.stderr
+    assert r.stderr.strip() == (f"avrcl export: error: {tmp_path / 'x.png'}: unknown output type; the name must "
+                                f"end with .nii.gz or .nii (NIfTI) or .vti (VTK image data)")
     cases = [
-        (["export", str(store), "-o", str(tmp_path / "x.png")], "unknown output type"),
-        (["export", str(tmp_path / "none.avr"), "-o", str(tmp_path / "y.vti")], "not a coefficient store"),
+        (["export", str(tmp_path / "none.avr"), "-o", str(tmp_path / "y.vti")], "none.avr: not a coefficient store"),
         (["export", str(store), "-o", str(tmp_path / "no" / "y.vti")], "does not exist"),
         (["export", str(store), "-o", str(tmp_path / "y.vti"), "--level", "3"], "no level 3"),
         (["export", str(store), "-o", str(tmp_path / "y.vti"), "--type", "nope"], "not in the store"),
+        (["export", str(store), "-o", str(tmp_path / "y.vti"), "--lmax", "8"], "above the store's even SH order 6"),
     ]
     for args, why in cases:
-        r = _run(*args)
-        assert r.returncode == 1 and why in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+        rc, err = _cli(capsys, *args)
+        assert rc == 1 and why in err, (args, err)
     assert not (tmp_path / "y.vti").exists() and not list(tmp_path.glob(".*tmp*"))
-    r = _run("export", str(store), "-o", str(tmp_path / "d.nii.gz"), "--what", "density")
-    assert r.returncode == 0, r.stderr
-    before = (tmp_path / "d.nii.gz").read_bytes()
-    r = _run("export", str(store), "-o", str(tmp_path / "d.nii.gz"), "--what", "density", "--view-dir", "0,0,1")
-    assert r.returncode == 1 and "already exists; pass --force" in r.stderr
-    assert (tmp_path / "d.nii.gz").read_bytes() == before
-    r = _run("export", str(store), "-o", str(tmp_path / "d.nii.gz"), "--what", "density", "--view-dir", "0,0,1",
-             "--force")
-    assert r.returncode == 0, r.stderr
-    assert (tmp_path / "d.nii.gz").read_bytes() != before
+    d = tmp_path / "d.nii.gz"
+    assert _cli(capsys, "export", str(store), "-o", str(d), "--what", "density")[0] == 0
+    before = d.read_bytes()
+    rc, err = _cli(capsys, "export", str(store), "-o", str(d), "--what", "density", "--view-dir", "0,0,1")
+    assert rc == 1 and f"{d}: already exists; pass --force" in err
+    assert d.read_bytes() == before
+    rc, err = _cli(capsys, "export", str(store), "-o", str(d), "--what", "density", "--view-dir", "0,0,1", "--force")
+    assert rc == 0, err
+    assert d.read_bytes() != before
+    # Several quantities: each file is checked before any is written.
+    (tmp_path / "m_sh.nii.gz").write_bytes(b"someone else's file")
+    rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / "m.nii.gz"), "--force")
+    assert rc == 1 and "m_sh.nii.gz: exists and was not written by avrcl export" in err
+    assert not (tmp_path / "m_density.nii.gz").exists()
     for name in ("other.nii.gz", "other.vti"):
         (tmp_path / name).write_bytes(b"someone else's file")
-        r = _run("export", str(store), "-o", str(tmp_path / name), "--what", "density", "--force")
-        assert r.returncode == 1 and "not written by avrcl export" in r.stderr, r.stderr
+        rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / name), "--what", "density", "--force")
+        assert rc == 1 and "not written by avrcl export" in err, err
         assert (tmp_path / name).read_bytes() == b"someone else's file"
+    (tmp_path / "dir.vti").mkdir()
+    rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / "dir.vti"), "--force")
+    assert rc == 1 and "not written by avrcl export" in err

@@ -28,7 +28,7 @@ from .volumes import Volumes
 MARK = "avrcl_export"
 
 
-def _vtk() -> Any:
+def vtk_modules() -> Any:
     try:
         from vtkmodules.util import numpy_support
         from vtkmodules.vtkCommonCore import vtkStringArray
@@ -41,7 +41,7 @@ def _vtk() -> Any:
 
 def image_data(volumes: Volumes) -> Any:
     """The ``vtkImageData`` of ``volumes``: every array as cell data (module doc)."""
-    numpy_support, vtkStringArray, vtkImageData, _, _ = _vtk()
+    numpy_support, vtkStringArray, vtkImageData, _, _ = vtk_modules()
     img = vtkImageData()
     nx, ny, nz = (int(x) for x in volumes.dims)
     img.SetDimensions(nx + 1, ny + 1, nz + 1)
@@ -66,7 +66,7 @@ def image_data(volumes: Volumes) -> Any:
 
 def write_vti(volumes: Volumes, path: str | Path) -> Path:
     """Write ``volumes`` to ``path`` (``.vti``: appended binary, zlib), atomically."""
-    _, _, _, vtkXMLImageDataWriter, _ = _vtk()
+    _, _, _, vtkXMLImageDataWriter, _ = vtk_modules()
     path = Path(path)
     if not str(path).lower().endswith(".vti"):
         raise AvrclError(f"{path}: a VTK image data file ends with .vti")
@@ -83,7 +83,7 @@ def write_vti(volumes: Volumes, path: str | Path) -> Path:
 def read_vti(path: str | Path) -> tuple[Any, dict[str, Any] | None]:
     """The ``vtkImageData`` of a ``.vti`` file and its export record (None if it has none).
     Raises :class:`~avrcl.core.errors.AvrclError` when VTK cannot read it."""
-    _, _, _, _, vtkXMLImageDataReader = _vtk()
+    _, _, _, _, vtkXMLImageDataReader = vtk_modules()
     from vtkmodules.vtkCommonCore import vtkOutputWindow, vtkStringOutputWindow
 
     errors: list[str] = []

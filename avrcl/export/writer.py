@@ -84,7 +84,7 @@ def export_store(store: Any, output: str | Path, what: Sequence[str] = QUANTITIE
     what = tuple(dict.fromkeys(what))
     fmt = output_format(output)
     if fmt == "vti":
-        vti._vtk()  # fail before the work when VTK is missing
+        vti.vtk_modules()  # fail before the work when VTK is missing
     check_outputs(list(output_paths(output, what).values()), force)
     if not isinstance(store, Store):
         if not Path(store, "manifest.json").is_file():
