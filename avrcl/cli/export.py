@@ -54,13 +54,21 @@ def configure_export(p: argparse.ArgumentParser) -> None:
 
 def export_command(args: argparse.Namespace) -> int:
     """``avrcl export``: :func:`avrcl.export.export_store`; prints the files written."""
+    import sys
+    import time
+
     from ..export import QUANTITIES, export_store
+
+    t0 = time.perf_counter()
+
+    def progress(text: str) -> None:
+        print(f"[export] {text} ({time.perf_counter() - t0:.1f} s)", file=sys.stderr, flush=True)
 
     roi = None if args.roi is None else (args.roi[:3], args.roi[3:])
     volumes, paths = export_store(
         args.store, args.output, args.what or QUANTITIES, force=args.force, level=args.level,
         view_dir=args.view_dir, eye=args.eye, roi=roi, types=args.types, sh_kind=args.sh_kind, lmax=args.lmax,
-        verify=not args.no_verify, allow_incomplete=args.allow_incomplete)
+        verify=not args.no_verify, allow_incomplete=args.allow_incomplete, progress=progress)
     if args.json:
         print(json.dumps({"files": [str(p) for p in paths], **volumes.info}, indent=1))
         return 0

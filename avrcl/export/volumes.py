@@ -24,7 +24,7 @@ renderer's per-voxel evaluation of a perspective camera). Arrays are float32, in
 from __future__ import annotations
 
 import logging
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -144,13 +144,15 @@ def export_volumes(store: Any, what: Sequence[str] = QUANTITIES, *, level: int |
                    view_dir: Sequence[float] | None = None, eye: Sequence[float] | None = None,
                    roi: tuple[Sequence[float], Sequence[float]] | None = None, types: Sequence[str] | None = None,
                    sh_kind: ShKind = "area", lmax: int | None = None, settings: RenderSettings | None = None,
-                   verify: bool = True, allow_incomplete: bool = False) -> Volumes:
+                   verify: bool = True, allow_incomplete: bool = False,
+                   progress: Callable[[str], None] | None = None) -> Volumes:
     """Evaluate ``what`` (of :data:`QUANTITIES`) on every voxel of ``store``'s ``level``
     (default 0, the finest) inside ``roi`` (world box, default the whole grid); see the
     module doc. ``types``: line type names to include (default all). ``lmax``: even SH
     order of ``sh`` (default the largest even order the store holds). ``settings``: the
     render styles and opacity transfer (default :class:`~avrcl.render.settings.RenderSettings`).
-    An incomplete store is refused unless ``allow_incomplete``."""
+    An incomplete store is refused unless ``allow_incomplete``. ``progress``: called with a
+    line of text as each stage starts (loading, evaluating, the SH)."""
     from ..store import incomplete_text
 
     what = tuple(dict.fromkeys(what))
@@ -169,6 +171,9 @@ def export_volumes(store: Any, what: Sequence[str] = QUANTITIES, *, level: int |
         raise SceneError(f"{store.path}: no level {level}; the store has levels 0..{int(store.levels) - 1}")
     grid = grid_of(store, level)
     lo, hi = region_voxels(grid, None if roi is None else (tuple(roi[0]), tuple(roi[1])))  # type: ignore[arg-type]
+    say = progress or (lambda text: None)
+    nx, ny, nz = (int(x) for x in hi - lo)
+    say(f"loading level {level}, {nx}x{ny}x{nz} voxels" + (" (checking sha256)" if verify else ""))
     region = load_region(store, level, lo, hi, verify=verify, value_dtype="float32")
     mask = _type_mask(region.types, types)
     settings = settings or RenderSettings()
@@ -177,6 +182,7 @@ def export_volumes(store: Any, what: Sequence[str] = QUANTITIES, *, level: int |
                             "grid": grid.to_dict(), "region_lo": lo.tolist(), "region_dims": (hi - lo).tolist()}
     arrays: dict[str, np.ndarray] = {}
     if {"density", "opacity", "color"} & set(what):
+        say(f"evaluating {region.n_entries} non-empty voxels at the view")
         cam, evaluation, view = _view_camera(region, view_dir, eye)
         info["view"] = view
         sums = channel_sums(region, cam, evaluation)  # (ne, nt, nch)
@@ -199,6 +205,7 @@ def export_volumes(store: Any, what: Sequence[str] = QUANTITIES, *, level: int |
             colour[ok] = np.maximum(ca[ok] / area[ok, None], 0.0)
             arrays["color"] = _dense(region, colour)
     if "sh" in what:
+        say(f"gathering the area SH of {region.n_entries} non-empty voxels")
         coeffs = area_coefficients(region, mask)
         top = mrtrix_lmax(region.order)
         lmax = top if lmax is None else int(lmax)

@@ -91,4 +91,6 @@ def export_store(store: Any, output: str | Path, what: Sequence[str] = QUANTITIE
             raise StoreError(f"{store}: not a coefficient store (no manifest.json there)")
         store = open_store(store)
     volumes = export_volumes(store, what, **options)
+    say = options.get("progress") or (lambda text: None)
+    say(f"writing {output}")
     return volumes, write_volumes(volumes, output, force=force)
