@@ -2,8 +2,9 @@
 VTK, ``sh2amp`` and ``tckmap -tod`` against the export (where MRtrix3 is installed), and the
 command's refusals.
 
-One small store (two crossing bundles of straight lines written as a ``.tck``, preprocessed
-once through the CLI, float32, no truncation) is shared by the module.
+One small store (two crossing bundles of straight lines, one line type each, written as
+``.tck`` files and preprocessed once through the CLI, float32, no truncation) is shared by
+the module.
 """
 
 from __future__ import annotations
@@ -138,10 +139,11 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     import nibabel as nib
 
     d = tmp_path_factory.mktemp("export")
-    tck = d / "lines.tck"
-    nib.streamlines.save(nib.streamlines.Tractogram(_bundles(), affine_to_rasmm=np.eye(4)), str(tck))
+    lines = _bundles()
+    for name, part in (("lines", lines), ("along_x", lines[0::2]), ("oblique", lines[1::2])):
+        nib.streamlines.save(nib.streamlines.Tractogram(part, affine_to_rasmm=np.eye(4)), str(d / f"{name}.tck"))
     out = d / "lines.avr"
-    r = _run("preprocess", str(tck), "--radius", str(RADIUS), "--resolution", str(RESOLUTION), "--bounds",
+    r = _run("preprocess", f"along_x={d / 'along_x.tck'}", f"oblique={d / 'oblique.tck'}", "--radius", str(RADIUS), "--resolution", str(RESOLUTION), "--bounds",
              *map(str, BOUNDS), "--order", str(ORDER), "--precision", "float32", "--tolerance", "0",
              "--workers", "1", "-o", str(out))
     assert r.returncode == 0, r.stderr
@@ -227,6 +229,37 @@ def test_vti_reads_back_as_cell_data(store: Path, tmp_path: Path, capsys: pytest
         np.testing.assert_array_equal(arr.reshape(nx * ny * nz, k), want.reshape(nx * ny * nz, k, order="F"))
     record = json.loads(img.GetFieldData().GetAbstractArray("avrcl_export").GetValue(0))
     assert record["view"] == {"eye": [4.0, -30.0, 12.0]} and record["sh"]["lmax"] == ORDER
+
+
+@pytest.mark.opencl
+def test_types_and_roi(store: Path):
+    """Per-type exports add up to the all-types export (every quantity but colour is a sum
+    over types; colour is their area-weighted mean), and a region of interest is the
+    whole export's sub-box, its affine moved to the box's first voxel."""
+    from avrcl.export import export_volumes
+    from avrcl.store import open_store
+
+    s = open_store(store)
+    assert list(s.types) == ["along_x", "oblique"]
+    v = (0.2, 0.9, 0.1)
+    whole = export_volumes(s, ("density", "color", "sh"), view_dir=v)
+    parts = [export_volumes(s, ("density", "color", "sh"), view_dir=v, types=[t]) for t in s.types]
+    for q in ("density", "sh"):
+        np.testing.assert_allclose(parts[0].arrays[q] + parts[1].arrays[q], whole.arrays[q], rtol=1e-5,
+                                   atol=1e-6 * np.abs(whole.arrays[q]).max())
+        assert np.abs(parts[0].arrays[q]).max() > 0 and np.abs(parts[1].arrays[q]).max() > 0
+    dens = [p.arrays["density"][..., None] for p in parts]
+    mean = (dens[0] * parts[0].arrays["color"] + dens[1] * parts[1].arrays["color"]) / np.maximum(dens[0] + dens[1],
+                                                                                                   1e-30)
+    np.testing.assert_allclose(mean, whole.arrays["color"], atol=1e-5)
+    box = export_volumes(s, ("density", "sh"), view_dir=v, roi=((1.2, 2.0, 2.6), (5.0, 7.0, 6.1)))
+    lo = box.lo
+    # The voxels covering the box (h is 0.5 widened by a few ulps: 2.0 / h is just below 4).
+    assert lo.tolist() == [2, 3, 5] and box.dims.tolist() == [8, 11, 8]
+    sl = tuple(slice(int(a), int(a + n)) for a, n in zip(lo, box.dims, strict=True))
+    for q in ("density", "sh"):
+        np.testing.assert_array_equal(box.arrays[q], whole.arrays[q][sl])
+    np.testing.assert_allclose(box.affine()[:3, 3], whole.affine()[:3, 3] + lo * whole.h)
 
 
 @pytest.mark.opencl
