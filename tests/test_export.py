@@ -199,6 +199,8 @@ def test_vti_reads_back_as_cell_data(store: Path, tmp_path: Path, capsys: pytest
     """The .vti: origin the grid's low corner, spacing h, one cell per voxel, and each cell
     array equal to the NIfTI export's voxel for voxel (VTK's x-fastest cell order)."""
     import nibabel as nib
+
+    pytest.importorskip("vtkmodules", reason="vtk is an optional extra")
     from vtkmodules.util import numpy_support
     from vtkmodules.vtkIOXML import vtkXMLImageDataReader
 
@@ -395,16 +397,16 @@ def test_refusals(store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert r.stderr.strip() == (f"avrcl export: error: {tmp_path / 'x.png'}: unknown output type; the name must "
                                 f"end with .nii.gz or .nii (NIfTI) or .vti (VTK image data)")
     cases = [
-        (["export", str(tmp_path / "none.avr"), "-o", str(tmp_path / "y.vti")], "none.avr: not a coefficient store"),
-        (["export", str(store), "-o", str(tmp_path / "no" / "y.vti")], "does not exist"),
-        (["export", str(store), "-o", str(tmp_path / "y.vti"), "--level", "3"], "no level 3"),
-        (["export", str(store), "-o", str(tmp_path / "y.vti"), "--type", "nope"], "not in the store"),
-        (["export", str(store), "-o", str(tmp_path / "y.vti"), "--lmax", "8"], "above the store's even SH order 6"),
+        (["export", str(tmp_path / "none.avr"), "-o", str(tmp_path / "y.nii.gz")], "none.avr: not a coefficient store"),
+        (["export", str(store), "-o", str(tmp_path / "no" / "y.nii.gz")], "does not exist"),
+        (["export", str(store), "-o", str(tmp_path / "y.nii.gz"), "--level", "3"], "no level 3"),
+        (["export", str(store), "-o", str(tmp_path / "y.nii.gz"), "--type", "nope"], "not in the store"),
+        (["export", str(store), "-o", str(tmp_path / "y.nii.gz"), "--lmax", "8"], "above the store's even SH order 6"),
     ]
     for args, why in cases:
         rc, err = _cli(capsys, *args)
         assert rc == 1 and why in err, (args, err)
-    assert not (tmp_path / "y.vti").exists() and not list(tmp_path.glob(".*tmp*"))
+    assert not list(tmp_path.glob("y*")) and not list(tmp_path.glob(".*tmp*"))
     d = tmp_path / "d.nii.gz"
     assert _cli(capsys, "export", str(store), "-o", str(d), "--what", "density")[0] == 0
     before = d.read_bytes()
@@ -419,11 +421,14 @@ def test_refusals(store: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str
     rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / "m.nii.gz"), "--force")
     assert rc == 1 and "m_sh.nii.gz: exists and was not written by avrcl export" in err
     assert not (tmp_path / "m_density.nii.gz").exists()
-    for name in ("other.nii.gz", "other.vti"):
+    import importlib.util
+
+    has_vtk = importlib.util.find_spec("vtkmodules") is not None  # .vti needs the optional vtk extra
+    for name in ("other.nii.gz", "other.vti")[: 2 if has_vtk else 1]:
         (tmp_path / name).write_bytes(b"someone else's file")
         rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / name), "--what", "density", "--force")
         assert rc == 1 and "not written by avrcl export" in err, err
         assert (tmp_path / name).read_bytes() == b"someone else's file"
-    (tmp_path / "dir.vti").mkdir()
-    rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / "dir.vti"), "--force")
+    (tmp_path / "dir.nii.gz").mkdir()
+    rc, err = _cli(capsys, "export", str(store), "-o", str(tmp_path / "dir.nii.gz"), "--what", "sh", "--force")
     assert rc == 1 and "not written by avrcl export" in err
