@@ -8,11 +8,11 @@ SH image as a 4-D image of the even orders only, coefficient ``c_lm`` in volume
 
 with the complex Y_l^m carrying the Condon-Shortley phase. That is, function by
 function, avrcl's basis (:mod:`avrcl.core.sh`: ``m > 0`` N P_l^m cos(m phi), ``m < 0``
-N P_l^|m| sin(|m| phi), the same phase, the same sqrt(2)), and the even columns of
-avrcl's flat index ``l*l + l + m`` taken in order (:func:`avrcl.core.sh.even_indices`)
-are exactly MRtrix's volumes: volume ``l(l+1)/2 + m`` is the even-l column ``l(l-1)/2 + l
-+ m`` before it in avrcl's order, so the map is a selection, with no sign, no
-``(-1)^m`` and no sqrt(2) (derivation in ``docs/export.md``; checked by brute force
+N P_l^|m| sin(|m| phi), the same phase, the same sqrt(2)). The even columns of avrcl's
+flat index ``l*l + l + m``, kept in order (:func:`avrcl.core.sh.even_indices`), put
+(l, m) after the l(l-1)/2 even columns of lower l, at ``l(l-1)/2 + l + m = l(l+1)/2 + m``:
+MRtrix's volume. So the map is a selection, with no sign, no ``(-1)^m`` and no sqrt(2)
+(derivation in ``docs/export.md``; checked by brute force
 against MRtrix's documented formula in ``tests/test_export.py``, and against MRtrix's
 own ``sh2amp`` where MRtrix3 is installed). The odd orders, which MRtrix's images
 cannot hold, are dropped; for the area channel they are zero up to the fit's rounding
