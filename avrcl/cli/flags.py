@@ -141,6 +141,10 @@ def add_job(p: argparse.ArgumentParser, *, top: bool = False) -> None:
     add("--light", action="append", help="headlight | sun:X,Y,Z[:R,G,B] | eye:X,Y,Z[:R,G,B] | "
                                          "ambient:R,G,B (repeat for several)")
     add("--radius", type=float, help="line radius for formats without one (tck, trk)")
+    add("--color", "--colour", dest="color", metavar="HOW",
+        help="colour lines by: material (default), dec (direction: |x| red, |y| green, |z| blue) or "
+             "scalar:FIELD[:CMAP[:LO,HI]] (a field of the files through a matplotlib colour map; "
+             "default viridis over the data's range); docs/colour.md")
     add("--skip-invalid", action="store_true", help="skip and count bad segments instead of failing")
 
 
@@ -166,6 +170,8 @@ def job_from(args: argparse.Namespace, settings: Mapping[str, Any], ignore: Sequ
         given["lights"] = [light_table(t) for t in args.light]
     if args.skip_invalid:
         given["skip_invalid"] = True
+    if getattr(args, "color", None):
+        given["color"] = args.color
     return load_job(args.job, inputs=inputs, settings=given, ignore=ignore)
 
 

@@ -120,6 +120,9 @@ def configure_generate(p: argparse.ArgumentParser) -> None:
     p.add_argument("-n", "--segments", type=int, default=100_000, help="number of segments")
     p.add_argument("--seed", type=int, default=1, help="random seed (output is deterministic)")
     p.add_argument("-o", "--output", required=True, help="output .npy segment file")
+    p.add_argument("--scalars", action="store_true",
+                   help="also write the scene's scalar field per segment (speed, or energy for dark-current), "
+                        "for --color scalar:FIELD (docs/colour.md)")
 
 
 def generate_command(args: argparse.Namespace) -> int:
@@ -127,7 +130,7 @@ def generate_command(args: argparse.Namespace) -> int:
     from ..io.generate import generate
 
     t0 = time.perf_counter()
-    path = generate(args.scene, args.segments, args.seed, args.output)
+    path = generate(args.scene, args.segments, args.seed, args.output, scalars=args.scalars)
     print(f"wrote {args.segments} segments of {args.scene!r} to {path} in {time.perf_counter() - t0:.1f} s")
     return 0
 

@@ -186,7 +186,10 @@ class Scene:
 
     ``materials[i]`` shades segments whose material index is ``i``; by default a
     segment's material is its line type. ``precision`` is the stored value type,
-    ``kernel_dtype`` the floating type the OpenCL kernels compute in.
+    ``kernel_dtype`` the floating type the OpenCL kernels compute in. ``colours``:
+    per line type, how its lines are coloured (``""``: by material; ``dec``,
+    ``scalar:FIELD:CMAP[:LO,HI]``: by a palette of materials appended to ``materials``,
+    :func:`avrcl.core.colour.colour_scene`); empty: every line type by material.
     """
 
     materials: tuple[Material, ...] = (Material(),)
@@ -196,6 +199,7 @@ class Scene:
     precision: Literal["float32", "float16"] = "float16"  # no measurable error (docs/accuracy.md), 0.6x the bytes
     kernel_dtype: Literal["float32", "float64"] = "float32"
     specular_table_size: int = 1024
+    colours: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not self.materials:
@@ -204,6 +208,9 @@ class Scene:
             raise SceneError("a scene needs at least one line type")
         if len(set(self.line_types)) != len(self.line_types):
             raise SceneError(f"line type names must be unique, got {self.line_types}")
+        object.__setattr__(self, "colours", tuple(str(c) for c in self.colours))
+        if self.colours and len(self.colours) != len(self.line_types):
+            raise SceneError(f"{len(self.line_types)} line types but {len(self.colours)} colour settings")
         if self.precision not in ("float32", "float16"):
             raise SceneError(f"precision must be float32 or float16, got {self.precision!r}")
         if self.kernel_dtype not in ("float32", "float64"):

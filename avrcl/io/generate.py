@@ -14,6 +14,18 @@ Scenes (``SCENES``):
   ``[0, 2 pi]^3``: type 0 velocity lines of ``u``, type 1 vorticity lines of
   ``curl u`` (the ABC part alone: the drift has no curl).
 
+With ``scalars`` (``avrcl generate --scalars``) each segment also carries the scene's
+scalar field (:data:`SCALAR_FIELDS`), the mean of its two ends, as an extra float32
+field of the records (docs/colour.md: ``--color scalar:speed``):
+
+* ``vortex-spirals``: ``speed``, the swirl speed ``2 pi turns rho`` of a line winding
+  ``turns`` times at distance ``rho`` from its tube's axis (inner lines wind faster);
+* ``dark-current``: ``energy``, a particle's kinetic energy (MeV, illustrative):
+  primaries gain 2 MeV per unit of z travelled from 0.5 MeV, secondaries carry
+  0.05 MeV plus 2 MeV per unit of height above the wall;
+* ``abc-flow``: ``speed``, the magnitude of the field each line follows, ``|u|``
+  (velocity lines) or ``|curl u|`` (vorticity lines), at its points.
+
 Output is deterministic in ``(scene, n_segments, seed)``: lines are generated in
 fixed groups, group ``g`` from ``numpy.random.default_rng([seed, g])``, and streamed
 to the file group by group, so memory stays bounded at any size. Line geometry does
@@ -37,6 +49,8 @@ from ..core.segments import SEGMENT_DTYPE
 from .durable import replacing
 
 SCENES = ("vortex-spirals", "dark-current", "abc-flow")
+#: The scalar field each scene's segments carry with ``scalars`` (see the module's text).
+SCALAR_FIELDS = {"vortex-spirals": "speed", "dark-current": "energy", "abc-flow": "speed"}
 #: Short names accepted everywhere a scene name is.
 ALIASES = {"spirals": "vortex-spirals", "streamlines": "abc-flow", "flow": "abc-flow"}
 
@@ -90,8 +104,11 @@ def radius_for(name: str, n_segments: int) -> float:
 # --------------------------------------------------------------------------- scenes
 
 
-def _vortex_spirals(rng: np.random.Generator, n_lines: int, first_line: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n_lines, K+1, 3) points and (n_lines,) types of spiral lines around 3 helices."""
+Lines = tuple[np.ndarray, np.ndarray, np.ndarray]  # points (n, K+1, 3), types (n,), scalar (n, K+1)
+
+
+def _vortex_spirals(rng: np.random.Generator, n_lines: int, first_line: int) -> Lines:
+    """Points, types and swirl speed of spiral lines around 3 helices."""
     k = 1000
     u = np.linspace(0.0, 1.0, k + 1)[None, :]
     tube = (first_line + np.arange(n_lines)) % 3
@@ -111,7 +128,8 @@ def _vortex_spirals(rng: np.random.Generator, n_lines: int, first_line: int) -> 
     phi = phase[:, None] + 2 * np.pi * turns[:, None] * u
     wobble = 1.0 + 0.05 * np.sin(3 * phi + phase[:, None])
     off = (rho[:, None] * wobble)[..., None] * (np.cos(phi)[..., None] * nrm + np.sin(phi)[..., None] * bin_)
-    return centre + off, np.zeros(n_lines, dtype=np.int64)
+    speed = np.broadcast_to((2 * np.pi * turns * rho)[:, None], (n_lines, k + 1))
+    return centre + off, np.zeros(n_lines, dtype=np.int64), speed
 
 
 _CELL = 1.15  # cell length along z
@@ -123,13 +141,14 @@ def _wall_radius(z: np.ndarray) -> np.ndarray:
     return _R_IRIS + (_R_CELL - _R_IRIS) * np.sin(np.pi * np.clip(z, 0, 5 * _CELL) / _CELL) ** 2
 
 
-def _dark_current(rng: np.random.Generator, n_lines: int, first_line: int) -> tuple[np.ndarray, np.ndarray]:
-    """Paths of primaries (every 9th line, type 0) and secondaries (type 1)."""
+def _dark_current(rng: np.random.Generator, n_lines: int, first_line: int) -> Lines:
+    """Paths of primaries (every 9th line, type 0) and secondaries (type 1), with energy."""
     k = 400
     u = np.linspace(0.0, 1.0, k + 1)[None, :]
     idx = first_line + np.arange(n_lines)
     primary = idx % 9 == 0
     pts = np.empty((n_lines, k + 1, 3))
+    energy = np.empty((n_lines, k + 1))
     # Primaries: from an iris edge, drawn in towards the axis, spiralling along z.
     n_p = int(primary.sum())
     if n_p:
@@ -144,6 +163,7 @@ def _dark_current(rng: np.random.Generator, n_lines: int, first_line: int) -> tu
         phi0 = rng.random(n_p) * 2 * np.pi
         phi = phi0[:, None] + rng.normal(0, 1.0, n_p)[:, None] * 2 * np.pi * u
         pts[primary] = np.stack([rr * np.cos(phi), rr * np.sin(phi), zz], -1)
+        energy[primary] = 0.5 + 2.0 * np.abs(zz - z0[:, None])
     # Secondaries: cycloid hops along the wall, curling back to it.
     n_s = n_lines - n_p
     if n_s:
@@ -159,15 +179,16 @@ def _dark_current(rng: np.random.Generator, n_lines: int, first_line: int) -> tu
         phi0 = rng.random(n_s) * 2 * np.pi
         phi = phi0[:, None] + rng.normal(0, 0.3, n_s)[:, None] * u + 0.15 * np.sin(w)
         pts[~primary] = np.stack([rr * np.cos(phi), rr * np.sin(phi), zz], -1)
-    return pts, np.where(primary, 0, 1)
+        energy[~primary] = 0.05 + 2.0 * off
+    return pts, np.where(primary, 0, 1), energy
 
 
 _ABC = (math.sqrt(3.0), math.sqrt(2.0), 1.0)
 _DRIFT = 0.6
 
 
-def _abc_field(x: np.ndarray, vorticity: np.ndarray) -> np.ndarray:
-    """Unit direction of u (velocity) or curl u (vorticity lines) at points x (n, 3)."""
+def _abc_field(x: np.ndarray, vorticity: np.ndarray, unit: bool = True) -> np.ndarray:
+    """Unit direction (``unit``; else the vector) of u (velocity) or curl u (vorticity lines) at points x (n, 3)."""
     a, b, c = _ABC
     f = np.stack(
         [
@@ -178,10 +199,12 @@ def _abc_field(x: np.ndarray, vorticity: np.ndarray) -> np.ndarray:
         -1,
     )
     f[:, 2] += np.where(vorticity, 0.0, _DRIFT)  # the ABC field is its own curl
+    if not unit:
+        return f
     return f / np.maximum(np.linalg.norm(f, axis=-1, keepdims=True), 1e-12)
 
 
-def _abc_flow(rng: np.random.Generator, n_lines: int, first_line: int) -> tuple[np.ndarray, np.ndarray]:
+def _abc_flow(rng: np.random.Generator, n_lines: int, first_line: int) -> Lines:
     """Arc-length RK4 streamlines: even lines velocity (type 0), odd vorticity (type 1)."""
     k, ds = 400, 0.015
     vort = (first_line + np.arange(n_lines)) % 2 == 1
@@ -195,10 +218,11 @@ def _abc_flow(rng: np.random.Generator, n_lines: int, first_line: int) -> tuple[
         k4 = _abc_field(x + ds * k3, vort)
         x = x + ds / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         pts[:, i + 1] = x
-    return pts, vort.astype(np.int64)
+    speed = np.linalg.norm(_abc_field(pts.reshape(-1, 3), np.repeat(vort, k + 1), unit=False), axis=-1)
+    return pts, vort.astype(np.int64), speed.reshape(n_lines, k + 1)
 
 
-_GENERATORS: dict[str, tuple[Callable[..., tuple[np.ndarray, np.ndarray]], int, int]] = {
+_GENERATORS: dict[str, tuple[Callable[..., Lines], int, int]] = {
     # name: (generator, segments per line, lines per group); the RK4 integration
     # of abc-flow steps all lines of a group at once, so its groups are larger.
     "vortex-spirals": (_vortex_spirals, 1000, 64),
@@ -207,8 +231,15 @@ _GENERATORS: dict[str, tuple[Callable[..., tuple[np.ndarray, np.ndarray]], int, 
 }
 
 
-def iter_segments(name: str, n_segments: int, seed: int) -> Iterator[np.ndarray]:
-    """The scene's segments (``SEGMENT_DTYPE``, world frame) in chunks, in file order."""
+def scalar_dtype(name: str) -> np.dtype:
+    """The records of ``generate(..., scalars=True)``: ``SEGMENT_DTYPE``'s fields and the
+    scene's scalar field (float32), 36 bytes."""
+    return np.dtype(SEGMENT_DTYPE.descr + [(SCALAR_FIELDS[canonical_name(name)], "<f4")])
+
+
+def iter_segments(name: str, n_segments: int, seed: int, scalars: bool = False) -> Iterator[np.ndarray]:
+    """The scene's segments (``SEGMENT_DTYPE``, world frame) in chunks, in file order;
+    with ``scalars``, records of :func:`scalar_dtype` (the same segments)."""
     name = canonical_name(name)
     if name not in _GENERATORS:
         raise unknown_scene(name)
@@ -222,16 +253,19 @@ def iter_segments(name: str, n_segments: int, seed: int) -> Iterator[np.ndarray]
     group = 0
     while done < n:
         rng = np.random.default_rng([int(seed), group])
-        pts, types = gen(rng, lines_per_group, group * lines_per_group)
+        pts, types, values = gen(rng, lines_per_group, group * lines_per_group)
         p0 = pts[:, :-1].reshape(-1, 3)
         p1 = pts[:, 1:].reshape(-1, 3)
         t = np.repeat(types, per_line)
+        v = (0.5 * (values[:, :-1] + values[:, 1:])).reshape(-1)
         if name == "abc-flow":
             # Streamlines leave the box: keep the segments inside it.
             inside = ((p0 >= lo) & (p0 <= hi) & (p1 >= lo) & (p1 <= hi)).all(axis=1)
-            p0, p1, t = p0[inside], p1[inside], t[inside]
+            p0, p1, t, v = p0[inside], p1[inside], t[inside], v[inside]
         take = min(len(p0), n - done)
-        out = np.empty(take, dtype=SEGMENT_DTYPE)
+        out = np.empty(take, dtype=scalar_dtype(name) if scalars else SEGMENT_DTYPE)
+        if scalars:
+            out[SCALAR_FIELDS[name]] = v[:take]
         out["p0"] = np.clip(p0[:take], lo, hi)
         out["p1"] = np.clip(p1[:take], lo, hi)
         out["radius"] = radius
@@ -247,8 +281,10 @@ def iter_segments(name: str, n_segments: int, seed: int) -> Iterator[np.ndarray]
         group += 1
 
 
-def generate(scene_name: str, n_segments: int, seed: int, out_path: str | os.PathLike[str]) -> Path:
-    """Write ``n_segments`` segments of a built-in scene to ``out_path`` (.npy, SEGMENT_DTYPE).
+def generate(scene_name: str, n_segments: int, seed: int, out_path: str | os.PathLike[str],
+             scalars: bool = False) -> Path:
+    """Write ``n_segments`` segments of a built-in scene to ``out_path`` (.npy, SEGMENT_DTYPE;
+    with ``scalars``, :func:`scalar_dtype`'s records, the scene's scalar field included).
 
     The header is written first with the final count and the data appended group by
     group (bounded memory at any size); the file appears under its name only when
@@ -257,12 +293,16 @@ def generate(scene_name: str, n_segments: int, seed: int, out_path: str | os.Pat
     out = Path(out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
     n = int(n_segments)
-    header = {"descr": np.lib.format.dtype_to_descr(SEGMENT_DTYPE), "fortran_order": False, "shape": (n,)}
+    name = canonical_name(scene_name)
+    if name not in _GENERATORS:
+        raise unknown_scene(name)
+    dt = scalar_dtype(name) if scalars else SEGMENT_DTYPE
+    header = {"descr": np.lib.format.dtype_to_descr(dt), "fortran_order": False, "shape": (n,)}
     written = 0
     # Not fsynced: the same call makes the same file again (it is a function of the seed).
     with replacing(out, durable=False) as tmp, open(tmp, "wb") as f:
         np.lib.format.write_array_header_2_0(f, header)
-        for chunk in iter_segments(scene_name, n, seed):
+        for chunk in iter_segments(scene_name, n, seed, scalars):
             f.write(chunk.tobytes())
             written += len(chunk)
         if written != n:  # cannot happen unless a generator is broken

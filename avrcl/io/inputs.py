@@ -5,11 +5,14 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
 from ..core.errors import InputError
+
+if TYPE_CHECKING:
+    from ..core.colour import Colouring
 
 #: How to give an input a radius, for the formats that have none.
 RADIUS_HINT = " (--radius R on the command line, radius = R in the job file's [[inputs]] entry)"
@@ -65,7 +68,10 @@ class InputSpec:
     segment, overriding the file's (required for formats without radii: .tck, .trk,
     .vtp without a ``radius`` array). ``material``: material index (``None``: the
     file's ``material`` field, else the line type). ``format``: override of the
-    format that the extension implies (one of ``FORMATS``' values).
+    format that the extension implies (one of ``FORMATS``' values). ``colouring``: the
+    palette materials its segments get by direction or by a scalar field
+    (:class:`avrcl.core.colour.Colouring`, docs/colour.md; None: materials as above); a
+    scalar field is then carried per segment (:attr:`Chunk.scalar`).
     """
 
     path: str | os.PathLike[str]
@@ -73,11 +79,18 @@ class InputSpec:
     radius: float | None = None
     material: int | None = None
     format: str | None = None
+    colouring: Colouring | None = None
 
     @property
     def overrides(self) -> bool:
         """Whether the reader writes some of these values into the records."""
-        return self.radius is not None or self.line_type is not None or self.material is not None
+        return (self.radius is not None or self.line_type is not None or self.material is not None
+                or self.colouring is not None)
+
+    @property
+    def scalar_field(self) -> str | None:
+        """The scalar field the reader must carry per segment (None: none)."""
+        return None if self.colouring is None else self.colouring.field
 
     @property
     def kind(self) -> str:
@@ -98,13 +111,16 @@ class Chunk:
 
     ``records``: per segment, the file's record it came from (segment index for .npy,
     line index for polylines and tractograms), for error messages; ``None`` means
-    ``first + arange(len(segments))``. ``unit``: "segment" or "line".
+    ``first + arange(len(segments))``. ``unit``: "segment" or "line". ``scalar``: the
+    input's scalar field per segment (float64; per-point values averaged over the
+    segment's two ends), when its spec asks for one (:attr:`InputSpec.scalar_field`).
     """
 
     segments: np.ndarray
     first: int
     records: np.ndarray | None = None
     unit: str = "segment"
+    scalar: np.ndarray | None = None
 
     def record(self, i: int) -> int:
         return int(self.first + i if self.records is None else self.records[i])
@@ -156,6 +172,20 @@ def apply_spec(segs: np.ndarray, spec: InputSpec, has_type: bool, has_material: 
         segs["material"] = spec.material
     elif not has_material:
         segs["material"] = segs["type"]
+
+
+def missing_field(path: str, field: str, has: object) -> InputError:
+    """The error for a scalar field the file lacks, naming the fields it has."""
+    names = sorted(str(n) for n in has)  # type: ignore[attr-defined]
+    return InputError(path, None, f"no scalar field {field!r} in the file (it has: {', '.join(names) or 'none'})")
+
+
+def segment_means(values: np.ndarray, line: np.ndarray) -> np.ndarray:
+    """Per-segment means (float64) of per-point ``values`` (n,), for the segments that
+    :func:`avrcl.io.polylines.segments_between` makes from points of lines ``line`` (n,)."""
+    keep = np.flatnonzero(line[1:] == line[:-1]) if len(line) > 1 else np.zeros(0, np.int64)
+    v = np.asarray(values, dtype=np.float64).reshape(-1)
+    return 0.5 * (v[keep] + v[keep + 1])
 
 
 def check_spec(spec: InputSpec) -> None:

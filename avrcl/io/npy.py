@@ -25,6 +25,7 @@ from .inputs import (
     InputSpec,
     Tap,
     apply_spec,
+    missing_field,
     store_u16,
 )
 
@@ -146,6 +147,13 @@ def read_npy_segments(
             raise InputError(path, n, f"the header declares {n} records but the file holds "
                                       f"{size - start - n * dt.itemsize} trailing bytes after them")
         names = dt.names or ()
+        field = spec.scalar_field
+        if field is not None:
+            f = dt.fields.get(field) if dt.fields else None
+            if f is None or f[0].shape != () or f[0].kind not in "fiu":
+                if f is not None:
+                    raise InputError(path, None, f"scalar field {field!r} must be one number per segment, got {f[0]}")
+                raise missing_field(path, field, names)
         native = dt == SEGMENT_DTYPE
         cs = max(1, int(chunk_segments))
         # Page-aligned (a CPU OpenCL device reads it in place) in huge pages (one page
@@ -191,16 +199,17 @@ def read_npy_segments(
             if tap is not None and native and spec.overrides:
                 tap.wait()  # the overrides write into the bytes being hashed
             apply_spec(seg, spec, "type" in names, "material" in names)
+            scal = None if field is None else raw[field][:k].astype(np.float64)
             if error is not None:
                 if first_bad:
-                    yield Chunk(seg[:first_bad], done)
+                    yield Chunk(seg[:first_bad], done, scalar=None if scal is None else scal[:first_bad])
                 raise error
             if drop is None:
-                yield Chunk(seg, done)
+                yield Chunk(seg, done, scalar=scal)
             else:
                 skipped[BAD_TYPE] += int(drop.sum())
                 keep = np.flatnonzero(~drop)
-                yield Chunk(seg[keep], done, done + keep)
+                yield Chunk(seg[keep], done, done + keep, scalar=None if scal is None else scal[keep])
             done += k
 
 

@@ -21,6 +21,8 @@ from .inputs import (
     Chunk,
     InputSpec,
     apply_spec,
+    missing_field,
+    segment_means,
     store_u16,
 )
 from .npy import read_npy_header
@@ -93,7 +95,9 @@ def read_npz_polylines(
     Layout: ``points`` (N, 3) float; ``offsets`` (L+1,) integer, ``offsets[0] == 0``,
     non-decreasing, ``offsets[-1] == N``, line ``i`` is ``points[offsets[i]:offsets[i+1]]``;
     ``radius`` optional: scalar, (N,) per point or (L,) per line (per point wins when
-    N == L); ``type``, ``material`` optional (L,) integers per line.
+    N == L); ``type``, ``material`` optional (L,) integers per line. A scalar field
+    (:attr:`InputSpec.scalar_field`) is a member of that name, (N,) numbers per point
+    (a segment gets the mean of its two ends) or (L,) per line (per point wins when N == L).
     """
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
@@ -160,6 +164,20 @@ def _polyline_stream(
             raise InputError(path, None, f"radius has {r.rows} values; expected 1, {n_pts} (points) or {n_lines} (lines)")
     elif spec.radius is None:
         raise InputError(path, None, "no radius in the file: give the input a radius option" + RADIUS_HINT)
+    field = spec.scalar_field
+    sc_pt: _NpyStream | None = None
+    if field is not None:
+        if field not in names or field in ("points", "offsets"):
+            raise missing_field(path, field, set(names) - {"points", "offsets"})
+        f = _NpyStream(zf, names[field], path)
+        streams.append(f)
+        if f.dtype.kind not in "fiu" or len(f.shape) != 1 or f.rows not in (n_pts, n_lines):
+            raise InputError(path, None, f"scalar field {field!r} must be ({n_pts},) per point or ({n_lines},) "
+                                         f"per line numbers, got {f.dtype} {f.shape}")
+        if f.rows == n_pts:
+            sc_pt = f
+        else:
+            per_line["scalar"] = f
     for name in ("type", "material"):
         if name in names:
             s = _NpyStream(zf, names[name], path)
@@ -180,11 +198,13 @@ def _polyline_stream(
     p_done = 0
     carry_pt: np.ndarray | None = None  # last point of the previous chunk
     carry_r: np.ndarray | None = None
+    carry_s: np.ndarray | None = None
     seg_count = 0
     while p_done < n_pts:
         k = min(cs, n_pts - p_done)
         pts = pts_s.read(k)
         rp = rad_pt.read(k) if rad_pt is not None else None
+        sp = sc_pt.read(k) if sc_pt is not None else None
         hi_idx = p_done + k - 1  # last global point index in this chunk
         # Read offsets until the window covers the line of hi_idx completely.
         while offs[-1] <= hi_idx and off_s.done < off_s.rows:
@@ -208,6 +228,11 @@ def _polyline_stream(
         if rp is not None:
             allr = rp if carry_r is None else np.concatenate([carry_r, rp])
         segs, seg_line = segments_between(allp, lid, allr)
+        scal = None
+        if sp is not None:
+            scal = segment_means(sp if carry_s is None else np.concatenate([carry_s, sp]), lid)
+        elif "scalar" in pl_buf:
+            scal = pl_buf["scalar"][seg_line - line0].astype(np.float64)
         if rad_scalar is not None:
             segs["radius"] = rad_scalar
         if "radius" in pl_buf:
@@ -222,17 +247,20 @@ def _polyline_stream(
             first_bad, reason = bad
             before = seg_line < seg_line[first_bad]
             if before.any():
-                yield Chunk(segs[before], seg_count, seg_line[before], "line")
+                yield Chunk(segs[before], seg_count, seg_line[before], "line",
+                            None if scal is None else scal[before])
             raise InputError(path, int(seg_line[first_bad]), reason)
         n_made = len(segs)
         if drop is not None:
             skipped[BAD_TYPE] += int(drop.sum())
             segs, seg_line = segs[~drop], seg_line[~drop]
+            scal = None if scal is None else scal[~drop]
         if len(segs):
-            yield Chunk(segs, seg_count, seg_line, "line")
+            yield Chunk(segs, seg_count, seg_line, "line", scal)
         seg_count += n_made
         carry_pt = pts[-1:].copy()
         carry_r = None if rp is None else rp[-1:].copy()
+        carry_s = None if sp is None else sp[-1:].copy()
         p_done += k
         # Drop lines that end before the last point; keep the window small.
         cut = int(np.searchsorted(offs, hi_idx, side="right")) - 1
@@ -257,8 +285,10 @@ def write_npz_polylines(
     radius: np.ndarray | float | None = None,
     type_: np.ndarray | None = None,
     material: np.ndarray | None = None,
+    scalars: dict[str, np.ndarray] | None = None,
 ) -> None:
-    """Write the native polyline layout (uncompressed .npz); see :func:`read_npz_polylines`."""
+    """Write the native polyline layout (uncompressed .npz); see :func:`read_npz_polylines`.
+    ``scalars``: named fields, (N,) per point or (L,) per line, stored as float32."""
     arrays: dict[str, Any] = {
         "points": np.asarray(points, dtype=np.float32).reshape(-1, 3),
         "offsets": np.asarray(offsets, dtype=np.int64),
@@ -269,6 +299,10 @@ def write_npz_polylines(
         arrays["type"] = np.asarray(type_, dtype=np.uint16)
     if material is not None:
         arrays["material"] = np.asarray(material, dtype=np.uint16)
+    for name, v in (scalars or {}).items():
+        if name in arrays:
+            raise ValueError(f"scalar field {name!r} would replace the member of that name")
+        arrays[name] = np.asarray(v, dtype=np.float32).reshape(-1)
     with open(path, "wb") as f:
         np.savez(f, **arrays)
 

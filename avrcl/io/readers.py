@@ -22,8 +22,10 @@ from collections.abc import Iterator
 from concurrent.futures import Executor, Future
 from typing import Any
 
-from ..core.errors import InputError
-from .inputs import DEFAULT_CHUNK_SEGMENTS, Chunk, InputSpec, Tap, check_spec
+import numpy as np
+
+from ..core.errors import InputError, SceneError
+from .inputs import DEFAULT_CHUNK_SEGMENTS, NON_FINITE, Chunk, InputSpec, Tap, check_spec
 from .npy import read_npy_segments
 from .polylines import read_npz_polylines
 from .tractogram import check_tractogram_spec, read_tractogram
@@ -64,13 +66,17 @@ def read_chunks(
     skipped: Counter[str] | None = None,
     tap: Tap | None = None,
     buffers: int = 1,
+    colour: bool = True,
 ) -> Iterator[Chunk]:
     """Chunks of any supported file, the format chosen by :attr:`InputSpec.kind`.
 
     Chunks are not validated record by record: pass them through :func:`validate`.
     For a format in :data:`TAPPED_KINDS` only: ``tap``, fed the bytes read, and
     ``buffers``, chunk buffers used in turn (see :func:`read_npy_segments`); other
-    readers reuse theirs from chunk to chunk.
+    readers reuse theirs from chunk to chunk. With the spec's ``colouring`` (and
+    ``colour``), each segment's material becomes its palette material
+    (:func:`colour_chunk`); ``colour=False`` carries the scalar field only (the range
+    pre-pass, :func:`avrcl.io.colour.scalar_range`).
     """
     check_input(spec)
     path = str(spec.path)
@@ -79,9 +85,46 @@ def read_chunks(
         raise ValueError(f"{path}: the {spec.kind} reader takes neither a tap nor buffers")
     try:
         extra: dict[str, Any] = {"tap": tap, "buffers": buffers} if spec.kind in TAPPED_KINDS else {}
-        yield from reader(spec, chunk_segments, skip_invalid, skipped, **extra)
+        chunks = reader(spec, chunk_segments, skip_invalid, skipped, **extra)
+        if spec.colouring is None:
+            yield from chunks
+            return
+        for chunk in chunks:
+            chunk = finite_scalars(spec, chunk, skip_invalid, skipped)
+            if colour:
+                colour_chunk(spec, chunk)
+            yield chunk
     except OSError as exc:
         raise InputError(path, None, f"cannot read: {exc}") from exc
+
+
+def finite_scalars(spec: InputSpec, chunk: Chunk, skip_invalid: bool,
+                   skipped: Counter[str] | None) -> Chunk:
+    """``chunk`` without its segments of a non-finite scalar (counted as ``non_finite``
+    with ``skip_invalid``; else an InputError naming the first one's record)."""
+    if chunk.scalar is None:
+        return chunk
+    bad = ~np.isfinite(chunk.scalar)
+    if not bad.any():
+        return chunk
+    i = int(np.flatnonzero(bad)[0])
+    if not skip_invalid:
+        raise InputError(str(spec.path), chunk.record(i),
+                         f"{NON_FINITE}: scalar {spec.scalar_field!r} is {chunk.scalar[i]!r}")
+    if skipped is not None:
+        skipped[NON_FINITE] += int(bad.sum())
+    keep = np.flatnonzero(~bad)
+    records = chunk.first + keep if chunk.records is None else chunk.records[keep]
+    return Chunk(chunk.segments[keep], chunk.first, records, chunk.unit, chunk.scalar[keep])
+
+
+def colour_chunk(spec: InputSpec, chunk: Chunk) -> None:
+    """Give ``chunk``'s segments their palette materials, in place (docs/colour.md)."""
+    assert spec.colouring is not None
+    try:
+        chunk.segments["material"] = spec.colouring.materials(chunk.segments, chunk.scalar)
+    except SceneError as exc:
+        raise InputError(str(spec.path), None, str(exc)) from None
 
 
 _END = object()

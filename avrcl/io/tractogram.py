@@ -10,8 +10,18 @@ from collections.abc import Iterator
 import numpy as np
 
 from ..core.errors import InputError
-from .inputs import DEFAULT_CHUNK_SEGMENTS, RADIUS_HINT, TRUNCATED_LINES, Chunk, InputSpec, apply_spec
+from .inputs import (
+    DEFAULT_CHUNK_SEGMENTS,
+    RADIUS_HINT,
+    TRUNCATED_LINES,
+    Chunk,
+    InputSpec,
+    apply_spec,
+    missing_field,
+    segment_means,
+)
 from .polylines import segments_between
+from .tsf import read_tsf, tsf_path
 
 #: Size of a TrackVis header (trackvis.org file format, version 2).
 TRK_HEADER_BYTES = 1000
@@ -64,6 +74,11 @@ def read_tractogram(
     Points are nibabel's RAS+ millimetres (world frame); the radius comes from the
     spec (tractograms carry none). A file with fewer streamlines than its header
     declares is truncated; the lost lines are counted under ``truncated_lines``.
+
+    A scalar field (:attr:`InputSpec.scalar_field`): of a ``.trk``, a per-point scalar
+    (averaged over each segment's ends) or a per-streamline property of that name, one
+    value each, through nibabel; of a ``.tck``, the MRtrix ``.tsf`` file
+    :func:`avrcl.io.tsf.tsf_path` names, whose tracks must match the streamlines point for point.
     """
     import nibabel as nib  # a required dependency, imported late to keep imports light
 
@@ -97,27 +112,33 @@ def read_tractogram(
         declared = struct.unpack(endian + "i", head[988:992])[0]
     if declared == 0:
         declared = None  # TrackVis writes 0 when the count is unknown
+    field = spec.scalar_field
+    items, values = _scalar_source(tf, path, field)
     cs = max(2, int(chunk_segments))
     pts_list: list[np.ndarray] = []
+    val_list: list[np.ndarray] = []
     n_pts = 0
     line = 0
     first_line = 0
     seg_count = 0
 
     def flush() -> Chunk:
-        nonlocal pts_list, n_pts, first_line, seg_count
+        nonlocal pts_list, val_list, n_pts, first_line, seg_count
         counts = np.fromiter((len(p) for p in pts_list), dtype=np.int64, count=len(pts_list))
         pts = np.concatenate(pts_list) if pts_list else np.zeros((0, 3), np.float32)
         lid = np.repeat(np.arange(first_line, first_line + len(counts)), counts)
         segs, seg_line = segments_between(pts, lid, None)
         apply_spec(segs, spec, False, False)
-        chunk = Chunk(segs, seg_count, seg_line, "line")
+        scal = None
+        if field is not None:
+            scal = segment_means(np.concatenate(val_list) if val_list else np.zeros(0), lid)
+        chunk = Chunk(segs, seg_count, seg_line, "line", scal)
         seg_count += len(segs)
         first_line += len(counts)
-        pts_list, n_pts = [], 0
+        pts_list, val_list, n_pts = [], [], 0
         return chunk
 
-    it = iter(tf.streamlines)
+    it = iter(tf.streamlines) if items is None else items
     while True:
         if line == stop_at:  # never ask nibabel for the streamline whose count is corrupt
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
@@ -133,6 +154,15 @@ def read_tractogram(
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
             declared = None
             break
+        if items is not None:
+            s, v = _item_values(s, field, path, line)  # type: ignore[arg-type]
+            val_list.append(v)
+        elif values is not None:
+            v = next(values, None)
+            if v is None or len(v) != len(s):
+                raise InputError(path, line, f"the streamline has {len(s)} points but its track in the scalar "
+                                             f"file has {'none' if v is None else len(v)}")
+            val_list.append(v)
         pts_list.append(np.asarray(s, dtype=np.float32).reshape(-1, 3))
         n_pts += len(pts_list[-1])
         line += 1
@@ -147,3 +177,38 @@ def read_tractogram(
         if not skip_invalid:
             raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
         skipped[TRUNCATED_LINES] += declared - line
+
+
+def _scalar_source(tf: object, path: str, field: str | None) -> tuple[Iterator[object] | None, Iterator[np.ndarray] | None]:
+    """Where a tractogram's scalar field comes from: nibabel's items (``.trk`` scalars and
+    properties), or the tracks of a ``.tsf`` file (``.tck``); (None, None) without a field."""
+    if field is None:
+        return None, None
+    if path.lower().endswith(".trk"):
+        t = tf.tractogram  # type: ignore[attr-defined]
+        has = list(t.data_per_point.keys()) + list(t.data_per_streamline.keys())
+        if field not in has:
+            raise missing_field(path, field, has)
+        return iter(t), None
+    tsf, cands = tsf_path(path, field)
+    if not os.path.isfile(tsf):
+        raise InputError(path, None, f"no track scalar file for field {field!r}: looked for "
+                                     f"{' and '.join(cands)}")
+    return None, read_tsf(tsf)
+
+
+def _item_values(item: object, field: str, path: str, line: int) -> tuple[np.ndarray, np.ndarray]:
+    """The points of a nibabel TractogramItem and its field per point (a property repeated)."""
+    pts = np.asarray(item.streamline)  # type: ignore[attr-defined]
+    per_point = item.data_for_points  # type: ignore[attr-defined]
+    if field in per_point:
+        v = np.asarray(per_point[field], dtype=np.float64)
+    else:
+        v = np.asarray(item.data_for_streamline[field], dtype=np.float64)  # type: ignore[attr-defined]
+        v = np.repeat(v.reshape(-1)[:1], len(pts)) if v.size == 1 else v
+    if v.ndim > 1 and v.shape[-1] == 1:
+        v = v[..., 0]
+    if v.shape != (len(pts),):
+        raise InputError(path, line, f"scalar field {field!r} must be one value per point or streamline, "
+                                     f"got shape {v.shape} for {len(pts)} points")
+    return pts, v

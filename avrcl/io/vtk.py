@@ -19,13 +19,16 @@ from .inputs import (
     InputSpec,
     apply_spec,
     check_u16,
+    missing_field,
 )
 
 # --------------------------------------------------------------------------- VTK
 
 
-def _vtk_arrays(path: str) -> dict[str, Any]:
-    """Points, line cells and the radius/type/material arrays of a VTK file, as numpy.
+def _vtk_arrays(path: str, field: str | None = None) -> dict[str, Any]:
+    """Points, line cells and the radius/type/material arrays of a VTK file, as numpy;
+    with ``field``, its point-data (``field_pt``) or cell-data (``field_line``) array
+    and the names of the arrays there are (``field_names``).
 
     ``error`` is a reason string when VTK reports one. Runs in a child process (see
     :func:`_vtk_arrays_isolated`): VTK's C++ readers can crash on corrupt files.
@@ -70,13 +73,19 @@ def _vtk_arrays(path: str) -> dict[str, Any]:
         type_line=cell_array("type"),
         mat_line=cell_array("material"),
     )
+    if field is not None:
+        f = pd.GetPointData().GetArray(field)
+        out["field_pt"] = None if f is None else np.array(numpy_support.vtk_to_numpy(f))
+        out["field_line"] = None if f is not None else cell_array(field)
+        out["field_names"] = [pd.GetPointData().GetArrayName(i) for i in range(pd.GetPointData().GetNumberOfArrays())] \
+            + [pd.GetCellData().GetArrayName(i) for i in range(pd.GetCellData().GetNumberOfArrays())]
     return out
 
 
 _vtk_pool: Any = None  # one child process kept for VTK reads: it pays VTK's import once
 
 
-def _vtk_arrays_isolated(path: str) -> dict[str, Any]:
+def _vtk_arrays_isolated(path: str, field: str | None = None) -> dict[str, Any]:
     """:func:`_vtk_arrays` in a child process, so a crash of VTK's C++ reader on a corrupt
     file (seen under fuzzing: a segmentation fault) is an InputError, not the end of ours.
     The child is reused across files and replaced after a crash."""
@@ -91,7 +100,7 @@ def _vtk_arrays_isolated(path: str) -> dict[str, Any]:
         _vtk_pool = ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"))
         atexit.register(_vtk_pool.shutdown, wait=False)
     try:
-        return _vtk_pool.submit(_vtk_arrays, path).result()
+        return _vtk_pool.submit(_vtk_arrays, path, field).result()
     except BrokenProcessPool:
         _vtk_pool.shutdown(wait=False)
         _vtk_pool = None
@@ -110,7 +119,9 @@ def read_vtk_polylines(
     Needs the optional ``vtk`` package; the whole file is loaded (VTK's readers do not
     stream). Radius: the spec's, else a point-data (mean of the ends) or cell-data
     array named ``radius``. Type and material: cell-data integer arrays ``type``,
-    ``material`` where present.
+    ``material`` where present. A scalar field (:attr:`InputSpec.scalar_field`): a
+    point-data array of that name (a segment gets the mean of its ends) or else a
+    cell-data array (per line), one component.
     """
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
@@ -120,7 +131,8 @@ def read_vtk_polylines(
         raise InputError(path, None, "reading VTK files needs the optional 'vtk' package (pip install vtk)")
     if not os.path.exists(path):
         raise InputError(path, None, "no such file")
-    d = _vtk_arrays_isolated(path)
+    field = spec.scalar_field
+    d = _vtk_arrays_isolated(path, field)
     if d["error"] is not None:
         if not skip_invalid:
             raise InputError(path, None, d["error"])
@@ -150,6 +162,18 @@ def read_vtk_polylines(
                 raise InputError(path, None, "no 'radius' array in the file: give the input a radius option" + RADIUS_HINT)
     type_line = d["type_line"]
     mat_line = d["mat_line"]
+    f_pt = f_line = None
+    if field is not None:
+        f_pt, f_line = d["field_pt"], d["field_line"]
+        if f_pt is None and f_line is None:
+            raise missing_field(path, field, d["field_names"])
+        arr = f_pt if f_pt is not None else f_line
+        want = len(pts) if f_pt is not None else n_lines
+        if arr.dtype.kind not in "fiu" or arr.reshape(len(arr), -1).shape != (want, 1):
+            raise InputError(path, None, f"scalar field {field!r} must be one number per point or line, "
+                                         f"got {arr.dtype} {arr.shape}")
+        arr = arr.reshape(-1).astype(np.float64)
+        f_pt, f_line = (arr, None) if f_pt is not None else (None, arr)
     for name, v in (("type", type_line), ("material", mat_line)):
         if v is not None:
             check_u16(path, v, name)
@@ -174,6 +198,11 @@ def read_vtk_polylines(
         if mat_line is not None:
             segs["material"] = mat_line[lines]
         apply_spec(segs, spec, type_line is not None, mat_line is not None)
+        scal = None
+        if f_pt is not None:
+            scal = 0.5 * (f_pt[conn[k]] + f_pt[conn[k + 1]])
+        elif f_line is not None:
+            scal = f_line[lines]
         if len(segs):
-            yield Chunk(segs, seg_count, lines, "line")
+            yield Chunk(segs, seg_count, lines, "line", scal)
         seg_count += len(segs)

@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..core.colour import ColourSpec, colour_scene, parse_colour
 from ..core.errors import SceneError
 from ..core.scene import Light, Material, Scene, SHSettings
 from .model import JobError, JobModel, parse_size, set_fields, validate_table
@@ -106,9 +107,14 @@ class JobSpec:
         scene's ``line_types`` (None: the file's own type field), with the job's radius."""
         from ..io.inputs import InputSpec
 
+        from ..io.colour import colour_inputs
+
         types = self.scene.line_types
-        return [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
-                for i in self.inputs]
+        specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
+                 for i in self.inputs]
+        # With a coloured scene, each input's palette; a scalar range not given is found
+        # by reading the inputs once (avrcl.io.colour).
+        return colour_inputs(specs, self.scene, self.resources.skip_invalid)
 
 
 def job_from_dict(d: Any, base_dir: str | Path = ".", *, limits: dict[str, int] | None = None,
@@ -174,10 +180,22 @@ def _job_from_model(m: JobModel, base: Path) -> JobSpec:
         kernel_dtype=given.get("kernel_dtype", base_scene.kernel_dtype),
         specular_table_size=given.get("specular_table_size", base_scene.specular_table_size),
     )
+    if s.color is not None:
+        scene = colour_scene(scene, _colour_specs(s.color, line_types))
     r = m.resources
     res = Resources(memory_cap=r.memory_cap, max_open_files=r.max_open_files, workers=r.workers,
                     skip_invalid=r.skip_invalid)
     return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset)
+
+
+def _colour_specs(color: str | dict[str, str], line_types: tuple[str, ...]) -> list[ColourSpec | None]:
+    """``[scene] color``: one text for every line type, or a table by line type name."""
+    if isinstance(color, str):
+        return [parse_colour(color)] * len(line_types)
+    for name in color:
+        if name not in line_types:
+            raise _At(("scene", "color", name), f"no line type {name!r} (the job's: {', '.join(line_types)})")
+    return [parse_colour(color[t]) if t in color else None for t in line_types]
 
 
 def _resolve(base: Path, p: str) -> Path:

@@ -39,6 +39,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from ..core.colour import parse_colour
 from ..core.errors import SceneError
 from ..core.scene import (
     MAX_LIGHTS,
@@ -131,6 +132,19 @@ Colour = Annotated[list[Annotated[float, Field(strict=True, allow_inf_nan=False,
 Vec3 = Annotated[list[Float], Field(min_length=3, max_length=3)]
 PathText = Annotated[str, Field(strict=True, min_length=1, max_length=MAX_PATH_CHARS)]
 Name = Annotated[str, Field(strict=True, max_length=MAX_NAME_CHARS)]  # "": the default
+MAX_COLOUR_CHARS = 512  # "scalar:FIELD:CMAP:LO,HI"
+
+
+def _colour_text(v: Any) -> Any:
+    if isinstance(v, str):
+        try:
+            parse_colour(v)
+        except SceneError as exc:
+            raise PydanticCustomError("colour", str(exc)) from None
+    return v
+
+
+ColourText = Annotated[str, Field(strict=True, max_length=MAX_COLOUR_CHARS), BeforeValidator(_colour_text)]
 OptionalPath = Annotated[str, Field(strict=True, max_length=MAX_PATH_CHARS)]  # "": the default
 Size = Annotated[int, BeforeValidator(_size), Field(ge=MIN_MEMORY_CAP, le=MAX_MEMORY_CAP),
                  WithJsonSchema({"anyOf": [{"type": "integer", "minimum": MIN_MEMORY_CAP, "maximum": MAX_MEMORY_CAP},
@@ -237,6 +251,9 @@ class SceneTable(_Table):
         default_factory=list, description="one per line type, in the inputs' order; default: the preset's")
     lights: Annotated[list[LightTable], Field(max_length=MAX_LIGHTS)] = Field(
         default_factory=list, description="default: the preset's, else ambient + headlight")
+    color: ColourText | Annotated[dict[Name, ColourText], Field(max_length=MAX_INPUTS)] | None = Field(
+        None, description="how lines are coloured (docs/colour.md): material, dec or scalar:FIELD[:CMAP[:LO,HI]], "
+                          "for every line type, or a table of line type name to that text")
     # The defaults are avrcl.core.scene's, stated once (the schema shows them).
     precision: Literal["float32", "float16"] = Scene.precision
     kernel_dtype: Literal["float32", "float64"] = Scene.kernel_dtype

@@ -66,6 +66,11 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
+    if any(job.scene.colours) or any(d.get("colour") for d in man.inputs):
+        # the segments' materials are their colours: another colouring is another partition
+        colours = [None if s.colouring is None else s.colouring.text for s in job.input_specs()]
+        if colours != [d.get("colour") for d in man.inputs]:
+            return False
     for spec, recorded in zip(job.inputs, man.inputs, strict=True):
         try:
             if os.path.getsize(spec.path) != recorded["bytes"]:

@@ -323,6 +323,8 @@ def _input_info(specs: Sequence[InputSpec], digests: Sequence[Callable[[], tuple
                 "line_type": spec.line_type,
                 "radius": spec.radius,
                 "material": spec.material,
+                # how its segments were coloured (docs/colour.md), a scalar's range resolved
+                "colour": None if spec.colouring is None else spec.colouring.text,
                 "bytes": size,
                 "digest": digest,
             }
