@@ -250,6 +250,47 @@ def test_light_kernel_with_a_dec_palette_matches_float64(rt, rng):
     assert_channels(got, want, RTOL32, 16.0, "dec", end_on_slack(data, "float32", 0.05))
 
 
+# ------------------------------------------------------------------ quantisation in the image
+
+
+def _delta_e(a, b):
+    """CIE76 Delta E per pixel of two linear RGB images (over black), through sRGB and Lab."""
+    from skimage.color import deltaE_cie76, rgb2lab
+
+    from avrcl.io.imageio import srgb_encode
+
+    return deltaE_cie76(*(rgb2lab(np.clip(srgb_encode(np.clip(x, 0, 1)), 0, 1)) for x in (a, b)))
+
+
+@pytest.mark.opencl
+def test_palette_against_exact_colours_in_the_tube_reference(rt, rng):
+    """The tube reference of 400 random segments, each coloured by its exact DEC colour (a
+    material of its own), against the palette's: every pixel's sRGB value within the
+    palette's bound, 1/32 (a lit pixel is lighting x colour, then encoded: a factor
+    below 1 shrinks the difference; coverage blends are convex), plus the 8-bit step."""
+    from avrcl.analysis.reference import default_camera, render_tubes
+    from avrcl.io.imageio import srgb_encode
+
+    n = 400
+    p0 = rng.uniform(-1, 1, (n, 3))
+    segs = make_segments(p0, p0 + 0.3 * rng.normal(size=(n, 3)), 0.02)
+    base = Scene(materials=(Material((0.2,) * 3, (0.8,) * 3),),
+                 lights=(Light.ambient_light((0.2,) * 3), Light.headlight()))
+    pal = colour_scene(base, [parse_colour("dec")])
+    q = segs.copy()
+    q["material"] = palette_offsets(pal)[0] + dec_index(segs["p0"], segs["p1"])
+    exact = base.with_(materials=(base.materials[0],) + tuple(
+        Material(tuple(0.2 * c), tuple(0.8 * c)) for c in srgb_to_linear(dec_colours(segs["p0"], segs["p1"]))))
+    e = segs.copy()
+    e["material"] = 1 + np.arange(n)
+    cam = default_camera(segs, 96, 96)
+    a = render_tubes(e, exact, cam, 3, rt=rt).image[..., :3]
+    b = render_tubes(q, pal, cam, 3, rt=rt).image[..., :3]
+    assert np.abs(srgb_encode(np.clip(a, 0, 1)) - srgb_encode(np.clip(b, 0, 1))).max() <= 1 / 32 + 1e-6
+    de = _delta_e(a, b)
+    assert np.mean(de) < 1.0 and np.percentile(de, 99) < 5.0, (np.mean(de), np.percentile(de, 99))
+
+
 # ------------------------------------------------------------------ CLI against the tube reference
 
 
@@ -262,28 +303,30 @@ def _cli(*args, cwd):
 @pytest.mark.slow
 @pytest.mark.opencl
 def test_cli_dec_and_scalar_against_the_tube_reference(tmp_path):
-    """generate --scalars, preprocess --color, render, reference --color, compare. Bound:
-    the blurred PSNR at the projected voxel footprint must stay within 3 dB of the same
-    scene's material-coloured agreement (measured here: ~45-50 dB for each): the palette
-    changes only which material each segment shades with, and the tubes use the same
-    materials per segment, so colouring adds no error of its own beyond what the AVR
-    averaging of differently coloured lines in one voxel already gives."""
+    """generate --scalars, preprocess --color, render, reference --color, compare (--json).
+
+    Bound: blurred (at the projected voxel footprint) PSNR >= 50 dB and mean CIE76
+    Delta E < 1.5 (below the just-noticeable 2.3) against the tube reference. The palette
+    only picks each segment's material and the tubes shade with the same materials per
+    segment, so colouring adds no error of its own beyond what the AVR averaging of lines
+    in a voxel gives; measured on PoCL for this scene at 32^3 voxels: 58.0 dB / 0.66 (DEC),
+    56.8 dB / 0.57 (scalar); the bounds leave room for another device's rounding and for
+    the SH truncation, which is what the AVR error is made of (docs/colour.md)."""
     _cli("generate", "streamlines", "-n", "6000", "--scalars", "-o", "f.npy", cwd=tmp_path)
-    psnr = {}
-    for how in ("material", "dec", "scalar:speed:plasma"):
+    for how in ("dec", "scalar:speed:plasma"):
         tag = how.split(":")[0]
         common = ["f.npy", "--scene", "streamlines", "--color", how, "--resolution", "32"]
         _cli("preprocess", *common, "-o", f"{tag}.avr", "--order", "4", cwd=tmp_path)
         _cli("render", f"{tag}.avr", "--size", "96x96", "-o", f"{tag}.exr", cwd=tmp_path)
         _cli("reference", *common, "--like", f"{tag}.exr", "-N", "3", "-o", f"{tag}_ref.exr", cwd=tmp_path)
         out = json.loads(_cli("compare", f"{tag}_ref.exr", f"{tag}.exr", "--json", cwd=tmp_path))
-        psnr[tag] = out["blurred"]["psnr"]
+        assert out["blurred"]["psnr"] >= 50.0, out
+        from avrcl.analysis.compare import blur
+        from avrcl.io.imageio import read_exr
+
+        a, b = (read_exr(tmp_path / f) for f in (f"{tag}_ref.exr", f"{tag}.exr"))
+        sigma = out["sigma_px"]
+        de = _delta_e(blur(a[0][..., :3], sigma), blur(b[0][..., :3], sigma))
+        assert np.mean(de) < 1.5, np.mean(de)
     man = json.loads((tmp_path / "scalar.avr" / "manifest.json").read_text())
     assert man["scene"]["colours"] == ["scalar:speed:plasma"] * 2
-    assert psnr["dec"] >= psnr["material"] - 3.0, psnr
-    assert psnr["scalar"] >= psnr["material"] - 3.0, psnr
-    # the image is coloured: DEC renders differ from the material-coloured one
-    from avrcl.io.imageio import read_exr
-
-    dec, mat = (read_exr(tmp_path / f"{t}.exr")[0][..., :3] for t in ("dec", "material"))
-    assert np.abs(dec - mat).max() > 0.05
