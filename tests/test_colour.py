@@ -309,24 +309,28 @@ def test_cli_dec_and_scalar_against_the_tube_reference(tmp_path):
     Delta E < 1.5 (below the just-noticeable 2.3) against the tube reference. The palette
     only picks each segment's material and the tubes shade with the same materials per
     segment, so colouring adds no error of its own beyond what the AVR averaging of lines
-    in a voxel gives; measured on PoCL for this scene at 32^3 voxels: 58.0 dB / 0.66 (DEC),
+    in a voxel gives; measured on PoCL for this scene at 32^3 voxels, each colouring alone
+    for both line types: 58.0 dB / 0.66 (DEC),
     56.8 dB / 0.57 (scalar); the bounds leave room for another device's rounding and for
     the SH truncation, which is what the AVR error is made of (docs/colour.md)."""
     _cli("generate", "streamlines", "-n", "6000", "--scalars", "-o", "f.npy", cwd=tmp_path)
-    for how in ("dec", "scalar:speed:plasma"):
-        tag = how.split(":")[0]
-        common = ["f.npy", "--scene", "streamlines", "--color", how, "--resolution", "32"]
-        _cli("preprocess", *common, "-o", f"{tag}.avr", "--order", "4", cwd=tmp_path)
-        _cli("render", f"{tag}.avr", "--size", "96x96", "-o", f"{tag}.exr", cwd=tmp_path)
-        _cli("reference", *common, "--like", f"{tag}.exr", "-N", "3", "-o", f"{tag}_ref.exr", cwd=tmp_path)
-        out = json.loads(_cli("compare", f"{tag}_ref.exr", f"{tag}.exr", "--json", cwd=tmp_path))
-        assert out["blurred"]["psnr"] >= 50.0, out
-        from avrcl.analysis.compare import blur
-        from avrcl.io.imageio import read_exr
+    # one job, both colourings: velocity lines by direction, vorticity lines by |curl u|
+    (tmp_path / "job.toml").write_text('[[inputs]]\npath = "f.npy"\n[scene]\npreset = "streamlines"\n'
+                                       '[scene.color]\nvelocity = "dec"\nvorticity = "scalar:speed:plasma"\n'
+                                       '[grid]\nresolution = 32\n[sh]\norder = 4\n')
+    _cli("preprocess", "--job", "job.toml", "-o", "f.avr", cwd=tmp_path)
+    _cli("render", "f.avr", "--size", "96x96", "-o", "f.exr", cwd=tmp_path)
+    _cli("reference", "--job", "job.toml", "--like", "f.exr", "-N", "3", "-o", "ref.exr", cwd=tmp_path)
+    out = json.loads(_cli("compare", "ref.exr", "f.exr", "--json", cwd=tmp_path))
+    assert out["blurred"]["psnr"] >= 50.0, out
+    from avrcl.analysis.compare import blur
+    from avrcl.io.imageio import read_exr
 
-        a, b = (read_exr(tmp_path / f) for f in (f"{tag}_ref.exr", f"{tag}.exr"))
-        sigma = out["sigma_px"]
-        de = _delta_e(blur(a[0][..., :3], sigma), blur(b[0][..., :3], sigma))
-        assert np.mean(de) < 1.5, np.mean(de)
-    man = json.loads((tmp_path / "scalar.avr" / "manifest.json").read_text())
-    assert man["scene"]["colours"] == ["scalar:speed:plasma"] * 2
+    a, b = (read_exr(tmp_path / f)[0][..., :3] for f in ("ref.exr", "f.exr"))
+    de = _delta_e(blur(a, out["sigma_px"]), blur(b, out["sigma_px"]))
+    assert np.mean(de) < 1.5, np.mean(de)
+    man = json.loads((tmp_path / "f.avr" / "manifest.json").read_text())
+    assert man["scene"]["colours"] == ["dec", "scalar:speed:plasma"]
+    assert len(man["scene"]["materials"]) == 2 + len(dec_cells()) + 256
+    # a coloured image: both hues of the palettes show (red-green-blue DEC, plasma's yellow)
+    assert (a[..., 0] > 2 * a[..., 2] + 0.02).any() and (a[..., 2] > 2 * a[..., 0] + 0.02).any()
