@@ -135,16 +135,35 @@ Name = Annotated[str, Field(strict=True, max_length=MAX_NAME_CHARS)]  # "": the 
 MAX_COLOUR_CHARS = 512  # "scalar:FIELD:CMAP:LO,HI"
 
 
-def _colour_text(v: Any) -> Any:
-    if isinstance(v, str):
-        try:
-            parse_colour(v)
-        except SceneError as exc:
-            raise PydanticCustomError("colour", str(exc)) from None
+def _colour_text(v: Any, where: str = "") -> str:
+    if not isinstance(v, str) or len(v) > MAX_COLOUR_CHARS:
+        raise PydanticCustomError("colour", "{where}expected text such as 'dec' or 'scalar:speed' "
+                                  "(at most {n} characters), got {got}", {"where": where, "n": MAX_COLOUR_CHARS,
+                                                                          "got": _short(v)})
+    try:
+        parse_colour(v)
+    except SceneError as exc:
+        raise PydanticCustomError("colour", "{where}{msg}", {"where": where, "msg": str(exc)}) from None
     return v
 
 
-ColourText = Annotated[str, Field(strict=True, max_length=MAX_COLOUR_CHARS), BeforeValidator(_colour_text)]
+def _colour_setting(v: Any) -> str | dict[str, str]:
+    """``[scene] color``: one colour text, or a table of line type name to colour text."""
+    if isinstance(v, dict):
+        if len(v) > MAX_INPUTS:
+            raise PydanticCustomError("colour", "at most {n} line types", {"n": MAX_INPUTS})
+        for k in v:
+            if not isinstance(k, str) or len(k) > MAX_NAME_CHARS:
+                raise PydanticCustomError("colour", "line type names are text of at most {n} characters",
+                                          {"n": MAX_NAME_CHARS})
+        return {k: _colour_text(x, f"line type {k!r}: ") for k, x in v.items()}
+    return _colour_text(v)
+
+
+_COLOUR_TEXT_SCHEMA = {"type": "string", "maxLength": 512}
+ColourSetting = Annotated[Any, PlainValidator(_colour_setting), WithJsonSchema(
+    {"anyOf": [_COLOUR_TEXT_SCHEMA, {"type": "object", "additionalProperties": _COLOUR_TEXT_SCHEMA,
+                                     "maxProperties": MAX_INPUTS}]})]
 OptionalPath = Annotated[str, Field(strict=True, max_length=MAX_PATH_CHARS)]  # "": the default
 Size = Annotated[int, BeforeValidator(_size), Field(ge=MIN_MEMORY_CAP, le=MAX_MEMORY_CAP),
                  WithJsonSchema({"anyOf": [{"type": "integer", "minimum": MIN_MEMORY_CAP, "maximum": MAX_MEMORY_CAP},
@@ -251,7 +270,7 @@ class SceneTable(_Table):
         default_factory=list, description="one per line type, in the inputs' order; default: the preset's")
     lights: Annotated[list[LightTable], Field(max_length=MAX_LIGHTS)] = Field(
         default_factory=list, description="default: the preset's, else ambient + headlight")
-    color: ColourText | Annotated[dict[Name, ColourText], Field(max_length=MAX_INPUTS)] | None = Field(
+    color: ColourSetting | None = Field(
         None, description="how lines are coloured (docs/colour.md): material, dec or scalar:FIELD[:CMAP[:LO,HI]], "
                           "for every line type, or a table of line type name to that text")
     # The defaults are avrcl.core.scene's, stated once (the schema shows them).
