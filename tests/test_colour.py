@@ -320,7 +320,8 @@ def test_cli_dec_and_scalar_against_the_tube_reference(tmp_path):
                                        '[grid]\nresolution = 32\n[sh]\norder = 4\n')
     _cli("preprocess", "--job", "job.toml", "-o", "f.avr", cwd=tmp_path)
     _cli("render", "f.avr", "--size", "96x96", "-o", "f.exr", cwd=tmp_path)
-    _cli("reference", "--job", "job.toml", "--like", "f.exr", "-N", "3", "-o", "ref.exr", cwd=tmp_path)
+    # the store's scene, palettes and colour settings come with --like (no --job, no --color)
+    _cli("reference", "f.npy", "--like", "f.exr", "-N", "3", "-o", "ref.exr", cwd=tmp_path)
     out = json.loads(_cli("compare", "ref.exr", "f.exr", "--json", cwd=tmp_path))
     assert out["blurred"]["psnr"] >= 50.0, out
     from avrcl.analysis.compare import blur

@@ -592,13 +592,14 @@ def render_tubes_numpy(segments: np.ndarray, scene: Scene, camera: Camera, super
 
 
 def scene_from_store(path: str) -> Scene | None:
-    """Materials and lights recorded in a store's manifest (None if unreadable)."""
+    """Materials, lights and colour settings recorded in a store's manifest (None if unreadable)."""
     try:
         man = json.loads((Path(path) / "manifest.json").read_text())
         s = man["scene"]
         return Scene(materials=tuple(Material(**m) for m in s["materials"]),
                      lights=tuple(Light(**lt) for lt in s["lights"]),
-                     line_types=tuple(s["line_types"]))
+                     line_types=tuple(s["line_types"]),
+                     colours=tuple(s.get("colours") or ()))  # palettes by line type (docs/colour.md)
     except (OSError, KeyError, TypeError, ValueError, SceneError):
         return None
 

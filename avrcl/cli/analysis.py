@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from dataclasses import replace
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -67,8 +68,11 @@ def reference_command(args: argparse.Namespace) -> int:
         settings["bounds"] = [list(args.bounds[:3]), list(args.bounds[3:])]
     job = job_from(args, settings, ignore=REFERENCE_IGNORES)
     scene = job.scene
-    if like and not (args.preset or args.light or args.job) and like.get("store"):
+    if like and not (args.preset or args.light or args.job or args.color) and like.get("store"):
         scene = scene_from_store(like["store"]) or scene  # the AVR image's own materials and lights
+        if scene.colours:
+            # and its colouring: the segments take the store's palettes (docs/colour.md)
+            job = replace(job, scene=scene)
     t0 = time.perf_counter()
     segments = load_segments(job.input_specs(), args.skip_invalid)
     read_ms = (time.perf_counter() - t0) * 1e3
