@@ -13,7 +13,6 @@ import json
 import subprocess
 import sys
 from collections import Counter
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -36,7 +35,6 @@ from avrcl.core.colour import (
 from avrcl.core.errors import InputError, SceneError
 from avrcl.core.scene import Light, Material, Scene
 from avrcl.core.segments import SEGMENT_DTYPE, make_segments
-from avrcl.io.inputs import InputSpec
 from avrcl.io.polylines import write_npz_polylines
 from avrcl.io.readers import read_chunks
 from avrcl.io.tsf import read_tsf, write_tsf
@@ -335,3 +333,15 @@ def test_cli_dec_and_scalar_against_the_tube_reference(tmp_path):
     assert len(man["scene"]["materials"]) == 2 + len(dec_cells()) + 256
     # a coloured image: both hues of the palettes show (red-green-blue DEC, plasma's yellow)
     assert (a[..., 0] > 2 * a[..., 2] + 0.02).any() and (a[..., 2] > 2 * a[..., 0] + 0.02).any()
+
+
+def test_generate_scalars_are_the_same_segments_with_a_field():
+    from avrcl.io.generate import SCALAR_FIELDS, SCENES, iter_segments
+
+    for name in SCENES:
+        plain = np.concatenate(list(iter_segments(name, 3000, 2)))
+        with_f = np.concatenate(list(iter_segments(name, 3000, 2, scalars=True)))
+        for k in SEGMENT_DTYPE.names:
+            np.testing.assert_array_equal(with_f[k], plain[k])
+        v = with_f[SCALAR_FIELDS[name]]
+        assert np.all(np.isfinite(v)) and v.min() >= 0 and v.max() > v.min(), name

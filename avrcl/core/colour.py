@@ -29,8 +29,8 @@ so that a fully lit line shows the colour itself in an sRGB PNG.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np

@@ -18,7 +18,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from ..core.colour import ColourSpec, Colouring, palette_offsets, scene_colour_specs
+from ..core.colour import Colouring, ColourSpec, palette_offsets, scene_colour_specs
 from ..core.errors import InputError
 from ..core.scene import Scene
 from .inputs import InputSpec
@@ -70,7 +70,7 @@ def scalar_range(specs: Sequence[InputSpec], types: set[int], skip_invalid: bool
                 hi = max(hi, float(chunk.scalar[sel].max()))
     if not lo <= hi:
         where = ", ".join(str(s.path) for s in specs) or "no input"
-        raise InputError(where, None, f"no segment carries the scalar field to colour by, so it has no range: "
+        raise InputError(where, None, "no segment carries the scalar field to colour by, so it has no range: "
                                       "give one (scalar:FIELD:CMAP:LO,HI)")
     _RANGES[key] = (lo, hi)
     return lo, hi

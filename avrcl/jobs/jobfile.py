@@ -105,9 +105,8 @@ class JobSpec:
     def input_specs(self) -> list[InputSpec]:
         """The inputs as the readers take them: each file's line type is its index in the
         scene's ``line_types`` (None: the file's own type field), with the job's radius."""
-        from ..io.inputs import InputSpec
-
         from ..io.colour import colour_inputs
+        from ..io.inputs import InputSpec
 
         types = self.scene.line_types
         specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
