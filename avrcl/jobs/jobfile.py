@@ -20,6 +20,8 @@ the service's API use too. Example::
 
     [scene]
     preset = "spirals"      # materials per type and lights, see avrcl.io.generate
+    color = "dec"           # or "scalar:FIELD[:CMAP[:LO,HI]]", or a [scene.color] table
+                            # of line type = colour (docs/colour.md); default: by material
 
     [sh]
     order = 6
