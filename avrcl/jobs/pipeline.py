@@ -271,6 +271,8 @@ def scene_to_dict(scene: Scene) -> dict[str, Any]:
     from dataclasses import asdict
 
     d = asdict(scene)
+    if not d["colours"]:
+        del d["colours"]  # stores of uncoloured scenes stay as they were before colouring (docs/colour.md)
     d["method_used"] = resolve_method(scene)
     return d
 

@@ -316,19 +316,18 @@ def _input_info(specs: Sequence[InputSpec], digests: Sequence[Callable[[], tuple
     input_info = []
     for spec, digest_of in zip(specs, digests, strict=True):
         digest, size = digest_of()
-        input_info.append(
-            {
-                "path": os.path.abspath(spec.path),
-                "format": spec.kind,
-                "line_type": spec.line_type,
-                "radius": spec.radius,
-                "material": spec.material,
-                # how its segments were coloured (docs/colour.md), a scalar's range resolved
-                "colour": None if spec.colouring is None else spec.colouring.text,
-                "bytes": size,
-                "digest": digest,
-            }
-        )
+        info: dict[str, Any] = {
+            "path": os.path.abspath(spec.path),
+            "format": spec.kind,
+            "line_type": spec.line_type,
+            "radius": spec.radius,
+            "material": spec.material,
+            "bytes": size,
+            "digest": digest,
+        }
+        if spec.colouring is not None:  # how its segments were coloured (docs/colour.md), ranges resolved
+            info["colour"] = spec.colouring.text
+        input_info.append(info)
     return input_info
 
 
