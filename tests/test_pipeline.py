@@ -268,7 +268,9 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
 
     f = tmp_path / "in.npy"
     f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
-    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))])
+    from avrcl.core.scene import Scene
+
+    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))], scene=Scene())  # uncoloured (docs/colour.md)
     path, size = os.path.abspath(f), f.stat().st_size
     new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0]}
     old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest()}
