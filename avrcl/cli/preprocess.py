@@ -8,6 +8,7 @@ import sys
 import time
 from typing import Any
 
+from ..core.errors import SceneError
 from . import Command
 from .flags import add_job, add_json, device_from, job_from, runtime_from
 
@@ -155,6 +156,19 @@ def configure_preprocess(p: argparse.ArgumentParser) -> None:
     p.add_argument("--memory-cap", help="partitioner memory cap, e.g. 1GiB")
     p.add_argument("--max-open-files", type=int)
     p.add_argument("--workers", type=int, help="worker processes (default 2)")
+    tune = p.add_argument_group("settings from a target PSNR (docs/accuracy.md, section 6)")
+    tune.add_argument("--target-psnr", type=float, metavar="DB",
+                      help="choose --resolution, --order and --tolerance (those not given) by a pilot so that "
+                           "avrcl render's default view has this full-resolution PSNR against avrcl reference")
+    tune.add_argument("--target-size", default="512x512", metavar="WxH",
+                      help="the image size the target is for (avrcl render --size; default 512x512)")
+    tune.add_argument("--pilot-tiles", type=int, default=12, help="image tiles the pilot draws (default 12)")
+    tune.add_argument("--pilot-seed", type=int, default=0, help="seed of the pilot's draw (default 0)")
+    tune.add_argument("--pilot-seconds", type=float, default=600.0,
+                      help="the pilot's time budget: no candidate starts after it (default 600)")
+    tune.add_argument("--psnr-margin", type=float, default=None, metavar="DB",
+                      help="least margin over the target a prediction needs (default 0.3; twice the "
+                           "prediction's standard error when larger)")
     add_json(p, "print the job report as JSON")
     p.add_argument("--force", action="store_true",
                    help="replace an existing store made with other settings or inputs (an avrcl store only)")
@@ -171,7 +185,7 @@ def configure_preprocess(p: argparse.ArgumentParser) -> None:
 #: The flags of ``avrcl preprocess`` that are job settings under their flat names
 #: (:data:`avrcl.jobs.jobfile.SETTINGS`), beyond the job group's.
 SETTING_FLAGS = ("resolution", "block_size", "order", "subdivisions", "tolerance", "max_coeffs", "fit",
-                 "method", "memory_cap", "max_open_files", "workers", "precision", "kernel_dtype")
+                 "method", "memory_cap", "max_open_files", "workers", "precision", "kernel_dtype", "target_psnr")
 
 
 def job_from_args(args: argparse.Namespace) -> Any:
@@ -190,6 +204,12 @@ def preprocess_command(args: argparse.Namespace) -> int:
     from ..jobs.pipeline import run_job
 
     job = job_from_args(args)
+    choice = None
+    if job.target_psnr is not None:
+        choice = tuned_choice(args, job)
+        job = apply_choice_of(job, choice)
+    elif any(getattr(args, k) is not None for k in PILOT_ONLY):
+        raise SceneError("--psnr-margin is for --target-psnr (give one, or drop it)")
     with ProgressPrinter(job.name) as progress:
         report = run_job(job, progress=progress, device=device_from(args), force=args.force,
                          keep_parts=args.keep_parts)
@@ -202,6 +222,8 @@ def preprocess_command(args: argparse.Namespace) -> int:
         "segments_per_second": round(report.segments_per_second, 1),
         "partition": report.partition_report,
     }
+    if choice is not None:
+        summary["target"] = choice.to_dict()
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
@@ -213,6 +235,61 @@ def preprocess_command(args: argparse.Namespace) -> int:
         if skipped:
             print(f"skipped invalid segments: {skipped}")
     return 0
+
+
+#: Pilot flags that mean nothing without ``--target-psnr`` (the others have defaults).
+PILOT_ONLY = ("psnr_margin",)
+
+
+def explicit_settings(args: argparse.Namespace) -> dict[str, Any]:
+    """The settings the pilot may change that the user fixed: flags, then the job file's keys."""
+    from ..analysis.autotune import TUNED
+    from ..jobs.jobfile import SETTINGS, read_job_table
+
+    fixed: dict[str, Any] = {}
+    if args.job:
+        table = read_job_table(args.job)
+        for name in TUNED:
+            part = table.get(SETTINGS[name])
+            if isinstance(part, dict) and name in part:
+                fixed[name] = part[name]
+    fixed.update({k: getattr(args, k) for k in TUNED if getattr(args, k, None) is not None})
+    return fixed
+
+
+def tuned_choice(args: argparse.Namespace, job: Any) -> Any:
+    """Run the pilot for ``job.target_psnr`` and print its table; the choice."""
+    from ..analysis.autotune import MIN_MARGIN_DB, TargetUnreachable, choose_settings
+    from ..core.progress import say
+
+    try:
+        w, h = (int(x) for x in str(args.target_size).lower().split("x"))
+        if w < 16 or h < 16:
+            raise ValueError
+    except ValueError:
+        raise SceneError(f"--target-size must be WxH, each at least 16 pixels, got {args.target_size!r}") from None
+    if args.pilot_tiles < 1:
+        raise SceneError(f"--pilot-tiles must be at least 1, got {args.pilot_tiles}")
+    margin = MIN_MARGIN_DB if args.psnr_margin is None else args.psnr_margin
+    if not margin >= 0:
+        raise SceneError(f"--psnr-margin must be >= 0 dB, got {args.psnr_margin}")
+    say(f"{job.name}: pilot for a target PSNR of {job.target_psnr:g} dB at {w}x{h}")
+    try:
+        choice = choose_settings(job, job.target_psnr, fixed=explicit_settings(args), size=(w, h),
+                                 tiles=args.pilot_tiles, seed=args.pilot_seed, max_seconds=args.pilot_seconds,
+                                 min_margin=margin, device=device_from(args), say=say)
+    except TargetUnreachable as exc:
+        print(exc.choice.table(), file=sys.stderr)
+        raise
+    print(choice.table(), file=sys.stderr if args.json else sys.stdout)
+    return choice
+
+
+def apply_choice_of(job: Any, choice: Any) -> Any:
+    """``job`` with the chosen candidate's settings."""
+    from ..analysis.autotune import apply_choice
+
+    return apply_choice(job, choice.chosen)
 
 
 COMMANDS = (

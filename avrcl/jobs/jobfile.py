@@ -92,6 +92,10 @@ class JobSpec:
     scene: Scene = field(default_factory=Scene)
     resources: Resources = field(default_factory=Resources)
     preset: str | None = None
+    #: ``[job] target_psnr`` (dB): settings to be chosen by the pilot before the job runs
+    #: (:mod:`avrcl.analysis.autotune`); :func:`avrcl.jobs.pipeline.run_job` refuses a job
+    #: that still has one, so that no front door ignores it.
+    target_psnr: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -177,7 +181,7 @@ def _job_from_model(m: JobModel, base: Path) -> JobSpec:
     r = m.resources
     res = Resources(memory_cap=r.memory_cap, max_open_files=r.max_open_files, workers=r.workers,
                     skip_invalid=r.skip_invalid)
-    return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset)
+    return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset, m.job.target_psnr)
 
 
 def _resolve(base: Path, p: str) -> Path:

@@ -174,6 +174,10 @@ class JobTable(_Table):
     name: Name | None = Field(None, description="default: the first input's file name stem")
     output: OptionalPath | None = Field(None, description="store folder; default NAME.avr")
     workdir: OptionalPath | None = Field(None, description="partition folder; default OUTPUT.parts")
+    target_psnr: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=200)] | None = Field(
+        None, description="dB: choose resolution, SH order and tolerance by a pilot so that avrcl render's "
+                          "default view has this full-resolution PSNR against the tube reference "
+                          "(avrcl preprocess and avrcl.preprocess run the pilot; docs/accuracy.md)")
 
 
 class InputTable(_Table):

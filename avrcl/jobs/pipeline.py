@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..core.errors import SceneError
 from ..core.grid import BlockKey, Grid
 from ..core.scene import Scene
 from ..io.readers import check_input
@@ -547,6 +548,10 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     from .driver import Driver, Finished
     from .paths import check_job_paths
 
+    if getattr(job, "target_psnr", None) is not None:
+        raise SceneError(f"{job.name}: target_psnr {job.target_psnr:g} dB asks for settings chosen by a pilot, "
+                         "which this front door does not run; use avrcl preprocess --target-psnr or "
+                         "avrcl.preprocess(target_psnr=...), or give the settings instead")
     check_executor(executor, scheduler)
     check_job_paths(job)
     check_output(job, force)
