@@ -56,6 +56,9 @@ class PreprocessReport:
         Wall time of each stage (a resumed job's partition may be reused: ~0 s).
     partition : dict
         The partitioner's report (bounds, segments per level, skipped records ...).
+    target : dict or None
+        With ``target_psnr``: the pilot's table and choice
+        (:meth:`avrcl.analysis.autotune.Choice.to_dict`), else None.
     """
 
     output: str
@@ -65,6 +68,7 @@ class PreprocessReport:
     seconds_partition: float = field(repr=False)
     seconds_voxelize: float = field(repr=False)
     partition: dict[str, Any] = field(repr=False, default_factory=dict)
+    target: dict[str, Any] | None = field(repr=False, default=None)
 
     def __repr__(self) -> str:
         return (f"PreprocessReport(output={self.output!r}, blocks={self.blocks}, segments={self.segments}, "
@@ -136,6 +140,11 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
         ``light`` (= ``lights``). ``lights`` take the ``--light`` texts
         (``"headlight"``, ``"sun:1,0,0"``), :class:`avrcl.core.scene.Light` or tables;
         ``bounds`` ``[[x0, y0, z0], [x1, y1, z1]]`` or six numbers. None is "not given".
+        ``target_psnr`` (dB, ``[job] target_psnr``): run the pilot first and preprocess
+        with the cheapest resolution, SH order and tolerance (those not given) predicted
+        to reach it at ``avrcl render``'s default 512 x 512 view against the tube
+        reference (:func:`avrcl.analysis.autotune.choose_settings`; docs/accuracy.md);
+        :class:`avrcl.analysis.autotune.TargetUnreachable` when none does.
 
     Returns
     -------
@@ -186,7 +195,25 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
         for i, _ in arrays:
             entries[i]["path"] = str(folder.resolve() / f"array{i}.npy")
         spec = job_from_settings(entries, given, job_file=job, where=where)
-    return _run(spec, arrays, folder, device=device, force=force, keep_parts=keep_parts, progress=progress)
+    fixed = _fixed_settings(given, job)
+    return _run(spec, arrays, folder, device=device, force=force, keep_parts=keep_parts, progress=progress,
+                fixed=fixed)
+
+
+def _fixed_settings(given: Mapping[str, Any], job: str | os.PathLike[str] | None) -> dict[str, Any]:
+    """The settings a target PSNR's pilot must keep: given here or in the job file."""
+    from .analysis.autotune import TUNED
+    from .jobs.jobfile import SETTINGS, read_job_table
+
+    fixed: dict[str, Any] = {}
+    if job is not None:
+        table = read_job_table(job)
+        for name in TUNED:
+            part = table.get(SETTINGS[name])
+            if isinstance(part, dict) and name in part:
+                fixed[name] = part[name]
+    fixed.update({k: given[k] for k in TUNED if k in given})
+    return fixed
 
 
 #: preprocess()'s own keywords besides the settings (for naming close matches).
@@ -296,13 +323,23 @@ def _segment_array(a: Any, i: int) -> Any:
 
 
 def _run(spec: Any, arrays: list[tuple[int, Any]], folder: Path, *, device: str | None, force: bool,
-         keep_parts: bool, progress: bool | Callable[[dict[str, Any]], None]) -> PreprocessReport:
+         keep_parts: bool, progress: bool | Callable[[dict[str, Any]], None],
+         fixed: Mapping[str, Any] | None = None) -> PreprocessReport:
     from .jobs.pipeline import run_job
 
     written: list[Path] = []
+    target = None
     try:
         if arrays:
             written = _write_arrays(folder, [(Path(spec.inputs[i].path), a) for i, a in arrays])
+        if spec.target_psnr is not None:
+            from .analysis.autotune import apply_choice, choose_settings
+            from .core.progress import say
+
+            choice = choose_settings(spec, spec.target_psnr, fixed=fixed, device=device,
+                                     say=say if progress is True else None)
+            target = choice.to_dict()
+            spec = apply_choice(spec, choice.chosen)
         with ExitStack() as stack:
             emit: Callable[[dict[str, Any]], None] | None = None
             if progress is True:
@@ -319,7 +356,7 @@ def _run(spec: Any, arrays: list[tuple[int, Any]], folder: Path, *, device: str 
     return PreprocessReport(
         output=spec.output, blocks=report.blocks, segments=report.segments,
         seconds=report.seconds_partition + report.seconds_voxelize, seconds_partition=report.seconds_partition,
-        seconds_voxelize=report.seconds_voxelize, partition=dict(report.partition_report))
+        seconds_voxelize=report.seconds_voxelize, partition=dict(report.partition_report), target=target)
 
 
 def _write_arrays(folder: Path, arrays: list[tuple[Path, Any]]) -> list[Path]:

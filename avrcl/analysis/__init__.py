@@ -7,7 +7,8 @@ settings, the job of each point), ``tradeoff_reference`` (the cached reference a
 fixed view), ``tradeoff_run`` (running the points: :func:`run_study`,
 :func:`reanalyse`), ``tradeoff_result`` (rows), ``fronts`` (Pareto fronts, the
 recommendation), ``tradeoff_report`` (tables, plot, images) and ``figure4`` (the paper's
-Figure 4).
+Figure 4); ``pilot`` and ``autotune`` choose settings from a target PSNR
+(``avrcl preprocess --target-psnr``).
 
 The entry points below are imported on first use, so that ``import avrcl.analysis``
 stays free of numpy and OpenCL.

@@ -166,7 +166,7 @@ def ladder(fixed: Mapping[str, Any]) -> list[Candidate]:
 
 
 def choose_settings(job: Any, target: float, *, fixed: Mapping[str, Any] | None = None,
-                    size: tuple[int, int] = (512, 512), supersample: int = 10, tiles: int = 12, tile_px: int = 32,
+                    size: tuple[int, int] = (512, 512), supersample: int = 10, tiles: int = 16, tile_px: int = 32,
                     seed: int = 0, max_seconds: float = 600.0, min_margin: float = MIN_MARGIN_DB,
                     background: Sequence[float] = (0.0, 0.0, 0.0, 1.0), device: str | None = None,
                     say: Say | None = None) -> Choice:
@@ -219,7 +219,7 @@ def choose_settings(job: Any, target: float, *, fixed: Mapping[str, Any] | None 
                 f"{len(sample.segments)} of {sample.total_segments} segments ({sample.share:.1%}), "
                 f"tube reference {sample.reference_s:.1f} s")
             if not warm:
-                warm_up(job, sample, bounds, rt, folder / "warm", device)
+                warm_up(job, sample, s, bounds, rt, folder / "warm", device)
                 warm.append(True)
         sub = folder / f"r{res}"
         sub.mkdir(exist_ok=True)

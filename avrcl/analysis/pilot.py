@@ -106,7 +106,7 @@ def grid_of_job(job: Any, resolution: int, bounds: tuple[np.ndarray, np.ndarray]
 
 
 def draw_sample(job: Any, segments: np.ndarray, bounds: tuple[np.ndarray, np.ndarray], resolution: int,
-                width: int, height: int, *, tiles: int = 12, tile_px: int = 32, seed: int = 0,
+                width: int, height: int, *, tiles: int = 16, tile_px: int = 32, seed: int = 0,
                 background: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)) -> PilotSample:
     """Draw the tiles of one resolution (see the module's text) and their segments."""
     from .reference import default_camera, footprints
@@ -214,6 +214,7 @@ def sample_job(job: Any, sample: PilotSample, settings: dict[str, Any], bounds: 
     from ..core.scene import SHSettings
     from ..jobs.jobfile import GridSpec, InputFile
 
+    folder.mkdir(parents=True, exist_ok=True)
     src = folder / "sample.npy"
     if not src.exists():
         np.save(src, sample.segments)
@@ -262,9 +263,9 @@ def scratch_folder(near: str | None = None) -> Path:
     return Path(tempfile.mkdtemp(prefix=".avrcl-pilot-", dir=parent))
 
 
-def warm_up(job: Any, sample: PilotSample, bounds: tuple[np.ndarray, np.ndarray], rt: Any, folder: Path,
-            device: str | None = None) -> None:
-    """Preprocess and render the sample once at 16^3, untimed, so that no candidate's time
-    holds the kernels' first build (as the trade study's warm-up)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    run_candidate(job, sample, {"resolution": 16}, bounds, rt, folder, device)
+def warm_up(job: Any, sample: PilotSample, settings: dict[str, Any], bounds: tuple[np.ndarray, np.ndarray],
+            rt: Any, folder: Path, device: str | None = None) -> None:
+    """Preprocess and render the sample once with ``settings`` at 16^3, untimed, so that the
+    first candidate's time does not hold the kernels' first build (as the trade study's
+    warm-up; a later candidate with another SH order may still build its own)."""
+    run_candidate(job, sample, {**settings, "resolution": 16}, bounds, rt, folder, device)

@@ -162,7 +162,7 @@ def configure_preprocess(p: argparse.ArgumentParser) -> None:
                            "avrcl render's default view has this full-resolution PSNR against avrcl reference")
     tune.add_argument("--target-size", default="512x512", metavar="WxH",
                       help="the image size the target is for (avrcl render --size; default 512x512)")
-    tune.add_argument("--pilot-tiles", type=int, default=12, help="image tiles the pilot draws (default 12)")
+    tune.add_argument("--pilot-tiles", type=int, default=16, help="image tiles the pilot draws (default 16)")
     tune.add_argument("--pilot-seed", type=int, default=0, help="seed of the pilot's draw (default 0)")
     tune.add_argument("--pilot-seconds", type=float, default=600.0,
                       help="the pilot's time budget: no candidate starts after it (default 600)")
