@@ -195,25 +195,13 @@ def preprocess(inputs: Inputs | None, output: str | os.PathLike[str] | None = No
         for i, _ in arrays:
             entries[i]["path"] = str(folder.resolve() / f"array{i}.npy")
         spec = job_from_settings(entries, given, job_file=job, where=where)
-    fixed = _fixed_settings(given, job)
+    fixed = None
+    if spec.target_psnr is not None:
+        from .analysis.autotune import fixed_settings
+
+        fixed = fixed_settings(given, job)
     return _run(spec, arrays, folder, device=device, force=force, keep_parts=keep_parts, progress=progress,
                 fixed=fixed)
-
-
-def _fixed_settings(given: Mapping[str, Any], job: str | os.PathLike[str] | None) -> dict[str, Any]:
-    """The settings a target PSNR's pilot must keep: given here or in the job file."""
-    from .analysis.autotune import TUNED
-    from .jobs.jobfile import SETTINGS, read_job_table
-
-    fixed: dict[str, Any] = {}
-    if job is not None:
-        table = read_job_table(job)
-        for name in TUNED:
-            part = table.get(SETTINGS[name])
-            if isinstance(part, dict) and name in part:
-                fixed[name] = part[name]
-    fixed.update({k: given[k] for k in TUNED if k in given})
-    return fixed
 
 
 #: preprocess()'s own keywords besides the settings (for naming close matches).

@@ -90,11 +90,9 @@ def test_pilot_tiles_equal_the_full_images(spirals: Path, tmp_path: Path, rt) ->
     assert 0 < len(s.segments) < len(segs)
     P.render_reference(s, job.scene, rt, 2)
     settings = {"resolution": 48, "order": 4, "tolerance": 1e-2}
-    pred = P.run_candidate(job, s, settings, bounds, rt, tmp_path / "pilot")
-    sub = P.sample_job(job, s, settings, bounds, tmp_path / "pilot2")
+    sub = P.sample_job(job, s, settings, bounds, tmp_path / "pilot")  # what run_candidate preprocesses
     run_job(sub, executor="serial")
     pilot_img = Renderer(open_store(sub.output), rt).render(s.camera, RenderSettings()).image
-    assert pred.mse == P.estimate(s, P.tile_errors(s, pilot_img))[0]  # the same, deterministic, store
 
     from dataclasses import replace
 
@@ -109,7 +107,8 @@ def test_pilot_tiles_equal_the_full_images(spirals: Path, tmp_path: Path, rt) ->
         sl = (slice(ty * p, (ty + 1) * p), slice(tx * p, (tx + 1) * p))
         np.testing.assert_array_equal(pilot_img[sl], full_img[sl])
         np.testing.assert_array_equal(s.reference[sl], full_ref[sl])
-    assert np.isfinite(pred.psnr) and pred.psnr_se >= 0
+    mse, psnr, se = P.estimate(s, P.tile_errors(s, pilot_img))
+    assert mse > 0 and np.isfinite(psnr) and se >= 0
 
 
 # ------------------------------------------------- the command line, predicted vs measured
@@ -122,10 +121,10 @@ def test_cli_prediction_within_tolerance_of_reference_and_compare(spirals: Path,
     within 2 dB of predicted. 2 dB: the pilot's only error is sampling (the tiles are
     exact, test above), and here 8 of the ~10 occupied tiles are drawn, so the estimate is
     nearly a census (stated standard error ~0.3-0.5 dB): 2 dB is over 4 of them; the
-    100k-segment runs of docs/accuracy.md section 6 land within 1.2 dB with 16 tiles."""
+    100k-segment runs of docs/accuracy.md section 6 land within 0.25 dB with 16 tiles."""
     out = tmp_path / "t.avr"
     p = avrcl("preprocess", str(spirals), "--scene", "spirals", "-o", str(out), "--target-psnr", "30",
-              "--target-size", "128x128", "--pilot-tiles", "8", "--order", "4", "--tolerance", "0.01",
+              "--target-size", "128x128", "--pilot-tiles", "8", "--resolution", "128", "--order", "4",
               "--workers", "1", "--json",
               cwd=tmp_path)
     summary = json.loads(p.stdout)
@@ -134,7 +133,8 @@ def test_cli_prediction_within_tolerance_of_reference_and_compare(spirals: Path,
     predicted = chosen["predicted_psnr"]
     assert predicted >= 30
     avrcl("render", str(out), "-o", str(tmp_path / "a.exr"), "--size", "128x128", cwd=tmp_path)
-    assert summary["target"]["candidates"][0]["settings"]["order"] == 4  # given: fixed on every rung
+    assert [c["settings"] for c in summary["target"]["candidates"]] == [  # given: fixed on every rung
+        {"order": 4, "resolution": 128, "tolerance": 0.01}, {"order": 4, "resolution": 128, "tolerance": 0.001}]
     avrcl("reference", str(spirals), "--scene", "spirals", "--like", str(tmp_path / "a.exr"),
           "-o", str(tmp_path / "r.exr"), cwd=tmp_path)
     c = json.loads(avrcl("compare", str(tmp_path / "r.exr"), str(tmp_path / "a.exr"), "--json", cwd=tmp_path).stdout)

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -280,6 +281,22 @@ def choose_settings(job: Any, target: float, *, fixed: Mapping[str, Any] | None 
         raise TargetUnreachable(f"--target-psnr {target:g}: no candidate reaches the target with its margin; {got}. "
                                 f"Lower the target, free a fixed setting, or raise the pilot's time budget", choice)
     return choice
+
+
+def fixed_settings(given: Mapping[str, Any], job_file: str | os.PathLike[str] | None) -> dict[str, Any]:
+    """The :data:`TUNED` settings the user fixed: the job file's keys, then ``given`` (flat
+    names: the command line's flags, :func:`avrcl.preprocess`'s keywords) over them."""
+    from ..jobs.jobfile import SETTINGS, read_job_table
+
+    fixed: dict[str, Any] = {}
+    if job_file:
+        table = read_job_table(job_file)
+        for name in TUNED:
+            part = table.get(SETTINGS[name])
+            if isinstance(part, dict) and name in part:
+                fixed[name] = part[name]
+    fixed.update({k: given[k] for k in TUNED if given.get(k) is not None})
+    return fixed
 
 
 def apply_choice(job: Any, candidate: Candidate) -> Any:

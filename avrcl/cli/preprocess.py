@@ -241,25 +241,9 @@ def preprocess_command(args: argparse.Namespace) -> int:
 PILOT_ONLY = ("psnr_margin",)
 
 
-def explicit_settings(args: argparse.Namespace) -> dict[str, Any]:
-    """The settings the pilot may change that the user fixed: flags, then the job file's keys."""
-    from ..analysis.autotune import TUNED
-    from ..jobs.jobfile import SETTINGS, read_job_table
-
-    fixed: dict[str, Any] = {}
-    if args.job:
-        table = read_job_table(args.job)
-        for name in TUNED:
-            part = table.get(SETTINGS[name])
-            if isinstance(part, dict) and name in part:
-                fixed[name] = part[name]
-    fixed.update({k: getattr(args, k) for k in TUNED if getattr(args, k, None) is not None})
-    return fixed
-
-
 def tuned_choice(args: argparse.Namespace, job: Any) -> Any:
     """Run the pilot for ``job.target_psnr`` and print its table; the choice."""
-    from ..analysis.autotune import MIN_MARGIN_DB, TargetUnreachable, choose_settings
+    from ..analysis.autotune import MIN_MARGIN_DB, TUNED, TargetUnreachable, choose_settings, fixed_settings
     from ..core.progress import say
 
     try:
@@ -275,7 +259,7 @@ def tuned_choice(args: argparse.Namespace, job: Any) -> Any:
         raise SceneError(f"--psnr-margin must be >= 0 dB, got {args.psnr_margin}")
     say(f"{job.name}: pilot for a target PSNR of {job.target_psnr:g} dB at {w}x{h}")
     try:
-        choice = choose_settings(job, job.target_psnr, fixed=explicit_settings(args), size=(w, h),
+        choice = choose_settings(job, job.target_psnr, fixed=fixed_settings({k: getattr(args, k, None) for k in TUNED}, args.job), size=(w, h),
                                  tiles=args.pilot_tiles, seed=args.pilot_seed, max_seconds=args.pilot_seconds,
                                  min_margin=margin, device=device_from(args), say=say)
     except TargetUnreachable as exc:
