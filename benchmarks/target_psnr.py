@@ -7,7 +7,7 @@ REF.exr AVR.exr --json``: the measured full-resolution PSNR of the same image th
 was for. Writes ``results/target_psnr.json`` and ``.md``.
 
     python benchmarks/target_psnr.py                 # 100k spirals and dark-current, 3 targets each
-    python benchmarks/target_psnr.py --smoke         # 20k segments, one target per scene
+    python benchmarks/target_psnr.py --smoke         # 3k spirals, one target, a fixed resolution
 """
 
 from __future__ import annotations
@@ -23,16 +23,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import _common as C  # noqa: E402
 
-SMOKE = {"segments": 20_000, "targets": "spirals:27;dark-current:28"}
+SMOKE = {"segments": 3000, "targets": "spirals:20", "tiles": 8,
+         "preprocess_args": "--resolution 64 --order 4 --tolerance 0.01 --block-size 32"}
 
 
-def one(scene: str, n: int, target: float, work: Path, tiles: int) -> dict[str, Any]:
+def one(scene: str, n: int, target: float, work: Path, tiles: int, extra: list[str]) -> dict[str, Any]:
     """Preprocess with the target, render, reference, compare: one row."""
     data = C.dataset(scene, n)
     store = work / f"{scene}-{target:g}.avr"
     shutil.rmtree(store, ignore_errors=True)
     pre = C.run_measured(C.avrcl_cmd("preprocess", str(data), "--scene", scene, "-o", str(store),
-                                     "--target-psnr", str(target), "--pilot-tiles", str(tiles), "--json"))
+                                     "--target-psnr", str(target), "--pilot-tiles", str(tiles), "--json", *extra))
     summary = json.loads(pre["stdout"])
     tgt = summary["target"]
     chosen = tgt["chosen"]
@@ -57,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--targets", default="spirals:26,28,29;dark-current:26,28,30",
                     help="SCENE:T1,T2;SCENE:T... (dB)")
     ap.add_argument("--tiles", type=int, default=16, help="--pilot-tiles")
+    ap.add_argument("--preprocess-args", default="", help="more avrcl preprocess flags, e.g. '--resolution 64'")
     args = C.parse_args(ap, SMOKE, argv)
     work = C.SCRATCH / "target-psnr"
     work.mkdir(parents=True, exist_ok=True)
@@ -66,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         scene, _, ts = part.partition(":")
         for t in ts.split(","):
             try:
-                row = one(scene, args.segments, float(t), work, args.tiles)
+                row = one(scene, args.segments, float(t), work, args.tiles, args.preprocess_args.split())
             except RuntimeError as exc:  # e.g. the target is out of reach: recorded, not fatal
                 unreachable.append({"scene": scene, "target": float(t), "error": str(exc)[-600:]})
                 print(f"{scene} {t}: {str(exc)[-600:]}", file=sys.stderr)

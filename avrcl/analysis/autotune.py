@@ -3,10 +3,10 @@
 The user states the PSNR (dB) that ``avrcl compare`` should print for ``avrcl render
 STORE`` (default view, ``--size``) against ``avrcl reference INPUTS --like`` that image
 (the supersampled opaque tubes): the *full-resolution* PSNR, the first line of
-``avrcl compare``. :func:`choose_settings` walks a ladder of candidates from the
-cheapest up, predicts each one's PSNR with the pilot (:mod:`avrcl.analysis.pilot`) and
-stops at the first whose prediction reaches ``target + margin``; that one is the
-cheapest that meets the target, up to the ladder's order (below).
+``avrcl compare``. :func:`choose_settings` walks a ladder of candidates ordered by
+cost, predicts each one's PSNR with the pilot (:mod:`avrcl.analysis.pilot`) and
+returns the cheapest whose prediction reaches ``target + margin``, up to the ladder's
+order and the walk (below).
 
 The ladder (:func:`ladder`): the trade study (``docs/accuracy.md``) found that at a fixed
 image size the grid resolution decides the full-resolution PSNR (128^3: 26.2 dB, 256^3:
@@ -18,12 +18,18 @@ than :data:`SH_REACH_DB` (further short, no SH setting closes the gap, by the st
 Every rung keeps float16 values and 2 subdivisions (free knobs, the defaults). Settings
 the user gave explicitly (flags or job file) are fixed: the ladder varies only the rest.
 
+The walk: the pilot starts at the job's resolution and walks down while the target is
+still met, or up until it is (the full PSNR rises with the resolution where a voxel is
+about a pixel or larger; where it does not, the walk still returns a candidate that meets
+the target, the lowest of an unbroken run of rungs that do).
+
 Margin: a candidate is chosen when ``predicted - margin >= target``, with ``margin =
 max(min_margin, 2 * standard error)`` of the pilot's stratified estimate (0.3 dB
 unless told). If no rung reaches the target (or the pilot's time budget runs out first),
 :class:`TargetUnreachable` names the best prediction; the command line then stops
 without preprocessing (no ``--allow-lower``: a store below the target the user asked
-for is not what they asked for; they can lower the target to the value printed).
+for is not what they asked for; a target at the printed prediction minus its margin
+gets that one).
 """
 
 from __future__ import annotations
