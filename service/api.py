@@ -57,7 +57,7 @@ from avrcl.jobs.paths import conflicting_job
 
 from .config import ServiceConfig
 from .db import JobDatabase
-from .security import PathNotAllowed, allowed_hosts, host_name, is_loopback, real_path, token_matches
+from .security import HostCheck, PathNotAllowed, allowed_hosts, is_loopback, real_path, token_matches
 from .state import TERMINAL_JOB_STATES, JobState, progress
 from .validation import JobInvalid, JobTooLarge, validate_job
 
@@ -210,26 +210,6 @@ class _BodyLimit:
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
 
-
-
-class _HostCheck:
-    """ASGI middleware: refuse (400) requests whose ``Host`` is not one of ``names``
-    (:func:`avrcl.service.security.allowed_hosts`); a request without one too."""
-
-    def __init__(self, app: Any, names: frozenset[str]) -> None:
-        self.app = app
-        self.names = names
-
-    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope["type"] == "http":
-            given = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"), None)
-            if given is None or host_name(given) not in self.names:
-                shown = "no Host header" if given is None else f"Host {given[:100]!r}"
-                await _BodyLimit._reject(send, 400, f"{shown} is not a name this service answers to "
-                                                    f"(allowed: {', '.join(sorted(self.names))}; "
-                                                    f"set [server] allowed_hosts)")
-                return
-        await self.app(scope, receive, send)
 
 
 def _summary(db: JobDatabase, row: dict[str, Any], now: float,
@@ -620,5 +600,5 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
     app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
     names = allowed_hosts(host, config.allowed_hosts)
     if names is not None:
-        app.add_middleware(_HostCheck, names=names)  # added last: runs first
+        app.add_middleware(HostCheck, names=names)  # added last: runs first
     return app

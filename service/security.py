@@ -10,10 +10,12 @@ where a symlink escape would have to live.
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import secrets
 from collections.abc import Iterable
 from pathlib import Path
+from typing import Any
 
 from avrcl.core.errors import AvrclError
 
@@ -63,6 +65,31 @@ def allowed_hosts(bound: str, configured: Iterable[str] = ()) -> frozenset[str] 
     if is_loopback(bound):
         names |= {"localhost", "127.0.0.1", "::1"}
     return frozenset(names)
+
+
+class HostCheck:
+    """ASGI middleware: refuse (400) requests whose ``Host`` is not one of ``names``
+    (:func:`allowed_hosts`); a request without one too. The service's API and the
+    viewer (``avrcl view``) both put it in front of their apps."""
+
+    def __init__(self, app: Any, names: frozenset[str]) -> None:
+        self.app = app
+        self.names = names
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] == "http":
+            given = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"), None)
+            if given is None or host_name(given) not in self.names:
+                shown = "no Host header" if given is None else f"Host {given[:100]!r}"
+                detail = (f"{shown} is not a name this service answers to (allowed: "
+                          f"{', '.join(sorted(self.names))}; set [server] allowed_hosts)")
+                body = json.dumps({"detail": detail}).encode()
+                await send({"type": "http.response.start", "status": 400,
+                            "headers": [(b"content-type", b"application/json"),
+                                        (b"content-length", str(len(body)).encode())]})
+                await send({"type": "http.response.body", "body": body})
+                return
+        await self.app(scope, receive, send)
 
 
 class InvalidPath(AvrclError):

@@ -135,7 +135,7 @@ def test_no_import_cycle_through_deferred_imports():
 #: own floor and those below. ``avrcl`` itself (the version, lazy public names) is
 #: everyone's; the CLI and the service are one floor (each calls the other's commands).
 FLOORS = [{"core"}, {"io"}, {"ocl"}, {"partition"}, {"store"}, {"voxelize"}, {"render"}, {"jobs"},
-          {"analysis"}, {"api"}, {"cli", "service", "__main__"}]
+          {"analysis"}, {"api"}, {"cli", "service", "view", "__main__"}]
 
 
 def _floor(module: str) -> int | None:

@@ -2,7 +2,7 @@
 
 Each command group is one module of this package and lists its commands in
 ``COMMANDS`` (:class:`Command`): :mod:`.preprocess` (devices, info, generate,
-preprocess), :mod:`.render` (render), :mod:`.service` (serve, submit, status, cancel,
+preprocess), :mod:`.render` (render), :mod:`.view` (view), :mod:`.service` (serve, submit, status, cancel,
 jobs), :mod:`.analysis` (reference, compare, tradeoff). The flags that several commands
 share are added by one function each in :mod:`.flags` (device, camera, job). The group
 modules import the stages only when a command runs or its flags are built, so that
@@ -42,7 +42,7 @@ class Command:
 
 
 #: The command groups, modules of this package, in the order ``avrcl --help`` lists them.
-GROUPS = ("preprocess", "render", "service", "analysis")
+GROUPS = ("preprocess", "render", "view", "service", "analysis")
 
 
 def commands(groups: Iterable[str] = GROUPS) -> list[Command]:
