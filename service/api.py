@@ -23,6 +23,7 @@ Endpoints (OpenAPI schema at ``/openapi.json``, docs at ``/docs``)::
     GET  /jobs/{id}               state, blocks done of total, rate, ETA, per-block errors
     POST /jobs/{id}/cancel        cancel (queued: at once; running: at the next step)
     GET  /jobs/{id}/preview.png   the store rendered as far as it is done
+    GET  /jobs/{id}/view/         the interactive viewer of a finished job's store (avrcl.view)
     GET  /healthz                 liveness + scheduler/executor state
     GET  /metrics                 Prometheus text format
     GET  /                        the status page
@@ -54,6 +55,7 @@ from avrcl.core.astlock import parsing
 from avrcl.core.errors import AvrclError, SceneError
 from avrcl.jobs.model import JobError, JobModel, describe_error
 from avrcl.jobs.paths import conflicting_job
+from avrcl.view.app import ViewStore, add_view_routes
 
 from .config import ServiceConfig
 from .db import JobDatabase
@@ -596,6 +598,26 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
         """The status page."""
         html = resources.files("avrcl.service").joinpath("static/index.html").read_text(encoding="utf-8")
         return HTMLResponse(html)
+
+    views: dict[str, ViewStore] = {}
+    views_lock = threading.Lock()
+
+    def job_view(request: Request) -> ViewStore:
+        """The viewer's store of a finished job (``avrcl view``'s page per job, same rules)."""
+        job_id = request.path_params["job_id"]
+        row = db.get_job(job_id)
+        if row is None:
+            raise _err(404, f"no job {job_id!r}")
+        if row["state"] != JobState.DONE:
+            raise _err(409, f"job {job_id} is {row['state']}; the viewer shows finished jobs")
+        with views_lock:
+            if job_id not in views:
+                if len(views) >= 8:
+                    views.pop(next(iter(views)))
+                views[job_id] = ViewStore(row["output"], config.device)
+            return views[job_id]
+
+    add_view_routes(app, "/jobs/{job_id}/view", job_view)
 
     app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
     names = allowed_hosts(host, config.allowed_hosts)

@@ -101,17 +101,18 @@ def _vec(v: Any) -> str:
 def render_command(store: str, camera: Camera, options: Mapping[str, Any], output: str = "view.png") -> str:
     """The ``avrcl render`` command line (POSIX shell quoting) that renders ``camera`` and
     ``options`` (as :func:`parse_view` gives them) of ``store`` into ``output``."""
-    argv = ["avrcl", "render", store, "-o", output, "--size", f"{camera.width}x{camera.height}",
-            "--projection", camera.projection, "--eye", _vec(camera.eye), "--target", _vec(camera.target),
-            "--up", _vec(camera.up)]
+    # --flag=value: a value may start with "-" ("--eye -1,2,3" would read as another flag)
+    argv = ["avrcl", "render", store, "-o", output, f"--size={camera.width}x{camera.height}",
+            f"--projection={camera.projection}", f"--eye={_vec(camera.eye)}", f"--target={_vec(camera.target)}",
+            f"--up={_vec(camera.up)}"]
     if camera.orthographic:
-        argv += ["--ortho-height", _num(camera.ortho_height)]
+        argv += [f"--ortho-height={_num(camera.ortho_height)}"]
     else:
-        argv += ["--fov", _num(camera.fov_deg)]
+        argv += [f"--fov={_num(camera.fov_deg)}"]
     if options.get("level") is not None:
-        argv += ["--level", str(int(options["level"]))]
+        argv += [f"--level={int(options['level'])}"]
     if options.get("roi") is not None:
-        argv += ["--roi", _vec(options["roi"])]
+        argv += [f"--roi={_vec(options['roi'])}"]
     for name, st in dict(options.get("styles") or {}).items():
         if st == TypeStyle():
             continue
@@ -122,12 +123,12 @@ def render_command(store: str, camera: Camera, options: Mapping[str, Any], outpu
             parts.append("tint=" + ":".join(_num(x) for x in st.tint))
         if not st.visible:
             parts.append("visible=0")
-        argv += ["--type", f"{name}:{','.join(parts)}"]
+        argv += [f"--type={name}:{','.join(parts)}"]
     if options.get("opacity_scale") is not None and float(options["opacity_scale"]) != 1.0:
-        argv += ["--opacity-scale", _num(options["opacity_scale"])]
+        argv += [f"--opacity-scale={_num(options['opacity_scale'])}"]
     curve = options.get("opacity_curve")
     if curve is not None and tuple(map(tuple, curve)) != OpacityTransfer().curve:
-        argv += ["--opacity-curve", ",".join(f"{_num(a)}:{_num(b)}" for a, b in curve)]
+        argv += ["--opacity-curve=" + ",".join(f"{_num(a)}:{_num(b)}" for a, b in curve)]
     if options.get("evaluation") not in (None, "block"):
-        argv += ["--evaluation", str(options["evaluation"])]
+        argv += [f"--evaluation={options['evaluation']}"]
     return shlex.join(argv)

@@ -67,8 +67,11 @@ let dirty = true;
 
 function viewJSON() { return JSON.stringify(view); }
 
-function styleOf(name) {
-  return view.styles[name] || (view.styles[name] = { scale: 1, tint: [1, 1, 1], visible: true });
+function styleOf(name) {  // TypeStyle's defaults under what the view gives
+  const s = view.styles[name];
+  if (!s || s.scale === undefined || s.tint === undefined || s.visible === undefined)
+    view.styles[name] = { scale: 1, tint: [1, 1, 1], visible: true, ...(s || {}) };
+  return view.styles[name];
 }
 
 // ---------------------------------------------------------------------------- WebGL2

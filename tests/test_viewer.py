@@ -1,0 +1,268 @@
+"""``avrcl view``: its HTTP endpoints and security on a real server, the coefficient encoding
+against the store's reader, and the page in headless Chromium (WebGL2 on SwiftShader, and
+with WebGL off) against ``avrcl render`` at the same cameras and controls."""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+import urllib.parse
+from html.parser import HTMLParser
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
+#: WebGL2 without a GPU: ANGLE on SwiftShader, Chromium's software renderer.
+SWIFTSHADER = ("--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
+NO_WEBGL = ("--disable-gpu", "--disable-webgl")
+#: The issue's bar: the page's frames agree with `avrcl render` to within this PSNR (dB).
+MIN_PSNR = 35.0
+
+
+def _avrcl(*args: str, cwd: Path, timeout: float = 120) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "avrcl", *args], cwd=cwd, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two line types (two seeds of the spirals scene) on a grid of about 24x24x32 in eight 16^3 blocks,
+    so the per-block basis differs between blocks."""
+    d = tmp_path_factory.mktemp("viewer")
+    for seed in ("1", "2"):
+        r = _avrcl("generate", "spirals", "-n", "1500", "--seed", seed, "-o", f"s{seed}.npy", cwd=d)
+        assert r.returncode == 0, r.stderr
+    r = _avrcl("preprocess", "a=s1.npy", "b=s2.npy", "-o", "v.avr", "--resolution", "32", "--block-size", "16", cwd=d)
+    assert r.returncode == 0, r.stderr
+    return d / "v.avr"
+
+
+class Viewer:
+    """``avrcl view STORE --port 0`` as a person starts it; ``url`` from what it prints."""
+
+    def __init__(self, store: Path, *args: str, env: dict[str, str] | None = None) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-m", "avrcl", "view", str(store), "--port", "0", *args],
+                                     stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline()
+        if not line.startswith("avrcl view: http://"):
+            self.proc.kill()
+            raise AssertionError(f"no URL printed: {line!r} {self.proc.stderr.read() if self.proc.stderr else ''}")
+        self.url = line.split(": ", 1)[1].strip()
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.communicate(timeout=20)
+
+
+@pytest.fixture(scope="module")
+def viewer(store: Path):
+    v = Viewer(store)
+    yield v
+    v.close()
+
+
+class _Body(HTMLParser):
+    def __init__(self) -> None:
+        super().__init__()
+        self.data: dict[str, str] = {}
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        if tag == "body":
+            self.data = {k.removeprefix("data-"): v or "" for k, v in attrs if k.startswith("data-")}
+
+
+def page_frame(url: str, view: dict, profile: Path, flags: tuple[str, ...], out: Path) -> dict[str, str]:
+    """Open the page with ``view`` in headless Chromium, write its frame (the canvas as PNG,
+    what "save PNG" saves) to ``out``; the body's data attributes (mode, command)."""
+    assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
+    full = f"{url}?test=1&view={urllib.parse.quote(json.dumps(view))}"
+    # --virtual-time-budget lets the page's fetches and frame finish before the DOM is
+    # dumped; root in a container needs --no-sandbox.
+    r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-dev-shm-usage", f"--user-data-dir={profile}",
+                        *flags, "--virtual-time-budget=30000", "--dump-dom", full],
+                       capture_output=True, text=True, timeout=120, check=True)
+    p = _Body()
+    p.feed(r.stdout)
+    assert p.data.get("loaded") == "1", (p.data.get("error"), r.stdout[-1500:], r.stderr[-1500:])
+    prefix = "data:image/png;base64,"
+    assert p.data["frame"].startswith(prefix)
+    out.write_bytes(base64.b64decode(p.data["frame"][len(prefix):]))
+    return p.data
+
+
+def render_command_line(command: str, cwd: Path, subprocess_run: bool = False) -> Path:
+    """Run the page's ``avrcl render`` command line (its ``-o`` file in ``cwd``): through the
+    console's parser in this process (a child's start-up and OpenCL set-up cost seconds),
+    or as a child process when ``subprocess_run``."""
+    from avrcl.cli import main
+
+    argv = shlex.split(command)
+    assert argv[:2] == ["avrcl", "render"] and "-o" in argv, argv
+    at = argv.index("-o") + 1
+    out = cwd / argv[at]
+    argv[at] = str(out)
+    if subprocess_run:
+        r = _avrcl(*argv[1:], cwd=cwd)
+        assert r.returncode == 0, r.stderr
+    else:
+        assert main(argv[1:]) == 0
+    return out
+
+
+def psnr(a: Path, b: Path) -> float:
+    from avrcl.analysis.compare import compare_files
+
+    return compare_files(a, b, blur_images=False).full.psnr
+
+
+# ------------------------------------------------------------------------------ HTTP
+
+
+def test_endpoints(viewer: Viewer, store: Path) -> None:
+    from avrcl.store import open_store
+    from avrcl.view.encoding import TEXTURE_WIDTH, load_texture
+
+    with httpx.Client(base_url=viewer.url, timeout=30) as http:
+        page = http.get("/")
+        assert page.status_code == 200 and "viewer.js" in page.text
+        assert "WebGL2" in http.get("/viewer.js").text
+        m = http.get("/manifest").json()
+        assert m["types"] == ["a", "b"] and m["channels"][0] == "area" and m["sh_order"] >= 2
+        shape = [int(x) for x in open_store(store).grid(0).shape]
+        assert m["levels"][0]["shape"] == shape and m["default_level"] == 0
+        meta = http.get("/region", params={"level": 0}).json()
+        assert meta["dims"] == shape and meta["texture_width"] == TEXTURE_WIDTH
+        body = http.get("/region.bin", params={"level": 0}).content
+        assert len(body) == meta["rows"] * TEXTURE_WIDTH * 16 == meta["bytes"]
+        # what the page receives is the encoding, byte for byte
+        tex = load_texture(open_store(store), 0, None)
+        assert body == tex.data.astype("<f4").tobytes()
+        roi = http.get("/region", params={"level": 0, "roi": "-0.2,-0.2,-0.2,0.3,0.3,0.3"}).json()
+        assert all(0 < n < full for n, full in zip(roi["dims"], meta["dims"], strict=True)), roi["dims"]
+        view = {"camera": m["default_camera"], "styles": {"b": {"visible": False}}}
+        cmd = http.get("/command", params={"view": json.dumps(view)}).json()["command"]
+        assert cmd.startswith(f"avrcl render {store.resolve()} -o view.png --size=512x512") and "--type=b:visible=0" in cmd
+        # bad input: 400 with the reason, never a traceback
+        for path, params, words in (("/region", {"level": 7}, "level 7"),
+                                    ("/region", {"level": 0, "roi": "1,2"}, "six"),
+                                    ("/command", {"view": "{"}, "not JSON"),
+                                    ("/command", {"view": json.dumps({**view, "styles": {"zz": {}}})}, "'zz'"),
+                                    ("/frame.png", {"view": json.dumps({"camera": {"eye": [0, 0, 0]}})}, "camera")):
+            r = http.get(path, params=params)
+            assert r.status_code == 400 and words in r.json()["detail"], (path, r.text)
+
+
+def test_host_header_is_refused(viewer: Viewer) -> None:
+    r = httpx.get(viewer.url + "manifest", headers={"Host": "evil.example"})
+    assert r.status_code == 400 and "evil.example" in r.json()["detail"]
+    assert httpx.get(viewer.url + "manifest", headers={"Host": "localhost"}).status_code == 200
+
+
+def test_a_non_loopback_bind_needs_the_token(store: Path, tmp_path: Path) -> None:
+    from avrcl.view.app import ViewStore, create_view_app
+    from test_service_fakes import LiveServer
+
+    env = {k: v for k, v in os.environ.items() if k != "AVRCL_TOKEN"}
+    r = subprocess.run([sys.executable, "-m", "avrcl", "view", str(store), "--host", "0.0.0.0", "--port", "0"],
+                       capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 1 and "without a token" in r.stderr and "Traceback" not in r.stderr
+    # The app as bound to every interface (the socket is loopback's, port 0): the token everywhere.
+    with LiveServer(create_view_app(ViewStore(store), "0.0.0.0", "s3cret")) as live, \
+            httpx.Client(base_url=live.url, timeout=30) as c:
+        assert c.get("/manifest").status_code == 401
+        assert c.get("/", headers={"Authorization": "Bearer nope"}).status_code == 401
+        assert c.get("/manifest", headers={"Authorization": "Bearer s3cret"}).status_code == 200
+
+
+def test_the_encoding_is_the_readers_coefficients(store: Path) -> None:
+    from avrcl.store import open_store
+    from avrcl.view.encoding import load_texture
+
+    s = open_store(store)
+    tex = load_texture(s, 0, None)
+    nx, ny, nz = (int(x) for x in tex.dims)
+    expect = np.zeros((len(s.types), s.nch, s.nc, nz, ny, nx), np.float32)
+    occupied = np.zeros((nz, ny, nx), bool)
+    for t in range(len(s.types)):
+        for rec in s.blocks(0, t):
+            bd = s.read_block(rec)
+            x, y, z = bd.voxel_xyz().T
+            expect[t, :, :, z, y, x] = bd.dense()
+            occupied[z, y, x] = True
+    got = tex.values()
+    nlm = len(tex.lms)
+    np.testing.assert_array_equal(got[:, :, :nlm], expect[:, :, tex.lms])  # exact: the same float32 values
+    assert not got[:, :, nlm:].any()  # the last group's padding
+    assert not np.delete(expect, tex.lms, axis=2).any()  # no stored index left out
+    np.testing.assert_array_equal(tex.occupancy() == 1.0, occupied)
+
+
+# ------------------------------------------------------------------------------ the page
+
+CAMERAS = [
+    {"camera": {"width": 256, "height": 256}},  # the default framing
+    {"camera": {"eye": [3.0, 0.6, 0.4], "target": [0.0, 0.0, 0.0], "up": [0, 0, 1], "projection": "orthographic",
+                "ortho_height": 2.0, "width": 256, "height": 256}},
+    {"camera": {"eye": [-0.9, -1.3, -1.6], "target": [0.05, 0.0, 0.1], "up": [0, 1, 0], "fov_deg": 45.0,
+                "width": 256, "height": 192}, "evaluation": "voxel"},
+]
+
+
+@pytest.mark.slow
+def test_webgl_frames_agree_with_avrcl_render(viewer: Viewer, tmp_path: Path) -> None:
+    for i, view in enumerate(CAMERAS):
+        d = tmp_path / f"cam{i}"
+        d.mkdir()
+        page = page_frame(viewer.url, view, tmp_path / "profile", SWIFTSHADER, d / "page.png")
+        assert page["mode"] == "webgl2", page.get("mode")
+        rendered = render_command_line(page["command"], d, subprocess_run=i == 0)
+        value = psnr(d / "page.png", rendered)
+        assert value >= MIN_PSNR, (i, value, page["command"])
+
+
+@pytest.mark.slow
+def test_a_control_change_changes_the_image_as_the_renderer_predicts(viewer: Viewer, tmp_path: Path) -> None:
+    base = page_frame(viewer.url, CAMERAS[0], tmp_path / "profile", SWIFTSHADER, tmp_path / "base.png")
+    view = {**CAMERAS[0], "styles": {"b": {"visible": False}, "a": {"scale": 2.0, "tint": [1.0, 0.4, 0.2]}},
+            "opacity_scale": 1.5}
+    page = page_frame(viewer.url, view, tmp_path / "profile", SWIFTSHADER, tmp_path / "page.png")
+    assert "--type=b:visible=0" in page["command"] and "--opacity-scale=1.5" in page["command"]
+    rendered = render_command_line(page["command"], tmp_path)
+    assert psnr(tmp_path / "page.png", rendered) >= MIN_PSNR
+    # ... and it did change: the hidden type and the orange tint are far from the first frame
+    assert psnr(tmp_path / "page.png", tmp_path / "base.png") < MIN_PSNR - 10
+    assert base["command"] != page["command"]
+
+
+@pytest.mark.slow
+def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
+    page = page_frame(viewer.url, CAMERAS[1], tmp_path / "profile", NO_WEBGL, tmp_path / "page.png")
+    assert page["mode"] == "fallback"
+    rendered = render_command_line(page["command"], tmp_path)
+    assert psnr(tmp_path / "page.png", rendered) >= MIN_PSNR
+
+
+def test_the_service_offers_the_viewer_per_finished_job(tmp_path: Path) -> None:
+    from test_service_api import Service
+
+    with Service(tmp_path) as s:
+        jid = s.submit().json()["id"]
+        assert s.wait_state(jid)["state"] == "done"
+        assert s.http.get(f"/jobs/{jid}/view", follow_redirects=False).headers["location"].endswith(f"/jobs/{jid}/view/")
+        page = s.http.get(f"/jobs/{jid}/view/")
+        assert page.status_code == 200 and "viewer.js" in page.text
+        m = s.http.get(f"/jobs/{jid}/view/manifest").json()
+        assert m["store"].endswith("tiny.avr") and m["types"]
+        meta = s.http.get(f"/jobs/{jid}/view/region", params={"level": 0}).json()
+        assert meta["entries"] > 0
+        assert s.http.get("/jobs/nosuchjob/view/manifest").status_code == 404
+        assert s.http.get(f"/jobs/{jid}/view/manifest", headers={"Host": "evil.example"}).status_code == 400
