@@ -614,7 +614,10 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
             if job_id not in views:
                 if len(views) >= 8:
                     views.pop(next(iter(views)))
-                views[job_id] = ViewStore(row["output"], config.device)
+                try:
+                    views[job_id] = ViewStore(row["output"], config.device)
+                except AvrclError as exc:
+                    raise _err(409, f"cannot open the job's store: {exc}") from None
             return views[job_id]
 
     add_view_routes(app, "/jobs/{job_id}/view", job_view)

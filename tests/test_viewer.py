@@ -80,23 +80,24 @@ class _Body(HTMLParser):
             self.data = {k.removeprefix("data-"): v or "" for k, v in attrs if k.startswith("data-")}
 
 
-def page_frame(url: str, view: dict, profile: Path, flags: tuple[str, ...], out: Path) -> dict[str, str]:
-    """Open the page with ``view`` in headless Chromium, write its frame (the canvas as PNG,
-    what "save PNG" saves) to ``out``; the body's data attributes (mode, command)."""
+def page_frames(url: str, views: list[dict], profile: Path, flags: tuple[str, ...], out: Path) -> tuple[str, list[str]]:
+    """Open the page in headless Chromium and have it draw ``views`` in turn; write frame i
+    (the canvas as PNG, what "save PNG" saves) to ``out/page{i}.png``; (mode, command lines)."""
     assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
-    full = f"{url}?test=1&view={urllib.parse.quote(json.dumps(view))}"
-    # --virtual-time-budget lets the page's fetches and frame finish before the DOM is
+    full = f"{url}?test=1&views={urllib.parse.quote(json.dumps(views))}"
+    # --virtual-time-budget lets the page's fetches and frames finish before the DOM is
     # dumped; root in a container needs --no-sandbox.
     r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-dev-shm-usage", f"--user-data-dir={profile}",
                         *flags, "--virtual-time-budget=30000", "--dump-dom", full],
-                       capture_output=True, text=True, timeout=120, check=True)
+                       capture_output=True, text=True, timeout=180, check=True)
     p = _Body()
     p.feed(r.stdout)
     assert p.data.get("loaded") == "1", (p.data.get("error"), r.stdout[-1500:], r.stderr[-1500:])
     prefix = "data:image/png;base64,"
-    assert p.data["frame"].startswith(prefix)
-    out.write_bytes(base64.b64decode(p.data["frame"][len(prefix):]))
-    return p.data
+    for i in range(len(views)):
+        assert p.data[f"frame{i}"].startswith(prefix)
+        (out / f"page{i}.png").write_bytes(base64.b64decode(p.data[f"frame{i}"][len(prefix):]))
+    return p.data["mode"], [p.data[f"command{i}"] for i in range(len(views))]
 
 
 def render_command_line(command: str, cwd: Path, subprocess_run: bool = False) -> Path:
@@ -215,54 +216,75 @@ CAMERAS = [
     {"camera": {"eye": [-0.9, -1.3, -1.6], "target": [0.05, 0.0, 0.1], "up": [0, 1, 0], "fov_deg": 45.0,
                 "width": 256, "height": 192}, "evaluation": "voxel"},
 ]
-
-
-@pytest.mark.slow
-def test_webgl_frames_agree_with_avrcl_render(viewer: Viewer, tmp_path: Path) -> None:
-    for i, view in enumerate(CAMERAS):
-        d = tmp_path / f"cam{i}"
-        d.mkdir()
-        page = page_frame(viewer.url, view, tmp_path / "profile", SWIFTSHADER, d / "page.png")
-        assert page["mode"] == "webgl2", page.get("mode")
-        rendered = render_command_line(page["command"], d, subprocess_run=i == 0)
-        value = psnr(d / "page.png", rendered)
-        assert value >= MIN_PSNR, (i, value, page["command"])
-
-
-@pytest.mark.slow
-def test_a_control_change_changes_the_image_as_the_renderer_predicts(viewer: Viewer, tmp_path: Path) -> None:
-    base = page_frame(viewer.url, CAMERAS[0], tmp_path / "profile", SWIFTSHADER, tmp_path / "base.png")
-    view = {**CAMERAS[0], "styles": {"b": {"visible": False}, "a": {"scale": 2.0, "tint": [1.0, 0.4, 0.2]}},
+#: The first camera with type b hidden, type a thicker and orange, and more opacity.
+CONTROLS = {**CAMERAS[0], "styles": {"b": {"visible": False}, "a": {"scale": 2.0, "tint": [1.0, 0.4, 0.2]}},
             "opacity_scale": 1.5}
-    page = page_frame(viewer.url, view, tmp_path / "profile", SWIFTSHADER, tmp_path / "page.png")
-    assert "--type=b:visible=0" in page["command"] and "--opacity-scale=1.5" in page["command"]
-    rendered = render_command_line(page["command"], tmp_path)
-    assert psnr(tmp_path / "page.png", rendered) >= MIN_PSNR
-    # ... and it did change: the hidden type and the orange tint are far from the first frame
-    assert psnr(tmp_path / "page.png", tmp_path / "base.png") < MIN_PSNR - 10
-    assert base["command"] != page["command"]
+
+
+@pytest.fixture(scope="module")
+def webgl_frames(viewer: Viewer, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
+    """The three cameras and the control change, drawn in one page (WebGL2 on SwiftShader)."""
+    d = tmp_path_factory.mktemp("webgl")
+    mode, commands = page_frames(viewer.url, [*CAMERAS, CONTROLS], d / "profile", SWIFTSHADER, d)
+    assert mode == "webgl2"
+    return d, commands
+
+
+@pytest.mark.slow
+def test_webgl_frames_agree_with_avrcl_render(webgl_frames: tuple[Path, list[str]]) -> None:
+    d, commands = webgl_frames
+    for i in range(len(CAMERAS)):
+        (d / f"r{i}").mkdir()
+        rendered = render_command_line(commands[i], d / f"r{i}", subprocess_run=i == 0)
+        value = psnr(d / f"page{i}.png", rendered)
+        assert value >= MIN_PSNR, (i, value, commands[i])
+
+
+@pytest.mark.slow
+def test_a_control_change_changes_the_image_as_the_renderer_predicts(webgl_frames: tuple[Path, list[str]]) -> None:
+    d, commands = webgl_frames
+    changed = d / "page3.png"
+    assert "--type=b:visible=0" in commands[3] and "--opacity-scale=1.5" in commands[3]
+    assert "--type=a:scale=2,tint=1:0.4:0.2" in commands[3]
+    (d / "r3").mkdir()
+    rendered = render_command_line(commands[3], d / "r3")
+    agree = psnr(changed, rendered)
+    assert agree >= MIN_PSNR
+    # ... and the change is far larger than any disagreement with the renderer (dark
+    # images: PSNR over mostly black pixels runs high even where the lines changed)
+    moved = psnr(changed, d / "page0.png")
+    assert moved < 45.0 and moved < agree - 20.0, (moved, agree)
 
 
 @pytest.mark.slow
 def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
-    page = page_frame(viewer.url, CAMERAS[1], tmp_path / "profile", NO_WEBGL, tmp_path / "page.png")
-    assert page["mode"] == "fallback"
-    rendered = render_command_line(page["command"], tmp_path)
-    assert psnr(tmp_path / "page.png", rendered) >= MIN_PSNR
+    mode, commands = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
+    assert mode == "fallback"
+    rendered = render_command_line(commands[0], tmp_path)
+    assert psnr(tmp_path / "page0.png", rendered) >= MIN_PSNR
 
 
-def test_the_service_offers_the_viewer_per_finished_job(tmp_path: Path) -> None:
+def test_the_service_offers_the_viewer_per_finished_job(tmp_path: Path, store: Path) -> None:
+    import time
+
+    from avrcl.service.state import JobState
     from test_service_api import Service
 
-    with Service(tmp_path) as s:
-        jid = s.submit().json()["id"]
-        assert s.wait_state(jid)["state"] == "done"
-        assert s.http.get(f"/jobs/{jid}/view", follow_redirects=False).headers["location"].endswith(f"/jobs/{jid}/view/")
-        page = s.http.get(f"/jobs/{jid}/view/")
+    with Service(tmp_path, scheduler=False) as s:
+        # a job finished as the scheduler finishes one, its output the module's store; one queued
+        now = time.time()
+        s.db.submit("done1", "v", {}, str(store.parent), str(store), now)
+        assert s.db.claim_job("me", 30.0, now)["id"] == "done1"
+        assert s.db.start_voxelizing("done1", "me", 16, 3000, 0, now)
+        assert s.db.finish_job("done1", "me", JobState.DONE, None, now)
+        s.db.submit("queued1", "q", {}, str(store.parent), str(store), now)
+        r = s.http.get("/jobs/done1/view", follow_redirects=False)
+        assert r.status_code == 307 and r.headers["location"].endswith("/jobs/done1/view/")
+        page = s.http.get("/jobs/done1/view/")
         assert page.status_code == 200 and "viewer.js" in page.text
-        m = s.http.get(f"/jobs/{jid}/view/manifest").json()
-        assert m["store"].endswith("tiny.avr") and m["types"]
-        meta = s.http.get(f"/jobs/{jid}/view/region", params={"level": 0}).json()
-        assert meta["entries"] > 0
+        m = s.http.get("/jobs/done1/view/manifest").json()
+        assert m["store"] == str(store.resolve()) and m["types"] == ["a", "b"]
+        assert s.http.get("/jobs/done1/view/region", params={"level": 0}).json()["entries"] > 0
+        assert s.http.get("/jobs/queued1/view/manifest").status_code == 409
         assert s.http.get("/jobs/nosuchjob/view/manifest").status_code == 404
-        assert s.http.get(f"/jobs/{jid}/view/manifest", headers={"Host": "evil.example"}).status_code == 400
+        assert s.http.get("/jobs/done1/view/manifest", headers={"Host": "evil.example"}).status_code == 400

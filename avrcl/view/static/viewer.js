@@ -10,7 +10,7 @@
 "use strict";
 
 const Q = new URLSearchParams(location.search);
-const TEST = Q.get("test") === "1";  // the tests read the frame from the DOM (data-frame)
+const TEST = Q.get("test") === "1";  // the tests read frames from the DOM (captureViews)
 const CURVE_MAX = 16;
 
 // The token, when the server asks for one everywhere (non-loopback bind), comes from the
@@ -381,55 +381,72 @@ function showFps(ms) {
 
 let fallback = false, inFlight = false;
 async function fallbackFrame() {
-  if (inFlight) return;
+  if (inFlight) return null;
   inFlight = true;
   dirty = false;
   const t0 = performance.now();
+  const c = $("fallback");
   try {
     const r = await request("frame.png?view=" + encodeURIComponent(viewJSON()));
     const bitmap = await createImageBitmap(await r.blob());
-    const c = $("fallback");
     c.width = bitmap.width; c.height = bitmap.height;
     c.getContext("2d").drawImage(bitmap, 0, 0);
     showFps(performance.now() - t0);
-    frameDone(c);
+    frameDone();
   } catch (e) { status(String(e.message || e)); }
   inFlight = false;
+  return c;
+}
+
+function drawNow() {
+  dirty = false;
+  const t0 = performance.now();
+  try { drawGL(); gl.finish(); } catch (e) { status(String(e.message || e)); }
+  showFps(performance.now() - t0);
+  frameDone();
+  return $("gl");
 }
 
 function frame() {
   if (dirty && region) {
-    if (fallback) { fallbackFrame(); }
-    else {
-      dirty = false;
-      const t0 = performance.now();
-      try { drawGL(); gl.finish(); } catch (e) { status(String(e.message || e)); }
-      showFps(performance.now() - t0);
-      frameDone($("gl"));
-    }
+    if (fallback) fallbackFrame();
+    else drawNow();
   }
   requestAnimationFrame(frame);
 }
 
-let commandTimer = null, firstFrame = true;
+let commandTimer = null;
 async function updateCommand() {
   try {
     const r = await request("command?view=" + encodeURIComponent(viewJSON()));
     $("command").value = (await r.json()).command;
   } catch (e) { status(String(e.message || e)); }
 }
-function frameDone(canvas) {
+function frameDone() {  // the command line follows the view once it settles
   clearTimeout(commandTimer);
-  commandTimer = setTimeout(updateCommand, firstFrame ? 0 : 300);
-  if (TEST) {  // the tests' handle on the frame: the canvas pixels as a PNG data URL
-    updateCommand().then(() => {
-      document.body.dataset.frame = canvas.toDataURL("image/png");
-      document.body.dataset.command = $("command").value;
-      document.body.dataset.mode = fallback ? "fallback" : "webgl2";
-      document.body.dataset.loaded = "1";
-    });
+  commandTimer = setTimeout(updateCommand, 300);
+}
+
+function withDefaults(base, v) {
+  return { ...base, ...v, camera: { ...base.camera, ...(v.camera || {}) }, styles: { ...(v.styles || {}) } };
+}
+
+// The tests' handle (?test=1&views=[...]): each view in turn, from the page's first view,
+// drawn and kept in the body's data attributes: data-frameI (the canvas as a PNG data URL,
+// what "save PNG" saves) and data-commandI (the command line box).
+async function captureViews(list) {
+  const base = JSON.parse(JSON.stringify(view));
+  for (let i = 0; i < list.length; ++i) {
+    view = withDefaults(base, list[i]);
+    setCanvasSize();
+    if (view.level !== region.level || JSON.stringify(view.roi) !== JSON.stringify(region.roi)) await loadRegion();
+    const canvas = fallback ? await fallbackFrame() : drawNow();
+    await updateCommand();
+    document.body.dataset["frame" + i] = canvas.toDataURL("image/png");
+    document.body.dataset["command" + i] = $("command").value;
   }
-  firstFrame = false;
+  document.body.dataset.mode = fallback ? "fallback" : "webgl2";
+  document.body.dataset.loaded = "1";
 }
 
 // ---------------------------------------------------------------------------- loading
@@ -444,7 +461,7 @@ async function loadRegion() {
     const buf = await (await request("region.bin?" + q)).arrayBuffer();
     uploadRegion(meta, buf);
   }
-  region = meta;
+  region = { ...meta, roi: view.roi };
   status("");
   dirty = true;
 }
@@ -608,14 +625,12 @@ async function start() {
   const c = manifest.default_camera;
   view = { camera: { ...c, ortho_height: orthoHeightFor(c) }, level: manifest.default_level, roi: null, styles: {},
            opacity_scale: 1, opacity_curve: [[0, 0], [1, 1]], evaluation: "block" };
-  if (Q.get("view")) {  // a view to start from (the tests'; also a bookmark): parse_view's keys
-    const given = JSON.parse(Q.get("view"));
-    Object.assign(view, given, { camera: { ...view.camera, ...(given.camera || {}) }, styles: { ...(given.styles || {}) } });
-  }
+  if (Q.get("view")) view = withDefaults(view, JSON.parse(Q.get("view")));  // a bookmark: parse_view's keys
   setCanvasSize();
   buildControls();
   bindInput($("gl")); bindInput($("fallback"));
   await loadRegion();
-  frame();  // the first frame now; frame() then follows requestAnimationFrame
+  if (TEST) await captureViews(JSON.parse(Q.get("views") || "[{}]"));
+  else frame();  // the first frame now; frame() then follows requestAnimationFrame
 }
 start().catch((e) => { status(String(e.message || e)); document.body.dataset.error = String(e.message || e); });
