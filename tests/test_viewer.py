@@ -80,11 +80,15 @@ class _Body(HTMLParser):
             self.data = {k.removeprefix("data-"): v or "" for k, v in attrs if k.startswith("data-")}
 
 
-def page_frames(url: str, views: list[dict], profile: Path, flags: tuple[str, ...], out: Path) -> tuple[str, list[str]]:
+def page_frames(url: str, views: list[dict], profile: Path, flags: tuple[str, ...], out: Path,
+                sh_dirs: list[list[float]] | None = None) -> tuple[str, list[str], list[list[float]] | None]:
     """Open the page in headless Chromium and have it draw ``views`` in turn; write frame i
-    (the canvas as PNG, what "save PNG" saves) to ``out/page{i}.png``; (mode, command lines)."""
+    (the canvas as PNG, what "save PNG" saves) to ``out/page{i}.png``; (mode, command lines,
+    the shaders' SH basis at ``sh_dirs``, (ndirs, nc), when asked)."""
     assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
     full = f"{url}?test=1&views={urllib.parse.quote(json.dumps(views))}"
+    if sh_dirs is not None:
+        full += f"&shdirs={urllib.parse.quote(json.dumps(sh_dirs))}"
     # --virtual-time-budget lets the page's fetches and frames finish before the DOM is
     # dumped; root in a container needs --no-sandbox.
     r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-dev-shm-usage", f"--user-data-dir={profile}",
@@ -97,7 +101,8 @@ def page_frames(url: str, views: list[dict], profile: Path, flags: tuple[str, ..
     for i in range(len(views)):
         assert p.data[f"frame{i}"].startswith(prefix)
         (out / f"page{i}.png").write_bytes(base64.b64decode(p.data[f"frame{i}"][len(prefix):]))
-    return p.data["mode"], [p.data[f"command{i}"] for i in range(len(views))]
+    sh = json.loads(p.data["sh"]) if sh_dirs is not None else None
+    return p.data["mode"], [p.data[f"command{i}"] for i in range(len(views))], sh
 
 
 def render_command_line(command: str, cwd: Path, subprocess_run: bool = False) -> Path:
@@ -169,8 +174,9 @@ def test_host_header_is_refused(viewer: Viewer) -> None:
 
 
 def test_a_non_loopback_bind_needs_the_token(store: Path, tmp_path: Path) -> None:
-    from avrcl.view.app import ViewStore, create_view_app
     from test_service_fakes import LiveServer
+
+    from avrcl.view.app import ViewStore, create_view_app
 
     env = {k: v for k, v in os.environ.items() if k != "AVRCL_TOKEN"}
     r = subprocess.run([sys.executable, "-m", "avrcl", "view", str(store), "--host", "0.0.0.0", "--port", "0"],
@@ -221,18 +227,39 @@ CONTROLS = {**CAMERAS[0], "styles": {"b": {"visible": False}, "a": {"scale": 2.0
             "opacity_scale": 1.5}
 
 
+#: Directions for the check of the shaders' SH basis: the poles and axes (where the
+#: recurrences meet sin(theta) = 0 and (x + iy)^m vanishes), then random ones.
+SH_DIRS = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], [1, 1, 1], [1e-4, 0, -1],
+           *np.random.default_rng(19).normal(size=(24, 3)).round(6).tolist()]
+
+
 @pytest.fixture(scope="module")
-def webgl_frames(viewer: Viewer, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str]]:
-    """The three cameras and the control change, drawn in one page (WebGL2 on SwiftShader)."""
+def webgl_frames(viewer: Viewer, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str], list]:
+    """The three cameras and the control change, drawn in one page (WebGL2 on SwiftShader),
+    and the shaders' SH basis at SH_DIRS."""
     d = tmp_path_factory.mktemp("webgl")
-    mode, commands = page_frames(viewer.url, [*CAMERAS, CONTROLS], d / "profile", SWIFTSHADER, d)
+    mode, commands, sh = page_frames(viewer.url, [*CAMERAS, CONTROLS], d / "profile", SWIFTSHADER, d, SH_DIRS)
     assert mode == "webgl2"
-    return d, commands
+    return d, commands, sh
 
 
 @pytest.mark.slow
-def test_webgl_frames_agree_with_avrcl_render(webgl_frames: tuple[Path, list[str]]) -> None:
-    d, commands = webgl_frames
+def test_the_shaders_sh_basis_is_avrcls(webgl_frames: tuple[Path, list[str], list], store: Path) -> None:
+    from avrcl.core.sh import real_sh
+    from avrcl.store import open_store
+
+    order = open_store(store).sh_order
+    got = np.array(webgl_frames[2])
+    want = real_sh(np.array(SH_DIRS, dtype=np.float64), order)
+    assert got.shape == want.shape
+    # float32 recurrences (evaluate.cl's, with its float32 constants): |Y| <= sqrt((2l+1)/(2 pi))
+    # <= 1.5 up to order 8, and each of the <= 2L steps adds a few float32 ulps (1.2e-7 each).
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-5)
+
+
+@pytest.mark.slow
+def test_webgl_frames_agree_with_avrcl_render(webgl_frames: tuple[Path, list[str], list]) -> None:
+    d, commands, _ = webgl_frames
     for i in range(len(CAMERAS)):
         (d / f"r{i}").mkdir()
         rendered = render_command_line(commands[i], d / f"r{i}", subprocess_run=i == 0)
@@ -241,8 +268,8 @@ def test_webgl_frames_agree_with_avrcl_render(webgl_frames: tuple[Path, list[str
 
 
 @pytest.mark.slow
-def test_a_control_change_changes_the_image_as_the_renderer_predicts(webgl_frames: tuple[Path, list[str]]) -> None:
-    d, commands = webgl_frames
+def test_a_control_change_changes_the_image_as_the_renderer_predicts(webgl_frames: tuple[Path, list[str], list]) -> None:
+    d, commands, _ = webgl_frames
     changed = d / "page3.png"
     assert "--type=b:visible=0" in commands[3] and "--opacity-scale=1.5" in commands[3]
     assert "--type=a:scale=2,tint=1:0.4:0.2" in commands[3]
@@ -258,7 +285,7 @@ def test_a_control_change_changes_the_image_as_the_renderer_predicts(webgl_frame
 
 @pytest.mark.slow
 def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
-    mode, commands = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
+    mode, commands, _ = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
     assert mode == "fallback"
     rendered = render_command_line(commands[0], tmp_path)
     assert psnr(tmp_path / "page0.png", rendered) >= MIN_PSNR

@@ -81,6 +81,34 @@ void main() {
   gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0);
 }`;
 
+// The SH basis, shared by pass 1 and the tests' check of it (shBasis); needs ORDER, NC and
+// tab(row, i) reading the tables texture (row 0 a[l][m], 1 b[l][m], 2 Q_m^m).
+const SH_GLSL = `// avrcl/core/sh.py's real orthonormal SH (flat index l*l + l + m), by evaluate.cl's recurrences.
+void real_sh(vec3 d, out float Y[NC]) {
+  float c = 1.0, s = 0.0;  // c + i s = (x + i y)^m
+  for (int m = 0; m <= ORDER; ++m) {
+    if (m > 0) { float c2 = d.x * c - d.y * s; s = d.x * s + d.y * c; c = c2; }
+    float q2 = tab(2, m), q1 = 0.0;
+    for (int l = m; l <= ORDER; ++l) {
+      float q;
+      if (l == m) {
+        q = q2;
+      } else if (l == m + 1) {
+        q = sqrt(2.0 * float(m) + 3.0) * d.z * q2;
+        q1 = q;
+      } else {
+        int at = l * (ORDER + 1) + m;
+        q = tab(0, at) * (d.z * q1 - tab(1, at) * q2);
+        q2 = q1;
+        q1 = q;
+      }
+      int base = l * l + l;
+      if (m == 0) { Y[base] = q; }
+      else { Y[base + m] = 1.41421356237 * q * c; Y[base - m] = 1.41421356237 * q * s; }
+    }
+  }
+}`;
+
 // Pass 1: evaluate.cl's avr_evaluate, one fragment per voxel of layer k (padded frame).
 const EVAL = `#version 300 es
 precision highp float; precision highp int; precision highp sampler2D;
@@ -106,32 +134,7 @@ float tab(int row, int i) { return texelFetch(tables, ivec2(i, row), 0).r; }
 float expm1_(float x) { return abs(x) < 1e-3 ? x * (1.0 + x * (0.5 + x / 6.0)) : exp(x) - 1.0; }
 float log1p_(float x) { return abs(x) < 1e-3 ? x * (1.0 - x * (0.5 - x / 3.0)) : log(1.0 + x); }
 
-// avrcl/core/sh.py's real orthonormal SH (flat index l*l + l + m), by evaluate.cl's recurrences.
-void real_sh(vec3 d, out float Y[NC]) {
-  float c = 1.0, s = 0.0;  // c + i s = (x + i y)^m
-  for (int m = 0; m <= ORDER; ++m) {
-    if (m > 0) { float c2 = d.x * c - d.y * s; s = d.x * s + d.y * c; c = c2; }
-    float q2 = tab(2, m), q1 = 0.0;
-    for (int l = m; l <= ORDER; ++l) {
-      float q;
-      if (l == m) {
-        q = q2;
-      } else if (l == m + 1) {
-        q = sqrt(2.0 * float(m) + 3.0) * d.z * q2;
-        q1 = q;
-      } else {
-        int at = l * (ORDER + 1) + m;
-        q = tab(0, at) * (d.z * q1 - tab(1, at) * q2);
-        q2 = q1;
-        q1 = q;
-      }
-      int base = l * l + l;
-      if (m == 0) { Y[base] = q; }
-      else { Y[base + m] = 1.41421356237 * q * c; Y[base - m] = 1.41421356237 * q * s; }
-    }
-  }
-}
-
+${SH_GLSL}
 float curve_eval(float x) {
   if (x <= curve[0].x) return curve[0].y;
   for (int i = 1; i < n_curve; ++i) {
@@ -376,7 +379,7 @@ function showFps(ms) {
   times.push(ms);
   if (times.length > 20) times.shift();
   const avg = times.reduce((a, b) => a + b, 0) / times.length;
-  $("fps").textContent = `${(1000 / avg).toFixed(1)} fps (${avg.toFixed(1)} ms)`;
+  $("fps").textContent = avg > 0 ? `${(1000 / avg).toFixed(1)} fps (${avg.toFixed(1)} ms a frame)` : "- fps";
 }
 
 let fallback = false, inFlight = false;
@@ -445,8 +448,48 @@ async function captureViews(list) {
     document.body.dataset["frame" + i] = canvas.toDataURL("image/png");
     document.body.dataset["command" + i] = $("command").value;
   }
+  if (Q.get("shdirs") && !fallback) document.body.dataset.sh = JSON.stringify(shBasis(JSON.parse(Q.get("shdirs"))));
   document.body.dataset.mode = fallback ? "fallback" : "webgl2";
   document.body.dataset.loaded = "1";
+}
+
+// The tests' check of the shaders' SH basis against avrcl.core.sh.real_sh (?shdirs=[[x,y,z],...]):
+// one fragment per (coefficient, direction), read back as float32.
+const SHTEST = `#version 300 es
+precision highp float; precision highp int; precision highp sampler2D;
+#define ORDER @ORDER@
+#define NC ((ORDER + 1) * (ORDER + 1))
+uniform sampler2D tables, dirs;
+out vec4 outc;
+float tab(int row, int i) { return texelFetch(tables, ivec2(i, row), 0).r; }
+${SH_GLSL}
+void main() {
+  int i = int(gl_FragCoord.x), n = int(gl_FragCoord.y);
+  float Y[NC];
+  real_sh(normalize(texelFetch(dirs, ivec2(n, 0), 0).xyz), Y);
+  outc = vec4(Y[i], 0.0, 0.0, 1.0);
+}`;
+function shBasis(dirList) {
+  const order = gpu.meta.order, nc = (order + 1) ** 2, n = dirList.length;
+  const p = compile(SHTEST, { ORDER: order });
+  const flat = new Float32Array(4 * n);
+  dirList.forEach((d, k) => flat.set([d[0], d[1], d[2], 0], 4 * k));
+  const dirs = texture2D(gl.RGBA32F, gl.RGBA, gl.FLOAT, n, 1, flat);
+  const target = texture2D(gl.RGBA32F, gl.RGBA, gl.FLOAT, nc, n, null);
+  const fb = gl.createFramebuffer();
+  gl.bindFramebuffer(gl.FRAMEBUFFER, fb);
+  gl.framebufferTexture2D(gl.FRAMEBUFFER, gl.COLOR_ATTACHMENT0, gl.TEXTURE_2D, target, 0);
+  gl.useProgram(p.prog);
+  gl.activeTexture(gl.TEXTURE0); gl.bindTexture(gl.TEXTURE_2D, gpu.tables); gl.uniform1i(p.loc.tables, 0);
+  gl.activeTexture(gl.TEXTURE1); gl.bindTexture(gl.TEXTURE_2D, dirs); gl.uniform1i(p.loc.dirs, 1);
+  gl.viewport(0, 0, nc, n);
+  gl.drawArrays(gl.TRIANGLES, 0, 3);
+  const px = new Float32Array(4 * nc * n);
+  gl.readPixels(0, 0, nc, n, gl.RGBA, gl.FLOAT, px);
+  gl.bindFramebuffer(gl.FRAMEBUFFER, null);
+  for (const t of [dirs, target]) gl.deleteTexture(t);
+  gl.deleteFramebuffer(fb);
+  return Array.from({ length: n }, (_, k) => Array.from({ length: nc }, (_, i) => px[4 * (k * nc + i)]));
 }
 
 // ---------------------------------------------------------------------------- loading
@@ -486,14 +529,13 @@ function buildControls() {
   $("evaluation").value = view.evaluation;
   $("evaluation").onchange = () => { view.evaluation = $("evaluation").value; dirty = true; };
   const g = manifest.levels[view.level];
-  const ri = $("roi-inputs");
-  ri.innerHTML = "";
+  $("roi-lo").innerHTML = $("roi-hi").innerHTML = "";
   const cur = view.roi || [...g.lo, ...g.hi];
   cur.forEach((x, i) => {
     const inp = document.createElement("input");
     inp.type = "number"; inp.step = "any"; inp.value = +x.toPrecision(6); inp.id = "roi-" + i;
     inp.title = ["x0", "y0", "z0", "x1", "y1", "z1"][i];
-    ri.appendChild(inp);
+    $(i < 3 ? "roi-lo" : "roi-hi").appendChild(inp);
   });
   $("roi-apply").onclick = () => { view.roi = [0, 1, 2, 3, 4, 5].map((i) => +$("roi-" + i).value); loadRegion().catch((e) => status(e.message)); };
   $("roi-clear").onclick = () => { view.roi = null; loadRegion().catch((e) => status(e.message)); };
