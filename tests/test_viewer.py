@@ -233,12 +233,16 @@ SH_DIRS = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], 
            *np.random.default_rng(19).normal(size=(24, 3)).round(6).tolist()]
 
 
+#: The first camera after a drag (orbit), a shift drag (pan) and a wheel turn (zoom).
+MOVED = {**CAMERAS[0], "orbit": [60, 25], "pan": [12, -8], "zoom": 0.8}
+
+
 @pytest.fixture(scope="module")
 def webgl_frames(viewer: Viewer, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[str], list]:
     """The three cameras and the control change, drawn in one page (WebGL2 on SwiftShader),
     and the shaders' SH basis at SH_DIRS."""
     d = tmp_path_factory.mktemp("webgl")
-    mode, commands, sh = page_frames(viewer.url, [*CAMERAS, CONTROLS], d / "profile", SWIFTSHADER, d, SH_DIRS)
+    mode, commands, sh = page_frames(viewer.url, [*CAMERAS, CONTROLS, MOVED], d / "profile", SWIFTSHADER, d, SH_DIRS)
     assert mode == "webgl2"
     return d, commands, sh
 
@@ -281,6 +285,26 @@ def test_a_control_change_changes_the_image_as_the_renderer_predicts(webgl_frame
     # images: PSNR over mostly black pixels runs high even where the lines changed)
     moved = psnr(changed, d / "page0.png")
     assert moved < 45.0 and moved < agree - 20.0, (moved, agree)
+
+
+@pytest.mark.slow
+def test_orbit_pan_and_zoom_move_the_camera_the_command_line_renders(webgl_frames: tuple[Path, list[str], list],
+                                                                     viewer: Viewer) -> None:
+    d, commands, _ = webgl_frames
+
+    def camera(cmd: str) -> dict[str, np.ndarray]:
+        return {k[2:]: np.array([float(x) for x in v.split(",")]) for k, _, v in
+                (a.partition("=") for a in shlex.split(cmd)) if k in ("--eye", "--target", "--up")}
+
+    before, after = camera(commands[0]), camera(commands[4])
+    dist = [float(np.linalg.norm(c["eye"] - c["target"])) for c in (before, after)]
+    assert dist[1] == pytest.approx(0.8 * dist[0], rel=1e-6)  # the zoom; the orbit and pan keep it
+    assert not np.allclose(after["target"], before["target"])  # the pan moved the target
+    up = before["up"] / np.linalg.norm(before["up"])
+    height = [float(np.dot(c["eye"] - c["target"], up)) / r for c, r in zip((before, after), dist, strict=True)]
+    assert height[1] > height[0] + 0.1  # dragging down raises the eye (the scene turns with the mouse)
+    (d / "r4").mkdir()
+    assert psnr(d / "page4.png", render_command_line(commands[4], d / "r4")) >= MIN_PSNR
 
 
 @pytest.mark.slow

@@ -440,7 +440,11 @@ function withDefaults(base, v) {
 async function captureViews(list) {
   const base = JSON.parse(JSON.stringify(view));
   for (let i = 0; i < list.length; ++i) {
-    view = withDefaults(base, list[i]);
+    const { orbit: o, pan: p, zoom: z, ...given } = list[i];
+    view = withDefaults(base, given);
+    if (o) orbit(o[0], o[1]);  // what a drag by (dx, dy) pixels does
+    if (p) pan(p[0], p[1]);
+    if (z) zoom(z);
     setCanvasSize();
     if (view.level !== region.level || JSON.stringify(view.roi) !== JSON.stringify(region.roi)) await loadRegion();
     const canvas = fallback ? await fallbackFrame() : drawNow();
