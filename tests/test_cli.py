@@ -210,7 +210,7 @@ def test_one_registry_one_module_per_group():
               if line.startswith("    ") and not line.startswith("     ")]
     assert listed == names
     assert [c.name for c in commands(("service",))] == ["serve", "submit", "status", "cancel", "jobs"]
-    assert set(GROUPS) == {"preprocess", "render", "service", "analysis"}
+    assert set(GROUPS) == {"preprocess", "render", "view", "service", "analysis"}
     device = {c.name for c in commands() if c.device}
     assert device == {"devices", "preprocess", "render", "reference", "tradeoff"}
 

@@ -108,7 +108,7 @@ class ViewStore:
 
     def command(self, view: str) -> str:
         camera, options = parse_view(view, list(self.store.types))
-        return render_command(self.path, camera, options)
+        return render_command(self.path, camera, options, incomplete=bool(self.store.missing_blocks))
 
 
 def _roi(text: str | None) -> tuple[tuple[float, ...], tuple[float, ...]] | None:
@@ -221,5 +221,10 @@ def serve_view(store: ViewStore, host: str = "127.0.0.1", port: int = 0, token: 
                     print(f"avrcl view: http://{shown}:{p}/", flush=True)
 
     print(f"avrcl view: {store.path}", file=sys.stderr, flush=True)
-    Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="off",
-                          access_log=False, server_header=False)).run()
+    try:
+        Server(uvicorn.Config(app, host=host, port=port, log_level=log_level, lifespan="off",
+                              access_log=False, server_header=False)).run()
+    except SystemExit as exc:  # uvicorn's exit after a failed start (it logged why: a port in use)
+        if exc.code:
+            raise AvrclError(f"cannot serve on {host}:{port} (see the message above)") from None
+        raise

@@ -26,6 +26,8 @@ from ..render.settings import OpacityTransfer, RenderSettings, TypeStyle
 
 #: Most nodes of the opacity curve the page's shader takes (a uniform array).
 MAX_CURVE_NODES = 16
+#: Largest image edge a view may ask for, pixels (the server renders fallback frames).
+MAX_IMAGE_EDGE = 4096
 
 
 def _floats(v: Any, n: int, what: str) -> tuple[float, ...]:
@@ -59,6 +61,8 @@ def parse_view(view: Mapping[str, Any] | str, types: list[str] | tuple[str, ...]
     if not isinstance(cam, Mapping):
         raise SceneError("view: 'camera' must be an object")
     camera = Camera.from_dict(dict(cam))
+    if max(camera.width, camera.height) > MAX_IMAGE_EDGE:
+        raise SceneError(f"view: image of {camera.width}x{camera.height} pixels; at most {MAX_IMAGE_EDGE} a side")
     opts: dict[str, Any] = {}
     if view.get("level") is not None:
         opts["level"] = int(view["level"])
@@ -98,9 +102,11 @@ def _vec(v: Any) -> str:
     return ",".join(_num(x) for x in v)
 
 
-def render_command(store: str, camera: Camera, options: Mapping[str, Any], output: str = "view.png") -> str:
+def render_command(store: str, camera: Camera, options: Mapping[str, Any], output: str = "view.png",
+                   incomplete: bool = False) -> str:
     """The ``avrcl render`` command line (POSIX shell quoting) that renders ``camera`` and
-    ``options`` (as :func:`parse_view` gives them) of ``store`` into ``output``."""
+    ``options`` (as :func:`parse_view` gives them) of ``store`` into ``output``;
+    ``incomplete``: the store misses blocks (``--allow-incomplete``, as the page shows it)."""
     # --flag=value: a value may start with "-" ("--eye -1,2,3" would read as another flag)
     argv = ["avrcl", "render", store, "-o", output, f"--size={camera.width}x{camera.height}",
             f"--projection={camera.projection}", f"--eye={_vec(camera.eye)}", f"--target={_vec(camera.target)}",
@@ -131,4 +137,6 @@ def render_command(store: str, camera: Camera, options: Mapping[str, Any], outpu
         argv += ["--opacity-curve=" + ",".join(f"{_num(a)}:{_num(b)}" for a, b in curve)]
     if options.get("evaluation") not in (None, "block"):
         argv += [f"--evaluation={options['evaluation']}"]
+    if incomplete:
+        argv += ["--allow-incomplete"]
     return shlex.join(argv)
