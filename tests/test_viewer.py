@@ -40,7 +40,9 @@ def store(tmp_path_factory: pytest.TempPathFactory) -> Path:
     for seed in ("1", "2"):
         r = _avrcl("generate", "spirals", "-n", "1500", "--seed", seed, "-o", f"s{seed}.npy", cwd=d)
         assert r.returncode == 0, r.stderr
-    r = _avrcl("preprocess", "a=s1.npy", "b=s2.npy", "-o", "v.avr", "--resolution", "32", "--block-size", "16", cwd=d)
+    # one worker: a pool's start-up and its kernel builds cost more than these 8 blocks
+    r = _avrcl("preprocess", "a=s1.npy", "b=s2.npy", "-o", "v.avr", "--resolution", "32", "--block-size", "16",
+               "--workers", "1", cwd=d)
     assert r.returncode == 0, r.stderr
     return d / "v.avr"
 
