@@ -142,7 +142,8 @@ def test_endpoints(viewer: Viewer, store: Path) -> None:
     with httpx.Client(base_url=viewer.url, timeout=30) as http:
         page = http.get("/")
         assert page.status_code == 200 and "viewer.js" in page.text
-        assert "WebGL2" in http.get("/viewer.js").text
+        assert "WebGL2" in http.get("/viewer.js").text and "avr_raycast" in http.get("/shaders.js").text
+        assert http.get("/other.js").status_code == 404
         m = http.get("/manifest").json()
         assert m["types"] == ["a", "b"] and m["channels"][0] == "area" and m["sh_order"] >= 2
         shape = [int(x) for x in open_store(store).grid(0).shape]

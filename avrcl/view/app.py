@@ -6,7 +6,7 @@ job, at ``/jobs/{job_id}/view``), the store found per request by a callable. End
 relative to the prefix (the page uses relative URLs, so it works under either)::
 
     GET /                      the page (static/index.html)
-    GET /viewer.js             its script
+    GET /shaders.js, /viewer.js  its scripts
     GET /manifest              levels, line types, channels, SH order, default level and camera
     GET /region?level=&roi=    the region's texture layout (encoding.RegionTexture.meta)
     GET /region.bin?level=&roi=  its texels, float32 little endian (avrcl.view.encoding)
@@ -41,6 +41,8 @@ from ..service.security import HostCheck, allowed_hosts, is_loopback, token_matc
 from .encoding import DEFAULT_BUDGET, MIN_TEXTURE_ROWS, RegionTexture, fitting_level, load_texture
 from .state import parse_view, render_command
 
+#: The page's scripts (static/NAME.js).
+SCRIPTS = ("shaders", "viewer")
 #: Encoded regions kept per store (the page asks for the meta, then the texels).
 KEEP_REGIONS = 2
 
@@ -148,9 +150,11 @@ def add_view_routes(app: FastAPI, prefix: str, store_of: Callable[[Request], Vie
         store_of(request)
         return HTMLResponse(_static("index.html"))
 
-    @app.get(prefix + "/viewer.js", include_in_schema=False)
-    def script() -> Response:
-        return Response(_static("viewer.js"), media_type="text/javascript")
+    @app.get(prefix + "/{script}.js", include_in_schema=False)
+    def script(script: str) -> Response:
+        if script not in SCRIPTS:
+            raise HTTPException(404, f"no script {script}.js")
+        return Response(_static(f"{script}.js"), media_type="text/javascript")
 
     @app.get(prefix + "/manifest", summary="the store's levels, types and the default view")
     def manifest(request: Request, budget: int = Query(DEFAULT_BUDGET, ge=1),
