@@ -170,6 +170,16 @@ def test_endpoints(viewer: Viewer, store: Path) -> None:
             assert r.status_code == 400 and words in r.json()["detail"], (path, r.text)
 
 
+def test_a_region_too_large_is_refused(store: Path) -> None:
+    from avrcl.core.errors import SceneError
+    from avrcl.view.app import ViewStore
+
+    vs = ViewStore(store, max_bytes=1 << 20)
+    with pytest.raises(SceneError, match="coarser level or a region"):
+        vs.region(0, None)
+    assert vs.region(0, ((-0.1, -0.1, -0.1), (0.1, 0.1, 0.1))).meta["bytes"] <= 1 << 20
+
+
 def test_host_header_is_refused(viewer: Viewer) -> None:
     r = httpx.get(viewer.url + "manifest", headers={"Host": "evil.example"})
     assert r.status_code == 400 and "evil.example" in r.json()["detail"]

@@ -35,29 +35,34 @@ from fastapi.responses import HTMLResponse, JSONResponse, RedirectResponse, Resp
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from ..core.camera import DEFAULT_VIEW_DIRECTION, frame_box
-from ..core.errors import AvrclError
+from ..core.errors import AvrclError, SceneError
 from ..render.volume import grid_of, region_voxels
 from ..service.security import HostCheck, allowed_hosts, is_loopback, token_matches
-from .encoding import DEFAULT_BUDGET, MIN_TEXTURE_ROWS, RegionTexture, fitting_level, load_texture
+from .encoding import DEFAULT_BUDGET, MIN_TEXTURE_ROWS, RegionTexture, fitting_level, load_texture, region_bytes
 from .state import parse_view, render_command
 
 #: The page's scripts (static/NAME.js).
 SCRIPTS = ("shaders", "viewer")
 #: Encoded regions kept per store (the page asks for the meta, then the texels).
 KEEP_REGIONS = 2
+#: Largest region the server encodes, texture bytes (no browser takes more than a few hundred MiB).
+MAX_REGION_BYTES = 1 << 30
 
 
 class ViewStore:
     """One store the viewer shows: its opened reader, the last encoded regions, and a
-    renderer for fallback frames (made on the first, on ``device``). Thread-safe."""
+    renderer for fallback frames (made on the first, on ``device``). Thread-safe. ``max_bytes``:
+    the largest region it encodes (:data:`MAX_REGION_BYTES`)."""
 
-    def __init__(self, path: str | Path, device: str | None = None, verify: bool = True) -> None:
+    def __init__(self, path: str | Path, device: str | None = None, verify: bool = True,
+                 max_bytes: int = MAX_REGION_BYTES) -> None:
         from ..store import open_store
 
         self.path = str(Path(path).resolve())
         self.store = open_store(self.path)
         self.device = device
         self.verify = verify
+        self.max_bytes = max_bytes
         self._lock = threading.Lock()
         self._render_lock = threading.Lock()
         self._regions: dict[tuple[Any, ...], RegionTexture] = {}
@@ -84,6 +89,11 @@ class ViewStore:
         with self._lock:
             hit = self._regions.get(key)
             if hit is None:
+                need = region_bytes(self.store, level, roi) if 0 <= level < int(self.store.levels) else 0
+                if need > self.max_bytes:
+                    raise SceneError(f"level {level}'s region needs up to {need / 2**20:.0f} MiB of textures, more "
+                                     f"than the viewer's {self.max_bytes / 2**20:.0f} MiB; choose a coarser level "
+                                     f"or a region")
                 hit = load_texture(self.store, level, roi, verify=self.verify)
                 if len(self._regions) >= KEEP_REGIONS:
                     self._regions.pop(next(iter(self._regions)))
