@@ -38,7 +38,14 @@ from ..core.camera import DEFAULT_VIEW_DIRECTION, frame_box
 from ..core.errors import AvrclError, SceneError
 from ..render.volume import grid_of, region_voxels
 from ..service.security import HostCheck, allowed_hosts, is_loopback, token_matches
-from .encoding import DEFAULT_BUDGET, MIN_TEXTURE_ROWS, RegionTexture, fitting_level, load_texture, region_bytes
+from .encoding import (
+    DEFAULT_BUDGET,
+    MIN_TEXTURE_ROWS,
+    RegionTexture,
+    fitting_level,
+    load_texture,
+    region_bytes,
+)
 from .state import parse_view, render_command
 
 #: The page's scripts (static/NAME.js).
