@@ -246,6 +246,8 @@ SH_DIRS = [[0, 0, 1], [0, 0, -1], [1, 0, 0], [0, 1, 0], [-1, 0, 0], [0, -1, 0], 
            *np.random.default_rng(19).normal(size=(24, 3)).round(6).tolist()]
 
 
+#: The first camera on a region of interest (the page loads that region's texels).
+ROI = {**CAMERAS[0], "roi": [-0.35, -0.3, -0.45, 0.3, 0.35, 0.4]}
 #: The first camera after a drag (orbit), a shift drag (pan) and a wheel turn (zoom).
 MOVED = {**CAMERAS[0], "orbit": [60, 25], "pan": [12, -8], "zoom": 0.8}
 
@@ -255,7 +257,7 @@ def webgl_frames(viewer: Viewer, tmp_path_factory: pytest.TempPathFactory) -> tu
     """The three cameras and the control change, drawn in one page (WebGL2 on SwiftShader),
     and the shaders' SH basis at SH_DIRS."""
     d = tmp_path_factory.mktemp("webgl")
-    mode, commands, sh = page_frames(viewer.url, [*CAMERAS, CONTROLS, MOVED], d / "profile", SWIFTSHADER, d, SH_DIRS)
+    mode, commands, sh = page_frames(viewer.url, [*CAMERAS, CONTROLS, MOVED, ROI], d / "profile", SWIFTSHADER, d, SH_DIRS)
     assert mode == "webgl2"
     return d, commands, sh
 
@@ -318,6 +320,15 @@ def test_orbit_pan_and_zoom_move_the_camera_the_command_line_renders(webgl_frame
     assert height[1] > height[0] + 0.1  # dragging down raises the eye (the scene turns with the mouse)
     (d / "r4").mkdir()
     assert psnr(d / "page4.png", render_command_line(commands[4], d / "r4")) >= MIN_PSNR
+
+
+@pytest.mark.slow
+def test_a_region_of_interest_renders_as_avrcl_render_roi(webgl_frames: tuple[Path, list[str], list]) -> None:
+    d, commands, _ = webgl_frames
+    assert "--roi=-0.35,-0.3,-0.45,0.3,0.35,0.4" in commands[5]
+    (d / "r5").mkdir()
+    assert psnr(d / "page5.png", render_command_line(commands[5], d / "r5")) >= MIN_PSNR
+    assert psnr(d / "page5.png", d / "page0.png") < 45.0  # the region cut something off
 
 
 @pytest.mark.slow
