@@ -23,6 +23,7 @@ Endpoints (OpenAPI schema at ``/openapi.json``, docs at ``/docs``)::
     GET  /jobs/{id}               state, blocks done of total, rate, ETA, per-block errors
     POST /jobs/{id}/cancel        cancel (queued: at once; running: at the next step)
     GET  /jobs/{id}/preview.png   the store rendered as far as it is done
+    GET  /jobs/{id}/view/         the interactive viewer of a finished job's store (avrcl.view)
     GET  /healthz                 liveness + scheduler/executor state
     GET  /metrics                 Prometheus text format
     GET  /                        the status page
@@ -54,10 +55,11 @@ from avrcl.core.astlock import parsing
 from avrcl.core.errors import AvrclError, SceneError
 from avrcl.jobs.model import JobError, JobModel, describe_error
 from avrcl.jobs.paths import conflicting_job
+from avrcl.view.app import ViewStore, add_view_routes
 
 from .config import ServiceConfig
 from .db import JobDatabase
-from .security import PathNotAllowed, allowed_hosts, host_name, is_loopback, real_path, token_matches
+from .security import HostCheck, PathNotAllowed, allowed_hosts, is_loopback, real_path, token_matches
 from .state import TERMINAL_JOB_STATES, JobState, progress
 from .validation import JobInvalid, JobTooLarge, validate_job
 
@@ -210,26 +212,6 @@ class _BodyLimit:
                     "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
 
-
-
-class _HostCheck:
-    """ASGI middleware: refuse (400) requests whose ``Host`` is not one of ``names``
-    (:func:`avrcl.service.security.allowed_hosts`); a request without one too."""
-
-    def __init__(self, app: Any, names: frozenset[str]) -> None:
-        self.app = app
-        self.names = names
-
-    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
-        if scope["type"] == "http":
-            given = next((v.decode("latin-1") for k, v in scope.get("headers", []) if k == b"host"), None)
-            if given is None or host_name(given) not in self.names:
-                shown = "no Host header" if given is None else f"Host {given[:100]!r}"
-                await _BodyLimit._reject(send, 400, f"{shown} is not a name this service answers to "
-                                                    f"(allowed: {', '.join(sorted(self.names))}; "
-                                                    f"set [server] allowed_hosts)")
-                return
-        await self.app(scope, receive, send)
 
 
 def _summary(db: JobDatabase, row: dict[str, Any], now: float,
@@ -617,8 +599,31 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
         html = resources.files("avrcl.service").joinpath("static/index.html").read_text(encoding="utf-8")
         return HTMLResponse(html)
 
+    views: dict[str, ViewStore] = {}
+    views_lock = threading.Lock()
+
+    def job_view(request: Request) -> ViewStore:
+        """The viewer's store of a finished job (``avrcl view``'s page per job, same rules)."""
+        job_id = request.path_params["job_id"]
+        row = db.get_job(job_id)
+        if row is None:
+            raise _err(404, f"no job {job_id!r}")
+        if row["state"] != JobState.DONE:
+            raise _err(409, f"job {job_id} is {row['state']}; the viewer shows finished jobs")
+        with views_lock:
+            if job_id not in views:
+                if len(views) >= 8:
+                    views.pop(next(iter(views)))
+                try:
+                    views[job_id] = ViewStore(row["output"], config.device)
+                except AvrclError as exc:
+                    raise _err(409, f"cannot open the job's store: {exc}") from None
+            return views[job_id]
+
+    add_view_routes(app, "/jobs/{job_id}/view", job_view)
+
     app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
     names = allowed_hosts(host, config.allowed_hosts)
     if names is not None:
-        app.add_middleware(_HostCheck, names=names)  # added last: runs first
+        app.add_middleware(HostCheck, names=names)  # added last: runs first
     return app
