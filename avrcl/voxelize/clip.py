@@ -95,49 +95,74 @@ class DeviceSubsegments:
 
 @dataclass
 class _Compiled:
-    """The clipper's programs for one context: independent of grid and block size."""
+    """The clipper's own programs for one context: independent of grid and block size."""
 
-    builder: Any   # ListOfListsBuilder: count, scan, write of (voxel, seg, length)
-    sort: Any      # RadixSort by voxel id, stable, carrying seg and length
-    heads: Any     # GenericScanKernel: unique voxel ids and CSR offsets
     gather: Any    # clip_gather: per-piece tangent, radius, type, material
     bound: Any     # clip_bound: slots per segment (the host's grouping)
     write: Any     # clip_write_slots: one walk into those slots
 
 
-_compiled: dict[tuple[int, int], _Compiled] = {}
+@dataclass
+class ListKernels:
+    """pyopencl's list builder, radix sort and heads scan for one context and radix width:
+    the device's chain, and on CPU devices the fallback of a single walk that overflowed."""
+
+    builder: Any   # ListOfListsBuilder: count, scan, write of (voxel, seg, length)
+    sort: Any      # RadixSort by voxel id, stable, carrying seg and length
+    heads: Any     # GenericScanKernel: unique voxel ids and CSR offsets
 
 
-def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
-    """Build (once per process, context and radix width) everything the clipper runs."""
+_compiled: dict[int, _Compiled] = {}
+_lists_compiled: dict[tuple[int, int], ListKernels] = {}
+
+
+def _options(rt: Runtime) -> str:
     import pyopencl as cl
-    from pyopencl.algorithm import ListOfListsBuilder, RadixSort
-    from pyopencl.scan import GenericScanKernel
 
-    key = (rt.context.int_ptr, int(radix_bits))
-    if key in _compiled:
-        return _compiled[key]
     extra: tuple[str, ...] = ()
     if rt.device.single_fp_config & cl.device_fp_config.CORRECTLY_ROUNDED_DIVIDE_SQRT:
         # Crossings of two axes that coincide in real arithmetic (a segment through a
         # voxel edge or corner) coincide in float only with correctly rounded division.
         extra = ("-cl-fp32-correctly-rounded-divide-sqrt",)
-    options = build_options({}, extra=extra)
-    source = load_source("clip.cl")
-    ctx = rt.context
+    return build_options({}, extra=extra)
+
+
+def _compile(rt: Runtime) -> _Compiled:
+    """Build (once per process and context) the clipper's own kernels (kernels/clip.cl)."""
+    import pyopencl as cl
+
+    key = rt.context.int_ptr
+    if key not in _compiled:
+        program = build(rt, load_source("clip.cl"), _options(rt)).program
+        _compiled[key] = _Compiled(cl.Kernel(program, "clip_gather"), cl.Kernel(program, "clip_bound"),
+                                   cl.Kernel(program, "clip_write_slots"))
+    return _compiled[key]
+
+
+def _compile_lists(rt: Runtime, radix_bits: int) -> ListKernels:
+    """Build (once per process, context and radix width) pyopencl's template kernels of
+    the list chain: some ten programs, which took most of a CPU worker's start-up when
+    built eagerly although its single walk never needs them (docs/performance.md)."""
+    from pyopencl.algorithm import ListOfListsBuilder, RadixSort
+    from pyopencl.scan import GenericScanKernel
+
+    key = (rt.context.int_ptr, int(radix_bits))
+    if key in _lists_compiled:
+        return _lists_compiled[key]
+    options = _options(rt)
     builder = ListOfListsBuilder(
-        ctx, _LISTS, source, _ARG_DECLS,
+        rt.context, _LISTS, load_source("clip.cl"), _ARG_DECLS,
         count_sharing={"seg": "voxel", "length": "voxel"},
         name_prefix="avr_clip", options=options)
     # LSD radix sort is stable: within a voxel, pieces keep their segment order.
     sort = RadixSort(
-        ctx, "uint *voxel, uint *seg, float *length", key_expr="voxel[i]",
+        rt.context, "uint *voxel, uint *seg, float *length", key_expr="voxel[i]",
         sort_arg_names=["voxel", "seg", "length"], bits_at_a_time=radix_bits,
         options=options)
     # One pass over the sorted voxel ids: the first piece of each run of equal ids
     # opens a CSR row.
     heads = GenericScanKernel(
-        ctx, np.uint32,
+        rt.context, np.uint32,
         arguments="__global const uint *voxel, __global uint *voxels, "
                   "__global uint *offsets, __global uint *count",
         input_expr="(i == 0 || voxel[i] != voxel[i - 1]) ? 1 : 0",
@@ -147,10 +172,8 @@ def _compile(rt: Runtime, radix_bits: int) -> _Compiled:
             if (i + 1 == N) { offsets[item] = N; count[0] = item; }
             """,
         options=options)
-    program = build(rt, source, options).program
-    _compiled[key] = _Compiled(builder, sort, heads, cl.Kernel(program, "clip_gather"),
-                               cl.Kernel(program, "clip_bound"), cl.Kernel(program, "clip_write_slots"))
-    return _compiled[key]
+    _lists_compiled[key] = ListKernels(builder, sort, heads)
+    return _lists_compiled[key]
 
 
 #: The voxel id of an empty slot of ``clip_write_slots`` (``CLIP_SLOT_EMPTY`` in
@@ -206,25 +229,46 @@ class Clipper(OpenclProcessing):
         self.pool = cl_tools.MemoryPool(cl_tools.ImmediateAllocator(rt.queue))
         self._seg_dev = None  # device copy of the current block's segments, grown as needed
         self._count = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
+        self.radix_bits = int(radix_bits)
+        self._lists: ListKernels | None = None
         # pyopencl makes its list-builder, sort and scan kernels from mako templates,
-        # some at their first call: build and run them once now, under the AST lock
+        # some at their first call: they are built and run once, under the AST lock
         # (avrcl.core.astlock), so that no later block parses beside another thread.
         with parsing():
-            #: The compiled kernels (the list builder, radix sort, heads scan, gather,
-            #: bound and slot walk), shared per context; a test or benchmark may hand
-            #: one clipper a copy with a kernel wrapped (``dataclasses.replace``).
-            self.kernels = _compile(rt, radix_bits)
+            #: The compiled kernels (gather, bound and slot walk), shared per context; a
+            #: test or benchmark may hand one clipper a copy with a kernel wrapped
+            #: (``dataclasses.replace``).
+            self.kernels = _compile(rt)
             self._gather_wg = self.work_group_size(self.kernels.gather, work_group)
             self._bound_wg = self.work_group_size(self.kernels.bound, work_group)
             self._write_wg = self.work_group_size(self.kernels.write, work_group)
             self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
-            origin, h, _, _ = grid_params(grid)
-            warm = make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h)
-            self.clip(warm, (0, 0, 0))
-            if self.host_sort and self.single_walk:  # the list builder too: the fallback
-                self.single_walk = False
-                self.clip(warm, (0, 0, 0))
-                self.single_walk = True
+            if self.host_sort and self.single_walk:
+                self.clip(self._warm_segment(), (0, 0, 0))
+            else:  # the device's chain needs the lists for every block: built now
+                _ = self.lists
+
+    def _warm_segment(self) -> np.ndarray:
+        origin, h, _, _ = grid_params(self.grid)
+        return make_segments([origin + 0.25 * h], [origin + 0.5 * h], 0.01 * h)
+
+    @property
+    def lists(self) -> ListKernels:
+        """The list chain's kernels (:class:`ListKernels`), built and run once at their
+        first need, under the AST lock: at construction for the device's chain; on CPU
+        devices when a single walk first overflows its slots, which most jobs never see."""
+        if self._lists is None:
+            with parsing():
+                self._lists = _compile_lists(self.rt, self.radix_bits)
+                # The warm clip gets an upload buffer of its own: a block whose walk
+                # overflowed is still in the clipper's, and goes on after this.
+                walk, self.single_walk = self.single_walk, False
+                held, self._seg_dev = self._seg_dev, None
+                try:
+                    self.clip(self._warm_segment(), (0, 0, 0))
+                finally:
+                    self.single_walk, self._seg_dev = walk, held
+        return self._lists
 
     # -- helpers ---------------------------------------------------------------------
 
@@ -293,7 +337,7 @@ class Clipper(OpenclProcessing):
         if self.host_sort:
             pieces = self._walk_into_slots(seg_dev, n_seg, fr, corners, wait_for) if self.single_walk else None
             if pieces is None:  # the list builder (or a bound broken by rounding)
-                lists, _ = self.kernels.builder(
+                lists, _ = self.lists.builder(
                     q, n_seg, seg_dev, *corners, np.float32(fr.h),
                     *(np.int32(x) for x in fr.n), np.int32(self.block_size),
                     allocator=self.pool, wait_for=wait_for)
@@ -310,7 +354,7 @@ class Clipper(OpenclProcessing):
                 gevt.wait()
                 self._step(timings, "gather_heads", t)
             return DeviceSubsegments(voxel, length, *gathered, segi, voxels, offsets, event=[gevt])
-        lists, evt = self.kernels.builder(
+        lists, evt = self.lists.builder(
             q, n_seg, seg_dev, *corners, np.float32(fr.h),
             *(np.int32(x) for x in fr.n), np.int32(self.block_size),
             allocator=self.pool, wait_for=wait_for)
@@ -318,7 +362,7 @@ class Clipper(OpenclProcessing):
         t = self._step(timings, "build_lists", t)
         if n == 0:
             return self._empty_device()
-        (voxel, segi, length), evt = self.kernels.sort(
+        (voxel, segi, length), evt = self.lists.sort(
             lists["voxel"].lists, lists["seg"].lists, lists["length"].lists,
             queue=q, allocator=self.pool, key_bits=self.key_bits, wait_for=[evt])
         if timings is not None:
@@ -328,7 +372,7 @@ class Clipper(OpenclProcessing):
         cap = min(n, self.block_size**3)
         voxels = cla.empty(q, cap, np.uint32, allocator=self.pool)
         offsets = cla.empty(q, cap + 1, np.uint32, allocator=self.pool)
-        hevt = self.kernels.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
+        hevt = self.lists.heads(voxel, voxels, offsets, self._count, queue=q, wait_for=[evt])
         m = int(self._count.get(queue=q)[0])  # waits for the scan
         if timings is not None:
             gevt.wait()
