@@ -12,6 +12,7 @@ import numpy as np
 from ..core.errors import InputError
 from .inputs import DEFAULT_CHUNK_SEGMENTS, RADIUS_HINT, TRUNCATED_LINES, Chunk, InputSpec, apply_spec
 from .polylines import segments_between
+from .tck import TckLayout, tck_layout, tck_segments
 
 #: Size of a TrackVis header (trackvis.org file format, version 2).
 TRK_HEADER_BYTES = 1000
@@ -98,6 +99,39 @@ def read_tractogram(
     if declared == 0:
         declared = None  # TrackVis writes 0 when the count is unknown
     cs = max(2, int(chunk_segments))
+    layout = tck_layout(path, hdr) if path.lower().endswith(".tck") else None
+    count = [0]
+    if layout is not None:  # well formed: read with numpy, no Python step per streamline
+        yield from _tck_chunks(path, layout, spec, cs, count)
+        line = count[0]
+    else:
+        yield from _nibabel_chunks(tf, path, spec, cs, stop_at, declared, skip_invalid, skipped, count)
+        line = count[0]
+        if count[1:]:
+            declared = None  # cut short, and the lines lost counted already
+    if declared is not None and line < declared:
+        if not skip_invalid:
+            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
+        skipped[TRUNCATED_LINES] += declared - line
+
+
+def _tck_chunks(path: str, layout: TckLayout, spec: InputSpec, cs: int, count: list[int]) -> Iterator[Chunk]:
+    """Chunks of a well-formed ``.tck`` (:mod:`avrcl.io.tck`); ``count[0]``: the
+    streamlines read, once done."""
+    seg_count = 0
+    for segs, seg_line, started in tck_segments(path, layout, cs):
+        count[0] = started
+        if len(segs):
+            apply_spec(segs, spec, False, False)
+            yield Chunk(segs, seg_count, seg_line, "line")
+            seg_count += len(segs)
+
+
+def _nibabel_chunks(tf: object, path: str, spec: InputSpec, cs: int, stop_at: int | None, declared: int | None,
+                    skip_invalid: bool, skipped: Counter[str], count: list[int]) -> Iterator[Chunk]:
+    """Chunks of nibabel's streamlines, one Python step each (``.trk``, and ``.tck``
+    files not well formed at their ends, whose errors nibabel finds); ``count[0]``:
+    the streamlines read, and a second entry when the lines lost were counted."""
     pts_list: list[np.ndarray] = []
     n_pts = 0
     line = 0
@@ -121,7 +155,7 @@ def read_tractogram(
     while True:
         if line == stop_at:  # never ask nibabel for the streamline whose count is corrupt
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
-            declared = None
+            count.append(1)  # the lines lost are counted: no check of the declared count
             break
         try:
             s = next(it)
@@ -131,11 +165,12 @@ def read_tractogram(
             if not skip_invalid:
                 raise InputError(path, line, f"truncated or corrupt tractogram: {exc}") from exc
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
-            declared = None
+            count.append(1)  # the lines lost are counted: no check of the declared count
             break
         pts_list.append(np.asarray(s, dtype=np.float32).reshape(-1, 3))
         n_pts += len(pts_list[-1])
         line += 1
+        count[0] = line
         if n_pts >= cs:
             c = flush()
             if len(c.segments):
@@ -143,7 +178,3 @@ def read_tractogram(
     c = flush()
     if len(c.segments):
         yield c
-    if declared is not None and line < declared:
-        if not skip_invalid:
-            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
-        skipped[TRUNCATED_LINES] += declared - line

@@ -1,0 +1,136 @@
+"""The numpy ``.tck`` reader (avrcl.io.tck) against nibabel's own streamlines.
+
+Whatever the block size, the streamline lengths (empty ones, single points, lines
+longer than a block), the points (NaN or inf in one coordinate is a point, all three
+NaN a delimiter), the byte order, and which of its two copying routes a block takes,
+the segments, their streamline indices and the streamline count must be exactly those
+that nibabel's streamlines give, joined point to point.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import nibabel as nib
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from avrcl.core.errors import InputError
+from avrcl.io import tck
+from avrcl.io.inputs import InputSpec
+from avrcl.io.readers import read_chunks
+
+COORD = st.one_of(st.floats(-10, 10, width=32), st.sampled_from([np.nan, np.inf, -np.inf]))
+POINT = st.tuples(COORD, COORD, COORD).filter(lambda p: not all(np.isnan(p)))
+LINE = st.lists(POINT, min_size=0, max_size=12)
+
+
+def write_tck(path: Path, lines: list[list[tuple[float, float, float]]], big_endian: bool = False) -> None:
+    """A ``.tck`` as MRtrix writes it (empty streamlines as two delimiters in a row)."""
+    dtype = ">f4" if big_endian else "<f4"
+    body = [np.asarray(ln, np.float64).reshape(-1, 3) for ln in lines]
+    rows = []
+    for b in body:
+        rows += [b, np.full((1, 3), np.nan)]
+    rows.append(np.full((1, 3), np.inf))
+    data = np.concatenate(rows).astype(dtype).tobytes()
+    head = (f"mrtrix tracks\ncount: {sum(len(b) > 0 for b in body):010d}\n"
+            f"datatype: Float32{'BE' if big_endian else 'LE'}\nfile: . ")
+    # The offset counts its own digits: try lengths until they agree.
+    for digits in range(2, 8):
+        offset = len(head) + digits + len("\nEND\n")
+        if len(str(offset)) == digits:
+            break
+    path.write_bytes(f"{head}{offset}\nEND\n".encode() + data)
+
+
+def expected(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
+    """nibabel's streamlines joined point to point: (p0, p1) rows, line index, streamlines."""
+    sl = list(nib.streamlines.load(str(path), lazy_load=True).streamlines)
+    p0, p1, line = [], [], []
+    for i, s in enumerate(sl):
+        s = np.asarray(s, np.float32)
+        p0.append(s[:-1])
+        p1.append(s[1:])
+        line.append(np.full(max(len(s) - 1, 0), i))
+    cat = (lambda a, shape: np.concatenate(a) if a else np.zeros(shape))
+    return np.hstack([cat(p0, (0, 3)), cat(p1, (0, 3))]), cat(line, (0,)), len(sl)
+
+
+def ours(path: Path, block: int) -> tuple[np.ndarray, np.ndarray, int]:
+    hdr = nib.streamlines.load(str(path), lazy_load=True).header
+    layout = tck.tck_layout(str(path), hdr)
+    assert layout is not None
+    pairs, lines, started = [np.zeros((0, 6), np.float32)], [np.zeros(0)], 0
+    for segs, line, started in tck.tck_segments(str(path), layout, block):
+        pairs.append(np.hstack([segs["p0"], segs["p1"]]))
+        lines.append(line)
+    return np.concatenate(pairs), np.concatenate(lines), started
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(LINE, max_size=8), block=st.integers(2, 9), gather=st.booleans(),
+       big_endian=st.booleans())
+def test_same_as_nibabel(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, lines, block, gather, big_endian) -> None:
+    monkeypatch.setattr(tck, "GATHER_ABOVE", 0.0 if gather else 1e9)
+    path = tmp_path / "t.tck"
+    write_tck(path, lines, big_endian)
+    want_pairs, want_line, want_n = expected(path)
+    got_pairs, got_line, got_n = ours(path, block)
+    assert got_n == want_n
+    np.testing.assert_array_equal(got_line, want_line)
+    assert got_pairs.tobytes() == want_pairs.astype(np.float32).tobytes()  # NaNs and infs bit for bit
+
+
+def test_long_streamlines_across_blocks(tmp_path: Path) -> None:
+    """Streamlines of 1,000 points read 64 triplets at a time, by slices (the route of
+    long streamlines) and by the index: both nibabel's segments."""
+    rng = np.random.default_rng(5)
+    lines = [rng.normal(size=(1000, 3)).tolist() for _ in range(3)] + [[]] + [rng.normal(size=(1, 3)).tolist()]
+    path = tmp_path / "long.tck"
+    write_tck(path, lines)
+    want = expected(path)
+    for gather in (0.0, 1e9):
+        tck.GATHER_ABOVE, saved = gather, tck.GATHER_ABOVE
+        try:
+            got = ours(path, 64)
+        finally:
+            tck.GATHER_ABOVE = saved
+        assert got[2] == want[2] == 4
+        np.testing.assert_array_equal(got[1], want[1])
+        np.testing.assert_array_equal(got[0], want[0])
+
+
+@pytest.mark.parametrize("cut", ["no terminator", "open last line", "half a triplet"])
+def test_files_not_well_formed_go_through_nibabel(tmp_path: Path, cut: str) -> None:
+    """A file not well formed at its ends takes nibabel's path, whose errors name the
+    file: no layout for it here."""
+    path = tmp_path / "bad.tck"
+    write_tck(path, [[(0, 0, 0), (1, 1, 1)], [(2, 2, 2), (3, 3, 3)]])
+    hdr = nib.streamlines.load(str(path), lazy_load=True).header
+    assert tck.tck_layout(str(path), hdr) is not None
+    raw = path.read_bytes()
+    raw = {"no terminator": raw[:-12], "open last line": raw[:-24] + raw[-12:], "half a triplet": raw[:-6]}[cut]
+    path.write_bytes(raw)
+    assert tck.tck_layout(str(path), hdr) is None
+    with pytest.raises(InputError, match="bad.tck"):
+        list(read_chunks(InputSpec(path, radius=0.1)))
+
+
+def test_reader_chunks_are_nibabels(tmp_path: Path) -> None:
+    """Through read_chunks: the segments, the record of each (its streamline) and the
+    spec's radius, type and material, in chunks of at most chunk_segments."""
+    rng = np.random.default_rng(7)
+    lines = [rng.normal(size=(int(rng.integers(0, 40)), 3)).tolist() for _ in range(200)]
+    path = tmp_path / "many.tck"
+    write_tck(path, lines)
+    chunks = list(read_chunks(InputSpec(path, radius=0.25, line_type=2), chunk_segments=100))
+    segs = np.concatenate([c.segments for c in chunks])
+    rec = np.concatenate([[c.record(i) for i in range(len(c.segments))] for c in chunks])
+    want_pairs, want_line, _ = expected(path)
+    np.testing.assert_array_equal(np.hstack([segs["p0"], segs["p1"]]), want_pairs)
+    np.testing.assert_array_equal(rec, want_line)
+    assert (segs["radius"] == np.float32(0.25)).all() and (segs["type"] == 2).all() and (segs["material"] == 2).all()
+    assert max(len(c.segments) for c in chunks) <= 100
