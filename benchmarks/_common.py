@@ -20,7 +20,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -313,6 +313,45 @@ def dataset(scene: str, n: int, seed: int = 1) -> Path:
     return path
 
 
+def tck_dataset(scene: str, n: int, seed: int = 1) -> Path:
+    """``SCRATCH/<scene>-<n>.tck``: the scene's segments as MRtrix streamlines, streamed
+    from ``avrcl.io.generate.iter_segments`` through nibabel's lazy writer in a child
+    process (no size is held in memory), made once and reused."""
+    SCRATCH.mkdir(parents=True, exist_ok=True)
+    path = SCRATCH / f"{scene}-{n}.tck"
+    if not path.exists():
+        subprocess.run([PYTHON, str(HERE / "_common.py"), "--write-tck", scene, str(n), str(seed), str(path)],
+                       check=True, capture_output=True)
+    return path
+
+
+def write_tck(scene: str, n: int, seed: int, path: Path) -> dict[str, int]:
+    """Write :func:`tck_dataset`'s file (in this process); returns the counts written."""
+    import nibabel as nib
+    import numpy as np
+
+    from avrcl.io.generate import iter_segments
+
+    count = {"streamlines": 0, "segments": 0}
+
+    def lines() -> Iterator[Any]:
+        for chunk in iter_segments(scene, n, seed):
+            p0, p1 = chunk["p0"], chunk["p1"]
+            # A chunk holds whole lines of the scene, except where a zero-length segment
+            # was dropped or the count cut the last line: break where p1 != next p0.
+            breaks = np.flatnonzero((p1[:-1] != p0[1:]).any(axis=1)) + 1
+            for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(chunk)], strict=True):
+                count["streamlines"] += 1
+                count["segments"] += int(b - a)
+                yield np.concatenate([p0[a:b], p1[b - 1:b]])
+
+    tmp = path.with_suffix(".part.tck")
+    lazy = nib.streamlines.LazyTractogram(lambda: lines(), affine_to_rasmm=np.eye(4))
+    nib.streamlines.save(lazy, str(tmp))
+    os.replace(tmp, path)
+    return count
+
+
 def n_label(n: int) -> str:
     """1000000 -> '1e6'."""
     e = len(str(n)) - 1
@@ -344,3 +383,7 @@ def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels", "
     for part in parts:
         shutil.move(str(dest / part), str(dest / "avrcl" / part))
     return dest
+
+
+if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "--write-tck":
+    print(json.dumps(write_tck(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), Path(sys.argv[5]))))

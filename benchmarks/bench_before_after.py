@@ -14,6 +14,7 @@ compared block by block (their coefficient files' sha256). Writes
 ``results/before_after.json`` and ``.md``.
 
     python benchmarks/bench_before_after.py --before 72ce41b [--sizes 1000000 10000000] [--repeats 3]
+    python benchmarks/bench_before_after.py --before 716b079 --format tck --sizes 10000000   # .tck input
     python benchmarks/bench_before_after.py --smoke      # 2000 segments against HEAD, seconds
 """
 
@@ -30,6 +31,8 @@ from pathlib import Path
 
 import _common as C
 from bench_partition import input_bounds
+
+from avrcl.io.generate import radius_for
 
 HERE = Path(__file__).resolve().parent
 
@@ -48,6 +51,9 @@ def main() -> None:
     ap.add_argument("--before", metavar="COMMIT", help="required (with --smoke: HEAD)")
     ap.add_argument("--sizes", type=int, nargs="+", default=[1_000_000, 10_000_000])
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--format", choices=("npy", "tck"), default="npy",
+                    help="the input: .npy segments with --scene, or the same scene as a .tck with its --radius "
+                         "(no partition-alone run)")
     ap.add_argument("--out-name", default="before_after")
     a = C.parse_args(ap, {"before": "HEAD", "sizes": [2000], "repeats": 1})
     if not a.before:
@@ -61,28 +67,32 @@ def main() -> None:
                  "after": str(C.copy_tree(Path(tmp) / "after"))}
         cwd = tempfile.gettempdir()  # not the repository: PYTHONPATH decides which avrcl runs
         for n in a.sizes:
-            inp = C.dataset("dark-current", n)
-            box = json.dumps(input_bounds(inp))
-            got: dict[str, dict[str, list]] = {v: {"partition_s": [], "wall_s": [], "seconds_partition": [],
+            tck = a.format == "tck"
+            inp = C.tck_dataset("dark-current", n) if tck else C.dataset("dark-current", n)
+            box = None if tck else json.dumps(input_bounds(inp))
+            how = ["--radius", repr(radius_for("dark-current", n))] if tck else ["--scene", "dark-current"]
+            got: dict[str, dict[str, list]] = {v: {"partition_s": [], "wall_s": [], "cpu_s": [], "seconds_partition": [],
                                                    "seconds_voxelize": [], "digest": []} for v in trees}
             for _ in range(a.repeats):
                 for variant, tree in trees.items():
                     env = {**os.environ, "PYTHONPATH": tree}
-                    out = C.SCRATCH / f"ba-part-{variant}-{n}"
-                    shutil.rmtree(out, ignore_errors=True)
-                    r = C.run_measured([C.PYTHON, str(HERE / "bench_partition.py"), "--child", str(inp), str(out), box, "auto"],
-                                       cwd=cwd, env=env)
-                    got[variant]["partition_s"].append(json.loads(r["stdout"])["wall_s"])
-                    shutil.rmtree(out, ignore_errors=True)
+                    if box is not None:
+                        out = C.SCRATCH / f"ba-part-{variant}-{n}"
+                        shutil.rmtree(out, ignore_errors=True)
+                        r = C.run_measured([C.PYTHON, str(HERE / "bench_partition.py"), "--child", str(inp), str(out),
+                                            box, "auto"], cwd=cwd, env=env)
+                        got[variant]["partition_s"].append(json.loads(r["stdout"])["wall_s"])
+                        shutil.rmtree(out, ignore_errors=True)
                     store = C.SCRATCH / f"ba-store-{variant}-{n}.avr"
                     shutil.rmtree(store, ignore_errors=True)
                     shutil.rmtree(str(store) + ".parts", ignore_errors=True)
-                    r = C.run_measured(C.avrcl_cmd("preprocess", str(inp), "--scene", "dark-current", "-o", str(store),
+                    r = C.run_measured(C.avrcl_cmd("preprocess", str(inp), *how, "-o", str(store),
                                                    "--resolution", "256", "--memory-cap", "1GiB", "--workers", "2",
                                                    "--json"), cwd=cwd, env=env)
                     rep = json.loads(r["stdout"])
                     g = got[variant]
                     g["wall_s"].append(r["wall_s"])
+                    g["cpu_s"].append(r["cpu_s"])
                     g["seconds_partition"].append(rep["seconds_partition"])
                     g["seconds_voxelize"].append(rep["seconds_voxelize"])
                     g["digest"].append(store_digest(store))
@@ -90,15 +100,20 @@ def main() -> None:
                     shutil.rmtree(str(store) + ".parts", ignore_errors=True)
             entry: dict = {"segments": n, "loadavg": C.loadavg()}
             for variant, g in got.items():
-                entry[variant] = {k: C.stats(v) for k, v in g.items() if k != "digest"}
+                entry[variant] = {k: C.stats(v) for k, v in g.items() if k != "digest" and v}
                 entry[variant]["store_sha256"] = sorted(set(g["digest"]))
             entry["same_stores"] = entry["before"]["store_sha256"] == entry["after"]["store_sha256"]
-            for k in ("partition_s", "wall_s", "seconds_partition", "seconds_voxelize"):
+            kinds = [k for k in ("partition_s", "wall_s", "cpu_s", "seconds_partition", "seconds_voxelize")
+                     if k in entry["after"]]
+            for k in kinds:
                 entry[f"speedup_{k}"] = entry["before"][k]["median"] / entry["after"][k]["median"]
             rows.append(entry)
             print(json.dumps(entry), file=sys.stderr, flush=True)
             for k, label in (("partition_s", "partition alone (bounds given)"), ("wall_s", "whole job, wall"),
-                             ("seconds_partition", "job: partition"), ("seconds_voxelize", "job: voxelize")):
+                             ("cpu_s", "whole job, CPU"), ("seconds_partition", "job: partition"),
+                             ("seconds_voxelize", "job: voxelize")):
+                if k not in kinds:
+                    continue
                 b, f = entry["before"][k], entry["after"][k]
                 md.append([C.n_label(n), label, f"{b['median']:.3f} ({b['min']:.3f}-{b['max']:.3f})",
                            f"{f['median']:.3f} ({f['min']:.3f}-{f['max']:.3f})", entry[f"speedup_{k}"],
@@ -107,7 +122,8 @@ def main() -> None:
                        "before/after", "load 1 min"], md)
     text += "\n\nStores before and after: " + ", ".join(
         f"{C.n_label(r['segments'])} {'byte-identical' if r['same_stores'] else 'differ'}" for r in rows) + "\n"
-    C.write_results(a.out_name, {"machine": mach, "before": a.before, "repeats": a.repeats, "results": rows}, text)
+    C.write_results(a.out_name, {"machine": mach, "before": a.before, "repeats": a.repeats, "format": a.format,
+                                 "results": rows}, text)
     print(text)
 
 

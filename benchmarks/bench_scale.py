@@ -1,9 +1,8 @@
 """Preprocessing from 10^7 to 10^9 segments: is the time linear, the memory bounded, the disk said?
 
-Input: the dark-current scene written as an MRtrix ``.tck`` (12 bytes a point, a third of
-the 32-byte ``.npy`` records: at 10^9 segments 12 GB instead of 32), streamed from
-``avrcl.io.generate.iter_segments`` through nibabel's lazy tractogram writer, so that no
-size is ever held in memory. Each size runs once, as a user would::
+Input: the dark-current scene written as an MRtrix ``.tck`` (``_common.tck_dataset``; 12
+bytes a point, a third of the 32-byte ``.npy`` records: at 10^9 segments 12 GB instead
+of 32), streamed so that no size is ever held in memory. Each size runs once, as a user would::
 
     avrcl preprocess X.tck --radius R --resolution 256 --memory-cap 1GiB --workers 2 --json
 
@@ -26,7 +25,6 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import threading
 import time
@@ -39,33 +37,6 @@ import _common as C
 #: 1.02-1.05 at 256^3 on this scene; 1.1 assumed).
 TCK_BYTES, BLOCK_BYTES = 12.2, 32 * 1.1
 SPARE = 5e9
-
-
-def write_tck(scene: str, n: int, seed: int, path: Path) -> dict:
-    """``n`` segments of ``scene`` as a ``.tck``, streamed (a child: keeps the parent small)."""
-    import nibabel as nib
-    import numpy as np
-
-    from avrcl.io.generate import iter_segments
-
-    count = {"streamlines": 0, "segments": 0}
-
-    def lines():
-        for chunk in iter_segments(scene, n, seed):
-            p0, p1 = chunk["p0"], chunk["p1"]
-            # A chunk holds whole lines of the scene, except where a zero-length segment
-            # was dropped or the count cut the last line: break where p1 != next p0.
-            breaks = np.flatnonzero((p1[:-1] != p0[1:]).any(axis=1)) + 1
-            for a, b in zip(np.r_[0, breaks], np.r_[breaks, len(chunk)], strict=True):
-                count["streamlines"] += 1
-                count["segments"] += int(b - a)
-                yield np.concatenate([p0[a:b], p1[b - 1:b]])
-
-    tmp = path.with_suffix(".part.tck")
-    lazy = nib.streamlines.LazyTractogram(lambda: lines(), affine_to_rasmm=np.eye(4))
-    nib.streamlines.save(lazy, str(tmp))
-    os.replace(tmp, path)
-    return count
 
 
 class DiskPeak:
@@ -120,9 +91,8 @@ def one_size(n: int, a: argparse.Namespace) -> dict:
     made = None
     if not tck.exists():
         t0 = time.perf_counter()
-        out = subprocess.run([C.PYTHON, __file__, "--write-tck", a.scene, str(n), str(a.seed), str(tck)],
-                             check=True, capture_output=True, text=True).stdout
-        made = json.loads(out) | {"seconds": time.perf_counter() - t0}
+        C.tck_dataset(a.scene, n, a.seed)
+        made = {"seconds": time.perf_counter() - t0}
     radius = radius_for(a.scene, n)
     cmd = C.avrcl_cmd("preprocess", str(tck), "--radius", repr(radius), "--resolution", str(a.resolution),
                       "--memory-cap", a.memory_cap, "--workers", str(a.workers), "-o", str(store), "--json")
@@ -147,10 +117,6 @@ def one_size(n: int, a: argparse.Namespace) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--write-tck":
-        scene, n, seed, path = sys.argv[2:6]
-        print(json.dumps(write_tck(scene, int(n), int(seed), Path(path))))
-        return 0
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sizes", type=int, nargs="+", default=[10**7, 10**8, 10**9])
     ap.add_argument("--scene", default="dark-current")

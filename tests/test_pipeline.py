@@ -411,3 +411,27 @@ def test_truncate_pack_is_truncate_block_then_pack(layout):
     got = truncate_pack(ids, c, scene, cols)
     for w, g in zip(want, got, strict=True):
         assert w.dtype == g.dtype and np.array_equal(w, g)
+
+
+@pytest.mark.slow
+def test_pool_workers_start_while_the_partition_runs(tmp_path):
+    """run_job starts its local pool's workers before partitioning (their imports and
+    device overlap it): at the partition's first progress report both are running, and
+    the store is the one a serial run makes. A rerun with nothing left to do closes the
+    pool unused: no worker outlives run_job."""
+    import multiprocessing as mp
+
+    job = _job(tmp_path)
+    serial = _job(tmp_path / "serial")
+    run_job(serial, executor="serial")
+    seen: list[int] = []
+
+    def progress(event: dict) -> None:
+        if event.get("stage") == "partitioning" and not seen:
+            seen.append(len(mp.active_children()))
+
+    run_job(job, workers=2, progress=progress)
+    assert seen and seen[0] >= 2
+    assert _digests(Path(job.output)) == _digests(Path(serial.output))
+    run_job(job, workers=2)  # complete: no block to do
+    assert not [p for p in mp.active_children() if p.name.startswith("SpawnProcess")]

@@ -185,6 +185,13 @@ class LocalExecutor(Executor):
             self._pids[i] = p.submit(_pid)
         return p
 
+    def start(self) -> None:
+        """Start every worker process now (they start at their slot's first task
+        otherwise): their imports and set-up then overlap what the caller does next."""
+        with self._lock:
+            for i in range(self.workers):
+                self._pool(i)
+
     def free_slots(self) -> int:
         # A slot stays busy until its block ends, even when the block's job was
         # cancelled meanwhile (a running process-pool task cannot be interrupted).

@@ -10,6 +10,7 @@ itself is :mod:`avrcl.voxelize`'s (:func:`avrcl.voxelize.block.write_block_files
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -349,6 +350,13 @@ def _worker_init(threads: int, device: str) -> None:
     global _worker_device
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
     _worker_device = device
+    # The device (as the imports, in unpickling this function) while the coordinator
+    # still partitions: run_job starts its pool first. A failure here is left to the
+    # first block, which reports it with the block's name.
+    with contextlib.suppress(Exception):
+        from ..ocl import get_runtime
+
+        get_runtime(device)
 
 
 def _run_task(args: tuple[JobSpec, int, BlockKey]) -> list[Any]:
@@ -471,8 +479,20 @@ def remove_parts(job: JobSpec) -> None:
 EXECUTORS = ("serial", "local", "dask")
 
 
+def local_pool(workers: int, rt: Runtime | None) -> Any:
+    """run_job's pool of ``workers`` processes on ``rt``'s device (:class:`LocalExecutor`)."""
+    from .executors import LocalExecutor
+
+    threads = int(os.environ.get("POCL_MAX_PTHREAD_COUNT") or 0)  # a user's setting is kept
+    # cache_dir None: the workers share this process's PoCL cache, which
+    # warm_kernels fills before their first block.
+    return LocalExecutor(workers, threads, cache_dir=None, initializer=_worker_init,
+                         initargs=(threads or max(1, (os.cpu_count() or 1) // workers),
+                                   None if rt is None else rt.spec))
+
+
 def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers: int, rt: Runtime | None,
-                  scheduler: Any = None) -> tuple[Any, bool]:
+                  scheduler: Any = None, pool: Any = None) -> tuple[Any, bool]:
     """The executor ``run_job`` drives, and whether it is run_job's to close.
 
     ``rt``: run_job's runtime; local pool workers get its device (:attr:`Runtime.spec`)
@@ -481,8 +501,9 @@ def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers
     "local" with one worker or one block runs here (serial), as "serial" does; "dask"
     needs ``scheduler``: a ``distributed.Client``, a scheduler address or a scheduler
     file. Anything else with ``submit``/``free_slots``/``cancel`` is used as it is.
+    ``pool``: a :func:`local_pool` already started, for "local" to use.
     """
-    from .executors import DaskExecutor, LocalExecutor, SerialExecutor
+    from .executors import DaskExecutor, SerialExecutor
 
     check_executor(executor, scheduler)
     if not isinstance(executor, str):
@@ -490,12 +511,7 @@ def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers
     if executor == "serial" or (executor == "local" and (workers <= 1 or len(todo) <= 1)):
         return SerialExecutor(), True
     if executor == "local":
-        threads = int(os.environ.get("POCL_MAX_PTHREAD_COUNT") or 0)  # a user's setting is kept
-        # cache_dir None: the workers share this process's PoCL cache, which
-        # warm_kernels fills before they start.
-        return LocalExecutor(workers, threads, cache_dir=None, initializer=_worker_init,
-                             initargs=(threads or max(1, (os.cpu_count() or 1) // workers),
-                                       None if rt is None else rt.spec)), True
+        return (pool if pool is not None else local_pool(workers, rt)), True
     return DaskExecutor(scheduler), True
 
 
@@ -558,17 +574,27 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
         if not remote:
             raise
         rt = None
-    t0 = time.perf_counter()
-    part = partition_job(job, progress, rt)
-    t1 = time.perf_counter()
-    prepare_store(job, part, force=force)
-    todo = pending_tasks(job)
     workers = workers or job.resources.workers
-    total = len(part.tasks)
-    done = total - len(todo)
-    emit = progress or (lambda _: None)
-    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-    ex, own = make_executor(executor, todo, workers, rt, scheduler) if todo else (None, False)
+    # A local pool's workers start (imports, device) while this process partitions; a
+    # job that turns out to need one worker or none closes it unused.
+    pool = local_pool(workers, rt) if executor == "local" and workers > 1 else None
+    ex, own = None, False
+    try:
+        if pool is not None:
+            pool.start()
+        t0 = time.perf_counter()
+        part = partition_job(job, progress, rt)
+        t1 = time.perf_counter()
+        prepare_store(job, part, force=force)
+        todo = pending_tasks(job)
+        total = len(part.tasks)
+        done = total - len(todo)
+        emit = progress or (lambda _: None)
+        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+        ex, own = make_executor(executor, todo, workers, rt, scheduler, pool) if todo else (None, False)
+    finally:
+        if pool is not None and ex is not pool:
+            pool.close()
     try:
         if todo:
             remote = getattr(ex, "name", "") == "dask"
