@@ -55,7 +55,9 @@ def expected(path: Path) -> tuple[np.ndarray, np.ndarray, int]:
         p0.append(s[:-1])
         p1.append(s[1:])
         line.append(np.full(max(len(s) - 1, 0), i))
-    cat = (lambda a, shape: np.concatenate(a) if a else np.zeros(shape))
+    def cat(parts: list, shape: tuple) -> np.ndarray:
+        return np.concatenate(parts) if parts else np.zeros(shape)
+
     return np.hstack([cat(p0, (0, 3)), cat(p1, (0, 3))]), cat(line, (0,)), len(sl)
 
 
@@ -64,9 +66,10 @@ def ours(path: Path, block: int) -> tuple[np.ndarray, np.ndarray, int]:
     layout = tck.tck_layout(str(path), hdr)
     assert layout is not None
     pairs, lines, started = [np.zeros((0, 6), np.float32)], [np.zeros(0)], 0
-    for segs, line, started in tck.tck_segments(str(path), layout, block):
+    for segs, line, now in tck.tck_segments(str(path), layout, block):
         pairs.append(np.hstack([segs["p0"], segs["p1"]]))
         lines.append(line)
+        started = now
     return np.concatenate(pairs), np.concatenate(lines), started
 
 
