@@ -21,6 +21,7 @@ from avrcl.core.grid import Grid
 from avrcl.core.scene import Light, Material, Scene
 from avrcl.core.sh import fit_matrix
 from avrcl.core.sphere import octahedron_samples
+from avrcl.io.generate import generate
 from avrcl.render import (
     OpacityTransfer,
     Renderer,
@@ -648,3 +649,44 @@ def test_binaries_kept_later_are_kept_by_keep_binaries(rt, tmp_path, monkeypatch
     assert len(pending) == kept and not list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))
     keep_binaries(pending)
     assert not pending and len(list(tmp_path.glob(f"{BINARY_CACHE}/*.bin"))) == kept
+
+
+_RENDER_BUILDS = """
+import json, sys
+from avrcl import open_store
+from avrcl.core import progress
+from avrcl.ocl import get_runtime
+from avrcl.render.renderer import Renderer
+
+rt = get_runtime(None)
+events = []
+progress.BUILD_LISTENERS.append(lambda event, detail: events.append([event, detail.get("how")]))
+Renderer(open_store(sys.argv[1]), rt).render()
+print(json.dumps([how for event, how in events if event == "done"]))
+"""
+
+
+@pytest.mark.slow
+def test_preprocess_builds_the_render_kernels_ahead(tmp_path):
+    """``avrcl preprocess`` leaves the kernels of a default render of its store built: a
+    first render in a fresh process with the same (new) PoCL cache compiles nothing,
+    where one with another empty cache compiles both."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    src = tmp_path / "s.npy"
+    generate("spirals", 3000, 1, src)
+    env = {**os.environ, "POCL_CACHE_DIR": str(tmp_path / "cache")}
+    subprocess.run([sys.executable, "-m", "avrcl", "preprocess", str(src), "--scene", "spirals", "--resolution",
+                    "24", "--block-size", "8", "--workers", "1", "-o", str(tmp_path / "s.avr")],
+                   check=True, env=env, capture_output=True)
+
+    def render_builds(cache: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", _RENDER_BUILDS, str(tmp_path / "s.avr")], check=True,
+                             env={**env, "POCL_CACHE_DIR": cache}, capture_output=True, text=True).stdout
+        return json.loads(out)
+
+    assert "pocl compile" not in render_builds(str(tmp_path / "cache"))
+    assert render_builds(str(tmp_path / "empty")).count("pocl compile") >= 2

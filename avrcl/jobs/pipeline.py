@@ -451,6 +451,19 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
             notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
 
 
+def warm_render_kernels(job: JobSpec, rt: Runtime) -> None:
+    """Build the kernels a default render of the job's store runs (``Renderer.warm``), so
+    that the first ``avrcl render`` after preprocessing finds them in PoCL's cache; a
+    cache fill, never fatal (a failure is logged, the store is complete either way)."""
+    from ..render.renderer import Renderer
+    from ..store import open_store
+
+    try:
+        Renderer(open_store(job.output), rt, verify=False).warm()
+    except Exception as exc:  # noqa: BLE001
+        log.warning("could not build the render kernels ahead (%s); the first render builds them", exc)
+
+
 @dataclass
 class JobReport:
     blocks: int
@@ -625,6 +638,8 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     finally:
         if own and ex is not None:
             ex.close()
+    if todo and rt is not None:
+        warm_render_kernels(job, rt)
     t2 = time.perf_counter()
     if not keep_parts:
         remove_parts(job)

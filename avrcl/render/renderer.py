@@ -101,6 +101,24 @@ class Renderer(OpenclProcessing):
         keep_binaries_at_exit(pending)
         return k
 
+    def _evaluate_defines(self, order: int, ntypes: int, nch: int, half_values: bool, per_voxel: bool,
+                          settings: RenderSettings) -> dict[str, int]:
+        return {"AVR_SH_ORDER": order, "AVR_NTYPES": ntypes, "AVR_NCH": nch, "AVR_PER_VOXEL": int(per_voxel),
+                "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
+                "AVR_VALUE_HALF": 0 if not half_values else 2 if self._is_cpu else 1}
+
+    def warm(self, settings: RenderSettings | None = None) -> None:
+        """Build the evaluation and ray-casting kernels a perspective render of this store
+        with ``settings`` runs, from the manifest alone (nothing is loaded): ``avrcl
+        preprocess`` does it once the store is complete, so that a first render after it
+        finds them in PoCL's cache instead of compiling them on its path."""
+        settings = settings or RenderSettings()
+        half = self.value_dtype in ("auto", "stored") and str(getattr(self.store, "precision", "")) == "float16"
+        per_voxel = settings.evaluation == "voxel"
+        self._kernel("avr_evaluate", self._evaluate_defines(int(self.store.sh_order), len(self.store.types),
+                                                            len(self.store.channels), half, per_voxel, settings))
+        self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
         from ..core.sh import legendre_constants
@@ -206,10 +224,8 @@ class Renderer(OpenclProcessing):
         if per_voxel and region.order > MAX_PER_VOXEL_ORDER:
             raise SceneError(f"per-voxel evaluation supports SH order <= {MAX_PER_VOXEL_ORDER} (a private "
                              f"array of (L+1)^2 floats per work-item); the store has order {region.order}")
-        defines = {"AVR_SH_ORDER": region.order, "AVR_NTYPES": len(region.types), "AVR_NCH": region.nch,
-                   "AVR_PER_VOXEL": int(per_voxel), "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
-                   "AVR_VALUE_HALF": 0 if region.value.dtype != np.float16 else 2 if self._is_cpu else 1}
-        k = self._kernel("avr_evaluate", defines)
+        k = self._kernel("avr_evaluate", self._evaluate_defines(region.order, len(region.types), region.nch,
+                                                               region.value.dtype == np.float16, per_voxel, settings))
         d = self._dev
         n = region.n_entries
         wg = min(self.work_group_size(k, self.work_group), 256)
