@@ -34,7 +34,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaln
 
 from ..core.errors import SceneError
 from ..core.scene import Material, Scene, features
@@ -78,12 +77,20 @@ def power_moments(lam: np.ndarray | float, order: int) -> np.ndarray:
     if np.any(lam <= -1):
         raise ValueError("power_moments needs lam > -1")
     out = np.zeros((*lam.shape, order + 1))
-    m = np.sqrt(np.pi) * np.exp(gammaln(lam + 1.0) - gammaln(lam + 1.5))
+    m = np.sqrt(np.pi) * np.exp(_lgamma(lam + 1.0) - _lgamma(lam + 1.5))
     out[..., 0] = m
     for n in range(1, order // 2 + 1):
         m = m * (n - 1.0 - lam) * (n - 0.5) / (n * (n + lam + 0.5))
         out[..., 2 * n] = m
     return out
+
+
+def _lgamma(x: np.ndarray) -> np.ndarray:
+    """log Gamma elementwise through the C library's ``lgamma`` (``math.lgamma``):
+    scipy.special's import was ~0.4 s of every worker's start-up, for a handful of
+    values per scene."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.fromiter((math.lgamma(v) for v in x.ravel()), np.float64, x.size).reshape(x.shape)
 
 
 def specular_integral(k: np.ndarray | float) -> np.ndarray:

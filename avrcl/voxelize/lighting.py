@@ -33,7 +33,6 @@ from functools import lru_cache
 from typing import Literal
 
 import numpy as np
-from scipy import special
 
 from ..core.scene import Scene, light_directions
 
@@ -204,6 +203,8 @@ def _cos_power_cumulative(u: np.ndarray, m: np.ndarray | float) -> np.ndarray:
     With ``s = sin^2 w``, ``int_0^x cos^m = 1/2 B(1/2, (m+1)/2) I_{sin^2 x}(1/2, (m+1)/2)``
     (regularised incomplete beta), and ``G`` is constant outside ``[-pi/2, pi/2]``.
     """
+    from scipy import special  # here: the float64 reference only; the import costs a worker ~0.4 s
+
     u = np.clip(u, -HALF_PI, HALF_PI)
     b = 0.5 * (np.asarray(m, dtype=np.float64) + 1.0)
     half = 0.5 * special.beta(0.5, b)  # int_0^{pi/2} cos^m
@@ -219,6 +220,8 @@ def _cos_power_integral_exact(u0: np.ndarray, u1: np.ndarray, m: np.ndarray) -> 
     beta function and its complement), straddling 0 is ``P(u0) + P(u1)`` and a range on
     one side subtracts whichever pair (P or Q) has the smaller terms.
     """
+    from scipy import special
+
     u0 = np.clip(u0, -HALF_PI, HALF_PI)
     u1 = np.clip(u1, -HALF_PI, HALF_PI)
     b = 0.5 * (m + 1.0)
