@@ -21,6 +21,7 @@ from .inputs import (
     segment_means,
 )
 from .polylines import segments_between
+from .tck import TckLayout, tck_layout, tck_segments
 from .tsf import read_tsf, tsf_path
 
 #: Size of a TrackVis header (trackvis.org file format, version 2).
@@ -115,6 +116,41 @@ def read_tractogram(
     field = spec.scalar_field
     items, values = _scalar_source(tf, path, field)
     cs = max(2, int(chunk_segments))
+    # Well formed and no scalar field: read with numpy, no Python step per streamline.
+    layout = tck_layout(path, hdr) if path.lower().endswith(".tck") and field is None else None
+    count = [0]
+    if layout is not None:
+        yield from _tck_chunks(path, layout, spec, cs, count)
+    else:
+        yield from _nibabel_chunks(tf, path, spec, cs, stop_at, declared, skip_invalid, skipped, count,
+                                   field, items, values)
+        if count[1:]:
+            declared = None  # cut short, and the lines lost counted already
+    line = count[0]
+    if declared is not None and line < declared:
+        if not skip_invalid:
+            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
+        skipped[TRUNCATED_LINES] += declared - line
+
+
+def _tck_chunks(path: str, layout: TckLayout, spec: InputSpec, cs: int, count: list[int]) -> Iterator[Chunk]:
+    """Chunks of a well-formed ``.tck`` (:mod:`avrcl.io.tck`); ``count[0]``: the
+    streamlines read, once done."""
+    seg_count = 0
+    for segs, seg_line, started in tck_segments(path, layout, cs):
+        count[0] = started
+        if len(segs):
+            apply_spec(segs, spec, False, False)
+            yield Chunk(segs, seg_count, seg_line, "line")
+            seg_count += len(segs)
+
+
+def _nibabel_chunks(tf: object, path: str, spec: InputSpec, cs: int, stop_at: int | None, declared: int | None,
+                    skip_invalid: bool, skipped: Counter[str], count: list[int], field: str | None,
+                    items: Iterator[object] | None, values: Iterator[np.ndarray] | None) -> Iterator[Chunk]:
+    """Chunks of nibabel's streamlines, one Python step each (``.trk``, a ``.tck`` with a
+    scalar field, or one not well formed at its ends, whose errors nibabel finds);
+    ``count[0]``: the streamlines read, and a second entry when the lines lost were counted."""
     pts_list: list[np.ndarray] = []
     val_list: list[np.ndarray] = []
     n_pts = 0
@@ -142,7 +178,7 @@ def read_tractogram(
     while True:
         if line == stop_at:  # never ask nibabel for the streamline whose count is corrupt
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
-            declared = None
+            count.append(1)  # the lines lost are counted: no check of the declared count
             break
         try:
             s = next(it)
@@ -152,7 +188,7 @@ def read_tractogram(
             if not skip_invalid:
                 raise InputError(path, line, f"truncated or corrupt tractogram: {exc}") from exc
             skipped[TRUNCATED_LINES] += max(1, (declared or 0) - line)
-            declared = None
+            count.append(1)  # the lines lost are counted: no check of the declared count
             break
         if items is not None:
             s, v = _item_values(s, field, path, line)  # type: ignore[arg-type]
@@ -166,6 +202,7 @@ def read_tractogram(
         pts_list.append(np.asarray(s, dtype=np.float32).reshape(-1, 3))
         n_pts += len(pts_list[-1])
         line += 1
+        count[0] = line
         if n_pts >= cs:
             c = flush()
             if len(c.segments):
@@ -173,10 +210,6 @@ def read_tractogram(
     c = flush()
     if len(c.segments):
         yield c
-    if declared is not None and line < declared:
-        if not skip_invalid:
-            raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
-        skipped[TRUNCATED_LINES] += declared - line
 
 
 def _scalar_source(tf: object, path: str, field: str | None) -> tuple[Iterator[object] | None, Iterator[np.ndarray] | None]:
