@@ -281,12 +281,10 @@ class DaskExecutor(Executor):
 
         self._own_client = not isinstance(target, Client)
         self._cluster = None if isinstance(target, str | Client) else target
-        if not self._own_client:
-            self.client = target
-        elif isinstance(target, str) and "://" not in target:
-            self.client = Client(scheduler_file=target, timeout=timeout)
-        else:
-            self.client = Client(target, timeout=timeout)
+        self._target, self.timeout = target, timeout
+        self.client = target if not self._own_client else self._connect()
+        self.reconnects = 0  # clients made again after distributed closed one (see _live_client)
+        self._relock = threading.Lock()
         self.tasks_per_thread = tasks_per_thread
         self._nthreads = 0
         self._checked = 0.0
@@ -296,6 +294,30 @@ class DaskExecutor(Executor):
             self.client.run(_set_pocl_env)
         except Exception as exc:  # no workers yet is fine: they set their own env
             log.info("could not set PoCL env on Dask workers: %s", exc)
+
+    def _connect(self) -> Any:
+        from distributed import Client
+
+        if isinstance(self._target, str) and "://" not in self._target:
+            return Client(scheduler_file=self._target, timeout=self.timeout)
+        return Client(self._target, timeout=self.timeout)
+
+    def _live_client(self) -> Any:
+        """The client, made again if distributed closed it: a ``Client`` whose scheduler
+        stays away longer than its ``timeout`` stops reconnecting for good (distributed
+        2026.11, ``Client._reconnect``) and every later submit raises ``ClosedClientError``;
+        a scheduler restarted within ``timeout`` is reconnected to by the client itself.
+        A client given by the caller is the caller's to replace."""
+        if self._own_client and self.client.status == "closed":
+            with self._relock:
+                if self.client.status == "closed":
+                    log.warning("the Dask client closed (its scheduler was away over %.0f s); connecting again",
+                                self.timeout)
+                    self.client = self._connect()
+                    self.reconnects += 1
+                    with contextlib.suppress(Exception):
+                        self.client.run(_set_pocl_env)
+        return self.client
 
     @property
     def capacity(self) -> int:
@@ -315,14 +337,21 @@ class DaskExecutor(Executor):
             return max(0, self.capacity - len(self._outstanding))
 
     def submit(self, fn: Callable[..., Any], *args: Any) -> cf.Future:
-        return self._wrap(self.client.submit(fn, *args, pure=False))
+        try:
+            client = self._live_client()
+        except Exception as exc:  # the scheduler still away: this attempt fails (and is retried)
+            out: cf.Future = cf.Future()
+            out.set_running_or_notify_cancel()
+            out.set_exception(exc)
+            return out
+        return self._wrap(client.submit(fn, *args, pure=False))
 
     def warm_up(self, fn: Callable[..., Any], *args: Any) -> list[cf.Future]:
         """One task per worker connected now, each asked of that worker (a worker that
         leaves meanwhile hands its task to another: a cheap repeat, never a task
         waiting for ever). Workers that join later compile at their first block."""
         try:
-            workers = list(self.client.scheduler_info().get("workers", {}))
+            workers = list(self._live_client().scheduler_info().get("workers", {}))
         except Exception as exc:  # scheduler briefly unreachable: no warm-up, blocks compile
             log.info("Dask workers unknown (%s); no kernel warm-up", exc)
             return []
@@ -368,7 +397,7 @@ class DaskExecutor(Executor):
 
     def describe(self) -> dict[str, Any]:
         return {"executor": self.name, "capacity": self.capacity, "scheduler": self.client.scheduler.address,
-                "threads": self._nthreads}
+                "threads": self._nthreads, "client_reconnects": self.reconnects}
 
     def close(self) -> None:
         if self._own_client:
