@@ -20,6 +20,7 @@ from __future__ import annotations
 import ipaddress
 import os
 import secrets
+import shlex
 import signal
 import subprocess
 import time
@@ -141,8 +142,12 @@ class Network:
             raise RuntimeError(f"link {'up' if up else 'down'} on {host} failed: {r.stderr.strip()}")
 
     def popen(self, host: str, cmd: list[str], **kw: Any) -> subprocess.Popen:
-        """``ip netns exec NS cmd...`` (its own session, so it can be killed as a group)."""
-        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), *cmd], start_new_session=True, **kw)
+        """``ip netns exec NS cmd...`` (its own session, so it can be killed as a group),
+        in a UTS namespace of its own whose host name is ``host``, so what a process
+        names by its host (the store's temporaries, a Dask worker's name) differs per
+        host as it would on real ones. Process ids are not separated: one pid space."""
+        named = ["unshare", "--uts", "--", "sh", "-c", 'hostname "$0" && exec "$@"', host, *cmd]
+        p = subprocess.Popen([IP, "netns", "exec", self.ns(host), *named], start_new_session=True, **kw)
         self.procs.append(p)
         return p
 
@@ -203,11 +208,6 @@ class Network:
 
 
 def supervised(cmd: list[str], pause: float = 0.5) -> list[str]:
-    """``cmd`` restarted whenever it exits, as a host's service manager would
-    (``Restart=always``): a shell loop. ``exec`` keeps no shell between restarts' children."""
-    quoted = " ".join("'" + c.replace("'", "'\\''") + "'" for c in cmd)
-    return ["sh", "-c", f"while :; do {quoted}; sleep {pause}; done"]
-
-
-def log_path(root: Path, name: str) -> Path:
-    return root / f"{name}.log"
+    """``cmd`` started again whenever it exits, as a host's service manager would
+    (``Restart=always``): a shell loop around it."""
+    return ["sh", "-c", f"while :; do {shlex.join(cmd)}; sleep {pause}; done"]

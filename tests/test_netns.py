@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import shlex
 import shutil
 import subprocess
 import sys
@@ -328,3 +329,57 @@ def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference) -> None
     # claimed again (a failed attempt each), none failed for good
     assert f["failed_attempts_retried"] >= 1 and j["failed_blocks"] == []
     hosts.wait_workers(2)
+
+
+# ------------------------------------------------------------------------------------
+# The store on a file system other than the one it lives on. No NFS here: this kernel
+# has neither the NFS client nor nfsd (docs/service.md, "Store on a shared file
+# system"). What can be tested: the store written through a FUSE mount (bindfs, its
+# renames, fsyncs, O_EXCL/O_NOFOLLOW opens and flock going through the FUSE protocol)
+# in a mount namespace of its own, and read through a read-only bind mount in another.
+
+
+def _in_mount_ns(setup: str, cmd: list[str], teardown: str, env: dict, cwd: Path) -> subprocess.CompletedProcess:
+    """``cmd`` in a new mount namespace (``unshare -m``) after the shell ``setup``;
+    ``teardown`` runs after it whatever its exit status."""
+    script = (f"mount --make-rprivate / && {setup} && {{ {shlex.join(cmd)}; rc=$?; {teardown}; exit $rc; }}")
+    return subprocess.run(["unshare", "-m", "--", "sh", "-c", script], env=env, cwd=cwd, capture_output=True,
+                          text=True, timeout=300)
+
+
+def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path, demo: Reference) -> None:
+    if os.geteuid() != 0 or shutil.which("unshare") is None:
+        pytest.skip("mount namespaces need root and util-linux's unshare")
+    if shutil.which("bindfs") is None:
+        pytest.skip("bindfs (FUSE) not installed: tools/system-deps.sh installs it")
+    if not Path("/dev/fuse").exists():
+        pytest.skip("no /dev/fuse: this kernel or container has no FUSE")
+    demo.wait()
+    disk = tmp_path / "disk"  # the file server's own disk
+    disk.mkdir()
+    os.link(demo.input, disk / "demo.npy")
+    (disk / "job.toml").write_text(_toml(demo_spec()))
+    shutil.copytree(demo.pocl, tmp_path / "pocl")
+    env = python_env({"POCL_CACHE_DIR": str(tmp_path / "pocl"), "POCL_MAX_PTHREAD_COUNT": "1"})
+    wmnt, rmnt = tmp_path / "writer-mnt", tmp_path / "reader-mnt"
+    wmnt.mkdir()
+    rmnt.mkdir()
+    w = _in_mount_ns(f"bindfs --no-allow-other {shlex.quote(str(disk))} {shlex.quote(str(wmnt))} "
+                     f"&& grep -q ' {wmnt} fuse' /proc/self/mounts",
+                     [sys.executable, "-m", "avrcl", "preprocess", "--job", str(wmnt / "job.toml"), "--workers", "1"],
+                     f"fusermount -u {shlex.quote(str(wmnt))}", env, tmp_path)
+    assert w.returncode == 0, f"writer through bindfs failed:\n{w.stdout[-2000:]}\n{w.stderr[-3000:]}"
+    assert tree_bytes(disk / "demo.avr") == demo.store
+    r = _in_mount_ns(f"mount --bind {shlex.quote(str(disk))} {shlex.quote(str(rmnt))} "
+                     f"&& mount -o remount,bind,ro {shlex.quote(str(rmnt))}",
+                     [sys.executable, "-m", "avrcl", "info", "--json", "--verify", str(rmnt / "demo.avr")],
+                     f"umount {shlex.quote(str(rmnt))}", env, tmp_path)
+    assert r.returncode == 0, f"reader through a read-only bind mount failed:\n{r.stderr[-3000:]}"
+    info = json.loads(r.stdout)
+    ref = subprocess.run([sys.executable, "-m", "avrcl", "info", "--json", "--verify", str(demo.root / "demo.avr")],
+                         env=env, capture_output=True, text=True, timeout=120)
+    assert ref.returncode == 0, ref.stderr[-2000:]
+    expected = json.loads(ref.stdout)
+    assert info.pop("path") == str(rmnt / "demo.avr") and expected.pop("path")
+    assert info == expected  # the same store, every block file's sha256 checked through the mount
+    print(f"\nstore written through bindfs, read through a read-only bind mount: {len(demo.store)} files identical")

@@ -7,7 +7,13 @@
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
 #                         (status page) and systemd-analyze (the deploy unit); and, wanted
 #                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
-#                         measures against; without it that benchmark leaves tckmap out)
+#                         measures against; without it that benchmark leaves tckmap out);
+#                         iproute2 (`ip netns`, the simulated hosts of tests/test_netns.py)
+#                         and util-linux's unshare (needed); and, wanted, bindfs (a FUSE
+#                         mount the store is written through there; without it that test
+#                         uses a bind mount). No NFS server: nfs-kernel-server installs
+#                         but needs the kernel's nfsd, which containers and some VMs lack
+#                         (docs/service.md, "Store on a shared file system")
 # Without root or apt, a missing optional package is only reported: the PyPI wheel's
 # PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
@@ -20,6 +26,9 @@ if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
   command -v tckmap >/dev/null || want+=(mrtrix3)
+  command -v ip >/dev/null || need+=(iproute2)
+  command -v unshare >/dev/null || need+=(util-linux)
+  command -v bindfs >/dev/null || want+=(bindfs)
 fi
 [ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
@@ -31,6 +40,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
       mrtrix3)
         echo "note: $p not installed (needs root and apt-get); benchmarks/bench_peers.py" \
              "leaves tckmap out." >&2 ;;
+      bindfs)
+        echo "note: $p not installed (needs root and apt-get); tests/test_netns.py writes" \
+             "the store through a bind mount instead of a FUSE one." >&2 ;;
     esac
   done
   if [ ${#need[@]} -gt 0 ]; then
