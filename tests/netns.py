@@ -207,7 +207,7 @@ class Network:
         self.close()
 
 
-def supervised(cmd: list[str], pause: float = 0.5) -> list[str]:
+def supervised(cmd: list[str], pause: float = 0.2) -> list[str]:
     """``cmd`` started again whenever it exits, as a host's service manager would
     (``Restart=always``): a shell loop around it."""
     return ["sh", "-c", f"while :; do {shlex.join(cmd)}; sleep {pause}; done"]

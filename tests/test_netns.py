@@ -50,7 +50,7 @@ SVC_PORT = 8642
 # connection unanswered for TCP_TIMEOUT (keepalive, TCP_USER_TIMEOUT) is closed.
 WORKER_TTL = "3s"
 TCP_TIMEOUT = "11s"  # distributed needs >= 11 s (10 keepalive probes)
-BLOCK_DELAY = "1.0"  # seconds each block sleeps in its worker (AVRCL_SERVICE_BLOCK_DELAY)
+BLOCK_DELAY = "0.5"  # seconds each block sleeps in its worker (AVRCL_SERVICE_BLOCK_DELAY)
 LINK_DOWN_AFTER_S = 2.0  # the link stays down this long after the scheduler gave the worker up
 
 
@@ -304,6 +304,7 @@ def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference) -> None
     from avrcl.jobs.executors import DaskExecutor
 
     data = _data(hosts, demo, "sched")
+    removed = hosts.removed_workers()
     hosts.drop_dask_client()
     # an executor of this test's own whose client gives up reconnecting after 1.5 s (the
     # service's waits 30 s, and reconnects by itself): it must make a new client
@@ -319,7 +320,7 @@ def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference) -> None
         assert down.exception(timeout=30) is not None
         hosts.start_scheduler()  # the same address
         j = hosts.wait(jid)
-        f = _figures(hosts, "scheduler restarted", j, time.monotonic() - t0, 0)
+        f = _figures(hosts, "scheduler restarted", j, time.monotonic() - t0, removed)
         assert ex.submit(sum, [1, 2]).result(timeout=60) == 3 and ex.reconnects >= 1
     finally:
         ex.close()
