@@ -39,7 +39,7 @@ from netns import Network, supervised, unavailable
 from test_service_e2e import demo_spec
 from test_service_fakes import python_env, tree_bytes, wait_for
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.opencl]  # the real pipeline, in every host and the reference
 
 BIN = Path(sys.executable).parent
 TERMINAL = ("done", "failed", "cancelled")
@@ -233,12 +233,12 @@ def demo(tmp_path_factory: pytest.TempPathFactory):
 
 
 @pytest.fixture(scope="module")
-def hosts(tmp_path_factory: pytest.TempPathFactory, demo: Reference):
+def hosts(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest):
     why = unavailable()
     if why is not None:
         pytest.skip(f"network namespaces unavailable: {why}")
     root = Path(tmp_path_factory.mktemp("netns"))
-    h = Hosts(root, demo)
+    h = Hosts(root, request.getfixturevalue("demo"))
     try:
         yield h
     finally:
@@ -252,17 +252,27 @@ def _data(hosts: Hosts, demo: Reference, case: str) -> Path:
     return data
 
 
-def _figures(hosts: Hosts, case: str, j: dict, seconds: float, removed_before: int) -> dict:
+@pytest.fixture
+def report(capsys: pytest.CaptureFixture):
+    """Print a line to the terminal even when output is captured (the run's figures)."""
+    def out(line: str) -> None:
+        with capsys.disabled():
+            print(line)
+
+    return out
+
+
+def _figures(hosts: Hosts, case: str, j: dict, seconds: float, removed_before: int, report=print) -> dict:
     errors = [e["error"] for e in j["errors"]]
     figures = {"case": case, "state": j["state"], "wall_s": round(seconds, 1), "claims": j["claims"],
                "failed_attempts_retried": len(errors),
                "lease_expiries": sum(e.startswith("lease expired") for e in errors),
                "dask_workers_removed": hosts.removed_workers() - removed_before, "errors": sorted(set(errors))}
-    print(f"\nnetns {case}: " + json.dumps(figures))
+    report(f"\nnetns {case}: " + json.dumps(figures))
     return figures
 
 
-def test_worker_link_cut_mid_block_and_restored(hosts: Hosts, demo: Reference) -> None:
+def test_worker_link_cut_mid_block_and_restored(hosts: Hosts, demo: Reference, report) -> None:
     data = _data(hosts, demo, "link")
     removed = hosts.removed_workers()
     t0 = time.monotonic()
@@ -276,14 +286,14 @@ def test_worker_link_cut_mid_block_and_restored(hosts: Hosts, demo: Reference) -
     finally:
         hosts.net.link("w1", True)
     j = hosts.wait(jid)
-    f = _figures(hosts, "link cut", j, time.monotonic() - t0, removed)
+    f = _figures(hosts, "link cut", j, time.monotonic() - t0, removed, report)
     assert j["state"] == "done", j
     assert tree_bytes(data / "demo.avr") == demo.store
     assert f["dask_workers_removed"] >= 1  # the scheduler gave w1 up and ran its block elsewhere
     hosts.wait_workers(2)  # w1 is back (its worker restarted and joined again)
 
 
-def test_worker_host_killed_mid_block(hosts: Hosts, demo: Reference) -> None:
+def test_worker_host_killed_mid_block(hosts: Hosts, demo: Reference, report) -> None:
     data = _data(hosts, demo, "kill")
     removed = hosts.removed_workers()
     t0 = time.monotonic()
@@ -292,7 +302,7 @@ def test_worker_host_killed_mid_block(hosts: Hosts, demo: Reference) -> None:
     assert hosts.net.kill_host("w2") >= 2  # the restart loop and the worker (and its nanny)
     assert hosts.net.pids("w2") == []
     j = hosts.wait(jid)
-    f = _figures(hosts, "host killed", j, time.monotonic() - t0, removed)
+    f = _figures(hosts, "host killed", j, time.monotonic() - t0, removed, report)
     assert j["state"] == "done", j
     assert tree_bytes(data / "demo.avr") == demo.store
     assert f["dask_workers_removed"] >= 1
@@ -300,7 +310,7 @@ def test_worker_host_killed_mid_block(hosts: Hosts, demo: Reference) -> None:
     hosts.wait_workers(2)
 
 
-def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference) -> None:
+def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference, report) -> None:
     from avrcl.jobs.executors import DaskExecutor
 
     data = _data(hosts, demo, "sched")
@@ -320,7 +330,7 @@ def test_scheduler_host_restarted_mid_job(hosts: Hosts, demo: Reference) -> None
         assert down.exception(timeout=30) is not None
         hosts.start_scheduler()  # the same address
         j = hosts.wait(jid)
-        f = _figures(hosts, "scheduler restarted", j, time.monotonic() - t0, removed)
+        f = _figures(hosts, "scheduler restarted", j, time.monotonic() - t0, removed, report)
         assert ex.submit(sum, [1, 2]).result(timeout=60) == 3 and ex.reconnects >= 1
     finally:
         ex.close()
@@ -348,7 +358,8 @@ def _in_mount_ns(setup: str, cmd: list[str], teardown: str, env: dict, cwd: Path
                           text=True, timeout=300)
 
 
-def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path, demo: Reference) -> None:
+def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path, demo: Reference,
+                                                                   report) -> None:
     if os.geteuid() != 0 or shutil.which("unshare") is None:
         pytest.skip("mount namespaces need root and util-linux's unshare")
     if shutil.which("bindfs") is None:
@@ -383,4 +394,4 @@ def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path
     expected = json.loads(ref.stdout)
     assert info.pop("path") == str(rmnt / "demo.avr") and expected.pop("path")
     assert info == expected  # the same store, every block file's sha256 checked through the mount
-    print(f"\nstore written through bindfs, read through a read-only bind mount: {len(demo.store)} files identical")
+    report(f"\nstore written through bindfs, read through a read-only bind mount: {len(demo.store)} files identical")
