@@ -45,8 +45,9 @@ BIN = Path(sys.executable).parent
 TERMINAL = ("done", "failed", "cancelled")
 SCHED_PORT = 8786
 SVC_PORT = 8642
-# Dask's timeouts, shortened so a lost host is noticed in seconds, not minutes: a worker
-# not heard from for WORKER_TTL is removed (and its tasks rerun elsewhere); a TCP
+# Dask's timeouts, shortened so a lost host is noticed in seconds, not minutes: the
+# scheduler checks every WORKER_TTL for workers not heard from for max(WORKER_TTL, 10
+# heartbeats: 5 s with 2 workers) and removes them (their tasks rerun elsewhere); a TCP
 # connection unanswered for TCP_TIMEOUT (keepalive, TCP_USER_TIMEOUT) is closed.
 WORKER_TTL = "3s"
 TCP_TIMEOUT = "11s"  # distributed needs >= 11 s (10 keepalive probes)
