@@ -21,6 +21,7 @@ import ipaddress
 import os
 import secrets
 import shlex
+import shutil
 import signal
 import subprocess
 import time
@@ -38,14 +39,13 @@ def _ip(*args: str, ns: str | None = None, check: bool = True) -> subprocess.Com
 
 
 def unavailable() -> str | None:
-    """Why network namespaces cannot be made here (None: they can): not root, no
-    CAP_NET_ADMIN, no ``ip`` (iproute2), or a kernel/container that refuses them."""
+    """Why network namespaces cannot be made here (None: they can): not root, or a
+    kernel or container that refuses them (no CAP_NET_ADMIN). A missing ``ip`` is no
+    such reason (tools/system-deps.sh installs iproute2): :class:`Network` fails then."""
     if os.geteuid() != 0:
         return "network namespaces need root (CAP_SYS_ADMIN, CAP_NET_ADMIN); running as uid " + str(os.geteuid())
-    try:
-        subprocess.run([IP, "-V"], capture_output=True, check=True)
-    except (OSError, subprocess.CalledProcessError) as exc:
-        return f"no usable `ip` command (iproute2): {exc}"
+    if shutil.which(IP) is None:
+        return None
     name = f"avrcl{os.getpid()}probe{secrets.token_hex(2)}"
     r = subprocess.run([IP, "netns", "add", name], capture_output=True, text=True)
     if r.returncode != 0:
@@ -84,6 +84,8 @@ class Network:
     """A bridge in a hub namespace, hosts attached by veth pairs, the root namespace too."""
 
     def __init__(self) -> None:
+        if shutil.which(IP) is None:
+            raise RuntimeError("no `ip` command (iproute2): tools/system-deps.sh installs it")
         self.tag = secrets.token_hex(3)
         self.prefix = f"avrcl{os.getpid()}{self.tag}"
         self.subnet = _free_subnet()

@@ -361,8 +361,9 @@ def _in_mount_ns(setup: str, cmd: list[str], teardown: str, env: dict, cwd: Path
 
 def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path, demo: Reference,
                                                                    report) -> None:
-    if os.geteuid() != 0 or shutil.which("unshare") is None:
-        pytest.skip("mount namespaces need root and util-linux's unshare")
+    if os.geteuid() != 0:
+        pytest.skip(f"mount namespaces need root; running as uid {os.geteuid()}")
+    assert shutil.which("unshare"), "no `unshare` (util-linux): tools/system-deps.sh installs it"
     if shutil.which("bindfs") is None:
         pytest.skip("bindfs (FUSE) not installed: tools/system-deps.sh installs it")
     if not Path("/dev/fuse").exists():
