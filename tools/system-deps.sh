@@ -9,7 +9,13 @@
 #                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
 #                         measures against; without it that benchmark leaves tckmap out) and
 #                         PostgreSQL (postgresql: initdb, pg_ctl; the tests start a server to
-#                         share a job database between services; without it they are skipped)
+#                         share a job database between services; without it they are skipped);
+#                         iproute2 (`ip netns`, the simulated hosts of tests/test_netns.py)
+#                         and util-linux's unshare (needed); and, wanted, bindfs (a FUSE
+#                         mount the store is written through there; without it that test is
+#                         skipped). No NFS server: nfs-kernel-server installs but needs the
+#                         kernel's nfsd, which containers and some VMs lack (docs/service.md,
+#                         "Store on a shared file system")
 # Without root or apt, a missing optional package is only reported: the PyPI wheel's
 # PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
@@ -24,6 +30,9 @@ if [ "${1:-}" != venv ]; then
   command -v tckmap >/dev/null || want+=(mrtrix3)
   # Debian puts the server's programs off PATH, in /usr/lib/postgresql/N/bin
   { command -v pg_ctl || ls /usr/lib/postgresql/*/bin/pg_ctl; } >/dev/null 2>&1 || want+=(postgresql)
+  command -v ip >/dev/null || need+=(iproute2)
+  command -v unshare >/dev/null || need+=(util-linux)
+  command -v bindfs >/dev/null || want+=(bindfs)
 fi
 [ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
@@ -38,6 +47,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
       postgresql)
         echo "note: $p not installed (needs root and apt-get); the tests of the job database" \
              "on PostgreSQL are skipped." >&2 ;;
+      bindfs)
+        echo "note: $p not installed (needs root and apt-get); tests/test_netns.py skips" \
+             "the store written through a FUSE mount." >&2 ;;
     esac
   done
   if [ ${#need[@]} -gt 0 ]; then
