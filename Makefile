@@ -23,11 +23,13 @@ $(STAMP): pyproject.toml
 # Generate the built-in demo scene, preprocess it on the OpenCL device, render a preview.
 demo: $(STAMP)
 	$(BIN)/avrcl devices
-	$(BIN)/avrcl generate spirals -n 100000 --seed 1 -o $(DEMO)/spirals.npy
+	$(BIN)/avrcl generate spirals -n 100000 --seed 1 --scalars -o $(DEMO)/spirals.npy
 	$(BIN)/avrcl preprocess $(DEMO)/spirals.npy --scene spirals -o $(DEMO)/spirals.avr
 	$(BIN)/avrcl info $(DEMO)/spirals.avr
 	$(BIN)/avrcl render $(DEMO)/spirals.avr -o $(DEMO)/spirals.png
-	@echo "demo image: $(DEMO)/spirals.png"
+	$(BIN)/avrcl preprocess $(DEMO)/spirals.npy --scene spirals --color scalar:speed:viridis -o $(DEMO)/spirals-speed.avr
+	$(BIN)/avrcl render $(DEMO)/spirals-speed.avr -o $(DEMO)/spirals-speed.png
+	@echo "demo images: $(DEMO)/spirals.png (the scene's materials), $(DEMO)/spirals-speed.png (coloured by flow speed)"
 
 # System tools the tests drive (Chromium, systemd-analyze); apt-get when root.
 sysdeps:
