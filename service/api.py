@@ -620,7 +620,8 @@ def create_app(config: ServiceConfig, db: JobDatabase, *, token: str | None, sch
                     raise _err(409, f"cannot open the job's store: {exc}") from None
             return views[job_id]
 
-    add_view_routes(app, "/jobs/{job_id}/view", job_view)
+    add_view_routes(app, "/jobs/{job_id}/view", job_view,
+                    responses={**common, 404: {"model": ErrorOut}, 409: {"model": ErrorOut}})
 
     app.add_middleware(_BodyLimit, limit=config.limits.max_request_bytes)
     names = allowed_hosts(host, config.allowed_hosts)

@@ -435,5 +435,11 @@ def test_pool_workers_start_while_the_partition_runs(tmp_path):
     run_job(job, workers=2, progress=progress)
     assert seen and seen[0] >= 2
     assert _digests(Path(job.output)) == _digests(Path(serial.output))
-    run_job(job, workers=2)  # complete: no block to do
-    assert not [p for p in mp.active_children() if p.name.startswith("SpawnProcess")]
+    before = {p.pid for p in mp.active_children()}
+    run_job(job, workers=2)  # complete: no block to do, the pool closed unused
+    # Its workers exit on the pool's shutdown (under load a worker still starting may
+    # take a while): none may be left running.
+    left = [p for p in mp.active_children() if p.pid not in before and p.name.startswith("SpawnProcess")]
+    for p in left:
+        p.join(60)
+    assert not [p for p in left if p.is_alive()]

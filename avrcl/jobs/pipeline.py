@@ -322,9 +322,9 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
 
 
 def warm_render_kernels(job: JobSpec, rt: Runtime) -> None:
-    """Build the kernels a default render of the job's store runs (``Renderer.warm``), so
-    that the first ``avrcl render`` after preprocessing finds them in PoCL's cache; a
-    cache fill, never fatal (a failure is logged, the store is complete either way)."""
+    """Build the kernels a default render of the job's store runs (``Renderer.warm``, from
+    the store's header alone), so that the first ``avrcl render`` after preprocessing finds
+    them in PoCL's cache; a cache fill, never fatal (a failure is logged)."""
     from ..render.renderer import Renderer
     from ..store import open_store
 
@@ -492,6 +492,9 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
             else:
                 assert rt is not None
                 warm_kernels(job, todo, rt)
+                # With the voxelizer's builds, before the blocks: a first render of the
+                # store finds its kernels built (its header is written; no block is needed).
+                warm_render_kernels(job, rt)
             emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
             here = {"serial": _run_here, "dask": _run_remote}.get(getattr(ex, "name", ""))
 
@@ -512,8 +515,6 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     finally:
         if own and ex is not None:
             ex.close()
-    if todo and rt is not None:
-        warm_render_kernels(job, rt)
     t2 = time.perf_counter()
     if not keep_parts:
         remove_parts(job)

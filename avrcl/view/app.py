@@ -146,10 +146,14 @@ def _static(name: str) -> str:
     return resources.files("avrcl.view").joinpath(f"static/{name}").read_text(encoding="utf-8")
 
 
-def add_view_routes(app: FastAPI, prefix: str, store_of: Callable[[Request], ViewStore]) -> None:
+def add_view_routes(app: FastAPI, prefix: str, store_of: Callable[[Request], ViewStore],
+                    responses: dict[int | str, dict[str, Any]] | None = None) -> None:
     """The viewer's endpoints under ``prefix`` ("" or a path like ``/jobs/{job_id}/view``, whose
     parameters ``store_of`` reads from ``request.path_params``). ``store_of`` raises
-    HTTPException when there is nothing to show."""
+    HTTPException when there is nothing to show; ``responses``: the error answers it and
+    the app's middleware may give, for the OpenAPI schema (a 400 for a bad request is
+    always documented)."""
+    documented = {400: {"description": "a bad parameter or view"}, **(responses or {})}
 
     def guarded(fn: Callable[[], Any]) -> Any:
         try:
@@ -162,7 +166,9 @@ def add_view_routes(app: FastAPI, prefix: str, store_of: Callable[[Request], Vie
         def slash(request: Request) -> RedirectResponse:
             return RedirectResponse(request.url.path + "/")
 
-    @app.get(prefix + "/", response_class=HTMLResponse, summary="the viewer page")
+    # No response_class: the errors are JSON (ErrorOut), the page itself HTML.
+    @app.get(prefix + "/", summary="the viewer page",
+             responses={200: {"content": {"text/html": {}}, "description": "the page"}, **documented})
     def page(request: Request) -> HTMLResponse:
         store_of(request)
         return HTMLResponse(_static("index.html"))
@@ -173,29 +179,29 @@ def add_view_routes(app: FastAPI, prefix: str, store_of: Callable[[Request], Vie
             raise HTTPException(404, f"no script {script}.js")
         return Response(_static(f"{script}.js"), media_type="text/javascript")
 
-    @app.get(prefix + "/manifest", summary="the store's levels, types and the default view")
+    @app.get(prefix + "/manifest", summary="the store's levels, types and the default view", responses=documented)
     def manifest(request: Request, budget: int = Query(DEFAULT_BUDGET, ge=1),
                  max_rows: int = Query(MIN_TEXTURE_ROWS, ge=1)) -> JSONResponse:
         vs = store_of(request)
         return JSONResponse(guarded(lambda: vs.manifest(budget, max_rows)))
 
-    @app.get(prefix + "/region", summary="the layout of a level's region in the coefficient texture")
+    @app.get(prefix + "/region", summary="the layout of a level's region in the coefficient texture", responses=documented)
     def region(request: Request, level: int = Query(..., ge=0), roi: str | None = None) -> JSONResponse:
         vs = store_of(request)
         return JSONResponse(guarded(lambda: vs.region(level, _roi(roi)).meta))
 
-    @app.get(prefix + "/region.bin", summary="the region's coefficient texels (float32 little endian)")
+    @app.get(prefix + "/region.bin", summary="the region's coefficient texels (float32 little endian)", responses=documented)
     def region_bin(request: Request, level: int = Query(..., ge=0), roi: str | None = None) -> Response:
         vs = store_of(request)
         tex = guarded(lambda: vs.region(level, _roi(roi)))
         return Response(tex.data.astype("<f4", copy=False).tobytes(), media_type="application/octet-stream")
 
-    @app.get(prefix + "/frame.png", summary="a frame from the server's renderer (the page's fallback)")
+    @app.get(prefix + "/frame.png", summary="a frame from the server's renderer (the page's fallback)", responses=documented)
     def frame(request: Request, view: str = Query(..., max_length=20000)) -> Response:
         vs = store_of(request)
         return Response(guarded(lambda: vs.frame_png(view)), media_type="image/png")
 
-    @app.get(prefix + "/command", summary="the avrcl render command line of a view")
+    @app.get(prefix + "/command", summary="the avrcl render command line of a view", responses=documented)
     def command(request: Request, view: str = Query(..., max_length=20000)) -> JSONResponse:
         vs = store_of(request)
         return JSONResponse({"command": guarded(lambda: vs.command(view))})
