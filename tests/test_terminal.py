@@ -25,7 +25,7 @@ pytestmark = pytest.mark.opencl
 
 _SCRIPT = Path(sys.executable).with_name("avrcl")
 AVRCL = [str(_SCRIPT)] if _SCRIPT.exists() else [sys.executable, "-m", "avrcl"]
-COMMANDS = ("generate", "preprocess", "info", "render", "devices")
+COMMANDS = ("generate", "preprocess", "info", "render", "export", "view", "devices")
 TIMEOUT = 300
 
 
@@ -134,11 +134,13 @@ def test_every_command_on_a_terminal(work):
     for argv in (("generate", "streamlines", "-n", "500", "-o", "g/x.npy"),
                  ("info", "s.avr"),
                  ("render", "s.avr", "-o", "missing_dir/x.png", "--size", "16x16", "--device", "0"),
+                 ("export", "s.avr", "-o", "missing_dir/x.vti", "--force"),
                  ("devices",)):
         rc, shown = on_pty(*argv, cwd=work)
         _clean(shown)
         assert rc == 0, (argv, shown)
     assert (work / "missing_dir" / "x.png").is_file()  # its folder made, as preprocess and generate do
+    assert (work / "missing_dir" / "x.vti").is_file()
     assert (work / "g" / "x.npy").is_file()
 
 
@@ -186,6 +188,7 @@ def test_info_gives_the_segment_count_piped_to_a_file_and_closed_early(work):
 def test_other_commands_piped_closed_early_and_to_a_file(work):
     for argv in (("generate", "spirals", "-n", "300", "-o", "y.npy"),
                  ("render", "s.avr", "-o", "y.png", "--size", "16x16"),
+                 ("export", "s.avr", "-o", "y.nii.gz", "--what", "density", "--force"),
                  ("devices",)):
         r = piped(*argv, cwd=work)
         _clean(r.stdout + r.stderr)
