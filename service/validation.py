@@ -75,6 +75,12 @@ def validate_job(spec: Any, base_dir: str | None, config: ServiceConfig) -> tupl
         # The scheduler farms out level 0's blocks only; refuse rather than drop levels silently.
         raise JobInvalid("grid.levels (extra resolutions) are made by `avrcl preprocess`; "
                          "the service schedules level 0 only, submit one job per resolution")
+    if job.target_psnr is not None:
+        # The pilot that picks the settings runs in `avrcl preprocess`; refuse rather than
+        # accept a job that would fail when it is scheduled.
+        raise JobInvalid(f"job.target_psnr {job.target_psnr:g} dB: settings from a target PSNR are chosen by "
+                         "`avrcl preprocess --target-psnr` (or avrcl.preprocess(target_psnr=...)); submit the "
+                         "settings it picks (resolution, sh.order, sh.tolerance) instead")
     return job, str(base)
 
 
