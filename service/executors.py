@@ -17,6 +17,9 @@ from __future__ import annotations
 import importlib
 import logging
 import os
+import shlex
+import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -24,8 +27,8 @@ from typing import Any
 from avrcl.core.astlock import import_module
 from avrcl.jobs.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
 
-__all__ = ["DaskExecutor", "Executor", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
-           "make_jobqueue_cluster", "run_block", "warm_each_slot", "warm_worker"]
+__all__ = ["DaskExecutor", "Executor", "JobQueueExecutor", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
+           "make_jobqueue_cluster", "pocl_prologue", "run_block", "warm_each_slot", "warm_worker"]
 
 log = logging.getLogger(__name__)
 
@@ -161,11 +164,25 @@ def warm_worker(pipeline: str, job: Any, todo: list[tuple[int, Any]]) -> tuple[f
 # ------------------------------------------------------------------------------------
 # dask-jobqueue (Slurm, PBS)
 
-_POCL_PROLOGUE = [
-    # Node-local PoCL cache per worker job (shared caches have crashed PoCL).
-    'export POCL_CACHE_DIR="${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID:-${PBS_JOBID:-$$}}"',
-    'mkdir -p "$POCL_CACHE_DIR"',
-]
+def pocl_prologue(base: str = "") -> list[str]:
+    """Job-script lines that give a worker job a node-local PoCL cache of its own.
+
+    Caches live under ``base`` (``[cluster] pocl_cache_dir``; default
+    ``${TMPDIR:-/tmp}/avrcl-pocl``, which must be node-local), one ``slot-i`` folder per
+    worker job running on the node at once: the job takes the first slot whose lock
+    (``flock`` on ``slot-i.lock``, held by the job's shell and worker until the job
+    ends) is free. A shared cache has crashed PoCL; a slot is reused by the next worker
+    job on that node, so a worker that replaces one (``scancel``, walltime) starts
+    with the kernels already built. With every slot busy the job gets a folder of its own.
+    """
+    root = shlex.quote(base) if base else '"${TMPDIR:-/tmp}/avrcl-pocl"'
+    return [
+        f"avrcl_pocl={root}; mkdir -p \"$avrcl_pocl\"; avrcl_slot=''",
+        'for i in $(seq 0 63); do exec 9>"$avrcl_pocl/slot-$i.lock" && flock -n 9 && { avrcl_slot=$i; break; }; done',
+        'export POCL_CACHE_DIR="$avrcl_pocl/${avrcl_slot:+slot-$avrcl_slot}"',
+        '[ -n "$avrcl_slot" ] || export POCL_CACHE_DIR="$avrcl_pocl/job-${SLURM_JOB_ID:-${PBS_JOBID:-$$}}"',
+        'mkdir -p "$POCL_CACHE_DIR"',
+    ]
 
 
 def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
@@ -175,14 +192,20 @@ def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     (``~/.config/dask/jobqueue.yaml``, see ``deploy/dask-jobqueue.yaml``). avrcl adds:
     one worker process per job unless configured otherwise; ``cores`` are *booked*
     (Slurm ``job_cpu``, PBS ``ncpus``) while every worker process runs a single thread,
-    one block at a time, which PoCL spreads over those cores; and a prologue that gives
-    each worker job a node-local PoCL cache and ``POCL_MAX_PTHREAD_COUNT`` = cores.
+    one block at a time, which PoCL spreads over those cores; ``python`` = this
+    interpreter; and a prologue that gives each worker job a node-local PoCL cache
+    (:func:`pocl_prologue`, under ``pocl_cache_dir``), ``POCL_MAX_PTHREAD_COUNT`` =
+    cores and the variables of the ``env`` table. avrcl's own keys: ``jobs``, ``adapt``,
+    ``env``, ``keep_seconds`` (:class:`JobQueueExecutor`), ``pocl_cache_dir``;
+    ``partition`` and ``job_extra`` are read as ``queue`` and ``job_extra_directives``.
     """
     import dask.config
 
     if kind not in ("slurm", "pbs"):
         raise ValueError(f"cluster kind must be 'slurm' or 'pbs', got {kind!r}")
-    kw = {k: v for k, v in options.items() if k not in ("jobs", "adapt")}
+    kw = {_ALIASES.get(k, k): v for k, v in options.items() if k not in _AVRCL_KEYS}
+    # the workers run the service's own interpreter (its venv) unless told otherwise
+    kw.setdefault("python", dask.config.get(f"jobqueue.{kind}.python", None) or sys.executable)
 
     def conf(key: str) -> Any:
         return kw.get(key.replace("-", "_"), dask.config.get(f"jobqueue.{kind}.{key}", None))
@@ -202,9 +225,22 @@ def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
             mem = conf("memory")
             kw["resource_spec"] = f"select=1:ncpus={int(cores)}" + (f":mem={_pbs_mem(mem)}" if mem else "")
     prologue = list(conf("job-script-prologue") or [])
-    kw["job_script_prologue"] = [*_POCL_PROLOGUE, *([f"export POCL_MAX_PTHREAD_COUNT={int(cores)}"] if cores else []),
-                                 *[line for line in prologue if line not in _POCL_PROLOGUE]]
+    env = options.get("env") or {}
+    if not isinstance(env, dict):
+        raise ValueError(f"[cluster] env must be a table of variable = value, got {env!r}")
+    pocl = pocl_prologue(str(options.get("pocl_cache_dir") or ""))
+    kw["job_script_prologue"] = [*pocl, *([f"export POCL_MAX_PTHREAD_COUNT={int(cores)}"] if cores else []),
+                                 *[line for line in prologue if line not in pocl],
+                                 *[f"export {k}={shlex.quote(str(v))}" for k, v in env.items()]]
     return kw
+
+
+#: ``[cluster]`` keys avrcl reads itself (the rest go to dask-jobqueue).
+_AVRCL_KEYS = ("jobs", "adapt", "env", "keep_seconds", "pocl_cache_dir")
+#: ``[cluster]`` spellings for dask-jobqueue's arguments: Slurm's word for a queue, and
+#: dask-jobqueue's names before 0.8.
+_ALIASES = {"partition": "queue", "job_extra": "job_extra_directives", "extra": "worker_extra_args",
+            "env_extra": "job_script_prologue"}
 
 
 def _pbs_mem(memory: str) -> str:
@@ -227,6 +263,66 @@ def make_jobqueue_cluster(kind: str, options: dict[str, Any]) -> Any:
     return cluster
 
 
+class JobQueueExecutor(_DaskOnDevice):
+    """Blocks on Dask workers that run as Slurm (or PBS) jobs of a dask-jobqueue cluster.
+
+    Worker jobs end under the service: ``scancel``, a walltime reached, a node lost.
+    Dask hands a lost worker's task to another worker (or keeps it until one comes);
+    the cluster forgets the job once its worker has been gone for
+    ``distributed.deploy.lost-worker-timeout`` (Dask's setting, 15 s by default), but
+    dask-jobqueue asks for no job in its place. The keeper does: every
+    ``keep_seconds`` (``[cluster] keep_seconds``, default 5) it rescales the cluster to
+    its plan, which submits a new job for each forgotten one (adaptive clusters too,
+    whose plan only changes with the load). :meth:`describe` lists the live worker
+    jobs (name -> Slurm job id) and how many were replaced.
+    """
+
+    def __init__(self, kind: str, options: dict[str, Any], device: str | None) -> None:
+        cluster = make_jobqueue_cluster(kind, options)
+        try:
+            super().__init__(cluster, device)
+        except BaseException:
+            cluster.close()
+            raise
+        self.name = kind
+        self.cluster = cluster
+        self.keep_seconds = float(options.get("keep_seconds", 5.0))
+        self.replaced = 0
+        self._stop = threading.Event()
+        self._keeper = threading.Thread(target=self._keep_loop, name="avrcl-jobqueue-keeper", daemon=True)
+        self._keeper.start()
+
+    def worker_jobs(self) -> dict[str, str]:
+        """The cluster's worker jobs now: Dask worker name -> batch job id."""
+        return {str(name): str(getattr(job, "job_id", "")) for name, job in dict(self.cluster.workers).items()}
+
+    def keep(self) -> int:
+        """Submit a job for each planned worker whose job the cluster has forgotten
+        (ended, cancelled, past its walltime); how many were submitted."""
+        cluster = self.cluster
+        lost = set(cluster.worker_spec) - set(cluster.workers)
+        if lost:
+            log.warning("%s worker job(s) %s ended; asking for new ones", self.name, ", ".join(sorted(map(str, lost))))
+            cluster.scale(jobs=len(cluster.worker_spec))
+            self.replaced += len(lost)
+        return len(lost)
+
+    def _keep_loop(self) -> None:
+        while not self._stop.wait(self.keep_seconds):
+            try:
+                self.keep()
+            except Exception as exc:  # the scheduler (or sbatch) briefly failing: try again next round
+                log.warning("could not replace ended %s worker jobs: %s", self.name, exc)
+
+    def describe(self) -> dict[str, Any]:
+        return {**super().describe(), "worker_jobs": self.worker_jobs(), "jobs_replaced": self.replaced}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._keeper.join(self.keep_seconds + 5)
+        super().close()
+
+
 def make_executor(config: Any) -> Executor:
     """The executor a :class:`~avrcl.service.config.ServiceConfig` asks for."""
     if config.executor == "local":
@@ -236,6 +332,5 @@ def make_executor(config: Any) -> Executor:
     if config.executor == "dask":
         return _DaskOnDevice(config.dask_scheduler, config.device)
     if config.executor in ("slurm", "pbs"):
-        options = {"jobs": config.workers, **config.cluster}
-        return _DaskOnDevice(make_jobqueue_cluster(config.executor, options), config.device)
+        return JobQueueExecutor(config.executor, {"jobs": config.workers, **config.cluster}, config.device)
     raise ValueError(f"unknown executor {config.executor!r}")

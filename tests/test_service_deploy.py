@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import yaml
 from avrcl.service.config import load_config
-from avrcl.service.executors import jobqueue_kwargs, make_jobqueue_cluster
+from avrcl.service.executors import jobqueue_kwargs, make_jobqueue_cluster, pocl_prologue
 from avrcl.service.server import build_service
 from test_service_fakes import LiveServer, wait_for
 
@@ -147,7 +147,7 @@ def test_jobqueue_factory_submits_worker_jobs_with_the_pocl_prologue(tmp_path: P
             cluster.close()
     assert "#SBATCH -p compute" in script and "#SBATCH --cpus-per-task=16" in script
     assert "#SBATCH -J avrcl-worker" in script
-    assert 'export POCL_CACHE_DIR="${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID:-${PBS_JOBID:-$$}}"' in script
+    assert all(line in script for line in pocl_prologue())  # a node-local PoCL cache slot per job
     assert "export POCL_MAX_PTHREAD_COUNT=16" in script
     assert "module load python/3.11" in script  # the yaml's own prologue is kept
     assert "distributed.cli.dask_worker" in script

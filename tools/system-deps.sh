@@ -7,7 +7,10 @@
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
 #                         (status page) and systemd-analyze (the deploy unit); and, wanted
 #                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
-#                         measures against; without it that benchmark leaves tckmap out)
+#                         measures against; without it that benchmark leaves tckmap out),
+#                         and Debian's Slurm (slurm-wlm: slurmctld, slurmd, slurm-client,
+#                         munge), which tests/test_slurm.py starts as a one-node cluster for
+#                         the service's `executor = "slurm"` (without it those tests skip)
 # Without root or apt, a missing optional package is only reported: the PyPI wheel's
 # PoCL may still work, and `avrcl devices` says plainly when it does not.
 set -euo pipefail
@@ -20,6 +23,9 @@ if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
   command -v tckmap >/dev/null || want+=(mrtrix3)
+  for tool in slurmctld:slurmctld slurmd:slurmd sbatch:slurm-client munged:munge; do
+    command -v "${tool%%:*}" >/dev/null || want+=("${tool#*:}")
+  done
 fi
 [ ${#need[@]} -eq 0 ] && [ ${#want[@]} -eq 0 ] && exit 0
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
@@ -31,6 +37,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
       mrtrix3)
         echo "note: $p not installed (needs root and apt-get); benchmarks/bench_peers.py" \
              "leaves tckmap out." >&2 ;;
+      slurmctld|slurmd|slurm-client|munge)
+        echo "note: $p not installed (needs root and apt-get); tests/test_slurm.py and" \
+             "benchmarks/bench_slurm.py skip the real Slurm cluster." >&2 ;;
     esac
   done
   if [ ${#need[@]} -gt 0 ]; then
