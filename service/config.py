@@ -200,7 +200,37 @@ def config_from_dict(d: dict[str, Any], base_dir: str | Path = ".", source: str 
     cluster = d.get("cluster", {})
     if not isinstance(cluster, dict):
         raise ConfigError(f"{where}[cluster] must be a table")
-    return ServiceConfig(**kw, cluster=dict(cluster), limits=Limits(**lim_kw), source=source).validate()
+    cluster = _check_cluster(dict(cluster), base, where)
+    return ServiceConfig(**kw, cluster=cluster, limits=Limits(**lim_kw), source=source).validate()
+
+
+def _check_cluster(c: dict[str, Any], base: Path, where: str) -> dict[str, Any]:
+    """The ``[cluster]`` keys avrcl reads itself (the others are dask-jobqueue's, checked
+    by it when the cluster is made): ``jobs`` >= 1, ``adapt = {minimum, maximum}``
+    (or ``minimum_jobs``/``maximum_jobs``), ``keep_seconds`` > 0, ``env`` a table of
+    texts, ``pocl_cache_dir`` a path (relative: to the config's folder; one starting
+    with ``$``, such as ``$TMPDIR/avrcl-pocl``, is expanded by the job's shell)."""
+    if "jobs" in c and (type(c["jobs"]) is not int or c["jobs"] < 1):
+        raise ConfigError(f"{where}[cluster] jobs must be an integer >= 1, got {c['jobs']!r}")
+    if "adapt" in c:
+        a = c["adapt"]
+        allowed = {"minimum", "maximum", "minimum_jobs", "maximum_jobs", "interval", "wait_count"}
+        if not isinstance(a, dict) or set(a) - allowed:
+            raise ConfigError(f"{where}[cluster] adapt must be a table with keys from {sorted(allowed)}, got {a!r}")
+    if "keep_seconds" in c and (type(c["keep_seconds"]) not in (int, float) or not c["keep_seconds"] > 0):
+        raise ConfigError(f"{where}[cluster] keep_seconds must be a number > 0, got {c['keep_seconds']!r}")
+    env = c.get("env", {})
+    if not isinstance(env, dict) or not all(isinstance(v, str | int | float) for v in env.values()):
+        raise ConfigError(f"{where}[cluster] env must be a table of NAME = \"value\", got {env!r}")
+    bad = [k for k in env if not k.isidentifier()]
+    if bad:
+        raise ConfigError(f"{where}[cluster] env: {bad[0]!r} is not a variable name")
+    pocl = c.get("pocl_cache_dir")
+    if pocl and (not isinstance(pocl, str) or any(ch in pocl for ch in '"`\\\n')):
+        raise ConfigError(f"{where}[cluster] pocl_cache_dir must be a path (no quotes or backslashes), got {pocl!r}")
+    if pocl and not pocl.startswith("$"):  # "$TMPDIR/...": expanded on the node
+        c["pocl_cache_dir"] = str(_resolve(base, pocl))
+    return c
 
 
 def _check_pipeline(name: str, where: str) -> None:

@@ -175,7 +175,8 @@ def pocl_prologue(base: str = "") -> list[str]:
     job on that node, so a worker that replaces one (``scancel``, walltime) starts
     with the kernels already built. With every slot busy the job gets a folder of its own.
     """
-    root = shlex.quote(base) if base else '"${TMPDIR:-/tmp}/avrcl-pocl"'
+    # a base naming variables ("$TMPDIR/avrcl-pocl") is expanded by the job's shell
+    root = f'"{base}"' if "$" in base else shlex.quote(base) if base else '"${TMPDIR:-/tmp}/avrcl-pocl"'
     return [
         f"avrcl_pocl={root}; mkdir -p \"$avrcl_pocl\"; avrcl_slot=''",
         'for i in $(seq 0 63); do exec 9>"$avrcl_pocl/slot-$i.lock" && flock -n 9 && { avrcl_slot=$i; break; }; done',

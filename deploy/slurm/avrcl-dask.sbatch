@@ -5,7 +5,8 @@
 #   [scheduler] executor = "dask"   dask_scheduler = "<the scheduler file below>"
 # Submit:  sbatch deploy/slurm/avrcl-dask.sbatch
 # Settings (environment, all optional): AVRCL_VENV (default /opt/avrcl/venv),
-# AVRCL_SCHEDULER_FILE (default ~/.avrcl/dask-scheduler.json, on a shared file system).
+# AVRCL_SCHEDULER_FILE (default ~/.avrcl/dask-scheduler.json, on a shared file system),
+# AVRCL_POCL_CACHE_DIR (node-local; task i uses DIR-i; default ${TMPDIR:-/tmp}/avrcl-pocl-JOBID).
 #SBATCH --job-name=avrcl-dask
 #SBATCH --nodes=2
 #SBATCH --ntasks-per-node=1
@@ -38,7 +39,7 @@ echo "avrcl-dask: scheduler up, file $AVRCL_SCHEDULER_FILE"
 # many processes has crashed PoCL) and as many PoCL threads as the task has cores.
 srun --ntasks="${SLURM_NTASKS:-1}" --cpus-per-task="${SLURM_CPUS_PER_TASK:-1}" --kill-on-bad-exit=0 \
   bash -c '
-    export POCL_CACHE_DIR="${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID}-${SLURM_PROCID}"
+    export POCL_CACHE_DIR="${AVRCL_POCL_CACHE_DIR:-${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID}}-${SLURM_PROCID}"
     export POCL_MAX_PTHREAD_COUNT="${SLURM_CPUS_PER_TASK:-1}"
     mkdir -p "$POCL_CACHE_DIR"
     exec "$AVRCL_VENV/bin/dask" worker --scheduler-file "$AVRCL_SCHEDULER_FILE" \

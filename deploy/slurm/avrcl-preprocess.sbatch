@@ -4,7 +4,8 @@
 # Submit (the job file's relative paths are relative to its own folder):
 #   sbatch deploy/slurm/avrcl-preprocess.sbatch /srv/avrcl/data/job.toml [more avrcl preprocess flags]
 # Settings (environment, all optional): AVRCL_VENV (default /opt/avrcl/venv),
-# AVRCL_WORKERS (voxelizing processes, passed as --workers; default 2).
+# AVRCL_WORKERS (voxelizing processes, passed as --workers; default 2),
+# AVRCL_POCL_CACHE_DIR (node-local; default ${TMPDIR:-/tmp}/avrcl-pocl-JOBID, new per job).
 #SBATCH --job-name=avrcl-preprocess
 #SBATCH --nodes=1
 #SBATCH --ntasks=1
@@ -24,7 +25,7 @@ export AVRCL_VENV="${AVRCL_VENV:-/opt/avrcl/venv}"
 nworkers="${AVRCL_WORKERS:-2}"
 # A node-local PoCL cache for this job (filled before the workers start; they share
 # it) and the booked cores shared out among the voxelizing processes.
-export POCL_CACHE_DIR="${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID:-$$}"
+export POCL_CACHE_DIR="${AVRCL_POCL_CACHE_DIR:-${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID:-$$}}"
 mkdir -p "$POCL_CACHE_DIR"
 cpus="${SLURM_CPUS_PER_TASK:-${SLURM_CPUS_ON_NODE:-1}}"
 export POCL_MAX_PTHREAD_COUNT=$(( cpus / nworkers > 0 ? cpus / nworkers : 1 ))
