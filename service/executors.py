@@ -27,7 +27,7 @@ from typing import Any
 from avrcl.core.astlock import import_module
 from avrcl.jobs.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
 
-__all__ = ["DaskExecutor", "Executor", "JobQueueExecutor", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
+__all__ = ["DaskExecutor", "Executor", "JobQueueExecutor", "import_jobqueue", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
            "make_jobqueue_cluster", "pocl_prologue", "run_block", "warm_each_slot", "warm_worker"]
 
 log = logging.getLogger(__name__)
@@ -198,7 +198,8 @@ def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     (:func:`pocl_prologue`, under ``pocl_cache_dir``), ``POCL_MAX_PTHREAD_COUNT`` =
     cores and the variables of the ``env`` table. avrcl's own keys: ``jobs``, ``adapt``,
     ``env``, ``keep_seconds`` (:class:`JobQueueExecutor`), ``pocl_cache_dir``;
-    ``partition`` and ``job_extra`` are read as ``queue`` and ``job_extra_directives``.
+    ``partition``, ``name`` and ``job_extra`` are read as ``queue``, ``job_name`` (as in
+    jobqueue.yaml) and ``job_extra_directives``.
     """
     import dask.config
 
@@ -240,7 +241,7 @@ def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
 _AVRCL_KEYS = ("jobs", "adapt", "env", "keep_seconds", "pocl_cache_dir")
 #: ``[cluster]`` spellings for dask-jobqueue's arguments: Slurm's word for a queue, and
 #: dask-jobqueue's names before 0.8.
-_ALIASES = {"partition": "queue", "job_extra": "job_extra_directives", "extra": "worker_extra_args",
+_ALIASES = {"partition": "queue", "name": "job_name", "job_extra": "job_extra_directives", "extra": "worker_extra_args",
             "env_extra": "job_script_prologue"}
 
 
@@ -250,11 +251,30 @@ def _pbs_mem(memory: str) -> str:
     return f"{max(1, parse_bytes(memory) // 2**20)}MB"
 
 
+def import_jobqueue() -> Any:
+    """``dask_jobqueue``, imported once; call it first from the main thread (``avrcl
+    serve`` does, at start-up). Its ``runner`` module sets a SIGINT handler when
+    imported, which Python allows only in the main thread, so a first import in the
+    scheduler's thread fails ("signal only works in main thread"); the handler in
+    place before the import is put back. ImportError without the ``cluster`` extra."""
+    import signal
+
+    if "dask_jobqueue" in sys.modules or threading.current_thread() is not threading.main_thread():
+        import dask_jobqueue
+
+        return dask_jobqueue
+    before = signal.getsignal(signal.SIGINT)
+    try:
+        import dask_jobqueue
+    finally:
+        signal.signal(signal.SIGINT, before if before is not None else signal.SIG_DFL)
+    return dask_jobqueue
+
+
 def make_jobqueue_cluster(kind: str, options: dict[str, Any]) -> Any:
     """A dask-jobqueue cluster (SLURMCluster or PBSCluster) from the ``[cluster]`` table,
     scaled to ``jobs`` worker jobs (default 1) or made adaptive with ``adapt = {minimum, maximum}``."""
-    import dask_jobqueue
-
+    dask_jobqueue = import_jobqueue()
     cls = dask_jobqueue.SLURMCluster if kind == "slurm" else dask_jobqueue.PBSCluster
     cluster = cls(**jobqueue_kwargs(kind, options))
     if "adapt" in options:

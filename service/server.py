@@ -14,6 +14,7 @@ from avrcl.core.errors import AvrclError
 from .api import create_app
 from .config import ServiceConfig
 from .db import JobDatabase
+from .executors import import_jobqueue
 from .logs import install_all
 from .scheduler import Scheduler
 from .security import load_token, os_reason
@@ -61,6 +62,13 @@ def build_service(config: ServiceConfig, *, start_scheduler: bool = True, bound_
                            f"cannot create the token file {config.token_path}: {_why(exc)}") from None
     if config.device and config.executor == "local" and executor is None:
         _check_device(config.device, db)
+    if config.executor in ("slurm", "pbs") and executor is None:
+        try:
+            import_jobqueue()  # here, in the main thread (see import_jobqueue)
+        except ImportError as exc:
+            db.close()
+            raise StartupError(f"executor {config.executor!r} needs dask-jobqueue (pip install 'avrcl[cluster]'): "
+                               f"{_why(exc)}") from None
     scheduler = Scheduler(db, config, executor=executor) if start_scheduler else None
     app = create_app(config, db, token=token, scheduler=scheduler, bound_host=bound_host)
     return app, db, scheduler

@@ -94,7 +94,7 @@ def _slurm_config(root: Path, demo: dict, **cluster) -> dict:
     return {"server": {"state_dir": str(root / "state"), "data_roots": [str(root)], "token_env": "AVRCL_TOKEN"},
             "scheduler": {"executor": "slurm", "workers": 2, "poll_seconds": 0.05, "commit_interval": 0.2},
             # a whole node (2 CPUs) per worker job: one runs on n1, the other on n2
-            "cluster": {"cores": 2, "memory": "1GB", "walltime": "00:10:00", "keep_seconds": 1,
+            "cluster": {"name": "avrcl-worker", "cores": 2, "memory": "1GB", "walltime": "00:10:00", "keep_seconds": 1,
                         "log_directory": str(root / "worker-logs"), "pocl_cache_dir": str(demo["pocl"]),
                         "scheduler_options": {"host": "127.0.0.1", "dashboard_address": ":0"}, **cluster}}
 
@@ -113,13 +113,19 @@ def _sacct(slurm) -> dict[str, tuple[str, str]]:
 
 def _workers_running(svc: ServiceProcess, slurm, n: int) -> dict[str, str]:
     """Wait until ``n`` worker jobs run and their Dask workers are connected."""
+    seen: dict = {}
+
     def ready():
-        sched = svc.http.get("/healthz").json()["scheduler"]
+        seen["scheduler"] = sched = svc.http.get("/healthz").json()["scheduler"]
         jobs = sched.get("worker_jobs", {})
-        q = _squeue(slurm)
-        running = {w: j for w, j in jobs.items() if q.get(j, ("", ""))[1] == "RUNNING"}
+        seen["squeue"] = q = _squeue(slurm)
+        running = {w: j for w, j in jobs.items() if q.get(j, ("", "", ""))[1] == "RUNNING"}
         return sched.get("threads") == n and len(running) == n and running
-    return wait_for(ready, 90, f"{n} Slurm worker jobs running and connected", poll=0.3)
+
+    try:
+        return wait_for(ready, 90, f"{n} Slurm worker jobs running and connected", poll=0.3)
+    except AssertionError as exc:
+        raise AssertionError(f"{exc}; last seen {seen}\n{svc.log.read_text()[-3000:]}") from None
 
 
 def _submit(svc: ServiceProcess, folder: Path) -> str:
@@ -159,13 +165,14 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
     svc = ServiceProcess(root, _slurm_config(root, demo),
                          env={**slurm.env, **FAST_REPLACE, "AVRCL_SERVICE_BLOCK_DELAY": "0.3"}).start()
     try:
+        # 1. a clean job, every block on the two Slurm workers (the service asks for
+        # them when it takes its first job, and keeps them)
+        j = svc.wait(_submit(svc, root / "clean"), timeout=120)
+        assert j["state"] == "done" and j["blocks_done"] == 8, j
         jobs = _workers_running(svc, slurm, 2)
         q = _squeue(slurm)
         assert {q[j][0] for j in jobs.values()} == {"avrcl-worker"}, q
         assert {q[j][2] for j in jobs.values()} == {"n1", "n2"}, q  # a node each
-        # 1. a clean job, every block on the two Slurm workers
-        j = svc.wait(_submit(svc, root / "clean"), timeout=120)
-        assert j["state"] == "done" and j["blocks_done"] == 8, j
         assert tree_bytes(root / "clean" / "demo.avr") == demo["store"]
         # the two worker jobs' prologues took a PoCL cache slot each (held side by side)
         assert sorted(p.name for p in demo["pocl"].glob("slot-*.lock")) == ["slot-0.lock", "slot-1.lock"]
