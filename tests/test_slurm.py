@@ -1,5 +1,5 @@
 """A real Slurm cluster (Debian's slurm-wlm: munged, slurmctld, a slurmd per node name
-n1 and n2 on this host; ``deploy/slurm/minicluster.py``) started by a module fixture,
+n1, n2 and n3 on this host; ``deploy/slurm/minicluster.py``) started by a module fixture,
 and the service's ``executor = "slurm"`` on it: dask-jobqueue's ``SLURMCluster`` submits
 the worker jobs (``squeue`` shows them running on n1 and n2, ``sacct -c`` lists them
 after), the blocks voxelize in those Slurm-launched workers and the store is byte for
@@ -45,7 +45,7 @@ def slurm(tmp_path_factory: pytest.TempPathFactory):
     if MISSING:
         pytest.skip(f"Slurm is not installed here ({', '.join(MISSING)} missing; tools/system-deps.sh "
                     "installs slurmctld slurmd slurm-client munge)")
-    cluster = minicluster.MiniSlurm(tmp_path_factory.mktemp("slurm"), nodes=("n1", "n2"), cpus=2)
+    cluster = minicluster.MiniSlurm(tmp_path_factory.mktemp("slurm"), nodes=("n1", "n2", "n3"), cpus=2)
     try:
         cluster.start()
     except minicluster.SlurmStartError as exc:
@@ -78,7 +78,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
     # caches the Slurm jobs will use: the tests time Slurm, not five cold compiles
     # (~25 s each here). Without a POCL_CACHE_DIR of its own the jobs compile cold.
     if os.environ.get("POCL_CACHE_DIR") and Path(os.environ["POCL_CACHE_DIR"]).is_dir():
-        for name in ("slot-0", "slot-1", "pre", "dask-0", "dask-1"):
+        for name in ("slot-0", "slot-1", "pre", "dask-0", "dask-1", "walltime/slot-0", "walltime/slot-1"):
             shutil.copytree(os.environ["POCL_CACHE_DIR"], pocl / name)
     return {"input": root / "demo.npy", "store": tree_bytes(root / "demo.avr"), "pocl": pocl}
 
@@ -93,8 +93,10 @@ def _root(tmp_path: Path, demo: dict, *folders: str) -> Path:
 def _slurm_config(root: Path, demo: dict, **cluster) -> dict:
     return {"server": {"state_dir": str(root / "state"), "data_roots": [str(root)], "token_env": "AVRCL_TOKEN"},
             "scheduler": {"executor": "slurm", "workers": 2, "poll_seconds": 0.05, "commit_interval": 0.2},
-            # a whole node (2 CPUs) per worker job: one runs on n1, the other on n2
+            # a whole node (2 CPUs) per worker job: one runs on n1, the other on n2 (n3 is
+            # the walltime test's)
             "cluster": {"name": "avrcl-worker", "cores": 2, "memory": "1GB", "walltime": "00:10:00", "keep_seconds": 1,
+                        "job_extra_directives": ["--exclude=n3"],
                         "log_directory": str(root / "worker-logs"), "pocl_cache_dir": str(demo["pocl"]),
                         "scheduler_options": {"host": "127.0.0.1", "dashboard_address": ":0"}, **cluster}}
 
@@ -159,7 +161,8 @@ def test_pocl_cache_slots_are_one_per_running_job(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path: Path, slurm, demo: dict) -> None:
+def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path: Path, slurm, demo: dict,
+                                                                        walltime_job: dict) -> None:
     root = _root(tmp_path, demo, "clean", "cancelled")
     # each block sleeps 0.3 s in its worker first: a "mid-job" for the scancel below
     svc = ServiceProcess(root, _slurm_config(root, demo),
@@ -173,6 +176,7 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
         q = _squeue(slurm)
         assert {q[j][0] for j in jobs.values()} == {"avrcl-worker"}, q
         assert {q[j][2] for j in jobs.values()} == {"n1", "n2"}, q  # a node each
+        assert q[next(iter(walltime_job["first"]))][2] == "n3"  # the walltime test's, running meanwhile
         assert tree_bytes(root / "clean" / "demo.avr") == demo["store"]
         # the two worker jobs' prologues took a PoCL cache slot each (held side by side)
         assert sorted(p.name for p in demo["pocl"].glob("slot-*.lock")) == ["slot-0.lock", "slot-1.lock"]
@@ -200,26 +204,23 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
     assert all(done[i][0] == "avrcl-worker" for i in {*jobs.values(), *after.values()}), done
 
 
-@pytest.mark.slow
-def test_worker_job_past_its_walltime_is_replaced_and_the_job_finishes(tmp_path: Path, slurm, demo: dict) -> None:
-    """Slurm's time limits have a resolution of one minute and slurmctld checks them
-    every 30 s: a worker job with ``walltime = "00:01:00"`` ends 60-90 s in. One worker,
-    each block sleeping 12 s first (8 blocks: ~100 s), so it ends mid-job."""
-    root = _root(tmp_path, demo, "data")
-    cfg = _slurm_config(root, demo, walltime="00:01:00", jobs=1)
+@pytest.fixture(scope="module")
+def walltime_job(tmp_path_factory: pytest.TempPathFactory, slurm, demo: dict):
+    """A service whose one worker job (on n3) has ``walltime = "00:01:00"``, and a job on
+    it that outlasts that: each block sleeps 12 s first (8 blocks, ~100 s). Slurm's time
+    limits have a resolution of one minute and slurmctld checks them every 30 s, so
+    the worker job ends 60-90 s in. The first slow test asks for this fixture, so the
+    minute passes while the other tests run; the walltime test, last, checks it."""
+    root = _root(tmp_path_factory.mktemp("walltime"), demo, "data")
+    cfg = _slurm_config(root, demo, walltime="00:01:00", jobs=1, job_extra_directives=["--nodelist=n3"],
+                        pocl_cache_dir=str(demo["pocl"] / "walltime"))
     svc = ServiceProcess(root, cfg, env={**slurm.env, **FAST_REPLACE, "AVRCL_SERVICE_BLOCK_DELAY": "12"}).start()
     try:
-        first = set(_workers_running(svc, slurm, 1).values())
         jid = _submit(svc, root / "data")
-        j = svc.wait(jid, timeout=240)
-        health = svc.http.get("/healthz").json()["scheduler"]
+        first = set(_workers_running(svc, slurm, 1).values())
+        yield {"svc": svc, "jid": jid, "root": root, "first": first}
     finally:
         svc.stop()
-    assert j["state"] == "done", j
-    assert tree_bytes(root / "data" / "demo.avr") == demo["store"]
-    assert health["jobs_replaced"] >= 1 and not first & set(health["worker_jobs"].values()), (first, health)
-    wait_for(lambda: first.issubset(_sacct(slurm)), 30, "the first worker job in the completion log")
-    assert {_sacct(slurm)[i][1] for i in first} == {"TIMEOUT"}
 
 
 @pytest.mark.slow
@@ -231,7 +232,7 @@ def test_deploy_dask_sbatch_script_as_written_with_the_service(tmp_path: Path, s
     sched_file = tmp_path / "dask-scheduler.json"
     env = {**slurm.env, "AVRCL_VENV": str(VENV), "AVRCL_SCHEDULER_FILE": str(sched_file),
            "AVRCL_POCL_CACHE_DIR": str(demo["pocl"] / "dask")}
-    r = subprocess.run(["sbatch", "--parsable", "--cpus-per-task=1", "--mem=500M", f"--chdir={tmp_path}",
+    r = subprocess.run(["sbatch", "--parsable", "--cpus-per-task=1", "--mem=500M", "--exclude=n3", f"--chdir={tmp_path}",
                         str(SLURM_DIR / "avrcl-dask.sbatch")], capture_output=True, text=True,
                        env=python_env(env), timeout=30)
     assert r.returncode == 0, r.stderr
@@ -271,7 +272,8 @@ def test_deploy_preprocess_sbatch_script_runs_one_job_file(tmp_path: Path, slurm
     data = _root(tmp_path, demo, "data") / "data"
     (data / "job.toml").write_text(tomli_w.dumps(demo_spec()))
     env = {**slurm.env, "AVRCL_VENV": str(VENV), "AVRCL_WORKERS": "1", "AVRCL_POCL_CACHE_DIR": str(demo["pocl"] / "pre")}
-    r = subprocess.run(["sbatch", "--parsable", "--wait", "--cpus-per-task=2", "--mem=500M", f"--chdir={tmp_path}",
+    r = subprocess.run(["sbatch", "--parsable", "--wait", "--cpus-per-task=2", "--mem=500M", "--exclude=n3",
+                        f"--chdir={tmp_path}",
                         str(SLURM_DIR / "avrcl-preprocess.sbatch"), str(data / "job.toml")],
                        capture_output=True, text=True, env=python_env(env), timeout=180)
     batch = r.stdout.strip().split(";")[0]
@@ -281,6 +283,18 @@ def test_deploy_preprocess_sbatch_script_runs_one_job_file(tmp_path: Path, slurm
     assert tree_bytes(data / "demo.avr") == demo["store"]
     wait_for(lambda: batch in _sacct(slurm), 30, "the batch job in the completion log")
     assert _sacct(slurm)[batch] == ("avrcl-preprocess", "COMPLETED")
+
+
+@pytest.mark.slow
+def test_worker_job_past_its_walltime_is_replaced_and_the_job_finishes(slurm, demo: dict, walltime_job: dict) -> None:
+    svc, first = walltime_job["svc"], walltime_job["first"]
+    j = svc.wait(walltime_job["jid"], timeout=240)
+    health = svc.http.get("/healthz").json()["scheduler"]
+    assert j["state"] == "done", j
+    assert tree_bytes(walltime_job["root"] / "data" / "demo.avr") == demo["store"]
+    assert health["jobs_replaced"] >= 1 and not first & set(health["worker_jobs"].values()), (first, health)
+    wait_for(lambda: first.issubset(_sacct(slurm)), 30, "the first worker job in the completion log")
+    assert {_sacct(slurm)[i][1] for i in first} == {"TIMEOUT"}
 
 
 def _tail(path: Path, n: int = 40) -> str:
