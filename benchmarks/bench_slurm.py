@@ -183,7 +183,7 @@ def session(executor: str, root: Path, data: Path, cache: Path, inp: Path, ref: 
     if executor == "slurm":
         assert slurm is not None
         env = slurm.env
-        cluster = {"name": "avrcl-worker", "cores": 1, "memory": "2GB", "walltime": "01:00:00",
+        cluster = {"name": "avrcl-worker", "cores": 1, "memory": "1GB", "walltime": "01:00:00",
                    "pocl_cache_dir": str(cache / "slurm"), "log_directory": str(sroot / "worker-logs"),
                    "scheduler_options": {"host": "127.0.0.1", "dashboard_address": ":0"}}
     out: dict[str, Any] = {"executor": executor, "repeat": rep}
@@ -219,6 +219,8 @@ def main() -> None:
     ap.add_argument("--executors", nargs="+", default=["local", "slurm"], choices=["local", "slurm"])
     ap.add_argument("--out-name", default="slurm")
     a = C.parse_args(ap, {"segments": 2000, "repeats": 1})
+    # `timeout` or a kill: unwind, so the Slurm daemons and the services started here end
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     t_start = time.perf_counter()
     mach = C.machine()
     root = C.SCRATCH / "slurm"

@@ -27,7 +27,7 @@ from typing import Any
 from avrcl.core.astlock import import_module
 from avrcl.jobs.executors import DaskExecutor, Executor, LocalExecutor, SerialExecutor, warm_each_slot
 
-__all__ = ["DaskExecutor", "Executor", "JobQueueExecutor", "import_jobqueue", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
+__all__ = ["DaskExecutor", "Executor", "JobQueueExecutor", "check_slurm_job", "import_jobqueue", "LocalExecutor", "SerialExecutor", "jobqueue_kwargs", "make_executor",
            "make_jobqueue_cluster", "pocl_prologue", "run_block", "warm_each_slot", "warm_worker"]
 
 log = logging.getLogger(__name__)
@@ -271,12 +271,38 @@ def import_jobqueue() -> Any:
     return dask_jobqueue
 
 
+def check_slurm_job(script: str) -> None:
+    """``sbatch --test-only`` of a worker job script: a job Slurm would refuse (more
+    memory or cores than a node has, an unknown partition) is a clear error at start-up
+    instead of a job waiting for workers that never come (dask-jobqueue only logs a
+    failed ``sbatch``)."""
+    import subprocess
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".sh") as f:
+        f.write(script)
+        f.flush()
+        try:
+            r = subprocess.run(["sbatch", "--test-only", f.name], capture_output=True, text=True, timeout=60)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise RuntimeError(f"cannot run sbatch to check the worker job: {exc}") from None
+    if r.returncode != 0:
+        why = " ".join(ln.removeprefix("sbatch: error: ") for ln in r.stderr.strip().splitlines())
+        raise RuntimeError(f"Slurm refuses the worker job ([cluster] cores/memory/queue/job_extra): {why}")
+
+
 def make_jobqueue_cluster(kind: str, options: dict[str, Any]) -> Any:
     """A dask-jobqueue cluster (SLURMCluster or PBSCluster) from the ``[cluster]`` table,
     scaled to ``jobs`` worker jobs (default 1) or made adaptive with ``adapt = {minimum, maximum}``."""
     dask_jobqueue = import_jobqueue()
     cls = dask_jobqueue.SLURMCluster if kind == "slurm" else dask_jobqueue.PBSCluster
     cluster = cls(**jobqueue_kwargs(kind, options))
+    if kind == "slurm":
+        try:
+            check_slurm_job(cluster.job_script())
+        except BaseException:
+            cluster.close()
+            raise
     if "adapt" in options:
         cluster.adapt(**dict(options["adapt"]))
     else:

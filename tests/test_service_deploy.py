@@ -124,7 +124,9 @@ def test_jobqueue_factory_submits_worker_jobs_with_the_pocl_prologue(tmp_path: P
     scripts = tmp_path / "scripts"
     scripts.mkdir()
     # dask-jobqueue runs `sbatch SCRIPT` and reads the job id from its output
-    _shim(shims / "sbatch", f'cp "$1" "$(mktemp {scripts}/job.XXXXXX)"\necho "Submitted batch job $$"\n')
+    # (avrcl first asks `sbatch --test-only SCRIPT` whether Slurm would take the job)
+    _shim(shims / "sbatch", f'if [ "$1" = --test-only ]; then echo "$2" >> {tmp_path}/test-only.log; exit 0; fi\n'
+                            f'cp "$1" "$(mktemp {scripts}/job.XXXXXX)"\necho "Submitted batch job $$"\n')
     _shim(shims / "scancel", f'echo "$@" >> {tmp_path}/scancel.log\n')
     _shim(shims / "squeue", "exit 0\n")
     monkeypatch.setenv("PATH", f"{shims}:{os.environ['PATH']}")
@@ -145,6 +147,7 @@ def test_jobqueue_factory_submits_worker_jobs_with_the_pocl_prologue(tmp_path: P
             script = next(scripts.iterdir()).read_text()
         finally:
             cluster.close()
+    assert (tmp_path / "test-only.log").read_text().count("\n") == 1  # checked once, before the jobs
     assert "#SBATCH -p compute" in script and "#SBATCH --cpus-per-task=16" in script
     assert "#SBATCH -J avrcl-worker" in script
     assert all(line in script for line in pocl_prologue())  # a node-local PoCL cache slot per job

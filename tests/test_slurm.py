@@ -204,6 +204,20 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
     assert all(done[i][0] == "avrcl-worker" for i in {*jobs.values(), *after.values()}), done
 
 
+@pytest.mark.slow
+def test_a_worker_job_slurm_refuses_is_a_clear_executor_error(tmp_path: Path, slurm, demo: dict) -> None:
+    root = _root(tmp_path, demo, "data")
+    svc = ServiceProcess(root, _slurm_config(root, demo, memory="64GB"), env=slurm.env).start()
+    try:
+        _submit(svc, root / "data")
+        err = wait_for(lambda: svc.http.get("/healthz").json()["scheduler"]["executor_error"], 60,
+                       "the executor error in /healthz", poll=0.2)
+    finally:
+        svc.stop()
+    assert "Slurm refuses the worker job" in err and "Requested node configuration is not available" in err, err
+    assert not _squeue(slurm), "no worker job was queued"
+
+
 @pytest.fixture(scope="module")
 def walltime_job(tmp_path_factory: pytest.TempPathFactory, slurm, demo: dict):
     """A service whose one worker job (on n3) has ``walltime = "00:01:00"``, and a job on
