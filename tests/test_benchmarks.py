@@ -23,7 +23,7 @@ SCRIPTS = sorted(p.name for p in BENCH.glob("*.py") if not p.name.startswith("_"
 #: Smoke runs that took over ~20 s here, or near it with the 2 cores busy (a whole
 #: suite run: bench_service 50 s; evaluation_modes and render 30 s under load 8).
 SLOW = {"bench_before_after.py", "bench_evaluation_modes.py", "bench_peers.py", "bench_render.py",
-        "bench_service.py", "store_throughput.py"}  # fmt: skip
+        "bench_service.py", "bench_slurm.py", "store_throughput.py"}  # fmt: skip
 
 pytestmark = pytest.mark.opencl
 
