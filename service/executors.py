@@ -208,6 +208,12 @@ def jobqueue_kwargs(kind: str, options: dict[str, Any]) -> dict[str, Any]:
     kw = {_ALIASES.get(k, k): v for k, v in options.items() if k not in _AVRCL_KEYS}
     # the workers run the service's own interpreter (its venv) unless told otherwise
     kw.setdefault("python", dask.config.get(f"jobqueue.{kind}.python", None) or sys.executable)
+    # No nanny unless asked for (`nanny = true`): the nanny starts the worker with
+    # distributed's pre-spawn environment (MALLOC_TRIM_THRESHOLD_=65536, which also pins
+    # glibc's mmap threshold, and OMP/MKL/OPENBLAS_NUM_THREADS=1), and the 10^7 job's
+    # blocks took 1.7x as long in such workers (benchmarks/bench_slurm.py). Restarting a
+    # dead worker is the keeper's work here: the job ends and a new one is asked for.
+    kw.setdefault("nanny", False)
 
     def conf(key: str) -> Any:
         return kw.get(key.replace("-", "_"), dask.config.get(f"jobqueue.{kind}.{key}", None))
