@@ -286,7 +286,7 @@ def main() -> None:
                "workers": WORKERS, "blocks": blocks, "repeats_done": len(runs), "left_out": left_out,
                "slurm_cluster": None if slurm is None else {"nodes": list(slurm.nodes), "cpus_per_node": slurm.cpus,
                                                             "start_s": cluster_start,
-                                                            "version": _slurm_version()},
+                                                            "version": _slurm_version(slurm)},
                "pocl_cache": {"dir": str(cache), "baseline_cache_cold_at_start": cold, "seeded": seeded,
                               "warmup_wall_s": warm_up["wall_s"]},
                "summary": summ, "runs": runs, "total_seconds": time.perf_counter() - t_start}
@@ -322,9 +322,9 @@ def main() -> None:
     print("\n".join(md))
 
 
-def _slurm_version() -> str:
+def _slurm_version(slurm: minicluster.MiniSlurm) -> str:
     try:
-        return subprocess.run(["sinfo", "--version"], capture_output=True, text=True, timeout=10).stdout.strip()
+        return slurm.run("sinfo", "--version", check=False).stdout.strip()
     except (OSError, subprocess.SubprocessError) as exc:
         return f"unknown ({exc})"
 

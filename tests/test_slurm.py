@@ -207,7 +207,7 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
 @pytest.mark.slow
 def test_a_worker_job_slurm_refuses_is_a_clear_executor_error(tmp_path: Path, slurm, demo: dict) -> None:
     root = _root(tmp_path, demo, "data")
-    svc = ServiceProcess(root, _slurm_config(root, demo, memory="64GB"), env=slurm.env).start()
+    svc = ServiceProcess(root, _slurm_config(root, demo, memory="64GB", name="refused-worker"), env=slurm.env).start()
     try:
         _submit(svc, root / "data")
         err = wait_for(lambda: svc.http.get("/healthz").json()["scheduler"]["executor_error"], 60,
@@ -215,7 +215,7 @@ def test_a_worker_job_slurm_refuses_is_a_clear_executor_error(tmp_path: Path, sl
     finally:
         svc.stop()
     assert "Slurm refuses the worker job" in err and "Requested node configuration is not available" in err, err
-    assert not _squeue(slurm), "no worker job was queued"
+    assert "refused-worker" not in {n for n, _, _ in _squeue(slurm).values()} | {n for n, _ in _sacct(slurm).values()}
 
 
 @pytest.fixture(scope="module")
