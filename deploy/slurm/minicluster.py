@@ -99,7 +99,7 @@ class MiniSlurm:
         (r / "munge").chmod(0o700)
         ctld, *node_ports = _free_ports(1 + len(self.nodes))
         nodes = "\n".join(f"NodeName={n} NodeHostname=localhost NodeAddr=127.0.0.1 Port={p} CPUs={self.cpus} "
-                          f"RealMemory={self.memory_mb} State=UNKNOWN" for n, p in zip(self.nodes, node_ports))
+                          f"RealMemory={self.memory_mb} State=UNKNOWN" for n, p in zip(self.nodes, node_ports, strict=True))
         self.conf.write_text(f"""\
 # Written by deploy/slurm/minicluster.py: a one-host Slurm cluster without cgroups or slurmdbd.
 ClusterName={self.cluster}
