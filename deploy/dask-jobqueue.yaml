@@ -2,8 +2,8 @@
 # Copy to ~/.config/dask/jobqueue.yaml (or point DASK_CONFIG at this folder). Keys in the
 # service config's [cluster] table override these. avrcl itself adds, per worker job,
 # a node-local POCL_CACHE_DIR and POCL_MAX_PTHREAD_COUNT = cores (see
-# avrcl.service.executors.jobqueue_kwargs), and one worker process per job unless
-# `processes` is set.
+# avrcl.service.executors.jobqueue_kwargs), one worker process per job unless
+# `processes` is set, and no nanny unless the [cluster] table says `nanny = true`.
 jobqueue:
   slurm:
     name: avrcl-worker
