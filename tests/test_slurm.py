@@ -51,13 +51,16 @@ def slurm(tmp_path_factory: pytest.TempPathFactory):
         pytest.fail(f"the Slurm cluster did not start: {exc}")
     yield cluster
     cluster.stop()
-    left = [p for p in Path("/proc").iterdir() if p.name.isdigit() and _cmdline(p).count(str(cluster.root))]
-    assert not left, f"processes of the test cluster left: {[_cmdline(p) for p in left]}"
+    # no daemon (named by its config folder) and no job's process (SLURM_CONF in its
+    # environment: the Dask workers) outlives the cluster
+    left = [p for p in Path("/proc").iterdir()
+            if p.name.isdigit() and (str(cluster.root) in _read(p / "cmdline") or str(cluster.conf) in _read(p / "environ"))]
+    assert not left, f"processes of the test cluster left: {[_read(p / 'cmdline') for p in left]}"
 
 
-def _cmdline(p: Path) -> str:
+def _read(path: Path) -> str:
     try:
-        return (p / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+        return path.read_bytes().replace(b"\0", b" ").decode(errors="replace")
     except OSError:
         return ""
 

@@ -12,9 +12,13 @@ Everything lives under the folder: a generated munge key and munged's socket (th
 cluster's ``AuthInfo=socket=...``), ``slurm.conf``, the controller's state, the
 spool and log of each node, the job-completion log. The daemons run in the
 foreground (``-D``) as children of this process, as root (``SlurmUser=root``), without
-cgroups (``ProctrackType=proctrack/linuxproc``, ``TaskPlugin=task/none``): what a
-container without systemd allows. Several node names on one host (``NodeName=n1
-... Port=...``, ``slurmd -N n1``), ``CPUs`` each, one partition ``debug``. There is
+cgroups (``ProctrackType=proctrack/pgid``, ``TaskPlugin=task/none``): what a
+container without systemd allows. ``proctrack/pgid``, not ``linuxproc``: linuxproc
+finds a job's processes by their parent, so a Dask worker whose job shell died
+first (a cancel while the worker was still closing) was reparented, missed by the
+SIGKILL after ``KillWait`` and left running; pgid kills the job's process group.
+Several node names on one host (``NodeName=n1 ... Port=...``, ``slurmd -N n1``),
+``CPUs`` each, one partition ``debug``. There is
 no slurmdbd: ``sacct -c`` (``--completion``) reads ``JobCompType=jobcomp/filetxt``'s
 log instead of an accounting database.
 """
@@ -72,10 +76,12 @@ class MiniSlurm:
     (``SLURM_CONF``)."""
 
     def __init__(self, root: str | Path, nodes: tuple[str, ...] = ("n1", "n2"), cpus: int = 2,
-                 memory_mb: int = 2000, kill_wait: int = 2, cluster: str = "avrcl") -> None:
+                 memory_mb: int = 2000, kill_wait: int = 2, cluster: str = "avrcl",
+                 proctrack: str = "proctrack/pgid") -> None:
         self.root = Path(root).resolve()
         self.nodes = tuple(nodes)
         self.cpus, self.memory_mb, self.kill_wait, self.cluster = int(cpus), int(memory_mb), int(kill_wait), cluster
+        self.proctrack = proctrack
         self.conf = self.root / "slurm.conf"
         self.socket = self.root / "munge" / "munge.socket"
         self.jobcomp = self.root / "jobcomp.txt"
@@ -116,7 +122,7 @@ SlurmctldPidFile={r}/slurmctld.pid
 SlurmdPidFile={r}/spool/%n/slurmd.pid
 SlurmctldLogFile={r}/log/slurmctld.log
 SlurmdLogFile={r}/log/slurmd-%n.log
-ProctrackType=proctrack/linuxproc
+ProctrackType={self.proctrack}
 TaskPlugin=task/none
 JobAcctGatherType=jobacct_gather/none
 AccountingStorageType=accounting_storage/none
