@@ -347,11 +347,17 @@ class JobQueueExecutor(_DaskOnDevice):
 
     def worker_jobs(self) -> dict[str, str]:
         """The cluster's worker jobs now: Dask worker name -> batch job id."""
-        return {str(name): str(getattr(job, "job_id", "")) for name, job in dict(self.cluster.workers).items()}
+        for _ in range(3):  # the cluster's event loop may change the dict meanwhile
+            try:
+                return {str(n): str(getattr(job, "job_id", "")) for n, job in dict(self.cluster.workers).items()}
+            except RuntimeError:
+                continue
+        return {}
 
     def keep(self) -> int:
         """Submit a job for each planned worker whose job the cluster has forgotten
-        (ended, cancelled, past its walltime); how many were submitted."""
+        (ended, cancelled, past its walltime, or never submitted: ``sbatch`` failed);
+        how many were asked for."""
         cluster = self.cluster
         lost = set(cluster.worker_spec) - set(cluster.workers)
         if lost:

@@ -220,6 +220,37 @@ def test_a_worker_job_slurm_refuses_is_a_clear_executor_error(tmp_path: Path, sl
     assert "refused-worker" not in {n for n, _, _ in _squeue(slurm).values()} | {n for n, _ in _sacct(slurm).values()}
 
 
+@pytest.mark.slow
+def test_a_failed_sbatch_is_tried_again(tmp_path: Path, slurm, demo: dict) -> None:
+    """``sbatch`` fails for the first worker job (a busy controller): dask-jobqueue
+    logs it, and the worker job is submitted again (the next rescale: the cluster's
+    own or the keeper's); the job runs on it."""
+    shims = tmp_path / "shims"
+    shims.mkdir()
+    real = subprocess.run(["bash", "-c", "command -v sbatch"], capture_output=True, text=True).stdout.strip()
+    (shims / "sbatch").write_text(f"""#!/bin/bash
+echo "sbatch $*" >> {tmp_path}/calls
+if [ "$1" != --test-only ] && [ ! -e {tmp_path}/failed-once ]; then
+  touch {tmp_path}/failed-once; echo "sbatch: error: Socket timed out on send/recv operation" >&2; exit 1
+fi
+exec {real} "$@"
+""")
+    (shims / "sbatch").chmod(0o755)
+    root = _root(tmp_path, demo, "data")
+    svc = ServiceProcess(root, _slurm_config(root, demo, jobs=1),
+                         env={**slurm.env, "PATH": f"{shims}:{os.environ['PATH']}"}).start()
+    try:
+        j = svc.wait(_submit(svc, root / "data"), timeout=120)
+        health = svc.http.get("/healthz").json()["scheduler"]
+    finally:
+        svc.stop()
+    assert (tmp_path / "failed-once").exists() and j["state"] == "done", j
+    assert len(health["worker_jobs"]) == 1 and health["worker_jobs"]["SLURMCluster-0"] not in ("", "None"), health
+    calls = (tmp_path / "calls").read_text().splitlines()
+    assert len([c for c in calls if "--test-only" not in c]) == 2, calls  # failed, then submitted again
+    assert tree_bytes(root / "data" / "demo.avr") == demo["store"]
+
+
 @pytest.fixture(scope="module")
 def walltime_job(tmp_path_factory: pytest.TempPathFactory, slurm, demo: dict):
     """A service whose one worker job (on n3) has ``walltime = "00:01:00"``, and a job on
