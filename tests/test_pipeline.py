@@ -268,7 +268,9 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
 
     f = tmp_path / "in.npy"
     f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
-    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))])
+    from avrcl.core.scene import Scene
+
+    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))], scene=Scene())  # uncoloured (docs/colour.md)
     path, size = os.path.abspath(f), f.stat().st_size
     new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0]}
     old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest()}
@@ -411,3 +413,27 @@ def test_truncate_pack_is_truncate_block_then_pack(layout):
     got = truncate_pack(ids, c, scene, cols)
     for w, g in zip(want, got, strict=True):
         assert w.dtype == g.dtype and np.array_equal(w, g)
+
+
+@pytest.mark.slow
+def test_pool_workers_start_while_the_partition_runs(tmp_path):
+    """run_job starts its local pool's workers before partitioning (their imports and
+    device overlap it): at the partition's first progress report both are running, and
+    the store is the one a serial run makes. A rerun with nothing left to do closes the
+    pool unused: no worker outlives run_job."""
+    import multiprocessing as mp
+
+    job = _job(tmp_path)
+    serial = _job(tmp_path / "serial")
+    run_job(serial, executor="serial")
+    seen: list[int] = []
+
+    def progress(event: dict) -> None:
+        if event.get("stage") == "partitioning" and not seen:
+            seen.append(len(mp.active_children()))
+
+    run_job(job, workers=2, progress=progress)
+    assert seen and seen[0] >= 2
+    assert _digests(Path(job.output)) == _digests(Path(serial.output))
+    run_job(job, workers=2)  # complete: no block to do
+    assert not [p for p in mp.active_children() if p.name.startswith("SpawnProcess")]

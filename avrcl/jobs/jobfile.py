@@ -20,6 +20,8 @@ the service's API use too. Example::
 
     [scene]
     preset = "spirals"      # materials per type and lights, see avrcl.io.generate
+    color = "dec"           # or "scalar:FIELD[:CMAP[:LO,HI]]", or a [scene.color] table
+                            # of line type = colour (docs/colour.md); default: by material
 
     [sh]
     order = 6
@@ -39,6 +41,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..core.colour import ColourSpec, colour_scene, parse_colour
 from ..core.errors import SceneError
 from ..core.scene import Light, Material, Scene, SHSettings
 from .model import JobError, JobModel, parse_size, set_fields, validate_table
@@ -92,6 +95,10 @@ class JobSpec:
     scene: Scene = field(default_factory=Scene)
     resources: Resources = field(default_factory=Resources)
     preset: str | None = None
+    #: ``[job] target_psnr`` (dB): settings to be chosen by the pilot before the job runs
+    #: (:mod:`avrcl.analysis.autotune`); :func:`avrcl.jobs.pipeline.run_job` refuses a job
+    #: that still has one, so that no front door ignores it.
+    target_psnr: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -104,11 +111,15 @@ class JobSpec:
     def input_specs(self) -> list[InputSpec]:
         """The inputs as the readers take them: each file's line type is its index in the
         scene's ``line_types`` (None: the file's own type field), with the job's radius."""
+        from ..io.colour import colour_inputs
         from ..io.inputs import InputSpec
 
         types = self.scene.line_types
-        return [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
-                for i in self.inputs]
+        specs = [InputSpec(i.path, line_type=types.index(i.type) if i.type in types else None, radius=i.radius)
+                 for i in self.inputs]
+        # With a coloured scene, each input's palette; a scalar range not given is found
+        # by reading the inputs once (avrcl.io.colour).
+        return colour_inputs(specs, self.scene, self.resources.skip_invalid)
 
 
 def job_from_dict(d: Any, base_dir: str | Path = ".", *, limits: dict[str, int] | None = None,
@@ -174,10 +185,22 @@ def _job_from_model(m: JobModel, base: Path) -> JobSpec:
         kernel_dtype=given.get("kernel_dtype", base_scene.kernel_dtype),
         specular_table_size=given.get("specular_table_size", base_scene.specular_table_size),
     )
+    if s.color is not None:
+        scene = colour_scene(scene, _colour_specs(s.color, line_types))
     r = m.resources
     res = Resources(memory_cap=r.memory_cap, max_open_files=r.max_open_files, workers=r.workers,
                     skip_invalid=r.skip_invalid)
-    return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset)
+    return JobSpec(name, inputs, output, workdir, grid, scene, res, s.preset, m.job.target_psnr)
+
+
+def _colour_specs(color: str | dict[str, str], line_types: tuple[str, ...]) -> list[ColourSpec | None]:
+    """``[scene] color``: one text for every line type, or a table by line type name."""
+    if isinstance(color, str):
+        return [parse_colour(color)] * len(line_types)
+    for name in color:
+        if name not in line_types:
+            raise _At(("scene", "color", name), f"no line type {name!r} (the job's: {', '.join(line_types)})")
+    return [parse_colour(color[t]) if t in color else None for t in line_types]
 
 
 def _resolve(base: Path, p: str) -> Path:

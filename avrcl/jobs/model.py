@@ -39,6 +39,7 @@ from pydantic import (
 )
 from pydantic_core import PydanticCustomError
 
+from ..core.colour import parse_colour
 from ..core.errors import SceneError
 from ..core.scene import (
     MAX_LIGHTS,
@@ -131,6 +132,38 @@ Colour = Annotated[list[Annotated[float, Field(strict=True, allow_inf_nan=False,
 Vec3 = Annotated[list[Float], Field(min_length=3, max_length=3)]
 PathText = Annotated[str, Field(strict=True, min_length=1, max_length=MAX_PATH_CHARS)]
 Name = Annotated[str, Field(strict=True, max_length=MAX_NAME_CHARS)]  # "": the default
+MAX_COLOUR_CHARS = 512  # "scalar:FIELD:CMAP:LO,HI"
+
+
+def _colour_text(v: Any, where: str = "") -> str:
+    if not isinstance(v, str) or len(v) > MAX_COLOUR_CHARS:
+        raise PydanticCustomError("colour", "{where}expected text such as 'dec' or 'scalar:speed' "
+                                  "(at most {n} characters), got {got}", {"where": where, "n": MAX_COLOUR_CHARS,
+                                                                          "got": _short(v)})
+    try:
+        parse_colour(v)
+    except SceneError as exc:
+        raise PydanticCustomError("colour", "{where}{msg}", {"where": where, "msg": str(exc)}) from None
+    return v
+
+
+def _colour_setting(v: Any) -> str | dict[str, str]:
+    """``[scene] color``: one colour text, or a table of line type name to colour text."""
+    if isinstance(v, dict):
+        if len(v) > MAX_INPUTS:
+            raise PydanticCustomError("colour", "at most {n} line types", {"n": MAX_INPUTS})
+        for k in v:
+            if not isinstance(k, str) or len(k) > MAX_NAME_CHARS:
+                raise PydanticCustomError("colour", "line type names are text of at most {n} characters",
+                                          {"n": MAX_NAME_CHARS})
+        return {k: _colour_text(x, f"line type {k!r}: ") for k, x in v.items()}
+    return _colour_text(v)
+
+
+_COLOUR_TEXT_SCHEMA = {"type": "string", "maxLength": 512}
+ColourSetting = Annotated[Any, PlainValidator(_colour_setting), WithJsonSchema(
+    {"anyOf": [_COLOUR_TEXT_SCHEMA, {"type": "object", "additionalProperties": _COLOUR_TEXT_SCHEMA,
+                                     "maxProperties": MAX_INPUTS}]})]
 OptionalPath = Annotated[str, Field(strict=True, max_length=MAX_PATH_CHARS)]  # "": the default
 Size = Annotated[int, BeforeValidator(_size), Field(ge=MIN_MEMORY_CAP, le=MAX_MEMORY_CAP),
                  WithJsonSchema({"anyOf": [{"type": "integer", "minimum": MIN_MEMORY_CAP, "maximum": MAX_MEMORY_CAP},
@@ -174,6 +207,10 @@ class JobTable(_Table):
     name: Name | None = Field(None, description="default: the first input's file name stem")
     output: OptionalPath | None = Field(None, description="store folder; default NAME.avr")
     workdir: OptionalPath | None = Field(None, description="partition folder; default OUTPUT.parts")
+    target_psnr: Annotated[float, Field(strict=True, allow_inf_nan=False, gt=0, le=200)] | None = Field(
+        None, description="dB: choose resolution, SH order and tolerance by a pilot so that avrcl render's "
+                          "default view has this full-resolution PSNR against the tube reference "
+                          "(avrcl preprocess and avrcl.preprocess run the pilot; docs/accuracy.md)")
 
 
 class InputTable(_Table):
@@ -237,6 +274,9 @@ class SceneTable(_Table):
         default_factory=list, description="one per line type, in the inputs' order; default: the preset's")
     lights: Annotated[list[LightTable], Field(max_length=MAX_LIGHTS)] = Field(
         default_factory=list, description="default: the preset's, else ambient + headlight")
+    color: ColourSetting | None = Field(
+        None, description="how lines are coloured (docs/colour.md): material, dec or scalar:FIELD[:CMAP[:LO,HI]], "
+                          "for every line type, or a table of line type name to that text")
     # The defaults are avrcl.core.scene's, stated once (the schema shows them).
     precision: Literal["float32", "float16"] = Scene.precision
     kernel_dtype: Literal["float32", "float64"] = Scene.kernel_dtype

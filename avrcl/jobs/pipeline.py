@@ -10,6 +10,7 @@ itself is :mod:`avrcl.voxelize`'s (:func:`avrcl.voxelize.block.write_block_files
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import threading
@@ -19,16 +20,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from ..core.errors import SceneError
 from ..core.grid import BlockKey, Grid
-from ..core.scene import Scene
 from ..io.readers import check_input
 from ..ocl import Runtime
 from ..partition import check_replaceable, open_partition, partition
 from ..store import StoreWriter
-from ..store.differences import inputs_words, rerun_message, store_differences
 from ..voxelize.block import write_block_files
-from ..voxelize.voxelizer import channel_names, resolve_method, voxelizer_for
+from ..voxelize.voxelizer import voxelizer_for
 from .jobfile import JobSpec
+
+# The store's set-up lives in store_setup; its names stay the pipeline module's too
+# (prepare_store is part of the service's `[scheduler] pipeline` contract).
+from .store_setup import H_RANGE, check_grid, check_output, level_resolutions, prepare_store, scene_to_dict  # noqa: F401
 
 log = logging.getLogger(__name__)
 
@@ -55,17 +59,17 @@ def partition_dir(job: JobSpec, level: int = 0) -> Path:
     return w if level == 0 else w.with_name(f"{w.name}.L{level}")
 
 
-def level_resolutions(job: JobSpec) -> tuple[int, ...]:
-    """Voxels along the longest axis per level: level 0 first, then ``grid.levels``."""
-    return (job.grid.resolution, *job.grid.levels)
-
-
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
     """A finished partition is reused only for the very same input bytes."""
     from ..io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
         return False
+    if any(job.scene.colours) or any(d.get("colour") for d in man.inputs):
+        # the segments' materials are their colours: another colouring is another partition
+        colours = [None if s.colouring is None else s.colouring.text for s in job.input_specs()]
+        if colours != [d.get("colour") for d in man.inputs]:
+            return False
     for spec, recorded in zip(job.inputs, man.inputs, strict=True):
         try:
             if os.path.getsize(spec.path) != recorded["bytes"]:
@@ -135,139 +139,6 @@ def partition_job(job: JobSpec, progress: Progress | None = None, rt: Runtime | 
         inputs=tuple({"bytes": d["bytes"], "digest": d.get("digest", d.get("blake2b")),
                       "radius": spec.radius} for d, spec in zip(man0.inputs, job.inputs, strict=True)),
     )
-
-
-#: Voxel edges the float32 kernels compute with: 1/(1.5 h^2) and 2 r l stay normal floats.
-H_RANGE = (1e-15, 1e15)
-
-
-def check_grid(grid: Grid) -> None:
-    """Refuse grids whose voxel edge the float32 kernels cannot represent (no silent zeros)."""
-    from ..core.errors import SceneError
-
-    if not H_RANGE[0] <= grid.h <= H_RANGE[1]:
-        raise SceneError(f"voxel edge h = {grid.h:.3g} world units is outside {H_RANGE[0]:g}..{H_RANGE[1]:g}, "
-                         "where the float32 kernels overflow or underflow; rescale the coordinates "
-                         "(or give --bounds of a sensible size)")
-
-
-def prepare_store(job: JobSpec, part: PartitionInfo, force: bool = False) -> None:
-    """Create the store skeleton, or reuse the one there when it was made with the same
-    settings and inputs (a re-run resumes: its blocks stay).
-
-    An existing store made otherwise is refused with the differences named, unless
-    ``force``, which replaces it (an avrcl store only: see :func:`avrcl.store.remove_store`);
-    a folder that is no avrcl store is never touched. Temporaries of killed writers are
-    removed.
-    """
-    from ..core.errors import StoreError
-    from ..store import remove_store, store_header
-
-    for grid in part.grids or (part.grid,):
-        check_grid(grid)
-
-    path = Path(job.output)
-    grids = [g.to_dict() for g in (part.grids or (part.grid,))]
-    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
-                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
-    inputs = part.inputs
-    if _occupied(path):
-        writer = _own_store(path)
-        diff = store_differences(writer.header, header, inputs)
-        if not diff:
-            writer.clean_temporaries()
-            return
-        if not force:
-            raise StoreError(rerun_message(path, diff))
-        log.warning("replacing %s (--force): %s", path, rerun_message(path, diff))
-        remove_store(path)
-    StoreWriter.create(
-        path,
-        grids_per_level=grids,
-        types=list(job.scene.line_types),
-        channels=list(channel_names(job.scene)),
-        sh_order=job.scene.sh.order,
-        precision=job.scene.precision,
-        scene_dict=scene_to_dict(job.scene),
-        raw_segment_bytes=int(part.n_segments) * 32,
-        inputs=inputs or None,
-        expected_blocks=part.files,
-    )
-
-
-def _own_store(path: Path) -> StoreWriter:
-    """The avrcl store at ``path``, or StoreError refusing to write into what is none."""
-    from ..core.errors import StoreError
-
-    try:
-        return StoreWriter.open(path)
-    except StoreError as exc:
-        raise StoreError(f"{path}: refusing to write the store there: {exc}. avrcl writes only into "
-                         "an empty folder or a store it wrote; choose another output") from None
-
-
-def _occupied(path: Path) -> bool:
-    """Anything at ``path`` but nothing, an empty folder or a lone lock file (a create
-    killed before its manifest)."""
-    if path.is_symlink() or (path.exists() and not path.is_dir()):
-        return True
-    if not path.exists():
-        return False
-    with os.scandir(path) as it:
-        return any(e.name != "manifest.lock" for e in it)
-
-
-def check_output(job: JobSpec, force: bool = False) -> None:
-    """Before any work: refuse an output that is not an avrcl store (never replaced) or,
-    without ``force``, a store made with other settings than this job's, as far as
-    they are known before partitioning (the grid's bounds and the inputs' digests are
-    compared again by :func:`prepare_store`)."""
-    from ..core.errors import AvrclError, StoreError
-    from ..store import foreign_store_content, store_header
-
-    path = Path(job.output)
-    if not _occupied(path):
-        return
-    old = _own_store(path).header
-    if force:
-        why = foreign_store_content(path)
-        if why is not None:  # remove_store would refuse: say so before the work
-            raise StoreError(f"{path}: --force replaces only what avrcl wrote, and {why}; "
-                             "move it away or choose another output")
-        return
-    # The grid as far as the job fixes it: the old bounds stand in where the data decide.
-    lv = old["levels"]
-    bounds = job.grid.bounds or (tuple(lv[0]["grid"]["bounds"][0]), tuple(lv[0]["grid"]["bounds"][1]))
-    try:
-        grids = [Grid.from_bounds(bounds[0], bounds[1], r, job.grid.block_size).to_dict()
-                 for r in level_resolutions(job)]
-    except AvrclError:  # an odd old box: leave the grid to prepare_store
-        return
-    header = store_header(grids, list(job.scene.line_types), list(channel_names(job.scene)),
-                          job.scene.sh.order, job.scene.precision, scene_to_dict(job.scene))
-    diff = store_differences(old, header, None, bounds=job.grid.bounds is not None)
-    was = [(d.get("bytes"), d.get("radius")) for d in old.get("inputs") or []]
-    now = [(_size(i.path), i.radius) for i in job.inputs]
-    if was and was != now:
-        diff.append(("inputs", inputs_words(old["inputs"]), inputs_words(
-            [{"path": i.path, "bytes": n, "radius": r} for i, (n, r) in zip(job.inputs, now, strict=True)])))
-    if diff:
-        raise StoreError(rerun_message(path, diff))
-
-
-def _size(p: str) -> int | None:
-    try:
-        return os.path.getsize(p)
-    except OSError:
-        return None
-
-
-def scene_to_dict(scene: Scene) -> dict[str, Any]:
-    from dataclasses import asdict
-
-    d = asdict(scene)
-    d["method_used"] = resolve_method(scene)
-    return d
 
 
 def pending_tasks(job: JobSpec) -> list[tuple[int, BlockKey]]:
@@ -349,6 +220,13 @@ def _worker_init(threads: int, device: str) -> None:
     global _worker_device
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
     _worker_device = device
+    # The device (as the imports, in unpickling this function) while the coordinator
+    # still partitions: run_job starts its pool first. A failure here is left to the
+    # first block, which reports it with the block's name.
+    with contextlib.suppress(Exception):
+        from ..ocl import get_runtime
+
+        get_runtime(device)
 
 
 def _run_task(args: tuple[JobSpec, int, BlockKey]) -> list[Any]:
@@ -443,6 +321,19 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
             notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
 
 
+def warm_render_kernels(job: JobSpec, rt: Runtime) -> None:
+    """Build the kernels a default render of the job's store runs (``Renderer.warm``), so
+    that the first ``avrcl render`` after preprocessing finds them in PoCL's cache; a
+    cache fill, never fatal (a failure is logged, the store is complete either way)."""
+    from ..render.renderer import Renderer
+    from ..store import open_store
+
+    try:
+        Renderer(open_store(job.output), rt, verify=False).warm()
+    except Exception as exc:  # noqa: BLE001
+        log.warning("could not build the render kernels ahead (%s); the first render builds them", exc)
+
+
 @dataclass
 class JobReport:
     blocks: int
@@ -471,8 +362,20 @@ def remove_parts(job: JobSpec) -> None:
 EXECUTORS = ("serial", "local", "dask")
 
 
+def local_pool(workers: int, rt: Runtime | None) -> Any:
+    """run_job's pool of ``workers`` processes on ``rt``'s device (:class:`LocalExecutor`)."""
+    from .executors import LocalExecutor
+
+    threads = int(os.environ.get("POCL_MAX_PTHREAD_COUNT") or 0)  # a user's setting is kept
+    # cache_dir None: the workers share this process's PoCL cache, which
+    # warm_kernels fills before their first block.
+    return LocalExecutor(workers, threads, cache_dir=None, initializer=_worker_init,
+                         initargs=(threads or max(1, (os.cpu_count() or 1) // workers),
+                                   None if rt is None else rt.spec))
+
+
 def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers: int, rt: Runtime | None,
-                  scheduler: Any = None) -> tuple[Any, bool]:
+                  scheduler: Any = None, pool: Any = None) -> tuple[Any, bool]:
     """The executor ``run_job`` drives, and whether it is run_job's to close.
 
     ``rt``: run_job's runtime; local pool workers get its device (:attr:`Runtime.spec`)
@@ -481,8 +384,9 @@ def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers
     "local" with one worker or one block runs here (serial), as "serial" does; "dask"
     needs ``scheduler``: a ``distributed.Client``, a scheduler address or a scheduler
     file. Anything else with ``submit``/``free_slots``/``cancel`` is used as it is.
+    ``pool``: a :func:`local_pool` already started, for "local" to use.
     """
-    from .executors import DaskExecutor, LocalExecutor, SerialExecutor
+    from .executors import DaskExecutor, SerialExecutor
 
     check_executor(executor, scheduler)
     if not isinstance(executor, str):
@@ -490,12 +394,7 @@ def make_executor(executor: str | Any, todo: list[tuple[int, BlockKey]], workers
     if executor == "serial" or (executor == "local" and (workers <= 1 or len(todo) <= 1)):
         return SerialExecutor(), True
     if executor == "local":
-        threads = int(os.environ.get("POCL_MAX_PTHREAD_COUNT") or 0)  # a user's setting is kept
-        # cache_dir None: the workers share this process's PoCL cache, which
-        # warm_kernels fills before they start.
-        return LocalExecutor(workers, threads, cache_dir=None, initializer=_worker_init,
-                             initargs=(threads or max(1, (os.cpu_count() or 1) // workers),
-                                       None if rt is None else rt.spec)), True
+        return (pool if pool is not None else local_pool(workers, rt)), True
     return DaskExecutor(scheduler), True
 
 
@@ -547,6 +446,10 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     from .driver import Driver, Finished
     from .paths import check_job_paths
 
+    if getattr(job, "target_psnr", None) is not None:
+        raise SceneError(f"{job.name}: target_psnr {job.target_psnr:g} dB asks for settings chosen by a pilot, "
+                         "which this front door does not run; use avrcl preprocess --target-psnr or "
+                         "avrcl.preprocess(target_psnr=...), or give the settings instead")
     check_executor(executor, scheduler)
     check_job_paths(job)
     check_output(job, force)
@@ -558,17 +461,27 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
         if not remote:
             raise
         rt = None
-    t0 = time.perf_counter()
-    part = partition_job(job, progress, rt)
-    t1 = time.perf_counter()
-    prepare_store(job, part, force=force)
-    todo = pending_tasks(job)
     workers = workers or job.resources.workers
-    total = len(part.tasks)
-    done = total - len(todo)
-    emit = progress or (lambda _: None)
-    emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
-    ex, own = make_executor(executor, todo, workers, rt, scheduler) if todo else (None, False)
+    # A local pool's workers start (imports, device) while this process partitions; a
+    # job that turns out to need one worker or none closes it unused.
+    pool = local_pool(workers, rt) if executor == "local" and workers > 1 else None
+    ex, own = None, False
+    try:
+        if pool is not None:
+            pool.start()
+        t0 = time.perf_counter()
+        part = partition_job(job, progress, rt)
+        t1 = time.perf_counter()
+        prepare_store(job, part, force=force)
+        todo = pending_tasks(job)
+        total = len(part.tasks)
+        done = total - len(todo)
+        emit = progress or (lambda _: None)
+        emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})
+        ex, own = make_executor(executor, todo, workers, rt, scheduler, pool) if todo else (None, False)
+    finally:
+        if pool is not None and ex is not pool:
+            pool.close()
     try:
         if todo:
             remote = getattr(ex, "name", "") == "dask"
@@ -599,6 +512,8 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     finally:
         if own and ex is not None:
             ex.close()
+    if todo and rt is not None:
+        warm_render_kernels(job, rt)
     t2 = time.perf_counter()
     if not keep_parts:
         remove_parts(job)
