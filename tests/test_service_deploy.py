@@ -15,7 +15,7 @@ from pathlib import Path
 import httpx
 import yaml
 from avrcl.service.config import load_config
-from avrcl.service.executors import jobqueue_kwargs, make_jobqueue_cluster
+from avrcl.service.executors import jobqueue_kwargs, make_jobqueue_cluster, pocl_prologue
 from avrcl.service.server import build_service
 from test_service_fakes import LiveServer, wait_for
 
@@ -124,7 +124,9 @@ def test_jobqueue_factory_submits_worker_jobs_with_the_pocl_prologue(tmp_path: P
     scripts = tmp_path / "scripts"
     scripts.mkdir()
     # dask-jobqueue runs `sbatch SCRIPT` and reads the job id from its output
-    _shim(shims / "sbatch", f'cp "$1" "$(mktemp {scripts}/job.XXXXXX)"\necho "Submitted batch job $$"\n')
+    # (avrcl first asks `sbatch --test-only SCRIPT` whether Slurm would take the job)
+    _shim(shims / "sbatch", f'if [ "$1" = --test-only ]; then echo "$2" >> {tmp_path}/test-only.log; exit 0; fi\n'
+                            f'cp "$1" "$(mktemp {scripts}/job.XXXXXX)"\necho "Submitted batch job $$"\n')
     _shim(shims / "scancel", f'echo "$@" >> {tmp_path}/scancel.log\n')
     _shim(shims / "squeue", "exit 0\n")
     monkeypatch.setenv("PATH", f"{shims}:{os.environ['PATH']}")
@@ -145,9 +147,10 @@ def test_jobqueue_factory_submits_worker_jobs_with_the_pocl_prologue(tmp_path: P
             script = next(scripts.iterdir()).read_text()
         finally:
             cluster.close()
+    assert (tmp_path / "test-only.log").read_text().count("\n") == 1  # checked once, before the jobs
     assert "#SBATCH -p compute" in script and "#SBATCH --cpus-per-task=16" in script
     assert "#SBATCH -J avrcl-worker" in script
-    assert 'export POCL_CACHE_DIR="${TMPDIR:-/tmp}/avrcl-pocl-${SLURM_JOB_ID:-${PBS_JOBID:-$$}}"' in script
+    assert all(line in script for line in pocl_prologue())  # a node-local PoCL cache slot per job
     assert "export POCL_MAX_PTHREAD_COUNT=16" in script
     assert "module load python/3.11" in script  # the yaml's own prologue is kept
     assert "distributed.cli.dask_worker" in script

@@ -7,7 +7,10 @@
 #   system-deps.sh        also the tools the tests drive for real: headless Chromium
 #                         (status page) and systemd-analyze (the deploy unit); and, wanted
 #                         only, MRtrix3 (mrtrix3: tckmap, the peer benchmarks/bench_peers.py
-#                         measures against; without it that benchmark leaves tckmap out) and
+#                         measures against; without it that benchmark leaves tckmap out),
+#                         Debian's Slurm (slurm-wlm: slurmctld, slurmd, slurm-client, munge),
+#                         which tests/test_slurm.py starts as a one-host cluster for the
+#                         service's `executor = "slurm"` (without it those tests skip), and
 #                         PostgreSQL (postgresql: initdb, pg_ctl; the tests start a server to
 #                         share a job database between services; without it they are skipped);
 #                         iproute2 (`ip netns`, the simulated hosts of tests/test_netns.py)
@@ -28,6 +31,9 @@ if [ "${1:-}" != venv ]; then
   command -v chromium >/dev/null || need+=(chromium)
   command -v systemd-analyze >/dev/null || need+=(systemd)
   command -v tckmap >/dev/null || want+=(mrtrix3)
+  for tool in slurmctld:slurmctld slurmd:slurmd sbatch:slurm-client munged:munge; do
+    command -v "${tool%%:*}" >/dev/null || want+=("${tool#*:}")
+  done
   # Debian puts the server's programs off PATH, in /usr/lib/postgresql/N/bin
   { command -v pg_ctl || ls /usr/lib/postgresql/*/bin/pg_ctl; } >/dev/null 2>&1 || want+=(postgresql)
   command -v ip >/dev/null || need+=(iproute2)
@@ -44,6 +50,9 @@ if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then
       mrtrix3)
         echo "note: $p not installed (needs root and apt-get); benchmarks/bench_peers.py" \
              "leaves tckmap out." >&2 ;;
+      slurmctld|slurmd|slurm-client|munge)
+        echo "note: $p not installed (needs root and apt-get); tests/test_slurm.py and" \
+             "benchmarks/bench_slurm.py skip the real Slurm cluster." >&2 ;;
       postgresql)
         echo "note: $p not installed (needs root and apt-get); the tests of the job database" \
              "on PostgreSQL are skipped." >&2 ;;
