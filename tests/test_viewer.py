@@ -333,6 +333,14 @@ def test_a_region_of_interest_renders_as_avrcl_render_roi(webgl_frames: tuple[Pa
 
 @pytest.mark.slow
 def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
+    import urllib.request
+
+    # The server's renderer builds its kernels and loads the store at its first frame
+    # (seconds on a loaded machine, and the page's fetch then outlived Chromium's
+    # virtual-time budget once in a full run): made here first, so the page's is quick.
+    with urllib.request.urlopen(viewer.url + "frame.png?view=" + urllib.parse.quote(json.dumps(CAMERAS[1])),
+                                timeout=180) as r:
+        assert r.status == 200 and r.read(8) == b"\x89PNG\r\n\x1a\n"
     mode, commands, _ = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
     assert mode == "fallback"
     rendered = render_command_line(commands[0], tmp_path)
