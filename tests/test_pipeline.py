@@ -269,20 +269,26 @@ def test_partition_reuse_needs_the_same_input_bytes_for_old_and_new_digests(tmp_
     f = tmp_path / "in.npy"
     f.write_bytes(b"\x93NUMPY" + bytes(range(200)))
     from avrcl.core.scene import Scene
+    from avrcl.io.inputs import InputSpec
 
-    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))], scene=Scene())  # uncoloured (docs/colour.md)
+    job = SimpleNamespace(inputs=[SimpleNamespace(path=str(f))], scene=Scene(),  # uncoloured (docs/colour.md)
+                          input_specs=lambda: [InputSpec(str(f))])
     path, size = os.path.abspath(f), f.stat().st_size
-    new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0]}
-    old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest()}
+    opts = {"format": "segments", "line_type": None, "radius": None, "material": None}
+    new = {"path": path, "bytes": size, "digest": checksums.file_checksum(str(f), checksums.INPUT_KIND)[0], **opts}
+    old = {"path": path, "bytes": size, "blake2b": hashlib.blake2b(f.read_bytes()).hexdigest(), **opts}
     for rec in (new, old):
         assert inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
+    # the same bytes read with another radius, line type or material make other block files
+    for other in ({"radius": 0.5}, {"line_type": 1}, {"material": 2}):
+        assert not inputs_unchanged(SimpleNamespace(inputs=[{**new, **other}]), job)
     # same size, one byte changed: neither kind of digest lets the partition be reused
     data = bytearray(f.read_bytes())
     data[-1] ^= 0xFF
     f.write_bytes(bytes(data))
     for rec in (new, old):
         assert not inputs_unchanged(SimpleNamespace(inputs=[rec]), job)
-    assert not inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size}]), job)
+    assert not inputs_unchanged(SimpleNamespace(inputs=[{"path": path, "bytes": size, **opts}]), job)
 
 
 def test_block_read_in_chunks_gives_the_same_store_up_to_rounding(tmp_path, monkeypatch):
@@ -443,3 +449,21 @@ def test_pool_workers_start_while_the_partition_runs(tmp_path):
     for p in left:
         p.join(60)
     assert not [p for p in left if p.is_alive()]
+
+
+def test_a_kept_partition_read_with_another_radius_is_not_reused(tmp_path):
+    """The same input bytes with another radius option make other block files: a kept
+    partition of the first run is not reused by a --force rerun with the second radius,
+    whose store is the one a clean run with that radius makes."""
+    def job(out: str, radius: float) -> object:
+        d = _job_dict(tmp_path)
+        d["inputs"] = [{"path": str(tmp_path / "spirals.npy"), "radius": radius}]
+        d["job"] = {"name": "t", "output": str(tmp_path / out)}
+        return job_from_dict(d, tmp_path)
+
+    run_job(job("a.avr", 0.002), executor="serial", keep_parts=True)
+    first = _digests(tmp_path / "a.avr")
+    run_job(job("a.avr", 0.004), executor="serial", keep_parts=True, force=True)
+    run_job(job("clean.avr", 0.004), executor="serial")
+    assert _digests(tmp_path / "a.avr") != first
+    assert _digests(tmp_path / "a.avr") == _digests(tmp_path / "clean.avr")

@@ -60,10 +60,16 @@ def partition_dir(job: JobSpec, level: int = 0) -> Path:
 
 
 def inputs_unchanged(man: Any, job: JobSpec) -> bool:
-    """A finished partition is reused only for the very same input bytes."""
+    """A finished partition is reused only for the very same input bytes, read with the
+    same options (radius, line type, material, format, colouring)."""
     from ..io import checksums
 
     if [os.path.abspath(i.path) for i in job.inputs] != [d["path"] for d in man.inputs]:
+        return False
+    # The options written into the records (radius, line type, material, the format
+    # read) make other block files from the same bytes.
+    options = [(s.kind, s.line_type, s.radius, s.material) for s in job.input_specs()]
+    if options != [(d.get("format"), d.get("line_type"), d.get("radius"), d.get("material")) for d in man.inputs]:
         return False
     if any(job.scene.colours) or any(d.get("colour") for d in man.inputs):
         # the segments' materials are their colours: another colouring is another partition
