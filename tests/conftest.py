@@ -23,6 +23,9 @@ DEVICE_MODULES: dict[str, frozenset[str]] = {
     # BinKernel(...) makes its own runtime.
     "test_bin_kernel.py": frozenset({"test_thresholds_are_the_first_float32_of_each_block"}),
     "test_service_e2e.py": frozenset(),  # the real pipeline behind the service
+    "test_viewer.py": frozenset(),  # every test opens a store the module preprocesses
+    # The demo job runs in Slurm's worker jobs; the config and cache-slot tests need no device.
+    "test_slurm.py": frozenset({"test_pocl_cache_slots_are_one_per_running_job", "test_cluster_config_keys_are_checked"}),
 }
 
 
