@@ -13,12 +13,15 @@ does not answer stops ``avrcl serve`` with one line naming the URL, password red
 from __future__ import annotations
 
 import concurrent.futures as cf
+import os
+import signal
 import sqlite3
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import httpx
 import pytest
 import tomli_w
 from avrcl.service.config import ConfigError, ServiceConfig, config_from_dict
@@ -27,7 +30,7 @@ from avrcl.service.db_postgres import redact
 from avrcl.service.server import StartupError, build_service
 from gated_pipeline import gate
 from pg_server import free_port
-from test_service_e2e import ServiceProcess
+from test_service_e2e import TERMINAL, ServiceProcess
 from test_service_fakes import fake_reference, job_spec, python_env, tree_bytes, wait_for, write_segments
 
 LEASE = 2.0  # seconds: short, so that the takeover comes soon
@@ -118,12 +121,20 @@ def test_two_services_on_one_postgres_run_each_job_once_and_take_over_a_killed_o
     url = postgres.new_database()
     data = tmp_path / "shared"  # the store's file system, which both hosts mount
     data.mkdir()
+    two_services_share_one_database([_service(tmp_path / name, url, data) for name in ("host-a", "host-b")],
+                                    url, data, tmp_path)
+
+
+def two_services_share_one_database(services: list, url: str, data: Path, tmp_path: Path) -> None:
+    """Both ``services`` (not started; ``start``, ``http``, ``wait``, ``kill``, ``stop``,
+    ``proc``) on the job database ``url``, the store's folder ``data`` shared: jobs
+    submitted to either are each claimed and run once, by both services between them;
+    one SIGKILLed mid-job is taken over by the other after its lease, byte-identical."""
     segments = write_segments(data / "tiny.npy", 200)
-    services = [_service(tmp_path / name, url, data) for name in ("host-a", "host-b")]
     db = JobDatabase(url)  # what an operator reads
     try:
         with cf.ThreadPoolExecutor(2) as pool:  # both hosts start at once
-            list(pool.map(ServiceProcess.start, services))
+            list(pool.map(lambda s: s.start(), services))
         owners = {s.http.get("/healthz").json()["scheduler"]["owner"]: s for s in services}
         assert len(owners) == 2 and all(s.http.get("/healthz").json()["database"] == url for s in services)
         # 1. jobs submitted to either service: each claimed and run once, by one of the two
@@ -164,3 +175,87 @@ def test_two_services_on_one_postgres_run_each_job_once_and_take_over_a_killed_o
             if s.proc is not None and s.proc.poll() is None:
                 s.stop()
         db.close()
+
+
+class NsService:
+    """``python -m avrcl.service serve`` on host ``name`` of ``net`` (a network namespace
+    of its own, tests/netns.py), bound to that host's address: the test reaches it, and it
+    reaches the database, over real interfaces, with the token every request off
+    loopback needs."""
+
+    TOKEN = "netns-test-token"
+    PORT = 8640  # the host's own network namespace: nothing else listens there
+
+    def __init__(self, net, name: str, root: Path, url: str, data: Path) -> None:  # noqa: ANN001
+        self.net, self.name, self.root = net, name, root
+        self.addr = net.add_host(name)
+        root.mkdir()
+        cfg = {"server": {"host": self.addr, "port": self.PORT, "state_dir": str(root / "state"), "database": url,
+                          "data_roots": [str(data)]},
+               "scheduler": {"workers": 1, "pipeline": "gated_pipeline", "poll_seconds": 0.05, "commit_interval": 0.1,
+                             "lease_seconds": LEASE, "pocl_cache_dir": str(root / "pocl")}}
+        self.cfg = root / "service.toml"
+        self.cfg.write_text(tomli_w.dumps(cfg))
+        self.url = f"http://{self.addr}:{self.PORT}"
+        self.proc: subprocess.Popen | None = None
+        self.http: httpx.Client | None = None
+
+    def start(self) -> NsService:
+        with (self.root / "service.log").open("a") as log:
+            self.proc = self.net.popen(self.name, [sys.executable, "-m", "avrcl.service", "serve", "--config",
+                                                   str(self.cfg), "--log-level", "warning"],
+                                       stdout=log, stderr=subprocess.STDOUT, env=python_env({"AVRCL_TOKEN": self.TOKEN}))
+        self.http = httpx.Client(base_url=self.url, timeout=10, headers={"Authorization": f"Bearer {self.TOKEN}"})
+        wait_for(self._healthy, 60, f"the service on {self.name} to answer /healthz", poll=0.1)
+        return self
+
+    def _healthy(self) -> bool:
+        assert self.proc.poll() is None, f"service exited:\n{(self.root / 'service.log').read_text()[-3000:]}"
+        try:
+            return self.http.get("/healthz", timeout=2).status_code == 200
+        except httpx.HTTPError:
+            return False
+
+    def wait(self, jid: str, timeout: float = 150) -> dict:
+        return wait_for(lambda: (j := self.http.get(f"/jobs/{jid}").json())["state"] in TERMINAL and j, timeout,
+                        f"job {jid}", poll=0.2)
+
+    def kill(self) -> None:
+        """SIGKILL the host's service and its session (the host dies)."""
+        os.killpg(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(10)
+        self.http.close()
+
+    def stop(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGTERM)
+            try:
+                self.proc.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait(10)
+        if self.http is not None:
+            self.http.close()
+
+
+@pytest.mark.slow
+def test_two_services_on_two_hosts_share_one_postgres_over_the_network(tmp_path: Path) -> None:
+    """The same as above with every connection on a real interface: PostgreSQL listens on
+    the test's bridge address, each service runs in a network namespace of its own (its
+    host name too) and reaches the database and is reached over its veth."""
+    import netns
+    import pg_server
+
+    why = netns.unavailable() or pg_server.unavailable()
+    if why is not None:
+        pytest.skip(why)
+    data = tmp_path / "shared"
+    data.mkdir()
+    with netns.Network() as net:
+        pg = pg_server.PostgresServer(host=net.root_address, clients=(str(net.subnet),)).start()
+        try:
+            url = pg.new_database()
+            services = [NsService(net, name, tmp_path / name, url, data) for name in ("svc-a", "svc-b")]
+            two_services_share_one_database(services, url, data, tmp_path)
+        finally:
+            pg.stop()
