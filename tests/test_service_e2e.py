@@ -6,6 +6,7 @@ killed mid-job and restarted."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -68,7 +69,11 @@ class ServiceProcess:
         self.log = root / "service.log"
         self.proc: subprocess.Popen | None = None
 
-    def start(self) -> ServiceProcess:
+    def start(self, answers: tuple[int, ...] = (200,)) -> ServiceProcess:
+        """Start it and wait until ``/healthz`` answers with one of ``answers`` (503: a
+        service up but degraded, e.g. by an executor error); a service that never does is
+        killed before the failure is raised (no process outlives its test)."""
+        self.answers = answers
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(("127.0.0.1", 0))
@@ -81,7 +86,13 @@ class ServiceProcess:
                  "--log-level", "warning"],
                 pass_fds=(fd,), stdout=log, stderr=subprocess.STDOUT, env=self.env, start_new_session=True)
         self.sock.close()  # the child holds its own copy
-        wait_for(self._healthy, 60, "the service to answer /healthz", poll=0.1)
+        try:
+            wait_for(self._healthy, 60, "the service to answer /healthz", poll=0.1)
+        except BaseException:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait(10)
+            raise
         self.token = (self.root / "state" / "token").read_text().strip()
         self.http = httpx.Client(base_url=self.url, timeout=10, headers={"Authorization": f"Bearer {self.token}"})
         return self
@@ -89,7 +100,7 @@ class ServiceProcess:
     def _healthy(self) -> bool:
         assert self.proc.poll() is None, f"service exited:\n{self.log.read_text()[-3000:]}"
         try:
-            return httpx.get(self.url + "/healthz", timeout=2).status_code == 200
+            return httpx.get(self.url + "/healthz", timeout=2).status_code in self.answers
         except httpx.HTTPError:
             return False
 

@@ -209,7 +209,10 @@ def test_slurm_executor_runs_blocks_in_worker_jobs_and_survives_scancel(tmp_path
 @pytest.mark.slow
 def test_a_worker_job_slurm_refuses_is_a_clear_executor_error(tmp_path: Path, slurm, demo: dict) -> None:
     root = _root(tmp_path, demo, "data")
-    svc = ServiceProcess(root, _slurm_config(root, demo, memory="64GB", name="refused-worker"), env=slurm.env).start()
+    # Up but degraded (503) as soon as the executor's check of the worker job fails, which
+    # may come before the first /healthz: either answer means it started.
+    svc = ServiceProcess(root, _slurm_config(root, demo, memory="64GB", name="refused-worker"),
+                         env=slurm.env).start(answers=(200, 503))
     try:
         _submit(svc, root / "data")
         err = wait_for(lambda: svc.http.get("/healthz").json()["scheduler"]["executor_error"], 60,
