@@ -59,7 +59,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -94,7 +94,7 @@ def bounded_wait(pred: Any, timeout: float, what: str, poll: float = 0.1) -> Any
         time.sleep(poll)
 
 
-def _kill_group(p: subprocess.Popen, term_wait: float = 30.0) -> None:
+def kill_group(p: subprocess.Popen, term_wait: float = 30.0) -> None:
     """SIGTERM the process (a clean stop), then SIGKILL its whole session (it was started
     with ``start_new_session``, so its pgid is its pid)."""
     if p.poll() is None:
@@ -202,30 +202,42 @@ def dask_cluster(root: Path, cache: Path) -> Iterator[dict[str, Any]]:
         yield {"file": str(sched_file), "address": address, "start_s": time.perf_counter() - t0}
     finally:
         for p in reversed(procs):
-            _kill_group(p, term_wait=15)
+            kill_group(p, term_wait=15)
         log.close()
 
 
 @contextlib.contextmanager
 def service(root: Path, data: Path, cache: Path, executor: str, dask_file: str | None = None
             ) -> Iterator[dict[str, Any]]:
-    """``avrcl serve --port 0`` on a fresh state dir; yields url, token file and an httpx client."""
+    """``avrcl serve --port 0`` on a fresh state dir with ``executor``; yields url, token file
+    and an httpx client (:func:`serve_tables`)."""
+    sched: dict[str, Any] = {"executor": executor, "workers": WORKERS, "pocl_cache_dir": str(cache)}
+    if dask_file:
+        sched["dask_scheduler"] = dask_file
+    with serve_tables(root, data, {"scheduler": sched}) as svc:
+        yield svc
+
+
+@contextlib.contextmanager
+def serve_tables(root: Path, data: Path, tables: dict[str, Any], env: dict[str, str] | None = None,
+                 stop_wait: float = 30.0) -> Iterator[dict[str, Any]]:
+    """``avrcl serve --port 0`` on a fresh state dir, its config ``tables`` besides
+    ``[server]`` (``[scheduler]``, ``[cluster]``, ...) and ``env`` added to
+    :func:`service_env`; yields url, token file, an httpx client, the start-up seconds and
+    the log's path. Stopped (SIGTERM, ``stop_wait`` s, then its session killed) at the end."""
     import httpx
     import tomli_w
 
     state = root / "state"
     shutil.rmtree(state, ignore_errors=True)
-    sched: dict[str, Any] = {"executor": executor, "workers": WORKERS, "pocl_cache_dir": str(cache)}
-    if dask_file:
-        sched["dask_scheduler"] = dask_file
     cfg = root / "service.toml"
     cfg.write_text(tomli_w.dumps({"server": {"state_dir": str(state), "data_roots": [str(data)], "port": 0},
-                                  "scheduler": sched}))
+                                  **tables}))
     out, err = root / "serve.out", root / "serve.log"
     t0 = time.perf_counter()
     with out.open("w") as fo, err.open("w") as fe:
         p = subprocess.Popen(C.avrcl_cmd("serve", "--config", str(cfg), "--log-level", "warning"), cwd=str(data),
-                             stdout=fo, stderr=fe, env=service_env(), start_new_session=True)
+                             stdout=fo, stderr=fe, env=service_env(**(env or {})), start_new_session=True)
     http = None
     try:
         def listening() -> str | None:
@@ -247,7 +259,7 @@ def service(root: Path, data: Path, cache: Path, executor: str, dask_file: str |
     finally:
         if http is not None:
             http.close()
-        _kill_group(p)
+        kill_group(p, term_wait=stop_wait)
 
 
 def block_seconds(http: Any) -> tuple[float, int]:
@@ -261,15 +273,18 @@ def block_seconds(http: Any) -> tuple[float, int]:
     return s, n
 
 
-def submit(svc: dict[str, Any], data: Path, label: str, inp: Path, ref: dict[str, str]) -> dict[str, Any]:
-    """``avrcl submit JOB --wait --json``, timed; the job from GET /jobs/{id}; store compared."""
-    job = write_job(data, label, inp)
+def submit(svc: dict[str, Any], data: Path, label: str, inp: Path, ref: dict[str, str],
+           job_file: Callable[[Path, str, Path], Path] = write_job,
+           timeout: float = SUBMIT_TIMEOUT_S) -> dict[str, Any]:
+    """``avrcl submit JOB --wait --json``, timed (the job file from ``job_file``, by default
+    :func:`write_job`; at most ``timeout`` s); the job from GET /jobs/{id}; store compared."""
+    job = job_file(data, label, inp)
     s0, n0 = block_seconds(svc["http"])
     load0 = C.loadavg()
     t0 = time.perf_counter()
     r = subprocess.run(C.avrcl_cmd("submit", str(job), "--wait", "--json", "--url", svc["url"],
                                    "--token-file", svc["token_file"]),
-                       capture_output=True, text=True, env=service_env(), timeout=SUBMIT_TIMEOUT_S)
+                       capture_output=True, text=True, env=service_env(), timeout=timeout)
     wall = time.perf_counter() - t0
     if r.returncode != 0:
         raise RuntimeError(f"avrcl submit {label} failed ({r.returncode}):\n{r.stderr[-2000:]}\n"

@@ -48,7 +48,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -60,7 +59,6 @@ import minicluster  # noqa: E402
 
 WORKERS = 2
 SUBMIT_TIMEOUT_S = 600.0
-START_TIMEOUT_S = 60.0
 
 
 def write_job(data: Path, label: str, inp: Path) -> Path:
@@ -95,83 +93,6 @@ def seed_cache(src: Path, dest: Path) -> bool:
     return True
 
 
-def kill_group(p: subprocess.Popen) -> None:
-    if p.poll() is None:
-        p.send_signal(signal.SIGTERM)
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            p.wait(60)
-    with contextlib.suppress(ProcessLookupError, PermissionError):
-        os.killpg(p.pid, signal.SIGKILL)
-    with contextlib.suppress(subprocess.TimeoutExpired):
-        p.wait(10)
-
-
-@contextlib.contextmanager
-def service(root: Path, data: Path, scheduler: dict[str, Any], cluster: dict[str, Any] | None,
-            env: dict[str, str]) -> Iterator[dict[str, Any]]:
-    """``avrcl serve --port 0`` on a fresh state dir with these tables."""
-    import httpx
-    import tomli_w
-
-    state = root / "state"
-    shutil.rmtree(state, ignore_errors=True)
-    cfg = root / "service.toml"
-    tables: dict[str, Any] = {"server": {"state_dir": str(state), "data_roots": [str(data)], "port": 0},
-                              "scheduler": scheduler}
-    if cluster:
-        tables["cluster"] = cluster
-    cfg.write_text(tomli_w.dumps(tables))
-    out, err = root / "serve.out", root / "serve.log"
-    t0 = time.perf_counter()
-    with out.open("w") as fo, err.open("w") as fe:
-        p = subprocess.Popen(C.avrcl_cmd("serve", "--config", str(cfg), "--log-level", "warning"), cwd=str(data),
-                             stdout=fo, stderr=fe, env=S.service_env(**env), start_new_session=True)
-    http = None
-    try:
-        def listening() -> str | None:
-            if p.poll() is not None:
-                raise RuntimeError(f"avrcl serve exited ({p.returncode}):\n{err.read_text()[-3000:]}")
-            lines = [ln for ln in out.read_text().splitlines() if "listening on " in ln]
-            return lines[0].split("listening on ", 1)[1].strip() if lines else None
-
-        url = S.bounded_wait(listening, START_TIMEOUT_S, "avrcl serve to print its port")
-        token_file = state / "token"
-        S.bounded_wait(lambda: token_file.exists() and token_file.read_text().strip(), 10, "the token file")
-        http = httpx.Client(base_url=url, timeout=10,
-                            headers={"Authorization": f"Bearer {token_file.read_text().strip()}"})
-        S.bounded_wait(lambda: http.get("/healthz").status_code == 200, START_TIMEOUT_S, "/healthz")
-        yield {"url": url, "token_file": str(token_file), "http": http, "start_s": time.perf_counter() - t0,
-               "log": str(err)}
-    finally:
-        if http is not None:
-            http.close()
-        kill_group(p)
-
-
-def submit(svc: dict[str, Any], data: Path, label: str, inp: Path, ref: dict[str, str]) -> dict[str, Any]:
-    job = write_job(data, label, inp)
-    s0, n0 = S.block_seconds(svc["http"])
-    load0 = C.loadavg()
-    t0 = time.perf_counter()
-    r = subprocess.run(C.avrcl_cmd("submit", str(job), "--wait", "--json", "--url", svc["url"],
-                                   "--token-file", svc["token_file"]),
-                       capture_output=True, text=True, env=S.service_env(), timeout=SUBMIT_TIMEOUT_S)
-    wall = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise RuntimeError(f"avrcl submit {label} failed ({r.returncode}):\n{r.stderr[-2000:]}\n"
-                           f"service log:\n{Path(svc['log']).read_text()[-2000:]}")
-    jid = json.loads(r.stdout[r.stdout.index("{"):])["id"]
-    j = svc["http"].get(f"/jobs/{jid}").json()
-    s1, n1 = S.block_seconds(svc["http"])
-    cmp = S.compare(ref, S.store_hashes(data / f"{label}.avr"))
-    S.drop_store(data, label)
-    return {"label": label, "job_id": jid, "state": j["state"], "submit_to_done_s": wall,
-            "server_submitted_to_finished_s": j["finished_at"] - j["submitted_at"],
-            "job_elapsed_s": j["elapsed_s"], "blocks": j["blocks_total"], "n_segments": j["n_segments"],
-            "block_seconds_sum": s1 - s0, "block_seconds_count": n1 - n0, "store": cmp,
-            "loadavg_before": load0, "loadavg": C.loadavg()}
-
-
 def session(executor: str, root: Path, data: Path, cache: Path, inp: Path, ref: dict[str, str], rep: int,
             slurm: minicluster.MiniSlurm | None) -> dict[str, Any]:
     sroot = root / f"{executor}-r{rep}"
@@ -187,13 +108,14 @@ def session(executor: str, root: Path, data: Path, cache: Path, inp: Path, ref: 
                    "pocl_cache_dir": str(cache / "slurm"), "log_directory": str(sroot / "worker-logs"),
                    "scheduler_options": {"host": "127.0.0.1", "dashboard_address": ":0"}}
     out: dict[str, Any] = {"executor": executor, "repeat": rep}
-    with service(sroot, data, sched, cluster, env) as svc:
+    tables = {"scheduler": sched, **({"cluster": cluster} if cluster else {})}
+    with S.serve_tables(sroot, data, tables, env, stop_wait=60) as svc:
         out["service_start_s"] = svc["start_s"]
-        out["first"] = submit(svc, data, f"{executor}-r{rep}-first", inp, ref)
+        out["first"] = S.submit(svc, data, f"{executor}-r{rep}-first", inp, ref, write_job, SUBMIT_TIMEOUT_S)
         if slurm is not None:
             q = slurm.run("squeue", "-h", "-o", "%i %j %T %N").stdout.split("\n")
             out["squeue_after_first"] = [ln for ln in q if ln.strip()]
-        out["warm"] = submit(svc, data, f"{executor}-r{rep}-warm", inp, ref)
+        out["warm"] = S.submit(svc, data, f"{executor}-r{rep}-warm", inp, ref, write_job, SUBMIT_TIMEOUT_S)
         out["health"] = svc["http"].get("/healthz").json().get("scheduler")
     if slurm is not None:
         ids = set((out["health"] or {}).get("worker_jobs", {}).values())
