@@ -1,3 +1,3 @@
-from avrcl.cli import main
+from avrcl.cli import console_main
 
-raise SystemExit(main())
+console_main()

@@ -353,3 +353,25 @@ def test_kernels_are_warmed_before_the_blocks_and_a_slow_warm_up_is_announced(tm
     assert len(warm) == 2 and log[warm[0]][0] == "start" and log[warm[1]][1]["how"] == "warm-up"
     assert vox[0] < warm[0] < warm[1] < vox[1]  # announced between the stage's start and its work
     assert log[vox[1]][1]["blocks_done"] == 0
+
+
+def test_exit_now_runs_the_exit_handlers_and_flushes_then_skips_the_teardown() -> None:
+    """The console script ends through exit_now: its status, every atexit handler run and
+    the buffered output written (to a pipe: block-buffered); with a non-daemon thread
+    still running it waits for it, as an ordinary exit does."""
+    import subprocess
+    import sys
+
+    code = ("import atexit, sys, threading, time\n"
+            "from avrcl.cli import exit_now\n"
+            "atexit.register(lambda: print('handler ran'))\n"
+            "if sys.argv[1] == 'thread':\n"
+            "    threading.Thread(target=lambda: (time.sleep(0.3), print('thread done'))).start()\n"
+            "print('x' * 100000)\n"
+            "exit_now(5)\n")
+    for how in ("plain", "thread"):
+        r = subprocess.run([sys.executable, "-c", code, how], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 5, r.stderr
+        lines = r.stdout.splitlines()
+        assert lines[0] == "x" * 100000 and "handler ran" in lines
+        assert ("thread done" in lines) == (how == "thread")

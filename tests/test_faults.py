@@ -83,12 +83,15 @@ def _preprocess(job_file: Path, **kw: Any) -> subprocess.Popen[str]:
 
 
 def _workers(proc: subprocess.Popen[str]) -> list[psutil.Process]:
-    """The spawn pool's worker processes (not multiprocessing's resource tracker)."""
+    """The pool's worker processes: those its forkserver forked (or spawned ones), not
+    multiprocessing's resource tracker nor the forkserver itself."""
     out = []
     for c in psutil.Process(proc.pid).children(recursive=True):
         with contextlib.suppress(psutil.Error):
             cmd = " ".join(c.cmdline())
-            if "spawn_main" in cmd and "resource_tracker" not in cmd:
+            if "resource_tracker" in cmd:
+                continue
+            if "spawn_main" in cmd or "forkserver import main" in " ".join(c.parent().cmdline()):
                 out.append(c)
     return out
 

@@ -423,23 +423,25 @@ def test_truncate_pack_is_truncate_block_then_pack(layout):
 
 @pytest.mark.slow
 def test_pool_workers_start_while_the_partition_runs(tmp_path):
-    """run_job starts its local pool's workers before partitioning (their imports and
-    device overlap it): at the partition's first progress report both are running, and
-    the store is the one a serial run makes. A rerun with nothing left to do closes the
-    pool unused: no worker outlives run_job."""
+    """run_job starts its local pool's workers before partitioning, on a thread (their
+    start overlaps it and does not delay it): at the partition's first progress report
+    they are starting or running, and the store is the one a serial run makes. A rerun
+    with nothing left to do closes the pool unused: no worker outlives run_job."""
     import multiprocessing as mp
+    import threading
 
     job = _job(tmp_path)
     serial = _job(tmp_path / "serial")
     run_job(serial, executor="serial")
-    seen: list[int] = []
+    seen: list[tuple[int, bool]] = []
 
     def progress(event: dict) -> None:
         if event.get("stage") == "partitioning" and not seen:
-            seen.append(len(mp.active_children()))
+            starting = any(t.name == "avrcl-pool-start" for t in threading.enumerate())
+            seen.append((len(mp.active_children()), starting))
 
     run_job(job, workers=2, progress=progress)
-    assert seen and seen[0] >= 2
+    assert seen and (seen[0][0] >= 2 or seen[0][1])
     assert _digests(Path(job.output)) == _digests(Path(serial.output))
     before = {p.pid for p in mp.active_children()}
     run_job(job, workers=2)  # complete: no block to do, the pool closed unused

@@ -197,3 +197,57 @@ def test_serve_takes_the_device_before_or_after_the_subcommand() -> None:
     assert parser.parse_args(["--device", "pocl", "serve"]).device == "pocl"
     assert parser.parse_args(["serve", "--device", "pocl"]).device == "pocl"
     assert parser.parse_args(["serve"]).device is None
+
+
+def _env_of_worker(name: str) -> tuple[int, int, str | None]:
+    return os.getpid(), os.getppid(), os.environ.get(name)
+
+
+def test_forked_workers_see_the_environment_of_their_pool_not_of_their_forkserver(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The forkserver starts once per process with the environment of that moment; a
+    pool made later, after a variable changed, still hands its workers the environment
+    it was made in (as spawned workers had), plus its ``env``."""
+    first = LocalExecutor(1, 1, tmp_path / "pocl")
+    try:
+        _, server, seen = first.submit(_env_of_worker, "AVRCL_TEST_LATE").result(timeout=60)
+        assert seen is None
+    finally:
+        first.close()
+    monkeypatch.setenv("AVRCL_TEST_LATE", "set after the forkserver started")
+    later = LocalExecutor(1, 1, tmp_path / "pocl", env={"AVRCL_TEST_EXTRA": "x"})
+    try:
+        pid, parent, seen = later.submit(_env_of_worker, "AVRCL_TEST_LATE").result(timeout=60)
+        assert parent == server  # forked by the same forkserver, which never saw the variable
+        assert seen == "set after the forkserver started"
+        assert later.submit(_env_of_worker, "AVRCL_TEST_EXTRA").result(timeout=60)[2] == "x"
+    finally:
+        later.close()
+
+
+def test_the_forkserver_outlives_a_sigterm_and_its_pools_keep_working(tmp_path: Path) -> None:
+    """A SIGTERM to the process group reaches the forkserver too: it ignores it, so the
+    pools whose workers it forked are not broken (their exit statuses pass through it)."""
+    ex = LocalExecutor(1, 1, tmp_path / "pocl")
+    try:
+        pid, server, _ = ex.submit(_env_of_worker, "HOME").result(timeout=60)
+        os.kill(server, signal.SIGTERM)
+        time.sleep(0.5)
+        import psutil
+
+        assert psutil.Process(server).status() != psutil.STATUS_ZOMBIE  # still there
+        assert ex.submit(_env_of_worker, "HOME").result(timeout=60)[0] == pid  # the same worker, unbroken
+        assert ex.restarts == 0
+    finally:
+        ex.close()
+
+
+def test_spawned_workers_are_still_a_choice(tmp_path: Path) -> None:
+    ex = LocalExecutor(1, 1, tmp_path / "pocl", start_method="spawn")
+    try:
+        _, parent, _ = ex.submit(_env_of_worker, "HOME").result(timeout=60)
+        assert parent == os.getpid()  # spawned by this process itself
+    finally:
+        ex.close()
+    with pytest.raises(ValueError, match="start_method"):
+        LocalExecutor(1, 1, tmp_path / "pocl", start_method="fork")

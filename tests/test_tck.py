@@ -137,3 +137,77 @@ def test_reader_chunks_are_nibabels(tmp_path: Path) -> None:
     np.testing.assert_array_equal(rec, want_line)
     assert (segs["radius"] == np.float32(0.25)).all() and (segs["type"] == 2).all() and (segs["material"] == 2).all()
     assert max(len(c.segments) for c in chunks) <= 100
+
+
+# Finite, and often from two values, so that equal consecutive points (zero-length
+# segments) occur; a non-finite coordinate is put in by the test, in some examples.
+FEW = st.one_of(st.floats(-10, 10, width=32), st.sampled_from([0.0, 1.0]))
+BOX_LINE = st.lists(st.tuples(FEW, FEW, FEW), min_size=0, max_size=10)
+POISON = st.none() | st.tuples(st.integers(0, 80), st.integers(0, 2), st.sampled_from([np.nan, np.inf, -np.inf]))
+
+
+def segments_box(path: Path, skip_invalid: bool, monkeypatch: pytest.MonkeyPatch):
+    """The bounds pass over the segments (the triplets' path turned off)."""
+    from avrcl.partition import reading
+
+    with monkeypatch.context() as m:
+        m.setattr(reading, "tractogram_box", lambda spec: None)
+        return reading.scan_bounds([InputSpec(path, radius=0.1)], 64, skip_invalid)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(lines=st.lists(BOX_LINE, max_size=8), block=st.integers(2, 9), big_endian=st.booleans(), poison=POISON)
+def test_box_from_triplets_is_the_segments_box(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, lines, block,
+                                               big_endian, poison) -> None:
+    """Where the triplets' box is given, the bounds pass over the segments finds the
+    same box, and accepts every segment (so nothing the validation would
+    refuse or skip was in it); where it is None, the segments decide."""
+    points = [p for ln in lines for p in ln]
+    if poison is not None and points:
+        i, axis, value = poison
+        where = [(a, b) for a, ln in enumerate(lines) for b in range(len(ln))][i % len(points)]
+        bad = list(lines[where[0]][where[1]])
+        bad[axis] = value
+        lines[where[0]][where[1]] = tuple(bad)
+    path = tmp_path / "b.tck"
+    write_tck(path, lines, big_endian)
+    hdr = nib.streamlines.load(str(path), lazy_load=True).header
+    box = tck.tck_box(str(path), tck.tck_layout(str(path), hdr), block)
+    if box is None:
+        return
+    for skip in (False, True):
+        lo, hi = segments_box(path, skip, monkeypatch)
+        # Equal values (the sign of a zero may differ: which of 0.0 and -0.0 is the minimum)
+        np.testing.assert_array_equal(lo, box[0])
+        np.testing.assert_array_equal(hi, box[1])
+
+
+def test_box_from_triplets_leaves_out_one_point_streamlines_and_falls_back(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A one-point streamline ends no segment: its point is outside the box. A NaN in
+    one coordinate, or a repeated point, leaves the box to the segments' path."""
+    path = tmp_path / "p.tck"
+    lines = [[(0, 0, 0), (1, 2, 3)], [(50, 50, 50)], [(-1, 0, 0), (0, 0, 0), (0, 0, 4)]]
+    write_tck(path, lines)
+    layout = tck.tck_layout(str(path), nib.streamlines.load(str(path), lazy_load=True).header)
+    for block in (2, 3, 64):
+        lo, hi = tck.tck_box(str(path), layout, block)
+        assert lo.tolist() == [-1, 0, 0] and hi.tolist() == [1, 2, 4]
+    assert [x.tolist() for x in segments_box(path, False, monkeypatch)] == [lo.tolist(), hi.tolist()]
+    for bad in ([(0, 0, 0), (0, np.nan, 0)], [(0, 0, 0), (0, 0, 0), (1, 1, 1)], [(7, 7, 7)]):
+        write_tck(path, [bad] if len(bad) > 1 else [bad, bad])
+        layout = tck.tck_layout(str(path), nib.streamlines.load(str(path), lazy_load=True).header)
+        assert tck.tck_box(str(path), layout) is None
+
+
+def test_the_bounds_pass_takes_the_triplets_box(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """scan_bounds asks for the triplets' box of a .tck and makes no segments when it is given."""
+    from avrcl.partition import reading
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "r.tck"
+    write_tck(path, [rng.normal(size=(30, 3)).tolist() for _ in range(20)])
+    want = segments_box(path, False, monkeypatch)
+    monkeypatch.setattr(reading, "input_chunks", lambda *a, **k: pytest.fail("segments were read"))
+    got = reading.scan_bounds([InputSpec(path, radius=0.1)], 64)
+    np.testing.assert_array_equal(np.array(got), np.array(want))

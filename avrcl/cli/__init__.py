@@ -12,18 +12,22 @@ modules import the stages only when a command runs or its flags are built, so th
 from __future__ import annotations
 
 import argparse
+import atexit
+import contextlib
 import importlib
 import logging
 import os
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import NoReturn
 
 from .. import __version__
 from .flags import DEVICE_HELP, add_device, add_top_groups, merge_top_groups
 
-__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "Command", "build_parser", "commands", "main"]
+__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "Command", "build_parser", "commands", "console_main", "exit_now", "main"]
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -100,6 +104,28 @@ def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return EXIT_BROKEN_PIPE
+
+
+def console_main() -> NoReturn:
+    """The ``avrcl`` console script and ``python -m avrcl``: :func:`main`, whose status
+    ends the process (:func:`exit_now`)."""
+    exit_now(main())
+
+
+def exit_now(code: int) -> NoReturn:
+    """End the process with ``code``: what an ordinary exit runs first (the ``atexit``
+    handlers: logging's flush, the program binaries kept for later, multiprocessing's
+    joins) and the streams' flush, but not the interpreter's teardown, which frees every
+    module and object one by one and, with OpenCL contexts, programs and large arrays
+    alive, took 0.15-0.4 s at the end of a command (docs/performance.md). When another
+    non-daemon thread is still running, the ordinary exit (which waits for it) instead."""
+    if any(t is not threading.main_thread() and not t.daemon and t.is_alive() for t in threading.enumerate()):
+        sys.exit(code)
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a reader gone: nothing more to tell it
+            stream.flush()
+    os._exit(code)
 
 
 def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog: str) -> int:

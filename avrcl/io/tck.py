@@ -128,3 +128,85 @@ def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int) -> tuple[np
                 o += e - a - 1
     open_line = int(run_line[-1]) if points[-1] > 0 else -1
     return segs, np.repeat(run_line, nseg), started, open_line
+
+
+
+#: Rows of the reductions in :func:`_nan_box`: 512 triplets, one contiguous 6 KiB row,
+#: so numpy's reduction over rows runs along 1536 values, not 3.
+BOX_ROWS = 512
+
+
+def _nan_box(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Column minima and maxima of the (n, 3) float32 ``a``, NaN rows ignored
+    (``fmin``); reductions over :data:`BOX_ROWS`-triplet rows first."""
+    full = len(a) // BOX_ROWS * BOX_ROWS
+    parts = [a[full:]]
+    if full:
+        wide = a[:full].reshape(-1, 3 * BOX_ROWS)
+        parts += [np.fmin.reduce(wide, axis=0).reshape(-1, 3), np.fmax.reduce(wide, axis=0).reshape(-1, 3)]
+    both = np.concatenate(parts)
+    return np.fmin.reduce(both, axis=0), np.fmax.reduce(both, axis=0)
+
+
+def tck_box(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box (float64 ``lo``, ``hi``) of the segment ends of a well-formed ``.tck``,
+    from its triplets alone: the box the bounds pass finds from the segments
+    :func:`tck_segments` makes, without making them (10^7 segments: 320 MB of records).
+
+    None, for the caller to take the segments' path and its validation, where a triplet
+    that is not a delimiter has a non-finite value, or two consecutive points of a
+    streamline are equal (a zero-length segment, which the validation drops or refuses),
+    or no streamline has two points. A one-point streamline's point ends no segment and
+    is left out. The box is over float32 values, as the segments are.
+    """
+    block = max(2, int(block))
+    item = 3 * layout.dtype.itemsize
+    lo = np.full(3, np.inf, np.float32)
+    hi = np.full(3, -np.inf, np.float32)
+    # Each window is the rows before the block's (at first a virtual delimiter, then the
+    # last two rows of the window before) and the block's; its rows but the first and
+    # last are judged, each with both of its neighbours, so every row is judged once.
+    carry = np.full((1, 3), np.nan, np.float32)
+    buf = bytearray(block * item)
+
+    def judge(rows: np.ndarray) -> bool:
+        """Grow the box by the segment ends among ``rows[1:-1]``; False: not this path."""
+        nonlocal lo, hi
+        flat = rows.reshape(-1)
+        cand = np.flatnonzero(np.isnan(rows[:, 0]))  # column operations: numpy is slow along rows of 3
+        d = cand[np.isnan(rows[cand, 1]) & np.isnan(rows[cand, 2])]  # the delimiters
+        if flat.size - np.count_nonzero(np.isfinite(flat)) != 3 * len(d):
+            return False  # a non-finite value outside a delimiter
+        eq = (flat[3:] == flat[:-3]).reshape(-1, 3)  # NaN rows are never equal
+        if (eq[:, 0] & eq[:, 1] & eq[:, 2]).any():
+            return False
+        mid = rows[1:-1]
+        lone = d[:-1][np.diff(d) == 2] + 1  # one point between two delimiters
+        if len(lone):
+            mid = mid.copy()
+            mid[lone - 1] = np.nan
+        if len(mid):
+            a, b = _nan_box(mid)
+            np.fmin(lo, a, out=lo)
+            np.fmax(hi, b, out=hi)
+        return True
+
+    with open(path, "rb") as f, np.errstate(invalid="ignore"):
+        f.seek(layout.offset)
+        left = layout.n_rows
+        while left > 0:
+            k = min(block, left)
+            view = memoryview(buf)[: k * item]
+            if f.readinto(view) != k * item:
+                raise OSError(f"{path}: the file shrank while it was read")
+            left -= k
+            rows = np.concatenate([carry, np.frombuffer(view, dtype=layout.dtype).reshape(k, 3)]).astype(
+                np.float32, copy=False)
+            if not judge(rows):
+                return None
+            carry = rows[-2:]
+        if not judge(np.concatenate([carry, np.full((1, 3), np.nan, np.float32)])):  # the terminator ends the last
+            return None
+    if not np.isfinite(lo).all():
+        return None  # no segment at all: the segments' path says so
+    return lo.astype(np.float64), hi.astype(np.float64)

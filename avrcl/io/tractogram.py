@@ -21,7 +21,7 @@ from .inputs import (
     segment_means,
 )
 from .polylines import segments_between
-from .tck import TckLayout, tck_layout, tck_segments
+from .tck import TckLayout, tck_box, tck_layout, tck_segments
 from .tsf import read_tsf, tsf_path
 
 #: Size of a TrackVis header (trackvis.org file format, version 2).
@@ -62,6 +62,22 @@ def check_tractogram_spec(spec: InputSpec) -> None:
     if spec.radius is None:
         raise InputError(str(spec.path), None, "tractograms have no radii: give the input a radius option"
                          + RADIUS_HINT)
+
+
+def tractogram_box(spec: InputSpec) -> tuple[np.ndarray, np.ndarray] | None:
+    """The box of a well-formed ``.tck``'s segment ends from its triplets
+    (:func:`avrcl.io.tck.tck_box`), or None: then the bounds pass reads its segments,
+    which also finds and reports whatever is wrong with the file."""
+    import nibabel as nib
+
+    path = str(spec.path)
+    if not path.lower().endswith(".tck") or spec.radius is None:
+        return None
+    try:
+        layout = tck_layout(path, nib.streamlines.load(path, lazy_load=True).header)
+    except Exception:  # the segments' path reports it
+        return None
+    return None if layout is None else tck_box(path, layout)
 
 
 def read_tractogram(

@@ -6,9 +6,10 @@ waits on any of them the same way: ``avrcl preprocess`` (:func:`avrcl.jobs.pipel
 and the service's scheduler use these same classes.
 
 * :class:`SerialExecutor`: runs each task at ``submit``, in the calling process.
-* :class:`LocalExecutor`: ``workers`` single-process pools, spawned (OpenCL runtimes
-  are not fork-safe), kept for the executor's life so each worker builds its OpenCL
-  programs once. One pool per worker, so a worker that dies (killed, segfault in a
+* :class:`LocalExecutor`: ``workers`` single-process pools, forked by a forkserver
+  (never by the caller: OpenCL runtimes are not fork-safe, and the caller has one) that
+  imports the workers' modules once, kept for the executor's life so each worker builds
+  its OpenCL programs once. One pool per worker, so a worker that dies (killed, segfault in a
   driver) breaks only the future of the block it was running; that slot is
   restarted and the other workers carry on. Each worker gets its own
   ``POCL_CACHE_DIR`` (PoCL crashes when many processes share one cache) unless
@@ -109,10 +110,60 @@ class SerialExecutor(Executor):
 # Local pool
 
 
+#: What the local pools' forkserver imports before it forks any worker: its set-up
+#: (:mod:`avrcl.jobs.forkserver_setup`), then what a voxelizing worker needs. Imports
+#: only: no OpenCL platform is touched before the fork. A worker starts in ~0.1 s
+#: instead of the ~0.6 s of a fresh interpreter's imports (docs/performance.md).
+PRELOAD = ("avrcl.jobs.forkserver_setup", "numpy", "pyopencl", "avrcl.jobs.pipeline", "avrcl.voxelize.block",
+           "avrcl.voxelize.clip", "avrcl.voxelize.fh_kernel", "avrcl.voxelize.light_kernel",
+           "avrcl.voxelize.funk_hecke", "avrcl.voxelize.lighting", "avrcl.voxelize.pieces", "avrcl.store")
+
+_preloaded: list[str] = []
+
+
+def pool_context(preload: tuple[str, ...] = PRELOAD) -> Any:
+    """The multiprocessing context of the local pools: the forkserver, importing
+    ``preload`` (the union of every pool's, as of the server's start: it starts once per
+    process, at the first pool's first worker), where the platform has one; else spawn."""
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    ctx = mp.get_context("forkserver")
+    new = [m for m in preload if m not in _preloaded]
+    if new:
+        _preloaded.extend(new)
+        ctx.set_forkserver_preload(list(_preloaded))
+    return ctx
+
+
+def _parent_gone(parent: int, ppid: int) -> bool:
+    """Whether the process that made the pool has ended: this worker was handed to
+    another parent (its forkserver ends with that process), or it is gone or a zombie."""
+    if os.getppid() != ppid:
+        return True
+    try:
+        os.kill(parent, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    try:  # killed but not yet reaped: gone too (Linux; elsewhere the forkserver's end tells)
+        with open(f"/proc/{parent}/stat", "rb") as f:
+            return f.read().rsplit(b")", 1)[1].split()[0] == b"Z"
+    except (OSError, IndexError):
+        return False
+
+
 def _init_local_worker(index: int, threads: int, cache_dir: str | None, parent: int,
+                       env: dict[str, str] | None = None,
                        then: Callable[..., Any] | None = None, then_args: tuple[Any, ...] = ()) -> None:
-    """Runs first in each spawned worker, before anything imports pyopencl; ``then``
-    (the caller's initializer) runs last."""
+    """Runs first in each worker, before anything touches OpenCL; ``then`` (the
+    caller's initializer) runs last. ``env``: the pool's environment when it was made
+    (a forked worker has its forkserver's, from whenever that started), so a worker
+    sees what a spawned one would."""
+    if env is not None:
+        for k in set(os.environ) - set(env):
+            del os.environ[k]
+        os.environ.update(env)
     os.environ["POCL_MAX_PTHREAD_COUNT"] = str(threads)
     if cache_dir is not None:
         os.environ["POCL_CACHE_DIR"] = cache_dir
@@ -125,11 +176,13 @@ def _init_local_worker(index: int, threads: int, cache_dir: str | None, parent: 
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
     # A worker outlives a SIGKILLed service otherwise (it blocks on its task queue
-    # forever); it exits when its parent goes away.
+    # forever); it exits when the process that made its pool goes away.
+    ppid = os.getppid()
+
     def watch() -> None:
         while True:
             time.sleep(1.0)
-            if os.getppid() != parent:
+            if _parent_gone(parent, ppid):
                 os._exit(3)
 
     threading.Thread(target=watch, name="avrcl-parent-watch", daemon=True).start()
@@ -142,25 +195,32 @@ def _pid() -> int:
 
 
 class LocalExecutor(Executor):
-    """``workers`` long-lived spawned worker processes, one block each at a time.
+    """``workers`` long-lived worker processes, one block each at a time.
 
     ``cache_dir``: the folder of the workers' own PoCL caches (``worker-<i>`` each;
     "": ``~/.cache/avrcl/pocl``), or None for the cache this process uses (so a
     warm-up here serves the workers). ``initializer(*initargs)`` runs in each worker
-    after the executor's own set-up.
+    after the executor's own set-up. ``env``: variables the workers get on top of this
+    process's environment (as it is when each worker starts). ``preload``: the modules the workers' forkserver
+    imports (:func:`pool_context`); ``start_method`` "spawn" starts each worker as a
+    fresh interpreter instead.
     """
 
     name = "local"
 
     def __init__(self, workers: int = 2, threads_per_worker: int = 0, cache_dir: str | Path | None = "",
                  env: dict[str, str] | None = None, *, initializer: Callable[..., Any] | None = None,
-                 initargs: tuple[Any, ...] = ()) -> None:
+                 initargs: tuple[Any, ...] = (), preload: tuple[str, ...] = PRELOAD,
+                 start_method: str = "forkserver") -> None:
         self.workers = int(workers)
         self.threads = int(threads_per_worker) or max(1, (os.cpu_count() or 1) // self.workers)
         self.cache_root: Path | None = (None if cache_dir is None else Path(cache_dir) if cache_dir
                                         else Path.home() / ".cache" / "avrcl" / "pocl")
         self._then = (initializer, tuple(initargs))
-        self._ctx = mp.get_context("spawn")
+        self.env = dict(env or {})
+        if start_method not in ("forkserver", "spawn"):
+            raise ValueError(f"start_method must be 'forkserver' or 'spawn', got {start_method!r}")
+        self._ctx = pool_context(preload) if start_method == "forkserver" else mp.get_context("spawn")
         self._lock = threading.Lock()
         self._pools: list[cf.ProcessPoolExecutor | None] = [None] * self.workers
         # Each pool's first task reports its worker's pid (see _pool).
@@ -178,7 +238,7 @@ class LocalExecutor(Executor):
             p = cf.ProcessPoolExecutor(
                 1, mp_context=self._ctx, initializer=_init_local_worker,
                 initargs=(i, self.threads, None if self.cache_root is None else str(self.cache_root / f"worker-{i}"),
-                          os.getpid(), *self._then))
+                          os.getpid(), {**os.environ, **self.env}, *self._then))
             self._pools[i] = p
             # The pool's one process runs its tasks in order, so this reports the pid
             # before any block starts (ProcessPoolExecutor keeps its processes private).
@@ -186,11 +246,15 @@ class LocalExecutor(Executor):
         return p
 
     def start(self) -> None:
-        """Start every worker process now (they start at their slot's first task
-        otherwise): their imports and set-up then overlap what the caller does next."""
-        with self._lock:
-            for i in range(self.workers):
-                self._pool(i)
+        """Start every worker process now, on a thread (they start at their slot's first
+        task otherwise): their set-up, and a first forkserver's imports, then overlap
+        what the caller does next instead of delaying it."""
+        def start_all() -> None:
+            with self._lock:
+                for i in range(self.workers):
+                    self._pool(i)
+
+        threading.Thread(target=start_all, name="avrcl-pool-start", daemon=True).start()
 
     def free_slots(self) -> int:
         # A slot stays busy until its block ends, even when the block's job was

@@ -15,6 +15,7 @@ from ..core.errors import InputError
 from ..core.segments import SEGMENT_DTYPE
 from ..io.inputs import Chunk, InputSpec, Tap
 from ..io.readers import TAPPED_KINDS, read_ahead, read_chunks
+from ..io.tractogram import tractogram_box
 from ..io.validate import validate_cols
 from .chunkbin import DeviceKeys, keyed_chunks
 
@@ -108,6 +109,10 @@ def scan_bounds(
     buffers: list[np.ndarray] = []
     with ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-read") as pool:
         for spec, tap in zip(inputs, taps or [None] * len(inputs), strict=True):
+            box = tractogram_box(spec) if spec.kind == "tck" else None
+            if box is not None:  # a .tck's triplets alone: no segments made
+                lo, hi = np.minimum(lo, box[0]), np.maximum(hi, box[1])
+                continue
             # Skipped records are counted for real in the main pass.
             with closing(input_chunks(spec, chunk_segments, skip_invalid, Counter(), tap, pool)) as chunks:
                 lo, hi = _scan_box(chunks, str(spec.path), skip_invalid, buffers, lo, hi)
