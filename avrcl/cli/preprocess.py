@@ -204,9 +204,14 @@ def job_from_args(args: argparse.Namespace) -> Any:
 def preprocess_command(args: argparse.Namespace) -> int:
     """``avrcl preprocess``: run the job, print its report."""
     from ..core.progress import ProgressPrinter
-    from ..jobs.pipeline import run_job
 
     job = job_from_args(args)
+    if job.resources.workers > 1 and job.target_psnr is None:
+        from ..jobs.executors import start_forkserver
+
+        start_forkserver()  # the pool's imports beside this process's, not during the partition
+    from ..jobs.pipeline import run_job
+
     choice = None
     if job.target_psnr is not None:
         choice = tuned_choice(args, job)

@@ -339,22 +339,21 @@ def truncate_rows_counts(c: np.ndarray, tolerance: float, max_coeffs: int | None
     # Sorting values (not indices) and thresholding is ~2x faster than an argsort
     # and gives the same mask: the stable order only matters among equal energies.
     es = np.sort(e, axis=1)  # ascending energy (NaN last)
-    # Running sums column by column: the same additions in the same order as
-    # np.cumsum(es, axis=1) (an accumulate is sequential), ~1.5x faster on short rows.
-    cum = np.empty_like(es)
-    cum[:, 0] = es[:, 0]
+    # Running sums column by column, in the sorted array's transpose (contiguous rows of
+    # one column each): the same additions in the same order as np.cumsum(es, axis=1),
+    # an accumulate being sequential, and the budget's comparisons and their counts
+    # are contiguous passes too (45,000 rows of 28: 12.3 -> 7.4 ms, docs/performance.md).
+    est = np.ascontiguousarray(es.T)
+    cum = np.empty_like(est)
+    cum[0] = est[0]
     for j in range(1, nc):
-        np.add(cum[:, j - 1], es[:, j], out=cum[:, j])
-    total = cum[:, -1]
+        np.add(cum[j - 1], est[j], out=cum[j])
+    total = cum[-1]
     # Shrink the budget by the worst-case rounding of a sum of nc non-negative terms,
     # so that the bound holds for the discarded energy summed in any order.
     budget = tolerance * total * (1.0 - 4.0 * terms * np.finfo(np.float64).eps)
-    fits = cum <= budget[:, None]  # True up to n_drop, False after (the sums only grow)
-    if nc % 4 == 0 and fits.flags.c_contiguous and hasattr(np, "bitwise_count"):
-        # Bools are bytes 0 or 1: a uint32's set bits count four of them (~1.7x count_nonzero).
-        n_drop = np.bitwise_count(fits.view(np.uint32)).sum(axis=1, dtype=np.intp)
-    else:
-        n_drop = np.count_nonzero(fits, axis=1)
+    fits = cum <= budget  # per row: True up to n_drop, False after (the sums only grow)
+    n_drop = np.add.reduce(fits, axis=0, dtype=np.intp)
     if max_coeffs is not None:
         n_drop = np.maximum(n_drop, nc - int(max_coeffs))
     rows = np.arange(len(e))

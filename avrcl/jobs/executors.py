@@ -135,6 +135,19 @@ def pool_context(preload: tuple[str, ...] = PRELOAD) -> Any:
     return ctx
 
 
+def start_forkserver(preload: tuple[str, ...] = PRELOAD) -> bool:
+    """Start the local pools' forkserver now (it starts at the first pool's first worker
+    otherwise), so that its imports run beside the caller's own instead of during the
+    work that follows; False where the platform has no forkserver. Returns at once."""
+    ctx = pool_context(preload)
+    if ctx.get_start_method() != "forkserver":
+        return False
+    from multiprocessing import forkserver
+
+    forkserver.ensure_running()
+    return True
+
+
 def _parent_gone(parent: int, ppid: int) -> bool:
     """Whether the process that made the pool has ended: this worker was handed to
     another parent (its forkserver ends with that process), or it is gone or a zombie."""
