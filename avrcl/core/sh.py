@@ -342,7 +342,7 @@ def truncate_rows_counts(c: np.ndarray, tolerance: float, max_coeffs: int | None
     # Running sums column by column, in the sorted array's transpose (contiguous rows of
     # one column each): the same additions in the same order as np.cumsum(es, axis=1),
     # an accumulate being sequential, and the budget's comparisons and their counts
-    # are contiguous passes too (45,000 rows of 28: 12.3 -> 7.4 ms, docs/performance.md).
+    # are contiguous passes too (the 10^7 dark-current scene's largest blocks: 10.5 -> 9.0 ms).
     est = np.ascontiguousarray(es.T)
     cum = np.empty_like(est)
     cum[0] = est[0]
