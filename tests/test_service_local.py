@@ -251,3 +251,28 @@ def test_spawned_workers_are_still_a_choice(tmp_path: Path) -> None:
         ex.close()
     with pytest.raises(ValueError, match="start_method"):
         LocalExecutor(1, 1, tmp_path / "pocl", start_method="fork")
+
+
+def test_a_process_that_used_a_pool_is_charged_its_workers_cpu(tmp_path: Path) -> None:
+    """The workers are the forkserver's children; the process waits for its forkserver at
+    exit, so its parent (time, a benchmark, a batch system) counts their CPU time."""
+    import resource
+    import subprocess
+    import sys
+
+    code = ("import time\n"
+            "from avrcl.jobs.executors import LocalExecutor\n"
+            "def burn():\n"
+            "    t = time.process_time()\n"
+            "    while time.process_time() - t < 0.5:\n"
+            "        pass\n"
+            "if __name__ == '__main__':\n"
+            "    ex = LocalExecutor(1, 1, None)\n"
+            "    ex.submit(burn).result(timeout=60)\n"
+            "    ex.close()\n")
+    script = tmp_path / "burn.py"
+    script.write_text(code)
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    subprocess.run([sys.executable, str(script)], check=True, timeout=120, cwd=tmp_path)
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    assert (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime) >= 0.5

@@ -28,6 +28,7 @@ side, W workers compile in about the time of one.
 
 from __future__ import annotations
 
+import atexit
 import concurrent.futures as cf
 import contextlib
 import logging
@@ -128,11 +129,26 @@ def pool_context(preload: tuple[str, ...] = PRELOAD) -> Any:
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
+    if not _preloaded:
+        atexit.register(_stop_forkserver)
     new = [m for m in preload if m not in _preloaded]
     if new:
         _preloaded.extend(new)
         ctx.set_forkserver_preload(list(_preloaded))
     return ctx
+
+
+def _stop_forkserver() -> None:
+    """At exit: end the forkserver and wait for it, so that this process's parent counts
+    its CPU time and its workers' (they are the forkserver's children: their times reach
+    this process only through it; left alone it would end after this one, unreaped
+    here). Through the method Python's own tests use: a no-op where it is missing."""
+    from multiprocessing import forkserver
+
+    stop = getattr(forkserver._forkserver, "_stop", None)
+    if stop is not None:
+        with contextlib.suppress(Exception):
+            stop()
 
 
 def start_forkserver(preload: tuple[str, ...] = PRELOAD) -> bool:

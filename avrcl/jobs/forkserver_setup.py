@@ -6,11 +6,14 @@ imported what they need once (its preload). A ``SIGTERM`` to the whole process g
 it forked would then read as broken (their exit statuses come through it), although the
 workers themselves ignore the signal and the service is still handing its job back: so
 here it ignores ``SIGTERM`` too (Python's forkserver already ignores ``SIGINT``). It
-still exits when the process that started it does.
+still exits when the process that started it does, and then without the interpreter's
+teardown (that process waits for it at its own exit: ``executors._stop_forkserver``).
 """
 
 from __future__ import annotations
 
+import atexit
+import os
 import signal
 import sys
 
@@ -28,3 +31,4 @@ def _in_forkserver() -> bool:
 IN_FORKSERVER = _in_forkserver()
 if IN_FORKSERVER:
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    atexit.register(os._exit, 0)  # the workers it forked end with os._exit: never here
