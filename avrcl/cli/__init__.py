@@ -116,8 +116,8 @@ def exit_now(code: int) -> NoReturn:
     """End the process with ``code``: what an ordinary exit runs first (the ``atexit``
     handlers: logging's flush, the program binaries kept for later, multiprocessing's
     joins) and the streams' flush, but not the interpreter's teardown, which frees every
-    module and object one by one and, with OpenCL contexts, programs and large arrays
-    alive, took 0.15-0.4 s at the end of a command (docs/performance.md). When another
+    module and object one by one (with an OpenCL runtime, a Voxelizer and 400 MB of
+    arrays alive: 63 against 19 ms, ``benchmarks/bench_exit.py``; docs/performance.md). When another
     non-daemon thread is still running, the ordinary exit (which waits for it) instead."""
     if any(t is not threading.main_thread() and not t.daemon and t.is_alive() for t in threading.enumerate()):
         sys.exit(code)
