@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -375,3 +376,21 @@ def test_exit_now_runs_the_exit_handlers_and_flushes_then_skips_the_teardown() -
         lines = r.stdout.splitlines()
         assert lines[0] == "x" * 100000 and "handler ran" in lines
         assert ("thread done" in lines) == (how == "thread")
+
+
+def test_a_failing_preprocess_leaves_no_forkserver_behind(tmp_path) -> None:
+    """avrcl preprocess starts its pool's forkserver before reading the job; when the
+    command fails before any worker (a missing input), it says why in one line and no
+    forkserver outlives it."""
+    import time
+
+    import psutil
+
+    t0 = time.time()
+    r = subprocess.run([sys.executable, "-m", "avrcl", "preprocess", str(tmp_path / "missing.tck"), "--radius", "1",
+                        "-o", str(tmp_path / "out.avr")], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 1 and "missing.tck" in r.stderr and "Traceback" not in r.stderr
+    left = [p for p in psutil.process_iter(["cmdline", "create_time"])
+            if p.info["create_time"] >= t0 - 1 and "forkserver import main" in " ".join(p.info["cmdline"] or [])
+            and p.pid != os.getpid() and p.ppid() != os.getpid()]
+    assert not left, left

@@ -205,11 +205,14 @@ def preprocess_command(args: argparse.Namespace) -> int:
     """``avrcl preprocess``: run the job, print its report."""
     from ..core.progress import ProgressPrinter
 
-    job = job_from_args(args)
-    if job.resources.workers > 1 and job.target_psnr is None:
+    if args.target_psnr is None and (args.workers is None or args.workers > 1):
+        # A pool is likely (the default is two workers): its forkserver's imports then run
+        # beside this process's own, not during the partition. A job file asking for one
+        # worker leaves it unused (its imports cost the other core a few tenths of a second).
         from ..jobs.executors import start_forkserver
 
-        start_forkserver()  # the pool's imports beside this process's, not during the partition
+        start_forkserver()
+    job = job_from_args(args)
     from ..jobs.pipeline import run_job
 
     choice = None

@@ -120,6 +120,8 @@ PRELOAD = ("avrcl.jobs.forkserver_setup", "numpy", "pyopencl", "avrcl.jobs.pipel
            "avrcl.voxelize.funk_hecke", "avrcl.voxelize.lighting", "avrcl.voxelize.pieces", "avrcl.store")
 
 _preloaded: list[str] = []
+#: Whether a pool of this process has started a worker (through the forkserver or not).
+_forked = False
 
 
 def pool_context(preload: tuple[str, ...] = PRELOAD) -> Any:
@@ -142,13 +144,21 @@ def _stop_forkserver() -> None:
     """At exit: end the forkserver and wait for it, so that this process's parent counts
     its CPU time and its workers' (they are the forkserver's children: their times reach
     this process only through it; left alone it would end after this one, unreaped
-    here). Through the method Python's own tests use: a no-op where it is missing."""
+    here). One that never forked a worker (started ahead, then the command failed) may
+    still be importing: it is killed, not waited for. Through the method Python's own
+    tests use: a no-op where it is missing."""
     from multiprocessing import forkserver
 
-    stop = getattr(forkserver._forkserver, "_stop", None)
-    if stop is not None:
-        with contextlib.suppress(Exception):
-            stop()
+    server = forkserver._forkserver
+    stop = getattr(server, "_stop", None)
+    if stop is None:
+        return
+    pid = getattr(server, "_forkserver_pid", None)
+    if not _forked and isinstance(pid, int):
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    with contextlib.suppress(Exception):
+        stop()
 
 
 def start_forkserver(preload: tuple[str, ...] = PRELOAD) -> bool:
@@ -264,6 +274,8 @@ class LocalExecutor(Executor):
     def _pool(self, i: int) -> cf.ProcessPoolExecutor:
         p = self._pools[i]
         if p is None:
+            global _forked
+            _forked = True
             p = cf.ProcessPoolExecutor(
                 1, mp_context=self._ctx, initializer=_init_local_worker,
                 initargs=(i, self.threads, None if self.cache_root is None else str(self.cache_root / f"worker-{i}"),
