@@ -394,3 +394,30 @@ def test_a_failing_preprocess_leaves_no_forkserver_behind(tmp_path) -> None:
             if p.info["create_time"] >= t0 - 1 and "forkserver import main" in " ".join(p.info["cmdline"] or [])
             and p.pid != os.getpid() and p.ppid() != os.getpid()]
     assert not left, left
+
+
+@pytest.mark.parametrize("argv,named", [
+    (["--device", "pocl:0", "render", "-o", "x.png", "s.avr"], "render"),
+    (["--size", "64x64", "--eye", "1,2,3", "render", "s.avr"], "render"),
+    (["-v", "-v", "preprocess", "--help"], "preprocess"),
+    (["info", "--device", "cpu"], "info"),
+    (["--help"], None), ([], None), (["bogus"], None), (["--device"], None),
+])
+def test_the_command_is_named_before_any_flags_are_built(argv, named):
+    from avrcl.cli import command_named
+
+    assert command_named(argv) == named
+
+
+def test_a_command_builds_only_its_own_flags():
+    """avrcl info's parse does not import the renderer, which avrcl render's flags need."""
+    code = ("import sys\n"
+            "from avrcl.cli import main\n"
+            "try:\n"
+            "    main(['info', '--help'])\n"
+            "except SystemExit:\n"
+            "    pass\n"
+            "print('avrcl.render' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "False"

@@ -5,8 +5,9 @@ Each command group is one module of this package and lists its commands in
 preprocess), :mod:`.render` (render), :mod:`.export` (export), :mod:`.view` (view), :mod:`.service` (serve, submit, status, cancel,
 jobs), :mod:`.analysis` (reference, compare, tradeoff). The flags that several commands
 share are added by one function each in :mod:`.flags` (device, camera, job). The group
-modules import the stages only when a command runs or its flags are built, so that
-``avrcl --version`` needs no OpenCL runtime.
+modules import the stages only when a command runs or its flags are built, and only
+the named command's flags are built (:func:`command_named`), so that ``avrcl
+--version`` needs no OpenCL runtime and ``avrcl info`` no renderer.
 """
 
 from __future__ import annotations
@@ -59,23 +60,36 @@ def commands(groups: Iterable[str] = GROUPS) -> list[Command]:
 EXIT_BROKEN_PIPE = 141
 
 
-def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl") -> argparse.ArgumentParser:
-    """The parser of ``avrcl`` (or of ``registered`` commands only, under ``prog``)."""
-    parser = argparse.ArgumentParser(
-        prog=prog,
-        description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
-    )
+def _top_options(parser: argparse.ArgumentParser) -> None:
+    """The options of the top parser, before the command's name."""
     parser.add_argument("--version", action="version", version=f"avrcl {__version__}")
     add_device(parser, top=True)
     parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output")
     add_top_groups(parser)
+
+
+def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl",
+                 only: str | None = None) -> argparse.ArgumentParser:
+    """The parser of ``avrcl`` (or of ``registered`` commands only, under ``prog``).
+
+    ``only``: the one command whose flags are built (the others are listed by name and
+    help, which is all a command's own parse needs of them): a group module imports the
+    stages its flags need (``avrcl render``'s, the renderer) when they are built, so a
+    command then imports only its own (:func:`main` names the command the arguments give).
+    """
+    parser = argparse.ArgumentParser(
+        prog=prog,
+        description="Anisotropic Volume Rendering of dense thin line data, on OpenCL.",
+    )
+    _top_options(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     grouped = False
     for c in commands() if registered is None else registered:
         p = sub.add_parser(c.name, help=c.help, description=c.help)
-        c.configure(p)
-        if c.device:
-            add_device(p)
+        if only is None or c.name == only:
+            c.configure(p)
+            if c.device:
+                add_device(p)
         p.set_defaults(handler=c.run, device_command=c.device)
         grouped = grouped or bool(p.get_default("flag_groups"))
     if grouped:
@@ -83,6 +97,32 @@ def build_parser(registered: Sequence[Command] | None = None, prog: str = "avrcl
                          "(--size, --projection, --eye, --target, --up, --view-dir, --fov, --ortho-height) of the "
                          "commands that take them may come before the command's name too.")
     return parser
+
+
+class _NotParsed(Exception):
+    """The probe of :func:`command_named` could not read the arguments."""
+
+
+class _Probe(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        raise _NotParsed(message)
+
+
+def command_named(argv: Sequence[str] | None, registered: Sequence[Command] | None = None) -> str | None:
+    """The command the arguments name, read by a parser of the top-level options and the
+    commands' names alone (no command's flags, no help); None when there is none or the
+    probe cannot tell (then every command's flags are built, and the full parser reports
+    whatever is wrong with the arguments, as ever)."""
+    probe = _Probe(add_help=False)
+    _top_options(probe)
+    sub = probe.add_subparsers(dest="command")
+    for c in commands() if registered is None else registered:
+        sub.add_parser(c.name, add_help=False)
+    try:
+        ns, _ = probe.parse_known_args(argv)
+    except _NotParsed:
+        return None
+    return getattr(ns, "command", None)
 
 
 def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None = None,
@@ -131,7 +171,7 @@ def exit_now(code: int) -> NoReturn:
 def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog: str) -> int:
     from ..core.errors import AvrclError
 
-    parser = build_parser(registered, prog)
+    parser = build_parser(registered, prog, only=command_named(argv, registered))
     args = parser.parse_args(argv)
     merge_top_groups(parser, args)
     logging.basicConfig(
