@@ -1,12 +1,13 @@
 """The clip's chain, old against new: pyopencl's list builder and RadixSort on the device
 (the old chain); the list builder and numpy's stable 16-bit radix argsort on the host;
 one walk into bounded slots (``clip_bound``, ``clip_write_slots``) and the host's
-argsort (the chain CPU devices use now).
+argsort; the same with the walk 8 segments a work-item as vectors
+(``clip_write_slots_x8``: the chain CPU devices use now).
 
 On the busiest blocks of the dark-current scene (``--segments``, 256^3 grid, 32^3
 blocks, one line type at a time as the voxelizer clips them) the same block is
-clipped by three clippers, ``Clipper(host_sort=False)``, ``Clipper(single_walk=False)``
-and ``Clipper()`` (on a CPU device), alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
+clipped by four clippers, ``Clipper(host_sort=False)``, ``Clipper(single_walk=False)``,
+``Clipper(vector_walk=False)`` and ``Clipper()`` (on a CPU device), alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
 grouping, gather, heads; the result stays on the device) and each step apart
 (``timings=``, which waits after each step). Every result is compared with the old
 chain's field by field, byte for byte; ``speedup_over_old`` is each variant's median
@@ -31,7 +32,8 @@ import numpy as np
 from bench_clip import make_block
 
 VARIANTS = {"old": {"host_sort": False}, "builder_argsort_host": {"host_sort": True, "single_walk": False},
-            "single_walk_argsort_host": {"host_sort": True, "single_walk": True}}
+            "single_walk_argsort_host": {"host_sort": True, "single_walk": True, "vector_walk": False},
+            "single_walk_x8_argsort_host": {"host_sort": True, "single_walk": True}}
 
 
 def same(a, *others) -> bool:
@@ -76,6 +78,7 @@ def main() -> None:
     ap.add_argument("--blocks", type=int, default=4, help="busiest blocks to measure")
     ap.add_argument("--synthetic", type=int, default=1_000_000, help="segments of the bench_clip.py block (0: none)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--out-name", default="clip_sort")
     a = C.parse_args(ap, {"segments": 3000, "blocks": 1, "synthetic": 2000, "repeats": 2})
 
     from avrcl.jobs.jobfile import job_from_dict
@@ -126,7 +129,7 @@ def main() -> None:
     text = C.md_table(["input", "block", "segments", "subsegments", "chain", "M subseg/s median (min-max)",
                        "M seg/s", "ms median (min-max)", "lists/walk ms", "grouping ms", "gather+heads ms",
                        "old/this", "byte-identical"], md)
-    C.write_results("clip_sort", {"machine": mach, "segments": a.segments, "resolution": 256,
+    C.write_results(a.out_name, {"machine": mach, "segments": a.segments, "resolution": 256,
                                   "variants": {v: f"Clipper(**{kw})" for v, kw in VARIANTS.items()},
                                   "results": rows}, text)
     print(text)

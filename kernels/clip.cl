@@ -23,7 +23,8 @@
  * ListOfListsBuilder template, which defines PLB_COUNT_STAGE or PLB_WRITE_STAGE and
  * the APPEND_* macros; this file is passed as its generate template. Without those
  * macros (the host's own program) it defines clip_bound and clip_write_slots (one walk
- * into bounded slots, for the host's grouping on CPU devices) and the gather kernel.
+ * into bounded slots, for the host's grouping on CPU devices), clip_write_slots_x8 (the
+ * same walk, 8 segments a work-item as vectors) and the gather kernel.
  */
 
 #ifndef AVR_CLIP_CL
@@ -271,6 +272,128 @@ __kernel void clip_write_slots(
     }
     for (; at < end; ++at)
         voxel_out[at] = CLIP_SLOT_EMPTY;
+}
+
+/* clip_write_slots for 8 segments per work-item, in lock-step as explicit float8/int8
+ * vectors: PoCL does not vectorise across work-items around the walk's data-dependent
+ * loop (nor straight-line per-axis code, which the compiler's SLP pass turns into short
+ * vectors first; docs/performance.md), so the lanes are written out. Per lane it is the
+ * arithmetic of clip_begin and clip_next exactly (the same IEEE operations in the same
+ * order, branches as selects, length() per segment as there), so the slots are the
+ * scalar walk's bit for bit (tests/test_clip.py); the loop runs until every lane's walk
+ * is over. 2.4x faster than clip_write_slots on the 10M dark-current blocks
+ * (benchmarks/bench_clip_sort.py). */
+#define CV float8
+#define IV int8
+#define LANES(M) M(0) M(1) M(2) M(3) M(4) M(5) M(6) M(7)
+
+inline CV cv_cross(const CV k, const CV u0, const CV du) { return (k - u0) / du; }
+inline CV cv_exit(const IV g, const IV s) { return convert_float8(s > 0 ? g + 1 : g); }
+
+inline IV cv_start(const CV u0, const CV du, const IV s, const int n, const CV t)
+{
+    IV g = clamp(convert_int8(floor(u0 + t * du)), 0, n - 1);
+    for (int it = 0; it < 4; ++it) {
+        const IV go = (g >= 0) & (g < n) & (cv_cross(cv_exit(g, s), u0, du) <= t);
+        g += go & s;
+    }
+    for (int it = 0; it < 4; ++it) {
+        const IV gs = g - s;
+        const IV go = (gs >= 0) & (gs < n) & (cv_cross(cv_exit(gs, s), u0, du) > t);
+        g -= go & s;
+    }
+    g = clamp(g, 0, n - 1);
+    return s == 0 ? clamp(convert_int8(floor(u0)), 0, n - 1) : g;
+}
+
+__kernel void clip_write_slots_x8(
+    __global const float *seg, float ohx, float ohy, float ohz, float olx, float oly, float olz,
+    float thx, float thy, float thz, float tlx, float tly, float tlz, float h,
+    int nx, int ny, int nz, int bsize,
+    __global const uint *start, __global uint *voxel_out, __global uint *seg_out,
+    __global float *length_out, __global uint *overflow, const uint nseg)
+{
+    const uint base = (uint)get_global_id(0) * 8u;
+    if (base >= nseg)
+        return;
+    CV p0x, p0y, p0z, p1x, p1y, p1z, len_all;
+    IV live, at, end;
+    uint si[8];
+#define LOAD(L) {                                                                        \
+        const uint i_ = min(base + L, nseg - 1);                                          \
+        si[L] = i_;                                                                       \
+        __global const float *s_ = seg + 8 * (size_t)i_;                                  \
+        p0x.s##L = s_[0]; p0y.s##L = s_[1]; p0z.s##L = s_[2];                             \
+        p1x.s##L = s_[3]; p1y.s##L = s_[4]; p1z.s##L = s_[5];                             \
+        len_all.s##L = length((float3)(s_[3], s_[4], s_[5]) - (float3)(s_[0], s_[1], s_[2])); \
+        live.s##L = base + L < nseg ? -1 : 0;                                             \
+        at.s##L = (int)start[i_]; end.s##L = (int)start[i_ + 1]; }
+    LANES(LOAD)
+#undef LOAD
+    const CV u0x = ((p0x - ohx) - olx) / h, u0y = ((p0y - ohy) - oly) / h, u0z = ((p0z - ohz) - olz) / h;
+    const CV u1x = ((p1x - ohx) - olx) / h, u1y = ((p1y - ohy) - oly) / h, u1z = ((p1z - ohz) - olz) / h;
+    const CV dux = u1x - u0x, duy = u1y - u0y, duz = u1z - u0z;
+    IV ok = len_all > 0.0f;
+    CV t_lo = (CV)(0.0f), t_hi = (CV)(1.0f);
+#define AXIS(p0, u0, du, ohv, olv, thv, tlv, nv) {                                       \
+        const IV okk = (((p0 - ohv) - olv) >= 0.0f) & (((p0 - thv) - tlv) < 0.0f);       \
+        const IV flat = du == 0.0f;                                                       \
+        ok &= (IV)(nv > 0 ? -1 : 0);                                                      \
+        ok &= ~flat | okk;                                                                \
+        const CV ta = cv_cross((CV)(0.0f), u0, du), tb = cv_cross((CV)((float)nv), u0, du); \
+        t_lo = flat ? t_lo : fmax(t_lo, fmin(ta, tb));                                    \
+        t_hi = flat ? t_hi : fmin(t_hi, fmax(ta, tb)); }
+    AXIS(p0x, u0x, dux, ohx, olx, thx, tlx, nx)
+    AXIS(p0y, u0y, duy, ohy, oly, thy, tly, ny)
+    AXIS(p0z, u0z, duz, ohz, olz, thz, tlz, nz)
+#undef AXIS
+    ok &= t_lo < t_hi;
+    ok &= live;
+    const IV sx = (dux > 0.0f) ? (IV)(1) : ((dux < 0.0f) ? (IV)(-1) : (IV)(0));
+    const IV sy = (duy > 0.0f) ? (IV)(1) : ((duy < 0.0f) ? (IV)(-1) : (IV)(0));
+    const IV sz = (duz > 0.0f) ? (IV)(1) : ((duz < 0.0f) ? (IV)(-1) : (IV)(0));
+    IV ix = cv_start(u0x, dux, sx, max(nx, 1), t_lo);
+    IV iy = cv_start(u0y, duy, sy, max(ny, 1), t_lo);
+    IV iz = cv_start(u0z, duz, sz, max(nz, 1), t_lo);
+    CV tnx = sx == 0 ? (CV)(INFINITY) : cv_cross(cv_exit(ix, sx), u0x, dux);
+    CV tny = sy == 0 ? (CV)(INFINITY) : cv_cross(cv_exit(iy, sy), u0y, duy);
+    CV tnz = sz == 0 ? (CV)(INFINITY) : cv_cross(cv_exit(iz, sz), u0z, duz);
+    CV t = t_lo;
+    IV guard = (IV)(nx + ny + nz + 8);
+    for (;;) {
+        const IV go = ok & (t < t_hi) & (guard > 0);
+        if (!any(go))
+            break;
+        guard += go;  /* -1 where going */
+        const CV t0 = t;
+        const CV t1 = fmin(fmin(fmin(tnx, tny), tnz), t_hi);
+        const IV cx = ix, cy = iy, cz = iz;
+        IV st = go & (tnx <= t1);
+        ix += st & sx;
+        tnx = st ? cv_cross(cv_exit(ix, sx), u0x, dux) : tnx;
+        st = go & (tny <= t1);
+        iy += st & sy;
+        tny = st ? cv_cross(cv_exit(iy, sy), u0y, duy) : tny;
+        st = go & (tnz <= t1);
+        iz += st & sz;
+        tnz = st ? cv_cross(cv_exit(iz, sz), u0z, duz) : tnz;
+        t = go ? fmax(t0, t1) : t;
+        const CV len = (t1 - t0) * len_all;
+        const IV inside = (cx >= 0) & (cy >= 0) & (cz >= 0) & (cx < nx) & (cy < ny) & (cz < nz);
+        const IV emit = go & (len > 0.0f) & inside;
+        if (any(emit)) {
+            const IV vox = cx + bsize * (cy + bsize * cz);
+#define STORE(L) if (emit.s##L) {                                                         \
+                if (at.s##L == end.s##L) { overflow[0] = 1u; ok.s##L = 0; }               \
+                else { voxel_out[at.s##L] = (uint)vox.s##L; seg_out[at.s##L] = si[L];     \
+                       length_out[at.s##L] = len.s##L; at.s##L += 1; } }
+            LANES(STORE)
+#undef STORE
+        }
+    }
+#define FILL(L) if (live.s##L) { for (int a_ = at.s##L; a_ < end.s##L; ++a_) voxel_out[a_] = CLIP_SLOT_EMPTY; }
+    LANES(FILL)
+#undef FILL
 }
 
 /* Per-piece attributes from its segment, for pieces already sorted by voxel. */

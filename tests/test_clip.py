@@ -410,10 +410,11 @@ def test_host_and_device_grouping_agree_byte_for_byte(rt, rng, grid):
     """The chains give the same pieces in the same order, byte for byte: grouped by voxel
     ascending, within a voxel in input segment order (many segments share voxels here:
     stability counts). The device's list builder and radix sort (GPUs' chain); the list
-    builder and the host's stable argsort; one walk into bounded slots and the host's
-    argsort (CPU devices' default)."""
+    builder and the host's stable argsort; one walk into bounded slots, 8 segments a
+    work-item as vectors (CPU devices' default) or one, and the host's argsort."""
     device = Clipper(rt, grid, host_sort=False)
-    others = [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True)]
+    others = [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True),
+              Clipper(rt, grid, host_sort=True, vector_walk=False)]
     assert not device.host_sort and all(c.host_sort for c in others)
     for block in [(0, 0, 0), (1, 1, 1), (2, 2, 2)]:
         seg = random_segments(rng, grid, block, 3000)
@@ -435,7 +436,8 @@ GRID_40 = {"origin": (0.5, -0.25, 3.0), "voxel_size": 0.125, "dims": (80, 40, 44
 
 def _chains(rt, grid):
     device = Clipper(rt, grid, host_sort=False)
-    return device, [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True)]
+    return device, [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True),
+                    Clipper(rt, grid, host_sort=True, vector_walk=False)]
 
 
 def _same(got, want):
@@ -492,9 +494,10 @@ def test_chains_agree_on_device_input_after_an_event(rt, rng):
         _same(got, want)
 
 
-def test_single_walk_falls_back_when_slots_run_out(rt, rng):
-    """A segment with more pieces than its slots sets the overflow flag; the clipper then
-    builds the lists instead, and the result does not change."""
+@pytest.mark.parametrize("vector_walk", [True, False])
+def test_single_walk_falls_back_when_slots_run_out(rt, rng, vector_walk):
+    """A segment with more pieces than its slots sets the overflow flag (in either walk);
+    the clipper then builds the lists instead, and the result does not change."""
     import dataclasses
 
     import pyopencl as cl
@@ -502,7 +505,7 @@ def test_single_walk_falls_back_when_slots_run_out(rt, rng):
     grid = GRID_A
     seg = random_segments(rng, grid, (1, 1, 1), 2000)
     want = Clipper(rt, grid, host_sort=False).clip(seg, (1, 1, 1))
-    c = Clipper(rt, grid, host_sort=True)
+    c = Clipper(rt, grid, host_sort=True, vector_walk=vector_walk)
     real = c.kernels.bound
 
     def one_slot_each(queue, gsize, lsize, *args, **kw):  # the bound kernel, then 1 slot a segment
@@ -522,3 +525,29 @@ def test_host_grouping_needs_16_bit_voxel_ids(rt):
     with pytest.raises(ValueError, match="16 bits"):
         Clipper(rt, big, host_sort=True)
     assert Clipper(rt, GRID_B).host_sort == bool(rt.info.is_cpu)
+
+
+@pytest.mark.parametrize("n", [1, 5, 8, 9, 17, 64])
+def test_the_vector_walk_is_the_scalar_walk_on_edges_corners_and_faces(rt, rng, n):
+    """Segments through voxel edges and corners, lying in voxel and block faces, along
+    one axis, of zero length, long ones crossing the block, in counts that leave lanes of
+    the last work-item empty: the 8-lane walk's pieces are the one-lane walk's and the
+    device chain's, byte for byte."""
+    grid = GRID_A
+    fr = block_frame(grid, (1, 1, 1))
+    h = float(fr.h)
+    o = np.asarray(fr.origin, float)
+    a = o + h * rng.integers(0, 4, size=(n, 3)).astype(float)  # lattice points: corners
+    kinds = rng.integers(0, 5, size=n)
+    d = np.where(kinds[:, None] == 0, h * rng.integers(-3, 4, size=(n, 3)),  # corner to corner: edges, corners
+        np.where(kinds[:, None] == 1, h * np.array([2.5, 0.0, 0.0]),  # along x, in faces of y and z
+        np.where(kinds[:, None] == 2, 0.0,  # zero length
+        np.where(kinds[:, None] == 3, rng.normal(size=(n, 3)) * 4 * h,  # general
+                 rng.normal(size=(n, 3)) * 40 * h))))  # long: across and out of the block
+    seg = make_segments(a, a + d, 0.01 * h)
+    seg = np.concatenate([seg, random_segments(rng, grid, (1, 1, 1), n)])
+    want = Clipper(rt, grid, host_sort=False).clip(seg, (1, 1, 1))
+    for c in (Clipper(rt, grid, host_sort=True), Clipper(rt, grid, host_sort=True, vector_walk=False)):
+        got = c.clip(seg, (1, 1, 1))
+        assert not c.last_walk_overflowed
+        _same(got, want)

@@ -18,7 +18,8 @@ radius, type, material) follow. Two chains, chosen per device:
 * CPU devices (whose buffers are host memory) with 16-bit voxel ids (``B <= 40``):
   each segment is walked once, into slots whose number per segment ``clip_bound``
   gives (an upper bound of its pieces; a host cumsum gives the starts), by
-  ``clip_write_slots``, which marks empty slots with :data:`SLOT_EMPTY`; then the host
+  ``clip_write_slots`` (8 segments a work-item as vectors, ``clip_write_slots_x8``,
+  unless ``vector_walk=False``), which marks empty slots with :data:`SLOT_EMPTY`; then the host
   groups: numpy's stable argsort of the ids as ``uint16`` (an O(n) LSD radix sort;
   the empty slots sort last and are dropped), the heads from the per-voxel counts
   (``np.bincount``), the sorted columns uploaded back. Should a segment have more
@@ -100,6 +101,7 @@ class _Compiled:
     gather: Any    # clip_gather: per-piece tangent, radius, type, material
     bound: Any     # clip_bound: slots per segment (the host's grouping)
     write: Any     # clip_write_slots: one walk into those slots
+    write8: Any    # clip_write_slots_x8: the same walk, 8 segments a work-item as vectors
 
 
 @dataclass
@@ -135,7 +137,7 @@ def _compile(rt: Runtime) -> _Compiled:
     if key not in _compiled:
         program = build(rt, load_source("clip.cl"), _options(rt)).program
         _compiled[key] = _Compiled(cl.Kernel(program, "clip_gather"), cl.Kernel(program, "clip_bound"),
-                                   cl.Kernel(program, "clip_write_slots"))
+                                   cl.Kernel(program, "clip_write_slots"), cl.Kernel(program, "clip_write_slots_x8"))
     return _compiled[key]
 
 
@@ -195,12 +197,13 @@ class Clipper(OpenclProcessing):
     ``host_sort``: group the pieces by voxel on the host (default: on CPU devices when
     voxel ids fit 16 bits) or on the device (``False``); ``single_walk`` (with
     ``host_sort``): make the pieces in one walk into bounded slots, not with the list
-    builder. The results are the same.
+    builder; ``vector_walk`` (with ``single_walk``): that walk 8 segments a work-item as
+    vectors (``clip_write_slots_x8``), else one. The results are the same.
     """
 
     def __init__(self, rt: Runtime, grid: Any, block_size: int | None = None,
                  radix_bits: int = 3, work_group: int | None = None,
-                 host_sort: bool | None = None, single_walk: bool = True) -> None:
+                 host_sort: bool | None = None, single_walk: bool = True, vector_walk: bool = True) -> None:
         import pyopencl.array as cla
         import pyopencl.tools as cl_tools
 
@@ -222,6 +225,8 @@ class Clipper(OpenclProcessing):
         #: With :attr:`host_sort`: walk each segment once into bounded slots
         #: (``clip_bound``, ``clip_write_slots``) instead of the list builder's two walks.
         self.single_walk = bool(single_walk)
+        #: With :attr:`single_walk`: the walk's kernel takes 8 segments a work-item.
+        self.vector_walk = bool(vector_walk)
         #: Whether the last single walk found a segment with more pieces than its slots
         #: (and the lists were built instead).
         self.last_walk_overflowed = False
@@ -242,6 +247,7 @@ class Clipper(OpenclProcessing):
             self._gather_wg = self.work_group_size(self.kernels.gather, work_group)
             self._bound_wg = self.work_group_size(self.kernels.bound, work_group)
             self._write_wg = self.work_group_size(self.kernels.write, work_group)
+            self._write8_wg = self.work_group_size(self.kernels.write8, work_group)
             self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
             if self.host_sort and self.single_walk:
                 self.clip(self._warm_segment(), (0, 0, 0))
@@ -418,10 +424,11 @@ class Clipper(OpenclProcessing):
         segi = cla.empty(q, max(n_slots, 1), np.uint32, allocator=self.pool)
         length = cla.empty(q, max(n_slots, 1), np.float32, allocator=self.pool)
         self._overflow.fill(0, queue=q)
-        wg = self._write_wg
-        self.kernels.write(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.data, *corners, np.float32(fr.h),
-                      *(np.int32(x) for x in fr.n), np.int32(self.block_size), start.data, voxel.data,
-                      segi.data, length.data, self._overflow.data, np.uint32(n_seg), wait_for=wait_for)
+        kernel, wg, items = ((self.kernels.write8, self._write8_wg, -(-n_seg // 8)) if self.vector_walk
+                             else (self.kernels.write, self._write_wg, n_seg))
+        kernel(q, (-(-items // wg) * wg,), (wg,), seg_dev.data, *corners, np.float32(fr.h),
+               *(np.int32(x) for x in fr.n), np.int32(self.block_size), start.data, voxel.data,
+               segi.data, length.data, self._overflow.data, np.uint32(n_seg), wait_for=wait_for)
         self.last_walk_overflowed = bool(self._overflow.get(queue=q)[0])
         if self.last_walk_overflowed:
             return None
