@@ -421,3 +421,41 @@ def test_a_command_builds_only_its_own_flags():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().splitlines()[-1] == "False"
+
+
+def test_sigterm_ends_a_preprocess_like_ctrl_c(tmp_path) -> None:
+    """SIGTERM to the process group mid-job (timeout, kill, a batch system's limit): the
+    command says so in one line and exits 143 after its clean-up; no process of the group
+    is left and multiprocessing reports no leaked semaphores (a job killed outright did)."""
+    import signal
+    import time
+
+    import psutil
+
+    from avrcl.io.generate import generate
+
+    generate("dark-current", 3_000_000, 3, tmp_path / "big.npy")
+    p = subprocess.Popen([sys.executable, "-m", "avrcl", "preprocess", str(tmp_path / "big.npy"), "--scene",
+                          "dark-current", "-o", str(tmp_path / "big.avr")], cwd=tmp_path, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, start_new_session=True)
+    try:
+        t0 = time.monotonic()
+        while True:  # until the pool's workers run: the job is under way, far from its end
+            kids = psutil.Process(p.pid).children(recursive=True)
+            workers = [k for k in kids if "forkserver import main" in " ".join(k.parent().cmdline())]
+            if len(workers) >= 2:
+                break
+            assert p.poll() is None and time.monotonic() - t0 < 120, p.communicate()
+            time.sleep(0.02)
+        os.killpg(p.pid, signal.SIGTERM)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.communicate()
+    assert p.returncode == 143, err
+    assert "avrcl preprocess: terminated (SIGTERM)" in err
+    assert "Traceback" not in err and "leaked semaphore" not in err, err
+    time.sleep(1.5)  # a worker that was mid-block notices its pool's maker gone within a second
+    left = [k for k in kids if k.is_running() and k.status() != psutil.STATUS_ZOMBIE]
+    assert not left, left

@@ -18,6 +18,7 @@ import contextlib
 import importlib
 import logging
 import os
+import signal
 import sys
 import threading
 import time
@@ -28,7 +29,7 @@ from typing import NoReturn
 from .. import __version__
 from .flags import DEVICE_HELP, add_device, add_top_groups, merge_top_groups
 
-__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "Command", "build_parser", "commands", "console_main", "exit_now", "main"]
+__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED", "Command", "Terminated", "build_parser", "commands", "console_main", "exit_now", "main"]
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -58,6 +59,19 @@ def commands(groups: Iterable[str] = GROUPS) -> list[Command]:
 #: Exit status after stdout's reader went away (``avrcl info | head``): 128 + SIGPIPE,
 #: what the shell reports for a tool the signal ended.
 EXIT_BROKEN_PIPE = 141
+#: Exit status after a SIGTERM (``timeout``, ``kill``, a batch system's time limit): 128 + 15.
+EXIT_TERMINATED = 143
+
+
+class Terminated(BaseException):
+    """A SIGTERM reached the console script (:func:`console_main`): raised in the main
+    thread, so that the command's ``finally`` blocks run (a job closes its pool, as on
+    Ctrl-C) before it ends with :data:`EXIT_TERMINATED`."""
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second one ends the process at once
+    raise Terminated
 
 
 def _top_options(parser: argparse.ArgumentParser) -> None:
@@ -130,13 +144,15 @@ def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None
     """The ``avrcl`` console script: the exit status (argparse's ``--help``, ``--version``
     and usage errors raise SystemExit, as ever): 0 done, 1 failed (an
     :class:`~avrcl.core.errors.AvrclError`, one line), 2 usage, 3 no OpenCL device, 130
-    interrupted, 141 stdout closed. ``registered`` and ``prog``: another program over
+    interrupted, 141 stdout closed, 143 terminated (SIGTERM). ``registered`` and ``prog``: another program over
     some of the commands (``python -m avrcl.service``)."""
     try:
         try:
             return _main(argv, registered, prog)
         finally:
             sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+    except Terminated:  # before the command started (or after it ended)
+        return EXIT_TERMINATED
     except BrokenPipeError:
         # The reader of stdout is gone (`| head`): nothing more to say to it. Python's
         # recipe (docs: signal, "Note on SIGPIPE"): point stdout at devnull, so that
@@ -148,7 +164,10 @@ def main(argv: Sequence[str] | None = None, registered: Sequence[Command] | None
 
 def console_main() -> NoReturn:
     """The ``avrcl`` console script and ``python -m avrcl``: :func:`main`, whose status
-    ends the process (:func:`exit_now`)."""
+    ends the process (:func:`exit_now`). A SIGTERM ends the command as Ctrl-C does, with
+    its clean-up and one line (:class:`Terminated`), not with the process killed mid-way
+    (which left multiprocessing's semaphores for its resource tracker to report)."""
+    signal.signal(signal.SIGTERM, _on_sigterm)
     exit_now(main())
 
 
@@ -191,6 +210,9 @@ def _main(argv: Sequence[str] | None, registered: Sequence[Command] | None, prog
     except KeyboardInterrupt:
         print(f"avrcl {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Terminated:
+        print(f"avrcl {args.command}: terminated (SIGTERM)", file=sys.stderr)
+        return EXIT_TERMINATED
     finally:
         logging.getLogger(__name__).info("%s took %.2f s", args.command, time.perf_counter() - t0)
 
