@@ -426,7 +426,8 @@ def test_a_command_builds_only_its_own_flags():
 def test_sigterm_ends_a_preprocess_like_ctrl_c(tmp_path) -> None:
     """SIGTERM to the process group mid-job (timeout, kill, a batch system's limit): the
     command says so in one line and exits 143 after its clean-up; no process of the group
-    is left and multiprocessing reports no leaked semaphores (a job killed outright did)."""
+    is left and multiprocessing reports no leaked semaphores (a job killed outright did);
+    the same command again completes the store."""
     import signal
     import time
 
@@ -459,3 +460,11 @@ def test_sigterm_ends_a_preprocess_like_ctrl_c(tmp_path) -> None:
     time.sleep(1.5)  # a worker that was mid-block notices its pool's maker gone within a second
     left = [k for k in kids if k.is_running() and k.status() != psutil.STATUS_ZOMBIE]
     assert not left, left
+    # As after a failure: the same command again resumes the job and completes the store.
+    again = subprocess.run([sys.executable, "-m", "avrcl", "preprocess", str(tmp_path / "big.npy"), "--scene",
+                            "dark-current", "-o", str(tmp_path / "big.avr")], cwd=tmp_path, capture_output=True,
+                           text=True, timeout=300)
+    assert again.returncode == 0, again.stderr
+    info = subprocess.run([sys.executable, "-m", "avrcl", "info", str(tmp_path / "big.avr")], capture_output=True,
+                          text=True, timeout=120)
+    assert info.returncode == 0 and "incomplete" not in info.stdout, info.stdout
