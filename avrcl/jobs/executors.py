@@ -113,8 +113,9 @@ class SerialExecutor(Executor):
 
 #: What the local pools' forkserver imports before it forks any worker: its set-up
 #: (:mod:`avrcl.jobs.forkserver_setup`), then what a voxelizing worker needs. Imports
-#: only: no OpenCL platform is touched before the fork. A worker starts in ~0.1 s
-#: instead of the ~0.6 s of a fresh interpreter's imports (docs/performance.md).
+#: only: no OpenCL platform is touched before the fork. Against spawned workers, a
+#: pool of two costs 0.69 instead of 1.11 s of CPU and closes in 9 instead of 89 ms
+#: (``benchmarks/bench_pool.py``, docs/performance.md).
 PRELOAD = ("avrcl.jobs.forkserver_setup", "numpy", "pyopencl", "avrcl.jobs.pipeline", "avrcl.voxelize.block",
            "avrcl.voxelize.clip", "avrcl.voxelize.fh_kernel", "avrcl.voxelize.light_kernel",
            "avrcl.voxelize.funk_hecke", "avrcl.voxelize.lighting", "avrcl.voxelize.pieces", "avrcl.store")
