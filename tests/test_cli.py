@@ -423,6 +423,7 @@ def test_a_command_builds_only_its_own_flags():
     assert r.stdout.strip().splitlines()[-1] == "False"
 
 
+@pytest.mark.opencl
 def test_sigterm_ends_a_preprocess_like_ctrl_c(tmp_path) -> None:
     """SIGTERM to the process group mid-job (timeout, kill, a batch system's limit): the
     command says so in one line and exits 143 after its clean-up; no process of the group
