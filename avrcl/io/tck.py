@@ -64,11 +64,28 @@ def tck_segments(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> I
     delimiters in a row, are not counted, as nibabel yields none), ``lines_started``
     the streamlines begun so far. A streamline may span blocks: its last point is
     carried into the next."""
-    block = max(2, int(block))
-    item = 3 * layout.dtype.itemsize
     carry: np.ndarray | None = None  # last point of the streamline still open
     open_line = -1
     started = 0
+    for raw in _triplet_blocks(path, layout, block):
+        rows = raw.astype(np.float32, copy=False)
+        # Delimiters are rare (one per streamline): candidates from x alone, then all three.
+        cand = np.flatnonzero(np.isnan(rows[:, 0]))
+        d = cand[np.isnan(rows[cand]).all(axis=1)]
+        if carry is not None:
+            rows = np.concatenate([carry[None], rows])
+            d = d + 1
+        segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started)
+        # Open at the block's end unless its last triplet is a delimiter.
+        carry = rows[-1].copy() if open_line >= 0 else None
+        yield segs, line, started
+
+
+def _triplet_blocks(path: str, layout: TckLayout, block: int) -> Iterator[np.ndarray]:
+    """The file's triplets, ``(k, 3)`` of the file's dtype, at most ``block`` (>= 2) rows
+    at a time, each a view of one buffer that the next block overwrites."""
+    block = max(2, int(block))
+    item = 3 * layout.dtype.itemsize
     buf = bytearray(block * item)
     with open(path, "rb") as f:
         f.seek(layout.offset)
@@ -79,17 +96,7 @@ def tck_segments(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> I
             if f.readinto(view) != k * item:
                 raise OSError(f"{path}: the file shrank while it was read")
             left -= k
-            rows = np.frombuffer(view, dtype=layout.dtype).astype(np.float32, copy=False).reshape(k, 3)
-            # Delimiters are rare (one per streamline): candidates from x alone, then all three.
-            cand = np.flatnonzero(np.isnan(rows[:, 0]))
-            d = cand[np.isnan(rows[cand]).all(axis=1)]
-            if carry is not None:
-                rows = np.concatenate([carry[None], rows])
-                d = d + 1
-            segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started)
-            # Open at the block's end unless its last triplet is a delimiter.
-            carry = rows[-1].copy() if open_line >= 0 else None
-            yield segs, line, started
+            yield np.frombuffer(view, dtype=layout.dtype).reshape(k, 3)
 
 
 #: Streamlines per triplet above which a block's segments are gathered with one index
@@ -159,15 +166,12 @@ def tck_box(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> tuple[
     or no streamline has two points. A one-point streamline's point ends no segment and
     is left out. The box is over float32 values, as the segments are.
     """
-    block = max(2, int(block))
-    item = 3 * layout.dtype.itemsize
     lo = np.full(3, np.inf, np.float32)
     hi = np.full(3, -np.inf, np.float32)
     # Each window is the rows before the block's (at first a virtual delimiter, then the
     # last two rows of the window before) and the block's; its rows but the first and
     # last are judged, each with both of its neighbours, so every row is judged once.
     carry = np.full((1, 3), np.nan, np.float32)
-    buf = bytearray(block * item)
 
     def judge(rows: np.ndarray) -> bool:
         """Grow the box by the segment ends among ``rows[1:-1]``; False: not this path."""
@@ -191,17 +195,9 @@ def tck_box(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> tuple[
             np.fmax(hi, b, out=hi)
         return True
 
-    with open(path, "rb") as f, np.errstate(invalid="ignore"):
-        f.seek(layout.offset)
-        left = layout.n_rows
-        while left > 0:
-            k = min(block, left)
-            view = memoryview(buf)[: k * item]
-            if f.readinto(view) != k * item:
-                raise OSError(f"{path}: the file shrank while it was read")
-            left -= k
-            rows = np.concatenate([carry, np.frombuffer(view, dtype=layout.dtype).reshape(k, 3)]).astype(
-                np.float32, copy=False)
+    with np.errstate(invalid="ignore"):
+        for raw in _triplet_blocks(path, layout, block):
+            rows = np.concatenate([carry, raw]).astype(np.float32, copy=False)
             if not judge(rows):
                 return None
             carry = rows[-2:]
