@@ -237,7 +237,8 @@ def demo(tmp_path_factory: pytest.TempPathFactory):
 def hosts(tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest):
     why = unavailable()
     if why is not None:
-        pytest.skip(f"network namespaces unavailable: {why}")
+        pytest.skip(f"network namespaces unavailable: {why}; the test runs as root where `ip netns add` "
+                    "works (a host, or a container with CAP_SYS_ADMIN and CAP_NET_ADMIN)")
     root = Path(tmp_path_factory.mktemp("netns"))
     h = Hosts(root, request.getfixturevalue("demo"))
     try:
@@ -362,12 +363,13 @@ def _in_mount_ns(setup: str, cmd: list[str], teardown: str, env: dict, cwd: Path
 def test_store_written_through_fuse_and_read_through_a_bind_mount(tmp_path: Path, demo: Reference,
                                                                    report) -> None:
     if os.geteuid() != 0:
-        pytest.skip(f"mount namespaces need root; running as uid {os.geteuid()}")
+        pytest.skip(f"mount namespaces need root; running as uid {os.geteuid()}: the test runs as root")
     assert shutil.which("unshare"), "no `unshare` (util-linux): tools/system-deps.sh installs it"
     if shutil.which("bindfs") is None:
         pytest.skip("bindfs (FUSE) not installed: tools/system-deps.sh installs it")
     if not Path("/dev/fuse").exists():
-        pytest.skip("no /dev/fuse: this kernel or container has no FUSE")
+        pytest.skip("no /dev/fuse: this kernel or container has no FUSE; the test runs where /dev/fuse "
+                    "exists (a kernel with FUSE, a container given the device)")
     demo.wait()
     disk = tmp_path / "disk"  # the file server's own disk
     disk.mkdir()

@@ -248,7 +248,8 @@ def test_two_services_on_two_hosts_share_one_postgres_over_the_network(tmp_path:
 
     why = netns.unavailable() or pg_server.unavailable()
     if why is not None:
-        pytest.skip(f"services on two simulated hosts need network namespaces and PostgreSQL: {why}")
+        pytest.skip(f"services on two simulated hosts need network namespaces and PostgreSQL: {why}; the test "
+                    "runs where both are available (as root, after tools/system-deps.sh)")
     data = tmp_path / "shared"
     data.mkdir()
     with netns.Network() as net:

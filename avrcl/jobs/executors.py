@@ -121,6 +121,7 @@ PRELOAD = ("avrcl.jobs.forkserver_setup", "numpy", "pyopencl", "avrcl.jobs.pipel
            "avrcl.voxelize.funk_hecke", "avrcl.voxelize.lighting", "avrcl.voxelize.pieces", "avrcl.store")
 
 _preloaded: list[str] = []
+_stop_registered = False  # _stop_forkserver is registered at exit once, whatever the preloads
 #: Whether a pool of this process has started a worker (through the forkserver or not).
 _forked = False
 
@@ -132,7 +133,9 @@ def pool_context(preload: tuple[str, ...] = PRELOAD) -> Any:
     if "forkserver" not in mp.get_all_start_methods():
         return mp.get_context("spawn")
     ctx = mp.get_context("forkserver")
-    if not _preloaded:
+    global _stop_registered
+    if not _stop_registered:
+        _stop_registered = True
         atexit.register(_stop_forkserver)
     new = [m for m in preload if m not in _preloaded]
     if new:
