@@ -10,7 +10,13 @@
  * ray stops once its opacity exceeds alpha_stop. Outside the
  * region the volume is empty (transparent). Empty macro cells (cell_size^3 voxels whose
  * trilinear footprint, the cell plus a one-voxel apron, holds no non-empty voxel) are skipped
- * on the same sample lattice, so skipping changes no sample that could be non-zero.
+ * on the same sample lattice, so skipping changes no sample that could be non-zero: a
+ * sample point within half a voxel of an empty cell reads only zero voxels, so where
+ * rounding puts a sample near a face on either side does not matter. cells[] holds, per
+ * macro cell, 0 where it is occupied, else its leap d >= 1 (render/volume.py:
+ * leap_distances): every cell within d - 1 of it is empty, so the ray leaves that cube of
+ * 2 d - 1 cells in one step (space leaping). In an occupied cell the samples up to its
+ * exit are taken without looking the cell up again.
  *
  * Camera (docs/render.md): pixel (col, row), row 0 at the top; screen offset
  * u = col + 1/2 - W/2, v = H/2 - row - 1/2; perspective: origin eye, direction
@@ -36,13 +42,17 @@
  * is padded by one empty voxel on every side and stored in 4^3 bricks (brick.h in
  * evaluate.cl's words: padded voxel (x, y, z) at bx(x) + by(y) + bz(z), each axis' part separate),
  * so no fetch needs a bounds test: p is clamped to the padded box, where the field is zero. */
-inline float4 sample_volume(__global const float *vol, const float3 p, const int3 np, const int3 nb)
+__attribute__((always_inline)) inline float4 sample_volume(__global const float *vol, const float3 p,
+                                                          const int3 np, const int3 nb)
 {
-    const float3 q = p + 0.5f; /* p - 1/2 in padded coordinates (+1) */
-    const float3 hi = convert_float3(np - 2);
-    const float3 f0 = clamp(floor(q), (float3)(0.0f), hi);
-    const float3 f = clamp(q - f0, 0.0f, 1.0f);
-    const int3 i0 = convert_int3(f0), i1 = i0 + 1;
+    /* The corner floor(q) clamped to [0, np - 2] and the fraction q - corner clamped to [0, 1],
+     * as integer min and selects: q >= 0 makes truncation a floor, and the selects are one
+     * instruction where floor, clamp and fmin are PoCL's NaN-aware sequences (p is finite). */
+    const float3 q0 = p + 0.5f; /* p - 1/2 in padded coordinates (+1) */
+    const float3 q = select(q0, (float3)(0.0f), isless(q0, 0.0f));
+    const int3 i0 = min(convert_int3(q), np - 2), i1 = i0 + 1;
+    const float3 f0 = q - convert_float3(i0);
+    const float3 f = select(f0, (float3)(1.0f), isgreater(f0, 1.0f));
     const size_t x0 = BRICK_X(i0.x), x1 = BRICK_X(i1.x);
     const size_t y0 = BRICK_Y(i0.y, nb), y1 = BRICK_Y(i1.y, nb);
     const size_t z0 = BRICK_Z(i0.z, nb), z1 = BRICK_Z(i1.z, nb);
@@ -66,7 +76,7 @@ __kernel void avr_raycast(
     const int4 dims,                  // region voxels (nx, ny, nz, unused), without the padding
     const float4 vol_origin,          // world position of the region's low corner
     const float h,                    // voxel edge, world units
-    __global const uchar *cells,      // macro cells, x fastest: 0 = nothing to sample there
+    __global const uchar *cells,      // macro cells, x fastest: 0 = occupied, else its leap
     const int4 cell_dims,             // macro cells per axis (cx, cy, cz, unused)
     const int cell_size,              // voxels per macro-cell edge
     const float4 eye,                 // world eye position
@@ -108,30 +118,42 @@ __kernel void avr_raycast(
     const float t_near = fmax(tt.x, 0.0f), t_far = tt.y;
     float4 acc = (float4)(0.0f);
     if (t_far > t_near) {
-        const float cs = (float)cell_size;
+        const float cs = (float)cell_size, inv_cs = 1.0f / cs, inv_step = 1.0f / step;
         int k = 0;
         for (;;) {
-            const float t = t_near + ((float)k + 0.5f) * step;
+            float t = t_near + ((float)k + 0.5f) * step;
             if (t > t_far)
                 break;
             const float3 p = o + t * d;
-            const int3 c = clamp(convert_int3_rtn(p / cs), (int3)(0), cell_dims.xyz - 1);
-            if (!cells[c.x + cell_dims.x * (c.y + cell_dims.y * c.z)]) {
-                const float3 clo = (float3)((float)c.x, (float)c.y, (float)c.z) * cs;
-                const float t_exit = slab(o, inv, clo, clo + cs).y;
-                /* first lattice sample at or beyond the exit, clamped before the int cast */
-                const float kn = clamp(ceil((t_exit - t_near) / step - 0.5f), 0.0f, 1.0e9f);
+            const int3 c = min(convert_int3(fmax(p * inv_cs, 0.0f)), cell_dims.xyz - 1);
+            const int leap = cells[c.x + cell_dims.x * (c.y + cell_dims.y * c.z)];
+            if (leap) {
+                /* the cube of 2 leap - 1 empty cells around c: the first lattice sample at
+                 * or beyond its exit, clamped before the int cast */
+                const float3 clo = convert_float3(c - (leap - 1)) * cs;
+                const float t_exit = slab(o, inv, clo, clo + (float)(2 * leap - 1) * cs).y;
+                const float kn = clamp(ceil((t_exit - t_near) * inv_step - 0.5f), 0.0f, 1.0e9f);
                 k = max(k + 1, (int)kn);
                 continue;
             }
-            const float4 s = sample_volume(vol, p, dims.xyz + 2, nb);
-            if (s.w > 0.0f) {
-                /* already corrected for the step (evaluate.cl): plain "over" */
-                acc += (1.0f - acc.w) * s;
-                if (acc.w > alpha_stop)
-                    break;
-            }
-            ++k;
+            const float3 clo = convert_float3(c) * cs;
+            const float t_end = fmin(slab(o, inv, clo, clo + cs).y, t_far);
+            int opaque = 0;
+            do { /* at least one sample, so that every pass moves on */
+                const float4 s = sample_volume(vol, o + t * d, dims.xyz + 2, nb);
+                if (s.w > 0.0f) {
+                    /* already corrected for the step (evaluate.cl): plain "over" */
+                    acc += (1.0f - acc.w) * s;
+                    if (acc.w > alpha_stop) {
+                        opaque = 1;
+                        break;
+                    }
+                }
+                ++k;
+                t = t_near + ((float)k + 0.5f) * step;
+            } while (t <= t_end);
+            if (opaque)
+                break;
         }
     }
     image[(size_t)row * (size_t)width + (size_t)col] = acc + (1.0f - acc.w) * background;

@@ -32,6 +32,7 @@ from avrcl.render import (
     dilate_cells,
     evaluate_reference,
     evaluation_difference,
+    leap_distances,
     load_region,
     occupied_cells,
     raycast_reference,
@@ -396,6 +397,62 @@ def test_occupied_cells_equal_dilated_occupancy(rng, dims, cell):
         occ[vox] = True
         want = dilate_cells(occ.reshape(dims[2], dims[1], dims[0]), cell, cdims)
         np.testing.assert_array_equal(occupied_cells(vox, dims, cell, cdims), want)
+
+
+def _leaps_by_brute_force(occ: np.ndarray, cap: int) -> np.ndarray:
+    """For each empty cell, the largest d <= cap with no occupied cell within Chebyshev d - 1."""
+    out = np.zeros(occ.shape, np.uint8)
+    where = np.argwhere(occ)
+    for c in np.ndindex(occ.shape):
+        if occ[c]:
+            continue
+        near = np.abs(where - np.array(c)).max(axis=1).min() if len(where) else cap
+        out[c] = min(near, cap)
+    return out
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (1, 4, 3), (5, 9, 3), (6, 2, 11)])
+@pytest.mark.parametrize("cap", [1, 3, 32])
+def test_leap_distances_equal_brute_force(rng, shape, cap):
+    """Each empty cell's leap is the largest cube around it with no occupied cell (cells
+    beyond the grid empty), capped; occupied cells 0."""
+    for p in (0.0, 0.02, 0.2, 0.7, 1.0):
+        occ = rng.random(shape) < p
+        got = leap_distances(occ, cap)
+        assert got.dtype == np.uint8 and got.shape == occ.shape
+        np.testing.assert_array_equal(got, _leaps_by_brute_force(occ, cap), err_msg=f"p={p}")
+
+
+@pytest.fixture(scope="module")
+def sparse_store(tmp_path_factory):
+    """Three short segments far apart in a 32^3 grid: macro cells of 2 voxels leap up to 8."""
+    grid = cube_grid(32, 8)
+    lines = [((2.2, 3.1, 2.7), (5.9, 4.4, 3.3), 0.05), ((20.5, 27.0, 16.2), (24.1, 25.3, 18.8), 0.05),
+             ((29.0, 6.2, 28.4), (29.7, 9.9, 25.1), 0.05)]
+    return build_store(tmp_path_factory.mktemp("sparse") / "sparse.avr", [grid], {"lines": lines},
+                       sun_scene((0.0, -0.6, 0.8)))
+
+
+def test_space_leaping_draws_the_same_image_for_every_cell_size(rt, sparse_store):
+    """Skipping and leaping change no sample that could be non-zero: macro cells of 2, 3, 5
+    and 8 voxels (leaps of up to 8 cells, cubes cut by the grid's faces) give the same bytes,
+    within float32 of the reference without skipping."""
+    cams = (Camera((40.0, -25.0, 30.0), (16, 16, 16), fov_deg=45, width=48, height=40),
+            Camera((16.3, -60.0, 16.1), (16.3, 16.0, 16.1), projection="orthographic", ortho_height=34.0,
+                   width=37, height=41))
+    for cam in cams:
+        images = {}
+        for cs in (2, 3, 5, 8):
+            s = RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), cell_size=cs)
+            r = Renderer(sparse_store, rt)
+            images[cs] = r.render(cam, s).image
+            if cs == 2:
+                assert leap_distances(r.region.cells.any(axis=0)).max() >= 4  # real leaps
+                want = raycast_reference(r.volume(), r.region.origin, r.region.h, cam, s)
+                np.testing.assert_allclose(images[cs], want, rtol=0, atol=1e-4)
+                assert np.abs(want - np.float32(s.background)).max() > 0.05  # the lines are really there
+        for cs, img in images.items():
+            assert np.array_equal(img, images[2]), cs
 
 
 @pytest.fixture(scope="module")

@@ -66,6 +66,7 @@ from .volume import (
     choose_level,
     dilate_cells,
     grid_of,
+    leap_distances,
     load_region,
     occupied_cells,
     region_voxels,
@@ -76,7 +77,7 @@ __all__ = [
     "EvaluationDifference", "OpacityPath", "OpacityTransfer", "RegionData", "RenderResult",
     "RenderSettings", "Renderer", "TypeStyle", "Vec3", "alpha_difference_bound", "block_view_vectors",
     "channel_sums", "choose_level", "combine", "correct_for_step", "dilate_cells", "evaluate_reference",
-    "evaluation_difference", "grid_of", "load_region", "occupied_cells", "premultiplied_background",
+    "evaluation_difference", "grid_of", "leap_distances", "load_region", "occupied_cells", "premultiplied_background",
     "raycast_reference", "region_voxels", "render", "step_ratio", "style_arrays",
 ]
 

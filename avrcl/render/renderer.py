@@ -23,7 +23,7 @@ from .evaluate import block_view_vectors, step_ratio, style_arrays
 from .raycast import premultiplied_background
 from .result import RenderResult
 from .settings import AREA_FLOOR, MAX_PER_VOXEL_ORDER, RenderSettings
-from .volume import RegionData, choose_level, grid_of, load_region, region_voxels
+from .volume import RegionData, choose_level, grid_of, leap_distances, load_region, region_voxels
 
 #: Edge of the bricks the device volume is stored in (evaluate.cl, raycast.cl).
 BRICK = 4
@@ -81,6 +81,9 @@ class Renderer(OpenclProcessing):
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
         self._sh_tables: dict[int, Any] = {}
+        self._leap_for: RegionData | None = None  # the region the leaps were made for
+        self._leap_key: bytes | None = None  # and its visible line types
+        self._leap_buf: Any = None
 
     @property
     def _is_cpu(self) -> bool:
@@ -243,6 +246,16 @@ class Renderer(OpenclProcessing):
         self.profile(ev).wait()
         return (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
+    def _leaps(self, region: RegionData, visible: np.ndarray) -> Any:
+        """The device copy of the macro cells' leaps (:func:`leap_distances`) of the line
+        types ``visible`` shows, kept while the region and the visible types stay."""
+        key = visible.tobytes()
+        if self._leap_for is not region or self._leap_key != key:
+            occupied = region.cells[visible].any(axis=0) if visible.any() else np.zeros(region.cells.shape[1:], bool)
+            self._leap_buf = self._buffer(leap_distances(occupied))
+            self._leap_for, self._leap_key = region, key
+        return self._leap_buf
+
     def raycast(self, camera: Camera, settings: RenderSettings) -> tuple[np.ndarray, float, float]:
         """Stage 2: the image (H, W, 4) float32 from the device volume; (image, wall ms, kernel ms)."""
         import pyopencl as cl
@@ -251,9 +264,7 @@ class Renderer(OpenclProcessing):
         assert region is not None, "prepare() first"
         t0 = time.perf_counter()
         scale, _ = style_arrays(region, settings)
-        visible = scale > 0
-        cells = region.cells[visible].any(axis=0) if visible.any() else np.zeros(region.cells.shape[1:], bool)
-        cells = np.ascontiguousarray(cells.astype(np.uint8))
+        cells = self._leaps(region, scale > 0)
         right, up, fwd = camera.frame()
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
@@ -261,10 +272,10 @@ class Renderer(OpenclProcessing):
         k = self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
         local = (8, 8) if self.work_group_size(k) >= 64 else None
         gsize = (-(-W // 8) * 8, -(-H // 8) * 8) if local else (W, H)
-        cz, cy, cx = cells.shape
+        cz, cy, cx = region.cells.shape[1:]
         ev = k(self.rt.queue, gsize, local,
                self._dev["volume"], _i4(region.dims), _f4(region.origin), np.float32(region.h),
-               self._buffer(cells), _i4((cx, cy, cz)), np.int32(region.cell_size),
+               cells, _i4((cx, cy, cz)), np.int32(region.cell_size),
                _f4(camera.eye), _f4(right * pitch), _f4(up * pitch), _f4(fwd), np.int32(camera.orthographic),
                np.int32(W), np.int32(H), np.float32(settings.step), np.float32(settings.alpha_stop),
                _f4(premultiplied_background(settings)), img_buf)

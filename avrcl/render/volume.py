@@ -185,6 +185,38 @@ def dilate_cells(occ: np.ndarray, cell_size: int, cdims: np.ndarray) -> np.ndarr
     return d.reshape(cz, cell_size, cy, cell_size, cx, cell_size).any(axis=(1, 3, 5)).astype(np.uint8)
 
 
+#: Largest leap :func:`leap_distances` stores (a uint8 per cell; a cube of 2 * 32 - 1 cells
+#: an edge is as far as a ray through a sparse store gains from).
+MAX_LEAP = 32
+
+
+def leap_distances(occupied: np.ndarray, cap: int = MAX_LEAP) -> np.ndarray:
+    """Per macro cell (cz, cy, cx) uint8: 0 where ``occupied``, else the largest ``d <= cap``
+    such that every cell within Chebyshev distance ``d - 1`` of it is empty (cells beyond
+    the grid count as empty: the volume is zero there).
+
+    ``raycast.cl`` leaves the cube of ``2 d - 1`` cells an edge around an empty cell in one
+    step (space leaping) instead of one cell at a time; the cube holds no sample that could
+    be non-zero, so the image is the same. ``d`` is found by erosion: the empty cells with
+    ``d >= k + 1`` are those whose cube of half-width ``k`` is empty, one separable
+    3-wide minimum filter per ``k``.
+    """
+    empty = ~np.asarray(occupied, dtype=bool)
+    out = empty.astype(np.uint8)
+    e = np.ones(tuple(n + 2 for n in empty.shape), dtype=bool)  # a border of empty cells
+    inner = (slice(1, -1),) * 3
+    e[inner] = empty
+    for _ in range(1, int(cap)):  # cube of half-width k from half-width k - 1
+        x = e[:, :, :-2] & e[:, :, 1:-1] & e[:, :, 2:]
+        y = x[:, :-2] & x[:, 1:-1] & x[:, 2:]
+        z = y[:-2] & y[1:-1] & y[2:]
+        if not z.any():
+            break
+        e[inner] = z
+        out += z
+    return out
+
+
 @dataclass(eq=False)
 class _BlockPart:
     """One block file's voxels inside the region, as :func:`_read_part` leaves them."""
