@@ -44,11 +44,14 @@ def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:
 
 def _densest_window(img: np.ndarray, size: int) -> tuple[int, int]:
     """Top-left (row, col) of the ``size`` x ``size`` window of greatest mean luminance (the
-    images are composited over an opaque background, so alpha says nothing)."""
+    images are composited over an opaque background, so alpha says nothing); ``size`` no
+    larger than the image (:func:`_figure4_plot` clamps it)."""
     from scipy.ndimage import uniform_filter
 
     from .compare import LUMINANCE
 
+    if not 1 <= size <= min(img.shape[:2]):
+        raise ValueError(f"window of {size} px in an image of {img.shape[1]}x{img.shape[0]}")
     a = uniform_filter(np.asarray(img[..., :3], np.float64) @ LUMINANCE, size=size, mode="constant")
     h, w = a.shape
     half = size // 2
@@ -150,6 +153,7 @@ def _figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], c
                              squeeze=False)
     for j, (title, imgs) in enumerate(panels):
         last = imgs[kinds[-1]]
+        crop = min(crop, *last.shape[:2])  # an image smaller than the crop is shown whole
         r0, c0 = _densest_window(last, crop)
         for i, kind in enumerate(kinds):
             shown = srgb_encode(np.clip(composite(imgs[kind]), 0, 1))
