@@ -1,4 +1,5 @@
-/* raycast.cl: front-to-back ray casting of a premultiplied RGBA volume, one work-item per pixel.
+/* raycast.cl: front-to-back ray casting of a premultiplied RGBA volume: one work-item per pixel
+ * (avr_raycast), or 8 pixels of a row a work-item in explicit vectors (avr_raycast_x8, for CPUs).
  *
  * The volume is the output of evaluate.cl: region voxel (i, j, k), stored at padded voxel
  * (i+1, j+1, k+1) in 4^3 bricks (for cache locality along any ray direction), holds
@@ -71,6 +72,40 @@ inline float2 slab(const float3 o, const float3 inv, const float3 lo, const floa
     return (float2)(fmax(fmax(tmin.x, tmin.y), tmin.z), fmin(fmin(tmax.x, tmax.y), tmax.z));
 }
 
+/* The ray of pixel (col, row) in the region's voxel frame (unit length = one voxel edge, so t
+ * counts voxel edges): origin o, unit direction d, inv = 1/d with no zero components, and the
+ * span [t_near, t_far] where the trilinear field can be non-zero (half a voxel around the
+ * region); empty where t_far <= t_near. Both kernels take their rays from here. */
+inline void ray_setup(const int col, const int row, const int4 dims, const float4 vol_origin, const float h,
+                      const float4 eye, const float4 pix_right, const float4 pix_up, const float4 forward,
+                      const int ortho, const int width, const int height,
+                      float3 *o_, float3 *d_, float3 *inv_, float *t_near_, float *t_far_)
+{
+    const float u = (float)col + 0.5f - 0.5f * (float)width;
+    const float v = 0.5f * (float)height - (float)row - 0.5f;
+    float3 ow, dw;
+    if (ortho) {
+        ow = eye.xyz + u * pix_right.xyz + v * pix_up.xyz;
+        dw = forward.xyz;
+    } else {
+        ow = eye.xyz;
+        dw = normalize(forward.xyz + u * pix_right.xyz + v * pix_up.xyz);
+    }
+    const float3 o = (ow - vol_origin.xyz) / h;
+    const float3 d = dw;
+    const float tiny = 1e-30f;
+    const float3 dsafe = (float3)(fabs(d.x) > tiny ? d.x : tiny, fabs(d.y) > tiny ? d.y : tiny,
+                                  fabs(d.z) > tiny ? d.z : tiny);
+    const float3 inv = 1.0f / dsafe;
+    const float3 n = (float3)((float)dims.x, (float)dims.y, (float)dims.z);
+    const float2 tt = slab(o, inv, (float3)(-0.5f), n + 0.5f);
+    *o_ = o;
+    *d_ = d;
+    *inv_ = inv;
+    *t_near_ = fmax(tt.x, 0.0f);
+    *t_far_ = tt.y;
+}
+
 __kernel void avr_raycast(
     __global const float *vol,        // padded region volume, premultiplied RGBA (float4 or half4)
     const int4 dims,                  // region voxels (nx, ny, nz, unused), without the padding
@@ -94,28 +129,11 @@ __kernel void avr_raycast(
     const int col = get_global_id(0), row = get_global_id(1);
     if (col >= width || row >= height)
         return;
-    const float u = (float)col + 0.5f - 0.5f * (float)width;
-    const float v = 0.5f * (float)height - (float)row - 0.5f;
-    float3 ow, dw;
-    if (ortho) {
-        ow = eye.xyz + u * pix_right.xyz + v * pix_up.xyz;
-        dw = forward.xyz;
-    } else {
-        ow = eye.xyz;
-        dw = normalize(forward.xyz + u * pix_right.xyz + v * pix_up.xyz);
-    }
-    /* Voxel frame: unit length there is one voxel edge, so t counts voxel edges. */
-    const float3 o = (ow - vol_origin.xyz) / h;
-    const float3 d = dw;
-    const float tiny = 1e-30f;
-    const float3 dsafe = (float3)(fabs(d.x) > tiny ? d.x : tiny, fabs(d.y) > tiny ? d.y : tiny,
-                                  fabs(d.z) > tiny ? d.z : tiny);
-    const float3 inv = 1.0f / dsafe;
-    const float3 n = (float3)((float)dims.x, (float)dims.y, (float)dims.z);
+    float3 o, d, inv;
+    float t_near, t_far;
+    ray_setup(col, row, dims, vol_origin, h, eye, pix_right, pix_up, forward, ortho, width, height,
+              &o, &d, &inv, &t_near, &t_far);
     const int3 nb = (dims.xyz + 2 + 3) / 4;  /* bricks per axis of the padded volume */
-    /* The trilinear field is non-zero only within half a voxel of the region. */
-    const float2 tt = slab(o, inv, (float3)(-0.5f), n + 0.5f);
-    const float t_near = fmax(tt.x, 0.0f), t_far = tt.y;
     float4 acc = (float4)(0.0f);
     if (t_far > t_near) {
         const float cs = (float)cell_size, inv_cs = 1.0f / cs, inv_step = 1.0f / step;
@@ -157,4 +175,128 @@ __kernel void avr_raycast(
         }
     }
     image[(size_t)row * (size_t)width + (size_t)col] = acc + (1.0f - acc.w) * background;
+}
+
+
+/* avr_raycast for 8 rays a work-item, pixels (8 gx + j, row), j = 0..7, in lock-step over
+ * explicit vectors (PoCL does not vectorise across work-items around the ray loop; the
+ * scalar kernel runs one ray's branches at a time). Per lane the same samples as
+ * avr_raycast's and the same arithmetic, so the same image bit for bit; every step a lane
+ * either leaps (its sample is in an empty cell) or takes its sample (looking its cell up
+ * each step: a sample near a face of an empty cell is zero on either side, the same
+ * argument as the skipping's), its branches selects. Lanes past the image's right edge
+ * trace its last pixel and write nothing. Brick offsets are 32-bit here: the host takes
+ * avr_raycast for a padded volume of 2^31 voxels or more. */
+__kernel void avr_raycast_x8(
+    __global const float *vol, const int4 dims, const float4 vol_origin, const float h,
+    __global const uchar *cells, const int4 cell_dims, const int cell_size,
+    const float4 eye, const float4 pix_right, const float4 pix_up, const float4 forward, const int ortho,
+    const int width, const int height, const float step, const float alpha_stop, const float4 background,
+    __global float4 *image)
+{
+    const int gx = get_global_id(0), row = get_global_id(1);
+    if (8 * gx >= width || row >= height)
+        return;
+    float ox[8], oy[8], oz[8], dxs[8], dys[8], dzs[8], ixs[8], iys[8], izs[8], tn[8], tf[8];
+#pragma unroll
+    for (int j = 0; j < 8; ++j) {
+        float3 o, d, inv;
+        ray_setup(min(8 * gx + j, width - 1), row, dims, vol_origin, h, eye, pix_right, pix_up, forward, ortho,
+                  width, height, &o, &d, &inv, &tn[j], &tf[j]);
+        ox[j] = o.x; oy[j] = o.y; oz[j] = o.z;
+        dxs[j] = d.x; dys[j] = d.y; dzs[j] = d.z;
+        ixs[j] = inv.x; iys[j] = inv.y; izs[j] = inv.z;
+    }
+    const float8 Ox = vload8(0, ox), Oy = vload8(0, oy), Oz = vload8(0, oz);
+    const float8 Dx = vload8(0, dxs), Dy = vload8(0, dys), Dz = vload8(0, dzs);
+    const float8 Ix = vload8(0, ixs), Iy = vload8(0, iys), Iz = vload8(0, izs);
+    const float8 Tn = vload8(0, tn), Tf = vload8(0, tf);
+    float4 acc[8];
+#pragma unroll
+    for (int j = 0; j < 8; ++j)
+        acc[j] = (float4)(0.0f);
+    const int3 np = dims.xyz + 2;
+    const int3 nb = (np + 3) / 4;
+    const int sy = 64 * nb.x, sz = 64 * nb.x * nb.y;
+    const float cs = (float)cell_size, inv_cs = 1.0f / cs, inv_step = 1.0f / step;
+    int8 live = isgreater(Tf, Tn);  /* -1: the lane's ray goes on */
+    int8 K = (int8)(0);
+    while (any(live)) {
+        const float8 T = Tn + (convert_float8(K) + 0.5f) * step;
+        live &= islessequal(T, Tf);
+        if (!any(live))
+            break;
+        /* a lane whose ray has ended (or never entered) may hold any t: its point is put at
+         * the origin, so that its fetches stay inside the volume */
+        const float8 Px = select((float8)(0.0f), Ox + T * Dx, live);
+        const float8 Py = select((float8)(0.0f), Oy + T * Dy, live);
+        const float8 Pz = select((float8)(0.0f), Oz + T * Dz, live);
+        /* the sample's macro cell and its leap */
+        const int8 Cx = min(convert_int8(fmax(Px * inv_cs, 0.0f)), cell_dims.x - 1);
+        const int8 Cy = min(convert_int8(fmax(Py * inv_cs, 0.0f)), cell_dims.y - 1);
+        const int8 Cz = min(convert_int8(fmax(Pz * inv_cs, 0.0f)), cell_dims.z - 1);
+        const int8 Ci = Cx + cell_dims.x * (Cy + cell_dims.y * Cz);
+        int ci[8];
+        vstore8(Ci, 0, ci);
+        const int8 L = (int8)(cells[ci[0]], cells[ci[1]], cells[ci[2]], cells[ci[3]],
+                              cells[ci[4]], cells[ci[5]], cells[ci[6]], cells[ci[7]]);
+        /* leaping lanes: the first lattice sample at or beyond their cube's exit */
+        const float8 lox = convert_float8(Cx - (L - 1)) * cs, loy = convert_float8(Cy - (L - 1)) * cs,
+                     loz = convert_float8(Cz - (L - 1)) * cs;
+        const float8 Lf = convert_float8(2 * L - 1);
+        const float8 hix = lox + Lf * cs, hiy = loy + Lf * cs, hiz = loz + Lf * cs;
+        const float8 tax = (lox - Ox) * Ix, tbx = (hix - Ox) * Ix;
+        const float8 tay = (loy - Oy) * Iy, tby = (hiy - Oy) * Iy;
+        const float8 taz = (loz - Oz) * Iz, tbz = (hiz - Oz) * Iz;
+        const float8 t_exit = fmin(fmin(fmax(tax, tbx), fmax(tay, tby)), fmax(taz, tbz));
+        const float8 kn = clamp(ceil((t_exit - Tn) * inv_step - 0.5f), 0.0f, 1.0e9f);
+        const int8 Kleap = max(K + 1, convert_int8(kn));
+        /* sampling lanes: sample_volume's corner and fractions, per lane */
+        const float8 Qx0 = Px + 0.5f, Qy0 = Py + 0.5f, Qz0 = Pz + 0.5f;
+        const float8 Qx = select(Qx0, (float8)(0.0f), isless(Qx0, 0.0f));
+        const float8 Qy = select(Qy0, (float8)(0.0f), isless(Qy0, 0.0f));
+        const float8 Qz = select(Qz0, (float8)(0.0f), isless(Qz0, 0.0f));
+        const int8 Xi = min(convert_int8(Qx), np.x - 2), Yi = min(convert_int8(Qy), np.y - 2),
+                   Zi = min(convert_int8(Qz), np.z - 2);
+        const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
+        float fx[8], fy[8], fz[8];
+        vstore8(select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f)), 0, fx);
+        vstore8(select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f)), 0, fy);
+        vstore8(select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f)), 0, fz);
+        /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
+         * along each axis (into the next brick after 3) */
+        const int8 B000 = (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 + (Zi >> 2) * sz + (Zi & 3) * 16;
+        const int8 DX = select((int8)(1), (int8)(61), (Xi & 3) == 3);
+        const int8 DY = select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3);
+        const int8 DZ = select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3);
+        int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
+        const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
+        vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);
+        vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
+        vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
+        vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
+        const int8 sampling = live & (L == 0);
+        int sm[8], op[8];
+        vstore8(sampling, 0, sm);
+#pragma unroll
+        for (int j = 0; j < 8; ++j) {
+            const float4 c00 = mix(VOXEL((uint)b000[j]), VOXEL((uint)b100[j]), fx[j]);
+            const float4 c10 = mix(VOXEL((uint)b010[j]), VOXEL((uint)b110[j]), fx[j]);
+            const float4 c01 = mix(VOXEL((uint)b001[j]), VOXEL((uint)b101[j]), fx[j]);
+            const float4 c11 = mix(VOXEL((uint)b011[j]), VOXEL((uint)b111[j]), fx[j]);
+            const float4 s = mix(mix(c00, c10, fy[j]), mix(c01, c11, fy[j]), fz[j]);
+            const float4 next = acc[j] + (1.0f - acc[j].w) * s;
+            const int take = sm[j] && s.w > 0.0f;
+            acc[j] = take ? next : acc[j];
+            op[j] = take && acc[j].w > alpha_stop ? -1 : 0;
+        }
+        live &= ~vload8(0, op);
+        K = select(K + 1, Kleap, L != 0);
+    }
+#pragma unroll
+    for (int j = 0; j < 8; ++j) {
+        const int col = 8 * gx + j;
+        if (col < width)
+            image[(size_t)row * (size_t)width + (size_t)col] = acc[j] + (1.0f - acc[j].w) * background;
+    }
 }

@@ -455,6 +455,29 @@ def test_space_leaping_draws_the_same_image_for_every_cell_size(rt, sparse_store
             assert np.array_equal(img, images[2]), cs
 
 
+@pytest.mark.parametrize("store_name", ["sparse_store", "line_store"])
+def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
+    """avr_raycast_x8 (8 rays a work-item, explicit vectors) against avr_raycast, bit for bit:
+    widths that leave lanes past the edge, both projections, early ray termination within
+    a packet, cell sizes from 2 (long leaps) to 8, float16 and float32 volumes."""
+    store = request.getfixturevalue(store_name)
+    cams = (Camera((40.0, -25.0, 30.0), (16, 16, 16), fov_deg=50, width=37, height=29),
+            Camera((16.3, -60.0, 16.1), (16.3, 16.0, 16.1), projection="orthographic", ortho_height=34.0,
+                   width=21, height=9),
+            Camera((8.0, -30.0, 8.5), (8.0, 8.5, 8.5), fov_deg=30, width=64, height=17))
+    settings = [RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), cell_size=2),
+                RenderSettings(transfer=OpacityTransfer(400.0), alpha_stop=0.3, step=0.37, cell_size=3),
+                RenderSettings(background=(0.0, 0.0, 0.0, 0.0), volume_dtype="float32", cell_size=8)]
+    packets, scalar = Renderer(store, rt, ray_packets=True), Renderer(store, rt, ray_packets=False)
+    lit = 0
+    for s in settings:
+        for cam in cams:
+            a, b = packets.render(cam, s).image, scalar.render(cam, s).image
+            assert np.array_equal(a, b), (cam, s)
+            lit += int((np.abs(a - np.float32(s.background)).max(axis=-1) > 1e-3).sum())
+    assert lit > 50  # the lines are really in the pictures
+
+
 @pytest.fixture(scope="module")
 def half_store(tmp_path_factory):
     """Two line types, float16, on a 13^3 grid of 4^3 blocks (border blocks on three sides)."""

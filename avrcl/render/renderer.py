@@ -66,17 +66,21 @@ class Renderer(OpenclProcessing):
     (``evaluate.cl``); either gives the exact value, so both equal widening on the host,
     which costs a first image more (a copy of every coefficient, and twice their
     float16 bytes on the device) than the conversion costs a frame
-    (docs/performance.md, "Design measurements").
+    (docs/performance.md, "Design measurements"). ``ray_packets``: ray cast 8 pixels a
+    work-item in explicit vectors (``avr_raycast_x8``: the same image bit for bit, faster
+    where work-items are threads of a CPU); None: on CPU devices only.
     """
 
     def __init__(self, store: Any, rt: Runtime, *, verify: bool = True,
                  work_group: int | None = None,
-                 value_dtype: Literal["auto", "stored", "float32"] = "auto") -> None:
+                 value_dtype: Literal["auto", "stored", "float32"] = "auto",
+                 ray_packets: bool | None = None) -> None:
         super().__init__(rt)
         self.store = store
         self.verify = verify
         self.work_group = work_group
         self.value_dtype = value_dtype
+        self.ray_packets = ray_packets
         self.region: RegionData | None = None
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
@@ -269,9 +273,13 @@ class Renderer(OpenclProcessing):
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
         img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
-        k = self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        packets = self._is_cpu if self.ray_packets is None else bool(self.ray_packets)
+        packets = packets and int(np.prod(_bricks(region.dims))) * BRICK**3 < 2**31  # its 32-bit offsets
+        k = self._kernel("avr_raycast_x8" if packets else "avr_raycast",
+                         {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
         local = (8, 8) if self.work_group_size(k) >= 64 else None
-        gsize = (-(-W // 8) * 8, -(-H // 8) * 8) if local else (W, H)
+        cols = -(-W // 8) if packets else W  # work-items along a row: 8 pixels each with packets
+        gsize = (-(-cols // 8) * 8, -(-H // 8) * 8) if local else (cols, H)
         cz, cy, cx = region.cells.shape[1:]
         ev = k(self.rt.queue, gsize, local,
                self._dev["volume"], _i4(region.dims), _f4(region.origin), np.float32(region.h),
