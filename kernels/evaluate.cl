@@ -129,7 +129,7 @@ __kernel void avr_evaluate(
     __global const float4 *type_tint,   // NTYPES: linear RGB tint t_t (w unused)
     const float tau_scale,              // global opacity scale on the optical depth
     __global const float2 *curve,       // n_curve nodes (alpha_in, alpha_out), ascending
-    const int n_curve,                  // number of curve nodes (>= 1)
+    const int n_curve,                  // number of curve nodes (>= 1), 0: the identity curve
     const float area_floor,             // floor on A in the colour quotient (world units^2)
     const float step_ratio,             // ray step / path_ref (both in voxel edges)
     const uint n_entries,               // number of entries
@@ -178,10 +178,17 @@ __kernel void avr_evaluate(
         tau += st * ch[AVR_NCH - 1];
     }
     const float3 colour = (area > area_floor) ? fmax(ca / area, (float3)(0.0f)) : (float3)(0.0f);
-    float alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
-    alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);
-    /* 1 - (1 - alpha)^ratio, accurate for small alpha */
-    alpha = (alpha < 1.0f) ? -expm1(step_ratio * log1p(-alpha)) : 1.0f;
+    float alpha;
+    if (n_curve == 0) {
+        /* the identity curve: 1 - (1 - alpha)^ratio with alpha = 1 - exp(-tau') is exactly
+         * 1 - exp(-ratio tau'), one transcendental where the general path takes three */
+        alpha = -expm1(-step_ratio * (tau_scale * fmax(tau, 0.0f)));
+    } else {
+        alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
+        alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);
+        /* 1 - (1 - alpha)^ratio, accurate for small alpha */
+        alpha = (alpha < 1.0f) ? -expm1(step_ratio * log1p(-alpha)) : 1.0f;
+    }
     const float4 out = (float4)(colour * alpha, alpha);
     const size_t nbx = (nx + 2 + 3) / 4, nby = (ny + 2 + 3) / 4;
     const uint x = i + 1, y = j + 1, z = k + 1;

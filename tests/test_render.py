@@ -192,6 +192,34 @@ def test_evaluation_kernel_matches_numpy(rt, line_store):
         assert np.max(np.abs(got - want)) <= 1e-5 * np.abs(want).max(), mode
 
 
+def test_identity_curve_takes_the_one_step_opacity(rt, line_store, monkeypatch):
+    """With the identity curve (the default) the kernel takes 1 - exp(-ratio scale tau) at once,
+    which 1 - (1 - alpha)^ratio of alpha = 1 - exp(-scale tau) is exactly: against the float64
+    reference as the general path is, and the general path (forced) within a few ulp of it."""
+    import avrcl.render.settings as settings_mod
+
+    assert OpacityTransfer().is_identity and OpacityTransfer(2.0, ((0, 0), (0.5, 0.5), (1, 1))).is_identity
+    assert not OpacityTransfer(curve=((0, 0), (1, 0.9))).is_identity
+    assert not OpacityTransfer(curve=((0.1, 0.1), (1, 1))).is_identity  # constant below 0.1
+    cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=8, height=8)
+    r = Renderer(line_store, rt)
+    got = {}
+    for general in (False, True):
+        if general:
+            monkeypatch.setattr(settings_mod.OpacityTransfer, "is_identity", property(lambda self: False))
+        s = RenderSettings(transfer=OpacityTransfer(40.0), step=0.37, volume_dtype="float32")
+        r.prepare(s)
+        r.evaluate(cam, s)
+        got[general] = r.volume()
+        want = evaluate_reference(r.region, cam, s)
+        assert want[..., 3].max() > 0.05  # real opacities
+        # float32 sums of ~40 terms and one or three float32 transcendentals: 1e-5 of the largest
+        assert np.max(np.abs(got[general] - want)) <= 1e-5 * np.abs(want).max(), general
+        lit = want[..., 3] > 1e-6
+        np.testing.assert_allclose(got[general][..., 3][lit], want[..., 3][lit], rtol=1e-5)
+    np.testing.assert_allclose(got[False], got[True], rtol=0, atol=4 * np.finfo(np.float32).eps)
+
+
 def test_raycast_kernel_matches_numpy(rt, line_store):
     """The kernel (with empty-space skipping) against the reference (without), both projections."""
     r = Renderer(line_store, rt)

@@ -244,7 +244,8 @@ class Renderer(OpenclProcessing):
                _f4(camera.eye), _f4(region.origin), np.float32(region.h),
                np.uint32(region.dims[0]), np.uint32(region.dims[1]),
                self._buffer(scale.astype(np.float32)), self._buffer(tints),
-               np.float32(settings.transfer.scale), self._buffer(curve), np.int32(len(curve)),
+               np.float32(settings.transfer.scale), self._buffer(curve),
+               np.int32(0 if settings.transfer.is_identity else len(curve)),
                np.float32(AREA_FLOOR * 1.5 * region.h**2), np.float32(step_ratio(settings)), np.uint32(n),
                d["volume"])
         self.profile(ev).wait()

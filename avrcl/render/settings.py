@@ -98,6 +98,12 @@ class OpacityTransfer:
         return np.interp(np.asarray(alpha, dtype=np.float64), xs, ys)
 
     @property
+    def is_identity(self) -> bool:
+        """Whether the curve is alpha -> alpha on [0, 1] (the default): then the evaluation
+        kernel takes the step-corrected opacity in one step, 1 - exp(-ratio scale tau)."""
+        return self.curve[0][0] == 0.0 and self.curve[-1][0] == 1.0 and all(x == y for x, y in self.curve)
+
+    @property
     def max_slope(self) -> float:
         """Largest |d curve / d alpha| (the curve's Lipschitz constant)."""
         xs, ys = np.array(self.curve).T
