@@ -90,6 +90,22 @@ inline void real_sh(const float3 d, __global const float *rec, float *Y)
     }
 }
 
+/* 1 - e^x for x <= 0 (-expm1(x)) in straight-line code, no library call: x = n ln2 + r with
+ * |r| <= ln2/2 (ln2 in two parts, Cody and Waite), e^r - 1 by its Taylor series to r^8/8!
+ * (truncation below 2^-28 relative), then 1 - e^x = 1 - 2^n - 2^n (e^r - 1): -(e^r - 1)
+ * itself where n = 0, so tiny x keep their relative precision. */
+inline float one_minus_exp(const float x)
+{
+    if (x < -87.0f)  /* 2^n below the normal floats: 1 - e^x rounds to 1 */
+        return 1.0f;
+    const float n = -(float)(int)(0.5f - x * M_LOG2E_F);  /* round(x / ln2), x <= 0 */
+    const float r = fma(-n, 1.4286068202862268e-06f, fma(-n, 0.693145751953125f, x));
+    const float p = r * (1.0f + r * (0.5f + r * (1.0f / 6.0f + r * (1.0f / 24.0f + r * (1.0f / 120.0f
+                  + r * (1.0f / 720.0f + r * (1.0f / 5040.0f + r * (1.0f / 40320.0f))))))));
+    const float scale = as_float(((int)n + 127) << 23);
+    return 0.0f - (scale * p + (scale - 1.0f));
+}
+
 /* Piecewise-linear curve through n nodes (x ascending), constant beyond the ends (np.interp). */
 inline float curve_eval(__global const float2 *nodes, const int n, const float x)
 {
@@ -182,7 +198,7 @@ __kernel void avr_evaluate(
     if (n_curve == 0) {
         /* the identity curve: 1 - (1 - alpha)^ratio with alpha = 1 - exp(-tau') is exactly
          * 1 - exp(-ratio tau'), one transcendental where the general path takes three */
-        alpha = -expm1(-step_ratio * (tau_scale * fmax(tau, 0.0f)));
+        alpha = one_minus_exp(-step_ratio * (tau_scale * fmax(tau, 0.0f)));
     } else {
         alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
         alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);

@@ -220,6 +220,45 @@ def test_identity_curve_takes_the_one_step_opacity(rt, line_store, monkeypatch):
     np.testing.assert_allclose(got[False], got[True], rtol=0, atol=4 * np.finfo(np.float32).eps)
 
 
+ONE_MINUS_EXP_TEST = r"""
+__kernel void one_minus_exp_test(__global const float *x, __global float *out, const uint n)
+{
+    const uint i = get_global_id(0);
+    if (i < n)
+        out[i] = one_minus_exp(x[i]);
+}
+"""
+
+
+def test_one_minus_exp_within_2_ulp_of_float64(rt, rng):
+    """evaluate.cl's 1 - e^x (its identity-curve opacity) against float64 -expm1, relative,
+    from x = -1e-38 (opacity ~1e-38, relative precision kept) through -87 (opacity 1) and
+    beyond, and where the rounding of x / ln2 changes n: measured 0.8 ulp; 2 leaves room for another compiler's contractions, a wrong
+    coefficient or a lost low part of ln2 shows as >= 8."""
+    import pyopencl as cl
+
+    from avrcl.ocl import build, build_options, load_source
+
+    defines = {"AVR_SH_ORDER": 2, "AVR_NTYPES": 1, "AVR_NCH": 3, "AVR_PER_VOXEL": 0, "AVR_VOLUME_HALF": 1,
+               "AVR_VALUE_HALF": 0}
+    prg = build(rt, load_source("evaluate.cl") + ONE_MINUS_EXP_TEST, build_options(defines)).program
+    x = np.concatenate([-(10.0 ** rng.uniform(-38, 2.1, 100_000)), -rng.uniform(0, 90, 100_000),
+                        [0.0, -0.0, -1e-45, -87.0, -87.5, -88.8, -1e30, -np.inf],
+                        -np.log(2) * (np.arange(0, 125) + 0.5) + rng.uniform(-1e-5, 1e-5, 125)]).astype(np.float32)
+    mf = cl.mem_flags
+    xb = cl.Buffer(rt.context, mf.READ_ONLY | mf.COPY_HOST_PTR, hostbuf=x)
+    ob = cl.Buffer(rt.context, mf.WRITE_ONLY, size=x.nbytes)
+    cl.Kernel(prg, "one_minus_exp_test")(rt.queue, (len(x),), None, xb, ob, np.uint32(len(x)))
+    got = np.empty_like(x)
+    cl.enqueue_copy(rt.queue, got, ob)
+    want = -np.expm1(x.astype(np.float64))
+    assert np.all(got >= 0) and not np.signbit(got[x == 0]).any()  # opacities, +0 for x = 0
+    tiny = want < np.finfo(np.float32).tiny  # subnormal opacities: absolute instead
+    rel = np.abs(got - want)[~tiny] / want[~tiny]
+    assert rel.max() <= 2 * np.finfo(np.float32).eps, rel.max() / np.finfo(np.float32).eps
+    assert np.abs(got - want)[tiny].max() <= np.finfo(np.float32).tiny
+
+
 def test_raycast_kernel_matches_numpy(rt, line_store):
     """The kernel (with empty-space skipping) against the reference (without), both projections."""
     r = Renderer(line_store, rt)
