@@ -51,6 +51,17 @@ inline float half_bits_to_float(const ushort bits)
     return as_float(as_uint(f) | ((u & 0x8000u) << 16));
 }
 
+/* half_bits_to_float on 8 lanes */
+inline float8 half8_bits_to_float(const ushort8 bits)
+{
+    const uint8 u = convert_uint8(bits);
+    const uint8 mag = u & 0x7fffu;
+    const float8 normal = as_float8((mag + (112u << 10)) << 13);
+    const float8 subnormal = convert_float8(u & 0x3ffu) * 0x1.0p-24f;
+    const float8 f = select(normal, subnormal, mag < 0x400u);
+    return as_float8(as_uint8(f) | ((u & 0x8000u) << 16));
+}
+
 /* Real orthonormal SH up to AVR_SH_ORDER at the unit vector d, flat index l*l + l + m: the
  * same recurrences as avrcl/core/sh.py (normalised Legendre functions over sin^m theta, and
  * (x + i y)^m), so nothing divides by sin theta. rec holds sh.legendre_constants(L):
@@ -174,6 +185,36 @@ __kernel void avr_evaluate(
         const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
+#if AVR_VALUE_HALF == 2 && !AVR_PER_VOXEL
+            /* The CPU's row sum 8 coefficients at a time in explicit vectors (PoCL does not
+             * vectorise the loop; rows hold ~10 coefficients): whole vectors, then the last 8
+             * of the buffer up to the row's end with the lanes before the row's rest masked,
+             * then the 8 lanes summed pairwise. The order of the additions differs from the
+             * scalar loop's: a few ulp of the row's sum. */
+            const uint qb = offsets[row0 + c + 1];
+            float8 acc8 = (float8)(0.0f);
+            uint q = offsets[row0 + c];
+            for (; q + 8 <= qb; q += 8) {
+                const ushort8 l = vload8(0, lm + q);
+                const float8 y = (float8)(Y[l.s0], Y[l.s1], Y[l.s2], Y[l.s3], Y[l.s4], Y[l.s5], Y[l.s6], Y[l.s7]);
+                acc8 += half8_bits_to_float(vload8(0, value + q)) * y;
+            }
+            if (q < qb) {
+                if (qb >= 8) {
+                    const uint q8 = qb - 8;
+                    const ushort8 l = vload8(0, lm + q8);
+                    const float8 y = (float8)(Y[l.s0], Y[l.s1], Y[l.s2], Y[l.s3], Y[l.s4], Y[l.s5], Y[l.s6], Y[l.s7]);
+                    const uint8 at = (uint8)(0, 1, 2, 3, 4, 5, 6, 7) + q8;
+                    acc8 += select((float8)(0.0f), half8_bits_to_float(vload8(0, value + q8)) * y, at >= q);
+                } else { /* the buffer's first row, shorter than 8 */
+                    for (; q < qb; ++q)
+                        sum += half_bits_to_float(value[q]) * Y[lm[q]];
+                }
+            }
+            const float4 a4 = acc8.lo + acc8.hi;
+            const float2 a2 = a4.lo + a4.hi;
+            sum += a2.x + a2.y;
+#else
             for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
 #if AVR_VALUE_HALF == 1
                 sum += vload_half(q, value) * Y[lm[q]];
@@ -181,6 +222,7 @@ __kernel void avr_evaluate(
                 sum += half_bits_to_float(value[q]) * Y[lm[q]];
 #else
                 sum += value[q] * Y[lm[q]];
+#endif
 #endif
             ch[c] = sum * coef_scale[((size_t)blk * AVR_NTYPES + t) * AVR_NCH + c];
         }

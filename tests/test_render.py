@@ -572,9 +572,35 @@ def test_half_values_on_device_equal_widened_values(rt, half_store):
         assert regions[0].value.dtype == np.float16 and regions[1].value.dtype == np.float32
         assert len(regions[0].types) == 2 and regions[0].n_entries > 0
         np.testing.assert_array_equal(regions[0].values_float32(), regions[1].values_float32())
-        # The same float32 products in the same order (a power-of-two scale multiplies
-        # exactly), so only a compiler's different contraction could differ: 1e-6 relative.
+        # The same float32 products (a power-of-two scale multiplies exactly), added in
+        # another order on a CPU (evaluate.cl's 8-lane row sums): 1e-6 relative.
         assert np.max(np.abs(vols[0] - vols[1])) <= 1e-6 * np.abs(vols[1]).max()
+
+
+@pytest.mark.parametrize("order", [1, 2, 3])
+def test_row_sums_of_every_length_equal_the_scalar_sums(rt, tmp_path, order):
+    """The CPU's 8-lane row sums (float16 values) against the scalar sums of the same values as
+    float32 and the float64 reference, on rows shorter than a vector, of one vector and a
+    tail, and a buffer whose first rows end before its eighth coefficient."""
+    grid = Grid((0.0, 0.0, 0.0), 1.0, (9, 9, 9), 4)
+    segs = {"a": [line_x(grid, 4.5, 4.3, 0.01), ((0.2, 0.3, 0.4), (8.5, 8.1, 7.7), 0.02)]}
+    store = build_store(tmp_path / "rows.avr", [grid], segs, sun_scene((0.0, -0.6, 0.8)), order=order,
+                        precision="float16")
+    cam = Camera((30.0, -20.0, 25.0), (4, 4, 4), width=8, height=8)
+    s = RenderSettings(volume_dtype="float32", transfer=OpacityTransfer(20.0))
+    vols = {}
+    for vdt in ("stored", "float32"):
+        r = Renderer(store, rt, value_dtype=vdt)
+        r.prepare(s)
+        r.evaluate(cam, s)
+        vols[vdt] = r.volume()
+        want = evaluate_reference(r.region, cam, s)
+        assert np.max(np.abs(vols[vdt] - want)) <= 1e-5 * np.abs(want).max(), vdt
+    lengths = np.diff(r.region.offsets.astype(np.int64))
+    assert lengths.max() == (order + 1) ** 2 and 0 < np.count_nonzero(lengths) and lengths.min() < 8
+    assert r.region.offsets[2] < 8 or order > 1  # order 1: rows of 4 from the buffer's start
+    assert np.abs(vols["float32"]).max() > 1e-3
+    assert np.max(np.abs(vols["stored"] - vols["float32"])) <= 1e-6 * np.abs(vols["float32"]).max()
 
 
 def test_threaded_load_equals_serial_load(half_store):
