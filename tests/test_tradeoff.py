@@ -185,30 +185,30 @@ def test_recommend_holds_the_resolution_and_prefers_the_front():
 
 
 @pytest.mark.parametrize("shape, size", [((9, 7), 3), ((5, 5), 5), ((6, 11), 1), ((8, 8), 4)])
-def test_densest_window_is_the_brightest_window(shape, size):
+def testdensest_window_is_the_brightest_window(shape, size):
     """Figure 4's crop: the window of greatest mean luminance, by brute force over every
     position (ties: the first in row-major order)."""
     from avrcl.analysis.compare import LUMINANCE
-    from avrcl.analysis.figure4 import _densest_window
+    from avrcl.analysis.figure4 import densest_window
 
     rng = np.random.default_rng(sum(shape) * 10 + size)
     img = rng.random((*shape, 4))
     lum = img[..., :3] @ LUMINANCE
     h, w = shape
     sums = np.array([[lum[r : r + size, c : c + size].sum() for c in range(w - size + 1)] for r in range(h - size + 1)])
-    assert _densest_window(img, size) == tuple(int(x) for x in np.unravel_index(np.argmax(sums), sums.shape))
+    assert densest_window(img, size) == tuple(int(x) for x in np.unravel_index(np.argmax(sums), sums.shape))
     with pytest.raises(ValueError, match="window"):
-        _densest_window(img, min(shape) + 1)
+        densest_window(img, min(shape) + 1)
 
 
-def test_figure4_plot_of_images_smaller_than_the_crop(tmp_path):
+def testfigure4_plot_of_images_smaller_than_the_crop(tmp_path):
     """`avrcl tradeoff --figure4 --size 48x48` crashed: its images are smaller than the 96 px crop.
     Now the crop is the whole image."""
-    from avrcl.analysis.figure4 import _figure4_plot
+    from avrcl.analysis.figure4 import figure4_plot
     from avrcl.io.imageio import read_png
 
     rng = np.random.default_rng(3)
     imgs = {k: rng.random((48, 40, 4)).astype(np.float32) for k in ("AVR", "10x10", "32x32")}
-    _figure4_plot(tmp_path / "f.png", [("1,000 segments", imgs)], crop=96)
+    figure4_plot(tmp_path / "f.png", [("1,000 segments", imgs)], crop=96)
     png, _ = read_png(tmp_path / "f.png")
     assert png.ndim == 3 and png.shape[0] > 100

@@ -42,10 +42,10 @@ def box_downsample(img: np.ndarray, factor: int) -> np.ndarray:
     return np.asarray(img, np.float64).reshape(h // factor, factor, w // factor, factor, c).mean(axis=(1, 3))
 
 
-def _densest_window(img: np.ndarray, size: int) -> tuple[int, int]:
+def densest_window(img: np.ndarray, size: int) -> tuple[int, int]:
     """Top-left (row, col) of the ``size`` x ``size`` window of greatest mean luminance (the
     images are composited over an opaque background, so alpha says nothing); ``size`` no
-    larger than the image (:func:`_figure4_plot` clamps it)."""
+    larger than the image (:func:`figure4_plot` clamps it)."""
     from scipy.ndimage import uniform_filter
 
     from .compare import LUMINANCE
@@ -130,14 +130,14 @@ def figure4(inputs: Sequence[str], out_dir: str | os.PathLike[str], *, preset: s
             f"{cmp['avr_vs_converged']['full']['psnr']:.2f} dB")
         shutil.rmtree(work, ignore_errors=True)
     shutil.rmtree(out / "work", ignore_errors=True)
-    _figure4_plot(out / "figure4.png", panels, crop)
+    figure4_plot(out / "figure4.png", panels, crop)
     doc = {"results": results, "seconds": time.perf_counter() - t0, "case": case.name, "setting": setting.to_dict(),
            "plot": str(out / "figure4.png")}
     (out / "figure4.json").write_text(json.dumps(doc, indent=1, default=json_default))
     return doc
 
 
-def _figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], crop: int) -> None:
+def figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], crop: int) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,7 +154,7 @@ def _figure4_plot(path: Path, panels: list[tuple[str, dict[str, np.ndarray]]], c
     for j, (title, imgs) in enumerate(panels):
         last = imgs[kinds[-1]]
         crop = min(crop, *last.shape[:2])  # an image smaller than the crop is shown whole
-        r0, c0 = _densest_window(last, crop)
+        r0, c0 = densest_window(last, crop)
         for i, kind in enumerate(kinds):
             shown = srgb_encode(np.clip(composite(imgs[kind]), 0, 1))
             ax = axes[i][2 * j]
