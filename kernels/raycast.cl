@@ -240,58 +240,64 @@ __kernel void avr_raycast_x8(
         vstore8(Ci, 0, ci);
         const int8 L = (int8)(cells[ci[0]], cells[ci[1]], cells[ci[2]], cells[ci[3]],
                               cells[ci[4]], cells[ci[5]], cells[ci[6]], cells[ci[7]]);
-        /* leaping lanes: the first lattice sample at or beyond their cube's exit */
-        const float8 lox = convert_float8(Cx - (L - 1)) * cs, loy = convert_float8(Cy - (L - 1)) * cs,
-                     loz = convert_float8(Cz - (L - 1)) * cs;
-        const float8 Lf = convert_float8(2 * L - 1);
-        const float8 hix = lox + Lf * cs, hiy = loy + Lf * cs, hiz = loz + Lf * cs;
-        const float8 tax = (lox - Ox) * Ix, tbx = (hix - Ox) * Ix;
-        const float8 tay = (loy - Oy) * Iy, tby = (hiy - Oy) * Iy;
-        const float8 taz = (loz - Oz) * Iz, tbz = (hiz - Oz) * Iz;
-        const float8 t_exit = fmin(fmin(fmax(tax, tbx), fmax(tay, tby)), fmax(taz, tbz));
-        const float8 kn = clamp(ceil((t_exit - Tn) * inv_step - 0.5f), 0.0f, 1.0e9f);
-        const int8 Kleap = max(K + 1, convert_int8(kn));
-        /* sampling lanes: sample_volume's corner and fractions, per lane */
-        const float8 Qx0 = Px + 0.5f, Qy0 = Py + 0.5f, Qz0 = Pz + 0.5f;
-        const float8 Qx = select(Qx0, (float8)(0.0f), isless(Qx0, 0.0f));
-        const float8 Qy = select(Qy0, (float8)(0.0f), isless(Qy0, 0.0f));
-        const float8 Qz = select(Qz0, (float8)(0.0f), isless(Qz0, 0.0f));
-        const int8 Xi = min(convert_int8(Qx), np.x - 2), Yi = min(convert_int8(Qy), np.y - 2),
-                   Zi = min(convert_int8(Qz), np.z - 2);
-        const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
-        float fx[8], fy[8], fz[8];
-        vstore8(select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f)), 0, fx);
-        vstore8(select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f)), 0, fy);
-        vstore8(select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f)), 0, fz);
-        /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
-         * along each axis (into the next brick after 3) */
-        const int8 B000 = (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 + (Zi >> 2) * sz + (Zi & 3) * 16;
-        const int8 DX = select((int8)(1), (int8)(61), (Xi & 3) == 3);
-        const int8 DY = select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3);
-        const int8 DZ = select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3);
-        int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
-        const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
-        vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);
-        vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
-        vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
-        vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
-        const int8 sampling = live & (L == 0);
-        int sm[8], op[8];
-        vstore8(sampling, 0, sm);
-#pragma unroll
-        for (int j = 0; j < 8; ++j) {
-            const float4 c00 = mix(VOXEL((uint)b000[j]), VOXEL((uint)b100[j]), fx[j]);
-            const float4 c10 = mix(VOXEL((uint)b010[j]), VOXEL((uint)b110[j]), fx[j]);
-            const float4 c01 = mix(VOXEL((uint)b001[j]), VOXEL((uint)b101[j]), fx[j]);
-            const float4 c11 = mix(VOXEL((uint)b011[j]), VOXEL((uint)b111[j]), fx[j]);
-            const float4 s = mix(mix(c00, c10, fy[j]), mix(c01, c11, fy[j]), fz[j]);
-            const float4 next = acc[j] + (1.0f - acc[j].w) * s;
-            const int take = sm[j] && s.w > 0.0f;
-            acc[j] = take ? next : acc[j];
-            op[j] = take && acc[j].w > alpha_stop ? -1 : 0;
+        const int8 leaping = live & (L != 0), sampling = live & (L == 0);
+        int8 Knext = K + 1;
+        if (any(leaping)) {
+            /* leaping lanes: the first lattice sample at or beyond their cube's exit */
+            const float8 lox = convert_float8(Cx - (L - 1)) * cs, loy = convert_float8(Cy - (L - 1)) * cs,
+                         loz = convert_float8(Cz - (L - 1)) * cs;
+            const float8 Lf = convert_float8(2 * L - 1);
+            const float8 hix = lox + Lf * cs, hiy = loy + Lf * cs, hiz = loz + Lf * cs;
+            const float8 tax = (lox - Ox) * Ix, tbx = (hix - Ox) * Ix;
+            const float8 tay = (loy - Oy) * Iy, tby = (hiy - Oy) * Iy;
+            const float8 taz = (loz - Oz) * Iz, tbz = (hiz - Oz) * Iz;
+            const float8 t_exit = fmin(fmin(fmax(tax, tbx), fmax(tay, tby)), fmax(taz, tbz));
+            const float8 kn = clamp(ceil((t_exit - Tn) * inv_step - 0.5f), 0.0f, 1.0e9f);
+            const int8 Kleap = max(K + 1, convert_int8(kn));
+            Knext = select(Knext, Kleap, leaping);
         }
-        live &= ~vload8(0, op);
-        K = select(K + 1, Kleap, L != 0);
+        if (any(sampling)) {
+            /* sampling lanes: sample_volume's corner and fractions, per lane */
+            const float8 Qx0 = Px + 0.5f, Qy0 = Py + 0.5f, Qz0 = Pz + 0.5f;
+            const float8 Qx = select(Qx0, (float8)(0.0f), isless(Qx0, 0.0f));
+            const float8 Qy = select(Qy0, (float8)(0.0f), isless(Qy0, 0.0f));
+            const float8 Qz = select(Qz0, (float8)(0.0f), isless(Qz0, 0.0f));
+            const int8 Xi = min(convert_int8(Qx), np.x - 2), Yi = min(convert_int8(Qy), np.y - 2),
+                       Zi = min(convert_int8(Qz), np.z - 2);
+            const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
+            float fx[8], fy[8], fz[8];
+            vstore8(select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f)), 0, fx);
+            vstore8(select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f)), 0, fy);
+            vstore8(select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f)), 0, fz);
+            /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
+             * along each axis (into the next brick after 3) */
+            const int8 B000 = (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 + (Zi >> 2) * sz + (Zi & 3) * 16;
+            const int8 DX = select((int8)(1), (int8)(61), (Xi & 3) == 3);
+            const int8 DY = select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3);
+            const int8 DZ = select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3);
+            int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
+            const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
+            vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);
+            vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
+            vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
+            vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
+            int sm[8], op[8];
+            vstore8(sampling, 0, sm);
+#pragma unroll
+            for (int j = 0; j < 8; ++j) {
+                const float4 c00 = mix(VOXEL((uint)b000[j]), VOXEL((uint)b100[j]), fx[j]);
+                const float4 c10 = mix(VOXEL((uint)b010[j]), VOXEL((uint)b110[j]), fx[j]);
+                const float4 c01 = mix(VOXEL((uint)b001[j]), VOXEL((uint)b101[j]), fx[j]);
+                const float4 c11 = mix(VOXEL((uint)b011[j]), VOXEL((uint)b111[j]), fx[j]);
+                const float4 s = mix(mix(c00, c10, fy[j]), mix(c01, c11, fy[j]), fz[j]);
+                const float4 next = acc[j] + (1.0f - acc[j].w) * s;
+                const int take = sm[j] && s.w > 0.0f;
+                acc[j] = take ? next : acc[j];
+                op[j] = take && acc[j].w > alpha_stop ? -1 : 0;
+            }
+            live &= ~vload8(0, op);
+        }
+        K = Knext;
     }
 #pragma unroll
     for (int j = 0; j < 8; ++j) {
