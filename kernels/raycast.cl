@@ -198,7 +198,6 @@ __kernel void avr_raycast_x8(
     if (8 * gx >= width || row >= height)
         return;
     float ox[8], oy[8], oz[8], dxs[8], dys[8], dzs[8], ixs[8], iys[8], izs[8], tn[8], tf[8];
-#pragma unroll
     for (int j = 0; j < 8; ++j) {
         float3 o, d, inv;
         ray_setup(min(8 * gx + j, width - 1), row, dims, vol_origin, h, eye, pix_right, pix_up, forward, ortho,
@@ -212,7 +211,6 @@ __kernel void avr_raycast_x8(
     const float8 Ix = vload8(0, ixs), Iy = vload8(0, iys), Iz = vload8(0, izs);
     const float8 Tn = vload8(0, tn), Tf = vload8(0, tf);
     float4 acc[8];
-#pragma unroll
     for (int j = 0; j < 8; ++j)
         acc[j] = (float4)(0.0f);
     const int3 np = dims.xyz + 2;
@@ -299,7 +297,6 @@ __kernel void avr_raycast_x8(
         }
         K = Knext;
     }
-#pragma unroll
     for (int j = 0; j < 8; ++j) {
         const int col = 8 * gx + j;
         if (col < width)

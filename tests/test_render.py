@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -841,9 +842,10 @@ print(json.dumps([how for event, how in events if event == "done"]))
 
 @pytest.mark.slow
 def test_preprocess_builds_the_render_kernels_ahead(tmp_path):
-    """``avrcl preprocess`` leaves the kernels of a default render of its store built: a
-    first render in a fresh process with the same (new) PoCL cache compiles nothing,
-    where one with another empty cache compiles both."""
+    """``avrcl preprocess`` leaves the kernels of a default render of its store built, and
+    compiled for the work-group sizes the render launches them with: a first render in a
+    fresh process with the same (new) PoCL cache compiles nothing, where one with another
+    empty cache compiles both."""
     import json
     import os
     import subprocess
@@ -861,5 +863,12 @@ def test_preprocess_builds_the_render_kernels_ahead(tmp_path):
                              env={**env, "POCL_CACHE_DIR": cache}, capture_output=True, text=True).stdout
         return json.loads(out)
 
+    def compiled(cache: str) -> set[str]:  # PoCL's kernels compiled for a work-group size
+        return {str(p) for p in Path(cache).rglob("*.so")}
+
+    before = compiled(str(tmp_path / "cache"))
     assert "pocl compile" not in render_builds(str(tmp_path / "cache"))
+    # nor a kernel for its work-group size (PoCL does that at a kernel's first launch)
+    assert before and compiled(str(tmp_path / "cache")) == before
     assert render_builds(str(tmp_path / "empty")).count("pocl compile") >= 2
+    assert len(compiled(str(tmp_path / "empty"))) >= 2

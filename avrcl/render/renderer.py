@@ -122,9 +122,31 @@ class Renderer(OpenclProcessing):
         settings = settings or RenderSettings()
         half = self.value_dtype in ("auto", "stored") and str(getattr(self.store, "precision", "")) == "float16"
         per_voxel = settings.evaluation == "voxel"
-        self._kernel("avr_evaluate", self._evaluate_defines(int(self.store.sh_order), len(self.store.types),
-                                                            len(self.store.channels), half, per_voxel, settings))
-        self._kernel("avr_raycast", {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        ev = self._kernel("avr_evaluate", self._evaluate_defines(int(self.store.sh_order), len(self.store.types),
+                                                                 len(self.store.channels), half, per_voxel, settings))
+        rc = self._kernel(self._raycast_name(None), {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        # PoCL compiles a kernel for its work-group size at its first launch (0.2-0.8 s, kept
+        # in its cache): one launch each over nothing, with the work-group sizes a render's
+        # launches have, so that the first render compiles nothing at all.
+        import pyopencl as cl
+
+        dummy = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=64)
+        f0, i0, u0, v0 = np.float32(0), np.int32(0), np.uint32(0), _f4((0, 0, 0))
+        wg = min(self.work_group_size(ev, self.work_group), 256)
+        ev(self.rt.queue, (wg,), (wg,), *[dummy] * 7, dummy, i0, dummy, v0, v0, f0, u0, u0, dummy, dummy, f0,
+           dummy, i0, f0, f0, u0, dummy).wait()
+        local = (8, 8) if self.work_group_size(rc) >= 64 else None
+        rc(self.rt.queue, (8, 8) if local else (1, 1), local, dummy, _i4((0, 0, 0)), v0, f0, dummy, _i4((0, 0, 0)),
+           i0, v0, v0, v0, v0, i0, i0, i0, f0, f0, v0, dummy).wait()
+
+    def _raycast_name(self, region: RegionData | None) -> str:
+        """The ray-casting kernel for ``region`` (None: a region of any size below 2^31
+        voxels): the packets on a CPU unless ``ray_packets`` says otherwise, the scalar
+        kernel where the packets' 32-bit offsets would not reach."""
+        packets = self._is_cpu if self.ray_packets is None else bool(self.ray_packets)
+        if region is not None:
+            packets = packets and int(np.prod(_bricks(region.dims))) * BRICK**3 < 2**31
+        return "avr_raycast_x8" if packets else "avr_raycast"
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
@@ -274,10 +296,9 @@ class Renderer(OpenclProcessing):
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
         img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
-        packets = self._is_cpu if self.ray_packets is None else bool(self.ray_packets)
-        packets = packets and int(np.prod(_bricks(region.dims))) * BRICK**3 < 2**31  # its 32-bit offsets
-        k = self._kernel("avr_raycast_x8" if packets else "avr_raycast",
-                         {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        name = self._raycast_name(region)
+        packets = name == "avr_raycast_x8"
+        k = self._kernel(name, {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
         local = (8, 8) if self.work_group_size(k) >= 64 else None
         cols = -(-W // 8) if packets else W  # work-items along a row: 8 pixels each with packets
         gsize = (-(-cols // 8) * 8, -(-H // 8) * 8) if local else (cols, H)
