@@ -546,6 +546,19 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     assert lit > 50  # the lines are really in the pictures
 
 
+def test_ray_packets_where_their_offsets_reach(rt, line_store):
+    """The packets' brick offsets are 32-bit: a padded volume of 2^31 voxels or more (a region
+    of 1290^3) takes the scalar kernel; ``ray_packets`` overrides the device's default."""
+    from types import SimpleNamespace
+
+    small, big = SimpleNamespace(dims=np.array([89, 89, 256])), SimpleNamespace(dims=np.array([1290, 1290, 1290]))
+    assert Renderer(line_store, rt, ray_packets=True).raycast_kernel_name(small) == "avr_raycast_x8"
+    assert Renderer(line_store, rt, ray_packets=True).raycast_kernel_name(big) == "avr_raycast"
+    assert Renderer(line_store, rt, ray_packets=False).raycast_kernel_name(small) == "avr_raycast"
+    default = "avr_raycast_x8" if rt.info.is_cpu else "avr_raycast"
+    assert Renderer(line_store, rt).raycast_kernel_name(small) == default
+
+
 @pytest.fixture(scope="module")
 def half_store(tmp_path_factory):
     """Two line types, float16, on a 13^3 grid of 4^3 blocks (border blocks on three sides)."""

@@ -124,7 +124,7 @@ class Renderer(OpenclProcessing):
         per_voxel = settings.evaluation == "voxel"
         ev = self._kernel("avr_evaluate", self._evaluate_defines(int(self.store.sh_order), len(self.store.types),
                                                                  len(self.store.channels), half, per_voxel, settings))
-        rc = self._kernel(self._raycast_name(None), {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        rc = self._kernel(self.raycast_kernel_name(None), {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
         # PoCL compiles a kernel for its work-group size at its first launch (0.2-0.8 s, kept
         # in its cache): one launch each over nothing, with the work-group sizes a render's
         # launches have, so that the first render compiles nothing at all.
@@ -139,7 +139,7 @@ class Renderer(OpenclProcessing):
         rc(self.rt.queue, (8, 8) if local else (1, 1), local, dummy, _i4((0, 0, 0)), v0, f0, dummy, _i4((0, 0, 0)),
            i0, v0, v0, v0, v0, i0, i0, i0, f0, f0, v0, dummy).wait()
 
-    def _raycast_name(self, region: RegionData | None) -> str:
+    def raycast_kernel_name(self, region: RegionData | None) -> str:
         """The ray-casting kernel for ``region`` (None: a region of any size below 2^31
         voxels): the packets on a CPU unless ``ray_packets`` says otherwise, the scalar
         kernel where the packets' 32-bit offsets would not reach."""
@@ -296,7 +296,7 @@ class Renderer(OpenclProcessing):
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
         img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
-        name = self._raycast_name(region)
+        name = self.raycast_kernel_name(region)
         packets = name == "avr_raycast_x8"
         k = self._kernel(name, {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
         local = (8, 8) if self.work_group_size(k) >= 64 else None
