@@ -116,9 +116,10 @@ class Renderer(OpenclProcessing):
 
     def warm(self, settings: RenderSettings | None = None) -> None:
         """Build the evaluation and ray-casting kernels a perspective render of this store
-        with ``settings`` runs, from the manifest alone (nothing is loaded): ``avrcl
-        preprocess`` does it once the store is complete, so that a first render after it
-        finds them in PoCL's cache instead of compiling them on its path."""
+        with ``settings`` runs, from the manifest alone (nothing is loaded), and launch each
+        once over nothing: ``avrcl preprocess`` does it once the store is complete, so that
+        a first render after it finds them in PoCL's cache, compiled for their work-group
+        sizes too, instead of compiling them on its path."""
         settings = settings or RenderSettings()
         half = self.value_dtype in ("auto", "stored") and str(getattr(self.store, "precision", "")) == "float16"
         per_voxel = settings.evaluation == "voxel"
