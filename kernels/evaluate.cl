@@ -28,7 +28,10 @@
  * AVR_VALUE_HALF (0: coefficient values are float; 1: the store's float16, read with vload_half;
  * 2: the same float16 bits as ushort, converted with integer operations, half_bits_to_float:
  * PoCL's vload_half on a CPU is a library call per value, twice as slow as the whole
- * float32 evaluation), AVR_FP64 (unused; the float type is float). Joined with: nothing.
+ * float32 evaluation), AVR_ROW_VECTORS (0|1: coefficient rows summed 8 at a time in explicit
+ * vectors, or one at a time; the host asks for vectors on CPUs for float16 values, whose
+ * conversion is what they speed up), AVR_FP64 (unused; the float type is float).
+ * Joined with: nothing.
  *
  * Values are uploaded as stored: a row's series is sum(value * Y) times its block's
  * power-of-two scale coef_scale[(block * NTYPES + t) * NCH + c] (docs/store.md), which equals
@@ -130,6 +133,18 @@ inline float curve_eval(__global const float2 *nodes, const int n, const float x
     return nodes[n - 1].y;
 }
 
+/* Coefficient q's stored value as float, and the 8 from q on (see AVR_VALUE_HALF). */
+#if AVR_VALUE_HALF == 1
+#define COEF(q) vload_half((q), value)
+#define COEF8(q) vload_half8(0, value + (q))
+#elif AVR_VALUE_HALF == 2
+#define COEF(q) half_bits_to_float(value[(q)])
+#define COEF8(q) half8_bits_to_float(vload8(0, value + (q)))
+#else
+#define COEF(q) value[(q)]
+#define COEF8(q) vload8(0, value + (q))
+#endif
+
 __kernel void avr_evaluate(
     __global const uint *entry_voxel,   // n_entries: linear index in the region volume, x fastest
     __global const uint *entry_basis,   // n_entries: the entry's block (row of block_basis, coef_scale)
@@ -185,19 +200,19 @@ __kernel void avr_evaluate(
         const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
-#if AVR_VALUE_HALF == 2 && !AVR_PER_VOXEL
-            /* The CPU's row sum 8 coefficients at a time in explicit vectors (PoCL does not
-             * vectorise the loop; rows hold ~10 coefficients): whole vectors, then the last 8
-             * of the buffer up to the row's end with the lanes before the row's rest masked,
-             * then the 8 lanes summed pairwise. The order of the additions differs from the
-             * scalar loop's: a few ulp of the row's sum. */
+#if AVR_ROW_VECTORS
+            /* 8 coefficients at a time in explicit vectors (PoCL does not vectorise the loop;
+             * rows hold ~10 coefficients): whole vectors, then the 8 coefficients ending at
+             * the row's end with the lanes before the row's rest masked, then the 8 lanes
+             * summed pairwise. The order of the additions differs from the scalar loop's: a
+             * few ulp of the row's sum. */
             const uint qb = offsets[row0 + c + 1];
             float8 acc8 = (float8)(0.0f);
             uint q = offsets[row0 + c];
             for (; q + 8 <= qb; q += 8) {
                 const ushort8 l = vload8(0, lm + q);
                 const float8 y = (float8)(Y[l.s0], Y[l.s1], Y[l.s2], Y[l.s3], Y[l.s4], Y[l.s5], Y[l.s6], Y[l.s7]);
-                acc8 += half8_bits_to_float(vload8(0, value + q)) * y;
+                acc8 += COEF8(q) * y;
             }
             if (q < qb) {
                 if (qb >= 8) {
@@ -205,10 +220,10 @@ __kernel void avr_evaluate(
                     const ushort8 l = vload8(0, lm + q8);
                     const float8 y = (float8)(Y[l.s0], Y[l.s1], Y[l.s2], Y[l.s3], Y[l.s4], Y[l.s5], Y[l.s6], Y[l.s7]);
                     const uint8 at = (uint8)(0, 1, 2, 3, 4, 5, 6, 7) + q8;
-                    acc8 += select((float8)(0.0f), half8_bits_to_float(vload8(0, value + q8)) * y, at >= q);
+                    acc8 += select((float8)(0.0f), COEF8(q8) * y, at >= q);
                 } else { /* the buffer's first row, shorter than 8 */
                     for (; q < qb; ++q)
-                        sum += half_bits_to_float(value[q]) * Y[lm[q]];
+                        sum += COEF(q) * Y[lm[q]];
                 }
             }
             const float4 a4 = acc8.lo + acc8.hi;
@@ -216,13 +231,7 @@ __kernel void avr_evaluate(
             sum += a2.x + a2.y;
 #else
             for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
-#if AVR_VALUE_HALF == 1
-                sum += vload_half(q, value) * Y[lm[q]];
-#elif AVR_VALUE_HALF == 2
-                sum += half_bits_to_float(value[q]) * Y[lm[q]];
-#else
-                sum += value[q] * Y[lm[q]];
-#endif
+                sum += COEF(q) * Y[lm[q]];
 #endif
             ch[c] = sum * coef_scale[((size_t)blk * AVR_NTYPES + t) * AVR_NCH + c];
         }

@@ -241,7 +241,7 @@ def test_one_minus_exp_within_2_ulp_of_float64(rt, rng):
     from avrcl.ocl import build, build_options, load_source
 
     defines = {"AVR_SH_ORDER": 2, "AVR_NTYPES": 1, "AVR_NCH": 3, "AVR_PER_VOXEL": 0, "AVR_VOLUME_HALF": 1,
-               "AVR_VALUE_HALF": 0}
+               "AVR_VALUE_HALF": 0, "AVR_ROW_VECTORS": 0}
     prg = build(rt, load_source("evaluate.cl") + ONE_MINUS_EXP_TEST, build_options(defines)).program
     x = np.concatenate([-(10.0 ** rng.uniform(-38, 2.1, 100_000)), -rng.uniform(0, 90, 100_000),
                         [0.0, -0.0, -1e-45, -87.0, -87.5, -88.8, -1e30, -np.inf],
@@ -536,11 +536,16 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     settings = [RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), cell_size=2),
                 RenderSettings(transfer=OpacityTransfer(400.0), alpha_stop=0.3, step=0.37, cell_size=3),
                 RenderSettings(background=(0.0, 0.0, 0.0, 0.0), volume_dtype="float32", cell_size=8)]
-    packets, scalar = Renderer(store, rt, ray_packets=True), Renderer(store, rt, ray_packets=False)
+    r = Renderer(store, rt, explicit_vectors=True)
     lit = 0
     for s in settings:
+        r.prepare(s)
         for cam in cams:
-            a, b = packets.render(cam, s).image, scalar.render(cam, s).image
+            r.evaluate(cam, s)  # one volume, both ray casters
+            a = r.raycast(cam, s)[0]
+            r.explicit_vectors = False
+            b = r.raycast(cam, s)[0]
+            r.explicit_vectors = True
             assert np.array_equal(a, b), (cam, s)
             lit += int((np.abs(a - np.float32(s.background)).max(axis=-1) > 1e-3).sum())
     assert lit > 50  # the lines are really in the pictures
@@ -548,13 +553,13 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
 
 def test_ray_packets_where_their_offsets_reach(rt, line_store):
     """The packets' brick offsets are 32-bit: a padded volume of 2^31 voxels or more (a region
-    of 1290^3) takes the scalar kernel; ``ray_packets`` overrides the device's default."""
+    of 1290^3) takes the scalar kernel; ``explicit_vectors`` overrides the device's default."""
     from types import SimpleNamespace
 
     small, big = SimpleNamespace(dims=np.array([89, 89, 256])), SimpleNamespace(dims=np.array([1290, 1290, 1290]))
-    assert Renderer(line_store, rt, ray_packets=True).raycast_kernel_name(small) == "avr_raycast_x8"
-    assert Renderer(line_store, rt, ray_packets=True).raycast_kernel_name(big) == "avr_raycast"
-    assert Renderer(line_store, rt, ray_packets=False).raycast_kernel_name(small) == "avr_raycast"
+    assert Renderer(line_store, rt, explicit_vectors=True).raycast_kernel_name(small) == "avr_raycast_x8"
+    assert Renderer(line_store, rt, explicit_vectors=True).raycast_kernel_name(big) == "avr_raycast"
+    assert Renderer(line_store, rt, explicit_vectors=False).raycast_kernel_name(small) == "avr_raycast"
     default = "avr_raycast_x8" if rt.info.is_cpu else "avr_raycast"
     assert Renderer(line_store, rt).raycast_kernel_name(small) == default
 
@@ -593,9 +598,10 @@ def test_half_values_on_device_equal_widened_values(rt, half_store):
 
 @pytest.mark.parametrize("order", [1, 2, 3])
 def test_row_sums_of_every_length_equal_the_scalar_sums(rt, tmp_path, order):
-    """The CPU's 8-lane row sums (float16 values) against the scalar sums of the same values as
-    float32 and the float64 reference, on rows shorter than a vector, of one vector and a
-    tail, and a buffer whose first rows end before its eighth coefficient."""
+    """The 8-lane row sums of float16 values (``explicit_vectors``, a CPU's default) against
+    the scalar sums and the same values as float32, all against the float64 reference, on
+    rows shorter than a vector, of one vector and a tail, and a buffer whose first rows end
+    before its eighth coefficient."""
     grid = Grid((0.0, 0.0, 0.0), 1.0, (9, 9, 9), 4)
     segs = {"a": [line_x(grid, 4.5, 4.3, 0.01), ((0.2, 0.3, 0.4), (8.5, 8.1, 7.7), 0.02)]}
     store = build_store(tmp_path / "rows.avr", [grid], segs, sun_scene((0.0, -0.6, 0.8)), order=order,
@@ -604,17 +610,20 @@ def test_row_sums_of_every_length_equal_the_scalar_sums(rt, tmp_path, order):
     s = RenderSettings(volume_dtype="float32", transfer=OpacityTransfer(20.0))
     vols = {}
     for vdt in ("stored", "float32"):
-        r = Renderer(store, rt, value_dtype=vdt)
-        r.prepare(s)
-        r.evaluate(cam, s)
-        vols[vdt] = r.volume()
-        want = evaluate_reference(r.region, cam, s)
-        assert np.max(np.abs(vols[vdt] - want)) <= 1e-5 * np.abs(want).max(), vdt
+        for vectors in (True, False):
+            r = Renderer(store, rt, value_dtype=vdt, explicit_vectors=vectors)
+            r.prepare(s)
+            r.evaluate(cam, s)
+            vols[vdt, vectors] = r.volume()
+            want = evaluate_reference(r.region, cam, s)
+            assert np.max(np.abs(vols[vdt, vectors] - want)) <= 1e-5 * np.abs(want).max(), (vdt, vectors)
     lengths = np.diff(r.region.offsets.astype(np.int64))
     assert lengths.max() == (order + 1) ** 2 and 0 < np.count_nonzero(lengths) and lengths.min() < 8
     assert r.region.offsets[2] < 8 or order > 1  # order 1: rows of 4 from the buffer's start
-    assert np.abs(vols["float32"]).max() > 1e-3
-    assert np.max(np.abs(vols["stored"] - vols["float32"])) <= 1e-6 * np.abs(vols["float32"]).max()
+    top = np.abs(vols["float32", False]).max()
+    assert top > 1e-3
+    for key, vol in vols.items():  # the same products, added in another order: a few ulp
+        assert np.max(np.abs(vol - vols["float32", False])) <= 1e-6 * top, key
 
 
 def test_threaded_load_equals_serial_load(half_store):

@@ -66,21 +66,23 @@ class Renderer(OpenclProcessing):
     (``evaluate.cl``); either gives the exact value, so both equal widening on the host,
     which costs a first image more (a copy of every coefficient, and twice their
     float16 bytes on the device) than the conversion costs a frame
-    (docs/performance.md, "Design measurements"). ``ray_packets``: ray cast 8 pixels a
-    work-item in explicit vectors (``avr_raycast_x8``: the same image bit for bit, faster
-    where work-items are threads of a CPU); None: on CPU devices only.
+    (docs/performance.md, "Design measurements"). ``explicit_vectors``: the kernels' forms
+    in explicit vectors, faster where work-items are threads of a CPU (PoCL does not
+    vectorise across work-items around a loop): ray casting 8 pixels a work-item
+    (``avr_raycast_x8``, the same image bit for bit) and float16 coefficient rows summed 8
+    at a time (``AVR_ROW_VECTORS``, a few ulp of the row's sum); None: on CPU devices only.
     """
 
     def __init__(self, store: Any, rt: Runtime, *, verify: bool = True,
                  work_group: int | None = None,
                  value_dtype: Literal["auto", "stored", "float32"] = "auto",
-                 ray_packets: bool | None = None) -> None:
+                 explicit_vectors: bool | None = None) -> None:
         super().__init__(rt)
         self.store = store
         self.verify = verify
         self.work_group = work_group
         self.value_dtype = value_dtype
-        self.ray_packets = ray_packets
+        self.explicit_vectors = self._is_cpu if explicit_vectors is None else bool(explicit_vectors)
         self.region: RegionData | None = None
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
@@ -111,6 +113,9 @@ class Renderer(OpenclProcessing):
     def _evaluate_defines(self, order: int, ntypes: int, nch: int, half_values: bool, per_voxel: bool,
                           settings: RenderSettings) -> dict[str, int]:
         return {"AVR_SH_ORDER": order, "AVR_NTYPES": ntypes, "AVR_NCH": nch, "AVR_PER_VOXEL": int(per_voxel),
+                # float16 rows 8 at a time: their conversion is what the vectors speed up;
+                # float32 rows are summed faster one at a time (10M: 24.7 against 31.1 ms)
+                "AVR_ROW_VECTORS": int(self.explicit_vectors and half_values),
                 "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
                 "AVR_VALUE_HALF": 0 if not half_values else 2 if self._is_cpu else 1}
 
@@ -142,9 +147,9 @@ class Renderer(OpenclProcessing):
 
     def raycast_kernel_name(self, region: RegionData | None) -> str:
         """The ray-casting kernel for ``region`` (None: a region of any size below 2^31
-        voxels): the packets on a CPU unless ``ray_packets`` says otherwise, the scalar
-        kernel where the packets' 32-bit offsets would not reach."""
-        packets = self._is_cpu if self.ray_packets is None else bool(self.ray_packets)
+        voxels): the packets with ``explicit_vectors``, but the scalar kernel where the
+        packets' 32-bit offsets would not reach."""
+        packets = self.explicit_vectors
         if region is not None:
             packets = packets and int(np.prod(_bricks(region.dims))) * BRICK**3 < 2**31
         return "avr_raycast_x8" if packets else "avr_raycast"
