@@ -297,3 +297,26 @@ def test_the_suite_fails_where_nothing_builds_when_a_device_is_required(tmp_path
     assert "AVRCL_REQUIRE_DEVICE is set and 1 selected tests need an OpenCL device, but no OpenCL device " \
            "here can build kernels" in r.stderr
     assert "passed" not in r.stdout
+
+
+def test_the_runtime_takes_the_context_its_device_passed_the_trial_in(rt, monkeypatch, tmp_path):
+    """PoCL drops its compiler's state with its last context, and the first build of a new
+    one loaded it again (0.45 s of a cold first image): a trial that passes keeps its
+    context, and the runtime made next takes that very context, once."""
+    import pyopencl as cl
+
+    monkeypatch.setenv("POCL_CACHE_DIR", str(tmp_path))  # no verdict kept: the trial runs
+    probe.forget_verdicts()
+    made = []
+
+    class Recorded(cl.Context):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(cl, "Context", Recorded)
+    runtime = dev.new_runtime(rt.spec)
+    assert len(made) == 1 and runtime.context is made[0]  # the trial's, and no other
+    assert runtime.device == rt.device
+    assert probe.take_context(rt.device) is None  # taken once
+    probe.forget_verdicts()

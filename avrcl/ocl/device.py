@@ -250,13 +250,19 @@ class Runtime:
         return f"{self.info.platform_index}:{self.info.device_index}"
 
 
-@cache
-def _runtime_for(spec: str | None) -> Runtime:
+def new_runtime(spec: str | None = None) -> Runtime:
+    """A runtime of its own for ``spec`` (:func:`select_device`), not the process-wide
+    one: in the context the device's trial build was made in, where one ran just now."""
     cl = _cl()
     info, device = select_device(spec)
-    ctx = cl.Context([device])
+    ctx = probe.take_context(device) or cl.Context([device])
     queue = cl.CommandQueue(ctx, properties=cl.command_queue_properties.PROFILING_ENABLE)
     return Runtime(info, ctx, queue)
+
+
+@cache
+def _runtime_for(spec: str | None) -> Runtime:
+    return new_runtime(spec)
 
 
 def get_runtime(spec: str | None = None) -> Runtime:

@@ -81,8 +81,17 @@ def cause_of(log: str) -> str:
     return (lines[-1] if lines else "the build failed without a log")[:300]
 
 
+# The context of each device that passed its trial, until the runtime takes it
+# (:func:`take_context`): PoCL drops its compiler's state with its last context, and
+# loading it again cost the first build of the runtime's own context 0.45-0.5 s
+# (docs/performance.md, "Open to first image with a cold kernel cache").
+_trial_contexts: dict[int, object] = {}
+_contexts_lock = threading.Lock()  # not _lock: verdict() holds that around the trial
+
+
 def trial_build(device: object) -> str | None:
     """Build :data:`TRIAL_SOURCE` on ``device``: None when it built, else the build log.
+    The context it built in is kept for :func:`take_context`.
 
     Tests replace this function to simulate a device that cannot build.
     """
@@ -93,7 +102,20 @@ def trial_build(device: object) -> str | None:
         cl.Program(ctx, TRIAL_SOURCE).build()
     except cl.Error as exc:  # the message holds the compiler's log
         return str(exc)
+    with _contexts_lock:
+        _trial_contexts[_device_id(device)] = ctx
     return None
+
+
+def take_context(device: object) -> object | None:
+    """The context ``device``'s trial build was made in, once (None: no trial ran in this
+    process, its verdict was read from the file)."""
+    with _contexts_lock:
+        return _trial_contexts.pop(_device_id(device), None)
+
+
+def _device_id(device: object) -> int:
+    return int(getattr(device, "int_ptr", id(device)))
 
 
 def _read(path: Path) -> dict[str, dict]:
