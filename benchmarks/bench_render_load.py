@@ -19,8 +19,10 @@ and run the same way, alternating with ``after``. The first image of each child 
 ``identical_images`` says whether both variants drew the same bytes. ``--no-verify``
 also measures without the blocks' sha256 check. ``--cold`` gives every child a fresh,
 empty ``POCL_CACHE_DIR`` (PoCL's kernel cache, and avrcl's program binaries under it),
-so that its first image includes building every kernel: the cold-cache figure (issue 18).
-``--frames N``: after its last image each child renders N frames more from the same
+so that its first image includes building every kernel: the cold-cache figure (issue 18);
+there a warm image can be drawn by the scalar ray caster while the packets still compile
+(``Renderer.compile_behind``). ``--frames N``: after its last image each child waits for
+any such compile (``Renderer.finish_compiling``) and renders N frames more from the same
 renderer, the view turning through ``bench_render.DIRECTIONS``: the frame time once the
 region is loaded, per stage, and with ``--before`` the ratio before/after frame by frame
 (the two children of a pair seeing the same directions) and whether the frames of both
@@ -72,6 +74,8 @@ def child(store: str, warm: int, verify: bool, frames: int = 0) -> None:
     from bench_render import DIRECTIONS
 
     settings, shown, frame_digests = RenderSettings(), [], []
+    if frames:  # the frames' kernels, not those of a cold cache's first frames (Renderer.compile_behind)
+        r.finish_compiling()
     for i in range(frames):  # the region loaded: what turning the view costs
         cam = r.default_camera(settings, 512, 512, direction=DIRECTIONS[(i + 1) % len(DIRECTIONS)])
         t = time.perf_counter()

@@ -30,8 +30,11 @@
  * PoCL's vload_half on a CPU is a library call per value, twice as slow as the whole
  * float32 evaluation), AVR_ROW_VECTORS (0|1: coefficient rows summed 8 at a time in explicit
  * vectors, or one at a time; the host asks for vectors on CPUs for float16 values, whose
- * conversion is what they speed up), AVR_FP64 (unused; the float type is float).
- * Joined with: nothing.
+ * conversion is what they speed up), AVR_CURVE (0|1: the identity opacity curve, one
+ * transcendental a voxel, or the piecewise-linear curve, three; a kernel without the
+ * library's expm1 and log1p also compiles faster), AVR_FP64 (unused; the float type is float).
+ * Joined with: raycast.cl, which follows this file (one program for both stages: on PoCL
+ * each build costs 0.1 s whatever its size; avrcl/render/renderer.py RENDER_SOURCES).
  *
  * Values are uploaded as stored: a row's series is sum(value * Y) times its block's
  * power-of-two scale coef_scale[(block * NTYPES + t) * NCH + c] (docs/store.md), which equals
@@ -171,7 +174,7 @@ __kernel void avr_evaluate(
     __global const float4 *type_tint,   // NTYPES: linear RGB tint t_t (w unused)
     const float tau_scale,              // global opacity scale on the optical depth
     __global const float2 *curve,       // n_curve nodes (alpha_in, alpha_out), ascending
-    const int n_curve,                  // number of curve nodes (>= 1), 0: the identity curve
+    const int n_curve,                  // number of curve nodes (>= 1; read with AVR_CURVE only)
     const float area_floor,             // floor on A in the colour quotient (world units^2)
     const float step_ratio,             // ray step / path_ref (both in voxel edges)
     const uint n_entries,               // number of entries
@@ -245,17 +248,16 @@ __kernel void avr_evaluate(
         tau += st * ch[AVR_NCH - 1];
     }
     const float3 colour = (area > area_floor) ? fmax(ca / area, (float3)(0.0f)) : (float3)(0.0f);
-    float alpha;
-    if (n_curve == 0) {
-        /* the identity curve: 1 - (1 - alpha)^ratio with alpha = 1 - exp(-tau') is exactly
-         * 1 - exp(-ratio tau'), one transcendental where the general path takes three */
-        alpha = one_minus_exp(-step_ratio * (tau_scale * fmax(tau, 0.0f)));
-    } else {
-        alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
-        alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);
-        /* 1 - (1 - alpha)^ratio, accurate for small alpha */
-        alpha = (alpha < 1.0f) ? -expm1(step_ratio * log1p(-alpha)) : 1.0f;
-    }
+#if AVR_CURVE
+    float alpha = -expm1(-tau_scale * fmax(tau, 0.0f));
+    alpha = clamp(curve_eval(curve, n_curve, alpha), 0.0f, 1.0f);
+    /* 1 - (1 - alpha)^ratio, accurate for small alpha */
+    alpha = (alpha < 1.0f) ? -expm1(step_ratio * log1p(-alpha)) : 1.0f;
+#else
+    /* the identity curve: 1 - (1 - alpha)^ratio with alpha = 1 - exp(-tau') is exactly
+     * 1 - exp(-ratio tau'), one transcendental where the general path takes three */
+    const float alpha = one_minus_exp(-step_ratio * (tau_scale * fmax(tau, 0.0f)));
+#endif
     const float4 out = (float4)(colour * alpha, alpha);
     const size_t nbx = (nx + 2 + 3) / 4, nby = (ny + 2 + 3) / 4;
     const uint x = i + 1, y = j + 1, z = k + 1;

@@ -25,7 +25,8 @@
  * direction forward. All vectors are world frame; pix_right, pix_up are one pixel long (at unit
  * depth for perspective).
  *
- * Defines: AVR_VOLUME_HALF (0|1, half4 or float4 voxels), AVR_FP64 (unused). Joined with: nothing.
+ * Defines: AVR_VOLUME_HALF (0|1, half4 or float4 voxels), AVR_FP64 (unused). Joined with:
+ * evaluate.cl (first; one program for both stages, nothing here uses its other defines).
  */
 
 /* 4^3 bricks, bricks x fastest, voxels within a brick x fastest; nb = bricks per axis. */

@@ -536,15 +536,17 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     settings = [RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), cell_size=2),
                 RenderSettings(transfer=OpacityTransfer(400.0), alpha_stop=0.3, step=0.37, cell_size=3),
                 RenderSettings(background=(0.0, 0.0, 0.0, 0.0), volume_dtype="float32", cell_size=8)]
-    r = Renderer(store, rt, explicit_vectors=True)
+    r = Renderer(store, rt, explicit_vectors=True, compile_behind=False)
     lit = 0
     for s in settings:
         r.prepare(s)
         for cam in cams:
             r.evaluate(cam, s)  # one volume, both ray casters
             a = r.raycast(cam, s)[0]
+            assert r.last_raycast_kernel == "avr_raycast_x8"
             r.explicit_vectors = False
             b = r.raycast(cam, s)[0]
+            assert r.last_raycast_kernel == "avr_raycast"
             r.explicit_vectors = True
             assert np.array_equal(a, b), (cam, s)
             lit += int((np.abs(a - np.float32(s.background)).max(axis=-1) > 1e-3).sum())
@@ -813,7 +815,7 @@ def test_first_image_keeps_its_programs_binaries_and_they_draw_it_again(rt, line
 
     # avrcl keeps binaries on PoCL only (other drivers cache their own builds): there,
     # none may appear, and the images must still agree.
-    kept = 2 if rt.info.is_pocl else 0  # evaluate, raycast
+    kept = 1 if rt.info.is_pocl else 0  # the render program: both stages' kernels
     cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=19, height=17)
     want = Renderer(line_store, rt).render(cam, RenderSettings()).image
     code = ("import sys, numpy as np\n"
@@ -862,6 +864,112 @@ print(json.dumps([how for event, how in events if event == "done"]))
 """
 
 
+_WARM_THEN_RENDER = """
+import json, sys
+from pathlib import Path
+import numpy as np
+import avrcl.render.renderer as renderer
+from avrcl import open_store
+from avrcl.ocl import get_runtime
+
+rt = get_runtime(None)
+store = open_store(sys.argv[1])
+renderer.Renderer(store, rt).warm()
+warmed = sorted(str(p) for p in Path(sys.argv[2]).rglob("*.so"))
+images = []
+for items in (renderer._launch_items, lambda n, wg: max(-(-2**16 // wg), -(-n // wg) + 1) * wg):
+    renderer._launch_items = items  # the second as a store of 2^16 entries or more launches it
+    images.append(renderer.Renderer(store, rt).render().image)
+print(json.dumps({"new": sorted(set(str(p) for p in Path(sys.argv[2]).rglob("*.so")) - set(warmed)),
+                  "same": bool(np.array_equal(*images))}))
+"""
+
+
+def test_warm_compiles_the_evaluation_for_grids_of_every_width(line_store, tmp_path):
+    """PoCL compiles a kernel anew for grids of 2^16 work-items or more: :meth:`Renderer.warm`
+    launches the evaluation both ways, so that neither a small store's first render nor a
+    large one's compiles anything (a large store's launch imitated by launching the line
+    store's evaluation over more work-items, which return at once)."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    out = subprocess.run([sys.executable, "-c", _WARM_THEN_RENDER, str(line_store.path), str(cache)], check=True,
+                         env={**os.environ, "POCL_CACHE_DIR": str(cache)}, capture_output=True, text=True).stdout
+    got = json.loads(out)
+    assert got == {"new": [], "same": True}
+
+
+_TIERS = """
+import json, sys
+import numpy as np
+from avrcl import open_store
+from avrcl.core.camera import Camera
+from avrcl.ocl import get_runtime
+from avrcl.render import Renderer, RenderSettings
+
+rt = get_runtime(None)
+cam = Camera((30.0, -20.0, 25.0), (8, 8, 8), width=37, height=29)
+r = Renderer(open_store(sys.argv[1]), rt, explicit_vectors=True)
+kernels, images = [], []
+for i in range(int(sys.argv[2])):
+    images.append(r.render(cam, RenderSettings()).image)
+    kernels.append(r.last_raycast_kernel)
+    if i + 1 < int(sys.argv[2]):
+        r.finish_compiling()
+np.save(sys.argv[3], np.stack(images))
+print(json.dumps(kernels))
+"""
+
+
+def test_a_freshly_compiled_program_draws_first_with_the_scalar_kernel_then_the_packets(line_store, tmp_path):
+    """``compile_behind``: on a cold kernel cache the first frame is drawn by the scalar ray
+    caster while a thread compiles the packets; the next frame takes them, the same bytes.
+    A process that ends after its first frame still leaves the packets compiled: the next
+    one takes them at once and compiles nothing."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    def run(cache: Path, frames: int) -> tuple[list[str], np.ndarray]:
+        out = subprocess.run([sys.executable, "-c", _TIERS, str(line_store.path), str(frames),
+                              str(tmp_path / "img.npy")], check=True,
+                             env={**os.environ, "POCL_CACHE_DIR": str(cache)}, capture_output=True, text=True)
+        return json.loads(out.stdout), np.load(tmp_path / "img.npy")
+
+    kernels, images = run(tmp_path / "one", 2)
+    assert kernels == ["avr_raycast", "avr_raycast_x8"] and np.array_equal(images[0], images[1])
+    cache = tmp_path / "two"
+    kernels, first = run(cache, 1)  # like `avrcl render`: one image, then exit
+    assert kernels == ["avr_raycast"]
+    compiled = set(cache.rglob("*.so"))  # PoCL's kernels compiled for a work-group size
+    kernels, again = run(cache, 1)
+    assert kernels == ["avr_raycast_x8"] and np.array_equal(again, first)
+    assert set(cache.rglob("*.so")) == compiled
+
+
+def test_threads_compiling_behind_are_joined_at_exit(tmp_path):
+    """A process whose last frame started the packets' compile waits for it at exit, rather
+    than ending with a thread inside the compiler (a daemon thread is not waited for)."""
+    import subprocess
+    import sys
+
+    done = tmp_path / "done"
+    code = ("import sys, threading, time\n"
+            "from avrcl.render import programs\n"
+            "def work():\n"
+            "    time.sleep(0.5)\n"
+            "    open(sys.argv[1], 'w').close()\n"
+            "t = threading.Thread(target=work, daemon=True)\n"
+            "t.start()\n"
+            "programs.join_at_exit(t)\n")
+    subprocess.run([sys.executable, "-c", code, str(done)], check=True)
+    assert done.exists()
+
+
 @pytest.mark.slow
 def test_preprocess_builds_the_render_kernels_ahead(tmp_path):
     """``avrcl preprocess`` leaves the kernels of a default render of its store built, and
@@ -892,5 +1000,5 @@ def test_preprocess_builds_the_render_kernels_ahead(tmp_path):
     assert "pocl compile" not in render_builds(str(tmp_path / "cache"))
     # nor a kernel for its work-group size (PoCL does that at a kernel's first launch)
     assert before and compiled(str(tmp_path / "cache")) == before
-    assert render_builds(str(tmp_path / "empty")).count("pocl compile") >= 2
+    assert render_builds(str(tmp_path / "empty")).count("pocl compile") == 1  # one program, both stages
     assert len(compiled(str(tmp_path / "empty"))) >= 2

@@ -20,6 +20,10 @@ from ..core.errors import SceneError
 from ..core.sh import real_sh
 from ..ocl import OpenclProcessing, Runtime
 from .evaluate import block_view_vectors, step_ratio, style_arrays
+from .programs import PACKETS, SCALAR, RenderKernels
+from .programs import finish_compiling as _finish_compiling
+from .programs import float4 as _f4
+from .programs import int4 as _i4
 from .raycast import premultiplied_background
 from .result import RenderResult
 from .settings import AREA_FLOOR, MAX_PER_VOXEL_ORDER, RenderSettings
@@ -28,23 +32,14 @@ from .volume import RegionData, choose_level, grid_of, leap_distances, load_regi
 #: Edge of the bricks the device volume is stored in (evaluate.cl, raycast.cl).
 BRICK = 4
 
-
 def _bricks(dims: np.ndarray) -> np.ndarray:
     """Bricks per axis (x, y, z) of a region padded by one voxel on every side."""
     return -(-(np.asarray(dims, dtype=np.int64) + 2) // BRICK)
 
 
-def _f4(v: Sequence[float] | np.ndarray, w: float = 0.0) -> np.ndarray:
-    import pyopencl.cltypes as cltypes
-
-    a = [float(x) for x in np.asarray(v, dtype=np.float64).ravel()]
-    return cltypes.make_float4(a[0], a[1], a[2], a[3] if len(a) > 3 else w)
-
-
-def _i4(v: Sequence[int]) -> np.ndarray:
-    import pyopencl.cltypes as cltypes
-
-    return cltypes.make_int4(int(v[0]), int(v[1]), int(v[2]), 0)
+def _launch_items(n: int, wg: int) -> int:
+    """Work-items of a 1-D launch over ``n`` items in work-groups of ``wg``."""
+    return -(-n // wg) * wg
 
 
 def _event_ms(ev: Any) -> float:
@@ -71,18 +66,27 @@ class Renderer(OpenclProcessing):
     vectorise across work-items around a loop): ray casting 8 pixels a work-item
     (``avr_raycast_x8``, the same image bit for bit) and float16 coefficient rows summed 8
     at a time (``AVR_ROW_VECTORS``, a few ulp of the row's sum); None: on CPU devices only.
+    ``compile_behind``: where PoCL has just compiled the render program from source (a
+    cold kernel cache), the first frames are drawn by the scalar ray caster, which PoCL
+    compiles for its work-group size in about half the time of the packets (0.2 against
+    0.4 s), the same image bit for bit, while a thread compiles the packets for the frames
+    after them (:meth:`finish_compiling` waits for it).
     """
 
     def __init__(self, store: Any, rt: Runtime, *, verify: bool = True,
                  work_group: int | None = None,
                  value_dtype: Literal["auto", "stored", "float32"] = "auto",
-                 explicit_vectors: bool | None = None) -> None:
+                 explicit_vectors: bool | None = None, compile_behind: bool = True) -> None:
         super().__init__(rt)
         self.store = store
         self.verify = verify
         self.work_group = work_group
         self.value_dtype = value_dtype
-        self.explicit_vectors = self._is_cpu if explicit_vectors is None else bool(explicit_vectors)
+        self.kernels = RenderKernels(rt, self._is_cpu if explicit_vectors is None else bool(explicit_vectors),
+                                     work_group)
+        self.compile_behind = compile_behind
+        #: The ray-casting kernel the last frame was drawn with.
+        self.last_raycast_kernel: str | None = None
         self.region: RegionData | None = None
         self._dev: dict[str, Any] = {}
         self._volume_dtype: str | None = None
@@ -92,32 +96,35 @@ class Renderer(OpenclProcessing):
         self._leap_buf: Any = None
 
     @property
+    def explicit_vectors(self) -> bool:
+        return self.kernels.explicit_vectors
+
+    @explicit_vectors.setter
+    def explicit_vectors(self, value: bool) -> None:
+        self.kernels.explicit_vectors = bool(value)
+
+    @property
     def _is_cpu(self) -> bool:
         return bool(getattr(getattr(self.rt, "info", None), "is_cpu", False))
 
     # -- programs -------------------------------------------------------------------
 
     def _kernel(self, name: str, defines: dict[str, int]) -> Any:
-        from ..ocl.program import binaries_kept_later, keep_binaries_at_exit
+        return self.kernels.kernel(name, defines)
 
-        src = "evaluate.cl" if name == "avr_evaluate" else "raycast.cl"
-        # PoCL makes a program's binary by compiling its kernels once more, which on a
-        # cold first image's path is a quarter of the builds: the binaries are kept at
-        # exit instead, for the next process (docs/performance.md, "Open to first image
-        # with a cold kernel cache").
-        with binaries_kept_later() as pending:
-            k = self.get_kernel(name, defines, files=(src,))
-        keep_binaries_at_exit(pending)
-        return k
+    def _defines(self, order: int, ntypes: int, nch: int, half_values: bool, per_voxel: bool,
+                 settings: RenderSettings) -> dict[str, int]:
+        return self.kernels.defines(order, ntypes, nch, half_values, per_voxel, settings)
 
-    def _evaluate_defines(self, order: int, ntypes: int, nch: int, half_values: bool, per_voxel: bool,
-                          settings: RenderSettings) -> dict[str, int]:
-        return {"AVR_SH_ORDER": order, "AVR_NTYPES": ntypes, "AVR_NCH": nch, "AVR_PER_VOXEL": int(per_voxel),
-                # float16 rows 8 at a time: their conversion is what the vectors speed up;
-                # float32 rows are summed faster one at a time (10M: 24.7 against 31.1 ms)
-                "AVR_ROW_VECTORS": int(self.explicit_vectors and half_values),
-                "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
-                "AVR_VALUE_HALF": 0 if not half_values else 2 if self._is_cpu else 1}
+    def _region_defines(self, region: RegionData, camera: Camera, settings: RenderSettings) -> dict[str, int]:
+        return self._defines(region.order, len(region.types), region.nch, region.value.dtype == np.float16,
+                             settings.evaluation == "voxel" and not camera.orthographic, settings)
+
+    def _manifest_defines(self, settings: RenderSettings) -> dict[str, int]:
+        """The program's defines for a perspective render of ``settings``, from the manifest."""
+        half = self.value_dtype in ("auto", "stored") and str(getattr(self.store, "precision", "")) == "float16"
+        return self._defines(int(self.store.sh_order), len(self.store.types), len(self.store.channels), half,
+                             settings.evaluation == "voxel", settings)
 
     def warm(self, settings: RenderSettings | None = None) -> None:
         """Build the evaluation and ray-casting kernels a perspective render of this store
@@ -125,25 +132,12 @@ class Renderer(OpenclProcessing):
         once over nothing: ``avrcl preprocess`` does it once the store is complete, so that
         a first render after it finds them in PoCL's cache, compiled for their work-group
         sizes too, instead of compiling them on its path."""
-        settings = settings or RenderSettings()
-        half = self.value_dtype in ("auto", "stored") and str(getattr(self.store, "precision", "")) == "float16"
-        per_voxel = settings.evaluation == "voxel"
-        ev = self._kernel("avr_evaluate", self._evaluate_defines(int(self.store.sh_order), len(self.store.types),
-                                                                 len(self.store.channels), half, per_voxel, settings))
-        rc = self._kernel(self.raycast_kernel_name(None), {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
-        # PoCL compiles a kernel for its work-group size at its first launch (0.2-0.8 s, kept
-        # in its cache): one launch each over nothing, with the work-group sizes a render's
-        # launches have, so that the first render compiles nothing at all.
-        import pyopencl as cl
+        self.kernels.warm(self._manifest_defines(settings or RenderSettings()), self.raycast_kernel_name(None))
 
-        dummy = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=64)
-        f0, i0, u0, v0 = np.float32(0), np.int32(0), np.uint32(0), _f4((0, 0, 0))
-        wg = min(self.work_group_size(ev, self.work_group), 256)
-        ev(self.rt.queue, (wg,), (wg,), *[dummy] * 7, dummy, i0, dummy, v0, v0, f0, u0, u0, dummy, dummy, f0,
-           dummy, i0, f0, f0, u0, dummy).wait()
-        local = (8, 8) if self.work_group_size(rc) >= 64 else None
-        rc(self.rt.queue, (8, 8) if local else (1, 1), local, dummy, _i4((0, 0, 0)), v0, f0, dummy, _i4((0, 0, 0)),
-           i0, v0, v0, v0, v0, i0, i0, i0, f0, f0, v0, dummy).wait()
+    def finish_compiling(self) -> None:
+        """Wait for the threads compiling ray packets behind first frames in this process,
+        if any run (``compile_behind``): the frames after this call take the packets."""
+        _finish_compiling()
 
     def raycast_kernel_name(self, region: RegionData | None) -> str:
         """The ray-casting kernel for ``region`` (None: a region of any size below 2^31
@@ -152,7 +146,7 @@ class Renderer(OpenclProcessing):
         packets = self.explicit_vectors
         if region is not None:
             packets = packets and int(np.prod(_bricks(region.dims))) * BRICK**3 < 2**31
-        return "avr_raycast_x8" if packets else "avr_raycast"
+        return PACKETS if packets else SCALAR
 
     def _sh_constants(self, order: int) -> Any:
         """Device copy of the SH recurrence constants evaluate.cl's real_sh reads (once per order)."""
@@ -259,12 +253,11 @@ class Renderer(OpenclProcessing):
         if per_voxel and region.order > MAX_PER_VOXEL_ORDER:
             raise SceneError(f"per-voxel evaluation supports SH order <= {MAX_PER_VOXEL_ORDER} (a private "
                              f"array of (L+1)^2 floats per work-item); the store has order {region.order}")
-        k = self._kernel("avr_evaluate", self._evaluate_defines(region.order, len(region.types), region.nch,
-                                                               region.value.dtype == np.float16, per_voxel, settings))
+        k = self._kernel("avr_evaluate", self._region_defines(region, camera, settings))
         d = self._dev
         n = region.n_entries
         wg = min(self.work_group_size(k, self.work_group), 256)
-        gsize = -(-n // wg) * wg
+        gsize = _launch_items(n, wg)
         ev = k(self.rt.queue, (gsize,), (wg,),
                d["entry_voxel"], d["entry_block"], d["entry_slot"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
                self._buffer(basis.astype(np.float32)), np.int32(not camera.orthographic),
@@ -272,8 +265,7 @@ class Renderer(OpenclProcessing):
                _f4(camera.eye), _f4(region.origin), np.float32(region.h),
                np.uint32(region.dims[0]), np.uint32(region.dims[1]),
                self._buffer(scale.astype(np.float32)), self._buffer(tints),
-               np.float32(settings.transfer.scale), self._buffer(curve),
-               np.int32(0 if settings.transfer.is_identity else len(curve)),
+               np.float32(settings.transfer.scale), self._buffer(curve), np.int32(len(curve)),
                np.float32(AREA_FLOOR * 1.5 * region.h**2), np.float32(step_ratio(settings)), np.uint32(n),
                d["volume"])
         self.profile(ev).wait()
@@ -303,8 +295,12 @@ class Renderer(OpenclProcessing):
         W, H = camera.width, camera.height
         img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
         name = self.raycast_kernel_name(region)
-        packets = name == "avr_raycast_x8"
-        k = self._kernel(name, {"AVR_VOLUME_HALF": int(settings.volume_dtype == "float16")})
+        defines = self._region_defines(region, camera, settings)
+        behind = name == PACKETS and self.compile_behind and not self.kernels.packets_ready(defines)
+        if behind:  # the scalar kernel, the same image, while the packets compile
+            name = SCALAR
+        packets = name == PACKETS
+        k = self._kernel(name, defines)
         local = (8, 8) if self.work_group_size(k) >= 64 else None
         cols = -(-W // 8) if packets else W  # work-items along a row: 8 pixels each with packets
         gsize = (-(-cols // 8) * 8, -(-H // 8) * 8) if local else (cols, H)
@@ -318,6 +314,9 @@ class Renderer(OpenclProcessing):
         self.profile(ev)
         img = np.empty((H, W, 4), dtype=np.float32)
         cl.enqueue_copy(self.rt.queue, img, img_buf, wait_for=[ev])
+        self.last_raycast_kernel = name
+        if behind:  # the image is done: the packets compile while the caller looks at it
+            self.kernels.compile_packets_behind(defines)
         return img, (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
     def volume(self) -> np.ndarray:
@@ -341,7 +340,15 @@ class Renderer(OpenclProcessing):
     def render(self, camera: Camera | None = None, settings: RenderSettings | None = None) -> RenderResult:
         """Both stages for one frame; ``camera`` None frames the region from the default direction."""
         settings = settings or RenderSettings()
-        load_ms = self.prepare(settings)
+        ahead = None
+        if self.region is None:  # the program and a first ray caster compile while the region loads
+            ahead = self.kernels.compile_ahead(self._manifest_defines(settings), self.raycast_kernel_name(None),
+                                               self.compile_behind)
+        try:
+            load_ms = self.prepare(settings)
+        finally:
+            if ahead is not None:
+                ahead.join()
         camera = camera or self.default_camera(settings)
         ev_ms, ev_k = self.evaluate(camera, settings)
         img, rc_ms, rc_k = self.raycast(camera, settings)
