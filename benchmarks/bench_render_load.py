@@ -74,8 +74,8 @@ def child(store: str, warm: int, verify: bool, frames: int = 0) -> None:
     from bench_render import DIRECTIONS
 
     settings, shown, frame_digests = RenderSettings(), [], []
-    if frames:  # the frames' kernels, not those of a cold cache's first frames (Renderer.compile_behind)
-        r.finish_compiling()
+    if frames and hasattr(r, "finish_compiling"):  # the frames' kernels, not a cold cache's first ones
+        r.finish_compiling()  # (Renderer.compile_behind; a "before" commit may have neither)
     for i in range(frames):  # the region loaded: what turning the view costs
         cam = r.default_camera(settings, 512, 512, direction=DIRECTIONS[(i + 1) % len(DIRECTIONS)])
         t = time.perf_counter()

@@ -20,7 +20,8 @@ formulas and every departure from the contract: ``docs/render.md``.
 
 Modules: :mod:`.settings` (styles, transfer, frame settings), :mod:`.volume` (loading a
 region), :mod:`.evaluate` and :mod:`.raycast` (numpy references of the two stages),
-:mod:`.renderer` (the host wrapper), :mod:`.result`, :mod:`.difference` (per-block against
+:mod:`.renderer` (the host wrapper), :mod:`.programs` (its one program, compiled off a first
+image's path), :mod:`.result`, :mod:`.difference` (per-block against
 per-voxel), :mod:`.options` (keyword and flag settings -> one frame). Their public names are
 re-exported here.
 
