@@ -84,7 +84,7 @@ def cause_of(log: str) -> str:
 # The context of each device that passed its trial, until the runtime takes it
 # (:func:`take_context`): PoCL drops its compiler's state with its last context, and
 # loading it again cost the first build of the runtime's own context 0.45-0.5 s
-# (docs/performance.md, "Open to first image with a cold kernel cache").
+# (docs/performance.md, "Fifth round (issue 18): the first image on a cold kernel cache").
 _trial_contexts: dict[int, object] = {}
 _contexts_lock = threading.Lock()  # not _lock: verdict() holds that around the trial
 

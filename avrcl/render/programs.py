@@ -17,7 +17,7 @@ its first launch, 0.2-0.4 s, and keeps the result in its cache. Three ways:
 Threads hold this object and never the renderer, so that a renderer let go is freed while
 they compile; each uses a queue and kernel objects of its own (kernel arguments are per
 object) and leaves a failure to the main path, which meets it again and reports it.
-Timings: docs/performance.md, "Open to first image with a cold kernel cache".
+Timings: docs/performance.md, "Fifth round (issue 18): the first image on a cold kernel cache".
 """
 
 from __future__ import annotations
@@ -81,14 +81,14 @@ def int4(v: Any) -> np.ndarray:
 
 
 class RenderKernels(OpenclProcessing):
-    """The render program's kernels on ``rt``: ``explicit_vectors`` and ``work_group`` as
-    :class:`~avrcl.render.Renderer` takes them."""
+    """The render program's kernels on ``rt``: ``explicit_vectors`` (None: on CPU devices)
+    and ``work_group`` as :class:`~avrcl.render.Renderer` takes them."""
 
     kernel_files = RENDER_SOURCES
 
-    def __init__(self, rt: Runtime, explicit_vectors: bool, work_group: int | None) -> None:
+    def __init__(self, rt: Runtime, explicit_vectors: bool | None, work_group: int | None) -> None:
         super().__init__(rt)
-        self.explicit_vectors = explicit_vectors
+        self.explicit_vectors = self.is_cpu if explicit_vectors is None else bool(explicit_vectors)
         self.work_group = work_group
 
     @property
@@ -106,27 +106,35 @@ class RenderKernels(OpenclProcessing):
                 "AVR_VALUE_HALF": 0 if not half_values else 2 if self.is_cpu else 1,
                 "AVR_CURVE": int(not settings.transfer.is_identity)}
 
+    def compile(self, defines: dict[str, int | float | str] | None = None, *, fp64: bool = False,
+                files: tuple[str, ...] | None = None, options: list[str] | None = None) -> Any:
+        """:meth:`OpenclProcessing.compile`, recording whether PoCL compiled the program from
+        source (then none of its kernels is compiled for a work-group size yet). PoCL makes a
+        program's binary by compiling its kernels once more, which on a cold first image's
+        path is a quarter of the builds: the binaries are kept at exit instead."""
+        opts = build_options(defines, fp64=fp64) if options is None else list(options)
+        with binaries_kept_later() as pending:
+            built = super().compile(files=files, options=opts)
+        keep_binaries_at_exit(pending)
+        if built.info.how != "in-process":  # the program's first build in this process
+            with _packets_lock:
+                _packets.setdefault((self.rt.device.int_ptr, tuple(opts)),
+                                    "pending" if built.info.how == "pocl compile" else "ready")
+        return built
+
     def kernel(self, name: str, defines: dict[str, int], *, own: bool = False) -> Any:
         """Kernel ``name`` of the program with ``defines``: this object's (its arguments
         are this object's to set), or with ``own`` a kernel object of its own."""
+        if not own:
+            return self.get_kernel(name, defines)
         import pyopencl as cl
 
-        # PoCL makes a program's binary by compiling its kernels once more, which on a
-        # cold first image's path is a quarter of the builds: the binaries are kept at
-        # exit instead, for the next process.
-        with binaries_kept_later() as pending:
-            built = self.compile(defines)
-        keep_binaries_at_exit(pending)
-        if built.info.how != "in-process":  # the program's first build in this process
-            with _packets_lock:  # from source: no kernel of it is compiled for a work-group size
-                _packets.setdefault(self._key(defines), "pending" if built.info.how == "pocl compile" else "ready")
-        if own:
-            with parsing():  # pyopencl generates and compiles the kernel's argument setter
-                return cl.Kernel(built.program, name)
-        return self.get_kernel(name, defines)
+        program = self.compile(defines).program
+        with parsing():  # pyopencl generates and compiles the kernel's argument setter
+            return cl.Kernel(program, name)
 
     def _key(self, defines: dict[str, int]) -> tuple[int, tuple[str, ...]]:
-        return (self.rt.device.int_ptr, tuple(build_options(defines)))
+        return (self.rt.device.int_ptr, tuple(build_options(defines)))  # as compile() records it
 
     def packets_ready(self, defines: dict[str, int]) -> bool:
         """Whether the packets of the program with ``defines`` are compiled for their

@@ -32,6 +32,7 @@ from .volume import RegionData, choose_level, grid_of, leap_distances, load_regi
 #: Edge of the bricks the device volume is stored in (evaluate.cl, raycast.cl).
 BRICK = 4
 
+
 def _bricks(dims: np.ndarray) -> np.ndarray:
     """Bricks per axis (x, y, z) of a region padded by one voxel on every side."""
     return -(-(np.asarray(dims, dtype=np.int64) + 2) // BRICK)
@@ -80,10 +81,8 @@ class Renderer(OpenclProcessing):
         super().__init__(rt)
         self.store = store
         self.verify = verify
-        self.work_group = work_group
         self.value_dtype = value_dtype
-        self.kernels = RenderKernels(rt, self._is_cpu if explicit_vectors is None else bool(explicit_vectors),
-                                     work_group)
+        self.kernels = RenderKernels(rt, explicit_vectors, work_group)
         self.compile_behind = compile_behind
         #: The ray-casting kernel the last frame was drawn with.
         self.last_raycast_kernel: str | None = None
@@ -104,8 +103,16 @@ class Renderer(OpenclProcessing):
         self.kernels.explicit_vectors = bool(value)
 
     @property
+    def work_group(self) -> int | None:
+        return self.kernels.work_group
+
+    @work_group.setter
+    def work_group(self, value: int | None) -> None:
+        self.kernels.work_group = value
+
+    @property
     def _is_cpu(self) -> bool:
-        return bool(getattr(getattr(self.rt, "info", None), "is_cpu", False))
+        return self.kernels.is_cpu
 
     # -- programs -------------------------------------------------------------------
 
