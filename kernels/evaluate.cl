@@ -34,7 +34,7 @@
  * transcendental a voxel, or the piecewise-linear curve, three; a kernel without the
  * library's expm1 and log1p also compiles faster), AVR_FP64 (unused; the float type is float).
  * Joined with: raycast.cl, which follows this file (one program for both stages: on PoCL
- * each build costs 0.1 s whatever its size; avrcl/render/renderer.py RENDER_SOURCES).
+ * each build costs 0.1 s whatever its size; avrcl/render/programs.py RENDER_SOURCES).
  *
  * Values are uploaded as stored: a row's series is sum(value * Y) times its block's
  * power-of-two scale coef_scale[(block * NTYPES + t) * NCH + c] (docs/store.md), which equals

@@ -877,8 +877,8 @@ store = open_store(sys.argv[1])
 renderer.Renderer(store, rt).warm()
 warmed = sorted(str(p) for p in Path(sys.argv[2]).rglob("*.so"))
 images = []
-for items in (renderer._launch_items, lambda n, wg: max(-(-2**16 // wg), -(-n // wg) + 1) * wg):
-    renderer._launch_items = items  # the second as a store of 2^16 entries or more launches it
+for items in (renderer.launch_items, lambda n, wg: max(-(-2**16 // wg), -(-n // wg) + 1) * wg):
+    renderer.launch_items = items  # the second as a store of 2^16 entries or more launches it
     images.append(renderer.Renderer(store, rt).render().image)
 print(json.dumps({"new": sorted(set(str(p) for p in Path(sys.argv[2]).rglob("*.so")) - set(warmed)),
                   "same": bool(np.array_equal(*images))}))
@@ -924,7 +924,7 @@ print(json.dumps(kernels))
 """
 
 
-def test_a_freshly_compiled_program_draws_first_with_the_scalar_kernel_then_the_packets(line_store, tmp_path):
+def test_a_freshly_compiled_program_draws_first_with_the_scalar_kernel_then_the_packets(rt, line_store, tmp_path):
     """``compile_behind``: on a cold kernel cache the first frame is drawn by the scalar ray
     caster while a thread compiles the packets; the next frame takes them, the same bytes.
     A process that ends after its first frame still leaves the packets compiled: the next
@@ -940,11 +940,13 @@ def test_a_freshly_compiled_program_draws_first_with_the_scalar_kernel_then_the_
                              env={**os.environ, "POCL_CACHE_DIR": str(cache)}, capture_output=True, text=True)
         return json.loads(out.stdout), np.load(tmp_path / "img.npy")
 
+    # PoCL only says that it compiled a program from source; elsewhere the packets go first
+    fresh = "avr_raycast" if rt.info.is_pocl else "avr_raycast_x8"
     kernels, images = run(tmp_path / "one", 2)
-    assert kernels == ["avr_raycast", "avr_raycast_x8"] and np.array_equal(images[0], images[1])
+    assert kernels == [fresh, "avr_raycast_x8"] and np.array_equal(images[0], images[1])
     cache = tmp_path / "two"
     kernels, first = run(cache, 1)  # like `avrcl render`: one image, then exit
-    assert kernels == ["avr_raycast"]
+    assert kernels == [fresh]
     compiled = set(cache.rglob("*.so"))  # PoCL's kernels compiled for a work-group size
     kernels, again = run(cache, 1)
     assert kernels == ["avr_raycast_x8"] and np.array_equal(again, first)

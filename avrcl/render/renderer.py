@@ -38,8 +38,9 @@ def _bricks(dims: np.ndarray) -> np.ndarray:
     return -(-(np.asarray(dims, dtype=np.int64) + 2) // BRICK)
 
 
-def _launch_items(n: int, wg: int) -> int:
-    """Work-items of a 1-D launch over ``n`` items in work-groups of ``wg``."""
+def launch_items(n: int, wg: int) -> int:
+    """Work-items of the evaluation's launch over ``n`` entries in work-groups of ``wg``
+    (looked up at each launch: a test imitates a large store's launch with it)."""
     return -(-n // wg) * wg
 
 
@@ -264,7 +265,7 @@ class Renderer(OpenclProcessing):
         d = self._dev
         n = region.n_entries
         wg = min(self.work_group_size(k, self.work_group), 256)
-        gsize = _launch_items(n, wg)
+        gsize = launch_items(n, wg)
         ev = k(self.rt.queue, (gsize,), (wg,),
                d["entry_voxel"], d["entry_block"], d["entry_slot"], d["offsets"], d["lm"], d["value"], d["coef_scale"],
                self._buffer(basis.astype(np.float32)), np.int32(not camera.orthographic),
