@@ -1,19 +1,16 @@
-"""The status page in headless Chromium (``--dump-dom``, no screenshots): its progress bar
+"""The status page in headless Chromium (its DOM, no screenshots): its progress bar
 for a finished job reaches 100%, and a running job's bar shows a partial value."""
 
 from __future__ import annotations
 
-import shutil
-import subprocess
 from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
 from avrcl.service.scheduler import TestHooks
+from headless_page import open_page
 from test_service_api import Service
 from test_service_fakes import holding_warmup, wait_for
-
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 
 
 class _Bars(HTMLParser):
@@ -44,15 +41,10 @@ class _Bars(HTMLParser):
 
 
 def dump_dom(url: str, profile: Path) -> _Bars:
-    assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
-    # --virtual-time-budget lets the page's fetch and script run before the DOM is
-    # dumped (virtual time waits for network); root in a container needs --no-sandbox.
-    out = subprocess.run(
-        [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-         f"--user-data-dir={profile}", "--virtual-time-budget=3000", "--dump-dom", url],
-        capture_output=True, text=True, timeout=60, check=True)
+    """The page once its script has filled it in (``data-loaded``), parsed."""
+    _, html = open_page(url, profile, ("--disable-gpu",), timeout=60)
     p = _Bars()
-    p.feed(out.stdout)
+    p.feed(html)
     return p
 
 

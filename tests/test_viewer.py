@@ -8,18 +8,16 @@ import base64
 import json
 import os
 import shlex
-import shutil
 import subprocess
 import sys
 import urllib.parse
-from html.parser import HTMLParser
 from pathlib import Path
 
 import httpx
 import numpy as np
 import pytest
+from headless_page import open_page
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or shutil.which("google-chrome")
 #: WebGL2 without a GPU: ANGLE on SwiftShader, Chromium's software renderer.
 SWIFTSHADER = ("--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader")
 NO_WEBGL = ("--disable-gpu", "--disable-webgl")
@@ -72,39 +70,22 @@ def viewer(store: Path):
     v.close()
 
 
-class _Body(HTMLParser):
-    def __init__(self) -> None:
-        super().__init__()
-        self.data: dict[str, str] = {}
-
-    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
-        if tag == "body":
-            self.data = {k.removeprefix("data-"): v or "" for k, v in attrs if k.startswith("data-")}
-
-
 def page_frames(url: str, views: list[dict], profile: Path, flags: tuple[str, ...], out: Path,
                 sh_dirs: list[list[float]] | None = None) -> tuple[str, list[str], list[list[float]] | None]:
     """Open the page in headless Chromium and have it draw ``views`` in turn; write frame i
     (the canvas as PNG, what "save PNG" saves) to ``out/page{i}.png``; (mode, command lines,
     the shaders' SH basis at ``sh_dirs``, (ndirs, nc), when asked)."""
-    assert CHROMIUM, "this test needs Chromium (Debian: apt-get install -y chromium)"
     full = f"{url}?test=1&views={urllib.parse.quote(json.dumps(views))}"
     if sh_dirs is not None:
         full += f"&shdirs={urllib.parse.quote(json.dumps(sh_dirs))}"
-    # --virtual-time-budget lets the page's fetches and frames finish before the DOM is
-    # dumped; root in a container needs --no-sandbox.
-    r = subprocess.run([CHROMIUM, "--headless", "--no-sandbox", "--disable-dev-shm-usage", f"--user-data-dir={profile}",
-                        *flags, "--virtual-time-budget=30000", "--dump-dom", full],
-                       capture_output=True, text=True, timeout=180, check=True)
-    p = _Body()
-    p.feed(r.stdout)
-    assert p.data.get("loaded") == "1", (p.data.get("error"), r.stdout[-1500:], r.stderr[-1500:])
+    data, _ = open_page(full, profile, flags)
+    assert data.get("loaded") == "1", data.get("error")
     prefix = "data:image/png;base64,"
     for i in range(len(views)):
-        assert p.data[f"frame{i}"].startswith(prefix)
-        (out / f"page{i}.png").write_bytes(base64.b64decode(p.data[f"frame{i}"][len(prefix):]))
-    sh = json.loads(p.data["sh"]) if sh_dirs is not None else None
-    return p.data["mode"], [p.data[f"command{i}"] for i in range(len(views))], sh
+        assert data[f"frame{i}"].startswith(prefix)
+        (out / f"page{i}.png").write_bytes(base64.b64decode(data[f"frame{i}"][len(prefix):]))
+    sh = json.loads(data["sh"]) if sh_dirs is not None else None
+    return data["mode"], [data[f"command{i}"] for i in range(len(views))], sh
 
 
 def render_command_line(command: str, cwd: Path, subprocess_run: bool = False) -> Path:
@@ -333,14 +314,7 @@ def test_a_region_of_interest_renders_as_avrcl_render_roi(webgl_frames: tuple[Pa
 
 @pytest.mark.slow
 def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
-    import urllib.request
-
-    # The server's renderer builds its kernels and loads the store at its first frame
-    # (seconds on a loaded machine, and the page's fetch then outlived Chromium's
-    # virtual-time budget once in a full run): made here first, so the page's is quick.
-    with urllib.request.urlopen(viewer.url + "frame.png?view=" + urllib.parse.quote(json.dumps(CAMERAS[1])),
-                                timeout=180) as r:
-        assert r.status == 200 and r.read(8) == b"\x89PNG\r\n\x1a\n"
+    # the server's renderer is made at this first frame (its kernels built, the store loaded)
     mode, commands, _ = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
     assert mode == "fallback"
     rendered = render_command_line(commands[0], tmp_path)
