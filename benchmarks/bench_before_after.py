@@ -15,6 +15,7 @@ compared block by block (their coefficient files' sha256). Writes
 
     python benchmarks/bench_before_after.py --before 72ce41b [--sizes 1000000 10000000] [--repeats 3]
     python benchmarks/bench_before_after.py --before 716b079 --format tck --sizes 10000000   # .tck input
+    python benchmarks/bench_before_after.py --before 716b079 --format tck --light sun:0.3,-0.5,0.8   # a world sun
     python benchmarks/bench_before_after.py --smoke      # 2000 segments against HEAD, seconds
 """
 
@@ -54,6 +55,8 @@ def main() -> None:
     ap.add_argument("--format", choices=("npy", "tck"), default="npy",
                     help="the input: .npy segments with --scene, or the same scene as a .tck with its --radius "
                          "(no partition-alone run)")
+    ap.add_argument("--light", action="append", default=[], metavar="TEXT",
+                    help="passed to `avrcl preprocess --light` (say sun:0.3,-0.5,0.8: the sampled path)")
     ap.add_argument("--out-name", default="before_after")
     a = C.parse_args(ap, {"before": "HEAD", "sizes": [2000], "repeats": 1})
     if not a.before:
@@ -71,6 +74,8 @@ def main() -> None:
             inp = C.tck_dataset("dark-current", n) if tck else C.dataset("dark-current", n)
             box = None if tck else json.dumps(input_bounds(inp))
             how = ["--radius", repr(radius_for("dark-current", n))] if tck else ["--scene", "dark-current"]
+            for light in a.light:
+                how += ["--light", light]
             got: dict[str, dict[str, list]] = {v: {"partition_s": [], "wall_s": [], "cpu_s": [], "seconds_partition": [],
                                                    "seconds_voxelize": [], "digest": []} for v in trees}
             for _ in range(a.repeats):
@@ -122,7 +127,10 @@ def main() -> None:
                        "before/after", "load 1 min"], md)
     text += "\n\nStores before and after: " + ", ".join(
         f"{C.n_label(r['segments'])} {'byte-identical' if r['same_stores'] else 'differ'}" for r in rows) + "\n"
+    if a.light:
+        text += "Lights: " + ", ".join(a.light) + " (the input's own scene otherwise).\n"
     C.write_results(a.out_name, {"machine": mach, "before": a.before, "repeats": a.repeats, "format": a.format,
+                                 "lights": a.light,
                                  "results": rows}, text)
     print(text)
 

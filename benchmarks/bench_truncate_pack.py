@@ -15,6 +15,7 @@ writes a fresh store folder (a tree with ``truncate_pack`` reports it as ``pack_
 between the variants. Writes ``results/<--out-name>.json`` and ``.md``.
 
     python benchmarks/bench_truncate_pack.py --before c5f873e [--segments 10000000] [--rounds 4] [--passes 2]
+    python benchmarks/bench_truncate_pack.py --before c5f873e --light sun:0.3,-0.5,0.8   # the sampled path's layout
     python benchmarks/bench_truncate_pack.py --smoke      # 3000 segments against HEAD, seconds
 """
 
@@ -35,14 +36,17 @@ import _common as C
 HERE = Path(__file__).resolve().parent
 
 
-def job_for(inp: str, out: str):
-    from avrcl.jobs.jobfile import job_from_dict
+def job_for(inp: str, out: str, lights: list[str]):
+    from avrcl.jobs.jobfile import job_from_dict, light_table
 
-    return job_from_dict({"job": {"output": out}, "inputs": [{"path": inp}], "scene": {"preset": "dark-current"},
+    scene: dict = {"preset": "dark-current"}
+    if lights:  # as `avrcl preprocess --light` makes them
+        scene["lights"] = [light_table(t) for t in lights]
+    return job_from_dict({"job": {"output": out}, "inputs": [{"path": inp}], "scene": scene,
                           "grid": {"resolution": 256}})
 
 
-def capture(inp: str, folder: str) -> None:
+def capture(inp: str, folder: str, lights: list[str]) -> None:
     """Child: every block's (ids, coefficients) per line type, as write_block_files sums them."""
     import numpy as np
 
@@ -53,7 +57,7 @@ def capture(inp: str, folder: str) -> None:
     from avrcl.voxelize.voxelizer import voxelizer_for
 
     d = Path(folder)
-    job = job_for(inp, str(d / "unused.avr"))
+    job = job_for(inp, str(d / "unused.avr"), lights)
     partition_job(job)
     man = open_partition(job.workdir)
     vox = voxelizer_for(job.scene, man.grid, get_runtime())
@@ -75,7 +79,7 @@ def capture(inp: str, folder: str) -> None:
     print(json.dumps({"method": vox.method, "nch": vox.nch, "precision": job.scene.precision}))
 
 
-def time_steps(inp: str, folder: str, passes: int) -> None:
+def time_steps(inp: str, folder: str, passes: int, lights: list[str]) -> None:
     """Child: the three steps over every captured block, ``passes`` times."""
     import numpy as np
 
@@ -83,7 +87,7 @@ def time_steps(inp: str, folder: str, passes: int) -> None:
     from avrcl.voxelize import block as B
 
     d = Path(folder)
-    scene = job_for(inp, str(d / "unused.avr")).scene
+    scene = job_for(inp, str(d / "unused.avr"), lights).scene
     cols = np.load(d / "columns.npy")
     cols = None if len(cols) == 0 else cols
     blocks = []
@@ -126,14 +130,17 @@ def time_steps(inp: str, folder: str, passes: int) -> None:
 
 def main() -> None:
     if len(sys.argv) > 1 and sys.argv[1] == "--capture-child":
-        return capture(sys.argv[2], sys.argv[3])
+        return capture(sys.argv[2], sys.argv[3], json.loads(sys.argv[4]))
     if len(sys.argv) > 1 and sys.argv[1] == "--time-child":
-        return time_steps(sys.argv[2], sys.argv[3], int(sys.argv[4]))
+        return time_steps(sys.argv[2], sys.argv[3], int(sys.argv[4]), json.loads(sys.argv[5]))
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--before", metavar="COMMIT", help="required (with --smoke: HEAD)")
     ap.add_argument("--segments", type=int, default=10_000_000)
     ap.add_argument("--rounds", type=int, default=4, help="alternating rounds (one child per variant each)")
     ap.add_argument("--passes", type=int, default=2, help="passes over every block per child")
+    ap.add_argument("--light", action="append", default=[], metavar="TEXT",
+                    help="the scene's lights as `avrcl preprocess --light` takes them (default: the preset's "
+                         "headlight); sun:X,Y,Z gives the full layout of the sampled path")
     ap.add_argument("--out-name", default="truncate_pack")
     a = C.parse_args(ap, {"before": "HEAD", "segments": 3000, "rounds": 1, "passes": 1})
     if not a.before:
@@ -148,7 +155,8 @@ def main() -> None:
                  "after": str(C.copy_tree(Path(tmp) / "after"))}
         cwd = tempfile.gettempdir()  # not the repository: PYTHONPATH decides which avrcl runs
         env = {**os.environ, "PYTHONPATH": trees["after"]}
-        info = json.loads(C.run_measured([C.PYTHON, str(Path(__file__).resolve()), "--capture-child", inp, blocks],
+        info = json.loads(C.run_measured([C.PYTHON, str(Path(__file__).resolve()), "--capture-child", inp, blocks,
+                                          json.dumps(a.light)],
                                          cwd=cwd, env=env)["stdout"])
         got: dict[str, dict[str, list]] = {v: {} for v in trees}
         counts = {}
@@ -156,12 +164,12 @@ def main() -> None:
             for variant, tree in trees.items():
                 env = {**os.environ, "PYTHONPATH": tree}
                 r = json.loads(C.run_measured([C.PYTHON, str(Path(__file__).resolve()), "--time-child", inp, blocks,
-                                               str(a.passes)], cwd=cwd, env=env)["stdout"])
+                                               str(a.passes), json.dumps(a.light)], cwd=cwd, env=env)["stdout"])
                 counts = {"blocks": r["blocks"], "voxels": r["voxels"]}
                 for k, v in r.items():
                     if isinstance(v, list):
                         got[variant].setdefault(k, []).extend(v)
-    entry: dict = {"segments": a.segments, **info, **counts, "loadavg": C.loadavg()}
+    entry: dict = {"segments": a.segments, "lights": a.light, **info, **counts, "loadavg": C.loadavg()}
     for variant, g in got.items():
         entry[variant] = {k: C.stats(v) for k, v in g.items() if k != "digest"}
         entry[variant]["store_sha256"] = sorted(set(g["digest"]))
@@ -177,7 +185,8 @@ def main() -> None:
     md = [[label, cell("before", k), cell("after", k), f"{entry[f'speedup_{k}']:.2f}x"]
           for k, label in (("truncate_pack_s", "truncate + pack"), ("write_s", "store writes"),
                            ("all_s", "all three"))]
-    text = (f"{a.segments} dark-current segments, {counts.get('blocks')} block files, {counts.get('voxels')} voxels; "
+    lit = f" under {', '.join(a.light)} ({info['method']}, {info['nch']} channels)" if a.light else ""
+    text = (f"{a.segments} dark-current segments{lit}, {counts.get('blocks')} block files, {counts.get('voxels')} voxels; "
             f"before {a.before}; {a.rounds} alternating rounds x {a.passes} passes; seconds summed over the blocks, "
             f"median (min-max). Stores byte-identical: {entry['same_stores']}.\n\n"
             + C.md_table(["step", "before s", "after s", "speedup"], md))

@@ -73,6 +73,28 @@ def test_peers_smoke_without_tckmap(tmp_path):
     assert row["avrcl headlight"]["wall_s"]["median"] > 0 and row["avrcl render"]["frame_ms"]["median"] > 0
 
 
+@pytest.mark.parametrize("script", ["bench_truncate_pack.py",
+                                    pytest.param("bench_before_after.py", marks=pytest.mark.slow)])
+def test_smoke_under_a_world_light(script, tmp_path):
+    """``--light sun:...`` reaches the job: the sampled path's full layout is what is timed
+    (bench_truncate_pack says so from the voxelizer it captured with), and the stores of
+    the two trees still agree."""
+    import json
+
+    env = os.environ.copy()
+    env.pop("AVRCL_BENCH_DIR", None)
+    run = subprocess.run([sys.executable, str(BENCH / script), "--smoke", "--light", "sun:0.3,-0.5,0.8",
+                          "--out-dir", str(tmp_path)], cwd=ROOT, env=env, capture_output=True, text=True,
+                         timeout=540)  # fmt: skip
+    assert run.returncode == 0, run.stderr[-4000:]
+    got = json.loads(next(tmp_path.rglob("*.json")).read_text())
+    if script == "bench_truncate_pack.py":
+        row = got["results"][0]
+        assert row["method"] == "sampled" and row["lights"] == ["sun:0.3,-0.5,0.8"] and row["same_stores"]
+    else:
+        assert got["lights"] == ["sun:0.3,-0.5,0.8"] and got["results"][0]["same_stores"]
+
+
 # ------------------------------------------- the public accessors the benchmarks use
 
 

@@ -392,26 +392,35 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
         assert np.array_equal(a, b)
 
 
-@pytest.mark.parametrize("layout", ["compact", "full", "float32", "empty"])
+@pytest.mark.parametrize("layout", ["compact", "full", "float32", "empty", "sun", "sun-grey", "sun-one-voxel"])
 def test_truncate_pack_is_truncate_block_then_pack(layout):
-    """The chunked, fused truncation and packing gives the arrays of the two calls."""
+    """The chunked, fused truncation and packing gives the arrays of the two calls: the
+    compact layouts, and the full layout under a world light (colour keeps its odd
+    orders, area and optical depth are even: each truncated on its own columns)."""
     from avrcl.core import sh
-    from avrcl.core.scene import Scene, SHSettings
+    from avrcl.core.scene import Light, Scene, SHSettings, features
     from avrcl.store import pack_coefficients
     from avrcl.voxelize.block import truncate_block, truncate_pack
 
     rng = np.random.default_rng(7)
     order = 6
     even = sh.even_indices(order)
-    scene = Scene(sh=SHSettings(order=order, tolerance=1e-3))
-    n = 0 if layout == "empty" else 3000  # more rows than one chunk
-    cols = None if layout == "full" else even
-    nc = sh.n_coeffs(order) if layout == "full" else len(even)
-    c = rng.normal(size=(n, 5, nc)) * np.exp(-0.2 * np.arange(nc))
-    if n:
-        c[:40] = rng.choice([0.0, 0.5, 1.0], size=(40, 5, nc))  # ties at the thresholds
+    odd = np.setdiff1d(np.arange(sh.n_coeffs(order)), even)
+    sun = layout.startswith("sun")
+    lights = (Light.ambient_light((0.2,) * 3), Light.sun((0.3, -0.5, 0.8)))
+    scene = Scene(sh=SHSettings(order=order, tolerance=1e-3), **({"lights": lights} if sun else {}))
+    assert features(scene).colour_even is not sun
+    n = {"empty": 0, "sun-one-voxel": 1}.get(layout, 3000)  # more rows than one chunk
+    nch = 3 if layout == "sun-grey" else 5
+    cols = None if layout == "full" or sun else even
+    nc = sh.n_coeffs(order) if cols is None else len(even)
+    c = rng.normal(size=(n, nch, nc)) * np.exp(-0.2 * np.arange(nc))
+    if n > 40:
+        c[:40] = rng.choice([0.0, 0.5, 1.0], size=(40, nch, nc))  # ties at the thresholds
     if layout == "full":  # odd orders zero under headlights: the even-column shortcut
-        c[..., np.setdiff1d(np.arange(nc), even)] = 0.0
+        c[..., odd] = 0.0
+    if sun:  # area and optical depth are even in V whatever the light
+        c[:, [0, -1]] = np.where(np.isin(np.arange(nc), odd), 0.0, c[:, [0, -1]])
     if layout == "float32":
         c = c.astype(np.float32)
     ids = np.arange(n, dtype=np.uint32)
@@ -419,6 +428,11 @@ def test_truncate_pack_is_truncate_block_then_pack(layout):
     got = truncate_pack(ids, c, scene, cols)
     for w, g in zip(want, got, strict=True):
         assert w.dtype == g.dtype and np.array_equal(w, g)
+    if sun and n:  # an odd coefficient of the area is refused as truncate_block refuses it
+        c[n // 2, 0, odd[3]] = 1e-3
+        for call in (lambda: truncate_block(c, scene), lambda: truncate_pack(ids, c, scene, cols)):
+            with pytest.raises(ValueError, match="outside `columns` must be zero"):
+                call()
 
 
 @pytest.mark.slow

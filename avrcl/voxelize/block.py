@@ -37,37 +37,88 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     return mask
 
 
+def _channel_groups(scene: Scene, nch: int, nc: int) -> list[tuple[slice | list[int], np.ndarray | None]]:
+    """The full layout's channels and the columns each is truncated on, as
+    :func:`truncate_block` does: (channels, even columns or None for all)."""
+    from ..core.sh import even_indices
+
+    even = even_indices(scene.sh.order)
+    if features(scene).colour_even or nch < 2:
+        return [(slice(0, nch), even)]
+    groups: list[tuple[slice | list[int], np.ndarray | None]] = [([0, nch - 1], even)]
+    if nch > 2:
+        groups.append((slice(1, nch - 1), None))
+    return groups
+
+
+def _full_keep_counts(part: np.ndarray, groups: list[tuple[slice | list[int], np.ndarray | None]], odd: np.ndarray,
+                      tol: float, cap: int | None) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`truncate_block`'s mask of float64 (rows, nch, nc) ``part`` and its kept counts per
+    (row, channel), the channels in ``groups`` truncated on their columns."""
+    from ..core.sh import truncate_rows_counts
+
+    rows, nch, nc = part.shape
+    keep = np.zeros(part.shape, dtype=bool)
+    counts = np.empty((rows, nch), dtype=np.int64)
+    for chans, cols in groups:
+        sub = part[:, chans]
+        k = sub.shape[1]
+        if cols is None:
+            m, cnt = truncate_rows_counts(sub.reshape(-1, nc), tol, cap, nc)
+            keep[:, chans] = m.reshape(rows, k, nc)
+        else:
+            if np.any(sub[:, :, odd]):  # as truncate(columns=...) refuses them
+                raise ValueError("coefficients outside `columns` must be zero")
+            m, cnt = truncate_rows_counts(sub[:, :, cols].reshape(-1, len(cols)), tol, cap, nc)
+            keep[:, np.asarray(chans)[:, None] if isinstance(chans, list) else chans, cols] = \
+                m.reshape(rows, k, len(cols))
+        counts[:, chans] = cnt.reshape(rows, k)
+    return keep, counts.reshape(-1)
+
+
 def truncate_pack(ids: np.ndarray, coeffs: np.ndarray, scene: Scene,
                   columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``pack_coefficients(ids, coeffs, truncate_block(coeffs, scene), columns)``, the
     same arrays, with the mask made and packed a chunk of rows at a time.
 
-    Where every column is truncated together (the compact layouts, the even orders
-    alone) each chunk's mask is packed while it is in cache, with the kept counts
-    the truncation already has: the whole block's mask is never made, nor counted
-    and searched again. Any other layout takes the two calls.
+    Each chunk's mask is packed while it is in cache, with the kept counts the
+    truncation already has: the whole block's mask is never made, nor counted and
+    searched again. The compact layouts (the even orders alone) truncate every column
+    together; the full layout (a world light's odd orders) truncates each channel on
+    the columns :func:`truncate_block` does, a chunk of voxels at a time. Input the
+    two calls refuse takes the two calls, for their messages.
     """
-    from ..core.sh import TRUNCATE_ROWS, n_coeffs, truncate_rows_counts
+    from ..core.sh import TRUNCATE_ROWS, even_indices, n_coeffs, truncate_rows_counts
 
     tol, cap = scene.sh.tolerance, scene.sh.max_coeffs
     c = np.asarray(coeffs)
     n = len(np.asarray(ids))
     nc = c.shape[-1] if c.ndim else 0
     cols = None if columns is None else np.asarray(columns, dtype=np.int64)
-    plain = (c.ndim == 3 and c.shape[0] == n and nc != n_coeffs(scene.sh.order) and nc <= 1 << 16
-             and 0.0 <= tol < 1.0 and (cap is None or cap >= 0)
-             and (cols is None or (len(cols) == nc and (nc == 0 or (cols.min() >= 0 and cols.max() < 1 << 16
-                                                                  and bool(np.all(np.diff(cols) > 0)))))))
+    full = c.ndim == 3 and nc == n_coeffs(scene.sh.order) and cols is None
+    plain = (c.ndim == 3 and c.shape[0] == n and nc <= 1 << 16 and 0.0 <= tol < 1.0 and (cap is None or cap >= 0)
+             and (full or (nc != n_coeffs(scene.sh.order)
+                           and (cols is None or (len(cols) == nc and (nc == 0 or (cols.min() >= 0 and cols.max() < 1 << 16
+                                                                                and bool(np.all(np.diff(cols) > 0)))))))))
     if not plain:  # another layout, or input the two calls refuse (with their messages)
         return pack_coefficients(ids, coeffs, truncate_block(coeffs, scene), columns)
+    nch = c.shape[1]
     flat = c.reshape(-1, nc)
+    # chunks of whole voxels, so that the full layout's channels are truncated apart
+    step = max(1, TRUNCATE_ROWS // max(nch, 1)) * max(nch, 1)
     lm_row = (np.arange(nc) if cols is None else cols).astype(np.uint16)
-    lm_tile = np.tile(lm_row, (min(TRUNCATE_ROWS, len(flat)), 1))
+    lm_tile = np.tile(lm_row, (min(step, len(flat)), 1))
+    groups = _channel_groups(scene, nch, nc) if full else []
+    odd = np.setdiff1d(np.arange(nc), even_indices(scene.sh.order)) if full else np.zeros(0, np.int64)
     counts = np.empty(len(flat), dtype=np.int64)
     vals, lms = [np.zeros(0, np.float32)], [np.zeros(0, np.uint16)]
-    for i in range(0, len(flat), TRUNCATE_ROWS):
-        part = flat[i : i + TRUNCATE_ROWS]
-        keep, counts[i : i + TRUNCATE_ROWS] = truncate_rows_counts(part.astype(np.float64, copy=False), tol, cap, nc)
+    for i in range(0, len(flat), step):
+        part = flat[i : i + step]
+        wide = part.astype(np.float64, copy=False)
+        if full:
+            keep, counts[i : i + step] = _full_keep_counts(wide.reshape(-1, nch, nc), groups, odd, tol, cap)
+        else:
+            keep, counts[i : i + step] = truncate_rows_counts(wide, tol, cap, nc)
         flat_keep = keep.reshape(-1)  # np.compress: ~4x faster than a boolean index here
         vals.append(np.compress(flat_keep, part.reshape(-1)).astype(np.float32))
         lms.append(np.compress(flat_keep, lm_tile[: len(part)].reshape(-1)))
