@@ -314,9 +314,14 @@ def test_a_region_of_interest_renders_as_avrcl_render_roi(webgl_frames: tuple[Pa
 
 @pytest.mark.slow
 def test_without_webgl_the_page_shows_server_frames(viewer: Viewer, tmp_path: Path) -> None:
+    import urllib.request
+
     # the server's renderer is made at this first frame (its kernels built, the store loaded)
     mode, commands, _ = page_frames(viewer.url, [CAMERAS[1]], tmp_path / "profile", NO_WEBGL, tmp_path)
     assert mode == "fallback"
+    with urllib.request.urlopen(viewer.url + "frame.png?view=" + urllib.parse.quote(json.dumps(CAMERAS[1])),
+                                timeout=180) as r:  # the endpoint itself, as a script would fetch it
+        assert r.status == 200 and r.read(8) == b"\x89PNG\r\n\x1a\n"
     rendered = render_command_line(commands[0], tmp_path)
     assert psnr(tmp_path / "page0.png", rendered) >= MIN_PSNR
 

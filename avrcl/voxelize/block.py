@@ -37,21 +37,21 @@ def truncate_block(coeffs: np.ndarray, scene: Scene) -> np.ndarray:
     return mask
 
 
-def _channel_groups(scene: Scene, nch: int, nc: int) -> list[tuple[slice | list[int], np.ndarray | None]]:
+def _channel_groups(scene: Scene, nch: int) -> list[tuple[np.ndarray, np.ndarray | None]]:
     """The full layout's channels and the columns each is truncated on, as
-    :func:`truncate_block` does: (channels, even columns or None for all)."""
+    :func:`truncate_block` does: (channel indices, even columns or None for all)."""
     from ..core.sh import even_indices
 
     even = even_indices(scene.sh.order)
     if features(scene).colour_even or nch < 2:
-        return [(slice(0, nch), even)]
-    groups: list[tuple[slice | list[int], np.ndarray | None]] = [([0, nch - 1], even)]
+        return [(np.arange(nch), even)]
+    groups: list[tuple[np.ndarray, np.ndarray | None]] = [(np.array([0, nch - 1]), even)]
     if nch > 2:
-        groups.append((slice(1, nch - 1), None))
+        groups.append((np.arange(1, nch - 1), None))
     return groups
 
 
-def _full_keep_counts(part: np.ndarray, groups: list[tuple[slice | list[int], np.ndarray | None]], odd: np.ndarray,
+def _full_keep_counts(part: np.ndarray, groups: list[tuple[np.ndarray, np.ndarray | None]], odd: np.ndarray,
                       tol: float, cap: int | None) -> tuple[np.ndarray, np.ndarray]:
     """:func:`truncate_block`'s mask of float64 (rows, nch, nc) ``part`` and its kept counts per
     (row, channel), the channels in ``groups`` truncated on their columns."""
@@ -62,18 +62,23 @@ def _full_keep_counts(part: np.ndarray, groups: list[tuple[slice | list[int], np
     counts = np.empty((rows, nch), dtype=np.int64)
     for chans, cols in groups:
         sub = part[:, chans]
-        k = sub.shape[1]
         if cols is None:
             m, cnt = truncate_rows_counts(sub.reshape(-1, nc), tol, cap, nc)
-            keep[:, chans] = m.reshape(rows, k, nc)
+            keep[:, chans] = m.reshape(sub.shape)
         else:
             if np.any(sub[:, :, odd]):  # as truncate(columns=...) refuses them
                 raise ValueError("coefficients outside `columns` must be zero")
             m, cnt = truncate_rows_counts(sub[:, :, cols].reshape(-1, len(cols)), tol, cap, nc)
-            keep[:, np.asarray(chans)[:, None] if isinstance(chans, list) else chans, cols] = \
-                m.reshape(rows, k, len(cols))
-        counts[:, chans] = cnt.reshape(rows, k)
+            keep[:, chans[:, None], cols] = m.reshape(rows, len(chans), len(cols))
+        counts[:, chans] = cnt.reshape(rows, len(chans))
     return keep, counts.reshape(-1)
+
+
+def _increasing_columns(cols: np.ndarray | None, nc: int) -> bool:
+    """Whether ``cols`` (None: all) names ``nc`` increasing columns below 65536, as
+    :func:`pack_coefficients` requires."""
+    return cols is None or (len(cols) == nc and (nc == 0 or (cols.min() >= 0 and cols.max() < 1 << 16
+                                                             and bool(np.all(np.diff(cols) > 0)))))
 
 
 def truncate_pack(ids: np.ndarray, coeffs: np.ndarray, scene: Scene,
@@ -97,9 +102,7 @@ def truncate_pack(ids: np.ndarray, coeffs: np.ndarray, scene: Scene,
     cols = None if columns is None else np.asarray(columns, dtype=np.int64)
     full = c.ndim == 3 and nc == n_coeffs(scene.sh.order) and cols is None
     plain = (c.ndim == 3 and c.shape[0] == n and nc <= 1 << 16 and 0.0 <= tol < 1.0 and (cap is None or cap >= 0)
-             and (full or (nc != n_coeffs(scene.sh.order)
-                           and (cols is None or (len(cols) == nc and (nc == 0 or (cols.min() >= 0 and cols.max() < 1 << 16
-                                                                                and bool(np.all(np.diff(cols) > 0)))))))))
+             and (full or (nc != n_coeffs(scene.sh.order) and _increasing_columns(cols, nc))))
     if not plain:  # another layout, or input the two calls refuse (with their messages)
         return pack_coefficients(ids, coeffs, truncate_block(coeffs, scene), columns)
     nch = c.shape[1]
@@ -108,7 +111,7 @@ def truncate_pack(ids: np.ndarray, coeffs: np.ndarray, scene: Scene,
     step = max(1, TRUNCATE_ROWS // max(nch, 1)) * max(nch, 1)
     lm_row = (np.arange(nc) if cols is None else cols).astype(np.uint16)
     lm_tile = np.tile(lm_row, (min(step, len(flat)), 1))
-    groups = _channel_groups(scene, nch, nc) if full else []
+    groups = _channel_groups(scene, nch) if full else []
     odd = np.setdiff1d(np.arange(nc), even_indices(scene.sh.order)) if full else np.zeros(0, np.int64)
     counts = np.empty(len(flat), dtype=np.int64)
     vals, lms = [np.zeros(0, np.float32)], [np.zeros(0, np.uint16)]
