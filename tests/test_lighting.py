@@ -720,3 +720,32 @@ def test_million_tiny_segments_in_one_voxel() -> None:
         assert abs(naive32 - out.opacity[j]) > 0.5 * out.opacity[j]  # the naive form fails
         assert 5e-4 < out.opacity[j] < 2e-3
     assert np.all(np.isfinite(out.intensity)) and np.all(out.intensity > 0)
+
+
+def test_area_weighted_diffuse_under_a_world_light_is_separable_in_the_segment_frame() -> None:
+    """A * d of one segment under a world light L, against the reference: with a = V.(L x T)
+    and b = V.L_p (L_p = L - (L.T) T), A d = (w/4)(|a| + (pi - atan2(|a|, b)) b), no
+    |V_p| division; in the segment's frame (z = T, x along L_p) that is
+    (w/4) |L_p| sin(theta) h(phi), h(phi) = |sin phi| + (pi - |phi|) cos phi, one fixed
+    function: its SH coefficients there are sums of products of 1-D integrals, rotated per
+    segment (the proposal for a sun path without view samples, docs/performance.md,
+    "What is left")."""
+    rng = np.random.default_rng(18)
+    n = 20000
+    T, V = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in rng.normal(size=(2, n, 3)))
+    L = np.broadcast_to(np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8]), (n, 3))
+    r, length = rng.uniform(1e-3, 1.0, n), rng.uniform(1e-3, 1.0, n)
+    w = 2 * r * length
+    got = lg.projected_area(r, length, T, V) * lg.diffuse_average(T, V, L)
+    lt, vt = np.sum(L * T, axis=1), np.sum(V * T, axis=1)
+    lp = L - lt[:, None] * T
+    a, b = np.sum(V * np.cross(L, T), axis=1), np.sum(V * lp, axis=1)
+    scale_free = 0.25 * w * (np.abs(a) + (math.pi - np.arctan2(np.abs(a), b)) * b)
+    lp_norm = np.linalg.norm(lp, axis=1)
+    phi = np.arctan2(a, b)  # the azimuth of V about T, from L_p (a and b both carry |L_p|)
+    sin_theta = np.sqrt(np.maximum(1.0 - vt * vt, 0.0))
+    separable = 0.25 * w * lp_norm * sin_theta * (np.abs(np.sin(phi)) + (math.pi - np.abs(phi)) * np.cos(phi))
+    # float64 sums of O(1) terms: a few ulp of the largest value (measured 4e-16, 4e-15)
+    for form in (scale_free, separable):
+        np.testing.assert_allclose(form, got, rtol=0, atol=1e-13 * np.max(got))
+    assert np.max(got) > 0.1 and np.min(got) >= 0
