@@ -33,7 +33,10 @@
  *   AVR_CHANNELS 1|3, AVR_AMBIENT, AVR_DIFFUSE, AVR_SPECULAR 0|1 (terms compiled in),
  *   AVR_N_DIRECTIONAL = AVR_N_WORLD + AVR_N_EYE + AVR_N_HEAD (world-fixed lights,
  *   eye-fixed lights given per sample, headlights in closed form), AVR_HEADLIGHT_ONLY
- *   (checked against the counts), AVR_VW, AVR_FP64 (see avrmath.cl), AVR_BLOCK (opt.).
+ *   (checked against the counts), AVR_VW, AVR_FP64 (see avrmath.cl), AVR_BLOCK (opt.),
+ *   AVR_EVEN_PART (opt., 0|1): the world lights' diffuse as its even part in V, for
+ *   scenes without specular or eye lights; light_odd_l1 then sums the odd part, which is
+ *   of order 1, into AVR_ROW_EXTRA = 3 more columns of each row (see light_odd_l1).
  * Joined with: avrmath.cl (first).
  */
 
@@ -53,6 +56,17 @@
 #define AVR_NCH (AVR_CHANNELS + 2)
 #ifndef AVR_BLOCK
 #define AVR_BLOCK 64
+#endif
+#ifndef AVR_EVEN_PART
+#define AVR_EVEN_PART 0
+#endif
+#if AVR_EVEN_PART
+#if AVR_SPECULAR || AVR_N_EYE > 0
+#error "AVR_EVEN_PART: the odd part is of order 1 only without specular and eye lights"
+#endif
+#define AVR_ROW_EXTRA 3
+#else
+#define AVR_ROW_EXTRA 0
 #endif
 
 /* s + x with Kahan's running correction c (the sum is s - c). The correction is fed
@@ -254,6 +268,11 @@ __kernel void light_voxels(
             const realv area = T.w * vp;
 
             realv col[AVR_CHANNELS];
+#if AVR_EVEN_PART
+            realv colA[AVR_CHANNELS]; /* terms already weighted by the area */
+            for (int c = 0; c < AVR_CHANNELS; ++c)
+                colA[c] = (realv)AVR_F(0.0);
+#endif
             for (int c = 0; c < AVR_CHANNELS; ++c)
 #if AVR_AMBIENT
                 col[c] = (realv)mt[M_AMB + c];
@@ -264,14 +283,32 @@ __kernel void light_voxels(
 #if AVR_DIFFUSE || AVR_SPECULAR
             const real k = mt[M_K];
             const realv log_vp = AVR_F(0.5) * avr_log(vpp);
-#if (AVR_N_WORLD + AVR_N_EYE) > 0
+#if (AVR_N_WORLD + AVR_N_EYE) > 0 && !AVR_EVEN_PART
             /* N = V_p / |V_p|; end-on it is bounded garbage, weighted by area 0 */
             const realv inv_vp = AVR_F(1.0) / fmax(vp0, AVR_DEGENERATE);
             const real inv_k1 = mt[M_INV_K1];
             __global const real2 *tab = spec_table + (int)mt[M_TAB];
             realv d = (realv)AVR_F(0.0), s = (realv)AVR_F(0.0);
 #endif
-#if AVR_N_WORLD > 0
+#if AVR_N_WORLD > 0 && AVR_EVEN_PART
+            /* A d of a world light = (w/4)(|a| + (pi - alpha) b), a = V.(L x T) = |V_p| L.B,
+             * b = V.L_p = |V_p| L.N, alpha = atan2(|a|, b) (scale-free); its even part in V
+             * is (w/8)(2|a| + (pi - 2 alpha) b), >= 0. Summed area-weighted (colA), end-on 0. */
+#pragma unroll
+            for (int j = 0; j < AVR_N_WORLD; ++j) {
+                const real lt = WL[j].x * T.x + WL[j].y * T.y + WL[j].z * T.z;
+                const real cx = WL[j].y * T.z - WL[j].z * T.y; /* L x T */
+                const real cy = WL[j].z * T.x - WL[j].x * T.z;
+                const real cz = WL[j].x * T.y - WL[j].y * T.x;
+                const realv aa = avr_fabs(Vx * cx + Vy * cy + Vz * cz);
+                const realv b = WLV[j] - vt * lt;
+                const realv alpha = avr_atan2_pos(aa, b);
+                const realv de0 = (AVR_F(0.125) * T.w) * (AVR_F(2.0) * aa + (AVR_PI - AVR_F(2.0) * alpha) * b);
+                const realv de = vp > AVR_F(0.0) ? fmax(de0, AVR_F(0.0)) : (realv)AVR_F(0.0);
+                for (int c = 0; c < AVR_CHANNELS; ++c)
+                    colA[c] += (mt[M_DIF + c] * ((const real *)&WRGB[j])[c]) * de;
+            }
+#elif AVR_N_WORLD > 0
 #pragma unroll
             for (int j = 0; j < AVR_N_WORLD; ++j) {
                 const real lt = WL[j].x * T.x + WL[j].y * T.y + WL[j].z * T.z;
@@ -337,7 +374,11 @@ __kernel void light_voxels(
             AVR_KAHAN_ADD(bA, kA, area);
             AVR_KAHAN_ADD(bT, kT, -avr_log1p_neg(-fmin(area * inv_coverage, AVR_MAX_COVERAGE)));
             for (int c = 0; c < AVR_CHANNELS; ++c)
+#if AVR_EVEN_PART
+                AVR_KAHAN_ADD(bC[c], kC[c], area * col[c] + colA[c]);
+#else
                 AVR_KAHAN_ADD(bC[c], kC[c], area * col[c]);
+#endif
         }
         AVR_KAHAN_ADD(accA, corA, bA - kA);
         AVR_KAHAN_ADD(accT, corT, bT - kT);
@@ -349,9 +390,66 @@ __kernel void light_voxels(
     for (int c = 0; c < AVR_CHANNELS; ++c)
         accC[c] -= corC[c];
 
-    __global real *o = out + (size_t)vox * AVR_NCH * nsp;
+    const size_t row = nsp + AVR_ROW_EXTRA;
+    __global real *o = out + (size_t)vox * AVR_NCH * row;
     AVR_VSTORE(accA, chunk, o);
     for (int c = 0; c < AVR_CHANNELS; ++c)
-        AVR_VSTORE(accC[c], chunk, o + (size_t)(1 + c) * nsp);
-    AVR_VSTORE(accT, chunk, o + (size_t)(1 + AVR_CHANNELS) * nsp);
+        AVR_VSTORE(accC[c], chunk, o + (size_t)(1 + c) * row);
+    AVR_VSTORE(accT, chunk, o + (size_t)(1 + AVR_CHANNELS) * row);
 }
+
+#if AVR_EVEN_PART
+/* The odd part in V of each voxel's area-weighted colour, beside light_voxels' even part:
+ * sum over its segments and world lights of (w pi / 8)(dif_c lc_c) V.L_p, L_p = L - (L.T) T,
+ * a linear function of V: written as the vector sum_i,j (w_i dif_c lc_jc) L_p,ij (without
+ * pi / 8) in the 3 extra columns of each colour row; area and optical depth are even (0).
+ * One work-item a voxel; Kahan sums as light_voxels' (the terms have either sign). */
+__kernel void light_odd_l1(
+    const uint nvox,
+    const uint nsp,                     // light_voxels' padded sample count (the row is nsp + 3)
+    __global const uint *voxel_offsets,
+    __global const real4 *seg,
+    __global const ushort *seg_mat,
+    __global const real4 *world_dir,
+    __global const real4 *light_rgb,
+    __global const real *materials,
+    __global real *out)
+{
+    const uint vox = get_global_id(0);
+    if (vox >= nvox)
+        return;
+    real s[AVR_CHANNELS][3], k[AVR_CHANNELS][3];
+    for (int c = 0; c < AVR_CHANNELS; ++c)
+        for (int x = 0; x < 3; ++x)
+            s[c][x] = k[c][x] = AVR_F(0.0);
+    const uint s_end = voxel_offsets[vox + 1];
+    for (uint i = voxel_offsets[vox]; i < s_end; ++i) {
+        const real4 T = seg[i];
+        __global const real *mt = materials + AVR_MAT_STRIDE * (uint)seg_mat[i];
+        for (int j = 0; j < AVR_N_WORLD; ++j) {
+            const real4 L = world_dir[j];
+            const real4 rgb = light_rgb[j];
+            const real lt = L.x * T.x + L.y * T.y + L.z * T.z;
+            const real lp[3] = {L.x - lt * T.x, L.y - lt * T.y, L.z - lt * T.z};
+            for (int c = 0; c < AVR_CHANNELS; ++c) {
+                const real g = (mt[M_DIF + c] * ((const real *)&rgb)[c]) * T.w;
+                for (int x = 0; x < 3; ++x) {
+                    const real y = g * lp[x] - k[c][x];
+                    const real t = s[c][x] + y;
+                    k[c][x] = (t - s[c][x]) - y;
+                    s[c][x] = t;
+                }
+            }
+        }
+    }
+    const size_t row = (size_t)nsp + 3;
+    __global real *o = out + (size_t)vox * AVR_NCH * row + nsp;
+    for (int x = 0; x < 3; ++x) {
+        o[x] = AVR_F(0.0);
+        o[(size_t)(AVR_NCH - 1) * row + x] = AVR_F(0.0);
+    }
+    for (int c = 0; c < AVR_CHANNELS; ++c)
+        for (int x = 0; x < 3; ++x)
+            o[(size_t)(1 + c) * row + x] = s[c][x] - k[c][x];
+}
+#endif

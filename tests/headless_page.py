@@ -31,6 +31,10 @@ class PageError(AssertionError):
     pass
 
 
+class _ProtocolError(PageError):
+    """An error answer to a DevTools call (say, no page to evaluate in mid-navigation)."""
+
+
 class _Pipe:
     """The DevTools protocol on Chromium's pipe: NUL-terminated JSON messages, Chromium
     reading fd 3 and writing fd 4 (its ``--remote-debugging-pipe``)."""
@@ -40,10 +44,14 @@ class _Pipe:
         self._r, from_chromium = os.pipe()
         # fds 3 and 4 in the child, whatever numbers the pipes have here (bash: dash takes one digit)
         script = f'exec "$0" "$@" 3<&{to_chromium} 4>&{from_chromium} {to_chromium}<&- {from_chromium}>&-'
-        self.proc = subprocess.Popen(["bash", "-c", script, *argv, "--remote-debugging-pipe", f"--user-data-dir={profile}",
-                                      "about:blank"],
-                                     pass_fds=(to_chromium, from_chromium), stdin=subprocess.DEVNULL,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        # its log to a file: a pipe nobody reads while the page runs could fill and stall it
+        profile.mkdir(parents=True, exist_ok=True)
+        self.log = profile.parent / f"{profile.name}-chromium.log"
+        with self.log.open("wb") as log:
+            self.proc = subprocess.Popen(["bash", "-c", script, *argv, "--remote-debugging-pipe",
+                                          f"--user-data-dir={profile}", "about:blank"],
+                                         pass_fds=(to_chromium, from_chromium), stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=log)
         os.close(to_chromium)
         os.close(from_chromium)
         self._buf = b""
@@ -63,14 +71,14 @@ class _Pipe:
                 reply = json.loads(raw)
                 if reply.get("id") == self._id:
                     if "error" in reply:
-                        raise PageError(f"{method}: {reply['error']}")
+                        raise _ProtocolError(f"{method}: {reply['error']}")
                     return reply.get("result", {})
             left = deadline - time.monotonic()
             if left <= 0 or not select.select([self._r], [], [], left)[0]:
                 raise PageError(f"Chromium did not answer {method} in {timeout:.0f} s")
             chunk = os.read(self._r, 1 << 20)
             if not chunk:
-                raise PageError(f"Chromium exited (rc {self.proc.wait()}): {self.proc.stderr.read()[-1500:]!r}")
+                raise PageError(f"Chromium exited (rc {self.proc.wait()}): {self.log.read_bytes()[-1500:]!r}")
             self._buf += chunk
 
     def close(self) -> None:
@@ -85,8 +93,24 @@ class _Pipe:
             self.proc.wait()
         os.close(self._w)
         os.close(self._r)
-        assert self.proc.stderr is not None
-        self.proc.stderr.close()
+
+
+def _html(pipe: _Pipe, session: str) -> str:
+    got = pipe.call("Runtime.evaluate", {"expression": "document.documentElement.outerHTML", "returnByValue": True},
+                    session)
+    return str(got.get("result", {}).get("value", ""))
+
+
+def _first_page(pipe: _Pipe, timeout: float = 30.0) -> dict[str, Any]:
+    """The browser's page target (about:blank), once it has one."""
+    deadline = time.monotonic() + timeout
+    while True:
+        pages = [t for t in pipe.call("Target.getTargets")["targetInfos"] if t["type"] == "page"]
+        if pages:
+            return pages[0]
+        if time.monotonic() > deadline:
+            raise PageError(f"Chromium opened no page in {timeout:.0f} s")
+        time.sleep(0.05)
 
 
 def open_page(url: str, profile: Path, flags: tuple[str, ...] = (), timeout: float = 180.0) -> tuple[dict[str, str], str]:
@@ -96,24 +120,23 @@ def open_page(url: str, profile: Path, flags: tuple[str, ...] = (), timeout: flo
     # root in a container needs --no-sandbox
     pipe = _Pipe([CHROMIUM, "--headless", "--no-sandbox", "--disable-dev-shm-usage", *flags], profile)
     try:
-        page = next(t for t in pipe.call("Target.getTargets")["targetInfos"] if t["type"] == "page")
+        page = _first_page(pipe)
         session = pipe.call("Target.attachToTarget", {"targetId": page["targetId"], "flatten": True})["sessionId"]
         pipe.call("Page.navigate", {"url": url}, session)
         deadline = time.monotonic() + timeout
         while True:
             try:
                 got = pipe.call("Runtime.evaluate", {"expression": _DONE, "returnByValue": True}, session)
-            except PageError:  # between two documents while the page navigates
+            except _ProtocolError:  # between two documents while the page navigates
                 got = {}
             value = got.get("result", {}).get("value")
             if value:
                 data = json.loads(value)
                 break
             if time.monotonic() > deadline:
-                raise PageError(f"{url[:200]}: the page did not finish in {timeout:.0f} s")
+                raise PageError(f"{url[:200]}: the page did not finish in {timeout:.0f} s; its HTML ends "
+                                f"{_html(pipe, session)[-1500:]!r}; Chromium's log ends {pipe.log.read_bytes()[-1500:]!r}")
             time.sleep(0.1)
-        html = pipe.call("Runtime.evaluate", {"expression": "document.documentElement.outerHTML",
-                                              "returnByValue": True}, session)["result"]["value"]
-        return data, html
+        return data, _html(pipe, session)
     finally:
         pipe.close()

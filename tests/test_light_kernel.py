@@ -468,3 +468,52 @@ def test_constant_inputs_are_the_uploaded_ones(rt):
     assert k["materials"].shape[0] == len(scene.materials) and k["world"].shape == (1, 4)
     k["views"][:] = 0
     assert lk.constant_inputs()["views"].any()
+
+
+# ------------------------------------------------------------------ the odd part in closed form
+
+DIFFUSE_WORLD = Scene(
+    materials=tuple(Material(m.ambient, m.diffuse, (0.0, 0.0, 0.0), m.shininess) for m in RGB_MATERIALS[:3]),
+    lights=(Light.ambient_light((0.2, 0.25, 0.3)), Light.sun((0.3, -0.5, 0.8), (1.0, 0.9, 0.8)),
+            Light.sun((0.0, 0.0, 1.0), (0.4, 0.2, 0.1)), Light.headlight((0.3, 0.3, 0.3))),
+)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_even_part_build_is_the_reference_even_part_and_its_odd_vector(rt, rng, dtype):
+    """``LightKernel(even_part=True)`` (diffuse under two suns, one along a world axis, a
+    headlight and ambient, RGB): the samples are the even part in V of the reference's
+    channels, (ref(V) + ref(-V)) / 2, within the build's tolerances; the 3 extra columns of
+    each colour row give the odd part, (pi/8) col . V = (ref(V) - ref(-V)) / 2, to the same
+    tolerance of the voxel's colour; area and depth rows hold zeros there."""
+    if dtype == "float64" and not rt.info.fp64:
+        pytest.xfail(f"{rt.info.describe()} has no fp64")
+    assert features(DIFFUSE_WORLD).colour_odd_linear
+    hemi = hemisphere(octahedron_samples(1))
+    views, h = hemi.directions, 0.05
+    data = random_voxels(rng, 251, 12, len(DIFFUSE_WORLD.materials), np.concatenate([views, -views]))
+    lk = LightKernel(rt, DIFFUSE_WORLD, hemi, h, dtype=dtype, even_part=True)
+    got = lk.run(**data)
+    ns = len(views)
+    assert got.shape == (251, 5, ns + 3)
+    plus, minus = reference(DIFFUSE_WORLD, data, views, h), reference(DIFFUSE_WORLD, data, -views, h)
+    rtol = RTOL32 if dtype == "float32" else RTOL64
+    slack = end_on_slack(data, dtype, h)
+    assert_channels(got[:, :, :ns], (plus + minus) / 2, rtol, 16.0, "even part", slack)
+    assert np.all(got[:, [0, -1], ns:] == 0)
+    odd = np.pi / 8 * np.einsum("vcx,sx->vcs", got[:, 1:-1, ns:].astype(np.float64), views)
+    want = (plus - minus)[:, 1:-1] / 2
+    scale = np.abs(plus[:, 1:-1]).max(axis=(1, 2)) + np.abs(minus[:, 1:-1]).max(axis=(1, 2))
+    bound = rtol["colour"] * scale[:, None, None] + 10.0 * slack[:, None, None] + 1e-300
+    assert np.all(np.abs(odd - want) <= bound), np.max(np.abs(odd - want) / bound)
+    empty = np.diff(data["voxel_offsets"]) == 0
+    assert np.all(got[empty] == 0)  # zero segments: exactly zero in every column
+
+
+def test_even_part_needs_a_scene_whose_odd_part_is_linear(rt):
+    """Specular, or an eye-fixed light that is not the headlight, has an odd part of every order."""
+    hemi = hemisphere(octahedron_samples(1))
+    for scene in (SCENES["rgb_two_suns"], SCENES["rgb_world_eye"]):
+        assert not features(scene).colour_odd_linear
+        with pytest.raises(ValueError, match="even_part needs"):
+            LightKernel(rt, scene, hemi, 0.05, even_part=True)

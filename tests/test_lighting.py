@@ -722,7 +722,7 @@ def test_million_tiny_segments_in_one_voxel() -> None:
     assert np.all(np.isfinite(out.intensity)) and np.all(out.intensity > 0)
 
 
-def test_area_weighted_diffuse_under_a_world_light_is_separable_in_the_segment_frame() -> None:
+def test_area_weighted_diffuse_under_a_world_light_is_separable_and_its_odd_part_linear() -> None:
     """A * d of one segment under a world light L, against the reference: with a = V.(L x T)
     and b = V.L_p (L_p = L - (L.T) T), A d = (w/4)(|a| + (pi - atan2(|a|, b)) b), no
     |V_p| division; in the segment's frame (z = T, x along L_p) that is
@@ -749,3 +749,9 @@ def test_area_weighted_diffuse_under_a_world_light_is_separable_in_the_segment_f
     for form in (scale_free, separable):
         np.testing.assert_allclose(form, got, rtol=0, atol=1e-13 * np.max(got))
     assert np.max(got) > 0.1 and np.min(got) >= 0
+    # its parts in V: odd (w pi / 8) V.L_p, of order 1 (what light.cl's AVR_EVEN_PART build
+    # and light_odd_l1 compute), even (w/8)(2|a| + (pi - 2 alpha) b)
+    flipped = lg.projected_area(r, length, T, -V) * lg.diffuse_average(T, -V, L)
+    np.testing.assert_allclose((got - flipped) / 2, math.pi / 8 * w * b, rtol=0, atol=1e-13 * np.max(got))
+    even = 0.125 * w * (2 * np.abs(a) + (math.pi - 2 * np.arctan2(np.abs(a), b)) * b)
+    np.testing.assert_allclose((got + flipped) / 2, even, rtol=0, atol=1e-13 * np.max(got))

@@ -392,6 +392,70 @@ def test_projection_layout_and_its_columns(tmp_path, lights):
         assert np.array_equal(a, b)
 
 
+DIFFUSE_SUN = {"materials": [{"ambient": [0.1, 0.05, 0.05], "diffuse": [0.8, 0.3, 0.2], "specular": [0, 0, 0]}],
+               "lights": [{"kind": "ambient", "color": [0.2, 0.2, 0.2]},
+                          {"kind": "directional", "frame": "world", "direction": [0.3, 0.2, 1.0], "color": [1, 0.9, 0.8]},
+                          {"kind": "directional", "frame": "eye", "direction": [0, 0, 1], "color": [0.3, 0.3, 0.3]}]}
+
+
+@pytest.mark.parametrize("fit", ["lstsq", "project"])
+def test_the_odd_part_in_closed_form_against_the_whole_sphere(tmp_path, monkeypatch, fit):
+    """Diffuse under a sun and a headlight: the voxelizer samples the even part on the
+    hemisphere and takes colour's odd part (order 1) in closed form; against the whole
+    sphere's samples fitted at every order (``ODD_CLOSED_FORM = False``), block by block,
+    voxel by voxel. The even orders are the same sums (the antipodal samples' odd parts
+    cancel): equal to float32 rounding. With the least-squares fit the odd orders are too
+    (on antipodal samples the fit of an order-1 function is exact and leaves l = 3, 5 at
+    rounding); with the default quadrature projection the whole sphere's odd orders are the
+    quadrature's Gram matrix applied to the closed form's l = 1: the same l = 1 (the
+    octahedron integrates order 2 exactly) and an aliasing into l = 3 (0.9% of l = 1 at 2
+    subdivisions; into l = 5, 4.8%) which the closed form has not."""
+    from avrcl.core import sh
+    from avrcl.core.sphere import octahedron_samples
+    from avrcl.partition import open_partition
+    from avrcl.voxelize import voxelizer as vz
+
+    d = _job_dict(tmp_path, order=4, fit=fit)
+    d["scene"].update(DIFFUSE_SUN)
+    job = job_from_dict(d, tmp_path)
+    run_job(job)
+    man = open_partition(job.workdir)
+    got = {}
+    for closed in (True, False):
+        monkeypatch.setattr(vz, "ODD_CLOSED_FORM", closed)
+        vz.forget_voxelizers()
+        vox = vz.voxelizer_for(job.scene, man.grid, get_runtime())
+        assert vox.odd_linear is closed and vox.method == "sampled"
+        got[closed] = [(key, *vox.coefficients(next(man.iter_block(man.block(key), 1 << 20)), key))
+                       for key in [b.key for b in man.blocks]]
+        if closed:
+            cols = vox.coeff_cols
+        else:
+            assert vox.coeff_cols is None
+    vz.forget_voxelizers()
+    samples = octahedron_samples(job.scene.sh.subdivisions)
+    basis = sh.real_sh(samples.directions, 4)
+    assert list(cols) == [0, 1, 2, 3, *[c for c in sh.even_indices(4) if c > 3]]
+    even, l1, odd_high = sh.even_indices(4), np.arange(1, 4), np.array([9, 10, 11, 12, 13, 14, 15])
+    for (key, ids_a, a), (_, ids_b, b) in zip(got[True], got[False], strict=True):
+        assert np.array_equal(ids_a, ids_b) and a.shape[2] == len(cols) and b.shape[2] == sh.n_coeffs(4)
+        full = np.zeros_like(b)
+        full[:, :, cols] = a
+        scale = np.abs(b).max()
+        np.testing.assert_allclose(full[:, :, even], b[:, :, even], rtol=0, atol=2e-6 * scale, err_msg=str(key))
+        assert np.all(full[:, [0, -1]][:, :, l1] == 0) and np.all(full[:, :, odd_high] == 0)
+        colour = b[:, 1:-1]
+        if fit == "lstsq":
+            np.testing.assert_allclose(full[:, 1:-1][:, :, l1], colour[:, :, l1], rtol=0, atol=2e-6 * scale)
+            assert np.abs(colour[:, :, odd_high]).max() <= 2e-6 * scale
+        else:  # the quadrature of an order-1 function: its Gram matrix times the closed form
+            gram = (basis * samples.weights[:, None]).T @ basis
+            odd_cols = np.concatenate([l1, odd_high])
+            want = full[:, 1:-1][:, :, l1] @ gram[np.ix_(l1, odd_cols)]
+            np.testing.assert_allclose(colour[:, :, odd_cols], want, rtol=0, atol=2e-6 * scale)
+            assert np.abs(gram[np.ix_(l1, odd_high)]).max() > 1e-3  # aliasing the closed form has not
+
+
 @pytest.mark.parametrize("layout", ["compact", "full", "float32", "empty", "sun", "sun-grey", "sun-one-voxel"])
 def test_truncate_pack_is_truncate_block_then_pack(layout):
     """The chunked, fused truncation and packing gives the arrays of the two calls: the

@@ -234,6 +234,16 @@ class KernelFeatures:
     headlight_only: bool  # every directional light is the headlight (L = V)
     n_directional: int
     n_materials: int
+    eye_lights: bool = False  # some directional light is eye-fixed and not the headlight
+
+    @property
+    def colour_odd_linear(self) -> bool:
+        """Colour's odd part in V is of order 1 alone, in closed form: diffuse (and
+        ambient) under world-fixed lights and headlights, no specular, no other eye-fixed
+        light. A segment's area-weighted diffuse under a world light L is then
+        (w/4)(|a| + (pi - alpha) b), a = V.(L x T), b = V.L_p, whose odd part is
+        (w pi / 8) V.L_p (docs/model.md, "The odd part under world lights")."""
+        return not self.headlight_only and not self.specular and not self.eye_lights
 
     @property
     def colour_even(self) -> bool:
@@ -270,6 +280,7 @@ def features(scene: Scene) -> KernelFeatures:
         headlight_only=all(lt.is_headlight for lt in directional),
         n_directional=len(directional),
         n_materials=len(scene.materials),
+        eye_lights=any(lt.frame == "eye" and not lt.is_headlight for lt in directional),
     )
 
 

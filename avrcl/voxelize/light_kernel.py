@@ -211,6 +211,11 @@ class LightKernel(PackingKernel):
     ``scene.kernel_dtype``). ``work_group``: override of the queried work-group size.
     ``pack_fp64``: whether :meth:`run_device` normalises tangents in double (default:
     where the device has fp64; float otherwise, within a few ulp of :meth:`pack`).
+    ``even_part``: for a scene whose colour's odd part is of order 1
+    (:attr:`~avrcl.core.scene.KernelFeatures.colour_odd_linear`): the samples hold the
+    even part in V of every channel (so that the hemisphere suffices), and each colour
+    row 3 more columns, the odd part's vector ``sum w dif lc L_p`` (the odd part itself
+    is ``pi/8`` times its dot product with V; area and depth rows hold zeros there).
     Compiles once; constant inputs are uploaded once; output buffers only grow.
     """
 
@@ -228,6 +233,7 @@ class LightKernel(PackingKernel):
         work_group: int | None = None,
         headlight_closed_form: bool = True,
         pack_fp64: bool | None = None,
+        even_part: bool = False,
     ) -> None:
         super().__init__(rt, pack_fp64)
         self.scene = scene
@@ -247,11 +253,20 @@ class LightKernel(PackingKernel):
             AVR_N_HEAD=len(self.layout.head),
             AVR_HEADLIGHT_ONLY=int(not self.layout.world and not self.layout.eye),
         )
+        self.even_part = bool(even_part)
+        if self.even_part:
+            if not self.features.colour_odd_linear or self.layout.eye:
+                raise ValueError("even_part needs a scene without specular and without eye-fixed lights "
+                                 "(but headlights in closed form)")
+            defines["AVR_EVEN_PART"] = 1
+        #: Columns of each output row after the samples: the odd part's vector (even_part).
+        self.extra = 3 if self.even_part else 0
         self.defines = defines
         #: The kernel's build options: never fast-math, its compensated sums need IEEE order.
         self.build_options = build_options(defines, fp64=self.fp64)
         self.built = self.compile(options=self.build_options)
         self.kernel = self.get_kernel("light_voxels", options=self.build_options)
+        self.odd_kernel = self.get_kernel("light_odd_l1", options=self.build_options) if self.even_part else None
         self._wg_override = work_group
         self.max_work_group = self.work_group_size(self.kernel, work_group)
 
@@ -379,7 +394,7 @@ class LightKernel(PackingKernel):
         off = np.asarray(voxel_offsets, dtype=np.int64).reshape(-1)
         nvox = max(len(off) - 1, 0)
         if nvox == 0:
-            return np.zeros((0, self.nch, self.nsamples), dtype=self.real)
+            return np.zeros((0, self.nch, self.nsamples + self.extra), dtype=self.real)
         seg = self.pack(tangents, lengths, radii)
         n = len(seg)
         mat = np.broadcast_to(np.asarray(materials), (n,))
@@ -393,8 +408,7 @@ class LightKernel(PackingKernel):
         b_off = self.buffer("offsets", off32.nbytes)
         b_seg = self.buffer("segments", seg.nbytes)
         b_mat = self.buffer("materials", mat.nbytes)
-        out_bytes = nvox * self.nch * self.nsp * self.real.itemsize
-        b_out = self.buffer("out", out_bytes)
+        b_out = self.buffer("out", self._out_bytes(nvox))
         evs = [cl.enqueue_copy(q, b_off, off32, is_blocking=False, wait_for=wait_for)]
         if n:
             evs.append(cl.enqueue_copy(q, b_seg, seg, is_blocking=False, wait_for=wait_for))
@@ -402,13 +416,16 @@ class LightKernel(PackingKernel):
         ev = self.enqueue(nvox, b_off, b_seg, b_mat, b_out, wait_for=evs)
         return self._read_out(nvox, b_out, ev)
 
+    def _out_bytes(self, nvox: int) -> int:
+        return nvox * self.nch * (self.nsp + self.extra) * self.real.itemsize
+
     def _read_out(self, nvox: int, b_out: object, ev: object) -> np.ndarray:
         import pyopencl as cl
 
-        out = np.empty((nvox, self.nch, self.nsp), dtype=self.real)
+        out = np.empty((nvox, self.nch, self.nsp + self.extra), dtype=self.real)
         cl.enqueue_copy(self.rt.queue, out, b_out, wait_for=[ev], is_blocking=True)
-        if self.nsp != self.nsamples:
-            out = np.ascontiguousarray(out[:, :, : self.nsamples])
+        if self.nsp != self.nsamples:  # the padding lanes out, the odd part's columns kept
+            out = np.concatenate([out[:, :, : self.nsamples], out[:, :, self.nsp :]], axis=2)
         return out
 
     def run_device(self, sub: DeviceSubsegments) -> np.ndarray:
@@ -424,11 +441,11 @@ class LightKernel(PackingKernel):
         """
         nvox = int(sub.voxel_ids.shape[0])
         if nvox == 0:
-            return np.zeros((0, self.nch, self.nsamples), dtype=self.real)
+            return np.zeros((0, self.nch, self.nsamples + self.extra), dtype=self.real)
         n = len(sub)
         b_seg = self.buffer("segments", n * 4 * self.real.itemsize)
         b_mat = self.buffer("materials", n * 2)
-        b_out = self.buffer("out", nvox * self.nch * self.nsp * self.real.itemsize)
+        b_out = self.buffer("out", self._out_bytes(nvox))
         pev, flags, fev = self.launch_pack("pack_light", n, (
             np.uint32(n), sub.tangents.data, sub.lengths.data, sub.radii.data, sub.materials.data,
             np.uint32(len(self.scene.materials)), b_seg, b_mat), sub)
@@ -441,7 +458,7 @@ class LightKernel(PackingKernel):
 
     def enqueue(self, nvox: int, offsets, segments, seg_materials, out, *, wait_for: list | None = None):
         """Launch on device buffers (uint32 offsets, real4 segments from :meth:`pack`,
-        uint16 materials, output of ``nvox * nch * nsp`` reals); returns the event."""
+        uint16 materials, output of ``nvox * nch * (nsp + extra)`` reals); returns the event (of the odd part, where there is one)."""
         import pyopencl as cl
 
         l0 = self.local_size()
@@ -452,4 +469,10 @@ class LightKernel(PackingKernel):
             self._views, self._world, self._eye, self._rgb, self._mats, self._tables,
             self._table_last, self._table_scale, self._inv_cov, out,
         )  # fmt: skip
-        return self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0, nvox), (l0, 1), wait_for=wait_for))
+        ev = self.profile(cl.enqueue_nd_range_kernel(self.rt.queue, k, (g0, nvox), (l0, 1), wait_for=wait_for))
+        if self.odd_kernel is None:
+            return ev
+        odd = self.odd_kernel
+        odd.set_args(np.uint32(nvox), np.uint32(self.nsp), offsets, segments, seg_materials, self._world, self._rgb,
+                     self._mats, out)
+        return cl.enqueue_nd_range_kernel(self.rt.queue, odd, (nvox,), None, wait_for=[ev])

@@ -8,6 +8,7 @@ path a scene takes; :func:`channel_names` the store channels it writes.
 
 from __future__ import annotations
 
+import math
 import threading
 from functools import lru_cache
 
@@ -39,6 +40,11 @@ def resolve_method(scene: Scene) -> str:
         return "funk-hecke" if f.headlight_only else "sampled"
     return scene.sh.method
 
+
+#: Scenes whose colour's odd part is of order 1 (diffuse under world lights, no specular)
+#: take it in closed form and sample the even part on the hemisphere; False samples the
+#: whole sphere and fits every order (the earlier path, for comparison).
+ODD_CLOSED_FORM = True
 
 #: Voxelizers made without ``passthrough`` feed the lighting kernels straight from the
 #: clipper's device arrays; False restores the host round trip (the reference path).
@@ -74,11 +80,17 @@ class Voxelizer:
         self.nc = shm.n_coeffs(order)
         self.even_cols = shm.even_indices(order)
         self.nch = 2 + self.feat.channels
+        self.odd_linear = False
         if self.method == "sampled":
             from .light_kernel import LightKernel
 
             full = octahedron_samples(scene.sh.subdivisions)
-            self.even_samples = self.feat.colour_even
+            #: Colour's odd part in V in closed form (order 1): every channel sampled as its
+            #: even part on the hemisphere, the odd part's l = 1 coefficients from its
+            #: vector (docs/model.md, "The odd part under world lights").
+            self.odd_linear = (ODD_CLOSED_FORM and self.feat.colour_odd_linear and not self.feat.colour_even
+                               and order >= 1)
+            self.even_samples = self.feat.colour_even or self.odd_linear
             samples = hemisphere(full) if self.even_samples else full
             fitted = len(self.even_cols) if self.even_samples else self.nc
             if fitted > len(samples):
@@ -89,7 +101,8 @@ class Voxelizer:
                 raise SceneError(
                     f"SH order {order} needs {fitted} coefficients but {scene.sh.subdivisions} octahedron "
                     f"subdivisions give only {len(samples)} view samples; raise --subdivisions or lower --order")
-            self.light = LightKernel(self.rt, scene, samples, grid.h, dtype=scene.kernel_dtype)
+            self.light = LightKernel(self.rt, scene, samples, grid.h, dtype=scene.kernel_dtype,
+                                     even_part=self.odd_linear)
             # One GEMM in the kernel's float type per block: float32 sums over <= 8192
             # samples are ~1e-6 relative, far below the truncation tolerance.
             real = np.float64 if scene.kernel_dtype == "float64" else np.float32
@@ -99,6 +112,13 @@ class Voxelizer:
             # The flat SH index of each coefficient column :meth:`coefficients` returns
             # (None: all of them, in order).
             self.coeff_cols = self.even_cols if self.even_samples else None
+            if self.odd_linear:  # the even orders and l = 1 (columns 1, 2, 3)
+                self.coeff_cols = np.union1d(self.even_cols, np.arange(1, 4))
+                self._even_at = np.searchsorted(self.coeff_cols, self.even_cols)
+                self._l1_at = np.searchsorted(self.coeff_cols, np.arange(1, 4))
+                # l = 1 coefficients of (pi / 8) V.m: (pi / 8)(4 pi / 3) S m, Y_1(V) = S V
+                s_rows = shm.real_sh(np.eye(3), 1)[:, 1:4].T
+                self._l1_of = (math.pi / 8.0) * (4.0 * math.pi / 3.0) * s_rows
         else:
             from .fh_kernel import FunkHeckeKernel
 
@@ -122,6 +142,14 @@ class Voxelizer:
         them only.
         """
         nvox = samples.shape[0]
+        if self.odd_linear:
+            ns = self.fit.shape[0]
+            out = np.zeros((nvox, self.nch, len(self.coeff_cols)), dtype=self.fit.dtype)
+            even = np.ascontiguousarray(samples[:, :, :ns]).reshape(nvox * self.nch, ns) @ self.fit
+            out[:, :, self._even_at] = even.reshape(nvox, self.nch, -1)
+            odd = samples[:, 1:-1, ns:].astype(np.float64) @ self._l1_of.T  # (nvox, channels, 3)
+            out[:, 1:-1, self._l1_at] = odd
+            return out
         flat = samples.reshape(nvox * self.nch, -1)
         if self.even_samples:  # headlights: every channel even: the even orders alone
             return (flat @ self.fit).reshape(nvox, self.nch, -1)
