@@ -238,12 +238,12 @@ class KernelFeatures:
 
     @property
     def colour_odd_linear(self) -> bool:
-        """Colour's odd part in V is of order 1 alone, in closed form: diffuse (and
-        ambient) under world-fixed lights and headlights, no specular, no other eye-fixed
-        light. A segment's area-weighted diffuse under a world light L is then
-        (w/4)(|a| + (pi - alpha) b), a = V.(L x T), b = V.L_p, whose odd part is
-        (w pi / 8) V.L_p (docs/model.md, "The odd part under world lights")."""
-        return not self.headlight_only and not self.specular and not self.eye_lights
+        """Colour's odd part in V is of order 1 at most, in closed form: no specular and
+        no eye-fixed light but headlights (whose terms are even). A segment's
+        area-weighted diffuse under a world light L is (w/4)(|a| + (pi - alpha) b),
+        a = V.(L x T), b = V.L_p, whose odd part is (w pi / 8) V.L_p (docs/model.md,
+        "The odd part under world lights"); under headlights alone it is zero."""
+        return not self.specular and not self.eye_lights
 
     @property
     def colour_even(self) -> bool:

@@ -139,7 +139,9 @@ class Voxelizer:
         V) only the even orders' columns, :attr:`coeff_cols` of it: spreading them into
         the full layout cost several times the GEMM itself at the default order
         (docs/performance.md, "Design measurements"), and truncation and packing need
-        them only.
+        them only. With :attr:`odd_linear`, :attr:`coeff_cols` are the even orders (the
+        GEMM of the hemisphere's samples) and l = 1 (from the colour rows' odd-part
+        vectors, the samples' last 3 columns).
         """
         nvox = samples.shape[0]
         if self.odd_linear:
