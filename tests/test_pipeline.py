@@ -547,3 +547,31 @@ def test_a_kept_partition_read_with_another_radius_is_not_reused(tmp_path):
     run_job(job("clean.avr", 0.004), executor="serial")
     assert _digests(tmp_path / "a.avr") != first
     assert _digests(tmp_path / "a.avr") == _digests(tmp_path / "clean.avr")
+
+
+def _blas_threads() -> int:
+    from threadpoolctl import threadpool_info
+
+    return max(i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas")
+
+
+@pytest.mark.slow
+def test_blocks_run_with_one_blas_thread(tmp_path, monkeypatch):
+    """A pool worker's BLAS runs one thread (its idle pool spun on the other workers'
+    cores after each projection: a sun job's voxelize took as long on 2 workers as on 1);
+    blocks run in this process limit it while they run, and give it back after."""
+    from avrcl.jobs import pipeline
+
+    if _blas_threads() < 2:
+        pytest.skip("this machine's BLAS runs one thread already: nothing to limit")
+    pool = pipeline.local_pool(2, get_runtime())
+    try:
+        assert [f.result(timeout=120) for f in [pool.submit(_blas_threads) for _ in range(2)]] == [1, 1]
+    finally:
+        pool.close()
+    seen = []
+    real = pipeline._run_here
+    monkeypatch.setattr(pipeline, "_run_here", lambda *a: (seen.append(_blas_threads()), real(*a))[1])
+    before = _blas_threads()
+    run_job(_job(tmp_path, method="sampled"), executor="serial")
+    assert seen and set(seen) == {1} and _blas_threads() == before

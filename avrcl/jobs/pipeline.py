@@ -206,12 +206,33 @@ def commit_blocks(job: JobSpec, records: Iterable[Any]) -> None:
 # The whole job, for `avrcl preprocess`.
 
 
+#: This process's BLAS limited to one thread (:func:`one_blas_thread`), once made.
+_blas_limit: Any = None
+
+
+def one_blas_thread() -> None:
+    """Limit this worker process's BLAS to one thread, once. A worker runs one block at a
+    time on its own cores' share, and an idle BLAS pool spins after each matrix product
+    (the sampled path's projection), on the cores of the other workers and of PoCL: a sun
+    job's voxelize took as long on 2 workers as on 1 (docs/performance.md, "Sixth round")."""
+    global _blas_limit
+    if _blas_limit is None:
+        _blas_limit = _blas_limited()
+
+
+def _blas_limited() -> Any:
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(limits=1, user_api="blas")
+
+
 def worker_runtime(device: str | None) -> Runtime:
     """The runtime a service worker runs this pipeline's stages on: ``device`` (the
     service's ``[scheduler] device``) resolved once per process (:func:`get_runtime`
-    keeps it)."""
+    keeps it), its BLAS on one thread (:func:`one_blas_thread`)."""
     from ..ocl import get_runtime
 
+    one_blas_thread()
     return get_runtime(device)
 
 
@@ -225,6 +246,7 @@ def _worker_init(threads: int, device: str) -> None:
     # travels once, explicitly, and nothing else in the worker reads it by accident.
     global _worker_device
     os.environ.setdefault("POCL_MAX_PTHREAD_COUNT", str(threads))
+    one_blas_thread()
     _worker_device = device
     # The device (as the imports, in unpickling this function) while the coordinator
     # still partitions: run_job starts its pool first. A failure here is left to the
@@ -517,7 +539,10 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
 
             driver: Driver[tuple[int, BlockKey]] = Driver(
                 ex, lambda fin: commit_blocks(job, [r for f in fin for r in f.records]))
-            driver.run(todo, call, on_finished=finished)
+            # blocks in this process: its BLAS on one thread while they run, as a worker's
+            # (one_blas_thread), then as it was
+            with _blas_limited() if here is _run_here else contextlib.nullcontext():
+                driver.run(todo, call, on_finished=finished)
     finally:
         if own and ex is not None:
             ex.close()
