@@ -382,7 +382,7 @@ class LightKernel(PackingKernel):
         wait_for: list | None = None,
     ) -> np.ndarray:
         """Channels of each voxel for every sample: ``[nvox, nch, nsamples]`` in the
-        kernel's float type.
+        kernel's float type (with ``even_part``, ``nsamples + 3``: the odd part's vectors).
 
         ``voxel_offsets`` (nvox + 1,): voxel ``v`` owns segments
         ``offsets[v]:offsets[v+1]`` of ``tangents`` (n, 3, world frame, any length),
@@ -458,7 +458,8 @@ class LightKernel(PackingKernel):
 
     def enqueue(self, nvox: int, offsets, segments, seg_materials, out, *, wait_for: list | None = None):
         """Launch on device buffers (uint32 offsets, real4 segments from :meth:`pack`,
-        uint16 materials, output of ``nvox * nch * (nsp + extra)`` reals); returns the event (of the odd part, where there is one)."""
+        uint16 materials, output of ``nvox * nch * (nsp + extra)`` reals); returns the
+        event (the odd part's, where there is one: it follows the samples')."""
         import pyopencl as cl
 
         l0 = self.local_size()
@@ -475,4 +476,6 @@ class LightKernel(PackingKernel):
         odd = self.odd_kernel
         odd.set_args(np.uint32(nvox), np.uint32(self.nsp), offsets, segments, seg_materials, self._world, self._rgb,
                      self._mats, out)
-        return cl.enqueue_nd_range_kernel(self.rt.queue, odd, (nvox,), None, wait_for=[ev])
+        # one work-group size whatever nvox (PoCL compiles a kernel anew for each size it picks)
+        wg = min(64, self.work_group_size(odd, self._wg_override))
+        return cl.enqueue_nd_range_kernel(self.rt.queue, odd, (-(-nvox // wg) * wg,), (wg,), wait_for=[ev])
