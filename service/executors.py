@@ -46,6 +46,7 @@ def _runtime(mod: Any) -> tuple[Any, ...]:
     ``worker_runtime(device)`` (once per process: it keeps its runtime), or ``()`` for a
     pipeline without OpenCL (a test's), whose stages take none."""
     runtime = getattr(mod, "worker_runtime", None)
+    getattr(mod, "one_blas_thread", lambda: None)()  # a worker: one BLAS thread (pipeline.one_blas_thread)
     return () if runtime is None else (runtime(_device),)
 
 

@@ -211,10 +211,12 @@ _blas_limit: Any = None
 
 
 def one_blas_thread() -> None:
-    """Limit this worker process's BLAS to one thread, once. A worker runs one block at a
-    time on its own cores' share, and an idle BLAS pool spins after each matrix product
-    (the sampled path's projection), on the cores of the other workers and of PoCL: a sun
-    job's voxelize took as long on 2 workers as on 1 (docs/performance.md, "Sixth round")."""
+    """Limit this worker process's BLAS to one thread, once: pool workers at their start,
+    Dask and service workers at their first task, never a coordinator. A worker runs one
+    block at a time on its share of the cores, and an idle BLAS pool spins after each
+    matrix product (the sampled path's projection), on the cores of the other workers and
+    of PoCL: a sun job's voxelize took as long on 2 workers as on 1 (docs/performance.md,
+    "Sixth round")."""
     global _blas_limit
     if _blas_limit is None:
         _blas_limit = _blas_limited()
@@ -229,10 +231,9 @@ def _blas_limited() -> Any:
 def worker_runtime(device: str | None) -> Runtime:
     """The runtime a service worker runs this pipeline's stages on: ``device`` (the
     service's ``[scheduler] device``) resolved once per process (:func:`get_runtime`
-    keeps it), its BLAS on one thread (:func:`one_blas_thread`)."""
+    keeps it)."""
     from ..ocl import get_runtime
 
-    one_blas_thread()
     return get_runtime(device)
 
 
@@ -285,6 +286,7 @@ def _run_remote(job: JobSpec, level: int, key: BlockKey, device: str | None) -> 
     """One block on a Dask worker, maybe on another node: written durably there. The
     worker resolves ``device`` (the user's spec: indices differ between hosts) once
     (:func:`worker_runtime`)."""
+    one_blas_thread()
     try:
         return voxelize_block(job, key, worker_runtime(device), level)
     except Exception as exc:  # as in _run_task: pyopencl's errors do not pickle
@@ -297,6 +299,7 @@ def _run_remote(job: JobSpec, level: int, key: BlockKey, device: str | None) -> 
 
 
 def _warm_remote(job: JobSpec, todo: list[tuple[int, BlockKey]], device: str | None) -> None:
+    one_blas_thread()
     warm_kernels(job, todo, worker_runtime(device))
 
 
