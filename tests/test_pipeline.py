@@ -556,22 +556,30 @@ def _blas_threads() -> int:
 
 
 @pytest.mark.slow
-def test_blocks_run_with_one_blas_thread(tmp_path, monkeypatch):
+def test_blocks_run_with_one_blas_thread(tmp_path):
     """A pool worker's BLAS runs one thread (its idle pool spun on the other workers'
     cores after each projection: a sun job's voxelize took as long on 2 workers as on 1);
-    blocks run in this process limit it while they run, and give it back after."""
+    blocks run in this process limit it while they run, and give it back."""
+    from threadpoolctl import threadpool_limits
+
     from avrcl.jobs import pipeline
 
-    if _blas_threads() < 2:
-        pytest.skip("this machine's BLAS runs one thread already: nothing to limit")
     pool = pipeline.local_pool(2, get_runtime())
-    try:
+    try:  # fresh workers: their BLAS starts with a thread per core
         assert [f.result(timeout=120) for f in [pool.submit(_blas_threads) for _ in range(2)]] == [1, 1]
     finally:
         pool.close()
     seen = []
-    real = pipeline._run_here
-    monkeypatch.setattr(pipeline, "_run_here", lambda *a: (seen.append(_blas_threads()), real(*a))[1])
-    before = _blas_threads()
-    run_job(_job(tmp_path, method="sampled"), executor="serial")
-    assert seen and set(seen) == {1} and _blas_threads() == before
+
+    def progress(event: dict) -> None:  # called here as each block finishes
+        if event.get("stage") == "voxelizing" and event.get("blocks_done"):
+            seen.append(_blas_threads())
+
+    # this process's BLAS may be limited already (an in-process Dask worker of another
+    # test limits it for good): two threads for the test, to see them limited and back
+    with threadpool_limits(limits=2, user_api="blas"):
+        if _blas_threads() < 2:
+            pytest.skip("this machine's BLAS cannot run two threads (one core): nothing to limit")
+        run_job(_job(tmp_path, method="sampled"), executor="serial", progress=progress)
+        assert _blas_threads() == 2
+    assert seen and set(seen) == {1}
