@@ -288,6 +288,48 @@ def test_read_ahead_gives_the_same_chunks_and_errors_in_order(tmp_path: Path, ch
         it.close()
 
 
+def test_read_ahead_interrupted_while_it_waits_closes_the_reader_after_the_read() -> None:
+    """An exception raised in the thread waiting for the next chunk (SIGTERM's, as
+    `avrcl preprocess` raises it from its handler) reaches the caller as itself, and the
+    reader is closed once the pool's thread has left it (closing it while the thread is
+    inside raised "generator already executing" instead, and the command exited 1, not 143)."""
+    import signal
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    class Stop(Exception):
+        pass
+
+    inside, release, closed = threading.Event(), threading.Event(), []
+
+    def chunks():
+        try:
+            yield 1
+            inside.set()
+            release.wait(10)  # the pool's thread is reading the second chunk
+            yield 2
+        finally:
+            closed.append(threading.current_thread().name)
+
+    def on_alarm(*_):
+        threading.Timer(0.2, release.set).start()  # the read ends a little later
+        raise Stop
+
+    before = signal.signal(signal.SIGALRM, on_alarm)
+    try:
+        with ThreadPoolExecutor(1, thread_name_prefix="reader") as pool:
+            it = read_ahead(chunks(), pool)
+            assert next(it) == 1
+            assert inside.wait(10)
+            signal.setitimer(signal.ITIMER_REAL, 0.1)
+            with pytest.raises(Stop):
+                next(it)
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, before)
+    assert release.is_set() and closed == [threading.current_thread().name]
+
+
 # --------------------------------------------------------------------------- validate
 
 

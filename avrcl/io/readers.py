@@ -138,24 +138,26 @@ def read_ahead(chunks: Iterator[Any], pool: Executor) -> Iterator[Any]:
     return _ahead(chunks, pool, pool.submit(next, chunks, _END))
 
 
-def _ahead(chunks: Iterator[Any], pool: Executor, nxt: Future[Any] | None) -> Iterator[Any]:
+def _ahead(chunks: Iterator[Any], pool: Executor, pending: Future[Any] | None) -> Iterator[Any]:
+    # ``pending``: the read the pool's thread may be in, kept until its item is taken,
+    # also while this thread waits for it: an exception raised in the wait (a signal's,
+    # such as SIGTERM's Terminated) must still wait for the read before closing ``chunks``
     try:
-        while nxt is not None:
-            fut, nxt = nxt, None  # a failed future is not kept (its traceback holds this frame)
-            item = fut.result()
-            del fut
+        while pending is not None:
+            item = pending.result()
+            pending = None
             if item is _END:
                 return
-            nxt = pool.submit(next, chunks, _END)
+            pending = pool.submit(next, chunks, _END)
             yield item
     finally:
         # Not while the thread is inside the generator: closing it then would raise.
-        if nxt is not None and not nxt.cancel():
+        if pending is not None and not pending.cancel():
             try:
-                nxt.result()
+                pending.result()
             except BaseException:  # noqa: BLE001 (the caller's own error is on its way)
                 pass
-        nxt = None
+        pending = None  # a failed future is not kept (its traceback holds this frame)
         close = getattr(chunks, "close", None)
         if close is not None:
             close()
