@@ -290,16 +290,17 @@ __kernel void light_voxels(
             __global const real2 *tab = spec_table + (int)mt[M_TAB];
             realv d = (realv)AVR_F(0.0), s = (realv)AVR_F(0.0);
 #endif
-#if AVR_N_WORLD > 0 && AVR_EVEN_PART
-            /* A d of a world light = (w/4)(|a| + (pi - alpha) b), a = V.(L x T) = |V_p| L.B,
-             * b = V.L_p = |V_p| L.N, alpha = atan2(|a|, b) (scale-free); its even part in V
-             * is (w/8)(2|a| + (pi - 2 alpha) b), >= 0. Summed area-weighted (colA), end-on 0. */
+#if AVR_N_WORLD > 0
 #pragma unroll
             for (int j = 0; j < AVR_N_WORLD; ++j) {
                 const real lt = WL[j].x * T.x + WL[j].y * T.y + WL[j].z * T.z;
                 const real cx = WL[j].y * T.z - WL[j].z * T.y; /* L x T */
                 const real cy = WL[j].z * T.x - WL[j].x * T.z;
                 const real cz = WL[j].x * T.y - WL[j].y * T.x;
+#if AVR_EVEN_PART
+                /* A d = (w/4)(|a| + (pi - alpha) b), a = V.(L x T) = |V_p| L.B, b = V.L_p =
+                 * |V_p| L.N, alpha = atan2(|a|, b) (scale-free); its even part in V is
+                 * (w/8)(2|a| + (pi - 2 alpha) b), >= 0. Summed area-weighted (colA), end-on 0. */
                 const realv aa = avr_fabs(Vx * cx + Vy * cy + Vz * cz);
                 const realv b = WLV[j] - vt * lt;
                 const realv alpha = avr_atan2_pos(aa, b);
@@ -307,14 +308,7 @@ __kernel void light_voxels(
                 const realv de = vp > AVR_F(0.0) ? fmax(de0, AVR_F(0.0)) : (realv)AVR_F(0.0);
                 for (int c = 0; c < AVR_CHANNELS; ++c)
                     colA[c] += (mt[M_DIF + c] * ((const real *)&WRGB[j])[c]) * de;
-            }
-#elif AVR_N_WORLD > 0
-#pragma unroll
-            for (int j = 0; j < AVR_N_WORLD; ++j) {
-                const real lt = WL[j].x * T.x + WL[j].y * T.y + WL[j].z * T.z;
-                const real cx = WL[j].y * T.z - WL[j].z * T.y; /* L x T */
-                const real cy = WL[j].z * T.x - WL[j].x * T.z;
-                const real cz = WL[j].x * T.y - WL[j].y * T.x;
+#else
                 const realv ln = (WLV[j] - vt * lt) * inv_vp;                 /* L.N */
                 const realv lb = (Vx * cx + Vy * cy + Vz * cz) * inv_vp;     /* L.B = V.(L x T)/|V_p| */
                 avr_directional(ln, lb, vp, log_vp, WCH[j], k, inv_k1, tab, table_scale, table_last, &d, &s);
@@ -327,6 +321,7 @@ __kernel void light_voxels(
                     col[c] += (mt[M_SPE + c] * lc) * s;
 #endif
                 }
+#endif
             }
 #endif
 #if AVR_N_EYE > 0

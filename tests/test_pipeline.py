@@ -579,7 +579,8 @@ def test_blocks_run_with_one_blas_thread(tmp_path):
     # test limits it for good): two threads for the test, to see them limited and back
     with threadpool_limits(limits=2, user_api="blas"):
         if _blas_threads() < 2:
-            pytest.skip("this machine's BLAS cannot run two threads (one core): nothing to limit")
+            pytest.skip("this machine's BLAS cannot run two threads (one core): nothing to limit; "
+                        "the test runs wherever there are two cores or more")
         run_job(_job(tmp_path, method="sampled"), executor="serial", progress=progress)
         assert _blas_threads() == 2
     assert seen and set(seen) == {1}
