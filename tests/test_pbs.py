@@ -23,6 +23,8 @@ from test_service_fakes import tree_bytes, wait_for
 from test_slurm import FAST_REPLACE, _root, _submit, _verify
 from test_slurm import demo as demo  # noqa: F401 (a fixture: the demo input and its local store)
 
+pytestmark = pytest.mark.opencl  # the demo store and the workers' blocks need a device
+
 #: qsub SCRIPT: a job id (``N.fakepbs``, as PBS prints ``N.server``), the script copied (dask-jobqueue deletes its
 #: temporary file once qsub returns) and started in a session of its own with PBS's
 #: variables; its pid kept for qdel. Serialised with flock: the cluster submits at once.
