@@ -185,7 +185,9 @@ __kernel void avr_raycast(
  * avr_raycast's and the same arithmetic, so the same image bit for bit; every step a lane
  * either leaps (its sample is in an empty cell) or takes its sample (looking its cell up
  * each step: a sample near a face of an empty cell is zero on either side, the same
- * argument as the skipping's), its branches selects. Lanes past the image's right edge
+ * argument as the skipping's), its branches selects. The fetches are per lane; the lerps
+ * and the compositing run across lanes, 4 lanes' RGBA a float16 (half the instructions of
+ * a float4 per lane; 1.4-1.5x the kernel). Lanes past the image's right edge
  * trace its last pixel and write nothing. Brick offsets are 32-bit here: the host takes
  * avr_raycast for a padded volume of 2^31 voxels or more. */
 __kernel void avr_raycast_x8(
@@ -211,25 +213,31 @@ __kernel void avr_raycast_x8(
     const float8 Dx = vload8(0, dxs), Dy = vload8(0, dys), Dz = vload8(0, dzs);
     const float8 Ix = vload8(0, ixs), Iy = vload8(0, iys), Iz = vload8(0, izs);
     const float8 Tn = vload8(0, tn), Tf = vload8(0, tf);
-    float4 acc[8];
-    for (int j = 0; j < 8; ++j)
-        acc[j] = (float4)(0.0f);
+    /* the lanes' accumulated RGBA, 4 lanes a float16 (lanes 0-3, 4-7): the lerps and the
+     * compositing run across lanes, each element the scalar kernel's arithmetic */
+    float16 Alo = (float16)(0.0f), Ahi = (float16)(0.0f);
+    const uint16 LO = (uint16)(0, 0, 0, 0, 1, 1, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3), HI = LO + 4;
+    const uint8 ALPHAS = (uint8)(3, 7, 11, 15, 19, 23, 27, 31);  /* shuffle2(lo, hi, .): the 8 w's */
     const int3 np = dims.xyz + 2;
     const int3 nb = (np + 3) / 4;
     const int sy = 64 * nb.x, sz = 64 * nb.x * nb.y;
     const float cs = (float)cell_size, inv_cs = 1.0f / cs, inv_step = 1.0f / step;
-    int8 live = isgreater(Tf, Tn);  /* -1: the lane's ray goes on */
+    const int8 entered = isgreater(Tf, Tn);
+    int8 live = entered;  /* -1: the lane's ray goes on */
     int8 K = (int8)(0);
     while (any(live)) {
         const float8 T = Tn + (convert_float8(K) + 0.5f) * step;
         live &= islessequal(T, Tf);
         if (!any(live))
             break;
-        /* a lane whose ray has ended (or never entered) may hold any t: its point is put at
-         * the origin, so that its fetches stay inside the volume */
-        const float8 Px = select((float8)(0.0f), Ox + T * Dx, live);
-        const float8 Py = select((float8)(0.0f), Oy + T * Dy, live);
-        const float8 Pz = select((float8)(0.0f), Oz + T * Dz, live);
+        /* a lane whose ray never entered may hold any t: its point is the origin; one that has
+         * ended takes its point at t_far at most; so every fetch stays inside the volume. Not
+         * masked by live, which depends on the last sample's compositing: the next step's
+         * points, cells and fetches need not wait for it (1.2x a frame) */
+        const float8 Tc = fmin(T, Tf);
+        const float8 Px = select((float8)(0.0f), Ox + Tc * Dx, entered);
+        const float8 Py = select((float8)(0.0f), Oy + Tc * Dy, entered);
+        const float8 Pz = select((float8)(0.0f), Oz + Tc * Dz, entered);
         /* the sample's macro cell and its leap */
         const int8 Cx = min(convert_int8(fmax(Px * inv_cs, 0.0f)), cell_dims.x - 1);
         const int8 Cy = min(convert_int8(fmax(Py * inv_cs, 0.0f)), cell_dims.y - 1);
@@ -264,10 +272,9 @@ __kernel void avr_raycast_x8(
             const int8 Xi = min(convert_int8(Qx), np.x - 2), Yi = min(convert_int8(Qy), np.y - 2),
                        Zi = min(convert_int8(Qz), np.z - 2);
             const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
-            float fx[8], fy[8], fz[8];
-            vstore8(select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f)), 0, fx);
-            vstore8(select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f)), 0, fy);
-            vstore8(select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f)), 0, fz);
+            const float8 Fx = select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f));
+            const float8 Fy = select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f));
+            const float8 Fz = select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f));
             /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
              * along each axis (into the next brick after 3) */
             const int8 B000 = (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 + (Zi >> 2) * sz + (Zi & 3) * 16;
@@ -280,27 +287,34 @@ __kernel void avr_raycast_x8(
             vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
             vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
             vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
-            int sm[8], op[8];
-            vstore8(sampling, 0, sm);
-#pragma unroll
-            for (int j = 0; j < 8; ++j) {
-                const float4 c00 = mix(VOXEL((uint)b000[j]), VOXEL((uint)b100[j]), fx[j]);
-                const float4 c10 = mix(VOXEL((uint)b010[j]), VOXEL((uint)b110[j]), fx[j]);
-                const float4 c01 = mix(VOXEL((uint)b001[j]), VOXEL((uint)b101[j]), fx[j]);
-                const float4 c11 = mix(VOXEL((uint)b011[j]), VOXEL((uint)b111[j]), fx[j]);
-                const float4 s = mix(mix(c00, c10, fy[j]), mix(c01, c11, fy[j]), fz[j]);
-                const float4 next = acc[j] + (1.0f - acc[j].w) * s;
-                const int take = sm[j] && s.w > 0.0f;
-                acc[j] = take ? next : acc[j];
-                op[j] = take && acc[j].w > alpha_stop ? -1 : 0;
-            }
-            live &= ~vload8(0, op);
+            /* each corner of 4 lanes one float16 (the fetches are per lane; the lerps are not) */
+#define QUAD(b, o) (float16)(VOXEL((uint)(b)[o]), VOXEL((uint)(b)[o + 1]), VOXEL((uint)(b)[o + 2]), VOXEL((uint)(b)[o + 3]))
+#define TRILINEAR(o, W)                                                                                        \
+    mix(mix(mix(QUAD(b000, o), QUAD(b100, o), shuffle(Fx, W)), mix(QUAD(b010, o), QUAD(b110, o), shuffle(Fx, W)), \
+            shuffle(Fy, W)),                                                                                   \
+        mix(mix(QUAD(b001, o), QUAD(b101, o), shuffle(Fx, W)), mix(QUAD(b011, o), QUAD(b111, o), shuffle(Fx, W)), \
+            shuffle(Fy, W)),                                                                                   \
+        shuffle(Fz, W))
+            const float16 Slo = TRILINEAR(0, LO), Shi = TRILINEAR(4, HI);
+#undef TRILINEAR
+#undef QUAD
+            const int8 take = sampling & isgreater(shuffle2(Slo, Shi, ALPHAS), 0.0f);
+            /* already corrected for the step (evaluate.cl): plain "over" */
+            const float16 Nlo = Alo + (1.0f - shuffle(Alo, LO * 4 + 3)) * Slo;
+            const float16 Nhi = Ahi + (1.0f - shuffle(Ahi, LO * 4 + 3)) * Shi;
+            Alo = select(Alo, Nlo, shuffle(take, LO) != 0);
+            Ahi = select(Ahi, Nhi, shuffle(take, HI) != 0);
+            live &= ~(take & isgreater(shuffle2(Alo, Ahi, ALPHAS), alpha_stop));
         }
         K = Knext;
     }
+    float accs[32];
+    vstore16(Alo, 0, accs);
+    vstore16(Ahi, 1, accs);
     for (int j = 0; j < 8; ++j) {
         const int col = 8 * gx + j;
+        const float4 acc = vload4(j, accs);
         if (col < width)
-            image[(size_t)row * (size_t)width + (size_t)col] = acc[j] + (1.0f - acc[j].w) * background;
+            image[(size_t)row * (size_t)width + (size_t)col] = acc + (1.0f - acc.w) * background;
     }
 }
