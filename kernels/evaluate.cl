@@ -42,6 +42,34 @@
  * upcasting every coefficient.
  */
 #define AVR_NC ((AVR_SH_ORDER + 1) * (AVR_SH_ORDER + 1))
+/* a basis row's stride: whole float16s (the host pads block_basis rows with zeros), so that
+ * the 16-lane row sums load a row as vectors */
+#define AVR_NC_PAD (((AVR_NC + 15) / 16) * 16)
+
+/* AVR_ROW_VECTORS 2: 16 coefficients at a time, their basis values picked from the row held
+ * in registers by AVX-512's two-table permute (one instruction for 16 lookups, where a
+ * portable gather is 16 extracts and loads); only where the compiler targets AVX-512 and
+ * the basis has at most 64 functions (order 7), else the 8-lane sums (1). */
+#if AVR_ROW_VECTORS == 2 && !(defined(__AVX512F__) && AVR_NC <= 64)
+#undef AVR_ROW_VECTORS
+#define AVR_ROW_VECTORS 1
+#endif
+#if AVR_ROW_VECTORS == 2
+typedef float avr_v16sf __attribute__((__vector_size__(64)));
+typedef int avr_v16si __attribute__((__vector_size__(64)));
+/* Y[l] for 16 indices l < 64 from the row Y0..Y3 (16 functions each) */
+inline float16 basis_lookup(const int16 l, const float16 Y0, const float16 Y1, const float16 Y2, const float16 Y3)
+{
+#define AVR_PERMUTE(a, b) __builtin_astype(__builtin_ia32_vpermi2varps512(__builtin_astype((a), avr_v16sf), \
+        __builtin_astype(l, avr_v16si), __builtin_astype((b), avr_v16sf)), float16)
+#if AVR_NC > 32
+    return select(AVR_PERMUTE(Y0, Y1), AVR_PERMUTE(Y2, Y3), l >= 32);
+#else
+    return AVR_PERMUTE(Y0, Y1);
+#endif
+#undef AVR_PERMUTE
+}
+#endif
 
 /* float16 bits -> float, exactly vload_half's value for every finite half: normal halves by
  * moving exponent and mantissa into place (exponent bias 15 -> 127), subnormal ones as
@@ -140,12 +168,16 @@ inline float curve_eval(__global const float2 *nodes, const int n, const float x
 #if AVR_VALUE_HALF == 1
 #define COEF(q) vload_half((q), value)
 #define COEF8(q) vload_half8(0, value + (q))
+#define COEF16(q) vload_half16(0, value + (q))
 #elif AVR_VALUE_HALF == 2
 #define COEF(q) half_bits_to_float(value[(q)])
 #define COEF8(q) half8_bits_to_float(vload8(0, value + (q)))
+/* AVX-512 has F16C: vload_half16 is one conversion there */
+#define COEF16(q) vload_half16(0, (__global const half *)value + (q))
 #else
 #define COEF(q) value[(q)]
 #define COEF8(q) vload8(0, value + (q))
+#define COEF16(q) vload16(0, value + (q))
 #endif
 
 __kernel void avr_evaluate(
@@ -186,11 +218,17 @@ __kernel void avr_evaluate(
     const uint vox = entry_voxel[e];
     const uint i = vox % nx, j = (vox / nx) % ny, k = vox / (nx * ny);
 #if AVR_PER_VOXEL
-    float Y[AVR_NC];
+    float Y[AVR_NC_PAD];
+    for (int q = AVR_NC; q < AVR_NC_PAD; ++q)
+        Y[q] = 0.0f;
     const float3 p = vol_origin.xyz + ((float3)((float)i, (float)j, (float)k) + 0.5f) * h;
     real_sh(normalize(eye.xyz - p), sh_rec, Y);
 #else
-    __global const float *Y = block_basis + (size_t)(basis_by_block ? entry_basis[e] : 0) * AVR_NC;
+    __global const float *Y = block_basis + (size_t)(basis_by_block ? entry_basis[e] : 0) * AVR_NC_PAD;
+#endif
+#if AVR_ROW_VECTORS == 2
+    const float16 Y0 = vload16(0, Y), Y1 = AVR_NC > 16 ? vload16(1, Y) : Y0;
+    const float16 Y2 = AVR_NC > 32 ? vload16(2, Y) : Y0, Y3 = AVR_NC > 48 ? vload16(3, Y) : Y0;
 #endif
     const uint blk = entry_basis[e];
     float area = 0.0f, tau = 0.0f;
@@ -201,9 +239,35 @@ __kernel void avr_evaluate(
             continue;
         float ch[AVR_NCH];
         const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
+        /* unrolled: ch[] stays in registers (stored, then read as a vector below, it stalled
+         * on store forwarding: a third of the kernel) */
+#pragma unroll
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
-#if AVR_ROW_VECTORS
+#if AVR_ROW_VECTORS == 2
+            /* 16 at a time, as the 8-lane sums below do it: whole vectors, then the 16 ending at
+             * the row's end, the lanes before the row's rest masked (rows hold ~10) */
+            const uint qb = offsets[row0 + c + 1];
+            float16 acc16 = (float16)(0.0f);
+            uint q = offsets[row0 + c];
+            for (; q + 16 <= qb; q += 16)
+                acc16 += COEF16(q) * basis_lookup(convert_int16(vload16(0, lm + q)), Y0, Y1, Y2, Y3);
+            if (q < qb) {
+                if (qb >= 16) {
+                    const uint q16 = qb - 16;
+                    const float16 y = basis_lookup(convert_int16(vload16(0, lm + q16)), Y0, Y1, Y2, Y3);
+                    const uint16 at = (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15) + q16;
+                    acc16 += select((float16)(0.0f), COEF16(q16) * y, at >= q);
+                } else { /* the buffer's first rows, before its 16th coefficient */
+                    for (; q < qb; ++q)
+                        sum += COEF(q) * Y[lm[q]];
+                }
+            }
+            const float8 a8 = acc16.lo + acc16.hi;
+            const float4 a4 = a8.lo + a8.hi;
+            const float2 a2 = a4.lo + a4.hi;
+            sum += a2.x + a2.y;
+#elif AVR_ROW_VECTORS
             /* 8 coefficients at a time in explicit vectors (PoCL does not vectorise the loop;
              * rows hold ~10 coefficients): whole vectors, then the 8 coefficients ending at
              * the row's end with the lanes before the row's rest masked, then the 8 lanes

@@ -598,34 +598,41 @@ def test_half_values_on_device_equal_widened_values(rt, half_store):
         assert np.max(np.abs(vols[0] - vols[1])) <= 1e-6 * np.abs(vols[1]).max()
 
 
-@pytest.mark.parametrize("order", [1, 2, 3])
+@pytest.mark.parametrize("order", [1, 2, 3, 4, 6, 8])
 def test_row_sums_of_every_length_equal_the_scalar_sums(rt, tmp_path, order):
-    """The 8-lane row sums of float16 values (``explicit_vectors``, a CPU's default) against
-    the scalar sums and the same values as float32, all against the float64 reference, on
-    rows shorter than a vector, of one vector and a tail, and a buffer whose first rows end
-    before its eighth coefficient."""
+    """The vector row sums of float16 values (``explicit_vectors``, a CPU's default: 16 lanes
+    whose basis values AVX-512's permute picks, where the device compiles for AVX-512, else 8
+    lanes; and 8 lanes asked for) against the scalar sums and the same values as float32, all
+    against the float64 reference, on rows shorter than a vector, of one vector and a tail, of
+    more than 16 (order 4 on), with basis indices past 32 (order 6: the permute's second
+    table) and past 64 (order 8: 8 lanes whatever was asked), and a buffer whose first rows
+    end before its eighth coefficient; with the basis per voxel and per block."""
     grid = Grid((0.0, 0.0, 0.0), 1.0, (9, 9, 9), 4)
     segs = {"a": [line_x(grid, 4.5, 4.3, 0.01), ((0.2, 0.3, 0.4), (8.5, 8.1, 7.7), 0.02)]}
     store = build_store(tmp_path / "rows.avr", [grid], segs, sun_scene((0.0, -0.6, 0.8)), order=order,
                         precision="float16")
     cam = Camera((30.0, -20.0, 25.0), (4, 4, 4), width=8, height=8)
-    s = RenderSettings(volume_dtype="float32", transfer=OpacityTransfer(20.0))
-    vols = {}
-    for vdt in ("stored", "float32"):
-        for vectors in (True, False):
-            r = Renderer(store, rt, value_dtype=vdt, explicit_vectors=vectors)
-            r.prepare(s)
-            r.evaluate(cam, s)
-            vols[vdt, vectors] = r.volume()
-            want = evaluate_reference(r.region, cam, s)
-            assert np.max(np.abs(vols[vdt, vectors] - want)) <= 1e-5 * np.abs(want).max(), (vdt, vectors)
+    for mode in ("voxel", "block"):  # the basis per voxel (a private row) or per block (global rows)
+        s = RenderSettings(volume_dtype="float32", transfer=OpacityTransfer(20.0), evaluation=mode)
+        vols = {}
+        for vdt in ("stored", "float32"):
+            for lanes in (16, 8, 0):
+                r = Renderer(store, rt, value_dtype=vdt, explicit_vectors=lanes > 0)
+                r.kernels.row_lanes = lanes or 16
+                r.prepare(s)
+                r.evaluate(cam, s)
+                vols[vdt, lanes] = r.volume()
+                want = evaluate_reference(r.region, cam, s)
+                assert np.max(np.abs(vols[vdt, lanes] - want)) <= 1e-5 * np.abs(want).max(), (mode, vdt, lanes)
     lengths = np.diff(r.region.offsets.astype(np.int64))
     assert lengths.max() == (order + 1) ** 2 and 0 < np.count_nonzero(lengths) and lengths.min() < 8
+    assert lengths.max() > 16 or order < 4
     assert r.region.offsets[2] < 8 or order > 1  # order 1: rows of 4 from the buffer's start
-    top = np.abs(vols["float32", False]).max()
+    top = np.abs(vols["float32", 0]).max()
     assert top > 1e-3
     for key, vol in vols.items():  # the same products, added in another order: a few ulp
-        assert np.max(np.abs(vol - vols["float32", False])) <= 1e-6 * top, key
+        assert np.max(np.abs(vol - vols["float32", 0])) <= 1e-6 * top, key
+    assert not np.array_equal(vols["stored", 16], vols["stored", 0]) or order < 2  # the vectors ran
 
 
 def test_threaded_load_equals_serial_load(half_store):

@@ -90,6 +90,10 @@ class RenderKernels(OpenclProcessing):
         super().__init__(rt)
         self.explicit_vectors = self.is_cpu if explicit_vectors is None else bool(explicit_vectors)
         self.work_group = work_group
+        #: coefficients a row sum takes at a time with ``explicit_vectors``: 16 (AVX-512's
+        #: permute picks their basis values, where the device compiler targets AVX-512; the
+        #: kernel takes 8 elsewhere) or 8 (a portable gather)
+        self.row_lanes = 16
 
     @property
     def is_cpu(self) -> bool:
@@ -99,9 +103,10 @@ class RenderKernels(OpenclProcessing):
                 settings: RenderSettings) -> dict[str, int]:
         """The program's defines (evaluate.cl's and raycast.cl's)."""
         return {"AVR_SH_ORDER": order, "AVR_NTYPES": ntypes, "AVR_NCH": nch, "AVR_PER_VOXEL": int(per_voxel),
-                # float16 rows 8 at a time: their conversion is what the vectors speed up;
-                # float32 rows are summed faster one at a time (10M: 24.7 against 31.1 ms)
-                "AVR_ROW_VECTORS": int(self.explicit_vectors and half_values),
+                # float16 rows 16 (AVX-512) or 8 at a time: their conversion and basis lookups
+                # are what the vectors speed up; float32 rows are summed faster one at a time
+                # (10M: 24.7 against 31.1 ms at 8 lanes, 21.7 against 31.2 at 16)
+                "AVR_ROW_VECTORS": (2 if self.row_lanes == 16 else 1) if self.explicit_vectors and half_values else 0,
                 "AVR_VOLUME_HALF": int(settings.volume_dtype == "float16"),
                 "AVR_VALUE_HALF": 0 if not half_values else 2 if self.is_cpu else 1,
                 "AVR_CURVE": int(not settings.transfer.is_identity)}

@@ -255,6 +255,8 @@ class Renderer(OpenclProcessing):
             basis = np.zeros((1, (region.order + 1) ** 2))
         else:
             basis = real_sh(block_view_vectors(region, camera), region.order)
+        nc = basis.shape[1]  # rows padded to whole float16s (evaluate.cl: AVR_NC_PAD)
+        basis = np.pad(basis, ((0, 0), (0, -nc % 16)))
         tints = np.zeros((len(region.types), 4), np.float32)
         tints[:, :3] = tint
         curve = np.array(settings.transfer.curve, dtype=np.float32)
