@@ -126,7 +126,9 @@ class RenderSettings:
     level, None to choose the finest whose region has at most ``max_voxels`` voxels.
     ``volume_dtype``: precision of the evaluated RGBA volume on the device (float16 by
     default: the ray caster is bound by memory traffic; accumulation is float32).
-    ``cell_size``: macro-cell edge (voxels) for empty-space skipping.
+    ``cell_size``: macro-cell edge (voxels) for empty-space skipping; it changes no pixel
+    (only where the ray caster leaps), and 4 (the volume's bricks) is faster than 8 on every
+    store measured (docs/performance.md, seventh round).
     """
 
     styles: tuple[tuple[str, TypeStyle], ...] = ()
@@ -140,7 +142,7 @@ class RenderSettings:
     level: int | None = None
     max_voxels: int = 1 << 25
     volume_dtype: Literal["float32", "float16"] = "float16"
-    cell_size: int = 8
+    cell_size: int = 4
 
     def __post_init__(self) -> None:
         styles = self.styles.items() if isinstance(self.styles, Mapping) else self.styles
