@@ -553,6 +553,24 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     assert lit > 50  # the lines are really in the pictures
 
 
+@pytest.mark.parametrize("vectors", [True, False])
+def test_a_renderer_s_later_frames_are_a_fresh_renderer_s(rt, sparse_store, vectors):
+    """The device image is kept between frames of one size (a new buffer's page faults cost
+    3 ms of a 512x512 frame): every pixel of every frame is drawn anew, by either ray caster,
+    whatever the frame before it showed, and a new size takes a new buffer."""
+    cams = [Camera((40.0, -25.0, 30.0), (16, 16, 16), fov_deg=45, width=40, height=24),
+            Camera((-30.0, 35.0, 10.0), (16, 16, 16), fov_deg=30, width=40, height=24),
+            Camera((16.3, -60.0, 16.1), (16.3, 16.0, 16.1), projection="orthographic", ortho_height=34.0,
+                   width=21, height=9)]
+    s = RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0))
+    kept = Renderer(sparse_store, rt, explicit_vectors=vectors, compile_behind=False)
+    for cam in cams:
+        got = kept.render(cam, s).image
+        want = Renderer(sparse_store, rt, explicit_vectors=vectors, compile_behind=False).render(cam, s).image
+        assert np.array_equal(got, want)
+    assert not np.array_equal(*(Renderer(sparse_store, rt).render(c, s).image for c in cams[:2]))
+
+
 def test_ray_packets_where_their_offsets_reach(rt, line_store):
     """The packets' brick offsets are 32-bit: a padded volume of 2^31 voxels or more (a region
     of 1290^3) takes the scalar kernel; ``explicit_vectors`` overrides the device's default."""

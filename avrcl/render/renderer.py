@@ -94,6 +94,7 @@ class Renderer(OpenclProcessing):
         self._leap_for: RegionData | None = None  # the region the leaps were made for
         self._leap_key: bytes | None = None  # and its visible line types
         self._leap_buf: Any = None
+        self._image: tuple[tuple[int, int], Any] | None = None  # (width, height), device image
 
     @property
     def explicit_vectors(self) -> bool:
@@ -303,7 +304,10 @@ class Renderer(OpenclProcessing):
         right, up, fwd = camera.frame()
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
-        img_buf = cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
+        if self._image is None or self._image[0] != (W, H):  # kept: a new 4 MB buffer's first
+            # writes fault its pages in, 3 ms of a 512x512 frame; both kernels write every pixel
+            self._image = (W, H), cl.Buffer(self.rt.context, cl.mem_flags.WRITE_ONLY, size=W * H * 16)
+        img_buf = self._image[1]
         name = self.raycast_kernel_name(region)
         defines = self._region_defines(region, camera, settings)
         behind = name == PACKETS and self.compile_behind and not self.kernels.packets_ready(defines)
