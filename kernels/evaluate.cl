@@ -239,9 +239,8 @@ __kernel void avr_evaluate(
             continue;
         float ch[AVR_NCH];
         const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
-        /* unrolled: ch[] stays in registers (stored, then read as a vector below, it stalled
-         * on store forwarding: a third of the kernel) */
-#pragma unroll
+        /* not unrolled: that made the kernel 1.27x faster (the rows' loads in straight-line
+         * code) but its compile, which a cold first image waits for, ~0.1-0.2 s longer */
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
 #if AVR_ROW_VECTORS == 2

@@ -927,6 +927,49 @@ def test_warm_compiles_the_evaluation_for_grids_of_every_width(line_store, tmp_p
     assert got == {"new": [], "same": True}
 
 
+_AHEAD_THEN_RENDER = """
+import json, sys
+from pathlib import Path
+from avrcl import open_store
+from avrcl.ocl import get_runtime
+from avrcl.render import Renderer, RenderSettings
+
+def evaluation_kernels():
+    # compiled for a work-group size (PoCL also writes a 0-0-0 one at the build)
+    return sorted(str(p) for p in Path(sys.argv[2]).rglob("*.so")
+                  if "avr_evaluate" in str(p) and "/0-0-0" not in str(p))
+
+rt = get_runtime(None)
+r = Renderer(open_store(sys.argv[1]), rt, compile_behind=False)
+s = RenderSettings()
+estimate = r._entries_estimate(s)
+r.kernels.compile_ahead(r._manifest_defines(s), r.raycast_kernel_name(None), False, estimate).join()
+ahead = evaluation_kernels()
+r.render(None, s)
+print(json.dumps({"estimate": estimate, "entries": int(r.region.n_entries), "ahead": ahead,
+                  "after": evaluation_kernels(), "roi": r._entries_estimate(RenderSettings(roi=((0, 0, 0), (1, 1, 1))))}))
+"""
+
+
+def test_the_first_frame_s_evaluation_compiles_while_the_region_loads(line_store, tmp_path):
+    """``compile_ahead`` compiles the evaluation for the grid the region's entry count needs
+    (from the manifest's voxel counts, a lower bound of the entries), before the ray caster:
+    the first render then compiles no evaluation kernel of its own. A region of interest
+    gives no estimate."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    cache = tmp_path / "cache"
+    out = subprocess.run([sys.executable, "-c", _AHEAD_THEN_RENDER, str(line_store.path), str(cache)], check=True,
+                         env={**os.environ, "POCL_CACHE_DIR": str(cache)}, capture_output=True, text=True).stdout
+    got = json.loads(out)
+    assert 0 < got["estimate"] <= got["entries"] < 2**16
+    assert got["ahead"] and got["after"] == got["ahead"]
+    assert got["roi"] is None
+
+
 _TIERS = """
 import json, sys
 import numpy as np

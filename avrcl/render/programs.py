@@ -159,7 +159,7 @@ class RenderKernels(OpenclProcessing):
         import pyopencl as cl
 
         dummy = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=64)
-        f0, i0, u0, v0 = np.float32(0), np.int32(0), np.uint32(0), float4((0, 0, 0))
+        f0, i0, v0 = np.float32(0), np.int32(0), float4((0, 0, 0))
         if raycaster is not None:
             rc = self.kernel(raycaster, defines, own=True)
             local = (8, 8) if self.work_group_size(rc) >= 64 else None
@@ -169,11 +169,23 @@ class RenderKernels(OpenclProcessing):
                 with _packets_lock:
                     _packets[self._key(defines)] = "ready"
         if evaluate:
-            ev = self.kernel("avr_evaluate", defines, own=True)
-            wg = min(self.work_group_size(ev, self.work_group), 256)
-            for items in (wg, -(-2**16 // wg) * wg):  # n_entries = 0: every work-item returns at once
-                ev(queue, (items,), (wg,), *[dummy] * 7, dummy, i0, dummy, v0, v0, f0, u0, u0, dummy, dummy, f0,
-                   dummy, i0, f0, f0, u0, dummy).wait()
+            self.launch_evaluation_over_nothing(defines, queue, (1, 2**16))
+
+    def launch_evaluation_over_nothing(self, defines: dict[str, int], queue: Any, entries: tuple[int, ...]) -> None:
+        """Launch the evaluation over nothing on the grid a region of ``entries[i]`` entries
+        takes, for each i (PoCL compiles one kernel for grids under 2^16 work-items wide and
+        another for wider ones)."""
+        import pyopencl as cl
+
+        from .renderer import launch_items
+
+        dummy = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=64)
+        f0, i0, u0, v0 = np.float32(0), np.int32(0), np.uint32(0), float4((0, 0, 0))
+        ev = self.kernel("avr_evaluate", defines, own=True)
+        wg = min(self.work_group_size(ev, self.work_group), 256)
+        for n in entries:  # n_entries = 0: every work-item returns at once
+            ev(queue, (launch_items(max(n, 1), wg),), (wg,), *[dummy] * 7, dummy, i0, dummy, v0, v0, f0, u0, u0,
+               dummy, dummy, f0, dummy, i0, f0, f0, u0, dummy).wait()
 
     def warm(self, defines: dict[str, int], raycaster: str) -> None:
         """Build the program and launch ``raycaster`` and the evaluation over nothing."""
@@ -192,10 +204,16 @@ class RenderKernels(OpenclProcessing):
         thread.start()
         return thread
 
-    def compile_ahead(self, defines: dict[str, int], raycaster: str, behind: bool) -> threading.Thread:
-        """A thread building the program and compiling the ray caster a first frame takes:
-        ``raycaster``, or with ``behind`` the scalar one where the packets are not ready."""
+    def compile_ahead(self, defines: dict[str, int], raycaster: str, behind: bool,
+                      entries: int | None = None) -> threading.Thread:
+        """A thread building the program and compiling what a first frame takes, in its
+        order: with ``entries`` (about the region's entry count) the evaluation for its grid,
+        then the ray caster ``raycaster``, or with ``behind`` the scalar one where the packets
+        are not ready. PoCL compiles one kernel at a time: the region's load is what they
+        overlap with."""
         def work(queue: Any) -> None:
+            if entries is not None:
+                self.launch_evaluation_over_nothing(defines, queue, (entries,))
             name = SCALAR if raycaster == PACKETS and behind and not self.packets_ready(defines) else raycaster
             self.launch_over_nothing(defines, name, queue, evaluate=False)
 

@@ -193,6 +193,25 @@ class Renderer(OpenclProcessing):
         lo, hi = region_voxels(grid_of(self.store, level), settings.roi)
         return level, lo, hi
 
+    def _entries_estimate(self, settings: RenderSettings) -> int | None:
+        """The entry count of the region ``settings`` loads, as far as the evaluation's
+        compile ahead needs it (which side of 2^16 its grid is on), from the manifest: an
+        entry is a voxel with one or more line types, so a block holds at least its largest
+        type's voxel count and at most their sum. None where the bounds straddle 2^16 or a
+        region of interest cuts the level."""
+        if settings.roi is not None:
+            return None
+        try:
+            level = self.level_and_region(settings)[0]
+            per_block: dict[tuple[int, ...], list[int]] = {}
+            for r in self.store.blocks(level):
+                per_block.setdefault(tuple(r.block), []).append(int(r.voxels))
+        except Exception:  # noqa: BLE001 - only a hint; the load meets and reports any problem
+            return None
+        least = sum(max(v) for v in per_block.values())
+        most = sum(sum(v) for v in per_block.values())
+        return least if (least >= 2**16) == (most >= 2**16) else None
+
     def prepare(self, settings: RenderSettings) -> float:
         """Load and upload the region ``settings`` asks for, unless loaded; returns ms spent."""
         import pyopencl as cl
@@ -357,7 +376,7 @@ class Renderer(OpenclProcessing):
         ahead = None
         if self.region is None:  # the program and a first ray caster compile while the region loads
             ahead = self.kernels.compile_ahead(self._manifest_defines(settings), self.raycast_kernel_name(None),
-                                               self.compile_behind)
+                                               self.compile_behind, self._entries_estimate(settings))
         try:
             load_ms = self.prepare(settings)
         finally:
