@@ -46,10 +46,11 @@
  * the 16-lane row sums load a row as vectors */
 #define AVR_NC_PAD (((AVR_NC + 15) / 16) * 16)
 
-/* AVR_ROW_VECTORS 2: 16 coefficients at a time, their basis values picked from the row held
- * in registers by AVX-512's two-table permute (one instruction for 16 lookups, where a
- * portable gather is 16 extracts and loads); only where the compiler targets AVX-512 and
- * the basis has at most 64 functions (order 7), else the 8-lane sums (1). */
+/* AVR_ROW_VECTORS 2: a slot's rows 16 coefficients at a time, their basis values picked from
+ * the basis row held in registers by AVX-512's two-table permute (one instruction for 16
+ * lookups, where a portable gather is 16 extracts and loads); only where the compiler
+ * targets AVX-512 and the basis has at most 64 functions (order 7), else the 8-lane row
+ * sums (1). */
 #if AVR_ROW_VECTORS == 2 && !(defined(__AVX512F__) && AVR_NC <= 64)
 #undef AVR_ROW_VECTORS
 #define AVR_ROW_VECTORS 1
@@ -237,36 +238,74 @@ __kernel void avr_evaluate(
         const float st = type_scale[t];
         if (st == 0.0f)
             continue;
-        float ch[AVR_NCH];
         const size_t row0 = (size_t)entry_slot[(size_t)e * AVR_NTYPES + t] * AVR_NCH;
-        /* not unrolled: that made the kernel 1.27x faster (the rows' loads in straight-line
-         * code) but its compile, which a cold first image waits for, ~0.1-0.2 s longer */
+        __global const float *scale = coef_scale + ((size_t)blk * AVR_NTYPES + t) * AVR_NCH;
+        const float3 tint = type_tint[t].xyz;
+#if AVR_ROW_VECTORS == 2
+        /* The slot's rows (one a channel) are one run of coefficients: 16 at a time over the
+         * run, each lane into its row's sum by where it lies against the rows' starts, the
+         * last vector ending at the run's end with the lanes already taken masked (the
+         * dark-current preset's slots hold ~44: 3 vectors, where row by row it took 5-7,
+         * 1.26x the kernel; unrolling the row loop gained as much but doubled the compile) */
+        const uint o0 = offsets[row0], o1 = offsets[row0 + 1], o2 = offsets[row0 + 2];
+#if AVR_NCH == 5
+        const uint o3 = offsets[row0 + 3], o4 = offsets[row0 + 4], oe = offsets[row0 + 5];
+#else
+        const uint oe = offsets[row0 + 3];
+#endif
+        float16 A0 = (float16)(0.0f), A1 = A0, A2 = A0;
+#if AVR_NCH == 5
+        float16 A3 = A0, A4 = A0;
+#endif
+        float c0 = 0.0f, c1 = 0.0f, c2 = 0.0f, c3 = 0.0f, c4 = 0.0f;
+        if (oe >= 16) {
+            for (uint q = o0; q < oe; q += 16) {
+                const uint qv = min(q, oe - 16);
+                const uint16 at = (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15) + qv;
+                const float16 p = select((float16)(0.0f),
+                                         COEF16(qv) * basis_lookup(convert_int16(vload16(0, lm + qv)), Y0, Y1, Y2, Y3),
+                                         at >= q);
+                const int16 m1 = at >= o1, m2 = at >= o2;
+                A0 += select(p, (float16)(0.0f), m1);
+                A1 += select((float16)(0.0f), p, m1 & ~m2);
+#if AVR_NCH == 5
+                const int16 m3 = at >= o3, m4 = at >= o4;
+                A2 += select((float16)(0.0f), p, m2 & ~m3);
+                A3 += select((float16)(0.0f), p, m3 & ~m4);
+                A4 += select((float16)(0.0f), p, m4);
+#else
+                A2 += select((float16)(0.0f), p, m2);
+#endif
+            }
+#define AVR_HSUM(a) ((((a).lo + (a).hi).lo + ((a).lo + (a).hi).hi).lo + (((a).lo + (a).hi).lo + ((a).lo + (a).hi).hi).hi)
+#define AVR_HSUM16(a) (AVR_HSUM(a).x + AVR_HSUM(a).y)
+            c0 = AVR_HSUM16(A0), c1 = AVR_HSUM16(A1), c2 = AVR_HSUM16(A2);
+#if AVR_NCH == 5
+            c3 = AVR_HSUM16(A3), c4 = AVR_HSUM16(A4);
+#endif
+#undef AVR_HSUM16
+#undef AVR_HSUM
+        } else { /* the buffer's first coefficients: row by row, one at a time */
+            float ch[5] = {0.0f, 0.0f, 0.0f, 0.0f, 0.0f};
+            for (int c = 0; c < AVR_NCH; ++c)
+                for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
+                    ch[c] += COEF(q) * Y[lm[q]];
+            c0 = ch[0], c1 = ch[1], c2 = ch[2], c3 = ch[3], c4 = ch[4];
+        }
+        area += st * (c0 * scale[0]);
+#if AVR_NCH == 5
+        ca += st * tint * ((float3)(c1, c2, c3) * (float3)(scale[1], scale[2], scale[3]));
+        tau += st * (c4 * scale[4]);
+#else
+        ca += st * tint * (c1 * scale[1]);
+        tau += st * (c2 * scale[2]);
+#endif
+    }
+#else
+        float ch[AVR_NCH];
         for (int c = 0; c < AVR_NCH; ++c) {
             float sum = 0.0f;
-#if AVR_ROW_VECTORS == 2
-            /* 16 at a time, as the 8-lane sums below do it: whole vectors, then the 16 ending at
-             * the row's end, the lanes before the row's rest masked (rows hold ~10) */
-            const uint qb = offsets[row0 + c + 1];
-            float16 acc16 = (float16)(0.0f);
-            uint q = offsets[row0 + c];
-            for (; q + 16 <= qb; q += 16)
-                acc16 += COEF16(q) * basis_lookup(convert_int16(vload16(0, lm + q)), Y0, Y1, Y2, Y3);
-            if (q < qb) {
-                if (qb >= 16) {
-                    const uint q16 = qb - 16;
-                    const float16 y = basis_lookup(convert_int16(vload16(0, lm + q16)), Y0, Y1, Y2, Y3);
-                    const uint16 at = (uint16)(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15) + q16;
-                    acc16 += select((float16)(0.0f), COEF16(q16) * y, at >= q);
-                } else { /* the buffer's first rows, before its 16th coefficient */
-                    for (; q < qb; ++q)
-                        sum += COEF(q) * Y[lm[q]];
-                }
-            }
-            const float8 a8 = acc16.lo + acc16.hi;
-            const float4 a4 = a8.lo + a8.hi;
-            const float2 a2 = a4.lo + a4.hi;
-            sum += a2.x + a2.y;
-#elif AVR_ROW_VECTORS
+#if AVR_ROW_VECTORS
             /* 8 coefficients at a time in explicit vectors (PoCL does not vectorise the loop;
              * rows hold ~10 coefficients): whole vectors, then the 8 coefficients ending at
              * the row's end with the lanes before the row's rest masked, then the 8 lanes
@@ -299,9 +338,8 @@ __kernel void avr_evaluate(
             for (uint q = offsets[row0 + c]; q < offsets[row0 + c + 1]; ++q)
                 sum += COEF(q) * Y[lm[q]];
 #endif
-            ch[c] = sum * coef_scale[((size_t)blk * AVR_NTYPES + t) * AVR_NCH + c];
+            ch[c] = sum * scale[c];
         }
-        const float3 tint = type_tint[t].xyz;
         area += st * ch[0];
 #if AVR_NCH == 5
         ca += st * tint * (float3)(ch[1], ch[2], ch[3]);
@@ -310,6 +348,7 @@ __kernel void avr_evaluate(
 #endif
         tau += st * ch[AVR_NCH - 1];
     }
+#endif
     const float3 colour = (area > area_floor) ? fmax(ca / area, (float3)(0.0f)) : (float3)(0.0f);
 #if AVR_CURVE
     float alpha = -expm1(-tau_scale * fmax(tau, 0.0f));

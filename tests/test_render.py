@@ -618,9 +618,9 @@ def test_half_values_on_device_equal_widened_values(rt, half_store):
 
 @pytest.mark.parametrize("order", [1, 2, 3, 4, 6, 8])
 def test_row_sums_of_every_length_equal_the_scalar_sums(rt, tmp_path, order):
-    """The vector row sums of float16 values (``explicit_vectors``, a CPU's default: 16 lanes
-    whose basis values AVX-512's permute picks, where the device compiles for AVX-512, else 8
-    lanes; and 8 lanes asked for) against the scalar sums and the same values as float32, all
+    """The vector row sums of float16 values (``explicit_vectors``, a CPU's default: a slot's
+    rows as one run, 16 lanes whose basis values AVX-512's permute picks, where the device
+    compiles for AVX-512, else 8 lanes a row; and 8 lanes asked for) against the scalar sums and the same values as float32, all
     against the float64 reference, on rows shorter than a vector, of one vector and a tail, of
     more than 16 (order 4 on), with basis indices past 32 (order 6: the permute's second
     table) and past 64 (order 8: 8 lanes whatever was asked), and a buffer whose first rows

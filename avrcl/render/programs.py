@@ -65,6 +65,12 @@ def finish_compiling() -> None:
         thread.join()
 
 
+def launch_items(n: int, wg: int) -> int:
+    """Work-items of the evaluation's launch over ``n`` entries in work-groups of ``wg``
+    (the renderer looks it up at each launch: a test imitates a large store's launch with it)."""
+    return -(-n // wg) * wg
+
+
 def float4(v: Any, w: float = 0.0) -> np.ndarray:
     """A kernel's ``float4`` argument from 3 or 4 numbers (``w`` where 3)."""
     import pyopencl.cltypes as cltypes
@@ -176,8 +182,6 @@ class RenderKernels(OpenclProcessing):
         takes, for each i (PoCL compiles one kernel for grids under 2^16 work-items wide and
         another for wider ones)."""
         import pyopencl as cl
-
-        from .renderer import launch_items
 
         dummy = cl.Buffer(self.rt.context, cl.mem_flags.READ_WRITE, size=64)
         f0, i0, u0, v0 = np.float32(0), np.int32(0), np.uint32(0), float4((0, 0, 0))

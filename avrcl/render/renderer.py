@@ -20,7 +20,7 @@ from ..core.errors import SceneError
 from ..core.sh import real_sh
 from ..ocl import OpenclProcessing, Runtime
 from .evaluate import block_view_vectors, step_ratio, style_arrays
-from .programs import PACKETS, SCALAR, RenderKernels
+from .programs import PACKETS, SCALAR, RenderKernels, launch_items
 from .programs import finish_compiling as _finish_compiling
 from .programs import float4 as _f4
 from .programs import int4 as _i4
@@ -36,12 +36,6 @@ BRICK = 4
 def _bricks(dims: np.ndarray) -> np.ndarray:
     """Bricks per axis (x, y, z) of a region padded by one voxel on every side."""
     return -(-(np.asarray(dims, dtype=np.int64) + 2) // BRICK)
-
-
-def launch_items(n: int, wg: int) -> int:
-    """Work-items of the evaluation's launch over ``n`` entries in work-groups of ``wg``
-    (looked up at each launch: a test imitates a large store's launch with it)."""
-    return -(-n // wg) * wg
 
 
 def _event_ms(ev: Any) -> float:
