@@ -6,7 +6,7 @@ missed, the load average it was measured under) and the plots of
 against segment count, the paper's Figure 8) and ``docs/img/perf_render.png`` (time
 per 512x512 frame against segment count, AVR against VTK lines and tubes, the
 paper's Figure 9) and ``docs/img/perf_frame.png`` (a frame's stages before and after
-issue 18's fourth round, ``render_frame_round4.json``).
+issue 18's seventh round, ``render_frame_round7.json``, else the fourth's).
 
     python benchmarks/report.py
     python benchmarks/report.py --smoke    # the same into a temporary folder (or --out-dir)
@@ -198,7 +198,7 @@ def _load1(machine: dict[str, Any]) -> Any:
 
 def plot_frame(doc: dict[str, Any]) -> None:
     """A frame's stages before and after, per store, from a ``bench_render_load.py --before
-    C --frames N`` run (``render_frame_round4.json``): evaluation and ray casting stacked,
+    C --frames N`` run (``render_frame_round7.json``, else round 4's): evaluation and ray casting stacked,
     the whole frame's median above."""
     import matplotlib
 
@@ -217,7 +217,8 @@ def plot_frame(doc: dict[str, Any]) -> None:
         ax.text(i, med(r["frame_ms"]) + 3, f"{med(r['frame_ms']):.0f} ms", ha="center", fontsize=8)
         labels.append(f"{Path(r['store']).stem.replace('store-dark-current-', '')}\n{r['variant']}")
     ax.axhline(50, color="grey", ls="--", lw=0.8)
-    ax.text(len(rows) - 0.5, 52, "target 50 ms", ha="right", fontsize=7, color="grey")
+    ax.text(-0.45, 52, "target 50 ms", ha="left", fontsize=7, color="grey")
+    ax.set_ylim(0, max(med(r["frame_ms"]) for r in rows) * 1.15)
     ax.set_xticks(range(len(rows)), labels, fontsize=8)
     ax.set_ylabel("ms per 512x512 frame (median)")
     ax.set_title(f"Frame stages, dark-current stores: before ({doc.get('before')}) and after")
@@ -240,7 +241,7 @@ def main() -> None:
     r = renders()
     if r:
         plot_render(r)
-    frame = load("render_frame_round4")
+    frame = load("render_frame_round7") or load("render_frame_round4")  # the newest round's
     if frame:
         plot_frame(frame)
     text = summary()
