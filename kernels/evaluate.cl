@@ -28,9 +28,10 @@
  * AVR_VALUE_HALF (0: coefficient values are float; 1: the store's float16, read with vload_half;
  * 2: the same float16 bits as ushort, converted with integer operations, half_bits_to_float:
  * PoCL's vload_half on a CPU is a library call per value, twice as slow as the whole
- * float32 evaluation), AVR_ROW_VECTORS (0|1: coefficient rows summed 8 at a time in explicit
- * vectors, or one at a time; the host asks for vectors on CPUs for float16 values, whose
- * conversion is what they speed up), AVR_CURVE (0|1: the identity opacity curve, one
+ * float32 evaluation), AVR_ROW_VECTORS (0|1|2: coefficient rows summed one at a time, 8 at a
+ * time in explicit vectors, or with AVX-512 a slot's rows 16 at a time (below); the host
+ * asks for vectors on CPUs for float16 values, whose conversion and basis lookups are what
+ * they speed up), AVR_CURVE (0|1: the identity opacity curve, one
  * transcendental a voxel, or the piecewise-linear curve, three; a kernel without the
  * library's expm1 and log1p also compiles faster), AVR_FP64 (unused; the float type is float).
  * Joined with: raycast.cl, which follows this file (one program for both stages: on PoCL
