@@ -970,6 +970,27 @@ def test_the_first_frame_s_evaluation_compiles_while_the_region_loads(line_store
     assert got["roi"] is None
 
 
+def test_the_entries_estimate_names_a_grid_class_only_where_the_bounds_agree(rt, line_store, monkeypatch):
+    """A block holds at least its largest line type's voxel count and at most their sum: the
+    estimate is the lower bound where both bounds are on one side of 2^16 and not within a
+    work-group (256) under it, where a launch's rounding could carry them over; else None."""
+    from types import SimpleNamespace
+
+    r = Renderer(line_store, rt)
+
+    def with_blocks(*blocks: tuple[tuple[int, int, int], list[int]]) -> int | None:
+        recs = [SimpleNamespace(block=b, voxels=v) for b, counts in blocks for v in counts]
+        monkeypatch.setattr(r.store, "blocks", lambda level=0, type=None: recs)
+        return r._entries_estimate(RenderSettings())
+
+    assert with_blocks(((0, 0, 0), [100, 50]), ((1, 0, 0), [7])) == 107
+    assert with_blocks(((0, 0, 0), [40000, 30000])) is None  # straddles 2^16
+    assert with_blocks(((0, 0, 0), [65400]), ((1, 0, 0), [10])) is None  # just under it
+    assert with_blocks(((0, 0, 0), [70000, 20000]), ((0, 1, 0), [5])) == 70005
+    monkeypatch.undo()
+    assert r._entries_estimate(RenderSettings()) > 0  # the real manifest
+
+
 _TIERS = """
 import json, sys
 import numpy as np

@@ -191,8 +191,8 @@ class Renderer(OpenclProcessing):
         """The entry count of the region ``settings`` loads, as far as the evaluation's
         compile ahead needs it (which side of 2^16 its grid is on), from the manifest: an
         entry is a voxel with one or more line types, so a block holds at least its largest
-        type's voxel count and at most their sum. None where the bounds straddle 2^16 or a
-        region of interest cuts the level."""
+        type's voxel count and at most their sum. None where the bounds straddle 2^16 (or lie
+        just under it) or a region of interest cuts the level."""
         if settings.roi is not None:
             return None
         try:
@@ -204,7 +204,9 @@ class Renderer(OpenclProcessing):
             return None
         least = sum(max(v) for v in per_block.values())
         most = sum(sum(v) for v in per_block.values())
-        return least if (least >= 2**16) == (most >= 2**16) else None
+        # the grid is launch_items(n, wg), wg <= 256: n just under 2^16 may round up past it
+        known = (least >= 2**16) == (most >= 2**16) and not (2**16 - 256 < least < 2**16 or 2**16 - 256 < most < 2**16)
+        return least if known else None
 
     def prepare(self, settings: RenderSettings) -> float:
         """Load and upload the region ``settings`` asks for, unless loaded; returns ms spent."""
@@ -368,7 +370,7 @@ class Renderer(OpenclProcessing):
         """Both stages for one frame; ``camera`` None frames the region from the default direction."""
         settings = settings or RenderSettings()
         ahead = None
-        if self.region is None:  # the program and a first ray caster compile while the region loads
+        if self.region is None:  # the program, the evaluation and a first ray caster compile while the region loads
             ahead = self.kernels.compile_ahead(self._manifest_defines(settings), self.raycast_kernel_name(None),
                                                self.compile_behind, self._entries_estimate(settings))
         try:
