@@ -18,6 +18,9 @@ $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip "setuptools>=68" wheel
 	$(BIN)/python -m pip install --quiet -e '.[$(EXTRAS)]'
+	@# Bytecode now: an editable install leaves none, and where PYTHONDONTWRITEBYTECODE is
+	@# set (many container images) every avrcl process compiled ~90 modules (~0.2 s) anew.
+	$(BIN)/python -m compileall -q avrcl service
 	@touch $@
 
 # Generate the built-in demo scene, preprocess it on the OpenCL device, render a preview.

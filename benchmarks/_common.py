@@ -368,6 +368,16 @@ def copy_tree(dest: Path, parts: Sequence[str] = ("kernels", "service")) -> Path
     shutil.copytree(ROOT / "avrcl", dest / "avrcl", ignore=ignore)
     for part in parts:
         shutil.copytree(ROOT / part, dest / "avrcl" / part, ignore=ignore)
+    return compiled(dest)
+
+
+def compiled(dest: Path) -> Path:
+    """``dest``'s package with its bytecode written, as an installed package has it (pip
+    compiles a wheel's modules; ``make`` compiles the editable tree): where
+    PYTHONDONTWRITEBYTECODE is set, a tree without it compiles ~90 modules in every
+    process of every repeat, ~0.2 s each, which no user's install pays. Returns ``dest``."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", str(dest / "avrcl")], check=True,
+                   stdout=subprocess.DEVNULL)
     return dest
 
 
@@ -382,7 +392,7 @@ def extract_commit(commit: str, dest: Path, parts: Sequence[str] = ("kernels", "
     subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
     for part in parts:
         shutil.move(str(dest / part), str(dest / "avrcl" / part))
-    return dest
+    return compiled(dest)
 
 
 if __name__ == "__main__" and len(sys.argv) == 6 and sys.argv[1] == "--write-tck":

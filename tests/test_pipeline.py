@@ -584,3 +584,78 @@ def test_blocks_run_with_one_blas_thread(tmp_path):
         run_job(_job(tmp_path, method="sampled"), executor="serial", progress=progress)
         assert _blas_threads() == 2
     assert seen and set(seen) == {1}
+
+
+def test_a_jobs_partition_is_unsynced_and_checked_only_after_a_reboot(tmp_path, monkeypatch, caplog):
+    """A job writes its partition's block files without fsync (its manifest with), recording
+    this boot: a rerun in the same boot reuses the partition without reading its blocks; a
+    rerun after a reboot (another boot id) reuses it when every block's checksum still
+    matches, and partitions again, with a warning, when one block file changed; the store
+    is the same bytes every time."""
+    import json
+    import logging
+
+    from avrcl.io.durable import boot_id
+    from avrcl.jobs.pipeline import partition_dir
+    from avrcl.partition import manifest as manifest_mod
+    from avrcl.partition import open_partition
+
+    job = _job(tmp_path)
+    run_job(job, executor="serial", keep_parts=True)
+    want = _digests(tmp_path / "out.avr")
+    part = partition_dir(job, 0)
+    recorded = json.loads((part / "manifest.json").read_text())
+    assert recorded["blocks_synced"] is False
+    assert recorded["boot_id"] == boot_id() and recorded["boot_id"]  # Linux: the kernel's boot id
+    created = recorded["created_unix"]
+
+    def rerun() -> float:
+        run_job(job, executor="serial", keep_parts=True, force=True)
+        assert _digests(tmp_path / "out.avr") == want
+        return json.loads((part / "manifest.json").read_text())["created_unix"]
+
+    # the same boot: reused, and no block read for it (the checksum pass would raise here)
+    def no_read(*a, **k):  # noqa: ANN002, ANN003
+        raise AssertionError("read a block file to decide a same-boot reuse")
+
+    with monkeypatch.context() as m:
+        m.setattr(manifest_mod.PartitionManifest, "read_block", no_read)
+        assert open_partition(part).blocks_intact()
+    assert rerun() == created
+
+    # after a reboot, intact: reused
+    monkeypatch.setattr(manifest_mod, "boot_id", lambda: "another-boot")
+    assert rerun() == created
+    # after a reboot, one block file zeroed at the same size (what a power loss may leave)
+    man = open_partition(part)
+    victim = part / max(man.blocks, key=lambda b: b.segments).file
+    victim.write_bytes(bytes(victim.stat().st_size))
+    assert not man.blocks_intact()
+    with caplog.at_level(logging.WARNING, logger="avrcl"):
+        assert rerun() != created
+    assert any("partitioning again" in r.getMessage() for r in caplog.records)
+    assert open_partition(part).blocks_intact()  # the new partition's files, checked: whole
+
+
+def test_partition_syncs_its_blocks_unless_asked_not_to(tmp_path):
+    """partition()'s default fsyncs the block files (blocks_synced, no boot id: trusted after
+    any reboot, as partitions written before the key); sync_blocks=False records the boot;
+    a manifest without the keys reads as synced."""
+    import json
+
+    from avrcl.io.durable import boot_id
+    from avrcl.partition import open_partition, partition
+
+    src = tmp_path / "l.npy"
+    generate("spirals", 500, 3, src)
+    for sync, want_boot in ((None, None), (False, boot_id())):
+        out = tmp_path / f"p-{sync}"
+        man = partition([str(src)], out, 16, block_size=8, **({} if sync is None else {"sync_blocks": sync}))
+        d = json.loads((out / "manifest.json").read_text())
+        assert (d["blocks_synced"], d["boot_id"]) == (sync is None, want_boot)
+        assert (man.blocks_synced, man.boot_id) == (sync is None, want_boot)
+        for k in ("blocks_synced", "boot_id"):
+            del d[k]
+        (out / "manifest.json").write_text(json.dumps(d))
+        old = open_partition(out)
+        assert old.blocks_synced and old.boot_id is None and old.blocks_intact()

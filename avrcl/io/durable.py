@@ -150,3 +150,16 @@ def replacing(path: str | os.PathLike[str], *, durable: bool = True, suffix: str
                     os.fsync(fd)
                 finally:
                     os.close(fd)
+
+
+def boot_id() -> str | None:
+    """This boot of this machine (Linux's random ``boot_id``), or None where there is none.
+
+    Files written without fsync survive a crash of the writing process (the page cache
+    keeps them) but not of the machine: a file recorded under one boot and read under
+    the same one is whole; under another it may be short or zeroed, and is checked."""
+    try:
+        with open("/proc/sys/kernel/random/boot_id", encoding="ascii") as f:
+            return f.read().strip() or None
+    except OSError:
+        return None

@@ -97,8 +97,11 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
         try:
             man = open_partition(out)
             if inputs_unchanged(man, job) and (not isinstance(grid_arg, Grid) or man.grid == grid_arg):
-                log.info("reusing partition in %s", out)
-                return man
+                if man.blocks_intact():
+                    log.info("reusing partition in %s", out)
+                    return man
+                log.warning("not reusing partition in %s: its block files changed since it was written "
+                            "(unsynced, and the machine restarted since); partitioning again", out)
         except StoreError as exc:
             log.warning("not reusing partition in %s: %s", out, exc)
     specs = job.input_specs()
@@ -108,9 +111,13 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
             progress({"stage": "bounds" if stage == "bounds" else "partitioning", "level": level,
                       "segments_done": done, "segments_total": total})
 
+    # The block files are the job's scratch, not fsynced (the manifest is): a job's
+    # partition is deleted once its store is complete, and syncing 32 bytes a segment
+    # to disk first cost a 10M job ~0.25 s, mostly in deleting the written files
+    # (docs/performance.md, eighth round); a reuse after a reboot checks them instead.
     return partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
                      job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                     progress=relay, overwrite=True, rt=rt)
+                     progress=relay, overwrite=True, rt=rt, sync_blocks=False)
 
 
 def partition_job(job: JobSpec, progress: Progress | None = None, rt: Runtime | None = None) -> PartitionInfo:

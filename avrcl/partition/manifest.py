@@ -16,7 +16,8 @@ from ..core.errors import SceneError, StoreError
 from ..core.grid import BlockKey, Grid
 from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
-from .settings import BLOCK_DIR, FORMAT_NAME, FORMAT_VERSION, MANIFEST
+from ..io.durable import boot_id
+from .settings import BLOCK_DIR, FORMAT_NAME, FORMAT_VERSION, MANIFEST, log
 
 
 @dataclass(frozen=True)
@@ -111,9 +112,29 @@ class PartitionManifest:
     inputs: list[dict[str, Any]]
     report: PartitionReport
     bounds: tuple[tuple[float, float, float], tuple[float, float, float]]
+    #: Whether the block files were fsynced; when not, the boot they were written in.
+    blocks_synced: bool = True
+    boot_id: str | None = None
 
     def __post_init__(self) -> None:
         self._by_key = {b.key: b for b in self.blocks}
+
+    def blocks_intact(self) -> bool:
+        """Whether every block file still holds what the manifest records, as far as a
+        reuse must know: block files fsynced before the manifest, or written without
+        fsync in this very boot of this machine (a crashed process leaves its writes in
+        the page cache), are; after a reboot (a power loss can leave unsynced files short
+        or zeroed under a manifest that was synced) each file's size and checksum decide,
+        reading every block once."""
+        if self.blocks_synced or (self.boot_id is not None and self.boot_id == boot_id()):
+            return True
+        for b in self.blocks:
+            try:
+                self.read_block(b, verify=True)
+            except StoreError as exc:
+                log.warning("%s: %s", self.root, exc)
+                return False
+        return True
 
     @property
     def keys(self) -> list[BlockKey]:
@@ -209,6 +230,8 @@ def open_partition(out_dir: str | os.PathLike[str]) -> PartitionManifest:
             list(d["inputs"]),
             PartitionReport.from_dict(d["report"]),
             (tuple(b[0]), tuple(b[1])),  # type: ignore[arg-type]
+            bool(d.get("blocks_synced", True)),  # older partitions always synced their blocks
+            None if d.get("boot_id") is None else str(d["boot_id"]),
         )
     except (KeyError, TypeError, ValueError, SceneError) as exc:
         raise StoreError(f"{mpath}: malformed manifest: {exc}") from exc

@@ -19,7 +19,7 @@ from ..core.errors import InputError, OpenCLUnavailable, SceneError, StoreError
 from ..core.grid import Grid
 from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
-from ..io.durable import fsync_dir, write_atomic
+from ..io.durable import boot_id, fsync_dir, write_atomic
 from ..io.inputs import Chunk, InputSpec
 from ..io.readers import TAPPED_KINDS
 from ..ocl import Runtime
@@ -61,6 +61,7 @@ def partition(
     pool_segments: int | None = None,
     overwrite: bool = False,
     fsync: bool = True,
+    sync_blocks: bool | None = None,
     binning: str = "auto",
     rt: Runtime | None = None,
 ) -> PartitionManifest:
@@ -74,7 +75,10 @@ def partition(
     ``flush_segments``: copies a block accumulates before it is appended to its file
     (default: from the cap); ``pool_segments``: copies buffered over all blocks
     (default: half the cap's worth; a smaller value lowers memory, never raises
-    it). ``progress(stage, segments_done, total_or_None)`` is
+    it). ``fsync``: the manifest and the folders are fsynced, and so are the block files
+    unless ``sync_blocks`` is False (None: as ``fsync``); unsynced block files are
+    recorded with this boot's id, and a reader after a reboot checks them
+    (:meth:`PartitionManifest.blocks_intact`). ``progress(stage, segments_done, total_or_None)`` is
     called per chunk, stage "bounds" or "partition". ``binning``: where the block test
     runs: "device" (the OpenCL kernel, :mod:`avrcl.partition.bin_kernel`, on ``rt``: the
     runtime the entry point resolved; an error without one), "host" (numpy), or "auto"
@@ -109,18 +113,19 @@ def partition(
         hashing.shutdown(wait=False, cancel_futures=True)
         dev.close()
         raise
+    sync_blocks = fsync if sync_blocks is None else bool(sync_blocks)
     tmp = Path(tempfile.mkdtemp(prefix=partial_prefix(out), dir=out.parent))
     try:
         (tmp / BLOCK_DIR).mkdir()
         with hashing:
             fs = flush_segments if flush_segments is not None else min(max(1024, pool_capacity // 64), FLUSH_SEGMENTS_MAX)
-            writer = BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, fsync)
+            writer = BlockWriter(tmp, grid, max_open_files, min(fs, pool_capacity // 2), pool_capacity, sync_blocks)
             main = _MainPass(writer, dev, grid, lo, hi, chunk_segments, skip_invalid, binning, report, progress)
-            blocks = main.run(specs, taps, fsync)
+            blocks = main.run(specs, taps, sync_blocks)
             report.flushes, report.file_opens = writer.flushes, writer.opens
             input_info = _input_info(specs, digests)
         report.seconds = time.perf_counter() - t_start
-        _write_manifest(tmp, grid, lo, hi, input_info, report, blocks, fsync)
+        _write_manifest(tmp, grid, lo, hi, input_info, report, blocks, fsync, sync_blocks)
         replace_dir(tmp, out, fsync)
     except OSError as exc:  # disk full, quota, I/O error: say where, leave nothing behind
         hashing.shutdown(wait=False, cancel_futures=True)
@@ -332,9 +337,10 @@ def _input_info(specs: Sequence[InputSpec], digests: Sequence[Callable[[], tuple
 
 
 def _write_manifest(tmp: Path, grid: Grid, lo: np.ndarray, hi: np.ndarray, input_info: list[dict[str, Any]],
-                    report: PartitionReport, blocks: Sequence[BlockInfo], fsync: bool) -> None:
+                    report: PartitionReport, blocks: Sequence[BlockInfo], fsync: bool, sync_blocks: bool) -> None:
     """Write the partition's manifest last into the temporary folder ``tmp`` (after
-    syncing its blocks folder when ``fsync``)."""
+    syncing its blocks folder when ``fsync``); ``sync_blocks``: whether the block files
+    were fsynced, recorded with this boot's id when not."""
     manifest = {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
@@ -347,6 +353,8 @@ def _write_manifest(tmp: Path, grid: Grid, lo: np.ndarray, hi: np.ndarray, input
         "report": report.to_dict(),
         "blocks": [b.to_dict() for b in blocks],
         "created_unix": time.time(),
+        "blocks_synced": bool(sync_blocks),
+        "boot_id": None if sync_blocks else boot_id(),
     }
     if fsync:
         fsync_dir(tmp / BLOCK_DIR)
