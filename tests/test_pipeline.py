@@ -659,3 +659,108 @@ def test_partition_syncs_its_blocks_unless_asked_not_to(tmp_path):
         (out / "manifest.json").write_text(json.dumps(d))
         old = open_partition(out)
         assert old.blocks_synced and old.boot_id is None and old.blocks_intact()
+
+
+@pytest.mark.parametrize("binning", ["device", "host"])
+def test_partition_calls_on_grid_once_with_its_grid_after_its_own_kernel(tmp_path, monkeypatch, caplog, binning):
+    """``partition(on_grid=...)`` hands over the grid once, before the main pass (no
+    partition yet), and with device binning only after the block test's kernel is made
+    (both take the build lock); a hook that raises is logged, and the partition is the
+    same bytes as without a hook."""
+    import logging
+
+    from avrcl.partition import device as device_mod
+    from avrcl.partition import partition
+
+    src = tmp_path / "l.npy"
+    generate("spirals", 3000, 3, src)
+    order: list[str] = []
+    made = device_mod.make_bin_kernel
+
+    def kernel(*a, **k):  # noqa: ANN002, ANN003
+        order.append("kernel")
+        return made(*a, **k)
+
+    monkeypatch.setattr(device_mod, "make_bin_kernel", kernel)
+    out = tmp_path / "p"
+    grids = []
+
+    def hook(grid):  # noqa: ANN001, ANN202
+        order.append("grid")
+        assert not out.exists()
+        grids.append(grid)
+
+    rt = get_runtime()
+    man = partition([str(src)], out, 24, 8, binning=binning, rt=rt, on_grid=hook)
+    assert grids == [man.grid]
+    assert order == (["kernel", "grid"] if binning == "device" else ["grid"])
+
+    def broken(grid):  # noqa: ANN001, ANN202
+        raise RuntimeError("hook broke")
+
+    with caplog.at_level(logging.ERROR, logger="avrcl"):
+        other = partition([str(src)], tmp_path / "q", 24, 8, binning=binning, rt=rt, on_grid=broken)
+    assert any("hook broke" in (r.exc_text or "") or "grid was known" in r.getMessage() for r in caplog.records)
+    assert [(b.key, b.checksum) for b in other.blocks] == [(b.key, b.checksum) for b in man.blocks]
+
+
+def test_early_warm_builds_here_first_then_one_task_per_free_slot(tmp_path, monkeypatch):
+    """EarlyWarm: this process's voxelizer on its thread first, then one worker warm-up per
+    free slot of the pool with the scene and grid; none once joined, none when the warm-up
+    here failed (the error is left to warm_kernels); a serial job's own warm-ups: the
+    early thread's first, for level 0's grid."""
+    import concurrent.futures as cf
+    import threading
+
+    from avrcl.jobs import pipeline
+
+    calls: list[tuple[str, object]] = []
+    monkeypatch.setattr(pipeline, "warm_voxelizer",
+                        lambda scene, grid, rt: calls.append((threading.current_thread().name, grid)))
+
+    class Pool:
+        def __init__(self, slots: int) -> None:
+            self.slots, self.tasks = slots, []
+
+        def free_slots(self) -> int:
+            return self.slots - len(self.tasks)
+
+        def submit(self, fn, *args):  # noqa: ANN001, ANN002, ANN201
+            self.tasks.append((fn, args))
+            f: cf.Future = cf.Future()
+            f.set_result(None)
+            return f
+
+    rt = get_runtime()
+    job = _job(tmp_path)
+    grid = object()
+    pool = Pool(2)
+    early = pipeline.EarlyWarm(job.scene, rt, pool)
+    early(grid)
+    early(grid)  # a second call starts nothing more
+    early.wait_workers()
+    assert calls == [("avrcl-early-warm", grid)]
+    assert pool.tasks == [(pipeline._warm_worker, (job.scene, grid))] * 2
+
+    late = pipeline.EarlyWarm(job.scene, rt, Pool(2))
+    late.join()  # joined before the grid came: nothing is submitted after
+    late(grid)
+    late._thread.join()
+    assert late.pool.tasks == []
+
+    def fail(scene, grid, rt):  # noqa: ANN001, ANN202
+        raise RuntimeError("no device today")
+
+    monkeypatch.setattr(pipeline, "warm_voxelizer", fail)
+    bad = pipeline.EarlyWarm(job.scene, rt, Pool(2))
+    bad(grid)
+    bad.wait_workers()
+    assert bad.pool.tasks == []
+
+    calls.clear()
+    monkeypatch.setattr(pipeline, "warm_voxelizer",
+                        lambda scene, grid, rt: calls.append((threading.current_thread().name, grid)))
+    run_job(job, executor="serial")
+    assert calls[0][0] == "avrcl-early-warm"
+    assert calls[0][1] == open_store(job.output).grid(0)
+    assert [name for name, _ in calls[1:]] == ["MainThread"]  # warm_kernels, after the partition

@@ -89,7 +89,7 @@ def inputs_unchanged(man: Any, job: JobSpec) -> bool:
 
 
 def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: Progress | None,
-                     rt: Runtime | None = None) -> Any:
+                     rt: Runtime | None = None, on_grid: Callable[[Grid], None] | None = None) -> Any:
     from ..core.errors import StoreError
 
     out = partition_dir(job, level)
@@ -99,6 +99,8 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
             if inputs_unchanged(man, job) and (not isinstance(grid_arg, Grid) or man.grid == grid_arg):
                 if man.blocks_intact():
                     log.info("reusing partition in %s", out)
+                    if on_grid is not None:
+                        on_grid(man.grid)
                     return man
                 log.warning("not reusing partition in %s: its block files changed since it was written "
                             "(unsynced, and the machine restarted since); partitioning again", out)
@@ -117,22 +119,24 @@ def _partition_level(job: JobSpec, level: int, grid_arg: Grid | int, progress: P
     # (docs/performance.md, eighth round); a reuse after a reboot checks them instead.
     return partition(specs, out, grid_arg, job.grid.block_size, job.resources.memory_cap,
                      job.resources.max_open_files, skip_invalid=job.resources.skip_invalid,
-                     progress=relay, overwrite=True, rt=rt, sync_blocks=False)
+                     progress=relay, overwrite=True, rt=rt, sync_blocks=False, on_grid=on_grid)
 
 
-def partition_job(job: JobSpec, progress: Progress | None = None, rt: Runtime | None = None) -> PartitionInfo:
+def partition_job(job: JobSpec, progress: Progress | None = None, rt: Runtime | None = None,
+                  on_grid: Callable[[Grid], None] | None = None) -> PartitionInfo:
     """Partition the job's inputs into block files, one partition per level.
 
     A finished partition of the same input bytes is reused, so resuming a job does
     not read its inputs again. Extra levels share level 0's bounds. ``rt``: the OpenCL
     runtime of the block test (``partition(binning="auto")``), the one voxelizing
-    uses; None bins on the host.
+    uses; None bins on the host. ``on_grid(grid)``: level 0's grid, as soon as it is
+    known (``partition(on_grid=...)``; a reused partition's at once).
     """
     grid_arg: Grid | int = job.grid.resolution
     if job.grid.bounds is not None:
         grid_arg = Grid.from_bounds(job.grid.bounds[0], job.grid.bounds[1], job.grid.resolution,
                                     job.grid.block_size)
-    man0 = _partition_level(job, 0, grid_arg, progress, rt)
+    man0 = _partition_level(job, 0, grid_arg, progress, rt, on_grid)
     mans = [man0]
     lo, hi = man0.bounds
     for level, res in enumerate(level_resolutions(job)[1:], start=1):
@@ -325,7 +329,6 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
     is voxelized too: PoCL compiles each kernel for the machine at its first launch
     (most of a cold first run's time), and some programs are built at first use.
     """
-    from ..core.segments import make_segments
     from ..ocl.program import notify_build
 
     # pyopencl's template kernels (the clipper's lists and sort) and PoCL's launch
@@ -346,17 +349,83 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
         announce()
     try:
         for level in sorted({lv for lv, _ in todo}):
-            grid = open_partition(partition_dir(job, level)).grid
-            vox = voxelizer_for(job.scene, grid, rt)
-            seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
-            with vox.lock:
-                vox.coefficients(seg, (0, 0, 0))
+            warm_voxelizer(job.scene, open_partition(partition_dir(job, level)).grid, rt)
     finally:
         slow.cancel()
         if slow.is_alive():
             slow.join()
         if announced.is_set():
             notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
+
+
+def warm_voxelizer(scene: Any, grid: Grid, rt: Runtime) -> None:
+    """Build the process's voxelizer for ``scene`` on ``grid`` (:func:`voxelizer_for`) and
+    voxelize one short segment with it (PoCL compiles each kernel at its first launch)."""
+    from ..core.segments import make_segments
+
+    vox = voxelizer_for(scene, grid, rt)
+    seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
+    with vox.lock:
+        vox.coefficients(seg, (0, 0, 0))
+
+
+def _warm_worker(scene: Any, grid: Grid) -> None:
+    """In a pool worker, before its first block: its voxelizer (:func:`warm_voxelizer`)."""
+    from ..ocl import get_runtime
+
+    one_blas_thread()
+    warm_voxelizer(scene, grid, get_runtime(_worker_device))
+
+
+class EarlyWarm:
+    """The voxelizer's kernels made while the partition's main pass runs: ``partition_job``'s
+    ``on_grid`` hook, called with level 0's grid once it is known (after the bounds pass,
+    and after the partition's own block-test kernel is made: builds take one lock). On a
+    thread, this process's voxelizer first (it fills the kernel caches, compiling on a cold
+    one), then one warm-up task per free slot of ``pool``, whose workers then load their
+    kernels before their first block (they read the caches this process filled, so they
+    never compile at once with it). :func:`warm_kernels` after the partition then finds
+    everything built. A failure here is left to it, which reports it.
+    """
+
+    def __init__(self, scene: Any, rt: Runtime, pool: Any = None) -> None:
+        self.scene, self.rt, self.pool = scene, rt, pool
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._tasks: list[Any] = []
+        self._closed = False
+
+    def __call__(self, grid: Grid) -> None:
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, args=(grid,), name="avrcl-early-warm", daemon=True)
+            self._thread.start()
+
+    def _run(self, grid: Grid) -> None:
+        from .executors import warm_each_slot
+
+        try:
+            warm_voxelizer(self.scene, grid, self.rt)
+        except Exception as exc:  # noqa: BLE001
+            log.debug("early kernel warm-up failed (%s); warm_kernels reports it", exc)
+            return
+        with self._lock:
+            if self.pool is not None and not self._closed:
+                self._tasks = warm_each_slot(self.pool, _warm_worker, self.scene, grid)
+
+    def join(self) -> None:
+        """Wait for this process's warm-up; no worker task is started after this."""
+        if self._thread is not None:
+            self._thread.join()
+        with self._lock:
+            self._closed = True
+
+    def wait_workers(self) -> None:
+        """Wait for the workers' warm-ups (their slots are free again after it); a failed
+        one is left to the worker's first block, which reports it with the block's name."""
+        self.join()
+        for fut in self._tasks:
+            with contextlib.suppress(Exception):
+                fut.result()
 
 
 def warm_render_kernels(job: JobSpec, rt: Runtime) -> None:
@@ -503,13 +572,17 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     # A local pool's workers start (imports, device) while this process partitions; a
     # job that turns out to need one worker or none closes it unused.
     pool = local_pool(workers, rt) if executor == "local" and workers > 1 else None
+    # Blocks on this host: their kernels are made while the partition runs (EarlyWarm).
+    early = EarlyWarm(job.scene, rt, pool) if rt is not None and executor in ("local", "serial") else None
     ex, own = None, False
     try:
         if pool is not None:
             pool.start()
         t0 = time.perf_counter()
-        part = partition_job(job, progress, rt)
+        part = partition_job(job, progress, rt, on_grid=early)
         t1 = time.perf_counter()
+        if early is not None:
+            early.join()  # before the pool is used or closed
         prepare_store(job, part, force=force)
         todo = pending_tasks(job)
         total = len(part.tasks)
@@ -533,6 +606,8 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
                 # With the voxelizer's builds, before the blocks: a first render of the
                 # store finds its kernels built (its header is written; no block is needed).
                 warm_render_kernels(job, rt)
+                if early is not None and ex is pool:
+                    early.wait_workers()
             emit({"stage": "voxelizing", "blocks_done": done, "blocks_total": total})  # compiled: the work starts
             here = {"serial": _run_here, "dask": _run_remote}.get(getattr(ex, "name", ""))
 

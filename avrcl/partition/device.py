@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
@@ -49,10 +50,27 @@ class DeviceStart:
         if binning != "host" and big:
             self._ex = ThreadPoolExecutor(max_workers=1, thread_name_prefix="avrcl-opencl")
 
-    def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray) -> None:
-        """Make the kernel on the thread (see :meth:`result`)."""
+    def start(self, grid: Grid, lo: np.ndarray, hi: np.ndarray, then: Callable[[], None] | None = None) -> None:
+        """Make the kernel on the thread (see :meth:`result`); ``then()`` after it is made
+        (or failed), or at once when there is no kernel to make: builds the caller starts
+        there do not hold up the pass's own (both take the build lock)."""
+        def after() -> None:
+            if then is not None:
+                try:
+                    then()
+                except Exception:  # the caller's work, not the pass's: said, not raised
+                    log.exception("partition: the work started once the grid was known failed")
+
         if self._ex is not None and self._kernel is None:
-            self._kernel = self._ex.submit(make_bin_kernel, self.rt, grid, lo, hi)
+            def made() -> Any:
+                try:
+                    return make_bin_kernel(self.rt, grid, lo, hi)
+                finally:
+                    after()
+
+            self._kernel = self._ex.submit(made)
+        else:
+            after()
 
     def result(self) -> Any:
         """The kernel (waiting for it), or None for numpy; "device" raises its error."""

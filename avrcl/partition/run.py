@@ -64,6 +64,7 @@ def partition(
     sync_blocks: bool | None = None,
     binning: str = "auto",
     rt: Runtime | None = None,
+    on_grid: Callable[[Grid], None] | None = None,
 ) -> PartitionManifest:
     """Partition line files into block files under ``out_dir``; returns the manifest.
 
@@ -84,7 +85,9 @@ def partition(
     runtime the entry point resolved; an error without one), "host" (numpy), or "auto"
     (the kernel for inputs of 32 MiB or more when ``rt`` is given, else numpy, which
     also takes over if the device fails during the pass); the partition is the same either
-    way, byte for byte, and so is the first error.
+    way, byte for byte, and so is the first error. ``on_grid(grid)`` is called once the
+    grid is known (after the bounds pass, before the main pass reads), for work that
+    needs only the grid to overlap the main pass; it should return at once.
     """
     if binning not in BINNING_MODES:
         raise SceneError(f"binning must be one of {', '.join(BINNING_MODES)}, got {binning!r}")
@@ -108,7 +111,8 @@ def partition(
         grid, lo, hi, taps = _grid_and_bounds(grid_or_resolution, bounds, block_size, specs, taps,
                                               chunk_segments, skip_invalid, report)
         out = _prepare_out(Path(out_dir), overwrite)
-        dev.start(grid, lo, hi)  # the kernel is made on a thread; the pass starts reading
+        # The kernel is made on a thread; the pass starts reading.
+        dev.start(grid, lo, hi, None if on_grid is None else lambda: on_grid(grid))
     except BaseException:
         hashing.shutdown(wait=False, cancel_futures=True)
         dev.close()
