@@ -208,6 +208,17 @@ def run_measured(cmd: Sequence[str], cwd: str | os.PathLike[str] | None = None,
             "tree_rss_peak_bytes": tree.peak}
 
 
+def store_digest(store: Path) -> str:
+    """One sha256 over the store's block files, in path order (the manifest's timestamps aside)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for p in sorted(store.rglob("*.npz")):
+        h.update(str(p.relative_to(store)).encode())
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 def avrcl_cmd(*args: str) -> list[str]:
     """``avrcl ARGS`` run with this interpreter (the venv's)."""
     return [PYTHON, "-m", "avrcl", *args]

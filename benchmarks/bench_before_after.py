@@ -22,7 +22,6 @@ compared block by block (their coefficient files' sha256). Writes
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import shutil
@@ -36,15 +35,6 @@ from bench_partition import input_bounds
 from avrcl.io.generate import radius_for
 
 HERE = Path(__file__).resolve().parent
-
-
-def store_digest(store: Path) -> str:
-    """One sha256 over the store's block files, in path order (the manifest's timestamps aside)."""
-    h = hashlib.sha256()
-    for p in sorted(store.rglob("*.npz")):
-        h.update(str(p.relative_to(store)).encode())
-        h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 def main() -> None:
@@ -100,7 +90,7 @@ def main() -> None:
                     g["cpu_s"].append(r["cpu_s"])
                     g["seconds_partition"].append(rep["seconds_partition"])
                     g["seconds_voxelize"].append(rep["seconds_voxelize"])
-                    g["digest"].append(store_digest(store))
+                    g["digest"].append(C.store_digest(store))
                     shutil.rmtree(store, ignore_errors=True)
                     shutil.rmtree(str(store) + ".parts", ignore_errors=True)
             entry: dict = {"segments": n, "loadavg": C.loadavg()}

@@ -34,12 +34,16 @@ the machine's load hit all of them; medians with min and max over ``--repeats``;
 render variant's figure per repeat is its frames' median. A missing ``tckmap`` (MRtrix3
 is optional: ``tools/system-deps.sh`` installs it where it can) or a VTK without a
 working offscreen window is left out with the reason, on stderr and in the JSON
-(``left_out``, and ``{"skipped": reason}`` in place of its numbers). Writes
+(``left_out``, and ``{"skipped": reason}`` in place of its numbers). ``--before COMMIT`` adds
+that commit's headlight job (``git archive``, run through ``PYTHONPATH`` from outside the
+repository, as ``bench_before_after.py`` runs it) to the alternation, and says whether its
+store is the same bytes. Writes
 ``results/peers.json`` and ``.md``.
 
     python benchmarks/bench_peers.py [--sizes 1000000 10000000] [--repeats 3]
     python benchmarks/bench_peers.py --smoke                  # 2000 segments, seconds
     python benchmarks/bench_peers.py --smoke --tckmap none    # as on a machine without MRtrix3
+    python benchmarks/bench_peers.py --sizes 10000000 --no-vtk --before 101854b   # and that commit's headlight job
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -60,6 +65,7 @@ from bench_render import time_vtk_frames
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")  # as bench_render.py: no libOSMesa here
 SUN = "sun:0.3,-0.5,0.8"
 PREPROCESS = ("avrcl headlight", "avrcl sun (sampled)", "tckmap -tod")
+BEFORE = "avrcl headlight, --before commit"
 RENDER = ("avrcl render", "VTK lines")
 
 
@@ -135,8 +141,10 @@ def tool_version(cmd: list[str]) -> str | None:
     return (out.stdout or out.stderr).strip().splitlines()[0] if (out.stdout or out.stderr).strip() else None
 
 
-def measured(cmd: list[str]) -> dict:
-    r = C.run_measured(cmd)
+def measured(cmd: list[str], tree: str | None = None) -> dict:
+    """``cmd`` timed; ``tree``: run with that avrcl (``PYTHONPATH``, from outside the repository)."""
+    env = None if tree is None else {**os.environ, "PYTHONPATH": tree}
+    r = C.run_measured(cmd, cwd=None if tree is None else tempfile.gettempdir(), env=env)
     return {"wall_s": r["wall_s"], "cpu_s": r["cpu_s"], "max_process_rss_bytes": r["max_process_rss_bytes"],
             "tree_rss_peak_bytes": r["tree_rss_peak_bytes"], "stdout": r["stdout"], "loadavg": C.loadavg()}
 
@@ -147,10 +155,10 @@ def preprocess_cmd(tck: Path, radius: float, store: Path, light: str | None) -> 
     return cmd + (["--light", light] if light else [])
 
 
-def run_avrcl(tck: Path, radius: float, store: Path, light: str | None) -> dict:
+def run_avrcl(tck: Path, radius: float, store: Path, light: str | None, tree: str | None = None) -> dict:
     shutil.rmtree(store, ignore_errors=True)
     shutil.rmtree(str(store) + ".parts", ignore_errors=True)
-    r = measured(preprocess_cmd(tck, radius, store, light))
+    r = measured(preprocess_cmd(tck, radius, store, light), tree)
     rep = json.loads(r.pop("stdout"))
     return r | {"segments": rep["segments"], "blocks": rep["blocks"], "seconds_partition": rep["seconds_partition"],
                 "seconds_voxelize": rep["seconds_voxelize"]}
@@ -179,7 +187,7 @@ def summarise(runs: list[dict], keys: tuple[str, ...]) -> dict:
     return out
 
 
-def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -> dict:
+def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool, before: str | None = None) -> dict:
     npy = C.dataset("dark-current", n)
     tck = C.SCRATCH / f"dark-current-{n}.tck"
     t0 = time.perf_counter()
@@ -196,6 +204,9 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
     # Untimed warm-up: PoCL's kernel cache, the page cache, and the grid for tckmap's template.
     run_avrcl(tck, radius, store, None)
     run_avrcl(tck, radius, store_sun, SUN)
+    store_before = C.SCRATCH / f"peers-before-{n}.avr"
+    if before is not None:
+        run_avrcl(tck, radius, store_before, None, before)
     info = json.loads(C.run_measured(C.avrcl_cmd("info", str(store), "--json"))["stdout"])
     grid = info["levels"][0]["grid"]
     template = C.SCRATCH / f"peers-template-{n}.nii"
@@ -218,6 +229,8 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
         "avrcl headlight": lambda: run_avrcl(tck, radius, store, None),
         "avrcl sun (sampled)": lambda: run_avrcl(tck, radius, store_sun, SUN),
     }
+    if before is not None:
+        variants[BEFORE] = lambda: run_avrcl(tck, radius, store_before, None, before)
     if tckmap:
         variants["tckmap -tod"] = lambda: run_tckmap(tckmap, tck, template, mif)
     variants["avrcl render"] = lambda: run_render_child("--avr-child", store, a.frames)
@@ -234,7 +247,7 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
     entry: dict = {"segments": n, "radius": radius, "tck": {"path": str(tck), "bytes": tck.stat().st_size,
                                                               "written_s_if_new": write_s, "conversion": conv},
                    "grid": grid, "tckmap_output_grid": tck_grid, "left_out": left_out}
-    for name in PREPROCESS:
+    for name in (*PREPROCESS, BEFORE):
         if name in runs:
             entry[name] = summarise(runs[name], ("wall_s", "cpu_s", "max_process_rss_bytes", "tree_rss_peak_bytes"))
     for name in RENDER:
@@ -242,8 +255,10 @@ def one_size(n: int, a: argparse.Namespace, tckmap: str | None, use_vtk: bool) -
             entry[name] = summarise(runs[name], ("frame_ms",))
             entry[name]["first_frame_ms" if name == "avrcl render" else "first_render_s"] = C.stats(
                 [r["first_frame_ms" if name == "avrcl render" else "first_render_s"] for r in runs[name]])
+    if before is not None:
+        entry["same_store_as_before"] = C.store_digest(store) == C.store_digest(store_before)
     if not a.keep_stores:
-        for s in (store, store_sun):
+        for s in (store, store_sun, store_before):
             shutil.rmtree(s, ignore_errors=True)
     return entry
 
@@ -265,8 +280,10 @@ def markdown(rows: list[dict], repeats: int) -> str:
     pre, ren = [], []
     for e in rows:
         tm = e.get("tckmap -tod")
-        for name in PREPROCESS:
+        for name in (*PREPROCESS, BEFORE):
             v = e.get(name)
+            if name == BEFORE and v is None:
+                continue  # no --before
             if v is None or "wall_s" not in v:
                 pre.append([C.n_label(e["segments"]), name, "skipped", "", "", "", "-", "-"])
                 continue
@@ -301,6 +318,8 @@ def main() -> None:
     ap.add_argument("--keep-stores", action="store_true")
     ap.add_argument("--keep-inputs", action="store_true", help="keep generated inputs over 10^7 segments")
     ap.add_argument("--out-name", default="peers")
+    ap.add_argument("--before", metavar="COMMIT",
+                    help="also the headlight job of this commit's avrcl (git archive), alternating with the rest")
     ap.add_argument("--write-tck", nargs=2, metavar=("NPY", "TCK"), help=argparse.SUPPRESS)
     ap.add_argument("--write-template", nargs=2, metavar=("GRID", "NII"), help=argparse.SUPPRESS)
     ap.add_argument("--vtk-child", metavar="TCK", help=argparse.SUPPRESS)
@@ -351,8 +370,15 @@ def main() -> None:
     except ImportError:
         pass
     rows = []
+    tmp = tempfile.TemporaryDirectory(prefix="avrcl-peers-")
+    before = None
+    if a.before:
+        (Path(tmp.name) / "before").mkdir()
+        before = str(C.extract_commit(a.before, Path(tmp.name) / "before"))
+    if a.before:
+        peers["before"] = {"commit": a.before, "variant": BEFORE}
     for n in a.sizes:
-        entry = one_size(n, a, tckmap, use_vtk)
+        entry = one_size(n, a, tckmap, use_vtk, before)
         if not tckmap:
             entry["tckmap -tod"] = {"skipped": peers["tckmap"]["skipped"]}
         if not use_vtk:
@@ -362,6 +388,7 @@ def main() -> None:
         if n > 10_000_000 and not a.keep_inputs:
             (C.SCRATCH / f"dark-current-{n}.npy").unlink(missing_ok=True)
             (C.SCRATCH / f"dark-current-{n}.tck").unlink(missing_ok=True)
+    tmp.cleanup()
     text = markdown(rows, a.repeats)
     C.write_results(a.out_name, {"machine": mach, "peers": peers, "scene": "dark-current", "resolution": 256,
                                  "sun": SUN, "image": [512, 512], "repeats": a.repeats, "frames": a.frames,

@@ -54,14 +54,15 @@ def test_smoke(script, tmp_path):
 @pytest.mark.slow
 def test_peers_smoke_without_tckmap(tmp_path):
     """bench_peers.py on a machine without MRtrix3 (``--tckmap`` naming no program):
-    tckmap is left out with the reason, in the JSON too, and avrcl is still measured.
-    (``test_smoke`` covers the run with tckmap, where it is installed.)"""
+    tckmap is left out with the reason, in the JSON too, and avrcl is still measured, with
+    ``--before HEAD``'s headlight job beside it. (``test_smoke`` covers the run with tckmap,
+    where it is installed.)"""
     import json
 
     env = os.environ.copy()
     env.pop("AVRCL_BENCH_DIR", None)
     run = subprocess.run([sys.executable, str(BENCH / "bench_peers.py"), "--smoke", "--no-vtk", "--tckmap",
-                          str(tmp_path / "no-such-tckmap"), "--out-dir", str(tmp_path)], cwd=ROOT, env=env,
+                          str(tmp_path / "no-such-tckmap"), "--before", "HEAD", "--out-dir", str(tmp_path)], cwd=ROOT, env=env,
                          capture_output=True, text=True, timeout=540)  # fmt: skip
     assert run.returncode == 0, run.stderr[-4000:]
     assert "left out: tckmap -tod" in run.stderr
@@ -71,6 +72,8 @@ def test_peers_smoke_without_tckmap(tmp_path):
     row = got["results"][0]
     assert "skipped" in row["tckmap -tod"] and "skipped" in row["VTK lines"]
     assert row["avrcl headlight"]["wall_s"]["median"] > 0 and row["avrcl render"]["frame_ms"]["median"] > 0
+    assert row["avrcl headlight, --before commit"]["wall_s"]["median"] > 0
+    assert isinstance(row["same_store_as_before"], bool) and got["peers"]["before"]["commit"] == "HEAD"
 
 
 @pytest.mark.parametrize("script", ["bench_truncate_pack.py",
