@@ -740,7 +740,7 @@ def test_early_warm_builds_here_first_then_one_task_per_free_slot(tmp_path, monk
     early(grid)  # a second call starts nothing more
     early.wait_workers()
     assert calls == [("avrcl-early-warm", grid)]
-    assert pool.tasks == [(pipeline._warm_worker, (job.scene, grid))] * 2
+    assert pool.tasks == [(pipeline.warm_worker, (job.scene, grid))] * 2
 
     late = pipeline.EarlyWarm(job.scene, rt, Pool(2))
     late.join()  # joined before the grid came: nothing is submitted after

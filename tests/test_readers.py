@@ -544,3 +544,31 @@ def test_unknown_extension_and_missing_file(tmp_path: Path) -> None:
         _read_all(InputSpec(tmp_path / "x.npy"))
     with pytest.raises(InputError, match="radius option"):
         _read_all(InputSpec(tmp_path / "x.npy", radius=-1))
+
+
+@pytest.mark.parametrize("radius", [None, 0.25])
+@pytest.mark.parametrize("line_type", [None, 3])
+@pytest.mark.parametrize("material", [None, 7])
+@pytest.mark.parametrize("has", [(False, False), (True, False), (True, True)])
+def test_spec_overrides_in_one_store_equal_the_field_stores(radius, line_type, material, has):
+    """apply_spec (a 64-bit store of radius, type and material where all three are
+    constants) writes what the spec says field by field: the spec's radius, type (else the
+    file's, else 0) and material (else the file's, else the type), and leaves p0 and p1."""
+    import numpy as np
+
+    from avrcl.core.segments import SEGMENT_DTYPE
+    from avrcl.io.inputs import InputSpec, apply_spec
+
+    rng = np.random.default_rng(5)
+    base = np.zeros(37, SEGMENT_DTYPE)
+    base["p0"], base["p1"] = rng.random((37, 3)), rng.random((37, 3))
+    base["radius"], base["type"], base["material"] = 0.5, rng.integers(0, 9, 37), rng.integers(0, 9, 37)
+    spec = InputSpec("x.tck", radius=radius, line_type=line_type, material=material)
+    got = base.copy()
+    apply_spec(got, spec, *has)
+    want = base.copy()
+    if radius is not None:
+        want["radius"] = radius
+    want["type"] = line_type if line_type is not None else (base["type"] if has[0] else 0)
+    want["material"] = material if material is not None else (base["material"] if has[1] else want["type"])
+    assert got.tobytes() == want.tobytes()

@@ -369,7 +369,7 @@ def warm_voxelizer(scene: Any, grid: Grid, rt: Runtime) -> None:
         vox.coefficients(seg, (0, 0, 0))
 
 
-def _warm_worker(scene: Any, grid: Grid) -> None:
+def warm_worker(scene: Any, grid: Grid) -> None:
     """In a pool worker, before its first block: its voxelizer (:func:`warm_voxelizer`)."""
     from ..ocl import get_runtime
 
@@ -410,7 +410,7 @@ class EarlyWarm:
             return
         with self._lock:
             if self.pool is not None and not self._closed:
-                self._tasks = warm_each_slot(self.pool, _warm_worker, self.scene, grid)
+                self._tasks = warm_each_slot(self.pool, warm_worker, self.scene, grid)
 
     def join(self) -> None:
         """Wait for this process's warm-up; no worker task is started after this."""
