@@ -187,3 +187,30 @@ def test_serial_local_and_dask_write_the_same_store(tmp_path: Path) -> None:
         assert client.status == "running"  # the caller's client is left open
     assert report.blocks > 1 and pending_blocks(dask) == []
     _same_tree(Path(serial.output), Path(dask.output))
+
+
+def test_freed_workers_get_their_next_tasks_before_a_commit() -> None:
+    """A commit (the store's fsyncs) runs while the workers it waits for are busy again:
+    with two slots, the tasks that follow are submitted before each commit, not after it;
+    the serial executor (one slot, run at submit) still commits first."""
+    class TwoSlots(SerialExecutor):
+        @property
+        def capacity(self) -> int:
+            return 2
+
+        def free_slots(self) -> int:
+            return 2 - len(d.in_flight)
+
+    seen: list[tuple[list[int], int]] = []
+
+    def commit(done: list[Finished[int]]) -> bool:
+        seen.append(([f.task for f in done], len(d.in_flight)))
+        return True
+
+    d: Driver[int] = Driver(TwoSlots(), commit, batch=2, clock=Clock())
+    assert d.run(range(6), lambda t: (_records, (t,))) == 6
+    assert seen == [([0, 1], 2), ([2, 3], 2), ([4, 5], 0)]
+    serial: list[int] = []
+    d = Driver(SerialExecutor(), lambda done: serial.append(len(d.in_flight)) or True, batch=1, clock=Clock())
+    d.run(range(3), lambda t: (_records, (t,)))
+    assert serial == [0, 0, 0]

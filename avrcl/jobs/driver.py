@@ -146,16 +146,20 @@ class Driver(Generic[T]):
         queue = deque(tasks)
         retry = on_failure or lost_worker_retry()
         n = 0
+
+        def fill() -> None:
+            # Asked once a round: the serial executor's one slot is free again at once.
+            for _ in range(min(len(queue), max(0, self.executor.free_slots()))):
+                task = queue.popleft()
+                fn, args = call(task)
+                self.submit(task, fn, *args)
+
         try:
             while queue or self.in_flight:
                 if cancel is not None and cancel.is_set():
                     self.cancel_in_flight()
                     break
-                # Asked once a round: the serial executor's one slot is free again at once.
-                for _ in range(min(len(queue), max(0, self.executor.free_slots()))):
-                    task = queue.popleft()
-                    fn, args = call(task)
-                    self.submit(task, fn, *args)
+                fill()
                 if not self.in_flight:  # no slot free yet (a cluster still starting)
                     time.sleep(0.05)
                     continue
@@ -172,6 +176,8 @@ class Driver(Generic[T]):
                     if on_finished is not None:
                         on_finished(done)
                 if self.finished and (self.batch_full() or self.commit_due()):
+                    if getattr(self.executor, "capacity", 1) > 1:  # not the serial one: it would run the task now
+                        fill()  # the workers just freed start their next tasks first: the commit's fsyncs run beside them
                     self.commit()
         finally:
             self.commit()
