@@ -712,11 +712,15 @@ def test_early_warm_builds_here_first_then_one_task_per_free_slot(tmp_path, monk
     import concurrent.futures as cf
     import threading
 
-    from avrcl.jobs import pipeline
+    from avrcl.jobs import pipeline, warmup
 
     calls: list[tuple[str, object]] = []
-    monkeypatch.setattr(pipeline, "warm_voxelizer",
-                        lambda scene, grid, rt: calls.append((threading.current_thread().name, grid)))
+
+    def record(scene, grid, rt):  # noqa: ANN001, ANN202
+        calls.append((threading.current_thread().name, grid))
+
+    for mod in (pipeline, warmup):
+        monkeypatch.setattr(mod, "warm_voxelizer", record)
 
     class Pool:
         def __init__(self, slots: int) -> None:
@@ -735,14 +739,14 @@ def test_early_warm_builds_here_first_then_one_task_per_free_slot(tmp_path, monk
     job = _job(tmp_path)
     grid = object()
     pool = Pool(2)
-    early = pipeline.EarlyWarm(job.scene, rt, pool)
+    early = warmup.EarlyWarm(job.scene, rt, pool, pipeline.warm_worker)
     early(grid)
     early(grid)  # a second call starts nothing more
     early.wait_workers()
     assert calls == [("avrcl-early-warm", grid)]
     assert pool.tasks == [(pipeline.warm_worker, (job.scene, grid))] * 2
 
-    late = pipeline.EarlyWarm(job.scene, rt, Pool(2))
+    late = warmup.EarlyWarm(job.scene, rt, Pool(2), pipeline.warm_worker)
     late.join()  # joined before the grid came: nothing is submitted after
     late(grid)
     late._thread.join()
@@ -751,16 +755,52 @@ def test_early_warm_builds_here_first_then_one_task_per_free_slot(tmp_path, monk
     def fail(scene, grid, rt):  # noqa: ANN001, ANN202
         raise RuntimeError("no device today")
 
-    monkeypatch.setattr(pipeline, "warm_voxelizer", fail)
-    bad = pipeline.EarlyWarm(job.scene, rt, Pool(2))
+    monkeypatch.setattr(warmup, "warm_voxelizer", fail)
+    bad = warmup.EarlyWarm(job.scene, rt, Pool(2), pipeline.warm_worker)
     bad(grid)
     bad.wait_workers()
     assert bad.pool.tasks == []
 
     calls.clear()
-    monkeypatch.setattr(pipeline, "warm_voxelizer",
-                        lambda scene, grid, rt: calls.append((threading.current_thread().name, grid)))
+    monkeypatch.setattr(warmup, "warm_voxelizer", record)
     run_job(job, executor="serial")
     assert calls[0][0] == "avrcl-early-warm"
     assert calls[0][1] == open_store(job.output).grid(0)
     assert [name for name, _ in calls[1:]] == ["MainThread"]  # warm_kernels, after the partition
+
+
+def test_a_workers_partition_read_is_kept_while_its_manifest_is_the_same_file(tmp_path, monkeypatch):
+    """voxelize_block reads a partition's manifest once per process while it is the same
+    file; a partition whose manifest was replaced (another file) is read again, and a
+    missing one is open_partition's StoreError."""
+    import os
+    import shutil
+
+    from avrcl.core.errors import StoreError
+    from avrcl.jobs import pipeline
+
+    job = _job(tmp_path)
+    run_job(job, executor="serial", keep_parts=True)
+    part = pipeline.partition_dir(job, 0)
+    real = pipeline.open_partition
+    keys = real(part).keys[:3]
+    reads = []
+
+    def counted(folder):  # noqa: ANN001, ANN202
+        reads.append(folder)
+        return real(folder)
+
+    monkeypatch.setattr(pipeline, "open_partition", counted)
+    rt = get_runtime()
+    for k in keys:
+        pipeline.voxelize_block(job, k, rt)
+    assert len(reads) <= 1  # none when an earlier block of this process read it
+    reads.clear()
+    shutil.copy(part / "manifest.json", tmp_path / "m.json")
+    os.replace(tmp_path / "m.json", part / "manifest.json")  # the same bytes in another file
+    for k in keys:
+        pipeline.voxelize_block(job, k, rt)
+    assert reads == [part]
+    shutil.rmtree(part)
+    with pytest.raises(StoreError, match="manifest"):
+        pipeline.voxelize_block(job, keys[0], rt)

@@ -24,7 +24,7 @@ from ..core.errors import SceneError
 from ..core.grid import BlockKey, Grid
 from ..io.readers import check_input
 from ..ocl import Runtime
-from ..partition import check_replaceable, open_partition, partition
+from ..partition import MANIFEST, check_replaceable, open_partition, partition
 from ..store import StoreWriter
 from ..voxelize.block import write_block_files
 from ..voxelize.voxelizer import voxelizer_for
@@ -33,6 +33,7 @@ from .jobfile import JobSpec
 # The store's set-up lives in store_setup; its names stay the pipeline module's too
 # (prepare_store is part of the service's `[scheduler] pipeline` contract).
 from .store_setup import H_RANGE, check_grid, check_output, level_resolutions, prepare_store, scene_to_dict  # noqa: F401
+from .warmup import EarlyWarm, warm_voxelizer
 
 log = logging.getLogger(__name__)
 
@@ -202,9 +203,34 @@ def voxelize_block(job: JobSpec, key: BlockKey, rt: Runtime, level: int = 0,
     by the block (see :func:`avrcl.voxelize.block.write_block_files`).
     """
 
-    man = open_partition(partition_dir(job, level))
+    man = _partition_read(partition_dir(job, level))
     vox = voxelizer_for(job.scene, man.grid, rt)
     return write_block_files(man, key, vox, job.scene, job.output, level, durable=durable)
+
+
+_partitions: dict[Path, tuple[tuple[int, int, int], Any]] = {}
+_partitions_lock = threading.Lock()
+
+
+def _partition_read(folder: Path) -> Any:
+    """:func:`open_partition` of ``folder``, kept while its manifest is the same file
+    (inode, size, mtime): a worker's blocks of one job read it once, not once a block
+    (its JSON parse and block records were ~1 ms a block)."""
+    try:
+        st = (folder / MANIFEST).stat()
+    except OSError:
+        return open_partition(folder)  # which says what is missing
+    ident = (st.st_ino, st.st_size, st.st_mtime_ns)
+    with _partitions_lock:
+        hit = _partitions.get(folder)
+        if hit is not None and hit[0] == ident:
+            return hit[1]
+    man = open_partition(folder)
+    with _partitions_lock:
+        if len(_partitions) >= 8:
+            _partitions.clear()
+        _partitions[folder] = (ident, man)
+    return man
 
 
 def commit_blocks(job: JobSpec, records: Iterable[Any]) -> None:
@@ -358,74 +384,12 @@ def warm_kernels(job: JobSpec, todo: Iterable[tuple[int, BlockKey]], rt: Runtime
             notify_build("done", {**detail, "seconds": time.perf_counter() - t0, "how": "warm-up"})
 
 
-def warm_voxelizer(scene: Any, grid: Grid, rt: Runtime) -> None:
-    """Build the process's voxelizer for ``scene`` on ``grid`` (:func:`voxelizer_for`) and
-    voxelize one short segment with it (PoCL compiles each kernel at its first launch)."""
-    from ..core.segments import make_segments
-
-    vox = voxelizer_for(scene, grid, rt)
-    seg = make_segments([grid.lo + 0.25 * grid.h], [grid.lo + 0.5 * grid.h], 0.01 * grid.h)
-    with vox.lock:
-        vox.coefficients(seg, (0, 0, 0))
-
-
 def warm_worker(scene: Any, grid: Grid) -> None:
     """In a pool worker, before its first block: its voxelizer (:func:`warm_voxelizer`)."""
     from ..ocl import get_runtime
 
     one_blas_thread()
     warm_voxelizer(scene, grid, get_runtime(_worker_device))
-
-
-class EarlyWarm:
-    """The voxelizer's kernels made while the partition's main pass runs: ``partition_job``'s
-    ``on_grid`` hook, called with level 0's grid once it is known (after the bounds pass,
-    and after the partition's own block-test kernel is made: builds take one lock). On a
-    thread, this process's voxelizer first (it fills the kernel caches, compiling on a cold
-    one), then one warm-up task per free slot of ``pool``, whose workers then load their
-    kernels before their first block (they read the caches this process filled, so they
-    never compile at once with it). :func:`warm_kernels` after the partition then finds
-    everything built. A failure here is left to it, which reports it.
-    """
-
-    def __init__(self, scene: Any, rt: Runtime, pool: Any = None) -> None:
-        self.scene, self.rt, self.pool = scene, rt, pool
-        self._thread: threading.Thread | None = None
-        self._lock = threading.Lock()
-        self._tasks: list[Any] = []
-        self._closed = False
-
-    def __call__(self, grid: Grid) -> None:
-        if self._thread is None:
-            self._thread = threading.Thread(target=self._run, args=(grid,), name="avrcl-early-warm", daemon=True)
-            self._thread.start()
-
-    def _run(self, grid: Grid) -> None:
-        from .executors import warm_each_slot
-
-        try:
-            warm_voxelizer(self.scene, grid, self.rt)
-        except Exception as exc:  # noqa: BLE001
-            log.debug("early kernel warm-up failed (%s); warm_kernels reports it", exc)
-            return
-        with self._lock:
-            if self.pool is not None and not self._closed:
-                self._tasks = warm_each_slot(self.pool, warm_worker, self.scene, grid)
-
-    def join(self) -> None:
-        """Wait for this process's warm-up; no worker task is started after this."""
-        if self._thread is not None:
-            self._thread.join()
-        with self._lock:
-            self._closed = True
-
-    def wait_workers(self) -> None:
-        """Wait for the workers' warm-ups (their slots are free again after it); a failed
-        one is left to the worker's first block, which reports it with the block's name."""
-        self.join()
-        for fut in self._tasks:
-            with contextlib.suppress(Exception):
-                fut.result()
 
 
 def warm_render_kernels(job: JobSpec, rt: Runtime) -> None:
@@ -573,7 +537,7 @@ def run_job(job: JobSpec, executor: str | Any = "local", workers: int | None = N
     # job that turns out to need one worker or none closes it unused.
     pool = local_pool(workers, rt) if executor == "local" and workers > 1 else None
     # Blocks on this host: their kernels are made while the partition runs (EarlyWarm).
-    early = EarlyWarm(job.scene, rt, pool) if rt is not None and executor in ("local", "serial") else None
+    early = EarlyWarm(job.scene, rt, pool, warm_worker) if rt is not None and executor in ("local", "serial") else None
     ex, own = None, False
     try:
         if pool is not None:
