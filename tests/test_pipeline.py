@@ -662,7 +662,7 @@ def test_partition_syncs_its_blocks_unless_asked_not_to(tmp_path):
 
 
 @pytest.mark.parametrize("binning", ["device", "host"])
-def test_partition_calls_on_grid_once_with_its_grid_after_its_own_kernel(tmp_path, monkeypatch, caplog, binning):
+def test_partition_calls_on_grid_once_with_its_grid_after_its_own_kernel(tmp_path, monkeypatch, binning):
     """``partition(on_grid=...)`` hands over the grid once, before the main pass (no
     partition yet), and with device binning only after the block test's kernel is made
     (both take the build lock); a hook that raises is logged, and the partition is the
@@ -698,9 +698,18 @@ def test_partition_calls_on_grid_once_with_its_grid_after_its_own_kernel(tmp_pat
     def broken(grid):  # noqa: ANN001, ANN202
         raise RuntimeError("hook broke")
 
-    with caplog.at_level(logging.ERROR, logger="avrcl"):
+    # A handler on the partition's own logger: what it says, whatever the suite's logging.
+    said: list[logging.LogRecord] = []
+    catch = logging.Handler(logging.ERROR)
+    catch.emit = said.append  # type: ignore[method-assign]
+    logger = logging.getLogger("avrcl.partition")
+    logger.addHandler(catch)
+    try:
         other = partition([str(src)], tmp_path / "q", 24, 8, binning=binning, rt=rt, on_grid=broken)
-    assert any("hook broke" in (r.exc_text or "") or "grid was known" in r.getMessage() for r in caplog.records)
+    finally:
+        logger.removeHandler(catch)
+    assert [r.getMessage() for r in said] == ["partition: the work started once the grid was known failed"]
+    assert said[0].exc_info is not None and "hook broke" in str(said[0].exc_info[1])
     assert [(b.key, b.checksum) for b in other.blocks] == [(b.key, b.checksum) for b in man.blocks]
 
 
