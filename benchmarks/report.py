@@ -6,7 +6,7 @@ missed, the load average it was measured under) and the plots of
 against segment count, the paper's Figure 8) and ``docs/img/perf_render.png`` (time
 per 512x512 frame against segment count, AVR against VTK lines and tubes, the
 paper's Figure 9), ``docs/img/perf_frame.png`` (a frame's stages before and after
-issue 18's seventh round, ``render_frame_round7.json``, else the fourth's) and
+issue 18's eighth round, ``render_frame_round8.json``, else the seventh's or fourth's) and
 ``docs/img/perf_peers.png`` (avrcl's wall time over ``tckmap -tod``'s, run by run, from
 every ``peers*.json`` at 10^7 segments).
 
@@ -200,7 +200,7 @@ def _load1(machine: dict[str, Any]) -> Any:
 
 def plot_frame(doc: dict[str, Any]) -> None:
     """A frame's stages before and after, per store, from a ``bench_render_load.py --before
-    C --frames N`` run (``render_frame_round7.json``, else round 4's): evaluation and ray casting stacked,
+    C --frames N`` run (``render_frame_round8.json``, else round 7's or 4's): evaluation and ray casting stacked,
     the whole frame's median above."""
     import matplotlib
 
@@ -290,7 +290,7 @@ def main() -> None:
     r = renders()
     if r:
         plot_render(r)
-    frame = load("render_frame_round7") or load("render_frame_round4")  # the newest round's
+    frame = load("render_frame_round8") or load("render_frame_round7") or load("render_frame_round4")  # the newest
     if frame:
         plot_frame(frame)
     peers = peers_runs()

@@ -17,7 +17,10 @@
  * macro cell, 0 where it is occupied, else its leap d >= 1 (render/volume.py:
  * leap_distances): every cell within d - 1 of it is empty, so the ray leaves that cube of
  * 2 d - 1 cells in one step (space leaping). In an occupied cell the samples up to its
- * exit are taken without looking the cell up again.
+ * exit are taken without looking the cell up again. The packets (avr_raycast_x8) also
+ * read a bit a padded voxel (corners[], render/volume.py: corner_bits): whether the cube
+ * of a sample's 8 corners holds a stored voxel of a visible type; where it does not, the
+ * sample is zero and its corners are read from padded voxel 0 (empty, cached) instead.
  *
  * Camera (docs/render.md): pixel (col, row), row 0 at the top; screen offset
  * u = col + 1/2 - W/2, v = H/2 - row - 1/2; perspective: origin eye, direction
@@ -192,7 +195,7 @@ __kernel void avr_raycast(
  * avr_raycast for a padded volume of 2^31 voxels or more. */
 __kernel void avr_raycast_x8(
     __global const float *vol, const int4 dims, const float4 vol_origin, const float h,
-    __global const uchar *cells, const int4 cell_dims, const int cell_size,
+    __global const uchar *cells, const int4 cell_dims, const int cell_size, __global const uchar *corners,
     const float4 eye, const float4 pix_right, const float4 pix_up, const float4 forward, const int ortho,
     const int width, const int height, const float step, const float alpha_stop, const float4 background,
     __global float4 *image)
@@ -271,16 +274,31 @@ __kernel void avr_raycast_x8(
             const float8 Qz = select(Qz0, (float8)(0.0f), isless(Qz0, 0.0f));
             const int8 Xi = min(convert_int8(Qx), np.x - 2), Yi = min(convert_int8(Qy), np.y - 2),
                        Zi = min(convert_int8(Qz), np.z - 2);
+            /* the cube of the lane's 8 corners holds a stored voxel (corners[], a bit a padded
+             * voxel, x fastest); where not, its corners are read from padded voxel 0, which is
+             * empty and stays in the cache: the lerps of zeros are the same zero sample as the
+             * cube's own voxels give (an empty voxel is 0 exactly), so the image is the same */
+            const int8 Vi = Xi + np.x * (Yi + np.y * Zi);
+            int vi[8];
+            vstore8(Vi >> 3, 0, vi);
+            const int8 Cb = convert_int8((uchar8)(corners[vi[0]], corners[vi[1]], corners[vi[2]], corners[vi[3]],
+                                                  corners[vi[4]], corners[vi[5]], corners[vi[6]], corners[vi[7]]));
+            const int8 full = ((Cb >> (Vi & 7)) & 1) != 0;
+            if (!any(sampling & full)) {
+                K = Knext;
+                continue;  /* every sampling lane's sample is zero: nothing to composite */
+            }
             const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
             const float8 Fx = select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f));
             const float8 Fy = select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f));
             const float8 Fz = select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f));
             /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
              * along each axis (into the next brick after 3) */
-            const int8 B000 = (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 + (Zi >> 2) * sz + (Zi & 3) * 16;
-            const int8 DX = select((int8)(1), (int8)(61), (Xi & 3) == 3);
-            const int8 DY = select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3);
-            const int8 DZ = select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3);
+            const int8 B000 = select((int8)(0), (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 +
+                                                    (Zi >> 2) * sz + (Zi & 3) * 16, full);
+            const int8 DX = select((int8)(0), select((int8)(1), (int8)(61), (Xi & 3) == 3), full);
+            const int8 DY = select((int8)(0), select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3), full);
+            const int8 DZ = select((int8)(0), select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3), full);
             int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
             const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
             vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);

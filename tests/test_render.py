@@ -30,6 +30,7 @@ from avrcl.render import (
     TypeStyle,
     channel_sums,
     choose_level,
+    corner_bits,
     dilate_cells,
     evaluate_reference,
     evaluation_difference,
@@ -491,6 +492,27 @@ def test_leap_distances_equal_brute_force(rng, shape, cap):
         np.testing.assert_array_equal(got, _leaps_by_brute_force(occ, cap), err_msg=f"p={p}")
 
 
+@pytest.mark.parametrize("dims", [(1, 1, 1), (5, 7, 3), (9, 4, 6), (2, 13, 1)])
+def test_corner_bits_equal_brute_force(rng, dims):
+    """A padded voxel's bit is set where a stored voxel is one of the 8 corners of the
+    trilinear cube from it (the padded voxels c and c + 1 on each axis: region voxels c - 1
+    and c), none elsewhere; bit i & 7 of byte i >> 3, x fastest over dims + 2."""
+    nx, ny, nz = dims
+    px, py, pz = nx + 2, ny + 2, nz + 2
+    for p in (0.0, 0.05, 0.3, 1.0):
+        vox = np.flatnonzero(rng.random(nx * ny * nz) < p)
+        want = np.zeros((pz, py, px), bool)
+        for c in np.ndindex(pz, py, px):
+            z, y, x = c
+            cube = [(x + dx - 1, y + dy - 1, z + dz - 1) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+            want[c] = any(0 <= i < nx and 0 <= j < ny and 0 <= k < nz and (i + nx * (j + ny * k)) in set(vox)
+                          for i, j, k in cube)
+        got = corner_bits(vox.astype(np.uint32), np.array(dims))
+        assert got.dtype == np.uint8 and len(got) == -(-px * py * pz // 8)
+        np.testing.assert_array_equal(np.unpackbits(got, bitorder="little")[: px * py * pz], want.reshape(-1),
+                                      err_msg=f"p={p}")
+
+
 @pytest.fixture(scope="module")
 def sparse_store(tmp_path_factory):
     """Three short segments far apart in a 32^3 grid: macro cells of 2 voxels leap up to 8."""
@@ -523,11 +545,13 @@ def test_space_leaping_draws_the_same_image_for_every_cell_size(rt, sparse_store
             assert np.array_equal(img, images[2]), cs
 
 
-@pytest.mark.parametrize("store_name", ["sparse_store", "line_store"])
+@pytest.mark.parametrize("store_name", ["sparse_store", "line_store", "two_type_store"])
 def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     """avr_raycast_x8 (8 rays a work-item, explicit vectors) against avr_raycast, bit for bit:
     widths that leave lanes past the edge, both projections, early ray termination within
-    a packet, cell sizes from 2 (long leaps) to 8, float16 and float32 volumes."""
+    a packet, cell sizes from 2 (long leaps) to 8, float16 and float32 volumes; the packets
+    read empty corner cubes (corner_bits) from an empty voxel instead, of the visible line
+    types only (a type hidden, then shown again: the renderer's bits follow)."""
     store = request.getfixturevalue(store_name)
     cams = (Camera((40.0, -25.0, 30.0), (16, 16, 16), fov_deg=50, width=37, height=29),
             Camera((16.3, -60.0, 16.1), (16.3, 16.0, 16.1), projection="orthographic", ortho_height=34.0,
@@ -536,6 +560,9 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
     settings = [RenderSettings(background=(0.1, 0.2, 0.3, 1.0), transfer=OpacityTransfer(50.0), cell_size=2),
                 RenderSettings(transfer=OpacityTransfer(400.0), alpha_stop=0.3, step=0.37, cell_size=3),
                 RenderSettings(background=(0.0, 0.0, 0.0, 0.0), volume_dtype="float32", cell_size=8)]
+    if store_name == "two_type_store":
+        hide_b = {"b": TypeStyle(visible=False)}
+        settings = [settings[0].with_(styles=hide_b), settings[0], settings[1].with_(styles=hide_b)]
     r = Renderer(store, rt, explicit_vectors=True, compile_behind=False)
     lit = 0
     for s in settings:
@@ -551,6 +578,15 @@ def test_ray_packets_draw_the_scalar_kernels_image(rt, request, store_name):
             assert np.array_equal(a, b), (cam, s)
             lit += int((np.abs(a - np.float32(s.background)).max(axis=-1) > 1e-3).sum())
     assert lit > 50  # the lines are really in the pictures
+
+
+@pytest.fixture(scope="module")
+def two_type_store(tmp_path_factory):
+    """Two line types crossing in a 32^3 grid, each with voxels the other lacks."""
+    grid = cube_grid(32, 8)
+    segs = {"a": [((3.2, 4.1, 5.7), (28.9, 26.4, 20.3), 0.05)], "b": [((25.5, 3.0, 12.2), (6.1, 29.3, 14.8), 0.05),
+                                                                    ((16.0, 16.5, 2.5), (16.5, 15.0, 29.0), 0.04)]}
+    return build_store(tmp_path_factory.mktemp("two") / "two.avr", [grid], segs, sun_scene((0.0, -0.6, 0.8)))
 
 
 @pytest.mark.parametrize("vectors", [True, False])

@@ -65,6 +65,7 @@ from .settings import (
 from .volume import (
     RegionData,
     choose_level,
+    corner_bits,
     dilate_cells,
     grid_of,
     leap_distances,
@@ -77,7 +78,7 @@ __all__ = [
     "AREA_FLOOR", "BRICK", "MAX_PER_VOXEL_ORDER", "OPACITY_PATHS", "BlockXYZ", "Evaluation",
     "EvaluationDifference", "OpacityPath", "OpacityTransfer", "RegionData", "RenderResult",
     "RenderSettings", "Renderer", "TypeStyle", "Vec3", "alpha_difference_bound", "block_view_vectors",
-    "channel_sums", "choose_level", "combine", "correct_for_step", "dilate_cells", "evaluate_reference",
+    "channel_sums", "choose_level", "combine", "corner_bits", "correct_for_step", "dilate_cells", "evaluate_reference",
     "evaluation_difference", "grid_of", "leap_distances", "load_region", "occupied_cells", "premultiplied_background",
     "raycast_reference", "region_voxels", "render", "step_ratio", "style_arrays",
 ]

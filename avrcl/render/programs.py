@@ -169,8 +169,9 @@ class RenderKernels(OpenclProcessing):
         if raycaster is not None:
             rc = self.kernel(raycaster, defines, own=True)
             local = (8, 8) if self.work_group_size(rc) >= 64 else None
+            corners = (dummy,) if raycaster == PACKETS else ()  # the packets' corner bits
             rc(queue, (8, 8) if local else (1, 1), local, dummy, int4((0, 0, 0)), v0, f0, dummy, int4((0, 0, 0)),
-               i0, v0, v0, v0, v0, i0, i0, i0, f0, f0, v0, dummy).wait()
+               i0, *corners, v0, v0, v0, v0, i0, i0, i0, f0, f0, v0, dummy).wait()
             if raycaster == PACKETS:
                 with _packets_lock:
                     _packets[self._key(defines)] = "ready"

@@ -27,7 +27,7 @@ from .programs import int4 as _i4
 from .raycast import premultiplied_background
 from .result import RenderResult
 from .settings import AREA_FLOOR, MAX_PER_VOXEL_ORDER, RenderSettings
-from .volume import RegionData, choose_level, grid_of, leap_distances, load_region, region_voxels
+from .volume import RegionData, choose_level, corner_bits, grid_of, leap_distances, load_region, region_voxels
 
 #: Edge of the bricks the device volume is stored in (evaluate.cl, raycast.cl).
 BRICK = 4
@@ -88,6 +88,7 @@ class Renderer(OpenclProcessing):
         self._leap_for: RegionData | None = None  # the region the leaps were made for
         self._leap_key: bytes | None = None  # and its visible line types
         self._leap_buf: Any = None
+        self._corner_buf: Any = None  # their voxels' corner cubes (corner_bits), for the packets
         self._image: tuple[tuple[int, int], Any] | None = None  # (width, height), device image
 
     @property
@@ -297,15 +298,21 @@ class Renderer(OpenclProcessing):
         self.profile(ev).wait()
         return (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
-    def _leaps(self, region: RegionData, visible: np.ndarray) -> Any:
-        """The device copy of the macro cells' leaps (:func:`leap_distances`) of the line
-        types ``visible`` shows, kept while the region and the visible types stay."""
+    def _leaps(self, region: RegionData, visible: np.ndarray, corners: bool) -> tuple[Any, Any]:
+        """The device copies of the macro cells' leaps (:func:`leap_distances`) of the line
+        types ``visible`` shows and, with ``corners``, of their voxels' corner cubes
+        (:func:`corner_bits`, else None); kept while the region and the visible types stay."""
         key = visible.tobytes()
         if self._leap_for is not region or self._leap_key != key:
             occupied = region.cells[visible].any(axis=0) if visible.any() else np.zeros(region.cells.shape[1:], bool)
             self._leap_buf = self._buffer(leap_distances(occupied))
-            self._leap_for, self._leap_key = region, key
-        return self._leap_buf
+            self._leap_for, self._leap_key, self._corner_buf = region, key, None
+        if corners and self._corner_buf is None:
+            voxels = region.entry_voxel  # every entry holds a type: all of them where all are shown
+            if not visible.all():
+                voxels = voxels[(region.entry_slot[:, visible] < region.n_slots).any(axis=1)]
+            self._corner_buf = self._buffer(corner_bits(voxels, region.dims))
+        return self._leap_buf, self._corner_buf
 
     def raycast(self, camera: Camera, settings: RenderSettings) -> tuple[np.ndarray, float, float]:
         """Stage 2: the image (H, W, 4) float32 from the device volume; (image, wall ms, kernel ms)."""
@@ -315,7 +322,6 @@ class Renderer(OpenclProcessing):
         assert region is not None, "prepare() first"
         t0 = time.perf_counter()
         scale, _ = style_arrays(region, settings)
-        cells = self._leaps(region, scale > 0)
         right, up, fwd = camera.frame()
         pitch = camera.pixel_pitch
         W, H = camera.width, camera.height
@@ -329,6 +335,7 @@ class Renderer(OpenclProcessing):
         if behind:  # the scalar kernel, the same image, while the packets compile
             name = SCALAR
         packets = name == PACKETS
+        cells, corners = self._leaps(region, scale > 0, packets)
         k = self._kernel(name, defines)
         local = (8, 8) if self.work_group_size(k) >= 64 else None
         cols = -(-W // 8) if packets else W  # work-items along a row: 8 pixels each with packets
@@ -336,7 +343,7 @@ class Renderer(OpenclProcessing):
         cz, cy, cx = region.cells.shape[1:]
         ev = k(self.rt.queue, gsize, local,
                self._dev["volume"], _i4(region.dims), _f4(region.origin), np.float32(region.h),
-               cells, _i4((cx, cy, cz)), np.int32(region.cell_size),
+               cells, _i4((cx, cy, cz)), np.int32(region.cell_size), *((corners,) if packets else ()),
                _f4(camera.eye), _f4(right * pitch), _f4(up * pitch), _f4(fwd), np.int32(camera.orthographic),
                np.int32(W), np.int32(H), np.float32(settings.step), np.float32(settings.alpha_stop),
                _f4(premultiplied_background(settings)), img_buf)

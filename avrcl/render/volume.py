@@ -217,6 +217,38 @@ def leap_distances(occupied: np.ndarray, cap: int = MAX_LEAP) -> np.ndarray:
     return out
 
 
+def corner_bits(voxels: np.ndarray, dims: np.ndarray) -> np.ndarray:
+    """A bit per padded voxel (``dims + 2`` a side, x fastest; bit ``i & 7`` of byte ``i >> 3``):
+    1 where the cube of corners from it to its ``+1`` neighbours holds one of ``voxels``
+    (region linear indices), the 8 voxels a trilinear sample with that low corner reads.
+
+    ``raycast.cl``'s packets read an empty cube's corners from padded voxel 0 (empty) instead
+    of the volume: the same zero sample without the volume's cache misses. Region voxel
+    ``r`` is padded voxel ``r + 1``, a corner of the cubes whose low corner is ``r`` or
+    ``r + 1`` on each axis.
+    """
+    nx, ny, nz = (int(x) for x in dims)
+    px, py, pz = nx + 2, ny + 2, nz + 2
+    marks = np.zeros((pz, py, px), dtype=bool)
+    # padded (x+1) + px (y+1) + px py (z+1) from v = x + nx y + nx ny z, with q = v // nx and
+    # z = q // ny: v + 2 q + (2 nx + 4) z + 1 + px + px py, every term >= 0; in 32 bits
+    # where the padded volume allows (a first image pays for these arrays' page faults)
+    it = np.uint32 if px * py * pz < 1 << 32 else np.uint64
+    v = np.asarray(voxels).astype(it, copy=False)
+    q = v // it(nx)
+    z = q // it(ny)
+    padded = v + it(2) * q
+    padded += it(2 * nx + 4) * z
+    padded += it(1 + px + px * py)
+    marks.reshape(-1)[padded] = True  # the voxels, padded
+    # a cube is marked where any of its corners is: or-ed with its +1 neighbour, axis by
+    # axis (in place: element i reads i + 1 before the loop reaches it)
+    marks[:, :, :-1] |= marks[:, :, 1:]
+    marks[:, :-1] |= marks[:, 1:]
+    marks[:-1] |= marks[1:]
+    return np.packbits(marks.reshape(-1), bitorder="little")
+
+
 @dataclass(eq=False)
 class _BlockPart:
     """One block file's voxels inside the region, as :func:`_read_part` leaves them."""
