@@ -284,28 +284,26 @@ __kernel void avr_raycast_x8(
             const int8 Cb = convert_int8((uchar8)(corners[vi[0]], corners[vi[1]], corners[vi[2]], corners[vi[3]],
                                                   corners[vi[4]], corners[vi[5]], corners[vi[6]], corners[vi[7]]));
             const int8 full = ((Cb >> (Vi & 7)) & 1) != 0;
-            if (!any(sampling & full)) {
-                K = Knext;
-                continue;  /* every sampling lane's sample is zero: nothing to composite */
-            }
-            const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi), Fz0 = Qz - convert_float8(Zi);
-            const float8 Fx = select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f));
-            const float8 Fy = select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f));
-            const float8 Fz = select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f));
-            /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
-             * along each axis (into the next brick after 3) */
-            const int8 B000 = select((int8)(0), (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 +
-                                                    (Zi >> 2) * sz + (Zi & 3) * 16, full);
-            const int8 DX = select((int8)(0), select((int8)(1), (int8)(61), (Xi & 3) == 3), full);
-            const int8 DY = select((int8)(0), select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3), full);
-            const int8 DZ = select((int8)(0), select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3), full);
-            int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
-            const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
-            vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);
-            vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
-            vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
-            vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
-            /* each corner of 4 lanes one float16 (the fetches are per lane; the lerps are not) */
+            if (any(sampling & full)) {  /* else every sampling lane's sample is zero */
+                const float8 Fx0 = Qx - convert_float8(Xi), Fy0 = Qy - convert_float8(Yi),
+                             Fz0 = Qz - convert_float8(Zi);
+                const float8 Fx = select(Fx0, (float8)(1.0f), isgreater(Fx0, 1.0f));
+                const float8 Fy = select(Fy0, (float8)(1.0f), isgreater(Fy0, 1.0f));
+                const float8 Fz = select(Fz0, (float8)(1.0f), isgreater(Fz0, 1.0f));
+                /* the 8 corners' brick offsets per lane: the corner's, and the step to the next voxel
+                 * along each axis (into the next brick after 3) */
+                const int8 B000 = select((int8)(0), (Xi >> 2) * 64 + (Xi & 3) + (Yi >> 2) * sy + (Yi & 3) * 4 +
+                                                        (Zi >> 2) * sz + (Zi & 3) * 16, full);
+                const int8 DX = select((int8)(0), select((int8)(1), (int8)(61), (Xi & 3) == 3), full);
+                const int8 DY = select((int8)(0), select((int8)(4), (int8)(sy - 12), (Yi & 3) == 3), full);
+                const int8 DZ = select((int8)(0), select((int8)(16), (int8)(sz - 48), (Zi & 3) == 3), full);
+                int b000[8], b100[8], b010[8], b110[8], b001[8], b101[8], b011[8], b111[8];
+                const int8 B010 = B000 + DY, B001 = B000 + DZ, B011 = B001 + DY;
+                vstore8(B000, 0, b000); vstore8(B000 + DX, 0, b100);
+                vstore8(B010, 0, b010); vstore8(B010 + DX, 0, b110);
+                vstore8(B001, 0, b001); vstore8(B001 + DX, 0, b101);
+                vstore8(B011, 0, b011); vstore8(B011 + DX, 0, b111);
+                /* each corner of 4 lanes one float16 (the fetches are per lane; the lerps are not) */
 #define QUAD(b, o) (float16)(VOXEL((uint)(b)[o]), VOXEL((uint)(b)[o + 1]), VOXEL((uint)(b)[o + 2]), VOXEL((uint)(b)[o + 3]))
 #define TRILINEAR(o, W)                                                                                        \
     mix(mix(mix(QUAD(b000, o), QUAD(b100, o), shuffle(Fx, W)), mix(QUAD(b010, o), QUAD(b110, o), shuffle(Fx, W)), \
@@ -313,16 +311,17 @@ __kernel void avr_raycast_x8(
         mix(mix(QUAD(b001, o), QUAD(b101, o), shuffle(Fx, W)), mix(QUAD(b011, o), QUAD(b111, o), shuffle(Fx, W)), \
             shuffle(Fy, W)),                                                                                   \
         shuffle(Fz, W))
-            const float16 Slo = TRILINEAR(0, LO), Shi = TRILINEAR(4, HI);
+                const float16 Slo = TRILINEAR(0, LO), Shi = TRILINEAR(4, HI);
 #undef TRILINEAR
 #undef QUAD
-            const int8 take = sampling & isgreater(shuffle2(Slo, Shi, ALPHAS), 0.0f);
-            /* already corrected for the step (evaluate.cl): plain "over" */
-            const float16 Nlo = Alo + (1.0f - shuffle(Alo, LO * 4 + 3)) * Slo;
-            const float16 Nhi = Ahi + (1.0f - shuffle(Ahi, LO * 4 + 3)) * Shi;
-            Alo = select(Alo, Nlo, shuffle(take, LO) != 0);
-            Ahi = select(Ahi, Nhi, shuffle(take, HI) != 0);
-            live &= ~(take & isgreater(shuffle2(Alo, Ahi, ALPHAS), alpha_stop));
+                const int8 take = sampling & isgreater(shuffle2(Slo, Shi, ALPHAS), 0.0f);
+                /* already corrected for the step (evaluate.cl): plain "over" */
+                const float16 Nlo = Alo + (1.0f - shuffle(Alo, LO * 4 + 3)) * Slo;
+                const float16 Nhi = Ahi + (1.0f - shuffle(Ahi, LO * 4 + 3)) * Shi;
+                Alo = select(Alo, Nlo, shuffle(take, LO) != 0);
+                Ahi = select(Ahi, Nhi, shuffle(take, HI) != 0);
+                live &= ~(take & isgreater(shuffle2(Alo, Ahi, ALPHAS), alpha_stop));
+            }
         }
         K = Knext;
     }
