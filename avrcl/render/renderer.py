@@ -298,7 +298,7 @@ class Renderer(OpenclProcessing):
         self.profile(ev).wait()
         return (time.perf_counter() - t0) * 1e3, _event_ms(ev)
 
-    def _leaps(self, region: RegionData, visible: np.ndarray, corners: bool) -> tuple[Any, Any]:
+    def _skipping(self, region: RegionData, visible: np.ndarray, corners: bool) -> tuple[Any, Any]:
         """The device copies of the macro cells' leaps (:func:`leap_distances`) of the line
         types ``visible`` shows and, with ``corners``, of their voxels' corner cubes
         (:func:`corner_bits`, else None); kept while the region and the visible types stay."""
@@ -335,7 +335,7 @@ class Renderer(OpenclProcessing):
         if behind:  # the scalar kernel, the same image, while the packets compile
             name = SCALAR
         packets = name == PACKETS
-        cells, corners = self._leaps(region, scale > 0, packets)
+        cells, corners = self._skipping(region, scale > 0, packets)
         k = self._kernel(name, defines)
         local = (8, 8) if self.work_group_size(k) >= 64 else None
         cols = -(-W // 8) if packets else W  # work-items along a row: 8 pixels each with packets
