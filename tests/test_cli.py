@@ -469,3 +469,22 @@ def test_sigterm_ends_a_preprocess_like_ctrl_c(tmp_path) -> None:
     info = subprocess.run([sys.executable, "-m", "avrcl", "info", str(tmp_path / "big.avr")], capture_output=True,
                           text=True, timeout=120)
     assert info.returncode == 0 and "incomplete" not in info.stdout, info.stdout
+
+
+def test_the_console_script_quiets_openblas_before_numpy_loads() -> None:
+    """``OPENBLAS_THREAD_TIMEOUT`` is read once, as numpy loads OpenBLAS: the console
+    script sets it (a user's own value kept) before any command imports numpy."""
+    code = ("import os, sys\n"
+            "import avrcl.cli as cli\n"
+            "def fake_main():\n"
+            "    print('numpy' in sys.modules, os.environ.get('OPENBLAS_THREAD_TIMEOUT'))\n"
+            "    return 0\n"
+            "cli.main = fake_main\n"
+            "cli.console_main()\n")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_THREAD_TIMEOUT"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["False", "4"]
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                       env={**env, "OPENBLAS_THREAD_TIMEOUT": "10"})
+    assert r.stdout.split() == ["False", "10"]

@@ -276,3 +276,29 @@ def test_a_process_that_used_a_pool_is_charged_its_workers_cpu(tmp_path: Path) -
     subprocess.run([sys.executable, str(script)], check=True, timeout=120, cwd=tmp_path)
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     assert (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime) >= 0.5
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="OpenBLAS starts no thread of its own on one core")
+def test_the_forkserver_loads_openblas_with_one_thread(tmp_path: Path) -> None:
+    """The workers run one BLAS thread each; the forkserver tells OpenBLAS so before its
+    preload imports numpy, so that neither it nor a worker starts idle threads (which spin
+    ~0.1 s each on the cores the coordinator works on). A fresh interpreter, for a fresh
+    forkserver; the worker has no initializer that could limit BLAS itself."""
+    import subprocess
+    import sys
+
+    code = ("import os, sys\n"
+            "from threadpoolctl import threadpool_info\n"
+            "from avrcl.jobs.executors import LocalExecutor\n"
+            "if __name__ == '__main__':\n"
+            "    ex = LocalExecutor(1, 1, None)\n"
+            "    info = ex.submit(threadpool_info).result(timeout=60)\n"
+            "    ex.close()\n"
+            "    print([p['num_threads'] for p in info if p.get('internal_api') == 'openblas'])\n")
+    script = tmp_path / "blas.py"
+    script.write_text(code)
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS")}
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path,
+                       env=env)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "[1]"  # numpy's wheel links OpenBLAS: one entry

@@ -29,7 +29,7 @@ from typing import NoReturn
 from .. import __version__
 from .flags import DEVICE_HELP, add_device, add_top_groups, merge_top_groups
 
-__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED", "Command", "Terminated", "build_parser", "commands", "console_main", "exit_now", "main"]
+__all__ = ["DEVICE_HELP", "EXIT_BROKEN_PIPE", "EXIT_TERMINATED", "Command", "Terminated", "build_parser", "commands", "console_main", "exit_now", "main", "quiet_blas_threads"]
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -168,7 +168,17 @@ def console_main() -> NoReturn:
     its clean-up and one line (:class:`Terminated`), not with the process killed mid-way
     (which left multiprocessing's semaphores for its resource tracker to report)."""
     signal.signal(signal.SIGTERM, _on_sigterm)
+    quiet_blas_threads()
     exit_now(main())
+
+
+def quiet_blas_threads() -> None:
+    """Before numpy is imported: OpenBLAS's idle threads sleep at once instead of spinning
+    for 2^28 cycles (~0.1 s) after its start and after each threaded call, which took one
+    of two cores from the start of every command (~80 ms of CPU a process; a thread per
+    core on a cluster node). Its threaded products stay: they wake the threads. A user's
+    own ``OPENBLAS_THREAD_TIMEOUT`` is kept."""
+    os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
 
 
 def exit_now(code: int) -> NoReturn:
