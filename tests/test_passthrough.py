@@ -252,6 +252,10 @@ def test_thick_pieces_get_the_host_optical_depth(rt, rng, voxelizers, monkeypatc
     _compare(host, dev, thick, key, dtype)
     assert len(calls) == 2 and calls[0] == calls[1] > 10  # both paths, the same thick pieces
     assert KERNEL_MAX_COVERAGE == 0.75  # the rule the radii above were chosen for
+    # The kernel's values come back in its type; the host's float64 terms are added to a
+    # float64 copy, never rounded into the kernel's float32.
+    assert dev.coefficients(thin, key)[1].dtype == np.dtype(dtype)
+    assert dev.coefficients(thick, key)[1].dtype == np.float64
 
 
 @pytest.mark.parametrize("name", ["fh_rgb", "sampled_rgb"])

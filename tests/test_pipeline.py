@@ -230,6 +230,25 @@ def test_chunked_voxelization_sums_like_one_pass(tmp_path):
     np.testing.assert_allclose(chunked, whole, rtol=1e-5, atol=1e-6 * np.abs(whole).max())
 
 
+def test_block_sums_of_float32_chunks_are_float64() -> None:
+    """A float32 Funk-Hecke kernel's coefficients come back unwidened; a block of several
+    chunks still sums them in float64, as when they came widened (the same bytes)."""
+    from avrcl.voxelize.block import BlockSums
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(5, 2, 4)).astype(np.float32)
+    b = rng.normal(size=(4, 2, 4)).astype(np.float32)
+    ia, ib = np.array([1, 3, 4, 7, 9], np.uint32), np.array([0, 3, 7, 10], np.uint32)
+    sums, wide = BlockSums(), BlockSums()
+    sums.add(ia, a)
+    sums.add(ib, b)
+    wide.add(ia, a.astype(np.float64))
+    wide.add(ib, b.astype(np.float64))
+    assert sums.total.dtype == np.float64
+    np.testing.assert_array_equal(sums.ids, wide.ids)
+    np.testing.assert_array_equal(sums.total, wide.total)
+
+
 def test_ambient_only_colour_is_order_zero(tmp_path):
     """With ambient light only, each material's colour CA/A is one constant at every view."""
     from avrcl.core import sh

@@ -154,7 +154,8 @@ class BlockSums:
             self.ids, self.total = ids, coeffs
             return
         union = np.union1d(self.ids, ids)
-        merged = np.zeros((len(union), *self.total.shape[1:]), dtype=np.result_type(self.total, coeffs))
+        # float64 sums, whatever the chunks' type (a float32 kernel's values are widened exactly)
+        merged = np.zeros((len(union), *self.total.shape[1:]), dtype=np.result_type(self.total, coeffs, np.float64))
         merged[np.searchsorted(union, self.ids)] = self.total
         merged[np.searchsorted(union, ids)] += coeffs
         self.ids, self.total = union.astype(self.ids.dtype), merged

@@ -343,13 +343,14 @@ class FunkHeckeKernel(PackingKernel):
         self.add_thick(out, off, lo, hi, soa, radii, lengths)
         return out
 
-    def _read_out(self, nvox: int, b_out: object, ev: object) -> np.ndarray:
-        """The kernel's output ``(nvox, nch, out_nc)`` once ``ev`` is done, as float64."""
+    def _read_out(self, nvox: int, b_out: object, ev: object, wide: bool = True) -> np.ndarray:
+        """The kernel's output ``(nvox, nch, out_nc)`` once ``ev`` is done, as float64
+        (``wide``) or in the kernel's own type."""
         import pyopencl as cl
 
         res = np.empty((nvox, self.nch, self.out_nc), dtype=self.real)
         cl.enqueue_copy(self.rt.queue, res, b_out, wait_for=[ev], is_blocking=True)
-        return res if self.fp64 else res.astype(np.float64)
+        return res if self.fp64 or not wide else res.astype(np.float64)
 
     def _rows(self, present: np.ndarray) -> tuple[_Variant, np.ndarray, np.ndarray]:
         """Row mode for the materials ``present`` (sorted indices): the variant, the
@@ -387,7 +388,8 @@ class FunkHeckeKernel(PackingKernel):
 
     def run_device(self, sub: DeviceSubsegments, materials: np.ndarray | None = None) -> np.ndarray:
         """:meth:`run` on the clipper's device output, packed on the device: only the
-        coefficients (and one flag word) come back to the host.
+        coefficients (and one flag word) come back to the host, in the kernel's type
+        (float64 where thick pieces add the host's terms): the same values as ``run``'s.
 
         ``materials``: sorted indices of every material the pieces may have (a superset
         is fine: a material row without pieces sums to exact zeros; default: all of the
@@ -433,13 +435,16 @@ class FunkHeckeKernel(PackingKernel):
             sub.materials.data, b_remap, np.uint32(self.nmat), self.inv_cov, self.a_max, b_soa, b_mat),
             sub, wait_for=evs)
         ev = self.enqueue(var, nvox, sub.voxel_offsets.data, b_soa, pad, b_mat, b_pres, b_out, wait_for=[pev])
-        out = self._read_out(nvox, b_out, ev)
+        # In the kernel's type: a block's float64 copy (tens of MB, faulted in anew each
+        # block) cost more than its truncation, which widens a few rows at a time.
+        out = self._read_out(nvox, b_out, ev, wide=False)
         fev.wait()
         if flags[0] & PACK_INVALID:
             return self.run_host_copy(sub)
         if flags[0] & PACK_ABSENT:
             raise ValueError("a piece has a material missing from `materials`")
         if flags[0] & PACK_THICK:
+            out = out.astype(np.float64, copy=False)  # the host's terms are float64
             soa = np.empty((4, pad), dtype=real)
             cl.enqueue_copy(q, soa, b_soa, is_blocking=True)
             self.add_thick(out, sub.voxel_offsets.get(), 0, n, soa, sub.radii.get(), sub.lengths.get())

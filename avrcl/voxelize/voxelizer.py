@@ -167,7 +167,8 @@ class Voxelizer:
     def coefficients(self, segments: np.ndarray, key: BlockKey) -> tuple[np.ndarray, np.ndarray]:
         """Voxel ids and dense coefficients (nvox, nch, ncols) of one block's segments of
         one type; column j holds flat SH index ``coeff_cols[j]`` (all nc of them, in
-        order, where ``coeff_cols`` is None)."""
+        order, where ``coeff_cols`` is None). Float64, or float32 where a float32
+        Funk-Hecke kernel's values come back as they are (:meth:`FunkHeckeKernel.run_device`)."""
         if self.passthrough:
             return self.coefficients_device(segments, key)
         sub = self.clipper.clip(segments, key)
