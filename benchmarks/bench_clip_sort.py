@@ -2,12 +2,14 @@
 (the old chain); the list builder and numpy's stable 16-bit radix argsort on the host;
 one walk into bounded slots (``clip_bound``, ``clip_write_slots``) and the host's
 argsort; the same with the walk 8 segments a work-item as vectors
-(``clip_write_slots_x8``: the chain CPU devices use now).
+(``clip_write_slots_x8``); and that walk grouped by ``clip_group_serial`` (one work-item,
+a counting sort) instead of the host's argsort (the chain CPU devices use now).
 
 On the busiest blocks of the dark-current scene (``--segments``, 256^3 grid, 32^3
 blocks, one line type at a time as the voxelizer clips them) the same block is
-clipped by four clippers, ``Clipper(host_sort=False)``, ``Clipper(single_walk=False)``,
-``Clipper(vector_walk=False)`` and ``Clipper()`` (on a CPU device), alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
+clipped by five clippers, ``Clipper(host_sort=False)``, ``Clipper(single_walk=False)``,
+``Clipper(vector_walk=False)``, ``Clipper(serial_group=False)`` and ``Clipper()`` (on a
+CPU device; the last three with ``host_sort=True`` made explicit), alternating repeat by repeat; ``clip_device`` end to end (upload, list builder,
 grouping, gather, heads; the result stays on the device) and each step apart
 (``timings=``, which waits after each step). Every result is compared with the old
 chain's field by field, byte for byte; ``speedup_over_old`` is each variant's median
@@ -33,7 +35,8 @@ from bench_clip import make_block
 
 VARIANTS = {"old": {"host_sort": False}, "builder_argsort_host": {"host_sort": True, "single_walk": False},
             "single_walk_argsort_host": {"host_sort": True, "single_walk": True, "vector_walk": False},
-            "single_walk_x8_argsort_host": {"host_sort": True, "single_walk": True}}
+            "single_walk_x8_argsort_host": {"host_sort": True, "single_walk": True, "serial_group": False},
+            "single_walk_x8_serial_group": {"host_sort": True, "single_walk": True}}
 
 
 def same(a, *others) -> bool:

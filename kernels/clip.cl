@@ -396,6 +396,63 @@ __kernel void clip_write_slots_x8(
 #undef FILL
 }
 
+/* The walk's slots grouped by voxel, stably (each voxel's pieces in slot order, which is
+ * segment order), the empty slots dropped: a counting sort in ONE work-item, for CPU
+ * devices, where one thread runs a block's 10^5..10^6 slots through two passes and a
+ * scan of the block's voxels (L2-resident counts) 2.5-3.7x faster than the host's
+ * argsort, gathers and uploads it replaces (numpy's version, Clipper.group_pieces with
+ * serial_group=False, is the reference: the same arrays bit for bit). Writes the sorted
+ * (voxel, seg, length), the CSR heads (ids of the voxels holding pieces, ascending, and
+ * their offsets, m + 1 of them) and totals = (pieces, voxels). On a GPU this would be
+ * serial: the device chain sorts there (pyopencl's radix sort). */
+__kernel void clip_group_serial(
+    __global const uint * restrict voxel,  // n slots: voxel id, or CLIP_SLOT_EMPTY
+    __global const uint * restrict seg,    // n: the slot's segment index
+    __global const float * restrict len,   // n: the slot's piece length
+    const uint n,
+    const uint nvox,                       // voxels a block (every id below it)
+    __global uint * restrict count,        // nvox scratch: counts, then each voxel's next place
+    __global uint * restrict voxel_out,    // out: n at most, sorted by voxel
+    __global uint * restrict seg_out,      // out
+    __global float * restrict len_out,     // out
+    __global uint * restrict ids,          // out: nvox at most
+    __global uint * restrict offsets,      // out: nvox + 1 at most
+    __global uint * restrict totals)       // out: pieces kept, voxels holding them
+{
+    if (get_global_id(0) != 0)
+        return;
+    for (uint v = 0; v < nvox; ++v)
+        count[v] = 0;
+    for (uint i = 0; i < n; ++i) {
+        const uint v = voxel[i];
+        if (v < nvox)
+            count[v]++;
+    }
+    uint at = 0, m = 0;
+    for (uint v = 0; v < nvox; ++v) {
+        const uint c = count[v];
+        if (c) {
+            ids[m] = v;
+            offsets[m] = at;
+            ++m;
+        }
+        count[v] = at;
+        at += c;
+    }
+    offsets[m] = at;
+    for (uint i = 0; i < n; ++i) {
+        const uint v = voxel[i];
+        if (v < nvox) {
+            const uint p = count[v]++;
+            voxel_out[p] = v;
+            seg_out[p] = seg[i];
+            len_out[p] = len[i];
+        }
+    }
+    totals[0] = at;
+    totals[1] = m;
+}
+
 /* Per-piece attributes from its segment, for pieces already sorted by voxel. */
 __kernel void clip_gather(
     __global const float *seg,        // 8 words per segment (see top)

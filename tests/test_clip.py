@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from avrcl.core.segments import SEGMENT_DTYPE, make_segments
-from avrcl.voxelize.clip import Clipper
+from avrcl.voxelize.clip import SLOT_EMPTY, Clipper
 from avrcl.voxelize.pieces import Subsegments, block_frame, clip_reference, grid_params, inside_length
 
 pytestmark = pytest.mark.opencl
@@ -411,10 +411,13 @@ def test_host_and_device_grouping_agree_byte_for_byte(rt, rng, grid):
     ascending, within a voxel in input segment order (many segments share voxels here:
     stability counts). The device's list builder and radix sort (GPUs' chain); the list
     builder and the host's stable argsort; one walk into bounded slots, 8 segments a
-    work-item as vectors (CPU devices' default) or one, and the host's argsort."""
+    work-item as vectors (CPU devices' default) or one, each grouped by the one-work-item
+    kernel (the default) or the host's argsort."""
     device = Clipper(rt, grid, host_sort=False)
     others = [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True),
-              Clipper(rt, grid, host_sort=True, vector_walk=False)]
+              Clipper(rt, grid, host_sort=True, vector_walk=False),
+              Clipper(rt, grid, host_sort=True, serial_group=False),
+              Clipper(rt, grid, host_sort=True, single_walk=False, serial_group=False)]
     assert not device.host_sort and all(c.host_sort for c in others)
     for block in [(0, 0, 0), (1, 1, 1), (2, 2, 2)]:
         seg = random_segments(rng, grid, block, 3000)
@@ -437,7 +440,8 @@ GRID_40 = {"origin": (0.5, -0.25, 3.0), "voxel_size": 0.125, "dims": (80, 40, 44
 def _chains(rt, grid):
     device = Clipper(rt, grid, host_sort=False)
     return device, [Clipper(rt, grid, host_sort=True, single_walk=False), Clipper(rt, grid, host_sort=True),
-                    Clipper(rt, grid, host_sort=True, vector_walk=False)]
+                    Clipper(rt, grid, host_sort=True, vector_walk=False),
+                    Clipper(rt, grid, host_sort=True, serial_group=False)]
 
 
 def _same(got, want):
@@ -517,6 +521,47 @@ def test_single_walk_falls_back_when_slots_run_out(rt, rng, vector_walk):
     assert c.last_walk_overflowed and len(got) > len(seg)  # slots did run out
     for f in Subsegments.__dataclass_fields__:
         assert getattr(got, f).tobytes() == getattr(want, f).tobytes(), f
+
+
+@pytest.mark.parametrize("grid", [GRID_A, GRID_40], ids=["A", "40"])
+def test_the_serial_grouping_kernel_is_the_host_grouping(rt, rng, grid):
+    """clip_group_serial (one work-item) against numpy's grouping, its reference, on slots
+    made up to reach the edges: empty slots anywhere (first, last, all, none), voxel ids 0
+    and B^3 - 1, one voxel for every slot, long runs, a single slot; every output array
+    byte for byte, and None where no slot holds a piece."""
+    import pyopencl.array as cla
+
+    kernel, host = Clipper(rt, grid, host_sort=True), Clipper(rt, grid, host_sort=True, serial_group=False)
+    nvox = kernel.block_size**3
+    q = rt.queue
+    cases = [rng.integers(0, nvox, 5000), np.full(300, SLOT_EMPTY), np.full(400, 7), np.array([nvox - 1]),
+             np.array([SLOT_EMPTY]), np.repeat(rng.integers(0, nvox, 40), rng.integers(1, 90, 40))]
+    mixed = rng.integers(0, nvox, 20000)
+    mixed[rng.random(len(mixed)) < 0.3] = SLOT_EMPTY
+    mixed[[0, -1]] = SLOT_EMPTY
+    edges = mixed.copy()
+    edges[5:9] = [0, nvox - 1, 0, nvox - 1]
+    cases += [mixed, edges]
+    for voxel in cases:
+        n = len(voxel)
+        args = [cla.to_device(q, a) for a in (voxel.astype(np.uint32), rng.permutation(n).astype(np.uint32),
+                                               rng.random(n).astype(np.float32))]
+        got, want = kernel.group_pieces(*args), host.group_pieces(*args)
+        if want is None:
+            assert got is None and not np.any(voxel != SLOT_EMPTY)
+            continue
+        assert got is not None
+        for a, b in zip(got, want, strict=True):
+            a, b = a.get(), b.get()
+            assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+    # the kernel's scratch is reused block after block: a second call on the first case is the same
+    args = [cla.to_device(q, a) for a in (cases[0].astype(np.uint32), np.arange(5000, dtype=np.uint32),
+                                           np.ones(5000, np.float32))]
+    first = [a.get() for a in kernel.group_pieces(*args)]
+    kernel.group_pieces(*[cla.to_device(q, a) for a in (cases[2].astype(np.uint32), np.arange(400, dtype=np.uint32),
+                                                        np.ones(400, np.float32))])
+    again = [a.get() for a in kernel.group_pieces(*args)]
+    assert all(x.tobytes() == y.tobytes() for x, y in zip(first, again, strict=True))
 
 
 def test_host_grouping_needs_16_bit_voxel_ids(rt):

@@ -19,12 +19,14 @@ radius, type, material) follow. Two chains, chosen per device:
   each segment is walked once, into slots whose number per segment ``clip_bound``
   gives (an upper bound of its pieces; a host cumsum gives the starts), by
   ``clip_write_slots`` (8 segments a work-item as vectors, ``clip_write_slots_x8``,
-  unless ``vector_walk=False``), which marks empty slots with :data:`SLOT_EMPTY`; then the host
-  groups: numpy's stable argsort of the ids as ``uint16`` (an O(n) LSD radix sort;
-  the empty slots sort last and are dropped), the heads from the per-voxel counts
-  (``np.bincount``), the sorted columns uploaded back. Should a segment have more
-  pieces than slots (the kernel flags it), the list builder below makes the pieces
-  instead, and the host still groups them (``single_walk=False`` always does so);
+  unless ``vector_walk=False``), which marks empty slots with :data:`SLOT_EMPTY`; then
+  ``clip_group_serial`` groups them, a counting sort in one work-item (the empty slots
+  dropped, the heads from the per-voxel counts), 2.5-3.7x faster than its reference,
+  the host's grouping (``serial_group=False``): numpy's stable argsort of the ids as
+  ``uint16`` (an O(n) LSD radix sort; the empty slots sort last), ``np.bincount`` for
+  the heads, the sorted columns uploaded back. Should a segment have more pieces than
+  slots (the kernel flags it), the list builder below makes the pieces instead, and
+  they are grouped the same way (``single_walk=False`` always does so);
 * elsewhere (GPUs, larger blocks, or ``Clipper(host_sort=False)``), on the device:
   pyopencl's ``ListOfListsBuilder`` (walk to count pieces per segment, scan, walk to
   write them), pyopencl's ``RadixSort`` by voxel id (LSD, hence stable) carrying seg
@@ -102,6 +104,7 @@ class _Compiled:
     bound: Any     # clip_bound: slots per segment (the host's grouping)
     write: Any     # clip_write_slots: one walk into those slots
     write8: Any    # clip_write_slots_x8: the same walk, 8 segments a work-item as vectors
+    group: Any     # clip_group_serial: the slots grouped by voxel in one work-item (CPUs)
 
 
 @dataclass
@@ -137,7 +140,8 @@ def _compile(rt: Runtime) -> _Compiled:
     if key not in _compiled:
         program = build(rt, load_source("clip.cl"), _options(rt)).program
         _compiled[key] = _Compiled(cl.Kernel(program, "clip_gather"), cl.Kernel(program, "clip_bound"),
-                                   cl.Kernel(program, "clip_write_slots"), cl.Kernel(program, "clip_write_slots_x8"))
+                                   cl.Kernel(program, "clip_write_slots"), cl.Kernel(program, "clip_write_slots_x8"),
+                                   cl.Kernel(program, "clip_group_serial"))
     return _compiled[key]
 
 
@@ -198,12 +202,15 @@ class Clipper(OpenclProcessing):
     voxel ids fit 16 bits) or on the device (``False``); ``single_walk`` (with
     ``host_sort``): make the pieces in one walk into bounded slots, not with the list
     builder; ``vector_walk`` (with ``single_walk``): that walk 8 segments a work-item as
-    vectors (``clip_write_slots_x8``), else one. The results are the same.
+    vectors (``clip_write_slots_x8``), else one; ``serial_group`` (with ``host_sort``):
+    group them with ``clip_group_serial``, one work-item on the device, else with numpy.
+    The results are the same.
     """
 
     def __init__(self, rt: Runtime, grid: Any, block_size: int | None = None,
                  radix_bits: int = 3, work_group: int | None = None,
-                 host_sort: bool | None = None, single_walk: bool = True, vector_walk: bool = True) -> None:
+                 host_sort: bool | None = None, single_walk: bool = True, vector_walk: bool = True,
+                 serial_group: bool = True) -> None:
         import pyopencl.array as cla
         import pyopencl.tools as cl_tools
 
@@ -227,6 +234,10 @@ class Clipper(OpenclProcessing):
         self.single_walk = bool(single_walk)
         #: With :attr:`single_walk`: the walk's kernel takes 8 segments a work-item.
         self.vector_walk = bool(vector_walk)
+        #: With :attr:`host_sort`: group the pieces with ``clip_group_serial`` (one
+        #: work-item on the CPU device) rather than numpy on the host (its reference).
+        self.serial_group = bool(serial_group)
+        self._group_count = None  # clip_group_serial's per-voxel scratch, made at first use
         #: Whether the last single walk found a segment with more pieces than its slots
         #: (and the lists were built instead).
         self.last_walk_overflowed = False
@@ -349,7 +360,7 @@ class Clipper(OpenclProcessing):
                     allocator=self.pool, wait_for=wait_for)
                 pieces = (lists["voxel"].lists, lists["seg"].lists, lists["length"].lists)
             t = self._step(timings, "build_lists", t)
-            grouped = self._group_on_host(*pieces)
+            grouped = self.group_pieces(*pieces)
             if grouped is None:
                 return self._empty_device()
             voxel, segi, length, voxels, offsets = grouped
@@ -433,6 +444,34 @@ class Clipper(OpenclProcessing):
         if self.last_walk_overflowed:
             return None
         return voxel[:n_slots], segi[:n_slots], length[:n_slots]
+
+    def group_pieces(self, voxel_d: Any, seg_d: Any, length_d: Any) -> tuple[Any, Any, Any, Any, Any] | None:
+        """The pieces (device arrays, segment order; slots of voxel :data:`SLOT_EMPTY`
+        dropped) grouped stably by voxel: the sorted (voxel, seg, length) and the CSR
+        heads (voxel_ids, voxel_offsets) as device arrays, or None when there are no
+        pieces. With :attr:`serial_group` by ``clip_group_serial`` on the device, else by
+        numpy on the host (the reference: the same arrays)."""
+        if not self.serial_group:
+            return self._group_on_host(voxel_d, seg_d, length_d)
+        import pyopencl.array as cla
+
+        q = self.rt.queue
+        n = int(voxel_d.shape[0])
+        nvox = self.block_size**3
+        if self._group_count is None:
+            self._group_count = cla.empty(q, nvox, np.uint32, allocator=self.pool)
+            self._group_totals = np.zeros(2, np.uint32)
+            self._group_totals_d = cla.empty(q, 2, np.uint32, allocator=self.pool)
+        out = [cla.empty(q, max(n, 1), t, allocator=self.pool) for t in (np.uint32, np.uint32, np.float32)]
+        ids = cla.empty(q, nvox, np.uint32, allocator=self.pool)
+        offsets = cla.empty(q, nvox + 1, np.uint32, allocator=self.pool)
+        self.kernels.group(q, (1,), (1,), voxel_d.data, seg_d.data, length_d.data, np.uint32(n), np.uint32(nvox),
+                           self._group_count.data, *(a.data for a in out), ids.data, offsets.data,
+                           self._group_totals_d.data)
+        kept, m = (int(x) for x in self._group_totals_d.get(queue=q, ary=self._group_totals))
+        if kept == 0:
+            return None
+        return out[0][:kept], out[1][:kept], out[2][:kept], ids[:m], offsets[: m + 1]
 
     def _group_on_host(self, voxel_d: Any, seg_d: Any, length_d: Any) -> tuple[Any, Any, Any, Any, Any] | None:
         """Group pieces by voxel on the host (CPU devices): the same order as the
