@@ -129,8 +129,11 @@ def test_reader_chunks_are_nibabels(tmp_path: Path) -> None:
     lines = [rng.normal(size=(int(rng.integers(0, 40)), 3)).tolist() for _ in range(200)]
     path = tmp_path / "many.tck"
     write_tck(path, lines)
-    chunks = list(read_chunks(InputSpec(path, radius=0.25, line_type=2), chunk_segments=100))
-    segs = np.concatenate([c.segments for c in chunks])
+    chunks, parts = [], []
+    for c in read_chunks(InputSpec(path, radius=0.25, line_type=2), chunk_segments=100):
+        chunks.append(c)
+        parts.append(c.segments.copy())  # a chunk's records are valid until the next (one buffer)
+    segs = np.concatenate(parts)
     rec = np.concatenate([[c.record(i) for i in range(len(c.segments))] for c in chunks])
     want_pairs, want_line, _ = expected(path)
     np.testing.assert_array_equal(np.hstack([segs["p0"], segs["p1"]]), want_pairs)

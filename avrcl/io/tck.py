@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..core.hostmem import huge_empty
 from ..core.segments import SEGMENT_DTYPE
 
 #: Triplets read per block (12 bytes each: 12 MiB).
@@ -63,11 +64,17 @@ def tck_segments(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> I
     of one streamline, ``line`` their streamline's index (empty streamlines, two
     delimiters in a row, are not counted, as nibabel yields none), ``lines_started``
     the streamlines begun so far. A streamline may span blocks: its last point is
-    carried into the next."""
+    carried into the next. ``segments`` is a view of one buffer that the next block
+    overwrites (as other readers' chunks: a caller keeping them copies): fresh records
+    each block faulted in 16 MiB of new memory, the largest step of the ``.tck``
+    partition's reading."""
     carry: np.ndarray | None = None  # last point of the streamline still open
     open_line = -1
     started = 0
+    out = np.empty(0, SEGMENT_DTYPE)  # the records' buffer, made at the first block
     for raw in _triplet_blocks(path, layout, block):
+        if len(out) < len(raw):  # a block's segments: at most its triplets (one carried in, no delimiter)
+            out = huge_empty(max(2, int(block)), SEGMENT_DTYPE)
         rows = raw.astype(np.float32, copy=False)
         # Delimiters are rare (one per streamline): candidates from x alone, then all three.
         cand = np.flatnonzero(np.isnan(rows[:, 0]))
@@ -75,7 +82,7 @@ def tck_segments(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> I
         if carry is not None:
             rows = np.concatenate([carry[None], rows])
             d = d + 1
-        segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started)
+        segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started, out)
         # Open at the block's end unless its last triplet is a delimiter.
         carry = rows[-1].copy() if open_line >= 0 else None
         yield segs, line, started
@@ -115,10 +122,13 @@ def _pair_items(a: np.ndarray) -> np.ndarray:
 GATHER_ABOVE = 1 / 100
 
 
-def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int) -> tuple[np.ndarray, np.ndarray, int, int]:
+def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int,
+           out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Segments joining the points of ``rows`` between the delimiter rows ``d``; the
     first run is streamline ``base`` (the open one when a point was carried). Returns
-    (segments, their streamline, streamlines started, the streamline left open or -1)."""
+    (segments, their streamline, streamlines started, the streamline left open or -1).
+    ``out``: a ``SEGMENT_DTYPE`` buffer the segments are written to the start of, when
+    they fit (else a new array)."""
     starts = np.concatenate([[0], d + 1])
     ends = np.concatenate([d, [len(rows)]])
     points = ends - starts  # 0: two delimiters in a row, no streamline (nibabel yields none)
@@ -127,7 +137,8 @@ def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int) -> tuple[np
     if nonempty.any():
         started = int(run_line[nonempty][-1]) + 1
     nseg = np.maximum(points - 1, 0)
-    segs = np.empty(int(nseg.sum()), SEGMENT_DTYPE)
+    total = int(nseg.sum())
+    segs = out[:total] if out is not None and len(out) >= total else np.empty(total, SEGMENT_DTYPE)
     # A segment's p0 and p1 (6 floats at its record's start) are rows i and i + 1: the 24
     # bytes from row i on. Both sides as 24-byte items (the source's overlapping, 12
     # bytes apart), each segment is one item copied: 3.3x faster than p0 and p1 copied
