@@ -14,7 +14,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from avrcl.core.errors import InputError
@@ -214,3 +214,110 @@ def test_the_bounds_pass_takes_the_triplets_box(tmp_path: Path, monkeypatch: pyt
     monkeypatch.setattr(reading, "input_chunks", lambda *a, **k: pytest.fail("segments were read"))
     got = reading.scan_bounds([InputSpec(path, radius=0.1)], 64)
     np.testing.assert_array_equal(np.array(got), np.array(want))
+
+
+# Header lines as MRtrix and others write them, and the odd ones nibabel also reads.
+KEY = st.sampled_from(["count", "datatype", "file", "timestamp", "step_size", "", "roi", "a b"])
+TEXT = st.text(st.sampled_from("abc 019.:-+?\t\r\u00e9"), max_size=12)
+DATATYPE = st.sampled_from(["Float32LE", "Float32BE", "Float32", "Float64LE", "float32le", " Float32LE "])
+
+
+MOSTLY = st.sampled_from([True, True, True, False])  # most examples near MRtrix's own header
+RARELY = st.sampled_from([False, False, False, True])
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(extra=st.lists(st.tuples(KEY, TEXT), max_size=3), datatype=st.sampled_from([None, "Float32LE", "Float32BE"]) | DATATYPE,
+       file_kind=st.sampled_from(["ok", "ok", "ok", "none", "name", "extra", "sign", "garbage"]),
+       count=st.none() | st.sampled_from(["0000000002", "2", "?", " 7 "]), blank=st.booleans(),
+       continuation=RARELY, end=MOSTLY, magic=MOSTLY, sep=st.sampled_from(["\n", "\r\n"]),
+       raw_bytes=st.booleans())
+def test_header_read_without_nibabel_is_nibabels(tmp_path: Path, extra, datatype, file_kind, count, blank,
+                                                   continuation, end, magic, sep, raw_bytes) -> None:
+    """tck_header takes a header only where nibabel reads it the same way and without a
+    warning: the data's offset and dtype and the declared count are then nibabel's."""
+    import warnings
+
+    lines = [f"{k}: {v}" for k, v in extra]
+    if datatype is not None:
+        lines.append(f"datatype: {datatype}")
+    if count is not None:
+        lines.append(f"count: {count}")
+    if blank:
+        lines.insert(0, "")
+    if continuation:
+        lines.append("a line without a colon")
+    # the data in the declared byte order (nibabel's load also looks at it)
+    order = ">f4" if datatype is not None and datatype.strip().endswith("BE") else "<f4"
+    body = np.array([[0, 0, 0], [1, 2, 3], [np.nan] * 3, [np.inf] * 3], order).tobytes()
+
+    def header(offset: int) -> bytes:
+        where = {"ok": f"file: . {offset}", "none": None, "name": f"file: other.dat {offset}",
+                 "extra": f"file: . {offset} 4", "sign": f"file: . +{offset}", "garbage": "file: . x"}[file_kind]
+        text = sep.join(["mrtrix tracks" if magic else "mrtrix track", *lines, *([where] if where else []),
+                         *(["END"] if end else [])]) + sep
+        return text.encode() + (b"\xff\xfe" + sep.encode() if raw_bytes else b"")
+
+    offset = len(header(0))
+    for _ in range(3):  # the offset counts its own digits
+        offset = len(header(offset))
+    path = tmp_path / "h.tck"
+    path.write_bytes(header(offset) + body)
+    ours = tck.tck_header(str(path))
+    event("taken" if ours is not None else "left to nibabel")  # --hypothesis-show-statistics
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            theirs = dict(nib.streamlines.load(str(path), lazy_load=True).header)
+        except Exception:
+            theirs = None
+    if ours is None:
+        return
+    assert theirs is not None and not caught, "taken by tck_header but refused or warned about by nibabel"
+    assert ours["_offset_data"] == theirs["_offset_data"]
+    assert ours["_dtype"] == theirs["_dtype"]
+    assert ours.get("count") == theirs.get("count")
+    assert tck.tck_layout(str(path), ours) == tck.tck_layout(str(path), theirs)
+
+
+def test_a_plain_tck_is_read_without_importing_nibabel(tmp_path: Path) -> None:
+    """The bounds pass's box and the chunks of a plain .tck (MRtrix's header) need no
+    nibabel; a scalar field (a .tsf beside it) still goes through nibabel."""
+    import subprocess
+    import sys
+
+    path = tmp_path / "plain.tck"
+    write_tck(path, [[(0, 0, 0), (1, 1, 1), (2, 1, 0)], [(5, 5, 5), (6, 5, 5)]])
+    code = ("import sys\n"
+            "from avrcl.io.inputs import InputSpec\n"
+            "from avrcl.io.readers import read_chunks\n"
+            "from avrcl.io.tractogram import tractogram_box\n"
+            "spec = InputSpec(sys.argv[1], radius=0.1)\n"
+            "box = tractogram_box(spec)\n"
+            "n = sum(len(c.segments) for c in read_chunks(spec))\n"
+            "print(n, box is not None, 'nibabel' in sys.modules)\n")
+    r = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["3", "True", "False"]
+
+
+def test_header_cases_taken_and_left_to_nibabel(tmp_path: Path) -> None:
+    """MRtrix's own header (both byte orders) is taken; what nibabel reads differently or
+    with a warning is left to it (the property test above checks what is taken)."""
+    path = tmp_path / "t.tck"
+    for big in (False, True):
+        write_tck(path, [[(0, 0, 0), (1, 1, 1)]], big_endian=big)
+        hdr = tck.tck_header(str(path))
+        assert hdr is not None and hdr["_dtype"] == np.dtype(">f4" if big else "<f4")
+        theirs = nib.streamlines.load(str(path), lazy_load=True).header
+        assert hdr["_offset_data"] == theirs["_offset_data"] and hdr["count"] == theirs["count"]
+    write_tck(path, [[(0, 0, 0), (1, 1, 1)]])
+    head, body = path.read_bytes().split(b"END\n", 1)
+    for bad in (head.replace(b"datatype: Float32LE\n", b"") + b"END\n",  # nibabel warns, assumes LE
+                head.replace(b"Float32LE", b"Float64LE") + b"END\n",  # nibabel refuses
+                head + b"count: 5\nEND\n",  # a key twice: nibabel joins the values
+                head + b"an old continuation line\nEND\n",
+                head,  # no END
+                b"mrtrix trackz" + head[13:] + b"END\n"):
+        path.write_bytes(bad + body)
+        assert tck.tck_header(str(path)) is None, bad

@@ -34,6 +34,57 @@ class TckLayout:
     n_rows: int
 
 
+#: Bytes of a header :func:`tck_header` reads at most (MRtrix writes a few hundred).
+HEADER_BYTES_MAX = 1 << 16
+_MAGIC = b"mrtrix tracks"
+
+
+def tck_header(path: str) -> dict | None:
+    """The fields of a plain ``.tck`` header that :func:`tck_layout` and the readers use
+    (``_offset_data``, ``_dtype``, and ``count`` when present), as nibabel's header
+    parser gives them, read without nibabel (whose import was ~75 ms of a job's serial
+    start), or None for nibabel to read: only headers nibabel reads the same way and
+    without a warning are taken. nibabel's rules (``TckFile._read_header``): the magic
+    ``mrtrix tracks`` and one byte; lines up to ``END``, each stripped, empty ones
+    skipped, ``key: value`` split at the first colon; ``datatype`` Float32 (BE: big
+    endian, else little); ``file`` ``. OFFSET``. Anything else (a continuation line, a
+    key twice, a missing or other datatype or file, no ``END`` in the first
+    :data:`HEADER_BYTES_MAX` bytes, bytes that are not UTF-8) is left to nibabel."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(HEADER_BYTES_MAX)
+    except OSError:
+        return None
+    if not head.startswith(_MAGIC):
+        return None
+    fields: dict[str, str] = {}
+    ended = False
+    for raw in head[len(_MAGIC) + 1:].split(b"\n")[:-1]:  # whole lines only (nibabel skips one byte after the magic)
+        try:
+            line = raw.decode("utf-8").strip()
+        except UnicodeDecodeError:
+            return None
+        if not line:
+            continue
+        if line == "END":
+            ended = True
+            break
+        key, colon, value = line.partition(":")
+        key = key.strip()
+        if not colon or key in fields:
+            return None
+        fields[key] = value.strip()
+    if not ended or fields.get("datatype") not in ("Float32LE", "Float32BE"):
+        return None
+    where = fields.get("file", "").split()
+    if len(where) != 2 or where[0] != "." or not (where[1].isascii() and where[1].isdigit()):
+        return None
+    out: dict = {"_offset_data": int(where[1]), "_dtype": np.dtype(">f4" if fields["datatype"].endswith("BE") else "<f4")}
+    if "count" in fields:
+        out["count"] = fields["count"]
+    return out
+
+
 def tck_layout(path: str, header: dict) -> TckLayout | None:
     """The layout of ``path`` from its nibabel ``header``, or None unless the data is
     whole triplets ending in a delimiter (or nothing) and then the terminator: the

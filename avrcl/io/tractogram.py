@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import struct
+from typing import Any
 from collections import Counter
 from collections.abc import Iterator
 
@@ -21,7 +22,7 @@ from .inputs import (
     segment_means,
 )
 from .polylines import segments_between
-from .tck import TckLayout, tck_box, tck_layout, tck_segments
+from .tck import TckLayout, tck_box, tck_header, tck_layout, tck_segments
 from .tsf import read_tsf, tsf_path
 
 #: Size of a TrackVis header (trackvis.org file format, version 2).
@@ -68,16 +69,25 @@ def tractogram_box(spec: InputSpec) -> tuple[np.ndarray, np.ndarray] | None:
     """The box of a well-formed ``.tck``'s segment ends from its triplets
     (:func:`avrcl.io.tck.tck_box`), or None: then the bounds pass reads its segments,
     which also finds and reports whatever is wrong with the file."""
-    import nibabel as nib
-
     path = str(spec.path)
     if not path.lower().endswith(".tck") or spec.radius is None:
         return None
     try:
-        layout = tck_layout(path, nib.streamlines.load(path, lazy_load=True).header)
+        layout = tck_layout(path, _tck_header(path))
     except Exception:  # the segments' path reports it
         return None
     return None if layout is None else tck_box(path, layout)
+
+
+def _tck_header(path: str) -> dict:
+    """A ``.tck`` header's fields: :func:`avrcl.io.tck.tck_header` where it reads the
+    header (no nibabel import), else nibabel's (which raises on a bad one)."""
+    hdr = tck_header(path)
+    if hdr is not None:
+        return hdr
+    import nibabel as nib
+
+    return dict(nib.streamlines.load(path, lazy_load=True).header)
 
 
 def read_tractogram(
@@ -97,11 +107,21 @@ def read_tractogram(
     value each, through nibabel; of a ``.tck``, the MRtrix ``.tsf`` file
     :func:`avrcl.io.tsf.tsf_path` names, whose tracks must match the streamlines point for point.
     """
-    import nibabel as nib  # a required dependency, imported late to keep imports light
-
     path = str(spec.path)
     skipped = Counter() if skipped is None else skipped
     check_tractogram_spec(spec)
+    cs = max(2, int(chunk_segments))
+    # A plain .tck without a scalar field: header and data read here, nibabel not imported.
+    fast = tck_header(path) if path.lower().endswith(".tck") and spec.scalar_field is None else None
+    layout = tck_layout(path, fast) if fast is not None else None
+    if fast is not None and layout is not None:
+        count = [0]
+        yield from _tck_chunks(path, layout, spec, cs, count)
+        _check_declared(path, _declared_count(fast), count[0], skip_invalid, skipped)
+        return
+
+    import nibabel as nib  # a required dependency, imported late to keep imports light
+
     if path.lower().endswith(".trk") and os.path.getsize(path) < TRK_HEADER_BYTES:
         # nibabel may read a cut-off TrackVis header as an empty tractogram
         raise InputError(path, None, f"truncated: a .trk header is {TRK_HEADER_BYTES} bytes, "
@@ -115,11 +135,7 @@ def read_tractogram(
     except Exception as exc:  # nibabel raises many types for bad headers
         raise InputError(path, None, f"not a readable tractogram: {exc}") from exc
     hdr = tf.header
-    declared = hdr.get("count", hdr.get("nb_streamlines"))
-    try:
-        declared = int(declared) if declared is not None else None
-    except (TypeError, ValueError):  # .tck may say "count: ?" or similar
-        declared = None
+    declared = _declared_count(hdr)
     if path.lower().endswith(".trk"):
         # nibabel reports the streamlines it found, not the header's n_count, for a
         # cut-off file: read the declared count from the header itself.
@@ -131,7 +147,6 @@ def read_tractogram(
         declared = None  # TrackVis writes 0 when the count is unknown
     field = spec.scalar_field
     items, values = _scalar_source(tf, path, field)
-    cs = max(2, int(chunk_segments))
     # Well formed and no scalar field: read with numpy, no Python step per streamline.
     layout = tck_layout(path, hdr) if path.lower().endswith(".tck") and field is None else None
     count = [0]
@@ -142,7 +157,20 @@ def read_tractogram(
                                    field, items, values)
         if count[1:]:
             declared = None  # cut short, and the lines lost counted already
-    line = count[0]
+    _check_declared(path, declared, count[0], skip_invalid, skipped)
+
+
+def _declared_count(hdr: Any) -> int | None:
+    """The streamline count a header declares, or None (absent, or "count: ?" and the like)."""
+    declared = hdr.get("count", hdr.get("nb_streamlines"))
+    try:
+        return int(declared) if declared is not None else None
+    except (TypeError, ValueError):
+        return None
+
+
+def _check_declared(path: str, declared: int | None, line: int, skip_invalid: bool, skipped: Counter[str]) -> None:
+    """Fewer streamlines than declared: an error, or counted under ``truncated_lines``."""
     if declared is not None and line < declared:
         if not skip_invalid:
             raise InputError(path, line, f"truncated: header declares {declared} streamlines, file holds {line}")
