@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import os
 import struct
-from typing import Any
 from collections import Counter
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 
