@@ -439,6 +439,25 @@ def test_iter_block_reads_the_block_in_chunks(tmp_path: Path) -> None:
         parts = [np.array(c) for c in m.iter_block(b.key, k)]  # copies: the buffer is reused
         assert all(len(p) <= k for p in parts) and len(parts) == -(-b.segments // k)
         assert np.concatenate(parts).tobytes() == whole.tobytes()
+    # One buffer a thread, kept from call to call: every block read after another, and two
+    # threads reading blocks at once, each chunk the file's bytes.
+    import threading
+
+    def read_all(out: list) -> None:
+        for _ in range(3):
+            for blk in m.blocks:
+                for c in m.iter_block(blk.key, 50):
+                    out.append(c.tobytes())
+
+    runs: list[list] = [[], []]
+    threads = [threading.Thread(target=read_all, args=(r,)) for r in runs]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    want = [np.array(m.read_block(blk.key))[i:i + 50].tobytes() for blk in m.blocks
+            for i in range(0, blk.segments, 50)] * 3
+    assert runs[0] == want and runs[1] == want
     # a file shorter than the manifest says is refused, as read_block refuses it
     with open(tmp_path / "out" / b.file, "r+b") as f:
         f.truncate(b.nbytes - 32)

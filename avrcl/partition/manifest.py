@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 from collections import Counter
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -14,6 +15,7 @@ import numpy as np
 
 from ..core.errors import SceneError, StoreError
 from ..core.grid import BlockKey, Grid
+from ..core.hostmem import huge_empty
 from ..core.segments import SEGMENT_DTYPE
 from ..io import checksums
 from ..io.durable import boot_id
@@ -115,6 +117,10 @@ class PartitionManifest:
     #: Whether the block files were fsynced; when not, the boot they were written in.
     blocks_synced: bool = True
     boot_id: str | None = None
+    #: Per thread, the buffer :meth:`iter_block` reads into, kept from block to block (a
+    #: worker reads its job's manifest once): a new one each block faulted in up to
+    #: 32 MiB of fresh memory, most of the voxelize stage's page faults.
+    _reads: threading.local = field(default_factory=threading.local, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         self._by_key = {b.key: b for b in self.blocks}
@@ -171,7 +177,8 @@ class PartitionManifest:
 
     def iter_block(self, key: BlockKey | BlockInfo, chunk_segments: int) -> Iterator[np.ndarray]:
         """The block's segments in chunks of at most ``chunk_segments``, read into one
-        reused buffer (each chunk is valid until the next): memory bounded by the
+        reused buffer (each chunk is valid until the next, or until this thread's next
+        call reads its first; one buffer a thread, kept): memory bounded by the
         chunk, where :meth:`read_block`'s mapping makes the whole file resident.
         Refuses what :meth:`read_block` refuses (no checksum: see its ``verify``)."""
         info = self.block(key)
@@ -180,7 +187,10 @@ class PartitionManifest:
         if info.segments == 0:
             return
         k = max(1, int(chunk_segments))
-        buf = np.empty(min(k, info.segments), dtype=SEGMENT_DTYPE)
+        buf = getattr(self._reads, "buf", None)
+        if buf is None or len(buf) < min(k, info.segments):
+            # a chunk's worth: pages are faulted in only as far as a block reaches
+            buf = self._reads.buf = huge_empty(k, SEGMENT_DTYPE)
         raw = memoryview(buf.view(np.uint8))
         done = 0
         with open(path, "rb", buffering=0) as f:
