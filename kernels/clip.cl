@@ -306,6 +306,48 @@ inline IV cv_start(const CV u0, const CV du, const IV s, const int n, const CV t
     return s == 0 ? clamp(convert_int8(floor(u0)), 0, n - 1) : g;
 }
 
+/* clip_bound for 8 segments per work-item as float8/int8 lanes (PoCL leaves the scalar
+ * kernel's float3 code unvectorised): per lane the same IEEE operations in the same
+ * order, so the same bounds (tests/test_clip.py). */
+__kernel void clip_bound_x8(
+    __global const float *seg, float ohx, float ohy, float ohz, float olx, float oly, float olz,
+    float h, int nx, int ny, int nz,
+    __global uint *bound,             // out: slots per segment, nseg
+    const uint nseg)
+{
+    const uint base = (uint)get_global_id(0) * 8u;
+    if (base >= nseg)
+        return;
+    CV p0x, p0y, p0z, p1x, p1y, p1z, len_all;
+#define LOAD(L) {                                                                        \
+        __global const float *s_ = seg + 8 * (size_t)min(base + L, nseg - 1);             \
+        const float3 a_ = (float3)(s_[0], s_[1], s_[2]), b_ = (float3)(s_[3], s_[4], s_[5]); \
+        p0x.s##L = a_.x; p0y.s##L = a_.y; p0z.s##L = a_.z;                                \
+        p1x.s##L = b_.x; p1y.s##L = b_.y; p1z.s##L = b_.z;                                \
+        len_all.s##L = length(b_ - a_); }
+    LANES(LOAD)
+#undef LOAD
+    const float d = 1e-3f;
+    IV bad = !(len_all > 0.0f);
+    IV c = (IV)(1);
+#define AXIS(p0, p1, ohv, olv, nv) {                                                     \
+        const CV u0 = ((p0 - ohv) - olv) / h, u1 = ((p1 - ohv) - olv) / h;                \
+        const float n_ = convert_float(nv);                                               \
+        const CV lo_raw = fmin(u0, u1), hi_raw = fmax(u0, u1);                            \
+        bad |= (hi_raw < -d) | (lo_raw > n_ + d);                                         \
+        const CV lo = clamp(lo_raw, 0.0f, n_), hi = clamp(hi_raw, 0.0f, n_);              \
+        const CV flo = floor(lo), fhi = floor(hi);                                        \
+        c += convert_int8(fhi - flo) - ((lo - flo) < d) - ((hi - fhi) > 1.0f - d); }
+    AXIS(p0x, p1x, ohx, olx, nx)
+    AXIS(p0y, p1y, ohy, oly, ny)
+    AXIS(p0z, p1z, ohz, olz, nz)
+#undef AXIS
+    const uint8 out = as_uint8(bad ? (IV)(0) : c);
+#define STORE(L) if (base + L < nseg) bound[base + L] = out.s##L;
+    LANES(STORE)
+#undef STORE
+}
+
 __kernel void clip_write_slots_x8(
     __global const float *seg, float ohx, float ohy, float ohz, float olx, float oly, float olz,
     float thx, float thy, float thz, float tlx, float tly, float tlz, float h,

@@ -510,13 +510,14 @@ def test_single_walk_falls_back_when_slots_run_out(rt, rng, vector_walk):
     seg = random_segments(rng, grid, (1, 1, 1), 2000)
     want = Clipper(rt, grid, host_sort=False).clip(seg, (1, 1, 1))
     c = Clipper(rt, grid, host_sort=True, vector_walk=vector_walk)
-    real = c.kernels.bound
+    which = "bound8" if vector_walk else "bound"  # the walk's bound kernel, 8 lanes or one
+    real = getattr(c.kernels, which)
 
     def one_slot_each(queue, gsize, lsize, *args, **kw):  # the bound kernel, then 1 slot a segment
         real(queue, gsize, lsize, *args, **kw)
         return cl.enqueue_fill_buffer(queue, args[-2], np.uint32(1), 0, 4 * int(args[-1]))
 
-    c.kernels = dataclasses.replace(c.kernels, bound=one_slot_each)  # this clipper's copy only
+    c.kernels = dataclasses.replace(c.kernels, **{which: one_slot_each})  # this clipper's copy only
     got = c.clip(seg, (1, 1, 1))
     assert c.last_walk_overflowed and len(got) > len(seg)  # slots did run out
     for f in Subsegments.__dataclass_fields__:
@@ -562,6 +563,47 @@ def test_the_serial_grouping_kernel_is_the_host_grouping(rt, rng, grid):
                                                         np.ones(400, np.float32))])
     again = [a.get() for a in kernel.group_pieces(*args)]
     assert all(x.tobytes() == y.tobytes() for x, y in zip(first, again, strict=True))
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 9, 3001])
+def test_the_vector_bound_is_the_scalar_bound(rt, rng, n):
+    """clip_bound_x8's slots per segment are clip_bound's, exactly (a wrong bound would
+    not show in the pieces: too many slots stay empty, too few overflow into the list
+    builder): segments through corners, along faces, of zero length, outside the block,
+    within 1e-3 voxel of a plane, long ones, in counts that leave lanes empty."""
+    import pyopencl.array as cla
+
+    grid = GRID_A
+    c = Clipper(rt, grid, host_sort=True)
+    fr = block_frame(grid, (1, 1, 1))
+    h = float(fr.h)
+    o = np.asarray(fr.origin, float)
+    nb = np.asarray(fr.n, float)
+
+    def near_planes(u: np.ndarray) -> np.ndarray:  # some coordinates snapped to a plane +- ~1e-3 voxel
+        snap = rng.random(u.shape) < 0.5
+        k = rng.integers(-1, int(nb.max()) + 2, size=u.shape).astype(float)
+        off = rng.choice([-1.4e-3, -0.6e-3, 0.0, 0.6e-3, 1.4e-3], size=u.shape)
+        return np.where(snap, k + off, u)
+
+    u0 = near_planes(rng.uniform(-1.0, nb + 1.0, size=(n, 3)))  # voxel units of the block
+    step = rng.normal(size=(n, 3)) * rng.choice([0.0, 0.3, 2.0, 20.0], size=(n, 1))
+    u1 = np.where(rng.random((n, 1)) < 0.3, near_planes(u0 + step), u0 + step)
+    seg = make_segments(o + h * u0, o + h * u1, 0.01 * h)
+    words = c.upload(seg)
+    origin = np.asarray(fr.origin, np.float64)  # as the clipper passes the block's corner: float32 hi + lo
+    hi = origin.astype(np.float32)
+    lo = (origin - hi.astype(np.float64)).astype(np.float32)
+    frame = (*hi, *lo, np.float32(fr.h), *(np.int32(x) for x in fr.n))
+    q = rt.queue
+    got = {}
+    for name, items in (("bound", n), ("bound8", -(-n // 8))):
+        out = cla.empty(q, n, np.uint32)
+        getattr(c.kernels, name)(q, (items,), None, words.data, *frame, out.data, np.uint32(n))
+        got[name] = out.get()
+    np.testing.assert_array_equal(got["bound8"], got["bound"])
+    if n > 1000:  # the draw reaches long segments, and ones outside or empty
+        assert got["bound"].max() > 3 and (got["bound"] == 0).any() and len(np.unique(got["bound"])) > 5
 
 
 def test_host_grouping_needs_16_bit_voxel_ids(rt):

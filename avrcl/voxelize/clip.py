@@ -104,6 +104,7 @@ class _Compiled:
     bound: Any     # clip_bound: slots per segment (the host's grouping)
     write: Any     # clip_write_slots: one walk into those slots
     write8: Any    # clip_write_slots_x8: the same walk, 8 segments a work-item as vectors
+    bound8: Any    # clip_bound_x8: the slots' bound, 8 segments a work-item as vectors
     group: Any     # clip_group_serial: the slots grouped by voxel in one work-item (CPUs)
 
 
@@ -141,6 +142,7 @@ def _compile(rt: Runtime) -> _Compiled:
         program = build(rt, load_source("clip.cl"), _options(rt)).program
         _compiled[key] = _Compiled(cl.Kernel(program, "clip_gather"), cl.Kernel(program, "clip_bound"),
                                    cl.Kernel(program, "clip_write_slots"), cl.Kernel(program, "clip_write_slots_x8"),
+                                   cl.Kernel(program, "clip_bound_x8"),
                                    cl.Kernel(program, "clip_group_serial"))
     return _compiled[key]
 
@@ -259,6 +261,7 @@ class Clipper(OpenclProcessing):
             self._bound_wg = self.work_group_size(self.kernels.bound, work_group)
             self._write_wg = self.work_group_size(self.kernels.write, work_group)
             self._write8_wg = self.work_group_size(self.kernels.write8, work_group)
+            self._bound8_wg = self.work_group_size(self.kernels.bound8, work_group)
             self._overflow = cla.empty(rt.queue, 1, np.uint32, allocator=self.pool)
             if self.host_sort and self.single_walk:
                 self.clip(self._warm_segment(), (0, 0, 0))
@@ -422,9 +425,10 @@ class Clipper(OpenclProcessing):
         q = self.rt.queue
         frame = (*corners[:6], np.float32(fr.h), *(np.int32(x) for x in fr.n))
         bound = cla.empty(q, n_seg, np.uint32, allocator=self.pool)
-        wg = self._bound_wg
-        self.kernels.bound(q, (-(-n_seg // wg) * wg,), (wg,), seg_dev.data, *frame, bound.data,
-                      np.uint32(n_seg), wait_for=wait_for)
+        kernel, wg, items = ((self.kernels.bound8, self._bound8_wg, -(-n_seg // 8)) if self.vector_walk
+                             else (self.kernels.bound, self._bound_wg, n_seg))
+        kernel(q, (-(-items // wg) * wg,), (wg,), seg_dev.data, *frame, bound.data, np.uint32(n_seg),
+               wait_for=wait_for)
         total = np.zeros(n_seg + 1, np.int64)
         np.cumsum(bound.get(queue=q), out=total[1:])
         n_slots = int(total[-1])
