@@ -68,7 +68,7 @@ def ours(path: Path, block: int) -> tuple[np.ndarray, np.ndarray, int]:
     pairs, lines, started = [np.zeros((0, 6), np.float32)], [np.zeros(0)], 0
     for segs, line, now in tck.tck_segments(str(path), layout, block):
         pairs.append(np.hstack([segs["p0"], segs["p1"]]))
-        lines.append(line)
+        lines.append(line.copy())  # valid until the next block (one buffer)
         started = now
     return np.concatenate(pairs), np.concatenate(lines), started
 
@@ -129,17 +129,19 @@ def test_reader_chunks_are_nibabels(tmp_path: Path) -> None:
     lines = [rng.normal(size=(int(rng.integers(0, 40)), 3)).tolist() for _ in range(200)]
     path = tmp_path / "many.tck"
     write_tck(path, lines)
-    chunks, parts = [], []
+    sizes, parts, recs = [], [], []
     for c in read_chunks(InputSpec(path, radius=0.25, line_type=2), chunk_segments=100):
-        chunks.append(c)
-        parts.append(c.segments.copy())  # a chunk's records are valid until the next (one buffer)
+        # a chunk (its records and their streamlines) is valid until the next: one buffer
+        sizes.append(len(c.segments))
+        parts.append(c.segments.copy())
+        recs.append([c.record(i) for i in range(len(c.segments))])
     segs = np.concatenate(parts)
-    rec = np.concatenate([[c.record(i) for i in range(len(c.segments))] for c in chunks])
+    rec = np.concatenate(recs)
     want_pairs, want_line, _ = expected(path)
     np.testing.assert_array_equal(np.hstack([segs["p0"], segs["p1"]]), want_pairs)
     np.testing.assert_array_equal(rec, want_line)
     assert (segs["radius"] == np.float32(0.25)).all() and (segs["type"] == 2).all() and (segs["material"] == 2).all()
-    assert max(len(c.segments) for c in chunks) <= 100
+    assert max(sizes) <= 100
 
 
 # Finite, and often from two values, so that equal consecutive points (zero-length

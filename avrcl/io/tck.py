@@ -123,38 +123,46 @@ def tck_segments(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> I
     open_line = -1
     started = 0
     out = np.empty(0, SEGMENT_DTYPE)  # the records' buffer, made at the first block
-    for raw in _triplet_blocks(path, layout, block):
-        if len(out) < len(raw):  # a block's segments: at most its triplets (one carried in, no delimiter)
-            out = huge_empty(max(2, int(block)), SEGMENT_DTYPE)
-        rows = raw.astype(np.float32, copy=False)
-        # Delimiters are rare (one per streamline): candidates from x alone, then all three.
-        cand = np.flatnonzero(np.isnan(rows[:, 0]))
-        d = cand[np.isnan(rows[cand]).all(axis=1)]
+    lines = np.empty(0, np.int64)  # their streamlines' buffer
+    nan = np.empty(0, bool)
+    for window in _triplet_blocks(path, layout, block, head=1):
+        if len(out) < len(window):  # a block's segments: at most its triplets (one carried in, no delimiter)
+            out = huge_empty(max(2, int(block)) + 1, SEGMENT_DTYPE)
+            lines = np.empty(len(out), np.int64)
+            nan = np.empty(len(out), bool)
         if carry is not None:
-            rows = np.concatenate([carry[None], rows])
-            d = d + 1
-        segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started, out)
+            window[0] = carry
+        rows = (window if carry is not None else window[1:]).astype(np.float32, copy=False)
+        # Delimiters are rare (one per streamline): candidates from x alone, then all three.
+        cand = np.flatnonzero(np.isnan(rows[:, 0], out=nan[: len(rows)]))
+        d = cand[np.isnan(rows[cand]).all(axis=1)]
+        segs, line, started, open_line = _pairs(rows, d, open_line if carry is not None else started, started,
+                                                out, lines)
         # Open at the block's end unless its last triplet is a delimiter.
         carry = rows[-1].copy() if open_line >= 0 else None
         yield segs, line, started
 
 
-def _triplet_blocks(path: str, layout: TckLayout, block: int) -> Iterator[np.ndarray]:
-    """The file's triplets, ``(k, 3)`` of the file's dtype, at most ``block`` (>= 2) rows
-    at a time, each a view of one buffer that the next block overwrites."""
+def _triplet_blocks(path: str, layout: TckLayout, block: int, head: int = 0) -> Iterator[np.ndarray]:
+    """The file's triplets, at most ``block`` (>= 2) rows at a time, each as the view
+    ``(head + k, 3)`` of the file's dtype of one buffer that the next block overwrites:
+    the block's ``k`` rows after ``head`` rows the caller may fill (the rows it carries
+    over from the block before, which it must copy out before asking for the next), so
+    that a window of carried and new rows needs no new array (fresh memory is dear here:
+    docs/performance.md, "Ninth round")."""
     block = max(2, int(block))
     item = 3 * layout.dtype.itemsize
-    buf = bytearray(block * item)
+    buf = np.empty((head + block, 3), layout.dtype)
+    raw = memoryview(buf.view(np.uint8).reshape(-1))
     with open(path, "rb") as f:
         f.seek(layout.offset)
         left = layout.n_rows
         while left > 0:
             k = min(block, left)
-            view = memoryview(buf)[: k * item]
-            if f.readinto(view) != k * item:
+            if f.readinto(raw[head * item:(head + k) * item]) != k * item:
                 raise OSError(f"{path}: the file shrank while it was read")
             left -= k
-            yield np.frombuffer(view, dtype=layout.dtype).reshape(k, 3)
+            yield buf[: head + k]
 
 
 def _pair_items(a: np.ndarray) -> np.ndarray:
@@ -173,13 +181,13 @@ def _pair_items(a: np.ndarray) -> np.ndarray:
 GATHER_ABOVE = 1 / 100
 
 
-def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int,
-           out: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int, int]:
+def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int, out: np.ndarray | None = None,
+           lines: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, int, int]:
     """Segments joining the points of ``rows`` between the delimiter rows ``d``; the
     first run is streamline ``base`` (the open one when a point was carried). Returns
     (segments, their streamline, streamlines started, the streamline left open or -1).
-    ``out``: a ``SEGMENT_DTYPE`` buffer the segments are written to the start of, when
-    they fit (else a new array)."""
+    ``out`` (``SEGMENT_DTYPE``) and ``lines`` (int64): buffers the segments and their
+    streamlines are written to the start of, when they fit (else new arrays)."""
     starts = np.concatenate([[0], d + 1])
     ends = np.concatenate([d, [len(rows)]])
     points = ends - starts  # 0: two delimiters in a row, no streamline (nibabel yields none)
@@ -207,7 +215,26 @@ def _pairs(rows: np.ndarray, d: np.ndarray, base: int, started: int,
                 out[o:o + e - a - 1] = pairs[a:e - 1]
                 o += e - a - 1
     open_line = int(run_line[-1]) if points[-1] > 0 else -1
-    return segs, np.repeat(run_line, nseg), started, open_line
+    return segs, _repeat_into(run_line, nseg, lines), started, open_line
+
+
+def _repeat_into(values: np.ndarray, counts: np.ndarray, out: np.ndarray | None) -> np.ndarray:
+    """``np.repeat(values, counts)`` (int64 values) written to the start of ``out`` when it
+    fits: each run's first place holds its step from the run before, and a running sum
+    fills the runs (exact in integers)."""
+    n = int(counts.sum())
+    if out is None or len(out) < n:
+        return np.repeat(values, counts)
+    o = out[:n]
+    o.fill(0)
+    kept = counts > 0
+    if n:
+        v = values[kept]
+        at = (np.cumsum(counts) - counts)[kept]
+        o[at[0]] = v[0]
+        o[at[1:]] = np.diff(v)
+        np.cumsum(o, out=o)
+    return o
 
 
 
@@ -245,17 +272,22 @@ def tck_box(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> tuple[
     # last two rows of the window before) and the block's; its rows but the first and
     # last are judged, each with both of its neighbours, so every row is judged once.
     carry = np.full((1, 3), np.nan, np.float32)
+    # the tests' temporaries, made once: fresh memory each block cost more than the tests
+    flags = np.empty(3 * (max(2, int(block)) + 2), bool)
+    same = np.empty(len(flags) // 3, bool)
 
     def judge(rows: np.ndarray) -> bool:
         """Grow the box by the segment ends among ``rows[1:-1]``; False: not this path."""
         nonlocal lo, hi
         flat = rows.reshape(-1)
-        cand = np.flatnonzero(np.isnan(rows[:, 0]))  # column operations: numpy is slow along rows of 3
+        # column operations: numpy is slow along rows of 3
+        cand = np.flatnonzero(np.isnan(rows[:, 0], out=same[: len(rows)]))
         d = cand[np.isnan(rows[cand, 1]) & np.isnan(rows[cand, 2])]  # the delimiters
-        if flat.size - np.count_nonzero(np.isfinite(flat)) != 3 * len(d):
+        if flat.size - np.count_nonzero(np.isfinite(flat, out=flags[: flat.size])) != 3 * len(d):
             return False  # a non-finite value outside a delimiter
-        eq = (flat[3:] == flat[:-3]).reshape(-1, 3)  # NaN rows are never equal
-        if (eq[:, 0] & eq[:, 1] & eq[:, 2]).any():
+        eq = np.equal(flat[3:], flat[:-3], out=flags[: flat.size - 3]).reshape(-1, 3)  # NaN rows are never equal
+        both = np.logical_and(eq[:, 0], eq[:, 1], out=same[: len(eq)])
+        if np.logical_and(both, eq[:, 2], out=both).any():
             return False
         mid = rows[1:-1]
         lone = d[:-1][np.diff(d) == 2] + 1  # one point between two delimiters
@@ -269,11 +301,12 @@ def tck_box(path: str, layout: TckLayout, block: int = BLOCK_TRIPLETS) -> tuple[
         return True
 
     with np.errstate(invalid="ignore"):
-        for raw in _triplet_blocks(path, layout, block):
-            rows = np.concatenate([carry, raw]).astype(np.float32, copy=False)
+        for window in _triplet_blocks(path, layout, block, head=2):
+            window[2 - len(carry):2] = carry
+            rows = window[2 - len(carry):].astype(np.float32, copy=False)
             if not judge(rows):
                 return None
-            carry = rows[-2:]
+            carry = rows[-2:].copy()  # the buffer is read into again
         if not judge(np.concatenate([carry, np.full((1, 3), np.nan, np.float32)])):  # the terminator ends the last
             return None
     if not np.isfinite(lo).all():
