@@ -363,6 +363,20 @@ def write_tck(scene: str, n: int, seed: int, path: Path) -> dict[str, int]:
     return count
 
 
+def preset_job(inp: str, out: str, lights: Sequence[str] = (), workdir: str | None = None,
+               preset: str = "dark-current", resolution: int = 256) -> Any:
+    """The JobSpec of ``avrcl preprocess INP --scene PRESET --resolution R -o OUT``, with
+    ``lights`` as ``--light`` takes them (default: the preset's) and ``workdir`` the
+    partition's folder (default: beside the output)."""
+    from avrcl.jobs.jobfile import job_from_dict, light_table
+
+    scene: dict[str, Any] = {"preset": preset}
+    if lights:
+        scene["lights"] = [light_table(t) for t in lights]
+    job: dict[str, Any] = {"output": out, **({"workdir": workdir} if workdir else {})}
+    return job_from_dict({"job": job, "inputs": [{"path": inp}], "scene": scene, "grid": {"resolution": resolution}})
+
+
 def n_label(n: int) -> str:
     """1000000 -> '1e6'."""
     e = len(str(n)) - 1

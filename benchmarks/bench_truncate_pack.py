@@ -36,16 +36,6 @@ import _common as C
 HERE = Path(__file__).resolve().parent
 
 
-def job_for(inp: str, out: str, lights: list[str]):
-    from avrcl.jobs.jobfile import job_from_dict, light_table
-
-    scene: dict = {"preset": "dark-current"}
-    if lights:  # as `avrcl preprocess --light` makes them
-        scene["lights"] = [light_table(t) for t in lights]
-    return job_from_dict({"job": {"output": out}, "inputs": [{"path": inp}], "scene": scene,
-                          "grid": {"resolution": 256}})
-
-
 def capture(inp: str, folder: str, lights: list[str]) -> None:
     """Child: every block's (ids, coefficients) per line type, as write_block_files sums them."""
     import numpy as np
@@ -57,7 +47,7 @@ def capture(inp: str, folder: str, lights: list[str]) -> None:
     from avrcl.voxelize.voxelizer import voxelizer_for
 
     d = Path(folder)
-    job = job_for(inp, str(d / "unused.avr"), lights)
+    job = C.preset_job(inp, str(d / "unused.avr"), lights)
     partition_job(job)
     man = open_partition(job.workdir)
     vox = voxelizer_for(job.scene, man.grid, get_runtime())
@@ -87,7 +77,7 @@ def time_steps(inp: str, folder: str, passes: int, lights: list[str]) -> None:
     from avrcl.voxelize import block as B
 
     d = Path(folder)
-    scene = job_for(inp, str(d / "unused.avr"), lights).scene
+    scene = C.preset_job(inp, str(d / "unused.avr"), lights).scene
     cols = np.load(d / "columns.npy")
     cols = None if len(cols) == 0 else cols
     blocks = []

@@ -35,22 +35,12 @@ from pathlib import Path
 import _common as C
 
 
-def job_for(inp: str, out: str, work: str, lights: list[str]):
-    from avrcl.jobs.jobfile import job_from_dict, light_table
-
-    scene: dict = {"preset": "dark-current"}
-    if lights:  # as `avrcl preprocess --light` makes them
-        scene["lights"] = [light_table(t) for t in lights]
-    return job_from_dict({"job": {"output": out, "workdir": work}, "inputs": [{"path": inp}], "scene": scene,
-                          "grid": {"resolution": 256}})
-
-
 def make_partition(inp: str, folder: str, lights: list[str]) -> None:
     """Child: the job's partition, under ``folder``."""
     from avrcl.jobs.pipeline import partition_job
 
     d = Path(folder)
-    job = job_for(inp, str(d / "unused.avr"), str(d / "parts"), lights)
+    job = C.preset_job(inp, str(d / "unused.avr"), lights, str(d / "parts"))
     part = partition_job(job)
     print(json.dumps({"blocks": len(part.tasks), "segments": part.n_segments}))
 
@@ -65,7 +55,7 @@ def voxelize_all(inp: str, folder: str, lights: list[str]) -> None:
 
     d = Path(folder)
     out = Path(tempfile.mkdtemp(prefix="stage-", dir=d))
-    job = job_for(inp, str(out / "s.avr"), str(d / "parts"), lights)
+    job = C.preset_job(inp, str(out / "s.avr"), lights, str(d / "parts"))
     Path(job.output).mkdir()
     rt = get_runtime()
     keys = [b.key for b in open_partition(job.workdir).blocks]
