@@ -441,8 +441,9 @@ __kernel void clip_write_slots_x8(
 /* The walk's slots grouped by voxel, stably (each voxel's pieces in slot order, which is
  * segment order), the empty slots dropped: a counting sort in ONE work-item, for CPU
  * devices, where one thread runs a block's 10^5..10^6 slots through two passes and a
- * scan of the block's voxels (L2-resident counts) 2.5-3.7x faster than the host's
- * argsort, gathers and uploads it replaces (numpy's version, Clipper.group_pieces with
+ * scan of the block's voxels (L2-resident counts) 2.3-3.4x faster than the host's
+ * argsort, gathers and uploads it replaces (benchmarks/bench_clip_sort.py, the busiest
+ * blocks of the 10^7 dark-current scene; numpy's version, Clipper.group_pieces with
  * serial_group=False, is the reference: the same arrays bit for bit). Writes the sorted
  * (voxel, seg, length), the CSR heads (ids of the voxels holding pieces, ascending, and
  * their offsets, m + 1 of them) and totals = (pieces, voxels). On a GPU this would be

@@ -21,7 +21,7 @@ radius, type, material) follow. Two chains, chosen per device:
   ``clip_write_slots`` (8 segments a work-item as vectors, ``clip_write_slots_x8``,
   unless ``vector_walk=False``), which marks empty slots with :data:`SLOT_EMPTY`; then
   ``clip_group_serial`` groups them, a counting sort in one work-item (the empty slots
-  dropped, the heads from the per-voxel counts), 2.5-3.7x faster than its reference,
+  dropped, the heads from the per-voxel counts), 2.3-3.4x faster than its reference,
   the host's grouping (``serial_group=False``): numpy's stable argsort of the ids as
   ``uint16`` (an O(n) LSD radix sort; the empty slots sort last), ``np.bincount`` for
   the heads, the sorted columns uploaded back. Should a segment have more pieces than
