@@ -278,7 +278,7 @@ def test_a_process_that_used_a_pool_is_charged_its_workers_cpu(tmp_path: Path) -
     assert (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime) >= 0.5
 
 
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="OpenBLAS starts no thread of its own on one core")
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="OpenBLAS starts no thread of its own on one core: nothing to limit; runs on any machine with two cores or more (CI has two)")
 def test_the_forkserver_loads_openblas_with_one_thread(tmp_path: Path) -> None:
     """The workers run one BLAS thread each; the forkserver tells OpenBLAS so before its
     preload imports numpy, so that neither it nor a worker starts idle threads (which spin
